@@ -1,0 +1,132 @@
+// Heuristic and pruning tables for ASD A*.
+#include "engine/heuristics.h"
+
+#include <algorithm>
+#include <cmath>
+#include <cstdlib>
+#include <functional>
+
+#include "engine/errors.h"
+
+namespace riskstar {
+
+void GridNeighbours::reset(int rows, int cols) {
+  if (rows == rows_ && cols == cols_) return;
+  rows_ = rows;
+  cols_ = cols;
+  const int cells = rows * cols;
+  ordered_.resize(static_cast<std::size_t>(cells));
+  paper_.resize(static_cast<std::size_t>(cells));
+  for (int x = 0; x < rows; ++x) {
+    for (int y = 0; y < cols; ++y) {
+      const int cell = x * cols + y;
+      const int up = y + 1 < cols ? cell + 1 : -1;
+      const int right = x + 1 < rows ? cell + cols : -1;
+      const int left = x > 0 ? cell - cols : -1;
+      const int down = y > 0 ? cell - 1 : -1;
+      ordered_[cell] = {up, right, left, down};
+      paper_[cell] = {up, left, right, down};
+    }
+  }
+}
+
+HeuristicKind parse_heuristic(const std::string& name) {
+  if (name == "zero") return HeuristicKind::zero;
+  if (name == "manhattan") return HeuristicKind::manhattan;
+  if (name == "bfs") return HeuristicKind::bfs;
+  throw InputError("unknown heuristic '" + name + "'; use zero, manhattan or bfs");
+}
+
+const char* heuristic_name(HeuristicKind kind) {
+  switch (kind) {
+    case HeuristicKind::zero: return "zero";
+    case HeuristicKind::manhattan: return "manhattan";
+    case HeuristicKind::bfs: return "bfs";
+    case HeuristicKind::table: return "table";
+  }
+  return "unknown";
+}
+
+void bfs_distance_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
+                          HeuristicWorkspace& workspace, std::vector<int>& distance) {
+  const int cells = map.cells();
+  distance.assign(static_cast<std::size_t>(cells), kUnreachable);
+  auto& queue = workspace.queue;
+  queue.resize(static_cast<std::size_t>(cells));
+  int head = 0;
+  int tail = 0;
+  distance[goal] = 0;
+  queue[tail++] = goal;
+  while (head < tail) {
+    const int cell = queue[head++];
+    const int d = distance[cell] + 1;
+    for (int next : neighbours.of(cell)) {
+      if (next < 0 || distance[next] != kUnreachable || !map.passable(next)) continue;
+      distance[next] = d;
+      queue[tail++] = next;
+    }
+  }
+}
+
+void fill_heuristic(const RiskMap& map, int goal, HeuristicKind kind, const GridNeighbours& neighbours,
+                    HeuristicWorkspace& workspace, std::vector<int>& h) {
+  const int cells = map.cells();
+  switch (kind) {
+    case HeuristicKind::zero:
+      h.assign(static_cast<std::size_t>(cells), 0);
+      return;
+    case HeuristicKind::manhattan: {
+      h.resize(static_cast<std::size_t>(cells));
+      const int gx = map.x_of(goal);
+      const int gy = map.y_of(goal);
+      for (int x = 0; x < map.rows; ++x) {
+        const int dx = std::abs(x - gx);
+        int* row = h.data() + x * map.cols;
+        for (int y = 0; y < map.cols; ++y) row[y] = dx + std::abs(y - gy);
+      }
+      return;
+    }
+    case HeuristicKind::bfs:
+      bfs_distance_to_goal(map, goal, neighbours, workspace, h);
+      return;
+    case HeuristicKind::table:
+      throw InputError("the table heuristic needs a table: call Planner::plan with a HeuristicTable");
+  }
+}
+
+void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
+                        HeuristicWorkspace& workspace, std::vector<double>& reach) {
+  const int cells = map.cells();
+  reach.assign(static_cast<std::size_t>(cells), 0.0);
+  auto& heap = workspace.heap;
+  heap.clear();
+  reach[goal] = 1.0;
+  heap.emplace_back(1.0, goal);
+  // Max-heap on the reachable safety: factors are <= 1, so this is Dijkstra on -log S.
+  while (!heap.empty()) {
+    std::pop_heap(heap.begin(), heap.end());
+    const auto [value, cell] = heap.back();
+    heap.pop_back();
+    if (value < reach[cell]) continue;
+    // Entering `cell` from a neighbour multiplies by S(cell) (the goal's own S included).
+    const double through = value * map.safety(cell);
+    if (through <= 0.0) continue;
+    for (int prev : neighbours.of(cell)) {
+      if (prev < 0 || !map.passable(prev) || through <= reach[prev]) continue;
+      reach[prev] = through;
+      heap.emplace_back(through, prev);
+      std::push_heap(heap.begin(), heap.end());
+    }
+  }
+}
+
+int integer_heuristic(float value, float unreachable, bool round_up) {
+  if (std::isnan(value) || value >= unreachable || std::isinf(value)) return kUnreachable;
+  if (value <= 0.0f) return 0;
+  // A tolerance keeps an exact integer stored with float noise (7.0000005) from rounding up.
+  const double v = value;
+  const double rounded = round_up ? std::ceil(v - 1e-4) : std::floor(v + 0.5);
+  return static_cast<int>(std::min(rounded, static_cast<double>(kUnreachable - 1)));
+}
+
+}  // namespace riskstar

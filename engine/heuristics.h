@@ -1,0 +1,56 @@
+// Per-cell tables that guide or prune ASD A*: Manhattan, BFS hop distance, max-safety reach.
+#pragma once
+
+#include <array>
+#include <vector>
+
+#include "engine/risk_map.h"
+#include "engine/search.h"
+
+namespace riskstar {
+
+// h value of a cell from which the goal cannot be reached: its labels are never generated.
+inline constexpr int kUnreachable = 1 << 29;
+
+// The 4-neighbourhood of every cell of an m x n grid, -1 off the grid. Rebuilt only when the
+// shape changes, so a planner reused over maps of one shape pays for it once.
+class GridNeighbours {
+ public:
+  void reset(int rows, int cols);
+  // Up (y+1), right (x+1), left (x-1), down (y-1): the project's order.
+  const std::array<int, 4>& of(int cell) const { return ordered_[cell]; }
+  // Up, left, right, down: the seed code's order (paper mode).
+  const std::array<int, 4>& of_paper_order(int cell) const { return paper_[cell]; }
+
+ private:
+  int rows_ = -1;
+  int cols_ = -1;
+  std::vector<std::array<int, 4>> ordered_;
+  std::vector<std::array<int, 4>> paper_;
+};
+
+// Scratch space for the breadth-first and Dijkstra passes (reused between queries).
+struct HeuristicWorkspace {
+  std::vector<int> queue;
+  std::vector<std::pair<double, int>> heap;
+};
+
+// Fills `h` (one int per cell) for zero, manhattan or bfs towards `goal`.
+void fill_heuristic(const RiskMap& map, int goal, HeuristicKind kind, const GridNeighbours& neighbours,
+                    HeuristicWorkspace& workspace, std::vector<int>& h);
+
+// Hop distance to `goal` over passable cells; kUnreachable where none.
+void bfs_distance_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
+                          HeuristicWorkspace& workspace, std::vector<int>& distance);
+
+// reach[v] = the largest product of S over the cells after v up to and including the goal, over
+// all paths from v (1 at the goal, 0 where the goal cannot be reached): a label at v with safety s
+// can still arrive with at least eps only if s * reach[v] >= eps. One backward max-product Dijkstra.
+void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
+                        HeuristicWorkspace& workspace, std::vector<double>& reach);
+
+// The integer h of one real table value: nearest (learned tables) or ceiling (admissible reals);
+// NaN, +inf and values >= unreachable give kUnreachable; negatives give 0.
+int integer_heuristic(float value, float unreachable, bool round_up);
+
+}  // namespace riskstar

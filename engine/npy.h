@@ -1,0 +1,24 @@
+// Reading and writing NumPy .npy arrays (format versions 1-3), the project's exchange format.
+#pragma once
+
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace riskstar {
+
+// An array read from .npy, converted to float64, always in C (row-major) order.
+struct NpyArray {
+  std::vector<std::size_t> shape;
+  std::vector<double> values;
+};
+
+// Reads a float32/float64/int32/int64/uint8 array in either C or Fortran order.
+// Throws InputError naming `path` for a bad magic, header, dtype or a truncated payload.
+NpyArray read_npy(const std::string& path);
+
+// Writers for the arrays the project exports (little-endian, C order, format version 1.0).
+void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const float* data);
+void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const std::int32_t* data);
+
+}  // namespace riskstar

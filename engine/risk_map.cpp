@@ -1,0 +1,189 @@
+// Loading, validating and saving risk maps (.npy stacks and text grids).
+#include "engine/risk_map.h"
+
+#include <cmath>
+#include <fstream>
+#include <sstream>
+
+#include "engine/errors.h"
+#include "engine/npy.h"
+
+namespace riskstar {
+namespace {
+
+bool ends_with(const std::string& text, const std::string& suffix) {
+  return text.size() >= suffix.size() && text.compare(text.size() - suffix.size(), suffix.size(), suffix) == 0;
+}
+
+std::string format_value(double value) {
+  std::ostringstream out;
+  out << value;
+  return out.str();
+}
+
+void check_values(const RiskMap& map, const std::string& where) {
+  for (int x = 0; x < map.rows; ++x) {
+    for (int y = 0; y < map.cols; ++y) {
+      const double r = map.risk[map.index(x, y)];
+      const std::string position = "(" + std::to_string(x) + ", " + std::to_string(y) + ")";
+      if (std::isnan(r)) {
+        throw InputError(where + ": value NaN at " + position + "; every cell needs a risk in [0, 1]");
+      }
+      if (std::isinf(r)) {
+        throw InputError(where + ": value " + format_value(r) + " at " + position +
+                         " is not finite; every cell needs a risk in [0, 1]");
+      }
+      if (r < 0.0 || r > 1.0) {
+        throw InputError(where + ": value " + format_value(r) + " at " + position +
+                         " is outside [0, 1]; risk is 1 - safety (1 marks a building)");
+      }
+    }
+  }
+}
+
+std::vector<RiskMap> maps_from_npy(const std::string& path) {
+  NpyArray array = read_npy(path);
+  if (array.shape.size() != 2 && array.shape.size() != 3) {
+    std::string dims;
+    for (auto d : array.shape) dims += (dims.empty() ? "" : ", ") + std::to_string(d);
+    throw InputError(path + ": array has shape (" + dims +
+                     "); expected one map (m, n) or a stack (k, m, n)");
+  }
+  const std::size_t k = array.shape.size() == 3 ? array.shape[0] : 1;
+  const std::size_t m = array.shape[array.shape.size() - 2];
+  const std::size_t n = array.shape[array.shape.size() - 1];
+  if (k == 0 || m == 0 || n == 0) {
+    throw InputError(path + ": the array is empty; a map needs at least one cell");
+  }
+  std::vector<RiskMap> maps(k);
+  for (std::size_t i = 0; i < k; ++i) {
+    maps[i].rows = static_cast<int>(m);
+    maps[i].cols = static_cast<int>(n);
+    maps[i].risk.assign(array.values.begin() + static_cast<std::ptrdiff_t>(i * m * n),
+                        array.values.begin() + static_cast<std::ptrdiff_t>((i + 1) * m * n));
+    check_values(maps[i], k > 1 ? path + ": map " + std::to_string(i) : path);
+  }
+  return maps;
+}
+
+RiskMap map_from_text(const std::string& path) {
+  std::ifstream in(path);
+  if (!in) throw InputError(path + ": cannot open; check the path");
+  RiskMap map;
+  std::string line;
+  int line_number = 0;
+  while (std::getline(in, line)) {
+    ++line_number;
+    const auto first = line.find_first_not_of(" \t\r");
+    if (first == std::string::npos || line[first] == '#') continue;
+    for (char& c : line) {
+      if (c == ',' || c == ';' || c == '\t' || c == '\r') c = ' ';
+    }
+    std::istringstream fields(line);
+    std::string field;
+    int count = 0;
+    while (fields >> field) {
+      char* end = nullptr;
+      const double value = std::strtod(field.c_str(), &end);
+      if (end == field.c_str() || *end != '\0') {
+        throw InputError(path + ": line " + std::to_string(line_number) + ", column " +
+                         std::to_string(count + 1) + ": '" + field +
+                         "' is not a number; each line holds one row of risks in [0, 1]");
+      }
+      map.risk.push_back(value);
+      ++count;
+    }
+    if (map.rows == 0) {
+      map.cols = count;
+    } else if (count != map.cols) {
+      throw InputError(path + ": line " + std::to_string(line_number) + " has " + std::to_string(count) +
+                       " values, the first row has " + std::to_string(map.cols) +
+                       "; every row needs the same number of cells");
+    }
+    ++map.rows;
+  }
+  if (map.rows == 0 || map.cols == 0) {
+    throw InputError(path + ": no values found; a text map holds one row of risks per line");
+  }
+  check_values(map, path);
+  return map;
+}
+
+}  // namespace
+
+void validate_map(const RiskMap& map, const std::string& source) {
+  if (map.rows <= 0 || map.cols <= 0) {
+    throw InputError(source + ": the map is empty; it needs at least one cell");
+  }
+  if (map.risk.size() != static_cast<std::size_t>(map.rows) * static_cast<std::size_t>(map.cols)) {
+    throw InputError(source + ": map holds " + std::to_string(map.risk.size()) + " values for shape (" +
+                     std::to_string(map.rows) + ", " + std::to_string(map.cols) + ")");
+  }
+  check_values(map, source);
+}
+
+std::vector<RiskMap> load_maps(const std::string& path) {
+  if (ends_with(path, ".npy")) return maps_from_npy(path);
+  return {map_from_text(path)};
+}
+
+RiskMap load_map(const std::string& path, int index) {
+  std::vector<RiskMap> maps = load_maps(path);
+  if (index < 0 || index >= static_cast<int>(maps.size())) {
+    throw InputError(path + ": map index " + std::to_string(index) + " is out of range; the file holds " +
+                     std::to_string(maps.size()) + " map(s), use --index 0.." +
+                     std::to_string(maps.size() - 1));
+  }
+  return std::move(maps[static_cast<std::size_t>(index)]);
+}
+
+std::vector<int> split_indices(const std::string& path, const std::string& split, int map_count) {
+  if (split != "train" && split != "val" && split != "test") {
+    throw InputError("unknown split '" + split + "'; use train, val or test");
+  }
+  std::string stem = path;
+  if (ends_with(stem, ".npy")) stem.resize(stem.size() - 4);
+  const std::string split_path = stem + "-split.txt";
+  std::ifstream in(split_path);
+  if (!in) {
+    throw InputError(split_path + ": cannot open the split file for " + path +
+                     "; --split needs <name>-split.txt beside <name>.npy (one line per map)");
+  }
+  std::vector<int> kept;
+  std::string line;
+  int index = 0;
+  while (std::getline(in, line)) {
+    if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+    std::istringstream fields(line);
+    std::string word;
+    fields >> word;
+    if (word != "train" && word != "val" && word != "test") {
+      throw InputError(split_path + ": line " + std::to_string(index + 1) + " starts with '" + word +
+                       "'; each line must start with train, val or test");
+    }
+    if (word == split) kept.push_back(index);
+    ++index;
+  }
+  if (index != map_count) {
+    throw InputError(split_path + ": has " + std::to_string(index) + " lines but " + path + " holds " +
+                     std::to_string(map_count) + " maps; the split file needs one line per map");
+  }
+  return kept;
+}
+
+void save_maps(const std::string& path, const std::vector<RiskMap>& maps) {
+  if (maps.empty()) throw InputError(path + ": no maps to save");
+  const RiskMap& first = maps.front();
+  std::vector<float> values;
+  values.reserve(maps.size() * first.risk.size());
+  for (const RiskMap& map : maps) {
+    if (map.rows != first.rows || map.cols != first.cols) {
+      throw InputError(path + ": maps of different shapes cannot share one stack");
+    }
+    for (double r : map.risk) values.push_back(static_cast<float>(r));
+  }
+  write_npy(path, {maps.size(), static_cast<std::size_t>(first.rows), static_cast<std::size_t>(first.cols)},
+            values.data());
+}
+
+}  // namespace riskstar

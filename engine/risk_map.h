@@ -1,0 +1,43 @@
+// Risk maps: an m x n grid of risk R in [0, 1] (safety S = 1 - R; R = 1 is a building).
+#pragma once
+
+#include <string>
+#include <vector>
+
+namespace riskstar {
+
+// Cell (x, y) with 0 <= x < rows, 0 <= y < cols has flat index x * cols + y (the seed's [x][y]).
+struct RiskMap {
+  int rows = 0;
+  int cols = 0;
+  std::vector<double> risk;  // (rows, cols), C order
+
+  int cells() const { return rows * cols; }
+  int index(int x, int y) const { return x * cols + y; }
+  int x_of(int cell) const { return cell / cols; }
+  int y_of(int cell) const { return cell % cols; }
+  bool contains(int x, int y) const { return x >= 0 && x < rows && y >= 0 && y < cols; }
+  double safety(int cell) const { return 1.0 - risk[cell]; }
+  bool passable(int cell) const { return risk[cell] < 1.0; }
+};
+
+// Loads every map in `path`: .npy of shape (m, n) or a stack (k, m, n), float32 or float64, C or
+// Fortran order; otherwise a text/CSV grid (line x holds the n values for y = 0..n-1; commas,
+// semicolons, tabs or spaces separate; lines starting with '#' are comments).
+// Every value is validated: finite and inside [0, 1]. Throws InputError naming file and position.
+std::vector<RiskMap> load_maps(const std::string& path);
+
+// Loads one map: `index` selects it from a stack (0 for a single map).
+RiskMap load_map(const std::string& path, int index = 0);
+
+// Keeps the maps whose line in `<stem>-split.txt` beside `path` (`<stem>.npy`) starts with `split`
+// (train, val or test). Returns the kept maps' indices into the stack, in array order.
+std::vector<int> split_indices(const std::string& path, const std::string& split, int map_count);
+
+// Checks shape and values; `source` names the file in the message.
+void validate_map(const RiskMap& map, const std::string& source);
+
+// Writes maps as a float32 .npy of shape (k, m, n); all maps must share one shape.
+void save_maps(const std::string& path, const std::vector<RiskMap>& maps);
+
+}  // namespace riskstar

@@ -1,0 +1,433 @@
+// ASD A*: the exact label-setting search and the seed's own variant (paper mode).
+#include "engine/search.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <limits>
+#include <queue>
+#include <utility>
+
+#include "engine/errors.h"
+#include "engine/heuristics.h"
+
+namespace riskstar {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double microseconds_since(Clock::time_point start) {
+  return std::chrono::duration<double, std::micro>(Clock::now() - start).count();
+}
+
+constexpr int kNone = -1;
+
+// Python's round(x, 3) as the seed uses it: x * 1000 is exact in x87 long double (53 + 10 bits of
+// mantissa fit in 64), so rounding it gives the correctly rounded decimal, ties to even.
+double round_3_decimals(double x) {
+  const long double scaled = static_cast<long double>(x) * 1000.0L;
+  long double whole = std::floor(scaled);
+  const long double fraction = scaled - whole;
+  if (fraction > 0.5L || (fraction == 0.5L && std::fmod(whole, 2.0L) != 0.0L)) whole += 1.0L;
+  return static_cast<double>(whole) / 1000.0;
+}
+
+// One search state. Labels live in one pool; `parent` indexes the pool, `next` links the bucket.
+struct Label {
+  double safety;
+  int cell;
+  int g;
+  int parent;
+  int next;
+};
+
+}  // namespace
+
+const char* status_name(SearchStatus status) {
+  switch (status) {
+    case SearchStatus::found: return "found";
+    case SearchStatus::no_path: return "no_path";
+    case SearchStatus::budget_exceeded: return "budget_exceeded";
+  }
+  return "unknown";
+}
+
+void validate_query(const RiskMap& map, int start, int goal, const SearchOptions& options,
+                    const std::string& source) {
+  auto describe = [&](int cell) {
+    return "(" + std::to_string(map.x_of(cell)) + ", " + std::to_string(map.y_of(cell)) + ")";
+  };
+  auto check_cell = [&](int cell, const char* role) {
+    if (cell < 0 || cell >= map.cells()) {
+      throw InputError(source + ": " + role + " is off the " + std::to_string(map.rows) + " x " +
+                       std::to_string(map.cols) + " grid; use 0 <= x < " + std::to_string(map.rows) +
+                       " and 0 <= y < " + std::to_string(map.cols));
+    }
+    if (!map.passable(cell)) {
+      throw InputError(source + ": " + role + " " + describe(cell) +
+                       " is on a building (risk 1); choose a cell with risk < 1");
+    }
+  };
+  check_cell(start, "start");
+  check_cell(goal, "goal");
+  if (!(options.min_safety > 0.0 && options.min_safety <= 1.0)) {
+    throw InputError("minimal safety " + std::to_string(options.min_safety) +
+                     " is outside (0, 1]; pass a threshold such as --min-safety 0.9");
+  }
+  if (!(options.initial_safety >= 0.0 && options.initial_safety <= 1.0)) {
+    throw InputError("initial safety " + std::to_string(options.initial_safety) +
+                     " is outside [0, 1]; the default is 1");
+  }
+  if (options.label_budget < 0) {
+    throw InputError("label budget " + std::to_string(options.label_budget) + " is negative; use 0 for none");
+  }
+}
+
+struct Planner::Impl {
+  std::vector<Label> labels;
+  std::vector<int> bucket_head;   // per f: the label popped next
+  std::vector<int> bucket_tail;   // per f: the newest label (FIFO ties only)
+  std::vector<int> heuristic;     // per cell: integer h, kUnreachable where the goal cannot be reached
+  std::vector<double> reach;      // per cell: best safety factor still reachable to the goal (pruning)
+  std::vector<double> best_expanded_safety;  // per cell: O(1) dominance for consistent h
+  std::vector<std::vector<std::pair<int, double>>> fronts;  // per cell: (g, safety) Pareto front
+  std::vector<double> safety;     // per cell: 1 - risk
+  GridNeighbours neighbours;
+  HeuristicWorkspace workspace;
+
+  SearchResult run_exact(const RiskMap& map, int start, int goal, const SearchOptions& options,
+                         bool consistent, Clock::time_point heuristic_started);
+  SearchResult run_paper(const RiskMap& map, int start, int goal, const SearchOptions& options,
+                         const std::vector<double>& real_heuristic, Clock::time_point heuristic_started);
+
+  void prepare(const RiskMap& map) {
+    neighbours.reset(map.rows, map.cols);
+    safety.resize(static_cast<std::size_t>(map.cells()));
+    for (int cell = 0; cell < map.cells(); ++cell) safety[cell] = 1.0 - map.risk[cell];
+    labels.clear();
+  }
+
+  void finish_path(SearchResult& result, int goal_label) {
+    const Label& last = labels[goal_label];
+    result.status = SearchStatus::found;
+    result.moves = last.g;
+    result.safety = last.safety;
+    result.path.resize(static_cast<std::size_t>(last.g) + 1);
+    int at = goal_label;
+    for (int i = last.g; i >= 0; --i) {
+      result.path[i] = labels[at].cell;
+      at = labels[at].parent;
+    }
+  }
+};
+
+SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, const SearchOptions& options,
+                                      bool consistent, Clock::time_point heuristic_started) {
+  SearchResult result;
+  const int cells = map.cells();
+  if (options.prune) max_safety_to_goal(map, goal, neighbours, workspace, reach);
+  result.heuristic_us = microseconds_since(heuristic_started);
+  const auto search_started = Clock::now();
+
+  const double eps = options.min_safety;
+  const bool prune = options.prune;
+  const std::int64_t budget = options.label_budget;
+  if (options.record_expansions) result.expansions_per_cell.assign(static_cast<std::size_t>(cells), 0);
+  if (consistent) {
+    best_expanded_safety.assign(static_cast<std::size_t>(cells), -1.0);
+  } else {
+    if (fronts.size() < static_cast<std::size_t>(cells)) fronts.resize(static_cast<std::size_t>(cells));
+    for (int cell = 0; cell < cells; ++cell) fronts[cell].clear();
+  }
+  auto dominated_by_front = [&](int cell, int g, double s) {
+    for (const auto& [front_g, front_s] : fronts[cell]) {
+      if (front_g <= g && front_s >= s) return true;
+    }
+    return false;
+  };
+
+  std::fill(bucket_head.begin(), bucket_head.end(), kNone);
+  const bool fifo = options.fifo_ties;
+  int cursor = std::numeric_limits<int>::max();  // lowest bucket that may be non-empty
+  auto push = [&](int cell, int g, double s, int parent, int f) {
+    if (f >= static_cast<int>(bucket_head.size())) {
+      const auto size = static_cast<std::size_t>(std::max(f + 1, 2 * static_cast<int>(bucket_head.size())));
+      bucket_head.resize(size, kNone);
+      bucket_tail.resize(size, kNone);
+    }
+    const int index = static_cast<int>(labels.size());
+    if (!fifo) {
+      labels.push_back(Label{s, cell, g, parent, bucket_head[f]});
+      bucket_head[f] = index;
+    } else {
+      labels.push_back(Label{s, cell, g, parent, kNone});
+      if (bucket_head[f] == kNone) bucket_head[f] = index;
+      else labels[bucket_tail[f]].next = index;
+      bucket_tail[f] = index;
+    }
+    cursor = std::min(cursor, f);
+  };
+
+  const double sigma0 = options.initial_safety;
+  const bool start_viable = sigma0 >= eps && heuristic[start] < kUnreachable &&
+                            (!prune || sigma0 * reach[start] >= eps);
+  if (start_viable) {
+    push(start, 0, sigma0, kNone, heuristic[start]);
+    result.generated = 1;
+  }
+  while (true) {
+    // Pop from the lowest non-empty bucket (its head: the newest label, or the oldest with FIFO).
+    const int bucket_count = static_cast<int>(bucket_head.size());
+    while (cursor < bucket_count && bucket_head[cursor] == kNone) ++cursor;
+    if (cursor >= bucket_count) break;
+    const int index = bucket_head[cursor];
+    const Label label = labels[index];
+    bucket_head[cursor] = label.next;
+    if (label.cell == goal) {
+      finish_path(result, index);
+      break;
+    }
+    if (consistent) {
+      // Labels of one cell pop in nondecreasing g, so an earlier expansion with at least this
+      // safety dominates: the O(1) test of BOA*.
+      if (label.safety <= best_expanded_safety[label.cell]) continue;
+      best_expanded_safety[label.cell] = label.safety;
+    } else {
+      if (dominated_by_front(label.cell, label.g, label.safety)) continue;
+      auto& front = fronts[label.cell];
+      std::erase_if(front, [&](const auto& entry) {
+        return entry.first >= label.g && entry.second <= label.safety;
+      });
+      front.emplace_back(label.g, label.safety);
+    }
+    ++result.expanded;
+    if (options.record_expansions) ++result.expansions_per_cell[label.cell];
+    const int g = label.g + 1;
+    for (int next : neighbours.of(label.cell)) {
+      if (next == kNone) continue;
+      const double s = label.safety * safety[next];
+      if (!(s >= eps) || s <= 0.0) continue;
+      if (consistent ? s <= best_expanded_safety[next] : dominated_by_front(next, g, s)) continue;
+      if (prune && s * reach[next] < eps) continue;
+      const int h = heuristic[next];
+      if (h >= kUnreachable) continue;
+      push(next, g, s, index, g + h);
+      ++result.generated;
+    }
+    if (budget > 0 && result.generated > budget) {
+      result.status = SearchStatus::budget_exceeded;
+      break;
+    }
+  }
+  result.search_us = microseconds_since(search_started);
+  return result;
+}
+
+// The seed's published implementation, rule for rule: safety rounded to 3 decimals per step, strict
+// feasibility, a sorted list with first-in first-out ties, neighbours up/left/right/down, and its
+// per-cell dictionary keyed by rounded safety with its dominance loop (including its quirks: a label
+// equal in safety to a stored one but with lower f keeps the verdict of the previous entry, and an
+// accepted label replaces the stored label of equal safety while the old queue entry stays).
+SearchResult Planner::Impl::run_paper(const RiskMap& map, int start, int goal, const SearchOptions& options,
+                                      const std::vector<double>& real_heuristic,
+                                      Clock::time_point heuristic_started) {
+  SearchResult result;
+  const int cells = map.cells();
+  if (options.prune) max_safety_to_goal(map, goal, neighbours, workspace, reach);
+  result.heuristic_us = microseconds_since(heuristic_started);
+  const auto search_started = Clock::now();
+  if (options.record_expansions) result.expansions_per_cell.assign(static_cast<std::size_t>(cells), 0);
+
+  struct Stored {
+    long key;    // round(safety * 1000): the seed's dictionary key
+    int label;   // current label stored under that key
+  };
+  std::vector<std::vector<Stored>> stored(static_cast<std::size_t>(cells));  // insertion order
+  std::vector<double> f_of;  // per label
+  struct Entry {
+    int cell;
+    long key;
+  };
+  std::vector<Entry> queue;  // the seed's sorted list of (x, y, safety) tuples
+  auto key_of = [](double s) { return std::lround(s * 1000.0); };
+  auto lookup = [&](int cell, long key) {
+    for (const Stored& entry : stored[cell]) {
+      if (entry.key == key) return entry.label;
+    }
+    return kNone;
+  };
+  auto insert = [&](int label_index) {
+    const Label& label = labels[label_index];
+    const double f = f_of[label_index];
+    const long key = key_of(label.safety);
+    std::size_t at = queue.size();
+    for (std::size_t i = 0; i < queue.size(); ++i) {
+      if (f_of[lookup(queue[i].cell, queue[i].key)] > f) {
+        at = i;
+        break;
+      }
+    }
+    queue.insert(queue.begin() + static_cast<std::ptrdiff_t>(at), Entry{label.cell, key});
+    ++result.generated;
+  };
+  auto store = [&](int cell, long key, int label_index) {
+    for (Stored& entry : stored[cell]) {
+      if (entry.key == key) {
+        entry.label = label_index;
+        return;
+      }
+    }
+    stored[cell].push_back(Stored{key, label_index});
+  };
+  auto new_label = [&](int cell, int g, double s, int parent, double f) {
+    labels.push_back(Label{s, cell, g, parent, kNone});
+    f_of.push_back(f);
+    return static_cast<int>(labels.size()) - 1;
+  };
+
+  const double eps = options.min_safety;
+  const double sigma0 = options.initial_safety;
+  const int root = new_label(start, 0, sigma0, kNone, real_heuristic[start]);
+  store(start, key_of(sigma0), root);
+  insert(root);
+  // The seed keys the start by its unrounded safety; keys here are rounded, which only matters
+  // for a sigma0 with more than 3 decimals.
+  while (!queue.empty()) {
+    const Entry entry = queue.front();
+    queue.erase(queue.begin());
+    const int current = lookup(entry.cell, entry.key);
+    if (entry.cell == goal) {
+      finish_path(result, current);
+      break;
+    }
+    ++result.expanded;
+    if (options.record_expansions) ++result.expansions_per_cell[entry.cell];
+    const Label parent = labels[current];
+    const int g = parent.g + 1;
+    for (int next : neighbours.of_paper_order(entry.cell)) {
+      if (next == kNone) continue;
+      const double s = round_3_decimals(parent.safety * safety[next]);
+      if (!(s > eps)) continue;
+      if (options.prune && !(s * reach[next] > eps)) continue;
+      const double h = real_heuristic[next];
+      if (!std::isfinite(h)) continue;
+      const double f = g + h;
+      const long key = key_of(s);
+      bool approved = false;
+      if (!stored[next].empty()) {
+        for (const Stored& old : stored[next]) {
+          const double old_f = f_of[old.label];
+          if (f < old_f && old.key < key) {
+            // Better in both: the seed removes the old entry from its queue.
+            for (std::size_t i = 0; i < queue.size(); ++i) {
+              if (queue[i].cell == next && queue[i].key == old.key) {
+                queue.erase(queue.begin() + static_cast<std::ptrdiff_t>(i));
+                break;
+              }
+            }
+            approved = true;
+          } else if (f >= old_f && old.key < key) {
+            approved = true;
+          } else if (f < old_f && old.key > key) {
+            approved = true;
+          } else if (f >= old_f && old.key >= key) {
+            approved = false;
+            break;
+          }
+        }
+        if (!approved) continue;
+      }
+      const int child = new_label(next, g, s, current, f);
+      store(next, key, child);
+      insert(child);
+      if (options.label_budget > 0 && result.generated > options.label_budget) {
+        result.status = SearchStatus::budget_exceeded;
+        result.search_us = microseconds_since(search_started);
+        return result;
+      }
+    }
+  }
+  result.search_us = microseconds_since(search_started);
+  return result;
+}
+
+Planner::Planner() : impl_(new Impl) {}
+Planner::~Planner() { delete impl_; }
+Planner::Planner(Planner&& other) noexcept : impl_(std::exchange(other.impl_, nullptr)) {}
+Planner& Planner::operator=(Planner&& other) noexcept {
+  if (this != &other) {
+    delete impl_;
+    impl_ = std::exchange(other.impl_, nullptr);
+  }
+  return *this;
+}
+
+SearchResult Planner::plan(const RiskMap& map, int start, int goal, const SearchOptions& options) {
+  const auto started = Clock::now();
+  impl_->prepare(map);
+  if (options.paper_mode) {
+    std::vector<double> real(static_cast<std::size_t>(map.cells()));
+    fill_heuristic(map, goal, options.heuristic, impl_->neighbours, impl_->workspace, impl_->heuristic);
+    for (int cell = 0; cell < map.cells(); ++cell) {
+      real[cell] = impl_->heuristic[cell] >= kUnreachable ? std::numeric_limits<double>::infinity()
+                                                          : impl_->heuristic[cell];
+    }
+    return impl_->run_paper(map, start, goal, options, real, started);
+  }
+  fill_heuristic(map, goal, options.heuristic, impl_->neighbours, impl_->workspace, impl_->heuristic);
+  return impl_->run_exact(map, start, goal, options, /*consistent=*/true, started);
+}
+
+SearchResult Planner::plan(const RiskMap& map, int start, int goal, const SearchOptions& options,
+                           const HeuristicTable& table) {
+  const auto started = Clock::now();
+  impl_->prepare(map);
+  const int cells = map.cells();
+  if (table.values.size() != static_cast<std::size_t>(cells)) {
+    throw InputError("heuristic table has " + std::to_string(table.values.size()) + " values for a " +
+                     std::to_string(map.rows) + " x " + std::to_string(map.cols) + " map; it needs one per cell");
+  }
+  if (options.paper_mode) {
+    std::vector<double> real(static_cast<std::size_t>(cells));
+    for (int cell = 0; cell < cells; ++cell) {
+      const float v = table.values[cell];
+      real[cell] = (std::isnan(v) || v >= table.unreachable) ? std::numeric_limits<double>::infinity() : v;
+    }
+    return impl_->run_paper(map, start, goal, options, real, started);
+  }
+  impl_->heuristic.resize(static_cast<std::size_t>(cells));
+  for (int cell = 0; cell < cells; ++cell) {
+    impl_->heuristic[cell] = integer_heuristic(table.values[cell], table.unreachable, table.round_up);
+  }
+  return impl_->run_exact(map, start, goal, options, table.consistent, started);
+}
+
+double path_safety(const RiskMap& map, const std::vector<int>& path, double initial_safety) {
+  double s = initial_safety;
+  for (std::size_t i = 1; i < path.size(); ++i) s *= map.safety(path[i]);
+  return s;
+}
+
+bool path_is_valid(const RiskMap& map, const std::vector<int>& path, int start, int goal, std::string* why) {
+  auto fail = [&](const std::string& reason) {
+    if (why) *why = reason;
+    return false;
+  };
+  if (path.empty()) return fail("empty path");
+  if (path.front() != start) return fail("does not begin at the start");
+  if (path.back() != goal) return fail("does not end at the goal");
+  for (std::size_t i = 0; i < path.size(); ++i) {
+    const int cell = path[i];
+    if (cell < 0 || cell >= map.cells()) return fail("cell off the grid at step " + std::to_string(i));
+    if (!map.passable(cell)) return fail("building at step " + std::to_string(i));
+    if (i > 0) {
+      const int prev = path[i - 1];
+      const int dx = std::abs(map.x_of(cell) - map.x_of(prev));
+      const int dy = std::abs(map.y_of(cell) - map.y_of(prev));
+      if (dx + dy != 1) return fail("not 4-connected at step " + std::to_string(i));
+    }
+  }
+  return true;
+}
+
+}  // namespace riskstar

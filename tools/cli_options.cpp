@@ -1,0 +1,55 @@
+// Shared option handling for plan and solve.
+#include "tools/cli_options.h"
+
+#include <cstdlib>
+
+#include "engine/errors.h"
+
+namespace riskstar {
+
+void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safety) {
+  command->add_option("--heuristic", flags.heuristic, "zero, manhattan or bfs")->capture_default_str();
+  command->add_flag("--prune", flags.prune, "resource pruning: drop labels that cannot reach the goal safely");
+  command->add_flag("--paper-mode", flags.paper_mode, "the seed implementation's rules (3-decimal safety, FIFO ties)");
+  command->add_option("--label-budget", flags.label_budget, "give up after this many labels (0: no limit)")
+      ->capture_default_str();
+  if (!per_query_safety) {
+    command->add_option("--min-safety", flags.min_safety, "minimal safety eps in (0, 1]")->required();
+    command->add_option("--initial-safety", flags.initial_safety, "safety sigma0 at the start")
+        ->capture_default_str();
+  }
+}
+
+SearchOptions search_options(const SearchFlags& flags) {
+  SearchOptions options;
+  options.heuristic = parse_heuristic(flags.heuristic);
+  options.min_safety = flags.min_safety;
+  options.initial_safety = flags.initial_safety;
+  options.prune = flags.prune;
+  options.paper_mode = flags.paper_mode;
+  options.label_budget = flags.label_budget;
+  return options;
+}
+
+int parse_cell(const std::string& text, const RiskMap& map, const std::string& what) {
+  const auto comma = text.find(',');
+  auto fail = [&]() -> int {
+    throw InputError(what + " '" + text + "' is not X,Y; give two integers such as --" + what + " 0,3");
+  };
+  if (comma == std::string::npos) return fail();
+  char* end = nullptr;
+  const std::string xs = text.substr(0, comma);
+  const std::string ys = text.substr(comma + 1);
+  const long x = std::strtol(xs.c_str(), &end, 10);
+  if (xs.empty() || *end != '\0') return fail();
+  const long y = std::strtol(ys.c_str(), &end, 10);
+  if (ys.empty() || *end != '\0') return fail();
+  if (!map.contains(static_cast<int>(x), static_cast<int>(y))) {
+    throw InputError(what + " (" + xs + ", " + ys + ") is off the " + std::to_string(map.rows) + " x " +
+                     std::to_string(map.cols) + " grid; use 0 <= X < " + std::to_string(map.rows) +
+                     " and 0 <= Y < " + std::to_string(map.cols));
+  }
+  return map.index(static_cast<int>(x), static_cast<int>(y));
+}
+
+}  // namespace riskstar

@@ -1,0 +1,33 @@
+// Options shared by the planning subcommands (plan, solve): parsing cells and search flags.
+#pragma once
+
+#include <string>
+
+#include <CLI/CLI.hpp>
+
+#include "engine/risk_map.h"
+#include "engine/search.h"
+
+namespace riskstar {
+
+// What the user asked for on the command line, before it is checked against a map.
+struct SearchFlags {
+  std::string heuristic = "manhattan";
+  double min_safety = 0.9;
+  double initial_safety = 1.0;
+  bool prune = false;
+  bool paper_mode = false;
+  std::int64_t label_budget = 0;
+};
+
+// Adds --heuristic, --prune, --paper-mode, --label-budget (and --min-safety/--initial-safety when
+// `per_query_safety` is false, i.e. for `plan`).
+void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safety);
+
+// Builds SearchOptions; throws InputError for an unknown heuristic.
+SearchOptions search_options(const SearchFlags& flags);
+
+// Parses "X,Y" into a flat cell index of `map`; throws InputError naming `what` and the fix.
+int parse_cell(const std::string& text, const RiskMap& map, const std::string& what);
+
+}  // namespace riskstar

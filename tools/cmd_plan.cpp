@@ -1,0 +1,80 @@
+// `riskstar plan`: one query on one map, printed for people or as JSON, optionally drawn as SVG.
+#include <cstdio>
+#include <iostream>
+
+#include <nlohmann/json.hpp>
+
+#include "engine/svg.h"
+#include "tools/cli_options.h"
+#include "tools/command.h"
+
+namespace riskstar {
+namespace {
+
+struct PlanArgs {
+  std::string map_path;
+  int index = 0;
+  std::string start;
+  std::string goal;
+  SearchFlags flags;
+  bool json = false;
+  std::string svg_path;
+};
+
+void run_plan(const PlanArgs& args) {
+  const RiskMap map = load_map(args.map_path, args.index);
+  const int start = parse_cell(args.start, map, "start");
+  const int goal = parse_cell(args.goal, map, "goal");
+  SearchOptions options = search_options(args.flags);
+  options.record_expansions = !args.svg_path.empty();
+  validate_query(map, start, goal, options, args.map_path);
+  Planner planner;
+  const SearchResult result = planner.plan(map, start, goal, options);
+  if (!args.svg_path.empty()) write_svg(args.svg_path, map, start, goal, result);
+
+  if (args.json) {
+    nlohmann::json path = nlohmann::json::array();
+    for (int cell : result.path) path.push_back({map.x_of(cell), map.y_of(cell)});
+    nlohmann::json out = {
+        {"found", result.found()},      {"status", status_name(result.status)},
+        {"moves", result.found() ? nlohmann::json(result.moves) : nlohmann::json(nullptr)},
+        {"safety", result.found() ? nlohmann::json(result.safety) : nlohmann::json(nullptr)},
+        {"path", path},                 {"expanded", result.expanded},
+        {"generated", result.generated}, {"heuristic_us", result.heuristic_us},
+        {"search_us", result.search_us}};
+    std::cout << out.dump() << '\n';
+    return;
+  }
+  if (result.status == SearchStatus::found) {
+    std::printf("path found: %d moves, safety %.6f (min %.6g)\n", result.moves, result.safety, options.min_safety);
+    std::printf("path:");
+    for (int cell : result.path) std::printf(" (%d,%d)", map.x_of(cell), map.y_of(cell));
+    std::printf("\n");
+  } else if (result.status == SearchStatus::no_path) {
+    std::printf("no feasible path: every route from (%d,%d) to (%d,%d) has safety below %.6g\n", map.x_of(start),
+                map.y_of(start), map.x_of(goal), map.y_of(goal), options.min_safety);
+  } else {
+    std::printf("label budget exceeded after %lld labels: no answer (raise --label-budget)\n",
+                static_cast<long long>(result.generated));
+  }
+  std::printf("expanded %lld, generated %lld, heuristic %.2f us, search %.2f us\n",
+              static_cast<long long>(result.expanded), static_cast<long long>(result.generated),
+              result.heuristic_us, result.search_us);
+  if (!args.svg_path.empty()) std::printf("wrote %s\n", args.svg_path.c_str());
+}
+
+const bool registered = register_command([](CLI::App& root) {
+  auto args = std::make_shared<PlanArgs>();
+  CLI::App* command = root.add_subcommand("plan", "plan one path on one map");
+  command->add_option("--map", args->map_path, "risk map: .npy (m, n) or (k, m, n), or a text grid")->required();
+  command->add_option("--index", args->index, "which map of a stack")->capture_default_str();
+  command->add_option("--start", args->start, "start cell X,Y")->required();
+  command->add_option("--goal", args->goal, "goal cell X,Y")->required();
+  add_search_flags(command, args->flags, /*per_query_safety=*/false);
+  command->add_flag("--json", args->json, "print one JSON object");
+  command->add_option("--svg", args->svg_path, "draw the map, path and expansions to this SVG file");
+  command->callback([args] { run_plan(*args); });
+});
+
+}  // namespace
+}  // namespace riskstar
