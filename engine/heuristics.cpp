@@ -95,27 +95,68 @@ void fill_heuristic(const RiskMap& map, int goal, HeuristicKind kind, const Grid
 }
 
 void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
-                        HeuristicWorkspace& workspace, std::vector<double>& reach) {
+                        HeuristicWorkspace& workspace, std::vector<double>& reach, double floor) {
   const int cells = map.cells();
   reach.assign(static_cast<std::size_t>(cells), 0.0);
+  // Dijkstra on -log S as a max-product search, with an indexed binary heap: every cell sits in the
+  // heap at most once and improves in place, which costs far less than lazy duplicate entries.
   auto& heap = workspace.heap;
+  auto& slot = workspace.heap_position;
   heap.clear();
-  reach[goal] = 1.0;
-  heap.emplace_back(1.0, goal);
-  // Max-heap on the reachable safety: factors are <= 1, so this is Dijkstra on -log S.
-  while (!heap.empty()) {
-    std::pop_heap(heap.begin(), heap.end());
-    const auto [value, cell] = heap.back();
+  slot.assign(static_cast<std::size_t>(cells), -1);
+  auto place = [&](int at, int cell) {
+    heap[at] = cell;
+    slot[cell] = at;
+  };
+  auto sift_up = [&](int at) {
+    const int cell = heap[at];
+    const double value = reach[cell];
+    while (at > 0) {
+      const int parent = (at - 1) / 2;
+      if (reach[heap[parent]] >= value) break;
+      place(at, heap[parent]);
+      at = parent;
+    }
+    place(at, cell);
+  };
+  auto pop_top = [&] {
+    const int top = heap[0];
+    slot[top] = -2;  // settled
+    const int last = heap.back();
     heap.pop_back();
-    if (value < reach[cell]) continue;
+    const int size = static_cast<int>(heap.size());
+    if (size == 0) return top;
+    const double value = reach[last];
+    int at = 0;
+    while (true) {
+      int child = 2 * at + 1;
+      if (child >= size) break;
+      if (child + 1 < size && reach[heap[child + 1]] > reach[heap[child]]) ++child;
+      if (reach[heap[child]] <= value) break;
+      place(at, heap[child]);
+      at = child;
+    }
+    place(at, last);
+    return top;
+  };
+  reach[goal] = 1.0;
+  heap.push_back(goal);
+  slot[goal] = 0;
+  while (!heap.empty()) {
+    const int cell = pop_top();
+    const double value = reach[cell];
+    if (value < floor) break;  // popped in decreasing order: everything left is below the floor
     // Entering `cell` from a neighbour multiplies by S(cell) (the goal's own S included).
     const double through = value * map.safety(cell);
     if (through <= 0.0) continue;
     for (int prev : neighbours.of(cell)) {
-      if (prev < 0 || !map.passable(prev) || through <= reach[prev]) continue;
+      if (prev < 0 || through <= reach[prev] || slot[prev] == -2 || !map.passable(prev)) continue;
       reach[prev] = through;
-      heap.emplace_back(through, prev);
-      std::push_heap(heap.begin(), heap.end());
+      if (slot[prev] < 0) {
+        heap.push_back(prev);
+        slot[prev] = static_cast<int>(heap.size()) - 1;
+      }
+      sift_up(slot[prev]);
     }
   }
 }

@@ -25,6 +25,7 @@ void check_values(const RiskMap& map, const std::string& where) {
   for (int x = 0; x < map.rows; ++x) {
     for (int y = 0; y < map.cols; ++y) {
       const double r = map.risk[map.index(x, y)];
+      if (r >= 0.0 && r <= 1.0) continue;  // the common case: no message to build
       const std::string position = "(" + std::to_string(x) + ", " + std::to_string(y) + ")";
       if (std::isnan(r)) {
         throw InputError(where + ": value NaN at " + position + "; every cell needs a risk in [0, 1]");

@@ -125,7 +125,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
                                       bool consistent, Clock::time_point heuristic_started) {
   SearchResult result;
   const int cells = map.cells();
-  if (options.prune) max_safety_to_goal(map, goal, neighbours, workspace, reach);
+  if (options.prune) max_safety_to_goal(map, goal, neighbours, workspace, reach, options.min_safety);
   result.heuristic_us = microseconds_since(heuristic_started);
   const auto search_started = Clock::now();
 
