@@ -1,0 +1,159 @@
+// The `riskstar` command end to end: plan/solve output formats and every bad-input class
+// (one clear message naming the file, position and fix, and a nonzero exit).
+#include <gtest/gtest.h>
+
+#include <sys/wait.h>
+
+#include <array>
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+
+#include <nlohmann/json.hpp>
+
+namespace {
+
+struct CommandRun {
+  int status = -1;
+  std::string output;  // stdout and stderr together
+};
+
+CommandRun run_riskstar(const std::string& arguments) {
+  const std::string command = std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
+  CommandRun run;
+  FILE* pipe = popen(command.c_str(), "r");
+  if (!pipe) return run;
+  std::array<char, 4096> buffer{};
+  while (std::fgets(buffer.data(), buffer.size(), pipe)) run.output += buffer.data();
+  const int raw = pclose(pipe);
+  run.status = WIFEXITED(raw) ? WEXITSTATUS(raw) : -1;
+  return run;
+}
+
+std::string temp_file(const std::string& name, const std::string& text) {
+  auto dir = std::filesystem::temp_directory_path() / ("riskstar_cli_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  const auto path = (dir / name).string();
+  std::ofstream(path) << text;
+  return path;
+}
+
+// The paper's 2 x 2 example: g00 R = 0, g01 R = 0.1, g10 R = 0.05, g11 R = 0.05.
+const std::string kExample = "0 0.1\n0.05 0.05\n";
+
+void expect_error(const std::string& arguments, const std::vector<std::string>& fragments) {
+  const CommandRun run = run_riskstar(arguments);
+  EXPECT_NE(run.status, 0) << arguments << "\n" << run.output;
+  for (const auto& fragment : fragments) {
+    EXPECT_NE(run.output.find(fragment), std::string::npos) << "missing '" << fragment << "' in: " << run.output;
+  }
+  // One line, no stack trace or abort.
+  EXPECT_LE(std::count(run.output.begin(), run.output.end(), '\n'), 3) << run.output;
+}
+
+TEST(Cli, PlanPrintsJsonWithTheDocumentedKeys) {
+  const auto map = temp_file("example.txt", kExample);
+  const CommandRun run = run_riskstar("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --json");
+  ASSERT_EQ(run.status, 0) << run.output;
+  const auto json = nlohmann::json::parse(run.output);
+  EXPECT_TRUE(json["found"].get<bool>());
+  EXPECT_EQ(json["moves"].get<int>(), 2);
+  EXPECT_NEAR(json["safety"].get<double>(), 0.9025, 1e-12);
+  EXPECT_EQ(json["path"], nlohmann::json::parse("[[0,0],[1,0],[1,1]]"));
+  for (const char* key : {"expanded", "generated", "heuristic_us", "search_us"}) EXPECT_TRUE(json.contains(key));
+}
+
+TEST(Cli, PlanReportsNoPathAndWritesSvg) {
+  const auto map = temp_file("example2.txt", kExample);
+  const auto svg = (std::filesystem::path(map).parent_path() / "plan.svg").string();
+  const CommandRun run = run_riskstar("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.95 --svg " + svg);
+  ASSERT_EQ(run.status, 0) << run.output;
+  EXPECT_NE(run.output.find("no feasible path"), std::string::npos) << run.output;
+  std::ifstream in(svg);
+  const std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  EXPECT_NE(text.find("<svg"), std::string::npos);
+  EXPECT_NE(text.find("fill=\"blue\""), std::string::npos) << "expansion counts are drawn";
+}
+
+TEST(Cli, SolveWritesOneRowPerQuery) {
+  const auto map = temp_file("example3.txt", kExample);
+  const auto queries = temp_file("queries.csv", "map,sx,sy,gx,gy,min_safety,note\n0,0,0,1,1,0.9,a\n0,0,0,1,1,0.95,b\n");
+  const auto out = (std::filesystem::path(map).parent_path() / "out.csv").string();
+  const CommandRun run = run_riskstar("solve --maps " + map + " --queries " + queries + " --out " + out + " --threads 2");
+  ASSERT_EQ(run.status, 0) << run.output;
+  std::ifstream in(out);
+  std::string header, first, second;
+  std::getline(in, header);
+  std::getline(in, first);
+  std::getline(in, second);
+  EXPECT_EQ(header, "map,sx,sy,gx,gy,min_safety,found,moves,safety,expanded,generated,heuristic_us,search_us,path");
+  EXPECT_EQ(first.substr(0, 24), "0,0,0,1,1,0.9,true,2,0.9");
+  EXPECT_EQ(first.substr(first.rfind(',') + 1), "0:0;1:0;1:1");
+  EXPECT_EQ(second.substr(0, 21), "0,0,0,1,1,0.95,false,");
+}
+
+TEST(CliErrors, MalformedMap) {
+  const auto map = temp_file("ragged.txt", "0 0 0\n0 0\n");
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9", {"ragged.txt", "line 2"});
+  const auto npy = temp_file("garbage.npy", "garbage");
+  expect_error("plan --map " + npy + " --start 0,0 --goal 1,1 --min-safety 0.9", {"garbage.npy", "bad magic"});
+}
+
+TEST(CliErrors, ValueOutsideUnitInterval) {
+  const auto map = temp_file("high.txt", "0 0\n0 1.5\n");
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,0 --min-safety 0.9",
+               {"high.txt", "1.5 at (1, 1)", "outside [0, 1]"});
+}
+
+TEST(CliErrors, NanInMap) {
+  const auto map = temp_file("nan.txt", "0 nan\n0 0\n");
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,0 --min-safety 0.9", {"nan.txt", "NaN at (0, 1)"});
+}
+
+TEST(CliErrors, StartOrGoalOffTheGrid) {
+  const auto map = temp_file("off.txt", kExample);
+  expect_error("plan --map " + map + " --start 2,0 --goal 1,1 --min-safety 0.9", {"start (2, 0) is off the 2 x 2 grid"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 0,-1 --min-safety 0.9", {"goal (0, -1) is off"});
+  expect_error("plan --map " + map + " --start zero --goal 1,1 --min-safety 0.9", {"is not X,Y"});
+}
+
+TEST(CliErrors, StartOrGoalOnABuilding) {
+  const auto map = temp_file("building.txt", "0 1\n0 0\n");
+  expect_error("plan --map " + map + " --start 0,1 --goal 1,1 --min-safety 0.9",
+               {"building.txt", "start (0, 1) is on a building"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 0,1 --min-safety 0.9", {"goal (0, 1) is on a building"});
+}
+
+TEST(CliErrors, ThresholdOutsideUnitInterval) {
+  const auto map = temp_file("eps.txt", kExample);
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0", {"outside (0, 1]"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 1.2", {"outside (0, 1]"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety nan", {"--min-safety"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --initial-safety 2",
+               {"initial safety", "outside [0, 1]"});
+}
+
+TEST(CliErrors, BadQueriesFileNamesTheLine) {
+  const auto map = temp_file("q.txt", kExample);
+  const auto out = (std::filesystem::path(map).parent_path() / "q-out.csv").string();
+  const auto no_header = temp_file("noheader.csv", "0,0,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + no_header + " --out " + out, {"noheader.csv", "header"});
+  const auto bad_eps = temp_file("badeps.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n0,0,0,1,1,1.5\n");
+  expect_error("solve --maps " + map + " --queries " + bad_eps + " --out " + out, {"badeps.csv: line 3", "outside (0, 1]"});
+  const auto bad_map = temp_file("badmap.csv", "map,sx,sy,gx,gy,min_safety\n3,0,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + bad_map + " --out " + out, {"line 2", "map 3 is not in"});
+  const auto word = temp_file("word.csv", "map,sx,sy,gx,gy,min_safety\n0,a,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + word + " --out " + out, {"line 2, column 'sx'", "not an integer"});
+  const auto building = temp_file("bq.txt", "0 1\n0 0\n");
+  const auto on_building = temp_file("onb.csv", "map,sx,sy,gx,gy,min_safety\n0,0,1,1,1,0.9\n");
+  expect_error("solve --maps " + building + " --queries " + on_building + " --out " + out,
+               {"onb.csv: line 2", "on a building"});
+}
+
+TEST(CliErrors, UnknownHeuristic) {
+  const auto map = temp_file("h.txt", kExample);
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --heuristic astral",
+               {"unknown heuristic 'astral'"});
+}
+
+}  // namespace

@@ -1,0 +1,191 @@
+// Map loading and validation: .npy variants (dtype, rank, order), text grids, and every bad input.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <limits>
+
+#include "engine/errors.h"
+#include "engine/npy.h"
+#include "engine/risk_map.h"
+
+namespace riskstar {
+namespace {
+
+std::filesystem::path temp_dir() {
+  auto dir = std::filesystem::temp_directory_path() / ("riskstar_maps_" + std::to_string(::getpid()));
+  std::filesystem::create_directories(dir);
+  return dir;
+}
+
+// Writes a .npy by hand so tests control dtype, order and truncation independently of write_npy.
+template <typename T>
+std::string write_raw_npy(const std::string& name, const std::string& descr, const std::string& shape,
+                          bool fortran, const std::vector<T>& values, std::size_t drop_bytes = 0) {
+  const auto path = (temp_dir() / name).string();
+  std::string header = "{'descr': '" + descr + "', 'fortran_order': " + (fortran ? "True" : "False") +
+                       ", 'shape': " + shape + ", }";
+  header.append((64 - (10 + header.size() + 1) % 64) % 64, ' ');
+  header.push_back('\n');
+  std::string bytes = std::string("\x93NUMPY\x01\x00", 8);
+  bytes.push_back(static_cast<char>(header.size() & 0xff));
+  bytes.push_back(static_cast<char>(header.size() >> 8));
+  bytes += header;
+  bytes.append(reinterpret_cast<const char*>(values.data()), values.size() * sizeof(T));
+  bytes.resize(bytes.size() - drop_bytes);
+  std::ofstream(path, std::ios::binary) << bytes;
+  return path;
+}
+
+std::string write_text(const std::string& name, const std::string& text) {
+  const auto path = (temp_dir() / name).string();
+  std::ofstream(path) << text;
+  return path;
+}
+
+std::string error_of(const std::function<void()>& action) {
+  try {
+    action();
+  } catch (const InputError& error) {
+    return error.what();
+  }
+  return "no error";
+}
+
+TEST(Maps, LoadsFloat64StackInCOrder) {
+  std::vector<double> values(2 * 2 * 3);
+  for (std::size_t i = 0; i < values.size(); ++i) values[i] = static_cast<double>(i) / 20.0;
+  const auto path = write_raw_npy("stack.npy", "<f8", "(2, 2, 3)", false, values);
+  const auto maps = load_maps(path);
+  ASSERT_EQ(maps.size(), 2u);
+  EXPECT_EQ(maps[1].rows, 2);
+  EXPECT_EQ(maps[1].cols, 3);
+  // map 1, x = 1, y = 2 is the last value.
+  EXPECT_DOUBLE_EQ(maps[1].risk[maps[1].index(1, 2)], 11.0 / 20.0);
+  EXPECT_DOUBLE_EQ(load_map(path, 1).risk[0], 6.0 / 20.0);
+}
+
+TEST(Maps, LoadsFloat32FortranOrderAsTheSameMap) {
+  // The (2, 3) map [[0, .1, .2], [.3, .4, .5]] stored column-major.
+  const std::vector<float> fortran = {0.0f, 0.3f, 0.1f, 0.4f, 0.2f, 0.5f};
+  const auto path = write_raw_npy("fortran.npy", "<f4", "(2, 3)", true, fortran);
+  const RiskMap map = load_map(path);
+  ASSERT_EQ(map.rows, 2);
+  ASSERT_EQ(map.cols, 3);
+  EXPECT_NEAR(map.risk[map.index(0, 1)], 0.1, 1e-7);
+  EXPECT_NEAR(map.risk[map.index(1, 0)], 0.3, 1e-7);
+  EXPECT_NEAR(map.risk[map.index(1, 2)], 0.5, 1e-7);
+}
+
+TEST(Maps, FortranStackMatchesCStack) {
+  // A (2, 2, 2) stack in C order and the same stack in Fortran order.
+  const std::vector<double> c_order = {0, .1, .2, .3, .4, .5, .6, .7};
+  std::vector<double> f_order(8);
+  for (int k = 0; k < 2; ++k)
+    for (int x = 0; x < 2; ++x)
+      for (int y = 0; y < 2; ++y) f_order[k + 2 * x + 4 * y] = c_order[4 * k + 2 * x + y];
+  const auto a = load_maps(write_raw_npy("c3.npy", "<f8", "(2, 2, 2)", false, c_order));
+  const auto b = load_maps(write_raw_npy("f3.npy", "<f8", "(2, 2, 2)", true, f_order));
+  ASSERT_EQ(a.size(), b.size());
+  for (std::size_t k = 0; k < a.size(); ++k) EXPECT_EQ(a[k].risk, b[k].risk);
+}
+
+TEST(Maps, LoadsTextAndCsvGrids) {
+  const RiskMap spaces = load_map(write_text("grid.txt", "# a comment\n0 0.5 1\n0.25 0 0\n"));
+  EXPECT_EQ(spaces.rows, 2);
+  EXPECT_EQ(spaces.cols, 3);
+  EXPECT_DOUBLE_EQ(spaces.risk[spaces.index(0, 1)], 0.5);
+  EXPECT_FALSE(spaces.passable(spaces.index(0, 2)));
+  const RiskMap commas = load_map(write_text("grid.csv", "0,0.5,1\r\n0.25,0,0\r\n"));
+  EXPECT_EQ(commas.risk, spaces.risk);
+}
+
+TEST(Maps, SaveAndReloadRoundTrip) {
+  RiskMap map{3, 2, {0.0, 0.25, 0.5, 1.0, 0.125, 0.75}};
+  const auto path = (temp_dir() / "saved.npy").string();
+  save_maps(path, {map, map});
+  const auto loaded = load_maps(path);
+  ASSERT_EQ(loaded.size(), 2u);
+  EXPECT_EQ(loaded[1].risk, map.risk);
+}
+
+TEST(Maps, RejectsValueOutsideUnitIntervalWithPosition) {
+  const auto message = error_of([] { load_map(write_text("high.txt", "0 0\n0 1.7\n")); });
+  EXPECT_NE(message.find("high.txt"), std::string::npos) << message;
+  EXPECT_NE(message.find("1.7 at (1, 1)"), std::string::npos) << message;
+  EXPECT_NE(message.find("outside [0, 1]"), std::string::npos) << message;
+  const auto negative = error_of([] { load_map(write_text("low.txt", "0 -0.5\n")); });
+  EXPECT_NE(negative.find("-0.5 at (0, 1)"), std::string::npos) << negative;
+}
+
+TEST(Maps, RejectsNanAndInfinityWithPosition) {
+  const std::vector<double> values = {0.0, std::numeric_limits<double>::quiet_NaN(), 0.0, 0.0};
+  const auto message = error_of([&] { load_maps(write_raw_npy("nan.npy", "<f8", "(2, 2)", false, values)); });
+  EXPECT_NE(message.find("NaN at (0, 1)"), std::string::npos) << message;
+  const std::vector<double> inf = {0.0, 0.0, std::numeric_limits<double>::infinity(), 0.0};
+  const auto stack = error_of([&] { load_maps(write_raw_npy("inf.npy", "<f8", "(1, 2, 2)", false, inf)); });
+  EXPECT_NE(stack.find("not finite"), std::string::npos) << stack;
+  EXPECT_NE(stack.find("(1, 0)"), std::string::npos) << stack;
+  EXPECT_NE(error_of([] { load_map(write_text("nan.txt", "0 nan\n")); }).find("NaN at (0, 1)"), std::string::npos);
+}
+
+TEST(Maps, RejectsMalformedFiles) {
+  EXPECT_NE(error_of([] { load_map(write_text("ragged.txt", "0 0 0\n0 0\n")); }).find("line 2 has 2 values"),
+            std::string::npos);
+  EXPECT_NE(error_of([] { load_map(write_text("word.txt", "0 abc\n")); }).find("'abc' is not a number"),
+            std::string::npos);
+  EXPECT_NE(error_of([] { load_map(write_text("empty.txt", "# nothing\n")); }).find("no values"),
+            std::string::npos);
+  EXPECT_NE(error_of([] { load_map(write_text("bad.npy", "not numpy")); }).find("bad magic"), std::string::npos);
+  const std::vector<double> four = {0, 0, 0, 0};
+  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("short.npy", "<f8", "(2, 2)", false, four, 5)); })
+                .find("truncated data"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("rank1.npy", "<f8", "(4,)", false, four)); })
+                .find("expected one map (m, n) or a stack (k, m, n)"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("zero.npy", "<f8", "(0, 4)", false, std::vector<double>{})); })
+                .find("empty"),
+            std::string::npos);
+  const std::vector<std::int16_t> shorts = {0, 0, 0, 0};
+  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("i2.npy", "<i2", "(2, 2)", false, shorts)); })
+                .find("unsupported dtype"),
+            std::string::npos);
+  EXPECT_NE(error_of([] { load_map("/nonexistent/map.npy"); }).find("cannot open"), std::string::npos);
+}
+
+TEST(Maps, IndexOutOfRangeNamesTheValidRange) {
+  const std::vector<double> values(8, 0.0);
+  const auto path = write_raw_npy("two.npy", "<f8", "(2, 2, 2)", false, values);
+  EXPECT_NE(error_of([&] { load_map(path, 2); }).find("--index 0..1"), std::string::npos);
+}
+
+TEST(Maps, SplitKeepsMapsOfTheNamedSplit) {
+  const std::vector<double> values(3 * 4, 0.0);
+  const auto path = write_raw_npy("three.npy", "<f8", "(3, 2, 2)", false, values);
+  write_text("three-split.txt", "train a\ntest b\ntrain c\n");
+  EXPECT_EQ(split_indices(path, "train", 3), (std::vector<int>{0, 2}));
+  EXPECT_EQ(split_indices(path, "test", 3), (std::vector<int>{1}));
+  EXPECT_TRUE(split_indices(path, "val", 3).empty());
+  EXPECT_NE(error_of([&] { split_indices(path, "train", 4); }).find("one line per map"), std::string::npos);
+  EXPECT_NE(error_of([&] { split_indices(path, "dev", 3); }).find("use train, val or test"), std::string::npos);
+  const auto lonely = write_raw_npy("lonely.npy", "<f8", "(3, 2, 2)", false, values);
+  EXPECT_NE(error_of([&] { split_indices(lonely, "train", 3); }).find("lonely-split.txt"), std::string::npos);
+}
+
+TEST(Maps, SeedSplitsMatchTheirStacks) {
+  for (const std::string name : {"random", "wind"}) {
+    const std::string path = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/" + name + ".npy";
+    const auto maps = load_maps(path);
+    const auto train = split_indices(path, "train", static_cast<int>(maps.size()));
+    const auto val = split_indices(path, "val", static_cast<int>(maps.size()));
+    const auto test = split_indices(path, "test", static_cast<int>(maps.size()));
+    EXPECT_EQ(train.size() + val.size() + test.size(), maps.size()) << name;
+    EXPECT_FALSE(test.empty()) << name;
+  }
+}
+
+}  // namespace
+}  // namespace riskstar
