@@ -175,7 +175,8 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
   };
 
   const double sigma0 = options.initial_safety;
-  const bool start_viable = sigma0 >= eps && heuristic[start] < kUnreachable &&
+  const int f_limit = options.f_limit;
+  const bool start_viable = sigma0 >= eps && heuristic[start] < kUnreachable && heuristic[start] < f_limit &&
                             (!prune || sigma0 * reach[start] >= eps);
   if (start_viable) {
     push(start, 0, sigma0, kNone, heuristic[start]);
@@ -216,7 +217,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
       if (consistent ? s <= best_expanded_safety[next] : dominated_by_front(next, g, s)) continue;
       if (prune && s * reach[next] < eps) continue;
       const int h = heuristic[next];
-      if (h >= kUnreachable) continue;
+      if (h >= kUnreachable || g + h >= f_limit) continue;
       push(next, g, s, index, g + h);
       ++result.generated;
     }
@@ -406,6 +407,37 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
     impl_->heuristic[cell] = integer_heuristic(table.values[cell], table.unreachable, table.round_up);
   }
   return impl_->run_exact(map, start, goal, options, table.consistent, started);
+}
+
+ProvenResult prove_optimal(Planner& planner, const RiskMap& map, int start, int goal, const SearchOptions& options,
+                           const SearchResult& candidate) {
+  SearchOptions proof = options;
+  proof.heuristic = HeuristicKind::bfs;
+  proof.prune = true;
+  proof.paper_mode = false;
+  proof.record_expansions = false;
+  if (candidate.found()) proof.f_limit = candidate.moves;
+  const SearchResult check = planner.plan(map, start, goal, proof);
+  ProvenResult proven;
+  proven.proof_expanded = check.expanded;
+  proven.proof_us = check.heuristic_us + check.search_us;
+  if (check.found()) {
+    proven.result = check;  // shorter than the candidate (or the candidate had none)
+    proven.result.expanded += candidate.expanded;
+    proven.result.generated += candidate.generated;
+    proven.result.heuristic_us = candidate.heuristic_us + check.heuristic_us;
+    proven.result.search_us = candidate.search_us + check.search_us;
+    proven.candidate_optimal = false;
+  } else {
+    proven.result = candidate;
+    proven.result.expanded += check.expanded;
+    proven.result.generated += check.generated;
+    proven.result.heuristic_us += check.heuristic_us;
+    proven.result.search_us += check.search_us;
+    // An unbounded proof that finds nothing confirms "no path"; a budget stop confirms nothing.
+    proven.candidate_optimal = check.status == SearchStatus::no_path;
+  }
+  return proven;
 }
 
 double path_safety(const RiskMap& map, const std::vector<int>& path, double initial_safety) {

@@ -33,6 +33,9 @@ struct SearchOptions {
   // Among labels of equal f, pop the newest first (LIFO: deepest first, the default) or the oldest
   // (FIFO: the order of the paper's worked example and of the seed code).
   bool fifo_ties = false;
+  // Labels with f >= f_limit are never generated (exact mode): used to prove a known path of
+  // f_limit moves optimal, since any shorter path keeps f < f_limit with an admissible h.
+  int f_limit = std::numeric_limits<int>::max();
   // Record how often each cell was expanded (for the SVG); costs a little time.
   bool record_expansions = false;
 };
@@ -91,6 +94,19 @@ class Planner {
   struct Impl;
   Impl* impl_;
 };
+
+// The --prove step: `candidate` came from a search that may not be optimal (a learned table). A
+// second search with bfs + pruning that drops every label with f >= candidate.moves either proves
+// that no shorter feasible path exists or finds the optimal one. Without a candidate path it runs
+// unbounded, so a wrong "no path" is corrected too.
+struct ProvenResult {
+  SearchResult result;          // the candidate, or the shorter path the proof found
+  bool candidate_optimal = false;
+  std::int64_t proof_expanded = 0;
+  double proof_us = 0.0;        // heuristic + search time of the proof
+};
+ProvenResult prove_optimal(Planner& planner, const RiskMap& map, int start, int goal, const SearchOptions& options,
+                           const SearchResult& candidate);
 
 // Safety of a path recomputed from the map (sigma0 times S of every cell after the first).
 double path_safety(const RiskMap& map, const std::vector<int>& path, double initial_safety);

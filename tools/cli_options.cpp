@@ -8,7 +8,12 @@
 namespace riskstar {
 
 void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safety) {
-  command->add_option("--heuristic", flags.heuristic, "zero, manhattan or bfs")->capture_default_str();
+  command->add_option("--heuristic", flags.heuristic, "zero, manhattan, bfs or learned (needs --weights)")
+      ->capture_default_str();
+  command->add_option("--weights", flags.weights, "learned heuristic: exported model (.safetensors)");
+  command->add_option("--device", flags.device, "learned heuristic: cpu, cuda or auto")->capture_default_str();
+  command->add_flag("--prove", flags.prove,
+                    "learned heuristic: prove the path optimal with a bounded bfs + pruning search, or find it");
   command->add_flag("--prune", flags.prune, "resource pruning: drop labels that cannot reach the goal safely");
   command->add_flag("--paper-mode", flags.paper_mode, "the seed implementation's rules (3-decimal safety, FIFO ties)");
   command->add_option("--label-budget", flags.label_budget, "give up after this many labels (0: no limit)")
@@ -22,7 +27,21 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
 
 SearchOptions search_options(const SearchFlags& flags) {
   SearchOptions options;
-  options.heuristic = parse_heuristic(flags.heuristic);
+  if (uses_learned(flags)) {
+    if (flags.weights.empty()) {
+      throw InputError("--heuristic learned needs --weights FILE.safetensors (see weights/ for shipped models)");
+    }
+    if (flags.paper_mode) {
+      throw InputError("--paper-mode reruns the seed's Manhattan baseline; drop it for --heuristic learned");
+    }
+    options.heuristic = HeuristicKind::table;
+  } else {
+    if (!flags.weights.empty()) {
+      throw InputError("--weights is only used with --heuristic learned");
+    }
+    if (flags.prove) throw InputError("--prove checks a learned heuristic's path; add --heuristic learned");
+    options.heuristic = parse_heuristic(flags.heuristic);
+  }
   options.min_safety = flags.min_safety;
   options.initial_safety = flags.initial_safety;
   options.prune = flags.prune;

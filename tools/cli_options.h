@@ -12,7 +12,10 @@ namespace riskstar {
 
 // What the user asked for on the command line, before it is checked against a map.
 struct SearchFlags {
-  std::string heuristic = "manhattan";
+  std::string heuristic = "manhattan";  // zero, manhattan, bfs or learned
+  std::string weights;                  // learned: the exported model (.safetensors)
+  std::string device = "auto";          // learned: cpu, cuda or auto
+  bool prove = false;                   // learned: prove the path optimal (or find the optimal one)
   double min_safety = 0.9;
   double initial_safety = 1.0;
   bool prune = false;
@@ -24,8 +27,11 @@ struct SearchFlags {
 // `per_query_safety` is false, i.e. for `plan`).
 void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safety);
 
-// Builds SearchOptions; throws InputError for an unknown heuristic.
+// Builds SearchOptions; throws InputError for an unknown heuristic, for --weights without
+// --heuristic learned and for learned without --weights.
 SearchOptions search_options(const SearchFlags& flags);
+
+inline bool uses_learned(const SearchFlags& flags) { return flags.heuristic == "learned"; }
 
 // Parses "X,Y" into a flat cell index of `map`; throws InputError naming `what` and the fix.
 int parse_cell(const std::string& text, const RiskMap& map, const std::string& what);

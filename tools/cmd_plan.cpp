@@ -1,10 +1,15 @@
 // `riskstar plan`: one query on one map, printed for people or as JSON, optionally drawn as SVG.
+#include <algorithm>
+#include <chrono>
 #include <cstdio>
 #include <iostream>
+#include <memory>
 
 #include <nlohmann/json.hpp>
 
+#include "engine/errors.h"
 #include "engine/svg.h"
+#include "kernels/learned_heuristic.h"
 #include "tools/cli_options.h"
 #include "tools/command.h"
 
@@ -19,6 +24,7 @@ struct PlanArgs {
   SearchFlags flags;
   bool json = false;
   std::string svg_path;
+  int repeat = 1;
 };
 
 void run_plan(const PlanArgs& args) {
@@ -28,8 +34,45 @@ void run_plan(const PlanArgs& args) {
   SearchOptions options = search_options(args.flags);
   options.record_expansions = !args.svg_path.empty();
   validate_query(map, start, goal, options, args.map_path);
+  if (args.repeat < 1) throw InputError("--repeat " + std::to_string(args.repeat) + " must be at least 1");
   Planner planner;
-  const SearchResult result = planner.plan(map, start, goal, options);
+  SearchResult result;
+  std::unique_ptr<LearnedHeuristic> model;
+  if (uses_learned(args.flags)) model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, 1);
+  // One query from map to path, end to end (inference included); repeated for a latency median.
+  std::vector<double> latencies;
+  bool proven_as_found = false;
+  for (int round = 0; round < args.repeat; ++round) {
+    const auto began = std::chrono::steady_clock::now();
+    if (model) {
+      const auto inference_began = std::chrono::steady_clock::now();
+      const HeuristicTable table = model->table(map, start, goal);
+      const double inference_us =
+          std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - inference_began).count();
+      result = planner.plan(map, start, goal, options, table);
+      result.heuristic_us += inference_us;
+      if (args.flags.prove) {
+        ProvenResult proven = prove_optimal(planner, map, start, goal, options, result);
+        proven_as_found = proven.candidate_optimal;
+        result = std::move(proven.result);
+      }
+    } else {
+      result = planner.plan(map, start, goal, options);
+    }
+    latencies.push_back(std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - began).count());
+  }
+  std::sort(latencies.begin(), latencies.end());
+  const double latency_us = latencies[latencies.size() / 2];
+  // A learned table is not admissible in general: say whether its path is the shortest.
+  int exact_moves = -1;
+  if (model) {
+    SearchOptions exact = options;
+    exact.heuristic = HeuristicKind::bfs;
+    exact.prune = true;
+    exact.record_expansions = false;
+    const SearchResult reference = planner.plan(map, start, goal, exact);
+    exact_moves = reference.found() ? reference.moves : -1;
+  }
   if (!args.svg_path.empty()) write_svg(args.svg_path, map, start, goal, result);
 
   if (args.json) {
@@ -41,7 +84,13 @@ void run_plan(const PlanArgs& args) {
         {"safety", result.found() ? nlohmann::json(result.safety) : nlohmann::json(nullptr)},
         {"path", path},                 {"expanded", result.expanded},
         {"generated", result.generated}, {"heuristic_us", result.heuristic_us},
-        {"search_us", result.search_us}};
+        {"search_us", result.search_us}, {"latency_us", latency_us}};
+    if (model) {
+      out["exact_moves"] = exact_moves >= 0 ? nlohmann::json(exact_moves) : nlohmann::json(nullptr);
+      out["optimal"] = result.found() ? result.moves == exact_moves : exact_moves < 0;
+      out["device"] = model->backend().device();
+      if (args.flags.prove) out["proven_as_found"] = proven_as_found;
+    }
     std::cout << out.dump() << '\n';
     return;
   }
@@ -60,6 +109,14 @@ void run_plan(const PlanArgs& args) {
   std::printf("expanded %lld, generated %lld, heuristic %.2f us, search %.2f us\n",
               static_cast<long long>(result.expanded), static_cast<long long>(result.generated),
               result.heuristic_us, result.search_us);
+  if (args.repeat > 1) std::printf("end to end: median %.2f us over %d runs\n", latency_us, args.repeat);
+  if (model) {
+    std::printf("learned heuristic on %s: ", model->backend().description().c_str());
+    if (result.found() && result.moves == exact_moves) std::printf("path is optimal (%d moves)\n", exact_moves);
+    else if (result.found()) std::printf("path is LONGER than the optimal %d moves\n", exact_moves);
+    else if (exact_moves >= 0) std::printf("missed a feasible path of %d moves\n", exact_moves);
+    else std::printf("no path, confirmed by the exact search\n");
+  }
   if (!args.svg_path.empty()) std::printf("wrote %s\n", args.svg_path.c_str());
 }
 
@@ -73,6 +130,8 @@ const bool registered = register_command([](CLI::App& root) {
   add_search_flags(command, args->flags, /*per_query_safety=*/false);
   command->add_flag("--json", args->json, "print one JSON object");
   command->add_option("--svg", args->svg_path, "draw the map, path and expansions to this SVG file");
+  command->add_option("--repeat", args->repeat, "run the query N times and report the median end-to-end latency")
+      ->capture_default_str();
   command->callback([args] { run_plan(*args); });
 });
 

@@ -6,7 +6,10 @@
 #include <sstream>
 #include <thread>
 
+#include "engine/batch_solve.h"
 #include "engine/errors.h"
+#include "kernels/learned_heuristic.h"
+#include "tools/learned_provider.h"
 #include "tools/cli_options.h"
 #include "tools/command.h"
 
@@ -113,6 +116,7 @@ struct SolveArgs {
   std::string out_path;
   SearchFlags flags;
   int threads = 0;
+  int batch_size = 1024;
 };
 
 void run_solve(const SolveArgs& args) {
@@ -122,48 +126,35 @@ void run_solve(const SolveArgs& args) {
   std::ofstream out(args.out_path);
   if (!out) throw InputError(args.out_path + ": cannot open for writing; check that the folder exists");
 
-  std::vector<SearchResult> results(queries.size());
-  const int threads = args.threads > 0 ? args.threads : std::max(1u, std::thread::hardware_concurrency());
-  std::atomic<std::size_t> next{0};
-  std::atomic<std::size_t> done{0};
-  const auto started = std::chrono::steady_clock::now();
-  auto worker = [&] {
-    Planner planner;
-    for (std::size_t i = next++; i < queries.size(); i = next++) {
-      const Query& q = queries[i];
-      const RiskMap& map = maps[q.map];
-      SearchOptions options = base;
-      options.min_safety = q.min_safety;
-      options.initial_safety = q.initial_safety;
-      results[i] = planner.plan(map, map.index(q.sx, q.sy), map.index(q.gx, q.gy), options);
-      ++done;
-    }
-  };
-  std::vector<std::thread> pool;
-  for (int t = 0; t < threads; ++t) pool.emplace_back(worker);
-  // Progress for long runs: one line on stderr, rewritten about once a second.
-  bool printed = false;
-  while (done.load() < queries.size()) {
-    std::this_thread::sleep_for(std::chrono::milliseconds(50));
-    const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
-    static double last = 0.0;
-    if (seconds > 1.0 && seconds - last >= 1.0) {
-      last = seconds;
-      std::fprintf(stderr, "\rsolve: %zu / %zu queries, %.0f queries/s", done.load(), queries.size(),
-                   static_cast<double>(done.load()) / seconds);
-      printed = true;
-    }
+  std::vector<BatchQuery> batch(queries.size());
+  for (std::size_t i = 0; i < queries.size(); ++i) {
+    const Query& q = queries[i];
+    const RiskMap& map = maps[q.map];
+    batch[i] = BatchQuery{&map, map.index(q.sx, q.sy), map.index(q.gx, q.gy), base};
+    batch[i].options.min_safety = q.min_safety;
+    batch[i].options.initial_safety = q.initial_safety;
   }
-  for (auto& thread : pool) thread.join();
-  const double seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - started).count();
-  if (printed) std::fprintf(stderr, "\n");
+  BatchOptions options;
+  options.threads = args.threads;
+  options.batch_size = args.batch_size;
+  options.prove = args.flags.prove;
+  options.progress = true;
+  const int threads = args.threads > 0 ? args.threads : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  std::unique_ptr<LearnedHeuristic> model;
+  TableProvider provider;
+  if (uses_learned(args.flags)) {
+    model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, threads);
+    provider = learned_table_provider(*model);
+    std::fprintf(stderr, "solve: learned heuristic on %s\n", model->backend().description().c_str());
+  }
+  const BatchOutcome outcome = solve_batch(batch, options, model ? &provider : nullptr);
 
   out << "map,sx,sy,gx,gy,min_safety,found,moves,safety,expanded,generated,heuristic_us,search_us,path\n";
   char buffer[256];
   std::size_t found = 0;
   for (std::size_t i = 0; i < queries.size(); ++i) {
     const Query& q = queries[i];
-    const SearchResult& r = results[i];
+    const SearchResult& r = outcome.results[i];
     const RiskMap& map = maps[q.map];
     const char* found_text = r.status == SearchStatus::found ? "true"
                              : r.status == SearchStatus::no_path ? "false" : "budget_exceeded";
@@ -187,8 +178,19 @@ void run_solve(const SolveArgs& args) {
   }
   if (!out) throw InputError(args.out_path + ": write failed (disk full?)");
   std::fprintf(stderr, "solve: %zu queries (%zu found) in %.3f s on %d threads, %.0f queries/s; wrote %s\n",
-               queries.size(), found, seconds, threads, static_cast<double>(queries.size()) / seconds,
-               args.out_path.c_str());
+               queries.size(), found, outcome.seconds, threads,
+               static_cast<double>(queries.size()) / std::max(outcome.seconds, 1e-9), args.out_path.c_str());
+  if (options.prove) {
+    std::size_t already = 0;
+    double proof_us = 0.0;
+    for (std::size_t i = 0; i < queries.size(); ++i) {
+      already += outcome.proven_optimal[i];
+      proof_us += outcome.proof_us[i];
+    }
+    std::fprintf(stderr, "solve: --prove: %zu of %zu learned paths proven optimal as found, %zu corrected; "
+                 "proof %.2f us per query on average\n", already, queries.size(), queries.size() - already,
+                 proof_us / static_cast<double>(std::max<std::size_t>(1, queries.size())));
+  }
 }
 
 const bool registered = register_command([](CLI::App& root) {
@@ -200,6 +202,7 @@ const bool registered = register_command([](CLI::App& root) {
       ->required();
   command->add_option("--out", args->out_path, "output CSV")->required();
   command->add_option("--threads", args->threads, "worker threads (0: all cores)")->capture_default_str();
+  command->add_option("--batch", args->batch_size, "learned: queries per inference batch")->capture_default_str();
   add_search_flags(command, args->flags, /*per_query_safety=*/true);
   command->callback([args] { run_solve(*args); });
 });
