@@ -17,6 +17,8 @@ void GridNeighbours::reset(int rows, int cols) {
   const int cells = rows * cols;
   ordered_.resize(static_cast<std::size_t>(cells));
   paper_.resize(static_cast<std::size_t>(cells));
+  xs_.resize(static_cast<std::size_t>(cells));
+  ys_.resize(static_cast<std::size_t>(cells));
   for (int x = 0; x < rows; ++x) {
     for (int y = 0; y < cols; ++y) {
       const int cell = x * cols + y;
@@ -25,6 +27,8 @@ void GridNeighbours::reset(int rows, int cols) {
       const int left = x > 0 ? cell - cols : -1;
       const int down = y > 0 ? cell - 1 : -1;
       ordered_[cell] = {up, right, left, down};
+      xs_[cell] = x;
+      ys_[cell] = y;
       paper_[cell] = {up, left, right, down};
     }
   }

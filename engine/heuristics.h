@@ -21,12 +21,17 @@ class GridNeighbours {
   const std::array<int, 4>& of(int cell) const { return ordered_[cell]; }
   // Up, left, right, down: the seed code's order (paper mode).
   const std::array<int, 4>& of_paper_order(int cell) const { return paper_[cell]; }
+  // Coordinates of every cell (x = cell / cols, y = cell % cols) without a division.
+  const int* xs() const { return xs_.data(); }
+  const int* ys() const { return ys_.data(); }
 
  private:
   int rows_ = -1;
   int cols_ = -1;
   std::vector<std::array<int, 4>> ordered_;
   std::vector<std::array<int, 4>> paper_;
+  std::vector<int> xs_;
+  std::vector<int> ys_;
 };
 
 // Scratch space for the breadth-first and Dijkstra passes (reused between queries).

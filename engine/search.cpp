@@ -42,6 +42,19 @@ struct Label {
   int next;
 };
 
+// Heuristic policies for run_exact: a precomputed table, or Manhattan distance on the fly.
+struct TableLookup {
+  const int* h;
+  int operator()(int cell) const { return h[cell]; }
+};
+struct ManhattanTo {
+  const int* xs;
+  const int* ys;
+  int goal_x;
+  int goal_y;
+  int operator()(int cell) const { return std::abs(xs[cell] - goal_x) + std::abs(ys[cell] - goal_y); }
+};
+
 }  // namespace
 
 const char* status_name(SearchStatus status) {
@@ -97,19 +110,17 @@ struct Planner::Impl {
   std::vector<double> reach;      // per cell: best safety factor still reachable to the goal (pruning)
   std::vector<double> best_expanded_safety;  // per cell: O(1) dominance for consistent h
   std::vector<std::vector<std::pair<int, double>>> fronts;  // per cell: (g, safety) Pareto front
-  std::vector<double> safety;     // per cell: 1 - risk
   GridNeighbours neighbours;
   HeuristicWorkspace workspace;
 
+  template <bool kConsistent, typename Heuristic>
   SearchResult run_exact(const RiskMap& map, int start, int goal, const SearchOptions& options,
-                         bool consistent, Clock::time_point heuristic_started);
+                         const Heuristic& heuristic_of, Clock::time_point heuristic_started);
   SearchResult run_paper(const RiskMap& map, int start, int goal, const SearchOptions& options,
                          const std::vector<double>& real_heuristic, Clock::time_point heuristic_started);
 
   void prepare(const RiskMap& map) {
     neighbours.reset(map.rows, map.cols);
-    safety.resize(static_cast<std::size_t>(map.cells()));
-    for (int cell = 0; cell < map.cells(); ++cell) safety[cell] = 1.0 - map.risk[cell];
     labels.clear();
   }
 
@@ -127,8 +138,11 @@ struct Planner::Impl {
   }
 };
 
+template <bool kConsistent, typename Heuristic>
 SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, const SearchOptions& options,
-                                      bool consistent, Clock::time_point heuristic_started) {
+                                      const Heuristic& heuristic_of, Clock::time_point heuristic_started) {
+  constexpr bool consistent = kConsistent;
+  const double* risk = map.risk.data();
   SearchResult result;
   const int cells = map.cells();
   if (options.prune) max_safety_to_goal(map, goal, neighbours, workspace, reach, options.min_safety);
@@ -139,7 +153,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
   const bool prune = options.prune;
   const std::int64_t budget = options.label_budget;
   if (options.record_expansions) result.expansions_per_cell.assign(static_cast<std::size_t>(cells), 0);
-  if (consistent) {
+  if constexpr (consistent) {
     best_expanded_safety.assign(static_cast<std::size_t>(cells), -1.0);
   } else {
     if (fronts.size() < static_cast<std::size_t>(cells)) fronts.resize(static_cast<std::size_t>(cells));
@@ -155,7 +169,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
   std::fill(bucket_head.begin(), bucket_head.end(), kNone);
   const bool fifo = options.fifo_ties;
   int cursor = std::numeric_limits<int>::max();  // lowest bucket that may be non-empty
-  auto push = [&](int cell, int g, double s, int parent, int f) {
+  auto push = [&](int cell, int g, double s, int parent, int f) __attribute__((always_inline)) {
     if (f >= static_cast<int>(bucket_head.size())) {
       const auto size = static_cast<std::size_t>(std::max(f + 1, 2 * static_cast<int>(bucket_head.size())));
       bucket_head.resize(size, kNone);
@@ -176,10 +190,11 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
 
   const double sigma0 = options.initial_safety;
   const int f_limit = options.f_limit;
-  const bool start_viable = sigma0 >= eps && heuristic[start] < kUnreachable && heuristic[start] < f_limit &&
+  const int start_h = heuristic_of(start);
+  const bool start_viable = sigma0 >= eps && start_h < kUnreachable && start_h < f_limit &&
                             (!prune || sigma0 * reach[start] >= eps);
   if (start_viable) {
-    push(start, 0, sigma0, kNone, heuristic[start]);
+    push(start, 0, sigma0, kNone, start_h);
     result.generated = 1;
   }
   while (true) {
@@ -194,7 +209,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
       finish_path(result, index);
       break;
     }
-    if (consistent) {
+    if constexpr (consistent) {
       // Labels of one cell pop in nondecreasing g, so an earlier expansion with at least this
       // safety dominates: the O(1) test of BOA*.
       if (label.safety <= best_expanded_safety[label.cell]) continue;
@@ -212,11 +227,15 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
     const int g = label.g + 1;
     for (int next : neighbours.of(label.cell)) {
       if (next == kNone) continue;
-      const double s = label.safety * safety[next];
+      const double s = label.safety * (1.0 - risk[next]);
       if (!(s >= eps) || s <= 0.0) continue;
-      if (consistent ? s <= best_expanded_safety[next] : dominated_by_front(next, g, s)) continue;
+      if constexpr (consistent) {
+        if (s <= best_expanded_safety[next]) continue;
+      } else {
+        if (dominated_by_front(next, g, s)) continue;
+      }
       if (prune && s * reach[next] < eps) continue;
-      const int h = heuristic[next];
+      const int h = heuristic_of(next);
       if (h >= kUnreachable || g + h >= f_limit) continue;
       push(next, g, s, index, g + h);
       ++result.generated;
@@ -313,7 +332,7 @@ SearchResult Planner::Impl::run_paper(const RiskMap& map, int start, int goal, c
     const int g = parent.g + 1;
     for (int next : neighbours.of_paper_order(entry.cell)) {
       if (next == kNone) continue;
-      const double s = round_3_decimals(parent.safety * safety[next]);
+      const double s = round_3_decimals(parent.safety * (1.0 - map.risk[next]));
       if (!(s > eps)) continue;
       if (options.prune && !(s * reach[next] > eps)) continue;
       const double h = real_heuristic[next];
@@ -381,8 +400,13 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
     }
     return impl_->run_paper(map, start, goal, options, real, started);
   }
+  if (options.heuristic == HeuristicKind::manhattan) {
+    // Computed where it is needed: a search touches far fewer cells than a table would fill.
+    const ManhattanTo manhattan{impl_->neighbours.xs(), impl_->neighbours.ys(), map.x_of(goal), map.y_of(goal)};
+    return impl_->run_exact<true>(map, start, goal, options, manhattan, started);
+  }
   fill_heuristic(map, goal, options.heuristic, impl_->neighbours, impl_->workspace, impl_->heuristic);
-  return impl_->run_exact(map, start, goal, options, /*consistent=*/true, started);
+  return impl_->run_exact<true>(map, start, goal, options, TableLookup{impl_->heuristic.data()}, started);
 }
 
 SearchResult Planner::plan(const RiskMap& map, int start, int goal, const SearchOptions& options,
@@ -406,7 +430,9 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
   for (int cell = 0; cell < cells; ++cell) {
     impl_->heuristic[cell] = integer_heuristic(table.values[cell], table.unreachable, table.round_up);
   }
-  return impl_->run_exact(map, start, goal, options, table.consistent, started);
+  const TableLookup lookup{impl_->heuristic.data()};
+  if (table.consistent) return impl_->run_exact<true>(map, start, goal, options, lookup, started);
+  return impl_->run_exact<false>(map, start, goal, options, lookup, started);
 }
 
 ProvenResult prove_optimal(Planner& planner, const RiskMap& map, int start, int goal, const SearchOptions& options,
