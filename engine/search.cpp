@@ -145,12 +145,15 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
   const double* risk = map.risk.data();
   SearchResult result;
   const int cells = map.cells();
-  if (options.prune) max_safety_to_goal(map, goal, neighbours, workspace, reach, options.min_safety);
+  if (options.prune) max_safety_to_goal(map, goal, neighbours, workspace, reach, options.min_safety * (1.0 - 1e-12));
   result.heuristic_us = microseconds_since(heuristic_started);
   const auto search_started = Clock::now();
 
   const double eps = options.min_safety;
   const bool prune = options.prune;
+  // reach[] multiplies the same factors in another order than the labels do, so a path exactly at
+  // the threshold could round to just below it there: prune only clearly hopeless labels.
+  const double prune_below = eps * (1.0 - 1e-12);
   const std::int64_t budget = options.label_budget;
   if (options.record_expansions) result.expansions_per_cell.assign(static_cast<std::size_t>(cells), 0);
   if constexpr (consistent) {
@@ -192,7 +195,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
   const int f_limit = options.f_limit;
   const int start_h = heuristic_of(start);
   const bool start_viable = sigma0 >= eps && start_h < kUnreachable && start_h < f_limit &&
-                            (!prune || sigma0 * reach[start] >= eps);
+                            (!prune || sigma0 * reach[start] >= prune_below);
   if (start_viable) {
     push(start, 0, sigma0, kNone, start_h);
     result.generated = 1;
@@ -234,7 +237,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
       } else {
         if (dominated_by_front(next, g, s)) continue;
       }
-      if (prune && s * reach[next] < eps) continue;
+      if (prune && s * reach[next] < prune_below) continue;
       const int h = heuristic_of(next);
       if (h >= kUnreachable || g + h >= f_limit) continue;
       push(next, g, s, index, g + h);
