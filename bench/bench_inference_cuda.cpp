@@ -1,0 +1,220 @@
+// GPU inference benchmarks of CudaTransformer: batch-1 latency end to end (host risk map in, host
+// heuristic table out: H2D, graph replay, D2H) and device throughput at batch 8 to 4096, for the
+// paper configuration and the compact presets, float32 and bf16. GPU time is measured with CUDA
+// events (UseManualTime); the end-to-end latency with the host clock, since it ends on the host.
+// Weights: random (seeded) unless $RISKSTAR_BENCH_WEIGHTS names a folder, where <preset>.safetensors
+// is loaded if present and written otherwise (so bench/torch_inference.py runs the same weights).
+// Without a GPU every benchmark reports SkipWithError.
+#include <benchmark/benchmark.h>
+
+#if defined(RISKSTAR_HAVE_CUDA)
+#include <cuda_runtime.h>
+
+#include <chrono>
+#include <cstdlib>
+#include <filesystem>
+#include <map>
+#include <memory>
+#include <random>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/device_buffer.h"
+#include "kernels/cuda/transformer_cuda.h"
+#include "kernels/transformer_config.h"
+
+namespace riskstar {
+namespace {
+
+const char* kPresets[] = {"paper", "compact-128", "compact-256"};
+
+bool gpu_missing(benchmark::State& state) {
+  std::string why;
+  if (CudaTransformer::device_available(&why)) return false;
+  state.SkipWithError(("no GPU: " + why).c_str());
+  return true;
+}
+
+const TransformerWeights& bench_weights(const std::string& preset) {
+  static std::map<std::string, TransformerWeights> cache;
+  auto found = cache.find(preset);
+  if (found != cache.end()) return found->second;
+  TransformerWeights weights;
+  const char* folder = std::getenv("RISKSTAR_BENCH_WEIGHTS");
+  const std::filesystem::path file =
+      folder != nullptr ? std::filesystem::path(folder) / (preset + ".safetensors") : "";
+  if (folder != nullptr && std::filesystem::exists(file)) {
+    weights = load_transformer(file.string());
+  } else {
+    weights = random_transformer(transformer_preset(preset), 2026);
+    if (folder != nullptr) {
+      std::filesystem::create_directories(folder);
+      save_transformer(file.string(), weights);
+    }
+  }
+  return cache.emplace(preset, std::move(weights)).first->second;
+}
+
+// One model per (preset, precision), kept for the whole run: uploads are slow for the paper size.
+CudaTransformer& bench_model(const std::string& preset, CudaPrecision precision) {
+  static std::map<std::pair<std::string, int>, std::unique_ptr<CudaTransformer>> cache;
+  auto key = std::make_pair(preset, static_cast<int>(precision));
+  auto found = cache.find(key);
+  if (found != cache.end()) return *found->second;
+  auto model = std::make_unique<CudaTransformer>(bench_weights(preset), precision);
+  return *cache.emplace(key, std::move(model)).first->second;
+}
+
+struct HostQueries {
+  std::vector<float> risk;
+  std::vector<int> start, goal;
+};
+
+HostQueries make_queries(const TransformerConfig& config, int batch, std::uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  std::uniform_real_distribution<float> unit(0.0f, 1.0f);
+  const int T = config.tokens();
+  HostQueries q;
+  q.risk.resize(static_cast<std::size_t>(batch) * T);
+  for (float& r : q.risk) {
+    const float u = unit(rng);
+    r = u < 0.2f ? 1.0f : (u < 0.4f ? 0.0f : 0.01f * unit(rng));
+  }
+  for (int b = 0; b < batch; ++b) {
+    q.start.push_back(static_cast<int>(rng() % T));
+    q.goal.push_back(static_cast<int>(rng() % T));
+  }
+  return q;
+}
+
+void set_model_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
+  state.counters["weight_MB"] = static_cast<double>(model.weight_bytes()) / 1e6;
+  state.counters["GFLOP_per_query"] = model.flops_per_query() / 1e9;
+  state.counters["batch"] = batch;
+  state.SetItemsProcessed(state.iterations() * batch);
+}
+
+// Host risk map in, host table out: what the planner waits for per query.
+void BM_LatencyEndToEnd(benchmark::State& state, std::string preset, CudaPrecision precision,
+                        bool l2_prefetch) {
+  if (gpu_missing(state)) return;
+  CudaTransformer& model = bench_model(preset, precision);
+  model.set_l2_prefetch(l2_prefetch);
+  const int T = model.config().tokens();
+  // Rotate among 16 queries so no run reuses the last one's inputs.
+  const HostQueries q = make_queries(model.config(), 16, 1);
+  std::vector<float> out(T);
+  model.forward(q.risk.data(), q.start.data(), q.goal.data(), 1, out.data());  // capture
+  int i = 0;
+  for (auto _ : state) {
+    const auto begin = std::chrono::steady_clock::now();
+    model.forward(q.risk.data() + i * T, &q.start[i], &q.goal[i], 1, out.data());
+    const auto end = std::chrono::steady_clock::now();
+    state.SetIterationTime(std::chrono::duration<double>(end - begin).count());
+    i = (i + 1) % 16;
+  }
+  set_model_counters(state, model, 1);
+}
+
+// Inputs already on the device, CUDA events around the forward pass (no graph for batch > 1;
+// the launches of a large batch are hidden behind its kernels).
+void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision precision) {
+  if (gpu_missing(state)) return;
+  const int batch = static_cast<int>(state.range(0));
+  CudaTransformer& model = bench_model(preset, precision);
+  model.set_l2_prefetch(true);
+  const int T = model.config().tokens();
+  const HostQueries q = make_queries(model.config(), batch, 2);
+  cuda::DeviceBuffer<float> risk(q.risk.size()), out(q.risk.size());
+  cuda::DeviceBuffer<int> start(batch), goal(batch);
+  CUDA_CHECK(cudaMemcpy(risk.get(), q.risk.data(), q.risk.size() * 4, cudaMemcpyHostToDevice));
+  CUDA_CHECK(cudaMemcpy(start.get(), q.start.data(), batch * 4, cudaMemcpyHostToDevice));
+  CUDA_CHECK(cudaMemcpy(goal.get(), q.goal.data(), batch * 4, cudaMemcpyHostToDevice));
+  auto stream = static_cast<cudaStream_t>(model.stream());
+  model.forward_device(risk.get(), start.get(), goal.get(), batch, out.get());  // warm-up
+  model.synchronize();
+  cudaEvent_t begin, end;
+  CUDA_CHECK(cudaEventCreate(&begin));
+  CUDA_CHECK(cudaEventCreate(&end));
+  for (auto _ : state) {
+    CUDA_CHECK(cudaEventRecord(begin, stream));
+    model.forward_device(risk.get(), start.get(), goal.get(), batch, out.get());
+    CUDA_CHECK(cudaEventRecord(end, stream));
+    CUDA_CHECK(cudaEventSynchronize(end));
+    float ms = 0.0f;
+    CUDA_CHECK(cudaEventElapsedTime(&ms, begin, end));
+    state.SetIterationTime(ms / 1e3);
+  }
+  CUDA_CHECK(cudaEventDestroy(begin));
+  CUDA_CHECK(cudaEventDestroy(end));
+  set_model_counters(state, model, batch);
+  (void)T;
+}
+
+// The card's device-memory bandwidth as a large copy sees it (bytes read + bytes written).
+void BM_DeviceCopy(benchmark::State& state) {
+  if (gpu_missing(state)) return;
+  const std::size_t bytes = std::size_t{1} << 30;
+  cuda::DeviceBuffer<unsigned char> a(bytes), b(bytes);
+  CUDA_CHECK(cudaMemset(a.get(), 1, bytes));
+  cudaEvent_t begin, end;
+  CUDA_CHECK(cudaEventCreate(&begin));
+  CUDA_CHECK(cudaEventCreate(&end));
+  for (auto _ : state) {
+    CUDA_CHECK(cudaEventRecord(begin));
+    CUDA_CHECK(cudaMemcpyAsync(b.get(), a.get(), bytes, cudaMemcpyDeviceToDevice));
+    CUDA_CHECK(cudaEventRecord(end));
+    CUDA_CHECK(cudaEventSynchronize(end));
+    float ms = 0.0f;
+    CUDA_CHECK(cudaEventElapsedTime(&ms, begin, end));
+    state.SetIterationTime(ms / 1e3);
+  }
+  state.SetBytesProcessed(state.iterations() * 2 * static_cast<std::int64_t>(bytes));
+  CUDA_CHECK(cudaEventDestroy(begin));
+  CUDA_CHECK(cudaEventDestroy(end));
+}
+
+bool register_all() {
+  benchmark::RegisterBenchmark("device_copy_1GiB", BM_DeviceCopy)->UseManualTime()->Unit(benchmark::kMicrosecond);
+  for (const char* preset : kPresets) {
+    for (CudaPrecision precision : {CudaPrecision::bf16, CudaPrecision::f32}) {
+      const std::string tag = std::string(preset) + "/" + cuda_precision_name(precision);
+      for (bool l2_prefetch : {true, false}) {
+        benchmark::RegisterBenchmark(
+            ("latency_e2e/" + tag + (l2_prefetch ? "" : "/no_l2_prefetch")).c_str(),
+            BM_LatencyEndToEnd, std::string(preset), precision, l2_prefetch)
+            ->UseManualTime()
+            ->Unit(benchmark::kMicrosecond)
+            ->MinTime(0.2);
+      }
+      auto* device = benchmark::RegisterBenchmark(("device/" + tag).c_str(), BM_DeviceBatch,
+                                                  std::string(preset), precision);
+      device->UseManualTime()->Unit(benchmark::kMicrosecond)->MinTime(0.2);
+      const bool paper_f32 = std::string(preset) == "paper" && precision == CudaPrecision::f32;
+      // float32 at the paper's size runs without tensor cores: 4096 queries take seconds.
+      for (int batch : {1, 8, 64, 512, 4096})
+        if (!(paper_f32 && batch > 512)) device->Arg(batch);
+    }
+  }
+  return true;
+}
+
+const bool registered = register_all();
+
+}  // namespace
+}  // namespace riskstar
+
+#else  // no CUDA in this build: one benchmark that says so
+
+static void BM_CudaNotBuilt(benchmark::State& state) {
+  state.SkipWithError("this build has no CUDA (configure with -DRISKSTAR_CUDA=ON)");
+  for (auto _ : state) {
+  }
+}
+BENCHMARK(BM_CudaNotBuilt);
+
+#endif
+
+BENCHMARK_MAIN();

@@ -1,0 +1,163 @@
+// Case selection per the seed code, with feasibility and optimality from backward Pareto fronts.
+#include "engine/cases.h"
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdlib>
+#include <exception>
+#include <mutex>
+#include <sstream>
+#include <thread>
+
+#include "engine/errors.h"
+#include "engine/random_maps.h"
+#include "engine/search.h"
+#include "engine/targets.h"
+
+namespace riskstar {
+
+void validate_case_filter(const CaseFilter& filter) {
+  std::ostringstream why;
+  if (!(filter.min_safety > 0.0 && filter.min_safety <= 1.0)) {
+    why << "minimal safety " << filter.min_safety << " is outside (0, 1]; pass e.g. --min-safety 0.9";
+  } else if (!(filter.initial_safety >= 0.0 && filter.initial_safety <= 1.0)) {
+    why << "initial safety " << filter.initial_safety << " is outside [0, 1]; the default is 1";
+  } else if (!(filter.max_endpoint_risk >= 0.0 && filter.max_endpoint_risk <= 1.0)) {
+    why << "endpoint risk bound " << filter.max_endpoint_risk << " is outside [0, 1]";
+  } else if (filter.min_manhattan < 0 || filter.min_moves < 0) {
+    why << "minimal Manhattan distance " << filter.min_manhattan << " and minimal moves "
+        << filter.min_moves << " must be >= 0";
+  } else {
+    return;
+  }
+  throw InputError(why.str());
+}
+
+namespace {
+
+// The first front entry feasible for a start holding sigma0, exactly as the planner decides
+// (product >= eps); `ambiguous` when some entry's product lies within 1e-9 of eps, where the
+// backward product's rounding might disagree with the planner's forward one.
+int optimal_moves_from_front(std::span<const FrontEntry> front, double initial_safety,
+                             double min_safety, bool& ambiguous) {
+  ambiguous = false;
+  for (const FrontEntry& entry : front) {
+    const double safety = initial_safety * entry.safety;
+    if (std::abs(safety - min_safety) <= 1e-9 * min_safety) ambiguous = true;
+    if (safety >= min_safety && !ambiguous) return entry.moves;
+  }
+  return -1;
+}
+
+}  // namespace
+
+std::vector<Case> select_cases(const RiskMap& map, int map_index, const CaseFilter& filter) {
+  validate_case_filter(filter);
+  const int cells = map.cells();
+  std::vector<int> endpoints;  // passable cells with R <= the bound: candidate starts and goals
+  for (int cell = 0; cell < cells; ++cell) {
+    if (map.passable(cell) && map.risk[cell] <= filter.max_endpoint_risk) endpoints.push_back(cell);
+  }
+  std::vector<Case> cases;
+  GoalFronts fronts;
+  Planner planner;  // only for ambiguous pairs
+  SearchOptions exact;
+  exact.min_safety = filter.min_safety;
+  exact.initial_safety = filter.initial_safety;
+  exact.heuristic = HeuristicKind::bfs;
+  exact.prune = true;
+  for (int goal : endpoints) {
+    const int gx = map.x_of(goal), gy = map.y_of(goal);
+    bool computed = false;
+    for (int start : endpoints) {
+      const int manhattan = std::abs(map.x_of(start) - gx) + std::abs(map.y_of(start) - gy);
+      if (start == goal || manhattan < filter.min_manhattan) continue;
+      if (!computed) {  // skip the search for goals with no candidate start
+        fronts.compute(map, goal, filter.min_safety, filter.initial_safety);
+        computed = true;
+      }
+      bool ambiguous = false;
+      int moves = optimal_moves_from_front(fronts.front(start), filter.initial_safety,
+                                           filter.min_safety, ambiguous);
+      if (ambiguous) {
+        const SearchResult result = planner.plan(map, start, goal, exact);
+        moves = result.found() ? result.moves : -1;
+      }
+      if (moves >= 0 && moves >= filter.min_moves) {
+        cases.push_back({map_index, start, goal, moves});
+      }
+    }
+  }
+  return cases;
+}
+
+std::vector<Case> select_cases(const std::vector<RiskMap>& maps, const CaseFilter& filter,
+                               int threads) {
+  validate_case_filter(filter);
+  std::vector<std::vector<Case>> per_map(maps.size());
+  parallel_for(static_cast<int>(maps.size()), threads, [&](int item, int) {
+    per_map[item] = select_cases(maps[item], item, filter);
+  });
+  std::size_t total = 0;
+  for (const auto& cases : per_map) total += cases.size();
+  std::vector<Case> all;
+  all.reserve(total);
+  for (const auto& cases : per_map) all.insert(all.end(), cases.begin(), cases.end());
+  return all;
+}
+
+void sample_cases(std::vector<Case>& cases, std::size_t count, std::uint64_t seed) {
+  if (count >= cases.size()) return;
+  // Partial Fisher-Yates on the positions, then the chosen positions sorted back into order.
+  std::vector<std::size_t> position(cases.size());
+  for (std::size_t i = 0; i < position.size(); ++i) position[i] = i;
+  PortableRandom random(seed);
+  for (std::size_t i = 0; i < count; ++i) {
+    const std::size_t j = i + static_cast<std::size_t>(random.below(position.size() - i));
+    std::swap(position[i], position[j]);
+  }
+  position.resize(count);
+  std::sort(position.begin(), position.end());
+  std::vector<Case> sample;
+  sample.reserve(count);
+  for (std::size_t p : position) sample.push_back(cases[p]);
+  cases.swap(sample);
+}
+
+int resolve_threads(int threads, int count) {
+  if (threads <= 0) threads = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  return std::max(1, std::min(threads, count));
+}
+
+void parallel_for(int count, int threads, const std::function<void(int item, int worker)>& body) {
+  if (count <= 0) return;
+  const int workers = resolve_threads(threads, count);
+  if (workers == 1) {
+    for (int item = 0; item < count; ++item) body(item, 0);
+    return;
+  }
+  std::atomic<int> next{0};
+  std::atomic<bool> failed{false};
+  std::exception_ptr first_error;
+  std::mutex error_mutex;
+  std::vector<std::thread> pool;
+  pool.reserve(static_cast<std::size_t>(workers));
+  for (int worker = 0; worker < workers; ++worker) {
+    pool.emplace_back([&, worker] {
+      for (int item = next++; item < count && !failed; item = next++) {
+        try {
+          body(item, worker);
+        } catch (...) {
+          std::lock_guard<std::mutex> lock(error_mutex);
+          if (!first_error) first_error = std::current_exception();
+          failed = true;
+        }
+      }
+    });
+  }
+  for (auto& thread : pool) thread.join();
+  if (first_error) std::rethrow_exception(first_error);
+}
+
+}  // namespace riskstar

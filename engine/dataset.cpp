@@ -1,0 +1,317 @@
+// Dataset generation: case selection, per-case targets on a thread pool, targets streamed into
+// targets.npy at their final offsets.
+#include "engine/dataset.h"
+
+#include <fcntl.h>
+#include <unistd.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cerrno>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <filesystem>
+#include <fstream>
+#include <mutex>
+
+#include <nlohmann/json.hpp>
+
+#include "engine/errors.h"
+#include "engine/npy.h"
+#include "engine/search.h"
+
+namespace riskstar {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+
+double seconds_since(Clock::time_point start) {
+  return std::chrono::duration<double>(Clock::now() - start).count();
+}
+
+std::string file_stem(const std::string& path) {
+  return std::filesystem::path(path).stem().string();
+}
+
+// A .npy v1.0 header for a C-order little-endian float32 array of `shape`, padded to 64 bytes as
+// numpy writes it (engine/npy.cpp keeps its own writer file-local; this one serves streaming).
+std::string npy_float32_header(const std::vector<std::size_t>& shape) {
+  std::string dims;
+  for (std::size_t i = 0; i < shape.size(); ++i) dims += std::to_string(shape[i]) + (shape.size() == 1 || i + 1 < shape.size() ? "," : "");
+  std::string dict = "{'descr': '<f4', 'fortran_order': False, 'shape': (" + dims + "), }";
+  const std::size_t unpadded = 10 + dict.size() + 1;
+  dict.append((64 - unpadded % 64) % 64, ' ');
+  dict.push_back('\n');
+  std::string header = std::string("\x93NUMPY\x01\x00", 8);
+  header.push_back(static_cast<char>(dict.size() & 0xff));
+  header.push_back(static_cast<char>(dict.size() >> 8));
+  return header + dict;
+}
+
+// targets.npy opened once; workers write disjoint row ranges with pwrite.
+class StreamedRows {
+ public:
+  StreamedRows(const std::string& path, std::size_t rows, std::size_t cols)
+      : path_(path), cols_(cols) {
+    fd_ = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
+    if (fd_ < 0) fail("cannot create");
+    const std::string header = npy_float32_header({rows, cols});
+    header_bytes_ = header.size();
+    write_at(header.data(), header.size(), 0);
+    // Reserve the full size up front so that a full disk shows now, not hours later.
+    const auto total = static_cast<off_t>(header_bytes_ + rows * cols * sizeof(float));
+    if (::ftruncate(fd_, total) != 0) fail("cannot size");
+  }
+  ~StreamedRows() {
+    if (fd_ >= 0) ::close(fd_);
+  }
+  StreamedRows(const StreamedRows&) = delete;
+  StreamedRows& operator=(const StreamedRows&) = delete;
+
+  void write_rows(std::size_t first_row, const float* data, std::size_t rows) {
+    write_at(data, rows * cols_ * sizeof(float), header_bytes_ + first_row * cols_ * sizeof(float));
+  }
+  void close() {
+    if (fd_ >= 0 && ::close(fd_) != 0) {
+      fd_ = -1;
+      fail("cannot finish writing");
+    }
+    fd_ = -1;
+  }
+
+ private:
+  [[noreturn]] void fail(const char* what) {
+    throw InputError(path_ + ": " + what + " the targets file (" + std::strerror(errno) +
+                     "); check that the output directory is writable and has space");
+  }
+  void write_at(const void* data, std::size_t bytes, std::size_t offset) {
+    const char* at = static_cast<const char*>(data);
+    while (bytes > 0) {
+      const ssize_t written = ::pwrite(fd_, at, bytes, static_cast<off_t>(offset));
+      if (written < 0) {
+        if (errno == EINTR) continue;
+        fail("cannot write");
+      }
+      at += written;
+      offset += static_cast<std::size_t>(written);
+      bytes -= static_cast<std::size_t>(written);
+    }
+  }
+
+  std::string path_;
+  std::size_t cols_;
+  std::size_t header_bytes_ = 0;
+  int fd_ = -1;
+};
+
+// Progress on stderr, at most about once a second, from any worker.
+class Progress {
+ public:
+  Progress(bool enabled, std::size_t total) : enabled_(enabled), total_(total), started_(Clock::now()) {}
+  void add(std::size_t cases) {
+    done_ += cases;
+    if (!enabled_) return;
+    std::unique_lock<std::mutex> lock(mutex_, std::try_to_lock);
+    if (!lock.owns_lock() || seconds_since(last_) < 1.0) return;
+    last_ = Clock::now();
+    const double elapsed = seconds_since(started_);
+    const std::size_t done = done_;
+    std::fprintf(stderr, "dataset: %zu / %zu cases (%.1f%%), %.0f cases/s\n", done, total_,
+                 100.0 * static_cast<double>(done) / static_cast<double>(std::max<std::size_t>(total_, 1)),
+                 static_cast<double>(done) / std::max(elapsed, 1e-9));
+  }
+
+ private:
+  bool enabled_;
+  std::size_t total_;
+  std::atomic<std::size_t> done_{0};
+  std::mutex mutex_;
+  Clock::time_point started_, last_ = Clock::now();
+};
+
+float clamp_target(int moves, float cap) {
+  if (moves < 0) return cap;
+  return std::min(static_cast<float>(moves), cap - 1.0f);
+}
+
+}  // namespace
+
+MapSet load_map_set(const std::string& path, const std::string& split) {
+  MapSet set;
+  set.path = path;
+  set.split = split;
+  std::vector<RiskMap> all = load_maps(path);
+  if (split.empty()) {
+    set.maps = std::move(all);
+    for (std::size_t i = 0; i < set.maps.size(); ++i) set.source_index.push_back(static_cast<int>(i));
+    return set;
+  }
+  set.source_index = split_indices(path, split, static_cast<int>(all.size()));
+  if (set.source_index.empty()) {
+    throw InputError(path + ": no map is in split '" + split +
+                     "' of its split file; pick another --split or omit it to use every map");
+  }
+  for (int index : set.source_index) set.maps.push_back(std::move(all[index]));
+  return set;
+}
+
+double default_min_safety_for(const std::string& path) {
+  const std::string stem = file_stem(path);
+  if (stem.rfind("random", 0) == 0) return 0.9;
+  if (stem.rfind("wind", 0) == 0) return 0.8;
+  return 0.0;
+}
+
+TargetKind parse_target(const std::string& name) {
+  if (name == "oracle") return TargetKind::oracle;
+  if (name == "paper") return TargetKind::paper;
+  throw InputError("unknown target '" + name + "'; use oracle or paper");
+}
+
+const char* target_name(TargetKind kind) { return kind == TargetKind::oracle ? "oracle" : "paper"; }
+
+DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
+                             const std::string& out_dir) {
+  validate_case_filter(options.filter);
+  if (set.maps.empty()) throw InputError(set.path + ": holds no maps");
+  const int rows = set.maps[0].rows, cols = set.maps[0].cols;
+  for (std::size_t i = 0; i < set.maps.size(); ++i) {
+    if (set.maps[i].rows != rows || set.maps[i].cols != cols) {
+      throw InputError(set.path + ": map " + std::to_string(set.source_index[i]) + " is " +
+                       std::to_string(set.maps[i].rows) + " x " + std::to_string(set.maps[i].cols) +
+                       " but the first is " + std::to_string(rows) + " x " + std::to_string(cols) +
+                       "; a dataset holds maps of one size");
+    }
+  }
+  const int cells = rows * cols;
+  const float cap = options.unreachable_cap > 0.0f ? options.unreachable_cap
+                                                   : static_cast<float>(2 * (rows + cols));
+  if (!(cap >= 2.0f)) throw InputError("unreachable cap must be >= 2, got " + std::to_string(cap));
+
+  DatasetSummary summary;
+  summary.maps = set.maps.size();
+  summary.unreachable_cap = cap;
+  const auto selection_started = Clock::now();
+  std::vector<Case> cases = select_cases(set.maps, options.filter, options.threads);
+  const std::size_t qualifying = cases.size();
+  if (options.max_cases > 0) sample_cases(cases, options.max_cases, options.seed);
+  summary.cases = cases.size();
+  summary.selection_seconds = seconds_since(selection_started);
+  if (cases.empty()) {
+    throw InputError(set.path + ": no case of " + std::to_string(set.maps.size()) +
+                     " maps passes the filter (eps " + std::to_string(options.filter.min_safety) +
+                     "); lower --min-moves or --min-manhattan, or check --min-safety");
+  }
+  if (options.progress) {
+    std::fprintf(stderr, "dataset: %zu maps, %zu qualifying cases, %zu kept, selected in %.2f s\n",
+                 set.maps.size(), qualifying, cases.size(), summary.selection_seconds);
+  }
+
+  std::error_code error;
+  std::filesystem::create_directories(out_dir, error);
+  if (error) throw InputError(out_dir + ": cannot create the output directory (" + error.message() + ")");
+  const std::string dir = out_dir + "/";
+
+  // Cases come in map order: map m owns rows [first[m], first[m + 1]).
+  std::vector<std::size_t> first(set.maps.size() + 1, 0);
+  for (const Case& c : cases) ++first[c.map + 1];
+  for (std::size_t m = 0; m < set.maps.size(); ++m) first[m + 1] += first[m];
+
+  const auto targets_started = Clock::now();
+  StreamedRows targets(dir + "targets.npy", cases.size(), static_cast<std::size_t>(cells));
+  Progress progress(options.progress, cases.size());
+  constexpr std::size_t kChunk = 2048;  // rows per write: bounded memory for any case count
+  parallel_for(static_cast<int>(set.maps.size()), options.threads, [&](int m, int) {
+    const RiskMap& map = set.maps[m];
+    GoalFronts fronts;
+    std::vector<std::vector<double>> best_from(static_cast<std::size_t>(cells));  // per start
+    std::vector<float> buffer;
+    std::vector<float> labels;
+    Planner planner;
+    SearchOptions exact;
+    exact.min_safety = options.filter.min_safety;
+    exact.initial_safety = options.filter.initial_safety;
+    exact.heuristic = HeuristicKind::bfs;
+    exact.prune = true;
+    const ExpertLabelOptions expert{options.path_value, cap};
+    const double floor = options.filter.min_safety * (1.0 - kSafetySlack);
+    std::size_t chunk_first = first[m];
+    for (std::size_t i = first[m]; i < first[m + 1]; ++i) {
+      const Case& c = cases[i];
+      if (fronts.goal() != c.goal) {
+        fronts.compute(map, c.goal, options.filter.min_safety, options.filter.initial_safety);
+      }
+      std::vector<double>& best = best_from[c.start];
+      if (best.empty()) best_safety_from_start(map, c.start, options.filter.initial_safety, floor, best);
+      const std::size_t offset = buffer.size();
+      buffer.resize(offset + static_cast<std::size_t>(cells));
+      float* row = buffer.data() + offset;
+      if (options.target == TargetKind::oracle) {
+        for (int v = 0; v < cells; ++v) {
+          row[v] = clamp_target(best[v] > 0.0 ? fronts.fewest_moves(v, best[v]) : -1, cap);
+        }
+      } else {
+        const SearchResult result = planner.plan(map, c.start, c.goal, exact);
+        if (!result.found()) {
+          throw std::logic_error("case (" + std::to_string(c.start) + ", " + std::to_string(c.goal) +
+                                 ") selected as feasible has no exact path");
+        }
+        expert_labels(map, fronts, best, result.path, expert, labels);
+        for (int v = 0; v < cells; ++v) row[v] = labels[v] >= cap ? cap : std::min(labels[v], cap - 1.0f);
+      }
+      if (buffer.size() >= kChunk * static_cast<std::size_t>(cells) || i + 1 == first[m + 1]) {
+        const std::size_t count = buffer.size() / static_cast<std::size_t>(cells);
+        targets.write_rows(chunk_first, buffer.data(), count);
+        progress.add(count);
+        chunk_first += count;
+        buffer.clear();
+      }
+    }
+  });
+  targets.close();
+  summary.target_seconds = seconds_since(targets_started);
+
+  save_maps(dir + "maps.npy", set.maps);
+  std::vector<std::int32_t> case_array(cases.size() * 3);
+  std::vector<float> eps(cases.size(), static_cast<float>(options.filter.min_safety));
+  for (std::size_t i = 0; i < cases.size(); ++i) {
+    case_array[3 * i] = cases[i].map;
+    case_array[3 * i + 1] = cases[i].start;
+    case_array[3 * i + 2] = cases[i].goal;
+  }
+  write_npy(dir + "cases.npy", {cases.size(), 3}, case_array.data());
+  write_npy(dir + "eps.npy", {cases.size()}, eps.data());
+
+  nlohmann::json meta = {
+      {"rows", rows},
+      {"cols", cols},
+      {"target", target_name(options.target)},
+      {"unreachable_cap", cap},
+      {"cases", cases.size()},
+      {"maps", set.maps.size()},
+      {"source", set.path},
+      {"split", set.split.empty() ? "all" : set.split},
+      {"source_indices", set.source_index},
+      {"min_safety", options.filter.min_safety},
+      {"initial_safety", options.filter.initial_safety},
+      {"filter", {{"max_endpoint_risk", options.filter.max_endpoint_risk},
+                  {"min_manhattan", options.filter.min_manhattan},
+                  {"min_moves", options.filter.min_moves}}},
+      {"qualifying_cases", qualifying},
+      {"sample_seed", options.max_cases > 0 ? nlohmann::json(options.seed) : nlohmann::json(nullptr)},
+      {"case_order", "map, then goal, then start"},
+      {"generated_by", "riskstar dataset"},
+  };
+  if (options.target == TargetKind::paper) {
+    meta["path_value"] = options.path_value;
+    meta["optimal_path_from"] = "exact ASD A* (bfs heuristic, pruning)";
+  }
+  std::ofstream meta_file(dir + "meta.json");
+  meta_file << meta.dump(2) << "\n";
+  if (!meta_file) throw InputError(dir + "meta.json: cannot write");
+  return summary;
+}
+
+}  // namespace riskstar

@@ -1,0 +1,445 @@
+// Attention kernels (see attention.cuh). Both walk the keys in tiles staged in shared memory and
+// keep each query row's running max, running sum and output accumulator in registers.
+#include "kernels/cuda/attention.cuh"
+
+#include <cuda_bf16.h>
+
+#include <cmath>
+#include <cstdint>
+#include <stdexcept>
+#include <string>
+
+#include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/device_math.cuh"
+
+namespace riskstar::cuda {
+namespace {
+
+using bf16 = __nv_bfloat16;
+constexpr float kLog2e = 1.4426950408889634f;
+
+// ---- bf16, tensor cores -------------------------------------------------------------------
+
+constexpr int kKeyTile = 64;
+
+__device__ __forceinline__ void mma_16816(float (&c)[4], const uint32_t (&a)[4], uint32_t b0,
+                                          uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, "
+      "{%8,%9}, {%0,%1,%2,%3};\n"
+      : "+f"(c[0]), "+f"(c[1]), "+f"(c[2]), "+f"(c[3])
+      : "r"(a[0]), "r"(a[1]), "r"(a[2]), "r"(a[3]), "r"(b0), "r"(b1));
+}
+
+__device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
+  const __nv_bfloat162 pair = __floats2bfloat162_rn(low, high);
+  return *reinterpret_cast<const uint32_t*>(&pair);
+}
+
+__device__ __forceinline__ uint32_t load_pair(const bf16* p) {
+  return *reinterpret_cast<const uint32_t*>(p);
+}
+
+__device__ __forceinline__ void cp_async_16(void* shared, const void* global, bool valid) {
+  const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(shared));
+  const int bytes = valid ? 16 : 0;  // 0: the 16 bytes are zero-filled, nothing is read
+  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(address), "l"(global),
+               "r"(bytes));
+}
+
+// One warp owns 16 query rows; the block's WARPS warps share each staged key tile, and the next
+// tile streams in (cp.async, two stages) while this one is used. DP is the head width padded to
+// a multiple of 16 (zeros in the padding leave Q K^T unchanged). Fragment layouts are those of
+// mma.m16n8k16: lane = 4 g + q holds rows g and g + 8, columns 2q, 2q + 1 (+ 8). K and V tiles
+// are row-major (key, dim); V's B fragments come transposed out of ldmatrix.
+template <int DP, int WARPS>
+__global__ void __launch_bounds__(WARPS * 32)
+    attention_bf16_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out, int tokens,
+                          int channels, int head_dim, float scale_log2, bool vector_loads) {
+  constexpr int kStride = DP + 8;  // + 16 bytes: conflict-free fragment and ldmatrix reads
+  constexpr int kTileElements = kKeyTile * kStride;
+  extern __shared__ __align__(16) unsigned char shared_bytes[];
+  bf16* tiles = reinterpret_cast<bf16*>(shared_bytes);  // [stage][K, V][kKeyTile][kStride]
+
+  const int batch_index = blockIdx.z;
+  const int head = blockIdx.y;
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
+  const int g = lane >> 2;
+  const int q = lane & 3;
+  const long row_stride = 3L * channels;
+  const bf16* base = qkv + static_cast<long>(batch_index) * tokens * row_stride;
+  const int query_offset = head * head_dim;
+  const int key_offset = channels + head * head_dim;
+  const int value_offset = 2 * channels + head * head_dim;
+  const int row0 = (blockIdx.x * WARPS + warp) * 16;
+  const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
+
+  auto load_tile = [&](int stage, int tile0) {
+    bf16* key_tile = tiles + (2 * stage) * kTileElements;
+    bf16* value_tile = key_tile + kTileElements;
+    if (vector_loads) {
+      for (int idx = threadIdx.x; idx < kKeyTile * (DP / 8); idx += blockDim.x) {
+        const int key = idx / (DP / 8);
+        const int dim0 = (idx - key * (DP / 8)) * 8;
+        const bool valid = tile0 + key < tokens && dim0 < head_dim;
+        const bf16* row = base + (valid ? (tile0 + key) * row_stride : 0);
+        cp_async_16(key_tile + key * kStride + dim0, row + (valid ? key_offset + dim0 : 0), valid);
+        cp_async_16(value_tile + key * kStride + dim0, row + (valid ? value_offset + dim0 : 0),
+                    valid);
+      }
+      asm volatile("cp.async.commit_group;\n" ::);
+    } else {
+      for (int idx = threadIdx.x; idx < kKeyTile * DP; idx += blockDim.x) {
+        const int key = idx / DP;
+        const int dim = idx - key * DP;
+        bf16 k = __float2bfloat16_rn(0.0f), v = k;
+        if (tile0 + key < tokens && dim < head_dim) {
+          const bf16* row = base + (tile0 + key) * row_stride;
+          k = row[key_offset + dim];
+          v = row[value_offset + dim];
+        }
+        key_tile[key * kStride + dim] = k;
+        value_tile[key * kStride + dim] = v;
+      }
+    }
+  };
+  load_tile(0, 0);
+
+  uint32_t query[DP / 16][4];
+#pragma unroll
+  for (int kk = 0; kk < DP / 16; ++kk) {
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const int row = row0 + g + (i & 1) * 8;
+      const int dim = kk * 16 + 2 * q + (i >> 1) * 8;
+      float low = 0.0f, high = 0.0f;
+      if (row < tokens) {
+        const bf16* p = base + row * row_stride + query_offset;
+        if (dim < head_dim) low = __bfloat162float(p[dim]);
+        if (dim + 1 < head_dim) high = __bfloat162float(p[dim + 1]);
+      }
+      query[kk][i] = pack_bf16(low, high);
+    }
+  }
+
+  float acc[DP / 8][4];
+#pragma unroll
+  for (int n = 0; n < DP / 8; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
+  float running_max[2] = {-INFINITY, -INFINITY};
+  float running_sum[2] = {0.0f, 0.0f};  // this lane's share; the quad adds up at the end
+
+  for (int tile = 0; tile < tile_count; ++tile) {
+    const int stage = tile & 1;
+    const int tile0 = tile * kKeyTile;
+    if (tile + 1 < tile_count) {
+      load_tile(stage ^ 1, tile0 + kKeyTile);
+      if (vector_loads) asm volatile("cp.async.wait_group 1;\n" ::);
+    } else if (vector_loads) {
+      asm volatile("cp.async.wait_group 0;\n" ::);
+    }
+    __syncthreads();  // this tile is in shared memory for every warp
+    const bf16* key_tile = tiles + (2 * stage) * kTileElements;
+    const bf16* value_tile = key_tile + kTileElements;
+
+    float score[kKeyTile / 8][4];
+#pragma unroll
+    for (int j = 0; j < kKeyTile / 8; ++j)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) score[j][e] = 0.0f;
+#pragma unroll
+    for (int kk = 0; kk < DP / 16; ++kk) {
+#pragma unroll
+      for (int j = 0; j < kKeyTile / 8; ++j) {
+        const bf16* k = key_tile + (j * 8 + g) * kStride + kk * 16 + 2 * q;
+        mma_16816(score[j], query[kk], load_pair(k), load_pair(k + 8));
+      }
+    }
+
+    float tile_max[2] = {running_max[0], running_max[1]};
+#pragma unroll
+    for (int j = 0; j < kKeyTile / 8; ++j) {
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        const int key = tile0 + j * 8 + 2 * q + (e & 1);
+        score[j][e] = key < tokens ? score[j][e] * scale_log2 : -INFINITY;
+        tile_max[e >> 1] = fmaxf(tile_max[e >> 1], score[j][e]);
+      }
+    }
+    float rescale[2];
+#pragma unroll
+    for (int r = 0; r < 2; ++r) {
+      tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 1));
+      tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 2));
+      rescale[r] = exp2f(running_max[r] - tile_max[r]);  // 0 on the first tile
+      running_max[r] = tile_max[r];
+      running_sum[r] *= rescale[r];
+    }
+#pragma unroll
+    for (int j = 0; j < kKeyTile / 8; ++j) {
+#pragma unroll
+      for (int e = 0; e < 4; ++e) {
+        score[j][e] = exp2f(score[j][e] - running_max[e >> 1]);
+        running_sum[e >> 1] += score[j][e];
+      }
+    }
+#pragma unroll
+    for (int n = 0; n < DP / 8; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) acc[n][e] *= rescale[e >> 1];
+
+    // The score accumulators of two adjacent 8-key tiles are exactly the A fragment of P.
+#pragma unroll
+    for (int ks = 0; ks < kKeyTile / 16; ++ks) {
+      const uint32_t p[4] = {pack_bf16(score[2 * ks][0], score[2 * ks][1]),
+                             pack_bf16(score[2 * ks][2], score[2 * ks][3]),
+                             pack_bf16(score[2 * ks + 1][0], score[2 * ks + 1][1]),
+                             pack_bf16(score[2 * ks + 1][2], score[2 * ks + 1][3])};
+#pragma unroll
+      for (int n = 0; n < DP / 8; n += 2) {
+        // Lanes 0-15 address keys ks*16 + 0..15 at dims n*8, lanes 16-31 the same keys at
+        // (n+1)*8; .trans hands each lane its (keys 2q, 2q+1; dim g) pairs.
+        const bf16* v = value_tile + (ks * 16 + (lane & 15)) * kStride + (n + (lane >> 4)) * 8;
+        const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(v));
+        uint32_t b0, b1, b2, b3;
+        asm volatile(
+            "ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+            : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3)
+            : "r"(address));
+        mma_16816(acc[n], p, b0, b1);
+        mma_16816(acc[n + 1], p, b2, b3);
+      }
+    }
+    __syncthreads();  // every warp is done with this stage before the next load overwrites it
+  }
+
+#pragma unroll
+  for (int r = 0; r < 2; ++r) {
+    running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 1);
+    running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 2);
+    running_sum[r] = 1.0f / running_sum[r];
+  }
+#pragma unroll
+  for (int n = 0; n < DP / 8; ++n) {
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+      const int row = row0 + g + (e >> 1) * 8;
+      const int dim = n * 8 + 2 * q + (e & 1);
+      if (row < tokens && dim < head_dim) {
+        out[(static_cast<long>(batch_index) * tokens + row) * channels + query_offset + dim] =
+            __float2bfloat16_rn(acc[n][e] * running_sum[e >> 1]);
+      }
+    }
+  }
+}
+
+template <int DP, int WARPS>
+void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, int heads,
+                         bf16* out, cudaStream_t stream) {
+  const int head_dim = channels / heads;
+  const size_t shared = sizeof(bf16) * 4 * kKeyTile * (DP + 8);  // 2 stages of K and V
+  auto kernel = attention_bf16_kernel<DP, WARPS>;
+  static const bool raised = [&] {
+    CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                    static_cast<int>(shared)));
+    return true;
+  }();
+  (void)raised;
+  const bool vector_loads = channels % 8 == 0 && head_dim % 8 == 0 &&
+                            reinterpret_cast<std::uintptr_t>(qkv) % 16 == 0;
+  const dim3 grid((tokens + 16 * WARPS - 1) / (16 * WARPS), heads, batch);
+  kernel<<<grid, WARPS * 32, shared, stream>>>(qkv, out, tokens, channels, head_dim,
+                                               kLog2e / std::sqrt(static_cast<float>(head_dim)),
+                                               vector_loads);
+  CUDA_CHECK(cudaGetLastError());
+}
+
+template <int DP>
+void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int heads, bf16* out,
+                       cudaStream_t stream) {
+  static const int sms = [] {
+    int device = 0, count = 0;
+    CUDA_CHECK(cudaGetDevice(&device));
+    CUDA_CHECK(cudaDeviceGetAttribute(&count, cudaDevAttrMultiProcessorCount, device));
+    return count;
+  }();
+  // Small grids (a single query) fill more multiprocessors with half-size blocks.
+  const long big_blocks = static_cast<long>((tokens + 63) / 64) * heads * batch;
+  if (big_blocks < 2L * sms)
+    launch_bf16_variant<DP, 2>(qkv, batch, tokens, channels, heads, out, stream);
+  else
+    launch_bf16_variant<DP, 4>(qkv, batch, tokens, channels, heads, out, stream);
+}
+
+// ---- float32, CUDA cores -------------------------------------------------------------------
+
+constexpr int kF32Warps = 8;
+constexpr int kF32RowsPerWarp = 4;
+constexpr int kF32KeyTile = 32;  // one key per lane
+
+// Lane l scores key l of the tile against each of the warp's rows (keys padded by one float:
+// conflict-free), then every lane accumulates output dims l, l + 32, ... (DPL of them).
+template <int DPL>
+__global__ void __launch_bounds__(kF32Warps * 32)
+    attention_f32_kernel(const float* __restrict__ qkv, float* __restrict__ out, int tokens,
+                         int channels, int head_dim, float scale_log2) {
+  extern __shared__ float shared_floats[];
+  constexpr int kRows = kF32Warps * kF32RowsPerWarp;
+  float* query_rows = shared_floats;                           // (kRows, D), pre-scaled
+  float* key_tile = query_rows + kRows * head_dim;             // (kF32KeyTile, D + 1)
+  float* value_tile = key_tile + kF32KeyTile * (head_dim + 1); // (kF32KeyTile, D)
+
+  const int batch_index = blockIdx.z;
+  const int head = blockIdx.y;
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
+  const long row_stride = 3L * channels;
+  const float* base = qkv + static_cast<long>(batch_index) * tokens * row_stride;
+  const int row_block = blockIdx.x * kRows;
+
+  for (int idx = threadIdx.x; idx < kRows * head_dim; idx += blockDim.x) {
+    const int r = idx / head_dim;
+    const int d = idx - r * head_dim;
+    const int row = row_block + r;
+    query_rows[idx] = row < tokens ? base[row * row_stride + head * head_dim + d] * scale_log2 : 0.0f;
+  }
+
+  float acc[kF32RowsPerWarp][DPL];
+  float running_max[kF32RowsPerWarp];
+  float running_sum[kF32RowsPerWarp];  // this lane's keys only; the warp adds up at the end
+#pragma unroll
+  for (int r = 0; r < kF32RowsPerWarp; ++r) {
+    running_max[r] = -INFINITY;
+    running_sum[r] = 0.0f;
+#pragma unroll
+    for (int i = 0; i < DPL; ++i) acc[r][i] = 0.0f;
+  }
+
+  for (int tile0 = 0; tile0 < tokens; tile0 += kF32KeyTile) {
+    __syncthreads();
+    for (int idx = threadIdx.x; idx < kF32KeyTile * head_dim; idx += blockDim.x) {
+      const int key = idx / head_dim;
+      const int d = idx - key * head_dim;
+      float k = 0.0f, v = 0.0f;
+      if (tile0 + key < tokens) {
+        const float* row = base + (tile0 + key) * row_stride + head * head_dim;
+        k = row[channels + d];
+        v = row[2 * channels + d];
+      }
+      key_tile[key * (head_dim + 1) + d] = k;
+      value_tile[key * head_dim + d] = v;
+    }
+    __syncthreads();
+
+    const int keys_here = min(kF32KeyTile, tokens - tile0);
+    const bool valid = lane < keys_here;
+    const float* my_key = key_tile + lane * (head_dim + 1);
+#pragma unroll
+    for (int r = 0; r < kF32RowsPerWarp; ++r) {
+      const float* query = query_rows + (warp * kF32RowsPerWarp + r) * head_dim;
+      float s0 = 0.0f, s1 = 0.0f;
+      int d = 0;
+      for (; d + 1 < head_dim; d += 2) {
+        s0 = fmaf(query[d], my_key[d], s0);
+        s1 = fmaf(query[d + 1], my_key[d + 1], s1);
+      }
+      if (d < head_dim) s0 = fmaf(query[d], my_key[d], s0);
+      const float score = valid ? s0 + s1 : -INFINITY;
+      const float new_max = fmaxf(running_max[r], warp_max(score));
+      const float rescale = exp2f(running_max[r] - new_max);
+      const float p = exp2f(score - new_max);
+      running_max[r] = new_max;
+      running_sum[r] = running_sum[r] * rescale + p;
+#pragma unroll
+      for (int i = 0; i < DPL; ++i) acc[r][i] *= rescale;
+      for (int k = 0; k < keys_here; ++k) {
+        const float pk = __shfl_sync(0xffffffffu, p, k);
+        const float* value = value_tile + k * head_dim;
+#pragma unroll
+        for (int i = 0; i < DPL; ++i) {
+          const int dim = lane + 32 * i;
+          if (dim < head_dim) acc[r][i] = fmaf(pk, value[dim], acc[r][i]);
+        }
+      }
+    }
+  }
+
+#pragma unroll
+  for (int r = 0; r < kF32RowsPerWarp; ++r) {
+    const float inverse = 1.0f / warp_sum(running_sum[r]);
+    const int row = row_block + warp * kF32RowsPerWarp + r;
+    if (row >= tokens) continue;
+    float* target = out + (static_cast<long>(batch_index) * tokens + row) * channels + head * head_dim;
+#pragma unroll
+    for (int i = 0; i < DPL; ++i) {
+      const int dim = lane + 32 * i;
+      if (dim < head_dim) target[dim] = acc[r][i] * inverse;
+    }
+  }
+}
+
+template <int DPL>
+void launch_f32_variant(const float* qkv, int batch, int tokens, int channels, int heads,
+                        float* out, cudaStream_t stream) {
+  const int head_dim = channels / heads;
+  constexpr int kRows = kF32Warps * kF32RowsPerWarp;
+  const size_t shared = sizeof(float) * (static_cast<size_t>(kRows) * head_dim +
+                                         kF32KeyTile * (head_dim + 1) + kF32KeyTile * head_dim);
+  auto kernel = attention_f32_kernel<DPL>;
+  static const bool raised = [&] {
+    CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                    static_cast<int>(sizeof(float) * (kRows * 32 * DPL +
+                                                                      kF32KeyTile * (32 * DPL + 1) +
+                                                                      kF32KeyTile * 32 * DPL))));
+    return true;
+  }();
+  (void)raised;
+  const dim3 grid((tokens + kRows - 1) / kRows, heads, batch);
+  kernel<<<grid, kF32Warps * 32, shared, stream>>>(
+      qkv, out, tokens, channels, head_dim, kLog2e / std::sqrt(static_cast<float>(head_dim)));
+  CUDA_CHECK(cudaGetLastError());
+}
+
+void check_shape(int channels, int heads) {
+  if (heads <= 0 || channels % heads != 0 || channels / heads > 256)
+    throw std::invalid_argument("attention: d_model " + std::to_string(channels) + " and " +
+                                std::to_string(heads) +
+                                " heads give a head width over 256 (or not whole); the CUDA "
+                                "kernels support head widths up to 256: run with --device cpu");
+}
+
+}  // namespace
+
+template <>
+void launch_attention<float>(const float* qkv, int batch, int tokens, int channels, int heads,
+                             float* out, cudaStream_t stream) {
+  check_shape(channels, heads);
+  const int per_lane = (channels / heads + 31) / 32;
+  switch (per_lane) {
+    case 1: return launch_f32_variant<1>(qkv, batch, tokens, channels, heads, out, stream);
+    case 2: return launch_f32_variant<2>(qkv, batch, tokens, channels, heads, out, stream);
+    case 3: return launch_f32_variant<3>(qkv, batch, tokens, channels, heads, out, stream);
+    case 4: return launch_f32_variant<4>(qkv, batch, tokens, channels, heads, out, stream);
+    case 5: return launch_f32_variant<5>(qkv, batch, tokens, channels, heads, out, stream);
+    case 6: return launch_f32_variant<6>(qkv, batch, tokens, channels, heads, out, stream);
+    default: return launch_f32_variant<8>(qkv, batch, tokens, channels, heads, out, stream);
+  }
+}
+
+template <>
+void launch_attention<bf16>(const bf16* qkv, int batch, int tokens, int channels, int heads,
+                            bf16* out, cudaStream_t stream) {
+  check_shape(channels, heads);
+  const int head_dim = channels / heads;
+  if (head_dim <= 32) return launch_bf16_width<32>(qkv, batch, tokens, channels, heads, out, stream);
+  if (head_dim <= 64) return launch_bf16_width<64>(qkv, batch, tokens, channels, heads, out, stream);
+  if (head_dim <= 128)
+    return launch_bf16_width<128>(qkv, batch, tokens, channels, heads, out, stream);
+  if (head_dim <= 144)
+    return launch_bf16_width<144>(qkv, batch, tokens, channels, heads, out, stream);
+  return launch_bf16_width<256>(qkv, batch, tokens, channels, heads, out, stream);
+}
+
+}  // namespace riskstar::cuda

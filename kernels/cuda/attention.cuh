@@ -1,0 +1,16 @@
+// Fused multi-head self-attention: qkv (B, T, 3C) -> out (B, T, C), softmax(Q K^T / sqrt(D)) V
+// per head with an online softmax in registers, so the T x T scores never reach device memory.
+// bf16 runs on the tensor cores (mma.sync m16n8k16, float32 accumulation), float32 on the CUDA
+// cores. Pairs with cpu_ops::attention.
+#pragma once
+
+#include <cuda_runtime.h>
+
+namespace riskstar::cuda {
+
+// Head width D = channels / heads must be at most 256.
+template <typename Scalar>
+void launch_attention(const Scalar* qkv, int batch, int tokens, int channels, int heads,
+                      Scalar* out, cudaStream_t stream);
+
+}  // namespace riskstar::cuda

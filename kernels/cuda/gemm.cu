@@ -1,0 +1,175 @@
+// cuBLASLt plans for the projections (see gemm.cuh).
+#include "kernels/cuda/gemm.cuh"
+
+#include <algorithm>
+#include <cstdint>
+#include <stdexcept>
+#include <string>
+
+#include "kernels/cuda/cuda_check.cuh"
+
+namespace riskstar::cuda {
+namespace {
+
+cudaDataType_t data_type(ElementType type) {
+  return type == ElementType::bf16 ? CUDA_R_16BF : CUDA_R_32F;
+}
+
+int element_bytes(ElementType type) { return type == ElementType::bf16 ? 2 : 4; }
+
+// The largest power of two (at most 256) that divides the address: the plan must not assume more.
+int address_alignment(const void* pointer) {
+  const auto address = reinterpret_cast<std::uintptr_t>(pointer);
+  int alignment = 256;
+  while (alignment > 1 && address % static_cast<std::uintptr_t>(alignment) != 0) alignment /= 2;
+  return alignment;
+}
+
+}  // namespace
+
+LtGemm::LtGemm(std::size_t workspace_bytes) : workspace_bytes_(workspace_bytes) {
+  CUDA_CHECK(cublasLtCreate(&handle_));
+  CUDA_CHECK(cudaMalloc(&workspace_, workspace_bytes_));
+}
+
+LtGemm::~LtGemm() {
+  for (auto& [key, plan] : plans_) {
+    cublasLtMatrixLayoutDestroy(plan.weight_layout);
+    cublasLtMatrixLayoutDestroy(plan.in_layout);
+    cublasLtMatrixLayoutDestroy(plan.out_layout);
+    cublasLtMatmulDescDestroy(plan.operation);
+  }
+  cudaFree(workspace_);
+  cublasLtDestroy(handle_);
+}
+
+LtGemm::Plan& LtGemm::plan(ElementType in_type, ElementType out_type, int rows, int in_features,
+                           int out_features, GemmEpilogue epilogue, int alignment) {
+  const PlanKey key{static_cast<int>(in_type), static_cast<int>(out_type), rows, in_features,
+                    out_features, static_cast<int>(epilogue), alignment, 0};
+  auto found = plans_.find(key);
+  if (found != plans_.end()) return found->second;
+
+  // Row-major out (N, M) = in (N, K) W^T is column-major out^T (M, N) = W^T-op (M, K) in^T (K, N),
+  // with W stored (M, K) row-major = (K, M) column-major, transposed by the operation.
+  Plan plan;
+  CUDA_CHECK(cublasLtMatmulDescCreate(&plan.operation, CUBLAS_COMPUTE_32F, CUDA_R_32F));
+  const cublasOperation_t transpose = CUBLAS_OP_T;
+  const cublasOperation_t keep = CUBLAS_OP_N;
+  CUDA_CHECK(cublasLtMatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_TRANSA, &transpose,
+                                            sizeof(transpose)));
+  CUDA_CHECK(cublasLtMatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_TRANSB, &keep,
+                                            sizeof(keep)));
+  cublasLtEpilogue_t lt_epilogue = CUBLASLT_EPILOGUE_DEFAULT;
+  if (epilogue == GemmEpilogue::bias) lt_epilogue = CUBLASLT_EPILOGUE_BIAS;
+  if (epilogue == GemmEpilogue::bias_relu) lt_epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
+  CUDA_CHECK(cublasLtMatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_EPILOGUE,
+                                            &lt_epilogue, sizeof(lt_epilogue)));
+  if (epilogue != GemmEpilogue::none) {
+    const cudaDataType_t bias_type = data_type(out_type);
+    CUDA_CHECK(cublasLtMatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_BIAS_DATA_TYPE,
+                                              &bias_type, sizeof(bias_type)));
+  }
+  CUDA_CHECK(cublasLtMatrixLayoutCreate(&plan.weight_layout, data_type(in_type), in_features,
+                                        out_features, in_features));
+  CUDA_CHECK(cublasLtMatrixLayoutCreate(&plan.in_layout, data_type(in_type), in_features, rows,
+                                        in_features));
+  CUDA_CHECK(cublasLtMatrixLayoutCreate(&plan.out_layout, data_type(out_type), out_features, rows,
+                                        out_features));
+
+  cublasLtMatmulPreference_t preference = nullptr;
+  CUDA_CHECK(cublasLtMatmulPreferenceCreate(&preference));
+  CUDA_CHECK(cublasLtMatmulPreferenceSetAttribute(
+      preference, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, &workspace_bytes_,
+      sizeof(workspace_bytes_)));
+  // In-place split-K reductions add partial sums in whatever order blocks finish; the others are
+  // deterministic, so repeated float32 runs stay bit-identical.
+  const std::uint32_t reductions = CUBLASLT_REDUCTION_SCHEME_MASK & ~CUBLASLT_REDUCTION_SCHEME_INPLACE;
+  CUDA_CHECK(cublasLtMatmulPreferenceSetAttribute(
+      preference, CUBLASLT_MATMUL_PREF_REDUCTION_SCHEME_MASK, &reductions, sizeof(reductions)));
+  const std::uint32_t align = static_cast<std::uint32_t>(alignment);
+  for (auto attribute : {CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_A_BYTES,
+                         CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_B_BYTES,
+                         CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES,
+                         CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES})
+    CUDA_CHECK(cublasLtMatmulPreferenceSetAttribute(preference, attribute, &align, sizeof(align)));
+
+  constexpr int kCandidates = 8;
+  cublasLtMatmulHeuristicResult_t results[kCandidates] = {};
+  int found_count = 0;
+  const cublasStatus_t status = cublasLtMatmulAlgoGetHeuristic(
+      handle_, plan.operation, plan.weight_layout, plan.in_layout, plan.out_layout,
+      plan.out_layout, preference, kCandidates, results, &found_count);
+  cublasLtMatmulPreferenceDestroy(preference);
+  if (status != CUBLAS_STATUS_SUCCESS || found_count == 0) {
+    throw std::runtime_error("cuBLASLt has no algorithm for a " + std::to_string(rows) + " x " +
+                             std::to_string(in_features) + " -> " + std::to_string(out_features) +
+                             " projection (alignment " + std::to_string(alignment) +
+                             " bytes); status " + cublasLtGetStatusName(status));
+  }
+  for (int i = 0; i < found_count; ++i) plan.candidates[i] = results[i].algo;
+  plan.candidate_count = found_count;
+  plan.algorithm = results[0].algo;
+  return plans_.emplace(key, plan).first->second;
+}
+
+void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
+                 const void* bias, void* out, int rows, int in_features, int out_features,
+                 GemmEpilogue epilogue, cudaStream_t stream, bool accumulate) {
+  int alignment = std::min({address_alignment(in), address_alignment(weight),
+                            address_alignment(out)});
+  // Each row must start on the alignment as well.
+  while (alignment > 1 && ((in_features * element_bytes(in_type)) % alignment != 0 ||
+                           (out_features * element_bytes(out_type)) % alignment != 0))
+    alignment /= 2;
+  Plan& chosen = plan(in_type, out_type, rows, in_features, out_features, epilogue, alignment);
+  if (epilogue != GemmEpilogue::none) {
+    CUDA_CHECK(cublasLtMatmulDescSetAttribute(chosen.operation, CUBLASLT_MATMUL_DESC_BIAS_POINTER,
+                                              &bias, sizeof(bias)));
+  }
+  const float one = 1.0f;
+  const float zero = 0.0f;
+  if (!chosen.tuned) {
+    chosen.tuned = true;
+    const std::size_t out_bytes =
+        static_cast<std::size_t>(rows) * out_features * element_bytes(out_type);
+    if (chosen.candidate_count > 1 && out_bytes <= (std::size_t{64} << 20)) {
+      void* scratch = nullptr;
+      CUDA_CHECK(cudaMalloc(&scratch, out_bytes));
+      cudaEvent_t begin, end;
+      CUDA_CHECK(cudaEventCreate(&begin));
+      CUDA_CHECK(cudaEventCreate(&end));
+      float best = 0.0f;
+      for (int candidate = 0; candidate < chosen.candidate_count; ++candidate) {
+        const cublasLtMatmulAlgo_t& algorithm = chosen.candidates[candidate];
+        auto launch = [&] {
+          return cublasLtMatmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,
+                                chosen.in_layout, &zero, scratch, chosen.out_layout, scratch,
+                                chosen.out_layout, &algorithm, workspace_, workspace_bytes_,
+                                stream);
+        };
+        if (launch() != CUBLAS_STATUS_SUCCESS) continue;  // this candidate cannot run here
+        CUDA_CHECK(cudaEventRecord(begin, stream));
+        for (int rep = 0; rep < 5; ++rep) CUDA_CHECK(launch());
+        CUDA_CHECK(cudaEventRecord(end, stream));
+        CUDA_CHECK(cudaEventSynchronize(end));
+        float ms = 0.0f;
+        CUDA_CHECK(cudaEventElapsedTime(&ms, begin, end));
+        if (best == 0.0f || ms < best) {
+          best = ms;
+          chosen.algorithm = algorithm;
+        }
+      }
+      CUDA_CHECK(cudaEventDestroy(begin));
+      CUDA_CHECK(cudaEventDestroy(end));
+      CUDA_CHECK(cudaFree(scratch));
+    }
+  }
+  // C = D = out: with beta 1 the product lands on top of what out holds.
+  CUDA_CHECK(cublasLtMatmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,
+                            chosen.in_layout, accumulate ? &one : &zero, out, chosen.out_layout,
+                            out, chosen.out_layout, &chosen.algorithm, workspace_,
+                            workspace_bytes_, stream));
+}
+
+}  // namespace riskstar::cuda

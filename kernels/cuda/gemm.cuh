@@ -1,0 +1,58 @@
+// The projections: out (N, M) = in (N, K) weight (M, K)^T [+ bias] [ReLU] over all B*T rows at
+// once, through cuBLASLt with the bias and ReLU fused into its epilogue. Pairs with
+// cpu_ops::linear and cpu_ops::linear_relu.
+#pragma once
+
+#include <cublasLt.h>
+#include <cuda_runtime.h>
+
+#include <cstddef>
+#include <map>
+#include <tuple>
+
+namespace riskstar::cuda {
+
+enum class ElementType { f32, bf16 };
+enum class GemmEpilogue { none, bias, bias_relu };
+
+class LtGemm {
+ public:
+  explicit LtGemm(std::size_t workspace_bytes = std::size_t{32} << 20);
+  ~LtGemm();
+  LtGemm(const LtGemm&) = delete;
+  LtGemm& operator=(const LtGemm&) = delete;
+
+  // in (rows, in_features) and weight (out_features, in_features) of `in_type`, row-major;
+  // out (rows, out_features) of `out_type`; bias (out_features) of `out_type` (the epilogue's
+  // rule), or nullptr with GemmEpilogue::none. Float32 accumulation; the f32 path never uses TF32.
+  // The first call for a shape picks the algorithm (not capturable; later calls are): for outputs
+  // up to 64 MB it times the heuristic's first 8 candidates on scratch memory and keeps the
+  // fastest (small batches, where the heuristic's first pick is often not the best), otherwise it
+  // takes the first. The choice is fixed afterwards, so float32 runs repeat bit for bit.
+  // accumulate: out += in weight^T [+ bias] instead of out = ... (the residual add, fused).
+  void run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
+           const void* bias, void* out, int rows, int in_features, int out_features,
+           GemmEpilogue epilogue, cudaStream_t stream, bool accumulate = false);
+
+ private:
+  struct Plan {
+    cublasLtMatmulDesc_t operation = nullptr;
+    cublasLtMatrixLayout_t weight_layout = nullptr;
+    cublasLtMatrixLayout_t in_layout = nullptr;
+    cublasLtMatrixLayout_t out_layout = nullptr;
+    cublasLtMatmulAlgo_t algorithm{};
+    cublasLtMatmulAlgo_t candidates[8]{};  // the heuristic's picks, best first
+    int candidate_count = 0;
+    bool tuned = false;
+  };
+  using PlanKey = std::tuple<int, int, int, int, int, int, int, int>;
+  Plan& plan(ElementType in_type, ElementType out_type, int rows, int in_features,
+             int out_features, GemmEpilogue epilogue, int alignment);
+
+  cublasLtHandle_t handle_ = nullptr;
+  void* workspace_ = nullptr;
+  std::size_t workspace_bytes_ = 0;
+  std::map<PlanKey, Plan> plans_;
+};
+
+}  // namespace riskstar::cuda

@@ -1,0 +1,279 @@
+// Kernels of the input stage (see input_stage.cuh).
+#include "kernels/cuda/input_stage.cuh"
+
+#include <cuda_bf16.h>
+
+#include <algorithm>
+#include <stdexcept>
+
+#include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/device_math.cuh"
+
+namespace riskstar::cuda {
+namespace {
+
+constexpr int kGemvWarps = 8;
+constexpr int kGemvRowsPerWarp = 4;  // independent 16-byte loads in flight per lane
+
+int multiprocessor_count() {
+  static const int count = [] {
+    int device = 0;
+    CUDA_CHECK(cudaGetDevice(&device));
+    int value = 0;
+    CUDA_CHECK(cudaDeviceGetAttribute(&value, cudaDevAttrMultiProcessorCount, device));
+    return value;
+  }();
+  return count;
+}
+
+// Each warp owns kGemvRowsPerWarp consecutive weight rows (row j = t*C + c makes token t, channel
+// c) at a time and dots them with the NB risk vectors held in shared memory. kVector: rows are
+// 16-byte multiples, so each lane streams whole 16-byte chunks.
+template <typename Scalar, int NB, bool kVector>
+__global__ void __launch_bounds__(kGemvWarps * 32)
+    input_full_gemv_kernel(const Scalar* __restrict__ weight, const float* __restrict__ bias,
+                           const float* __restrict__ start_embedding,
+                           const float* __restrict__ goal_embedding,
+                           const float* __restrict__ position_embedding,
+                           const float* __restrict__ risk, const int* __restrict__ start,
+                           const int* __restrict__ goal, int batch, int tokens, int channels,
+                           float* __restrict__ x, Scalar* __restrict__ x_copy) {
+  extern __shared__ float risk_shared[];  // (NB, T); queries >= batch are zero
+  for (int i = threadIdx.x; i < NB * tokens; i += blockDim.x)
+    risk_shared[i] = i < batch * tokens ? risk[i] : 0.0f;
+  __syncthreads();
+
+  const int lane = threadIdx.x & 31;
+  const long rows = static_cast<long>(tokens) * channels;
+  const long warp_index = static_cast<long>(blockIdx.x) * kGemvWarps + (threadIdx.x >> 5);
+  const long warp_stride = static_cast<long>(gridDim.x) * kGemvWarps;
+  constexpr int R = kGemvRowsPerWarp;
+
+  for (long row0 = warp_index * R; row0 < rows; row0 += warp_stride * R) {
+    float acc[R][NB];
+#pragma unroll
+    for (int r = 0; r < R; ++r)
+#pragma unroll
+      for (int b = 0; b < NB; ++b) acc[r][b] = 0.0f;
+
+    if constexpr (kVector) {
+      constexpr int V = 16 / sizeof(Scalar);
+      for (int k0 = lane * V; k0 < tokens; k0 += 32 * V) {
+        uint4 chunk[R];
+#pragma unroll
+        for (int r = 0; r < R; ++r) {
+          chunk[r] = row0 + r < rows
+                         ? __ldg(reinterpret_cast<const uint4*>(weight + (row0 + r) * tokens + k0))
+                         : make_uint4(0, 0, 0, 0);
+        }
+        float risk_values[NB][V];
+#pragma unroll
+        for (int b = 0; b < NB; ++b)
+#pragma unroll
+          for (int v = 0; v < V; ++v) risk_values[b][v] = risk_shared[b * tokens + k0 + v];
+#pragma unroll
+        for (int r = 0; r < R; ++r) {
+          const Scalar* elements = reinterpret_cast<const Scalar*>(&chunk[r]);
+#pragma unroll
+          for (int v = 0; v < V; ++v) {
+            const float w = to_float(elements[v]);
+#pragma unroll
+            for (int b = 0; b < NB; ++b) acc[r][b] = fmaf(w, risk_values[b][v], acc[r][b]);
+          }
+        }
+      }
+    } else {
+      for (int k = lane; k < tokens; k += 32) {
+#pragma unroll
+        for (int r = 0; r < R; ++r) {
+          const float w = row0 + r < rows ? to_float(weight[(row0 + r) * tokens + k]) : 0.0f;
+#pragma unroll
+          for (int b = 0; b < NB; ++b) acc[r][b] = fmaf(w, risk_shared[b * tokens + k], acc[r][b]);
+        }
+      }
+    }
+
+#pragma unroll
+    for (int r = 0; r < R; ++r)
+#pragma unroll
+      for (int b = 0; b < NB; ++b) acc[r][b] = warp_sum(acc[r][b]);
+
+    // Lane i writes pair i = (row r, query b), so the R*NB stores go out in parallel.
+#pragma unroll
+    for (int r = 0; r < R; ++r) {
+#pragma unroll
+      for (int b = 0; b < NB; ++b) {
+        const long row = row0 + r;
+        if (lane == r * NB + b && row < rows && b < batch) {
+          const int c = static_cast<int>(row % channels);
+          const float value = acc[r][b] + bias[row] + start_embedding[start[b] * channels + c] +
+                              goal_embedding[goal[b] * channels + c] + position_embedding[row];
+          x[b * rows + row] = value;
+          if (x_copy != nullptr) x_copy[b * rows + row] = from_float<Scalar>(value);
+        }
+      }
+    }
+  }
+}
+
+template <typename Scalar>
+__global__ void add_embeddings_kernel(const float* __restrict__ start_embedding,
+                                      const float* __restrict__ goal_embedding,
+                                      const float* __restrict__ position_embedding,
+                                      const int* __restrict__ start, const int* __restrict__ goal,
+                                      long total, int tokens, int channels, float* __restrict__ x,
+                                      Scalar* __restrict__ x_copy) {
+  const long per_query = static_cast<long>(tokens) * channels;
+  for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < total;
+       i += static_cast<long>(gridDim.x) * blockDim.x) {
+    const long b = i / per_query;
+    const long within = i - b * per_query;
+    const int c = static_cast<int>(within % channels);
+    const float value = x[i] + start_embedding[start[b] * channels + c] +
+                        goal_embedding[goal[b] * channels + c] + position_embedding[within];
+    x[i] = value;
+    if (x_copy != nullptr) x_copy[i] = from_float<Scalar>(value);
+  }
+}
+
+template <typename Scalar>
+__global__ void input_cell_kernel(const float* __restrict__ weight, const float* __restrict__ bias,
+                                  const float* __restrict__ start_embedding,
+                                  const float* __restrict__ goal_embedding,
+                                  const float* __restrict__ position_embedding,
+                                  const float* __restrict__ risk, const int* __restrict__ start,
+                                  const int* __restrict__ goal, long total, int tokens,
+                                  int channels, float* __restrict__ x,
+                                  Scalar* __restrict__ x_copy) {
+  const long per_query = static_cast<long>(tokens) * channels;
+  for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < total;
+       i += static_cast<long>(gridDim.x) * blockDim.x) {
+    const long b = i / per_query;
+    const long within = i - b * per_query;
+    const int t = static_cast<int>(within / channels);
+    const int c = static_cast<int>(within - static_cast<long>(t) * channels);
+    const float r = risk[b * tokens + t];
+    const float blocked = r >= 1.0f ? 1.0f : 0.0f;
+    const float value = weight[2 * c] * r + weight[2 * c + 1] * blocked + bias[c] +
+                        start_embedding[start[b] * channels + c] +
+                        goal_embedding[goal[b] * channels + c] + position_embedding[within];
+    x[i] = value;
+    if (x_copy != nullptr) x_copy[i] = from_float<Scalar>(value);
+  }
+}
+
+template <typename Scalar>
+__global__ void convert_kernel(const float* __restrict__ in, Scalar* __restrict__ out, long count) {
+  for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < count;
+       i += static_cast<long>(gridDim.x) * blockDim.x)
+    out[i] = from_float<Scalar>(in[i]);
+}
+
+int elementwise_blocks(long total) {
+  const long wanted = (total + 255) / 256;
+  return static_cast<int>(std::max<long>(1, std::min<long>(wanted, multiprocessor_count() * 16L)));
+}
+
+template <typename Scalar, int NB, bool kVector>
+void launch_gemv_variant(const Scalar* weight, const float* bias, const float* start_embedding,
+                         const float* goal_embedding, const float* position_embedding,
+                         const float* risk, const int* start, const int* goal, int batch,
+                         int tokens, int channels, float* x, Scalar* x_copy, cudaStream_t stream) {
+  const size_t shared = sizeof(float) * NB * tokens;
+  auto kernel = input_full_gemv_kernel<Scalar, NB, kVector>;
+  if (shared > 48 * 1024)
+    CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                    static_cast<int>(shared)));
+  const long rows = static_cast<long>(tokens) * channels;
+  const long wanted = (rows + kGemvWarps * kGemvRowsPerWarp - 1) / (kGemvWarps * kGemvRowsPerWarp);
+  const int blocks =
+      static_cast<int>(std::max<long>(1, std::min<long>(wanted, multiprocessor_count() * 8L)));
+  kernel<<<blocks, kGemvWarps * 32, shared, stream>>>(weight, bias, start_embedding,
+                                                      goal_embedding, position_embedding, risk,
+                                                      start, goal, batch, tokens, channels, x,
+                                                      x_copy);
+  CUDA_CHECK(cudaGetLastError());
+}
+
+}  // namespace
+
+template <typename Scalar>
+void launch_input_full_gemv(const Scalar* weight, const float* bias, const float* start_embedding,
+                            const float* goal_embedding, const float* position_embedding,
+                            const float* risk, const int* start, const int* goal, int batch,
+                            int tokens, int channels, float* x, Scalar* x_copy,
+                            cudaStream_t stream) {
+  const bool vector = (tokens * sizeof(Scalar)) % 16 == 0 &&
+                      reinterpret_cast<uintptr_t>(weight) % 16 == 0;
+  const long per_query = static_cast<long>(tokens) * channels;
+  // Up to 8 queries share one pass over the weight; larger batches take several passes.
+  for (int first = 0; first < batch; first += 8) {
+    const int count = std::min(8, batch - first);
+    const float* r = risk + static_cast<long>(first) * tokens;
+    float* xo = x + first * per_query;
+    Scalar* xc = x_copy != nullptr ? x_copy + first * per_query : nullptr;
+    const int* s = start + first;
+    const int* g = goal + first;
+#define RISKSTAR_GEMV(NB)                                                                    \
+  (vector ? launch_gemv_variant<Scalar, NB, true>(weight, bias, start_embedding, goal_embedding, \
+                                                  position_embedding, r, s, g, count, tokens,    \
+                                                  channels, xo, xc, stream)                      \
+          : launch_gemv_variant<Scalar, NB, false>(weight, bias, start_embedding, goal_embedding,\
+                                                   position_embedding, r, s, g, count, tokens,   \
+                                                   channels, xo, xc, stream))
+    if (count == 1) RISKSTAR_GEMV(1);
+    else if (count == 2) RISKSTAR_GEMV(2);
+    else if (count <= 4) RISKSTAR_GEMV(4);
+    else RISKSTAR_GEMV(8);
+#undef RISKSTAR_GEMV
+  }
+}
+
+template <typename Scalar>
+void launch_add_embeddings(const float* start_embedding, const float* goal_embedding,
+                           const float* position_embedding, const int* start, const int* goal,
+                           int batch, int tokens, int channels, float* x, Scalar* x_copy,
+                           cudaStream_t stream) {
+  const long total = static_cast<long>(batch) * tokens * channels;
+  add_embeddings_kernel<Scalar><<<elementwise_blocks(total), 256, 0, stream>>>(
+      start_embedding, goal_embedding, position_embedding, start, goal, total, tokens, channels, x,
+      x_copy);
+  CUDA_CHECK(cudaGetLastError());
+}
+
+template <typename Scalar>
+void launch_input_cell(const float* weight, const float* bias, const float* start_embedding,
+                       const float* goal_embedding, const float* position_embedding,
+                       const float* risk, const int* start, const int* goal, int batch, int tokens,
+                       int channels, float* x, Scalar* x_copy, cudaStream_t stream) {
+  const long total = static_cast<long>(batch) * tokens * channels;
+  input_cell_kernel<Scalar><<<elementwise_blocks(total), 256, 0, stream>>>(
+      weight, bias, start_embedding, goal_embedding, position_embedding, risk, start, goal, total,
+      tokens, channels, x, x_copy);
+  CUDA_CHECK(cudaGetLastError());
+}
+
+template <typename Scalar>
+void launch_convert(const float* in, Scalar* out, long count, cudaStream_t stream) {
+  convert_kernel<Scalar><<<elementwise_blocks(count), 256, 0, stream>>>(in, out, count);
+  CUDA_CHECK(cudaGetLastError());
+}
+
+#define RISKSTAR_INSTANTIATE(Scalar)                                                           \
+  template void launch_input_full_gemv<Scalar>(const Scalar*, const float*, const float*,      \
+                                               const float*, const float*, const float*,       \
+                                               const int*, const int*, int, int, int, float*,  \
+                                               Scalar*, cudaStream_t);                         \
+  template void launch_add_embeddings<Scalar>(const float*, const float*, const float*,        \
+                                              const int*, const int*, int, int, int, float*,   \
+                                              Scalar*, cudaStream_t);                          \
+  template void launch_input_cell<Scalar>(const float*, const float*, const float*,            \
+                                          const float*, const float*, const float*, const int*, \
+                                          const int*, int, int, int, float*, Scalar*,          \
+                                          cudaStream_t);                                       \
+  template void launch_convert<Scalar>(const float*, Scalar*, long, cudaStream_t);
+RISKSTAR_INSTANTIATE(float)
+RISKSTAR_INSTANTIATE(__nv_bfloat16)
+#undef RISKSTAR_INSTANTIATE
+
+}  // namespace riskstar::cuda

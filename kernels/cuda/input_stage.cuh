@@ -1,0 +1,38 @@
+// The input stage: risk (B, T), start (B), goal (B) -> x (B, T, C), float32 residual stream
+// (and optionally a copy in the matmul type for a first matmul that reads x directly).
+// Pairs with cpu_ops::input_stage.
+#pragma once
+
+#include <cuda_runtime.h>
+
+namespace riskstar::cuda {
+
+// full input, small batch (1..8 queries per weight pass): one streaming pass over the (T*C, T)
+// weight, fused with the bias and the three embeddings. Weight-read bound: use it while the batch
+// is too small for a matmul to pay.
+template <typename Scalar>
+void launch_input_full_gemv(const Scalar* weight, const float* bias, const float* start_embedding,
+                            const float* goal_embedding, const float* position_embedding,
+                            const float* risk, const int* start, const int* goal, int batch,
+                            int tokens, int channels, float* x, Scalar* x_copy, cudaStream_t stream);
+
+// full input, large batch: x already holds W r + b (a matmul with bias epilogue); adds
+// start_embedding[start] + goal_embedding[goal] + position_embedding in place.
+template <typename Scalar>
+void launch_add_embeddings(const float* start_embedding, const float* goal_embedding,
+                           const float* position_embedding, const int* start, const int* goal,
+                           int batch, int tokens, int channels, float* x, Scalar* x_copy,
+                           cudaStream_t stream);
+
+// cell input: weight (C, 2), bias (C); x[b, t] = W (r, r >= 1) + bias + the three embeddings.
+template <typename Scalar>
+void launch_input_cell(const float* weight, const float* bias, const float* start_embedding,
+                       const float* goal_embedding, const float* position_embedding,
+                       const float* risk, const int* start, const int* goal, int batch, int tokens,
+                       int channels, float* x, Scalar* x_copy, cudaStream_t stream);
+
+// out[i] = in[i] converted to Scalar (the risk vectors as the input matmul's operand).
+template <typename Scalar>
+void launch_convert(const float* in, Scalar* out, long count, cudaStream_t stream);
+
+}  // namespace riskstar::cuda

@@ -1,0 +1,539 @@
+// CudaTransformer (transformer_cuda.h) and the CUDA inference backend of learned_heuristic.h.
+#include "kernels/cuda/transformer_cuda.h"
+
+#include <cuda_bf16.h>
+#include <cuda_runtime.h>
+
+#include <algorithm>
+#include <cstdint>
+#include <cstdlib>
+#include <cstring>
+#include <string>
+#include <type_traits>
+#include <vector>
+
+#include "engine/errors.h"
+#include "kernels/cuda/attention.cuh"
+#include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/device_buffer.h"
+#include "kernels/cuda/gemm.cuh"
+#include "kernels/cuda/input_stage.cuh"
+#include "kernels/cuda/l2_prefetch.cuh"
+#include "kernels/cuda/layernorm.cuh"
+#include "kernels/cuda/pool_head.cuh"
+#include "kernels/learned_heuristic.h"
+#include "kernels/safetensors.h"
+
+namespace riskstar {
+
+using cuda::DeviceBuffer;
+using cuda::PinnedBuffer;
+
+const char* cuda_precision_name(CudaPrecision precision) {
+  return precision == CudaPrecision::bf16 ? "bf16" : "float32";
+}
+
+class CudaTransformer::Engine {
+ public:
+  virtual ~Engine() = default;
+  virtual void forward(const float* risk, const int* start, const int* goal, int batch,
+                       float* out) = 0;
+  virtual void forward_device(const float* risk, const int* start, const int* goal, int batch,
+                              float* out) = 0;
+  virtual cudaStream_t stream() const = 0;
+  virtual std::size_t weight_bytes() const = 0;
+  virtual const TransformerConfig& config() const = 0;
+  virtual CudaPrecision precision() const = 0;
+  virtual int max_chunk() const = 0;
+  virtual void set_l2_prefetch(bool enabled) = 0;
+};
+
+namespace {
+
+std::string join_shape(const TransformerConfig& c) {
+  return "d_model " + std::to_string(c.d_model) + ", " + std::to_string(c.n_heads) + " heads";
+}
+
+void check_supported(const TransformerConfig& config, const std::string& source) {
+  const std::string where = source.empty() ? std::string("model") : source;
+  if (config.d_model > 1024)
+    throw InputError(where + ": " + join_shape(config) +
+                     ": the CUDA kernels support d_model up to 1024; run with --device cpu");
+  if (config.head_dim() > 256)
+    throw InputError(where + ": " + join_shape(config) + " give head width " +
+                     std::to_string(config.head_dim()) +
+                     "; the CUDA kernels support up to 256; run with --device cpu");
+}
+
+template <typename Scalar>
+constexpr cuda::ElementType element_type() {
+  return std::is_same_v<Scalar, float> ? cuda::ElementType::f32 : cuda::ElementType::bf16;
+}
+
+// Host float32 values -> a device array of Scalar (bf16 rounded to nearest even).
+template <typename Scalar>
+DeviceBuffer<Scalar> upload_as(const std::vector<float>& values) {
+  DeviceBuffer<Scalar> buffer;
+  if constexpr (std::is_same_v<Scalar, float>) {
+    buffer.upload(values.data(), values.size());
+  } else {
+    std::vector<std::uint16_t> bits(values.size());
+    for (std::size_t i = 0; i < values.size(); ++i) bits[i] = float_to_bf16(values[i]);
+    buffer.resize(values.size());
+    if (!bits.empty())
+      CUDA_CHECK(cudaMemcpy(buffer.get(), bits.data(), bits.size() * sizeof(std::uint16_t),
+                            cudaMemcpyHostToDevice));
+  }
+  return buffer;
+}
+
+template <typename Scalar>
+class EngineImpl final : public CudaTransformer::Engine {
+ public:
+  EngineImpl(const TransformerWeights& weights, int max_chunk) : config_(weights.config) {
+    check_supported(config_, weights.source);
+    const int T = config_.tokens();
+    const int C = config_.d_model;
+    const int F = config_.d_ff;
+    auto tensor = [&](const std::string& name) -> const std::vector<float>& {
+      return weights.tensor(name).values;
+    };
+    auto floats = [&](const std::string& name) {
+      weight_bytes_ += tensor(name).size() * sizeof(float);
+      return upload_as<float>(tensor(name));
+    };
+    auto scalars = [&](const std::string& name) {
+      weight_bytes_ += tensor(name).size() * sizeof(Scalar);
+      return upload_as<Scalar>(tensor(name));
+    };
+
+    if (config_.input_kind == InputKind::full) {
+      input_weight_scalar_ = scalars("input.weight");
+    } else {
+      input_weight_float_ = floats("input.weight");
+    }
+    input_bias_ = floats("input.bias");
+    start_embedding_ = upload_as<float>(tensor("start_embedding.weight"));
+    goal_embedding_ = upload_as<float>(tensor("goal_embedding.weight"));
+    weight_bytes_ += 2 * C * sizeof(float);  // one row of each is read per query
+    position_embedding_ = floats("position_embedding.weight");
+    for (int i = 0; i < config_.n_layers; ++i) {
+      const std::string p = "blocks." + std::to_string(i) + ".";
+      Layer layer;
+      layer.ln1_weight = floats(p + "ln1.weight");
+      layer.ln1_bias = floats(p + "ln1.bias");
+      layer.ln2_weight = floats(p + "ln2.weight");
+      layer.ln2_bias = floats(p + "ln2.bias");
+      layer.qkv_weight = scalars(p + "attn.qkv.weight");
+      layer.qkv_bias = scalars(p + "attn.qkv.bias");
+      layer.proj_weight = scalars(p + "attn.proj.weight");
+      layer.proj_bias = floats(p + "attn.proj.bias");
+      layer.fc1_weight = scalars(p + "ffn.fc1.weight");
+      layer.fc1_bias = scalars(p + "ffn.fc1.bias");
+      layer.fc2_weight = scalars(p + "ffn.fc2.weight");
+      layer.fc2_bias = floats(p + "ffn.fc2.bias");
+      layers_.push_back(std::move(layer));
+    }
+    if (config_.norm == NormPlacement::pre) {
+      final_norm_weight_ = floats("ln_f.weight");
+      final_norm_bias_ = floats("ln_f.bias");
+    }
+    head_weight_ = scalars("head.weight");
+    head_bias_ = floats("head.bias");
+
+    // Workspace per query: x (float); normed, attention out (Scalar); qkv; FFN hidden.
+    const std::size_t per_query =
+        static_cast<std::size_t>(T) *
+        (C * sizeof(float) + 2 * C * sizeof(Scalar) + 3 * C * sizeof(Scalar) +
+         F * sizeof(Scalar));
+    const std::size_t budget = std::size_t{6} << 30;
+    chunk_ = max_chunk > 0 ? max_chunk
+                           : static_cast<int>(std::clamp<std::size_t>(budget / per_query, 1, 4096));
+    const std::size_t rows = static_cast<std::size_t>(chunk_) * T;
+    x_.resize(rows * C);
+    normed_.resize(rows * C);
+    attention_out_.resize(rows * C);
+    qkv_.resize(rows * 3 * C);
+    hidden_.resize(rows * F);
+    pooled_.resize(static_cast<std::size_t>(chunk_) * C);
+    risk_operand_.resize(rows);
+    chunk_risk_.resize(rows);
+    chunk_start_.resize(chunk_);
+    chunk_goal_.resize(chunk_);
+    chunk_out_.resize(rows);
+    // The single-query graph's own inputs: T floats, then start and goal as ints.
+    single_inputs_.resize(T + 2);
+    single_staging_in_ = PinnedBuffer<float>(T + 2);
+    single_staging_out_ = PinnedBuffer<float>(T);
+    CUDA_CHECK(cudaStreamCreateWithFlags(&stream_, cudaStreamNonBlocking));
+    CUDA_CHECK(cudaStreamCreateWithFlags(&side_stream_, cudaStreamNonBlocking));
+    CUDA_CHECK(cudaEventCreateWithFlags(&fork_, cudaEventDisableTiming));
+    CUDA_CHECK(cudaEventCreateWithFlags(&join_, cudaEventDisableTiming));
+  }
+
+  ~EngineImpl() override {
+    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
+    if (fork_ != nullptr) cudaEventDestroy(fork_);
+    if (join_ != nullptr) cudaEventDestroy(join_);
+    if (side_stream_ != nullptr) cudaStreamDestroy(side_stream_);
+    if (stream_ != nullptr) cudaStreamDestroy(stream_);
+  }
+
+  const TransformerConfig& config() const override { return config_; }
+  CudaPrecision precision() const override {
+    return std::is_same_v<Scalar, float> ? CudaPrecision::f32 : CudaPrecision::bf16;
+  }
+  int max_chunk() const override { return chunk_; }
+  cudaStream_t stream() const override { return stream_; }
+  std::size_t weight_bytes() const override { return weight_bytes_; }
+  void set_l2_prefetch(bool enabled) override {
+    if (enabled == l2_prefetch_) return;
+    l2_prefetch_ = enabled;
+    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
+    graph_exec_ = nullptr;  // recaptured on the next single query
+  }
+
+  void forward_device(const float* risk, const int* start, const int* goal, int batch,
+                      float* out) override {
+    const long T = config_.tokens();
+    for (int first = 0; first < batch; first += chunk_) {
+      const int count = std::min(chunk_, batch - first);
+      run_chunk(risk + first * T, start + first, goal + first, count, out + first * T);
+    }
+  }
+
+  void forward(const float* risk, const int* start, const int* goal, int batch,
+               float* out) override {
+    const int T = config_.tokens();
+    if (batch == 1) {
+      if (graph_exec_ == nullptr) capture_single_query_graph();
+      float* staging = single_staging_in_.get();
+      std::memcpy(staging, risk, sizeof(float) * T);
+      std::memcpy(staging + T, start, sizeof(int));
+      std::memcpy(staging + T + 1, goal, sizeof(int));
+      CUDA_CHECK(cudaGraphLaunch(graph_exec_, stream_));
+      CUDA_CHECK(cudaStreamSynchronize(stream_));
+      std::memcpy(out, single_staging_out_.get(), sizeof(float) * T);
+      return;
+    }
+    for (int first = 0; first < batch; first += chunk_) {
+      const int count = std::min(chunk_, batch - first);
+      const std::size_t values = static_cast<std::size_t>(count) * T;
+      CUDA_CHECK(cudaMemcpyAsync(chunk_risk_.get(), risk + static_cast<std::size_t>(first) * T,
+                                 values * sizeof(float), cudaMemcpyHostToDevice, stream_));
+      CUDA_CHECK(cudaMemcpyAsync(chunk_start_.get(), start + first, count * sizeof(int),
+                                 cudaMemcpyHostToDevice, stream_));
+      CUDA_CHECK(cudaMemcpyAsync(chunk_goal_.get(), goal + first, count * sizeof(int),
+                                 cudaMemcpyHostToDevice, stream_));
+      run_chunk(chunk_risk_.get(), chunk_start_.get(), chunk_goal_.get(), count,
+                chunk_out_.get());
+      CUDA_CHECK(cudaMemcpyAsync(out + static_cast<std::size_t>(first) * T, chunk_out_.get(),
+                                 values * sizeof(float), cudaMemcpyDeviceToHost, stream_));
+      CUDA_CHECK(cudaStreamSynchronize(stream_));
+    }
+  }
+
+ private:
+  struct Layer {
+    DeviceBuffer<float> ln1_weight, ln1_bias, ln2_weight, ln2_bias;
+    DeviceBuffer<Scalar> qkv_weight, qkv_bias;  // bias in the output type: the epilogue adds it
+    DeviceBuffer<Scalar> proj_weight;
+    DeviceBuffer<float> proj_bias;  // float32: the epilogue adds it onto the float32 stream
+    DeviceBuffer<Scalar> fc1_weight, fc1_bias;
+    DeviceBuffer<Scalar> fc2_weight;
+    DeviceBuffer<float> fc2_bias;
+  };
+
+  // Small batches: while block i computes, a side stream pulls block i + 1's matrices (or the
+  // head's after the last block) into L2. Forked from and joined back to stream_ (also in capture).
+  void prefetch_block(int i) {
+    const long C = config_.d_model, F = config_.d_ff;
+    std::vector<cuda::PrefetchRange> ranges;
+    if (i < config_.n_layers) {
+      const Layer& layer = layers_[i];
+      ranges = {{layer.qkv_weight.get(), sizeof(Scalar) * 3 * C * C},
+                {layer.proj_weight.get(), sizeof(Scalar) * C * C},
+                {layer.fc1_weight.get(), sizeof(Scalar) * F * C},
+                {layer.fc2_weight.get(), sizeof(Scalar) * C * F}};
+    } else {
+      ranges = {{head_weight_.get(), sizeof(Scalar) * C * config_.tokens()}};
+    }
+    CUDA_CHECK(cudaEventRecord(fork_, stream_));
+    CUDA_CHECK(cudaStreamWaitEvent(side_stream_, fork_, 0));
+    cuda::launch_l2_prefetch(ranges.data(), static_cast<int>(ranges.size()), side_stream_);
+  }
+
+  // One chunk of `count` <= chunk_ queries, all on device: risk (n, T), start, goal -> out (n, T).
+  void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
+    const int T = config_.tokens();
+    const int C = config_.d_model;
+    const int F = config_.d_ff;
+    const int rows = count * T;
+    const float eps = config_.layer_norm_eps;
+    const bool pre = config_.norm == NormPlacement::pre;
+    constexpr cuda::ElementType kScalar = element_type<Scalar>();
+    // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy.
+    Scalar* x_copy = pre ? nullptr : normed_.get();
+    const bool prefetch = l2_prefetch_ && count <= 8;
+    if (prefetch) prefetch_block(0);
+
+    if (config_.input_kind == InputKind::full) {
+      if (count <= 8) {
+        cuda::launch_input_full_gemv<Scalar>(input_weight_scalar_.get(), input_bias_.get(),
+                                             start_embedding_.get(), goal_embedding_.get(),
+                                             position_embedding_.get(), risk, start, goal, count,
+                                             T, C, x_.get(), x_copy, stream_);
+      } else {
+        cuda::launch_convert<Scalar>(risk, risk_operand_.get(), static_cast<long>(count) * T,
+                                     stream_);
+        gemm_.run(kScalar, cuda::ElementType::f32, risk_operand_.get(),
+                  input_weight_scalar_.get(), input_bias_.get(), x_.get(), count, T, T * C,
+                  cuda::GemmEpilogue::bias, stream_);
+        cuda::launch_add_embeddings<Scalar>(start_embedding_.get(), goal_embedding_.get(),
+                                            position_embedding_.get(), start, goal, count, T, C,
+                                            x_.get(), x_copy, stream_);
+      }
+    } else {
+      cuda::launch_input_cell<Scalar>(input_weight_float_.get(), input_bias_.get(),
+                                      start_embedding_.get(), goal_embedding_.get(),
+                                      position_embedding_.get(), risk, start, goal, count, T, C,
+                                      x_.get(), x_copy, stream_);
+    }
+
+    const int L = config_.n_layers;
+    for (int i = 0; i < L; ++i) {
+      Layer& layer = layers_[i];
+      if (prefetch) prefetch_block(i + 1);
+      if (pre && i == 0) {
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x_.get(), nullptr,
+                                                nullptr, layer.ln1_weight.get(),
+                                                layer.ln1_bias.get(), rows, C, eps, normed_.get(),
+                                                stream_);
+      }
+      // normed_ now holds LN1(x) (pre) or x (post), in Scalar.
+      gemm_.run(kScalar, kScalar, normed_.get(), layer.qkv_weight.get(), layer.qkv_bias.get(),
+                qkv_.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias, stream_);
+      cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
+                                     attention_out_.get(), stream_);
+      // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the float32 stream).
+      gemm_.run(kScalar, cuda::ElementType::f32, attention_out_.get(), layer.proj_weight.get(),
+                layer.proj_bias.get(), x_.get(), rows, C, C, cuda::GemmEpilogue::bias, stream_,
+                true);
+      if (pre) {
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x_.get(), nullptr,
+                                                nullptr, layer.ln2_weight.get(),
+                                                layer.ln2_bias.get(), rows, C, eps,
+                                                normed_.get(), stream_);
+      } else {
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x_.get(), nullptr,
+                                                nullptr, layer.ln1_weight.get(),
+                                                layer.ln1_bias.get(), rows, C, eps,
+                                                normed_.get(), stream_);
+      }
+      gemm_.run(kScalar, kScalar, normed_.get(), layer.fc1_weight.get(), layer.fc1_bias.get(),
+                hidden_.get(), rows, C, F, cuda::GemmEpilogue::bias_relu, stream_);
+      // x += fc2(hidden) + bias, likewise.
+      gemm_.run(kScalar, cuda::ElementType::f32, hidden_.get(), layer.fc2_weight.get(),
+                layer.fc2_bias.get(), x_.get(), rows, F, C, cuda::GemmEpilogue::bias, stream_,
+                true);
+      const bool last = i + 1 == L;
+      if (pre && !last) {
+        // The next block's LN1.
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x_.get(), nullptr,
+                                                nullptr, layers_[i + 1].ln1_weight.get(),
+                                                layers_[i + 1].ln1_bias.get(), rows, C, eps,
+                                                normed_.get(), stream_);
+      } else if (pre) {
+        // x = ln_f(x): x is not needed afterwards, so ln_f's output overwrites it.
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x_.get(), nullptr,
+                                                nullptr, final_norm_weight_.get(),
+                                                final_norm_bias_.get(), rows, C, eps,
+                                                static_cast<Scalar*>(nullptr), stream_);
+      } else {
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x_.get(), nullptr,
+                                                nullptr, layer.ln2_weight.get(),
+                                                layer.ln2_bias.get(), rows, C, eps,
+                                                last ? nullptr : normed_.get(), stream_);
+      }
+    }
+    if (pre && L == 0) {
+      cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x_.get(), nullptr,
+                                              nullptr, final_norm_weight_.get(),
+                                              final_norm_bias_.get(), rows, C, eps,
+                                              static_cast<Scalar*>(nullptr), stream_);
+    }
+    cuda::launch_mean_pool_head<Scalar>(x_.get(), head_weight_.get(), head_bias_.get(), count, T,
+                                        C, config_.output_scale, config_.output_offset,
+                                        pooled_.get(), out, stream_);
+    if (prefetch) {
+      CUDA_CHECK(cudaEventRecord(join_, side_stream_));
+      CUDA_CHECK(cudaStreamWaitEvent(stream_, join_, 0));
+    }
+  }
+
+  void capture_single_query_graph() {
+    const int T = config_.tokens();
+    float* risk = single_inputs_.get();
+    const int* start = reinterpret_cast<const int*>(single_inputs_.get() + T);
+    const int* goal = start + 1;
+    // One eager run first: cuBLASLt picks its algorithms and kernels set their attributes, which
+    // must not happen inside a capture.
+    CUDA_CHECK(cudaMemsetAsync(single_inputs_.get(), 0, sizeof(float) * (T + 2), stream_));
+    run_chunk(risk, start, goal, 1, chunk_out_.get());
+    CUDA_CHECK(cudaStreamSynchronize(stream_));
+
+    cudaGraph_t graph = nullptr;
+    CUDA_CHECK(cudaStreamBeginCapture(stream_, cudaStreamCaptureModeThreadLocal));
+    CUDA_CHECK(cudaMemcpyAsync(single_inputs_.get(), single_staging_in_.get(),
+                               sizeof(float) * (T + 2), cudaMemcpyHostToDevice, stream_));
+    run_chunk(risk, start, goal, 1, chunk_out_.get());
+    CUDA_CHECK(cudaMemcpyAsync(single_staging_out_.get(), chunk_out_.get(), sizeof(float) * T,
+                               cudaMemcpyDeviceToHost, stream_));
+    CUDA_CHECK(cudaStreamEndCapture(stream_, &graph));
+    const cudaError_t status = cudaGraphInstantiate(&graph_exec_, graph, 0);
+    cudaGraphDestroy(graph);
+    CUDA_CHECK(status);
+  }
+
+  TransformerConfig config_;
+  std::size_t weight_bytes_ = 0;
+  int chunk_ = 1;
+  cudaStream_t stream_ = nullptr;
+  cudaStream_t side_stream_ = nullptr;  // L2 prefetches
+  cudaEvent_t fork_ = nullptr, join_ = nullptr;
+  bool l2_prefetch_ = true;
+  cudaGraphExec_t graph_exec_ = nullptr;
+  cuda::LtGemm gemm_;
+
+  DeviceBuffer<Scalar> input_weight_scalar_;  // full: (T*C, T)
+  DeviceBuffer<float> input_weight_float_;    // cell: (C, 2)
+  DeviceBuffer<float> input_bias_, start_embedding_, goal_embedding_, position_embedding_;
+  std::vector<Layer> layers_;
+  DeviceBuffer<float> final_norm_weight_, final_norm_bias_;
+  DeviceBuffer<Scalar> head_weight_;
+  DeviceBuffer<float> head_bias_;
+
+  DeviceBuffer<float> x_;              // (n, T, C) residual stream
+  DeviceBuffer<Scalar> normed_;        // (n, T, C) the next matmul's operand
+  DeviceBuffer<Scalar> attention_out_; // (n, T, C)
+  DeviceBuffer<Scalar> qkv_;           // (n, T, 3C)
+  DeviceBuffer<Scalar> hidden_;        // (n, T, F)
+  DeviceBuffer<float> pooled_;         // (n, C)
+  DeviceBuffer<Scalar> risk_operand_;  // (n, T) the input matmul's operand
+  DeviceBuffer<float> chunk_risk_;     // host path inputs and outputs
+  DeviceBuffer<int> chunk_start_, chunk_goal_;
+  DeviceBuffer<float> chunk_out_;
+  DeviceBuffer<float> single_inputs_;
+  PinnedBuffer<float> single_staging_in_;
+  PinnedBuffer<float> single_staging_out_;
+};
+
+}  // namespace
+
+CudaTransformer::CudaTransformer(const TransformerWeights& weights, CudaPrecision precision,
+                                 int max_chunk) {
+  if (precision == CudaPrecision::bf16)
+    engine_ = std::make_unique<EngineImpl<__nv_bfloat16>>(weights, max_chunk);
+  else
+    engine_ = std::make_unique<EngineImpl<float>>(weights, max_chunk);
+}
+
+CudaTransformer::~CudaTransformer() = default;
+
+const TransformerConfig& CudaTransformer::config() const { return engine_->config(); }
+CudaPrecision CudaTransformer::precision() const { return engine_->precision(); }
+int CudaTransformer::max_chunk() const { return engine_->max_chunk(); }
+void* CudaTransformer::stream() const { return engine_->stream(); }
+void CudaTransformer::synchronize() const { CUDA_CHECK(cudaStreamSynchronize(engine_->stream())); }
+std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes(); }
+void CudaTransformer::set_l2_prefetch(bool enabled) { engine_->set_l2_prefetch(enabled); }
+
+void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,
+                              float* out) {
+  if (batch <= 0) return;
+  engine_->forward(risk, start, goal, batch, out);
+}
+
+void CudaTransformer::forward_device(const float* risk, const int* start, const int* goal,
+                                     int batch, float* out) {
+  if (batch <= 0) return;
+  engine_->forward_device(risk, start, goal, batch, out);
+}
+
+double CudaTransformer::flops_per_query() const {
+  const TransformerConfig& c = config();
+  const double T = c.tokens(), C = c.d_model, F = c.d_ff;
+  double flops = c.input_kind == InputKind::full ? 2.0 * T * T * C : 0.0;
+  flops += c.n_layers * (2.0 * T * (4.0 * C * C + 2.0 * C * F) + 4.0 * T * T * C);
+  flops += 2.0 * T * C;  // head after pooling
+  return flops;
+}
+
+bool CudaTransformer::device_available(std::string* why) {
+  int count = 0;
+  const cudaError_t status = cudaGetDeviceCount(&count);
+  if (status != cudaSuccess || count == 0) {
+    if (why != nullptr)
+      *why = std::string("no CUDA device: ") +
+             (status != cudaSuccess ? cudaGetErrorString(status) : "the driver reports none");
+    cudaGetLastError();  // clear the sticky-free error so later calls start clean
+    return false;
+  }
+  return true;
+}
+
+std::string CudaTransformer::device_name() {
+  int device = 0;
+  CUDA_CHECK(cudaGetDevice(&device));
+  cudaDeviceProp properties{};
+  CUDA_CHECK(cudaGetDeviceProperties(&properties, device));
+  return properties.name;
+}
+
+namespace {
+
+// The planner's backend: float32 by default (matches the CPU to float32 rounding, so search
+// results agree); RISKSTAR_CUDA_PRECISION=bf16 trades that for speed.
+class CudaBackend final : public InferenceBackend {
+ public:
+  CudaBackend(std::shared_ptr<const TransformerWeights> weights, CudaPrecision precision)
+      : weights_(std::move(weights)), model_(*weights_, precision) {}
+
+  void forward(const float* risk, const int* start, const int* goal, int batch,
+               float* out) override {
+    model_.forward(risk, start, goal, batch, out);
+  }
+  const char* device() const override { return "cuda"; }
+  std::string description() const override {
+    return "cuda (" + CudaTransformer::device_name() + ", " +
+           cuda_precision_name(model_.precision()) + ")";
+  }
+
+ private:
+  std::shared_ptr<const TransformerWeights> weights_;
+  CudaTransformer model_;
+};
+
+}  // namespace
+
+std::unique_ptr<InferenceBackend> make_cuda_backend(std::shared_ptr<const TransformerWeights> weights,
+                                                    std::string* why_unavailable) {
+  std::string why;
+  if (!CudaTransformer::device_available(&why)) {
+    if (why_unavailable != nullptr) *why_unavailable = why;
+    return nullptr;
+  }
+  CudaPrecision precision = CudaPrecision::f32;
+  if (const char* requested = std::getenv("RISKSTAR_CUDA_PRECISION")) {
+    const std::string name = requested;
+    if (name == "bf16") {
+      precision = CudaPrecision::bf16;
+    } else if (name != "float32" && name != "f32") {
+      throw InputError("RISKSTAR_CUDA_PRECISION is \"" + name +
+                       "\"; expected float32 or bf16");
+    }
+  }
+  return std::make_unique<CudaBackend>(std::move(weights), precision);
+}
+
+}  // namespace riskstar

@@ -1,0 +1,66 @@
+// The whole transformer forward pass on the GPU from exported weights: the ops of kernels/cuda/ in
+// sequence over chunks of the batch, float32 or bf16 (float32 accumulation), with the single-query
+// path (copy in, forward, copy out) captured once in a CUDA graph and replayed.
+// Plain C++ header: includable without nvcc.
+#pragma once
+
+#include <cstddef>
+#include <memory>
+#include <string>
+
+#include "kernels/transformer_config.h"
+
+namespace riskstar {
+
+enum class CudaPrecision { f32, bf16 };
+
+const char* cuda_precision_name(CudaPrecision precision);
+
+class CudaTransformer {
+ public:
+  // Copies the weights to the current GPU in `precision` (the float32 TransformerWeights are not
+  // kept). max_chunk > 0 caps the queries per pass (the workspace grows with it); 0 picks one from
+  // a memory budget. Throws InputError for a model the kernels do not support (d_model > 1024,
+  // head width > 256) and std::runtime_error for a CUDA failure.
+  CudaTransformer(const TransformerWeights& weights, CudaPrecision precision, int max_chunk = 0);
+  ~CudaTransformer();
+  CudaTransformer(const CudaTransformer&) = delete;
+  CudaTransformer& operator=(const CudaTransformer&) = delete;
+
+  const TransformerConfig& config() const;
+  CudaPrecision precision() const;
+  int max_chunk() const;
+
+  // End to end from host memory: risk (B, T), start (B), goal (B) -> out (B, T). B == 1 replays
+  // the captured graph (H2D, forward, D2H); larger batches run chunk by chunk. Blocks until done.
+  void forward(const float* risk, const int* start, const int* goal, int batch, float* out);
+
+  // The same on device pointers, enqueued on stream() without synchronising (benchmarks, and
+  // callers that keep their queries on the GPU). Any batch >= 1.
+  void forward_device(const float* risk, const int* start, const int* goal, int batch, float* out);
+
+  // The cudaStream_t all work runs on.
+  void* stream() const;
+  void synchronize() const;
+
+  // Small batches (<= 8) prefetch each block's matrices into L2 during the block before (on by
+  // default); off is for measuring what it buys.
+  void set_l2_prefetch(bool enabled);
+
+  // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).
+  std::size_t weight_bytes() const;
+  // Matrix FLOPs of one query (the projections, the input matmul and attention's two products).
+  double flops_per_query() const;
+
+  // True when a CUDA device is usable; otherwise false and *why is one line saying why.
+  static bool device_available(std::string* why);
+  // "NVIDIA H100 80GB HBM3" for the current device.
+  static std::string device_name();
+
+  class Engine;  // the precision-specific implementation (transformer_cuda.cu)
+
+ private:
+  std::unique_ptr<Engine> engine_;
+};
+
+}  // namespace riskstar

@@ -1,0 +1,146 @@
+// Picks the inference backend and turns model outputs into the planner's HeuristicTables.
+#include "kernels/learned_heuristic.h"
+
+#include <algorithm>
+#include <cstdio>
+#include <thread>
+
+#include "engine/errors.h"
+#include "kernels/transformer_cpu.h"
+
+namespace riskstar {
+
+namespace {
+
+// Queries per backend call in tables(): bounds the staging buffers (T floats in and out each).
+constexpr std::size_t kQueriesPerCall = 1024;
+
+class CpuBackend final : public InferenceBackend {
+ public:
+  CpuBackend(std::shared_ptr<const TransformerWeights> weights, int threads)
+      : weights_(std::move(weights)),
+        model_(*weights_),
+        threads_(threads > 0 ? threads : int(std::max(1u, std::thread::hardware_concurrency()))) {}
+
+  void forward(const float* risk, const int* start, const int* goal, int batch,
+               float* out) override {
+    model_.forward(risk, start, goal, batch, out, threads_);
+  }
+  const char* device() const override { return "cpu"; }
+  std::string description() const override {
+    return "cpu (Eigen, " + std::to_string(threads_) + (threads_ == 1 ? " thread)" : " threads)");
+  }
+
+ private:
+  std::shared_ptr<const TransformerWeights> weights_;  // owned here: model_ refers to it
+  CpuTransformer model_;
+  int threads_;
+};
+
+std::string model_name(const TransformerWeights& weights) {
+  return weights.source.empty() ? std::string("the model") : weights.source;
+}
+
+}  // namespace
+
+std::unique_ptr<InferenceBackend> make_cpu_backend(std::shared_ptr<const TransformerWeights> weights,
+                                                   int threads) {
+  return std::make_unique<CpuBackend>(std::move(weights), threads);
+}
+
+std::unique_ptr<InferenceBackend> make_inference_backend(
+    std::shared_ptr<const TransformerWeights> weights, const std::string& device, int threads) {
+  if (device == "cpu") return make_cpu_backend(std::move(weights), threads);
+  if (device != "cuda" && device != "auto")
+    throw InputError("unknown inference device \"" + device + "\": use cpu, cuda or auto");
+#if defined(RISKSTAR_HAVE_CUDA)
+  std::string why;
+  if (auto backend = make_cuda_backend(weights, &why)) return backend;
+  if (device == "cuda")
+    throw InputError("--device cuda: " + why + " (use --device cpu or auto)");
+  std::fprintf(stderr, "riskstar: inference on the CPU: %s\n", why.c_str());
+#else
+  if (device == "cuda")
+    throw InputError("--device cuda: this riskstar was built without CUDA (reconfigure with "
+                     "-DRISKSTAR_CUDA=ON on a machine with nvcc, or use --device cpu)");
+  std::fprintf(stderr, "riskstar: inference on the CPU: this build has no CUDA\n");
+#endif
+  return make_cpu_backend(std::move(weights), threads);
+}
+
+LearnedHeuristic::LearnedHeuristic(const std::string& weights_path, const std::string& device,
+                                   int threads)
+    : LearnedHeuristic(std::make_shared<const TransformerWeights>(load_transformer(weights_path)),
+                       device, threads) {}
+
+LearnedHeuristic::LearnedHeuristic(std::shared_ptr<const TransformerWeights> weights,
+                                   const std::string& device, int threads)
+    : weights_(std::move(weights)) {
+  validate_transformer_weights(*weights_);
+  backend_ = make_inference_backend(weights_, device, threads);
+}
+
+HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& config,
+                                                    const float* outputs) {
+  HeuristicTable table;
+  table.values.assign(outputs, outputs + config.tokens());
+  // Training targets hold unreachable_cap for unreachable cells and at most cap - 1 otherwise:
+  // the midpoint separates the two.
+  table.unreachable = config.unreachable_cap - 0.5f;
+  table.round_up = false;    // round to nearest (DESIGN.md section 5)
+  table.consistent = false;  // a network's table is not consistent in general
+  return table;
+}
+
+HeuristicTable LearnedHeuristic::table(const RiskMap& map, int start, int goal) {
+  const RiskMap* maps[] = {&map};
+  return std::move(tables(maps, std::span<const int>(&start, 1), std::span<const int>(&goal, 1))[0]);
+}
+
+std::vector<HeuristicTable> LearnedHeuristic::tables(std::span<const RiskMap* const> maps,
+                                                     std::span<const int> starts,
+                                                     std::span<const int> goals) {
+  const auto& config = weights_->config;
+  if (maps.size() != starts.size() || maps.size() != goals.size())
+    throw InputError("learned heuristic: " + std::to_string(maps.size()) + " maps, " +
+                     std::to_string(starts.size()) + " starts and " + std::to_string(goals.size()) +
+                     " goals: give one map, start and goal per query");
+  const int T = config.tokens();
+  for (std::size_t i = 0; i < maps.size(); ++i) {
+    const RiskMap& map = *maps[i];
+    if (map.rows != config.rows || map.cols != config.cols)
+      throw InputError("learned heuristic: the map of query " + std::to_string(i) + " is " +
+                       std::to_string(map.rows) + " x " + std::to_string(map.cols) + " but " +
+                       model_name(*weights_) + " was trained for " + std::to_string(config.rows) +
+                       " x " + std::to_string(config.cols) +
+                       " maps: use weights trained on this map size");
+    if (int(map.risk.size()) != T)
+      throw InputError("learned heuristic: the map of query " + std::to_string(i) + " holds " +
+                       std::to_string(map.risk.size()) + " values for " + std::to_string(T) + " cells");
+    for (const int cell : {starts[i], goals[i]})
+      if (cell < 0 || cell >= T)
+        throw InputError("learned heuristic: query " + std::to_string(i) + " names cell " +
+                         std::to_string(cell) + ", outside the " + std::to_string(config.rows) +
+                         " x " + std::to_string(config.cols) + " grid");
+  }
+
+  std::vector<HeuristicTable> result;
+  result.reserve(maps.size());
+  std::vector<float> risk;
+  std::vector<float> outputs;
+  for (std::size_t first = 0; first < maps.size(); first += kQueriesPerCall) {
+    const std::size_t count = std::min(kQueriesPerCall, maps.size() - first);
+    risk.resize(count * T);
+    outputs.resize(count * T);
+    for (std::size_t i = 0; i < count; ++i)
+      std::transform(maps[first + i]->risk.begin(), maps[first + i]->risk.end(),
+                     risk.begin() + std::ptrdiff_t(i * T), [](double r) { return float(r); });
+    backend_->forward(risk.data(), starts.data() + first, goals.data() + first, int(count),
+                      outputs.data());
+    for (std::size_t i = 0; i < count; ++i)
+      result.push_back(table_from_outputs(config, outputs.data() + i * T));
+  }
+  return result;
+}
+
+}  // namespace riskstar

@@ -1,0 +1,77 @@
+// The learned heuristic as the planner sees it: a model behind an inference backend (CPU now,
+// CUDA when built) that turns (map, start, goal) queries into HeuristicTables for ASD A*.
+#pragma once
+
+#include <memory>
+#include <span>
+#include <string>
+#include <vector>
+
+#include "engine/risk_map.h"
+#include "engine/search.h"
+#include "kernels/transformer_config.h"
+
+namespace riskstar {
+
+// Runs the model on a batch. One call at a time per object (a backend may keep scratch buffers).
+class InferenceBackend {
+ public:
+  virtual ~InferenceBackend() = default;
+
+  // risk (B, T), start (B), goal (B) -> out (B, T), all host memory; B >= 1 of any size (the
+  // backend splits it as its memory needs). Queries must be valid: start, goal in [0, T).
+  virtual void forward(const float* risk, const int* start, const int* goal, int batch,
+                       float* out) = 0;
+
+  // "cpu" or "cuda": where the work runs.
+  virtual const char* device() const = 0;
+  // One line for logs, e.g. "cpu (Eigen, 2 threads)" or "cuda (NVIDIA H100 80GB HBM3)".
+  virtual std::string description() const = 0;
+};
+
+// The Eigen forward pass; `threads` <= 0 means one per hardware thread.
+std::unique_ptr<InferenceBackend> make_cpu_backend(std::shared_ptr<const TransformerWeights> weights,
+                                                   int threads);
+
+// Defined by the CUDA library (kernels/cuda/), and called only in builds where RISKSTAR_HAVE_CUDA
+// is defined. Returns nullptr and sets *why_unavailable (one line: "no CUDA device: ...") when no
+// GPU can run the model; throws InputError for a model the kernels do not support.
+std::unique_ptr<InferenceBackend> make_cuda_backend(std::shared_ptr<const TransformerWeights> weights,
+                                                    std::string* why_unavailable);
+
+// `device`: "cpu"; "cuda" (throws InputError when this build has no CUDA or no GPU is usable);
+// "auto" (CUDA when usable, else the CPU after one line on stderr saying why). Throws InputError
+// for any other name.
+std::unique_ptr<InferenceBackend> make_inference_backend(
+    std::shared_ptr<const TransformerWeights> weights, const std::string& device, int threads);
+
+class LearnedHeuristic {
+ public:
+  // Loads and checks `weights_path` (load_transformer) and picks the backend for `device`.
+  LearnedHeuristic(const std::string& weights_path, const std::string& device = "cpu",
+                   int threads = 1);
+  LearnedHeuristic(std::shared_ptr<const TransformerWeights> weights, const std::string& device,
+                   int threads);
+
+  const TransformerConfig& config() const { return weights_->config; }
+  const TransformerWeights& weights() const { return *weights_; }
+  InferenceBackend& backend() { return *backend_; }
+
+  // One query. Throws InputError when the map's size is not the model's (naming both sizes and the
+  // weights file) or start/goal lie off the grid.
+  HeuristicTable table(const RiskMap& map, int start, int goal);
+
+  // Query i is (*maps[i], starts[i], goals[i]); the three spans have one length. Runs in batches.
+  std::vector<HeuristicTable> tables(std::span<const RiskMap* const> maps,
+                                     std::span<const int> starts, std::span<const int> goals);
+
+  // The table for one query's outputs (T values): values = outputs, unreachable =
+  // unreachable_cap - 0.5, round to nearest (round_up false), consistency not assumed.
+  static HeuristicTable table_from_outputs(const TransformerConfig& config, const float* outputs);
+
+ private:
+  std::shared_ptr<const TransformerWeights> weights_;
+  std::unique_ptr<InferenceBackend> backend_;
+};
+
+}  // namespace riskstar

@@ -1,0 +1,30 @@
+// The transformer heuristic's fast CPU forward pass: Eigen GEMMs over the batch, split across
+// std::threads. Agrees with cpu_ops::forward_reference to float32 rounding (docs/inference.md).
+#pragma once
+
+#include "kernels/transformer_config.h"
+
+namespace riskstar {
+
+class CpuTransformer {
+ public:
+  // Keeps a reference to `weights`, which must outlive this object (nothing is copied).
+  explicit CpuTransformer(const TransformerWeights& weights);
+
+  const TransformerConfig& config() const { return weights_.config; }
+
+  // risk (B, T) float32 risk values in [0, 1], flat index x * cols + y; start (B), goal (B) flat
+  // cell indices in [0, T) -> out (B, T) moves-to-goal estimates. `threads` workers split the batch
+  // (<= 0: one per hardware thread; never more than the batch). Safe to call from several threads.
+  void forward(const float* risk, const int* start, const int* goal, int batch, float* out,
+               int threads = 1) const;
+
+ private:
+  // Runs samples [first, first + count) with one thread's scratch buffers.
+  void forward_slice(const float* risk, const int* start, const int* goal, int first, int count,
+                     float* out) const;
+
+  const TransformerWeights& weights_;
+};
+
+}  // namespace riskstar

@@ -1,0 +1,402 @@
+// Each CUDA op (kernels/cuda/) against its float64-accumulating CPU reference (cpu_ops) on fresh
+// random inputs: normalised error per precision, outputs poisoned with NaN before each run, and
+// repeated float32 runs bit-identical. Skips with a message where no GPU is present.
+#if defined(RISKSTAR_HAVE_CUDA)
+
+#include <cuda_bf16.h>
+#include <cuda_runtime.h>
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "kernels/cuda/attention.cuh"
+#include "kernels/cuda/device_buffer.h"
+#include "kernels/cuda/gemm.cuh"
+#include "kernels/cuda/input_stage.cuh"
+#include "kernels/cuda/layernorm.cuh"
+#include "kernels/cuda/pool_head.cuh"
+#include "kernels/cuda/transformer_cuda.h"
+#include "kernels/safetensors.h"
+#include "kernels/transformer_ops_cpu.h"
+
+namespace riskstar {
+namespace {
+
+using bf16 = __nv_bfloat16;
+using cuda::DeviceBuffer;
+
+#define REQUIRE_GPU()                                                              \
+  do {                                                                             \
+    std::string why_;                                                              \
+    if (!CudaTransformer::device_available(&why_)) GTEST_SKIP() << "skipped: " << why_; \
+  } while (0)
+
+std::mt19937_64& rng() {
+  static std::mt19937_64 generator(std::random_device{}());
+  return generator;
+}
+
+std::vector<float> uniform(std::size_t n, float low, float high) {
+  std::uniform_real_distribution<float> dist(low, high);
+  std::vector<float> v(n);
+  for (float& x : v) x = dist(rng());
+  return v;
+}
+
+// The values a bf16 operand really holds, for references that isolate the kernel's own error.
+std::vector<float> rounded_bf16(const std::vector<float>& v) {
+  std::vector<float> out(v.size());
+  for (std::size_t i = 0; i < v.size(); ++i) out[i] = bf16_to_float(float_to_bf16(v[i]));
+  return out;
+}
+
+template <typename T>
+DeviceBuffer<T> to_device(const std::vector<float>& v) {
+  DeviceBuffer<T> buffer(v.size());
+  if constexpr (std::is_same_v<T, float>) {
+    CUDA_CHECK(cudaMemcpy(buffer.get(), v.data(), v.size() * 4, cudaMemcpyHostToDevice));
+  } else {
+    std::vector<std::uint16_t> bits(v.size());
+    for (std::size_t i = 0; i < v.size(); ++i) bits[i] = float_to_bf16(v[i]);
+    CUDA_CHECK(cudaMemcpy(buffer.get(), bits.data(), v.size() * 2, cudaMemcpyHostToDevice));
+  }
+  return buffer;
+}
+
+template <typename T>
+std::vector<float> to_host(const DeviceBuffer<T>& buffer) {
+  CUDA_CHECK(cudaDeviceSynchronize());
+  std::vector<float> v(buffer.size());
+  if constexpr (std::is_same_v<T, float>) {
+    CUDA_CHECK(cudaMemcpy(v.data(), buffer.get(), v.size() * 4, cudaMemcpyDeviceToHost));
+  } else {
+    std::vector<std::uint16_t> bits(v.size());
+    CUDA_CHECK(cudaMemcpy(bits.data(), buffer.get(), v.size() * 2, cudaMemcpyDeviceToHost));
+    for (std::size_t i = 0; i < v.size(); ++i) v[i] = bf16_to_float(bits[i]);
+  }
+  return v;
+}
+
+// All-ones bytes are NaN in float32 and bf16: an element the kernel skips shows up.
+template <typename T>
+void poison(DeviceBuffer<T>& buffer) {
+  CUDA_CHECK(cudaMemset(buffer.get(), 0xFF, buffer.size() * sizeof(T)));
+}
+
+// ||out - ref|| / ||ref||; infinity if any output is not finite.
+double relative_error(const std::vector<float>& out, const std::vector<float>& ref) {
+  EXPECT_EQ(out.size(), ref.size());
+  double diff = 0.0, norm = 0.0;
+  for (std::size_t i = 0; i < out.size(); ++i) {
+    if (!std::isfinite(out[i])) return INFINITY;
+    diff += (double(out[i]) - ref[i]) * (double(out[i]) - ref[i]);
+    norm += double(ref[i]) * ref[i];
+  }
+  return std::sqrt(diff / std::max(norm, 1e-300));
+}
+
+template <typename T>
+constexpr double tolerance() {
+  return std::is_same_v<T, float> ? 1e-5 : 1e-2;
+}
+
+template <typename T>
+std::vector<float> operand(const std::vector<float>& v) {
+  return std::is_same_v<T, float> ? v : rounded_bf16(v);
+}
+
+template <typename T>
+class CudaOpTest : public ::testing::Test {};
+using Precisions = ::testing::Types<float, bf16>;
+TYPED_TEST_SUITE(CudaOpTest, Precisions);
+
+struct GridShape {
+  int rows, cols, channels;
+};
+
+// ---- input stage -------------------------------------------------------------------------
+
+TYPED_TEST(CudaOpTest, InputStageFullMatchesReference) {
+  REQUIRE_GPU();
+  using T = TypeParam;
+  cuda::LtGemm gemm;
+  for (GridShape shape : {GridShape{16, 16, 32}, GridShape{5, 7, 24}}) {
+    for (int batch : {1, 3, 8, 13}) {
+      TransformerConfig config;
+      config.rows = shape.rows;
+      config.cols = shape.cols;
+      config.d_model = shape.channels;
+      config.input_kind = InputKind::full;
+      const int tokens = config.tokens(), C = config.d_model;
+      const auto weight = operand<T>(uniform(std::size_t(tokens) * C * tokens, -0.1f, 0.1f));
+      const auto bias = uniform(std::size_t(tokens) * C, -0.1f, 0.1f);
+      const auto se = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      const auto ge = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      const auto pe = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      auto risk = uniform(std::size_t(batch) * tokens, 0.0f, 1.0f);
+      risk[0] = 1.0f;
+      std::vector<int> start(batch), goal(batch);
+      for (int b = 0; b < batch; ++b) {
+        start[b] = int(rng()() % tokens);
+        goal[b] = int(rng()() % tokens);
+      }
+      // The matmul path rounds the risk operand too.
+      const bool matmul_path = batch > 8;
+      const auto risk_used = matmul_path ? operand<T>(risk) : risk;
+      std::vector<float> ref(std::size_t(batch) * tokens * C);
+      cpu_ops::input_stage(config, weight.data(), bias.data(), se.data(), ge.data(), pe.data(),
+                           risk_used.data(), start.data(), goal.data(), batch, ref.data());
+
+      auto d_weight = to_device<T>(weight);
+      auto d_bias = to_device<float>(bias);
+      auto d_se = to_device<float>(se), d_ge = to_device<float>(ge), d_pe = to_device<float>(pe);
+      auto d_risk = to_device<float>(risk);
+      DeviceBuffer<int> d_start(batch), d_goal(batch);
+      CUDA_CHECK(cudaMemcpy(d_start.get(), start.data(), batch * 4, cudaMemcpyHostToDevice));
+      CUDA_CHECK(cudaMemcpy(d_goal.get(), goal.data(), batch * 4, cudaMemcpyHostToDevice));
+      DeviceBuffer<float> x(ref.size());
+      DeviceBuffer<T> x_copy(ref.size());
+      DeviceBuffer<T> risk_operand(risk.size());
+      std::vector<float> first;
+      for (int repeat = 0; repeat < 2; ++repeat) {
+        poison(x);
+        poison(x_copy);
+        if (!matmul_path) {
+          cuda::launch_input_full_gemv<T>(d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(),
+                                          d_pe.get(), d_risk.get(), d_start.get(), d_goal.get(),
+                                          batch, tokens, C, x.get(), x_copy.get(), nullptr);
+        } else {
+          cuda::launch_convert<T>(d_risk.get(), risk_operand.get(), long(risk.size()), nullptr);
+          const auto type = std::is_same_v<T, float> ? cuda::ElementType::f32 : cuda::ElementType::bf16;
+          gemm.run(type, cuda::ElementType::f32, risk_operand.get(), d_weight.get(), d_bias.get(),
+                   x.get(), batch, tokens, tokens * C, cuda::GemmEpilogue::bias, nullptr);
+          cuda::launch_add_embeddings<T>(d_se.get(), d_ge.get(), d_pe.get(), d_start.get(),
+                                         d_goal.get(), batch, tokens, C, x.get(), x_copy.get(),
+                                         nullptr);
+        }
+        const auto out = to_host(x);
+        EXPECT_LT(relative_error(out, ref), 1e-5)
+            << shape.rows << "x" << shape.cols << " batch " << batch;
+        EXPECT_LT(relative_error(to_host(x_copy), ref), tolerance<T>());
+        if (repeat == 0) first = out;
+        else EXPECT_EQ(0, std::memcmp(first.data(), out.data(), out.size() * 4)) << "not repeatable";
+      }
+    }
+  }
+}
+
+TYPED_TEST(CudaOpTest, InputStageCellMatchesReference) {
+  REQUIRE_GPU();
+  using T = TypeParam;
+  for (GridShape shape : {GridShape{16, 16, 128}, GridShape{5, 7, 40}}) {
+    TransformerConfig config;
+    config.rows = shape.rows;
+    config.cols = shape.cols;
+    config.d_model = shape.channels;
+    config.input_kind = InputKind::cell;
+    const int batch = 5, tokens = config.tokens(), C = config.d_model;
+    const auto weight = uniform(std::size_t(C) * 2, -1.0f, 1.0f);
+    const auto bias = uniform(C, -0.1f, 0.1f);
+    const auto se = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+    const auto ge = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+    const auto pe = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+    auto risk = uniform(std::size_t(batch) * tokens, 0.0f, 1.0f);
+    for (std::size_t i = 0; i < risk.size(); i += 3) risk[i] = 1.0f;  // buildings
+    std::vector<int> start(batch), goal(batch);
+    for (int b = 0; b < batch; ++b) {
+      start[b] = int(rng()() % tokens);
+      goal[b] = int(rng()() % tokens);
+    }
+    std::vector<float> ref(std::size_t(batch) * tokens * C);
+    cpu_ops::input_stage(config, weight.data(), bias.data(), se.data(), ge.data(), pe.data(),
+                         risk.data(), start.data(), goal.data(), batch, ref.data());
+    auto d_weight = to_device<float>(weight), d_bias = to_device<float>(bias);
+    auto d_se = to_device<float>(se), d_ge = to_device<float>(ge), d_pe = to_device<float>(pe);
+    auto d_risk = to_device<float>(risk);
+    DeviceBuffer<int> d_start(batch), d_goal(batch);
+    CUDA_CHECK(cudaMemcpy(d_start.get(), start.data(), batch * 4, cudaMemcpyHostToDevice));
+    CUDA_CHECK(cudaMemcpy(d_goal.get(), goal.data(), batch * 4, cudaMemcpyHostToDevice));
+    DeviceBuffer<float> x(ref.size());
+    DeviceBuffer<T> x_copy(ref.size());
+    poison(x);
+    poison(x_copy);
+    cuda::launch_input_cell<T>(d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(), d_pe.get(),
+                               d_risk.get(), d_start.get(), d_goal.get(), batch, tokens, C,
+                               x.get(), x_copy.get(), nullptr);
+    EXPECT_LT(relative_error(to_host(x), ref), 1e-6);
+    EXPECT_LT(relative_error(to_host(x_copy), ref), tolerance<T>());
+  }
+}
+
+// ---- projections -------------------------------------------------------------------------
+
+TYPED_TEST(CudaOpTest, LinearMatchesReference) {
+  REQUIRE_GPU();
+  using T = TypeParam;
+  const auto type = std::is_same_v<T, float> ? cuda::ElementType::f32 : cuda::ElementType::bf16;
+  cuda::LtGemm gemm;
+  struct Shape {
+    int rows, in, out;
+  };
+  for (Shape s : {Shape{256, 128, 384}, Shape{70, 40, 120}, Shape{512, 864, 864}, Shape{35, 96, 288}}) {
+    for (auto epilogue : {cuda::GemmEpilogue::none, cuda::GemmEpilogue::bias,
+                          cuda::GemmEpilogue::bias_relu}) {
+      const auto in = operand<T>(uniform(std::size_t(s.rows) * s.in, -1.0f, 1.0f));
+      const auto weight = operand<T>(uniform(std::size_t(s.out) * s.in, -0.2f, 0.2f));
+      const auto bias = operand<T>(uniform(s.out, -0.5f, 0.5f));
+      std::vector<float> ref(std::size_t(s.rows) * s.out);
+      const float* b = epilogue == cuda::GemmEpilogue::none ? nullptr : bias.data();
+      if (epilogue == cuda::GemmEpilogue::bias_relu)
+        cpu_ops::linear_relu(in.data(), weight.data(), b, s.rows, s.in, s.out, ref.data());
+      else
+        cpu_ops::linear(in.data(), weight.data(), b, s.rows, s.in, s.out, ref.data());
+      auto d_in = to_device<T>(in), d_weight = to_device<T>(weight);
+      // Output in the operand type (qkv, fc1) and in float32 (proj, fc2: before the residual).
+      {
+        auto d_bias = to_device<T>(bias);
+        DeviceBuffer<T> out(ref.size());
+        std::vector<float> first;
+        for (int repeat = 0; repeat < 2; ++repeat) {
+          poison(out);
+          gemm.run(type, type, d_in.get(), d_weight.get(), b ? d_bias.get() : nullptr, out.get(),
+                   s.rows, s.in, s.out, epilogue, nullptr);
+          const auto got = to_host(out);
+          EXPECT_LT(relative_error(got, ref), tolerance<T>()) << s.rows << "x" << s.in << "->" << s.out;
+          if (repeat == 0) {
+            first = got;
+          } else if (std::is_same_v<T, float>) {
+            EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4));
+          }
+        }
+      }
+      if (epilogue != cuda::GemmEpilogue::bias_relu) {
+        auto d_bias = to_device<float>(bias);
+        DeviceBuffer<float> out(ref.size());
+        poison(out);
+        gemm.run(type, cuda::ElementType::f32, d_in.get(), d_weight.get(),
+                 b ? d_bias.get() : nullptr, out.get(), s.rows, s.in, s.out, epilogue, nullptr);
+        // float32 output of bf16 operands: only accumulation order differs from the reference.
+        EXPECT_LT(relative_error(to_host(out), ref), 1e-5);
+        // accumulate: out += product (+ bias), the fused residual add.
+        const auto residual = uniform(ref.size(), -1.0f, 1.0f);
+        auto accumulated = to_device<float>(residual);
+        gemm.run(type, cuda::ElementType::f32, d_in.get(), d_weight.get(),
+                 b ? d_bias.get() : nullptr, accumulated.get(), s.rows, s.in, s.out, epilogue,
+                 nullptr, true);
+        std::vector<float> expected(ref.size());
+        for (std::size_t i = 0; i < ref.size(); ++i) expected[i] = residual[i] + ref[i];
+        EXPECT_LT(relative_error(to_host(accumulated), expected), 1e-5) << "accumulate";
+      }
+    }
+  }
+}
+
+// ---- attention ---------------------------------------------------------------------------
+
+TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
+  REQUIRE_GPU();
+  using T = TypeParam;
+  struct Shape {
+    int batch, tokens, channels, heads;
+  };
+  // Head widths 32 (compact), 144 (paper), 20 (not a multiple of 8: scalar loads), 64; token
+  // counts 256 (16 x 16), 35 (5 x 7: partial tiles), 100.
+  for (Shape s : {Shape{2, 256, 128, 4}, Shape{1, 256, 864, 6}, Shape{3, 35, 96, 3},
+                  Shape{2, 35, 40, 2}, Shape{2, 100, 128, 2}}) {
+    const std::size_t n = std::size_t(s.batch) * s.tokens * 3 * s.channels;
+    const auto qkv = operand<T>(uniform(n, -2.0f, 2.0f));
+    std::vector<float> ref(std::size_t(s.batch) * s.tokens * s.channels);
+    cpu_ops::attention(qkv.data(), s.batch, s.tokens, s.channels, s.heads, ref.data());
+    auto d_qkv = to_device<T>(qkv);
+    DeviceBuffer<T> out(ref.size());
+    std::vector<float> first;
+    for (int repeat = 0; repeat < 2; ++repeat) {
+      poison(out);
+      cuda::launch_attention<T>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads, out.get(),
+                                nullptr);
+      const auto got = to_host(out);
+      EXPECT_LT(relative_error(got, ref), tolerance<T>())
+          << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H " << s.heads;
+      if (repeat == 0) first = got;
+      else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+    }
+  }
+}
+
+// ---- residual + LayerNorm ----------------------------------------------------------------
+
+TYPED_TEST(CudaOpTest, ResidualLayerNormMatchesReference) {
+  REQUIRE_GPU();
+  using T = TypeParam;
+  for (int channels : {128, 864, 35, 1024}) {
+    const int rows = 300;
+    const float eps = 1e-5f;
+    const std::size_t n = std::size_t(rows) * channels;
+    const auto x0 = uniform(n, -3.0f, 3.0f);
+    const auto delta = uniform(n, -1.0f, 1.0f);
+    const auto delta_bias = uniform(channels, -0.5f, 0.5f);
+    const auto weight = uniform(channels, 0.5f, 1.5f);
+    const auto bias = uniform(channels, -0.5f, 0.5f);
+    std::vector<float> delta_total(n);
+    for (std::size_t i = 0; i < n; ++i) delta_total[i] = delta[i] + delta_bias[i % channels];
+
+    for (auto mode : {cuda::ResidualMode::norm_only, cuda::ResidualMode::pre_norm,
+                      cuda::ResidualMode::post_norm}) {
+      std::vector<float> ref_x = x0, ref_normed(n);
+      if (mode == cuda::ResidualMode::norm_only) {
+        cpu_ops::layernorm(ref_x.data(), weight.data(), bias.data(), rows, channels, eps,
+                           ref_normed.data());
+      } else {
+        cpu_ops::add_residual_layernorm(ref_x.data(), delta_total.data(), weight.data(),
+                                        bias.data(), rows, channels, eps, ref_normed.data());
+        if (mode == cuda::ResidualMode::post_norm) ref_x = ref_normed;
+      }
+      auto d_x = to_device<float>(x0);
+      auto d_delta = to_device<float>(delta), d_delta_bias = to_device<float>(delta_bias);
+      auto d_weight = to_device<float>(weight), d_bias = to_device<float>(bias);
+      DeviceBuffer<T> normed(n);
+      poison(normed);
+      cuda::launch_residual_layernorm<T>(mode, d_x.get(), d_delta.get(), d_delta_bias.get(),
+                                         d_weight.get(), d_bias.get(), rows, channels, eps,
+                                         normed.get(), nullptr);
+      EXPECT_LT(relative_error(to_host(d_x), ref_x), 1e-6) << "C " << channels;
+      EXPECT_LT(relative_error(to_host(normed), ref_normed), tolerance<T>())
+          << "C " << channels << " mode " << int(mode);
+    }
+  }
+}
+
+// ---- mean-pool + head --------------------------------------------------------------------
+
+TYPED_TEST(CudaOpTest, MeanPoolHeadMatchesReference) {
+  REQUIRE_GPU();
+  using T = TypeParam;
+  for (GridShape shape : {GridShape{16, 16, 864}, GridShape{5, 7, 40}}) {
+    const int batch = 3, tokens = shape.rows * shape.cols, C = shape.channels;
+    const auto x = uniform(std::size_t(batch) * tokens * C, -2.0f, 2.0f);
+    const auto weight = operand<T>(uniform(std::size_t(tokens) * C, -0.1f, 0.1f));
+    const auto bias = uniform(tokens, -1.0f, 1.0f);
+    const float scale = 3.5f, offset = 2.0f;
+    std::vector<float> ref(std::size_t(batch) * tokens);
+    cpu_ops::mean_pool_head(x.data(), weight.data(), bias.data(), batch, tokens, C, scale, offset,
+                            ref.data());
+    auto d_x = to_device<float>(x), d_bias = to_device<float>(bias);
+    auto d_weight = to_device<T>(weight);
+    DeviceBuffer<float> pooled(std::size_t(batch) * C), out(ref.size());
+    poison(pooled);
+    poison(out);
+    cuda::launch_mean_pool_head<T>(d_x.get(), d_weight.get(), d_bias.get(), batch, tokens, C,
+                                   scale, offset, pooled.get(), out.get(), nullptr);
+    EXPECT_LT(relative_error(to_host(out), ref), 1e-5);
+  }
+}
+
+}  // namespace
+}  // namespace riskstar
+
+#endif  // RISKSTAR_HAVE_CUDA

@@ -1,0 +1,228 @@
+// The whole CUDA forward pass (CudaTransformer) against the Eigen model (CpuTransformer) on random
+// and shipped weights: several configurations (pre- and post-norm, full and cell input, 16 x 16
+// and 5 x 7 grids, the paper's size), the single-query graph path and the chunked batch path.
+// Skips with a message where no GPU is present.
+#if defined(RISKSTAR_HAVE_CUDA)
+
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstring>
+#include <filesystem>
+#include <memory>
+#include <random>
+#include <string>
+#include <vector>
+
+#include "engine/errors.h"
+#include "kernels/cuda/transformer_cuda.h"
+#include "kernels/learned_heuristic.h"
+#include "kernels/safetensors.h"
+#include "kernels/transformer_config.h"
+#include "kernels/transformer_cpu.h"
+
+namespace riskstar {
+namespace {
+
+#define REQUIRE_GPU()                                                                    \
+  do {                                                                                   \
+    std::string why_;                                                                    \
+    if (!CudaTransformer::device_available(&why_)) GTEST_SKIP() << "skipped: " << why_; \
+  } while (0)
+
+struct Queries {
+  std::vector<float> risk;
+  std::vector<int> start, goal;
+};
+
+Queries random_queries(const TransformerConfig& config, int batch, std::uint64_t seed) {
+  std::mt19937_64 rng(seed);
+  const int T = config.tokens();
+  Queries q;
+  q.risk.resize(std::size_t(batch) * T);
+  std::uniform_real_distribution<float> unit(0.0f, 1.0f);
+  for (float& r : q.risk) {
+    const float u = unit(rng);
+    r = u < 0.2f ? 1.0f : (u < 0.4f ? 0.0f : 0.01f * unit(rng));  // the seed generator's mix
+  }
+  for (int b = 0; b < batch; ++b) {
+    q.start.push_back(int(rng() % T));
+    q.goal.push_back(int(rng() % T));
+  }
+  return q;
+}
+
+double relative_error(const std::vector<float>& out, const std::vector<float>& ref) {
+  double diff = 0.0, norm = 0.0;
+  for (std::size_t i = 0; i < out.size(); ++i) {
+    if (!std::isfinite(out[i])) return INFINITY;
+    diff += (double(out[i]) - ref[i]) * (double(out[i]) - ref[i]);
+    norm += double(ref[i]) * ref[i];
+  }
+  return std::sqrt(diff / std::max(norm, 1e-300));
+}
+
+// The weights as the bf16 path holds them (matrices and the biases its epilogues add), so the
+// comparison measures the kernels' activation rounding, not the weights' storage.
+TransformerWeights rounded_like_bf16_path(const TransformerWeights& weights) {
+  TransformerWeights copy = weights;
+  auto round = [&](const std::string& name) {
+    for (float& v : copy.tensors.at(name).values) v = bf16_to_float(float_to_bf16(v));
+  };
+  if (copy.config.input_kind == InputKind::full) round("input.weight");
+  for (int i = 0; i < copy.config.n_layers; ++i) {
+    const std::string p = "blocks." + std::to_string(i) + ".";
+    for (const char* name : {"attn.qkv.weight", "attn.qkv.bias", "attn.proj.weight",
+                             "ffn.fc1.weight", "ffn.fc1.bias", "ffn.fc2.weight"})
+      round(p + name);
+  }
+  round("head.weight");
+  return copy;
+}
+
+struct Case {
+  std::string name;
+  TransformerConfig config;
+};
+
+TransformerConfig make_config(int rows, int cols, int channels, int layers, int heads, int ff,
+                              InputKind input, NormPlacement norm) {
+  TransformerConfig c;
+  c.rows = rows;
+  c.cols = cols;
+  c.d_model = channels;
+  c.n_layers = layers;
+  c.n_heads = heads;
+  c.d_ff = ff;
+  c.input_kind = input;
+  c.norm = norm;
+  c.output_scale = 2.0f;
+  c.output_offset = 0.25f;
+  return c;
+}
+
+std::vector<Case> small_cases() {
+  TransformerConfig post = transformer_preset("compact-128");
+  post.norm = NormPlacement::post;
+  return {
+      {"compact-128", transformer_preset("compact-128")},
+      {"compact-128-post", post},
+      {"cell-5x7-pre", make_config(5, 7, 64, 2, 2, 128, InputKind::cell, NormPlacement::pre)},
+      // head width 12: padded tensor-core tiles and scalar loads
+      {"full-5x7-post", make_config(5, 7, 48, 2, 4, 96, InputKind::full, NormPlacement::post)},
+      {"full-16x16-pre", make_config(16, 16, 64, 1, 2, 256, InputKind::full, NormPlacement::pre)},
+      {"no-blocks-pre", make_config(16, 16, 32, 0, 2, 64, InputKind::cell, NormPlacement::pre)},
+  };
+}
+
+// Batch 1 (graph replay), 7 in chunks of 3 (several passes, a partial last one), and 11 in one
+// pass (the full input's matmul path).
+void check_against_cpu(const TransformerWeights& weights, CudaPrecision precision,
+                       double tolerance, const std::string& label, std::uint64_t seed) {
+  const TransformerWeights reference_weights =
+      precision == CudaPrecision::bf16 ? rounded_like_bf16_path(weights) : weights;
+  const CpuTransformer cpu(reference_weights);
+  CudaTransformer chunked(weights, precision, 3);
+  CudaTransformer whole(weights, precision, 16);
+  const int T = weights.config.tokens();
+  for (int batch : {1, 7, 11}) {
+    const Queries q = random_queries(weights.config, batch, seed + batch);
+    std::vector<float> ref(std::size_t(batch) * T);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    for (CudaTransformer* model : {&chunked, &whole}) {
+      std::vector<float> out(ref.size(), NAN);
+      model->forward(q.risk.data(), q.start.data(), q.goal.data(), batch, out.data());
+      const double error = relative_error(out, ref);
+      EXPECT_LT(error, tolerance) << label << " " << cuda_precision_name(precision) << " batch "
+                                  << batch << " chunk " << model->max_chunk();
+      if (precision == CudaPrecision::f32) {
+        std::vector<float> again(ref.size(), NAN);
+        model->forward(q.risk.data(), q.start.data(), q.goal.data(), batch, again.data());
+        EXPECT_EQ(0, std::memcmp(out.data(), again.data(), out.size() * sizeof(float)))
+            << label << ": repeated float32 runs differ (batch " << batch << ")";
+      }
+    }
+  }
+}
+
+TEST(CudaTransformer, MatchesCpuOnRandomWeightsFloat32) {
+  REQUIRE_GPU();
+  std::uint64_t seed = 11;
+  for (const Case& c : small_cases()) {
+    const TransformerWeights weights = random_transformer(c.config, seed++);
+    check_against_cpu(weights, CudaPrecision::f32, 2e-5, c.name, seed);
+  }
+}
+
+TEST(CudaTransformer, MatchesCpuOnRandomWeightsBf16) {
+  REQUIRE_GPU();
+  std::uint64_t seed = 101;
+  for (const Case& c : small_cases()) {
+    const TransformerWeights weights = random_transformer(c.config, seed++);
+    check_against_cpu(weights, CudaPrecision::bf16, 1e-2, c.name, seed);
+  }
+}
+
+TEST(CudaTransformer, MatchesCpuOnPaperConfig) {
+  REQUIRE_GPU();
+  const TransformerWeights weights = random_transformer(transformer_preset("paper"), 7);
+  const CpuTransformer cpu(weights);
+  const TransformerWeights rounded = rounded_like_bf16_path(weights);
+  const CpuTransformer cpu_rounded(rounded);
+  const int T = weights.config.tokens();
+  for (CudaPrecision precision : {CudaPrecision::f32, CudaPrecision::bf16}) {
+    CudaTransformer model(weights, precision, 16);
+    for (int batch : {1, 9}) {  // 9: the input matmul path, and a second chunk of one
+      const Queries q = random_queries(weights.config, batch, 5 + batch);
+      std::vector<float> ref(std::size_t(batch) * T), out(ref.size(), NAN);
+      (precision == CudaPrecision::f32 ? cpu : cpu_rounded)
+          .forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, out.data());
+      EXPECT_LT(relative_error(out, ref), precision == CudaPrecision::f32 ? 2e-5 : 1e-2)
+          << "paper " << cuda_precision_name(precision) << " batch " << batch;
+    }
+  }
+}
+
+TEST(CudaTransformer, MatchesCpuOnShippedWeights) {
+  REQUIRE_GPU();
+  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
+  std::vector<std::filesystem::path> files;
+  if (std::filesystem::is_directory(directory))
+    for (const auto& entry : std::filesystem::recursive_directory_iterator(directory))
+      if (entry.path().extension() == ".safetensors") files.push_back(entry.path());
+  if (files.empty()) GTEST_SKIP() << "skipped: no shipped weights under " << directory;
+  for (const auto& file : files) {
+    const TransformerWeights weights = load_transformer(file.string());
+    check_against_cpu(weights, CudaPrecision::f32, 2e-5, file.filename().string(), 3);
+    check_against_cpu(weights, CudaPrecision::bf16, 1e-2, file.filename().string(), 4);
+  }
+}
+
+TEST(CudaTransformer, BackendAgreesWithCpuBackend) {
+  REQUIRE_GPU();
+  auto weights = std::make_shared<const TransformerWeights>(
+      random_transformer(transformer_preset("compact-128"), 21));
+  auto gpu = make_inference_backend(weights, "cuda", 1);
+  auto cpu = make_inference_backend(weights, "cpu", 1);
+  EXPECT_STREQ(gpu->device(), "cuda");
+  EXPECT_NE(gpu->description().find("cuda ("), std::string::npos) << gpu->description();
+  const int batch = 5, T = weights->config.tokens();
+  const Queries q = random_queries(weights->config, batch, 77);
+  std::vector<float> a(std::size_t(batch) * T, NAN), b(a.size(), NAN);
+  gpu->forward(q.risk.data(), q.start.data(), q.goal.data(), batch, a.data());
+  cpu->forward(q.risk.data(), q.start.data(), q.goal.data(), batch, b.data());
+  EXPECT_LT(relative_error(a, b), 2e-5);
+}
+
+TEST(CudaTransformer, RejectsUnsupportedWidth) {
+  REQUIRE_GPU();
+  TransformerConfig wide = make_config(4, 4, 1040, 1, 4, 64, InputKind::cell, NormPlacement::pre);
+  const TransformerWeights weights = random_transformer(wide, 1);
+  EXPECT_THROW(CudaTransformer(weights, CudaPrecision::f32), InputError);
+}
+
+}  // namespace
+}  // namespace riskstar
+
+#endif  // RISKSTAR_HAVE_CUDA

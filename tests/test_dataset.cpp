@@ -1,0 +1,242 @@
+// Dataset directories: a small round trip through read_npy for both targets, sampling, thread
+// independence, and the `riskstar dataset` command.
+#include <gtest/gtest.h>
+
+#include <sys/wait.h>
+#include <unistd.h>
+
+#include <array>
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <limits>
+
+#include <nlohmann/json.hpp>
+
+#include "engine/dataset.h"
+#include "engine/npy.h"
+#include "engine/random_maps.h"
+#include "engine/search.h"
+
+namespace riskstar {
+namespace {
+
+std::string temp_dir(const std::string& name) {
+  const auto dir = std::filesystem::temp_directory_path() /
+                   ("riskstar_dataset_" + std::to_string(::getpid()) + "_" + name);
+  std::filesystem::remove_all(dir);
+  return dir.string();
+}
+
+MapSet small_set() {
+  RandomMapOptions options;
+  options.rows = 8;
+  options.cols = 8;
+  options.max_risk = 0.04;
+  MapSet set;
+  set.path = "generated";
+  set.maps = generate_random_maps(options, 3, 21);
+  set.source_index = {0, 1, 2};
+  return set;
+}
+
+DatasetOptions small_options(TargetKind target) {
+  DatasetOptions options;
+  options.target = target;
+  options.filter.min_safety = 0.9;
+  options.filter.min_manhattan = 4;
+  options.filter.min_moves = 6;
+  options.threads = 2;
+  options.progress = false;
+  return options;
+}
+
+nlohmann::json read_json(const std::string& path) {
+  std::ifstream in(path);
+  return nlohmann::json::parse(in);
+}
+
+std::string file_bytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return std::string(std::istreambuf_iterator<char>(in), {});
+}
+
+TEST(Dataset, OracleRoundTrip) {
+  const MapSet set = small_set();
+  const std::string dir = temp_dir("oracle");
+  const DatasetSummary summary = write_dataset(set, small_options(TargetKind::oracle), dir);
+  ASSERT_GT(summary.cases, 50u);
+  EXPECT_EQ(summary.unreachable_cap, 32.0f);  // 2 * (8 + 8)
+
+  const NpyArray maps = read_npy(dir + "/maps.npy");
+  const NpyArray cases = read_npy(dir + "/cases.npy");
+  const NpyArray eps = read_npy(dir + "/eps.npy");
+  const NpyArray targets = read_npy(dir + "/targets.npy");
+  EXPECT_EQ(maps.shape, (std::vector<std::size_t>{3, 8, 8}));
+  EXPECT_EQ(cases.shape, (std::vector<std::size_t>{summary.cases, 3}));
+  EXPECT_EQ(eps.shape, (std::vector<std::size_t>{summary.cases}));
+  EXPECT_EQ(targets.shape, (std::vector<std::size_t>{summary.cases, 64}));
+  for (std::size_t i = 0; i < maps.values.size(); ++i) {
+    EXPECT_EQ(maps.values[i], set.maps[i / 64].risk[i % 64]);  // generated maps are float32 already
+  }
+
+  Planner planner;
+  SearchOptions exact;
+  exact.min_safety = 0.9;
+  exact.heuristic = HeuristicKind::bfs;
+  exact.prune = true;
+  for (std::size_t i = 0; i < summary.cases; ++i) {
+    const int m = static_cast<int>(cases.values[3 * i]);
+    const int start = static_cast<int>(cases.values[3 * i + 1]);
+    const int goal = static_cast<int>(cases.values[3 * i + 2]);
+    ASSERT_GE(m, 0);
+    ASSERT_LT(m, 3);
+    EXPECT_FLOAT_EQ(eps.values[i], 0.9f);
+    const RiskMap& map = set.maps[m];
+    const SearchResult truth = planner.plan(map, start, goal, exact);
+    ASSERT_TRUE(truth.found());
+    const double* row = &targets.values[i * 64];
+    EXPECT_EQ(row[start], truth.moves);
+    EXPECT_EQ(row[goal], 0.0);
+    const HeuristicTable oracle = oracle_table(map, start, goal, 0.9);
+    for (int v = 0; v < 64; ++v) {
+      const double expected = std::isinf(oracle.values[v]) ? 32.0 : std::min<double>(oracle.values[v], 31.0);
+      ASSERT_EQ(row[v], expected) << "case " << i << " cell " << v;
+      if (!map.passable(v)) EXPECT_EQ(row[v], 32.0);
+    }
+  }
+
+  const nlohmann::json meta = read_json(dir + "/meta.json");
+  EXPECT_EQ(meta["rows"], 8);
+  EXPECT_EQ(meta["cols"], 8);
+  EXPECT_EQ(meta["target"], "oracle");
+  EXPECT_EQ(meta["unreachable_cap"], 32.0);
+  EXPECT_EQ(meta["cases"], summary.cases);
+  EXPECT_EQ(meta["maps"], 3);
+  EXPECT_EQ(meta["source"], "generated");
+  EXPECT_EQ(meta["split"], "all");
+  std::filesystem::remove_all(dir);
+}
+
+TEST(Dataset, CapClampsFiniteTargets) {
+  DatasetOptions options = small_options(TargetKind::oracle);
+  options.unreachable_cap = 8.0f;  // below most optimal lengths: finite values clamp to 7
+  const std::string dir = temp_dir("cap");
+  write_dataset(small_set(), options, dir);
+  const NpyArray targets = read_npy(dir + "/targets.npy");
+  std::size_t clamped = 0, capped = 0;
+  for (double value : targets.values) {
+    EXPECT_LE(value, 8.0);
+    clamped += value == 7.0;
+    capped += value == 8.0;
+  }
+  EXPECT_GT(clamped, 0u);
+  EXPECT_GT(capped, 0u);
+  EXPECT_EQ(read_json(dir + "/meta.json")["unreachable_cap"], 8.0);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(Dataset, PaperTargetFollowsTheExpertRules) {
+  DatasetOptions options = small_options(TargetKind::paper);
+  options.path_value = 0.5f;
+  const MapSet set = small_set();
+  const std::string dir = temp_dir("paper");
+  const DatasetSummary summary = write_dataset(set, options, dir);
+  const NpyArray cases = read_npy(dir + "/cases.npy");
+  const NpyArray targets = read_npy(dir + "/targets.npy");
+  Planner planner;
+  SearchOptions exact;
+  exact.min_safety = 0.9;
+  exact.heuristic = HeuristicKind::bfs;
+  exact.prune = true;
+  for (std::size_t i = 0; i < summary.cases; ++i) {
+    const RiskMap& map = set.maps[static_cast<int>(cases.values[3 * i])];
+    const int start = static_cast<int>(cases.values[3 * i + 1]);
+    const int goal = static_cast<int>(cases.values[3 * i + 2]);
+    const SearchResult truth = planner.plan(map, start, goal, exact);
+    const HeuristicTable oracle = oracle_table(map, start, goal, 0.9);
+    std::vector<char> on_path(64, 0);
+    for (int v : truth.path) on_path[v] = 1;
+    const double* row = &targets.values[i * 64];
+    for (int v = 0; v < 64; ++v) {
+      const double manhattan = std::abs(map.x_of(v) - map.x_of(goal)) + std::abs(map.y_of(v) - map.y_of(goal));
+      const double expected = v == goal ? 0.0 : on_path[v] ? 0.5 : std::isinf(oracle.values[v]) ? 32.0 : manhattan;
+      ASSERT_EQ(row[v], expected) << "case " << i << " cell " << v;
+    }
+  }
+  EXPECT_EQ(read_json(dir + "/meta.json")["target"], "paper");
+  std::filesystem::remove_all(dir);
+}
+
+TEST(Dataset, SampleIsSeededAndThreadsDoNotChangeTheFiles) {
+  DatasetOptions options = small_options(TargetKind::oracle);
+  options.max_cases = 40;
+  options.seed = 5;
+  const std::string a = temp_dir("a"), b = temp_dir("b"), c = temp_dir("c");
+  options.threads = 1;
+  EXPECT_EQ(write_dataset(small_set(), options, a).cases, 40u);
+  options.threads = 2;
+  write_dataset(small_set(), options, b);
+  options.seed = 6;
+  write_dataset(small_set(), options, c);
+  for (const char* file : {"/cases.npy", "/targets.npy", "/eps.npy", "/maps.npy"}) {
+    EXPECT_EQ(file_bytes(a + file), file_bytes(b + file)) << file;
+  }
+  EXPECT_NE(file_bytes(a + "/cases.npy"), file_bytes(c + "/cases.npy"));
+  for (const auto& dir : {a, b, c}) std::filesystem::remove_all(dir);
+}
+
+struct CommandRun {
+  int status = -1;
+  std::string output;
+};
+
+CommandRun run_riskstar(const std::string& arguments) {
+  const std::string command = std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
+  CommandRun run;
+  FILE* pipe = popen(command.c_str(), "r");
+  if (!pipe) return run;
+  std::array<char, 4096> buffer{};
+  while (std::fgets(buffer.data(), buffer.size(), pipe)) run.output += buffer.data();
+  const int raw = pclose(pipe);
+  run.status = WIFEXITED(raw) ? WEXITSTATUS(raw) : -1;
+  return run;
+}
+
+TEST(DatasetCommand, SeedTestSplitSample) {
+  const std::string maps = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/random.npy";
+  const std::string dir = temp_dir("cli");
+  const CommandRun run = run_riskstar("dataset --maps " + maps + " --split test --cases 100 --seed 3 "
+                                      "--threads 2 --out " + dir);
+  ASSERT_EQ(run.status, 0) << run.output;
+  EXPECT_NE(run.output.find("using 0.90 from the file name"), std::string::npos) << run.output;
+  EXPECT_NE(run.output.find("cases/s"), std::string::npos) << run.output;
+  EXPECT_EQ(read_npy(dir + "/targets.npy").shape, (std::vector<std::size_t>{100, 256}));
+  EXPECT_EQ(read_npy(dir + "/maps.npy").shape[0], 39u);  // the clean test split of random.npy
+  const nlohmann::json meta = read_json(dir + "/meta.json");
+  EXPECT_EQ(meta["split"], "test");
+  EXPECT_EQ(meta["unreachable_cap"], 64.0);
+  EXPECT_EQ(meta["min_safety"], 0.9);
+  std::filesystem::remove_all(dir);
+}
+
+TEST(DatasetCommand, BadInputExitsTwoWithAHint) {
+  const std::string maps = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/random.npy";
+  CommandRun run = run_riskstar("dataset --maps " + maps + " --target best --out " + temp_dir("bad"));
+  EXPECT_EQ(run.status, 2);
+  EXPECT_NE(run.output.find("unknown target 'best'; use oracle or paper"), std::string::npos) << run.output;
+  // A map file whose name gives no eps needs --min-safety.
+  const std::string dir = temp_dir("noeps");
+  std::filesystem::create_directories(dir);
+  std::ofstream(dir + "/city.txt") << "0 0 0\n0 0 0\n0 0 0\n";
+  run = run_riskstar("dataset --maps " + dir + "/city.txt --out " + dir + "/out");
+  EXPECT_EQ(run.status, 2);
+  EXPECT_NE(run.output.find("pass --min-safety"), std::string::npos) << run.output;
+  std::filesystem::remove_all(dir);
+}
+
+}  // namespace
+}  // namespace riskstar

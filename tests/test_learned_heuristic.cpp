@@ -1,0 +1,176 @@
+// LearnedHeuristic: outputs become HeuristicTables the planner can use (values per flat cell, the
+// unreachable threshold, rounding), batches agree with single queries, bad queries and devices are
+// rejected with a clear message.
+#include <cmath>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include <gtest/gtest.h>
+
+#include "engine/errors.h"
+#include "engine/risk_map.h"
+#include "engine/search.h"
+#include "kernels/learned_heuristic.h"
+#include "kernels/transformer_cpu.h"
+
+namespace riskstar {
+namespace {
+
+template <typename Action>
+std::string error_of(Action action) {
+  try {
+    action();
+  } catch (const InputError& error) {
+    return error.what();
+  }
+  ADD_FAILURE() << "no InputError thrown";
+  return "";
+}
+
+TransformerConfig config_for(int rows, int cols) {
+  TransformerConfig config;
+  config.rows = rows;
+  config.cols = cols;
+  config.d_model = 8;
+  config.n_layers = 1;
+  config.n_heads = 2;
+  config.d_ff = 8;
+  config.unreachable_cap = 40.0f;
+  return config;
+}
+
+std::shared_ptr<const TransformerWeights> random_model(int rows, int cols) {
+  return std::make_shared<const TransformerWeights>(random_transformer(config_for(rows, cols), 5));
+}
+
+RiskMap map_with(int rows, int cols, double risk) {
+  RiskMap map;
+  map.rows = rows;
+  map.cols = cols;
+  map.risk.assign(std::size_t(rows) * cols, risk);
+  return map;
+}
+
+const std::vector<RiskMap>& wind_maps() {
+  static const auto maps = load_maps(std::string(RISKSTAR_SOURCE_DIR) + "/tests/data/seed-maps/wind.npy");
+  return maps;
+}
+
+TEST(LearnedHeuristic, TableFromOutputsKeepsValuesAndMarksUnreachableAtCapMinusHalf) {
+  const auto config = config_for(1, 3);
+  const float outputs[] = {2.4f, 39.6f, 12.0f};
+  const auto table = LearnedHeuristic::table_from_outputs(config, outputs);
+  EXPECT_EQ(table.values, (std::vector<float>{2.4f, 39.6f, 12.0f}));
+  EXPECT_FLOAT_EQ(table.unreachable, 39.5f);
+  EXPECT_FALSE(table.round_up);    // round to nearest
+  EXPECT_FALSE(table.consistent);  // never assumed for a network
+}
+
+TEST(LearnedHeuristic, TableHoldsTheModelOutputsOfTheQuery) {
+  const auto weights = random_model(16, 16);
+  LearnedHeuristic heuristic(weights, "cpu", 1);
+  const RiskMap& map = wind_maps().at(3);
+  const auto table = heuristic.table(map, 17, 200);
+  std::vector<float> risk(map.risk.begin(), map.risk.end());
+  std::vector<float> expected(256);
+  const int start = 17;
+  const int goal = 200;
+  CpuTransformer(*weights).forward(risk.data(), &start, &goal, 1, expected.data());
+  EXPECT_EQ(table.values, expected);
+  EXPECT_FLOAT_EQ(table.unreachable, 39.5f);
+}
+
+TEST(LearnedHeuristic, BatchEqualsSingleQueries) {
+  const auto weights = random_model(16, 16);
+  LearnedHeuristic heuristic(weights, "cpu", 2);
+  const std::vector<const RiskMap*> maps = {&wind_maps()[0], &wind_maps()[1], &wind_maps()[0]};
+  const std::vector<int> starts = {0, 100, 255};
+  const std::vector<int> goals = {255, 3, 0};
+  const auto tables = heuristic.tables(maps, starts, goals);
+  ASSERT_EQ(tables.size(), 3u);
+  for (int i = 0; i < 3; ++i) {
+    const auto single = heuristic.table(*maps[i], starts[i], goals[i]);
+    ASSERT_EQ(single.values.size(), tables[i].values.size());
+    for (std::size_t t = 0; t < single.values.size(); ++t)
+      EXPECT_NEAR(tables[i].values[t], single.values[t], 1e-5 * (1 + std::abs(single.values[t])));
+  }
+  // Different queries on one map get different tables (start and goal reach the network).
+  EXPECT_NE(tables[0].values, tables[2].values);
+}
+
+TEST(LearnedHeuristic, RejectsAMapOfAnotherSizeAndCellsOffTheGrid) {
+  LearnedHeuristic heuristic(random_model(4, 5), "cpu", 1);
+  const auto map = map_with(8, 8, 0.0);
+  auto message = error_of([&] { heuristic.table(map, 0, 1); });
+  EXPECT_NE(message.find("is 8 x 8 but the model was trained for 4 x 5 maps"), std::string::npos)
+      << message;
+  const auto small = map_with(4, 5, 0.0);
+  message = error_of([&] { heuristic.table(small, 0, 20); });
+  EXPECT_NE(message.find("names cell 20, outside the 4 x 5 grid"), std::string::npos) << message;
+  const std::vector<const RiskMap*> maps = {&small};
+  const std::vector<int> two = {0, 1};
+  message = error_of([&] { heuristic.tables(maps, two, two); });
+  EXPECT_NE(message.find("1 maps, 2 starts and 2 goals"), std::string::npos) << message;
+}
+
+TEST(LearnedHeuristic, DeviceChoice) {
+  const auto weights = random_model(4, 5);
+  EXPECT_STREQ(make_inference_backend(weights, "cpu", 1)->device(), "cpu");
+  EXPECT_EQ(make_inference_backend(weights, "cpu", 3)->description(), "cpu (Eigen, 3 threads)");
+  EXPECT_NE(error_of([&] { make_inference_backend(weights, "tpu", 1); })
+                .find("unknown inference device \"tpu\": use cpu, cuda or auto"),
+            std::string::npos);
+  // auto runs somewhere: on the GPU when one is usable, else on the CPU.
+  const std::string automatic = make_inference_backend(weights, "auto", 1)->device();
+  EXPECT_TRUE(automatic == "cpu" || automatic == "cuda") << automatic;
+#if !defined(RISKSTAR_HAVE_CUDA)
+  EXPECT_EQ(automatic, "cpu");
+  EXPECT_NE(error_of([&] { make_inference_backend(weights, "cuda", 1); }).find("built without CUDA"),
+            std::string::npos);
+#endif
+}
+
+// A model whose head ignores its input and outputs fixed values: head.weight 0, head.bias = the
+// table we want. Its tables must reach the planner cell by cell.
+std::shared_ptr<const TransformerWeights> constant_model(const std::vector<float>& outputs) {
+  auto weights = random_transformer(config_for(16, 16), 9);
+  auto& head = weights.tensors.at("head.weight").values;
+  std::fill(head.begin(), head.end(), 0.0f);
+  weights.tensors.at("head.bias").values = outputs;
+  return std::make_shared<const TransformerWeights>(std::move(weights));
+}
+
+TEST(LearnedHeuristic, PlannerFindsTheOptimalPathWithAManhattanTableFromTheModel) {
+  const RiskMap& map = wind_maps().at(0);
+  int start = -1;
+  int goal = -1;
+  for (int cell = 0; cell < map.cells() && start < 0; ++cell)
+    if (map.passable(cell)) start = cell;
+  for (int cell = map.cells() - 1; cell >= 0 && goal < 0; --cell)
+    if (map.passable(cell)) goal = cell;
+  std::vector<float> manhattan(map.cells());
+  for (int cell = 0; cell < map.cells(); ++cell)
+    manhattan[cell] = float(std::abs(map.x_of(cell) - map.x_of(goal)) +
+                            std::abs(map.y_of(cell) - map.y_of(goal)));
+  LearnedHeuristic heuristic(constant_model(manhattan), "cpu", 1);
+  const auto table = heuristic.table(map, start, goal);
+  for (int cell = 0; cell < map.cells(); ++cell) ASSERT_NEAR(table.values[cell], manhattan[cell], 1e-5);
+
+  SearchOptions options;
+  options.min_safety = 0.5;
+  options.heuristic = HeuristicKind::manhattan;
+  Planner planner;
+  const auto exact = planner.plan(map, start, goal, options);
+  const auto learned = planner.plan(map, start, goal, options, table);
+  ASSERT_EQ(learned.status, exact.status);
+  EXPECT_EQ(learned.moves, exact.moves);
+
+  // Every output at the cap: no cell can reach the goal, so there is no path.
+  LearnedHeuristic capped(constant_model(std::vector<float>(map.cells(), 40.0f)), "cpu", 1);
+  const auto blocked = planner.plan(map, start, goal, options, capped.table(map, start, goal));
+  EXPECT_FALSE(blocked.found());
+}
+
+}  // namespace
+}  // namespace riskstar

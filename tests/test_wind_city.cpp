@@ -1,0 +1,150 @@
+// City layouts for the wind simulator (generator, MovingAI / PGM / text loaders) and `riskstar wind`.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstdio>
+#include <cstdlib>
+#include <filesystem>
+#include <fstream>
+#include <iterator>
+#include <string>
+
+#include "engine/city_layout.h"
+#include "engine/errors.h"
+#include "engine/npy.h"
+
+namespace riskstar {
+namespace {
+
+std::string temp_path(const std::string& name) {
+  return (std::filesystem::temp_directory_path() / ("riskstar_wind_" + name)).string();
+}
+
+std::string write_file(const std::string& name, const std::string& content) {
+  const std::string path = temp_path(name);
+  std::ofstream(path, std::ios::binary) << content;
+  return path;
+}
+
+std::string error_of(const std::string& path) {
+  try {
+    load_city_layout(path);
+  } catch (const InputError& error) {
+    return error.what();
+  }
+  return "";
+}
+
+TEST(CityLayout, GeneratorIsSeededAndCoversWhatItIsAskedTo) {
+  const CityLayout a = generate_city(7, 16, 16), b = generate_city(7, 16, 16), c = generate_city(8, 16, 16);
+  EXPECT_EQ(a.height, b.height);
+  EXPECT_NE(a.height, c.height);
+  CityOptions options;
+  int covered = 0;
+  for (double h : a.height) {
+    if (h > 0.0) {
+      ++covered;
+      EXPECT_GE(h, options.min_height);
+    }
+  }
+  EXPECT_NEAR(covered / 256.0, options.footprint_coverage, 2.0 / 256);
+  // Heights vary between buildings (log-normal), so the assessment height changes what is solid.
+  int solid_low = 0, solid_high = 0;
+  for (int cell = 0; cell < a.cells(); ++cell) {
+    solid_low += a.solid_at(cell, 10.0);
+    solid_high += a.solid_at(cell, 40.0);
+  }
+  EXPECT_GT(solid_low, solid_high);
+  EXPECT_THROW(generate_city(1, 0, 5), InputError);
+}
+
+TEST(CityLayout, LoadsMovingAiMaps) {
+  const std::string path = write_file("city.map", "type octile\nheight 2\nwidth 4\nmap\n.@T.\nGOWS\n");
+  const CityLayout city = load_city_layout(path);
+  ASSERT_EQ(city.rows, 2);
+  ASSERT_EQ(city.cols, 4);
+  EXPECT_EQ(city.at(0, 0), 0.0);
+  EXPECT_TRUE(std::isinf(city.at(0, 1)));
+  EXPECT_EQ(city.at(0, 2), LayoutFileOptions{}.tree_height);
+  EXPECT_TRUE(std::isinf(city.at(1, 1)));
+  EXPECT_EQ(city.at(1, 2), 0.0);  // water is open air for a drone
+  const std::string bad = write_file("bad.map", "type octile\nheight 1\nwidth 3\nmap\n.X.\n");
+  EXPECT_NE(error_of(bad).find("unknown terrain 'X'"), std::string::npos) << error_of(bad);
+  const std::string short_map = write_file("short.map", "type octile\nheight 3\nwidth 2\nmap\n..\n..\n");
+  EXPECT_NE(error_of(short_map).find("header says 3"), std::string::npos) << error_of(short_map);
+}
+
+TEST(CityLayout, LoadsAsciiAndBinaryPgm) {
+  const std::string ascii = write_file("city.pgm", "P2\n# heights\n3 2\n255\n0 10 20\n30 40 255\n");
+  const CityLayout a = load_city_layout(ascii);
+  ASSERT_EQ(a.rows, 2);
+  ASSERT_EQ(a.cols, 3);
+  EXPECT_EQ(a.at(0, 1), 10.0);
+  EXPECT_EQ(a.at(1, 2), 255.0);
+  std::string binary = "P5\n3 2\n255\n";
+  for (unsigned char v : {0, 10, 20, 30, 40, 255}) binary.push_back(static_cast<char>(v));
+  const CityLayout b = load_city_layout(write_file("city_bin.pgm", binary));
+  EXPECT_EQ(a.height, b.height);
+  LayoutFileOptions half;
+  half.pgm_metres_per_level = 0.5;
+  EXPECT_EQ(load_city_layout(ascii, half).at(1, 0), 15.0);
+  const std::string truncated = write_file("trunc.pgm", "P5\n3 2\n255\n\x01\x02");
+  EXPECT_NE(error_of(truncated).find("truncated"), std::string::npos) << error_of(truncated);
+}
+
+TEST(CityLayout, LoadsTextGridsAndRoundTrips) {
+  const std::string path = write_file("city.txt", "# metres\n0, 12.5, 0\n40 0 inf\n");
+  const CityLayout city = load_city_layout(path);
+  ASSERT_EQ(city.rows, 2);
+  EXPECT_EQ(city.at(0, 1), 12.5);
+  EXPECT_TRUE(std::isinf(city.at(1, 2)));
+  const std::string copy = temp_path("copy.txt");
+  save_city_layout(copy, city);
+  EXPECT_EQ(load_city_layout(copy).height, city.height);
+  const std::string ragged = write_file("ragged.txt", "0 1 2\n3 4\n");
+  EXPECT_NE(error_of(ragged).find("has 2 values, the first row has 3"), std::string::npos) << error_of(ragged);
+  const std::string negative = write_file("negative.txt", "0 -3\n");
+  EXPECT_NE(error_of(negative).find("must be >= 0"), std::string::npos) << error_of(negative);
+  EXPECT_NE(error_of(temp_path("does_not_exist.txt")).find("cannot open"), std::string::npos);
+}
+
+// Runs the binary; returns its exit status and fills `stderr_text`.
+int run_riskstar(const std::string& arguments, std::string& stderr_text) {
+  const std::string log = temp_path("cli_stderr.txt");
+  const std::string command = std::string(RISKSTAR_BINARY) + " " + arguments + " 2> " + log;
+  const int status = std::system(command.c_str());
+  std::ifstream in(log);
+  stderr_text.assign(std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>());
+  return WIFEXITED(status) ? WEXITSTATUS(status) : -1;
+}
+
+TEST(WindCommand, WritesAStackOfMapsWithProgress) {
+  const std::string out = temp_path("cli_maps.npy");
+  std::string err;
+  ASSERT_EQ(run_riskstar("wind --random-city 3 --size 5,6 --speed 6 --height 25 --count 2 --threads 2 "
+                         "--nodes-per-cell 4 --out " + out, err), 0) << err;
+  const NpyArray maps = read_npy(out);
+  ASSERT_EQ(maps.shape, (std::vector<std::size_t>{2, 5, 6}));
+  for (double r : maps.values) {
+    EXPECT_GE(r, 0.0);
+    EXPECT_LE(r, 1.0);
+  }
+  EXPECT_NE(err.find("wind: 2/2 maps"), std::string::npos) << err;
+}
+
+TEST(WindCommand, BadInputExitsTwoWithAClearMessage) {
+  std::string err;
+  EXPECT_EQ(run_riskstar("wind --layout " + temp_path("missing.map") + " --speed 5 --height 30 --out " +
+                         temp_path("x.npy"), err), 2);
+  EXPECT_NE(err.find("cannot open the layout file"), std::string::npos) << err;
+  const std::string layout = write_file("cli.txt", "0 0\n0 50\n");
+  EXPECT_EQ(run_riskstar("wind --layout " + layout + " --count 3 --speed 5 --height 30 --out " + temp_path("x.npy"), err), 2);
+  EXPECT_NE(err.find("needs --random-city"), std::string::npos) << err;
+  EXPECT_EQ(run_riskstar("wind --random-city 1 --speed 5 --height 0.5 --out " + temp_path("x.npy"), err), 2);
+  EXPECT_NE(err.find("roughness length"), std::string::npos) << err;
+  EXPECT_EQ(run_riskstar("wind --speed 5 --height 30 --out " + temp_path("x.npy"), err), 2);
+  EXPECT_NE(err.find("--layout FILE or --random-city SEED"), std::string::npos) << err;
+}
+
+}  // namespace
+}  // namespace riskstar

@@ -1,0 +1,133 @@
+// `riskstar eval`: every listed heuristic on one seeded sample of the seed's cases, as the
+// paper's table in Markdown (and JSON with --json).
+#include <algorithm>
+#include <cstdio>
+#include <fstream>
+#include <memory>
+#include <string>
+
+#include "engine/errors.h"
+#include "engine/evaluate.h"
+#include "kernels/learned_heuristic.h"
+#include "tools/command.h"
+#include "tools/learned_provider.h"
+
+namespace riskstar {
+namespace {
+
+struct EvalArgs {
+  std::string maps;
+  std::string split;
+  double min_safety = 0.0;
+  std::size_t cases = 0;
+  std::uint64_t seed = 0;
+  std::string heuristics;
+  bool paper_mode = false;
+  std::string weights;
+  std::string device = "auto";
+  int threads = 1;
+  int batch = 256;
+  float expert_path_value = 0.0f;
+  CaseFilter filter;
+  bool quiet = false;
+  std::string json;
+};
+
+// "learned": the exported model behind --weights on --device, one model object per worker (the
+// weights are loaded once and shared), `batch` queries per inference call.
+HeuristicResolver learned_resolver(const EvalArgs& args) {
+  auto weights = std::make_shared<std::shared_ptr<const TransformerWeights>>();
+  return [&args, weights](const std::string& name, HeuristicSpec& spec) {
+    if (name != "learned") return false;
+    if (args.weights.empty()) {
+      throw InputError("heuristic learned needs --weights FILE.safetensors (an exported model)");
+    }
+    if (!*weights) {
+      *weights = std::make_shared<const TransformerWeights>(load_transformer(args.weights));
+    }
+    spec.kind = HeuristicKind::table;
+    spec.batch_size = args.batch;
+    const auto shared = *weights;
+    const std::string device = args.device;
+    spec.make_provider = [shared, device]() -> TableProvider {
+      auto model = std::make_shared<LearnedHeuristic>(shared, device, 1);
+      std::fprintf(stderr, "eval: learned heuristic on %s\n", model->backend().description().c_str());
+      TableProvider tables = learned_table_provider(*model);
+      return [model, tables](std::span<const BatchQuery> batch, std::vector<HeuristicTable>& out) {
+        tables(batch, out);
+      };
+    };
+    return true;
+  };
+}
+
+void run_eval(const EvalArgs& args) {
+  EvalOptions options;
+  options.filter = args.filter;
+  options.filter.min_safety = args.min_safety;
+  options.max_cases = args.cases;
+  options.seed = args.seed;
+  options.paper_mode = args.paper_mode;
+  options.threads = args.threads;
+  options.expert_path_value = args.expert_path_value;
+  options.progress = !args.quiet;
+  const std::vector<std::string> names = parse_heuristic_list(args.heuristics);
+  if (!args.weights.empty() && std::find(names.begin(), names.end(), "learned") == names.end()) {
+    throw InputError("--weights is given but --heuristics does not list learned");
+  }
+  const HeuristicResolver learned = learned_resolver(args);
+  for (const std::string& name : names) resolve_heuristic(name, options, learned);  // fail early
+  const MapSet set = load_map_set(args.maps, args.split);
+  const EvalReport report = evaluate(set, names, options, learned);
+  std::printf("%s: split %s, eps %g, %zu of %zu qualifying cases (seed %llu), exact optimum %.2f "
+              "moves on average\n\n",
+              report.maps.c_str(), report.split.c_str(), report.min_safety, report.cases,
+              report.qualifying_cases, static_cast<unsigned long long>(args.seed),
+              report.mean_optimal_moves);
+  std::printf("%s", format_markdown(report).c_str());
+  if (!args.json.empty()) {
+    std::ofstream out(args.json);
+    out << format_json(report);
+    if (!out) throw InputError(args.json + ": cannot write the JSON report");
+  }
+}
+
+const bool registered = register_command([](CLI::App& root) {
+  auto args = std::make_shared<EvalArgs>();
+  CLI::App* command = root.add_subcommand(
+      "eval", "Compare heuristics on the seed's cases: expanded, time, moves, optimal and win rates");
+  command->add_option("--maps", args->maps, "Risk maps (.npy stack or text)")->required();
+  command->add_option("--split", args->split,
+                      "Keep the maps of this split (train, val, test) per <stem>-split.txt");
+  command->add_option("--min-safety", args->min_safety, "eps of every case (the seed: random 0.9, wind 0.8)")
+      ->required()->check(CLI::Range(0.0, 1.0));
+  command->add_option("--cases", args->cases, "A seeded sample of N cases (default: all)");
+  command->add_option("--seed", args->seed, "Seed of the sample")->capture_default_str();
+  command->add_option("--heuristics", args->heuristics,
+                      "Comma-separated: zero, manhattan, bfs, bfs+prune, paper-expert, oracle, learned")
+      ->required();
+  command->add_flag("--paper-mode", args->paper_mode,
+                    "Search with the seed's rules (3-decimal safety, strict eps, FIFO ties)");
+  command->add_option("--weights", args->weights, "Model weights (.safetensors) for learned");
+  command->add_option("--device", args->device, "learned: cpu, cuda or auto")->capture_default_str();
+  command->add_option("--batch", args->batch, "learned: queries per inference call")
+      ->capture_default_str()->check(CLI::PositiveNumber);
+  command->add_option("--threads", args->threads,
+                      "Worker threads over cases (1 keeps timings comparable)")->capture_default_str();
+  command->add_option("--expert-path-value", args->expert_path_value,
+                      "paper-expert: value of the optimal path's cells (the seed: 0 or 0.5)")
+      ->capture_default_str();
+  command->add_option("--max-endpoint-risk", args->filter.max_endpoint_risk,
+                      "Start and goal risk at most this")->capture_default_str();
+  command->add_option("--min-manhattan", args->filter.min_manhattan,
+                      "Start-goal Manhattan distance at least this")->capture_default_str();
+  command->add_option("--min-moves", args->filter.min_moves,
+                      "Optimal path of at least this many moves (the seed: more than 16)")
+      ->capture_default_str();
+  command->add_flag("--quiet", args->quiet, "No progress lines");
+  command->add_option("--json", args->json, "Also write the rows as a JSON list to this file");
+  command->callback([args] { run_eval(*args); });
+});
+
+}  // namespace
+}  // namespace riskstar
