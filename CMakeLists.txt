@@ -21,6 +21,9 @@ endif()
 option(RISKSTAR_CUDA "Build the CUDA inference kernels" ${_cuda_default})
 option(RISKSTAR_SANITIZE "Build with AddressSanitizer and UndefinedBehaviorSanitizer" OFF)
 option(RISKSTAR_BENCH "Build the Google Benchmark suites" ON)
+# Eigen's GEMMs run 4-5x faster with the host's vector units (AVX2/AVX-512) than with the SSE2 baseline
+# (docs/inference.md); turn off to build binaries for other machines.
+option(RISKSTAR_NATIVE "Optimise host code for this machine (-march=native)" ON)
 
 if(RISKSTAR_CUDA)
   if(NOT DEFINED CMAKE_CUDA_ARCHITECTURES)
@@ -41,6 +44,10 @@ set(RISKSTAR_WARNINGS -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-c
 if(RISKSTAR_SANITIZE)
   add_compile_options(-fsanitize=address,undefined -fno-omit-frame-pointer -fno-sanitize-recover=undefined)
   add_link_options(-fsanitize=address,undefined)
+endif()
+
+if(RISKSTAR_NATIVE)
+  add_compile_options($<$<COMPILE_LANGUAGE:CXX>:-march=native>)
 endif()
 
 find_package(Threads REQUIRED)

@@ -37,8 +37,7 @@ class GridNeighbours {
 // Scratch space for the breadth-first and Dijkstra passes (reused between queries).
 struct HeuristicWorkspace {
   std::vector<int> queue;
-  std::vector<int> heap;           // cells, a max-heap on reach (each cell at most once)
-  std::vector<int> heap_position;  // per cell: its slot in `heap`, -1 if not in it
+  std::vector<int> heap_position;  // per cell scratch (queued flags of the pruning pass)
 };
 
 // Fills `h` (one int per cell) for zero, manhattan or bfs towards `goal`.
@@ -51,9 +50,10 @@ void bfs_distance_to_goal(const RiskMap& map, int goal, const GridNeighbours& ne
 
 // reach[v] = the largest product of S over the cells after v up to and including the goal, over
 // all paths from v (1 at the goal, 0 where the goal cannot be reached): a label at v with safety s
-// can still arrive with at least eps only if s * reach[v] >= eps. One backward max-product Dijkstra.
-// With `floor` > 0 the pass stops once every cell left has reach < floor; those cells keep a value
-// below floor (enough for pruning with eps = floor, since no label has safety above 1).
+// can still arrive with at least eps only if s * reach[v] >= eps. One backward max-product pass.
+// With `floor` > 0, cells whose reach is below floor are not propagated further and may keep a
+// value below their true one, still below floor (enough for pruning with eps = floor, since no
+// label has safety above 1).
 void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
                         HeuristicWorkspace& workspace, std::vector<double>& reach, double floor = 0.0);
 

@@ -26,6 +26,6 @@ if(RISKSTAR_PYTHON AND PY_TEST_SCRIPTS)
       COMMAND ${RISKSTAR_PYTHON} -m pytest -q -x ${script}
       WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
     set_tests_properties(python.${name} PROPERTIES TIMEOUT 1800
-      ENVIRONMENT "RISKSTAR_BINARY=$<TARGET_FILE:riskstar>;PYTHONPATH=${PROJECT_SOURCE_DIR}/tools")
+      ENVIRONMENT "RISKSTAR_BINARY=$<TARGET_FILE:riskstar>;PYTHONPATH=${PROJECT_SOURCE_DIR}/tools/train:${PROJECT_SOURCE_DIR}/tests/python")
   endforeach()
 endif()
