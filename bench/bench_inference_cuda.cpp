@@ -124,8 +124,7 @@ void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision p
   if (gpu_missing(state)) return;
   const int batch = static_cast<int>(state.range(0));
   CudaTransformer& model = bench_model(preset, precision);
-  model.set_l2_prefetch(true);
-  const int T = model.config().tokens();
+  model.set_l2_prefetch(false);
   const HostQueries q = make_queries(model.config(), batch, 2);
   cuda::DeviceBuffer<float> risk(q.risk.size()), out(q.risk.size());
   cuda::DeviceBuffer<int> start(batch), goal(batch);
@@ -150,7 +149,6 @@ void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision p
   CUDA_CHECK(cudaEventDestroy(begin));
   CUDA_CHECK(cudaEventDestroy(end));
   set_model_counters(state, model, batch);
-  (void)T;
 }
 
 // The card's device-memory bandwidth as a large copy sees it (bytes read + bytes written).
@@ -181,9 +179,9 @@ bool register_all() {
   for (const char* preset : kPresets) {
     for (CudaPrecision precision : {CudaPrecision::bf16, CudaPrecision::f32}) {
       const std::string tag = std::string(preset) + "/" + cuda_precision_name(precision);
-      for (bool l2_prefetch : {true, false}) {
+      for (bool l2_prefetch : {false, true}) {
         benchmark::RegisterBenchmark(
-            ("latency_e2e/" + tag + (l2_prefetch ? "" : "/no_l2_prefetch")).c_str(),
+            ("latency_e2e/" + tag + (l2_prefetch ? "/l2_prefetch" : "")).c_str(),
             BM_LatencyEndToEnd, std::string(preset), precision, l2_prefetch)
             ->UseManualTime()
             ->Unit(benchmark::kMicrosecond)

@@ -82,16 +82,24 @@ def graph_replay(fn):
     return graph.replay
 
 
+def benchmark_key(name):
+    """Google Benchmark appends /min_time:..., /manual_time to registered names: drop them."""
+    return "/".join(part for part in name.split("/") if not part.startswith(("min_time:", "manual_time")))
+
+
+def seconds(entry):
+    scale = {"ns": 1e-9, "us": 1e-6, "ms": 1e-3, "s": 1.0}[entry.get("time_unit", "ns")]
+    return entry["real_time"] * scale
+
+
 def ours(cuda_results, preset, precision, batch):
-    name = f"device/{preset}/{precision}/{batch}"
-    entry = cuda_results.get(name) or cuda_results.get(name + "/manual_time")
-    return entry["real_time"] * 1e-6 if entry else None
+    entry = cuda_results.get(f"device/{preset}/{precision}/{batch}")
+    return seconds(entry) if entry else None
 
 
 def ours_e2e(cuda_results, preset, precision):
-    name = f"latency_e2e/{preset}/{precision}"
-    entry = cuda_results.get(name) or cuda_results.get(name + "/manual_time")
-    return entry["real_time"] * 1e-6 if entry else None
+    entry = cuda_results.get(f"latency_e2e/{preset}/{precision}")
+    return seconds(entry) if entry else None
 
 
 def main():
@@ -110,7 +118,8 @@ def main():
     if args.cuda_json and os.path.exists(args.cuda_json):
         with open(args.cuda_json) as f:
             for b in json.load(f)["benchmarks"]:
-                cuda_results[b["name"]] = b
+                if b.get("run_type", "iteration") == "iteration":
+                    cuda_results[benchmark_key(b["name"])] = b
     compile_set = {tuple(s.split(":")) for s in args.compile.split(",") if s}
 
     card = torch.cuda.get_device_name()

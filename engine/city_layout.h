@@ -29,7 +29,7 @@ inline constexpr double kUnboundedHeight = std::numeric_limits<double>::infinity
 // `footprint_coverage` of the cells, one log-normal height per building. The defaults are tuned so
 // that at a 30 m assessment height about 4.6% of the cells are solid, as in the seed's wind maps.
 struct CityOptions {
-  double footprint_coverage = 0.16;  // fraction of cells under a roof of any height
+  double footprint_coverage = 0.18;  // fraction of cells under a roof of any height
   int min_side = 1;                  // footprint sides in cells, drawn uniformly in [min, max]
   int max_side = 3;
   double median_height = 20.0;       // metres

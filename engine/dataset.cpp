@@ -38,8 +38,13 @@ std::string file_stem(const std::string& path) {
 // A .npy v1.0 header for a C-order little-endian float32 array of `shape`, padded to 64 bytes as
 // numpy writes it (engine/npy.cpp keeps its own writer file-local; this one serves streaming).
 std::string npy_float32_header(const std::vector<std::size_t>& shape) {
+  // Python's tuple repr: "(7,)" for one dimension, "(7, 256)" for more.
   std::string dims;
-  for (std::size_t i = 0; i < shape.size(); ++i) dims += std::to_string(shape[i]) + (shape.size() == 1 || i + 1 < shape.size() ? "," : "");
+  for (std::size_t i = 0; i < shape.size(); ++i) {
+    if (i > 0) dims += ", ";
+    dims += std::to_string(shape[i]);
+  }
+  if (shape.size() == 1) dims += ",";
   std::string dict = "{'descr': '<f4', 'fortran_order': False, 'shape': (" + dims + "), }";
   const std::size_t unpadded = 10 + dict.size() + 1;
   dict.append((64 - unpadded % 64) % 64, ' ');

@@ -2,6 +2,7 @@
 // per-heuristic summary as Markdown and JSON.
 #include "engine/evaluate.h"
 
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cmath>
@@ -25,7 +26,8 @@ double microseconds_since(Clock::time_point start) {
   return std::chrono::duration<double, std::micro>(Clock::now() - start).count();
 }
 
-constexpr const char* kBuiltinNames = "zero, manhattan, bfs, bfs+prune, paper-expert, oracle";
+constexpr const char* kBuiltinNames =
+    "zero, manhattan, bfs, bfs+prune, paper-expert, oracle, oracle+prune";
 
 SearchOptions exact_options(const CaseFilter& filter) {
   SearchOptions exact;
@@ -128,8 +130,11 @@ HeuristicSpec resolve_heuristic(const std::string& name, const EvalOptions& opti
   } else if (name == "bfs+prune") {
     spec.kind = HeuristicKind::bfs;
     spec.prune = true;
-  } else if (name == "oracle") {
+  } else if (name == "oracle" || name == "oracle+prune") {
+    // The oracle's h is for the best safety reachable at a cell; pruning also drops the labels
+    // that arrive with too little safety to finish, which the table alone cannot tell apart.
     spec.kind = HeuristicKind::table;
+    spec.prune = name == "oracle+prune";
     spec.make_provider = make_oracle_provider;
   } else if (name == "paper-expert") {
     spec.kind = HeuristicKind::table;
@@ -175,8 +180,12 @@ EvalReport evaluate(const MapSet& set, const std::vector<std::string>& names,
   }
 
   const std::size_t count = cases.size();
-  constexpr int kChunk = 256;
-  const int chunks = static_cast<int>((count + kChunk - 1) / kChunk);
+  // Cases go to workers in chunks; a chunk holds at least one whole batch of every provider.
+  std::size_t chunk_size = 256;
+  for (const HeuristicSpec& spec : specs) {
+    chunk_size = std::max(chunk_size, static_cast<std::size_t>(std::max(1, spec.batch_size)));
+  }
+  const int chunks = static_cast<int>((count + chunk_size - 1) / chunk_size);
   const int workers = resolve_threads(options.threads, chunks);
   std::vector<int> exact_moves(count, -1);
   std::vector<std::vector<Run>> runs(specs.size(), std::vector<Run>(count));
@@ -194,8 +203,8 @@ EvalReport evaluate(const MapSet& set, const std::vector<std::string>& names,
   std::mutex report_mutex;
   parallel_for(chunks, workers, [&](int chunk, int worker) {
     Planner& planner = planners[worker];
-    const std::size_t begin = static_cast<std::size_t>(chunk) * kChunk;
-    const std::size_t end = std::min(count, begin + kChunk);
+    const std::size_t begin = static_cast<std::size_t>(chunk) * chunk_size;
+    const std::size_t end = std::min(count, begin + chunk_size);
     auto query_options = [&](const HeuristicSpec& spec) {
       SearchOptions query = exact;
       query.heuristic = spec.kind == HeuristicKind::table ? HeuristicKind::zero : spec.kind;

@@ -39,7 +39,8 @@ struct EvalOptions {
   bool progress = false;
 };
 
-// Maps a heuristic name to its spec: zero, manhattan, bfs, bfs+prune, paper-expert, oracle.
+// Maps a heuristic name to its spec: zero, manhattan, bfs, bfs+prune, paper-expert, oracle,
+// oracle+prune.
 // Other names (e.g. "learned") are resolved by `extra` when given (it returns false for names it
 // does not know). Throws InputError naming the unknown heuristic and the valid ones.
 using HeuristicResolver = std::function<bool(const std::string& name, HeuristicSpec& spec)>;
@@ -80,7 +81,8 @@ struct EvalReport {
 
 // Runs every heuristic of `names` on the cases of `set`. Each case is answered exactly first
 // (ASD A* with bfs and pruning); manhattan runs too when not listed, as the win-rate baseline.
-// Heuristics run case by case, interleaved, so load changes hit all of them alike.
+// Searches run case by case, all heuristics interleaved, so load changes hit them alike; tables
+// are made per chunk of cases (at least 256, at least one batch) just before its searches.
 EvalReport evaluate(const MapSet& set, const std::vector<std::string>& names,
                     const EvalOptions& options, const HeuristicResolver& extra = {});
 

@@ -135,16 +135,16 @@ __attribute__((target_clones("avx512f", "avx2", "default"))) void collide(float*
       // Guo forcing: (1 - omega/2) w_q [3 (c - u) + 9 (c.u) c] . F
       const float pre = 1.0f - 0.5f * omega;
       const float uf = ux * fx + uy * fy;
-      const float cf5 = fx + fy, cu5 = ux + uy, cf6 = fy - fx, cu6 = uy - ux;
+      const float cf5 = fx + fy, du5 = ux + uy, cf6 = fy - fx, du6 = uy - ux;
       s0 += pre * (4.0f / 9) * (-3.0f * uf);
       s1 += pre * (1.0f / 9) * (3.0f * (fx - uf) + 9.0f * ux * fx);
       s3 += pre * (1.0f / 9) * (3.0f * (-fx - uf) + 9.0f * ux * fx);
       s2 += pre * (1.0f / 9) * (3.0f * (fy - uf) + 9.0f * uy * fy);
       s4 += pre * (1.0f / 9) * (3.0f * (-fy - uf) + 9.0f * uy * fy);
-      s5 += pre * (1.0f / 36) * (3.0f * (cf5 - uf) + 9.0f * cu5 * cf5);
-      s7 += pre * (1.0f / 36) * (3.0f * (-cf5 - uf) + 9.0f * cu5 * cf5);
-      s6 += pre * (1.0f / 36) * (3.0f * (cf6 - uf) + 9.0f * cu6 * cf6);
-      s8 += pre * (1.0f / 36) * (3.0f * (-cf6 - uf) + 9.0f * cu6 * cf6);
+      s5 += pre * (1.0f / 36) * (3.0f * (cf5 - uf) + 9.0f * du5 * cf5);
+      s7 += pre * (1.0f / 36) * (3.0f * (-cf5 - uf) + 9.0f * du5 * cf5);
+      s6 += pre * (1.0f / 36) * (3.0f * (cf6 - uf) + 9.0f * du6 * cf6);
+      s8 += pre * (1.0f / 36) * (3.0f * (-cf6 - uf) + 9.0f * du6 * cf6);
     }
     // Solid nodes stay at rest (deviation 0), so anything read from them by mistake is harmless.
     const float keep_node = fluid[j];

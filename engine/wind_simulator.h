@@ -22,8 +22,8 @@ struct RiskThresholds {
   double gust_peak_factor = 3.0;        // peak factor of a gust over the mean (wind-engineering ~3-3.5)
   double gust_ratio_scale = 1.0;        // gust / max airspeed where R_gust = 1 - 1/e
   double gust_exponent = 12.0;          // steepness of the gust hazard
-  double turbulence_ratio_scale = 0.15; // rms velocity fluctuation / max airspeed where R_turb = 1 - 1/e
-  double turbulence_exponent = 3.0;
+  double turbulence_ratio_scale = 0.2;  // rms velocity fluctuation / max airspeed where R_turb = 1 - 1/e
+  double turbulence_exponent = 2.0;
   double max_open_risk = 0.999;         // open cells stay below 1: R = 1 means a building
 };
 

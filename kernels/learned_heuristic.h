@@ -29,7 +29,8 @@ class InferenceBackend {
   virtual std::string description() const = 0;
 };
 
-// The Eigen forward pass; `threads` <= 0 means one per hardware thread.
+// The Eigen forward pass; `threads` <= 0 means one per hardware thread. This backend (unlike the
+// interface's promise) also allows concurrent forward calls: each call has its own scratch.
 std::unique_ptr<InferenceBackend> make_cpu_backend(std::shared_ptr<const TransformerWeights> weights,
                                                    int threads);
 
@@ -62,6 +63,7 @@ class LearnedHeuristic {
   HeuristicTable table(const RiskMap& map, int start, int goal);
 
   // Query i is (*maps[i], starts[i], goals[i]); the three spans have one length. Runs in batches.
+  // Concurrent calls are safe exactly when the backend's forward is (the CPU one's is).
   std::vector<HeuristicTable> tables(std::span<const RiskMap* const> maps,
                                      std::span<const int> starts, std::span<const int> goals);
 

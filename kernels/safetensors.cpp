@@ -138,7 +138,7 @@ SafetensorsFile read_safetensors(const std::string& path) {
   nlohmann::json header;
   try {
     header = nlohmann::json::parse(bytes.begin() + 8, bytes.begin() + 8 + static_cast<std::ptrdiff_t>(header_size));
-  } catch (const nlohmann::json::parse_error& error) {
+  } catch (const nlohmann::json::exception& error) {  // parse_error, or out_of_range for a number overflow
     throw InputError(path + ": header is not valid JSON (" + error.what() +
                      "): the file is corrupted or not a safetensors file");
   }
@@ -172,9 +172,12 @@ SafetensorsFile read_safetensors(const std::string& path) {
       throw InputError(where + " has data_offsets [" + std::to_string(entry.begin) + ", " +
                        std::to_string(entry.end) + "] past the end of the data (" +
                        std::to_string(data_size) + " bytes): the file is truncated");
-    std::size_t elements = 1;
-    for (auto extent : entry.shape) elements *= extent;
-    const std::uint64_t expected = elements * dtype_bytes(entry.dtype);
+    // Overflow-checked: a corrupted shape must not wrap around to a plausible size.
+    std::uint64_t expected = dtype_bytes(entry.dtype);
+    for (auto extent : entry.shape)
+      if (__builtin_mul_overflow(expected, std::uint64_t(extent), &expected))
+        throw InputError(where + " has shape " + shape_string(entry.shape) +
+                         ", too large for any file: the header is corrupted");
     if (entry.end - entry.begin != expected)
       throw InputError(where + " has shape " + shape_string(entry.shape) + " of " +
                        dtype_name(entry.dtype) + " (" + std::to_string(expected) +

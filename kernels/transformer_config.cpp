@@ -1,6 +1,7 @@
 // Parses the model's config, lists the tensors it needs, and checks a weights file against it.
 #include "kernels/transformer_config.h"
 
+#include <algorithm>
 #include <cmath>
 #include <random>
 #include <set>
@@ -71,6 +72,14 @@ void validate_transformer_config(const TransformerConfig& config, const std::str
                      ", expected a non-negative count");
   positive(config.n_heads, "n_heads");
   positive(config.d_ff, "d_ff");
+  // The forward pass indexes activations and W_in with 32-bit ints: keep every size inside them.
+  const long long tokens = (long long)config.rows * config.cols;
+  const long long widest = std::max({3LL * config.d_model, (long long)config.d_ff,
+                                     config.input_kind == InputKind::full ? tokens * config.d_model : 0LL});
+  if (tokens * widest >= (1LL << 31))
+    throw InputError(source + ": config is too large (" + std::to_string(config.rows) + " x " +
+                     std::to_string(config.cols) + " maps, d_model " + std::to_string(config.d_model) +
+                     ", d_ff " + std::to_string(config.d_ff) + "): a tensor would pass 2^31 values");
   if (config.d_model % config.n_heads != 0)
     throw InputError(source + ": config d_model " + std::to_string(config.d_model) +
                      " is not divisible by n_heads " + std::to_string(config.n_heads));
@@ -85,7 +94,7 @@ TransformerConfig parse_transformer_config(const std::string& json_text, const s
   nlohmann::json config;
   try {
     config = nlohmann::json::parse(json_text);
-  } catch (const nlohmann::json::parse_error& error) {
+  } catch (const nlohmann::json::exception& error) {  // parse_error, or out_of_range for a number overflow
     throw InputError(source + ": __metadata__ config is not valid JSON (" + error.what() + ")");
   }
   if (!config.is_object()) throw InputError(source + ": __metadata__ config is not a JSON object");

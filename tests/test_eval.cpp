@@ -38,7 +38,8 @@ const HeuristicRow& row_of(const EvalReport& report, const std::string& name) {
 
 TEST(Eval, EveryHeuristicOnTheSameCases) {
   const MapSet set = load_map_set(kWind, "test");
-  const std::vector<std::string> names = {"zero", "manhattan", "bfs", "bfs+prune", "paper-expert", "oracle"};
+  const std::vector<std::string> names = {"zero", "manhattan", "bfs", "bfs+prune", "paper-expert", "oracle",
+                                          "oracle+prune"};
   const EvalReport report = evaluate(set, names, wind_options(150, 1));
   ASSERT_EQ(report.rows.size(), names.size());
   EXPECT_EQ(report.cases, 150u);

@@ -6,6 +6,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <random>
 #include <string>
 
 #include <gtest/gtest.h>
@@ -253,6 +254,33 @@ TEST(TransformerLoader, MetadataMustNameTheFormatAndAValidConfig) {
                     {{"format", "riskstar-transformer"}, {"version", "2"}, {"config", "{}"}});
   EXPECT_NE(error_of([&] { load_transformer(path); }).find("format version \"2\" is not supported"),
             std::string::npos);
+}
+
+TEST(TransformerLoader, CorruptedBytesGiveAnInputErrorOrAValidModelNeverACrash) {
+  const auto path = temp_path("corrupt.safetensors");
+  save_transformer(path, random_transformer(small_config(), 8));
+  const auto bytes = read_bytes(path);
+  std::mt19937 generator(99);
+  std::uniform_int_distribution<std::size_t> position(0, bytes.size() - 1);
+  std::uniform_int_distribution<int> value(0, 255);
+  int rejected = 0;
+  for (int trial = 0; trial < 300; ++trial) {
+    auto corrupted = bytes;
+    // Mostly the header (where a flipped byte changes meaning), sometimes a truncation.
+    const std::size_t at = trial % 3 == 0 ? position(generator) : position(generator) % 1200;
+    if (trial % 10 == 9) {
+      corrupted.resize(at);
+    } else {
+      corrupted[at] = char(value(generator));
+    }
+    write_bytes(path, corrupted);
+    try {
+      load_transformer(path);
+    } catch (const InputError&) {
+      ++rejected;
+    }
+  }
+  EXPECT_GT(rejected, 50);  // most header bytes matter
 }
 
 TEST(TransformerLoader, ConfigErrorsNameTheKey) {

@@ -9,6 +9,8 @@
 #include <iterator>
 #include <string>
 
+#include <sys/wait.h>
+
 #include "engine/city_layout.h"
 #include "engine/errors.h"
 #include "engine/npy.h"

@@ -101,7 +101,8 @@ TEST(WindSimulator, MirrorSymmetricLayoutGivesMirrorSymmetricMeanField) {
   add_building(city, 0, 6, 2, 1, 40.0);
   add_building(city, 6, 6, 2, 1, 40.0);
   WindOptions options = small_options();
-  options.averaging_passes = 8.0;  // enough shedding cycles for the mean to converge
+  options.vertical_exchange = 0.0;  // the wakes shed: the symmetry must survive unsteady flow
+  options.averaging_passes = 8.0;   // enough shedding cycles for the mean to converge
   const WindStatistics stats = simulate_wind(city, options);
   double worst = 0.0;
   for (int x = 0; x < city.rows; ++x) {
@@ -112,7 +113,7 @@ TEST(WindSimulator, MirrorSymmetricLayoutGivesMirrorSymmetricMeanField) {
       worst = std::max(worst, std::abs(stats.mean_velocity_x[here] + stats.mean_velocity_x[mirror]));
     }
   }
-  std::printf("mirror asymmetry of the mean field: %.4f of the inflow speed\n", worst / stats.inflow_speed);
+  std::printf("mirror asymmetry of the mean field: %.6f of the inflow speed\n", worst / stats.inflow_speed);
   EXPECT_LT(worst, 0.05 * stats.inflow_speed);
 }
 

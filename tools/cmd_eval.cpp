@@ -104,7 +104,7 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--cases", args->cases, "A seeded sample of N cases (default: all)");
   command->add_option("--seed", args->seed, "Seed of the sample")->capture_default_str();
   command->add_option("--heuristics", args->heuristics,
-                      "Comma-separated: zero, manhattan, bfs, bfs+prune, paper-expert, oracle, learned")
+                      "Comma-separated: zero, manhattan, bfs, bfs+prune, paper-expert, oracle, oracle+prune, learned")
       ->required();
   command->add_flag("--paper-mode", args->paper_mode,
                     "Search with the seed's rules (3-decimal safety, strict eps, FIFO ties)");

@@ -265,10 +265,10 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
     CUDA_CHECK(cudaDeviceGetAttribute(&count, cudaDevAttrMultiProcessorCount, device));
     return count;
   }();
-  // Small grids (a single query) fill more multiprocessors with half-size blocks.
+  // Small grids (a single query) fill more multiprocessors with one-warp blocks.
   const long big_blocks = static_cast<long>((tokens + 63) / 64) * heads * batch;
   if (big_blocks < 2L * sms)
-    launch_bf16_variant<DP, 2>(qkv, batch, tokens, channels, heads, out, stream);
+    launch_bf16_variant<DP, 1>(qkv, batch, tokens, channels, heads, out, stream);
   else
     launch_bf16_variant<DP, 4>(qkv, batch, tokens, channels, heads, out, stream);
 }

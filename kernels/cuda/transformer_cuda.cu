@@ -50,17 +50,17 @@ class CudaTransformer::Engine {
 
 namespace {
 
-std::string join_shape(const TransformerConfig& c) {
+std::string size_text(const TransformerConfig& c) {
   return "d_model " + std::to_string(c.d_model) + ", " + std::to_string(c.n_heads) + " heads";
 }
 
 void check_supported(const TransformerConfig& config, const std::string& source) {
   const std::string where = source.empty() ? std::string("model") : source;
   if (config.d_model > 1024)
-    throw InputError(where + ": " + join_shape(config) +
+    throw InputError(where + ": " + size_text(config) +
                      ": the CUDA kernels support d_model up to 1024; run with --device cpu");
   if (config.head_dim() > 256)
-    throw InputError(where + ": " + join_shape(config) + " give head width " +
+    throw InputError(where + ": " + size_text(config) + " give head width " +
                      std::to_string(config.head_dim()) +
                      "; the CUDA kernels support up to 256; run with --device cpu");
 }
@@ -401,7 +401,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   cudaStream_t stream_ = nullptr;
   cudaStream_t side_stream_ = nullptr;  // L2 prefetches
   cudaEvent_t fork_ = nullptr, join_ = nullptr;
-  bool l2_prefetch_ = true;
+  bool l2_prefetch_ = false;  // measured slower at batch 1 on an H100 (bench/README.md)
   cudaGraphExec_t graph_exec_ = nullptr;
   cuda::LtGemm gemm_;
 

@@ -43,8 +43,8 @@ class CudaTransformer {
   void* stream() const;
   void synchronize() const;
 
-  // Small batches (<= 8) prefetch each block's matrices into L2 during the block before (on by
-  // default); off is for measuring what it buys.
+  // Small batches (<= 8): prefetch each block's matrices into L2 on a side stream during the
+  // block before. Off by default: on an H100 it made batch 1 slower (bench/README.md).
   void set_l2_prefetch(bool enabled);
 
   // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).

@@ -10,8 +10,8 @@ stages=${*:-tests bench torch}
 log() { echo "== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/summary.txt"; }
 
 nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.sm,clocks.max.sm,clocks.mem,temperature.gpu,power.draw \
-  --format=csv > "$OUT/card.txt" 2>&1
-log "card: $(tail -1 "$OUT/card.txt")"
+  --format=csv,noheader > /tmp/card.txt 2>&1
+log "card: $(cat /tmp/card.txt)"
 
 mkdir -p /tmp/deps
 for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
@@ -54,14 +54,19 @@ for stage in $stages; do
       PYTHONUNBUFFERED=1 python3 bench/torch_inference.py --weights "$weights" --cuda-json "$OUT/bench.json" \
         --compile "" --out "$OUT/table.md" 2>&1 | tee "$OUT/torch.log" | grep -v Warning | tail -60 ;;
     profile)
-      # Per-kernel device time of one batch-1 forward (paper and compact-128, bf16), L2 kept warm.
+      # Per-kernel device time in steady state (the first launches, with cuBLASLt's autotuning,
+      # are skipped): one batch-1 forward of paper and compact-128 and one 4096-query forward of
+      # compact-128, bf16.
       log "profile"
-      for preset in paper compact-128; do
-        RISKSTAR_BENCH_WEIGHTS=$weights timeout "${PROFILE_TIMEOUT:-50}" ncu --clock-control none --cache-control none \
-          --metrics gpu__time_duration.sum --csv --launch-count 70 \
-          "$bin/bench_inference_cuda" --benchmark_filter="^device/$preset/bf16/1/" \
-          --benchmark_min_time=0.001 > "$OUT/profile-$preset.csv" 2> "$OUT/profile-$preset.err"
-        python3 tools/gpu/kernel_times.py "$OUT/profile-$preset.csv" | tail -45
+      for spec in paper:1:400:60 compact-128:1:400:30 compact-128:4096:150:30; do
+        IFS=: read -r preset batch skip count <<< "$spec"
+        RISKSTAR_BENCH_WEIGHTS=$weights timeout "${PROFILE_TIMEOUT:-50}" ncu --clock-control none \
+          --cache-control none --metrics gpu__time_duration.sum --csv --launch-skip "$skip" \
+          --launch-count "$count" "$bin/bench_inference_cuda" \
+          --benchmark_filter="^device/$preset/bf16/$batch/" --benchmark_min_time=0.05 \
+          > "/tmp/profile-$preset-$batch.csv" 2> "/tmp/profile-$preset-$batch.err"
+        python3 tools/gpu/kernel_times.py "/tmp/profile-$preset-$batch.csv" > "$OUT/profile-$preset-$batch.txt"
+        tail -14 "$OUT/profile-$preset-$batch.txt"
       done ;;
     *) log "unknown stage $stage (expected tests, bench, torch, torch-quick, profile)" ;;
   esac

@@ -85,7 +85,7 @@ class CaseDataset:
         rows_per_chunk = max(1, (256 << 20) // (4 * self.tokens))
         for begin in range(0, self.size, rows_per_chunk):
             end = min(self.size, begin + rows_per_chunk)
-            out[begin:end].copy_(torch.from_numpy(np.ascontiguousarray(self.targets_host[begin:end])))
+            out[begin:end].copy_(torch.from_numpy(np.array(self.targets_host[begin:end])))  # a writable copy
         return out
 
     def target_sample(self, count: int, seed: int) -> np.ndarray:

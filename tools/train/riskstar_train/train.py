@@ -77,6 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="riskstar binary for `riskstar eval` with the exported weights at the end (env RISKSTAR_BINARY); "
                    "skipped when the binary has no learned heuristic")
     r.add_argument("--riskstar-heuristics", default="learned,oracle", help="the --heuristics list of that eval")
+    r.add_argument("--riskstar-eval-timeout", type=float, default=600.0, help="seconds before that eval is stopped")
     r.add_argument("--riskstar-eval-args", default="",
                    help="the rest of that eval's arguments, e.g. '--maps M.npy --split val --min-safety 0.8 --cases 1000'")
     r.add_argument("--quiet", action="store_true", help="no progress bar (validation lines still print)")
@@ -213,7 +214,8 @@ def evaluate(model: RiskTransformer, data: CaseDataset, dist_info: Distributed, 
     return figures
 
 
-def riskstar_eval(binary: Optional[str], weights: str, heuristics: str, extra_args: str) -> Optional[Dict[str, Any]]:
+def riskstar_eval(binary: Optional[str], weights: str, heuristics: str, extra_args: str,
+                  timeout: float = 600.0) -> Optional[Dict[str, Any]]:
     """`riskstar eval --heuristics learned,... --weights F EXTRA`; None (with a line saying why) when the
     binary is missing or has no learned heuristic yet."""
     if not binary:
@@ -231,7 +233,11 @@ def riskstar_eval(binary: Optional[str], weights: str, heuristics: str, extra_ar
         return None
     flag = "--heuristics" if "--heuristics" in help_text else "--heuristic"
     cmd = [binary, "eval", flag, heuristics, "--weights", weights] + extra_args.split()
-    result = subprocess.run(cmd, capture_output=True, text=True)
+    try:
+        result = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        print(f"riskstar eval stopped after {timeout:.0f} s (--riskstar-eval-timeout): {' '.join(cmd)}", flush=True)
+        return {"command": " ".join(cmd), "returncode": None, "stderr": f"timed out after {timeout:.0f} s"}
     if result.returncode != 0 and "unknown heuristic 'learned'" in result.stderr:
         print(f"riskstar eval skipped: {binary} has no learned heuristic yet", flush=True)
         return None
@@ -465,7 +471,7 @@ def _train(args, dist_info: Distributed, device: torch.device, wall_start: float
                      train_seconds=round(train_elapsed, 1), **provenance)
         result["export"] = export_path
         result["riskstar_eval"] = riskstar_eval(args.riskstar, export_path, args.riskstar_heuristics,
-                                               args.riskstar_eval_args)
+                                               args.riskstar_eval_args, args.riskstar_eval_timeout)
         result["wall_seconds"] = time.time() - wall_start
         summary = {k: v for k, v in result.items() if k != "history"}
         with open(os.path.join(args.out, "result.json"), "w") as f:

@@ -1,0 +1,111 @@
+#!/usr/bin/env bash
+# The learned pipeline end to end on a GPU machine (issue 6): `riskstar eval` over every qualifying
+# case of the clean test splits, single-query latency (plan --repeat) and batched throughput
+# (solve over all test cases), with the CUDA backend and the machine's CPU cores.
+# Usage, from the repository root on the device: tools/gpu/end_to_end.sh [wind] [random]
+# Needs weights/<family>-compact.safetensors; carries .deps (Debian headers) as the other scripts do.
+set -u -o pipefail
+OUT=${OUT:-/tmp/riskstar-e2e}
+mkdir -p "$OUT"
+families=${*:-wind random}
+THREADS=${THREADS:-$(nproc)}
+log() { echo "== $(date -u +%H:%M:%S) $*" | tee -a "$OUT/summary.txt"; }
+
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader > "$OUT/card.txt" 2>&1
+log "card: $(cat "$OUT/card.txt"); cpu: $(nproc) x $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2)"
+
+riskstar=${RISKSTAR:-}
+if [ -n "$riskstar" ] && ! "$riskstar" --help > /dev/null 2>&1; then
+  log "carried $riskstar does not run here ($(ldd "$riskstar" 2>&1 | grep 'not found' | head -2 | tr '\n' ' ')): building"
+  riskstar=""
+fi
+if [ -z "$riskstar" ]; then
+  mkdir -p /tmp/deps
+  for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
+  cmake -S . -B /tmp/e2e-build -DCMAKE_BUILD_TYPE=Release -DCMAKE_PREFIX_PATH=/tmp/deps/usr -DRISKSTAR_CUDA=ON \
+    -DCMAKE_CUDA_ARCHITECTURES=90 -DBUILD_TESTING=OFF -DRISKSTAR_BENCH=OFF > "$OUT/build.log" 2>&1 &&
+    cmake --build /tmp/e2e-build -j "$THREADS" --target riskstar >> "$OUT/build.log" 2>&1 ||
+    { log "build failed"; tail -30 "$OUT/build.log"; exit 1; }
+  riskstar=/tmp/e2e-build/tools/riskstar
+fi
+log "riskstar: $riskstar"
+
+declare -A EPS=([wind]=0.8 [random]=0.9)
+for family in $families; do
+  maps=tests/data/seed-maps/$family.npy
+  weights=weights/$family-compact.safetensors
+  eps=${EPS[$family]}
+  [ -f "$weights" ] || { log "$weights missing: skipped $family"; continue; }
+  # Every qualifying case of the clean test split, as a queries CSV (dataset writes the cases).
+  "$riskstar" dataset --maps "$maps" --split test --target oracle --threads "$THREADS" --quiet --out "/tmp/$family-test" \
+    > "$OUT/$family-dataset.log" 2>&1 || { log "dataset failed"; tail "$OUT/$family-dataset.log"; continue; }
+  python3 - "$family" "$eps" <<'PY'
+import json, sys
+import numpy as np
+family, eps = sys.argv[1], sys.argv[2]
+cases = np.load(f"/tmp/{family}-test/cases.npy")
+maps = np.load(f"/tmp/{family}-test/maps.npy")
+meta = json.load(open(f"/tmp/{family}-test/meta.json"))
+# dataset's map index refers to its own maps.npy (the test maps only): map back to the seed stack.
+full = np.load(f"tests/data/seed-maps/{family}.npy")
+lookup = {full[i].astype(np.float32).tobytes(): i for i in range(len(full))}
+cols = maps.shape[2]
+with open(f"/tmp/{family}-queries.csv", "w") as out:
+    out.write("map,sx,sy,gx,gy,min_safety\n")
+    for m, s, g in cases:
+        out.write(f"{lookup[maps[m].tobytes()]},{s // cols},{s % cols},{g // cols},{g % cols},{eps}\n")
+print(f"{family}: {len(cases)} test cases over {len(maps)} maps")
+PY
+  log "$family: $(($(wc -l < /tmp/$family-queries.csv) - 1)) qualifying test cases"
+
+  # Throughput: all cases, inference batched on the GPU, overlapped with search on every core.
+  for batch in 1024 4096; do
+    "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --weights "$weights" \
+      --device cuda --threads "$THREADS" --batch "$batch" --out "/tmp/$family-solve.csv" 2> "$OUT/$family-solve-$batch.log"
+    log "$family solve learned batch $batch: $(tail -1 "$OUT/$family-solve-$batch.log")"
+  done
+  RISKSTAR_CUDA_PRECISION=bf16 "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned \
+    --weights "$weights" --device cuda --threads "$THREADS" --batch 4096 --out "/tmp/$family-solve-bf16.csv" \
+    2> "$OUT/$family-solve-bf16.log"
+  log "$family solve learned bf16 batch 4096: $(tail -1 "$OUT/$family-solve-bf16.log")"
+  "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --weights "$weights" \
+    --device cuda --threads "$THREADS" --batch 4096 --prove --out "/tmp/$family-solve-prove.csv" 2> "$OUT/$family-solve-prove.log"
+  log "$family solve learned --prove: $(tail -2 "$OUT/$family-solve-prove.log" | tr '\n' ' ')"
+  "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic bfs --prune \
+    --threads "$THREADS" --out "/tmp/$family-solve-bfs.csv" 2> "$OUT/$family-solve-bfs.log"
+  log "$family solve bfs+prune: $(tail -1 "$OUT/$family-solve-bfs.log")"
+
+  # Single-query latency, inference included, on 20 cases spread over the test split.
+  python3 - "$family" "$riskstar" "$weights" "$eps" "$OUT" <<'PY'
+import json, subprocess, sys, statistics
+family, riskstar, weights, eps, out = sys.argv[1:]
+rows = open(f"/tmp/{family}-queries.csv").read().splitlines()[1:]
+picked = rows[:: max(1, len(rows) // 20)][:20]
+lat, inf, optimal = [], [], 0
+for row in picked:
+    m, sx, sy, gx, gy, _ = row.split(",")
+    r = json.loads(subprocess.check_output([riskstar, "plan", "--map", f"tests/data/seed-maps/{family}.npy", "--index", m,
+        "--start", f"{sx},{sy}", "--goal", f"{gx},{gy}", "--min-safety", eps, "--heuristic", "learned",
+        "--weights", weights, "--device", "cuda", "--repeat", "200", "--json"], stderr=subprocess.DEVNULL))
+    lat.append(r["latency_us"]); inf.append(r["heuristic_us"]); optimal += r["optimal"]
+line = (f"{family} plan latency (end to end, median over 200 repeats, then median over {len(lat)} queries): "
+        f"{statistics.median(lat):.1f} us (p90 {sorted(lat)[int(0.9 * len(lat))]:.1f}); "
+        f"heuristic incl. inference {statistics.median(inf):.1f} us; optimal {optimal}/{len(lat)}")
+print(line)
+open(f"{out}/summary.txt", "a").write(line + "\n")
+PY
+
+  # The tables: every qualifying test case, one thread per case stream so per-path times are clean.
+  "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics manhattan,bfs+prune,oracle,learned \
+    --weights "$weights" --device cuda --batch 1024 --threads "$THREADS" --quiet --json "$OUT/$family-eval.json" \
+    > "$OUT/$family-eval.md" 2> "$OUT/$family-eval.log"
+  "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics manhattan --paper-mode \
+    --threads "$THREADS" --quiet --json "$OUT/$family-eval-paper.json" > "$OUT/$family-eval-paper.md" 2>> "$OUT/$family-eval.log"
+  paper_weights=weights/$family-compact-paperlabels.safetensors
+  if [ -f "$paper_weights" ]; then
+    "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics learned --weights "$paper_weights" \
+      --device cuda --batch 1024 --threads "$THREADS" --quiet --json "$OUT/$family-eval-paperlabels.json" \
+      > "$OUT/$family-eval-paperlabels.md" 2>> "$OUT/$family-eval.log"
+  fi
+  log "$family eval:"; cat "$OUT/$family-eval.md" "$OUT/$family-eval-paper.md" "$OUT/$family-eval-paperlabels.md" 2>/dev/null | tee -a "$OUT/summary.txt"
+done
