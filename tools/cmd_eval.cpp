@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <fstream>
 #include <memory>
+#include <mutex>
 #include <string>
 
 #include "engine/errors.h"
@@ -49,11 +50,30 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
     spec.batch_size = args.batch;
     const auto shared = *weights;
     const std::string device = args.device;
-    spec.make_provider = [shared, device]() -> TableProvider {
-      auto model = std::make_shared<LearnedHeuristic>(shared, device, 1);
-      std::fprintf(stderr, "eval: learned heuristic on %s\n", model->backend().description().c_str());
+    // On the CPU every worker gets its own model (one thread each). A GPU is one device: the workers
+    // share one CUDA model (one context, one set of buffers) and take turns with a mutex.
+    struct SharedGpuModel {
+      std::mutex mutex;
+      std::shared_ptr<LearnedHeuristic> model;
+    };
+    auto gpu = std::make_shared<SharedGpuModel>();
+    spec.make_provider = [shared, device, gpu]() -> TableProvider {
+      std::shared_ptr<LearnedHeuristic> model;
+      {
+        // Under the lock, so that workers starting together create one CUDA model, not one each.
+        std::lock_guard lock(gpu->mutex);
+        model = gpu->model;
+        if (!model) {
+          model = std::make_shared<LearnedHeuristic>(shared, device, 1);
+          std::fprintf(stderr, "eval: learned heuristic on %s\n", model->backend().description().c_str());
+          if (std::string(model->backend().device()) == "cuda") gpu->model = model;
+        }
+      }
       TableProvider tables = learned_table_provider(*model);
-      return [model, tables](std::span<const BatchQuery> batch, std::vector<HeuristicTable>& out) {
+      const bool on_gpu = std::string(model->backend().device()) == "cuda";
+      return [model, tables, gpu, on_gpu](std::span<const BatchQuery> batch, std::vector<HeuristicTable>& out) {
+        if (!on_gpu) return tables(batch, out);
+        std::lock_guard lock(gpu->mutex);
         tables(batch, out);
       };
     };

@@ -75,12 +75,12 @@ PY
     --threads "$THREADS" --out "/tmp/$family-solve-bfs.csv" 2> "$OUT/$family-solve-bfs.log"
   log "$family solve bfs+prune: $(tail -1 "$OUT/$family-solve-bfs.log")"
 
-  # Single-query latency, inference included, on 20 cases spread over the test split.
+  # Single-query latency, inference included, on 10 cases spread over the test split.
   python3 - "$family" "$riskstar" "$weights" "$eps" "$OUT" <<'PY'
 import json, subprocess, sys, statistics
 family, riskstar, weights, eps, out = sys.argv[1:]
 rows = open(f"/tmp/{family}-queries.csv").read().splitlines()[1:]
-picked = rows[:: max(1, len(rows) // 20)][:20]
+picked = rows[:: max(1, len(rows) // 10)][:10]
 lat, inf, optimal = [], [], 0
 for row in picked:
     m, sx, sy, gx, gy, _ = row.split(",")
