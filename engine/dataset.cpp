@@ -35,25 +35,6 @@ std::string file_stem(const std::string& path) {
   return std::filesystem::path(path).stem().string();
 }
 
-// A .npy v1.0 header for a C-order little-endian float32 array of `shape`, padded to 64 bytes as
-// numpy writes it (engine/npy.cpp keeps its own writer file-local; this one serves streaming).
-std::string npy_float32_header(const std::vector<std::size_t>& shape) {
-  // Python's tuple repr: "(7,)" for one dimension, "(7, 256)" for more.
-  std::string dims;
-  for (std::size_t i = 0; i < shape.size(); ++i) {
-    if (i > 0) dims += ", ";
-    dims += std::to_string(shape[i]);
-  }
-  if (shape.size() == 1) dims += ",";
-  std::string dict = "{'descr': '<f4', 'fortran_order': False, 'shape': (" + dims + "), }";
-  const std::size_t unpadded = 10 + dict.size() + 1;
-  dict.append((64 - unpadded % 64) % 64, ' ');
-  dict.push_back('\n');
-  std::string header = std::string("\x93NUMPY\x01\x00", 8);
-  header.push_back(static_cast<char>(dict.size() & 0xff));
-  header.push_back(static_cast<char>(dict.size() >> 8));
-  return header + dict;
-}
 
 // targets.npy opened once; workers write disjoint row ranges with pwrite.
 class StreamedRows {
@@ -62,7 +43,7 @@ class StreamedRows {
       : path_(path), cols_(cols) {
     fd_ = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
     if (fd_ < 0) fail("cannot create");
-    const std::string header = npy_float32_header({rows, cols});
+    const std::string header = npy_header("<f4", {rows, cols});
     header_bytes_ = header.size();
     write_at(header.data(), header.size(), 0);
     // Reserve the full size up front so that a full disk shows now, not hours later.

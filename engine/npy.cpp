@@ -62,30 +62,14 @@ T load_le(const char* bytes) {
   return value;
 }
 
-void write_header(std::ofstream& out, const std::string& descr, const std::vector<std::size_t>& shape) {
-  std::string dims;
-  for (std::size_t d : shape) dims += std::to_string(d) + ", ";
-  if (shape.size() > 1) dims.resize(dims.size() - 2);  // (k,) keeps its trailing comma
-  else if (shape.size() == 1) dims.resize(dims.size() - 1);
-  std::string header = "{'descr': '" + descr + "', 'fortran_order': False, 'shape': (" + dims + "), }";
-  const std::size_t unpadded = 10 + header.size() + 1;
-  header.append((64 - unpadded % 64) % 64, ' ');
-  header.push_back('\n');
-  const char magic[] = "\x93NUMPY\x01\x00";
-  out.write(magic, 8);
-  const auto length = static_cast<std::uint16_t>(header.size());
-  const char length_bytes[2] = {static_cast<char>(length & 0xff), static_cast<char>(length >> 8)};
-  out.write(length_bytes, 2);
-  out.write(header.data(), static_cast<std::streamsize>(header.size()));
-}
-
 template <typename T>
 void write_array(const std::string& path, const std::vector<std::size_t>& shape, const T* data,
                  const char* descr) {
   static_assert(std::endian::native == std::endian::little, "the .npy writer assumes little-endian");
   std::ofstream out(path, std::ios::binary);
   if (!out) throw InputError(path + ": cannot open for writing; check that the folder exists");
-  write_header(out, descr, shape);
+  const std::string header = npy_header(descr, shape);
+  out.write(header.data(), static_cast<std::streamsize>(header.size()));
   std::size_t count = 1;
   for (std::size_t d : shape) count *= d;
   out.write(reinterpret_cast<const char*>(data), static_cast<std::streamsize>(count * sizeof(T)));
@@ -93,6 +77,24 @@ void write_array(const std::string& path, const std::vector<std::size_t>& shape,
 }
 
 }  // namespace
+
+std::string npy_header(const std::string& descr, const std::vector<std::size_t>& shape) {
+  // Python's tuple repr: "(7,)" for one dimension, "(7, 256)" for more.
+  std::string dims;
+  for (std::size_t i = 0; i < shape.size(); ++i) {
+    if (i > 0) dims += ", ";
+    dims += std::to_string(shape[i]);
+  }
+  if (shape.size() == 1) dims += ",";
+  std::string dict = "{'descr': '" + descr + "', 'fortran_order': False, 'shape': (" + dims + "), }";
+  const std::size_t unpadded = 10 + dict.size() + 1;
+  dict.append((64 - unpadded % 64) % 64, ' ');
+  dict.push_back('\n');
+  std::string header = std::string("\x93NUMPY\x01\x00", 8);
+  header.push_back(static_cast<char>(dict.size() & 0xff));
+  header.push_back(static_cast<char>(dict.size() >> 8));
+  return header + dict;
+}
 
 NpyArray read_npy(const std::string& path) {
   std::ifstream in(path, std::ios::binary);

@@ -17,6 +17,10 @@ struct NpyArray {
 // Throws InputError naming `path` for a bad magic, header, dtype or a truncated payload.
 NpyArray read_npy(const std::string& path);
 
+// The .npy v1.0 header (magic, length, dict padded to 64 bytes as numpy writes it) of a C-order
+// array with dtype `descr` ("<f4", "<i4") and `shape`: for writers that stream the payload.
+std::string npy_header(const std::string& descr, const std::vector<std::size_t>& shape);
+
 // Writers for the arrays the project exports (little-endian, C order, format version 1.0).
 void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const float* data);
 void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const std::int32_t* data);
