@@ -25,6 +25,16 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
   }
 }
 
+void add_case_filter_flags(CLI::App* command, CaseFilter& filter) {
+  command->add_option("--max-endpoint-risk", filter.max_endpoint_risk, "Start and goal risk at most this")
+      ->capture_default_str();
+  command->add_option("--min-manhattan", filter.min_manhattan, "Start-goal Manhattan distance at least this")
+      ->capture_default_str();
+  command->add_option("--min-moves", filter.min_moves,
+                      "Optimal path of at least this many moves (the seed: more than 16)")
+      ->capture_default_str();
+}
+
 SearchOptions search_options(const SearchFlags& flags) {
   SearchOptions options;
   if (uses_learned(flags)) {

@@ -5,6 +5,7 @@
 
 #include <CLI/CLI.hpp>
 
+#include "engine/cases.h"
 #include "engine/risk_map.h"
 #include "engine/search.h"
 
@@ -26,6 +27,10 @@ struct SearchFlags {
 // Adds --heuristic, --prune, --paper-mode, --label-budget (and --min-safety/--initial-safety when
 // `per_query_safety` is false, i.e. for `plan`).
 void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safety);
+
+// Adds the seed's case-filter thresholds (--max-endpoint-risk, --min-manhattan, --min-moves),
+// shared by dataset and eval.
+void add_case_filter_flags(CLI::App* command, CaseFilter& filter);
 
 // Builds SearchOptions; throws InputError for an unknown heuristic, for --weights without
 // --heuristic learned and for learned without --weights.

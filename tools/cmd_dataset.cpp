@@ -5,6 +5,7 @@
 
 #include "engine/dataset.h"
 #include "engine/errors.h"
+#include "tools/cli_options.h"
 #include "tools/command.h"
 
 namespace riskstar {
@@ -76,13 +77,7 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--path-value", args->path_value,
                       "paper target: value on the optimal path's cells (the seed: 0 or 0.5)")
       ->capture_default_str();
-  command->add_option("--max-endpoint-risk", args->filter.max_endpoint_risk,
-                      "Start and goal risk at most this")->capture_default_str();
-  command->add_option("--min-manhattan", args->filter.min_manhattan,
-                      "Start-goal Manhattan distance at least this")->capture_default_str();
-  command->add_option("--min-moves", args->filter.min_moves,
-                      "Optimal path of at least this many moves (the seed: more than 16)")
-      ->capture_default_str();
+  add_case_filter_flags(command, args->filter);
   command->add_option("--initial-safety", args->filter.initial_safety, "sigma0")
       ->capture_default_str();
   command->add_flag("--quiet", args->quiet, "No progress lines");

@@ -10,6 +10,7 @@
 #include "engine/errors.h"
 #include "engine/evaluate.h"
 #include "kernels/learned_heuristic.h"
+#include "tools/cli_options.h"
 #include "tools/command.h"
 #include "tools/learned_provider.h"
 
@@ -137,13 +138,7 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--expert-path-value", args->expert_path_value,
                       "paper-expert: value of the optimal path's cells (the seed: 0 or 0.5)")
       ->capture_default_str();
-  command->add_option("--max-endpoint-risk", args->filter.max_endpoint_risk,
-                      "Start and goal risk at most this")->capture_default_str();
-  command->add_option("--min-manhattan", args->filter.min_manhattan,
-                      "Start-goal Manhattan distance at least this")->capture_default_str();
-  command->add_option("--min-moves", args->filter.min_moves,
-                      "Optimal path of at least this many moves (the seed: more than 16)")
-      ->capture_default_str();
+  add_case_filter_flags(command, args->filter);
   command->add_flag("--quiet", args->quiet, "No progress lines");
   command->add_option("--json", args->json, "Also write the rows as a JSON list to this file");
   command->callback([args] { run_eval(*args); });
