@@ -94,7 +94,8 @@ TEST(CaseFilter, OptimalMovesRespectTheConstraint) {
   RiskMap map = ring();
   map.risk[1] = 0.5;  // 3 -> 2 must go around the bottom: 5 moves, not 3
   CaseFilter filter = loose();
-  const Case* c = find(select_cases(map, 0, filter), 3, 2);
+  const std::vector<Case> cases = select_cases(map, 0, filter);  // keep them alive for `c`
+  const Case* c = find(cases, 3, 2);
   ASSERT_NE(c, nullptr);
   EXPECT_EQ(c->optimal_moves, 5);
   filter.min_moves = 5;
