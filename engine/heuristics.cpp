@@ -2,6 +2,7 @@
 #include "engine/heuristics.h"
 
 #include <algorithm>
+#include <bit>
 #include <cmath>
 #include <cstdlib>
 #include <functional>
@@ -19,6 +20,9 @@ void GridNeighbours::reset(int rows, int cols) {
   paper_.resize(static_cast<std::size_t>(cells));
   xs_.resize(static_cast<std::size_t>(cells));
   ys_.resize(static_cast<std::size_t>(cells));
+  const std::size_t words = (static_cast<std::size_t>(cells) + 63) / 64;
+  not_first_column_.assign(words, 0);
+  not_last_column_.assign(words, 0);
   for (int x = 0; x < rows; ++x) {
     for (int y = 0; y < cols; ++y) {
       const int cell = x * cols + y;
@@ -29,6 +33,9 @@ void GridNeighbours::reset(int rows, int cols) {
       ordered_[cell] = {up, right, left, down};
       xs_[cell] = x;
       ys_[cell] = y;
+      const std::uint64_t bit = std::uint64_t{1} << (cell & 63);
+      if (y > 0) not_first_column_[cell >> 6] |= bit;
+      if (y + 1 < cols) not_last_column_[cell >> 6] |= bit;
       paper_[cell] = {up, left, right, down};
     }
   }
@@ -51,9 +58,81 @@ const char* heuristic_name(HeuristicKind kind) {
   return "unknown";
 }
 
+namespace {
+
+// Word w of `set` shifted towards higher indices by k bits (cell i -> i + k).
+inline std::uint64_t shifted_up(const std::uint64_t* set, int words, int w, int k) {
+  const int q = k >> 6;
+  const int r = k & 63;
+  const int source = w - q;
+  std::uint64_t value = source >= 0 ? set[source] << r : 0;
+  if (r != 0 && source - 1 >= 0) value |= set[source - 1] >> (64 - r);
+  (void)words;
+  return value;
+}
+
+// Word w of `set` shifted towards lower indices by k bits (cell i -> i - k).
+inline std::uint64_t shifted_down(const std::uint64_t* set, int words, int w, int k) {
+  const int q = k >> 6;
+  const int r = k & 63;
+  const int source = w + q;
+  std::uint64_t value = source < words ? set[source] >> r : 0;
+  if (r != 0 && source + 1 < words) value |= set[source + 1] << (64 - r);
+  return value;
+}
+
+// Breadth-first search with whole frontiers as bitsets: each level is a few shifts and masks per
+// 64 cells, with no data-dependent branches. Levels can number up to the cell count, so this pays
+// only on small grids (the caller picks it for up to 1,024 cells).
+void bit_parallel_bfs(const RiskMap& map, int goal, const GridNeighbours& neighbours,
+                      HeuristicWorkspace& workspace, std::vector<int>& distance) {
+  const int cells = map.cells();
+  const int words = (cells + 63) / 64;
+  const int cols = map.cols;
+  auto& bits = workspace.bits;
+  bits.assign(static_cast<std::size_t>(4 * words), 0);
+  std::uint64_t* passable = bits.data();
+  std::uint64_t* visited = passable + words;
+  std::uint64_t* frontier = visited + words;
+  std::uint64_t* next = frontier + words;
+  const double* risk = map.risk.data();
+  for (int cell = 0; cell < cells; ++cell) {
+    passable[cell >> 6] |= static_cast<std::uint64_t>(risk[cell] < 1.0) << (cell & 63);
+  }
+  const std::uint64_t* not_first = neighbours.not_first_column().data();
+  const std::uint64_t* not_last = neighbours.not_last_column().data();
+  distance.assign(static_cast<std::size_t>(cells), kUnreachable);
+  distance[goal] = 0;
+  frontier[goal >> 6] = visited[goal >> 6] = std::uint64_t{1} << (goal & 63);
+  for (int level = 1;; ++level) {
+    std::uint64_t any = 0;
+    for (int w = 0; w < words; ++w) {
+      const std::uint64_t reached = (shifted_up(frontier, words, w, 1) & not_first[w]) |
+                                    (shifted_down(frontier, words, w, 1) & not_last[w]) |
+                                    shifted_up(frontier, words, w, cols) | shifted_down(frontier, words, w, cols);
+      next[w] = reached & passable[w] & ~visited[w];
+      any |= next[w];
+    }
+    if (any == 0) return;
+    for (int w = 0; w < words; ++w) {
+      visited[w] |= next[w];
+      frontier[w] = next[w];
+      for (std::uint64_t word = next[w]; word != 0; word &= word - 1) {
+        distance[(w << 6) + std::countr_zero(word)] = level;
+      }
+    }
+  }
+}
+
+}  // namespace
+
 void bfs_distance_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
                           HeuristicWorkspace& workspace, std::vector<int>& distance) {
   const int cells = map.cells();
+  if (cells <= 1024) {
+    bit_parallel_bfs(map, goal, neighbours, workspace, distance);
+    return;
+  }
   distance.assign(static_cast<std::size_t>(cells), kUnreachable);
   auto& queue = workspace.queue;
   queue.resize(static_cast<std::size_t>(cells));

@@ -2,6 +2,7 @@
 #pragma once
 
 #include <array>
+#include <cstdint>
 #include <vector>
 
 #include "engine/risk_map.h"
@@ -24,6 +25,10 @@ class GridNeighbours {
   // Coordinates of every cell (x = cell / cols, y = cell % cols) without a division.
   const int* xs() const { return xs_.data(); }
   const int* ys() const { return ys_.data(); }
+  // Bit masks over the flat index (64 cells a word): cells with y > 0 and cells with y < cols - 1,
+  // the legal targets of a +1 and a -1 step in a bit-parallel breadth-first search.
+  const std::vector<std::uint64_t>& not_first_column() const { return not_first_column_; }
+  const std::vector<std::uint64_t>& not_last_column() const { return not_last_column_; }
 
  private:
   int rows_ = -1;
@@ -32,11 +37,14 @@ class GridNeighbours {
   std::vector<std::array<int, 4>> paper_;
   std::vector<int> xs_;
   std::vector<int> ys_;
+  std::vector<std::uint64_t> not_first_column_;
+  std::vector<std::uint64_t> not_last_column_;
 };
 
 // Scratch space for the breadth-first and Dijkstra passes (reused between queries).
 struct HeuristicWorkspace {
   std::vector<int> queue;
+  std::vector<std::uint64_t> bits;  // bitsets of the bit-parallel breadth-first search
   std::vector<int> heap_position;  // per cell scratch (queued flags of the pruning pass)
 };
 
