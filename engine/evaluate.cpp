@@ -142,7 +142,7 @@ HeuristicSpec resolve_heuristic(const std::string& name, const EvalOptions& opti
     spec.make_provider = [path_value] { return make_expert_provider(path_value); };
   } else if (!(extra && extra(name, spec))) {
     throw InputError("unknown heuristic '" + name + "'; use " + kBuiltinNames +
-                     (extra ? " or learned" : ""));
+                     (extra ? ", learned or learned+prune" : ""));
   }
   return spec;
 }

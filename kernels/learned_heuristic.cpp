@@ -77,16 +77,19 @@ LearnedHeuristic::LearnedHeuristic(std::shared_ptr<const TransformerWeights> wei
                                    const std::string& device, int threads)
     : weights_(std::move(weights)) {
   validate_transformer_weights(*weights_);
+  table_offset_ = weights_->config.table_offset;
   backend_ = make_inference_backend(weights_, device, threads);
 }
 
 HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& config,
-                                                    const float* outputs) {
+                                                    const float* outputs, float table_offset) {
   HeuristicTable table;
-  table.values.assign(outputs, outputs + config.tokens());
   // Training targets hold unreachable_cap for unreachable cells and at most cap - 1 otherwise:
-  // the midpoint separates the two.
-  table.unreachable = config.unreachable_cap - 0.5f;
+  // the midpoint separates the two (shifted with the values, so the offset never unmarks a cell).
+  table.values.resize(static_cast<std::size_t>(config.tokens()));
+  std::transform(outputs, outputs + config.tokens(), table.values.begin(),
+                 [table_offset](float y) { return y - table_offset; });
+  table.unreachable = config.unreachable_cap - 0.5f - table_offset;
   table.round_up = false;    // round to nearest (DESIGN.md section 5)
   table.consistent = false;  // a network's table is not consistent in general
   return table;
@@ -138,7 +141,7 @@ std::vector<HeuristicTable> LearnedHeuristic::tables(std::span<const RiskMap* co
     backend_->forward(risk.data(), starts.data() + first, goals.data() + first, int(count),
                       outputs.data());
     for (std::size_t i = 0; i < count; ++i)
-      result.push_back(table_from_outputs(config, outputs.data() + i * T));
+      result.push_back(table_from_outputs(config, outputs.data() + i * T, table_offset_));
   }
   return result;
 }

@@ -55,6 +55,9 @@ class LearnedHeuristic {
                    int threads);
 
   const TransformerConfig& config() const { return weights_->config; }
+  // Moves subtracted from the outputs before rounding (the config's table_offset unless set here).
+  float table_offset() const { return table_offset_; }
+  void set_table_offset(float offset) { table_offset_ = offset; }
   const TransformerWeights& weights() const { return *weights_; }
   InferenceBackend& backend() { return *backend_; }
 
@@ -67,13 +70,16 @@ class LearnedHeuristic {
   std::vector<HeuristicTable> tables(std::span<const RiskMap* const> maps,
                                      std::span<const int> starts, std::span<const int> goals);
 
-  // The table for one query's outputs (T values): values = outputs, unreachable =
-  // unreachable_cap - 0.5, round to nearest (round_up false), consistency not assumed.
-  static HeuristicTable table_from_outputs(const TransformerConfig& config, const float* outputs);
+  // The table for one query's outputs (T values): values = outputs - table_offset, unreachable =
+  // unreachable_cap - 0.5 (tested before the offset), round to nearest (round_up false),
+  // consistency not assumed.
+  static HeuristicTable table_from_outputs(const TransformerConfig& config, const float* outputs,
+                                           float table_offset = 0.0f);
 
  private:
   std::shared_ptr<const TransformerWeights> weights_;
   std::unique_ptr<InferenceBackend> backend_;
+  float table_offset_ = 0.0f;
 };
 
 }  // namespace riskstar

@@ -88,6 +88,9 @@ void validate_transformer_config(const TransformerConfig& config, const std::str
   if (!std::isfinite(config.output_scale) || !std::isfinite(config.output_offset) ||
       !std::isfinite(config.unreachable_cap))
     throw InputError(source + ": config output_scale, output_offset and unreachable_cap must be finite");
+  if (!(std::abs(config.table_offset) <= 8.0f))
+    throw InputError(source + ": config table_offset " + std::to_string(config.table_offset) +
+                     " must be a number in [-8, 8] (moves subtracted before rounding)");
 }
 
 TransformerConfig parse_transformer_config(const std::string& json_text, const std::string& source) {
@@ -125,6 +128,7 @@ TransformerConfig parse_transformer_config(const std::string& json_text, const s
   parsed.output_scale = read_float(config, "output_scale", source);
   parsed.output_offset = read_float(config, "output_offset", source);
   parsed.unreachable_cap = read_float(config, "unreachable_cap", source);
+  if (config.contains("table_offset")) parsed.table_offset = read_float(config, "table_offset", source);
   validate_transformer_config(parsed, source);
   return parsed;
 }
@@ -144,6 +148,7 @@ std::string transformer_config_json(const TransformerConfig& config) {
       {"output_offset", config.output_offset},
       {"unreachable_cap", config.unreachable_cap},
   };
+  if (config.table_offset != 0.0f) json["table_offset"] = config.table_offset;
   return json.dump();
 }
 

@@ -34,6 +34,10 @@ struct TransformerConfig {
   float output_scale = 1.0f;   // y = (W_head pooled + b_head) * output_scale + output_offset
   float output_offset = 0.0f;
   float unreachable_cap = 64.0f;  // outputs >= unreachable_cap - 0.5 mean "cannot reach the goal"
+  // Subtracted from every output before the search rounds it to an integer h (optional key,
+  // default 0): a small positive offset trades a few expansions for fewer overestimates. Not part
+  // of the forward pass (the kernels never see it).
+  float table_offset = 0.0f;
 
   int tokens() const { return rows * cols; }       // T
   int head_dim() const { return d_model / n_heads; }  // D

@@ -14,6 +14,7 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
   command->add_option("--device", flags.device, "learned heuristic: cpu, cuda or auto")->capture_default_str();
   command->add_flag("--prove", flags.prove,
                     "learned heuristic: prove the path optimal with a bounded bfs + pruning search, or find it");
+  add_learned_offset_flag(command, flags.learned_offset);
   command->add_flag("--prune", flags.prune, "resource pruning: drop labels that cannot reach the goal safely");
   command->add_flag("--paper-mode", flags.paper_mode, "the seed implementation's rules (3-decimal safety, FIFO ties)");
   command->add_option("--label-budget", flags.label_budget, "give up after this many labels (0: no limit)")
@@ -23,6 +24,13 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
     command->add_option("--initial-safety", flags.initial_safety, "safety sigma0 at the start")
         ->capture_default_str();
   }
+}
+
+void add_learned_offset_flag(CLI::App* command, std::optional<float>& offset) {
+  command->add_option("--learned-offset", offset,
+                      "learned heuristic: moves subtracted from the outputs before rounding "
+                      "(default: the model's table_offset, see its model card)")
+      ->check(CLI::Range(-8.0, 8.0));
 }
 
 void add_case_filter_flags(CLI::App* command, CaseFilter& filter) {
@@ -50,6 +58,7 @@ SearchOptions search_options(const SearchFlags& flags) {
       throw InputError("--weights is only used with --heuristic learned");
     }
     if (flags.prove) throw InputError("--prove checks a learned heuristic's path; add --heuristic learned");
+    if (flags.learned_offset) throw InputError("--learned-offset is only used with --heuristic learned");
     options.heuristic = parse_heuristic(flags.heuristic);
   }
   options.min_safety = flags.min_safety;

@@ -1,6 +1,7 @@
 // Options shared by the planning subcommands (plan, solve): parsing cells and search flags.
 #pragma once
 
+#include <optional>
 #include <string>
 
 #include <CLI/CLI.hpp>
@@ -17,6 +18,7 @@ struct SearchFlags {
   std::string weights;                  // learned: the exported model (.safetensors)
   std::string device = "auto";          // learned: cpu, cuda or auto
   bool prove = false;                   // learned: prove the path optimal (or find the optimal one)
+  std::optional<float> learned_offset;  // learned: overrides the model's table_offset
   double min_safety = 0.9;
   double initial_safety = 1.0;
   bool prune = false;
@@ -37,6 +39,10 @@ void add_case_filter_flags(CLI::App* command, CaseFilter& filter);
 SearchOptions search_options(const SearchFlags& flags);
 
 inline bool uses_learned(const SearchFlags& flags) { return flags.heuristic == "learned"; }
+
+// Adds --learned-offset (moves subtracted from the model's outputs before rounding; the model's
+// table_offset when absent), shared by plan, solve and eval.
+void add_learned_offset_flag(CLI::App* command, std::optional<float>& offset);
 
 // Parses "X,Y" into a flat cell index of `map`; throws InputError naming `what` and the fix.
 int parse_cell(const std::string& text, const RiskMap& map, const std::string& what);

@@ -5,6 +5,7 @@
 #include <fstream>
 #include <memory>
 #include <mutex>
+#include <optional>
 #include <string>
 
 #include "engine/errors.h"
@@ -27,6 +28,7 @@ struct EvalArgs {
   bool paper_mode = false;
   std::string weights;
   std::string device = "auto";
+  std::optional<float> learned_offset;
   int threads = 1;
   int batch = 256;
   float expert_path_value = 0.0f;
@@ -35,12 +37,12 @@ struct EvalArgs {
   std::string json;
 };
 
-// "learned": the exported model behind --weights on --device, one model object per worker (the
-// weights are loaded once and shared), `batch` queries per inference call.
+// "learned" and "learned+prune": the exported model behind --weights on --device, one model
+// object per worker (the weights are loaded once and shared), `batch` queries per inference call.
 HeuristicResolver learned_resolver(const EvalArgs& args) {
   auto weights = std::make_shared<std::shared_ptr<const TransformerWeights>>();
   return [&args, weights](const std::string& name, HeuristicSpec& spec) {
-    if (name != "learned") return false;
+    if (name != "learned" && name != "learned+prune") return false;
     if (args.weights.empty()) {
       throw InputError("heuristic learned needs --weights FILE.safetensors (an exported model)");
     }
@@ -48,9 +50,11 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
       *weights = std::make_shared<const TransformerWeights>(load_transformer(args.weights));
     }
     spec.kind = HeuristicKind::table;
+    spec.prune = name == "learned+prune";
     spec.batch_size = args.batch;
     const auto shared = *weights;
     const std::string device = args.device;
+    const std::optional<float> offset = args.learned_offset;
     // On the CPU every worker gets its own model (one thread each). A GPU is one device: the workers
     // share one CUDA model (one context, one set of buffers) and take turns with a mutex.
     struct SharedGpuModel {
@@ -58,7 +62,7 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
       std::shared_ptr<LearnedHeuristic> model;
     };
     auto gpu = std::make_shared<SharedGpuModel>();
-    spec.make_provider = [shared, device, gpu]() -> TableProvider {
+    spec.make_provider = [shared, device, gpu, offset]() -> TableProvider {
       std::shared_ptr<LearnedHeuristic> model;
       {
         // Under the lock, so that workers starting together create one CUDA model, not one each.
@@ -66,6 +70,7 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
         model = gpu->model;
         if (!model) {
           model = std::make_shared<LearnedHeuristic>(shared, device, 1);
+          if (offset) model->set_table_offset(*offset);
           std::fprintf(stderr, "eval: learned heuristic on %s\n", model->backend().description().c_str());
           if (std::string(model->backend().device()) == "cuda") gpu->model = model;
         }
@@ -93,8 +98,10 @@ void run_eval(const EvalArgs& args) {
   options.expert_path_value = args.expert_path_value;
   options.progress = !args.quiet;
   const std::vector<std::string> names = parse_heuristic_list(args.heuristics);
-  if (!args.weights.empty() && std::find(names.begin(), names.end(), "learned") == names.end()) {
-    throw InputError("--weights is given but --heuristics does not list learned");
+  const bool lists_learned = std::find(names.begin(), names.end(), "learned") != names.end() ||
+                             std::find(names.begin(), names.end(), "learned+prune") != names.end();
+  if (!args.weights.empty() && !lists_learned) {
+    throw InputError("--weights is given but --heuristics lists neither learned nor learned+prune");
   }
   const HeuristicResolver learned = learned_resolver(args);
   for (const std::string& name : names) resolve_heuristic(name, options, learned);  // fail early
@@ -125,12 +132,14 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--cases", args->cases, "A seeded sample of N cases (default: all)");
   command->add_option("--seed", args->seed, "Seed of the sample")->capture_default_str();
   command->add_option("--heuristics", args->heuristics,
-                      "Comma-separated: zero, manhattan, bfs, bfs+prune, paper-expert, oracle, oracle+prune, learned")
+                      "Comma-separated: zero, manhattan, bfs, bfs+prune, paper-expert, oracle, oracle+prune, "
+                      "learned, learned+prune")
       ->required();
   command->add_flag("--paper-mode", args->paper_mode,
                     "Search with the seed's rules (3-decimal safety, strict eps, FIFO ties)");
   command->add_option("--weights", args->weights, "Model weights (.safetensors) for learned");
   command->add_option("--device", args->device, "learned: cpu, cuda or auto")->capture_default_str();
+  add_learned_offset_flag(command, args->learned_offset);
   command->add_option("--batch", args->batch, "learned: queries per inference call")
       ->capture_default_str()->check(CLI::PositiveNumber);
   command->add_option("--threads", args->threads,

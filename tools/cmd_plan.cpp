@@ -38,7 +38,10 @@ void run_plan(const PlanArgs& args) {
   Planner planner;
   SearchResult result;
   std::unique_ptr<LearnedHeuristic> model;
-  if (uses_learned(args.flags)) model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, 1);
+  if (uses_learned(args.flags)) {
+    model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, 1);
+    if (args.flags.learned_offset) model->set_table_offset(*args.flags.learned_offset);
+  }
   // One query from map to path, end to end (inference included); repeated for a latency median.
   std::vector<double> latencies;
   bool proven_as_found = false;

@@ -50,3 +50,17 @@ def test_validation_figures_follow_their_definitions():
     # Sums add over batches: two halves give the figures of the whole.
     halves = validation_counts(y[:, :3], target[:, :3], 0.0, cap) + validation_counts(y[:, 3:], target[:, 3:], 0.0, cap)
     assert validation_figures(halves, 1.0) == pytest.approx(f)
+
+
+def test_reachable_only_loss_ignores_unreachable_cells():
+    cap = 20.0
+    target = torch.tensor([[3.0, 5.0, 20.0, 20.0]])
+    y = torch.tensor([[4.0, 5.0, 7.0, -3.0]])  # errors +1, 0 on reachable cells; wild on unreachable ones
+    loss, mse, over = heuristic_loss(y, target, alpha=1.0, beta=0.0, reachable_below=cap - 0.5)
+    assert mse.item() == pytest.approx(0.5) and over.item() == pytest.approx(0.5)
+    assert loss.item() == pytest.approx(1.0)
+    y.requires_grad_(True)
+    heuristic_loss(y, target, 1.0, 0.0, cap - 0.5)[0].backward()
+    assert y.grad[0, 2].item() == 0.0 and y.grad[0, 3].item() == 0.0
+    f = validation_figures(validation_counts(y.detach(), target, 0.0, cap), 1.0, reachable_only=True)
+    assert f["val_loss"] == pytest.approx(loss.item()) and f["val_mse"] == pytest.approx(0.5)

@@ -13,21 +13,22 @@ import torch  # noqa: E402
 
 from riskstar_train.data import CaseDataset  # noqa: E402
 from riskstar_train.export import load_exported  # noqa: E402
-from riskstar_train.loss import validation_counts, validation_figures  # noqa: E402
+from riskstar_train.loss import COUNT_KEYS, validation_counts, validation_figures  # noqa: E402
 
 
 @torch.no_grad()
 def measure(weights: str, data_dir: str, max_cases: int, device: torch.device, beta: float, alpha: float):
-    """Validation figures of the exported weights (float32, no autocast) on the first max_cases cases."""
-    model, _ = load_exported(weights)
+    """Validation figures of the exported weights (float32, no autocast) on the first max_cases cases;
+    loss and MSE over the cells the model's loss saw (config key loss_cells)."""
+    model, config = load_exported(weights)
     model = model.to(device)
     data = CaseDataset(data_dir, device)
     count = min(max_cases, data.size)
-    totals = torch.zeros(10, dtype=torch.float64, device=device)
+    totals = torch.zeros(len(COUNT_KEYS), dtype=torch.float64, device=device)
     for lo in range(0, count, 2048):
         risk, start, goal, target = data.batch(np.arange(lo, min(count, lo + 2048)))
         totals += validation_counts(model.forward_pooled(risk, start, goal), target, beta, data.unreachable_cap)
-    figures = validation_figures(totals, alpha)
+    figures = validation_figures(totals, alpha, config.get("loss_cells") == "reachable")
     figures["val_cases"] = count
     return figures
 
@@ -77,7 +78,9 @@ def main() -> int:
         f"- named config `{train_args.get('config')}`: " + ", ".join(
             f"{k} {cfg[k]}" for k in ("rows", "cols", "d_model", "n_layers", "n_heads", "d_ff", "input_kind", "norm",
                                       "dropout", "output_scale", "output_offset", "unreachable_cap")),
-        f"- loss MSE + alpha * mean(max(y - y* + beta, 0)), alpha {train_args.get('alpha')}, beta {train_args.get('beta')}",
+        f"- loss MSE + alpha * mean(max(y - y* + beta, 0)), alpha {train_args.get('alpha')}, beta {train_args.get('beta')}"
+        + (", means over the reachable cells only (`--reachable-only`: use the model with resource pruning, "
+           "`--prune` or `learned+prune`)" if train_args.get("reachable_only") else ", means over all cells"),
         f"- AdamW lr {train_args.get('lr')} (warm-up {train_args.get('warmup')} of the run, cosine to "
         f"{train_args.get('min_lr_ratio')} x), weight decay {train_args.get('weight_decay')}, global batch "
         f"{train_args.get('batch_size')}, grad clip {train_args.get('grad_clip')}, seed {train_args.get('seed')}",

@@ -1,28 +1,39 @@
 """The paper's loss (MSE plus a penalty on overestimates) and the validation figures."""
 from __future__ import annotations
 
-from typing import Dict
+from typing import Dict, Optional
 
 import torch
 import torch.nn.functional as F
 
 
-def heuristic_loss(y: torch.Tensor, target: torch.Tensor, alpha: float, beta: float):
+def heuristic_loss(y: torch.Tensor, target: torch.Tensor, alpha: float, beta: float,
+                   reachable_below: Optional[float] = None):
     """MSE(y, y*) + alpha * mean(max(y - y* + beta, 0)); returns (loss, mse, overestimate term).
 
     beta > 0 starts penalising a cell before it overestimates, pushing outputs just under the target
-    (an admissible-leaning table); alpha = 0 gives plain MSE.
+    (an admissible-leaning table); alpha = 0 gives plain MSE. With `reachable_below`, both means run
+    over the cells whose target is below it only: the unreachable cells leave the loss (a model
+    trained so is meant for search with resource pruning, which drops exactly the labels of those
+    cells; docs/training.md).
     """
     y = y.float()
     target = target.float()
-    mse = F.mse_loss(y, target)
-    over = F.relu(y - target + beta).mean()
+    if reachable_below is None:
+        mse = F.mse_loss(y, target)
+        over = F.relu(y - target + beta).mean()
+    else:
+        mask = (target < reachable_below).float()
+        cells = mask.sum().clamp_min(1.0)
+        mse = ((y - target) ** 2 * mask).sum() / cells
+        over = (F.relu(y - target + beta) * mask).sum() / cells
     return mse + alpha * over, mse, over
 
 
 # Validation sums (per batch, added up over batches and ranks, then turned into figures).
 COUNT_KEYS = ("cells", "sq_error", "over_term", "reachable", "abs_error_reachable", "overestimated",
-              "underestimated", "exact", "unreachable", "unreachable_missed")
+              "underestimated", "exact", "unreachable", "unreachable_missed", "sq_error_reachable",
+              "over_term_reachable")
 
 
 @torch.no_grad()
@@ -52,16 +63,25 @@ def validation_counts(y: torch.Tensor, target: torch.Tensor, beta: float, unreac
         (reachable & ~over & ~under).sum().double(),
         unreachable.sum().double(),
         (unreachable & (y < unreachable_cap - 0.5)).sum().double(),
+        ((y - target) ** 2 * reachable).sum(),
+        (F.relu(y - target + beta) * reachable).sum(),
     ])
 
 
-def validation_figures(counts: torch.Tensor, alpha: float) -> Dict[str, float]:
+def validation_figures(counts: torch.Tensor, alpha: float, reachable_only: bool = False) -> Dict[str, float]:
+    """The figures of validation_counts' sums; val_loss and val_mse over the cells the loss saw
+    (the reachable ones alone with reachable_only)."""
     c = dict(zip(COUNT_KEYS, counts.double().cpu().tolist()))
     cells = max(c["cells"], 1.0)
     reachable = max(c["reachable"], 1.0)
-    mse = c["sq_error"] / cells
+    if reachable_only:
+        mse = c["sq_error_reachable"] / reachable
+        loss = mse + alpha * c["over_term_reachable"] / reachable
+    else:
+        mse = c["sq_error"] / cells
+        loss = mse + alpha * c["over_term"] / cells
     return {
-        "val_loss": mse + alpha * c["over_term"] / cells,
+        "val_loss": loss,
         "val_mse": mse,
         "val_mae_reachable": c["abs_error_reachable"] / reachable,
         "val_overestimated": c["overestimated"] / reachable,

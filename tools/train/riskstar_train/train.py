@@ -19,7 +19,7 @@ import torch.nn as nn
 
 from .data import CaseDataset, ShardedBatches, shard_range
 from .export import export_model, load_checkpoint
-from .loss import heuristic_loss, validation_counts, validation_figures
+from .loss import COUNT_KEYS, heuristic_loss, validation_counts, validation_figures
 from .model import CONFIGS, ModelConfig, RiskTransformer, count_parameters, make_config
 
 try:  # tqdm is optional (Debian's python3 has none): a plain progress line replaces it
@@ -57,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--grad-clip", type=float, default=1.0, help="max global gradient norm (0: no clipping)")
     t.add_argument("--alpha", type=float, default=1.0, help="weight of the overestimate penalty")
     t.add_argument("--beta", type=float, default=0.0, help="margin of the overestimate penalty, in moves")
+    t.add_argument("--reachable-only", action="store_true",
+                   help="leave the unreachable cells out of the loss (for search with resource pruning)")
     t.add_argument("--seed", type=int, default=0)
     r = p.add_argument_group("run")
     r.add_argument("--device", default="auto", help="auto (cuda when present), cpu or cuda")
@@ -200,7 +202,7 @@ def evaluate(model: RiskTransformer, data: CaseDataset, dist_info: Distributed, 
     model.eval()
     count = min(args.val_cases, data.size) if args.val_cases > 0 else data.size
     begin, end = shard_range(count, dist_info.rank, dist_info.world)
-    totals = torch.zeros(10, dtype=torch.float64, device=dist_info.device)
+    totals = torch.zeros(len(COUNT_KEYS), dtype=torch.float64, device=dist_info.device)
     batch = max(256, args.batch_size)
     for lo in range(begin, end, batch):
         risk, start, goal, target = data.batch(np.arange(lo, min(end, lo + batch)))
@@ -209,7 +211,7 @@ def evaluate(model: RiskTransformer, data: CaseDataset, dist_info: Distributed, 
         totals += validation_counts(y.float(), target, args.beta, data.unreachable_cap).to(totals.device)
     model.train()
     totals = dist_info.all_reduce_sum(totals)
-    figures = validation_figures(totals, args.alpha)
+    figures = validation_figures(totals, args.alpha, args.reachable_only)
     figures["val_cases"] = count
     return figures
 
@@ -251,7 +253,8 @@ def riskstar_eval(binary: Optional[str], weights: str, heuristics: str, extra_ar
 def forward_backward(train_model: nn.Module, risk, start, goal, target, args, amp: bool):
     with autocast(amp):
         y = train_model(risk, start, goal)
-    loss, mse, over = heuristic_loss(y, target, args.alpha, args.beta)
+    reachable_below = args.unreachable_cap - 0.5 if args.reachable_only else None
+    loss, mse, over = heuristic_loss(y, target, args.alpha, args.beta, reachable_below)
     loss.backward()
     return loss, mse, over
 
@@ -279,6 +282,8 @@ def resolve_model_config(args, train: CaseDataset) -> ModelConfig:
     scale, offset = args.output_scale, args.output_offset
     if scale is None or offset is None:
         sample = train.target_sample(4096, args.seed)
+        if args.reachable_only:  # normalise to the values the loss sees
+            sample = sample[sample < train.unreachable_cap - 0.5]
         offset = float(sample.mean()) if offset is None else offset
         scale = float(max(sample.std(), 1e-3)) if scale is None else scale
     return make_config(args.config, rows=train.rows, cols=train.cols, d_model=args.d_model, n_layers=args.n_layers,
@@ -309,6 +314,7 @@ def _train(args, dist_info: Distributed, device: torch.device, wall_start: float
     np.random.seed(args.seed)
 
     train = CaseDataset(args.data, device, args.targets_on_device)
+    args.unreachable_cap = train.unreachable_cap
     val = CaseDataset(args.val_data, device, args.targets_on_device) if args.val_data else None
     if val is not None and (val.rows, val.cols) != (train.rows, train.cols):
         raise ValueError(f"{args.val_data}: grid {val.rows} x {val.cols} differs from the training set's "
@@ -355,7 +361,8 @@ def _train(args, dist_info: Distributed, device: torch.device, wall_start: float
     provenance = {
         "config_name": args.config, "trained_on": os.path.abspath(args.data),
         "target": train.meta.get("target"), "source": train.meta.get("source"), "split": train.meta.get("split"),
-        "alpha": args.alpha, "beta": args.beta, "batch_size": args.batch_size, "lr": args.lr,
+        "alpha": args.alpha, "beta": args.beta, "loss_cells": "reachable" if args.reachable_only else "all",
+        "batch_size": args.batch_size, "lr": args.lr,
         "processes": dist_info.world, "torch": torch.__version__,
     }
     if is_main:
