@@ -12,3 +12,8 @@ foreach(source ${BENCH_SOURCES})
   endif()
   target_compile_definitions(${name} PRIVATE RISKSTAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 endforeach()
+
+# Studies: plain programs that print a table (no timing).
+add_executable(study_table_errors study_table_errors.cpp)
+target_compile_options(study_table_errors PRIVATE ${RISKSTAR_WARNINGS})
+target_link_libraries(study_table_errors PRIVATE riskstar_engine)

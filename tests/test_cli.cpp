@@ -156,4 +156,13 @@ TEST(CliErrors, UnknownHeuristic) {
                {"unknown heuristic 'astral'"});
 }
 
+TEST(CliErrors, LearnedOptionsWithoutTheLearnedHeuristic) {
+  const auto map = temp_file("lo.txt", kExample);
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --learned-offset 0.5",
+               {"--learned-offset is only used with --heuristic learned"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --heuristic learned "
+               "--weights w.safetensors --learned-offset 9",
+               {"--learned-offset", "9"});
+}
+
 }  // namespace

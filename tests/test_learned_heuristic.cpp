@@ -67,6 +67,26 @@ TEST(LearnedHeuristic, TableFromOutputsKeepsValuesAndMarksUnreachableAtCapMinusH
   EXPECT_FALSE(table.consistent);  // never assumed for a network
 }
 
+TEST(LearnedHeuristic, TableOffsetShiftsValuesAndTheUnreachableMark) {
+  const auto config = config_for(1, 3);
+  const float outputs[] = {2.4f, 39.6f, 12.0f};
+  const auto table = LearnedHeuristic::table_from_outputs(config, outputs, 0.5f);
+  EXPECT_EQ(table.values, (std::vector<float>{2.4f - 0.5f, 39.6f - 0.5f, 12.0f - 0.5f}));
+  EXPECT_FLOAT_EQ(table.unreachable, 39.0f);  // cell 1 stays unreachable
+  EXPECT_GE(table.values[1], table.unreachable);
+
+  auto offset_config = config_for(16, 16);
+  offset_config.table_offset = 0.75f;
+  const auto weights = std::make_shared<const TransformerWeights>(random_transformer(offset_config, 5));
+  LearnedHeuristic heuristic(weights, "cpu", 1);
+  EXPECT_EQ(heuristic.table_offset(), 0.75f);  // from the config
+  const RiskMap& map = wind_maps().at(3);
+  const auto shifted = heuristic.table(map, 17, 200);
+  heuristic.set_table_offset(0.0f);
+  const auto plain = heuristic.table(map, 17, 200);
+  for (std::size_t v = 0; v < plain.values.size(); ++v) EXPECT_FLOAT_EQ(shifted.values[v], plain.values[v] - 0.75f);
+}
+
 TEST(LearnedHeuristic, TableHoldsTheModelOutputsOfTheQuery) {
   const auto weights = random_model(16, 16);
   LearnedHeuristic heuristic(weights, "cpu", 1);

@@ -308,6 +308,18 @@ TEST(TransformerLoader, ConfigErrorsNameTheKey) {
             std::string::npos);
   // Provenance keys are ignored.
   EXPECT_EQ(parse_transformer_config(with("{", "{\"target\":\"oracle\",\"steps\":5,"), "m").rows, 4);
+  // table_offset is optional (0 when absent), round-trips, and must be a number in [-8, 8].
+  EXPECT_EQ(parse_transformer_config(json, "m").table_offset, 0.0f);
+  EXPECT_EQ(json.find("table_offset"), std::string::npos);
+  auto offset_config = small_config();
+  offset_config.table_offset = 0.25f;
+  EXPECT_EQ(parse_transformer_config(transformer_config_json(offset_config), "m").table_offset, 0.25f);
+  EXPECT_NE(error_of([&] { parse_transformer_config(with("{", "{\"table_offset\":9,"), "m"); })
+                .find("table_offset 9.000000 must be a number in [-8, 8]"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { parse_transformer_config(with("{", "{\"table_offset\":\"x\","), "m"); })
+                .find("config \"table_offset\" is \"x\", expected a number"),
+            std::string::npos);
 }
 
 }  // namespace
