@@ -3,7 +3,9 @@
 # case of the clean test splits, single-query latency (plan --repeat) and batched throughput
 # (solve over all test cases), with the CUDA backend and the machine's CPU cores.
 # Usage, from the repository root on the device: tools/gpu/end_to_end.sh [wind] [random]
-# Needs weights/<family>-compact.safetensors; carries .deps (Debian headers) as the other scripts do.
+# Weights: WIND_WEIGHTS / RANDOM_WEIGHTS (default weights/<family>-compact.safetensors); models trained
+# with --reachable-only are run with resource pruning (PRUNE_LEARNED=1, the default when the weights'
+# config says loss_cells "reachable"). Carries .deps (Debian headers) as the other scripts do.
 set -u -o pipefail
 OUT=${OUT:-/tmp/riskstar-e2e}
 mkdir -p "$OUT"
@@ -33,8 +35,16 @@ log "riskstar: $riskstar"
 declare -A EPS=([wind]=0.8 [random]=0.9)
 for family in $families; do
   maps=tests/data/seed-maps/$family.npy
-  weights=weights/$family-compact.safetensors
+  upper=${family^^}
+  weights_var=${upper}_WEIGHTS
+  weights=${!weights_var:-weights/$family-compact.safetensors}
   eps=${EPS[$family]}
+  prune=()
+  learned_row=learned
+  if [ "${PRUNE_LEARNED:-auto}" = 1 ] || { [ "${PRUNE_LEARNED:-auto}" = auto ] && grep -qa '\\"loss_cells\\": \\"reachable\\"' "$weights" 2>/dev/null; }; then
+    prune=(--prune); learned_row=learned+prune
+  fi
+  log "$family: weights $weights, learned rows as $learned_row"
   [ -f "$weights" ] || { log "$weights missing: skipped $family"; continue; }
   # Every qualifying case of the clean test split, as a queries CSV (dataset writes the cases).
   "$riskstar" dataset --maps "$maps" --split test --target oracle --threads "$THREADS" --quiet --out "/tmp/$family-test" \
@@ -60,15 +70,15 @@ PY
 
   # Throughput: all cases, inference batched on the GPU, overlapped with search on every core.
   for batch in 1024 4096; do
-    "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --weights "$weights" \
+    "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --weights "$weights" "${prune[@]}" \
       --device cuda --threads "$THREADS" --batch "$batch" --out "/tmp/$family-solve.csv" 2> "$OUT/$family-solve-$batch.log"
     log "$family solve learned batch $batch: $(tail -1 "$OUT/$family-solve-$batch.log")"
   done
   RISKSTAR_CUDA_PRECISION=bf16 "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned \
-    --weights "$weights" --device cuda --threads "$THREADS" --batch 4096 --out "/tmp/$family-solve-bf16.csv" \
+    --weights "$weights" "${prune[@]}" --device cuda --threads "$THREADS" --batch 4096 --out "/tmp/$family-solve-bf16.csv" \
     2> "$OUT/$family-solve-bf16.log"
   log "$family solve learned bf16 batch 4096: $(tail -1 "$OUT/$family-solve-bf16.log")"
-  "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --weights "$weights" \
+  "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --weights "$weights" "${prune[@]}" \
     --device cuda --threads "$THREADS" --batch 4096 --prove --out "/tmp/$family-solve-prove.csv" 2> "$OUT/$family-solve-prove.log"
   log "$family solve learned --prove: $(tail -2 "$OUT/$family-solve-prove.log" | tr '\n' ' ')"
   "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic bfs --prune \
@@ -76,9 +86,10 @@ PY
   log "$family solve bfs+prune: $(tail -1 "$OUT/$family-solve-bfs.log")"
 
   # Single-query latency, inference included, on 10 cases spread over the test split.
-  python3 - "$family" "$riskstar" "$weights" "$eps" "$OUT" <<'PY'
+  python3 - "$family" "$riskstar" "$weights" "$eps" "$OUT" "${prune[@]}" <<'PY'
 import json, subprocess, sys, statistics
-family, riskstar, weights, eps, out = sys.argv[1:]
+family, riskstar, weights, eps, out = sys.argv[1:6]
+extra = sys.argv[6:]
 rows = open(f"/tmp/{family}-queries.csv").read().splitlines()[1:]
 picked = rows[:: max(1, len(rows) // 10)][:10]
 lat, inf, optimal = [], [], 0
@@ -86,7 +97,7 @@ for row in picked:
     m, sx, sy, gx, gy, _ = row.split(",")
     r = json.loads(subprocess.check_output([riskstar, "plan", "--map", f"tests/data/seed-maps/{family}.npy", "--index", m,
         "--start", f"{sx},{sy}", "--goal", f"{gx},{gy}", "--min-safety", eps, "--heuristic", "learned",
-        "--weights", weights, "--device", "cuda", "--repeat", "200", "--json"], stderr=subprocess.DEVNULL))
+        "--weights", weights, "--device", "cuda", "--repeat", "200", "--json"] + extra, stderr=subprocess.DEVNULL))
     lat.append(r["latency_us"]); inf.append(r["heuristic_us"]); optimal += r["optimal"]
 line = (f"{family} plan latency (end to end, median over 200 repeats, then median over {len(lat)} queries): "
         f"{statistics.median(lat):.1f} us (p90 {sorted(lat)[int(0.9 * len(lat))]:.1f}); "
@@ -96,7 +107,7 @@ open(f"{out}/summary.txt", "a").write(line + "\n")
 PY
 
   # The tables: every qualifying test case, one thread per case stream so per-path times are clean.
-  "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics manhattan,bfs+prune,oracle,learned \
+  "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics manhattan,bfs+prune,oracle,oracle+prune,$learned_row \
     --weights "$weights" --device cuda --batch 1024 --threads "$THREADS" --quiet --json "$OUT/$family-eval.json" \
     > "$OUT/$family-eval.md" 2> "$OUT/$family-eval.log"
   "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics manhattan --paper-mode \
