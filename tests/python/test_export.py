@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from riskstar_train.export import (GOLDEN_SETS, bf16_bits_to_float32, export_model, float32_to_bf16_bits,
-                                   load_exported, read_safetensors, write_golden, write_safetensors)
+                                   load_exported, read_safetensors, set_table_offset, write_golden,
+                                   write_safetensors)
 from riskstar_train.model import ARCHITECTURE_KEYS, RiskTransformer, make_config
 
 REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -138,3 +139,16 @@ def test_committed_golden_sets_match_the_model(tmp_path, name):
     assert open(fresh["weights"], "rb").read() == open(weights, "rb").read()
     assert np.array_equal(np.load(fresh["outputs"]), arrays["outputs"])
     assert sum(os.path.getsize(p) for p in fresh.values()) < 2 ** 20
+
+
+def test_set_table_offset_rewrites_only_that_key(tmp_path):
+    path = str(tmp_path / "m.safetensors")
+    export_model(tiny_model(), path, steps=3)
+    before, meta_before, _ = read_safetensors(path)
+    set_table_offset(path, 0.5)
+    after, meta_after, _ = read_safetensors(path)
+    assert sorted(before) == sorted(after) and all(np.array_equal(before[k], after[k]) for k in before)
+    config_before, config_after = json.loads(meta_before["config"]), json.loads(meta_after["config"])
+    assert config_after.pop("table_offset") == 0.5 and config_after == config_before
+    with pytest.raises(ValueError, match="must lie in"):
+        set_table_offset(path, 9.0)

@@ -223,6 +223,22 @@ def write_all_goldens(out_dir: str) -> None:
         write_golden(out_dir, name, seed=1000 + i)
 
 
+def set_table_offset(path: str, offset: float) -> None:
+    """Rewrites the config's table_offset (moves subtracted from the outputs before the search rounds
+    them; docs/model-format.md) in place; tensors and every other key are kept as stored."""
+    if not -8.0 <= offset <= 8.0:
+        raise ValueError(f"table_offset {offset} must lie in [-8, 8]")
+    tensors, metadata, dtypes = read_safetensors(path)
+    if metadata.get("format") != FORMAT_NAME:
+        raise ValueError(f"{path}: __metadata__ format is {metadata.get('format')!r}, expected {FORMAT_NAME!r}")
+    config = json.loads(metadata["config"])
+    config["table_offset"] = offset
+    metadata = dict(metadata, config=json.dumps(config, sort_keys=True))
+    dtype = "BF16" if any(d == "BF16" for d in dtypes.values()) else "F32"
+    write_safetensors(path + ".tmp", tensors, metadata, dtype=dtype)
+    os.replace(path + ".tmp", path)
+
+
 def main(argv: Optional[list] = None) -> int:
     import argparse
     parser = argparse.ArgumentParser(
@@ -232,7 +248,16 @@ def main(argv: Optional[list] = None) -> int:
     parser.add_argument("--out", help="weights file to write (.safetensors)")
     parser.add_argument("--dtype", choices=("F32", "BF16"), default="F32", help="storage type of the weights")
     parser.add_argument("--goldens", metavar="DIR", help="write every golden set into DIR (tests/data/golden)")
+    parser.add_argument("--table-offset", type=float,
+                        help="with --weights: set the file's table_offset (moves subtracted before rounding)")
+    parser.add_argument("--weights", help="the weights file --table-offset rewrites in place")
     args = parser.parse_args(argv)
+    if args.table_offset is not None:
+        if not args.weights:
+            parser.error("--table-offset needs --weights FILE.safetensors")
+        set_table_offset(args.weights, args.table_offset)
+        print(f"{args.weights}: table_offset {args.table_offset}")
+        return 0
     if args.goldens:
         write_all_goldens(args.goldens)
         print(f"wrote {len(GOLDEN_SETS)} golden sets to {args.goldens}")

@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# One GPU call for one map family: train a model (tools/train/train_one.sh), choose its
+# table_offset on the validation split, then run tools/gpu/end_to_end.sh with it.
+#
+# Usage, from the repository root on the device:
+#   RISKSTAR=build-e2e/tools/riskstar NAME=wind-256 MAPS=tests/data/seed-maps/wind.npy \
+#     EXTRA_TRAIN_ARGS=--reachable-only tools/gpu/train_tune_e2e.sh
+# RISKSTAR must be a CUDA build. Other knobs: those of train_one.sh, OFFSETS (0 0.25 0.5 0.75),
+# TUNE_CASES (2000), SKIP_E2E=1. Writes under OUT (default /tmp/riskstar-e2e): the weights, the card,
+# tune.md and the end-to-end logs.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+OUT=${OUT:-/tmp/riskstar-e2e}
+: "${RISKSTAR:?set RISKSTAR to a CUDA build of riskstar}" "${NAME:?set NAME}" "${MAPS:?set MAPS}"
+OFFSETS=${OFFSETS:-0 0.25 0.5 0.75}
+TUNE_CASES=${TUNE_CASES:-2000}
+PYTHON=${PYTHON:-python3}
+mkdir -p "$OUT"
+case "$(basename "$MAPS")" in random*) family=random; eps=0.9 ;; wind*) family=wind; eps=0.8 ;; *) family=other; eps=${EPS:?set EPS} ;; esac
+
+WEIGHTS="$OUT" tools/train/train_one.sh "$RISKSTAR" 2>&1 | grep -v "^step .* loss" | tee "$OUT/train.log"
+weights=$OUT/$NAME.safetensors
+prune_row=learned
+grep -qa '\\"loss_cells\\": \\"reachable\\"' "$weights" && prune_row=learned+prune
+
+# The offset: the fewest expansions among the offsets whose paths are at least 99.5% optimal on the
+# validation split (else the most optimal one).
+: > "$OUT/tune.jsonl"
+for offset in $OFFSETS; do
+  "$RISKSTAR" eval --maps "$MAPS" --split "${VAL_SPLIT:-val}" --min-safety "$eps" --cases "$TUNE_CASES" --seed 2 \
+    --heuristics "$prune_row" --weights "$weights" --device "${DEVICE:-cuda}" --batch 1024 --threads "$(nproc)" \
+    --learned-offset "$offset" --quiet --json "$OUT/tune-$offset.json" > "$OUT/tune-$offset.md"
+  "$PYTHON" -c 'import json,sys; r=json.load(open(sys.argv[1]))[0]; print(json.dumps({"offset": float(sys.argv[2]), "expanded": r["mean_expanded"], "optimal": r["optimal_rate"]}))' \
+    "$OUT/tune-$offset.json" "$offset" >> "$OUT/tune.jsonl"
+done
+best=$("$PYTHON" - "$OUT/tune.jsonl" <<'PY'
+import json, sys
+rows = [json.loads(line) for line in open(sys.argv[1])]
+good = [r for r in rows if r["optimal"] >= 0.995]
+best = min(good, key=lambda r: r["expanded"]) if good else max(rows, key=lambda r: (r["optimal"], -r["expanded"]))
+for r in rows:
+    print(f"offset {r['offset']}: {r['expanded']:.1f} expanded, {100 * r['optimal']:.2f}% optimal", file=sys.stderr)
+print(best["offset"])
+PY
+)
+echo "table_offset chosen on the validation split: $best" | tee -a "$OUT/tune.log"
+"$PYTHON" tools/train/export.py --weights "$weights" --table-offset "$best"
+rm -f "$OUT"/tune-*.json
+
+[ "${SKIP_E2E:-0}" = 1 ] && exit 0
+upper=${family^^}
+env "${upper}_WEIGHTS=$weights" OUT="$OUT" RISKSTAR="$RISKSTAR" tools/gpu/end_to_end.sh "$family"
