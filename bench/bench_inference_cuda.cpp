@@ -97,11 +97,13 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
+// fused = false: the per-op path even where the fused whole-model kernel applies.
 void BM_LatencyEndToEnd(benchmark::State& state, std::string preset, CudaPrecision precision,
-                        bool l2_prefetch) {
+                        bool l2_prefetch, bool fused) {
   if (gpu_missing(state)) return;
   CudaTransformer& model = bench_model(preset, precision);
   model.set_l2_prefetch(l2_prefetch);
+  model.set_fused_kernel(fused);
   const int T = model.config().tokens();
   // Rotate among 16 queries so no run reuses the last one's inputs.
   const HostQueries q = make_queries(model.config(), 16, 1);
@@ -116,15 +118,18 @@ void BM_LatencyEndToEnd(benchmark::State& state, std::string preset, CudaPrecisi
     i = (i + 1) % 16;
   }
   set_model_counters(state, model, 1);
+  state.counters["fused"] = model.fused_kernel_active() ? 1 : 0;
 }
 
 // Inputs already on the device, CUDA events around the forward pass (no graph for batch > 1;
 // the launches of a large batch are hidden behind its kernels).
-void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision precision) {
+void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision precision,
+                    bool fused) {
   if (gpu_missing(state)) return;
   const int batch = static_cast<int>(state.range(0));
   CudaTransformer& model = bench_model(preset, precision);
   model.set_l2_prefetch(false);
+  model.set_fused_kernel(fused);
   const HostQueries q = make_queries(model.config(), batch, 2);
   cuda::DeviceBuffer<float> risk(q.risk.size()), out(q.risk.size());
   cuda::DeviceBuffer<int> start(batch), goal(batch);
@@ -149,6 +154,7 @@ void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision p
   CUDA_CHECK(cudaEventDestroy(begin));
   CUDA_CHECK(cudaEventDestroy(end));
   set_model_counters(state, model, batch);
+  state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
 }
 
 // The card's device-memory bandwidth as a large copy sees it (bytes read + bytes written).
@@ -182,14 +188,32 @@ bool register_all() {
       for (bool l2_prefetch : {false, true}) {
         benchmark::RegisterBenchmark(
             ("latency_e2e/" + tag + (l2_prefetch ? "/l2_prefetch" : "")).c_str(),
-            BM_LatencyEndToEnd, std::string(preset), precision, l2_prefetch)
+            BM_LatencyEndToEnd, std::string(preset), precision, l2_prefetch, true)
             ->UseManualTime()
             ->Unit(benchmark::kMicrosecond)
             ->MinTime(0.2);
       }
+      // The compact bf16 models run fused at batches up to 8; "/per_op" keeps the old path.
+      const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
+      if (fusable) {
+        benchmark::RegisterBenchmark(("latency_e2e/" + tag + "/per_op").c_str(),
+                                     BM_LatencyEndToEnd, std::string(preset), precision, false,
+                                     false)
+            ->UseManualTime()
+            ->Unit(benchmark::kMicrosecond)
+            ->MinTime(0.2);
+        benchmark::RegisterBenchmark(("device/" + tag + "/per_op").c_str(), BM_DeviceBatch,
+                                     std::string(preset), precision, false)
+            ->UseManualTime()
+            ->Unit(benchmark::kMicrosecond)
+            ->MinTime(0.2)
+            ->Arg(1)
+            ->Arg(8);
+      }
       auto* device = benchmark::RegisterBenchmark(("device/" + tag).c_str(), BM_DeviceBatch,
-                                                  std::string(preset), precision);
+                                                  std::string(preset), precision, true);
       device->UseManualTime()->Unit(benchmark::kMicrosecond)->MinTime(0.2);
+      if (fusable) device->Arg(2)->Arg(4);
       const bool paper_f32 = std::string(preset) == "paper" && precision == CudaPrecision::f32;
       // float32 at the paper's size runs without tensor cores: 4096 queries take seconds.
       for (int batch : {1, 8, 64, 512, 4096})

@@ -4,6 +4,7 @@
 // Skips with a message where no GPU is present.
 #if defined(RISKSTAR_HAVE_CUDA)
 
+#include <cuda_runtime.h>
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -15,6 +16,9 @@
 #include <vector>
 
 #include "engine/errors.h"
+#include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/device_buffer.h"
+#include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/transformer_cuda.h"
 #include "kernels/learned_heuristic.h"
 #include "kernels/safetensors.h"
@@ -213,6 +217,130 @@ TEST(CudaTransformer, BackendAgreesWithCpuBackend) {
   gpu->forward(q.risk.data(), q.start.data(), q.goal.data(), batch, a.data());
   cpu->forward(q.risk.data(), q.start.data(), q.goal.data(), batch, b.data());
   EXPECT_LT(relative_error(a, b), 2e-5);
+}
+
+// The fused whole-model kernel (bf16, batches 1..8) on device-resident inputs: the output buffer
+// is poisoned with NaN bytes before every run, repeated runs must be bit-identical (no atomics,
+// fixed reduction orders), and batch 1 through the graph must give the same numbers.
+void check_fused(const TransformerWeights& weights, const std::string& label, std::uint64_t seed) {
+  const TransformerConfig& config = weights.config;
+  std::string why;
+  if (cuda::fused_rows_per_block(config, &why) == 0) {
+    ADD_FAILURE() << label << ": fused kernel unavailable: " << why;
+    return;
+  }
+  const CpuTransformer cpu(rounded_like_bf16_path(weights));
+  CudaTransformer model(weights, CudaPrecision::bf16, 16);
+  model.set_fused_kernel(true);
+  ASSERT_TRUE(model.fused_kernel_active()) << label;
+  const int T = config.tokens();
+  for (int batch : {1, 2, 5, 8}) {
+    const Queries q = random_queries(config, batch, seed + batch);
+    std::vector<float> ref(std::size_t(batch) * T);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    cuda::DeviceBuffer<float> risk(q.risk.size()), out(ref.size());
+    cuda::DeviceBuffer<int> start(batch), goal(batch);
+    risk.upload(q.risk.data(), q.risk.size());
+    start.upload(q.start.data(), batch);
+    goal.upload(q.goal.data(), batch);
+    std::vector<float> first;
+    for (int repeat = 0; repeat < 2; ++repeat) {
+      CUDA_CHECK(cudaMemset(out.get(), 0xFF, out.size() * sizeof(float)));
+      model.forward_device(risk.get(), start.get(), goal.get(), batch, out.get());
+      model.synchronize();
+      std::vector<float> result(ref.size());
+      out.download(result.data(), result.size());
+      EXPECT_LT(relative_error(result, ref), 1e-2) << label << " fused batch " << batch;
+      if (repeat == 0) first = result;
+      else
+        EXPECT_EQ(0, std::memcmp(first.data(), result.data(), result.size() * sizeof(float)))
+            << label << ": repeated fused runs differ (batch " << batch << ")";
+    }
+    if (batch == 1) {
+      std::vector<float> graph_out(T, NAN);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), 1, graph_out.data());
+      EXPECT_EQ(0, std::memcmp(first.data(), graph_out.data(), T * sizeof(float)))
+          << label << ": the graph path differs from forward_device";
+    }
+  }
+  // Still fused: a launch the device refused would have fallen back to the per-op path.
+  EXPECT_TRUE(model.fused_kernel_active()) << label << ": the fused launch was refused";
+  // The per-op bf16 path on the same inputs agrees to bf16 rounding.
+  model.set_fused_kernel(false);
+  EXPECT_FALSE(model.fused_kernel_active());
+  const Queries q = random_queries(config, 3, seed);
+  std::vector<float> per_op(std::size_t(3) * T, NAN), ref(per_op.size());
+  model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, per_op.data());
+  cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, ref.data(), 0);
+  EXPECT_LT(relative_error(per_op, ref), 1e-2) << label << " per-op";
+}
+
+bool fused_device(std::string* why) {
+  TransformerConfig probe = transformer_preset("compact-128");
+  return cuda::fused_rows_per_block(probe, why) > 0;
+}
+
+TEST(CudaTransformer, FusedKernelMatchesCpuOnRandomWeights) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
+  TransformerConfig post = transformer_preset("compact-128");
+  post.norm = NormPlacement::post;
+  TransformerConfig deep = transformer_preset("compact-128");
+  deep.n_layers = 5;
+  deep.output_scale = 3.0f;
+  deep.output_offset = -1.0f;
+  const std::vector<Case> cases = {
+      {"compact-128", transformer_preset("compact-128")},
+      {"compact-128-post", post},
+      {"compact-256", transformer_preset("compact-256")},
+      {"compact-128-5-blocks", deep},
+      {"c128-h2-ff256-pre", make_config(16, 16, 128, 2, 2, 256, InputKind::cell, NormPlacement::pre)},
+      {"c256-h4-ff512-post", make_config(16, 16, 256, 2, 4, 512, InputKind::cell, NormPlacement::post)},
+      {"c256-h8-ff1536-pre", make_config(16, 16, 256, 1, 8, 1536, InputKind::cell, NormPlacement::pre)},
+      {"c128-no-blocks-pre", make_config(16, 16, 128, 0, 4, 512, InputKind::cell, NormPlacement::pre)},
+      {"c128-no-blocks-post", make_config(16, 16, 128, 0, 4, 512, InputKind::cell, NormPlacement::post)},
+  };
+  std::uint64_t seed = 301;
+  for (const Case& c : cases) {
+    const TransformerWeights weights = random_transformer(c.config, seed);
+    check_fused(weights, c.name, seed * 7);
+    ++seed;
+  }
+}
+
+TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
+  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
+  int checked = 0;
+  for (const char* name : {"wind-compact.safetensors", "random-compact.safetensors"}) {
+    const std::filesystem::path file = directory / name;
+    if (!std::filesystem::exists(file)) continue;
+    check_fused(load_transformer(file.string()), name, 17);
+    ++checked;
+  }
+  if (checked == 0) GTEST_SKIP() << "skipped: no compact weights under " << directory;
+}
+
+TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {
+  REQUIRE_GPU();
+  const TransformerWeights compact = random_transformer(transformer_preset("compact-128"), 5);
+  // Asked for, the fused kernel still stays off where it does not apply.
+  const auto fused_when_asked = [](const TransformerWeights& weights, CudaPrecision precision) {
+    CudaTransformer model(weights, precision);
+    model.set_fused_kernel(true);
+    return model.fused_kernel_active();
+  };
+  EXPECT_TRUE(fused_when_asked(compact, CudaPrecision::bf16));
+  EXPECT_FALSE(fused_when_asked(compact, CudaPrecision::f32));
+  const TransformerWeights full =
+      random_transformer(make_config(16, 16, 128, 1, 4, 256, InputKind::full, NormPlacement::pre), 6);
+  EXPECT_FALSE(fused_when_asked(full, CudaPrecision::bf16));
+  const TransformerWeights small = random_transformer(
+      make_config(5, 7, 128, 1, 4, 256, InputKind::cell, NormPlacement::pre), 8);
+  EXPECT_FALSE(fused_when_asked(small, CudaPrecision::bf16));
 }
 
 TEST(CudaTransformer, RejectsUnsupportedWidth) {

@@ -94,7 +94,8 @@ LtGemm::Plan& LtGemm::plan(ElementType in_type, ElementType out_type, int rows, 
                          CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES})
     CUDA_CHECK(cublasLtMatmulPreferenceSetAttribute(preference, attribute, &align, sizeof(align)));
 
-  constexpr int kCandidates = 8;
+  // 32, not 8: at M = 256 rows (batch 1) the split-K variants sit further down the list.
+  constexpr int kCandidates = 32;
   cublasLtMatmulHeuristicResult_t results[kCandidates] = {};
   int found_count = 0;
   const cublasStatus_t status = cublasLtMatmulAlgoGetHeuristic(

@@ -26,9 +26,9 @@ class LtGemm {
   // out (rows, out_features) of `out_type`; bias (out_features) of `out_type` (the epilogue's
   // rule), or nullptr with GemmEpilogue::none. Float32 accumulation; the f32 path never uses TF32.
   // The first call for a shape picks the algorithm (not capturable; later calls are): for outputs
-  // up to 64 MB it times the heuristic's first 8 candidates on scratch memory and keeps the
-  // fastest (small batches, where the heuristic's first pick is often not the best), otherwise it
-  // takes the first. The choice is fixed afterwards, so float32 runs repeat bit for bit.
+  // up to 64 MB it times the heuristic's first 32 candidates (split-K among them) on scratch
+  // memory and keeps the fastest (small batches, where the heuristic's first pick is often not
+  // the best), otherwise it takes the first. The choice is fixed afterwards, so float32 runs repeat bit for bit.
   // accumulate: out += in weight^T [+ bias] instead of out = ... (the residual add, fused).
   void run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
            const void* bias, void* out, int rows, int in_features, int out_features,
@@ -41,7 +41,7 @@ class LtGemm {
     cublasLtMatrixLayout_t in_layout = nullptr;
     cublasLtMatrixLayout_t out_layout = nullptr;
     cublasLtMatmulAlgo_t algorithm{};
-    cublasLtMatmulAlgo_t candidates[8]{};  // the heuristic's picks, best first
+    cublasLtMatmulAlgo_t candidates[32]{};  // the heuristic's picks, best first
     int candidate_count = 0;
     bool tuned = false;
   };

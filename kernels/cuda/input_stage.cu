@@ -116,23 +116,39 @@ __global__ void __launch_bounds__(kGemvWarps * 32)
   }
 }
 
+// The elementwise kernels walk (query, token, channel) as blockIdx.y, blockIdx.x * kRowsPerBlock
+// + i and threadIdx.x: no index divisions (64-bit ones made the cell kernel 3x slower than its
+// stores at 4096 queries).
+constexpr int kRowsPerBlock = 4;
+
+dim3 elementwise_grid(int batch, int tokens) {
+  return dim3(static_cast<unsigned>((tokens + kRowsPerBlock - 1) / kRowsPerBlock),
+              static_cast<unsigned>(std::min(batch, 65535)));
+}
+int elementwise_threads(int channels) { return std::min(256, (channels + 31) / 32 * 32); }
+
 template <typename Scalar>
 __global__ void add_embeddings_kernel(const float* __restrict__ start_embedding,
                                       const float* __restrict__ goal_embedding,
                                       const float* __restrict__ position_embedding,
                                       const int* __restrict__ start, const int* __restrict__ goal,
-                                      long total, int tokens, int channels, float* __restrict__ x,
+                                      int batch, int tokens, int channels, float* __restrict__ x,
                                       Scalar* __restrict__ x_copy) {
-  const long per_query = static_cast<long>(tokens) * channels;
-  for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < total;
-       i += static_cast<long>(gridDim.x) * blockDim.x) {
-    const long b = i / per_query;
-    const long within = i - b * per_query;
-    const int c = static_cast<int>(within % channels);
-    const float value = x[i] + start_embedding[start[b] * channels + c] +
-                        goal_embedding[goal[b] * channels + c] + position_embedding[within];
-    x[i] = value;
-    if (x_copy != nullptr) x_copy[i] = from_float<Scalar>(value);
+  for (int b = blockIdx.y; b < batch; b += gridDim.y) {
+    const float* se = start_embedding + start[b] * channels;
+    const float* ge = goal_embedding + goal[b] * channels;
+    const long base = static_cast<long>(b) * tokens * channels;
+    for (int r = 0; r < kRowsPerBlock; ++r) {
+      const int t = blockIdx.x * kRowsPerBlock + r;
+      if (t >= tokens) break;
+      for (int c = threadIdx.x; c < channels; c += blockDim.x) {
+        const int within = t * channels + c;
+        const long i = base + within;
+        const float value = x[i] + se[c] + ge[c] + position_embedding[within];
+        x[i] = value;
+        if (x_copy != nullptr) x_copy[i] = from_float<Scalar>(value);
+      }
+    }
   }
 }
 
@@ -142,23 +158,26 @@ __global__ void input_cell_kernel(const float* __restrict__ weight, const float*
                                   const float* __restrict__ goal_embedding,
                                   const float* __restrict__ position_embedding,
                                   const float* __restrict__ risk, const int* __restrict__ start,
-                                  const int* __restrict__ goal, long total, int tokens,
+                                  const int* __restrict__ goal, int batch, int tokens,
                                   int channels, float* __restrict__ x,
                                   Scalar* __restrict__ x_copy) {
-  const long per_query = static_cast<long>(tokens) * channels;
-  for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < total;
-       i += static_cast<long>(gridDim.x) * blockDim.x) {
-    const long b = i / per_query;
-    const long within = i - b * per_query;
-    const int t = static_cast<int>(within / channels);
-    const int c = static_cast<int>(within - static_cast<long>(t) * channels);
-    const float r = risk[b * tokens + t];
-    const float blocked = r >= 1.0f ? 1.0f : 0.0f;
-    const float value = weight[2 * c] * r + weight[2 * c + 1] * blocked + bias[c] +
-                        start_embedding[start[b] * channels + c] +
-                        goal_embedding[goal[b] * channels + c] + position_embedding[within];
-    x[i] = value;
-    if (x_copy != nullptr) x_copy[i] = from_float<Scalar>(value);
+  for (int b = blockIdx.y; b < batch; b += gridDim.y) {
+    const float* se = start_embedding + start[b] * channels;
+    const float* ge = goal_embedding + goal[b] * channels;
+    const long base = static_cast<long>(b) * tokens * channels;
+    for (int r = 0; r < kRowsPerBlock; ++r) {
+      const int t = blockIdx.x * kRowsPerBlock + r;
+      if (t >= tokens) break;
+      const float value = risk[static_cast<long>(b) * tokens + t];
+      const float blocked = value >= 1.0f ? 1.0f : 0.0f;
+      for (int c = threadIdx.x; c < channels; c += blockDim.x) {
+        const int within = t * channels + c;
+        const float y = weight[2 * c] * value + weight[2 * c + 1] * blocked + bias[c] + se[c] +
+                        ge[c] + position_embedding[within];
+        x[base + within] = y;
+        if (x_copy != nullptr) x_copy[base + within] = from_float<Scalar>(y);
+      }
+    }
   }
 }
 
@@ -234,10 +253,9 @@ void launch_add_embeddings(const float* start_embedding, const float* goal_embed
                            const float* position_embedding, const int* start, const int* goal,
                            int batch, int tokens, int channels, float* x, Scalar* x_copy,
                            cudaStream_t stream) {
-  const long total = static_cast<long>(batch) * tokens * channels;
-  add_embeddings_kernel<Scalar><<<elementwise_blocks(total), 256, 0, stream>>>(
-      start_embedding, goal_embedding, position_embedding, start, goal, total, tokens, channels, x,
-      x_copy);
+  add_embeddings_kernel<Scalar><<<elementwise_grid(batch, tokens), elementwise_threads(channels),
+                                  0, stream>>>(start_embedding, goal_embedding, position_embedding,
+                                               start, goal, batch, tokens, channels, x, x_copy);
   CUDA_CHECK(cudaGetLastError());
 }
 
@@ -246,10 +264,10 @@ void launch_input_cell(const float* weight, const float* bias, const float* star
                        const float* goal_embedding, const float* position_embedding,
                        const float* risk, const int* start, const int* goal, int batch, int tokens,
                        int channels, float* x, Scalar* x_copy, cudaStream_t stream) {
-  const long total = static_cast<long>(batch) * tokens * channels;
-  input_cell_kernel<Scalar><<<elementwise_blocks(total), 256, 0, stream>>>(
-      weight, bias, start_embedding, goal_embedding, position_embedding, risk, start, goal, total,
-      tokens, channels, x, x_copy);
+  input_cell_kernel<Scalar><<<elementwise_grid(batch, tokens), elementwise_threads(channels), 0,
+                              stream>>>(weight, bias, start_embedding, goal_embedding,
+                                        position_embedding, risk, start, goal, batch, tokens,
+                                        channels, x, x_copy);
   CUDA_CHECK(cudaGetLastError());
 }
 

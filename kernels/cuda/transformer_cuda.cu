@@ -16,6 +16,7 @@
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_buffer.h"
+#include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/l2_prefetch.cuh"
@@ -46,6 +47,8 @@ class CudaTransformer::Engine {
   virtual CudaPrecision precision() const = 0;
   virtual int max_chunk() const = 0;
   virtual void set_l2_prefetch(bool enabled) = 0;
+  virtual void set_fused_kernel(bool enabled) = 0;
+  virtual bool fused_kernel_active() const = 0;
 };
 
 namespace {
@@ -169,6 +172,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     CUDA_CHECK(cudaStreamCreateWithFlags(&side_stream_, cudaStreamNonBlocking));
     CUDA_CHECK(cudaEventCreateWithFlags(&fork_, cudaEventDisableTiming));
     CUDA_CHECK(cudaEventCreateWithFlags(&join_, cudaEventDisableTiming));
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) prepare_fused();
   }
 
   ~EngineImpl() override {
@@ -192,6 +196,19 @@ class EngineImpl final : public CudaTransformer::Engine {
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
     graph_exec_ = nullptr;  // recaptured on the next single query
   }
+
+  static bool fused_enabled_by_environment() {
+    const char* value = std::getenv("RISKSTAR_CUDA_FUSED");
+    return value != nullptr && std::string(value) == "1";
+  }
+
+  void set_fused_kernel(bool enabled) override {
+    if (enabled == fused_enabled_) return;
+    fused_enabled_ = enabled;
+    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
+    graph_exec_ = nullptr;
+  }
+  bool fused_kernel_active() const override { return fused_enabled_ && fused_.rows_per_block > 0; }
 
   void forward_device(const float* risk, const int* start, const int* goal, int batch,
                       float* out) override {
@@ -263,8 +280,52 @@ class EngineImpl final : public CudaTransformer::Engine {
     cuda::launch_l2_prefetch(ranges.data(), static_cast<int>(ranges.size()), side_stream_);
   }
 
+  // The fused kernel's view of the weights (bf16 engine, supported configs only); rows_per_block
+  // stays 0 otherwise.
+  void prepare_fused() {
+    fused_.rows_per_block = 0;
+    if (cuda::fused_rows_per_block(config_, nullptr) == 0) return;
+    cuda::FusedModel& m = fused_;
+    m.channels = config_.d_model;
+    m.heads = config_.n_heads;
+    m.d_ff = config_.d_ff;
+    m.layers = config_.n_layers;
+    m.pre_norm = config_.norm == NormPlacement::pre;
+    m.eps = config_.layer_norm_eps;
+    m.output_scale = config_.output_scale;
+    m.output_offset = config_.output_offset;
+    m.input_weight = input_weight_float_.get();
+    m.input_bias = input_bias_.get();
+    m.start_embedding = start_embedding_.get();
+    m.goal_embedding = goal_embedding_.get();
+    m.position_embedding = position_embedding_.get();
+    for (int i = 0; i < config_.n_layers; ++i) {
+      const Layer& l = layers_[i];
+      m.layer[i] = {l.ln1_weight.get(), l.ln1_bias.get(),  l.ln2_weight.get(),
+                    l.ln2_bias.get(),   l.qkv_weight.get(), l.qkv_bias.get(),
+                    l.proj_weight.get(), l.proj_bias.get(), l.fc1_weight.get(),
+                    l.fc1_bias.get(),   l.fc2_weight.get(), l.fc2_bias.get()};
+    }
+    m.final_norm_weight = final_norm_weight_.get();
+    m.final_norm_bias = final_norm_bias_.get();
+    m.head_weight = head_weight_.get();
+    m.head_bias = head_bias_.get();
+    fused_scratch_.resize(cuda::fused_scratch_elements(config_.d_model, cuda::kFusedMaxBatch));
+    m.kv_scratch = fused_scratch_.get();
+    m.rows_per_block = cuda::fused_rows_per_block(config_, nullptr);
+    // RISKSTAR_FUSED_PREFETCH=<bytes>: the L1 prefetch ahead of each matmul (benchmarks).
+    if (const char* prefetch = std::getenv("RISKSTAR_FUSED_PREFETCH"))
+      m.prefetch_bytes = std::atoi(prefetch);
+  }
+
   // One chunk of `count` <= chunk_ queries, all on device: risk (n, T), start, goal -> out (n, T).
   void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      if (fused_kernel_active() && count <= cuda::kFusedMaxBatch) {
+        if (cuda::launch_fused_forward(fused_, risk, start, goal, count, out, stream_)) return;
+        fused_.rows_per_block = 0;  // refused at launch: the per-op path from now on
+      }
+    }
     const int T = config_.tokens();
     const int C = config_.d_model;
     const int F = config_.d_ff;
@@ -402,6 +463,10 @@ class EngineImpl final : public CudaTransformer::Engine {
   cudaStream_t side_stream_ = nullptr;  // L2 prefetches
   cudaEvent_t fork_ = nullptr, join_ = nullptr;
   bool l2_prefetch_ = false;  // measured slower at batch 1 on an H100 (bench/README.md)
+  // Off unless RISKSTAR_CUDA_FUSED=1: the fused kernel has not yet run on a GPU (bench/README.md v4).
+  bool fused_enabled_ = fused_enabled_by_environment();
+  cuda::FusedModel fused_;
+  DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
   cudaGraphExec_t graph_exec_ = nullptr;
   cuda::LtGemm gemm_;
 
@@ -447,6 +512,8 @@ void* CudaTransformer::stream() const { return engine_->stream(); }
 void CudaTransformer::synchronize() const { CUDA_CHECK(cudaStreamSynchronize(engine_->stream())); }
 std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes(); }
 void CudaTransformer::set_l2_prefetch(bool enabled) { engine_->set_l2_prefetch(enabled); }
+void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel(enabled); }
+bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,
                               float* out) {

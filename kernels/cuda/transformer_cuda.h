@@ -47,6 +47,14 @@ class CudaTransformer {
   // block before. Off by default: on an H100 it made batch 1 slower (bench/README.md).
   void set_l2_prefetch(bool enabled);
 
+  // bf16 compact models (cell input, 256 tokens, d_model 128 or 256) run batches of up to 8
+  // queries as one fused whole-model kernel (kernels/cuda/fused_compact.cuh) where the device
+  // supports it. fused_kernel_active() says whether it is in use; set_fused_kernel(false) keeps
+  // the per-op path (benchmarks and tests compare the two). Off by default until the kernel has
+  // been checked on a GPU (bench/README.md, v4); RISKSTAR_CUDA_FUSED=1 turns it on.
+  void set_fused_kernel(bool enabled);
+  bool fused_kernel_active() const;
+
   // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).
   std::size_t weight_bytes() const;
   // Matrix FLOPs of one query (the projections, the input matmul and attention's two products).

@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # All GPU work of one device call for the CUDA inference: build (or take the carried binaries),
 # run the CUDA tests, the CUDA benchmarks and the PyTorch comparison; logs and tables to $OUT.
-# Usage, from the repository root: tools/gpu/cuda_check.sh [tests] [bench] [torch]  (default: all)
+# Usage, from the repository root: tools/gpu/cuda_check.sh [tests] [bench] [table] [torch]
+# (default: tests bench torch). BENCH_FILTER (a Google Benchmark regex) narrows `bench`; `table`
+# prints one line per benchmark of $OUT/bench.json (median time, the fused-kernel counter).
 # Prebuilt binaries are used when build-cuda/gpu-bin/ holds them (carry it, with .deps).
 set -u -o pipefail
 OUT=${OUT:-/tmp/riskstar-gpu-out}
@@ -43,8 +45,22 @@ for stage in $stages; do
     bench)
       log "bench"
       RISKSTAR_BENCH_WEIGHTS=$weights timeout "${BENCH_TIMEOUT:-150}" "$bin/bench_inference_cuda" --benchmark_out="$OUT/bench.json" \
+        --benchmark_filter="${BENCH_FILTER:-.}" ${BENCH_ARGS:-} \
         --benchmark_out_format=json --benchmark_counters_tabular=true 2>&1 | tee "$OUT/bench.log" |
         grep -v "^\*\*\*" | cut -c1-150 ;;
+    table)
+      python3 - "$OUT/bench.json" <<'PY' | tee "$OUT/table.txt"
+import json, sys
+rows = {}
+for b in json.load(open(sys.argv[1]))["benchmarks"]:
+    if b.get("error_occurred"): continue
+    name = b.get("run_name", b["name"])
+    if b.get("aggregate_name") not in (None, "median"): continue
+    rows[name] = (b["real_time"], b.get("fused", ""))
+print(f"{'benchmark':58} {'us':>10} fused")
+for name, (us, fused) in rows.items(): print(f"{name:58} {us:10.1f} {fused}")
+PY
+      ;;
     torch)
       log "torch"
       PYTHONUNBUFFERED=1 timeout "${TORCH_TIMEOUT:-300}" python3 bench/torch_inference.py --weights "$weights" \

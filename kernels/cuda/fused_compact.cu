@@ -1,0 +1,716 @@
+// The fused compact-model forward pass (see fused_compact.cuh). One cluster of 256 / M blocks per
+// query, block r owning token rows [r M, (r + 1) M); 8 warps per block.
+//
+// Per layer, all in one block's shared memory except K and V:
+//   LN -> QKV (M, 3C) -> K (T, C) and V^T (C, T) to L2 -> cluster barrier -> attention of the own
+//   M query rows over all 256 keys -> proj (+= x) -> LN -> fc1 + ReLU (M, F) -> fc2 (+= x) -> LN.
+// K/V scratch alternates between two buffers by layer parity, so a block that runs ahead into the
+// next layer never overwrites what a slower one still reads (it cannot get two layers ahead: the
+// barrier of the next layer waits for it). After the last layer each block sums its rows, the
+// cluster adds the partial sums through distributed shared memory (a fixed order: every block
+// gets the same pooled vector) and block r computes head outputs [r M, (r + 1) M).
+//
+// Matmuls: mma.sync m16n8k16 (bf16, float32 accumulation). A warp owns 16-column strips of the
+// output; its weight fragments stream from L2 straight into registers, 8 k-steps ahead (16-byte
+// loads). The contraction index is permuted within each 32-wide chunk (lane q takes k 8q..8q+7
+// for both A and B; a dot product does not care about the order), so every fragment load is one
+// 16-byte access. Attention uses the same trick on the keys: the S tile's column n holds key
+// 8 (n / 2) + 2 j + n % 2 of the 32-key block, which makes the P fragment's keys consecutive per
+// lane and lets V^T fragments load 16 bytes at a time.
+#include "kernels/cuda/fused_compact.cuh"
+
+#include <cooperative_groups.h>
+#include <cuda_bf16.h>
+
+#include <cstdint>
+#include <cstdlib>
+#include <map>
+#include <mutex>
+#include <string>
+#include <utility>
+
+#include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/device_math.cuh"
+
+namespace riskstar::cuda {
+namespace {
+
+namespace cg = cooperative_groups;
+using bf16 = __nv_bfloat16;
+
+constexpr int kTokens = 256;
+constexpr int kWarps = 8;
+constexpr int kThreads = kWarps * 32;
+constexpr int kPad = 32;   // bf16 elements per row: row strides are 64 mod 128 bytes (no conflicts)
+constexpr int kXPad = 8;   // floats per row of the residual stream (conflict-free float2 stores)
+__host__ __device__ constexpr int align16(int bytes) { return (bytes + 15) & ~15; }
+
+// Byte offsets of one block's shared memory. `a` holds the matmul operand (LN output, then the
+// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge.
+struct Layout {
+  int x, a, q, s, pool, total;
+};
+
+template <int C, int D, int MT>
+__host__ __device__ Layout block_layout(int F) {
+  constexpr int M = 16 * MT;
+  Layout l{};
+  int offset = 0;
+  l.x = offset;
+  offset += align16(M * (C + kXPad) * 4);
+  l.a = offset;
+  offset += align16(M * (C + kPad) * 2);
+  l.q = offset;
+  const int qkv = M * (3 * C + kPad), hidden = M * (F + kPad);
+  offset += align16((qkv > hidden ? qkv : hidden) * 2);
+  l.s = offset;
+  offset += align16(kWarps * 32 * MT * (D / 2 + 4) * 4);
+  l.pool = offset;
+  offset += 2 * C * 4;
+  l.total = offset;
+  return l;
+}
+
+// The device code needs clusters (sm_90); the sm_80 pass compiles an empty kernel.
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+constexpr float kLog2e = 1.4426950408889634f;
+
+__device__ __forceinline__ void mma_16816(float (&c)[4], uint32_t a0, uint32_t a1, uint32_t a2,
+                                          uint32_t a3, uint32_t b0, uint32_t b1) {
+  asm volatile(
+      "mma.sync.aligned.m16n8k16.row.col.f32.bf16.bf16.f32 {%0,%1,%2,%3}, {%4,%5,%6,%7}, "
+      "{%8,%9}, {%0,%1,%2,%3};\n"
+      : "+f"(c[0]), "+f"(c[1]), "+f"(c[2]), "+f"(c[3])
+      : "r"(a0), "r"(a1), "r"(a2), "r"(a3), "r"(b0), "r"(b1));
+}
+
+__device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
+  const __nv_bfloat162 pair = __floats2bfloat162_rn(low, high);
+  return *reinterpret_cast<const uint32_t*>(&pair);
+}
+
+// Weights: read-only for the kernel's lifetime (through L1, where prefetch_l1 may have put them).
+__device__ __forceinline__ uint4 load_weight(const bf16* p) {
+  uint4 v;
+  asm("ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n"
+      : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
+      : "l"(p));
+  return v;
+}
+
+__device__ __forceinline__ uint4 load_shared16(const bf16* p) {
+  return *reinterpret_cast<const uint4*>(p);
+}
+
+// The first min(bytes, cap) bytes of the next matmul's weights towards this SM's L1 while the
+// block does something else (LayerNorm, attention): the matmul then starts on L1 hits instead of
+// a full L2 round trip per k-step group. Fire and forget; cap 0 turns it off.
+__device__ __forceinline__ void prefetch_l1(const void* p, int bytes, int cap) {
+  const int n = bytes < cap ? bytes : cap;
+  for (int offset = threadIdx.x * 128; offset < n; offset += kThreads * 128)
+    asm volatile("prefetch.global.L1 [%0];\n" ::"l"(static_cast<const char*>(p) + offset));
+}
+
+// out(M, N) = A(M, K) W(N, K)^T over this warp's 16-column strips (warp, warp + 8, ...);
+// epilogue(row, col, v_col, v_col+1) for each pair of outputs. A in shared memory (lda elements
+// per row), W in global memory. N % 16 == 0, K % 32 == 0.
+template <int MT, typename Epilogue>
+__device__ __forceinline__ void warp_gemm(const bf16* A, int lda, const bf16* __restrict__ W,
+                                          int K, int N, Epilogue epilogue) {
+  constexpr int NT = 2;  // n8 tiles per strip
+  constexpr int R = 8;   // k-steps in flight
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, q = lane & 3;
+  const int strips = N / 16;
+  const int mine = warp < strips ? (strips - warp + kWarps - 1) / kWarps : 0;
+  const int chunks = K / 32;
+  const int steps = mine * chunks;
+
+  uint4 ring[R][NT];
+  int load_strip = 0, load_chunk = 0;
+  auto issue = [&](uint4(&slot)[NT]) {
+    const bf16* p = W + static_cast<long>((warp + kWarps * load_strip) * 16 + g) * K +
+                    load_chunk * 32 + 8 * q;
+#pragma unroll
+    for (int t = 0; t < NT; ++t) slot[t] = load_weight(p + static_cast<long>(t) * 8 * K);
+    if (++load_chunk == chunks) {
+      load_chunk = 0;
+      ++load_strip;
+    }
+  };
+#pragma unroll
+  for (int r = 0; r < R; ++r)
+    if (r < steps) issue(ring[r]);
+
+  float acc[MT][NT][4];
+#pragma unroll
+  for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+    for (int t = 0; t < NT; ++t)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) acc[mt][t][e] = 0.0f;
+
+  int strip = 0, chunk = 0;
+  for (int s0 = 0; s0 < steps; s0 += R) {
+#pragma unroll
+    for (int r = 0; r < R; ++r) {
+      if (s0 + r < steps) {
+#pragma unroll
+        for (int mt = 0; mt < MT; ++mt) {
+          const bf16* row = A + (mt * 16 + g) * lda + chunk * 32 + 8 * q;
+          const uint4 lo = load_shared16(row), hi = load_shared16(row + 8 * lda);
+#pragma unroll
+          for (int t = 0; t < NT; ++t) {
+            mma_16816(acc[mt][t], lo.x, hi.x, lo.y, hi.y, ring[r][t].x, ring[r][t].y);
+            mma_16816(acc[mt][t], lo.z, hi.z, lo.w, hi.w, ring[r][t].z, ring[r][t].w);
+          }
+        }
+        if (s0 + r + R < steps) issue(ring[r]);
+        if (++chunk == chunks) {
+          const int col0 = (warp + kWarps * strip) * 16;
+#pragma unroll
+          for (int mt = 0; mt < MT; ++mt) {
+#pragma unroll
+            for (int t = 0; t < NT; ++t) {
+              const int row = mt * 16 + g, col = col0 + t * 8 + 2 * q;
+              epilogue(row, col, acc[mt][t][0], acc[mt][t][1]);
+              epilogue(row + 8, col, acc[mt][t][2], acc[mt][t][3]);
+#pragma unroll
+              for (int e = 0; e < 4; ++e) acc[mt][t][e] = 0.0f;
+            }
+          }
+          chunk = 0;
+          ++strip;
+        }
+      }
+    }
+  }
+}
+
+// LayerNorm of the block's M rows of x (one warp per row, the row in registers); the result
+// goes to x (write_x) and/or to the bf16 operand `a` (nullptr: not written).
+template <int C>
+__device__ __forceinline__ void layernorm_rows(float* x, int M, const float* __restrict__ weight,
+                                               const float* __restrict__ bias, float eps,
+                                               bool write_x, bf16* a) {
+  constexpr int V = C / 32;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
+  for (int r = warp; r < M; r += kWarps) {
+    float* row = x + r * (C + kXPad);
+    float v[V];
+    float sum = 0.0f;
+#pragma unroll
+    for (int i = 0; i < V; ++i) {
+      v[i] = row[lane + 32 * i];
+      sum += v[i];
+    }
+    const float mean = warp_sum(sum) / C;
+    float squares = 0.0f;
+#pragma unroll
+    for (int i = 0; i < V; ++i) squares += (v[i] - mean) * (v[i] - mean);
+    const float inverse_std = rsqrtf(warp_sum(squares) / C + eps);
+#pragma unroll
+    for (int i = 0; i < V; ++i) {
+      const int c = lane + 32 * i;
+      const float y = (v[i] - mean) * inverse_std * weight[c] + bias[c];
+      if (write_x) row[c] = y;
+      if (a != nullptr) a[r * (C + kPad) + c] = __float2bfloat16_rn(y);
+    }
+  }
+}
+
+// Attention of the block's M query rows: warp w takes head w / WPH and keys
+// [(w % WPH) 256 / WPH, ...); the WPH partial softmaxes of a head merge in shared memory.
+// q_rows: the block's QKV rows (Q at columns [0, C)); K (T, C) and V^T (C, T) in global memory.
+template <int C, int D, int MT>
+__device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* keys,
+                                               const bf16* values_t, float* merge, bf16* out) {
+  constexpr int H = C / D;
+  constexpr int WPH = kWarps / H;
+  constexpr int KEYS = kTokens / WPH;
+  constexpr int BLOCKS = KEYS / 32;
+  constexpr int QS = 3 * C + kPad;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, q = lane & 3;
+  const int head = warp / WPH, part = warp % WPH;
+  const float scale_log2 = kLog2e * rsqrtf(static_cast<float>(D));
+
+  uint32_t qa[MT][D / 32][2][4];
+#pragma unroll
+  for (int mt = 0; mt < MT; ++mt) {
+#pragma unroll
+    for (int c = 0; c < D / 32; ++c) {
+      const bf16* p = q_rows + (mt * 16 + g) * QS + head * D + c * 32 + 8 * q;
+      const uint4 lo = load_shared16(p), hi = load_shared16(p + 8 * QS);
+      qa[mt][c][0][0] = lo.x; qa[mt][c][0][1] = hi.x; qa[mt][c][0][2] = lo.y; qa[mt][c][0][3] = hi.y;
+      qa[mt][c][1][0] = lo.z; qa[mt][c][1][1] = hi.z; qa[mt][c][1][2] = lo.w; qa[mt][c][1][3] = hi.w;
+    }
+  }
+
+  float acc[MT][D / 8][4];
+  float running_max[MT][2], running_sum[MT][2];
+#pragma unroll
+  for (int mt = 0; mt < MT; ++mt) {
+#pragma unroll
+    for (int n = 0; n < D / 8; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) acc[mt][n][e] = 0.0f;
+    running_max[mt][0] = running_max[mt][1] = -INFINITY;
+    running_sum[mt][0] = running_sum[mt][1] = 0.0f;
+  }
+
+  const bf16* key_base = keys + head * D + 8 * q;
+  const bf16* value_base = values_t + static_cast<long>(head * D + g) * kTokens + 8 * q;
+  const int key0 = part * KEYS;
+  uint4 kf[2][4][D / 32], vf[2][D / 8];
+  auto fetch = [&](int slot, int block0) {
+#pragma unroll
+    for (int j = 0; j < 4; ++j) {
+      const int key = block0 + 8 * (g >> 1) + 2 * j + (g & 1);
+#pragma unroll
+      for (int c = 0; c < D / 32; ++c)
+        kf[slot][j][c] = __ldcg(reinterpret_cast<const uint4*>(key_base + key * C + c * 32));
+    }
+#pragma unroll
+    for (int n = 0; n < D / 8; ++n)
+      vf[slot][n] = __ldcg(reinterpret_cast<const uint4*>(value_base + n * 8 * kTokens + block0));
+  };
+  fetch(0, key0);
+
+#pragma unroll
+  for (int blk = 0; blk < BLOCKS; ++blk) {
+    const int slot = blk & 1;
+    if (blk + 1 < BLOCKS) fetch(slot ^ 1, key0 + (blk + 1) * 32);
+#pragma unroll
+    for (int mt = 0; mt < MT; ++mt) {
+      float s[4][4];
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+#pragma unroll
+        for (int e = 0; e < 4; ++e) s[j][e] = 0.0f;
+#pragma unroll
+        for (int c = 0; c < D / 32; ++c) {
+          const uint4 k = kf[slot][j][c];
+          mma_16816(s[j], qa[mt][c][0][0], qa[mt][c][0][1], qa[mt][c][0][2], qa[mt][c][0][3],
+                    k.x, k.y);
+          mma_16816(s[j], qa[mt][c][1][0], qa[mt][c][1][1], qa[mt][c][1][2], qa[mt][c][1][3],
+                    k.z, k.w);
+        }
+      }
+      float tile_max[2] = {running_max[mt][0], running_max[mt][1]};
+#pragma unroll
+      for (int j = 0; j < 4; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+          s[j][e] *= scale_log2;
+          tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[j][e]);
+        }
+      float rescale[2];
+#pragma unroll
+      for (int r = 0; r < 2; ++r) {
+        tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 1));
+        tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 2));
+        rescale[r] = exp2f(running_max[mt][r] - tile_max[r]);  // 0 on the first block
+        running_max[mt][r] = tile_max[r];
+        running_sum[mt][r] *= rescale[r];
+      }
+#pragma unroll
+      for (int j = 0; j < 4; ++j)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) {
+          s[j][e] = exp2f(s[j][e] - running_max[mt][e >> 1]);
+          running_sum[mt][e >> 1] += s[j][e];
+        }
+#pragma unroll
+      for (int n = 0; n < D / 8; ++n)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) acc[mt][n][e] *= rescale[e >> 1];
+#pragma unroll
+      for (int ks = 0; ks < 2; ++ks) {
+        const uint32_t p0 = pack_bf16(s[2 * ks][0], s[2 * ks][1]);
+        const uint32_t p1 = pack_bf16(s[2 * ks][2], s[2 * ks][3]);
+        const uint32_t p2 = pack_bf16(s[2 * ks + 1][0], s[2 * ks + 1][1]);
+        const uint32_t p3 = pack_bf16(s[2 * ks + 1][2], s[2 * ks + 1][3]);
+#pragma unroll
+        for (int n = 0; n < D / 8; ++n) {
+          const uint4 v = vf[slot][n];
+          mma_16816(acc[mt][n], p0, p1, p2, p3, ks == 0 ? v.x : v.z, ks == 0 ? v.y : v.w);
+        }
+      }
+    }
+  }
+
+#pragma unroll
+  for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+    for (int r = 0; r < 2; ++r) {
+      running_sum[mt][r] += __shfl_xor_sync(0xffffffffu, running_sum[mt][r], 1);
+      running_sum[mt][r] += __shfl_xor_sync(0xffffffffu, running_sum[mt][r], 2);
+    }
+
+  if constexpr (WPH > 1) {
+    constexpr int STRIDE = MT * (D / 2 + 4);
+    float* mine = merge + (warp * 32 + lane) * STRIDE;
+#pragma unroll
+    for (int mt = 0; mt < MT; ++mt) {
+      float* m = mine + mt * (D / 2 + 4);
+#pragma unroll
+      for (int n = 0; n < D / 8; ++n)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) m[n * 4 + e] = acc[mt][n][e];
+      m[D / 2 + 0] = running_max[mt][0];
+      m[D / 2 + 1] = running_max[mt][1];
+      m[D / 2 + 2] = running_sum[mt][0];
+      m[D / 2 + 3] = running_sum[mt][1];
+    }
+    __syncthreads();
+    if (part != 0) return;
+    for (int other = 1; other < WPH; ++other) {
+      const float* theirs = merge + ((warp + other) * 32 + lane) * STRIDE;
+#pragma unroll
+      for (int mt = 0; mt < MT; ++mt) {
+        const float* m = theirs + mt * (D / 2 + 4);
+        float mine_factor[2], their_factor[2];
+#pragma unroll
+        for (int r = 0; r < 2; ++r) {
+          const float other_max = m[D / 2 + r];
+          const float joint = fmaxf(running_max[mt][r], other_max);
+          mine_factor[r] = exp2f(running_max[mt][r] - joint);
+          their_factor[r] = exp2f(other_max - joint);
+          running_max[mt][r] = joint;
+          running_sum[mt][r] = running_sum[mt][r] * mine_factor[r] + m[D / 2 + 2 + r] * their_factor[r];
+        }
+#pragma unroll
+        for (int n = 0; n < D / 8; ++n)
+#pragma unroll
+          for (int e = 0; e < 4; ++e)
+            acc[mt][n][e] = acc[mt][n][e] * mine_factor[e >> 1] + m[n * 4 + e] * their_factor[e >> 1];
+      }
+    }
+  }
+
+#pragma unroll
+  for (int mt = 0; mt < MT; ++mt) {
+    const float inverse[2] = {1.0f / running_sum[mt][0], 1.0f / running_sum[mt][1]};
+#pragma unroll
+    for (int n = 0; n < D / 8; ++n)
+#pragma unroll
+      for (int half = 0; half < 2; ++half) {
+        const int row = mt * 16 + g + half * 8;
+        const int col = head * D + n * 8 + 2 * q;
+        *reinterpret_cast<uint32_t*>(out + row * (C + kPad) + col) =
+            pack_bf16(acc[mt][n][2 * half] * inverse[half], acc[mt][n][2 * half + 1] * inverse[half]);
+      }
+  }
+}
+
+#endif  // __CUDA_ARCH__ >= 900
+
+template <int C, int D, int MT>
+__global__ void __launch_bounds__(kThreads, 1)
+    fused_forward_kernel(const __grid_constant__ FusedModel model, const float* __restrict__ risk,
+                         const int* __restrict__ start, const int* __restrict__ goal,
+                         float* __restrict__ out) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  constexpr int M = 16 * MT;
+  constexpr int BLOCKS = kTokens / M;  // cluster size
+  constexpr int XS = C + kXPad, AS = C + kPad, QS = 3 * C + kPad;
+  const int F = model.d_ff;
+  const int HS = F + kPad;
+  const Layout layout = block_layout<C, D, MT>(F);
+  extern __shared__ __align__(16) unsigned char shared[];
+  float* x = reinterpret_cast<float*>(shared + layout.x);    // (M, C) residual stream
+  bf16* a = reinterpret_cast<bf16*>(shared + layout.a);      // (M, C) operand / attention out
+  bf16* qkv = reinterpret_cast<bf16*>(shared + layout.q);    // (M, 3C) / FFN hidden (M, F)
+  float* merge = reinterpret_cast<float*>(shared + layout.s);
+  float* partial = reinterpret_cast<float*>(shared + layout.pool);  // (C) this block's row sum
+  float* pooled = partial + C;                                      // (C) the query's mean
+
+  cg::cluster_group cluster = cg::this_cluster();
+  const int rank = static_cast<int>(cluster.block_rank());
+  const int query = blockIdx.x / BLOCKS;
+  const int row0 = rank * M;
+  const int tid = threadIdx.x;
+
+  // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings.
+  {
+    const int s = start[query], gl = goal[query];
+    for (int i = tid; i < M * C; i += kThreads) {
+      const int r = i / C, c = i % C;
+      const int t = row0 + r;
+      const float value = risk[query * kTokens + t];
+      const float blocked = value >= 1.0f ? 1.0f : 0.0f;
+      x[r * XS + c] = model.input_weight[2 * c] * value + model.input_weight[2 * c + 1] * blocked +
+                      model.input_bias[c] + model.start_embedding[s * C + c] +
+                      model.goal_embedding[gl * C + c] + model.position_embedding[t * C + c];
+    }
+  }
+  if (model.layers > 0)
+    prefetch_l1(model.layer[0].qkv_weight, 3 * C * C * 2, model.prefetch_bytes);
+  __syncthreads();
+  if (model.pre_norm) {
+    if (model.layers > 0)
+      layernorm_rows<C>(x, M, model.layer[0].ln1_weight, model.layer[0].ln1_bias, model.eps,
+                        false, a);
+    else
+      layernorm_rows<C>(x, M, model.final_norm_weight, model.final_norm_bias, model.eps, true,
+                        nullptr);
+  } else {
+    for (int i = tid; i < M * C; i += kThreads) {
+      const int r = i / C, c = i % C;
+      a[r * AS + c] = __float2bfloat16_rn(x[r * XS + c]);
+    }
+  }
+  __syncthreads();
+
+  for (int l = 0; l < model.layers; ++l) {
+    const FusedLayer& w = model.layer[l];
+    // QKV (M, 3C) = a W_qkv^T + b.
+    warp_gemm<MT>(a, AS, w.qkv_weight, C, 3 * C, [&](int r, int c, float v0, float v1) {
+      *reinterpret_cast<uint32_t*>(qkv + r * QS + c) =
+          pack_bf16(v0 + __bfloat162float(w.qkv_bias[c]), v1 + __bfloat162float(w.qkv_bias[c + 1]));
+    });
+    prefetch_l1(w.proj_weight, C * C * 2, model.prefetch_bytes);
+    __syncthreads();
+    // This block's K rows and V^T columns to the query's scratch (parity l % 2).
+    bf16* keys = model.kv_scratch + (static_cast<long>(query) * 2 + (l & 1)) * 2 * kTokens * C;
+    bf16* values_t = keys + kTokens * C;
+    for (int i = tid; i < M * (C / 8); i += kThreads) {
+      const int r = i / (C / 8), v = i % (C / 8);
+      *reinterpret_cast<uint4*>(keys + (row0 + r) * C + 8 * v) =
+          *reinterpret_cast<const uint4*>(qkv + r * QS + C + 8 * v);
+    }
+    for (int i = tid; i < C * (M / 8); i += kThreads) {
+      const int c = i / (M / 8), r8 = (i % (M / 8)) * 8;
+      uint32_t packed[4];
+#pragma unroll
+      for (int j = 0; j < 4; ++j) {
+        const unsigned short lo =
+            *reinterpret_cast<const unsigned short*>(qkv + (r8 + 2 * j) * QS + 2 * C + c);
+        const unsigned short hi =
+            *reinterpret_cast<const unsigned short*>(qkv + (r8 + 2 * j + 1) * QS + 2 * C + c);
+        packed[j] = static_cast<uint32_t>(lo) | (static_cast<uint32_t>(hi) << 16);
+      }
+      *reinterpret_cast<uint4*>(values_t + static_cast<long>(c) * kTokens + row0 + r8) =
+          make_uint4(packed[0], packed[1], packed[2], packed[3]);
+    }
+    cluster.sync();  // release/acquire at cluster scope: every block's K/V is visible
+    attention_rows<C, D, MT>(qkv, keys, values_t, merge, a);
+    __syncthreads();
+    // x += attention W_proj^T + b.
+    warp_gemm<MT>(a, AS, w.proj_weight, C, C, [&](int r, int c, float v0, float v1) {
+      float2* p = reinterpret_cast<float2*>(x + r * XS + c);
+      float2 old = *p;
+      old.x += v0 + w.proj_bias[c];
+      old.y += v1 + w.proj_bias[c + 1];
+      *p = old;
+    });
+    prefetch_l1(w.fc1_weight, F * C * 2, model.prefetch_bytes);
+    __syncthreads();
+    if (model.pre_norm)
+      layernorm_rows<C>(x, M, w.ln2_weight, w.ln2_bias, model.eps, false, a);
+    else
+      layernorm_rows<C>(x, M, w.ln1_weight, w.ln1_bias, model.eps, true, a);
+    __syncthreads();
+    // hidden (M, F) = relu(a W_fc1^T + b).
+    bf16* hidden = qkv;
+    warp_gemm<MT>(a, AS, w.fc1_weight, C, F, [&](int r, int c, float v0, float v1) {
+      *reinterpret_cast<uint32_t*>(hidden + r * HS + c) =
+          pack_bf16(fmaxf(v0 + __bfloat162float(w.fc1_bias[c]), 0.0f),
+                    fmaxf(v1 + __bfloat162float(w.fc1_bias[c + 1]), 0.0f));
+    });
+    prefetch_l1(w.fc2_weight, C * F * 2, model.prefetch_bytes);
+    __syncthreads();
+    // x += hidden W_fc2^T + b.
+    warp_gemm<MT>(hidden, HS, w.fc2_weight, F, C, [&](int r, int c, float v0, float v1) {
+      float2* p = reinterpret_cast<float2*>(x + r * XS + c);
+      float2 old = *p;
+      old.x += v0 + w.fc2_bias[c];
+      old.y += v1 + w.fc2_bias[c + 1];
+      *p = old;
+    });
+    const bool last = l + 1 == model.layers;
+    if (!last) prefetch_l1(model.layer[l + 1].qkv_weight, 3 * C * C * 2, model.prefetch_bytes);
+    __syncthreads();
+    if (model.pre_norm) {
+      if (!last)
+        layernorm_rows<C>(x, M, model.layer[l + 1].ln1_weight, model.layer[l + 1].ln1_bias,
+                          model.eps, false, a);
+      else
+        layernorm_rows<C>(x, M, model.final_norm_weight, model.final_norm_bias, model.eps, true,
+                          nullptr);
+    } else {
+      layernorm_rows<C>(x, M, w.ln2_weight, w.ln2_bias, model.eps, true, last ? nullptr : a);
+    }
+    __syncthreads();
+  }
+
+  // Mean-pool across the cluster, then this block's head outputs.
+  for (int c = tid; c < C; c += kThreads) {
+    float sum = 0.0f;
+    for (int r = 0; r < M; ++r) sum += x[r * XS + c];
+    partial[c] = sum;
+  }
+  cluster.sync();
+  for (int c = tid; c < C; c += kThreads) {
+    float sum = 0.0f;
+#pragma unroll
+    for (int b = 0; b < BLOCKS; ++b) sum += cluster.map_shared_rank(partial, b)[c];
+    pooled[c] = sum / kTokens;
+  }
+  cluster.sync();  // no block leaves while another still reads its partial sums
+  const int warp = tid >> 5, lane = tid & 31;
+  for (int i = warp; i < M; i += kWarps) {
+    const int j = row0 + i;
+    const bf16* wrow = model.head_weight + static_cast<long>(j) * C;
+    float sum = 0.0f;
+#pragma unroll
+    for (int c = lane; c < C; c += 32) sum = fmaf(__bfloat162float(wrow[c]), pooled[c], sum);
+    sum = warp_sum(sum);
+    if (lane == 0)
+      out[query * kTokens + j] = (sum + model.head_bias[j]) * model.output_scale + model.output_offset;
+  }
+#endif
+}
+
+using Kernel = void (*)(FusedModel, const float*, const int*, const int*, float*);
+
+template <int C, int D, int MT>
+Kernel kernel_of() {
+  return fused_forward_kernel<C, D, MT>;
+}
+
+// The instantiated (C, D, rows per block) variants.
+Kernel find_kernel(int channels, int head_dim, int rows) {
+#define RISKSTAR_FUSED(C, D, MT) \
+  if (channels == C && head_dim == D && rows == 16 * MT) return kernel_of<C, D, MT>();
+  RISKSTAR_FUSED(128, 32, 1)
+  RISKSTAR_FUSED(128, 32, 2)
+  RISKSTAR_FUSED(128, 64, 1)
+  RISKSTAR_FUSED(128, 64, 2)
+  RISKSTAR_FUSED(256, 32, 1)
+  RISKSTAR_FUSED(256, 32, 2)
+  RISKSTAR_FUSED(256, 64, 1)
+  RISKSTAR_FUSED(256, 64, 2)
+#undef RISKSTAR_FUSED
+  return nullptr;
+}
+
+int shared_bytes(int channels, int head_dim, int rows, int F) {
+#define RISKSTAR_FUSED(C, D, MT) \
+  if (channels == C && head_dim == D && rows == 16 * MT) return block_layout<C, D, MT>(F).total;
+  RISKSTAR_FUSED(128, 32, 1)
+  RISKSTAR_FUSED(128, 32, 2)
+  RISKSTAR_FUSED(128, 64, 1)
+  RISKSTAR_FUSED(128, 64, 2)
+  RISKSTAR_FUSED(256, 32, 1)
+  RISKSTAR_FUSED(256, 32, 2)
+  RISKSTAR_FUSED(256, 64, 1)
+  RISKSTAR_FUSED(256, 64, 2)
+#undef RISKSTAR_FUSED
+  return 0;
+}
+
+cudaLaunchConfig_t launch_config(int rows, int batch, int shared, cudaStream_t stream,
+                                 cudaLaunchAttribute* attribute) {
+  cudaLaunchConfig_t config{};
+  config.gridDim = dim3(static_cast<unsigned>(batch * (kTokens / rows)));
+  config.blockDim = dim3(kThreads);
+  config.dynamicSmemBytes = static_cast<size_t>(shared);
+  config.stream = stream;
+  attribute->id = cudaLaunchAttributeClusterDimension;
+  attribute->val.clusterDim.x = static_cast<unsigned>(kTokens / rows);
+  attribute->val.clusterDim.y = 1;
+  attribute->val.clusterDim.z = 1;
+  config.attrs = attribute;
+  config.numAttrs = 1;
+  return config;
+}
+
+// Sets the kernel's attributes and checks that one cluster of it fits on the device.
+bool cluster_fits(Kernel kernel, int rows, int shared) {
+  // The limit is the device's (not this model's size), so models of another d_ff that share the
+  // kernel keep working.
+  int device = 0, limit = 0;
+  CUDA_CHECK(cudaGetDevice(&device));
+  CUDA_CHECK(cudaDeviceGetAttribute(&limit, cudaDevAttrMaxSharedMemoryPerBlockOptin, device));
+  if (shared > limit) return false;
+  if (cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, limit) !=
+      cudaSuccess) {
+    cudaGetLastError();
+    return false;
+  }
+  if (kTokens / rows > 8 &&
+      cudaFuncSetAttribute(kernel, cudaFuncAttributeNonPortableClusterSizeAllowed, 1) !=
+          cudaSuccess) {
+    cudaGetLastError();
+    return false;
+  }
+  cudaLaunchAttribute attribute{};
+  cudaLaunchConfig_t config = launch_config(rows, 1, shared, nullptr, &attribute);
+  int clusters = 0;
+  if (cudaOccupancyMaxActiveClusters(&clusters, kernel, &config) != cudaSuccess) {
+    cudaGetLastError();
+    return false;
+  }
+  return clusters > 0;
+}
+
+}  // namespace
+
+int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
+  auto fail = [&](const std::string& reason) {
+    if (why != nullptr) *why = reason;
+    return 0;
+  };
+  if (config.input_kind != InputKind::cell) return fail("full input (the fused kernel is for cell input)");
+  if (config.tokens() != kTokens) return fail("the fused kernel needs 256 tokens");
+  const int C = config.d_model;
+  if (C != 128 && C != 256) return fail("the fused kernel needs d_model 128 or 256");
+  const int D = config.head_dim();
+  if (D != 32 && D != 64) return fail("the fused kernel needs head width 32 or 64");
+  if (config.d_ff % 128 != 0 || config.d_ff > 2048)
+    return fail("the fused kernel needs d_ff a multiple of 128, at most 2048");
+  if (config.n_layers > kFusedMaxLayers) return fail("the fused kernel takes up to 12 blocks");
+  int device = 0, major = 0;
+  CUDA_CHECK(cudaGetDevice(&device));
+  CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device));
+  if (major < 9) return fail("the fused kernel needs compute capability 9.0 (clusters)");
+  // 16 rows per block (a cluster of 16, non-portable) where the device schedules it, else 32.
+  // RISKSTAR_FUSED_ROWS=32 asks for 32 (benchmarks compare the two).
+  const char* forced = std::getenv("RISKSTAR_FUSED_ROWS");
+  const bool only32 = forced != nullptr && std::string(forced) == "32";
+  static std::mutex mutex;
+  static std::map<std::pair<int, int>, bool> checked;  // (kernel variant, F) -> fits
+  for (int rows : {16, 32}) {
+    if (only32 && rows == 16) continue;
+    Kernel kernel = find_kernel(C, D, rows);
+    const int shared = shared_bytes(C, D, rows, config.d_ff);
+    std::lock_guard<std::mutex> lock(mutex);
+    const auto key = std::make_pair(C * 1000 + D * 10 + rows / 16, config.d_ff);
+    auto found = checked.find(key);
+    if (found == checked.end()) found = checked.emplace(key, cluster_fits(kernel, rows, shared)).first;
+    if (found->second) return rows;
+  }
+  return fail("no cluster of the fused kernel fits on this device");
+}
+
+std::size_t fused_scratch_elements(int channels, int batch) {
+  return static_cast<std::size_t>(batch) * 2 * 2 * kTokens * channels;
+}
+
+bool launch_fused_forward(const FusedModel& model, const float* risk, const int* start,
+                          const int* goal, int batch, float* out, cudaStream_t stream) {
+  const int D = model.channels / model.heads;
+  Kernel kernel = find_kernel(model.channels, D, model.rows_per_block);
+  if (kernel == nullptr) return false;
+  if (batch <= 0) return true;
+  const int shared = shared_bytes(model.channels, D, model.rows_per_block, model.d_ff);
+  cudaLaunchAttribute attribute{};
+  cudaLaunchConfig_t config = launch_config(model.rows_per_block, batch, shared, stream, &attribute);
+  if (cudaLaunchKernelEx(&config, kernel, model, risk, start, goal, out) != cudaSuccess) {
+    cudaGetLastError();  // a launch-configuration error is not sticky: clear it
+    return false;
+  }
+  return true;
+}
+
+}  // namespace riskstar::cuda

@@ -1,0 +1,77 @@
+// The whole compact model (cell input, T = 256 tokens, d_model 128 or 256) in one kernel launch
+// for small batches, bf16 operands with float32 accumulation: one thread-block cluster per query,
+// each block owning 16 (or 32) token rows from the input stage to its share of the head. Only K
+// and V cross blocks (through L2, one cluster barrier per layer); the mean-pool meets in
+// distributed shared memory. Needs compute capability 9.0 (clusters). Pairs with
+// cpu_ops::forward_reference; CudaTransformer uses it for bf16 batches of 1..kFusedMaxBatch.
+#pragma once
+
+#include <cuda_bf16.h>
+#include <cuda_runtime.h>
+
+#include <cstddef>
+#include <string>
+
+#include "kernels/transformer_config.h"
+
+namespace riskstar::cuda {
+
+constexpr int kFusedMaxLayers = 12;
+constexpr int kFusedMaxBatch = 8;  // queries per launch the engine sends (any count runs)
+
+// One block's weights as the bf16 engine holds them (biases its epilogues add in bf16 are bf16).
+struct FusedLayer {
+  const float* ln1_weight;
+  const float* ln1_bias;
+  const float* ln2_weight;
+  const float* ln2_bias;
+  const __nv_bfloat16* qkv_weight;  // (3C, C)
+  const __nv_bfloat16* qkv_bias;    // (3C)
+  const __nv_bfloat16* proj_weight; // (C, C)
+  const float* proj_bias;           // (C)
+  const __nv_bfloat16* fc1_weight;  // (F, C)
+  const __nv_bfloat16* fc1_bias;    // (F)
+  const __nv_bfloat16* fc2_weight;  // (C, F)
+  const float* fc2_bias;            // (C)
+};
+
+// Device pointers of the whole model, passed by value to the kernel.
+struct FusedModel {
+  int channels = 0;  // C
+  int heads = 0;     // H
+  int d_ff = 0;      // F
+  int layers = 0;    // L <= kFusedMaxLayers
+  int rows_per_block = 0;  // M: 16 (a cluster of 16 blocks) or 32 (a cluster of 8); 0: unset
+  bool pre_norm = true;
+  int prefetch_bytes = 0;  // per matmul, towards L1 ahead of use (0: off)
+  float eps = 1e-5f;
+  float output_scale = 1.0f;
+  float output_offset = 0.0f;
+  const float* input_weight = nullptr;        // (C, 2)
+  const float* input_bias = nullptr;          // (C)
+  const float* start_embedding = nullptr;     // (T, C)
+  const float* goal_embedding = nullptr;      // (T, C)
+  const float* position_embedding = nullptr;  // (T, C)
+  FusedLayer layer[kFusedMaxLayers] = {};
+  const float* final_norm_weight = nullptr;  // pre-norm ln_f
+  const float* final_norm_bias = nullptr;
+  const __nv_bfloat16* head_weight = nullptr;  // (T, C)
+  const float* head_bias = nullptr;            // (T)
+  __nv_bfloat16* kv_scratch = nullptr;  // fused_scratch_elements(C, batch) values
+};
+
+// The rows per block (16 or 32) the fused kernel runs this config with on the current device, or
+// 0 with *why saying what it lacks (the engine then keeps the per-op path). Sets the kernel's
+// attributes, so call it before any capture.
+int fused_rows_per_block(const TransformerConfig& config, std::string* why);
+
+// bf16 values of K/V scratch for `batch` queries per launch.
+std::size_t fused_scratch_elements(int channels, int batch);
+
+// risk (B, T), start (B), goal (B) -> out (B, T), all device pointers; model.kv_scratch must hold
+// fused_scratch_elements(C, batch). Enqueued on `stream` (capturable). False when the launch was
+// refused (say, the cluster does not fit next to other work): nothing ran, the caller falls back.
+bool launch_fused_forward(const FusedModel& model, const float* risk, const int* start,
+                          const int* goal, int batch, float* out, cudaStream_t stream);
+
+}  // namespace riskstar::cuda
