@@ -103,6 +103,9 @@ void run_eval(const EvalArgs& args) {
   if (!args.weights.empty() && !lists_learned) {
     throw InputError("--weights is given but --heuristics lists neither learned nor learned+prune");
   }
+  if (args.learned_offset && !lists_learned) {
+    throw InputError("--learned-offset is given but --heuristics lists neither learned nor learned+prune");
+  }
   const HeuristicResolver learned = learned_resolver(args);
   for (const std::string& name : names) resolve_heuristic(name, options, learned);  // fail early
   const MapSet set = load_map_set(args.maps, args.split);
