@@ -163,6 +163,9 @@ TEST(CliErrors, LearnedOptionsWithoutTheLearnedHeuristic) {
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --heuristic learned "
                "--weights w.safetensors --learned-offset 9",
                {"--learned-offset", "9"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --heuristic learned "
+               "--weights w.safetensors --learned-offset nan",
+               {"--learned-offset nan must be a number of moves in [-8, 8]"});
   expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --learned-offset 0.5",
                {"--learned-offset is given but --heuristics lists neither learned nor learned+prune"});
 }

@@ -1,6 +1,7 @@
 // Shared option handling for plan and solve.
 #include "tools/cli_options.h"
 
+#include <cmath>
 #include <cstdlib>
 
 #include "engine/errors.h"
@@ -30,7 +31,14 @@ void add_learned_offset_flag(CLI::App* command, std::optional<float>& offset) {
   command->add_option("--learned-offset", offset,
                       "learned heuristic: moves subtracted from the outputs before rounding "
                       "(default: the model's table_offset, see its model card)")
-      ->check(CLI::Range(-8.0, 8.0));
+      ->check([](const std::string& text) -> std::string {
+        // CLI::Range lets NaN through (every comparison with it is false).
+        char* end = nullptr;
+        const double value = std::strtod(text.c_str(), &end);
+        if (end == text.c_str() || *end != '\0' || !(std::abs(value) <= 8.0))
+          return "--learned-offset " + text + " must be a number of moves in [-8, 8]";
+        return {};
+      });
 }
 
 void add_case_filter_flags(CLI::App* command, CaseFilter& filter) {
