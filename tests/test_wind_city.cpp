@@ -1,6 +1,8 @@
 // City layouts for the wind simulator (generator, MovingAI / PGM / text loaders) and `riskstar wind`.
 #include <gtest/gtest.h>
 
+#include <unistd.h>
+
 #include <cmath>
 #include <cstdio>
 #include <cstdlib>
@@ -18,8 +20,10 @@
 namespace riskstar {
 namespace {
 
+// Per process: ctest runs tests in parallel, and two of them share the stderr file name.
 std::string temp_path(const std::string& name) {
-  return (std::filesystem::temp_directory_path() / ("riskstar_wind_" + name)).string();
+  return (std::filesystem::temp_directory_path() /
+          ("riskstar_wind_" + std::to_string(::getpid()) + "_" + name)).string();
 }
 
 std::string write_file(const std::string& name, const std::string& content) {
