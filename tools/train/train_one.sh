@@ -32,11 +32,9 @@ WORK=${WORK:-/tmp/riskstar-gpu}
 WEIGHTS=${WEIGHTS:-weights}
 PYTHON=${PYTHON:-python3}
 THREADS=${THREADS:-$(nproc)}
-case "$(basename "$MAPS")" in
-  random*) EPS=${EPS:-0.9} ;;
-  wind*) EPS=${EPS:-0.8} ;;
-  *) : "${EPS:?set EPS, since the maps file name says neither random nor wind}" ;;
-esac
+# eps: EPS, else riskstar dataset's own rule from the file name (random 0.9, wind 0.8).
+eps_args=()
+[ -n "${EPS:-}" ] && eps_args=(--min-safety "$EPS")
 
 if ! "$RISKSTAR" dataset --help >/dev/null 2>&1; then
   echo "train_one.sh: $RISKSTAR is not a riskstar with a 'dataset' subcommand; build it from this tree" >&2
@@ -51,10 +49,10 @@ val_set=$WORK/data/$NAME-val
 if [ -n "$TRAIN_MAPS" ]; then train_args=(--maps "$TRAIN_MAPS"); else train_args=(--maps "$MAPS" --split "$TRAIN_SPLIT"); fi
 t0=$(date +%s%N)
 "$RISKSTAR" dataset "${train_args[@]}" --target "$TARGET" --cases "$TRAIN_CASES" --seed 1 \
-  --min-safety "$EPS" --threads "$THREADS" --quiet --out "$train_set"
+  "${eps_args[@]}" --threads "$THREADS" --quiet --out "$train_set"
 data_ms=$(( ($(date +%s%N) - t0) / 1000000 ))
 "$RISKSTAR" dataset --maps "$VAL_MAPS" --split "$VAL_SPLIT" --target "$TARGET" --cases "$VAL_CASES" --seed 1 \
-  --min-safety "$EPS" --threads "$THREADS" --quiet --out "$val_set"
+  "${eps_args[@]}" --threads "$THREADS" --quiet --out "$val_set"
 echo "datasets ready after $(( $(date +%s) - started )) s (training set: $(( data_ms / 1000 )).$(( data_ms % 1000 / 100 )) s)"
 
 run=$WORK/runs/$NAME

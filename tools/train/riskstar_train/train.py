@@ -250,10 +250,10 @@ def riskstar_eval(binary: Optional[str], weights: str, heuristics: str, extra_ar
     return {"command": " ".join(cmd), "returncode": 0, "stdout": result.stdout}
 
 
-def forward_backward(train_model: nn.Module, risk, start, goal, target, args, amp: bool):
+def forward_backward(train_model: nn.Module, risk, start, goal, target, args, amp: bool,
+                     reachable_below: Optional[float]):
     with autocast(amp):
         y = train_model(risk, start, goal)
-    reachable_below = args.unreachable_cap - 0.5 if args.reachable_only else None
     loss, mse, over = heuristic_loss(y, target, args.alpha, args.beta, reachable_below)
     loss.backward()
     return loss, mse, over
@@ -314,7 +314,8 @@ def _train(args, dist_info: Distributed, device: torch.device, wall_start: float
     np.random.seed(args.seed)
 
     train = CaseDataset(args.data, device, args.targets_on_device)
-    args.unreachable_cap = train.unreachable_cap
+    # --reachable-only: the loss sees the cells whose target is below the dataset's unreachable mark.
+    reachable_below = train.unreachable_cap - 0.5 if args.reachable_only else None
     val = CaseDataset(args.val_data, device, args.targets_on_device) if args.val_data else None
     if val is not None and (val.rows, val.cols) != (train.rows, train.cols):
         raise ValueError(f"{args.val_data}: grid {val.rows} x {val.cols} differs from the training set's "
@@ -413,7 +414,7 @@ def _train(args, dist_info: Distributed, device: torch.device, wall_start: float
         risk, start, goal, target = train.batch(sampler.indices(step))
         optimizer.zero_grad(set_to_none=True)
         try:
-            loss, mse, over = forward_backward(train_model, risk, start, goal, target, args, amp)
+            loss, mse, over = forward_backward(train_model, risk, start, goal, target, args, amp, reachable_below)
         except Exception as error:  # torch.compile can fail on an unusual install: train eagerly instead
             if not compiled or clock_start is not None:
                 raise
@@ -421,7 +422,7 @@ def _train(args, dist_info: Distributed, device: torch.device, wall_start: float
                            "training without it (pass --no-compile to skip the attempt)")
             train_model, compiled = eager_model, False
             optimizer.zero_grad(set_to_none=True)
-            loss, mse, over = forward_backward(train_model, risk, start, goal, target, args, amp)
+            loss, mse, over = forward_backward(train_model, risk, start, goal, target, args, amp, reachable_below)
         if args.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(model.parameters(), args.grad_clip)
         optimizer.step()
