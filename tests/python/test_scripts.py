@@ -37,3 +37,6 @@ def test_train_tune_script_writes_weights_card_and_chosen_offset(tmp_path):
     assert config["loss_cells"] == "reachable"
     assert config["table_offset"] in (0.0, 0.5)
     assert "table_offset chosen on the validation split" in run.stdout
+    card = (out / "t.md").read_text()
+    assert "## table_offset (chosen on the validation split)" in card
+    assert f"**{config['table_offset']}**" in card and "| 0.5 |" in card

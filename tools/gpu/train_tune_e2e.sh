@@ -5,14 +5,14 @@
 # Usage, from the repository root on the device:
 #   RISKSTAR=build-e2e/tools/riskstar NAME=wind-256 MAPS=tests/data/seed-maps/wind.npy \
 #     EXTRA_TRAIN_ARGS=--reachable-only tools/gpu/train_tune_e2e.sh
-# RISKSTAR must be a CUDA build. Other knobs: those of train_one.sh, OFFSETS (0 0.25 0.5 0.75),
-# TUNE_CASES (2000), SKIP_E2E=1. Writes under OUT (default /tmp/riskstar-e2e): the weights, the card,
+# RISKSTAR must be a CUDA build. Other knobs: those of train_one.sh, OFFSETS (0 0.1 0.2 0.3 0.4 0.5),
+# TUNE_CASES (2000), SKIP_E2E=1. The tuning rows are appended to the model card. Writes under OUT (default /tmp/riskstar-e2e): the weights, the card,
 # tune.md and the end-to-end logs.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 OUT=${OUT:-/tmp/riskstar-e2e}
 : "${RISKSTAR:?set RISKSTAR to a CUDA build of riskstar}" "${NAME:?set NAME}" "${MAPS:?set MAPS}"
-OFFSETS=${OFFSETS:-0 0.25 0.5 0.75}
+OFFSETS=${OFFSETS:-0 0.1 0.2 0.3 0.4 0.5}
 TUNE_CASES=${TUNE_CASES:-2000}
 PYTHON=${PYTHON:-python3}
 mkdir -p "$OUT"
@@ -33,7 +33,7 @@ for offset in $OFFSETS; do
   "$PYTHON" -c 'import json,sys; r=json.load(open(sys.argv[1]))[0]; print(json.dumps({"offset": float(sys.argv[2]), "expanded": r["mean_expanded"], "optimal": r["optimal_rate"]}))' \
     "$OUT/tune-$offset.json" "$offset" >> "$OUT/tune.jsonl"
 done
-best=$("$PYTHON" - "$OUT/tune.jsonl" <<'PY'
+best=$("$PYTHON" - "$OUT/tune.jsonl" "$OUT/$NAME.md" "$prune_row" "$TUNE_CASES" <<'PY'
 import json, sys
 rows = [json.loads(line) for line in open(sys.argv[1])]
 good = [r for r in rows if r["optimal"] >= 0.995]
@@ -41,6 +41,15 @@ best = min(good, key=lambda r: r["expanded"]) if good else max(rows, key=lambda 
 for r in rows:
     print(f"offset {r['offset']}: {r['expanded']:.1f} expanded, {100 * r['optimal']:.2f}% optimal", file=sys.stderr)
 print(best["offset"])
+# The rows, for the model card.
+with open(sys.argv[2], "a") as card:
+    card.write(f"\n## table_offset (chosen on the validation split)\n"
+               f"`riskstar eval` learned{'+prune' if sys.argv[3] == 'learned+prune' else ''} on {sys.argv[4]} seeded cases "
+               f"(seed 2) of the validation split; the offset kept is the one with the fewest expansions among "
+               f"those with at least 99.5% optimal paths: **{best['offset']}**.\n\n"
+               "| table_offset | mean expanded | optimal |\n| ---: | ---: | ---: |\n")
+    for r in rows:
+        card.write(f"| {r['offset']} | {r['expanded']:.2f} | {100 * r['optimal']:.2f}% |\n")
 PY
 )
 echo "table_offset chosen on the validation split: $best" | tee -a "$OUT/tune.log"
