@@ -123,7 +123,8 @@ def main() -> int:
     elif ev:
         lines += [f"`{ev['command']}` failed: {ev.get('stderr', '').strip()[:500]}"]
     else:
-        lines += ["not run: the riskstar binary of this run had no `eval --heuristic learned`."]
+        lines += ["not run by train.py (no `--riskstar` binary given, or it has no learned heuristic); "
+                  "tools/gpu/train_tune_e2e.sh appends its validation eval rows below."]
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         f.write("\n".join(lines) + "\n")
