@@ -3,7 +3,7 @@
 # case of the clean test splits, single-query latency (plan --repeat) and batched throughput
 # (solve over all test cases), with the CUDA backend and the machine's CPU cores.
 # Usage, from the repository root on the device: tools/gpu/end_to_end.sh [wind] [random]
-# Weights: WIND_WEIGHTS / RANDOM_WEIGHTS (default weights/<family>-compact.safetensors); models trained
+# Weights: WIND_WEIGHTS / RANDOM_WEIGHTS (default weights/wind-256 and weights/random-compact); models trained
 # with --reachable-only are run with resource pruning (PRUNE_LEARNED=1, the default when the weights'
 # config says loss_cells "reachable"). Carries .deps (Debian headers) as the other scripts do.
 set -u -o pipefail
@@ -37,7 +37,9 @@ for family in $families; do
   maps=tests/data/seed-maps/$family.npy
   upper=${family^^}
   weights_var=${upper}_WEIGHTS
-  weights=${!weights_var:-weights/$family-compact.safetensors}
+  default_weights=weights/$family-compact.safetensors
+  [ "$family" = wind ] && default_weights=weights/wind-256.safetensors
+  weights=${!weights_var:-$default_weights}
   eps=${EPS[$family]}
   prune=()
   learned_row=learned
