@@ -8,9 +8,12 @@
 
 #include <gtest/gtest.h>
 
+#include "engine/cases.h"
+#include "engine/dataset.h"
 #include "engine/errors.h"
 #include "engine/risk_map.h"
 #include "engine/search.h"
+#include "engine/targets.h"
 #include "kernels/learned_heuristic.h"
 #include "kernels/transformer_cpu.h"
 
@@ -190,6 +193,48 @@ TEST(LearnedHeuristic, PlannerFindsTheOptimalPathWithAManhattanTableFromTheModel
   LearnedHeuristic capped(constant_model(std::vector<float>(map.cells(), 40.0f)), "cpu", 1);
   const auto blocked = planner.plan(map, start, goal, options, capped.table(map, start, goal));
   EXPECT_FALSE(blocked.found());
+}
+
+// The shipped wind model on 40 seeded qualifying cases of the clean wind test split (CPU, float32):
+// its tables must stay close to the oracle it was trained on (the card: MAE 0.187 moves over 20,000
+// validation cases) and, searched with pruning, give optimal paths. Guards the file, the loader,
+// the CPU forward pass and table_offset together, on real weights rather than random ones.
+TEST(LearnedHeuristic, ShippedWindModelIsCloseToTheOracleOnTestCases) {
+  const std::string weights = std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-256.safetensors";
+  LearnedHeuristic heuristic(weights, "cpu", 1);
+  EXPECT_NEAR(heuristic.table_offset(), 0.3f, 1e-6f);  // chosen on the validation split (its card)
+  const MapSet test = load_map_set(std::string(RISKSTAR_SOURCE_DIR) + "/tests/data/seed-maps/wind.npy", "test");
+  CaseFilter filter;
+  filter.min_safety = 0.8;
+  std::vector<Case> cases;
+  for (int m = 0; m < 8; ++m) {
+    std::vector<Case> of_map = select_cases(test.maps[m], m, filter);
+    sample_cases(of_map, 5, 11 + m);
+    cases.insert(cases.end(), of_map.begin(), of_map.end());
+  }
+  ASSERT_EQ(cases.size(), 40u);
+  SearchOptions options;
+  options.min_safety = filter.min_safety;
+  options.prune = true;
+  Planner planner;
+  double abs_error = 0.0;
+  int reachable = 0, optimal = 0;
+  for (const Case& c : cases) {
+    const RiskMap& map = test.maps[c.map];
+    const HeuristicTable oracle = oracle_table(map, c.start, c.goal, filter.min_safety);
+    const HeuristicTable learned = heuristic.table(map, c.start, c.goal);
+    for (int cell = 0; cell < map.cells(); ++cell) {
+      if (!std::isfinite(oracle.values[cell])) continue;
+      abs_error += std::abs(learned.values[cell] + heuristic.table_offset() - oracle.values[cell]);
+      ++reachable;
+    }
+    const SearchResult result = planner.plan(map, c.start, c.goal, options, learned);
+    ASSERT_TRUE(result.found());
+    EXPECT_GE(result.moves, c.optimal_moves);  // never shorter than the exact answer
+    optimal += result.moves == c.optimal_moves;
+  }
+  EXPECT_LT(abs_error / reachable, 0.4) << "mean |learned - oracle| over " << reachable << " reachable cells";
+  EXPECT_GE(optimal, 38) << "of 40 learned paths optimal";
 }
 
 }  // namespace
