@@ -2,6 +2,8 @@
 // (one clear message naming the file, position and fix, and a nonzero exit).
 #include <gtest/gtest.h>
 
+#include "test_support.h"
+
 #include <sys/wait.h>
 
 #include <array>
@@ -13,22 +15,8 @@
 
 namespace {
 
-struct CommandRun {
-  int status = -1;
-  std::string output;  // stdout and stderr together
-};
-
-CommandRun run_riskstar(const std::string& arguments) {
-  const std::string command = std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
-  CommandRun run;
-  FILE* pipe = popen(command.c_str(), "r");
-  if (!pipe) return run;
-  std::array<char, 4096> buffer{};
-  while (std::fgets(buffer.data(), buffer.size(), pipe)) run.output += buffer.data();
-  const int raw = pclose(pipe);
-  run.status = WIFEXITED(raw) ? WEXITSTATUS(raw) : -1;
-  return run;
-}
+using riskstar::test_support::CommandRun;
+using riskstar::test_support::run_riskstar;
 
 std::string temp_file(const std::string& name, const std::string& text) {
   auto dir = std::filesystem::temp_directory_path() / ("riskstar_cli_" + std::to_string(::getpid()));

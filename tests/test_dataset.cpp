@@ -2,6 +2,8 @@
 // independence, and the `riskstar dataset` command.
 #include <gtest/gtest.h>
 
+#include "test_support.h"
+
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -23,6 +25,9 @@
 
 namespace riskstar {
 namespace {
+
+using test_support::CommandRun;
+using test_support::run_riskstar;
 
 std::string temp_dir(const std::string& name) {
   const auto dir = std::filesystem::temp_directory_path() /
@@ -105,7 +110,9 @@ TEST(Dataset, OracleRoundTrip) {
     for (int v = 0; v < 64; ++v) {
       const double expected = std::isinf(oracle.values[v]) ? 32.0 : std::min<double>(oracle.values[v], 31.0);
       ASSERT_EQ(row[v], expected) << "case " << i << " cell " << v;
-      if (!map.passable(v)) EXPECT_EQ(row[v], 32.0);
+      if (!map.passable(v)) {
+        EXPECT_EQ(row[v], 32.0);
+      }
     }
   }
 
@@ -187,23 +194,6 @@ TEST(Dataset, SampleIsSeededAndThreadsDoNotChangeTheFiles) {
   }
   EXPECT_NE(file_bytes(a + "/cases.npy"), file_bytes(c + "/cases.npy"));
   for (const auto& dir : {a, b, c}) std::filesystem::remove_all(dir);
-}
-
-struct CommandRun {
-  int status = -1;
-  std::string output;
-};
-
-CommandRun run_riskstar(const std::string& arguments) {
-  const std::string command = std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
-  CommandRun run;
-  FILE* pipe = popen(command.c_str(), "r");
-  if (!pipe) return run;
-  std::array<char, 4096> buffer{};
-  while (std::fgets(buffer.data(), buffer.size(), pipe)) run.output += buffer.data();
-  const int raw = pclose(pipe);
-  run.status = WIFEXITED(raw) ? WEXITSTATUS(raw) : -1;
-  return run;
 }
 
 TEST(DatasetCommand, SeedTestSplitSample) {

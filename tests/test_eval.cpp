@@ -2,6 +2,8 @@
 // the shared seeded sample, and bad inputs (unknown heuristic, missing split file).
 #include <gtest/gtest.h>
 
+#include "test_support.h"
+
 #include <sys/wait.h>
 #include <unistd.h>
 
@@ -18,6 +20,8 @@
 
 namespace riskstar {
 namespace {
+
+using test_support::run_riskstar;
 
 const std::string kWind = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/wind.npy";
 
@@ -154,17 +158,6 @@ TEST(Eval, BadInputs) {
   std::filesystem::remove_all(dir);
 }
 
-std::pair<int, std::string> run_riskstar(const std::string& arguments) {
-  const std::string command = std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
-  std::string output;
-  FILE* pipe = popen(command.c_str(), "r");
-  if (!pipe) return {-1, ""};
-  std::array<char, 4096> buffer{};
-  while (std::fgets(buffer.data(), buffer.size(), pipe)) output += buffer.data();
-  const int raw = pclose(pipe);
-  return {WIFEXITED(raw) ? WEXITSTATUS(raw) : -1, output};
-}
-
 TEST(EvalCommand, TableAndJson) {
   const auto json_path = std::filesystem::temp_directory_path() / ("riskstar_eval_" + std::to_string(::getpid()) + ".json");
   const auto [status, output] = run_riskstar("eval --maps " + kWind + " --split test --min-safety 0.8 "
@@ -180,17 +173,17 @@ TEST(EvalCommand, TableAndJson) {
 }
 
 TEST(EvalCommand, BadInputsExitTwo) {
-  auto [status, output] = run_riskstar("eval --maps " + kWind + " --split test --min-safety 0.8 "
-                                       "--heuristics manhattan,astar");
+  const auto [status, output] = run_riskstar("eval --maps " + kWind + " --split test --min-safety 0.8 "
+                                             "--heuristics manhattan,astar");
   EXPECT_EQ(status, 2);
   EXPECT_NE(output.find("unknown heuristic 'astar'"), std::string::npos) << output;
   const auto dir = std::filesystem::temp_directory_path() / ("riskstar_evalcmd_" + std::to_string(::getpid()));
   std::filesystem::create_directories(dir);
   std::ofstream(dir / "maps.txt") << "0 0\n0 0\n";
-  std::tie(status, output) = run_riskstar("eval --maps " + (dir / "maps.txt").string() +
-                                          " --split test --min-safety 0.8 --heuristics manhattan");
-  EXPECT_EQ(status, 2);
-  EXPECT_NE(output.find("split file"), std::string::npos) << output;
+  const auto no_split = run_riskstar("eval --maps " + (dir / "maps.txt").string() +
+                                     " --split test --min-safety 0.8 --heuristics manhattan");
+  EXPECT_EQ(no_split.status, 2);
+  EXPECT_NE(no_split.output.find("split file"), std::string::npos) << no_split.output;
   std::filesystem::remove_all(dir);
 }
 

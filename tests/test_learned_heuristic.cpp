@@ -8,6 +8,8 @@
 
 #include <gtest/gtest.h>
 
+#include "test_support.h"
+
 #include "engine/cases.h"
 #include "engine/dataset.h"
 #include "engine/errors.h"
@@ -20,16 +22,7 @@
 namespace riskstar {
 namespace {
 
-template <typename Action>
-std::string error_of(Action action) {
-  try {
-    action();
-  } catch (const InputError& error) {
-    return error.what();
-  }
-  ADD_FAILURE() << "no InputError thrown";
-  return "";
-}
+using test_support::error_of;
 
 TransformerConfig config_for(int rows, int cols) {
   TransformerConfig config;

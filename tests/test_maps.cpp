@@ -1,6 +1,8 @@
 // Map loading and validation: .npy variants (dtype, rank, order), text grids, and every bad input.
 #include <gtest/gtest.h>
 
+#include "test_support.h"
+
 #include <cmath>
 #include <cstring>
 #include <filesystem>
@@ -13,6 +15,8 @@
 
 namespace riskstar {
 namespace {
+
+using test_support::error_of;
 
 std::filesystem::path temp_dir() {
   auto dir = std::filesystem::temp_directory_path() / ("riskstar_maps_" + std::to_string(::getpid()));
@@ -43,15 +47,6 @@ std::string write_text(const std::string& name, const std::string& text) {
   const auto path = (temp_dir() / name).string();
   std::ofstream(path) << text;
   return path;
-}
-
-std::string error_of(const std::function<void()>& action) {
-  try {
-    action();
-  } catch (const InputError& error) {
-    return error.what();
-  }
-  return "no error";
 }
 
 TEST(Maps, LoadsFloat64StackInCOrder) {

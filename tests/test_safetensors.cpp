@@ -11,12 +11,16 @@
 
 #include <gtest/gtest.h>
 
+#include "test_support.h"
+
 #include "engine/errors.h"
 #include "kernels/safetensors.h"
 #include "kernels/transformer_config.h"
 
 namespace riskstar {
 namespace {
+
+using test_support::error_of;
 
 std::string temp_path(const std::string& name) {
   return (std::filesystem::path(testing::TempDir()) / ("riskstar-st-" + name)).string();
@@ -41,18 +45,6 @@ std::string raw_file(const std::string& header, const std::string& data,
 }
 std::string raw_file(const std::string& header, const std::string& data) {
   return raw_file(header, data, header.size());
-}
-
-// The message of the InputError that `action` throws ("" and a test failure if none).
-template <typename Action>
-std::string error_of(Action action) {
-  try {
-    action();
-  } catch (const InputError& error) {
-    return error.what();
-  }
-  ADD_FAILURE() << "no InputError thrown";
-  return "";
 }
 
 TransformerConfig small_config() {

@@ -1,0 +1,47 @@
+// Helpers the test files share: running the riskstar binary, and catching the message of an
+// InputError (the project's "bad input, here is how to fix it" error).
+#pragma once
+
+#include <sys/wait.h>
+
+#include <array>
+#include <cstdio>
+#include <string>
+
+#include <gtest/gtest.h>
+
+#include "engine/errors.h"
+
+namespace riskstar::test_support {
+
+struct CommandRun {
+  int status = -1;      // the exit status; -1 when the command could not run or was killed
+  std::string output;   // stdout and stderr together
+};
+
+// Runs `RISKSTAR_BINARY arguments` through the shell.
+inline CommandRun run_riskstar(const std::string& arguments) {
+  const std::string command = std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
+  CommandRun run;
+  FILE* pipe = popen(command.c_str(), "r");
+  if (!pipe) return run;
+  std::array<char, 4096> buffer{};
+  while (std::fgets(buffer.data(), buffer.size(), pipe)) run.output += buffer.data();
+  const int raw = pclose(pipe);
+  run.status = WIFEXITED(raw) ? WEXITSTATUS(raw) : -1;
+  return run;
+}
+
+// The message of the InputError that `action` throws ("" and a test failure if none).
+template <typename Action>
+std::string error_of(Action action) {
+  try {
+    action();
+  } catch (const InputError& error) {
+    return error.what();
+  }
+  ADD_FAILURE() << "no InputError thrown";
+  return "";
+}
+
+}  // namespace riskstar::test_support
