@@ -71,25 +71,25 @@ PY
   log "$family: $(($(wc -l < /tmp/$family-queries.csv) - 1)) qualifying test cases"
 
   # Throughput: all cases, inference batched on the GPU, overlapped with search on every core.
-  for batch in 1024 4096; do
-    "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --weights "$weights" "${prune[@]}" \
-      --device cuda --threads "$THREADS" --batch "$batch" --out "/tmp/$family-solve.csv" 2> "$OUT/$family-solve-$batch.log"
-    log "$family solve learned batch $batch: $(tail -1 "$OUT/$family-solve-$batch.log")"
-  done
-  RISKSTAR_CUDA_PRECISION=bf16 "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned \
-    --weights "$weights" "${prune[@]}" --device cuda --threads "$THREADS" --batch 4096 --out "/tmp/$family-solve-bf16.csv" \
-    2> "$OUT/$family-solve-bf16.log"
-  log "$family solve learned bf16 batch 4096: $(tail -1 "$OUT/$family-solve-bf16.log")"
+  # float32 (the CPU's numbers, query for query), then bf16 (the fast path) with and without --prove.
+  # Batch 1024 and 4096 gave the same throughput (docs/end-to-end.md), so only 4096 runs.
   "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --weights "$weights" "${prune[@]}" \
-    --device cuda --threads "$THREADS" --batch 4096 --prove --out "/tmp/$family-solve-prove.csv" 2> "$OUT/$family-solve-prove.log"
-  log "$family solve learned --prove: $(tail -2 "$OUT/$family-solve-prove.log" | tr '\n' ' ')"
+    --device cuda --threads "$THREADS" --batch 4096 --out "/tmp/$family-solve.csv" 2> "$OUT/$family-solve-4096.log"
+  log "$family solve learned float32 batch 4096: $(tail -1 "$OUT/$family-solve-4096.log")"
+  for prove in "" --prove; do
+    RISKSTAR_CUDA_PRECISION=bf16 "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned \
+      --weights "$weights" "${prune[@]}" --device cuda --threads "$THREADS" --batch 4096 $prove \
+      --out "/tmp/$family-solve-bf16$prove.csv" 2> "$OUT/$family-solve-bf16$prove.log"
+    log "$family solve learned bf16 batch 4096 $prove: $(tail -2 "$OUT/$family-solve-bf16$prove.log" | tr '\n' ' ')"
+  done
   "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic bfs --prune \
     --threads "$THREADS" --out "/tmp/$family-solve-bfs.csv" 2> "$OUT/$family-solve-bfs.log"
   log "$family solve bfs+prune: $(tail -1 "$OUT/$family-solve-bfs.log")"
 
-  # Single-query latency, inference included, on 10 cases spread over the test split.
-  python3 - "$family" "$riskstar" "$weights" "$eps" "$OUT" "${prune[@]}" <<'PY'
-import json, subprocess, sys, statistics
+  # Single-query latency, inference included, on 10 cases spread over the test split, per precision.
+  for precision in float32 bf16; do
+  RISKSTAR_CUDA_PRECISION=$precision python3 - "$family" "$riskstar" "$weights" "$eps" "$OUT" "${prune[@]}" <<'PY'
+import json, os, subprocess, sys, statistics
 family, riskstar, weights, eps, out = sys.argv[1:6]
 extra = sys.argv[6:]
 rows = open(f"/tmp/{family}-queries.csv").read().splitlines()[1:]
@@ -101,12 +101,13 @@ for row in picked:
         "--start", f"{sx},{sy}", "--goal", f"{gx},{gy}", "--min-safety", eps, "--heuristic", "learned",
         "--weights", weights, "--device", "cuda", "--repeat", "200", "--json"] + extra, stderr=subprocess.DEVNULL))
     lat.append(r["latency_us"]); inf.append(r["heuristic_us"]); optimal += r["optimal"]
-line = (f"{family} plan latency (end to end, median over 200 repeats, then median over {len(lat)} queries): "
+line = (f"{family} plan latency, {os.environ['RISKSTAR_CUDA_PRECISION']} (end to end, median over 200 repeats, then median over {len(lat)} queries): "
         f"{statistics.median(lat):.1f} us (p90 {sorted(lat)[int(0.9 * len(lat))]:.1f}); "
         f"heuristic incl. inference {statistics.median(inf):.1f} us; optimal {optimal}/{len(lat)}")
 print(line)
 open(f"{out}/summary.txt", "a").write(line + "\n")
 PY
+  done
 
   # The tables: every qualifying test case, one thread per case stream so per-path times are clean.
   "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics manhattan,bfs+prune,oracle,oracle+prune,$learned_row \
