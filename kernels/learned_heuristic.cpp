@@ -48,37 +48,55 @@ std::unique_ptr<InferenceBackend> make_cpu_backend(std::shared_ptr<const Transfo
   return std::make_unique<CpuBackend>(std::move(weights), threads);
 }
 
+InferencePrecision parse_inference_precision(const std::string& name) {
+  if (name == "float32" || name == "f32") return InferencePrecision::float32;
+  if (name == "bf16") return InferencePrecision::bf16;
+  throw InputError("unknown --precision \"" + name + "\": use float32 or bf16 (bf16 on CUDA only)");
+}
+
+const char* inference_precision_name(InferencePrecision precision) {
+  return precision == InferencePrecision::bf16 ? "bf16" : "float32";
+}
+
 std::unique_ptr<InferenceBackend> make_inference_backend(
-    std::shared_ptr<const TransformerWeights> weights, const std::string& device, int threads) {
-  if (device == "cpu") return make_cpu_backend(std::move(weights), threads);
-  if (device != "cuda" && device != "auto")
+    std::shared_ptr<const TransformerWeights> weights, const std::string& device, int threads,
+    InferencePrecision precision) {
+  if (device != "cpu" && device != "cuda" && device != "auto")
     throw InputError("unknown inference device \"" + device + "\": use cpu, cuda or auto");
+  const bool bf16 = precision == InferencePrecision::bf16;
+  if (device == "cpu") {
+    if (bf16)
+      throw InputError("--precision bf16 runs on the CUDA kernels only; the CPU backend is float32 "
+                       "(use --device cuda or auto, or drop --precision)");
+    return make_cpu_backend(std::move(weights), threads);
+  }
+  const char* fallback_note = bf16 ? " (in float32: bf16 is CUDA-only)" : "";
 #if defined(RISKSTAR_HAVE_CUDA)
   std::string why;
-  if (auto backend = make_cuda_backend(weights, &why)) return backend;
+  if (auto backend = make_cuda_backend(weights, precision, &why)) return backend;
   if (device == "cuda")
     throw InputError("--device cuda: " + why + " (use --device cpu or auto)");
-  std::fprintf(stderr, "riskstar: inference on the CPU: %s\n", why.c_str());
+  std::fprintf(stderr, "riskstar: inference on the CPU%s: %s\n", fallback_note, why.c_str());
 #else
   if (device == "cuda")
     throw InputError("--device cuda: this riskstar was built without CUDA (reconfigure with "
                      "-DRISKSTAR_CUDA=ON on a machine with nvcc, or use --device cpu)");
-  std::fprintf(stderr, "riskstar: inference on the CPU: this build has no CUDA\n");
+  std::fprintf(stderr, "riskstar: inference on the CPU%s: this build has no CUDA\n", fallback_note);
 #endif
   return make_cpu_backend(std::move(weights), threads);
 }
 
 LearnedHeuristic::LearnedHeuristic(const std::string& weights_path, const std::string& device,
-                                   int threads)
+                                   int threads, InferencePrecision precision)
     : LearnedHeuristic(std::make_shared<const TransformerWeights>(load_transformer(weights_path)),
-                       device, threads) {}
+                       device, threads, precision) {}
 
 LearnedHeuristic::LearnedHeuristic(std::shared_ptr<const TransformerWeights> weights,
-                                   const std::string& device, int threads)
+                                   const std::string& device, int threads, InferencePrecision precision)
     : weights_(std::move(weights)) {
   validate_transformer_weights(*weights_);
   table_offset_ = weights_->config.table_offset;
-  backend_ = make_inference_backend(weights_, device, threads);
+  backend_ = make_inference_backend(weights_, device, threads, precision);
 }
 
 HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& config,

@@ -34,25 +34,37 @@ class InferenceBackend {
 std::unique_ptr<InferenceBackend> make_cpu_backend(std::shared_ptr<const TransformerWeights> weights,
                                                    int threads);
 
+// The arithmetic of the forward pass. float32 everywhere (the CPU and the CUDA backends give the
+// same tables); bf16 operands with float32 accumulation on CUDA only (about 8x the float32
+// throughput on an H100, tables within bf16 rounding: docs/inference.md).
+enum class InferencePrecision { float32, bf16 };
+
+// "float32" (or "f32") and "bf16"; InputError naming the flag and the choices otherwise.
+InferencePrecision parse_inference_precision(const std::string& name);
+const char* inference_precision_name(InferencePrecision precision);
+
 // Defined by the CUDA library (kernels/cuda/), and called only in builds where RISKSTAR_HAVE_CUDA
 // is defined. Returns nullptr and sets *why_unavailable (one line: "no CUDA device: ...") when no
 // GPU can run the model; throws InputError for a model the kernels do not support.
 std::unique_ptr<InferenceBackend> make_cuda_backend(std::shared_ptr<const TransformerWeights> weights,
+                                                    InferencePrecision precision,
                                                     std::string* why_unavailable);
 
 // `device`: "cpu"; "cuda" (throws InputError when this build has no CUDA or no GPU is usable);
 // "auto" (CUDA when usable, else the CPU after one line on stderr saying why). Throws InputError
-// for any other name.
+// for any other name, and for bf16 on "cpu" (the CPU runs float32; "auto" falls back to float32
+// and says so).
 std::unique_ptr<InferenceBackend> make_inference_backend(
-    std::shared_ptr<const TransformerWeights> weights, const std::string& device, int threads);
+    std::shared_ptr<const TransformerWeights> weights, const std::string& device, int threads,
+    InferencePrecision precision = InferencePrecision::float32);
 
 class LearnedHeuristic {
  public:
   // Loads and checks `weights_path` (load_transformer) and picks the backend for `device`.
   LearnedHeuristic(const std::string& weights_path, const std::string& device = "cpu",
-                   int threads = 1);
+                   int threads = 1, InferencePrecision precision = InferencePrecision::float32);
   LearnedHeuristic(std::shared_ptr<const TransformerWeights> weights, const std::string& device,
-                   int threads);
+                   int threads, InferencePrecision precision = InferencePrecision::float32);
 
   const TransformerConfig& config() const { return weights_->config; }
   // Moves subtracted from the outputs before rounding (the config's table_offset unless set here).

@@ -158,4 +158,20 @@ TEST(CliErrors, LearnedOptionsWithoutTheLearnedHeuristic) {
                {"--learned-offset is given but --heuristics lists neither learned nor learned+prune"});
 }
 
+TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {
+  const auto map = temp_file("pr.txt", kExample);
+  const std::string weights = std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-256.safetensors";
+  const std::string wind = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/wind.npy";
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --precision bf16",
+               {"--precision is only used with --heuristic learned"});
+  expect_error("plan --map " + wind + " --start 0,0 --goal 15,15 --min-safety 0.8 --heuristic learned "
+               "--weights " + weights + " --precision fp16",
+               {"unknown --precision \"fp16\": use float32 or bf16"});
+  expect_error("plan --map " + wind + " --start 0,0 --goal 15,15 --min-safety 0.8 --heuristic learned "
+               "--weights " + weights + " --device cpu --precision bf16",
+               {"--precision bf16 runs on the CUDA kernels only", "--device cuda"});
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --precision bf16",
+               {"--precision is given but --heuristics lists neither learned nor learned+prune"});
+}
+
 }  // namespace

@@ -140,8 +140,16 @@ TEST(LearnedHeuristic, DeviceChoice) {
   // auto runs somewhere: on the GPU when one is usable, else on the CPU.
   const std::string automatic = make_inference_backend(weights, "auto", 1)->device();
   EXPECT_TRUE(automatic == "cpu" || automatic == "cuda") << automatic;
+  // bf16 is the CUDA kernels' arithmetic: refused on the CPU, float32 where auto falls back.
+  EXPECT_NE(error_of([&] { make_inference_backend(weights, "cpu", 1, InferencePrecision::bf16); })
+                .find("--precision bf16 runs on the CUDA kernels only"),
+            std::string::npos);
+  EXPECT_EQ(parse_inference_precision("float32"), InferencePrecision::float32);
+  EXPECT_EQ(parse_inference_precision("bf16"), InferencePrecision::bf16);
+  EXPECT_NE(error_of([&] { parse_inference_precision("half"); }).find("use float32 or bf16"), std::string::npos);
 #if !defined(RISKSTAR_HAVE_CUDA)
   EXPECT_EQ(automatic, "cpu");
+  EXPECT_STREQ(make_inference_backend(weights, "auto", 1, InferencePrecision::bf16)->device(), "cpu");
   EXPECT_NE(error_of([&] { make_inference_backend(weights, "cuda", 1); }).find("built without CUDA"),
             std::string::npos);
 #endif

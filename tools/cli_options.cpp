@@ -5,6 +5,7 @@
 #include <cstdlib>
 
 #include "engine/errors.h"
+#include "kernels/learned_heuristic.h"
 
 namespace riskstar {
 
@@ -13,6 +14,7 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
       ->capture_default_str();
   command->add_option("--weights", flags.weights, "learned heuristic: exported model (.safetensors)");
   command->add_option("--device", flags.device, "learned heuristic: cpu, cuda or auto")->capture_default_str();
+  add_precision_flag(command, flags.precision);
   command->add_flag("--prove", flags.prove,
                     "learned heuristic: prove the path optimal with a bounded bfs + pruning search, or find it");
   add_learned_offset_flag(command, flags.learned_offset);
@@ -25,6 +27,13 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
     command->add_option("--initial-safety", flags.initial_safety, "safety sigma0 at the start")
         ->capture_default_str();
   }
+}
+
+void add_precision_flag(CLI::App* command, std::string& precision) {
+  command->add_option("--precision", precision,
+                      "learned heuristic on CUDA: float32 (the CPU's tables) or bf16 (faster, tables "
+                      "within bf16 rounding)")
+      ->capture_default_str();
 }
 
 void add_learned_offset_flag(CLI::App* command, std::optional<float>& offset) {
@@ -60,6 +69,7 @@ SearchOptions search_options(const SearchFlags& flags) {
     if (flags.paper_mode) {
       throw InputError("--paper-mode reruns the seed's Manhattan baseline; drop it for --heuristic learned");
     }
+    parse_inference_precision(flags.precision);  // a bad name fails here, before any map is read
     options.heuristic = HeuristicKind::table;
   } else {
     if (!flags.weights.empty()) {
@@ -67,6 +77,8 @@ SearchOptions search_options(const SearchFlags& flags) {
     }
     if (flags.prove) throw InputError("--prove checks a learned heuristic's path; add --heuristic learned");
     if (flags.learned_offset) throw InputError("--learned-offset is only used with --heuristic learned");
+    if (flags.precision != "float32")
+      throw InputError("--precision is only used with --heuristic learned");
     options.heuristic = parse_heuristic(flags.heuristic);
   }
   options.min_safety = flags.min_safety;

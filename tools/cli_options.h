@@ -17,6 +17,7 @@ struct SearchFlags {
   std::string heuristic = "manhattan";  // zero, manhattan, bfs or learned
   std::string weights;                  // learned: the exported model (.safetensors)
   std::string device = "auto";          // learned: cpu, cuda or auto
+  std::string precision = "float32";    // learned: float32 or bf16 (CUDA only)
   bool prove = false;                   // learned: prove the path optimal (or find the optimal one)
   std::optional<float> learned_offset;  // learned: overrides the model's table_offset
   double min_safety = 0.9;
@@ -43,6 +44,9 @@ inline bool uses_learned(const SearchFlags& flags) { return flags.heuristic == "
 // Adds --learned-offset (moves subtracted from the model's outputs before rounding; the model's
 // table_offset when absent), shared by plan, solve and eval.
 void add_learned_offset_flag(CLI::App* command, std::optional<float>& offset);
+
+// Adds --precision (float32 or bf16, the CUDA kernels' arithmetic), shared by plan, solve and eval.
+void add_precision_flag(CLI::App* command, std::string& precision);
 
 // Parses "X,Y" into a flat cell index of `map`; throws InputError naming `what` and the fix.
 int parse_cell(const std::string& text, const RiskMap& map, const std::string& what);

@@ -28,6 +28,7 @@ struct EvalArgs {
   bool paper_mode = false;
   std::string weights;
   std::string device = "auto";
+  std::string precision = "float32";
   std::optional<float> learned_offset;
   int threads = 1;
   int batch = 256;
@@ -54,6 +55,7 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
     spec.batch_size = args.batch;
     const auto shared = *weights;
     const std::string device = args.device;
+    const InferencePrecision precision = parse_inference_precision(args.precision);
     const std::optional<float> offset = args.learned_offset;
     // On the CPU every worker gets its own model (one thread each). A GPU is one device: the workers
     // share one CUDA model (one context, one set of buffers) and take turns with a mutex.
@@ -62,14 +64,14 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
       std::shared_ptr<LearnedHeuristic> model;
     };
     auto gpu = std::make_shared<SharedGpuModel>();
-    spec.make_provider = [shared, device, gpu, offset]() -> TableProvider {
+    spec.make_provider = [shared, device, precision, gpu, offset]() -> TableProvider {
       std::shared_ptr<LearnedHeuristic> model;
       {
         // Under the lock, so that workers starting together create one CUDA model, not one each.
         std::lock_guard lock(gpu->mutex);
         model = gpu->model;
         if (!model) {
-          model = std::make_shared<LearnedHeuristic>(shared, device, 1);
+          model = std::make_shared<LearnedHeuristic>(shared, device, 1, precision);
           if (offset) model->set_table_offset(*offset);
           std::fprintf(stderr, "eval: learned heuristic on %s\n", model->backend().description().c_str());
           if (std::string(model->backend().device()) == "cuda") gpu->model = model;
@@ -105,6 +107,9 @@ void run_eval(const EvalArgs& args) {
   }
   if (args.learned_offset && !lists_learned) {
     throw InputError("--learned-offset is given but --heuristics lists neither learned nor learned+prune");
+  }
+  if (args.precision != "float32" && !lists_learned) {
+    throw InputError("--precision is given but --heuristics lists neither learned nor learned+prune");
   }
   const HeuristicResolver learned = learned_resolver(args);
   for (const std::string& name : names) resolve_heuristic(name, options, learned);  // fail early
@@ -142,6 +147,7 @@ const bool registered = register_command([](CLI::App& root) {
                     "Search with the seed's rules (3-decimal safety, strict eps, FIFO ties)");
   command->add_option("--weights", args->weights, "Model weights (.safetensors) for learned");
   command->add_option("--device", args->device, "learned: cpu, cuda or auto")->capture_default_str();
+  add_precision_flag(command, args->precision);
   add_learned_offset_flag(command, args->learned_offset);
   command->add_option("--batch", args->batch, "learned: queries per inference call")
       ->capture_default_str()->check(CLI::PositiveNumber);

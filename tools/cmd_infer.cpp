@@ -23,6 +23,7 @@ struct InferArgs {
   std::string cases;
   std::string out;
   std::string device = "cpu";
+  std::string precision = "float32";
   int threads = 0;
 };
 
@@ -67,7 +68,8 @@ void run_infer(const InferArgs& args) {
     goal[i] = int(row[2]);
   }
 
-  auto backend = make_inference_backend(weights, args.device, args.threads);
+  auto backend = make_inference_backend(weights, args.device, args.threads,
+                                        parse_inference_precision(args.precision));
   std::vector<float> outputs(count * T);
   std::vector<float> risk;
   for (std::size_t first = 0; first < count; first += kChunk) {
@@ -94,6 +96,7 @@ const bool registered = register_command([](CLI::App& root) {
       ->required();
   command->add_option("--out", args->out, "out.npy to write, (N, m*n) float32")->required();
   command->add_option("--device", args->device, "cpu, cuda or auto")->capture_default_str();
+  command->add_option("--precision", args->precision, "float32, or bf16 on CUDA")->capture_default_str();
   command->add_option("--threads", args->threads, "CPU threads (0: all)")->capture_default_str();
   command->callback([args] { run_infer(*args); });
 });

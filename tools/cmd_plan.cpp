@@ -39,7 +39,8 @@ void run_plan(const PlanArgs& args) {
   SearchResult result;
   std::unique_ptr<LearnedHeuristic> model;
   if (uses_learned(args.flags)) {
-    model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, 1);
+    model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, 1,
+                                               parse_inference_precision(args.flags.precision));
     if (args.flags.learned_offset) model->set_table_offset(*args.flags.learned_offset);
   }
   // One query from map to path, end to end (inference included); repeated for a latency median.

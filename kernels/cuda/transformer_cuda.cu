@@ -560,7 +560,7 @@ std::string CudaTransformer::device_name() {
 namespace {
 
 // The planner's backend: float32 by default (matches the CPU to float32 rounding, so search
-// results agree); RISKSTAR_CUDA_PRECISION=bf16 trades that for speed.
+// results agree); --precision bf16 trades that for speed.
 class CudaBackend final : public InferenceBackend {
  public:
   CudaBackend(std::shared_ptr<const TransformerWeights> weights, CudaPrecision precision)
@@ -584,23 +584,15 @@ class CudaBackend final : public InferenceBackend {
 }  // namespace
 
 std::unique_ptr<InferenceBackend> make_cuda_backend(std::shared_ptr<const TransformerWeights> weights,
+                                                    InferencePrecision precision,
                                                     std::string* why_unavailable) {
   std::string why;
   if (!CudaTransformer::device_available(&why)) {
     if (why_unavailable != nullptr) *why_unavailable = why;
     return nullptr;
   }
-  CudaPrecision precision = CudaPrecision::f32;
-  if (const char* requested = std::getenv("RISKSTAR_CUDA_PRECISION")) {
-    const std::string name = requested;
-    if (name == "bf16") {
-      precision = CudaPrecision::bf16;
-    } else if (name != "float32" && name != "f32") {
-      throw InputError("RISKSTAR_CUDA_PRECISION is \"" + name +
-                       "\"; expected float32 or bf16");
-    }
-  }
-  return std::make_unique<CudaBackend>(std::move(weights), precision);
+  return std::make_unique<CudaBackend>(
+      std::move(weights), precision == InferencePrecision::bf16 ? CudaPrecision::bf16 : CudaPrecision::f32);
 }
 
 }  // namespace riskstar

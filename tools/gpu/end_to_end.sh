@@ -77,7 +77,7 @@ PY
     --device cuda --threads "$THREADS" --batch 4096 --out "/tmp/$family-solve.csv" 2> "$OUT/$family-solve-4096.log"
   log "$family solve learned float32 batch 4096: $(tail -1 "$OUT/$family-solve-4096.log")"
   for prove in "" --prove; do
-    RISKSTAR_CUDA_PRECISION=bf16 "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned \
+    "$riskstar" solve --maps "$maps" --queries "/tmp/$family-queries.csv" --heuristic learned --precision bf16 \
       --weights "$weights" "${prune[@]}" --device cuda --threads "$THREADS" --batch 4096 $prove \
       --out "/tmp/$family-solve-bf16$prove.csv" 2> "$OUT/$family-solve-bf16$prove.log"
     log "$family solve learned bf16 batch 4096 $prove: $(tail -2 "$OUT/$family-solve-bf16$prove.log" | tr '\n' ' ')"
@@ -88,10 +88,10 @@ PY
 
   # Single-query latency, inference included, on 10 cases spread over the test split, per precision.
   for precision in float32 bf16; do
-  RISKSTAR_CUDA_PRECISION=$precision python3 - "$family" "$riskstar" "$weights" "$eps" "$OUT" "${prune[@]}" <<'PY'
-import json, os, subprocess, sys, statistics
-family, riskstar, weights, eps, out = sys.argv[1:6]
-extra = sys.argv[6:]
+  python3 - "$family" "$riskstar" "$weights" "$eps" "$OUT" "$precision" "${prune[@]}" <<'PY'
+import json, subprocess, sys, statistics
+family, riskstar, weights, eps, out, precision = sys.argv[1:7]
+extra = ["--precision", precision] + sys.argv[7:]
 rows = open(f"/tmp/{family}-queries.csv").read().splitlines()[1:]
 picked = rows[:: max(1, len(rows) // 10)][:10]
 lat, inf, optimal = [], [], 0
@@ -101,7 +101,7 @@ for row in picked:
         "--start", f"{sx},{sy}", "--goal", f"{gx},{gy}", "--min-safety", eps, "--heuristic", "learned",
         "--weights", weights, "--device", "cuda", "--repeat", "200", "--json"] + extra, stderr=subprocess.DEVNULL))
     lat.append(r["latency_us"]); inf.append(r["heuristic_us"]); optimal += r["optimal"]
-line = (f"{family} plan latency, {os.environ['RISKSTAR_CUDA_PRECISION']} (end to end, median over 200 repeats, then median over {len(lat)} queries): "
+line = (f"{family} plan latency, {precision} (end to end, median over 200 repeats, then median over {len(lat)} queries): "
         f"{statistics.median(lat):.1f} us (p90 {sorted(lat)[int(0.9 * len(lat))]:.1f}); "
         f"heuristic incl. inference {statistics.median(inf):.1f} us; optimal {optimal}/{len(lat)}")
 print(line)
