@@ -54,10 +54,6 @@ InferencePrecision parse_inference_precision(const std::string& name) {
   throw InputError("unknown --precision \"" + name + "\": use float32 or bf16 (bf16 on CUDA only)");
 }
 
-const char* inference_precision_name(InferencePrecision precision) {
-  return precision == InferencePrecision::bf16 ? "bf16" : "float32";
-}
-
 std::unique_ptr<InferenceBackend> make_inference_backend(
     std::shared_ptr<const TransformerWeights> weights, const std::string& device, int threads,
     InferencePrecision precision) {

@@ -41,7 +41,6 @@ enum class InferencePrecision { float32, bf16 };
 
 // "float32" (or "f32") and "bf16"; InputError naming the flag and the choices otherwise.
 InferencePrecision parse_inference_precision(const std::string& name);
-const char* inference_precision_name(InferencePrecision precision);
 
 // Defined by the CUDA library (kernels/cuda/), and called only in builds where RISKSTAR_HAVE_CUDA
 // is defined. Returns nullptr and sets *why_unavailable (one line: "no CUDA device: ...") when no
