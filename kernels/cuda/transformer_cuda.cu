@@ -463,7 +463,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   cudaStream_t side_stream_ = nullptr;  // L2 prefetches
   cudaEvent_t fork_ = nullptr, join_ = nullptr;
   bool l2_prefetch_ = false;  // measured slower at batch 1 on an H100 (bench/README.md)
-  // Off unless RISKSTAR_CUDA_FUSED=1: the fused kernel has not yet run on a GPU (bench/README.md v4).
+  // Off unless RISKSTAR_CUDA_FUSED=1: its whole-model tests fail (bench/README.md, "v4 measured").
   bool fused_enabled_ = fused_enabled_by_environment();
   cuda::FusedModel fused_;
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel

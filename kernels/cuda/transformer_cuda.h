@@ -50,8 +50,9 @@ class CudaTransformer {
   // bf16 compact models (cell input, 256 tokens, d_model 128 or 256) run batches of up to 8
   // queries as one fused whole-model kernel (kernels/cuda/fused_compact.cuh) where the device
   // supports it. fused_kernel_active() says whether it is in use; set_fused_kernel(false) keeps
-  // the per-op path (benchmarks and tests compare the two). Off by default until the kernel has
-  // been checked on a GPU (bench/README.md, v4); RISKSTAR_CUDA_FUSED=1 turns it on.
+  // the per-op path (benchmarks and tests compare the two). Off by default: its two whole-model
+  // GPU tests still fail and it is slower than the per-op path for compact-256 (bench/README.md,
+  // "v4 measured"); RISKSTAR_CUDA_FUSED=1 turns it on.
   void set_fused_kernel(bool enabled);
   bool fused_kernel_active() const;
 
