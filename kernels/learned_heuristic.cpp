@@ -49,7 +49,7 @@ std::unique_ptr<InferenceBackend> make_cpu_backend(std::shared_ptr<const Transfo
 }
 
 InferencePrecision parse_inference_precision(const std::string& name) {
-  if (name == "float32" || name == "f32") return InferencePrecision::float32;
+  if (name == "float32") return InferencePrecision::float32;
   if (name == "bf16") return InferencePrecision::bf16;
   throw InputError("unknown --precision \"" + name + "\": use float32 or bf16 (bf16 on CUDA only)");
 }

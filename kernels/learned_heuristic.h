@@ -39,7 +39,7 @@ std::unique_ptr<InferenceBackend> make_cpu_backend(std::shared_ptr<const Transfo
 // throughput on an H100, tables within bf16 rounding: docs/inference.md).
 enum class InferencePrecision { float32, bf16 };
 
-// "float32" (or "f32") and "bf16"; InputError naming the flag and the choices otherwise.
+// "float32" and "bf16"; InputError naming the flag and the choices otherwise.
 InferencePrecision parse_inference_precision(const std::string& name);
 
 // Defined by the CUDA library (kernels/cuda/), and called only in builds where RISKSTAR_HAVE_CUDA

@@ -284,7 +284,8 @@ class EngineImpl final : public CudaTransformer::Engine {
   // stays 0 otherwise.
   void prepare_fused() {
     fused_.rows_per_block = 0;
-    if (cuda::fused_rows_per_block(config_, nullptr) == 0) return;
+    const int rows_per_block = cuda::fused_rows_per_block(config_, nullptr);
+    if (rows_per_block == 0) return;
     cuda::FusedModel& m = fused_;
     m.channels = config_.d_model;
     m.heads = config_.n_heads;
@@ -312,7 +313,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     m.head_bias = head_bias_.get();
     fused_scratch_.resize(cuda::fused_scratch_elements(config_.d_model, cuda::kFusedMaxBatch));
     m.kv_scratch = fused_scratch_.get();
-    m.rows_per_block = cuda::fused_rows_per_block(config_, nullptr);
+    m.rows_per_block = rows_per_block;
     // RISKSTAR_FUSED_PREFETCH=<bytes>: the L1 prefetch ahead of each matmul (benchmarks).
     if (const char* prefetch = std::getenv("RISKSTAR_FUSED_PREFETCH"))
       m.prefetch_bytes = std::atoi(prefetch);

@@ -25,26 +25,29 @@ grep -qa '\\"loss_cells\\": \\"reachable\\"' "$weights" && prune_row=learned+pru
 
 # The offset: the fewest expansions among the offsets whose paths are at least 99.5% optimal on the
 # validation split (else the most optimal one).
-: > "$OUT/tune.jsonl"
 for offset in $OFFSETS; do
   "$RISKSTAR" eval --maps "$MAPS" --split "${VAL_SPLIT:-val}" --min-safety "$eps" --cases "$TUNE_CASES" --seed 2 \
     --heuristics "$prune_row" --weights "$weights" --device "${DEVICE:-cuda}" --batch 1024 --threads "$(nproc)" \
     --learned-offset "$offset" --quiet --json "$OUT/tune-$offset.json" > "$OUT/tune-$offset.md"
-  "$PYTHON" -c 'import json,sys; r=json.load(open(sys.argv[1]))[0]; print(json.dumps({"offset": float(sys.argv[2]), "expanded": r["mean_expanded"], "optimal": r["optimal_rate"]}))' \
-    "$OUT/tune-$offset.json" "$offset" >> "$OUT/tune.jsonl"
 done
-best=$("$PYTHON" - "$OUT/tune.jsonl" "$OUT/$NAME.md" "$prune_row" "$TUNE_CASES" <<'PY'
+best=$("$PYTHON" - "$OUT" "$NAME" "$prune_row" "$TUNE_CASES" $OFFSETS <<'PY'
 import json, sys
-rows = [json.loads(line) for line in open(sys.argv[1])]
+out, name, row_name, cases, offsets = sys.argv[1], sys.argv[2], sys.argv[3], sys.argv[4], sys.argv[5:]
+rows = []
+for offset in offsets:
+    r = json.load(open(f"{out}/tune-{offset}.json"))[0]
+    rows.append({"offset": float(offset), "expanded": r["mean_expanded"], "optimal": r["optimal_rate"]})
+with open(f"{out}/tune.jsonl", "w") as f:
+    f.writelines(json.dumps(r) + "\n" for r in rows)
 good = [r for r in rows if r["optimal"] >= 0.995]
 best = min(good, key=lambda r: r["expanded"]) if good else max(rows, key=lambda r: (r["optimal"], -r["expanded"]))
 for r in rows:
     print(f"offset {r['offset']}: {r['expanded']:.1f} expanded, {100 * r['optimal']:.2f}% optimal", file=sys.stderr)
 print(best["offset"])
 # The rows, for the model card.
-with open(sys.argv[2], "a") as card:
+with open(f"{out}/{name}.md", "a") as card:
     card.write(f"\n## table_offset (chosen on the validation split)\n"
-               f"`riskstar eval` learned{'+prune' if sys.argv[3] == 'learned+prune' else ''} on {sys.argv[4]} seeded cases "
+               f"`riskstar eval` {row_name} on {cases} seeded cases "
                f"(seed 2) of the validation split; the offset kept is the one with the fewest expansions among "
                f"those with at least 99.5% optimal paths: **{best['offset']}**.\n\n"
                "| table_offset | mean expanded | optimal |\n| ---: | ---: | ---: |\n")
