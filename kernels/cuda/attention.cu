@@ -10,6 +10,7 @@
 #include <string>
 
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
 
 namespace riskstar::cuda {
@@ -74,6 +75,8 @@ __global__ void __launch_bounds__(WARPS * 32)
   const int value_offset = 2 * channels + head * head_dim;
   const int row0 = (blockIdx.x * WARPS + warp) * 16;
   const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
+  wait_for_previous_kernel();  // qkv is the previous kernel's output
+  allow_next_kernel();
 
   auto load_tile = [&](int stage, int tile0) {
     bf16* key_tile = tiles + (2 * stage) * kTileElements;
@@ -237,7 +240,7 @@ __global__ void __launch_bounds__(WARPS * 32)
 
 template <int DP, int WARPS>
 void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, int heads,
-                         bf16* out, cudaStream_t stream) {
+                         bf16* out, cudaStream_t stream, bool overlap_previous) {
   const int head_dim = channels / heads;
   const size_t shared = sizeof(bf16) * 4 * kKeyTile * (DP + 8);  // 2 stages of K and V
   auto kernel = attention_bf16_kernel<DP, WARPS>;
@@ -250,15 +253,14 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
   const bool vector_loads = channels % 8 == 0 && head_dim % 8 == 0 &&
                             reinterpret_cast<std::uintptr_t>(qkv) % 16 == 0;
   const dim3 grid((tokens + 16 * WARPS - 1) / (16 * WARPS), heads, batch);
-  kernel<<<grid, WARPS * 32, shared, stream>>>(qkv, out, tokens, channels, head_dim,
-                                               kLog2e / std::sqrt(static_cast<float>(head_dim)),
-                                               vector_loads);
-  CUDA_CHECK(cudaGetLastError());
+  launch_kernel(kernel, grid, dim3(WARPS * 32), shared, stream, overlap_previous, qkv, out, tokens,
+                channels, head_dim, kLog2e / std::sqrt(static_cast<float>(head_dim)),
+                vector_loads);
 }
 
 template <int DP>
 void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int heads, bf16* out,
-                       cudaStream_t stream) {
+                       cudaStream_t stream, bool overlap_previous) {
   static const int sms = [] {
     int device = 0, count = 0;
     CUDA_CHECK(cudaGetDevice(&device));
@@ -268,9 +270,9 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
   // Small grids (a single query) fill more multiprocessors with one-warp blocks.
   const long big_blocks = static_cast<long>((tokens + 63) / 64) * heads * batch;
   if (big_blocks < 2L * sms)
-    launch_bf16_variant<DP, 1>(qkv, batch, tokens, channels, heads, out, stream);
+    launch_bf16_variant<DP, 1>(qkv, batch, tokens, channels, heads, out, stream, overlap_previous);
   else
-    launch_bf16_variant<DP, 4>(qkv, batch, tokens, channels, heads, out, stream);
+    launch_bf16_variant<DP, 4>(qkv, batch, tokens, channels, heads, out, stream, overlap_previous);
 }
 
 // ---- float32, CUDA cores -------------------------------------------------------------------
@@ -414,7 +416,8 @@ void check_shape(int channels, int heads) {
 
 template <>
 void launch_attention<float>(const float* qkv, int batch, int tokens, int channels, int heads,
-                             float* out, cudaStream_t stream) {
+                             float* out, cudaStream_t stream, bool /*overlap_previous*/) {
+  // The float32 kernel never overlaps: it has no wait, so it is always launched plainly.
   check_shape(channels, heads);
   const int per_lane = (channels / heads + 31) / 32;
   switch (per_lane) {
@@ -430,16 +433,17 @@ void launch_attention<float>(const float* qkv, int batch, int tokens, int channe
 
 template <>
 void launch_attention<bf16>(const bf16* qkv, int batch, int tokens, int channels, int heads,
-                            bf16* out, cudaStream_t stream) {
+                            bf16* out, cudaStream_t stream, bool overlap_previous) {
   check_shape(channels, heads);
   const int head_dim = channels / heads;
-  if (head_dim <= 32) return launch_bf16_width<32>(qkv, batch, tokens, channels, heads, out, stream);
-  if (head_dim <= 64) return launch_bf16_width<64>(qkv, batch, tokens, channels, heads, out, stream);
+  const bool o = overlap_previous;
+  if (head_dim <= 32) return launch_bf16_width<32>(qkv, batch, tokens, channels, heads, out, stream, o);
+  if (head_dim <= 64) return launch_bf16_width<64>(qkv, batch, tokens, channels, heads, out, stream, o);
   if (head_dim <= 128)
-    return launch_bf16_width<128>(qkv, batch, tokens, channels, heads, out, stream);
+    return launch_bf16_width<128>(qkv, batch, tokens, channels, heads, out, stream, o);
   if (head_dim <= 144)
-    return launch_bf16_width<144>(qkv, batch, tokens, channels, heads, out, stream);
-  return launch_bf16_width<256>(qkv, batch, tokens, channels, heads, out, stream);
+    return launch_bf16_width<144>(qkv, batch, tokens, channels, heads, out, stream, o);
+  return launch_bf16_width<256>(qkv, batch, tokens, channels, heads, out, stream, o);
 }
 
 }  // namespace riskstar::cuda

@@ -8,9 +8,10 @@
 
 namespace riskstar::cuda {
 
-// Head width D = channels / heads must be at most 256.
+// Head width D = channels / heads must be at most 256. overlap_previous (bf16 on sm_90 only):
+// programmatic dependent launch, the kernel waits for the previous one before reading qkv.
 template <typename Scalar>
 void launch_attention(const Scalar* qkv, int batch, int tokens, int channels, int heads,
-                      Scalar* out, cudaStream_t stream);
+                      Scalar* out, cudaStream_t stream, bool overlap_previous = false);
 
 }  // namespace riskstar::cuda
