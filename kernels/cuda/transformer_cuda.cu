@@ -15,6 +15,7 @@
 #include "engine/errors.h"
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/gemm.cuh"
@@ -22,6 +23,7 @@
 #include "kernels/cuda/l2_prefetch.cuh"
 #include "kernels/cuda/layernorm.cuh"
 #include "kernels/cuda/pool_head.cuh"
+#include "kernels/cuda/row_gemm.cuh"
 #include "kernels/learned_heuristic.h"
 #include "kernels/safetensors.h"
 
@@ -49,6 +51,8 @@ class CudaTransformer::Engine {
   virtual void set_l2_prefetch(bool enabled) = 0;
   virtual void set_fused_kernel(bool enabled) = 0;
   virtual bool fused_kernel_active() const = 0;
+  virtual void set_row_gemm(bool enabled) = 0;
+  virtual bool row_gemm_active() const = 0;
 };
 
 namespace {
@@ -89,6 +93,9 @@ DeviceBuffer<Scalar> upload_as(const std::vector<float>& values) {
   }
   return buffer;
 }
+
+// Queries per pass the row path takes (1..8: 256..2048 rows, where cuBLASLt's launches dominate).
+constexpr int kRowGemmMaxBatch = 8;
 
 template <typename Scalar>
 class EngineImpl final : public CudaTransformer::Engine {
@@ -172,7 +179,10 @@ class EngineImpl final : public CudaTransformer::Engine {
     CUDA_CHECK(cudaStreamCreateWithFlags(&side_stream_, cudaStreamNonBlocking));
     CUDA_CHECK(cudaEventCreateWithFlags(&fork_, cudaEventDisableTiming));
     CUDA_CHECK(cudaEventCreateWithFlags(&join_, cudaEventDisableTiming));
-    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) prepare_fused();
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      prepare_fused();
+      prepare_row_gemm();
+    }
   }
 
   ~EngineImpl() override {
@@ -209,6 +219,26 @@ class EngineImpl final : public CudaTransformer::Engine {
     graph_exec_ = nullptr;
   }
   bool fused_kernel_active() const override { return fused_enabled_ && fused_.rows_per_block > 0; }
+
+  // RISKSTAR_CUDA_ROW_GEMM=0 keeps cuBLASLt and the LayerNorm kernels for small batches (A/B runs
+  // without a rebuild); RISKSTAR_CUDA_PDL=0 launches the row path's kernels without programmatic
+  // dependent launch.
+  static bool row_gemm_enabled_by_environment() {
+    const char* value = std::getenv("RISKSTAR_CUDA_ROW_GEMM");
+    return value == nullptr || std::string(value) != "0";
+  }
+  static bool overlap_enabled_by_environment() {
+    const char* value = std::getenv("RISKSTAR_CUDA_PDL");
+    return value == nullptr || std::string(value) != "0";
+  }
+
+  void set_row_gemm(bool enabled) override {
+    if (enabled == row_gemm_enabled_) return;
+    row_gemm_enabled_ = enabled;
+    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
+    graph_exec_ = nullptr;
+  }
+  bool row_gemm_active() const override { return row_gemm_enabled_ && row_gemm_supported_; }
 
   void forward_device(const float* risk, const int* start, const int* goal, int batch,
                       float* out) override {
@@ -319,26 +349,37 @@ class EngineImpl final : public CudaTransformer::Engine {
       m.prefetch_bytes = std::atoi(prefetch);
   }
 
-  // One chunk of `count` <= chunk_ queries, all on device: risk (n, T), start, goal -> out (n, T).
-  void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
-    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      if (fused_kernel_active() && count <= cuda::kFusedMaxBatch) {
-        if (cuda::launch_fused_forward(fused_, risk, start, goal, count, out, stream_)) return;
-        fused_.rows_per_block = 0;  // refused at launch: the per-op path from now on
-      }
+  // The row path applies to bf16 pre-norm models whose every matmul shape the row GEMM runs for
+  // 1..kRowGemmMaxBatch queries (T a multiple of 32, C and d_ff multiples of 64, C <= 512); its
+  // scratch (the pool's partial sums and arrival counters) is allocated here.
+  void prepare_row_gemm() {
+    const int T = config_.tokens(), C = config_.d_model, F = config_.d_ff;
+    row_gemm_supported_ = false;
+    if (config_.norm != NormPlacement::pre || T % 32 != 0 || C > 1024) return;
+    const int max_count = std::min(chunk_, kRowGemmMaxBatch);
+    for (int count = 1; count <= max_count; ++count) {
+      const int rows = count * T;
+      if (config_.n_layers > 0 &&
+          !(cuda::row_gemm_supports(rows, C, 3 * C, true) &&
+            cuda::row_gemm_supports(rows, C, C, false) &&
+            cuda::row_gemm_supports(rows, C, F, true) &&
+            cuda::row_gemm_supports(rows, F, C, false)))
+        return;
     }
+    pool_partial_.resize(cuda::layernorm_pool_partial_floats(max_count, T, C));
+    pool_arrivals_.resize(max_count);
+    CUDA_CHECK(cudaMemset(pool_arrivals_.get(), 0, max_count * sizeof(unsigned)));
+    overlap_launches_ = cuda::device_overlaps_launches() && overlap_enabled_by_environment();
+    row_gemm_supported_ = true;
+  }
+
+  // x (n, T, C) from the inputs, for either input kind (the full input's GEMV for up to 8
+  // queries, its matmul above that).
+  void run_input_stage(const float* risk, const int* start, const int* goal, int count,
+                       Scalar* x_copy) {
     const int T = config_.tokens();
     const int C = config_.d_model;
-    const int F = config_.d_ff;
-    const int rows = count * T;
-    const float eps = config_.layer_norm_eps;
-    const bool pre = config_.norm == NormPlacement::pre;
     constexpr cuda::ElementType kScalar = element_type<Scalar>();
-    // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy.
-    Scalar* x_copy = pre ? nullptr : normed_.get();
-    const bool prefetch = l2_prefetch_ && count <= 8;
-    if (prefetch) prefetch_block(0);
-
     if (config_.input_kind == InputKind::full) {
       if (count <= 8) {
         cuda::launch_input_full_gemv<Scalar>(input_weight_scalar_.get(), input_bias_.get(),
@@ -361,6 +402,94 @@ class EngineImpl final : public CudaTransformer::Engine {
                                       position_embedding_.get(), risk, start, goal, count, T, C,
                                       x_.get(), x_copy, stream_);
     }
+  }
+
+  // The small-batch pre-norm path: per block LN1+QKV, attention, proj (+= x), LN2+fc1+ReLU,
+  // fc2 (+= x), then ln_f+pool+head: 5 launches per block and 2 around them, each launched with
+  // programmatic dependent launch on sm_90 (so it loads its weights while the previous kernel
+  // finishes). The rounding points are the per-op bf16 path's: LN in float32 rounded to bf16
+  // once, bf16 QKV and FFN hidden, float32 residual stream, ln_f in float32.
+  void run_chunk_row_gemm(const float* risk, const int* start, const int* goal, int count,
+                          float* out) {
+    const int T = config_.tokens();
+    const int C = config_.d_model;
+    const int F = config_.d_ff;
+    const int rows = count * T;
+    const float eps = config_.layer_norm_eps;
+    const bool overlap = overlap_launches_;
+    run_input_stage(risk, start, goal, count, nullptr);
+    for (Layer& layer : layers_) {
+      cuda::RowGemmArgs qkv;
+      qkv.layernorm_x = x_.get();
+      qkv.layernorm_weight = layer.ln1_weight.get();
+      qkv.layernorm_bias = layer.ln1_bias.get();
+      qkv.layernorm_eps = eps;
+      qkv.weight = layer.qkv_weight.get();
+      qkv.bias = layer.qkv_bias.get();
+      qkv.out = qkv_.get();
+      qkv.rows = rows;
+      qkv.in_features = C;
+      qkv.out_features = 3 * C;
+      qkv.epilogue = cuda::RowGemmEpilogue::bias;
+      cuda::launch_row_gemm(qkv, overlap, stream_);
+      cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
+                                     attention_out_.get(), stream_, overlap);
+      cuda::RowGemmArgs proj;
+      proj.a = attention_out_.get();
+      proj.weight = layer.proj_weight.get();
+      proj.bias = layer.proj_bias.get();
+      proj.out = x_.get();
+      proj.rows = rows;
+      proj.in_features = C;
+      proj.out_features = C;
+      proj.epilogue = cuda::RowGemmEpilogue::add_residual;
+      cuda::launch_row_gemm(proj, overlap, stream_);
+      cuda::RowGemmArgs fc1 = qkv;
+      fc1.layernorm_weight = layer.ln2_weight.get();
+      fc1.layernorm_bias = layer.ln2_bias.get();
+      fc1.weight = layer.fc1_weight.get();
+      fc1.bias = layer.fc1_bias.get();
+      fc1.out = hidden_.get();
+      fc1.out_features = F;
+      fc1.epilogue = cuda::RowGemmEpilogue::bias_relu;
+      cuda::launch_row_gemm(fc1, overlap, stream_);
+      cuda::RowGemmArgs fc2 = proj;
+      fc2.a = hidden_.get();
+      fc2.weight = layer.fc2_weight.get();
+      fc2.bias = layer.fc2_bias.get();
+      fc2.in_features = F;
+      cuda::launch_row_gemm(fc2, overlap, stream_);
+    }
+    cuda::launch_layernorm_mean_pool_head<Scalar>(
+        x_.get(), final_norm_weight_.get(), final_norm_bias_.get(), eps, head_weight_.get(),
+        head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
+        pool_partial_.get(), pool_arrivals_.get(), out, overlap, stream_);
+  }
+
+  // One chunk of `count` <= chunk_ queries, all on device: risk (n, T), start, goal -> out (n, T).
+  void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      if (fused_kernel_active() && count <= cuda::kFusedMaxBatch) {
+        if (cuda::launch_fused_forward(fused_, risk, start, goal, count, out, stream_)) return;
+        fused_.rows_per_block = 0;  // refused at launch: the per-op path from now on
+      }
+      if (row_gemm_active() && count <= kRowGemmMaxBatch) {
+        run_chunk_row_gemm(risk, start, goal, count, out);
+        return;
+      }
+    }
+    const int T = config_.tokens();
+    const int C = config_.d_model;
+    const int F = config_.d_ff;
+    const int rows = count * T;
+    const float eps = config_.layer_norm_eps;
+    const bool pre = config_.norm == NormPlacement::pre;
+    constexpr cuda::ElementType kScalar = element_type<Scalar>();
+    // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy.
+    Scalar* x_copy = pre ? nullptr : normed_.get();
+    const bool prefetch = l2_prefetch_ && count <= 8;
+    if (prefetch) prefetch_block(0);
+    run_input_stage(risk, start, goal, count, x_copy);
 
     const int L = config_.n_layers;
     for (int i = 0; i < L; ++i) {
@@ -467,6 +596,13 @@ class EngineImpl final : public CudaTransformer::Engine {
   // Off unless RISKSTAR_CUDA_FUSED=1: its whole-model tests fail (bench/README.md, "v4 measured").
   bool fused_enabled_ = fused_enabled_by_environment();
   cuda::FusedModel fused_;
+  // The row path (row GEMM, fused LayerNorms, PDL) for bf16 pre-norm batches of up to 8; on by
+  // default, RISKSTAR_CUDA_ROW_GEMM=0 or set_row_gemm(false) keeps cuBLASLt.
+  bool row_gemm_enabled_ = row_gemm_enabled_by_environment();
+  bool row_gemm_supported_ = false;
+  bool overlap_launches_ = false;
+  DeviceBuffer<float> pool_partial_;     // (8, T / 16, C) the fused ln_f + pool's block sums
+  DeviceBuffer<unsigned> pool_arrivals_; // (8) blocks of each query done with them
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
   cudaGraphExec_t graph_exec_ = nullptr;
   cuda::LtGemm gemm_;
@@ -515,6 +651,8 @@ std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes
 void CudaTransformer::set_l2_prefetch(bool enabled) { engine_->set_l2_prefetch(enabled); }
 void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel(enabled); }
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
+void CudaTransformer::set_row_gemm(bool enabled) { engine_->set_row_gemm(enabled); }
+bool CudaTransformer::row_gemm_active() const { return engine_->row_gemm_active(); }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,
                               float* out) {

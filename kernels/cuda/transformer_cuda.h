@@ -56,6 +56,16 @@ class CudaTransformer {
   void set_fused_kernel(bool enabled);
   bool fused_kernel_active() const;
 
+  // bf16 pre-norm models (cell or full input) run batches of up to 8 queries on the row path:
+  // a hand-written tensor-core matmul (kernels/cuda/row_gemm.cuh) with the LayerNorms fused in
+  // front of QKV and fc1 and ln_f fused into the pool + head, launched with programmatic
+  // dependent launch on sm_90; the batch-1 graph replays it. row_gemm_active() says whether the
+  // model and device take it; set_row_gemm(false) (or RISKSTAR_CUDA_ROW_GEMM=0) keeps the
+  // cuBLASLt per-op path. float32, post-norm and larger batches always use the per-op path, and
+  // the fused whole-model kernel, where enabled, takes precedence.
+  void set_row_gemm(bool enabled);
+  bool row_gemm_active() const;
+
   // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).
   std::size_t weight_bytes() const;
   // Matrix FLOPs of one query (the projections, the input matmul and attention's two products).
