@@ -7,10 +7,12 @@
 #include <cuda_runtime.h>
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <random>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -20,6 +22,7 @@
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
 #include "kernels/cuda/pool_head.cuh"
+#include "kernels/cuda/row_gemm.cuh"
 #include "kernels/cuda/transformer_cuda.h"
 #include "kernels/safetensors.h"
 #include "kernels/transformer_ops_cpu.h"
@@ -394,6 +397,173 @@ TYPED_TEST(CudaOpTest, MeanPoolHeadMatchesReference) {
                                    scale, offset, pooled.get(), out.get(), nullptr);
     EXPECT_LT(relative_error(to_host(out), ref), 1e-5);
   }
+}
+
+// ---- fused ln_f + mean-pool + head -------------------------------------------------------
+
+TYPED_TEST(CudaOpTest, LayerNormMeanPoolHeadMatchesReference) {
+  REQUIRE_GPU();
+  using T = TypeParam;
+  for (GridShape shape : {GridShape{16, 16, 256}, GridShape{16, 16, 128}, GridShape{5, 7, 40}}) {
+    const int batch = 3, tokens = shape.rows * shape.cols, C = shape.channels;
+    const float eps = 1e-5f;
+    const auto x = uniform(std::size_t(batch) * tokens * C, -2.0f, 2.0f);
+    const auto norm_weight = uniform(C, 0.5f, 1.5f), norm_bias = uniform(C, -0.5f, 0.5f);
+    const auto weight = operand<T>(uniform(std::size_t(tokens) * C, -0.1f, 0.1f));
+    const auto bias = uniform(tokens, -1.0f, 1.0f);
+    const float scale = 3.5f, offset = 2.0f;
+    std::vector<float> normed(x.size()), ref(std::size_t(batch) * tokens);
+    cpu_ops::layernorm(x.data(), norm_weight.data(), norm_bias.data(), batch * tokens, C, eps,
+                       normed.data());
+    cpu_ops::mean_pool_head(normed.data(), weight.data(), bias.data(), batch, tokens, C, scale,
+                            offset, ref.data());
+    auto d_x = to_device<float>(x), d_bias = to_device<float>(bias);
+    auto d_norm_weight = to_device<float>(norm_weight), d_norm_bias = to_device<float>(norm_bias);
+    auto d_weight = to_device<T>(weight);
+    DeviceBuffer<float> partial(cuda::layernorm_pool_partial_floats(batch, tokens, C)),
+        out(ref.size());
+    DeviceBuffer<unsigned> arrivals(batch);
+    CUDA_CHECK(cudaMemset(arrivals.get(), 0, batch * sizeof(unsigned)));
+    std::vector<float> first;
+    for (int repeat = 0; repeat < 3; ++repeat) {  // the arrival counters must reset themselves
+      poison(partial);
+      poison(out);
+      cuda::launch_layernorm_mean_pool_head<T>(d_x.get(), d_norm_weight.get(), d_norm_bias.get(),
+                                               eps, d_weight.get(), d_bias.get(), batch, tokens,
+                                               C, scale, offset, partial.get(), arrivals.get(),
+                                               out.get(), false, nullptr);
+      const auto got = to_host(out);
+      EXPECT_LT(relative_error(got, ref), 1e-5) << "C " << C << " T " << tokens;
+      if (repeat == 0) first = got;
+      else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+    }
+  }
+}
+
+// ---- row GEMM (bf16, small batches) ------------------------------------------------------
+
+// Against cpu_ops::linear on bf16-exact operands (and cpu_ops::layernorm rounded to bf16 for the
+// LayerNorm prologue), every prologue/epilogue pair. Bounds (||out - ref|| / ||ref||): 5e-3 for
+// bf16 outputs (their own rounding is at most 2^-9 = 2e-3 per element), 1e-5 for the float32
+// residual add (float32 accumulation order only).
+TEST(CudaRowGemm, MatchesReference) {
+  REQUIRE_GPU();
+  struct Shape {
+    int rows, in, out;
+  };
+  std::vector<Shape> shapes;
+  for (int in : {128, 256, 512, 1024})
+    for (int out : {128, 256, 512, 1024}) shapes.push_back({256, in, out});
+  for (Shape s : {Shape{2048, 256, 768}, Shape{2048, 256, 1024}, Shape{2048, 1024, 256},
+                  Shape{2048, 128, 384}, Shape{2048, 512, 512}})
+    shapes.push_back(s);
+  const float eps = 1e-5f;
+  for (Shape s : shapes) {
+    const std::string where = std::to_string(s.rows) + "x" + std::to_string(s.in) + "->" +
+                              std::to_string(s.out);
+    ASSERT_TRUE(cuda::row_gemm_supports(s.rows, s.in, s.out, false)) << where;
+    const auto a = rounded_bf16(uniform(std::size_t(s.rows) * s.in, -1.0f, 1.0f));
+    const auto weight = rounded_bf16(uniform(std::size_t(s.out) * s.in, -0.2f, 0.2f));
+    const auto bias = rounded_bf16(uniform(s.out, -0.5f, 0.5f));
+    const auto x = uniform(std::size_t(s.rows) * s.in, -3.0f, 3.0f);
+    const auto gamma = uniform(s.in, 0.5f, 1.5f), beta = uniform(s.in, -0.5f, 0.5f);
+    auto d_a = to_device<bf16>(a), d_weight = to_device<bf16>(weight);
+    auto d_bias_bf16 = to_device<bf16>(bias);
+    auto d_bias_f32 = to_device<float>(bias);
+    auto d_x = to_device<float>(x), d_gamma = to_device<float>(gamma), d_beta = to_device<float>(beta);
+    const bool layernorm_ok = s.in <= 512;
+    EXPECT_EQ(layernorm_ok, cuda::row_gemm_supports(s.rows, s.in, s.out, true)) << where;
+    for (bool layernorm : {false, true}) {
+      if (layernorm && !layernorm_ok) continue;
+      std::vector<float> operand_a = a;
+      if (layernorm) {
+        std::vector<float> normed(x.size());
+        cpu_ops::layernorm(x.data(), gamma.data(), beta.data(), s.rows, s.in, eps, normed.data());
+        operand_a = rounded_bf16(normed);
+      }
+      std::vector<float> product(std::size_t(s.rows) * s.out);
+      cpu_ops::linear(operand_a.data(), weight.data(), nullptr, s.rows, s.in, s.out, product.data());
+      cuda::RowGemmArgs args;
+      if (layernorm) {
+        args.layernorm_x = d_x.get();
+        args.layernorm_weight = d_gamma.get();
+        args.layernorm_bias = d_beta.get();
+        args.layernorm_eps = eps;
+      } else {
+        args.a = d_a.get();
+      }
+      args.weight = d_weight.get();
+      args.rows = s.rows;
+      args.in_features = s.in;
+      args.out_features = s.out;
+      for (auto epilogue : {cuda::RowGemmEpilogue::bias, cuda::RowGemmEpilogue::bias_relu,
+                            cuda::RowGemmEpilogue::add_residual}) {
+        const std::string label = where + (layernorm ? " layernorm" : "") + " epilogue " +
+                                  std::to_string(int(epilogue));
+        args.epilogue = epilogue;
+        if (epilogue == cuda::RowGemmEpilogue::add_residual) {
+          if (layernorm) {
+            args.bias = d_bias_f32.get();
+            args.out = d_x.get();
+            EXPECT_THROW(cuda::launch_row_gemm(args, false, nullptr), std::invalid_argument);
+            continue;
+          }
+          const auto residual = uniform(product.size(), -1.0f, 1.0f);
+          std::vector<float> expected(product.size());
+          for (std::size_t i = 0; i < product.size(); ++i)
+            expected[i] = residual[i] + (product[i] + bias[i % s.out]);
+          std::vector<float> first;
+          for (int repeat = 0; repeat < 2; ++repeat) {
+            auto stream_x = to_device<float>(residual);
+            args.bias = d_bias_f32.get();
+            args.out = stream_x.get();
+            cuda::launch_row_gemm(args, false, nullptr);
+            const auto got = to_host(stream_x);
+            EXPECT_LT(relative_error(got, expected), 1e-5) << label;
+            if (repeat == 0) first = got;
+            else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << label;
+          }
+          continue;
+        }
+        std::vector<float> expected(product.size());
+        for (std::size_t i = 0; i < product.size(); ++i) {
+          expected[i] = product[i] + bias[i % s.out];
+          if (epilogue == cuda::RowGemmEpilogue::bias_relu) expected[i] = std::max(expected[i], 0.0f);
+        }
+        DeviceBuffer<bf16> out(product.size());
+        args.bias = d_bias_bf16.get();
+        args.out = out.get();
+        std::vector<float> first;
+        for (int repeat = 0; repeat < 2; ++repeat) {
+          poison(out);
+          cuda::launch_row_gemm(args, false, nullptr);
+          const auto got = to_host(out);
+          EXPECT_LT(relative_error(got, expected), 5e-3) << label;
+          if (repeat == 0) first = got;
+          else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << label;
+        }
+      }
+    }
+    // x is read by the LayerNorm prologue only: it must be unchanged.
+    EXPECT_EQ(0, std::memcmp(x.data(), to_host(d_x).data(), x.size() * 4)) << where;
+  }
+}
+
+TEST(CudaRowGemm, RefusesOtherShapes) {
+  REQUIRE_GPU();
+  EXPECT_TRUE(cuda::row_gemm_supports(256, 256, 768, true));
+  EXPECT_FALSE(cuda::row_gemm_supports(256, 96, 128, false));    // K not a multiple of 64
+  EXPECT_FALSE(cuda::row_gemm_supports(256, 128, 200, false));   // N not a multiple of 64
+  EXPECT_FALSE(cuda::row_gemm_supports(35, 128, 128, false));    // rows not a multiple of 32
+  EXPECT_FALSE(cuda::row_gemm_supports(256, 1024, 256, true));   // LayerNorm K over 512
+  std::string why;
+  EXPECT_FALSE(cuda::row_gemm_supports(256, 864, 864, false, &why));  // the paper's width
+  EXPECT_NE(why.find("in_features"), std::string::npos) << why;
+  cuda::RowGemmArgs args;
+  args.rows = 256;
+  args.in_features = 96;
+  args.out_features = 128;
+  EXPECT_THROW(cuda::launch_row_gemm(args, false, nullptr), std::invalid_argument);
 }
 
 }  // namespace

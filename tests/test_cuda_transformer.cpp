@@ -343,6 +343,100 @@ TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {
   EXPECT_FALSE(fused_when_asked(small, CudaPrecision::bf16));
 }
 
+// The row path (row GEMM with the LayerNorms fused, ln_f fused into the pool + head, programmatic
+// dependent launch) for bf16 pre-norm batches of up to 8, on device-resident inputs: the output
+// poisoned with NaN bytes before every run, the 1e-2 bf16 bound against the Eigen model on
+// bf16-rounded weights, repeated runs bit-identical, the host path (batch 1: the graph) identical
+// to forward_device, and the cuBLASLt per-op path on the same model within the bound.
+void check_row_gemm(const TransformerWeights& weights, const std::string& label,
+                    std::uint64_t seed) {
+  const TransformerConfig& config = weights.config;
+  const CpuTransformer cpu(rounded_like_bf16_path(weights));
+  CudaTransformer model(weights, CudaPrecision::bf16, 8);
+  model.set_fused_kernel(false);
+  model.set_row_gemm(true);
+  ASSERT_TRUE(model.row_gemm_active()) << label;
+  const int T = config.tokens();
+  for (int batch : {1, 3, 8}) {
+    const Queries q = random_queries(config, batch, seed + batch);
+    std::vector<float> ref(std::size_t(batch) * T);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    cuda::DeviceBuffer<float> risk(q.risk.size()), out(ref.size());
+    cuda::DeviceBuffer<int> start(batch), goal(batch);
+    risk.upload(q.risk.data(), q.risk.size());
+    start.upload(q.start.data(), batch);
+    goal.upload(q.goal.data(), batch);
+    std::vector<float> first;
+    for (int repeat = 0; repeat < 2; ++repeat) {
+      CUDA_CHECK(cudaMemset(out.get(), 0xFF, out.size() * sizeof(float)));
+      model.forward_device(risk.get(), start.get(), goal.get(), batch, out.get());
+      model.synchronize();
+      std::vector<float> result(ref.size());
+      out.download(result.data(), result.size());
+      EXPECT_LT(relative_error(result, ref), 1e-2) << label << " row path batch " << batch;
+      if (repeat == 0) first = result;
+      else
+        EXPECT_EQ(0, std::memcmp(first.data(), result.data(), result.size() * sizeof(float)))
+            << label << ": repeated row-path runs differ (batch " << batch << ")";
+    }
+    for (int repeat = 0; repeat < 2; ++repeat) {  // batch 1: capture, then replay
+      std::vector<float> host_out(ref.size(), NAN);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, host_out.data());
+      EXPECT_EQ(0, std::memcmp(first.data(), host_out.data(), host_out.size() * sizeof(float)))
+          << label << ": the host path (graph at batch 1) differs from forward_device, batch "
+          << batch;
+    }
+  }
+  model.set_row_gemm(false);
+  EXPECT_FALSE(model.row_gemm_active());
+  const Queries q = random_queries(config, 3, seed);
+  std::vector<float> per_op(std::size_t(3) * T, NAN), ref(per_op.size());
+  model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, per_op.data());
+  cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, ref.data(), 0);
+  EXPECT_LT(relative_error(per_op, ref), 1e-2) << label << " cuBLASLt per-op";
+}
+
+TEST(CudaTransformer, RowGemmMatchesCpuOnRandomWeights) {
+  REQUIRE_GPU();
+  const std::vector<Case> cases = {
+      {"compact-128", transformer_preset("compact-128")},
+      {"compact-256", transformer_preset("compact-256")},
+      {"full-16x16-c128-pre", make_config(16, 16, 128, 2, 4, 512, InputKind::full, NormPlacement::pre)},
+      {"c512-h8-ff1024-pre", make_config(16, 16, 512, 1, 8, 1024, InputKind::cell, NormPlacement::pre)},
+      {"c64-no-blocks-pre", make_config(16, 16, 64, 0, 2, 128, InputKind::cell, NormPlacement::pre)},
+  };
+  std::uint64_t seed = 501;
+  for (const Case& c : cases) {
+    const TransformerWeights weights = random_transformer(c.config, seed);
+    check_row_gemm(weights, c.name, seed * 13);
+    ++seed;
+  }
+}
+
+TEST(CudaTransformer, RowGemmOnlyWhereSupported) {
+  REQUIRE_GPU();
+  const auto row_path_when_asked = [](const TransformerConfig& config, CudaPrecision precision) {
+    CudaTransformer model(random_transformer(config, 9), precision);
+    model.set_row_gemm(true);
+    return model.row_gemm_active();
+  };
+  const TransformerConfig compact = transformer_preset("compact-128");
+  EXPECT_TRUE(row_path_when_asked(compact, CudaPrecision::bf16));
+  EXPECT_FALSE(row_path_when_asked(compact, CudaPrecision::f32));
+  TransformerConfig post = compact;
+  post.norm = NormPlacement::post;
+  EXPECT_FALSE(row_path_when_asked(post, CudaPrecision::bf16));
+  // 35 tokens (rows not a multiple of 32) and d_model 96 (not a multiple of 64).
+  EXPECT_FALSE(row_path_when_asked(
+      make_config(5, 7, 128, 1, 4, 256, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
+  EXPECT_FALSE(row_path_when_asked(
+      make_config(16, 16, 96, 1, 4, 256, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
+  // Switched off, it stays off.
+  CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
+  model.set_row_gemm(false);
+  EXPECT_FALSE(model.row_gemm_active());
+}
+
 TEST(CudaTransformer, RejectsUnsupportedWidth) {
   REQUIRE_GPU();
   TransformerConfig wide = make_config(4, 4, 1040, 1, 4, 64, InputKind::cell, NormPlacement::pre);
