@@ -96,14 +96,28 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
   state.SetItemsProcessed(state.iterations() * batch);
 }
 
+// Which small-batch path a row measures (where the model takes it; others run per-op anyway):
+// row_gemm, the default (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL); per_op, the
+// cuBLASLt + LayerNorm kernels of v3; fused, the whole-model kernel (off by default).
+enum class Path { row_gemm, per_op, fused };
+
+void select_path(CudaTransformer& model, Path path) {
+  model.set_fused_kernel(path == Path::fused);
+  model.set_row_gemm(path != Path::per_op);
+}
+
+void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
+  state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
+  state.counters["row_gemm"] = !model.fused_kernel_active() && model.row_gemm_active() && batch <= 8 ? 1 : 0;
+}
+
 // Host risk map in, host table out: what the planner waits for per query.
-// fused = false: the per-op path even where the fused whole-model kernel applies.
 void BM_LatencyEndToEnd(benchmark::State& state, std::string preset, CudaPrecision precision,
-                        bool l2_prefetch, bool fused) {
+                        bool l2_prefetch, Path path) {
   if (gpu_missing(state)) return;
   CudaTransformer& model = bench_model(preset, precision);
   model.set_l2_prefetch(l2_prefetch);
-  model.set_fused_kernel(fused);
+  select_path(model, path);
   const int T = model.config().tokens();
   // Rotate among 16 queries so no run reuses the last one's inputs.
   const HostQueries q = make_queries(model.config(), 16, 1);
@@ -118,18 +132,18 @@ void BM_LatencyEndToEnd(benchmark::State& state, std::string preset, CudaPrecisi
     i = (i + 1) % 16;
   }
   set_model_counters(state, model, 1);
-  state.counters["fused"] = model.fused_kernel_active() ? 1 : 0;
+  set_path_counters(state, model, 1);
 }
 
 // Inputs already on the device, CUDA events around the forward pass (no graph for batch > 1;
 // the launches of a large batch are hidden behind its kernels).
 void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision precision,
-                    bool fused) {
+                    Path path) {
   if (gpu_missing(state)) return;
   const int batch = static_cast<int>(state.range(0));
   CudaTransformer& model = bench_model(preset, precision);
   model.set_l2_prefetch(false);
-  model.set_fused_kernel(fused);
+  select_path(model, path);
   const HostQueries q = make_queries(model.config(), batch, 2);
   cuda::DeviceBuffer<float> risk(q.risk.size()), out(q.risk.size());
   cuda::DeviceBuffer<int> start(batch), goal(batch);
@@ -154,7 +168,7 @@ void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision p
   CUDA_CHECK(cudaEventDestroy(begin));
   CUDA_CHECK(cudaEventDestroy(end));
   set_model_counters(state, model, batch);
-  state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
+  set_path_counters(state, model, batch);
 }
 
 // The card's device-memory bandwidth as a large copy sees it (bytes read + bytes written).
@@ -185,33 +199,40 @@ bool register_all() {
   for (const char* preset : kPresets) {
     for (CudaPrecision precision : {CudaPrecision::bf16, CudaPrecision::f32}) {
       const std::string tag = std::string(preset) + "/" + cuda_precision_name(precision);
-      for (bool l2_prefetch : {false, true}) {
-        benchmark::RegisterBenchmark(
-            ("latency_e2e/" + tag + (l2_prefetch ? "/l2_prefetch" : "")).c_str(),
-            BM_LatencyEndToEnd, std::string(preset), precision, l2_prefetch, true)
-            ->UseManualTime()
-            ->Unit(benchmark::kMicrosecond)
-            ->MinTime(0.2);
-      }
-      // The compact bf16 models run fused at batches up to 8; "/per_op" keeps the old path.
+      // The plain rows run the default path (the row GEMM where it applies); the L2 prefetch
+      // belongs to the per-op path.
+      benchmark::RegisterBenchmark(("latency_e2e/" + tag).c_str(), BM_LatencyEndToEnd,
+                                   std::string(preset), precision, false, Path::row_gemm)
+          ->UseManualTime()
+          ->Unit(benchmark::kMicrosecond)
+          ->MinTime(0.2);
+      benchmark::RegisterBenchmark(("latency_e2e/" + tag + "/l2_prefetch").c_str(),
+                                   BM_LatencyEndToEnd, std::string(preset), precision, true,
+                                   Path::per_op)
+          ->UseManualTime()
+          ->Unit(benchmark::kMicrosecond)
+          ->MinTime(0.2);
+      // The compact bf16 models: "/per_op" is the cuBLASLt path (v3), "/fused" the whole-model
+      // kernel, beside the plain (row GEMM) rows on the same card in the same run.
       const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
       if (fusable) {
-        benchmark::RegisterBenchmark(("latency_e2e/" + tag + "/per_op").c_str(),
-                                     BM_LatencyEndToEnd, std::string(preset), precision, false,
-                                     false)
-            ->UseManualTime()
-            ->Unit(benchmark::kMicrosecond)
-            ->MinTime(0.2);
-        benchmark::RegisterBenchmark(("device/" + tag + "/per_op").c_str(), BM_DeviceBatch,
-                                     std::string(preset), precision, false)
-            ->UseManualTime()
-            ->Unit(benchmark::kMicrosecond)
-            ->MinTime(0.2)
-            ->Arg(1)
-            ->Arg(8);
+        for (auto [suffix, path] : {std::pair{"/per_op", Path::per_op}, std::pair{"/fused", Path::fused}}) {
+          benchmark::RegisterBenchmark(("latency_e2e/" + tag + suffix).c_str(), BM_LatencyEndToEnd,
+                                       std::string(preset), precision, false, path)
+              ->UseManualTime()
+              ->Unit(benchmark::kMicrosecond)
+              ->MinTime(0.2);
+          benchmark::RegisterBenchmark(("device/" + tag + suffix).c_str(), BM_DeviceBatch,
+                                       std::string(preset), precision, path)
+              ->UseManualTime()
+              ->Unit(benchmark::kMicrosecond)
+              ->MinTime(0.2)
+              ->Arg(1)
+              ->Arg(8);
+        }
       }
       auto* device = benchmark::RegisterBenchmark(("device/" + tag).c_str(), BM_DeviceBatch,
-                                                  std::string(preset), precision, true);
+                                                  std::string(preset), precision, Path::row_gemm);
       device->UseManualTime()->Unit(benchmark::kMicrosecond)->MinTime(0.2);
       if (fusable) device->Arg(2)->Arg(4);
       const bool paper_f32 = std::string(preset) == "paper" && precision == CudaPrecision::f32;
