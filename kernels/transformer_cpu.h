@@ -10,6 +10,8 @@ class CpuTransformer {
  public:
   // Keeps a reference to `weights`, which must outlive this object (nothing is copied).
   explicit CpuTransformer(const TransformerWeights& weights);
+  // A temporary would dangle (it did, in two GPU tests: garbage sizes, std::length_error).
+  explicit CpuTransformer(TransformerWeights&&) = delete;
 
   const TransformerConfig& config() const { return weights_.config; }
 

@@ -229,7 +229,8 @@ void check_fused(const TransformerWeights& weights, const std::string& label, st
     ADD_FAILURE() << label << ": fused kernel unavailable: " << why;
     return;
   }
-  const CpuTransformer cpu(rounded_like_bf16_path(weights));
+  const TransformerWeights rounded = rounded_like_bf16_path(weights);
+  const CpuTransformer cpu(rounded);
   CudaTransformer model(weights, CudaPrecision::bf16, 16);
   model.set_fused_kernel(true);
   ASSERT_TRUE(model.fused_kernel_active()) << label;
@@ -351,7 +352,8 @@ TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {
 void check_row_gemm(const TransformerWeights& weights, const std::string& label,
                     std::uint64_t seed) {
   const TransformerConfig& config = weights.config;
-  const CpuTransformer cpu(rounded_like_bf16_path(weights));
+  const TransformerWeights rounded = rounded_like_bf16_path(weights);
+  const CpuTransformer cpu(rounded);
   CudaTransformer model(weights, CudaPrecision::bf16, 8);
   model.set_fused_kernel(false);
   model.set_row_gemm(true);
