@@ -97,13 +97,14 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 }
 
 // Which small-batch path a row measures (where the model takes it; others run per-op anyway):
-// row_gemm, the default (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL); per_op, the
-// cuBLASLt + LayerNorm kernels of v3; fused, the whole-model kernel (off by default).
-enum class Path { row_gemm, per_op, fused };
+// per_op, the default (cuBLASLt + the LayerNorm kernels); row_gemm, the row path
+// (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL; off by default, slower in v5); fused,
+// the whole-model kernel (off by default).
+enum class Path { per_op, row_gemm, fused };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
-  model.set_row_gemm(path != Path::per_op);
+  model.set_row_gemm(path == Path::row_gemm);
 }
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
@@ -199,10 +200,9 @@ bool register_all() {
   for (const char* preset : kPresets) {
     for (CudaPrecision precision : {CudaPrecision::bf16, CudaPrecision::f32}) {
       const std::string tag = std::string(preset) + "/" + cuda_precision_name(precision);
-      // The plain rows run the default path (the row GEMM where it applies); the L2 prefetch
-      // belongs to the per-op path.
+      // The plain rows run the default (per-op) path, with or without the L2 prefetch.
       benchmark::RegisterBenchmark(("latency_e2e/" + tag).c_str(), BM_LatencyEndToEnd,
-                                   std::string(preset), precision, false, Path::row_gemm)
+                                   std::string(preset), precision, false, Path::per_op)
           ->UseManualTime()
           ->Unit(benchmark::kMicrosecond)
           ->MinTime(0.2);
@@ -212,11 +212,11 @@ bool register_all() {
           ->UseManualTime()
           ->Unit(benchmark::kMicrosecond)
           ->MinTime(0.2);
-      // The compact bf16 models: "/per_op" is the cuBLASLt path (v3), "/fused" the whole-model
-      // kernel, beside the plain (row GEMM) rows on the same card in the same run.
+      // The compact bf16 models: "/row_gemm" is the row path (v5), "/fused" the whole-model
+      // kernel, beside the plain (per-op) rows on the same card in the same run.
       const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
       if (fusable) {
-        for (auto [suffix, path] : {std::pair{"/per_op", Path::per_op}, std::pair{"/fused", Path::fused}}) {
+        for (auto [suffix, path] : {std::pair{"/row_gemm", Path::row_gemm}, std::pair{"/fused", Path::fused}}) {
           benchmark::RegisterBenchmark(("latency_e2e/" + tag + suffix).c_str(), BM_LatencyEndToEnd,
                                        std::string(preset), precision, false, path)
               ->UseManualTime()
@@ -232,7 +232,7 @@ bool register_all() {
         }
       }
       auto* device = benchmark::RegisterBenchmark(("device/" + tag).c_str(), BM_DeviceBatch,
-                                                  std::string(preset), precision, Path::row_gemm);
+                                                  std::string(preset), precision, Path::per_op);
       device->UseManualTime()->Unit(benchmark::kMicrosecond)->MinTime(0.2);
       if (fusable) device->Arg(2)->Arg(4);
       const bool paper_f32 = std::string(preset) == "paper" && precision == CudaPrecision::f32;

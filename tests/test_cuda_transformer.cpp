@@ -8,6 +8,7 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <memory>
@@ -437,6 +438,22 @@ TEST(CudaTransformer, RowGemmOnlyWhereSupported) {
   CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
   model.set_row_gemm(false);
   EXPECT_FALSE(model.row_gemm_active());
+}
+
+// Unless RISKSTAR_CUDA_FUSED says otherwise, the fused kernel is the default for d_model 128 only
+// (the size where it measured faster), in bf16.
+TEST(CudaTransformer, FusedKernelIsTheDefaultForCompact128Only) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
+  if (std::getenv("RISKSTAR_CUDA_FUSED") != nullptr) GTEST_SKIP() << "skipped: RISKSTAR_CUDA_FUSED is set";
+  const auto fused_by_default = [](const char* preset, CudaPrecision precision) {
+    CudaTransformer model(random_transformer(transformer_preset(preset), 9), precision);
+    return model.fused_kernel_active();
+  };
+  EXPECT_TRUE(fused_by_default("compact-128", CudaPrecision::bf16));
+  EXPECT_FALSE(fused_by_default("compact-128", CudaPrecision::f32));
+  EXPECT_FALSE(fused_by_default("compact-256", CudaPrecision::bf16));
 }
 
 TEST(CudaTransformer, RejectsUnsupportedWidth) {

@@ -207,9 +207,14 @@ class EngineImpl final : public CudaTransformer::Engine {
     graph_exec_ = nullptr;  // recaptured on the next single query
   }
 
-  static bool fused_enabled_by_environment() {
+  // RISKSTAR_CUDA_FUSED=1 asks for the fused kernel wherever it applies, =0 nowhere; unset, it is
+  // on for d_model 128, the one size where it measured faster than the per-op path (H100, batch
+  // 1: 76.2 against 91.7 us end to end; compact-256: 240 against 125; bench/README.md "v5 measured").
+  static bool fused_enabled_by_default(const TransformerConfig& config) {
     const char* value = std::getenv("RISKSTAR_CUDA_FUSED");
-    return value != nullptr && std::string(value) == "1";
+    if (value != nullptr && std::string(value) == "1") return true;
+    if (value != nullptr && std::string(value) == "0") return false;
+    return config.d_model == 128;
   }
 
   void set_fused_kernel(bool enabled) override {
@@ -220,12 +225,11 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
   bool fused_kernel_active() const override { return fused_enabled_ && fused_.rows_per_block > 0; }
 
-  // RISKSTAR_CUDA_ROW_GEMM=0 keeps cuBLASLt and the LayerNorm kernels for small batches (A/B runs
-  // without a rebuild); RISKSTAR_CUDA_PDL=0 launches the row path's kernels without programmatic
-  // dependent launch.
+  // RISKSTAR_CUDA_ROW_GEMM=1 runs small batches on the row path (A/B runs without a rebuild);
+  // RISKSTAR_CUDA_PDL=0 launches the row path's kernels without programmatic dependent launch.
   static bool row_gemm_enabled_by_environment() {
     const char* value = std::getenv("RISKSTAR_CUDA_ROW_GEMM");
-    return value == nullptr || std::string(value) != "0";
+    return value != nullptr && std::string(value) == "1";
   }
   static bool overlap_enabled_by_environment() {
     const char* value = std::getenv("RISKSTAR_CUDA_PDL");
@@ -593,11 +597,12 @@ class EngineImpl final : public CudaTransformer::Engine {
   cudaStream_t side_stream_ = nullptr;  // L2 prefetches
   cudaEvent_t fork_ = nullptr, join_ = nullptr;
   bool l2_prefetch_ = false;  // measured slower at batch 1 on an H100 (bench/README.md)
-  // Off unless RISKSTAR_CUDA_FUSED=1: its whole-model tests fail (bench/README.md, "v4 measured").
-  bool fused_enabled_ = fused_enabled_by_environment();
+  // fused_enabled_by_default: on for d_model 128 (bench/README.md, "v4 measured", "v5 measured").
+  bool fused_enabled_ = fused_enabled_by_default(config_);
   cuda::FusedModel fused_;
-  // The row path (row GEMM, fused LayerNorms, PDL) for bf16 pre-norm batches of up to 8; on by
-  // default, RISKSTAR_CUDA_ROW_GEMM=0 or set_row_gemm(false) keeps cuBLASLt.
+  // The row path (row GEMM, fused LayerNorms, PDL) for bf16 pre-norm batches of up to 8; off
+  // unless RISKSTAR_CUDA_ROW_GEMM=1 or set_row_gemm(true): on an H100 it was slower than the
+  // cuBLASLt path (compact-256 batch 1, 183 against 125 us end to end; bench/README.md "v5").
   bool row_gemm_enabled_ = row_gemm_enabled_by_environment();
   bool row_gemm_supported_ = false;
   bool overlap_launches_ = false;

@@ -50,9 +50,9 @@ class CudaTransformer {
   // bf16 compact models (cell input, 256 tokens, d_model 128 or 256) run batches of up to 8
   // queries as one fused whole-model kernel (kernels/cuda/fused_compact.cuh) where the device
   // supports it. fused_kernel_active() says whether it is in use; set_fused_kernel(false) keeps
-  // the per-op path (benchmarks and tests compare the two). Off by default: its two whole-model
-  // GPU tests still fail and it is slower than the per-op path for compact-256 (bench/README.md,
-  // "v4 measured"); RISKSTAR_CUDA_FUSED=1 turns it on.
+  // the per-op path (benchmarks and tests compare the two). On by default for d_model 128 only:
+  // faster than the per-op path there and slower for compact-256 (bench/README.md, "v5
+  // measured"); RISKSTAR_CUDA_FUSED=1 asks for it wherever it applies, =0 nowhere.
   void set_fused_kernel(bool enabled);
   bool fused_kernel_active() const;
 
@@ -60,9 +60,10 @@ class CudaTransformer {
   // a hand-written tensor-core matmul (kernels/cuda/row_gemm.cuh) with the LayerNorms fused in
   // front of QKV and fc1 and ln_f fused into the pool + head, launched with programmatic
   // dependent launch on sm_90; the batch-1 graph replays it. row_gemm_active() says whether the
-  // model and device take it; set_row_gemm(false) (or RISKSTAR_CUDA_ROW_GEMM=0) keeps the
-  // cuBLASLt per-op path. float32, post-norm and larger batches always use the per-op path, and
-  // the fused whole-model kernel, where enabled, takes precedence.
+  // model and device take it. Off unless set_row_gemm(true) (or RISKSTAR_CUDA_ROW_GEMM=1): it
+  // measured slower than the cuBLASLt per-op path on an H100 (bench/README.md "v5 measured").
+  // float32, post-norm and larger batches always use the per-op path, and the fused whole-model
+  // kernel, where enabled, takes precedence.
   void set_row_gemm(bool enabled);
   bool row_gemm_active() const;
 
