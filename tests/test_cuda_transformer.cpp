@@ -220,21 +220,33 @@ TEST(CudaTransformer, BackendAgreesWithCpuBackend) {
   EXPECT_LT(relative_error(a, b), 2e-5);
 }
 
-// The fused whole-model kernel (bf16, batches 1..8) on device-resident inputs: the output buffer
-// is poisoned with NaN bytes before every run, repeated runs must be bit-identical (no atomics,
-// fixed reduction orders), and batch 1 through the graph must give the same numbers.
-void check_fused(const TransformerWeights& weights, const std::string& label, std::uint64_t seed) {
+// One of the small-batch bf16 paths (Path::fused, the whole-model kernel; Path::row, the row
+// GEMM with the LayerNorms fused and programmatic dependent launch) on device-resident inputs:
+// the output poisoned with NaN bytes before every run, the 1e-2 bf16 bound against the Eigen model
+// on bf16-rounded weights, repeated runs bit-identical (no atomics, fixed reduction orders), the
+// host path (batch 1: the graph) identical to forward_device, the path still taken at the end (a
+// launch the device refused would fall back to the per-op path), and the cuBLASLt per-op path on
+// the same model within the bound.
+enum class Path { fused, row };
+
+void check_small_batch_path(const TransformerWeights& weights, Path path, const std::string& label,
+                            std::uint64_t seed) {
   const TransformerConfig& config = weights.config;
+  const std::string name = path == Path::fused ? "fused" : "row path";
   std::string why;
-  if (cuda::fused_rows_per_block(config, &why) == 0) {
+  if (path == Path::fused && cuda::fused_rows_per_block(config, &why) == 0) {
     ADD_FAILURE() << label << ": fused kernel unavailable: " << why;
     return;
   }
   const TransformerWeights rounded = rounded_like_bf16_path(weights);
   const CpuTransformer cpu(rounded);
-  CudaTransformer model(weights, CudaPrecision::bf16, 16);
-  model.set_fused_kernel(true);
-  ASSERT_TRUE(model.fused_kernel_active()) << label;
+  CudaTransformer model(weights, CudaPrecision::bf16, 8);
+  model.set_fused_kernel(path == Path::fused);
+  model.set_row_gemm(path == Path::row);
+  const auto active = [&] {
+    return path == Path::fused ? model.fused_kernel_active() : model.row_gemm_active();
+  };
+  ASSERT_TRUE(active()) << label << ": the " << name << " does not take this model";
   const int T = config.tokens();
   for (int batch : {1, 2, 5, 8}) {
     const Queries q = random_queries(config, batch, seed + batch);
@@ -252,29 +264,29 @@ void check_fused(const TransformerWeights& weights, const std::string& label, st
       model.synchronize();
       std::vector<float> result(ref.size());
       out.download(result.data(), result.size());
-      EXPECT_LT(relative_error(result, ref), 1e-2) << label << " fused batch " << batch;
+      EXPECT_LT(relative_error(result, ref), 1e-2) << label << " " << name << " batch " << batch;
       if (repeat == 0) first = result;
       else
         EXPECT_EQ(0, std::memcmp(first.data(), result.data(), result.size() * sizeof(float)))
-            << label << ": repeated fused runs differ (batch " << batch << ")";
+            << label << ": repeated " << name << " runs differ (batch " << batch << ")";
     }
-    if (batch == 1) {
-      std::vector<float> graph_out(T, NAN);
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), 1, graph_out.data());
-      EXPECT_EQ(0, std::memcmp(first.data(), graph_out.data(), T * sizeof(float)))
-          << label << ": the graph path differs from forward_device";
+    for (int repeat = 0; repeat < 2; ++repeat) {  // batch 1: capture, then replay
+      std::vector<float> host_out(ref.size(), NAN);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, host_out.data());
+      EXPECT_EQ(0, std::memcmp(first.data(), host_out.data(), host_out.size() * sizeof(float)))
+          << label << ": the host path (graph at batch 1) differs from forward_device, batch "
+          << batch;
     }
   }
-  // Still fused: a launch the device refused would have fallen back to the per-op path.
-  EXPECT_TRUE(model.fused_kernel_active()) << label << ": the fused launch was refused";
-  // The per-op bf16 path on the same inputs agrees to bf16 rounding.
+  EXPECT_TRUE(active()) << label << ": the " << name << " was refused at launch";
   model.set_fused_kernel(false);
-  EXPECT_FALSE(model.fused_kernel_active());
+  model.set_row_gemm(false);
+  EXPECT_FALSE(active());
   const Queries q = random_queries(config, 3, seed);
   std::vector<float> per_op(std::size_t(3) * T, NAN), ref(per_op.size());
   model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, per_op.data());
   cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, ref.data(), 0);
-  EXPECT_LT(relative_error(per_op, ref), 1e-2) << label << " per-op";
+  EXPECT_LT(relative_error(per_op, ref), 1e-2) << label << " cuBLASLt per-op";
 }
 
 bool fused_device(std::string* why) {
@@ -306,7 +318,7 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnRandomWeights) {
   std::uint64_t seed = 301;
   for (const Case& c : cases) {
     const TransformerWeights weights = random_transformer(c.config, seed);
-    check_fused(weights, c.name, seed * 7);
+    check_small_batch_path(weights, Path::fused, c.name, seed * 7);
     ++seed;
   }
 }
@@ -320,7 +332,7 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
   for (const char* name : {"wind-compact.safetensors", "random-compact.safetensors"}) {
     const std::filesystem::path file = directory / name;
     if (!std::filesystem::exists(file)) continue;
-    check_fused(load_transformer(file.string()), name, 17);
+    check_small_batch_path(load_transformer(file.string()), Path::fused, name, 17);
     ++checked;
   }
   if (checked == 0) GTEST_SKIP() << "skipped: no compact weights under " << directory;
@@ -345,60 +357,6 @@ TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {
   EXPECT_FALSE(fused_when_asked(small, CudaPrecision::bf16));
 }
 
-// The row path (row GEMM with the LayerNorms fused, ln_f fused into the pool + head, programmatic
-// dependent launch) for bf16 pre-norm batches of up to 8, on device-resident inputs: the output
-// poisoned with NaN bytes before every run, the 1e-2 bf16 bound against the Eigen model on
-// bf16-rounded weights, repeated runs bit-identical, the host path (batch 1: the graph) identical
-// to forward_device, and the cuBLASLt per-op path on the same model within the bound.
-void check_row_gemm(const TransformerWeights& weights, const std::string& label,
-                    std::uint64_t seed) {
-  const TransformerConfig& config = weights.config;
-  const TransformerWeights rounded = rounded_like_bf16_path(weights);
-  const CpuTransformer cpu(rounded);
-  CudaTransformer model(weights, CudaPrecision::bf16, 8);
-  model.set_fused_kernel(false);
-  model.set_row_gemm(true);
-  ASSERT_TRUE(model.row_gemm_active()) << label;
-  const int T = config.tokens();
-  for (int batch : {1, 3, 8}) {
-    const Queries q = random_queries(config, batch, seed + batch);
-    std::vector<float> ref(std::size_t(batch) * T);
-    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
-    cuda::DeviceBuffer<float> risk(q.risk.size()), out(ref.size());
-    cuda::DeviceBuffer<int> start(batch), goal(batch);
-    risk.upload(q.risk.data(), q.risk.size());
-    start.upload(q.start.data(), batch);
-    goal.upload(q.goal.data(), batch);
-    std::vector<float> first;
-    for (int repeat = 0; repeat < 2; ++repeat) {
-      CUDA_CHECK(cudaMemset(out.get(), 0xFF, out.size() * sizeof(float)));
-      model.forward_device(risk.get(), start.get(), goal.get(), batch, out.get());
-      model.synchronize();
-      std::vector<float> result(ref.size());
-      out.download(result.data(), result.size());
-      EXPECT_LT(relative_error(result, ref), 1e-2) << label << " row path batch " << batch;
-      if (repeat == 0) first = result;
-      else
-        EXPECT_EQ(0, std::memcmp(first.data(), result.data(), result.size() * sizeof(float)))
-            << label << ": repeated row-path runs differ (batch " << batch << ")";
-    }
-    for (int repeat = 0; repeat < 2; ++repeat) {  // batch 1: capture, then replay
-      std::vector<float> host_out(ref.size(), NAN);
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, host_out.data());
-      EXPECT_EQ(0, std::memcmp(first.data(), host_out.data(), host_out.size() * sizeof(float)))
-          << label << ": the host path (graph at batch 1) differs from forward_device, batch "
-          << batch;
-    }
-  }
-  model.set_row_gemm(false);
-  EXPECT_FALSE(model.row_gemm_active());
-  const Queries q = random_queries(config, 3, seed);
-  std::vector<float> per_op(std::size_t(3) * T, NAN), ref(per_op.size());
-  model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, per_op.data());
-  cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, ref.data(), 0);
-  EXPECT_LT(relative_error(per_op, ref), 1e-2) << label << " cuBLASLt per-op";
-}
-
 TEST(CudaTransformer, RowGemmMatchesCpuOnRandomWeights) {
   REQUIRE_GPU();
   const std::vector<Case> cases = {
@@ -411,7 +369,7 @@ TEST(CudaTransformer, RowGemmMatchesCpuOnRandomWeights) {
   std::uint64_t seed = 501;
   for (const Case& c : cases) {
     const TransformerWeights weights = random_transformer(c.config, seed);
-    check_row_gemm(weights, c.name, seed * 13);
+    check_small_batch_path(weights, Path::row, c.name, seed * 13);
     ++seed;
   }
 }
