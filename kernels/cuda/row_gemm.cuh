@@ -1,8 +1,9 @@
 // A bf16 tensor-core matmul for the few-thousand-row projections of small batches (1..8 queries of
 // 256 tokens): out (rows, N) = A (rows, K) W (N, K)^T with float32 accumulation, optionally with
 // the pre-norm LayerNorm fused in front (A = bf16(LN(x)) from the float32 residual stream) and the
-// bias, ReLU or residual add fused behind. It replaces the LayerNorm kernel + cuBLASLt pair of the
-// batch-1 path, and launches with programmatic dependent launch on sm_90. Pairs with
+// bias, ReLU or residual add fused behind. An alternative to the LayerNorm kernel + cuBLASLt pair
+// of the batch-1 path (off by default: 1.2-2.5x slower per matmul than cuBLASLt on an H100/H200,
+// bench/README.md "v5 measured"); launches with programmatic dependent launch on sm_90. Pairs with
 // cpu_ops::layernorm + cpu_ops::linear / linear_relu (and the residual add of the transformer).
 #pragma once
 
