@@ -107,6 +107,7 @@ struct Planner::Impl {
   std::vector<int> bucket_head;   // per f: the label popped next
   std::vector<int> bucket_tail;   // per f: the newest label (FIFO ties only)
   std::vector<int> heuristic;     // per cell: integer h, kUnreachable where the goal cannot be reached
+  std::vector<int> floor;         // per cell: hop distance to the goal (HeuristicTable::floor_with_bfs)
   std::vector<double> reach;      // per cell: best safety factor still reachable to the goal (pruning)
   std::vector<double> best_expanded_safety;  // per cell: O(1) dominance for consistent h
   std::vector<std::vector<std::pair<int, double>>> fronts;  // per cell: (g, safety) Pareto front
@@ -432,6 +433,13 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
   impl_->heuristic.resize(static_cast<std::size_t>(cells));
   for (int cell = 0; cell < cells; ++cell) {
     impl_->heuristic[cell] = integer_heuristic(table.values[cell], table.unreachable, table.round_up);
+  }
+  if (table.floor_with_bfs) {
+    std::vector<int>& hops = impl_->floor;
+    bfs_distance_to_goal(map, goal, impl_->neighbours, impl_->workspace, hops);
+    for (int cell = 0; cell < cells; ++cell) {
+      impl_->heuristic[cell] = std::max(impl_->heuristic[cell], hops[cell]);  // kUnreachable is the largest
+    }
   }
   const TableLookup lookup{impl_->heuristic.data()};
   if (table.consistent) return impl_->run_exact<true>(map, start, goal, options, lookup, started);

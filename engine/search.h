@@ -49,6 +49,10 @@ struct HeuristicTable {
   float unreachable = std::numeric_limits<float>::infinity();
   bool round_up = false;
   bool consistent = false;  // true only if the caller proves it: enables the O(1) dominance test
+  // Raise every rounded value to the cell's hop distance to the goal (HeuristicKind::bfs), and mark
+  // cells that obstacles cut off from the goal unreachable. The hop distance never exceeds the true
+  // moves-to-goal, so the floor removes underestimates and never adds an overestimate.
+  bool floor_with_bfs = false;
 };
 
 enum class SearchStatus { found, no_path, budget_exceeded };

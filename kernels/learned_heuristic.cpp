@@ -92,11 +92,13 @@ LearnedHeuristic::LearnedHeuristic(std::shared_ptr<const TransformerWeights> wei
     : weights_(std::move(weights)) {
   validate_transformer_weights(*weights_);
   table_offset_ = weights_->config.table_offset;
+  table_floor_ = weights_->config.table_floor;
   backend_ = make_inference_backend(weights_, device, threads, precision);
 }
 
 HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& config,
-                                                    const float* outputs, float table_offset) {
+                                                    const float* outputs, float table_offset,
+                                                    TableFloor floor) {
   HeuristicTable table;
   // Training targets hold unreachable_cap for unreachable cells and at most cap - 1 otherwise:
   // the midpoint separates the two (shifted with the values, so the offset never unmarks a cell).
@@ -106,6 +108,7 @@ HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& con
   table.unreachable = config.unreachable_cap - 0.5f - table_offset;
   table.round_up = false;    // round to nearest (DESIGN.md section 5)
   table.consistent = false;  // a network's table is not consistent in general
+  table.floor_with_bfs = floor == TableFloor::bfs;
   return table;
 }
 
@@ -155,7 +158,7 @@ std::vector<HeuristicTable> LearnedHeuristic::tables(std::span<const RiskMap* co
     backend_->forward(risk.data(), starts.data() + first, goals.data() + first, int(count),
                       outputs.data());
     for (std::size_t i = 0; i < count; ++i)
-      result.push_back(table_from_outputs(config, outputs.data() + i * T, table_offset_));
+      result.push_back(table_from_outputs(config, outputs.data() + i * T, table_offset_, table_floor_));
   }
   return result;
 }

@@ -69,6 +69,9 @@ class LearnedHeuristic {
   // Moves subtracted from the outputs before rounding (the config's table_offset unless set here).
   float table_offset() const { return table_offset_; }
   void set_table_offset(float offset) { table_offset_ = offset; }
+  // The admissible floor the search applies to the table (the config's table_floor unless set here).
+  TableFloor table_floor() const { return table_floor_; }
+  void set_table_floor(TableFloor floor) { table_floor_ = floor; }
   const TransformerWeights& weights() const { return *weights_; }
   InferenceBackend& backend() { return *backend_; }
 
@@ -83,14 +86,15 @@ class LearnedHeuristic {
 
   // The table for one query's outputs (T values): values = outputs - table_offset, unreachable =
   // unreachable_cap - 0.5 (tested before the offset), round to nearest (round_up false),
-  // consistency not assumed.
+  // consistency not assumed, floored with the hop distance when `floor` is bfs.
   static HeuristicTable table_from_outputs(const TransformerConfig& config, const float* outputs,
-                                           float table_offset = 0.0f);
+                                           float table_offset = 0.0f, TableFloor floor = TableFloor::none);
 
  private:
   std::shared_ptr<const TransformerWeights> weights_;
   std::unique_ptr<InferenceBackend> backend_;
   float table_offset_ = 0.0f;
+  TableFloor table_floor_ = TableFloor::none;
 };
 
 }  // namespace riskstar

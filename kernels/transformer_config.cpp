@@ -58,6 +58,14 @@ const char* norm_placement_name(NormPlacement norm) {
   return norm == NormPlacement::pre ? "pre" : "post";
 }
 
+const char* table_floor_name(TableFloor floor) { return floor == TableFloor::bfs ? "bfs" : "none"; }
+
+TableFloor parse_table_floor(const std::string& name, const std::string& what) {
+  if (name == "none") return TableFloor::none;
+  if (name == "bfs") return TableFloor::bfs;
+  throw InputError(what + " \"" + name + "\" is not \"none\" or \"bfs\" (bfs raises each value to the hop distance to the goal)");
+}
+
 void validate_transformer_config(const TransformerConfig& config, const std::string& source) {
   const auto positive = [&](int value, const char* key) {
     if (value < 1)
@@ -129,6 +137,8 @@ TransformerConfig parse_transformer_config(const std::string& json_text, const s
   parsed.output_offset = read_float(config, "output_offset", source);
   parsed.unreachable_cap = read_float(config, "unreachable_cap", source);
   if (config.contains("table_offset")) parsed.table_offset = read_float(config, "table_offset", source);
+  if (config.contains("table_floor"))
+    parsed.table_floor = parse_table_floor(read_string(config, "table_floor", source), source + ": config table_floor");
   validate_transformer_config(parsed, source);
   return parsed;
 }
@@ -149,6 +159,7 @@ std::string transformer_config_json(const TransformerConfig& config) {
       {"unreachable_cap", config.unreachable_cap},
   };
   if (config.table_offset != 0.0f) json["table_offset"] = config.table_offset;
+  if (config.table_floor != TableFloor::none) json["table_floor"] = table_floor_name(config.table_floor);
   return json.dump();
 }
 

@@ -17,9 +17,15 @@ namespace riskstar {
 enum class InputKind { full, cell };
 // "pre": x = x + Attn(LN1(x)), final ln_f (the paper's code). "post": x = LN1(x + Attn(x)).
 enum class NormPlacement { pre, post };
+// How the search combines the model's table with an admissible bound: "none", or "bfs" (every value
+// raised to the cell's hop distance to the goal, which never adds an overestimate).
+enum class TableFloor { none, bfs };
 
 const char* input_kind_name(InputKind kind);
 const char* norm_placement_name(NormPlacement norm);
+const char* table_floor_name(TableFloor floor);
+// "none" or "bfs"; InputError naming `what` and the choices otherwise.
+TableFloor parse_table_floor(const std::string& name, const std::string& what);
 
 struct TransformerConfig {
   int rows = 16;
@@ -38,6 +44,8 @@ struct TransformerConfig {
   // default 0): a small positive offset trades a few expansions for fewer overestimates. Not part
   // of the forward pass (the kernels never see it).
   float table_offset = 0.0f;
+  // Optional key, default none; chosen together with table_offset on the validation split.
+  TableFloor table_floor = TableFloor::none;
 
   int tokens() const { return rows * cols; }       // T
   int head_dim() const { return d_model / n_heads; }  // D

@@ -156,6 +156,13 @@ TEST(CliErrors, LearnedOptionsWithoutTheLearnedHeuristic) {
                {"--learned-offset nan must be a number of moves in [-8, 8]"});
   expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --learned-offset 0.5",
                {"--learned-offset is given but --heuristics lists neither learned nor learned+prune"});
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --learned-floor bfs",
+               {"--learned-floor is given but --heuristics lists neither learned nor learned+prune"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --learned-floor bfs",
+               {"--learned-floor is only used with --heuristic learned"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --heuristic learned "
+               "--weights w.safetensors --learned-floor max",
+               {"--learned-floor max must be none or bfs"});
 }
 
 TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {

@@ -61,6 +61,20 @@ TEST(LearnedHeuristic, TableFromOutputsKeepsValuesAndMarksUnreachableAtCapMinusH
   EXPECT_FLOAT_EQ(table.unreachable, 39.5f);
   EXPECT_FALSE(table.round_up);    // round to nearest
   EXPECT_FALSE(table.consistent);  // never assumed for a network
+  EXPECT_FALSE(table.floor_with_bfs);
+  EXPECT_TRUE(LearnedHeuristic::table_from_outputs(config, outputs, 0.0f, TableFloor::bfs).floor_with_bfs);
+}
+
+TEST(LearnedHeuristic, TableFloorComesFromTheConfigAndCanBeSet) {
+  auto config = config_for(16, 16);
+  config.table_floor = TableFloor::bfs;
+  const auto weights = std::make_shared<const TransformerWeights>(random_transformer(config, 5));
+  LearnedHeuristic heuristic(weights, "cpu", 1);
+  EXPECT_EQ(heuristic.table_floor(), TableFloor::bfs);
+  const RiskMap& map = wind_maps().at(3);
+  EXPECT_TRUE(heuristic.table(map, 17, 200).floor_with_bfs);
+  heuristic.set_table_floor(TableFloor::none);
+  EXPECT_FALSE(heuristic.table(map, 17, 200).floor_with_bfs);
 }
 
 TEST(LearnedHeuristic, TableOffsetShiftsValuesAndTheUnreachableMark) {

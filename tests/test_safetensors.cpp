@@ -309,6 +309,15 @@ TEST(TransformerLoader, ConfigErrorsNameTheKey) {
   EXPECT_NE(error_of([&] { parse_transformer_config(with("{", "{\"table_offset\":9,"), "m"); })
                 .find("table_offset 9.000000 must be a number in [-8, 8]"),
             std::string::npos);
+  // table_floor is optional ("none" when absent, and then not written), round-trips, and is checked.
+  EXPECT_EQ(parse_transformer_config(json, "m").table_floor, TableFloor::none);
+  EXPECT_EQ(json.find("table_floor"), std::string::npos);
+  auto floor_config = offset_config;
+  floor_config.table_floor = TableFloor::bfs;
+  EXPECT_EQ(parse_transformer_config(transformer_config_json(floor_config), "m").table_floor, TableFloor::bfs);
+  EXPECT_NE(error_of([&] { parse_transformer_config(with("{", "{\"table_floor\":\"max\","), "m"); })
+                .find("m: config table_floor \"max\" is not \"none\" or \"bfs\""),
+            std::string::npos);
   EXPECT_NE(error_of([&] { parse_transformer_config(with("{", "{\"table_offset\":\"x\","), "m"); })
                 .find("config \"table_offset\" is \"x\", expected a number"),
             std::string::npos);

@@ -518,5 +518,73 @@ TEST(SearchCases, TableOfTheWrongSizeThrows) {
   EXPECT_THROW(planner.plan(map, g00, g11, options_for(0.9), table), InputError);
 }
 
+// floor_with_bfs raises every value to the hop distance (and marks cells that walls cut off from
+// the goal unreachable), so a table of zeros, floored, is the hop-distance table: the search must
+// be the same, label for label. A wall-enclosed pocket holds cells a table wrongly calls reachable.
+TEST(SearchCases, FloorWithBfsTurnsAZeroTableIntoTheHopDistance) {
+  std::mt19937_64 rng(11);
+  std::uniform_real_distribution<double> unit(0.0, 0.3);
+  RiskMap map = make_map(9, 9, std::vector<double>(81, 0.0));
+  for (double& r : map.risk) r = unit(rng);
+  for (int y = 0; y < 3; ++y) map.risk[map.index(2, y)] = 1.0;  // the pocket (0..1, 0..2)
+  map.risk[map.index(0, 3)] = map.risk[map.index(1, 3)] = 1.0;
+  for (int x = 4; x < 8; ++x) map.risk[map.index(x, 5)] = 1.0;  // a wall to go around
+  const int start = map.index(8, 8);
+  const int goal = map.index(5, 2);
+  SearchOptions options = options_for(0.1, HeuristicKind::bfs);
+  options.prune = true;
+  Planner planner;
+  const SearchResult bfs = planner.plan(map, start, goal, options);
+  ASSERT_TRUE(bfs.found());
+
+  HeuristicTable zeros;
+  zeros.values.assign(81, 0.0f);
+  zeros.floor_with_bfs = true;
+  options.heuristic = HeuristicKind::table;
+  const SearchResult floored = planner.plan(map, start, goal, options, zeros);
+  HeuristicTable hops;  // the same values, given explicitly
+  hops.values.resize(81);
+  const std::vector<int> hop_distance = [&] {
+    std::vector<int> d(81, -1);
+    std::vector<int> queue{goal};
+    d[goal] = 0;
+    for (std::size_t q = 0; q < queue.size(); ++q) {
+      const int c = queue[q];
+      const int dx[] = {1, -1, 0, 0}, dy[] = {0, 0, 1, -1};
+      for (int k = 0; k < 4; ++k) {
+        const int x = map.x_of(c) + dx[k], y = map.y_of(c) + dy[k];
+        if (!map.contains(x, y) || !map.passable(map.index(x, y)) || d[map.index(x, y)] >= 0) continue;
+        d[map.index(x, y)] = d[c] + 1;
+        queue.push_back(map.index(x, y));
+      }
+    }
+    return d;
+  }();
+  for (int c = 0; c < 81; ++c) {
+    hops.values[c] = hop_distance[c] < 0 ? std::numeric_limits<float>::infinity() : static_cast<float>(hop_distance[c]);
+  }
+  EXPECT_EQ(hop_distance[map.index(0, 0)], -1);  // the pocket is cut off
+  const SearchResult explicit_hops = planner.plan(map, start, goal, options, hops);
+  EXPECT_EQ(floored.moves, bfs.moves);
+  EXPECT_EQ(floored.path, explicit_hops.path);
+  EXPECT_EQ(floored.expanded, explicit_hops.expanded);
+  EXPECT_EQ(floored.generated, explicit_hops.generated);
+
+  // Without the floor the zero table is plain Dijkstra over labels: same answer, more work.
+  zeros.floor_with_bfs = false;
+  const SearchResult unfloored = planner.plan(map, start, goal, options, zeros);
+  EXPECT_EQ(unfloored.moves, bfs.moves);
+  EXPECT_GT(unfloored.expanded, floored.expanded);
+
+  // A start inside the pocket: the floor marks it unreachable, so nothing is generated.
+  const SearchResult pocket = planner.plan(map, map.index(0, 0), goal, options, [&] {
+    HeuristicTable t = zeros;
+    t.floor_with_bfs = true;
+    return t;
+  }());
+  EXPECT_EQ(pocket.status, SearchStatus::no_path);
+  EXPECT_EQ(pocket.generated, 0);
+}
+
 }  // namespace
 }  // namespace riskstar

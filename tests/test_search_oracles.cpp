@@ -200,6 +200,8 @@ enum class TableKind {
   capped,        // hop distances with unreachable cells marked by a finite cap instead of +inf
   tight,         // the fewest moves still feasible for the safest arrival (see tight_table)
   tight_lowered, // the same, some cells lowered at random
+  floored,       // tight_lowered with some cells (unreachable ones too) at 0, floored with the hop
+                 // distance (HeuristicTable::floor_with_bfs): still admissible
 };
 
 // h(v) = fewest moves of a path v -> goal that a label arriving at v with the best safety reachable
@@ -268,7 +270,8 @@ HeuristicTable make_table(TableKind kind, const std::vector<int>& hops, const st
   const float inf = std::numeric_limits<float>::infinity();
   const float nan = std::numeric_limits<float>::quiet_NaN();
   for (std::size_t cell = 0; cell < hops.size(); ++cell) {
-    const bool tight_kind = kind == TableKind::tight || kind == TableKind::tight_lowered;
+    const bool tight_kind =
+        kind == TableKind::tight || kind == TableKind::tight_lowered || kind == TableKind::floored;
     const int hop = tight_kind ? tight[cell] : hops[cell];
     float value = hop < 0 ? inf : static_cast<float>(hop);
     switch (kind) {
@@ -291,11 +294,17 @@ HeuristicTable make_table(TableKind kind, const std::vector<int>& hops, const st
       case TableKind::tight_lowered:
         if (hop > 0 && rng() % 3 == 0) value = static_cast<float>(hop) - static_cast<float>(unit(rng) * hop);
         break;
+      case TableKind::floored:
+        if (hop > 0 && rng() % 3 == 0) value = static_cast<float>(hop) - static_cast<float>(unit(rng) * hop);
+        if (rng() % 4 == 0) value = 0.0f;
+        break;
     }
     table.values[cell] = value;
   }
   table.consistent = kind == TableKind::hops;
-  table.round_up = kind == TableKind::fractional || kind == TableKind::tight_lowered;
+  table.round_up =
+      kind == TableKind::fractional || kind == TableKind::tight_lowered || kind == TableKind::floored;
+  table.floor_with_bfs = kind == TableKind::floored;
   if (kind == TableKind::capped) table.unreachable = 1000.0f;
   return table;
 }
@@ -333,6 +342,8 @@ std::vector<Mode> optimal_modes() {
   }
   modes.push_back({"table:lowered+prune", HeuristicKind::table, true, TableKind::lowered});
   modes.push_back({"table:tight-lowered+prune", HeuristicKind::table, true, TableKind::tight_lowered});
+  modes.push_back({"table:floored", HeuristicKind::table, false, TableKind::floored});
+  modes.push_back({"table:floored+prune", HeuristicKind::table, true, TableKind::floored});
   // First-in first-out ties change the order of expansion, never the answer.
   modes.push_back({"manhattan,fifo", HeuristicKind::manhattan, false, {}, true});
   modes.push_back({"bfs+prune,fifo", HeuristicKind::bfs, true, {}, true});

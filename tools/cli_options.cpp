@@ -17,7 +17,7 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
   add_precision_flag(command, flags.precision);
   command->add_flag("--prove", flags.prove,
                     "learned heuristic: prove the path optimal with a bounded bfs + pruning search, or find it");
-  add_learned_offset_flag(command, flags.learned_offset);
+  add_learned_table_flags(command, flags.learned_table);
   command->add_flag("--prune", flags.prune, "resource pruning: drop labels that cannot reach the goal safely");
   command->add_flag("--paper-mode", flags.paper_mode, "the seed implementation's rules (3-decimal safety, FIFO ties)");
   command->add_option("--label-budget", flags.label_budget, "give up after this many labels (0: no limit)")
@@ -36,8 +36,20 @@ void add_precision_flag(CLI::App* command, std::string& precision) {
       ->capture_default_str();
 }
 
-void add_learned_offset_flag(CLI::App* command, std::optional<float>& offset) {
-  command->add_option("--learned-offset", offset,
+void LearnedTableFlags::apply_to(LearnedHeuristic& model) const {
+  if (offset) model.set_table_offset(*offset);
+  if (floor) model.set_table_floor(parse_table_floor(*floor, "--learned-floor"));
+}
+
+void add_learned_table_flags(CLI::App* command, LearnedTableFlags& flags) {
+  command->add_option("--learned-floor", flags.floor,
+                      "learned heuristic: none, or bfs to raise each value to the cell's hop distance to "
+                      "the goal (never an overestimate; default: the model's table_floor)")
+      ->check([](const std::string& text) -> std::string {
+        if (text == "none" || text == "bfs") return {};
+        return "--learned-floor " + text + " must be none or bfs";
+      });
+  command->add_option("--learned-offset", flags.offset,
                       "learned heuristic: moves subtracted from the outputs before rounding "
                       "(default: the model's table_offset, see its model card)")
       ->check([](const std::string& text) -> std::string {
@@ -76,7 +88,8 @@ SearchOptions search_options(const SearchFlags& flags) {
       throw InputError("--weights is only used with --heuristic learned");
     }
     if (flags.prove) throw InputError("--prove checks a learned heuristic's path; add --heuristic learned");
-    if (flags.learned_offset) throw InputError("--learned-offset is only used with --heuristic learned");
+    if (flags.learned_table.offset) throw InputError("--learned-offset is only used with --heuristic learned");
+    if (flags.learned_table.floor) throw InputError("--learned-floor is only used with --heuristic learned");
     if (flags.precision != "float32")
       throw InputError("--precision is only used with --heuristic learned");
     options.heuristic = parse_heuristic(flags.heuristic);

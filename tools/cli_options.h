@@ -12,6 +12,18 @@
 
 namespace riskstar {
 
+class LearnedHeuristic;
+
+// --learned-offset and --learned-floor: how a learned model's outputs become the search's table,
+// overriding the model's own table_offset and table_floor (see its model card).
+struct LearnedTableFlags {
+  std::optional<float> offset;
+  std::optional<std::string> floor;  // none or bfs
+  bool given() const { return offset || floor; }
+  // Sets what was given on `model`; InputError for a floor other than none or bfs.
+  void apply_to(LearnedHeuristic& model) const;
+};
+
 // What the user asked for on the command line, before it is checked against a map.
 struct SearchFlags {
   std::string heuristic = "manhattan";  // zero, manhattan, bfs or learned
@@ -19,7 +31,7 @@ struct SearchFlags {
   std::string device = "auto";          // learned: cpu, cuda or auto
   std::string precision = "float32";    // learned: float32 or bf16 (CUDA only)
   bool prove = false;                   // learned: prove the path optimal (or find the optimal one)
-  std::optional<float> learned_offset;  // learned: overrides the model's table_offset
+  LearnedTableFlags learned_table;       // learned: overrides the model's table_offset, table_floor
   double min_safety = 0.9;
   double initial_safety = 1.0;
   bool prune = false;
@@ -42,8 +54,9 @@ SearchOptions search_options(const SearchFlags& flags);
 inline bool uses_learned(const SearchFlags& flags) { return flags.heuristic == "learned"; }
 
 // Adds --learned-offset (moves subtracted from the model's outputs before rounding; the model's
-// table_offset when absent), shared by plan, solve and eval.
-void add_learned_offset_flag(CLI::App* command, std::optional<float>& offset);
+// table_offset when absent) and --learned-floor (none or bfs; the model's table_floor when
+// absent), shared by plan, solve and eval.
+void add_learned_table_flags(CLI::App* command, LearnedTableFlags& flags);
 
 // Adds --precision (float32 or bf16, the CUDA kernels' arithmetic), shared by plan, solve and eval.
 void add_precision_flag(CLI::App* command, std::string& precision);

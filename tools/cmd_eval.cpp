@@ -29,7 +29,7 @@ struct EvalArgs {
   std::string weights;
   std::string device = "auto";
   std::string precision = "float32";
-  std::optional<float> learned_offset;
+  LearnedTableFlags learned_table;
   int threads = 1;
   int batch = 256;
   float expert_path_value = 0.0f;
@@ -56,7 +56,7 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
     const auto shared = *weights;
     const std::string device = args.device;
     const InferencePrecision precision = parse_inference_precision(args.precision);
-    const std::optional<float> offset = args.learned_offset;
+    const LearnedTableFlags table_flags = args.learned_table;
     // On the CPU every worker gets its own model (one thread each). A GPU is one device: the workers
     // share one CUDA model (one context, one set of buffers) and take turns with a mutex.
     struct SharedGpuModel {
@@ -64,7 +64,7 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
       std::shared_ptr<LearnedHeuristic> model;
     };
     auto gpu = std::make_shared<SharedGpuModel>();
-    spec.make_provider = [shared, device, precision, gpu, offset]() -> TableProvider {
+    spec.make_provider = [shared, device, precision, gpu, table_flags]() -> TableProvider {
       std::shared_ptr<LearnedHeuristic> model;
       {
         // Under the lock, so that workers starting together create one CUDA model, not one each.
@@ -72,7 +72,7 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
         model = gpu->model;
         if (!model) {
           model = std::make_shared<LearnedHeuristic>(shared, device, 1, precision);
-          if (offset) model->set_table_offset(*offset);
+          table_flags.apply_to(*model);
           std::fprintf(stderr, "eval: learned heuristic on %s\n", model->backend().description().c_str());
           if (std::string(model->backend().device()) == "cuda") gpu->model = model;
         }
@@ -105,8 +105,9 @@ void run_eval(const EvalArgs& args) {
   if (!args.weights.empty() && !lists_learned) {
     throw InputError("--weights is given but --heuristics lists neither learned nor learned+prune");
   }
-  if (args.learned_offset && !lists_learned) {
-    throw InputError("--learned-offset is given but --heuristics lists neither learned nor learned+prune");
+  if (args.learned_table.given() && !lists_learned) {
+    throw InputError(std::string(args.learned_table.offset ? "--learned-offset" : "--learned-floor") +
+                     " is given but --heuristics lists neither learned nor learned+prune");
   }
   if (args.precision != "float32" && !lists_learned) {
     throw InputError("--precision is given but --heuristics lists neither learned nor learned+prune");
@@ -148,7 +149,7 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--weights", args->weights, "Model weights (.safetensors) for learned");
   command->add_option("--device", args->device, "learned: cpu, cuda or auto")->capture_default_str();
   add_precision_flag(command, args->precision);
-  add_learned_offset_flag(command, args->learned_offset);
+  add_learned_table_flags(command, args->learned_table);
   command->add_option("--batch", args->batch, "learned: queries per inference call")
       ->capture_default_str()->check(CLI::PositiveNumber);
   command->add_option("--threads", args->threads,

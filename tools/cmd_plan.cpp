@@ -41,7 +41,7 @@ void run_plan(const PlanArgs& args) {
   if (uses_learned(args.flags)) {
     model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, 1,
                                                parse_inference_precision(args.flags.precision));
-    if (args.flags.learned_offset) model->set_table_offset(*args.flags.learned_offset);
+    args.flags.learned_table.apply_to(*model);
   }
   // One query from map to path, end to end (inference included); repeated for a latency median.
   std::vector<double> latencies;

@@ -145,7 +145,7 @@ void run_solve(const SolveArgs& args) {
   if (uses_learned(args.flags)) {
     model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, threads,
                                                parse_inference_precision(args.flags.precision));
-    if (args.flags.learned_offset) model->set_table_offset(*args.flags.learned_offset);
+    args.flags.learned_table.apply_to(*model);
     provider = learned_table_provider(*model);
     std::fprintf(stderr, "solve: learned heuristic on %s\n", model->backend().description().c_str());
   }

@@ -223,16 +223,27 @@ def write_all_goldens(out_dir: str) -> None:
         write_golden(out_dir, name, seed=1000 + i)
 
 
-def set_table_offset(path: str, offset: float) -> None:
-    """Rewrites the config's table_offset (moves subtracted from the outputs before the search rounds
-    them; docs/model-format.md) in place; tensors and every other key are kept as stored."""
-    if not -8.0 <= offset <= 8.0:
+TABLE_FLOORS = ("none", "bfs")
+
+
+def set_table_rule(path: str, offset: Optional[float] = None, floor: Optional[str] = None) -> None:
+    """Rewrites how the search turns the outputs into a table (docs/model-format.md) in place:
+    table_offset (moves subtracted before rounding) and table_floor ("bfs": each value raised to the
+    cell's hop distance to the goal; "none" drops the key). Tensors and every other key are kept."""
+    if offset is not None and not -8.0 <= offset <= 8.0:
         raise ValueError(f"table_offset {offset} must lie in [-8, 8]")
+    if floor is not None and floor not in TABLE_FLOORS:
+        raise ValueError(f"table_floor {floor!r} must be one of {TABLE_FLOORS}")
     tensors, metadata, dtypes = read_safetensors(path)
     if metadata.get("format") != FORMAT_NAME:
         raise ValueError(f"{path}: __metadata__ format is {metadata.get('format')!r}, expected {FORMAT_NAME!r}")
     config = json.loads(metadata["config"])
-    config["table_offset"] = offset
+    if offset is not None:
+        config["table_offset"] = offset
+    if floor == "none":
+        config.pop("table_floor", None)
+    elif floor is not None:
+        config["table_floor"] = floor
     metadata = dict(metadata, config=json.dumps(config, sort_keys=True))
     dtype = "BF16" if any(d == "BF16" for d in dtypes.values()) else "F32"
     write_safetensors(path + ".tmp", tensors, metadata, dtype=dtype)
@@ -250,13 +261,17 @@ def main(argv: Optional[list] = None) -> int:
     parser.add_argument("--goldens", metavar="DIR", help="write every golden set into DIR (tests/data/golden)")
     parser.add_argument("--table-offset", type=float,
                         help="with --weights: set the file's table_offset (moves subtracted before rounding)")
-    parser.add_argument("--weights", help="the weights file --table-offset rewrites in place")
+    parser.add_argument("--table-floor", choices=TABLE_FLOORS,
+                        help="with --weights: set the file's table_floor (bfs: raise each value to the hop "
+                             "distance to the goal)")
+    parser.add_argument("--weights", help="the weights file --table-offset / --table-floor rewrite in place")
     args = parser.parse_args(argv)
-    if args.table_offset is not None:
+    if args.table_offset is not None or args.table_floor is not None:
         if not args.weights:
-            parser.error("--table-offset needs --weights FILE.safetensors")
-        set_table_offset(args.weights, args.table_offset)
-        print(f"{args.weights}: table_offset {args.table_offset}")
+            parser.error("--table-offset and --table-floor need --weights FILE.safetensors")
+        set_table_rule(args.weights, args.table_offset, args.table_floor)
+        print(f"{args.weights}: table_offset {args.table_offset}, table_floor {args.table_floor}"
+              .replace("None", "(kept)"))
         return 0
     if args.goldens:
         write_all_goldens(args.goldens)
