@@ -2,6 +2,7 @@
 #include "engine/search.h"
 
 #include <algorithm>
+#include <array>
 #include <chrono>
 #include <cstdio>
 #include <cmath>
@@ -42,10 +43,29 @@ struct Label {
   int next;
 };
 
-// Heuristic policies for run_exact: a precomputed table, or Manhattan distance on the fly.
+// Heuristic policies for run_exact: a precomputed table, or Manhattan distance on the fly. Each
+// also says in which order an expansion pushes its children (`in_push_order`).
 struct TableLookup {
   const int* h;
+  // Real-valued estimates behind h (null: keep the grid's order). Children whose integer f ties
+  // then pop in order of the real value, the most promising first: the fraction that rounding
+  // drops still ranks them. Pushed last pops first with LIFO ties, first with FIFO ties.
+  const float* real = nullptr;
+  bool fifo = false;
   int operator()(int cell) const { return h[cell]; }
+  std::array<int, 4> in_push_order(std::array<int, 4> cells) const {
+    if (!real) return cells;
+    // Insertion sort, stable: equal values (every integer table) keep the grid's order.
+    auto key = [&](int cell) { return cell < 0 ? std::numeric_limits<float>::infinity() : real[cell]; };
+    for (int i = 1; i < 4; ++i) {
+      const int moving = cells[i];
+      const float k = key(moving);
+      int j = i;
+      for (; j > 0 && (fifo ? key(cells[j - 1]) > k : key(cells[j - 1]) < k); --j) cells[j] = cells[j - 1];
+      cells[j] = moving;
+    }
+    return cells;
+  }
 };
 struct ManhattanTo {
   const int* xs;
@@ -53,6 +73,7 @@ struct ManhattanTo {
   int goal_x;
   int goal_y;
   int operator()(int cell) const { return std::abs(xs[cell] - goal_x) + std::abs(ys[cell] - goal_y); }
+  const std::array<int, 4>& in_push_order(const std::array<int, 4>& cells) const { return cells; }
 };
 
 }  // namespace
@@ -108,6 +129,7 @@ struct Planner::Impl {
   std::vector<int> bucket_tail;   // per f: the newest label (FIFO ties only)
   std::vector<int> heuristic;     // per cell: integer h, kUnreachable where the goal cannot be reached
   std::vector<int> floor;         // per cell: hop distance to the goal (HeuristicTable::floor_with_bfs)
+  std::vector<float> floored_values;  // the table's real values raised to `floor`
   std::vector<double> reach;      // per cell: best safety factor still reachable to the goal (pruning)
   std::vector<double> best_expanded_safety;  // per cell: O(1) dominance for consistent h
   std::vector<std::vector<std::pair<int, double>>> fronts;  // per cell: (g, safety) Pareto front
@@ -229,7 +251,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
     ++result.expanded;
     if (options.record_expansions) ++result.expansions_per_cell[label.cell];
     const int g = label.g + 1;
-    for (int next : neighbours.of(label.cell)) {
+    for (int next : heuristic_of.in_push_order(neighbours.of(label.cell))) {
       if (next == kNone) continue;
       const double s = label.safety * (1.0 - risk[next]);
       if (!(s >= eps) || s <= 0.0) continue;
@@ -434,14 +456,20 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
   for (int cell = 0; cell < cells; ++cell) {
     impl_->heuristic[cell] = integer_heuristic(table.values[cell], table.unreachable, table.round_up);
   }
+  TableLookup lookup{impl_->heuristic.data()};
+  lookup.fifo = options.fifo_ties;
+  if (table.order_children) lookup.real = table.values.data();
   if (table.floor_with_bfs) {
     std::vector<int>& hops = impl_->floor;
     bfs_distance_to_goal(map, goal, impl_->neighbours, impl_->workspace, hops);
+    std::vector<float>& floored = impl_->floored_values;
+    floored.resize(static_cast<std::size_t>(cells));
     for (int cell = 0; cell < cells; ++cell) {
       impl_->heuristic[cell] = std::max(impl_->heuristic[cell], hops[cell]);  // kUnreachable is the largest
+      floored[cell] = std::max(table.values[cell], static_cast<float>(hops[cell]));
     }
+    if (table.order_children) lookup.real = floored.data();
   }
-  const TableLookup lookup{impl_->heuristic.data()};
   if (table.consistent) return impl_->run_exact<true>(map, start, goal, options, lookup, started);
   return impl_->run_exact<false>(map, start, goal, options, lookup, started);
 }

@@ -53,6 +53,10 @@ struct HeuristicTable {
   // cells that obstacles cut off from the goal unreachable. The hop distance never exceeds the true
   // moves-to-goal, so the floor removes underestimates and never adds an overestimate.
   bool floor_with_bfs = false;
+  // Children of one expansion are pushed so that, among those of equal integer f, the one with the
+  // lowest real value (floored, with floor_with_bfs) pops first. Tie order only: exactness with an
+  // admissible table is unaffected, and integer tables search as without it.
+  bool order_children = true;
 };
 
 enum class SearchStatus { found, no_path, budget_exceeded };

@@ -586,5 +586,47 @@ TEST(SearchCases, FloorWithBfsTurnsAZeroTableIntoTheHopDistance) {
   EXPECT_EQ(pocket.generated, 0);
 }
 
+// order_children: among children of equal integer f, the lowest real value pops first. On an open
+// grid every shortest path ties in f; the table's fractions decide the direction, and the search
+// walks straight to the goal. Integer tables (no fractions) search exactly as without the ordering.
+TEST(SearchCases, ChildrenOfEqualFPopInOrderOfTheRealValue) {
+  const RiskMap map = make_map(5, 5, std::vector<double>(25, 0.0));
+  const int start = map.index(0, 0);
+  const int goal = map.index(4, 4);
+  SearchOptions options = options_for(0.5, HeuristicKind::table);
+  Planner planner;
+  auto table_with = [&](double per_x, double per_y) {
+    HeuristicTable table;
+    for (int cell = 0; cell < 25; ++cell) {
+      const int x = map.x_of(cell), y = map.y_of(cell);
+      table.values.push_back(static_cast<float>((4 - x) + (4 - y) - per_x * x - per_y * y));
+    }
+    return table;
+  };
+  for (bool fifo : {false, true}) {
+    options.fifo_ties = fifo;
+    const SearchResult x_first = planner.plan(map, start, goal, options, table_with(0.1, 0.01));
+    const SearchResult y_first = planner.plan(map, start, goal, options, table_with(0.01, 0.1));
+    ASSERT_TRUE(x_first.found() && y_first.found());
+    EXPECT_EQ(x_first.moves, 8);
+    EXPECT_EQ(y_first.moves, 8);
+    EXPECT_EQ(x_first.path[1], map.index(1, 0)) << "fifo " << fifo;
+    EXPECT_EQ(y_first.path[1], map.index(0, 1)) << "fifo " << fifo;
+    if (!fifo) {
+      EXPECT_EQ(x_first.expanded, 8);  // straight to the goal: no tie explored
+      EXPECT_EQ(y_first.expanded, 8);
+    }
+  }
+  // Integer values: the ordering has nothing to rank, so both settings give the same search.
+  options.fifo_ties = false;
+  HeuristicTable integers = table_with(0.0, 0.0);
+  const SearchResult ordered = planner.plan(map, start, goal, options, integers);
+  integers.order_children = false;
+  const SearchResult grid_order = planner.plan(map, start, goal, options, integers);
+  EXPECT_EQ(ordered.path, grid_order.path);
+  EXPECT_EQ(ordered.expanded, grid_order.expanded);
+  EXPECT_EQ(ordered.generated, grid_order.generated);
+}
+
 }  // namespace
 }  // namespace riskstar
