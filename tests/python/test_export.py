@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from riskstar_train.export import (GOLDEN_SETS, bf16_bits_to_float32, export_model, float32_to_bf16_bits,
-                                   load_exported, read_safetensors, set_table_offset, write_golden,
+                                   load_exported, read_safetensors, set_table_rule, write_golden,
                                    write_safetensors)
 from riskstar_train.model import ARCHITECTURE_KEYS, RiskTransformer, make_config
 
@@ -141,14 +141,21 @@ def test_committed_golden_sets_match_the_model(tmp_path, name):
     assert sum(os.path.getsize(p) for p in fresh.values()) < 2 ** 20
 
 
-def test_set_table_offset_rewrites_only_that_key(tmp_path):
+def test_set_table_rule_rewrites_only_its_keys(tmp_path):
     path = str(tmp_path / "m.safetensors")
     export_model(tiny_model(), path, steps=3)
     before, meta_before, _ = read_safetensors(path)
-    set_table_offset(path, 0.5)
+    set_table_rule(path, offset=0.5)
     after, meta_after, _ = read_safetensors(path)
     assert sorted(before) == sorted(after) and all(np.array_equal(before[k], after[k]) for k in before)
     config_before, config_after = json.loads(meta_before["config"]), json.loads(meta_after["config"])
     assert config_after.pop("table_offset") == 0.5 and config_after == config_before
+    set_table_rule(path, floor="bfs")  # the offset stays
+    config = json.loads(read_safetensors(path)[1]["config"])
+    assert config["table_floor"] == "bfs" and config["table_offset"] == 0.5
+    set_table_rule(path, floor="none")  # none is the default: the key goes
+    assert "table_floor" not in json.loads(read_safetensors(path)[1]["config"])
     with pytest.raises(ValueError, match="must lie in"):
-        set_table_offset(path, 9.0)
+        set_table_rule(path, offset=9.0)
+    with pytest.raises(ValueError, match="table_floor 'max'"):
+        set_table_rule(path, floor="max")

@@ -30,13 +30,15 @@ def test_train_tune_script_writes_weights_card_and_chosen_offset(tmp_path):
     assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
     assert (out / "t.md").exists()
     rows = [json.loads(line) for line in open(out / "tune.jsonl")]
-    assert [row["offset"] for row in rows] == [0.0, 0.5]
-    assert all(0.0 <= row["optimal"] <= 1.0 and row["expanded"] > 0 for row in rows)
+    assert [(row["floor"], row["offset"]) for row in rows] == [("none", 0.0), ("none", 0.5), ("bfs", 0.0), ("bfs", 0.5)]
+    assert all(0.0 <= row["optimal"] <= 1.0 and row["expanded"] > 0 and row["cases"] == 10 for row in rows)
     _, metadata, _ = read_safetensors(str(out / "t.safetensors"))
     config = json.loads(metadata["config"])
     assert config["loss_cells"] == "reachable"
     assert config["table_offset"] in (0.0, 0.5)
-    assert "table_offset chosen on the validation split" in run.stdout
+    floor = config.get("table_floor", "none")  # written only when not none
+    assert floor in ("none", "bfs")
+    assert f"table rule chosen on the validation split: table_floor {floor}, table_offset" in run.stdout
     card = (out / "t.md").read_text()
-    assert "## table_offset (chosen on the validation split)" in card
-    assert f"**{config['table_offset']}**" in card and "| 0.5 |" in card
+    assert "## table_floor and table_offset (chosen on the validation split)" in card
+    assert f"**table_floor {floor}, table_offset {config['table_offset']}**" in card and "| bfs | 0.5 |" in card
