@@ -213,11 +213,12 @@ TEST(LearnedHeuristic, PlannerFindsTheOptimalPathWithAManhattanTableFromTheModel
 // The shipped wind model on 40 seeded qualifying cases of the clean wind test split (CPU, float32):
 // its tables must stay close to the oracle it was trained on (the card: MAE 0.187 moves over 20,000
 // validation cases) and, searched with pruning, give optimal paths. Guards the file, the loader,
-// the CPU forward pass and table_offset together, on real weights rather than random ones.
+// the CPU forward pass and the table rule (table_offset, table_floor) together, on real weights.
 TEST(LearnedHeuristic, ShippedWindModelIsCloseToTheOracleOnTestCases) {
   const std::string weights = std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-256.safetensors";
   LearnedHeuristic heuristic(weights, "cpu", 1);
-  EXPECT_NEAR(heuristic.table_offset(), 0.3f, 1e-6f);  // chosen on the validation split (its card)
+  EXPECT_NEAR(heuristic.table_offset(), 0.4f, 1e-6f);  // chosen on the validation split (its card)
+  EXPECT_EQ(heuristic.table_floor(), TableFloor::bfs);
   const MapSet test = load_map_set(std::string(RISKSTAR_SOURCE_DIR) + "/tests/data/seed-maps/wind.npy", "test");
   CaseFilter filter;
   filter.min_safety = 0.8;
