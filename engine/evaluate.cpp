@@ -210,6 +210,7 @@ EvalReport evaluate(const MapSet& set, const std::vector<std::string>& names,
       query.heuristic = spec.kind == HeuristicKind::table ? HeuristicKind::zero : spec.kind;
       query.prune = spec.prune;
       query.paper_mode = options.paper_mode;
+      query.rank_children = !options.grid_order;
       return query;
     };
     // Tables first, batch by batch, each case charged its share of its batch's time.

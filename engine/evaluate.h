@@ -34,6 +34,7 @@ struct EvalOptions {
   std::size_t max_cases = 0;    // 0: every qualifying case; else a seeded sample
   std::uint64_t seed = 0;
   bool paper_mode = false;      // run every heuristic with the seed's rules
+  bool grid_order = false;      // children in the grid's order (SearchOptions::rank_children off)
   int threads = 1;              // workers over cases (1 keeps timings clean)
   float expert_path_value = 0.0f;  // paper-expert: value of the optimal path's cells
   bool progress = false;

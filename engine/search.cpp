@@ -43,29 +43,13 @@ struct Label {
   int next;
 };
 
-// Heuristic policies for run_exact: a precomputed table, or Manhattan distance on the fly. Each
-// also says in which order an expansion pushes its children (`in_push_order`).
+// Heuristic policies for run_exact: a precomputed table, or Manhattan distance on the fly. `real`
+// gives the real-valued estimate behind the integer h where there is one (it ranks children).
 struct TableLookup {
   const int* h;
-  // Real-valued estimates behind h (null: keep the grid's order). Children whose integer f ties
-  // then pop in order of the real value, the most promising first: the fraction that rounding
-  // drops still ranks them. Pushed last pops first with LIFO ties, first with FIFO ties.
-  const float* real = nullptr;
-  bool fifo = false;
+  const float* real_values = nullptr;  // null: no fractions to rank by
   int operator()(int cell) const { return h[cell]; }
-  std::array<int, 4> in_push_order(std::array<int, 4> cells) const {
-    if (!real) return cells;
-    // Insertion sort, stable: equal values (every integer table) keep the grid's order.
-    auto key = [&](int cell) { return cell < 0 ? std::numeric_limits<float>::infinity() : real[cell]; };
-    for (int i = 1; i < 4; ++i) {
-      const int moving = cells[i];
-      const float k = key(moving);
-      int j = i;
-      for (; j > 0 && (fifo ? key(cells[j - 1]) > k : key(cells[j - 1]) < k); --j) cells[j] = cells[j - 1];
-      cells[j] = moving;
-    }
-    return cells;
-  }
+  float real(int cell) const { return real_values ? real_values[cell] : 0.0f; }
 };
 struct ManhattanTo {
   const int* xs;
@@ -73,8 +57,37 @@ struct ManhattanTo {
   int goal_x;
   int goal_y;
   int operator()(int cell) const { return std::abs(xs[cell] - goal_x) + std::abs(ys[cell] - goal_y); }
-  const std::array<int, 4>& in_push_order(const std::array<int, 4>& cells) const { return cells; }
+  float real(int) const { return 0.0f; }
 };
+
+// A child an expansion is about to push, with what ranks it among its siblings.
+struct Child {
+  int cell;
+  int h;
+  double safety;
+  float real;    // the table's real value (0 without one)
+  double slack;  // safety * reach (with pruning) or safety: the margin left over eps
+};
+
+// Children of one expansion share g, so those of equal h share f and land in one bucket; the order
+// they are pushed in is the order they pop. Rank them best first: lower h, then the lower real
+// value (the fraction that rounding drops), then the larger safety slack (a label closer to eps
+// dead-ends sooner). `best_first` true returns best first, else best last.
+void rank_children(Child* children, int count, bool best_first) {
+  auto better = [](const Child& a, const Child& b) {
+    if (a.h != b.h) return a.h < b.h;
+    if (a.real != b.real) return a.real < b.real;
+    return a.slack > b.slack;
+  };
+  for (int i = 1; i < count; ++i) {  // insertion sort of at most 4: stable, so ties keep grid order
+    const Child moving = children[i];
+    int j = i;
+    for (; j > 0 && (best_first ? better(moving, children[j - 1]) : better(children[j - 1], moving)); --j) {
+      children[j] = children[j - 1];
+    }
+    children[j] = moving;
+  }
+}
 
 }  // namespace
 
@@ -216,6 +229,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
 
   const double sigma0 = options.initial_safety;
   const int f_limit = options.f_limit;
+  const bool rank = options.rank_children;
   const int start_h = heuristic_of(start);
   const bool start_viable = sigma0 >= eps && start_h < kUnreachable && start_h < f_limit &&
                             (!prune || sigma0 * reach[start] >= prune_below);
@@ -251,7 +265,9 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
     ++result.expanded;
     if (options.record_expansions) ++result.expansions_per_cell[label.cell];
     const int g = label.g + 1;
-    for (int next : heuristic_of.in_push_order(neighbours.of(label.cell))) {
+    Child children[4];
+    int child_count = 0;
+    for (int next : neighbours.of(label.cell)) {
       if (next == kNone) continue;
       const double s = label.safety * (1.0 - risk[next]);
       if (!(s >= eps) || s <= 0.0) continue;
@@ -260,12 +276,18 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
       } else {
         if (dominated_by_front(next, g, s)) continue;
       }
-      if (prune && s * reach[next] < prune_below) continue;
+      const double slack = prune ? s * reach[next] : s;
+      if (prune && slack < prune_below) continue;
       const int h = heuristic_of(next);
       if (h >= kUnreachable || g + h >= f_limit) continue;
-      push(next, g, s, index, g + h);
-      ++result.generated;
+      children[child_count++] = Child{next, h, s, heuristic_of.real(next), slack};
     }
+    // LIFO pops the last pushed first, FIFO the first.
+    if (rank) rank_children(children, child_count, fifo);
+    for (int i = 0; i < child_count; ++i) {
+      push(children[i].cell, g, children[i].safety, index, g + children[i].h);
+    }
+    result.generated += child_count;
     if (budget > 0 && result.generated > budget) {
       result.status = SearchStatus::budget_exceeded;
       break;
@@ -456,9 +478,7 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
   for (int cell = 0; cell < cells; ++cell) {
     impl_->heuristic[cell] = integer_heuristic(table.values[cell], table.unreachable, table.round_up);
   }
-  TableLookup lookup{impl_->heuristic.data()};
-  lookup.fifo = options.fifo_ties;
-  if (table.order_children) lookup.real = table.values.data();
+  TableLookup lookup{impl_->heuristic.data(), table.values.data()};
   if (table.floor_with_bfs) {
     std::vector<int>& hops = impl_->floor;
     bfs_distance_to_goal(map, goal, impl_->neighbours, impl_->workspace, hops);
@@ -468,7 +488,7 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
       impl_->heuristic[cell] = std::max(impl_->heuristic[cell], hops[cell]);  // kUnreachable is the largest
       floored[cell] = std::max(table.values[cell], static_cast<float>(hops[cell]));
     }
-    if (table.order_children) lookup.real = floored.data();
+    lookup.real_values = floored.data();
   }
   if (table.consistent) return impl_->run_exact<true>(map, start, goal, options, lookup, started);
   return impl_->run_exact<false>(map, start, goal, options, lookup, started);

@@ -38,6 +38,11 @@ struct SearchOptions {
   int f_limit = std::numeric_limits<int>::max();
   // Record how often each cell was expanded (for the SVG); costs a little time.
   bool record_expansions = false;
+  // Children of one expansion that tie in f pop best first: lower real table value (the fraction a
+  // learned table's rounding drops, floored with floor_with_bfs), then the larger safety slack
+  // (safety * reach with pruning, else safety). Only the order among equal f changes, so every
+  // exact mode stays exact; false keeps the grid's order (up, right, left, down).
+  bool rank_children = true;
 };
 
 // A per-cell heuristic table for HeuristicKind::table. Values are moves-to-goal estimates; a value
@@ -53,10 +58,6 @@ struct HeuristicTable {
   // cells that obstacles cut off from the goal unreachable. The hop distance never exceeds the true
   // moves-to-goal, so the floor removes underestimates and never adds an overestimate.
   bool floor_with_bfs = false;
-  // Children of one expansion are pushed so that, among those of equal integer f, the one with the
-  // lowest real value (floored, with floor_with_bfs) pops first. Tie order only: exactness with an
-  // admissible table is unaffected, and integer tables search as without it.
-  bool order_children = true;
 };
 
 enum class SearchStatus { found, no_path, budget_exceeded };

@@ -586,9 +586,9 @@ TEST(SearchCases, FloorWithBfsTurnsAZeroTableIntoTheHopDistance) {
   EXPECT_EQ(pocket.generated, 0);
 }
 
-// order_children: among children of equal integer f, the lowest real value pops first. On an open
+// rank_children: among children of equal integer f, the lowest real value pops first. On an open
 // grid every shortest path ties in f; the table's fractions decide the direction, and the search
-// walks straight to the goal. Integer tables (no fractions) search exactly as without the ordering.
+// walks straight to the goal.
 TEST(SearchCases, ChildrenOfEqualFPopInOrderOfTheRealValue) {
   const RiskMap map = make_map(5, 5, std::vector<double>(25, 0.0));
   const int start = map.index(0, 0);
@@ -617,15 +617,37 @@ TEST(SearchCases, ChildrenOfEqualFPopInOrderOfTheRealValue) {
       EXPECT_EQ(y_first.expanded, 8);
     }
   }
-  // Integer values: the ordering has nothing to rank, so both settings give the same search.
+  // Integer values on a risk-free grid: nothing to rank by (equal h, real value and safety), so
+  // ranking keeps the grid's order and both settings give the same search.
   options.fifo_ties = false;
-  HeuristicTable integers = table_with(0.0, 0.0);
+  const HeuristicTable integers = table_with(0.0, 0.0);
   const SearchResult ordered = planner.plan(map, start, goal, options, integers);
-  integers.order_children = false;
+  options.rank_children = false;
   const SearchResult grid_order = planner.plan(map, start, goal, options, integers);
   EXPECT_EQ(ordered.path, grid_order.path);
   EXPECT_EQ(ordered.expanded, grid_order.expanded);
   EXPECT_EQ(ordered.generated, grid_order.generated);
+}
+
+// Between children of equal f and equal real value, the larger safety slack pops first: here the
+// two first moves tie in h, and the one into the riskier cell would leave less safety.
+TEST(SearchCases, ChildrenOfEqualFPopInOrderOfSafetySlack) {
+  for (bool prune : {false, true}) {
+    for (bool right_is_risky : {false, true}) {
+      std::vector<double> risk(9, 0.0);
+      risk[right_is_risky ? 3 : 1] = 0.05;  // (1, 0) or (0, 1)
+      const RiskMap map = make_map(3, 3, risk);
+      SearchOptions options = options_for(0.5, HeuristicKind::manhattan);
+      options.prune = prune;
+      Planner planner;
+      const SearchResult result = planner.plan(map, map.index(0, 0), map.index(2, 2), options);
+      ASSERT_TRUE(result.found());
+      EXPECT_EQ(result.moves, 4);
+      EXPECT_EQ(result.path[1], right_is_risky ? map.index(0, 1) : map.index(1, 0))
+          << "prune " << prune << ", the risky cell " << (right_is_risky ? "(1, 0)" : "(0, 1)");
+      EXPECT_EQ(result.expanded, 4);  // the safe corridor straight to the goal
+    }
+  }
 }
 
 }  // namespace

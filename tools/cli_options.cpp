@@ -20,6 +20,7 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
   add_learned_table_flags(command, flags.learned_table);
   command->add_flag("--prune", flags.prune, "resource pruning: drop labels that cannot reach the goal safely");
   command->add_flag("--paper-mode", flags.paper_mode, "the seed implementation's rules (3-decimal safety, FIFO ties)");
+  add_grid_order_flag(command, flags.grid_order);
   command->add_option("--label-budget", flags.label_budget, "give up after this many labels (0: no limit)")
       ->capture_default_str();
   if (!per_query_safety) {
@@ -27,6 +28,12 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
     command->add_option("--initial-safety", flags.initial_safety, "safety sigma0 at the start")
         ->capture_default_str();
   }
+}
+
+void add_grid_order_flag(CLI::App* command, bool& grid_order) {
+  command->add_flag("--grid-order", grid_order,
+                    "push the children of an expansion in the grid's order instead of best first among "
+                    "equal f (same answers; the order before session 5, for comparisons)");
 }
 
 void add_precision_flag(CLI::App* command, std::string& precision) {
@@ -98,6 +105,7 @@ SearchOptions search_options(const SearchFlags& flags) {
   options.initial_safety = flags.initial_safety;
   options.prune = flags.prune;
   options.paper_mode = flags.paper_mode;
+  options.rank_children = !flags.grid_order;
   options.label_budget = flags.label_budget;
   return options;
 }

@@ -36,6 +36,7 @@ struct SearchFlags {
   double initial_safety = 1.0;
   bool prune = false;
   bool paper_mode = false;
+  bool grid_order = false;
   std::int64_t label_budget = 0;
 };
 
@@ -57,6 +58,9 @@ inline bool uses_learned(const SearchFlags& flags) { return flags.heuristic == "
 // table_offset when absent) and --learned-floor (none or bfs; the model's table_floor when
 // absent), shared by plan, solve and eval.
 void add_learned_table_flags(CLI::App* command, LearnedTableFlags& flags);
+
+// Adds --grid-order (children pushed in the grid's order instead of ranked; for comparisons).
+void add_grid_order_flag(CLI::App* command, bool& grid_order);
 
 // Adds --precision (float32 or bf16, the CUDA kernels' arithmetic), shared by plan, solve and eval.
 void add_precision_flag(CLI::App* command, std::string& precision);

@@ -26,6 +26,7 @@ struct EvalArgs {
   std::uint64_t seed = 0;
   std::string heuristics;
   bool paper_mode = false;
+  bool grid_order = false;
   std::string weights;
   std::string device = "auto";
   std::string precision = "float32";
@@ -96,6 +97,7 @@ void run_eval(const EvalArgs& args) {
   options.max_cases = args.cases;
   options.seed = args.seed;
   options.paper_mode = args.paper_mode;
+  options.grid_order = args.grid_order;
   options.threads = args.threads;
   options.expert_path_value = args.expert_path_value;
   options.progress = !args.quiet;
@@ -146,6 +148,7 @@ const bool registered = register_command([](CLI::App& root) {
       ->required();
   command->add_flag("--paper-mode", args->paper_mode,
                     "Search with the seed's rules (3-decimal safety, strict eps, FIFO ties)");
+  add_grid_order_flag(command, args->grid_order);
   command->add_option("--weights", args->weights, "Model weights (.safetensors) for learned");
   command->add_option("--device", args->device, "learned: cpu, cuda or auto")->capture_default_str();
   add_precision_flag(command, args->precision);
