@@ -20,6 +20,8 @@
 # Writes to OUT (default /tmp/riskstar-32-out), at most 8 files: NAME.safetensors, NAME.md (model
 # card with the tuning rows), pipeline.log, tune.jsonl, result.json (train.py's summary),
 # test-eval.md, test-eval.json, summary.md. They are copied on every exit, a failed one included.
+# Write nothing else under OUT on the device (no `> $OUT/log`): it returns at most 8 files, and a
+# ninth leaves one of these behind (session 6 lost the weights file that way).
 # Costs behind the defaults (docs/results.md 3c): datasets about 10 s (wind) / 25 s (random), train.py
 # about 60 s besides TRAIN_SECONDS (start, targets to the GPU, torch.compile, validation), the card
 # and the tuning about 45 s, the test eval about 10 s: about 440 s of the 540.
