@@ -103,6 +103,9 @@ void run_plan(const PlanArgs& args) {
     std::printf("path:");
     for (int cell : result.path) std::printf(" (%d,%d)", map.x_of(cell), map.y_of(cell));
     std::printf("\n");
+  } else if (result.status == SearchStatus::no_path && model && exact_moves >= 0) {
+    // The table marked a cell unreachable that is not: the line below gives the exact answer.
+    std::printf("no path found by the learned search\n");
   } else if (result.status == SearchStatus::no_path) {
     std::printf("no feasible path: every route from (%d,%d) to (%d,%d) has safety below %.6g\n", map.x_of(start),
                 map.y_of(start), map.x_of(goal), map.y_of(goal), options.min_safety);
@@ -118,7 +121,7 @@ void run_plan(const PlanArgs& args) {
     std::printf("learned heuristic on %s: ", model->backend().description().c_str());
     if (result.found() && result.moves == exact_moves) std::printf("path is optimal (%d moves)\n", exact_moves);
     else if (result.found()) std::printf("path is LONGER than the optimal %d moves\n", exact_moves);
-    else if (exact_moves >= 0) std::printf("missed a feasible path of %d moves\n", exact_moves);
+    else if (exact_moves >= 0) std::printf("missed a feasible path of %d moves (--prove finds it)\n", exact_moves);
     else std::printf("no path, confirmed by the exact search\n");
   }
   if (!args.svg_path.empty()) std::printf("wrote %s\n", args.svg_path.c_str());
