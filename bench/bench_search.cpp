@@ -10,7 +10,9 @@
 // CPU time is the steadier one), queries_per_s (by CPU time), expanded and generated (means per
 // query), median_cpu_us (the median single-query CPU time, from one untimed pass before the timed
 // loop). Before timing, every exact mode and Boost are checked against the optimal lengths found at
-// selection; a mismatch fails the benchmark.
+// selection; a mismatch fails the benchmark. Rows: search/KIND/MODE (`:grid-order` = children
+// pushed in grid order, SearchOptions::rank_children off, for the ratio in one run),
+// prune_pass/KIND (the pruning pass alone, for each case's goal) and boost_rcsp/KIND.
 //
 //   build-*/bench/bench_search --benchmark_repetitions=5 --benchmark_report_aggregates_only=true
 
@@ -29,6 +31,7 @@
 
 #include <benchmark/benchmark.h>
 
+#include "engine/heuristics.h"
 #include "engine/risk_map.h"
 #include "engine/search.h"
 #include "tests/oracles/boost_rcsp.h"
@@ -106,6 +109,7 @@ struct EngineMode {
   HeuristicKind heuristic;
   bool prune;
   bool paper_mode;
+  bool rank_children = true;  // false: the grid order of `--grid-order`, for the ratio in one run
 };
 
 double thread_cpu_us() {
@@ -144,6 +148,7 @@ void bench_engine(benchmark::State& state, const CaseSet* set, EngineMode mode) 
   options.heuristic = mode.heuristic;
   options.prune = mode.prune;
   options.paper_mode = mode.paper_mode;
+  options.rank_children = mode.rank_children;
   Planner planner;
   // Untimed pass: check the answers, count labels, time single queries for the median.
   double expanded = 0.0, generated = 0.0;
@@ -168,6 +173,33 @@ void bench_engine(benchmark::State& state, const CaseSet* set, EngineMode mode) 
     }
   }
   set_counters(state, clock, set->cases.size(), expanded, generated, single_us);
+}
+
+// The pruning pass alone (max_safety_to_goal for each case's goal, with the floor the search
+// uses): the fixed cost that `+prune` adds to every query.
+void bench_prune_pass(benchmark::State& state, const CaseSet* set) {
+  GridNeighbours neighbours;
+  neighbours.reset(set->maps[0].rows, set->maps[0].cols);
+  HeuristicWorkspace workspace;
+  std::vector<double> reach;
+  const double floor = set->min_safety * (1.0 - 1e-12);
+  std::vector<double> single_us;
+  single_us.reserve(set->cases.size());
+  for (const BenchCase& c : set->cases) {
+    const double started = thread_cpu_us();
+    max_safety_to_goal(set->maps[c.map], c.goal, neighbours, workspace, reach, floor);
+    single_us.push_back(thread_cpu_us() - started);
+  }
+  const LoopClock clock;
+  for (auto _ : state) {
+    for (const BenchCase& c : set->cases) {
+      max_safety_to_goal(set->maps[c.map], c.goal, neighbours, workspace, reach, floor);
+      benchmark::DoNotOptimize(reach.data());
+    }
+  }
+  set_counters(state, clock, set->cases.size(), 0.0, 0.0, single_us);
+  state.counters.erase("expanded");
+  state.counters.erase("generated");
 }
 
 void bench_boost(benchmark::State& state, const CaseSet* set) {
@@ -212,6 +244,8 @@ void register_all() {
       {"bfs", HeuristicKind::bfs, false, false},
       {"bfs+prune", HeuristicKind::bfs, true, false},
       {"paper:manhattan", HeuristicKind::manhattan, false, true},
+      {"manhattan:grid-order", HeuristicKind::manhattan, false, false, false},
+      {"bfs+prune:grid-order", HeuristicKind::bfs, true, false, false},
   };
   for (const CaseSet* set : {&random_cases(), &wind_cases()}) {
     std::fprintf(stderr, "%s: %zu cases from %zu test maps, eps %.2f\n", set->kind.c_str(), set->cases.size(),
@@ -220,6 +254,8 @@ void register_all() {
       benchmark::RegisterBenchmark(("search/" + set->kind + "/" + mode.name).c_str(), bench_engine, set, mode)
           ->Unit(benchmark::kMillisecond);
     }
+    benchmark::RegisterBenchmark(("prune_pass/" + set->kind).c_str(), bench_prune_pass, set)
+        ->Unit(benchmark::kMillisecond);
     benchmark::RegisterBenchmark(("boost_rcsp/" + set->kind).c_str(), bench_boost, set)
         ->Unit(benchmark::kMillisecond);
   }

@@ -22,6 +22,9 @@ class GridNeighbours {
   const std::array<int, 4>& of(int cell) const { return ordered_[cell]; }
   // Up, left, right, down: the seed code's order (paper mode).
   const std::array<int, 4>& of_paper_order(int cell) const { return paper_[cell]; }
+  // As of(), with off-grid neighbours given as the cell count: a sentinel slot one past the grid
+  // that a pass can read and write without a bounds branch.
+  const std::array<int, 4>& of_or_sentinel(int cell) const { return sentinel_[cell]; }
   // Coordinates of every cell (x = cell / cols, y = cell % cols) without a division.
   const int* xs() const { return xs_.data(); }
   const int* ys() const { return ys_.data(); }
@@ -35,6 +38,7 @@ class GridNeighbours {
   int cols_ = -1;
   std::vector<std::array<int, 4>> ordered_;
   std::vector<std::array<int, 4>> paper_;
+  std::vector<std::array<int, 4>> sentinel_;
   std::vector<int> xs_;
   std::vector<int> ys_;
   std::vector<std::uint64_t> not_first_column_;
@@ -46,6 +50,7 @@ struct HeuristicWorkspace {
   std::vector<int> queue;
   std::vector<std::uint64_t> bits;  // bitsets of the bit-parallel breadth-first search
   std::vector<int> heap_position;  // per cell scratch (queued flags of the pruning pass)
+  std::vector<double> passable;    // per cell 1 or 0 (buildings), and 0 for the sentinel slot
 };
 
 // Fills `h` (one int per cell) for zero, manhattan or bfs towards `goal`.
