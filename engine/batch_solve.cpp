@@ -24,6 +24,7 @@ BatchOutcome solve_batch(std::span<const BatchQuery> queries, const BatchOptions
     outcome.proven_optimal.assign(count, 0);
     outcome.proof_us.assign(count, 0.0);
   }
+  if (provider) outcome.no_path_corrected.assign(count, 0);
   const auto started = Clock::now();
   const int threads = options.threads > 0 ? options.threads
                                           : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
@@ -97,11 +98,22 @@ BatchOutcome solve_batch(std::span<const BatchQuery> queries, const BatchOptions
           }
           result = planner.plan(*q.map, q.start, q.goal, q.options, *table);
           result.heuristic_us += share_us;
-          if (options.prove) {
-            ProvenResult proven = prove_optimal(planner, *q.map, q.start, q.goal, q.options, result);
-            outcome.proven_optimal[i] = proven.candidate_optimal;
-            outcome.proof_us[i] = proven.proof_us;
-            result = std::move(proven.result);
+          // A table that is not admissible can mark a reachable cell unreachable, so its "no path"
+          // is only a claim: the exact search (the proof, unbounded then) confirms it or finds the
+          // path, with or without prove.
+          const bool table_no_path = result.status == SearchStatus::no_path;
+          if (options.prove || table_no_path) {
+            ProvenResult checked = prove_optimal(planner, *q.map, q.start, q.goal, q.options, result);
+            if (options.prove) {
+              outcome.proven_optimal[i] = checked.candidate_optimal;
+              outcome.proof_us[i] = checked.proof_us;
+            }
+            outcome.no_path_corrected[i] = table_no_path && checked.result.found();
+            // A check stopped by the label budget confirms nothing: no claim either way.
+            if (table_no_path && !checked.result.found() && !checked.candidate_optimal) {
+              checked.result.status = SearchStatus::budget_exceeded;
+            }
+            result = std::move(checked.result);
           }
           std::lock_guard lock(mutex);
           if (--remaining[b] == 0) {

@@ -34,12 +34,17 @@ struct BatchOutcome {
   std::vector<SearchResult> results;
   std::vector<std::uint8_t> proven_optimal;  // prove only: the table's path was already optimal
   std::vector<double> proof_us;              // prove only: the proof's own time per query
+  // With a provider: the table-guided search found no path and the exact search found one (the
+  // result holds the exact path). Every "no path" of a table-guided query is checked this way,
+  // with or without prove, so a returned no_path is always proven.
+  std::vector<std::uint8_t> no_path_corrected;
   double seconds = 0.0;                      // wall time of the whole run
   double provider_seconds = 0.0;             // time spent inside the provider (inference)
 };
 
 // Without a provider every query uses its options.heuristic. With one, each query's search uses its
-// table and heuristic_us includes the provider's time for its batch divided by the batch size.
+// table and heuristic_us includes the provider's time for its batch divided by the batch size; a
+// "no path" from a table is checked by the exact search (BatchOutcome::no_path_corrected).
 BatchOutcome solve_batch(std::span<const BatchQuery> queries, const BatchOptions& options,
                          const TableProvider* provider = nullptr);
 

@@ -127,6 +127,71 @@ TEST(BatchSolve, ProviderFailureIsReportedNotHung) {
   EXPECT_THROW(solve_batch(queries, options, &failing), std::runtime_error);
 }
 
+// A table that marks every cell but the goal unreachable: the guided search finds no path unless
+// the start is the goal.
+TableProvider blind_provider() {
+  return [](std::span<const BatchQuery> batch, std::vector<HeuristicTable>& tables) {
+    tables.resize(batch.size());
+    for (std::size_t i = 0; i < batch.size(); ++i) {
+      HeuristicTable& table = tables[i];
+      table.values.assign(static_cast<std::size_t>(batch[i].map->cells()), 1e9f);
+      table.values[batch[i].goal] = 0.0f;
+      table.unreachable = 1e8f;
+    }
+  };
+}
+
+TEST(BatchSolve, AGuidedNoPathIsCheckedByTheExactSearch) {
+  std::mt19937 rng(17);
+  std::vector<RiskMap> maps;
+  for (int k = 0; k < 4; ++k) maps.push_back(random_map(rng, 8, 9));
+  const auto queries = random_queries(rng, maps, 300);
+  const TableProvider provider = blind_provider();
+  BatchOptions options;
+  options.threads = 2;
+  options.batch_size = 50;
+  for (const bool prove : {false, true}) {
+    options.prove = prove;
+    const BatchOutcome outcome = solve_batch(queries, options, &provider);
+    Planner planner;
+    int corrected = 0, infeasible = 0;
+    for (std::size_t i = 0; i < queries.size(); ++i) {
+      SearchOptions exact = queries[i].options;
+      exact.heuristic = HeuristicKind::bfs;
+      exact.prune = true;
+      const SearchResult truth = planner.plan(*queries[i].map, queries[i].start, queries[i].goal, exact);
+      ASSERT_EQ(outcome.results[i].status, truth.status) << i << (prove ? " with prove" : "");
+      if (truth.found()) {
+        EXPECT_EQ(outcome.results[i].moves, truth.moves) << i;
+      }
+      const bool guided_missed = truth.found() && truth.moves > 0;  // start == goal needs no table
+      EXPECT_EQ(outcome.no_path_corrected[i] != 0, guided_missed) << i;
+      corrected += outcome.no_path_corrected[i];
+      infeasible += !truth.found();
+    }
+    EXPECT_GT(corrected, 100) << "the blind table should hide most paths";
+    EXPECT_GT(infeasible, 0) << "some queries should have no path, to show that those stay no_path";
+  }
+  // A check stopped by the label budget makes no claim.
+  options.prove = false;
+  std::vector<BatchQuery> tight = queries;
+  for (BatchQuery& q : tight) q.options.label_budget = 1;
+  const BatchOutcome stopped = solve_batch(tight, options, &provider);
+  Planner planner;
+  int budget_stops = 0;
+  for (std::size_t i = 0; i < tight.size(); ++i) {
+    const SearchResult& r = stopped.results[i];
+    if (r.status == SearchStatus::no_path) {  // only where the check finished inside the budget
+      SearchOptions exact = queries[i].options;
+      exact.heuristic = HeuristicKind::bfs;
+      EXPECT_FALSE(planner.plan(*queries[i].map, queries[i].start, queries[i].goal, exact).found())
+          << i << ": an unproven no_path";
+    }
+    budget_stops += r.status == SearchStatus::budget_exceeded;
+  }
+  EXPECT_GT(budget_stops, 100);
+}
+
 TEST(Prove, FindsTheShorterPathAndConfirmsOptimalOnes) {
   // A 1 x 7 corridor with a detour-free route: any admissible proof agrees with the optimal moves.
   RiskMap map{3, 5, {0, 0, 0, 0, 0,

@@ -182,6 +182,14 @@ void run_solve(const SolveArgs& args) {
   std::fprintf(stderr, "solve: %zu queries (%zu found) in %.3f s on %d threads, %.0f queries/s; wrote %s\n",
                queries.size(), found, outcome.seconds, threads,
                static_cast<double>(queries.size()) / std::max(outcome.seconds, 1e-9), args.out_path.c_str());
+  if (model) {
+    std::size_t corrected = 0;
+    for (std::uint8_t c : outcome.no_path_corrected) corrected += c;
+    if (corrected > 0) {
+      std::fprintf(stderr, "solve: the learned search found no path for %zu queries that have one; the exact "
+                   "search found their paths, which are written\n", corrected);
+    }
+  }
   if (options.prove) {
     std::size_t already = 0;
     double proof_us = 0.0;
