@@ -4,6 +4,7 @@
 #include <algorithm>
 #include <bit>
 #include <cmath>
+#include <cstdint>
 #include <cstdlib>
 #include <functional>
 
@@ -183,6 +184,12 @@ void fill_heuristic(const RiskMap& map, int goal, HeuristicKind kind, const Grid
 void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
                         HeuristicWorkspace& workspace, std::vector<double>& reach, double floor) {
   const int cells = map.cells();
+  if (cells > kPruningPassMaxCells) {
+    // A random 300 x 300 map needs 13 to 20 FIFO pops a cell, and Dijkstra is 2x faster there;
+    // at 100 x 80 (4 to 6 pops a cell) FIFO still is.
+    max_safety_to_goal_dijkstra(map, goal, neighbours, workspace, reach, floor);
+    return;
+  }
   const double* risk = map.risk.data();
   // Label correcting with a FIFO ring (Bellman-Ford-Moore): breadth-first from the goal, a cell is
   // queued again whenever its value improves. Hop order is close to safety order on risk maps, so
@@ -209,7 +216,14 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
   queued[goal] = 1;
   std::size_t head = 0;
   std::size_t tail = 1;
+  // No goal of the 16 x 16 seed maps needs more than 7.6 pops a cell (wind; median 1.8); a
+  // corridor of 3 x 200 cells can need more, and then Dijkstra starts over.
+  std::int64_t pops_left = static_cast<std::int64_t>(kPruningPassRevisits) * cells + 64;
   while (head != tail) {
+    if (--pops_left < 0) {
+      max_safety_to_goal_dijkstra(map, goal, neighbours, workspace, reach, floor);
+      return;
+    }
     const int cell = ring[head];
     head = head + 1 == capacity ? 0 : head + 1;
     queued[cell] = 0;
@@ -228,6 +242,34 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
     }
   }
   reach.resize(static_cast<std::size_t>(cells));
+}
+
+void max_safety_to_goal_dijkstra(const RiskMap& map, int goal, const GridNeighbours& neighbours,
+                                 HeuristicWorkspace& workspace, std::vector<double>& reach, double floor) {
+  const int cells = map.cells();
+  reach.assign(static_cast<std::size_t>(cells), 0.0);
+  auto& settled = workspace.heap_position;
+  settled.assign(static_cast<std::size_t>(cells), 0);
+  auto& heap = workspace.heap;  // a max-heap on value; stale entries are skipped when popped
+  heap.clear();
+  reach[goal] = 1.0;
+  heap.emplace_back(1.0, goal);
+  while (!heap.empty()) {
+    std::pop_heap(heap.begin(), heap.end());
+    const auto [value, cell] = heap.back();
+    heap.pop_back();
+    if (settled[cell]) continue;
+    settled[cell] = 1;
+    // Factors are in [0, 1], so values only fall along a path: the largest open value is final.
+    const double through = value * (1.0 - map.risk[cell]);
+    if (through < floor) continue;  // as in the label-correcting pass: values below floor may stay low
+    for (int prev : neighbours.of(cell)) {
+      if (prev < 0 || settled[prev] || through <= reach[prev] || !map.passable(prev)) continue;
+      reach[prev] = through;
+      heap.emplace_back(through, prev);
+      std::push_heap(heap.begin(), heap.end());
+    }
+  }
 }
 
 int integer_heuristic(float value, float unreachable, bool round_up) {

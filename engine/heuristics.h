@@ -3,6 +3,7 @@
 
 #include <array>
 #include <cstdint>
+#include <utility>
 #include <vector>
 
 #include "engine/risk_map.h"
@@ -51,6 +52,7 @@ struct HeuristicWorkspace {
   std::vector<std::uint64_t> bits;  // bitsets of the bit-parallel breadth-first search
   std::vector<int> heap_position;  // per cell scratch (queued flags of the pruning pass)
   std::vector<double> passable;    // per cell 1 or 0 (buildings), and 0 for the sentinel slot
+  std::vector<std::pair<double, int>> heap;  // (value, cell) of the Dijkstra pruning pass
 };
 
 // Fills `h` (one int per cell) for zero, manhattan or bfs towards `goal`.
@@ -67,8 +69,17 @@ void bfs_distance_to_goal(const RiskMap& map, int goal, const GridNeighbours& ne
 // With `floor` > 0, cells whose reach is below floor are not propagated further and may keep a
 // value below their true one, still below floor (enough for pruning with eps = floor, since no
 // label has safety above 1).
+// A label-correcting pass, fastest on the maps of the paper's size. Where it revisits cells more
+// than kPruningPassRevisits times each on average (long corridors), and on maps of more than
+// kPruningPassMaxCells cells, max_safety_to_goal_dijkstra does the work instead: that bounds the
+// cost at O(E log V) whatever the map.
 void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
                         HeuristicWorkspace& workspace, std::vector<double>& reach, double floor = 0.0);
+inline constexpr int kPruningPassRevisits = 8;
+inline constexpr int kPruningPassMaxCells = 16384;
+// The same values by Dijkstra over max products: every cell settled once.
+void max_safety_to_goal_dijkstra(const RiskMap& map, int goal, const GridNeighbours& neighbours,
+                                 HeuristicWorkspace& workspace, std::vector<double>& reach, double floor = 0.0);
 
 // The integer h of one real table value: nearest (learned tables) or ceiling (admissible reals);
 // NaN, +inf and values >= unreachable give kUnreachable; negatives give 0.

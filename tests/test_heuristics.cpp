@@ -53,5 +53,86 @@ TEST(Heuristics, BfsMatchesAPlainQueueOnManyShapes) {
   }
 }
 
+// The largest product of S over the cells after v up to the goal, by Bellman-Ford sweeps to the
+// fixed point: slow, plainly right.
+std::vector<double> reference_reach(const RiskMap& map, int goal) {
+  std::vector<double> reach(map.cells(), 0.0);
+  reach[goal] = 1.0;
+  for (bool changed = true; changed;) {
+    changed = false;
+    for (int cell = 0; cell < map.cells(); ++cell) {
+      if (!map.passable(cell) || cell == goal) continue;
+      const int x = map.x_of(cell), y = map.y_of(cell);
+      const int steps[4][2] = {{0, 1}, {1, 0}, {-1, 0}, {0, -1}};
+      for (const auto& step : steps) {
+        if (!map.contains(x + step[0], y + step[1])) continue;
+        const int next = map.index(x + step[0], y + step[1]);
+        const double through = reach[next] * map.safety(next);
+        if (through > reach[cell]) {
+          reach[cell] = through;
+          changed = true;
+        }
+      }
+    }
+  }
+  return reach;
+}
+
+// Both pruning passes give the exact values on maps where every value counts (floor 0), and the
+// label-correcting one hands over to Dijkstra on large maps (the 300 x 300 ones) with the same result.
+TEST(Heuristics, PruningPassesMatchBellmanFord) {
+  std::mt19937 rng(7);
+  const std::pair<int, int> shapes[] = {{1, 1}, {1, 50}, {50, 1}, {7, 9}, {16, 16}, {33, 31}, {40, 40}, {3, 200}};
+  GridNeighbours neighbours;
+  HeuristicWorkspace workspace;
+  std::uniform_real_distribution<double> unit(0.0, 1.0);
+  for (const auto& [rows, cols] : shapes) {
+    for (int trial = 0; trial < 10; ++trial) {
+      RiskMap map{rows, cols, std::vector<double>(static_cast<std::size_t>(rows * cols))};
+      const double wall_share = 0.1 * (trial % 4);
+      for (double& r : map.risk) {
+        const double u = unit(rng);
+        r = u < wall_share ? 1.0 : u < 0.5 ? 0.0 : (trial % 2 ? 0.3 : 0.01) * unit(rng);
+      }
+      const int goal = static_cast<int>(rng() % map.cells());
+      map.risk[goal] = 0.0;
+      neighbours.reset(rows, cols);
+      const std::vector<double> expected = reference_reach(map, goal);
+      std::vector<double> fifo, dijkstra;
+      max_safety_to_goal(map, goal, neighbours, workspace, fifo);
+      max_safety_to_goal_dijkstra(map, goal, neighbours, workspace, dijkstra);
+      ASSERT_EQ(fifo, expected) << rows << " x " << cols << ", trial " << trial;
+      ASSERT_EQ(dijkstra, expected) << rows << " x " << cols << ", trial " << trial;
+      // With a floor, values at or above it stay exact.
+      const double floor = 0.9;
+      max_safety_to_goal(map, goal, neighbours, workspace, fifo, floor);
+      max_safety_to_goal_dijkstra(map, goal, neighbours, workspace, dijkstra, floor);
+      for (int cell = 0; cell < map.cells(); ++cell) {
+        if (expected[cell] >= floor) {
+          ASSERT_EQ(fifo[cell], expected[cell]) << cell;
+          ASSERT_EQ(dijkstra[cell], expected[cell]) << cell;
+        } else {
+          ASSERT_LT(fifo[cell], floor) << cell;
+          ASSERT_LT(dijkstra[cell], floor) << cell;
+        }
+      }
+    }
+  }
+  // A large map of the seed generator's mix: the pass is Dijkstra there (kPruningPassMaxCells).
+  // (The 3 x 200 corridors above exceed kPruningPassRevisits and switch during the pass.)
+  RiskMap big{300, 300, std::vector<double>(300 * 300)};
+  for (double& r : big.risk) {
+    const double u = unit(rng);
+    r = u < 0.2 ? 0.0 : u < 0.8 ? 0.01 * unit(rng) : 1.0;
+  }
+  const int goal = big.index(299, 299);
+  big.risk[goal] = 0.0;
+  neighbours.reset(300, 300);
+  std::vector<double> fifo, dijkstra;
+  max_safety_to_goal(big, goal, neighbours, workspace, fifo, 0.3);
+  max_safety_to_goal_dijkstra(big, goal, neighbours, workspace, dijkstra, 0.3);
+  EXPECT_EQ(fifo, dijkstra);
+}
+
 }  // namespace
 }  // namespace riskstar
