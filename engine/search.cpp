@@ -72,19 +72,17 @@ struct Child {
 // Children of one expansion share g, so those of equal h share f and land in one bucket; the order
 // they are pushed in is the order they pop. Rank them best first: lower h, then the lower real
 // value (the fraction that rounding drops), then the larger safety slack (a label closer to eps
-// dead-ends sooner). `kBestFirst` true returns best first, else best last. Inlined into the
-// expansion loop: as a call it took 9% of a pruned wind search.
-inline bool ranks_before(const Child& a, const Child& b) {
-  if (a.h != b.h) return a.h < b.h;
-  if (a.real != b.real) return a.real < b.real;
-  return a.slack > b.slack;
-}
-template <bool kBestFirst>
-__attribute__((always_inline)) inline void rank_children(Child* children, int count) {
+// dead-ends sooner). `best_first` true returns best first, else best last.
+void rank_children(Child* children, int count, bool best_first) {
+  auto better = [](const Child& a, const Child& b) {
+    if (a.h != b.h) return a.h < b.h;
+    if (a.real != b.real) return a.real < b.real;
+    return a.slack > b.slack;
+  };
   for (int i = 1; i < count; ++i) {  // insertion sort of at most 4: stable, so ties keep grid order
     const Child moving = children[i];
     int j = i;
-    for (; j > 0 && (kBestFirst ? ranks_before(moving, children[j - 1]) : ranks_before(children[j - 1], moving)); --j) {
+    for (; j > 0 && (best_first ? better(moving, children[j - 1]) : better(children[j - 1], moving)); --j) {
       children[j] = children[j - 1];
     }
     children[j] = moving;
@@ -285,10 +283,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
       children[child_count++] = Child{next, h, s, heuristic_of.real(next), slack};
     }
     // LIFO pops the last pushed first, FIFO the first.
-    if (rank) {
-      if (fifo) rank_children<true>(children, child_count);
-      else rank_children<false>(children, child_count);
-    }
+    if (rank) rank_children(children, child_count, fifo);
     for (int i = 0; i < child_count; ++i) {
       push(children[i].cell, g, children[i].safety, index, g + children[i].h);
     }
