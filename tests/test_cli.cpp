@@ -181,4 +181,43 @@ TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {
                {"--precision is given but --heuristics lists neither learned nor learned+prune"});
 }
 
+// Bad weights files through the command: one line naming the file and what to do, exit status 2.
+// The broken files are the shipped model edited in place (its header, or cut short).
+TEST(CliErrors, BadWeightsFiles) {
+  const std::string wind = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/wind.npy";
+  std::ifstream in(std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-256.safetensors", std::ios::binary);
+  const std::string shipped((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  ASSERT_GT(shipped.size(), 100000u);
+  // Replace the first `from` (same length as `to`, so the header length stays right).
+  auto edited = [&](const std::string& from, const std::string& to) {
+    std::string bytes = shipped;
+    const std::size_t at = bytes.find(from);
+    EXPECT_NE(at, std::string::npos) << from;
+    EXPECT_EQ(from.size(), to.size());
+    return bytes.replace(at, from.size(), to);
+  };
+  const std::string bias = "\"blocks.0.attn.proj.bias\":{\"dtype\":\"F32\",\"shape\":[256]";
+  const std::pair<std::string, std::vector<std::string>> cases[] = {
+      {temp_file("truncated.safetensors", shipped.substr(0, 100000)), {"truncated.safetensors", "the file is truncated"}},
+      {temp_file("not-weights.safetensors", "hello, not a model\n"),
+       {"not-weights.safetensors", "not a safetensors file"}},
+      {temp_file("missing.safetensors", edited("\"blocks.0.attn.proj.bias\"", "\"blocks.0.attn.proj.biaz\"")),
+       {"missing.safetensors", "tensor blocks.0.attn.proj.bias is missing", "re-export the model"}},
+      {temp_file("dtype.safetensors", edited(bias, "\"blocks.0.attn.proj.bias\":{\"dtype\":\"I32\",\"shape\":[256]")),
+       {"dtype.safetensors", "blocks.0.attn.proj.bias has dtype I32", "F32 or BF16"}},
+      {temp_file("shape.safetensors", edited(bias, "\"blocks.0.attn.proj.bias\":{\"dtype\":\"F32\",\"shape\":[255]")),
+       {"shape.safetensors", "blocks.0.attn.proj.bias has shape [255]", "the header is corrupted"}},
+      {"/nonexistent/weights.safetensors", {"/nonexistent/weights.safetensors", "cannot open the weights file"}},
+  };
+  for (const auto& [path, fragments] : cases) {
+    const CommandRun run = run_riskstar("plan --map " + wind + " --start 0,0 --goal 15,15 --min-safety 0.8 "
+                                        "--heuristic learned --device cpu --weights " + path);
+    EXPECT_EQ(run.status, 2) << path << "\n" << run.output;
+    for (const auto& fragment : fragments) {
+      EXPECT_NE(run.output.find(fragment), std::string::npos) << "missing '" << fragment << "' in: " << run.output;
+    }
+    EXPECT_LE(std::count(run.output.begin(), run.output.end(), '\n'), 3) << run.output;
+  }
+}
+
 }  // namespace
