@@ -149,15 +149,37 @@ struct Planner::Impl {
   GridNeighbours neighbours;
   HeuristicWorkspace workspace;
 
+  // What prepare_goal computed (reach and/or floor) and for which query; map == nullptr: nothing.
+  struct PreparedGoal {
+    const RiskMap* map = nullptr;
+    int goal = -1;
+    bool prune = false;
+    double min_safety = 0.0;
+    bool floor = false;
+  } prepared;
+  // Takes the prepared goal tables if they are this query's (else none), leaving nothing prepared.
+  PreparedGoal take_prepared(const RiskMap& map, int goal, const SearchOptions& options) {
+    PreparedGoal taken = std::exchange(prepared, PreparedGoal{});
+    const bool matches = taken.map == &map && taken.goal == goal && taken.prune == options.prune &&
+                         (!options.prune || taken.min_safety == options.min_safety);
+    return matches ? taken : PreparedGoal{};
+  }
+
+  // reach_ready: the pruning pass already ran for this query (prepare_goal).
   template <bool kConsistent, typename Heuristic>
   SearchResult run_exact(const RiskMap& map, int start, int goal, const SearchOptions& options,
-                         const Heuristic& heuristic_of, Clock::time_point heuristic_started);
+                         const Heuristic& heuristic_of, Clock::time_point heuristic_started,
+                         bool reach_ready = false);
   SearchResult run_paper(const RiskMap& map, int start, int goal, const SearchOptions& options,
                          const std::vector<double>& real_heuristic, Clock::time_point heuristic_started);
 
   void prepare(const RiskMap& map) {
     neighbours.reset(map.rows, map.cols);
     labels.clear();
+  }
+
+  void compute_reach(const RiskMap& map, int goal, const SearchOptions& options) {
+    max_safety_to_goal(map, goal, neighbours, workspace, reach, options.min_safety * (1.0 - 1e-12));
   }
 
   void finish_path(SearchResult& result, int goal_label) {
@@ -176,12 +198,13 @@ struct Planner::Impl {
 
 template <bool kConsistent, typename Heuristic>
 SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, const SearchOptions& options,
-                                      const Heuristic& heuristic_of, Clock::time_point heuristic_started) {
+                                      const Heuristic& heuristic_of, Clock::time_point heuristic_started,
+                                      bool reach_ready) {
   constexpr bool consistent = kConsistent;
   const double* risk = map.risk.data();
   SearchResult result;
   const int cells = map.cells();
-  if (options.prune) max_safety_to_goal(map, goal, neighbours, workspace, reach, options.min_safety * (1.0 - 1e-12));
+  if (options.prune && !reach_ready) compute_reach(map, goal, options);
   result.heuristic_us = microseconds_since(heuristic_started);
   const auto search_started = Clock::now();
 
@@ -439,6 +462,7 @@ Planner& Planner::operator=(Planner&& other) noexcept {
 SearchResult Planner::plan(const RiskMap& map, int start, int goal, const SearchOptions& options) {
   const auto started = Clock::now();
   impl_->prepare(map);
+  impl_->prepared = {};
   if (options.paper_mode) {
     std::vector<double> real(static_cast<std::size_t>(map.cells()));
     fill_heuristic(map, goal, options.heuristic, impl_->neighbours, impl_->workspace, impl_->heuristic);
@@ -461,6 +485,7 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
                            const HeuristicTable& table) {
   const auto started = Clock::now();
   impl_->prepare(map);
+  const Impl::PreparedGoal prepared = impl_->take_prepared(map, goal, options);
   const int cells = map.cells();
   if (table.values.size() != static_cast<std::size_t>(cells)) {
     throw InputError("heuristic table has " + std::to_string(table.values.size()) + " values for a " +
@@ -481,7 +506,7 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
   TableLookup lookup{impl_->heuristic.data(), table.values.data()};
   if (table.floor_with_bfs) {
     std::vector<int>& hops = impl_->floor;
-    bfs_distance_to_goal(map, goal, impl_->neighbours, impl_->workspace, hops);
+    if (!prepared.floor) bfs_distance_to_goal(map, goal, impl_->neighbours, impl_->workspace, hops);
     std::vector<float>& floored = impl_->floored_values;
     floored.resize(static_cast<std::size_t>(cells));
     for (int cell = 0; cell < cells; ++cell) {
@@ -490,8 +515,16 @@ SearchResult Planner::plan(const RiskMap& map, int start, int goal, const Search
     }
     lookup.real_values = floored.data();
   }
-  if (table.consistent) return impl_->run_exact<true>(map, start, goal, options, lookup, started);
-  return impl_->run_exact<false>(map, start, goal, options, lookup, started);
+  const bool reach_ready = prepared.map != nullptr && options.prune;
+  if (table.consistent) return impl_->run_exact<true>(map, start, goal, options, lookup, started, reach_ready);
+  return impl_->run_exact<false>(map, start, goal, options, lookup, started, reach_ready);
+}
+
+void Planner::prepare_goal(const RiskMap& map, int goal, const SearchOptions& options, bool floor_with_bfs) {
+  impl_->prepare(map);
+  if (options.prune) impl_->compute_reach(map, goal, options);
+  if (floor_with_bfs) bfs_distance_to_goal(map, goal, impl_->neighbours, impl_->workspace, impl_->floor);
+  impl_->prepared = {&map, goal, options.prune, options.min_safety, floor_with_bfs};
 }
 
 ProvenResult prove_optimal(Planner& planner, const RiskMap& map, int start, int goal, const SearchOptions& options,

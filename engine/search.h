@@ -99,6 +99,14 @@ class Planner {
   SearchResult plan(const RiskMap& map, int start, int goal, const SearchOptions& options,
                     const HeuristicTable& table);
 
+  // The goal's share of a table search, done ahead: the pruning pass (options.prune) and the hop
+  // floor (floor_with_bfs). The next plan(map, start, goal, options, table) with this map object,
+  // goal, prune and min_safety uses them instead of recomputing; any other plan call drops them.
+  // A single query runs this while the GPU infers its table, so the CPU work hides behind the
+  // forward pass. The map must not change in between. Its time is the caller's to count: that
+  // plan's heuristic_us leaves it out.
+  void prepare_goal(const RiskMap& map, int goal, const SearchOptions& options, bool floor_with_bfs);
+
  private:
   struct Impl;
   Impl* impl_;

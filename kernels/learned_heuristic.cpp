@@ -3,6 +3,7 @@
 
 #include <algorithm>
 #include <cstdio>
+#include <stdexcept>
 #include <thread>
 
 #include "engine/errors.h"
@@ -26,6 +27,14 @@ class CpuBackend final : public InferenceBackend {
                float* out) override {
     model_.forward(risk, start, goal, batch, out, threads_);
   }
+  void begin_forward_one(const float* risk, int start, int goal) override {
+    pending_risk_.assign(risk, risk + weights_->config.tokens());
+    pending_start_ = start;
+    pending_goal_ = goal;
+  }
+  void finish_forward_one(float* out) override {
+    model_.forward(pending_risk_.data(), &pending_start_, &pending_goal_, 1, out, threads_);
+  }
   const char* device() const override { return "cpu"; }
   std::string description() const override {
     return "cpu (Eigen, " + std::to_string(threads_) + (threads_ == 1 ? " thread)" : " threads)");
@@ -35,6 +44,8 @@ class CpuBackend final : public InferenceBackend {
   std::shared_ptr<const TransformerWeights> weights_;  // owned here: model_ refers to it
   CpuTransformer model_;
   int threads_;
+  std::vector<float> pending_risk_;  // the query begin_forward_one was given
+  int pending_start_ = 0, pending_goal_ = 0;
 };
 
 std::string model_name(const TransformerWeights& weights) {
@@ -112,6 +123,41 @@ HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& con
   return table;
 }
 
+void LearnedHeuristic::check_query(const RiskMap& map, int start, int goal, std::size_t index) const {
+  const auto& config = weights_->config;
+  const int T = config.tokens();
+  if (map.rows != config.rows || map.cols != config.cols)
+    throw InputError("learned heuristic: the map of query " + std::to_string(index) + " is " +
+                     std::to_string(map.rows) + " x " + std::to_string(map.cols) + " but " +
+                     model_name(*weights_) + " was trained for " + std::to_string(config.rows) +
+                     " x " + std::to_string(config.cols) + " maps: use weights trained on this map size");
+  if (int(map.risk.size()) != T)
+    throw InputError("learned heuristic: the map of query " + std::to_string(index) + " holds " +
+                     std::to_string(map.risk.size()) + " values for " + std::to_string(T) + " cells");
+  for (const int cell : {start, goal})
+    if (cell < 0 || cell >= T)
+      throw InputError("learned heuristic: query " + std::to_string(index) + " names cell " +
+                       std::to_string(cell) + ", outside the " + std::to_string(config.rows) + " x " +
+                       std::to_string(config.cols) + " grid");
+}
+
+void LearnedHeuristic::begin_table(const RiskMap& map, int start, int goal) {
+  if (single_in_flight_) throw std::logic_error("LearnedHeuristic::begin_table: a query is already in flight");
+  check_query(map, start, goal, 0);
+  single_risk_.resize(map.risk.size());
+  std::transform(map.risk.begin(), map.risk.end(), single_risk_.begin(), [](double r) { return float(r); });
+  backend_->begin_forward_one(single_risk_.data(), start, goal);
+  single_in_flight_ = true;
+}
+
+HeuristicTable LearnedHeuristic::finish_table() {
+  if (!single_in_flight_) throw std::logic_error("LearnedHeuristic::finish_table: no query in flight");
+  single_in_flight_ = false;
+  single_outputs_.resize(static_cast<std::size_t>(weights_->config.tokens()));
+  backend_->finish_forward_one(single_outputs_.data());
+  return table_from_outputs(weights_->config, single_outputs_.data(), table_offset_, table_floor_);
+}
+
 HeuristicTable LearnedHeuristic::table(const RiskMap& map, int start, int goal) {
   const RiskMap* maps[] = {&map};
   return std::move(tables(maps, std::span<const int>(&start, 1), std::span<const int>(&goal, 1))[0]);
@@ -126,23 +172,7 @@ std::vector<HeuristicTable> LearnedHeuristic::tables(std::span<const RiskMap* co
                      std::to_string(starts.size()) + " starts and " + std::to_string(goals.size()) +
                      " goals: give one map, start and goal per query");
   const int T = config.tokens();
-  for (std::size_t i = 0; i < maps.size(); ++i) {
-    const RiskMap& map = *maps[i];
-    if (map.rows != config.rows || map.cols != config.cols)
-      throw InputError("learned heuristic: the map of query " + std::to_string(i) + " is " +
-                       std::to_string(map.rows) + " x " + std::to_string(map.cols) + " but " +
-                       model_name(*weights_) + " was trained for " + std::to_string(config.rows) +
-                       " x " + std::to_string(config.cols) +
-                       " maps: use weights trained on this map size");
-    if (int(map.risk.size()) != T)
-      throw InputError("learned heuristic: the map of query " + std::to_string(i) + " holds " +
-                       std::to_string(map.risk.size()) + " values for " + std::to_string(T) + " cells");
-    for (const int cell : {starts[i], goals[i]})
-      if (cell < 0 || cell >= T)
-        throw InputError("learned heuristic: query " + std::to_string(i) + " names cell " +
-                         std::to_string(cell) + ", outside the " + std::to_string(config.rows) +
-                         " x " + std::to_string(config.cols) + " grid");
-  }
+  for (std::size_t i = 0; i < maps.size(); ++i) check_query(*maps[i], starts[i], goals[i], i);
 
   std::vector<HeuristicTable> result;
   result.reserve(maps.size());

@@ -23,6 +23,13 @@ class InferenceBackend {
   virtual void forward(const float* risk, const int* start, const int* goal, int batch,
                        float* out) = 0;
 
+  // One query in two halves, so that the caller can work while it runs: begin_forward_one starts
+  // it (risk: T floats, copied before it returns), finish_forward_one waits for it and writes out
+  // (T floats). One query in flight per object. The CPU backend does the work in finish (nothing
+  // overlaps); the CUDA one launches in begin and synchronises in finish.
+  virtual void begin_forward_one(const float* risk, int start, int goal) = 0;
+  virtual void finish_forward_one(float* out) = 0;
+
   // "cpu" or "cuda": where the work runs.
   virtual const char* device() const = 0;
   // One line for logs, e.g. "cpu (Eigen, 2 threads)" or "cuda (NVIDIA H100 80GB HBM3)".
@@ -79,6 +86,12 @@ class LearnedHeuristic {
   // weights file) or start/goal lie off the grid.
   HeuristicTable table(const RiskMap& map, int start, int goal);
 
+  // table() in two halves (InferenceBackend::begin_forward_one): the caller works between them,
+  // e.g. the search's goal-side passes (Planner::prepare_goal) while the GPU infers. begin checks
+  // the query as table() does; finish returns its table. One query in flight at a time.
+  void begin_table(const RiskMap& map, int start, int goal);
+  HeuristicTable finish_table();
+
   // Query i is (*maps[i], starts[i], goals[i]); the three spans have one length. Runs in batches.
   // Concurrent calls are safe exactly when the backend's forward is (the CPU one's is).
   std::vector<HeuristicTable> tables(std::span<const RiskMap* const> maps,
@@ -95,6 +108,11 @@ class LearnedHeuristic {
   std::unique_ptr<InferenceBackend> backend_;
   float table_offset_ = 0.0f;
   TableFloor table_floor_ = TableFloor::none;
+  // Throws InputError when the query does not fit the model (index names it in the message).
+  void check_query(const RiskMap& map, int start, int goal, std::size_t index) const;
+
+  std::vector<float> single_risk_, single_outputs_;  // begin_table / finish_table staging
+  bool single_in_flight_ = false;
 };
 
 }  // namespace riskstar

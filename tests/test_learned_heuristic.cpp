@@ -3,6 +3,9 @@
 // rejected with a clear message.
 #include <cmath>
 #include <memory>
+#include <random>
+#include <stdexcept>
+#include <utility>
 #include <string>
 #include <vector>
 
@@ -129,6 +132,29 @@ TEST(LearnedHeuristic, BatchEqualsSingleQueries) {
   EXPECT_NE(tables[0].values, tables[2].values);
 }
 
+TEST(LearnedHeuristic, BeginAndFinishGiveTheTableOfOneCall) {
+  const auto weights = random_model(16, 16);
+  LearnedHeuristic heuristic(weights, "cpu", 1);
+  heuristic.set_table_floor(TableFloor::bfs);
+  const RiskMap& map = wind_maps().at(5);
+  for (const auto& [start, goal] : {std::pair{17, 200}, std::pair{255, 0}}) {
+    const auto whole = heuristic.table(map, start, goal);
+    heuristic.begin_table(map, start, goal);
+    const auto halves = heuristic.finish_table();
+    EXPECT_EQ(halves.values, whole.values);
+    EXPECT_EQ(halves.unreachable, whole.unreachable);
+    EXPECT_TRUE(halves.floor_with_bfs);
+  }
+  // One query in flight at a time, and a bad query is refused before anything starts.
+  EXPECT_THROW(heuristic.finish_table(), std::logic_error);
+  heuristic.begin_table(map, 1, 2);
+  EXPECT_THROW(heuristic.begin_table(map, 1, 2), std::logic_error);
+  heuristic.finish_table();
+  EXPECT_NE(error_of([&] { heuristic.begin_table(map, 0, 256); }).find("outside the 16 x 16 grid"),
+            std::string::npos);
+  EXPECT_THROW(heuristic.finish_table(), std::logic_error);
+}
+
 TEST(LearnedHeuristic, RejectsAMapOfAnotherSizeAndCellsOffTheGrid) {
   LearnedHeuristic heuristic(random_model(4, 5), "cpu", 1);
   const auto map = map_with(8, 8, 0.0);
@@ -208,6 +234,54 @@ TEST(LearnedHeuristic, PlannerFindsTheOptimalPathWithAManhattanTableFromTheModel
   LearnedHeuristic capped(constant_model(std::vector<float>(map.cells(), 40.0f)), "cpu", 1);
   const auto blocked = planner.plan(map, start, goal, options, capped.table(map, start, goal));
   EXPECT_FALSE(blocked.found());
+}
+
+// Planner::prepare_goal (the goal passes run while the GPU infers) must not change any answer:
+// the same paths and expansions with it as without, for pruning and the hop floor on and off,
+// and a preparation for another goal or threshold must be ignored, not used.
+TEST(LearnedHeuristic, PreparedGoalPassesGiveTheSameSearch) {
+  const std::vector<RiskMap>& maps = wind_maps();
+  CaseFilter filter;
+  filter.min_safety = 0.8;
+  std::mt19937 noise_source(7);
+  std::normal_distribution<float> noise(0.0f, 0.6f);
+  Planner planner;
+  int compared = 0;
+  for (int m = 0; m < 6; ++m) {
+    std::vector<Case> cases = select_cases(maps[m], m, filter);
+    sample_cases(cases, 4, 30 + m);
+    for (const Case& c : cases) {
+      HeuristicTable table = oracle_table(maps[m], c.start, c.goal, filter.min_safety);
+      for (float& v : table.values) v += noise(noise_source);  // an inexact, learned-like table
+      for (const bool prune : {false, true}) {
+        for (const bool floor : {false, true}) {
+          table.floor_with_bfs = floor;
+          SearchOptions options;
+          options.min_safety = filter.min_safety;
+          options.prune = prune;
+          const SearchResult plain = planner.plan(maps[m], c.start, c.goal, options, table);
+          planner.prepare_goal(maps[m], c.goal, options, floor);
+          const SearchResult prepared = planner.plan(maps[m], c.start, c.goal, options, table);
+          // Prepared for the start cell as goal (another query's passes): ignored.
+          planner.prepare_goal(maps[m], c.start, options, floor);
+          const SearchResult other_goal = planner.plan(maps[m], c.start, c.goal, options, table);
+          // Prepared at another threshold: ignored when pruning.
+          SearchOptions looser = options;
+          looser.min_safety = 0.3;
+          planner.prepare_goal(maps[m], c.goal, looser, floor);
+          const SearchResult other_eps = planner.plan(maps[m], c.start, c.goal, options, table);
+          for (const SearchResult* r : {&prepared, &other_goal, &other_eps}) {
+            ASSERT_EQ(r->status, plain.status);
+            EXPECT_EQ(r->path, plain.path);
+            EXPECT_EQ(r->expanded, plain.expanded);
+            EXPECT_EQ(r->generated, plain.generated);
+          }
+          ++compared;
+        }
+      }
+    }
+  }
+  EXPECT_EQ(compared, 6 * 4 * 4);
 }
 
 // The shipped wind model on 40 seeded qualifying cases of the clean wind test split (CPU, float32):

@@ -49,12 +49,15 @@ void run_plan(const PlanArgs& args) {
   for (int round = 0; round < args.repeat; ++round) {
     const auto began = std::chrono::steady_clock::now();
     if (model) {
+      // The goal's pruning pass and hop floor run on the CPU while the GPU infers the table.
       const auto inference_began = std::chrono::steady_clock::now();
-      const HeuristicTable table = model->table(map, start, goal);
+      model->begin_table(map, start, goal);
+      planner.prepare_goal(map, goal, options, model->table_floor() == TableFloor::bfs);
+      const HeuristicTable table = model->finish_table();
       const double inference_us =
           std::chrono::duration<double, std::micro>(std::chrono::steady_clock::now() - inference_began).count();
       result = planner.plan(map, start, goal, options, table);
-      result.heuristic_us += inference_us;
+      result.heuristic_us += inference_us;  // the goal passes ran inside it
       if (args.flags.prove) {
         ProvenResult proven = prove_optimal(planner, map, start, goal, options, result);
         proven_as_found = proven.candidate_optimal;

@@ -43,6 +43,8 @@ class CudaTransformer::Engine {
                        float* out) = 0;
   virtual void forward_device(const float* risk, const int* start, const int* goal, int batch,
                               float* out) = 0;
+  virtual void begin_single_query(const float* risk, int start, int goal) = 0;
+  virtual void finish_single_query(float* out) = 0;
   virtual cudaStream_t stream() const = 0;
   virtual std::size_t weight_bytes() const = 0;
   virtual const TransformerConfig& config() const = 0;
@@ -253,18 +255,28 @@ class EngineImpl final : public CudaTransformer::Engine {
     }
   }
 
+  // The single-query graph: inputs through pinned staging, H2D, forward, D2H, replayed.
+  void begin_single_query(const float* risk, int start, int goal) override {
+    const int T = config_.tokens();
+    if (graph_exec_ == nullptr) capture_single_query_graph();
+    float* staging = single_staging_in_.get();
+    std::memcpy(staging, risk, sizeof(float) * T);
+    std::memcpy(staging + T, &start, sizeof(int));
+    std::memcpy(staging + T + 1, &goal, sizeof(int));
+    CUDA_CHECK(cudaGraphLaunch(graph_exec_, stream_));
+  }
+
+  void finish_single_query(float* out) override {
+    CUDA_CHECK(cudaStreamSynchronize(stream_));
+    std::memcpy(out, single_staging_out_.get(), sizeof(float) * config_.tokens());
+  }
+
   void forward(const float* risk, const int* start, const int* goal, int batch,
                float* out) override {
     const int T = config_.tokens();
     if (batch == 1) {
-      if (graph_exec_ == nullptr) capture_single_query_graph();
-      float* staging = single_staging_in_.get();
-      std::memcpy(staging, risk, sizeof(float) * T);
-      std::memcpy(staging + T, start, sizeof(int));
-      std::memcpy(staging + T + 1, goal, sizeof(int));
-      CUDA_CHECK(cudaGraphLaunch(graph_exec_, stream_));
-      CUDA_CHECK(cudaStreamSynchronize(stream_));
-      std::memcpy(out, single_staging_out_.get(), sizeof(float) * T);
+      begin_single_query(risk, *start, *goal);
+      finish_single_query(out);
       return;
     }
     for (int first = 0; first < batch; first += chunk_) {
@@ -665,6 +677,12 @@ void CudaTransformer::forward(const float* risk, const int* start, const int* go
   engine_->forward(risk, start, goal, batch, out);
 }
 
+void CudaTransformer::begin_single_query(const float* risk, int start, int goal) {
+  engine_->begin_single_query(risk, start, goal);
+}
+
+void CudaTransformer::finish_single_query(float* out) { engine_->finish_single_query(out); }
+
 void CudaTransformer::forward_device(const float* risk, const int* start, const int* goal,
                                      int batch, float* out) {
   if (batch <= 0) return;
@@ -714,6 +732,10 @@ class CudaBackend final : public InferenceBackend {
                float* out) override {
     model_.forward(risk, start, goal, batch, out);
   }
+  void begin_forward_one(const float* risk, int start, int goal) override {
+    model_.begin_single_query(risk, start, goal);
+  }
+  void finish_forward_one(float* out) override { model_.finish_single_query(out); }
   const char* device() const override { return "cuda"; }
   std::string description() const override {
     return "cuda (" + CudaTransformer::device_name() + ", " +

@@ -35,6 +35,13 @@ class CudaTransformer {
   // the captured graph (H2D, forward, D2H); larger batches run chunk by chunk. Blocks until done.
   void forward(const float* risk, const int* start, const int* goal, int batch, float* out);
 
+  // forward() of one query in two halves: begin copies the inputs (T risk values) to pinned
+  // staging and launches the graph; finish waits and copies the T outputs to out. The host is
+  // free in between (the search's CPU work overlaps the forward pass). One query in flight, and
+  // no other call on this object until finish.
+  void begin_single_query(const float* risk, int start, int goal);
+  void finish_single_query(float* out);
+
   // The same on device pointers, enqueued on stream() without synchronising (benchmarks, and
   // callers that keep their queries on the GPU). Any batch >= 1.
   void forward_device(const float* risk, const int* start, const int* goal, int batch, float* out);
