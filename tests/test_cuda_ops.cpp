@@ -307,28 +307,49 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
   struct Shape {
     int batch, tokens, channels, heads;
   };
-  // Head widths 32 (compact), 144 (paper), 20 (not a multiple of 8: scalar loads), 64; token
-  // counts 256 (16 x 16), 35 (5 x 7: partial tiles), 100.
-  for (Shape s : {Shape{2, 256, 128, 4}, Shape{1, 256, 864, 6}, Shape{3, 35, 96, 3},
-                  Shape{2, 35, 40, 2}, Shape{2, 100, 128, 2}}) {
-    const std::size_t n = std::size_t(s.batch) * s.tokens * 3 * s.channels;
-    const auto qkv = operand<T>(uniform(n, -2.0f, 2.0f));
-    std::vector<float> ref(std::size_t(s.batch) * s.tokens * s.channels);
-    cpu_ops::attention(qkv.data(), s.batch, s.tokens, s.channels, s.heads, ref.data());
-    auto d_qkv = to_device<T>(qkv);
-    DeviceBuffer<T> out(ref.size());
-    std::vector<float> first;
-    for (int repeat = 0; repeat < 2; ++repeat) {
-      poison(out);
-      cuda::launch_attention<T>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads, out.get(),
-                                nullptr);
-      const auto got = to_host(out);
-      EXPECT_LT(relative_error(got, ref), tolerance<T>())
-          << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H " << s.heads;
-      if (repeat == 0) first = got;
-      else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+  // Head widths 32 (compact), 64, 144 (paper), 256 and 20 (not a multiple of 8: scalar loads);
+  // token counts 256 (16 x 16), 35 (5 x 7), 100, 130, 200, 300 (partial last tiles), 1024. The
+  // kernel each bf16 shape takes on a 132-multiprocessor H100 with the split kernel on
+  // (launch_bf16_width's rule; every shape also runs with it off):
+  const Shape shapes[] = {
+      // split-key kernel, 4 warps each with one 64-key tile
+      {1, 256, 256, 8}, {1, 256, 128, 4}, {2, 256, 128, 4}, {1, 256, 512, 8}, {1, 256, 864, 6},
+      // split 2, one slot per warp: each warp's 2 tiles go through it in turn (4 tiles of head
+      // width 256 do not fit in 227 KB; at batch 2, head 144, a wider split would need 2 waves)
+      {1, 256, 512, 2}, {2, 256, 864, 6},
+      // split with partial shares: 100 keys over 2 warps (36 keys in the second), 130 over 4
+      // (warp 3 has none, the last tile 2 keys), 200 over 4 (8 keys), 300 over 8 (warps 5-7
+      // have none)
+      {1, 100, 128, 2}, {2, 100, 128, 2}, {1, 130, 256, 8}, {1, 200, 864, 6}, {1, 300, 64, 2},
+      // split 8 with two slots per warp, tiles in flight while the first is used
+      {1, 1024, 64, 2},
+      // shared-tile kernel: one tile (nothing to split), scalar loads, and 384 four-warp blocks
+      {1, 35, 96, 3}, {3, 35, 96, 3}, {2, 35, 40, 2}, {2, 100, 40, 2}, {12, 200, 256, 8}};
+  const bool split_setting = cuda::split_attention_enabled();
+  for (const bool split : {true, false}) {
+    for (Shape s : shapes) {
+      cuda::set_split_attention(split);
+      const std::size_t n = std::size_t(s.batch) * s.tokens * 3 * s.channels;
+      const auto qkv = operand<T>(uniform(n, -2.0f, 2.0f));
+      std::vector<float> ref(std::size_t(s.batch) * s.tokens * s.channels);
+      cpu_ops::attention(qkv.data(), s.batch, s.tokens, s.channels, s.heads, ref.data());
+      auto d_qkv = to_device<T>(qkv);
+      DeviceBuffer<T> out(ref.size());
+      std::vector<float> first;
+      for (int repeat = 0; repeat < 2; ++repeat) {
+        poison(out);
+        cuda::launch_attention<T>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads, out.get(),
+                                  nullptr);
+        const auto got = to_host(out);
+        EXPECT_LT(relative_error(got, ref), tolerance<T>())
+            << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H " << s.heads
+            << (split ? " (split kernel on)" : " (split kernel off)");
+        if (repeat == 0) first = got;
+        else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+      }
     }
   }
+  cuda::set_split_attention(split_setting);
 }
 
 // ---- residual + LayerNorm ----------------------------------------------------------------

@@ -1,11 +1,16 @@
-// Attention kernels (see attention.cuh). Both walk the keys in tiles staged in shared memory and
-// keep each query row's running max, running sum and output accumulator in registers.
+// Attention kernels (see attention.cuh). Each walks the keys in tiles staged in shared memory and
+// keeps each query row's running max, running sum and output accumulator in registers; for small
+// grids the bf16 split-key variant gives each warp a share of the keys and merges the shares.
 #include "kernels/cuda/attention.cuh"
 
 #include <cuda_bf16.h>
 
+#include <algorithm>
+#include <array>
 #include <cmath>
+#include <cstddef>
 #include <cstdint>
+#include <cstdlib>
 #include <stdexcept>
 #include <string>
 
@@ -37,6 +42,159 @@ __device__ __forceinline__ void cp_async_16(void* shared, const void* global, bo
   const int bytes = valid ? 16 : 0;  // 0: the 16 bytes are zero-filled, nothing is read
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(address), "l"(global),
                "r"(bytes));
+}
+
+__device__ __forceinline__ void cp_async_commit() { asm volatile("cp.async.commit_group;\n" ::); }
+
+// Waits until at most `pending` of this thread's most recent cp.async groups are still in flight
+// (wait_group takes only a constant: larger counts wait for more, which is never wrong).
+__device__ __forceinline__ void cp_async_wait_pending(int pending) {
+  switch (pending) {
+    case 0: asm volatile("cp.async.wait_group 0;\n" ::); break;
+    case 1: asm volatile("cp.async.wait_group 1;\n" ::); break;
+    case 2: asm volatile("cp.async.wait_group 2;\n" ::); break;
+    case 3: asm volatile("cp.async.wait_group 3;\n" ::); break;
+    case 4: asm volatile("cp.async.wait_group 4;\n" ::); break;
+    case 5: asm volatile("cp.async.wait_group 5;\n" ::); break;
+    case 6: asm volatile("cp.async.wait_group 6;\n" ::); break;
+    default: asm volatile("cp.async.wait_group 7;\n" ::); break;
+  }
+}
+
+// Row stride of a staged K or V tile: + 16 bytes makes fragment and ldmatrix reads conflict-free.
+template <int DP>
+constexpr int kTileStride = DP + 8;
+
+// Bytes of one staged 64-key tile of K and V.
+template <int DP>
+constexpr std::size_t kKeyValueTileBytes = sizeof(bf16) * 2 * kKeyTile * kTileStride<DP>;
+
+// Threads `thread` of `threads` copy keys tile0 .. tile0 + 63 of K and V (16-byte cp.async; keys
+// past `tokens` and dims past head_dim are zero-filled). The caller commits the group.
+// attention_bf16_kernel keeps its own copy of this loop and of attend_key_tile's body: calling
+// them there moves ptxas's schedule and register counts (e.g. 91 -> 95 registers at DP 32, one
+// warp), and that kernel's timings are the measured baseline.
+template <int DP>
+__device__ __forceinline__ void stage_key_value_tile(bf16* key_tile, bf16* value_tile,
+                                                     const bf16* base, int tile0, int tokens,
+                                                     long row_stride, int key_offset,
+                                                     int value_offset, int head_dim, int thread,
+                                                     int threads) {
+  constexpr int kStride = kTileStride<DP>;
+  for (int idx = thread; idx < kKeyTile * (DP / 8); idx += threads) {
+    const int key = idx / (DP / 8);
+    const int dim0 = (idx - key * (DP / 8)) * 8;
+    const bool valid = tile0 + key < tokens && dim0 < head_dim;
+    const bf16* row = base + (valid ? (tile0 + key) * row_stride : 0);
+    cp_async_16(key_tile + key * kStride + dim0, row + (valid ? key_offset + dim0 : 0), valid);
+    cp_async_16(value_tile + key * kStride + dim0, row + (valid ? value_offset + dim0 : 0), valid);
+  }
+}
+
+// The A fragments of query rows row0 .. row0 + 15 (rows past `tokens` and dims past head_dim are
+// zero).
+template <int DP>
+__device__ __forceinline__ void load_query_fragments(uint32_t (&query)[DP / 16][4],
+                                                     const bf16* base, int row0, int tokens,
+                                                     long row_stride, int query_offset,
+                                                     int head_dim, int g, int q) {
+#pragma unroll
+  for (int kk = 0; kk < DP / 16; ++kk) {
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const int row = row0 + g + (i & 1) * 8;
+      const int dim = kk * 16 + 2 * q + (i >> 1) * 8;
+      float low = 0.0f, high = 0.0f;
+      if (row < tokens) {
+        const bf16* p = base + row * row_stride + query_offset;
+        if (dim < head_dim) low = __bfloat162float(p[dim]);
+        if (dim + 1 < head_dim) high = __bfloat162float(p[dim + 1]);
+      }
+      query[kk][i] = pack_bf16(low, high);
+    }
+  }
+}
+
+// One staged 64-key tile (keys tile0 ..) for one warp's 16 query rows: scores on the tensor
+// cores, the online-softmax update of running max, running sum (this lane's share) and
+// accumulator, then acc += P V with P rounded to bf16.
+template <int DP>
+__device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16][4],
+                                                const bf16* key_tile, const bf16* value_tile,
+                                                int tile0, int tokens, float scale_log2, int lane,
+                                                float (&acc)[DP / 8][4], float (&running_max)[2],
+                                                float (&running_sum)[2]) {
+  constexpr int kStride = kTileStride<DP>;
+  const int g = lane >> 2;
+  const int q = lane & 3;
+  float score[kKeyTile / 8][4];
+#pragma unroll
+  for (int j = 0; j < kKeyTile / 8; ++j)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) score[j][e] = 0.0f;
+#pragma unroll
+  for (int kk = 0; kk < DP / 16; ++kk) {
+#pragma unroll
+    for (int j = 0; j < kKeyTile / 8; ++j) {
+      const bf16* k = key_tile + (j * 8 + g) * kStride + kk * 16 + 2 * q;
+      mma_16816(score[j], query[kk], load_pair(k), load_pair(k + 8));
+    }
+  }
+
+  float tile_max[2] = {running_max[0], running_max[1]};
+#pragma unroll
+  for (int j = 0; j < kKeyTile / 8; ++j) {
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+      const int key = tile0 + j * 8 + 2 * q + (e & 1);
+      score[j][e] = key < tokens ? score[j][e] * scale_log2 : -INFINITY;
+      tile_max[e >> 1] = fmaxf(tile_max[e >> 1], score[j][e]);
+    }
+  }
+  float rescale[2];
+#pragma unroll
+  for (int r = 0; r < 2; ++r) {
+    tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 1));
+    tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 2));
+    rescale[r] = exp2f(running_max[r] - tile_max[r]);  // 0 on the first tile
+    running_max[r] = tile_max[r];
+    running_sum[r] *= rescale[r];
+  }
+#pragma unroll
+  for (int j = 0; j < kKeyTile / 8; ++j) {
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+      score[j][e] = exp2f(score[j][e] - running_max[e >> 1]);
+      running_sum[e >> 1] += score[j][e];
+    }
+  }
+#pragma unroll
+  for (int n = 0; n < DP / 8; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[n][e] *= rescale[e >> 1];
+
+  // The score accumulators of two adjacent 8-key tiles are exactly the A fragment of P.
+#pragma unroll
+  for (int ks = 0; ks < kKeyTile / 16; ++ks) {
+    const uint32_t p[4] = {pack_bf16(score[2 * ks][0], score[2 * ks][1]),
+                           pack_bf16(score[2 * ks][2], score[2 * ks][3]),
+                           pack_bf16(score[2 * ks + 1][0], score[2 * ks + 1][1]),
+                           pack_bf16(score[2 * ks + 1][2], score[2 * ks + 1][3])};
+#pragma unroll
+    for (int n = 0; n < DP / 8; n += 2) {
+      // Lanes 0-15 address keys ks*16 + 0..15 at dims n*8, lanes 16-31 the same keys at
+      // (n+1)*8; .trans hands each lane its (keys 2q, 2q+1; dim g) pairs.
+      const bf16* v = value_tile + (ks * 16 + (lane & 15)) * kStride + (n + (lane >> 4)) * 8;
+      const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(v));
+      uint32_t b0, b1, b2, b3;
+      asm volatile(
+          "ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+          : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3)
+          : "r"(address));
+      mma_16816(acc[n], p, b0, b1);
+      mma_16816(acc[n + 1], p, b2, b3);
+    }
+  }
 }
 
 // One warp owns 16 query rows; the block's WARPS warps share each staged key tile, and the next
@@ -101,21 +259,7 @@ __global__ void __launch_bounds__(WARPS * 32)
   load_tile(0, 0);
 
   uint32_t query[DP / 16][4];
-#pragma unroll
-  for (int kk = 0; kk < DP / 16; ++kk) {
-#pragma unroll
-    for (int i = 0; i < 4; ++i) {
-      const int row = row0 + g + (i & 1) * 8;
-      const int dim = kk * 16 + 2 * q + (i >> 1) * 8;
-      float low = 0.0f, high = 0.0f;
-      if (row < tokens) {
-        const bf16* p = base + row * row_stride + query_offset;
-        if (dim < head_dim) low = __bfloat162float(p[dim]);
-        if (dim + 1 < head_dim) high = __bfloat162float(p[dim + 1]);
-      }
-      query[kk][i] = pack_bf16(low, high);
-    }
-  }
+  load_query_fragments<DP>(query, base, row0, tokens, row_stride, query_offset, head_dim, g, q);
 
   float acc[DP / 8][4];
 #pragma unroll
@@ -229,6 +373,171 @@ __global__ void __launch_bounds__(WARPS * 32)
   }
 }
 
+// The split kernel's merge area: each warp's 16 rows of weighted accumulators, [SPLIT][16][DP + 8]
+// floats (conflict-free float2 fragment writes), over the tile slots once every warp is done with
+// them; then, past both, each warp's 16 running maxima and 16 running sums.
+template <int DP>
+constexpr int kPartialStride = DP + 8;
+template <int DP, int SPLIT>
+constexpr std::size_t kSplitPartialBytes = sizeof(float) * SPLIT * 16 * kPartialStride<DP>;
+template <int SPLIT>
+constexpr std::size_t kSplitStatisticsBytes = sizeof(float) * SPLIT * 2 * 16;
+
+// Where the statistics start: past the tile slots (`stages` for each warp with tiles, warps
+// 0 .. min(SPLIT, tile_count) - 1) and past the accumulators that overlay them.
+template <int DP, int SPLIT>
+__host__ __device__ constexpr std::size_t split_statistics_offset(int tile_count, int stages) {
+  const std::size_t slots =
+      static_cast<std::size_t>(tile_count < SPLIT ? tile_count : SPLIT) * stages *
+      kKeyValueTileBytes<DP>;
+  return slots > kSplitPartialBytes<DP, SPLIT> ? slots : kSplitPartialBytes<DP, SPLIT>;
+}
+
+// Split-key variant for small grids (flash-decoding): the block's SPLIT warps all own the same 16
+// query rows, and warp w walks only its own contiguous share of the key tiles (the first
+// tile_count % SPLIT warps one tile more; warps past tile_count get none), so a row's serial
+// chain is ceil(tile_count / SPLIT) tiles instead of tile_count. Each warp stages its own tiles
+// in `stages` slots of its own (all of its tiles at once where they fit), issued before anything
+// else. The warps' (max, sum, accumulator) partials are merged through shared memory in warp
+// order, so repeated runs are bit-identical. Needs 16-byte loads (the launcher checks).
+template <int DP, int SPLIT>
+__global__ void __launch_bounds__(SPLIT * 32)
+    attention_bf16_split_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out, int tokens,
+                                int channels, int head_dim, float scale_log2, int stages) {
+  constexpr int kTileElements = kKeyTile * kTileStride<DP>;
+  extern __shared__ __align__(16) unsigned char shared_bytes[];
+
+  const int batch_index = blockIdx.z;
+  const int head = blockIdx.y;
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
+  const int g = lane >> 2;
+  const int q = lane & 3;
+  const long row_stride = 3L * channels;
+  const bf16* base = qkv + static_cast<long>(batch_index) * tokens * row_stride;
+  const int query_offset = head * head_dim;
+  const int key_offset = channels + head * head_dim;
+  const int value_offset = 2 * channels + head * head_dim;
+  const int row0 = blockIdx.x * 16;
+  const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
+  const int tiles_each = tile_count / SPLIT;
+  const int extra = tile_count - tiles_each * SPLIT;
+  const int my_tiles = tiles_each + (warp < extra ? 1 : 0);
+  const int first_tile = warp * tiles_each + min(warp, extra);
+  // Only warps with tiles have slots: warps 0 .. min(SPLIT, tile_count) - 1.
+  bf16* slots = reinterpret_cast<bf16*>(shared_bytes) + warp * stages * 2 * kTileElements;
+  wait_for_previous_kernel();  // qkv is the previous kernel's output
+  allow_next_kernel();
+
+  auto load_tile = [&](int slot, int tile) {
+    bf16* key_tile = slots + 2 * slot * kTileElements;
+    stage_key_value_tile<DP>(key_tile, key_tile + kTileElements, base, tile * kKeyTile, tokens,
+                             row_stride, key_offset, value_offset, head_dim, lane, 32);
+    cp_async_commit();
+  };
+  const int prefetched = min(my_tiles, stages);
+  for (int i = 0; i < prefetched; ++i) load_tile(i, first_tile + i);
+
+  uint32_t query[DP / 16][4];
+  load_query_fragments<DP>(query, base, row0, tokens, row_stride, query_offset, head_dim, g, q);
+
+  float acc[DP / 8][4];
+#pragma unroll
+  for (int n = 0; n < DP / 8; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
+  float running_max[2] = {-INFINITY, -INFINITY};  // stays -inf in a warp without tiles
+  float running_sum[2] = {0.0f, 0.0f};  // this lane's share; the quad adds up below
+
+  for (int i = 0; i < my_tiles; ++i) {
+    const int slot = i % stages;
+    // Tiles i + 1 .. min(my_tiles, i + stages) - 1 may still be in flight.
+    cp_async_wait_pending(min(my_tiles - 1 - i, stages - 1));
+    __syncwarp();  // every lane's copies of tile i are visible to the whole warp
+    const bf16* key_tile = slots + 2 * slot * kTileElements;
+    attend_key_tile<DP>(query, key_tile, key_tile + kTileElements, (first_tile + i) * kKeyTile,
+                        tokens, scale_log2, lane, acc, running_max, running_sum);
+    if (i + stages < my_tiles) {
+      __syncwarp();  // the whole warp is done with this slot before it is refilled
+      load_tile(slot, first_tile + i + stages);
+    }
+  }
+
+  // Statistics first (their own area), then every warp knows every share's max and sum.
+  float* partial_acc = reinterpret_cast<float*>(shared_bytes);  // [SPLIT][16][DP + 8]
+  float* partial_max = reinterpret_cast<float*>(
+      shared_bytes + split_statistics_offset<DP, SPLIT>(tile_count, stages));  // [SPLIT][16]
+  float* partial_sum = partial_max + SPLIT * 16;                               // [SPLIT][16]
+#pragma unroll
+  for (int r = 0; r < 2; ++r) {
+    running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 1);
+    running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 2);
+  }
+  if (q == 0) {
+    partial_max[warp * 16 + g] = running_max[0];
+    partial_max[warp * 16 + g + 8] = running_max[1];
+    partial_sum[warp * 16 + g] = running_sum[0];
+    partial_sum[warp * 16 + g + 8] = running_sum[1];
+  }
+  __syncthreads();  // and every warp is done with its tile slots: the accumulators overlay them
+
+  // This share's weight in each of its two rows, exp2(max - row max) / row sum, with the row sum
+  // added up in warp order. A warp without keys weighs 0 (exp2f(-inf - -inf) would be NaN).
+  float weight[2];
+#pragma unroll
+  for (int r = 0; r < 2; ++r) {
+    const int row = g + r * 8;
+    float row_max = -INFINITY;
+#pragma unroll
+    for (int w = 0; w < SPLIT; ++w) row_max = fmaxf(row_max, partial_max[w * 16 + row]);
+    float row_sum = 0.0f;
+#pragma unroll
+    for (int w = 0; w < SPLIT; ++w) {
+      const float share_max = partial_max[w * 16 + row];
+      if (share_max != -INFINITY) row_sum += exp2f(share_max - row_max) * partial_sum[w * 16 + row];
+    }
+    weight[r] = running_max[r] == -INFINITY
+                    ? 0.0f
+                    : exp2f(running_max[r] - row_max) * (1.0f / row_sum);
+  }
+  float* my_acc = partial_acc + warp * 16 * kPartialStride<DP>;
+#pragma unroll
+  for (int n = 0; n < DP / 8; ++n) {
+#pragma unroll
+    for (int r = 0; r < 2; ++r) {
+      *reinterpret_cast<float2*>(my_acc + (g + r * 8) * kPartialStride<DP> + n * 8 + 2 * q) =
+          make_float2(acc[n][2 * r] * weight[r], acc[n][2 * r + 1] * weight[r]);
+    }
+  }
+  __syncthreads();
+
+  // Output = the weighted shares added in warp order; consecutive threads take consecutive dim
+  // pairs of a row (head_dim is a multiple of 8 here), so the stores coalesce.
+  const int pairs_per_row = head_dim / 2;
+  for (int idx = threadIdx.x; idx < 16 * pairs_per_row; idx += SPLIT * 32) {
+    const int r = idx / pairs_per_row;
+    const int dim = 2 * (idx - r * pairs_per_row);
+    const int row = row0 + r;
+    if (row >= tokens) break;  // rows only grow with idx
+    float2 value = make_float2(0.0f, 0.0f);
+#pragma unroll
+    for (int w = 0; w < SPLIT; ++w) {
+      const float2 weighted = *reinterpret_cast<const float2*>(
+          partial_acc + (w * 16 + r) * kPartialStride<DP> + dim);
+      value.x += weighted.x;
+      value.y += weighted.y;
+    }
+    *reinterpret_cast<__nv_bfloat162*>(
+        out + (static_cast<long>(batch_index) * tokens + row) * channels + query_offset + dim) =
+        __floats2bfloat162_rn(value.x, value.y);
+  }
+}
+
+// Whether every K and V row segment of every head starts on 16 bytes (cp.async of 8 bf16).
+bool vector_loads_fit(const bf16* qkv, int channels, int head_dim) {
+  return channels % 8 == 0 && head_dim % 8 == 0 && reinterpret_cast<std::uintptr_t>(qkv) % 16 == 0;
+}
+
 template <int DP, int WARPS>
 void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, int heads,
                          bf16* out, cudaStream_t stream, bool overlap_previous) {
@@ -241,25 +550,132 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
     return true;
   }();
   (void)raised;
-  const bool vector_loads = channels % 8 == 0 && head_dim % 8 == 0 &&
-                            reinterpret_cast<std::uintptr_t>(qkv) % 16 == 0;
+  const bool vector_loads = vector_loads_fit(qkv, channels, head_dim);
   const dim3 grid((tokens + 16 * WARPS - 1) / (16 * WARPS), heads, batch);
   launch_kernel(kernel, grid, dim3(WARPS * 32), shared, stream, overlap_previous, qkv, out, tokens,
                 channels, head_dim, kLog2e / std::sqrt(static_cast<float>(head_dim)),
                 vector_loads);
 }
 
+bool& split_attention_setting() {
+  static bool enabled = [] {
+    const char* value = std::getenv("RISKSTAR_CUDA_SPLIT_ATTENTION");
+    return value != nullptr && std::string(value) == "1";
+  }();
+  return enabled;
+}
+
+// The device limits the launch rules need, read once.
+struct DeviceLimits {
+  int multiprocessors = 0;
+  int shared_per_block = 0;  // the opt-in maximum of dynamic shared memory per block
+};
+
+const DeviceLimits& device_limits() {
+  static const DeviceLimits limits = [] {
+    DeviceLimits found;
+    int device = 0;
+    CUDA_CHECK(cudaGetDevice(&device));
+    CUDA_CHECK(cudaDeviceGetAttribute(&found.multiprocessors, cudaDevAttrMultiProcessorCount,
+                                      device));
+    CUDA_CHECK(cudaDeviceGetAttribute(&found.shared_per_block,
+                                      cudaDevAttrMaxSharedMemoryPerBlockOptin, device));
+    return found;
+  }();
+  return limits;
+}
+
+constexpr int kMaxSplitStages = 8;  // cp_async_wait_pending counts up to 7 groups exactly
+
+// How the split kernel runs one shape: SPLIT warps per block, each with `stages` tile slots.
+struct SplitPlan {
+  int split = 0;  // 0: the split kernel does not fit or does not pay; use the shared-tile one
+  int stages = 0;
+  size_t shared = 0;
+};
+
+// Shared memory of a split block whose warps with tiles have `stages` slots each.
+template <int DP, int SPLIT>
+size_t split_shared_bytes(int tile_count, int stages) {
+  return split_statistics_offset<DP, SPLIT>(tile_count, stages) + kSplitStatisticsBytes<SPLIT>;
+}
+
+// Resident SPLIT-warp blocks per multiprocessor for every stage count (index: stages), from the
+// occupancy calculator, so registers and the per-block reservation count too. Raises each split
+// kernel's dynamic shared memory limit to the device's maximum on the way.
+template <int DP, int SPLIT>
+const std::array<int, kMaxSplitStages + 1>& split_blocks_per_sm(int tile_count) {
+  // Indexed by (busy warps, stages): busy = min(SPLIT, tile_count) takes values 1 .. SPLIT.
+  static const auto table = [] {
+    std::array<std::array<int, kMaxSplitStages + 1>, SPLIT + 1> found{};
+    auto kernel = attention_bf16_split_kernel<DP, SPLIT>;
+    const int limit = device_limits().shared_per_block;
+    CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, limit));
+    for (int busy = 1; busy <= SPLIT; ++busy) {
+      for (int stages = 1; stages <= kMaxSplitStages; ++stages) {
+        const size_t shared = split_shared_bytes<DP, SPLIT>(busy, stages);
+        if (shared > static_cast<size_t>(limit)) break;
+        CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&found[busy][stages], kernel,
+                                                                 SPLIT * 32, shared));
+      }
+    }
+    return found;
+  }();
+  return table[std::min(SPLIT, tile_count)];
+}
+
+// The most stages (up to one per tile of the warp) with which every block of the split grid is
+// resident at once; split = 0 where even one stage leaves blocks waiting for a second wave.
+template <int DP, int SPLIT>
+SplitPlan plan_split(long blocks, int tile_count) {
+  const int tiles_per_warp = (tile_count + SPLIT - 1) / SPLIT;
+  const auto& resident = split_blocks_per_sm<DP, SPLIT>(tile_count);
+  for (int stages = std::min(tiles_per_warp, kMaxSplitStages); stages >= 1; --stages) {
+    if (blocks <= static_cast<long>(resident[stages]) * device_limits().multiprocessors)
+      return {SPLIT, stages, split_shared_bytes<DP, SPLIT>(tile_count, stages)};
+  }
+  return {};
+}
+
+template <int DP, int SPLIT>
+void launch_bf16_split(const bf16* qkv, int batch, int tokens, int channels, int heads,
+                       bf16* out, cudaStream_t stream, bool overlap_previous,
+                       const SplitPlan& plan) {
+  const int head_dim = channels / heads;
+  const dim3 grid((tokens + 15) / 16, heads, batch);
+  launch_kernel(attention_bf16_split_kernel<DP, SPLIT>, grid, dim3(SPLIT * 32), plan.shared,
+                stream, overlap_previous, qkv, out, tokens, channels, head_dim,
+                kLog2e / std::sqrt(static_cast<float>(head_dim)), plan.stages);
+}
+
 template <int DP>
 void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int heads, bf16* out,
                        cudaStream_t stream, bool overlap_previous) {
-  static const int sms = [] {
-    int device = 0, count = 0;
-    CUDA_CHECK(cudaGetDevice(&device));
-    CUDA_CHECK(cudaDeviceGetAttribute(&count, cudaDevAttrMultiProcessorCount, device));
-    return count;
-  }();
-  // Small grids (a single query) fill more multiprocessors with one-warp blocks.
-  const long big_blocks = static_cast<long>((tokens + 63) / 64) * heads * batch;
+  const int sms = device_limits().multiprocessors;
+  const bool vector_loads = vector_loads_fit(qkv, channels, channels / heads);
+  const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
+  // Blocks of the shared-tile kernel with four warps (64 rows each).
+  const long big_blocks = static_cast<long>(tile_count) * heads * batch;
+  // Small grids (a single query): split each row group's keys among warps where there are keys
+  // to split and the split grid fits in one wave. SPLIT is the largest power of two up to 8 that
+  // leaves fewer than half of its warps without a tile, then the next ones down until one fits.
+  const bool aligned = vector_loads && reinterpret_cast<std::uintptr_t>(out) % 4 == 0;
+  if (big_blocks < 2L * sms && aligned && tile_count >= 2 && split_attention_enabled()) {
+    const long blocks = static_cast<long>((tokens + 15) / 16) * heads * batch;
+    SplitPlan plan;
+    if (tile_count > 4) plan = plan_split<DP, 8>(blocks, tile_count);
+    if (plan.split == 0 && tile_count > 2) plan = plan_split<DP, 4>(blocks, tile_count);
+    if (plan.split == 0) plan = plan_split<DP, 2>(blocks, tile_count);
+    const bool o = overlap_previous;
+    const int B = batch, T = tokens, C = channels, H = heads;
+    switch (plan.split) {
+      case 8: return launch_bf16_split<DP, 8>(qkv, B, T, C, H, out, stream, o, plan);
+      case 4: return launch_bf16_split<DP, 4>(qkv, B, T, C, H, out, stream, o, plan);
+      case 2: return launch_bf16_split<DP, 2>(qkv, B, T, C, H, out, stream, o, plan);
+      default: break;
+    }
+  }
+  // Otherwise small grids fill more multiprocessors with one-warp blocks.
   if (big_blocks < 2L * sms)
     launch_bf16_variant<DP, 1>(qkv, batch, tokens, channels, heads, out, stream, overlap_previous);
   else
@@ -404,6 +820,9 @@ void check_shape(int channels, int heads) {
 }
 
 }  // namespace
+
+void set_split_attention(bool enabled) { split_attention_setting() = enabled; }
+bool split_attention_enabled() { return split_attention_setting(); }
 
 template <>
 void launch_attention<float>(const float* qkv, int batch, int tokens, int channels, int heads,
