@@ -284,12 +284,13 @@ TEST(LearnedHeuristic, PreparedGoalPassesGiveTheSameSearch) {
   EXPECT_EQ(compared, 6 * 4 * 4);
 }
 
-// The shipped wind model on 40 seeded qualifying cases of the clean wind test split (CPU, float32):
-// its tables must stay close to the oracle it was trained on (the card: MAE 0.187 moves over 20,000
-// validation cases) and, searched with pruning, give optimal paths. Guards the file, the loader,
+// A shipped oracle-target wind model on 40 seeded qualifying cases of the clean wind test split (CPU,
+// float32): its tables must stay close to the oracle it was trained on (its card: MAE about 0.2
+// moves over 20,000 validation cases) and, searched with pruning, give optimal paths. Guards the file, the loader,
 // the CPU forward pass and the table rule (table_offset, table_floor) together, on real weights.
-TEST(LearnedHeuristic, ShippedWindModelIsCloseToTheOracleOnTestCases) {
-  const std::string weights = std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-256.safetensors";
+void expect_shipped_wind_model_close_to_the_oracle(const std::string& name) {
+  SCOPED_TRACE(name);
+  const std::string weights = std::string(RISKSTAR_SOURCE_DIR) + "/weights/" + name + ".safetensors";
   LearnedHeuristic heuristic(weights, "cpu", 1);
   EXPECT_NEAR(heuristic.table_offset(), 0.4f, 1e-6f);  // chosen on the validation split (its card)
   EXPECT_EQ(heuristic.table_floor(), TableFloor::bfs);
@@ -325,6 +326,14 @@ TEST(LearnedHeuristic, ShippedWindModelIsCloseToTheOracleOnTestCases) {
   }
   EXPECT_LT(abs_error / reachable, 0.4) << "mean |learned - oracle| over " << reachable << " reachable cells";
   EXPECT_GE(optimal, 38) << "of 40 learned paths optimal";
+}
+
+TEST(LearnedHeuristic, ShippedWindModelIsCloseToTheOracleOnTestCases) {
+  expect_shipped_wind_model_close_to_the_oracle("wind-256");  // compact-256 (MAE 0.187 on its card)
+}
+
+TEST(LearnedHeuristic, ShippedCompactWindModelIsCloseToTheOracleOnTestCases) {
+  expect_shipped_wind_model_close_to_the_oracle("wind-128");  // compact-128, the fused kernel's size (MAE 0.198)
 }
 
 }  // namespace

@@ -560,7 +560,7 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
 bool& split_attention_setting() {
   static bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_CUDA_SPLIT_ATTENTION");
-    return value != nullptr && std::string(value) == "1";
+    return value == nullptr || std::string(value) != "0";
   }();
   return enabled;
 }

@@ -15,9 +15,9 @@ void launch_attention(const Scalar* qkv, int batch, int tokens, int channels, in
                       Scalar* out, cudaStream_t stream, bool overlap_previous = false);
 
 // Small bf16 grids (a single query) on the split-key kernel (each warp a share of the keys,
-// merged in a fixed order) or on the one-warp kernel. Starts from RISKSTAR_CUDA_SPLIT_ATTENTION
-// (1 on, 0 off; unset: off until the split kernel has measured faster on a GPU). Process-wide; set
-// it before launching, not while kernels are being enqueued on other threads.
+// merged in a fixed order) or on the one-warp kernel. On unless RISKSTAR_CUDA_SPLIT_ATTENTION=0:
+// on an H100 it took paper bf16 batch 1 from 444 to 367 us end to end (bench/README.md, v6).
+// Process-wide; set it before launching, not while kernels are being enqueued on other threads.
 void set_split_attention(bool enabled);
 bool split_attention_enabled();
 
