@@ -329,7 +329,8 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
   if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
   const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
   int checked = 0;
-  for (const char* name : {"wind-compact.safetensors", "random-compact.safetensors"}) {
+  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors", "wind-compact.safetensors",
+                           "random-compact.safetensors"}) {
     const std::filesystem::path file = directory / name;
     if (!std::filesystem::exists(file)) continue;
     check_small_batch_path(load_transformer(file.string()), Path::fused, name, 17);
