@@ -99,17 +99,20 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // Which small-batch path a row measures (where the model takes it; others run per-op anyway):
 // per_op, the default (cuBLASLt + the LayerNorm kernels); row_gemm, the row path
 // (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL; off by default, slower in v5); fused,
-// the whole-model kernel (off by default).
-enum class Path { per_op, row_gemm, fused };
+// the whole-model kernel (off by default); fused_ffn, the per-op path with the FFN sublayer as
+// one kernel (kernels/cuda/fused_ffn.cuh) at every batch size.
+enum class Path { per_op, row_gemm, fused, fused_ffn };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row_gemm);
+  model.set_fused_ffn(path == Path::fused_ffn, 1);
 }
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
   state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
   state.counters["row_gemm"] = !model.fused_kernel_active() && model.row_gemm_active() && batch <= 8 ? 1 : 0;
+  state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
@@ -230,6 +233,15 @@ bool register_all() {
               ->Arg(1)
               ->Arg(8);
         }
+        benchmark::RegisterBenchmark(("device/" + tag + "/fused_ffn").c_str(), BM_DeviceBatch,
+                                     std::string(preset), precision, Path::fused_ffn)
+            ->UseManualTime()
+            ->Unit(benchmark::kMicrosecond)
+            ->MinTime(0.2)
+            ->Arg(8)
+            ->Arg(64)
+            ->Arg(512)
+            ->Arg(4096);
       }
       auto* device = benchmark::RegisterBenchmark(("device/" + tag).c_str(), BM_DeviceBatch,
                                                   std::string(preset), precision, Path::per_op);

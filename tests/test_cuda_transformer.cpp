@@ -220,19 +220,21 @@ TEST(CudaTransformer, BackendAgreesWithCpuBackend) {
   EXPECT_LT(relative_error(a, b), 2e-5);
 }
 
-// One of the small-batch bf16 paths (Path::fused, the whole-model kernel; Path::row, the row
-// GEMM with the LayerNorms fused and programmatic dependent launch) on device-resident inputs:
+// One of the bf16 paths beside cuBLASLt's per-op one (Path::fused, the whole-model kernel;
+// Path::row, the row GEMM with the LayerNorms fused and programmatic dependent launch;
+// Path::ffn, the fused FFN sublayer, here with its threshold at one query) on device-resident inputs:
 // the output poisoned with NaN bytes before every run, the 1e-2 bf16 bound against the Eigen model
 // on bf16-rounded weights, repeated runs bit-identical (no atomics, fixed reduction orders), the
 // host path (batch 1: the graph) identical to forward_device, the path still taken at the end (a
 // launch the device refused would fall back to the per-op path), and the cuBLASLt per-op path on
 // the same model within the bound.
-enum class Path { fused, row };
+enum class Path { fused, row, ffn };
 
 void check_small_batch_path(const TransformerWeights& weights, Path path, const std::string& label,
                             std::uint64_t seed) {
   const TransformerConfig& config = weights.config;
-  const std::string name = path == Path::fused ? "fused" : "row path";
+  const std::string name =
+      path == Path::fused ? "fused" : (path == Path::row ? "row path" : "fused FFN");
   std::string why;
   if (path == Path::fused && cuda::fused_rows_per_block(config, &why) == 0) {
     ADD_FAILURE() << label << ": fused kernel unavailable: " << why;
@@ -243,7 +245,9 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   CudaTransformer model(weights, CudaPrecision::bf16, 8);
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row);
+  model.set_fused_ffn(path == Path::ffn, 1);
   const auto active = [&] {
+    if (path == Path::ffn) return model.fused_ffn_applies(1);
     return path == Path::fused ? model.fused_kernel_active() : model.row_gemm_active();
   };
   ASSERT_TRUE(active()) << label << ": the " << name << " does not take this model";
@@ -281,6 +285,7 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   EXPECT_TRUE(active()) << label << ": the " << name << " was refused at launch";
   model.set_fused_kernel(false);
   model.set_row_gemm(false);
+  model.set_fused_ffn(false);
   EXPECT_FALSE(active());
   const Queries q = random_queries(config, 3, seed);
   std::vector<float> per_op(std::size_t(3) * T, NAN), ref(per_op.size());
@@ -397,6 +402,85 @@ TEST(CudaTransformer, RowGemmOnlyWhereSupported) {
   CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
   model.set_row_gemm(false);
   EXPECT_FALSE(model.row_gemm_active());
+}
+
+TEST(CudaTransformer, FusedFfnMatchesCpuOnRandomWeights) {
+  REQUIRE_GPU();
+  TransformerConfig deep = transformer_preset("compact-128");
+  deep.n_layers = 5;
+  const std::vector<Case> cases = {
+      {"compact-128", transformer_preset("compact-128")},
+      {"compact-256", transformer_preset("compact-256")},
+      {"compact-128-5-blocks", deep},
+      {"c128-h4-ff64-pre", make_config(16, 16, 128, 2, 4, 64, InputKind::cell, NormPlacement::pre)},
+      {"c256-h4-ff192-pre", make_config(16, 16, 256, 1, 4, 192, InputKind::cell, NormPlacement::pre)},
+      {"full-8x8-c128-pre", make_config(8, 8, 128, 2, 4, 256, InputKind::full, NormPlacement::pre)},
+  };
+  std::uint64_t seed = 701;
+  for (const Case& c : cases) {
+    const TransformerWeights weights = random_transformer(c.config, seed);
+    check_small_batch_path(weights, Path::ffn, c.name, seed * 11);
+    ++seed;
+  }
+}
+
+// The shipped compact models through the fused FFN at its default threshold (64 queries) and
+// above it in several chunks, against the Eigen model and against the per-op path.
+TEST(CudaTransformer, FusedFfnMatchesCpuOnShippedWeightsAtLargeBatch) {
+  REQUIRE_GPU();
+  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
+  int checked = 0;
+  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"}) {
+    const std::filesystem::path file = directory / name;
+    if (!std::filesystem::exists(file)) continue;
+    const TransformerWeights weights = load_transformer(file.string());
+    const TransformerWeights rounded = rounded_like_bf16_path(weights);
+    const CpuTransformer cpu(rounded);
+    const int T = weights.config.tokens(), batch = 150;
+    CudaTransformer model(weights, CudaPrecision::bf16, 64);
+    model.set_fused_ffn(true, 64);
+    ASSERT_TRUE(model.fused_ffn_applies(64)) << name;
+    EXPECT_FALSE(model.fused_ffn_applies(63)) << name;
+    const Queries q = random_queries(weights.config, batch, 31);
+    std::vector<float> ref(std::size_t(batch) * T), fused(ref.size(), NAN), per_op(ref.size(), NAN);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    // Chunks of 64, 64 and 22 queries: the last one below the threshold takes the per-op path.
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, fused.data());
+    model.set_fused_ffn(false);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, per_op.data());
+    EXPECT_LT(relative_error(fused, ref), 1e-2) << name;
+    EXPECT_LT(relative_error(fused, per_op), 1e-2) << name;
+    ++checked;
+  }
+  if (checked == 0) GTEST_SKIP() << "skipped: no shipped compact weights under " << directory;
+}
+
+TEST(CudaTransformer, FusedFfnOnlyWhereSupported) {
+  REQUIRE_GPU();
+  const auto applies_when_asked = [](const TransformerConfig& config, CudaPrecision precision) {
+    CudaTransformer model(random_transformer(config, 9), precision);
+    model.set_fused_ffn(true, 1);
+    return model.fused_ffn_applies(1);
+  };
+  const TransformerConfig compact = transformer_preset("compact-128");
+  EXPECT_TRUE(applies_when_asked(compact, CudaPrecision::bf16));
+  EXPECT_FALSE(applies_when_asked(compact, CudaPrecision::f32));
+  TransformerConfig post = compact;
+  post.norm = NormPlacement::post;
+  EXPECT_FALSE(applies_when_asked(post, CudaPrecision::bf16));
+  // 35 tokens (rows not a multiple of 16), d_model 64 and 512, d_ff 96.
+  EXPECT_FALSE(applies_when_asked(
+      make_config(5, 7, 128, 1, 4, 256, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
+  EXPECT_FALSE(applies_when_asked(
+      make_config(16, 16, 64, 1, 2, 256, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
+  EXPECT_FALSE(applies_when_asked(
+      make_config(16, 16, 512, 1, 8, 1024, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
+  EXPECT_FALSE(applies_when_asked(
+      make_config(16, 16, 128, 1, 4, 96, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
+  if (std::getenv("RISKSTAR_CUDA_FUSED_FFN") == nullptr) {
+    CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
+    EXPECT_FALSE(model.fused_ffn_applies(4096)) << "off by default";
+  }
 }
 
 // Unless RISKSTAR_CUDA_FUSED says otherwise, the fused kernel is the default for d_model 128 only

@@ -18,6 +18,7 @@
 #include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
+#include "kernels/cuda/fused_ffn.cuh"
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/l2_prefetch.cuh"
@@ -55,6 +56,8 @@ class CudaTransformer::Engine {
   virtual bool fused_kernel_active() const = 0;
   virtual void set_row_gemm(bool enabled) = 0;
   virtual bool row_gemm_active() const = 0;
+  virtual void set_fused_ffn(bool enabled, int min_batch) = 0;
+  virtual bool fused_ffn_applies(int batch) const = 0;
 };
 
 namespace {
@@ -184,6 +187,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       prepare_fused();
       prepare_row_gemm();
+      fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
+                             cuda::fused_ffn_supports(T, C, F);
     }
   }
 
@@ -245,6 +250,25 @@ class EngineImpl final : public CudaTransformer::Engine {
     graph_exec_ = nullptr;
   }
   bool row_gemm_active() const override { return row_gemm_enabled_ && row_gemm_supported_; }
+
+  // RISKSTAR_CUDA_FUSED_FFN=1 turns the fused FFN on (benchmarks' A/B runs without a rebuild),
+  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH=<queries> moves its threshold.
+  static bool fused_ffn_enabled_by_environment() {
+    const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
+    return value != nullptr && std::string(value) == "1";
+  }
+  static int fused_ffn_min_batch_from_environment() {
+    const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH");
+    return value != nullptr && std::atoi(value) > 0 ? std::atoi(value) : 64;
+  }
+  void set_fused_ffn(bool enabled, int min_batch) override {
+    fused_ffn_enabled_ = enabled;
+    fused_ffn_min_batch_ = std::max(1, min_batch);
+  }
+  bool fused_ffn_applies(int batch) const override {
+    return std::is_same_v<Scalar, __nv_bfloat16> && fused_ffn_enabled_ && fused_ffn_supported_ &&
+           batch >= fused_ffn_min_batch_;
+  }
 
   void forward_device(const float* risk, const int* start, const int* goal, int batch,
                       float* out) override {
@@ -482,6 +506,40 @@ class EngineImpl final : public CudaTransformer::Engine {
         pool_partial_.get(), pool_arrivals_.get(), out, overlap, stream_);
   }
 
+  // The pre-norm FFN sublayer of block i as one kernel (bf16 only): x += fc2(relu(fc1(LN2(x)))),
+  // then the next block's LN1 into normed_ or, after the last block, ln_f over x in place.
+  void run_fused_ffn(int i, int rows) {
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      const Layer& layer = layers_[i];
+      cuda::FusedFfnArgs args;
+      args.x = x_.get();
+      args.ln_weight = layer.ln2_weight.get();
+      args.ln_bias = layer.ln2_bias.get();
+      args.eps = config_.layer_norm_eps;
+      args.fc1_weight = layer.fc1_weight.get();
+      args.fc1_bias = layer.fc1_bias.get();
+      args.fc2_weight = layer.fc2_weight.get();
+      args.fc2_bias = layer.fc2_bias.get();
+      if (i + 1 < config_.n_layers) {
+        args.next = cuda::FfnNextNorm::bf16_normed;
+        args.next_weight = layers_[i + 1].ln1_weight.get();
+        args.next_bias = layers_[i + 1].ln1_bias.get();
+        args.next_normed = normed_.get();
+      } else {
+        args.next = cuda::FfnNextNorm::float32_in_place;
+        args.next_weight = final_norm_weight_.get();
+        args.next_bias = final_norm_bias_.get();
+      }
+      args.rows = rows;
+      args.channels = config_.d_model;
+      args.d_ff = config_.d_ff;
+      cuda::launch_fused_ffn(args, stream_);
+    } else {
+      (void)i;
+      (void)rows;
+    }
+  }
+
   // One chunk of `count` <= chunk_ queries, all on device: risk (n, T), start, goal -> out (n, T).
   void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
@@ -504,6 +562,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy.
     Scalar* x_copy = pre ? nullptr : normed_.get();
     const bool prefetch = l2_prefetch_ && count <= 8;
+    const bool fused_ffn = fused_ffn_applies(count);
     if (prefetch) prefetch_block(0);
     run_input_stage(risk, start, goal, count, x_copy);
 
@@ -526,6 +585,10 @@ class EngineImpl final : public CudaTransformer::Engine {
       gemm_.run(kScalar, cuda::ElementType::f32, attention_out_.get(), layer.proj_weight.get(),
                 layer.proj_bias.get(), x_.get(), rows, C, C, cuda::GemmEpilogue::bias, stream_,
                 true);
+      if (fused_ffn) {
+        run_fused_ffn(i, rows);  // LN2, the FFN, x += and the next norm: the rest of the block
+        continue;
+      }
       if (pre) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x_.get(), nullptr,
                                                 nullptr, layer.ln2_weight.get(),
@@ -618,6 +681,11 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool row_gemm_enabled_ = row_gemm_enabled_by_environment();
   bool row_gemm_supported_ = false;
   bool overlap_launches_ = false;
+  // The fused FFN sublayer for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
+  // d_model 128 or 256); off unless RISKSTAR_CUDA_FUSED_FFN=1 or set_fused_ffn(true).
+  bool fused_ffn_enabled_ = fused_ffn_enabled_by_environment();
+  int fused_ffn_min_batch_ = fused_ffn_min_batch_from_environment();
+  bool fused_ffn_supported_ = false;
   DeviceBuffer<float> pool_partial_;     // (8, T / 16, C) the fused ln_f + pool's block sums
   DeviceBuffer<unsigned> pool_arrivals_; // (8) blocks of each query done with them
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
@@ -670,6 +738,10 @@ void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
 void CudaTransformer::set_row_gemm(bool enabled) { engine_->set_row_gemm(enabled); }
 bool CudaTransformer::row_gemm_active() const { return engine_->row_gemm_active(); }
+void CudaTransformer::set_fused_ffn(bool enabled, int min_batch) {
+  engine_->set_fused_ffn(enabled, min_batch);
+}
+bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused_ffn_applies(batch); }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,
                               float* out) {

@@ -74,6 +74,15 @@ class CudaTransformer {
   void set_row_gemm(bool enabled);
   bool row_gemm_active() const;
 
+  // bf16 pre-norm models of d_model 128 or 256 (d_ff a multiple of 64) can run the FFN sublayer
+  // of chunks of at least min_batch queries as one kernel (kernels/cuda/fused_ffn.cuh: LN2, fc1,
+  // ReLU, fc2, the residual add and the next block's LN1 or ln_f), where the hidden activations
+  // never reach device memory. fused_ffn_applies(batch) says whether a pass of `batch` queries
+  // takes it. Off unless set_fused_ffn(true) (or RISKSTAR_CUDA_FUSED_FFN=1; min_batch from
+  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH, default 64, where its 128-row blocks fill ~a wave).
+  void set_fused_ffn(bool enabled, int min_batch = 64);
+  bool fused_ffn_applies(int batch) const;
+
   // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).
   std::size_t weight_bytes() const;
   // Matrix FLOPs of one query (the projections, the input matmul and attention's two products).
