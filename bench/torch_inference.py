@@ -109,6 +109,8 @@ def main():
     parser.add_argument("--presets", default="paper,compact-128,compact-256")
     parser.add_argument("--compile", default="paper:bf16:1,paper:bf16:512,compact-128:bf16:1,compact-128:bf16:4096",
                         help="preset:precision:batch triples to also run through torch.compile (each compiles once)")
+    parser.add_argument("--batches", default=",".join(map(str, BATCHES)), help="batch sizes to run")
+    parser.add_argument("--precisions", default="bf16,float32", help="bf16, float32 or both")
     parser.add_argument("--out", help="write the markdown table here too")
     args = parser.parse_args()
     if not torch.cuda.is_available():
@@ -145,9 +147,11 @@ def main():
             L * (2.0 * T * (4 * C * C + 2 * C * F) + 4.0 * T * T * C) + 2.0 * T * C
         params = sum(p.numel() for p in base.parameters())
         for precision, dtype in (("bf16", torch.bfloat16), ("float32", torch.float32)):
+            if precision not in args.precisions.split(","):
+                continue
             model = load_exported(path)[0].to("cuda", dtype).eval()
             weight_bytes = params * (2 if dtype == torch.bfloat16 else 4)
-            for batch in BATCHES:
+            for batch in [int(b) for b in args.batches.split(",")]:
                 if preset == "paper" and precision == "float32" and batch > 512:
                     continue
                 risk, start, goal = make_inputs(cfg, batch, dtype)

@@ -11,7 +11,8 @@
 #   EPS (from the file name: random 0.9, wind 0.8), TARGET (oracle or paper), CONFIG (compact-256),
 #   TRAIN_SECONDS (300), TRAIN_CASES (3000000), VAL_CASES (20000), BATCH (1024), LR (1e-3),
 #   EXTRA_TRAIN_ARGS (e.g. --reachable-only), WORK (/tmp/riskstar-gpu), WEIGHTS (weights),
-#   PYTHON (python3), THREADS (all cores), NOTE (one more line for the card's Run section)
+#   PYTHON (python3), THREADS (all cores), NOTE (one more line for the card's Run section),
+#   SHARED_GPU=1 (the card says the card was shared with another training run, not "trained alone")
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 RISKSTAR=${1:-${RISKSTAR_BINARY:-build/tools/riskstar}}
@@ -65,6 +66,7 @@ run=$WORK/runs/$NAME
 gpu_name=$("$PYTHON" -c 'import torch; print(torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu")')
 notes=(--note "dataset generation: $(( data_ms / 1000 )).$(( data_ms % 1000 / 100 )) s for the training set on $THREADS threads"
        --note "trained alone on one $gpu_name")
+[ "${SHARED_GPU:-0}" = 1 ] && notes[3]="trained on one $gpu_name, beside another training run on the same card"
 [ -n "${NOTE:-}" ] && notes+=(--note "$NOTE")
 "$PYTHON" tools/train/model_card.py --name "$NAME" --run "$run" --weights "$WEIGHTS/$NAME.safetensors" \
   --out "$WEIGHTS/$NAME.md" --eval "$NAME-val=$val_set" --eval-cases "$VAL_CASES" "${notes[@]}" \
