@@ -100,13 +100,15 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // per_op, the default (cuBLASLt + the LayerNorm kernels); row_gemm, the row path
 // (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL; off by default, slower in v5); fused,
 // the whole-model kernel (off by default); fused_ffn, the per-op path with the FFN sublayer as
-// one kernel (kernels/cuda/fused_ffn.cuh) at every batch size.
-enum class Path { per_op, row_gemm, fused, fused_ffn };
+// one kernel (kernels/cuda/fused_ffn.cuh) at every batch size; no_fused_ffn, the per-op path
+// without it (per_op takes it where it is the default: compact-128 from 64 queries on).
+enum class Path { per_op, row_gemm, fused, fused_ffn, no_fused_ffn };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row_gemm);
-  model.set_fused_ffn(path == Path::fused_ffn, 1);
+  if (path == Path::fused_ffn) model.set_fused_ffn(true, 1);
+  else model.set_fused_ffn(path == Path::per_op && CudaTransformer::fused_ffn_by_default(model.config()));
 }
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
@@ -239,6 +241,14 @@ bool register_all() {
             ->Unit(benchmark::kMicrosecond)
             ->MinTime(0.2)
             ->Arg(8)
+            ->Arg(64)
+            ->Arg(512)
+            ->Arg(4096);
+        benchmark::RegisterBenchmark(("device/" + tag + "/no_fused_ffn").c_str(), BM_DeviceBatch,
+                                     std::string(preset), precision, Path::no_fused_ffn)
+            ->UseManualTime()
+            ->Unit(benchmark::kMicrosecond)
+            ->MinTime(0.2)
             ->Arg(64)
             ->Arg(512)
             ->Arg(4096);

@@ -335,7 +335,7 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
   const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
   int checked = 0;
   for (const char* name : {"wind-128.safetensors", "wind-256.safetensors", "wind-compact.safetensors",
-                           "random-compact.safetensors"}) {
+                           "random-128.safetensors", "random-128-paperlabels.safetensors"}) {
     const std::filesystem::path file = directory / name;
     if (!std::filesystem::exists(file)) continue;
     check_small_batch_path(load_transformer(file.string()), Path::fused, name, 17);
@@ -477,9 +477,16 @@ TEST(CudaTransformer, FusedFfnOnlyWhereSupported) {
       make_config(16, 16, 512, 1, 8, 1024, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
   EXPECT_FALSE(applies_when_asked(
       make_config(16, 16, 128, 1, 4, 96, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
+  // The default, unless RISKSTAR_CUDA_FUSED_FFN says otherwise: compact-128 from 64 queries on,
+  // in bf16; never compact-256 (slower there).
   if (std::getenv("RISKSTAR_CUDA_FUSED_FFN") == nullptr) {
     CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
-    EXPECT_FALSE(model.fused_ffn_applies(4096)) << "off by default";
+    EXPECT_TRUE(model.fused_ffn_applies(64));
+    EXPECT_FALSE(model.fused_ffn_applies(63));
+    CudaTransformer wide(random_transformer(transformer_preset("compact-256"), 10), CudaPrecision::bf16);
+    EXPECT_FALSE(wide.fused_ffn_applies(4096));
+    CudaTransformer f32(random_transformer(compact, 10), CudaPrecision::f32);
+    EXPECT_FALSE(f32.fused_ffn_applies(4096));
   }
 }
 

@@ -251,12 +251,8 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
   bool row_gemm_active() const override { return row_gemm_enabled_ && row_gemm_supported_; }
 
-  // RISKSTAR_CUDA_FUSED_FFN=1 turns the fused FFN on (benchmarks' A/B runs without a rebuild),
-  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH=<queries> moves its threshold.
-  static bool fused_ffn_enabled_by_environment() {
-    const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
-    return value != nullptr && std::string(value) == "1";
-  }
+  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH=<queries> moves the fused FFN's threshold (A/B runs without a
+  // rebuild; its default is fused_ffn_by_default's).
   static int fused_ffn_min_batch_from_environment() {
     const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH");
     return value != nullptr && std::atoi(value) > 0 ? std::atoi(value) : 64;
@@ -682,8 +678,8 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool row_gemm_supported_ = false;
   bool overlap_launches_ = false;
   // The fused FFN sublayer for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
-  // d_model 128 or 256); off unless RISKSTAR_CUDA_FUSED_FFN=1 or set_fused_ffn(true).
-  bool fused_ffn_enabled_ = fused_ffn_enabled_by_environment();
+  // d_model 128 or 256); on by default for d_model 128 (fused_ffn_by_default).
+  bool fused_ffn_enabled_ = CudaTransformer::fused_ffn_by_default(config_);
   int fused_ffn_min_batch_ = fused_ffn_min_batch_from_environment();
   bool fused_ffn_supported_ = false;
   DeviceBuffer<float> pool_partial_;     // (8, T / 16, C) the fused ln_f + pool's block sums
@@ -742,6 +738,16 @@ void CudaTransformer::set_fused_ffn(bool enabled, int min_batch) {
   engine_->set_fused_ffn(enabled, min_batch);
 }
 bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused_ffn_applies(batch); }
+
+// Measured on an H100 (bench/README.md "v7 measured"): 4.5% faster than the per-op FFN for
+// compact-128 at 4096 queries, 3-5% at 64 and 512; 18% slower for compact-256 (its mma.sync work
+// per row is twice compact-128's, where cuBLASLt's wgmma kernels run faster).
+bool CudaTransformer::fused_ffn_by_default(const TransformerConfig& config) {
+  const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
+  if (value != nullptr && std::string(value) == "1") return true;
+  if (value != nullptr && std::string(value) == "0") return false;
+  return config.d_model == 128;
+}
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,
                               float* out) {

@@ -78,10 +78,14 @@ class CudaTransformer {
   // of chunks of at least min_batch queries as one kernel (kernels/cuda/fused_ffn.cuh: LN2, fc1,
   // ReLU, fc2, the residual add and the next block's LN1 or ln_f), where the hidden activations
   // never reach device memory. fused_ffn_applies(batch) says whether a pass of `batch` queries
-  // takes it. Off unless set_fused_ffn(true) (or RISKSTAR_CUDA_FUSED_FFN=1; min_batch from
-  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH, default 64, where its 128-row blocks fill ~a wave).
+  // takes it. On by default where fused_ffn_by_default says (d_model 128: measured faster there,
+  // slower at 256); min_batch defaults to 64 queries (RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH), where its
+  // 128-row blocks fill about a wave.
   void set_fused_ffn(bool enabled, int min_batch = 64);
   bool fused_ffn_applies(int batch) const;
+  // Whether a bf16 model of this config starts with the fused FFN on: RISKSTAR_CUDA_FUSED_FFN=1
+  // or =0 decides, else d_model 128 does.
+  static bool fused_ffn_by_default(const TransformerConfig& config);
 
   // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).
   std::size_t weight_bytes() const;
