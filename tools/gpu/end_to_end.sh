@@ -3,7 +3,7 @@
 # case of the clean test splits, single-query latency (plan --repeat) and batched throughput
 # (solve over all test cases), with the CUDA backend and the machine's CPU cores.
 # Usage, from the repository root on the device: tools/gpu/end_to_end.sh [wind] [random]
-# Weights: WIND_WEIGHTS / RANDOM_WEIGHTS (default weights/wind-256 and weights/random-compact); models trained
+# Weights: WIND_WEIGHTS / RANDOM_WEIGHTS (default weights/wind-256 and weights/random-128); models trained
 # with --reachable-only are run with resource pruning (PRUNE_LEARNED=1, the default when the weights'
 # config says loss_cells "reachable"). Carries .deps (Debian headers) as the other scripts do.
 set -u -o pipefail
@@ -37,7 +37,7 @@ for family in $families; do
   maps=tests/data/seed-maps/$family.npy
   upper=${family^^}
   weights_var=${upper}_WEIGHTS
-  default_weights=weights/$family-compact.safetensors
+  default_weights=weights/random-128.safetensors
   [ "$family" = wind ] && default_weights=weights/wind-256.safetensors
   weights=${!weights_var:-$default_weights}
   eps=${EPS[$family]}
@@ -115,9 +115,12 @@ PY
     > "$OUT/$family-eval.md" 2> "$OUT/$family-eval.log"
   "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics manhattan --paper-mode \
     --threads "$THREADS" --quiet --json "$OUT/$family-eval-paper.json" > "$OUT/$family-eval-paper.md" 2>> "$OUT/$family-eval.log"
-  paper_weights=weights/$family-compact-paperlabels.safetensors
+  paper_weights=weights/random-128-paperlabels.safetensors
+  [ "$family" = wind ] && paper_weights=weights/wind-compact-paperlabels.safetensors
+  paper_row=learned
+  grep -qa '\\"loss_cells\\": \\"reachable\\"' "$paper_weights" 2>/dev/null && paper_row=learned+prune
   if [ -f "$paper_weights" ]; then
-    "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics learned --weights "$paper_weights" \
+    "$riskstar" eval --maps "$maps" --split test --min-safety "$eps" --heuristics $paper_row --weights "$paper_weights" \
       --device cuda --batch 1024 --threads "$THREADS" --quiet --json "$OUT/$family-eval-paperlabels.json" \
       > "$OUT/$family-eval-paperlabels.md" 2>> "$OUT/$family-eval.log"
   fi

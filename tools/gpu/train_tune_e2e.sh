@@ -60,11 +60,12 @@ for r in rows:
 print(best["floor"], best["offset"])
 # The rows, for the model card.
 sample = "every qualifying case" if cases == "all" else f"{cases} seeded cases (seed 2)"
+rule = ("the one with the fewest expansions among those with at least 99.5% optimal paths" if good else
+        "the most often optimal one, since none reached 99.5% optimal paths")
 with open(f"{out}/{name}.md", "a") as card:
     card.write(f"\n## table_floor and table_offset (chosen on the validation split)\n"
                f"`riskstar eval` {row_name} ({precision}) on {sample} of the validation split ({rows[0]['cases']} "
-               f"cases); the rule kept is the one with the fewest expansions among those with at least 99.5% "
-               f"optimal paths: **table_floor {best['floor']}, table_offset {best['offset']}**.\n\n"
+               f"cases); the rule kept is {rule}: **table_floor {best['floor']}, table_offset {best['offset']}**.\n\n"
                "| table_floor | table_offset | mean expanded | optimal |\n| --- | ---: | ---: | ---: |\n")
     for r in rows:
         card.write(f"| {r['floor']} | {r['offset']} | {r['expanded']:.3f} | {100 * r['optimal']:.3f}% |\n")
