@@ -108,7 +108,8 @@ void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row_gemm);
   if (path == Path::fused_ffn) model.set_fused_ffn(true, 1);
-  else model.set_fused_ffn(path == Path::per_op && CudaTransformer::fused_ffn_by_default(model.config()));
+  else  // the default threshold, 64 queries (bench rows ignore RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH)
+    model.set_fused_ffn(path == Path::per_op && CudaTransformer::fused_ffn_by_default(model.config()), 64);
 }
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {

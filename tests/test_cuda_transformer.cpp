@@ -479,7 +479,8 @@ TEST(CudaTransformer, FusedFfnOnlyWhereSupported) {
       make_config(16, 16, 128, 1, 4, 96, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
   // The default, unless RISKSTAR_CUDA_FUSED_FFN says otherwise: compact-128 from 64 queries on,
   // in bf16; never compact-256 (slower there).
-  if (std::getenv("RISKSTAR_CUDA_FUSED_FFN") == nullptr) {
+  if (std::getenv("RISKSTAR_CUDA_FUSED_FFN") == nullptr &&
+      std::getenv("RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH") == nullptr) {
     CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
     EXPECT_TRUE(model.fused_ffn_applies(64));
     EXPECT_FALSE(model.fused_ffn_applies(63));

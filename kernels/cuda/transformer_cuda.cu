@@ -259,7 +259,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
   void set_fused_ffn(bool enabled, int min_batch) override {
     fused_ffn_enabled_ = enabled;
-    fused_ffn_min_batch_ = std::max(1, min_batch);
+    if (min_batch > 0) fused_ffn_min_batch_ = min_batch;
   }
   bool fused_ffn_applies(int batch) const override {
     return std::is_same_v<Scalar, __nv_bfloat16> && fused_ffn_enabled_ && fused_ffn_supported_ &&

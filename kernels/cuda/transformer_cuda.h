@@ -79,9 +79,9 @@ class CudaTransformer {
   // ReLU, fc2, the residual add and the next block's LN1 or ln_f), where the hidden activations
   // never reach device memory. fused_ffn_applies(batch) says whether a pass of `batch` queries
   // takes it. On by default where fused_ffn_by_default says (d_model 128: measured faster there,
-  // slower at 256); min_batch defaults to 64 queries (RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH), where its
-  // 128-row blocks fill about a wave.
-  void set_fused_ffn(bool enabled, int min_batch = 64);
+  // slower at 256). The threshold starts at 64 queries, where its 128-row blocks fill about a wave
+  // (or at RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH); min_batch > 0 replaces it, 0 keeps it.
+  void set_fused_ffn(bool enabled, int min_batch = 0);
   bool fused_ffn_applies(int batch) const;
   // Whether a bf16 model of this config starts with the fused FFN on: RISKSTAR_CUDA_FUSED_FFN=1
   // or =0 decides, else d_model 128 does.
