@@ -1,5 +1,6 @@
 // Shared-memory staging helpers of the tensor-core kernels (row_gemm.cu, fused_ffn.cu): 16-byte
-// cp.async copies with their group bookkeeping, and ldmatrix.x4 fragment loads. Included from .cu
+// cp.async copies with their group bookkeeping, and the ldmatrix.x4 loads of mma.m16n8k16's A and B
+// fragments. Included from .cu
 // files only. (attention.cu keeps its own variants: a predicated copy, and a commit whose machine
 // code its measured timings were taken with.)
 #pragma once
@@ -30,6 +31,23 @@ __device__ __forceinline__ void ldmatrix_x4(uint32_t (&r)[4], const __nv_bfloat1
   asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0, %1, %2, %3}, [%4];\n"
                : "=r"(r[0]), "=r"(r[1]), "=r"(r[2]), "=r"(r[3])
                : "r"(address));
+}
+
+// The A fragment (16 rows x 16 k, row-major) at (row0, k0) of a tile with `stride` elements a row:
+// matrices (rows 0-7, k 0-7), (rows 8-15, k 0-7), (rows 0-7, k 8-15), (rows 8-15, k 8-15) =
+// registers a0..a3.
+__device__ __forceinline__ void load_a_fragment(uint32_t (&a)[4], const __nv_bfloat16* tile,
+                                                int stride, int row0, int k0, int lane) {
+  ldmatrix_x4(a, tile + (row0 + (lane & 15)) * stride + k0 + (lane >> 4) * 8);
+}
+
+// B fragments of two adjacent n8 tiles for one k16 step, from an (N, K) row-major tile (nn.Linear's
+// layout is B column-major): matrices (n 0-7, k 0-7), (n 0-7, k 8-15), (n 8-15, k 0-7),
+// (n 8-15, k 8-15), so r[0], r[1] are the first tile's b0, b1 and r[2], r[3] the second's.
+__device__ __forceinline__ void load_b_pair(uint32_t (&r)[4], const __nv_bfloat16* tile, int stride,
+                                            int n0, int k0, int lane) {
+  const int m = lane >> 3;
+  ldmatrix_x4(r, tile + (n0 + (m >> 1) * 8 + (lane & 7)) * stride + k0 + (m & 1) * 8);
 }
 
 }  // namespace riskstar::cuda

@@ -574,12 +574,8 @@ struct DeviceLimits {
 const DeviceLimits& device_limits() {
   static const DeviceLimits limits = [] {
     DeviceLimits found;
-    int device = 0;
-    CUDA_CHECK(cudaGetDevice(&device));
-    CUDA_CHECK(cudaDeviceGetAttribute(&found.multiprocessors, cudaDevAttrMultiProcessorCount,
-                                      device));
-    CUDA_CHECK(cudaDeviceGetAttribute(&found.shared_per_block,
-                                      cudaDevAttrMaxSharedMemoryPerBlockOptin, device));
+    found.multiprocessors = current_device_attribute(cudaDevAttrMultiProcessorCount);
+    found.shared_per_block = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
     return found;
   }();
   return limits;

@@ -25,3 +25,15 @@ inline void check_status(cublasStatus_t status, const char* expression, const ch
 // Works on cudaError_t and cublasStatus_t alike. After a kernel launch: CUDA_CHECK(cudaGetLastError()).
 #define CUDA_CHECK(expression) \
   ::riskstar::cuda::check_status((expression), #expression, __FILE__, __LINE__)
+
+namespace riskstar::cuda {
+
+// One attribute of the current device (cudaDevAttrMultiProcessorCount, ...).
+inline int current_device_attribute(cudaDeviceAttr attribute) {
+  int device = 0, value = 0;
+  CUDA_CHECK(cudaGetDevice(&device));
+  CUDA_CHECK(cudaDeviceGetAttribute(&value, attribute, device));
+  return value;
+}
+
+}  // namespace riskstar::cuda

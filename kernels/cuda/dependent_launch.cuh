@@ -50,10 +50,7 @@ void launch_kernel(void (*kernel)(Params...), dim3 grid, dim3 block, std::size_t
 
 // Whether the current device supports programmatic dependent launch (compute capability >= 9.0).
 inline bool device_overlaps_launches() {
-  int device = 0, major = 0;
-  CUDA_CHECK(cudaGetDevice(&device));
-  CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device));
-  return major >= 9;
+  return current_device_attribute(cudaDevAttrComputeCapabilityMajor) >= 9;
 }
 
 }  // namespace riskstar::cuda

@@ -629,9 +629,7 @@ cudaLaunchConfig_t launch_config(int rows, int batch, int shared, cudaStream_t s
 bool cluster_fits(Kernel kernel, int rows, int shared) {
   // The limit is the device's (not this model's size), so models of another d_ff that share the
   // kernel keep working.
-  int device = 0, limit = 0;
-  CUDA_CHECK(cudaGetDevice(&device));
-  CUDA_CHECK(cudaDeviceGetAttribute(&limit, cudaDevAttrMaxSharedMemoryPerBlockOptin, device));
+  const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
   if (shared > limit) return false;
   if (cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, limit) !=
       cudaSuccess) {
@@ -670,10 +668,7 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
   if (config.d_ff % 128 != 0 || config.d_ff > 2048)
     return fail("the fused kernel needs d_ff a multiple of 128, at most 2048");
   if (config.n_layers > kFusedMaxLayers) return fail("the fused kernel takes up to 12 blocks");
-  int device = 0, major = 0;
-  CUDA_CHECK(cudaGetDevice(&device));
-  CUDA_CHECK(cudaDeviceGetAttribute(&major, cudaDevAttrComputeCapabilityMajor, device));
-  if (major < 9) return fail("the fused kernel needs compute capability 9.0 (clusters)");
+  if (current_device_attribute(cudaDevAttrComputeCapabilityMajor) < 9) return fail("the fused kernel needs compute capability 9.0 (clusters)");
   // 16 rows per block (a cluster of 16, non-portable) where the device schedules it, else 32.
   // RISKSTAR_FUSED_ROWS=32 asks for 32 (benchmarks compare the two).
   const char* forced = std::getenv("RISKSTAR_FUSED_ROWS");

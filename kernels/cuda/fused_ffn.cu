@@ -55,15 +55,6 @@ __device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
   return *reinterpret_cast<const uint32_t*>(&pair);
 }
 
-// B fragments of two adjacent n8 tiles for one k16 step, from a (N, K) row-major tile in shared
-// memory (nn.Linear's layout is B column-major): matrices (n 0-7, k 0-7), (n 0-7, k 8-15),
-// (n 8-15, k 0-7), (n 8-15, k 8-15).
-__device__ __forceinline__ void load_b_pair(uint32_t (&r)[4], const bf16* tile, int stride, int n0,
-                                            int k0, int lane) {
-  const int m = lane >> 3;
-  ldmatrix_x4(r, tile + (n0 + (m >> 1) * 8 + (lane & 7)) * stride + k0 + (m & 1) * 8);
-}
-
 template <int C>
 __global__ void __launch_bounds__(kThreads, 1) fused_ffn_kernel(FusedFfnArgs args) {
   using L = Layout<C>;
@@ -173,7 +164,7 @@ __global__ void __launch_bounds__(kThreads, 1) fused_ffn_kernel(FusedFfnArgs arg
 #pragma unroll
       for (int ks = 0; ks < C / 16; ++ks) {
         uint32_t a[4];
-        ldmatrix_x4(a, my_panel + (lane & 15) * L::kPanelStride + ks * 16 + (lane >> 4) * 8);
+        load_a_fragment(a, my_panel, L::kPanelStride, 0, ks * 16, lane);
 #pragma unroll
         for (int np = 0; np < 4; ++np) {
           uint32_t b[4];
@@ -258,13 +249,6 @@ __global__ void __launch_bounds__(kThreads, 1) fused_ffn_kernel(FusedFfnArgs arg
   }
 }
 
-int device_attribute(cudaDeviceAttr attribute) {
-  int device = 0, value = 0;
-  CUDA_CHECK(cudaGetDevice(&device));
-  CUDA_CHECK(cudaDeviceGetAttribute(&value, attribute, device));
-  return value;
-}
-
 std::size_t shared_bytes_for(int channels) {
   return channels == 128 ? Layout<128>::kSharedBytes : Layout<256>::kSharedBytes;
 }
@@ -296,10 +280,10 @@ bool fused_ffn_supports(int rows, int channels, int d_ff, std::string* why) {
     return fail("d_ff " + std::to_string(d_ff) + " not a multiple of 64");
   if (rows <= 0 || rows % kWarpRows != 0)
     return fail("rows " + std::to_string(rows) + " not a multiple of 16");
-  if (device_attribute(cudaDevAttrComputeCapabilityMajor) < 8)
+  if (current_device_attribute(cudaDevAttrComputeCapabilityMajor) < 8)
     return fail("needs compute capability 8.0 (bf16 mma, cp.async)");
   if (shared_bytes_for(channels) >
-      static_cast<std::size_t>(device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin)))
+      static_cast<std::size_t>(current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin)))
     return fail("needs " + std::to_string(shared_bytes_for(channels)) +
                 " bytes of shared memory a block, more than this device has");
   return true;

@@ -16,13 +16,7 @@ constexpr int kGemvWarps = 8;
 constexpr int kGemvRowsPerWarp = 4;  // independent 16-byte loads in flight per lane
 
 int multiprocessor_count() {
-  static const int count = [] {
-    int device = 0;
-    CUDA_CHECK(cudaGetDevice(&device));
-    int value = 0;
-    CUDA_CHECK(cudaDeviceGetAttribute(&value, cudaDevAttrMultiProcessorCount, device));
-    return value;
-  }();
+  static const int count = current_device_attribute(cudaDevAttrMultiProcessorCount);
   return count;
 }
 

@@ -160,22 +160,15 @@ __global__ void __launch_bounds__(kThreads) row_gemm_kernel(RowGemmArgs args) {
     }
 #pragma unroll
     for (int ks = 0; ks < kTileK / 16; ++ks) {
-      // A (row-major): matrices (rows 0-7, k 0-7), (rows 8-15, k 0-7), (rows 0-7, k 8-15),
-      // (rows 8-15, k 8-15) = fragment registers a0..a3.
       uint32_t a[MT][4];
 #pragma unroll
       for (int mt = 0; mt < MT; ++mt)
-        ldmatrix_x4(a[mt], a_tile + (warp_row + mt * 16 + (lane & 15)) * a_stride + ks * 16 +
-                               (lane >> 4) * 8);
-      // W (N, K) row-major is B (K, N) column-major: matrices (n 0-7, k 0-7), (n 0-7, k 8-15),
-      // (n 8-15, k 0-7), (n 8-15, k 8-15) = b0, b1 of two adjacent n8 tiles.
+        load_a_fragment(a[mt], a_tile, a_stride, warp_row + mt * 16, ks * 16, lane);
       uint32_t b[NT][2];
 #pragma unroll
       for (int np = 0; np < NT / 2; ++np) {
-        const int m = lane >> 3;
         uint32_t r[4];
-        ldmatrix_x4(r, weight_tile + (warp_col + np * 16 + (m >> 1) * 8 + (lane & 7)) * kTileStride +
-                           ks * 16 + (m & 1) * 8);
+        load_b_pair(r, weight_tile, kTileStride, warp_col + np * 16, ks * 16, lane);
         b[2 * np][0] = r[0];
         b[2 * np][1] = r[1];
         b[2 * np + 1][0] = r[2];
@@ -231,13 +224,6 @@ struct Tile {
 // first tile that yields at least 3/4 of a wave is used, else the smallest.
 constexpr Tile kTiles[] = {{64, 64}, {32, 64}, {32, 32}};
 
-int device_limit(cudaDeviceAttr attribute) {
-  int device = 0, value = 0;
-  CUDA_CHECK(cudaGetDevice(&device));
-  CUDA_CHECK(cudaDeviceGetAttribute(&value, attribute, device));
-  return value;
-}
-
 struct DeviceLimits {
   int major = 0, multiprocessors = 0, shared_optin = 0;
 };
@@ -245,9 +231,9 @@ struct DeviceLimits {
 const DeviceLimits& device_limits() {
   static const DeviceLimits limits = [] {
     DeviceLimits l;
-    l.major = device_limit(cudaDevAttrComputeCapabilityMajor);
-    l.multiprocessors = device_limit(cudaDevAttrMultiProcessorCount);
-    l.shared_optin = device_limit(cudaDevAttrMaxSharedMemoryPerBlockOptin);
+    l.major = current_device_attribute(cudaDevAttrComputeCapabilityMajor);
+    l.multiprocessors = current_device_attribute(cudaDevAttrMultiProcessorCount);
+    l.shared_optin = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
     return l;
   }();
   return limits;
