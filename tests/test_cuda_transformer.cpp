@@ -8,11 +8,13 @@
 #include <gtest/gtest.h>
 
 #include <cmath>
+#include <cstdint>
 #include <cstdlib>
 #include <cstring>
 #include <filesystem>
 #include <memory>
 #include <random>
+#include <stdexcept>
 #include <string>
 #include <vector>
 
@@ -342,6 +344,72 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
     ++checked;
   }
   if (checked == 0) GTEST_SKIP() << "skipped: no compact weights under " << directory;
+}
+
+// The weight ring's packing, checked on the host (no GPU needed): every element of a 256 x 384
+// matrix lands where the kernel's lane (g, q) of warp w reads it, found here from the element's
+// own coordinates (the inverse of append_fused_weight_stream's loops).
+TEST(FusedWeightStream, PacksEachWarpsFragmentsInLaneOrder) {
+  const int N = 256, K = 384;
+  std::vector<__nv_bfloat16> matrix(std::size_t(N) * K);
+  for (std::size_t i = 0; i < matrix.size(); ++i) {
+    const auto bits = static_cast<std::uint16_t>(i * 40503u);  // distinct 16-bit patterns
+    std::memcpy(static_cast<void*>(&matrix[i]), &bits, sizeof bits);
+  }
+  std::vector<__nv_bfloat16> stream(5);  // appends after what is already there
+  cuda::append_fused_weight_stream(matrix.data(), N, K, stream);
+  ASSERT_EQ(stream.size(), 5 + matrix.size());
+  int misplaced = 0;
+  for (int n = 0; n < N; ++n)
+    for (int k = 0; k < K; ++k) {
+      const int chunk = (n / 128) * (K / 128) + k / 128;
+      const int warp = (n % 128) / 16, t = (n % 16) / 8, g = n % 8;
+      const int c = (k % 128) / 32, q = (k % 32) / 8, e = k % 8;
+      const std::size_t at = 5 + std::size_t(chunk) * cuda::kFusedChunkElements +
+                             ((warp * 4 + c) * 2 + t) * 256 + (g * 4 + q) * 8 + e;
+      if (std::memcmp(&stream[at], &matrix[std::size_t(n) * K + k], 2) != 0) ++misplaced;
+    }
+  EXPECT_EQ(misplaced, 0);
+  std::vector<__nv_bfloat16> unused;
+  EXPECT_THROW(cuda::append_fused_weight_stream(matrix.data(), 200, K, unused), std::invalid_argument);
+}
+
+// The fused kernel's weight ring (bulk copies into shared memory) against its direct loads
+// (RISKSTAR_FUSED_RING=0): the same k order, so the same bits, at batches 1 to 8.
+TEST(CudaTransformer, FusedKernelRingMatchesDirectLoadsBitForBit) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
+  const std::vector<Case> cases = {
+      {"compact-128", transformer_preset("compact-128")},
+      {"compact-256", transformer_preset("compact-256")},
+      {"c128-h2-ff256-post", make_config(16, 16, 128, 2, 2, 256, InputKind::cell, NormPlacement::post)},
+  };
+  std::uint64_t seed = 901;
+  for (const Case& c : cases) {
+    const TransformerWeights weights = random_transformer(c.config, seed++);
+    const int rows = cuda::fused_rows_per_block(c.config, &why);
+    ASSERT_GT(rows, 0) << c.name << ": " << why;
+    EXPECT_GT(cuda::fused_ring_slots(c.config, rows), 0) << c.name << ": the ring does not fit";
+    const auto run = [&](bool ring, int batch) {
+      if (!ring) setenv("RISKSTAR_FUSED_RING", "0", 1);
+      CudaTransformer model(weights, CudaPrecision::bf16, 8);
+      unsetenv("RISKSTAR_FUSED_RING");
+      model.set_fused_kernel(true);
+      EXPECT_TRUE(model.fused_kernel_active()) << c.name;
+      const Queries q = random_queries(c.config, batch, seed * 31 + batch);
+      std::vector<float> out(std::size_t(batch) * c.config.tokens(), NAN);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, out.data());
+      EXPECT_TRUE(model.fused_kernel_active()) << c.name << ": refused at launch";
+      return out;
+    };
+    for (int batch : {1, 3, 8}) {
+      const std::vector<float> ring = run(true, batch), direct = run(false, batch);
+      for (float v : ring) ASSERT_TRUE(std::isfinite(v)) << c.name << " batch " << batch;
+      EXPECT_EQ(0, std::memcmp(ring.data(), direct.data(), ring.size() * sizeof(float)))
+          << c.name << ": the ring and the direct loads differ at batch " << batch;
+    }
+  }
 }
 
 TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {

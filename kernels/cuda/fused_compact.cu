@@ -11,8 +11,14 @@
 // gets the same pooled vector) and block r computes head outputs [r M, (r + 1) M).
 //
 // Matmuls: mma.sync m16n8k16 (bf16, float32 accumulation). A warp owns 16-column strips of the
-// output; its weight fragments stream from L2 straight into registers, 8 k-steps ahead (16-byte
-// loads). The contraction index is permuted within each 32-wide chunk (lane q takes k 8q..8q+7
+// output. The weights of all blocks, packed in the order the matmuls use them (one 32 KB chunk per
+// 128 output columns and 128 of the contraction, each warp's B fragments 512 contiguous bytes per
+// k step), stream through a ring of shared-memory slots: thread 0 keeps every free slot loading
+// the next chunk with one bulk copy (cp.async.bulk, completion on the slot's mbarrier), so the next
+// matmul's weights arrive while the block runs LayerNorm, attention or the cluster barrier, and a
+// matmul waits on L2 only when the ring runs dry. Without the ring (it does not fit, or
+// RISKSTAR_FUSED_RING=0), weight fragments stream from L2 straight into registers, 8 k-steps ahead
+// (16-byte loads). Both give the same bits: the k order of every sum is the same. The contraction index is permuted within each 32-wide chunk (lane q takes k 8q..8q+7
 // for both A and B; a dot product does not care about the order), so every fragment load is one
 // 16-byte access. Attention uses the same trick on the keys: the S tile's column n holds key
 // 8 (n / 2) + 2 j + n % 2 of the 32-key block, which makes the P fragment's keys consecutive per
@@ -22,9 +28,11 @@
 #include <cooperative_groups.h>
 #include <cuda_bf16.h>
 
+#include <algorithm>
 #include <cstdint>
 #include <cstdlib>
 #include <map>
+#include <stdexcept>
 #include <mutex>
 #include <string>
 #include <utility>
@@ -43,16 +51,20 @@ constexpr int kWarps = 8;
 constexpr int kThreads = kWarps * 32;
 constexpr int kPad = 32;   // bf16 elements per row: row strides are 64 mod 128 bytes (no conflicts)
 constexpr int kXPad = 8;   // floats per row of the residual stream (conflict-free float2 stores)
+constexpr int kChunkBytes = kFusedChunkElements * 2;
+constexpr int kMaxRingSlots = 6;
 __host__ __device__ constexpr int align16(int bytes) { return (bytes + 15) & ~15; }
+__host__ __device__ constexpr int align128(int bytes) { return (bytes + 127) & ~127; }
 
 // Byte offsets of one block's shared memory. `a` holds the matmul operand (LN output, then the
-// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge.
+// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge; `ring`
+// the weight ring's slots and `bars` their mbarriers.
 struct Layout {
-  int x, a, q, s, pool, total;
+  int x, a, q, s, pool, ring, bars, total;
 };
 
 template <int C, int D, int MT>
-__host__ __device__ Layout block_layout(int F) {
+__host__ __device__ Layout block_layout(int F, int ring_slots) {
   constexpr int M = 16 * MT;
   Layout l{};
   int offset = 0;
@@ -67,7 +79,9 @@ __host__ __device__ Layout block_layout(int F) {
   offset += align16(kWarps * 32 * MT * (D / 2 + 4) * 4);
   l.pool = offset;
   offset += 2 * C * 4;
-  l.total = offset;
+  l.ring = align128(offset);
+  l.bars = l.ring + ring_slots * kChunkBytes;
+  l.total = l.bars + ring_slots * 8;
   return l;
 }
 
@@ -89,7 +103,7 @@ __device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
   return *reinterpret_cast<const uint32_t*>(&pair);
 }
 
-// Weights: read-only for the kernel's lifetime (through L1, where prefetch_l1 may have put them).
+// Weights (the path without the ring): read-only for the kernel's lifetime, through L1.
 __device__ __forceinline__ uint4 load_weight(const bf16* p) {
   uint4 v;
   asm("ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n"
@@ -102,14 +116,73 @@ __device__ __forceinline__ uint4 load_shared16(const bf16* p) {
   return *reinterpret_cast<const uint4*>(p);
 }
 
-// The first min(bytes, cap) bytes of the next matmul's weights towards this SM's L1 while the
-// block does something else (LayerNorm, attention): the matmul then starts on L1 hits instead of
-// a full L2 round trip per k-step group. Fire and forget; cap 0 turns it off.
-__device__ __forceinline__ void prefetch_l1(const void* p, int bytes, int cap) {
-  const int n = bytes < cap ? bytes : cap;
-  for (int offset = threadIdx.x * 128; offset < n; offset += kThreads * 128)
-    asm volatile("prefetch.global.L1 [%0];\n" ::"l"(static_cast<const char*>(p) + offset));
+__device__ __forceinline__ uint32_t shared_address(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
 }
+
+// The weight ring. Chunk i lands in slot i % slots; its mbarrier completes one phase per fill,
+// so the j-th use of a slot waits for phase parity j % 2. Every thread walks the chunks in the
+// same order (all warps take part in every chunk), so `consumed` agrees across the block.
+struct WeightRing {
+  const bf16* stream;
+  bf16* slots;
+  uint64_t* full;
+  int slot_count, chunks, consumed;
+
+  // Thread 0: the mbarriers, then the first chunks.
+  __device__ void start() {
+    if (slot_count == 0) return;
+    if (threadIdx.x == 0) {
+      for (int i = 0; i < slot_count; ++i)
+        asm volatile("mbarrier.init.shared::cta.b64 [%0], 1;\n" ::"r"(shared_address(full + i))
+                     : "memory");
+      // The initialised barriers, visible to the bulk-copy unit before it signals them.
+      asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+      for (int i = 0; i < slot_count && i < chunks; ++i) issue(i);
+    }
+    __syncthreads();
+  }
+
+  __device__ void issue(int chunk) {
+    const int slot = chunk % slot_count;
+    const uint32_t bar = shared_address(full + slot);
+    asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar),
+                 "r"(kChunkBytes)
+                 : "memory");
+    asm volatile(
+        "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];\n" ::"r"(
+            shared_address(slots + static_cast<long>(slot) * kFusedChunkElements)),
+        "l"(stream + static_cast<long>(chunk) * kFusedChunkElements), "r"(kChunkBytes), "r"(bar)
+        : "memory");
+  }
+
+  // The next chunk, once it has landed.
+  __device__ const bf16* acquire() const {
+    const int slot = consumed % slot_count;
+    const uint32_t parity = static_cast<uint32_t>(consumed / slot_count) & 1u;
+    asm volatile(
+        "{\n"
+        ".reg .pred ready;\n"
+        "WAIT:\n"
+        "mbarrier.try_wait.parity.shared::cta.b64 ready, [%0], %1;\n"
+        "@!ready bra WAIT;\n"
+        "}\n" ::"r"(shared_address(full + slot)),
+        "r"(parity)
+        : "memory");
+    return slots + static_cast<long>(slot) * kFusedChunkElements;
+  }
+
+  // Every thread is done reading the chunk acquire() gave: its slot loads chunk consumed + slots.
+  __device__ void release() {
+    __syncthreads();
+    if (threadIdx.x == 0 && consumed + slot_count < chunks) {
+      // The block's reads of the slot (generic proxy) before the copy's writes (async proxy).
+      asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
+      issue(consumed + slot_count);
+    }
+    ++consumed;
+  }
+};
 
 // out(M, N) = A(M, K) W(N, K)^T over this warp's 16-column strips (warp, warp + 8, ...);
 // epilogue(row, col, v_col, v_col+1) for each pair of outputs. A in shared memory (lda elements
@@ -183,6 +256,63 @@ __device__ __forceinline__ void warp_gemm(const bf16* A, int lda, const bf16* __
         }
       }
     }
+  }
+}
+
+// out(M, N) = A(M, K) W(N, K)^T with W's chunks from the ring (N % 128 == 0, K % 128 == 0): warp w
+// owns columns 16 w + 128 j of group j. The per-output k order is warp_gemm's.
+template <int MT, typename Epilogue>
+__device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ring, int K, int N,
+                                          Epilogue epilogue) {
+  constexpr int NT = 2;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, q = lane & 3;
+  const int groups = N / 128, kblocks = K / 128;
+  for (int group = 0; group < groups; ++group) {
+    float acc[MT][NT][4];
+#pragma unroll
+    for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+      for (int t = 0; t < NT; ++t)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) acc[mt][t][e] = 0.0f;
+    for (int kb = 0; kb < kblocks; ++kb) {
+      const uint4* mine = reinterpret_cast<const uint4*>(ring.acquire()) + warp * 256 + lane;
+      uint4 b[4][NT];
+#pragma unroll
+      for (int c = 0; c < 4; ++c)
+#pragma unroll
+        for (int t = 0; t < NT; ++t) b[c][t] = mine[(c * NT + t) * 32];
+      uint4 lo[MT][4], hi[MT][4];
+#pragma unroll
+      for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+        for (int c = 0; c < 4; ++c) {
+          const bf16* row = A + (mt * 16 + g) * lda + kb * 128 + c * 32 + 8 * q;
+          lo[mt][c] = load_shared16(row);
+          hi[mt][c] = load_shared16(row + 8 * lda);
+        }
+      ring.release();  // the fragments are in registers: the slot may refill during the MMAs
+#pragma unroll
+      for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+        for (int c = 0; c < 4; ++c)
+#pragma unroll
+          for (int t = 0; t < NT; ++t) {
+            mma_16816(acc[mt][t], lo[mt][c].x, hi[mt][c].x, lo[mt][c].y, hi[mt][c].y, b[c][t].x,
+                      b[c][t].y);
+            mma_16816(acc[mt][t], lo[mt][c].z, hi[mt][c].z, lo[mt][c].w, hi[mt][c].w, b[c][t].z,
+                      b[c][t].w);
+          }
+    }
+    const int col0 = group * 128 + warp * 16;
+#pragma unroll
+    for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+      for (int t = 0; t < NT; ++t) {
+        const int row = mt * 16 + g, col = col0 + t * 8 + 2 * q;
+        epilogue(row, col, acc[mt][t][0], acc[mt][t][1]);
+        epilogue(row + 8, col, acc[mt][t][2], acc[mt][t][3]);
+      }
   }
 }
 
@@ -415,8 +545,8 @@ __global__ void __launch_bounds__(kThreads, 1)
   constexpr int XS = C + kXPad, AS = C + kPad, QS = 3 * C + kPad;
   const int F = model.d_ff;
   const int HS = F + kPad;
-  const Layout layout = block_layout<C, D, MT>(F);
-  extern __shared__ __align__(16) unsigned char shared[];
+  const Layout layout = block_layout<C, D, MT>(F, model.ring_slots);
+  extern __shared__ __align__(128) unsigned char shared[];
   float* x = reinterpret_cast<float*>(shared + layout.x);    // (M, C) residual stream
   bf16* a = reinterpret_cast<bf16*>(shared + layout.a);      // (M, C) operand / attention out
   bf16* qkv = reinterpret_cast<bf16*>(shared + layout.q);    // (M, 3C) / FFN hidden (M, F)
@@ -429,6 +559,19 @@ __global__ void __launch_bounds__(kThreads, 1)
   const int query = blockIdx.x / BLOCKS;
   const int row0 = rank * M;
   const int tid = threadIdx.x;
+
+  WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring),
+                  reinterpret_cast<uint64_t*>(shared + layout.bars), model.ring_slots,
+                  model.weight_chunks, 0};
+  ring.start();  // the first chunks load during the input stage
+  const bool use_ring = model.ring_slots > 0;
+  // out = A W^T through the ring, or from L2 into registers (same bits).
+  auto gemm = [&](const bf16* A, int lda, const bf16* W, int K, int N, auto epilogue) {
+    if (use_ring)
+      ring_gemm<MT>(A, lda, ring, K, N, epilogue);
+    else
+      warp_gemm<MT>(A, lda, W, K, N, epilogue);
+  };
 
   // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings.
   {
@@ -443,8 +586,6 @@ __global__ void __launch_bounds__(kThreads, 1)
                       model.goal_embedding[gl * C + c] + model.position_embedding[t * C + c];
     }
   }
-  if (model.layers > 0)
-    prefetch_l1(model.layer[0].qkv_weight, 3 * C * C * 2, model.prefetch_bytes);
   __syncthreads();
   if (model.pre_norm) {
     if (model.layers > 0)
@@ -464,11 +605,10 @@ __global__ void __launch_bounds__(kThreads, 1)
   for (int l = 0; l < model.layers; ++l) {
     const FusedLayer& w = model.layer[l];
     // QKV (M, 3C) = a W_qkv^T + b.
-    warp_gemm<MT>(a, AS, w.qkv_weight, C, 3 * C, [&](int r, int c, float v0, float v1) {
+    gemm(a, AS, w.qkv_weight, C, 3 * C, [&](int r, int c, float v0, float v1) {
       *reinterpret_cast<uint32_t*>(qkv + r * QS + c) =
           pack_bf16(v0 + __bfloat162float(w.qkv_bias[c]), v1 + __bfloat162float(w.qkv_bias[c + 1]));
     });
-    prefetch_l1(w.proj_weight, C * C * 2, model.prefetch_bytes);
     __syncthreads();
     // This block's K rows and V^T columns to the query's scratch (parity l % 2).
     bf16* keys = model.kv_scratch + (static_cast<long>(query) * 2 + (l & 1)) * 2 * kTokens * C;
@@ -496,14 +636,13 @@ __global__ void __launch_bounds__(kThreads, 1)
     attention_rows<C, D, MT>(qkv, keys, values_t, merge, a);
     __syncthreads();
     // x += attention W_proj^T + b.
-    warp_gemm<MT>(a, AS, w.proj_weight, C, C, [&](int r, int c, float v0, float v1) {
+    gemm(a, AS, w.proj_weight, C, C, [&](int r, int c, float v0, float v1) {
       float2* p = reinterpret_cast<float2*>(x + r * XS + c);
       float2 old = *p;
       old.x += v0 + w.proj_bias[c];
       old.y += v1 + w.proj_bias[c + 1];
       *p = old;
     });
-    prefetch_l1(w.fc1_weight, F * C * 2, model.prefetch_bytes);
     __syncthreads();
     if (model.pre_norm)
       layernorm_rows<C>(x, M, w.ln2_weight, w.ln2_bias, model.eps, false, a);
@@ -512,15 +651,14 @@ __global__ void __launch_bounds__(kThreads, 1)
     __syncthreads();
     // hidden (M, F) = relu(a W_fc1^T + b).
     bf16* hidden = qkv;
-    warp_gemm<MT>(a, AS, w.fc1_weight, C, F, [&](int r, int c, float v0, float v1) {
+    gemm(a, AS, w.fc1_weight, C, F, [&](int r, int c, float v0, float v1) {
       *reinterpret_cast<uint32_t*>(hidden + r * HS + c) =
           pack_bf16(fmaxf(v0 + __bfloat162float(w.fc1_bias[c]), 0.0f),
                     fmaxf(v1 + __bfloat162float(w.fc1_bias[c + 1]), 0.0f));
     });
-    prefetch_l1(w.fc2_weight, C * F * 2, model.prefetch_bytes);
     __syncthreads();
     // x += hidden W_fc2^T + b.
-    warp_gemm<MT>(hidden, HS, w.fc2_weight, F, C, [&](int r, int c, float v0, float v1) {
+    gemm(hidden, HS, w.fc2_weight, F, C, [&](int r, int c, float v0, float v1) {
       float2* p = reinterpret_cast<float2*>(x + r * XS + c);
       float2 old = *p;
       old.x += v0 + w.fc2_bias[c];
@@ -528,7 +666,6 @@ __global__ void __launch_bounds__(kThreads, 1)
       *p = old;
     });
     const bool last = l + 1 == model.layers;
-    if (!last) prefetch_l1(model.layer[l + 1].qkv_weight, 3 * C * C * 2, model.prefetch_bytes);
     __syncthreads();
     if (model.pre_norm) {
       if (!last)
@@ -594,9 +731,10 @@ Kernel find_kernel(int channels, int head_dim, int rows) {
   return nullptr;
 }
 
-int shared_bytes(int channels, int head_dim, int rows, int F) {
+int shared_bytes(int channels, int head_dim, int rows, int F, int ring_slots) {
 #define RISKSTAR_FUSED(C, D, MT) \
-  if (channels == C && head_dim == D && rows == 16 * MT) return block_layout<C, D, MT>(F).total;
+  if (channels == C && head_dim == D && rows == 16 * MT) \
+    return block_layout<C, D, MT>(F, ring_slots).total;
   RISKSTAR_FUSED(128, 32, 1)
   RISKSTAR_FUSED(128, 32, 2)
   RISKSTAR_FUSED(128, 64, 1)
@@ -652,7 +790,40 @@ bool cluster_fits(Kernel kernel, int rows, int shared) {
   return clusters > 0;
 }
 
+// As many ring slots as fit beside the block's own buffers (at most kMaxRingSlots; fewer than 2
+// cannot overlap a load with use: 0). RISKSTAR_FUSED_RING=0: none.
+int ring_slots_for(int channels, int head_dim, int rows, int F) {
+  const char* ring = std::getenv("RISKSTAR_FUSED_RING");
+  if (ring != nullptr && std::string(ring) == "0") return 0;
+  if (channels % 128 != 0 || F % 128 != 0) return 0;
+  const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
+  const int base = shared_bytes(channels, head_dim, rows, F, 0);
+  const int slots = std::min(kMaxRingSlots, (limit - align128(base)) / (kChunkBytes + 8));
+  return slots >= 2 ? slots : 0;
+}
+
 }  // namespace
+
+void append_fused_weight_stream(const bf16* weight, int N, int K, std::vector<bf16>& stream) {
+  if (N % 128 != 0 || K % 128 != 0)
+    throw std::invalid_argument("append_fused_weight_stream: N and K must be multiples of 128");
+  stream.reserve(stream.size() + static_cast<std::size_t>(N) * K);
+  for (int group = 0; group < N / 128; ++group)
+    for (int kb = 0; kb < K / 128; ++kb)
+      for (int warp = 0; warp < kWarps; ++warp)
+        for (int c = 0; c < 4; ++c)
+          for (int t = 0; t < 2; ++t)
+            for (int lane = 0; lane < 32; ++lane) {
+              const int n = group * 128 + warp * 16 + t * 8 + lane / 4;
+              const int k = kb * 128 + c * 32 + 8 * (lane % 4);
+              const bf16* source = weight + static_cast<std::size_t>(n) * K + k;
+              stream.insert(stream.end(), source, source + 8);
+            }
+}
+
+int fused_ring_slots(const TransformerConfig& config, int rows_per_block) {
+  return ring_slots_for(config.d_model, config.head_dim(), rows_per_block, config.d_ff);
+}
 
 int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
   auto fail = [&](const std::string& reason) {
@@ -674,13 +845,14 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
   const char* forced = std::getenv("RISKSTAR_FUSED_ROWS");
   const bool only32 = forced != nullptr && std::string(forced) == "32";
   static std::mutex mutex;
-  static std::map<std::pair<int, int>, bool> checked;  // (kernel variant, F) -> fits
+  static std::map<std::pair<int, int>, bool> checked;  // (kernel variant, F, ring) -> fits
   for (int rows : {16, 32}) {
     if (only32 && rows == 16) continue;
     Kernel kernel = find_kernel(C, D, rows);
-    const int shared = shared_bytes(C, D, rows, config.d_ff);
+    const int slots = ring_slots_for(C, D, rows, config.d_ff);
+    const int shared = shared_bytes(C, D, rows, config.d_ff, slots);
     std::lock_guard<std::mutex> lock(mutex);
-    const auto key = std::make_pair(C * 1000 + D * 10 + rows / 16, config.d_ff);
+    const auto key = std::make_pair(C * 1000 + D * 10 + rows / 16, config.d_ff * 16 + slots);
     auto found = checked.find(key);
     if (found == checked.end()) found = checked.emplace(key, cluster_fits(kernel, rows, shared)).first;
     if (found->second) return rows;
@@ -698,7 +870,8 @@ bool launch_fused_forward(const FusedModel& model, const float* risk, const int*
   Kernel kernel = find_kernel(model.channels, D, model.rows_per_block);
   if (kernel == nullptr) return false;
   if (batch <= 0) return true;
-  const int shared = shared_bytes(model.channels, D, model.rows_per_block, model.d_ff);
+  const int shared =
+      shared_bytes(model.channels, D, model.rows_per_block, model.d_ff, model.ring_slots);
   cudaLaunchAttribute attribute{};
   cudaLaunchConfig_t config = launch_config(model.rows_per_block, batch, shared, stream, &attribute);
   if (cudaLaunchKernelEx(&config, kernel, model, risk, start, goal, out) != cudaSuccess) {

@@ -11,6 +11,7 @@
 
 #include <cstddef>
 #include <string>
+#include <vector>
 
 #include "kernels/transformer_config.h"
 
@@ -43,7 +44,12 @@ struct FusedModel {
   int layers = 0;    // L <= kFusedMaxLayers
   int rows_per_block = 0;  // M: 16 (a cluster of 16 blocks) or 32 (a cluster of 8); 0: unset
   bool pre_norm = true;
-  int prefetch_bytes = 0;  // per matmul, towards L1 ahead of use (0: off)
+  // The weight ring: every block matrix in the order the kernel uses them, packed by
+  // append_fused_weight_stream, streamed through ring_slots shared-memory slots of one chunk
+  // each by bulk copies (0 slots: the matmuls read their weights from L2 into registers).
+  const __nv_bfloat16* weight_stream = nullptr;
+  int weight_chunks = 0;
+  int ring_slots = 0;
   float eps = 1e-5f;
   float output_scale = 1.0f;
   float output_offset = 0.0f;
@@ -60,10 +66,25 @@ struct FusedModel {
   __nv_bfloat16* kv_scratch = nullptr;  // fused_scratch_elements(C, batch) values
 };
 
+// The weight ring's unit: 128 output columns (8 warps x 16) by 128 of the contraction, 32 KB.
+constexpr int kFusedChunkElements = 128 * 128;
+
+// Appends the (N, K) row-major matrix `weight` (N and K multiples of 128) to `stream` in the
+// order the ring consumes it: for each group of 128 output columns, for each 128-wide slice of
+// the contraction, one chunk in which warp w's 4 KB holds its 16 columns as mma.m16n8k16 B
+// fragments, lane order (per 32-wide k step c and 8-column tile t, lane (g, q) has column
+// 16 w + 8 t + g, k 32 c + 8 q .. + 7), so a warp reads its fragments as 512 contiguous bytes.
+void append_fused_weight_stream(const __nv_bfloat16* weight, int N, int K,
+                                std::vector<__nv_bfloat16>& stream);
+
 // The rows per block (16 or 32) the fused kernel runs this config with on the current device, or
 // 0 with *why saying what it lacks (the engine then keeps the per-op path). Sets the kernel's
 // attributes, so call it before any capture.
 int fused_rows_per_block(const TransformerConfig& config, std::string* why);
+
+// The ring slots the kernel gets for this config on the current device (0: the ring does not
+// fit, the matmuls read L2 directly). RISKSTAR_FUSED_RING=0 turns the ring off (A/B runs).
+int fused_ring_slots(const TransformerConfig& config, int rows_per_block);
 
 // bf16 values of K/V scratch for `batch` queries per launch.
 std::size_t fused_scratch_elements(int channels, int batch);

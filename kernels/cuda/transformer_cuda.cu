@@ -379,10 +379,27 @@ class EngineImpl final : public CudaTransformer::Engine {
     m.head_bias = head_bias_.get();
     fused_scratch_.resize(cuda::fused_scratch_elements(config_.d_model, cuda::kFusedMaxBatch));
     m.kv_scratch = fused_scratch_.get();
+    m.ring_slots = cuda::fused_ring_slots(config_, rows_per_block);
+    if (m.ring_slots > 0) {
+      // The block matrices in the kernel's order of use, packed for the weight ring (once).
+      const int C = config_.d_model, F = config_.d_ff;
+      std::vector<__nv_bfloat16> matrix, stream;
+      const auto append = [&](const DeviceBuffer<Scalar>& weight, int N, int K) {
+        matrix.resize(static_cast<std::size_t>(N) * K);
+        weight.download(matrix.data(), matrix.size());
+        cuda::append_fused_weight_stream(matrix.data(), N, K, stream);
+      };
+      for (const Layer& l : layers_) {
+        append(l.qkv_weight, 3 * C, C);
+        append(l.proj_weight, C, C);
+        append(l.fc1_weight, F, C);
+        append(l.fc2_weight, C, F);
+      }
+      fused_weight_stream_.upload(stream.data(), stream.size());
+      m.weight_stream = fused_weight_stream_.get();
+      m.weight_chunks = static_cast<int>(stream.size() / cuda::kFusedChunkElements);
+    }
     m.rows_per_block = rows_per_block;
-    // RISKSTAR_FUSED_PREFETCH=<bytes>: the L1 prefetch ahead of each matmul (benchmarks).
-    if (const char* prefetch = std::getenv("RISKSTAR_FUSED_PREFETCH"))
-      m.prefetch_bytes = std::atoi(prefetch);
   }
 
   // The row path applies to bf16 pre-norm models whose every matmul shape the row GEMM runs for
@@ -685,6 +702,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   DeviceBuffer<float> pool_partial_;     // (8, T / 16, C) the fused ln_f + pool's block sums
   DeviceBuffer<unsigned> pool_arrivals_; // (8) blocks of each query done with them
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
+  DeviceBuffer<__nv_bfloat16> fused_weight_stream_;  // the fused kernel's weight ring source
   cudaGraphExec_t graph_exec_ = nullptr;
   cuda::LtGemm gemm_;
 
