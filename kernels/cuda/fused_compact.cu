@@ -573,13 +573,24 @@ __global__ void __launch_bounds__(kThreads, 1)
       warp_gemm<MT>(A, lda, W, K, N, epilogue);
   };
 
-  // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings.
+  // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings. The
+  // block's M risk values and the query's cells are read once into shared memory (`partial` and
+  // `pooled` are free until the pool): the inputs may be mapped host memory (the single-query
+  // graph), where every read crosses the bus.
   {
-    const int s = start[query], gl = goal[query];
+    int* cells = reinterpret_cast<int*>(pooled);
+    if (tid < M)
+      partial[tid] = risk[query * kTokens + row0 + tid];
+    else if (tid == M)
+      cells[0] = start[query];
+    else if (tid == M + 1)
+      cells[1] = goal[query];
+    __syncthreads();
+    const int s = cells[0], gl = cells[1];
     for (int i = tid; i < M * C; i += kThreads) {
       const int r = i / C, c = i % C;
       const int t = row0 + r;
-      const float value = risk[query * kTokens + t];
+      const float value = partial[r];
       const float blocked = value >= 1.0f ? 1.0f : 0.0f;
       x[r * XS + c] = model.input_weight[2 * c] * value + model.input_weight[2 * c + 1] * blocked +
                       model.input_bias[c] + model.start_embedding[s * C + c] +

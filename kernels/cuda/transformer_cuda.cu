@@ -275,7 +275,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     }
   }
 
-  // The single-query graph: inputs through pinned staging, H2D, forward, D2H, replayed.
+  // The single-query graph: inputs through pinned staging, H2D, forward, D2H, replayed (the fused
+  // kernel reads and writes the pinned staging itself: capture_single_query_graph).
   void begin_single_query(const float* risk, int start, int goal) override {
     const int T = config_.tokens();
     if (graph_exec_ == nullptr) capture_single_query_graph();
@@ -667,11 +668,24 @@ class EngineImpl final : public CudaTransformer::Engine {
 
     cudaGraph_t graph = nullptr;
     CUDA_CHECK(cudaStreamBeginCapture(stream_, cudaStreamCaptureModeThreadLocal));
-    CUDA_CHECK(cudaMemcpyAsync(single_inputs_.get(), single_staging_in_.get(),
-                               sizeof(float) * (T + 2), cudaMemcpyHostToDevice, stream_));
-    run_chunk(risk, start, goal, 1, chunk_out_.get());
-    CUDA_CHECK(cudaMemcpyAsync(single_staging_out_.get(), chunk_out_.get(), sizeof(float) * T,
-                               cudaMemcpyDeviceToHost, stream_));
+    if (fused_kernel_active()) {
+      // The fused kernel reads the staged query and writes the table through the mapped pinned
+      // buffers themselves (each block reads its inputs once): one graph node, no copies.
+      float* staged_in = nullptr;
+      float* staged_out = nullptr;
+      CUDA_CHECK(cudaHostGetDevicePointer(reinterpret_cast<void**>(&staged_in),
+                                          single_staging_in_.get(), 0));
+      CUDA_CHECK(cudaHostGetDevicePointer(reinterpret_cast<void**>(&staged_out),
+                                          single_staging_out_.get(), 0));
+      const int* staged_start = reinterpret_cast<const int*>(staged_in + T);
+      run_chunk(staged_in, staged_start, staged_start + 1, 1, staged_out);
+    } else {
+      CUDA_CHECK(cudaMemcpyAsync(single_inputs_.get(), single_staging_in_.get(),
+                                 sizeof(float) * (T + 2), cudaMemcpyHostToDevice, stream_));
+      run_chunk(risk, start, goal, 1, chunk_out_.get());
+      CUDA_CHECK(cudaMemcpyAsync(single_staging_out_.get(), chunk_out_.get(), sizeof(float) * T,
+                                 cudaMemcpyDeviceToHost, stream_));
+    }
     CUDA_CHECK(cudaStreamEndCapture(stream_, &graph));
     const cudaError_t status = cudaGraphInstantiate(&graph_exec_, graph, 0);
     cudaGraphDestroy(graph);
