@@ -374,44 +374,6 @@ TEST(FusedWeightStream, PacksEachWarpsFragmentsInLaneOrder) {
   EXPECT_THROW(cuda::append_fused_weight_stream(matrix.data(), 200, K, unused), std::invalid_argument);
 }
 
-// The fused kernel's weight ring (bulk copies into shared memory) against its direct loads
-// (RISKSTAR_FUSED_RING=0): the same k order, so the same bits, at batches 1 to 8.
-TEST(CudaTransformer, FusedKernelRingMatchesDirectLoadsBitForBit) {
-  REQUIRE_GPU();
-  std::string why;
-  if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
-  const std::vector<Case> cases = {
-      {"compact-128", transformer_preset("compact-128")},
-      {"compact-256", transformer_preset("compact-256")},
-      {"c128-h2-ff256-post", make_config(16, 16, 128, 2, 2, 256, InputKind::cell, NormPlacement::post)},
-  };
-  std::uint64_t seed = 901;
-  for (const Case& c : cases) {
-    const TransformerWeights weights = random_transformer(c.config, seed++);
-    const int rows = cuda::fused_rows_per_block(c.config, &why);
-    ASSERT_GT(rows, 0) << c.name << ": " << why;
-    EXPECT_GT(cuda::fused_ring_slots(c.config, rows), 0) << c.name << ": the ring does not fit";
-    const auto run = [&](bool ring, int batch) {
-      if (!ring) setenv("RISKSTAR_FUSED_RING", "0", 1);
-      CudaTransformer model(weights, CudaPrecision::bf16, 8);
-      unsetenv("RISKSTAR_FUSED_RING");
-      model.set_fused_kernel(true);
-      EXPECT_TRUE(model.fused_kernel_active()) << c.name;
-      const Queries q = random_queries(c.config, batch, seed * 31 + batch);
-      std::vector<float> out(std::size_t(batch) * c.config.tokens(), NAN);
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, out.data());
-      EXPECT_TRUE(model.fused_kernel_active()) << c.name << ": refused at launch";
-      return out;
-    };
-    for (int batch : {1, 3, 8}) {
-      const std::vector<float> ring = run(true, batch), direct = run(false, batch);
-      for (float v : ring) ASSERT_TRUE(std::isfinite(v)) << c.name << " batch " << batch;
-      EXPECT_EQ(0, std::memcmp(ring.data(), direct.data(), ring.size() * sizeof(float)))
-          << c.name << ": the ring and the direct loads differ at batch " << batch;
-    }
-  }
-}
-
 TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {
   REQUIRE_GPU();
   const TransformerWeights compact = random_transformer(transformer_preset("compact-128"), 5);

@@ -16,9 +16,10 @@
 // k step), stream through a ring of shared-memory slots: thread 0 keeps every free slot loading
 // the next chunk with one bulk copy (cp.async.bulk, completion on the slot's mbarrier), so the next
 // matmul's weights arrive while the block runs LayerNorm, attention or the cluster barrier, and a
-// matmul waits on L2 only when the ring runs dry. Without the ring (it does not fit, or
-// RISKSTAR_FUSED_RING=0), weight fragments stream from L2 straight into registers, 8 k-steps ahead
-// (16-byte loads). Both give the same bits: the k order of every sum is the same. The contraction index is permuted within each 32-wide chunk (lane q takes k 8q..8q+7
+// matmul waits on L2 only when the ring runs dry (measured: 68.6 -> 53.1 us at batch 1 for
+// compact-128 against fragments loaded from L2 straight into registers, the same bits; bench/README.md
+// v8). Each block's small parameters (LayerNorms, biases) arrive the same way, one bulk copy a layer,
+// a layer ahead, into two shared buffers. The contraction index is permuted within each 32-wide chunk (lane q takes k 8q..8q+7
 // for both A and B; a dot product does not care about the order), so every fragment load is one
 // 16-byte access. Attention uses the same trick on the keys: the S tile's column n holds key
 // 8 (n / 2) + 2 j + n % 2 of the 32-key block, which makes the P fragment's keys consecutive per
@@ -57,10 +58,11 @@ __host__ __device__ constexpr int align16(int bytes) { return (bytes + 15) & ~15
 __host__ __device__ constexpr int align128(int bytes) { return (bytes + 127) & ~127; }
 
 // Byte offsets of one block's shared memory. `a` holds the matmul operand (LN output, then the
-// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge; `ring`
-// the weight ring's slots and `bars` their mbarriers.
+// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge; `params`
+// two layers' small parameters; `ring` the weight ring's slots; `bars` the mbarriers (the ring's,
+// then the two parameter buffers').
 struct Layout {
-  int x, a, q, s, pool, ring, bars, total;
+  int x, a, q, s, pool, params, params_stride, ring, bars, total;
 };
 
 template <int C, int D, int MT>
@@ -79,9 +81,11 @@ __host__ __device__ Layout block_layout(int F, int ring_slots) {
   offset += align16(kWarps * 32 * MT * (D / 2 + 4) * 4);
   l.pool = offset;
   offset += 2 * C * 4;
-  l.ring = align128(offset);
+  l.params = align128(offset);
+  l.params_stride = align128(fused_layer_params_bytes(C, F));
+  l.ring = l.params + 2 * l.params_stride;
   l.bars = l.ring + ring_slots * kChunkBytes;
-  l.total = l.bars + ring_slots * 8;
+  l.total = l.bars + (ring_slots + 2) * 8;
   return l;
 }
 
@@ -103,21 +107,49 @@ __device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
   return *reinterpret_cast<const uint32_t*>(&pair);
 }
 
-// Weights (the path without the ring): read-only for the kernel's lifetime, through L1.
-__device__ __forceinline__ uint4 load_weight(const bf16* p) {
-  uint4 v;
-  asm("ld.global.nc.v4.u32 {%0,%1,%2,%3}, [%4];\n"
-      : "=r"(v.x), "=r"(v.y), "=r"(v.z), "=r"(v.w)
-      : "l"(p));
-  return v;
-}
-
 __device__ __forceinline__ uint4 load_shared16(const bf16* p) {
   return *reinterpret_cast<const uint4*>(p);
 }
 
 __device__ __forceinline__ uint32_t shared_address(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+// One bulk copy global -> shared whose completion (`bytes` of transactions) the mbarrier `bar`
+// counts; the issuing thread also arrives on it, which completes its phase once the bytes land.
+__device__ __forceinline__ void bulk_copy_to_shared(void* destination, const void* source, int bytes,
+                                                    uint64_t* bar) {
+  const uint32_t bar_address = shared_address(bar);
+  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar_address),
+               "r"(bytes)
+               : "memory");
+  asm volatile(
+      "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];\n" ::"r"(
+          shared_address(destination)),
+      "l"(source), "r"(bytes), "r"(bar_address)
+      : "memory");
+}
+
+// Waits until the phase of parity `parity` of the mbarrier has completed.
+__device__ __forceinline__ void mbarrier_wait(uint64_t* bar, uint32_t parity) {
+  asm volatile(
+      "{\n"
+      ".reg .pred ready;\n"
+      "WAIT:\n"
+      "mbarrier.try_wait.parity.shared::cta.b64 ready, [%0], %1;\n"
+      "@!ready bra WAIT;\n"
+      "}\n" ::"r"(shared_address(bar)),
+      "r"(parity)
+      : "memory");
+}
+
+__device__ __forceinline__ void mbarrier_init(uint64_t* bar) {
+  asm volatile("mbarrier.init.shared::cta.b64 [%0], 1;\n" ::"r"(shared_address(bar)) : "memory");
+}
+
+// The block's reads of a buffer (generic proxy) before a bulk copy's writes into it (async proxy).
+__device__ __forceinline__ void fence_proxy_async() {
+  asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
 }
 
 // The weight ring. Chunk i lands in slot i % slots; its mbarrier completes one phase per fill,
@@ -129,46 +161,22 @@ struct WeightRing {
   uint64_t* full;
   int slot_count, chunks, consumed;
 
-  // Thread 0: the mbarriers, then the first chunks.
-  __device__ void start() {
-    if (slot_count == 0) return;
-    if (threadIdx.x == 0) {
-      for (int i = 0; i < slot_count; ++i)
-        asm volatile("mbarrier.init.shared::cta.b64 [%0], 1;\n" ::"r"(shared_address(full + i))
-                     : "memory");
-      // The initialised barriers, visible to the bulk-copy unit before it signals them.
-      asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
-      for (int i = 0; i < slot_count && i < chunks; ++i) issue(i);
-    }
-    __syncthreads();
+  // Thread 0, once the mbarriers are initialised: the first chunks.
+  __device__ void start() const {
+    for (int i = 0; i < slot_count && i < chunks; ++i) issue(i);
   }
 
-  __device__ void issue(int chunk) {
+  __device__ void issue(int chunk) const {
     const int slot = chunk % slot_count;
-    const uint32_t bar = shared_address(full + slot);
-    asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar),
-                 "r"(kChunkBytes)
-                 : "memory");
-    asm volatile(
-        "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];\n" ::"r"(
-            shared_address(slots + static_cast<long>(slot) * kFusedChunkElements)),
-        "l"(stream + static_cast<long>(chunk) * kFusedChunkElements), "r"(kChunkBytes), "r"(bar)
-        : "memory");
+    bulk_copy_to_shared(slots + static_cast<long>(slot) * kFusedChunkElements,
+                        stream + static_cast<long>(chunk) * kFusedChunkElements, kChunkBytes,
+                        full + slot);
   }
 
   // The next chunk, once it has landed.
   __device__ const bf16* acquire() const {
     const int slot = consumed % slot_count;
-    const uint32_t parity = static_cast<uint32_t>(consumed / slot_count) & 1u;
-    asm volatile(
-        "{\n"
-        ".reg .pred ready;\n"
-        "WAIT:\n"
-        "mbarrier.try_wait.parity.shared::cta.b64 ready, [%0], %1;\n"
-        "@!ready bra WAIT;\n"
-        "}\n" ::"r"(shared_address(full + slot)),
-        "r"(parity)
-        : "memory");
+    mbarrier_wait(full + slot, static_cast<uint32_t>(consumed / slot_count) & 1u);
     return slots + static_cast<long>(slot) * kFusedChunkElements;
   }
 
@@ -176,91 +184,44 @@ struct WeightRing {
   __device__ void release() {
     __syncthreads();
     if (threadIdx.x == 0 && consumed + slot_count < chunks) {
-      // The block's reads of the slot (generic proxy) before the copy's writes (async proxy).
-      asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
+      fence_proxy_async();
       issue(consumed + slot_count);
     }
     ++consumed;
   }
 };
 
-// out(M, N) = A(M, K) W(N, K)^T over this warp's 16-column strips (warp, warp + 8, ...);
-// epilogue(row, col, v_col, v_col+1) for each pair of outputs. A in shared memory (lda elements
-// per row), W in global memory. N % 16 == 0, K % 32 == 0.
-template <int MT, typename Epilogue>
-__device__ __forceinline__ void warp_gemm(const bf16* A, int lda, const bf16* __restrict__ W,
-                                          int K, int N, Epilogue epilogue) {
-  constexpr int NT = 2;  // n8 tiles per strip
-  constexpr int R = 8;   // k-steps in flight
-  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, q = lane & 3;
-  const int strips = N / 16;
-  const int mine = warp < strips ? (strips - warp + kWarps - 1) / kWarps : 0;
-  const int chunks = K / 32;
-  const int steps = mine * chunks;
+// One block's small parameters as staged in shared memory (fused_layer_params_bytes a layer).
+struct LayerParams {
+  const float *ln1_weight, *ln1_bias, *ln2_weight, *ln2_bias, *proj_bias, *fc2_bias;
+  const bf16 *qkv_bias, *fc1_bias;
+};
 
-  uint4 ring[R][NT];
-  int load_strip = 0, load_chunk = 0;
-  auto issue = [&](uint4(&slot)[NT]) {
-    const bf16* p = W + static_cast<long>((warp + kWarps * load_strip) * 16 + g) * K +
-                    load_chunk * 32 + 8 * q;
-#pragma unroll
-    for (int t = 0; t < NT; ++t) slot[t] = load_weight(p + static_cast<long>(t) * 8 * K);
-    if (++load_chunk == chunks) {
-      load_chunk = 0;
-      ++load_strip;
-    }
-  };
-#pragma unroll
-  for (int r = 0; r < R; ++r)
-    if (r < steps) issue(ring[r]);
+// Layer l's parameters go to buffer l % 2, one bulk copy each, issued two layers ahead of use
+// (layers 0 and 1 at the start); the j-th fill of a buffer completes its mbarrier's phase j.
+struct ParamStage {
+  const unsigned char* stream;
+  unsigned char* buffers;
+  uint64_t* bars;
+  int bytes, stride, channels, layers;
 
-  float acc[MT][NT][4];
-#pragma unroll
-  for (int mt = 0; mt < MT; ++mt)
-#pragma unroll
-    for (int t = 0; t < NT; ++t)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) acc[mt][t][e] = 0.0f;
-
-  int strip = 0, chunk = 0;
-  for (int s0 = 0; s0 < steps; s0 += R) {
-#pragma unroll
-    for (int r = 0; r < R; ++r) {
-      if (s0 + r < steps) {
-#pragma unroll
-        for (int mt = 0; mt < MT; ++mt) {
-          const bf16* row = A + (mt * 16 + g) * lda + chunk * 32 + 8 * q;
-          const uint4 lo = load_shared16(row), hi = load_shared16(row + 8 * lda);
-#pragma unroll
-          for (int t = 0; t < NT; ++t) {
-            mma_16816(acc[mt][t], lo.x, hi.x, lo.y, hi.y, ring[r][t].x, ring[r][t].y);
-            mma_16816(acc[mt][t], lo.z, hi.z, lo.w, hi.w, ring[r][t].z, ring[r][t].w);
-          }
-        }
-        if (s0 + r + R < steps) issue(ring[r]);
-        if (++chunk == chunks) {
-          const int col0 = (warp + kWarps * strip) * 16;
-#pragma unroll
-          for (int mt = 0; mt < MT; ++mt) {
-#pragma unroll
-            for (int t = 0; t < NT; ++t) {
-              const int row = mt * 16 + g, col = col0 + t * 8 + 2 * q;
-              epilogue(row, col, acc[mt][t][0], acc[mt][t][1]);
-              epilogue(row + 8, col, acc[mt][t][2], acc[mt][t][3]);
-#pragma unroll
-              for (int e = 0; e < 4; ++e) acc[mt][t][e] = 0.0f;
-            }
-          }
-          chunk = 0;
-          ++strip;
-        }
-      }
-    }
+  __device__ void issue(int layer) const {
+    if (layer >= layers) return;
+    bulk_copy_to_shared(buffers + (layer & 1) * stride, stream + static_cast<long>(layer) * bytes,
+                        bytes, bars + (layer & 1));
   }
-}
+
+  __device__ LayerParams wait(int layer) const {
+    mbarrier_wait(bars + (layer & 1), static_cast<uint32_t>(layer >> 1) & 1u);
+    const float* f = reinterpret_cast<const float*>(buffers + (layer & 1) * stride);
+    const int C = channels;
+    const bf16* h = reinterpret_cast<const bf16*>(f + 6 * C);
+    return {f, f + C, f + 2 * C, f + 3 * C, f + 4 * C, f + 5 * C, h, h + 3 * C};
+  }
+};
 
 // out(M, N) = A(M, K) W(N, K)^T with W's chunks from the ring (N % 128 == 0, K % 128 == 0): warp w
-// owns columns 16 w + 128 j of group j. The per-output k order is warp_gemm's.
+// owns columns 16 w + 128 j of group j; epilogue(row, col, v_col, v_col+1) for each pair of outputs.
 template <int MT, typename Epilogue>
 __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ring, int K, int N,
                                           Epilogue epilogue) {
@@ -560,18 +521,20 @@ __global__ void __launch_bounds__(kThreads, 1)
   const int row0 = rank * M;
   const int tid = threadIdx.x;
 
-  WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring),
-                  reinterpret_cast<uint64_t*>(shared + layout.bars), model.ring_slots,
-                  model.weight_chunks, 0};
-  ring.start();  // the first chunks load during the input stage
-  const bool use_ring = model.ring_slots > 0;
-  // out = A W^T through the ring, or from L2 into registers (same bits).
-  auto gemm = [&](const bf16* A, int lda, const bf16* W, int K, int N, auto epilogue) {
-    if (use_ring)
-      ring_gemm<MT>(A, lda, ring, K, N, epilogue);
-    else
-      warp_gemm<MT>(A, lda, W, K, N, epilogue);
-  };
+  uint64_t* bars = reinterpret_cast<uint64_t*>(shared + layout.bars);
+  WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring), bars,
+                  model.ring_slots, model.weight_chunks, 0};
+  const ParamStage params{model.layer_params, shared + layout.params, bars + model.ring_slots,
+                          fused_layer_params_bytes(C, F), layout.params_stride, C, model.layers};
+  if (tid == 0) {
+    for (int i = 0; i < model.ring_slots + 2; ++i) mbarrier_init(bars + i);
+    // The initialised barriers, visible to the bulk-copy unit before it signals them.
+    asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+    ring.start();  // the first chunks and parameters load during the input stage
+    params.issue(0);
+    params.issue(1);
+  }
+  __syncthreads();
 
   // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings. The
   // block's M risk values and the query's cells are read once into shared memory (`partial` and
@@ -598,10 +561,11 @@ __global__ void __launch_bounds__(kThreads, 1)
     }
   }
   __syncthreads();
+  LayerParams w{};  // the current layer's parameters (shared memory)
+  if (model.layers > 0) w = params.wait(0);
   if (model.pre_norm) {
     if (model.layers > 0)
-      layernorm_rows<C>(x, M, model.layer[0].ln1_weight, model.layer[0].ln1_bias, model.eps,
-                        false, a);
+      layernorm_rows<C>(x, M, w.ln1_weight, w.ln1_bias, model.eps, false, a);
     else
       layernorm_rows<C>(x, M, model.final_norm_weight, model.final_norm_bias, model.eps, true,
                         nullptr);
@@ -614,9 +578,8 @@ __global__ void __launch_bounds__(kThreads, 1)
   __syncthreads();
 
   for (int l = 0; l < model.layers; ++l) {
-    const FusedLayer& w = model.layer[l];
     // QKV (M, 3C) = a W_qkv^T + b.
-    gemm(a, AS, w.qkv_weight, C, 3 * C, [&](int r, int c, float v0, float v1) {
+    ring_gemm<MT>(a, AS, ring, C, 3 * C, [&](int r, int c, float v0, float v1) {
       *reinterpret_cast<uint32_t*>(qkv + r * QS + c) =
           pack_bf16(v0 + __bfloat162float(w.qkv_bias[c]), v1 + __bfloat162float(w.qkv_bias[c + 1]));
     });
@@ -647,7 +610,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     attention_rows<C, D, MT>(qkv, keys, values_t, merge, a);
     __syncthreads();
     // x += attention W_proj^T + b.
-    gemm(a, AS, w.proj_weight, C, C, [&](int r, int c, float v0, float v1) {
+    ring_gemm<MT>(a, AS, ring, C, C, [&](int r, int c, float v0, float v1) {
       float2* p = reinterpret_cast<float2*>(x + r * XS + c);
       float2 old = *p;
       old.x += v0 + w.proj_bias[c];
@@ -662,14 +625,14 @@ __global__ void __launch_bounds__(kThreads, 1)
     __syncthreads();
     // hidden (M, F) = relu(a W_fc1^T + b).
     bf16* hidden = qkv;
-    gemm(a, AS, w.fc1_weight, C, F, [&](int r, int c, float v0, float v1) {
+    ring_gemm<MT>(a, AS, ring, C, F, [&](int r, int c, float v0, float v1) {
       *reinterpret_cast<uint32_t*>(hidden + r * HS + c) =
           pack_bf16(fmaxf(v0 + __bfloat162float(w.fc1_bias[c]), 0.0f),
                     fmaxf(v1 + __bfloat162float(w.fc1_bias[c + 1]), 0.0f));
     });
     __syncthreads();
     // x += hidden W_fc2^T + b.
-    gemm(hidden, HS, w.fc2_weight, F, C, [&](int r, int c, float v0, float v1) {
+    ring_gemm<MT>(hidden, HS, ring, F, C, [&](int r, int c, float v0, float v1) {
       float2* p = reinterpret_cast<float2*>(x + r * XS + c);
       float2 old = *p;
       old.x += v0 + w.fc2_bias[c];
@@ -678,10 +641,10 @@ __global__ void __launch_bounds__(kThreads, 1)
     });
     const bool last = l + 1 == model.layers;
     __syncthreads();
+    const LayerParams next = last ? w : params.wait(l + 1);
     if (model.pre_norm) {
       if (!last)
-        layernorm_rows<C>(x, M, model.layer[l + 1].ln1_weight, model.layer[l + 1].ln1_bias,
-                          model.eps, false, a);
+        layernorm_rows<C>(x, M, next.ln1_weight, next.ln1_bias, model.eps, false, a);
       else
         layernorm_rows<C>(x, M, model.final_norm_weight, model.final_norm_bias, model.eps, true,
                           nullptr);
@@ -689,6 +652,12 @@ __global__ void __launch_bounds__(kThreads, 1)
       layernorm_rows<C>(x, M, w.ln2_weight, w.ln2_bias, model.eps, true, last ? nullptr : a);
     }
     __syncthreads();
+    // Layer l's buffer is read no more: it takes layer l + 2's parameters.
+    if (tid == 0 && l + 2 < model.layers) {
+      fence_proxy_async();
+      params.issue(l + 2);
+    }
+    w = next;
   }
 
   // Mean-pool across the cluster, then this block's head outputs.
@@ -802,10 +771,8 @@ bool cluster_fits(Kernel kernel, int rows, int shared) {
 }
 
 // As many ring slots as fit beside the block's own buffers (at most kMaxRingSlots; fewer than 2
-// cannot overlap a load with use: 0). RISKSTAR_FUSED_RING=0: none.
+// cannot overlap a load with use: 0, and the kernel does not run).
 int ring_slots_for(int channels, int head_dim, int rows, int F) {
-  const char* ring = std::getenv("RISKSTAR_FUSED_RING");
-  if (ring != nullptr && std::string(ring) == "0") return 0;
   if (channels % 128 != 0 || F % 128 != 0) return 0;
   const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
   const int base = shared_bytes(channels, head_dim, rows, F, 0);
@@ -832,6 +799,22 @@ void append_fused_weight_stream(const bf16* weight, int N, int K, std::vector<bf
             }
 }
 
+void append_fused_layer_params(const FusedLayerParams& layer, int C, int F,
+                               std::vector<unsigned char>& stream) {
+  const std::size_t begin = stream.size();
+  const auto append = [&](const void* values, std::size_t bytes) {
+    const auto* p = static_cast<const unsigned char*>(values);
+    stream.insert(stream.end(), p, p + bytes);
+  };
+  for (const float* v : {layer.ln1_weight, layer.ln1_bias, layer.ln2_weight, layer.ln2_bias,
+                         layer.proj_bias, layer.fc2_bias})
+    append(v, sizeof(float) * C);
+  append(layer.qkv_bias, sizeof(bf16) * 3 * C);
+  append(layer.fc1_bias, sizeof(bf16) * F);
+  if (stream.size() - begin != static_cast<std::size_t>(fused_layer_params_bytes(C, F)))
+    throw std::logic_error("append_fused_layer_params: the layout and its size disagree");
+}
+
 int fused_ring_slots(const TransformerConfig& config, int rows_per_block) {
   return ring_slots_for(config.d_model, config.head_dim(), rows_per_block, config.d_ff);
 }
@@ -849,21 +832,21 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
   if (D != 32 && D != 64) return fail("the fused kernel needs head width 32 or 64");
   if (config.d_ff % 128 != 0 || config.d_ff > 2048)
     return fail("the fused kernel needs d_ff a multiple of 128, at most 2048");
-  if (config.n_layers > kFusedMaxLayers) return fail("the fused kernel takes up to 12 blocks");
   if (current_device_attribute(cudaDevAttrComputeCapabilityMajor) < 9) return fail("the fused kernel needs compute capability 9.0 (clusters)");
   // 16 rows per block (a cluster of 16, non-portable) where the device schedules it, else 32.
   // RISKSTAR_FUSED_ROWS=32 asks for 32 (benchmarks compare the two).
   const char* forced = std::getenv("RISKSTAR_FUSED_ROWS");
   const bool only32 = forced != nullptr && std::string(forced) == "32";
   static std::mutex mutex;
-  static std::map<std::pair<int, int>, bool> checked;  // (kernel variant, F, ring) -> fits
+  static std::map<std::pair<int, int>, bool> checked;  // (kernel variant, F) -> fits
   for (int rows : {16, 32}) {
     if (only32 && rows == 16) continue;
     Kernel kernel = find_kernel(C, D, rows);
     const int slots = ring_slots_for(C, D, rows, config.d_ff);
+    if (slots == 0) continue;  // no room for the weight ring beside the block's buffers
     const int shared = shared_bytes(C, D, rows, config.d_ff, slots);
     std::lock_guard<std::mutex> lock(mutex);
-    const auto key = std::make_pair(C * 1000 + D * 10 + rows / 16, config.d_ff * 16 + slots);
+    const auto key = std::make_pair(C * 1000 + D * 10 + rows / 16, config.d_ff);
     auto found = checked.find(key);
     if (found == checked.end()) found = checked.emplace(key, cluster_fits(kernel, rows, shared)).first;
     if (found->second) return rows;

@@ -17,39 +17,42 @@
 
 namespace riskstar::cuda {
 
-constexpr int kFusedMaxLayers = 12;
 constexpr int kFusedMaxBatch = 8;  // queries per launch the engine sends (any count runs)
 
-// One block's weights as the bf16 engine holds them (biases its epilogues add in bf16 are bf16).
-struct FusedLayer {
+// One block's small parameters, host pointers, for append_fused_layer_params.
+struct FusedLayerParams {
   const float* ln1_weight;
   const float* ln1_bias;
   const float* ln2_weight;
   const float* ln2_bias;
-  const __nv_bfloat16* qkv_weight;  // (3C, C)
-  const __nv_bfloat16* qkv_bias;    // (3C)
-  const __nv_bfloat16* proj_weight; // (C, C)
-  const float* proj_bias;           // (C)
-  const __nv_bfloat16* fc1_weight;  // (F, C)
-  const __nv_bfloat16* fc1_bias;    // (F)
-  const __nv_bfloat16* fc2_weight;  // (C, F)
-  const float* fc2_bias;            // (C)
+  const float* proj_bias;            // (C)
+  const float* fc2_bias;             // (C)
+  const __nv_bfloat16* qkv_bias;     // (3C)
+  const __nv_bfloat16* fc1_bias;     // (F)
 };
+
+// Bytes of one block's parameters as the kernel stages them: the six float32 vectors of C, then
+// the bf16 biases of QKV (3C) and fc1 (F); a multiple of 16 for the C and F the kernel takes.
+__host__ __device__ constexpr int fused_layer_params_bytes(int C, int F) {
+  return 6 * C * 4 + (3 * C + F) * 2;
+}
 
 // Device pointers of the whole model, passed by value to the kernel.
 struct FusedModel {
   int channels = 0;  // C
   int heads = 0;     // H
   int d_ff = 0;      // F
-  int layers = 0;    // L <= kFusedMaxLayers
+  int layers = 0;    // L
   int rows_per_block = 0;  // M: 16 (a cluster of 16 blocks) or 32 (a cluster of 8); 0: unset
   bool pre_norm = true;
-  // The weight ring: every block matrix in the order the kernel uses them, packed by
-  // append_fused_weight_stream, streamed through ring_slots shared-memory slots of one chunk
-  // each by bulk copies (0 slots: the matmuls read their weights from L2 into registers).
+  // The weight ring: every block matrix in the order the kernel uses them (per block QKV, proj,
+  // fc1, fc2), packed by append_fused_weight_stream, streamed through ring_slots (fused_ring_slots)
+  // shared-memory slots of one chunk each by bulk copies.
   const __nv_bfloat16* weight_stream = nullptr;
   int weight_chunks = 0;
   int ring_slots = 0;
+  // The blocks' small parameters, append_fused_layer_params for each block in order.
+  const unsigned char* layer_params = nullptr;
   float eps = 1e-5f;
   float output_scale = 1.0f;
   float output_offset = 0.0f;
@@ -58,7 +61,6 @@ struct FusedModel {
   const float* start_embedding = nullptr;     // (T, C)
   const float* goal_embedding = nullptr;      // (T, C)
   const float* position_embedding = nullptr;  // (T, C)
-  FusedLayer layer[kFusedMaxLayers] = {};
   const float* final_norm_weight = nullptr;  // pre-norm ln_f
   const float* final_norm_bias = nullptr;
   const __nv_bfloat16* head_weight = nullptr;  // (T, C)
@@ -77,13 +79,17 @@ constexpr int kFusedChunkElements = 128 * 128;
 void append_fused_weight_stream(const __nv_bfloat16* weight, int N, int K,
                                 std::vector<__nv_bfloat16>& stream);
 
+// Appends one block's parameters to `stream` (fused_layer_params_bytes(C, F) bytes).
+void append_fused_layer_params(const FusedLayerParams& layer, int C, int F,
+                               std::vector<unsigned char>& stream);
+
 // The rows per block (16 or 32) the fused kernel runs this config with on the current device, or
 // 0 with *why saying what it lacks (the engine then keeps the per-op path). Sets the kernel's
 // attributes, so call it before any capture.
 int fused_rows_per_block(const TransformerConfig& config, std::string* why);
 
-// The ring slots the kernel gets for this config on the current device (0: the ring does not
-// fit, the matmuls read L2 directly). RISKSTAR_FUSED_RING=0 turns the ring off (A/B runs).
+// The ring slots the kernel gets for this config on the current device (2 or more wherever
+// fused_rows_per_block accepts the config with these rows).
 int fused_ring_slots(const TransformerConfig& config, int rows_per_block);
 
 // bf16 values of K/V scratch for `batch` queries per launch.

@@ -367,13 +367,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     m.start_embedding = start_embedding_.get();
     m.goal_embedding = goal_embedding_.get();
     m.position_embedding = position_embedding_.get();
-    for (int i = 0; i < config_.n_layers; ++i) {
-      const Layer& l = layers_[i];
-      m.layer[i] = {l.ln1_weight.get(), l.ln1_bias.get(),  l.ln2_weight.get(),
-                    l.ln2_bias.get(),   l.qkv_weight.get(), l.qkv_bias.get(),
-                    l.proj_weight.get(), l.proj_bias.get(), l.fc1_weight.get(),
-                    l.fc1_bias.get(),   l.fc2_weight.get(), l.fc2_bias.get()};
-    }
     m.final_norm_weight = final_norm_weight_.get();
     m.final_norm_bias = final_norm_bias_.get();
     m.head_weight = head_weight_.get();
@@ -381,25 +374,40 @@ class EngineImpl final : public CudaTransformer::Engine {
     fused_scratch_.resize(cuda::fused_scratch_elements(config_.d_model, cuda::kFusedMaxBatch));
     m.kv_scratch = fused_scratch_.get();
     m.ring_slots = cuda::fused_ring_slots(config_, rows_per_block);
-    if (m.ring_slots > 0) {
-      // The block matrices in the kernel's order of use, packed for the weight ring (once).
-      const int C = config_.d_model, F = config_.d_ff;
-      std::vector<__nv_bfloat16> matrix, stream;
-      const auto append = [&](const DeviceBuffer<Scalar>& weight, int N, int K) {
-        matrix.resize(static_cast<std::size_t>(N) * K);
-        weight.download(matrix.data(), matrix.size());
-        cuda::append_fused_weight_stream(matrix.data(), N, K, stream);
-      };
-      for (const Layer& l : layers_) {
-        append(l.qkv_weight, 3 * C, C);
-        append(l.proj_weight, C, C);
-        append(l.fc1_weight, F, C);
-        append(l.fc2_weight, C, F);
-      }
-      fused_weight_stream_.upload(stream.data(), stream.size());
-      m.weight_stream = fused_weight_stream_.get();
-      m.weight_chunks = static_cast<int>(stream.size() / cuda::kFusedChunkElements);
+    // The block matrices in the kernel's order of use, packed for the weight ring, and each block's
+    // small parameters in one run of bytes (once, from the device copies).
+    const int C = config_.d_model, F = config_.d_ff;
+    std::vector<__nv_bfloat16> matrix, stream;
+    const auto append = [&](const DeviceBuffer<Scalar>& weight, int N, int K) {
+      matrix.resize(static_cast<std::size_t>(N) * K);
+      weight.download(matrix.data(), matrix.size());
+      cuda::append_fused_weight_stream(matrix.data(), N, K, stream);
+    };
+    std::vector<unsigned char> params;
+    const auto host = [](const auto& buffer) {
+      std::vector<std::remove_cv_t<std::remove_pointer_t<decltype(buffer.get())>>> values(buffer.size());
+      buffer.download(values.data(), values.size());
+      return values;
+    };
+    for (const Layer& l : layers_) {
+      append(l.qkv_weight, 3 * C, C);
+      append(l.proj_weight, C, C);
+      append(l.fc1_weight, F, C);
+      append(l.fc2_weight, C, F);
+      const auto ln1_weight = host(l.ln1_weight), ln1_bias = host(l.ln1_bias);
+      const auto ln2_weight = host(l.ln2_weight), ln2_bias = host(l.ln2_bias);
+      const auto proj_bias = host(l.proj_bias), fc2_bias = host(l.fc2_bias);
+      const auto qkv_bias = host(l.qkv_bias), fc1_bias = host(l.fc1_bias);
+      cuda::append_fused_layer_params({ln1_weight.data(), ln1_bias.data(), ln2_weight.data(),
+                                       ln2_bias.data(), proj_bias.data(), fc2_bias.data(),
+                                       qkv_bias.data(), fc1_bias.data()},
+                                      C, F, params);
     }
+    fused_weight_stream_.upload(stream.data(), stream.size());
+    fused_layer_params_.upload(params.data(), params.size());
+    m.weight_stream = fused_weight_stream_.get();
+    m.weight_chunks = static_cast<int>(stream.size() / cuda::kFusedChunkElements);
+    m.layer_params = fused_layer_params_.get();
     m.rows_per_block = rows_per_block;
   }
 
@@ -717,6 +725,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   DeviceBuffer<unsigned> pool_arrivals_; // (8) blocks of each query done with them
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
   DeviceBuffer<__nv_bfloat16> fused_weight_stream_;  // the fused kernel's weight ring source
+  DeviceBuffer<unsigned char> fused_layer_params_;     // its blocks' small parameters
   cudaGraphExec_t graph_exec_ = nullptr;
   cuda::LtGemm gemm_;
 
