@@ -1,13 +1,12 @@
 // The fused compact-model forward pass (see fused_compact.cuh). One cluster of 256 / M blocks per
 // query, block r owning token rows [r M, (r + 1) M); 8 warps per block.
 //
-// Per layer, all in one block's shared memory:
-//   LN -> QKV (M, 3C) -> its K rows (M, C) and V^T columns (C, M) -> cluster barrier -> attention
-//   of the own M query rows over all 256 keys, read from the cluster's blocks through distributed
-//   shared memory -> proj (+= x) -> LN -> fc1 + ReLU (M, F) -> fc2 (+= x) -> LN.
-// The K/V buffers alternate by layer parity, so a block that runs ahead into the next layer never
-// overwrites what a slower one still reads (it cannot get two layers ahead: the barrier of the
-// next layer waits for it). After the last layer each block sums its rows, the
+// Per layer, all in one block's shared memory except K and V:
+//   LN -> QKV (M, 3C) -> K (T, C) and V^T (C, T) to L2 -> cluster barrier -> attention of the own
+//   M query rows over all 256 keys -> proj (+= x) -> LN -> fc1 + ReLU (M, F) -> fc2 (+= x) -> LN.
+// K/V scratch alternates between two buffers by layer parity, so a block that runs ahead into the
+// next layer never overwrites what a slower one still reads (it cannot get two layers ahead: the
+// barrier of the next layer waits for it). After the last layer each block sums its rows, the
 // cluster adds the partial sums through distributed shared memory (a fixed order: every block
 // gets the same pooled vector) and block r computes head outputs [r M, (r + 1) M).
 //
@@ -59,13 +58,11 @@ __host__ __device__ constexpr int align16(int bytes) { return (bytes + 15) & ~15
 __host__ __device__ constexpr int align128(int bytes) { return (bytes + 127) & ~127; }
 
 // Byte offsets of one block's shared memory. `a` holds the matmul operand (LN output, then the
-// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge; `kv` the
-// block's K rows (M, C) and V^T columns (C, M) for even and odd layers, which the cluster's
-// blocks read through distributed shared memory; `params`
+// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge; `params`
 // two layers' small parameters; `ring` the weight ring's slots; `bars` the mbarriers (the ring's,
 // then the two parameter buffers').
 struct Layout {
-  int x, a, q, s, pool, kv, params, params_stride, ring, bars, total;
+  int x, a, q, s, pool, params, params_stride, ring, bars, total;
 };
 
 template <int C, int D, int MT>
@@ -84,8 +81,6 @@ __host__ __device__ Layout block_layout(int F, int ring_slots) {
   offset += align16(kWarps * 32 * MT * (D / 2 + 4) * 4);
   l.pool = offset;
   offset += 2 * C * 4;
-  l.kv = align16(offset);
-  offset = l.kv + 2 * 2 * M * C * 2;
   l.params = align128(offset);
   l.params_stride = align128(fused_layer_params_bytes(C, F));
   l.ring = l.params + 2 * l.params_stride;
@@ -316,13 +311,10 @@ __device__ __forceinline__ void layernorm_rows(float* x, int M, const float* __r
 
 // Attention of the block's M query rows: warp w takes head w / WPH and keys
 // [(w % WPH) 256 / WPH, ...); the WPH partial softmaxes of a head merge in shared memory.
-// q_rows: the block's QKV rows (Q at columns [0, C)); kv: this layer's K/V buffer, which block r
-// of the cluster holds for keys [r M, (r + 1) M) at the same offset (K rows, then V^T columns).
+// q_rows: the block's QKV rows (Q at columns [0, C)); K (T, C) and V^T (C, T) in global memory.
 template <int C, int D, int MT>
-__device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* kv,
-                                               const cg::cluster_group& cluster, float* merge,
-                                               bf16* out) {
-  constexpr int M = 16 * MT;
+__device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* keys,
+                                               const bf16* values_t, float* merge, bf16* out) {
   constexpr int H = C / D;
   constexpr int WPH = kWarps / H;
   constexpr int KEYS = kTokens / WPH;
@@ -356,24 +348,21 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
     running_sum[mt][0] = running_sum[mt][1] = 0.0f;
   }
 
+  const bf16* key_base = keys + head * D + 8 * q;
+  const bf16* value_base = values_t + static_cast<long>(head * D + g) * kTokens + 8 * q;
   const int key0 = part * KEYS;
   uint4 kf[2][4][D / 32], vf[2][D / 8];
   auto fetch = [&](int slot, int block0) {
 #pragma unroll
     for (int j = 0; j < 4; ++j) {
       const int key = block0 + 8 * (g >> 1) + 2 * j + (g & 1);
-      const bf16* row = cluster.map_shared_rank(kv, key / M) + (key % M) * C + head * D + 8 * q;
 #pragma unroll
       for (int c = 0; c < D / 32; ++c)
-        kf[slot][j][c] = *reinterpret_cast<const uint4*>(row + c * 32);
+        kf[slot][j][c] = __ldcg(reinterpret_cast<const uint4*>(key_base + key * C + c * 32));
     }
-    // Keys block0 + 8 q .. + 7 of channel head D + 8 n + g: one block's V^T, 16 bytes.
-    const int key = block0 + 8 * q;
-    const bf16* columns =
-        cluster.map_shared_rank(kv, key / M) + M * C + (head * D + g) * M + key % M;
 #pragma unroll
     for (int n = 0; n < D / 8; ++n)
-      vf[slot][n] = *reinterpret_cast<const uint4*>(columns + n * 8 * M);
+      vf[slot][n] = __ldcg(reinterpret_cast<const uint4*>(value_base + n * 8 * kTokens + block0));
   };
   fetch(0, key0);
 
@@ -595,13 +584,12 @@ __global__ void __launch_bounds__(kThreads, 1)
           pack_bf16(v0 + __bfloat162float(w.qkv_bias[c]), v1 + __bfloat162float(w.qkv_bias[c + 1]));
     });
     __syncthreads();
-    // This block's K rows and V^T columns to its K/V buffer of parity l % 2 (a block running a
-    // layer ahead writes the other one; two ahead, it would wait at the next cluster barrier).
-    bf16* keys = reinterpret_cast<bf16*>(shared + layout.kv) + (l & 1) * 2 * M * C;
-    bf16* values_t = keys + M * C;
+    // This block's K rows and V^T columns to the query's scratch (parity l % 2).
+    bf16* keys = model.kv_scratch + (static_cast<long>(query) * 2 + (l & 1)) * 2 * kTokens * C;
+    bf16* values_t = keys + kTokens * C;
     for (int i = tid; i < M * (C / 8); i += kThreads) {
       const int r = i / (C / 8), v = i % (C / 8);
-      *reinterpret_cast<uint4*>(keys + r * C + 8 * v) =
+      *reinterpret_cast<uint4*>(keys + (row0 + r) * C + 8 * v) =
           *reinterpret_cast<const uint4*>(qkv + r * QS + C + 8 * v);
     }
     for (int i = tid; i < C * (M / 8); i += kThreads) {
@@ -615,11 +603,11 @@ __global__ void __launch_bounds__(kThreads, 1)
             *reinterpret_cast<const unsigned short*>(qkv + (r8 + 2 * j + 1) * QS + 2 * C + c);
         packed[j] = static_cast<uint32_t>(lo) | (static_cast<uint32_t>(hi) << 16);
       }
-      *reinterpret_cast<uint4*>(values_t + c * M + r8) =
+      *reinterpret_cast<uint4*>(values_t + static_cast<long>(c) * kTokens + row0 + r8) =
           make_uint4(packed[0], packed[1], packed[2], packed[3]);
     }
     cluster.sync();  // release/acquire at cluster scope: every block's K/V is visible
-    attention_rows<C, D, MT>(qkv, keys, cluster, merge, a);
+    attention_rows<C, D, MT>(qkv, keys, values_t, merge, a);
     __syncthreads();
     // x += attention W_proj^T + b.
     ring_gemm<MT>(a, AS, ring, C, C, [&](int r, int c, float v0, float v1) {
@@ -864,6 +852,10 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
     if (found->second) return rows;
   }
   return fail("no cluster of the fused kernel fits on this device");
+}
+
+std::size_t fused_scratch_elements(int channels, int batch) {
+  return static_cast<std::size_t>(batch) * 2 * 2 * kTokens * channels;
 }
 
 bool launch_fused_forward(const FusedModel& model, const float* risk, const int* start,

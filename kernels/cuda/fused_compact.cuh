@@ -1,8 +1,8 @@
 // The whole compact model (cell input, T = 256 tokens, d_model 128 or 256) in one kernel launch
 // for small batches, bf16 operands with float32 accumulation: one thread-block cluster per query,
 // each block owning 16 (or 32) token rows from the input stage to its share of the head. Only K
-// and V cross blocks (read through distributed shared memory after one cluster barrier per
-// layer), and the mean-pool meets there too. Needs compute capability 9.0 (clusters). Pairs with
+// and V cross blocks (through L2, one cluster barrier per layer); the mean-pool meets in
+// distributed shared memory. Needs compute capability 9.0 (clusters). Pairs with
 // cpu_ops::forward_reference; CudaTransformer uses it for bf16 batches of 1..kFusedMaxBatch.
 #pragma once
 
@@ -65,6 +65,7 @@ struct FusedModel {
   const float* final_norm_bias = nullptr;
   const __nv_bfloat16* head_weight = nullptr;  // (T, C)
   const float* head_bias = nullptr;            // (T)
+  __nv_bfloat16* kv_scratch = nullptr;  // fused_scratch_elements(C, batch) values
 };
 
 // The weight ring's unit: 128 output columns (8 warps x 16) by 128 of the contraction, 32 KB.
@@ -91,8 +92,11 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why);
 // fused_rows_per_block accepts the config with these rows).
 int fused_ring_slots(const TransformerConfig& config, int rows_per_block);
 
-// risk (B, T), start (B), goal (B) -> out (B, T), all device pointers (or mapped host memory).
-// Enqueued on `stream` (capturable). False when the launch was
+// bf16 values of K/V scratch for `batch` queries per launch.
+std::size_t fused_scratch_elements(int channels, int batch);
+
+// risk (B, T), start (B), goal (B) -> out (B, T), all device pointers; model.kv_scratch must hold
+// fused_scratch_elements(C, batch). Enqueued on `stream` (capturable). False when the launch was
 // refused (say, the cluster does not fit next to other work): nothing ran, the caller falls back.
 bool launch_fused_forward(const FusedModel& model, const float* risk, const int* start,
                           const int* goal, int batch, float* out, cudaStream_t stream);

@@ -371,6 +371,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     m.final_norm_bias = final_norm_bias_.get();
     m.head_weight = head_weight_.get();
     m.head_bias = head_bias_.get();
+    fused_scratch_.resize(cuda::fused_scratch_elements(config_.d_model, cuda::kFusedMaxBatch));
+    m.kv_scratch = fused_scratch_.get();
     m.ring_slots = cuda::fused_ring_slots(config_, rows_per_block);
     // The block matrices in the kernel's order of use, packed for the weight ring, and each block's
     // small parameters in one run of bytes (once, from the device copies).
@@ -721,6 +723,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool fused_ffn_supported_ = false;
   DeviceBuffer<float> pool_partial_;     // (8, T / 16, C) the fused ln_f + pool's block sums
   DeviceBuffer<unsigned> pool_arrivals_; // (8) blocks of each query done with them
+  DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
   DeviceBuffer<__nv_bfloat16> fused_weight_stream_;  // the fused kernel's weight ring source
   DeviceBuffer<unsigned char> fused_layer_params_;     // its blocks' small parameters
   cudaGraphExec_t graph_exec_ = nullptr;
