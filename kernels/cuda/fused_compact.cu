@@ -19,9 +19,9 @@
 // matmul waits on L2 only when the ring runs dry (measured: 68.6 -> 53.1 us at batch 1 for
 // compact-128 against fragments loaded from L2 straight into registers, the same bits; bench/README.md
 // v8). Each block's small parameters (LayerNorms, biases) arrive the same way, one bulk copy a layer,
-// a layer ahead, into two shared buffers. The contraction index is permuted within each 32-wide chunk (lane q takes k 8q..8q+7
-// for both A and B; a dot product does not care about the order), so every fragment load is one
-// 16-byte access. Attention uses the same trick on the keys: the S tile's column n holds key
+// a layer before use, into two shared buffers. The contraction index is permuted within each
+// 32-wide chunk (lane q takes k 8q..8q+7 for both A and B; a dot product does not care about the
+// order), so every fragment load is one 16-byte access. Attention uses the same trick on the keys: the S tile's column n holds key
 // 8 (n / 2) + 2 j + n % 2 of the 32-key block, which makes the P fragment's keys consecutive per
 // lane and lets V^T fragments load 16 bytes at a time.
 #include "kernels/cuda/fused_compact.cuh"
@@ -197,8 +197,9 @@ struct LayerParams {
   const bf16 *qkv_bias, *fc1_bias;
 };
 
-// Layer l's parameters go to buffer l % 2, one bulk copy each, issued two layers ahead of use
-// (layers 0 and 1 at the start); the j-th fill of a buffer completes its mbarrier's phase j.
+// Layer l's parameters go to buffer l % 2, one bulk copy each: layers 0 and 1 at the start, layer
+// l + 2 once layer l is done with the buffer, a whole layer before its first use (the LayerNorm
+// that ends layer l + 1). The j-th fill of a buffer completes its mbarrier's phase j.
 struct ParamStage {
   const unsigned char* stream;
   unsigned char* buffers;
