@@ -296,6 +296,19 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   EXPECT_LT(relative_error(per_op, ref), 1e-2) << label << " cuBLASLt per-op";
 }
 
+// check_small_batch_path on each case's random weights: case i draws its weights with seed
+// first_seed + i and its queries with that seed times query_seed_factor.
+void check_small_batch_path_on_random_weights(const std::vector<Case>& cases, Path path,
+                                              std::uint64_t first_seed,
+                                              std::uint64_t query_seed_factor) {
+  std::uint64_t seed = first_seed;
+  for (const Case& c : cases) {
+    check_small_batch_path(random_transformer(c.config, seed), path, c.name,
+                           seed * query_seed_factor);
+    ++seed;
+  }
+}
+
 bool fused_device(std::string* why) {
   TransformerConfig probe = transformer_preset("compact-128");
   return cuda::fused_rows_per_block(probe, why) > 0;
@@ -322,12 +335,7 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnRandomWeights) {
       {"c128-no-blocks-pre", make_config(16, 16, 128, 0, 4, 512, InputKind::cell, NormPlacement::pre)},
       {"c128-no-blocks-post", make_config(16, 16, 128, 0, 4, 512, InputKind::cell, NormPlacement::post)},
   };
-  std::uint64_t seed = 301;
-  for (const Case& c : cases) {
-    const TransformerWeights weights = random_transformer(c.config, seed);
-    check_small_batch_path(weights, Path::fused, c.name, seed * 7);
-    ++seed;
-  }
+  check_small_batch_path_on_random_weights(cases, Path::fused, 301, 7);
 }
 
 TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
@@ -402,12 +410,7 @@ TEST(CudaTransformer, RowGemmMatchesCpuOnRandomWeights) {
       {"c512-h8-ff1024-pre", make_config(16, 16, 512, 1, 8, 1024, InputKind::cell, NormPlacement::pre)},
       {"c64-no-blocks-pre", make_config(16, 16, 64, 0, 2, 128, InputKind::cell, NormPlacement::pre)},
   };
-  std::uint64_t seed = 501;
-  for (const Case& c : cases) {
-    const TransformerWeights weights = random_transformer(c.config, seed);
-    check_small_batch_path(weights, Path::row, c.name, seed * 13);
-    ++seed;
-  }
+  check_small_batch_path_on_random_weights(cases, Path::row, 501, 13);
 }
 
 TEST(CudaTransformer, RowGemmOnlyWhereSupported) {
@@ -446,12 +449,7 @@ TEST(CudaTransformer, FusedFfnMatchesCpuOnRandomWeights) {
       {"c256-h4-ff192-pre", make_config(16, 16, 256, 1, 4, 192, InputKind::cell, NormPlacement::pre)},
       {"full-8x8-c128-pre", make_config(8, 8, 128, 2, 4, 256, InputKind::full, NormPlacement::pre)},
   };
-  std::uint64_t seed = 701;
-  for (const Case& c : cases) {
-    const TransformerWeights weights = random_transformer(c.config, seed);
-    check_small_batch_path(weights, Path::ffn, c.name, seed * 11);
-    ++seed;
-  }
+  check_small_batch_path_on_random_weights(cases, Path::ffn, 701, 11);
 }
 
 // The shipped compact models through the fused FFN at its default threshold (64 queries) and
