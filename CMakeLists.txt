@@ -27,7 +27,8 @@ option(RISKSTAR_NATIVE "Optimise host code for this machine (-march=native)" ON)
 
 if(RISKSTAR_CUDA)
   if(NOT DEFINED CMAKE_CUDA_ARCHITECTURES)
-    set(CMAKE_CUDA_ARCHITECTURES 80 90)
+    # 90a: the sm_90 code with its architecture-specific instructions (wgmma, fused_ffn.cu).
+    set(CMAKE_CUDA_ARCHITECTURES 80 90a)
   endif()
   enable_language(CUDA)
   # CMake 3.25 knows no C++20 flag for nvcc (CUDA20 then fails at generate time): name it.

@@ -10,6 +10,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdint>
+#include <cstdio>
 #include <cstring>
 #include <random>
 #include <stdexcept>
@@ -310,8 +311,8 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
   };
   // Head widths 32 (compact), 64, 144 (paper), 256 and 20 (not a multiple of 8: scalar loads);
   // token counts 256 (16 x 16), 35 (5 x 7), 100, 130, 200, 300 (partial last tiles), 1024. The
-  // kernel each bf16 shape takes on a 132-multiprocessor H100 with the split kernel on
-  // (launch_bf16_width's rule; every shape also runs with it off):
+  // kernel each bf16 shape takes on a 132-multiprocessor H100 with the split and resident
+  // kernels on (launch_bf16_width's rule; every shape also runs with each of them off):
   const Shape shapes[] = {
       // split-key kernel, 4 warps each with one 64-key tile
       {1, 256, 256, 8}, {1, 256, 128, 4}, {2, 256, 128, 4}, {1, 256, 512, 8}, {1, 256, 864, 6},
@@ -324,33 +325,43 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
       {1, 100, 128, 2}, {2, 100, 128, 2}, {1, 130, 256, 8}, {1, 200, 864, 6}, {1, 300, 64, 2},
       // split 8 with two slots per warp, tiles in flight while the first is used
       {1, 1024, 64, 2},
-      // shared-tile kernel: one tile (nothing to split), scalar loads, and 384 four-warp blocks
-      {1, 35, 96, 3}, {3, 35, 96, 3}, {2, 35, 40, 2}, {2, 100, 40, 2}, {12, 200, 256, 8}};
+      // shared-tile kernel: one tile (nothing to split), scalar loads
+      {1, 35, 96, 3}, {3, 35, 96, 3}, {2, 35, 40, 2}, {2, 100, 40, 2},
+      // large grids (at least two blocks of the shared-tile kernel a multiprocessor): the
+      // resident kernel, or the shared-tile one with it off: the compact models' shape, partial
+      // last tiles at head widths 32 and 64; head width 144 stays on the shared-tile kernel
+      {12, 200, 256, 8}, {20, 256, 128, 4}, {20, 200, 256, 4}, {15, 130, 864, 6}};
   const bool split_setting = cuda::split_attention_enabled();
-  for (const bool split : {true, false}) {
-    for (Shape s : shapes) {
-      cuda::set_split_attention(split);
-      const std::size_t n = std::size_t(s.batch) * s.tokens * 3 * s.channels;
-      const auto qkv = operand<T>(uniform(n, -2.0f, 2.0f));
-      std::vector<float> ref(std::size_t(s.batch) * s.tokens * s.channels);
-      cpu_ops::attention(qkv.data(), s.batch, s.tokens, s.channels, s.heads, ref.data());
-      auto d_qkv = to_device<T>(qkv);
-      DeviceBuffer<T> out(ref.size());
-      std::vector<float> first;
-      for (int repeat = 0; repeat < 2; ++repeat) {
-        poison(out);
-        cuda::launch_attention<T>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads, out.get(),
-                                  nullptr);
-        const auto got = to_host(out);
-        EXPECT_LT(relative_error(got, ref), tolerance<T>())
-            << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H " << s.heads
-            << (split ? " (split kernel on)" : " (split kernel off)");
-        if (repeat == 0) first = got;
-        else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+  const bool resident_setting = cuda::resident_attention_enabled();
+  for (Shape s : shapes) {
+    const std::size_t n = std::size_t(s.batch) * s.tokens * 3 * s.channels;
+    const auto qkv = operand<T>(uniform(n, -2.0f, 2.0f));
+    std::vector<float> ref(std::size_t(s.batch) * s.tokens * s.channels);
+    cpu_ops::attention(qkv.data(), s.batch, s.tokens, s.channels, s.heads, ref.data());
+    auto d_qkv = to_device<T>(qkv);
+    DeviceBuffer<T> out(ref.size());
+    for (const bool split : {true, false}) {
+      for (const bool resident : {true, false}) {
+        cuda::set_split_attention(split);
+        cuda::set_resident_attention(resident);
+        std::vector<float> first;
+        for (int repeat = 0; repeat < 2; ++repeat) {
+          poison(out);
+          cuda::launch_attention<T>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,
+                                    out.get(), nullptr);
+          const auto got = to_host(out);
+          EXPECT_LT(relative_error(got, ref), tolerance<T>())
+              << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H "
+              << s.heads << (split ? " (split kernel on" : " (split kernel off")
+              << (resident ? ", resident kernel on)" : ", resident kernel off)");
+          if (repeat == 0) first = got;
+          else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+        }
       }
     }
   }
   cuda::set_split_attention(split_setting);
+  cuda::set_resident_attention(resident_setting);
 }
 
 // ---- residual + LayerNorm ----------------------------------------------------------------
@@ -596,13 +607,19 @@ TEST(CudaRowGemm, RefusesOtherShapes) {
 // reference's (float32 accumulation order, and the odd hidden value that rounds the other way),
 // the float32 norm within 1e-4, the bf16 norm within 5e-3 (its own rounding is at most 2^-9 an
 // element). Shapes: both widths, one and several hidden chunks, a partial last block (rows not
-// a multiple of 128: warps without rows). Repeated runs bit-identical.
+// a multiple of 128: warps without rows). Repeated runs bit-identical. Each kernel: mma.sync, and
+// the warpgroup (wgmma) one where the device and the build have it (a line says when not), at
+// d_model 128 also with the attention projection first (the reference's LN2 then reads
+// x1 = x + (attention proj^T + bias)).
 TEST(CudaFusedFfn, MatchesReference) {
   REQUIRE_GPU();
   struct Shape {
     int rows, channels, d_ff;
   };
   const float eps = 1e-5f;
+  if (!cuda::fused_ffn_wgmma_available())
+    std::printf("[ NOTE     ] the wgmma fused FFN is not available here (sm_90 and an sm_90a build): "
+                "mma.sync only\n");
   for (Shape s : {Shape{256, 128, 512}, Shape{272, 128, 64}, Shape{1024, 128, 192},
                   Shape{512, 256, 1024}, Shape{48, 256, 128}, Shape{2064, 256, 256}}) {
     const int N = s.rows, C = s.channels, F = s.d_ff;
@@ -617,70 +634,107 @@ TEST(CudaFusedFfn, MatchesReference) {
     const auto fc2_bias = uniform(C, -0.3f, 0.3f);
     const auto next_gamma = uniform(C, 0.5f, 1.5f), next_beta = uniform(C, -0.5f, 0.5f);
 
-    std::vector<float> normed(x.size());
-    cpu_ops::layernorm(x.data(), gamma.data(), beta.data(), N, C, eps, normed.data());
-    normed = rounded_bf16(normed);
-    std::vector<float> hidden(std::size_t(N) * F), delta(x.size()), expected(x.size());
-    cpu_ops::linear_relu(normed.data(), fc1.data(), fc1_bias.data(), N, C, F, hidden.data());
-    hidden = rounded_bf16(hidden);
-    cpu_ops::linear(hidden.data(), fc2.data(), nullptr, N, F, C, delta.data());
-    for (std::size_t i = 0; i < x.size(); ++i) expected[i] = x[i] + (delta[i] + fc2_bias[i % C]);
-    std::vector<float> expected_norm(x.size());
-    cpu_ops::layernorm(expected.data(), next_gamma.data(), next_beta.data(), N, C, eps,
-                       expected_norm.data());
+    // The projection's operands (wgmma kernel, d_model 128): x1 = x + (attention proj^T + bias).
+    const auto attention = rounded_bf16(uniform(std::size_t(N) * C, -1.0f, 1.0f));
+    const auto proj = rounded_bf16(uniform(std::size_t(C) * C, -0.1f, 0.1f));
+    const auto proj_bias = uniform(C, -0.3f, 0.3f);
+    std::vector<float> x1(x.size());
+    cpu_ops::linear(attention.data(), proj.data(), nullptr, N, C, C, x1.data());
+    for (std::size_t i = 0; i < x.size(); ++i) x1[i] = x[i] + (x1[i] + proj_bias[i % C]);
+
+    // The sublayer's new x and its next norm, from the x LN2 reads.
+    struct Expected {
+      std::vector<float> x, norm;
+    };
+    const auto reference = [&](const std::vector<float>& input) {
+      std::vector<float> normed(input.size());
+      cpu_ops::layernorm(input.data(), gamma.data(), beta.data(), N, C, eps, normed.data());
+      normed = rounded_bf16(normed);
+      std::vector<float> hidden(std::size_t(N) * F), delta(input.size());
+      cpu_ops::linear_relu(normed.data(), fc1.data(), fc1_bias.data(), N, C, F, hidden.data());
+      hidden = rounded_bf16(hidden);
+      cpu_ops::linear(hidden.data(), fc2.data(), nullptr, N, F, C, delta.data());
+      Expected e{std::vector<float>(input.size()), std::vector<float>(input.size())};
+      for (std::size_t i = 0; i < input.size(); ++i) e.x[i] = input[i] + (delta[i] + fc2_bias[i % C]);
+      cpu_ops::layernorm(e.x.data(), next_gamma.data(), next_beta.data(), N, C, eps, e.norm.data());
+      return e;
+    };
+    const Expected plain = reference(x), projected = reference(x1);
     const auto minus_x = [&](std::vector<float> v) {
       for (std::size_t i = 0; i < v.size(); ++i) v[i] -= x[i];
       return v;
     };
-    const std::vector<float> expected_delta = minus_x(expected);
 
     auto d_gamma = to_device<float>(gamma), d_beta = to_device<float>(beta);
     auto d_fc1 = to_device<bf16>(fc1), d_fc1_bias = to_device<bf16>(fc1_bias);
     auto d_fc2 = to_device<bf16>(fc2);
     auto d_fc2_bias = to_device<float>(fc2_bias);
     auto d_next_gamma = to_device<float>(next_gamma), d_next_beta = to_device<float>(next_beta);
+    auto d_attention = to_device<bf16>(attention), d_proj = to_device<bf16>(proj);
+    auto d_proj_bias = to_device<float>(proj_bias);
     DeviceBuffer<bf16> d_normed(x.size());
-    for (auto next : {cuda::FfnNextNorm::none, cuda::FfnNextNorm::bf16_normed,
-                      cuda::FfnNextNorm::float32_in_place}) {
-      const std::string label = where + ", next norm " + std::to_string(int(next));
-      std::vector<float> first_x, first_normed;
-      for (int repeat = 0; repeat < 2; ++repeat) {
-        auto d_x = to_device<float>(x);
-        poison(d_normed);
-        cuda::FusedFfnArgs args;
-        args.x = d_x.get();
-        args.ln_weight = d_gamma.get();
-        args.ln_bias = d_beta.get();
-        args.eps = eps;
-        args.fc1_weight = d_fc1.get();
-        args.fc1_bias = d_fc1_bias.get();
-        args.fc2_weight = d_fc2.get();
-        args.fc2_bias = d_fc2_bias.get();
-        args.next = next;
-        args.next_weight = d_next_gamma.get();
-        args.next_bias = d_next_beta.get();
-        args.next_normed = d_normed.get();
-        args.rows = N;
-        args.channels = C;
-        args.d_ff = F;
-        cuda::launch_fused_ffn(args, nullptr);
-        const auto got_x = to_host(d_x);
-        if (next == cuda::FfnNextNorm::float32_in_place) {
-          EXPECT_LT(relative_error(got_x, expected_norm), 1e-4) << label;
-        } else {
-          EXPECT_LT(relative_error(minus_x(got_x), expected_delta), 1e-3) << label;
-        }
-        std::vector<float> got_normed;
-        if (next == cuda::FfnNextNorm::bf16_normed) {
-          got_normed = to_host(d_normed);
-          EXPECT_LT(relative_error(got_normed, expected_norm), 5e-3) << label;
-        }
-        if (repeat == 0) {
-          first_x = got_x;
-          first_normed = got_normed;
-        } else {
-          EXPECT_EQ(0, std::memcmp(first_x.data(), got_x.data(), got_x.size() * 4)) << label;
-          EXPECT_EQ(first_normed, got_normed) << label;
+    struct Variant {
+      cuda::FusedFfnKernel kernel;
+      bool projection;
+      const char* name;
+    };
+    std::vector<Variant> variants = {{cuda::FusedFfnKernel::mma_sync, false, "mma.sync"}};
+    if (cuda::fused_ffn_wgmma_available()) {
+      variants.push_back({cuda::FusedFfnKernel::wgmma, false, "wgmma"});
+      if (C == 128) variants.push_back({cuda::FusedFfnKernel::wgmma, true, "wgmma + projection"});
+    }
+    for (const Variant& variant : variants) {
+      const Expected& expected = variant.projection ? projected : plain;
+      const std::vector<float> expected_delta = minus_x(expected.x);
+      for (auto next : {cuda::FfnNextNorm::none, cuda::FfnNextNorm::bf16_normed,
+                        cuda::FfnNextNorm::float32_in_place}) {
+        const std::string label =
+            where + ", next norm " + std::to_string(int(next)) + ", " + variant.name;
+        std::vector<float> first_x, first_normed;
+        for (int repeat = 0; repeat < 2; ++repeat) {
+          auto d_x = to_device<float>(x);
+          poison(d_normed);
+          cuda::FusedFfnArgs args;
+          args.x = d_x.get();
+          args.ln_weight = d_gamma.get();
+          args.ln_bias = d_beta.get();
+          args.eps = eps;
+          args.fc1_weight = d_fc1.get();
+          args.fc1_bias = d_fc1_bias.get();
+          args.fc2_weight = d_fc2.get();
+          args.fc2_bias = d_fc2_bias.get();
+          args.next = next;
+          args.next_weight = d_next_gamma.get();
+          args.next_bias = d_next_beta.get();
+          args.next_normed = d_normed.get();
+          args.rows = N;
+          args.channels = C;
+          args.d_ff = F;
+          args.kernel = variant.kernel;
+          if (variant.projection) {
+            args.attention = d_attention.get();
+            args.proj_weight = d_proj.get();
+            args.proj_bias = d_proj_bias.get();
+          }
+          cuda::launch_fused_ffn(args, nullptr);
+          const auto got_x = to_host(d_x);
+          if (next == cuda::FfnNextNorm::float32_in_place) {
+            EXPECT_LT(relative_error(got_x, expected.norm), 1e-4) << label;
+          } else {
+            EXPECT_LT(relative_error(minus_x(got_x), expected_delta), 1e-3) << label;
+          }
+          std::vector<float> got_normed;
+          if (next == cuda::FfnNextNorm::bf16_normed) {
+            got_normed = to_host(d_normed);
+            EXPECT_LT(relative_error(got_normed, expected.norm), 5e-3) << label;
+          }
+          if (repeat == 0) {
+            first_x = got_x;
+            first_normed = got_normed;
+          } else {
+            EXPECT_EQ(0, std::memcmp(first_x.data(), got_x.data(), got_x.size() * 4)) << label;
+            EXPECT_EQ(first_normed, got_normed) << label;
+          }
         }
       }
     }
@@ -703,6 +757,12 @@ TEST(CudaFusedFfn, RefusesOtherShapes) {
   EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
   args.channels = 128;
   args.next = cuda::FfnNextNorm::bf16_normed;  // without its buffers
+  EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
+  args.next = cuda::FfnNextNorm::none;
+  DeviceBuffer<bf16> attention(256 * 256);
+  args.attention = attention.get();  // a projection without its weight
+  EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
+  args.kernel = cuda::FusedFfnKernel::mma_sync;  // a projection on the mma.sync kernel
   EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
 }
 

@@ -1,7 +1,7 @@
 // Shared-memory staging helpers of the tensor-core kernels (row_gemm.cu, fused_ffn.cu): 16-byte
-// cp.async copies with their group bookkeeping, and the ldmatrix.x4 loads of mma.m16n8k16's A and B
-// fragments. Included from .cu
-// files only. (attention.cu keeps its own variants: a predicated copy, and a commit whose machine
+// cp.async copies with their group bookkeeping, the proxy fence before wgmma reads what they
+// wrote, and the ldmatrix.x4 loads of mma.m16n8k16's A and B fragments. Included from .cu files
+// only. (attention.cu keeps its own variants: a predicated copy, and a commit whose machine
 // code its measured timings were taken with.)
 #pragma once
 
@@ -22,6 +22,14 @@ __device__ __forceinline__ void cp_async_commit() {
 template <int Pending>
 __device__ __forceinline__ void cp_async_wait() {
   asm volatile("cp.async.wait_group %0;\n" ::"n"(Pending) : "memory");
+}
+
+// This thread's shared-memory writes so far (cp.async and plain stores: the generic proxy), made
+// visible to the async proxy (the tensor cores' wgmma operand reads) past the next barrier.
+__device__ __forceinline__ void fence_proxy_async() {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
+#endif
 }
 
 // Four 8 x 8 bf16 matrices; lanes 8i..8i+7 give the row addresses of matrix i, and each lane gets

@@ -373,6 +373,90 @@ __global__ void __launch_bounds__(WARPS * 32)
   }
 }
 
+// Large grids (many queries): one block per (query, head) keeps the whole sequence's K and V in
+// shared memory, every tile copied at once (one cp.async group), so each K and V row is read
+// from device memory once per head rather than once per 64-row block, and the tile loop needs no
+// barrier. Warp w takes row groups w, w + WARPS, ... (16 query rows each) against all the staged
+// tiles. Needs 16-byte loads and tile_count staged tiles in shared memory (the launcher checks).
+template <int DP, int WARPS>
+__global__ void __launch_bounds__(WARPS * 32)
+    attention_bf16_resident_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out,
+                                   int tokens, int channels, int head_dim, float scale_log2) {
+  constexpr int kTileElements = kKeyTile * kTileStride<DP>;
+  extern __shared__ __align__(16) unsigned char shared_bytes[];
+  bf16* tiles = reinterpret_cast<bf16*>(shared_bytes);  // [tile][K, V][kKeyTile][stride]
+
+  const int head = blockIdx.x;
+  const int batch_index = blockIdx.y;
+  const int warp = threadIdx.x >> 5;
+  const int lane = threadIdx.x & 31;
+  const int g = lane >> 2;
+  const int q = lane & 3;
+  const long row_stride = 3L * channels;
+  const bf16* base = qkv + static_cast<long>(batch_index) * tokens * row_stride;
+  const int query_offset = head * head_dim;
+  const int key_offset = channels + head * head_dim;
+  const int value_offset = 2 * channels + head * head_dim;
+  const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
+  wait_for_previous_kernel();  // qkv is the previous kernel's output
+  allow_next_kernel();
+
+  for (int tile = 0; tile < tile_count; ++tile) {
+    bf16* key_tile = tiles + 2 * tile * kTileElements;
+    stage_key_value_tile<DP>(key_tile, key_tile + kTileElements, base, tile * kKeyTile, tokens,
+                             row_stride, key_offset, value_offset, head_dim, threadIdx.x,
+                             WARPS * 32);
+  }
+  cp_async_commit();
+
+  const int row_groups = (tokens + 15) / 16;
+  for (int group = warp; group < row_groups; group += WARPS) {
+    const int row0 = group * 16;
+    uint32_t query[DP / 16][4];
+    load_query_fragments<DP>(query, base, row0, tokens, row_stride, query_offset, head_dim, g, q);
+    if (group == warp) {  // the first pass: the tiles have landed for the whole block
+      cp_async_wait_pending(0);
+      __syncthreads();
+    }
+    float acc[DP / 8][4];
+#pragma unroll
+    for (int n = 0; n < DP / 8; ++n)
+#pragma unroll
+      for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
+    float running_max[2] = {-INFINITY, -INFINITY};
+    float running_sum[2] = {0.0f, 0.0f};
+    for (int tile = 0; tile < tile_count; ++tile) {
+      const bf16* key_tile = tiles + 2 * tile * kTileElements;
+      attend_key_tile<DP>(query, key_tile, key_tile + kTileElements, tile * kKeyTile, tokens,
+                          scale_log2, lane, acc, running_max, running_sum);
+    }
+#pragma unroll
+    for (int r = 0; r < 2; ++r) {
+      running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 1);
+      running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 2);
+      running_sum[r] = 1.0f / running_sum[r];
+    }
+    bf16* out_rows = out + static_cast<long>(batch_index) * tokens * channels + query_offset;
+#pragma unroll
+    for (int n = 0; n < DP / 8; ++n) {
+      const int dim = n * 8 + 2 * q;
+      if (dim >= head_dim) continue;  // head_dim is a multiple of 8: a pair is in or out whole
+#pragma unroll
+      for (int half = 0; half < 2; ++half) {
+        const int row = row0 + g + 8 * half;
+        if (row < tokens)
+          *reinterpret_cast<__nv_bfloat162*>(out_rows + static_cast<long>(row) * channels + dim) =
+              __floats2bfloat162_rn(acc[n][2 * half] * running_sum[half],
+                                    acc[n][2 * half + 1] * running_sum[half]);
+      }
+    }
+  }
+  if (row_groups <= warp) {  // a warp without rows still takes part in the block's one barrier
+    cp_async_wait_pending(0);
+    __syncthreads();
+  }
+}
+
 // The split kernel's merge area: each warp's 16 rows of weighted accumulators, [SPLIT][16][DP + 8]
 // floats (conflict-free float2 fragment writes), over the tile slots once every warp is done with
 // them; then, past both, each warp's 16 running maxima and 16 running sums.
@@ -557,6 +641,32 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
                 vector_loads);
 }
 
+constexpr int kResidentWarps = 4;
+
+bool& resident_attention_setting() {
+  static bool enabled = [] {
+    const char* value = std::getenv("RISKSTAR_CUDA_RESIDENT_ATTENTION");
+    return value == nullptr || std::string(value) != "0";
+  }();
+  return enabled;
+}
+
+template <int DP>
+void launch_bf16_resident(const bf16* qkv, int batch, int tokens, int channels, int heads,
+                          bf16* out, cudaStream_t stream, bool overlap_previous, size_t shared) {
+  auto kernel = attention_bf16_resident_kernel<DP, kResidentWarps>;
+  static const bool raised = [&] {
+    CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                    current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin)));
+    return true;
+  }();
+  (void)raised;
+  const int head_dim = channels / heads;
+  launch_kernel(kernel, dim3(heads, batch), dim3(kResidentWarps * 32), shared, stream,
+                overlap_previous, qkv, out, tokens, channels, head_dim,
+                kLog2e / std::sqrt(static_cast<float>(head_dim)));
+}
+
 bool& split_attention_setting() {
   static bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_CUDA_SPLIT_ATTENTION");
@@ -671,6 +781,14 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
       default: break;
     }
   }
+  // Large grids keep each head's whole K and V in shared memory where three such blocks fit a
+  // multiprocessor (T = 256 at head widths up to 64); with fewer, too few warps would be
+  // resident to hide the loads. The output pairs need 4-byte alignment, as in the split kernel.
+  const size_t resident_shared = static_cast<size_t>(tile_count) * kKeyValueTileBytes<DP>;
+  if (big_blocks >= 2L * sms && aligned && resident_attention_enabled() &&
+      3 * resident_shared <= static_cast<size_t>(device_limits().shared_per_block))
+    return launch_bf16_resident<DP>(qkv, batch, tokens, channels, heads, out, stream,
+                                    overlap_previous, resident_shared);
   // Otherwise small grids fill more multiprocessors with one-warp blocks.
   if (big_blocks < 2L * sms)
     launch_bf16_variant<DP, 1>(qkv, batch, tokens, channels, heads, out, stream, overlap_previous);
@@ -819,6 +937,8 @@ void check_shape(int channels, int heads) {
 
 void set_split_attention(bool enabled) { split_attention_setting() = enabled; }
 bool split_attention_enabled() { return split_attention_setting(); }
+void set_resident_attention(bool enabled) { resident_attention_setting() = enabled; }
+bool resident_attention_enabled() { return resident_attention_setting(); }
 
 template <>
 void launch_attention<float>(const float* qkv, int batch, int tokens, int channels, int heads,

@@ -21,4 +21,10 @@ void launch_attention(const Scalar* qkv, int batch, int tokens, int channels, in
 void set_split_attention(bool enabled);
 bool split_attention_enabled();
 
+// Large bf16 grids (many queries) on the resident kernel: one block per (query, head) with the
+// whole sequence's K and V in shared memory, where they fit; else the shared-tile kernel. On
+// unless RISKSTAR_CUDA_RESIDENT_ATTENTION=0. Process-wide, like set_split_attention.
+void set_resident_attention(bool enabled);
+bool resident_attention_enabled();
+
 }  // namespace riskstar::cuda

@@ -24,6 +24,10 @@ enum class FfnNextNorm {
   float32_in_place,  // x = LN(x) * weight + bias: ln_f before the pool
 };
 
+// Which kernel runs the sublayer: automatic takes the warpgroup (wgmma) kernel where
+// fused_ffn_wgmma_available() and RISKSTAR_FUSED_FFN_WGMMA is not 0, else the mma.sync one.
+enum class FusedFfnKernel { automatic, mma_sync, wgmma };
+
 struct FusedFfnArgs {
   float* x = nullptr;  // (rows, C) float32, read and written
   const float* ln_weight = nullptr;  // LN2 (C)
@@ -38,6 +42,13 @@ struct FusedFfnArgs {
   const float* next_bias = nullptr;
   __nv_bfloat16* next_normed = nullptr;  // (rows, C) for bf16_normed
   int rows = 0, channels = 0, d_ff = 0;
+  FusedFfnKernel kernel = FusedFfnKernel::automatic;
+  // Optional, warpgroup kernel and d_model 128 only: the attention sublayer's output projection first,
+  // x += attention proj_weight^T + proj_bias (the per-op path's proj matmul), so that LN2 reads
+  // the new x from registers and x crosses device memory once for both sublayers.
+  const __nv_bfloat16* attention = nullptr;    // (rows, C)
+  const __nv_bfloat16* proj_weight = nullptr;  // (C, C), nn.Linear's layout
+  const float* proj_bias = nullptr;            // (C)
 };
 
 // Whether the fused FFN runs this shape on the current device: d_model 128 or 256, d_ff a
@@ -45,8 +56,18 @@ struct FusedFfnArgs {
 // the variant needs. Otherwise false with *why saying which rule failed.
 bool fused_ffn_supports(int rows, int channels, int d_ff, std::string* why = nullptr);
 
+// Whether the warpgroup kernel can run here: a compute capability 9.0 device and this binary
+// built with its sm_90a code.
+bool fused_ffn_wgmma_available();
+
+// Whether the engine should hand the fused FFN its attention projection (FusedFfnArgs::attention)
+// at d_model 128: the warpgroup kernel is available and neither RISKSTAR_FUSED_FFN_WGMMA nor
+// RISKSTAR_FUSED_FFN_PROJECTION is 0.
+bool fused_ffn_projection_enabled();
+
 // Enqueues the sublayer on `stream` (capturable). Throws std::invalid_argument for a shape
-// fused_ffn_supports refuses or a next norm without its buffers.
+// fused_ffn_supports refuses, a next norm without its buffers, or the warpgroup kernel (asked for,
+// or needed by a projection) where it is not available.
 void launch_fused_ffn(const FusedFfnArgs& args, cudaStream_t stream);
 
 }  // namespace riskstar::cuda

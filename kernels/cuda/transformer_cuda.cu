@@ -529,8 +529,9 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
 
   // The pre-norm FFN sublayer of block i as one kernel (bf16 only): x += fc2(relu(fc1(LN2(x)))),
-  // then the next block's LN1 into normed_ or, after the last block, ln_f over x in place.
-  void run_fused_ffn(int i, int rows) {
+  // then the next block's LN1 into normed_ or, after the last block, ln_f over x in place. With
+  // `projection`, the attention sublayer's x += proj(attention_out_) comes first, in the same kernel.
+  void run_fused_ffn(int i, int rows, bool projection) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       const Layer& layer = layers_[i];
       cuda::FusedFfnArgs args;
@@ -542,6 +543,11 @@ class EngineImpl final : public CudaTransformer::Engine {
       args.fc1_bias = layer.fc1_bias.get();
       args.fc2_weight = layer.fc2_weight.get();
       args.fc2_bias = layer.fc2_bias.get();
+      if (projection) {
+        args.attention = attention_out_.get();
+        args.proj_weight = layer.proj_weight.get();
+        args.proj_bias = layer.proj_bias.get();
+      }
       if (i + 1 < config_.n_layers) {
         args.next = cuda::FfnNextNorm::bf16_normed;
         args.next_weight = layers_[i + 1].ln1_weight.get();
@@ -559,6 +565,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     } else {
       (void)i;
       (void)rows;
+      (void)projection;
     }
   }
 
@@ -585,6 +592,9 @@ class EngineImpl final : public CudaTransformer::Engine {
     Scalar* x_copy = pre ? nullptr : normed_.get();
     const bool prefetch = l2_prefetch_ && count <= 8;
     const bool fused_ffn = fused_ffn_applies(count);
+    // The fused FFN also takes the attention projection (x crosses device memory once a block).
+    const bool fused_projection =
+        fused_ffn && C == 128 && cuda::fused_ffn_projection_enabled();
     if (prefetch) prefetch_block(0);
     run_input_stage(risk, start, goal, count, x_copy);
 
@@ -604,11 +614,13 @@ class EngineImpl final : public CudaTransformer::Engine {
       cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
                                      attention_out_.get(), stream_);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the float32 stream).
-      gemm_.run(kScalar, cuda::ElementType::f32, attention_out_.get(), layer.proj_weight.get(),
-                layer.proj_bias.get(), x_.get(), rows, C, C, cuda::GemmEpilogue::bias, stream_,
-                true);
+      if (!fused_projection)
+        gemm_.run(kScalar, cuda::ElementType::f32, attention_out_.get(), layer.proj_weight.get(),
+                  layer.proj_bias.get(), x_.get(), rows, C, C, cuda::GemmEpilogue::bias, stream_,
+                  true);
       if (fused_ffn) {
-        run_fused_ffn(i, rows);  // LN2, the FFN, x += and the next norm: the rest of the block
+        // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
+        run_fused_ffn(i, rows, fused_projection);
         continue;
       }
       if (pre) {
