@@ -54,18 +54,29 @@ void layernorm(const float* in, const float* weight, const float* bias, int rows
 }
 
 // Per-thread buffers for one micro-batch of `samples` queries.
+// Every buffer Eigen reads or writes is aligned to its widest packet: a vectorised GEMV or
+// reduction peels scalar iterations up to the first aligned element, so with buffers at varying
+// offsets (malloc's 16 bytes against AVX's 32) the same query could round differently from one
+// call to the next. The caller's risk and output arrays go through `input` and `result` for the
+// same reason.
+using AlignedFloats = std::vector<float, Eigen::aligned_allocator<float>>;
+
 struct Scratch {
-  std::vector<float> x;       // (m, T, C) residual stream
-  std::vector<float> normed;  // (m, T, C)
-  std::vector<float> qkv;     // (m, T, 3C)
-  std::vector<float> mixed;   // (m, T, C)
-  std::vector<float> delta;   // (m, T, C)
-  std::vector<float> hidden;  // (m, T, F)
-  RowMatrix scores;           // (T, T) one head's attention
+  AlignedFloats input;   // (m, T) risk values
+  AlignedFloats x;       // (m, T, C) residual stream
+  AlignedFloats normed;  // (m, T, C)
+  AlignedFloats qkv;     // (m, T, 3C)
+  AlignedFloats mixed;   // (m, T, C)
+  AlignedFloats delta;   // (m, T, C)
+  AlignedFloats hidden;  // (m, T, F)
+  AlignedFloats result;  // (m, T) outputs
+  RowMatrix scores;      // (T, T) one head's attention
 
   Scratch(const TransformerConfig& config, int samples) {
     const std::size_t rows = std::size_t(samples) * config.tokens();
     const std::size_t C = config.d_model;
+    input.resize(rows);
+    result.resize(rows);
     x.resize(rows * C);
     normed.resize(rows * C);
     qkv.resize(rows * 3 * C);
@@ -176,7 +187,8 @@ void CpuTransformer::forward_slice(const float* risk, const int* start, const in
     const int m = std::min(micro_batch, count - done);
     const int sample0 = first + done;
     const int N = m * T;
-    const float* r = risk + std::size_t(sample0) * T;
+    std::copy_n(risk + std::size_t(sample0) * T, N, scratch.input.begin());
+    const float* r = scratch.input.data();
     float* x = scratch.x.data();            // (m, T, C)
     float* normed = scratch.normed.data();  // (m, T, C)
 
@@ -244,10 +256,11 @@ void CpuTransformer::forward_slice(const float* risk, const int* start, const in
     RowMatrix pooled(m, C);
     for (int b = 0; b < m; ++b)
       pooled.row(b) = ConstMatrixView(final_tokens + std::size_t(b) * T * C, T, C).colwise().mean();
-    float* result = out + std::size_t(sample0) * T;
+    float* result = scratch.result.data();
     linear(pooled.data(), w("head.weight"), w("head.bias"), m, C, T, result);
     MatrixView outputs(result, m, T);
     outputs = (outputs.array() * config.output_scale + config.output_offset).matrix();
+    std::copy_n(result, N, out + std::size_t(sample0) * T);
   }
 }
 
