@@ -27,7 +27,7 @@ else
   log "building (no usable carried binaries)"
   bin=/tmp/build/gpu-bin
   cmake -S . -B /tmp/build -G Ninja -DCMAKE_BUILD_TYPE=Release -DCMAKE_PREFIX_PATH=/tmp/deps/usr \
-    -DRISKSTAR_CUDA=ON -DCMAKE_CUDA_ARCHITECTURES=90 > "$OUT/build.log" 2>&1 &&
+    -DRISKSTAR_CUDA=ON -DCMAKE_CUDA_ARCHITECTURES=90a > "$OUT/build.log" 2>&1 &&
   cmake --build /tmp/build -j 16 --target riskstar_tests bench_inference_cuda >> "$OUT/build.log" 2>&1 ||
     { log "build failed"; tail -40 "$OUT/build.log"; exit 1; }
   mkdir -p "$bin" && cp /tmp/build/tests/riskstar_tests /tmp/build/bench/bench_inference_cuda "$bin/"

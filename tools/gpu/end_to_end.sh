@@ -25,7 +25,7 @@ if [ -z "$riskstar" ]; then
   mkdir -p /tmp/deps
   for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
   cmake -S . -B /tmp/e2e-build -DCMAKE_BUILD_TYPE=Release -DCMAKE_PREFIX_PATH=/tmp/deps/usr -DRISKSTAR_CUDA=ON \
-    -DCMAKE_CUDA_ARCHITECTURES=90 -DBUILD_TESTING=OFF -DRISKSTAR_BENCH=OFF > "$OUT/build.log" 2>&1 &&
+    -DCMAKE_CUDA_ARCHITECTURES=90a -DBUILD_TESTING=OFF -DRISKSTAR_BENCH=OFF > "$OUT/build.log" 2>&1 &&
     cmake --build /tmp/e2e-build -j "$THREADS" --target riskstar >> "$OUT/build.log" 2>&1 ||
     { log "build failed"; tail -30 "$OUT/build.log"; exit 1; }
   riskstar=/tmp/e2e-build/tools/riskstar

@@ -3,7 +3,7 @@
 # then the compact bf16 latency/device benchmarks on the per-op path (plain rows), the row path
 # (/row_gemm, also with RISKSTAR_CUDA_PDL=0) and the fused kernel (/fused), logs under $OUT.
 # BIN: a folder with stripped riskstar_tests and bench_inference_cuda of a CUDA build of this tree
-# (-DRISKSTAR_CUDA=ON -DCMAKE_CUDA_ARCHITECTURES=90 -DRISKSTAR_NATIVE=OFF). From the repository root:
+# (-DRISKSTAR_CUDA=ON -DCMAKE_CUDA_ARCHITECTURES=90a -DRISKSTAR_NATIVE=OFF). From the repository root:
 #   BIN=build-v5/carry tools/gpu/small_batch_check.sh      # carry .deps and $BIN
 set -u
 HERE="$(cd "${BIN:-build-v5/carry}" && pwd)"
