@@ -643,10 +643,12 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
 
 constexpr int kResidentWarps = 4;
 
+// Opt-in (RISKSTAR_CUDA_RESIDENT_ATTENTION=1) until a GPU run of its tests and timings: it was
+// written in a session that got no GPU (bench/README.md "v9").
 bool& resident_attention_setting() {
   static bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_CUDA_RESIDENT_ATTENTION");
-    return value == nullptr || std::string(value) != "0";
+    return value != nullptr && std::string(value) == "1";
   }();
   return enabled;
 }

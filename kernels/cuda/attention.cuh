@@ -22,8 +22,9 @@ void set_split_attention(bool enabled);
 bool split_attention_enabled();
 
 // Large bf16 grids (many queries) on the resident kernel: one block per (query, head) with the
-// whole sequence's K and V in shared memory, where they fit; else the shared-tile kernel. On
-// unless RISKSTAR_CUDA_RESIDENT_ATTENTION=0. Process-wide, like set_split_attention.
+// whole sequence's K and V in shared memory, where they fit; else the shared-tile kernel. Off
+// unless RISKSTAR_CUDA_RESIDENT_ATTENTION=1 (opt-in until it has run on a GPU). Process-wide, like
+// set_split_attention.
 void set_resident_attention(bool enabled);
 bool resident_attention_enabled();
 

@@ -378,10 +378,8 @@ __device__ __forceinline__ void project_then_normalise(const FusedFfnArgs& args,
 
 template <int C, bool kProjection>
 __global__ void __launch_bounds__(kThreads, 1) fused_ffn_wgmma_kernel(FusedFfnArgs args) {
-#if !RISKSTAR_HAS_WGMMA
-  (void)args;
-  __trap();  // never launched: wgmma_compiled_for_current_device() says no first
-#else
+  // Built for every target, but launched only where wgmma_compiled_for_current_device(): elsewhere
+  // the wgmma helpers trap.
   using L = WarpgroupLayout<C>;
   constexpr int kTiles = C / 8;
   constexpr int kProjColumns = 128;  // output columns of one projection chunk: one slot
@@ -547,7 +545,6 @@ __global__ void __launch_bounds__(kThreads, 1) fused_ffn_wgmma_kernel(FusedFfnAr
     release();  // both warpgroups are done with this slot before it is refilled
   }
   if (active) add_and_normalise<C, !kProjection>(args, row0, lane, out);
-#endif
 }
 
 // 1 where this binary holds the sm_90a code of the warpgroup kernel for the current device.
@@ -568,10 +565,12 @@ bool wgmma_compiled_for_current_device() {
   return compiled;
 }
 
+// Opt-in (RISKSTAR_FUSED_FFN_WGMMA=1) until a GPU run of its tests and timings: it was written
+// in a session that got no GPU (bench/README.md "v9").
 bool wgmma_enabled_by_environment() {
   static const bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_FUSED_FFN_WGMMA");
-    return value == nullptr || std::string(value) != "0";
+    return value != nullptr && std::string(value) == "1";
   }();
   return enabled;
 }

@@ -25,7 +25,8 @@ enum class FfnNextNorm {
 };
 
 // Which kernel runs the sublayer: automatic takes the warpgroup (wgmma) kernel where
-// fused_ffn_wgmma_available() and RISKSTAR_FUSED_FFN_WGMMA is not 0, else the mma.sync one.
+// fused_ffn_wgmma_available() and RISKSTAR_FUSED_FFN_WGMMA=1 (opt-in until it has run on a GPU),
+// else the mma.sync one.
 enum class FusedFfnKernel { automatic, mma_sync, wgmma };
 
 struct FusedFfnArgs {
@@ -61,8 +62,8 @@ bool fused_ffn_supports(int rows, int channels, int d_ff, std::string* why = nul
 bool fused_ffn_wgmma_available();
 
 // Whether the engine should hand the fused FFN its attention projection (FusedFfnArgs::attention)
-// at d_model 128: the warpgroup kernel is available and neither RISKSTAR_FUSED_FFN_WGMMA nor
-// RISKSTAR_FUSED_FFN_PROJECTION is 0.
+// at d_model 128: the warpgroup kernel is available and chosen (RISKSTAR_FUSED_FFN_WGMMA=1), and
+// RISKSTAR_FUSED_FFN_PROJECTION is not 0.
 bool fused_ffn_projection_enabled();
 
 // Enqueues the sublayer on `stream` (capturable). Throws std::invalid_argument for a shape
