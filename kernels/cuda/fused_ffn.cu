@@ -15,7 +15,8 @@
 // products as mma.sync (sm_80 on), each warp reading its B fragments from shared memory itself.
 // fused_ffn_wgmma_kernel (sm_90a) runs them as warpgroup MMAs: the two warpgroups of the block
 // (64 rows each) take A from shared memory (LN2) or registers (the hidden), and the tensor cores
-// read each weight chunk from shared memory once per warpgroup, not once per warp.
+// read each weight chunk from shared memory once per warpgroup, not once per warp. Its d_model 128
+// variant can also run the attention sublayer's output projection first (project_then_normalise).
 #include "kernels/cuda/fused_ffn.cuh"
 
 #include <cuda_bf16.h>

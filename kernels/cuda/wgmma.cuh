@@ -1,6 +1,6 @@
 // Hopper's warpgroup matrix multiply (wgmma.mma_async, sm_90a only) for the kernels that use it
-// (fused_ffn.cu). Included from .cu files only; every function compiles to nothing but a trap
-// where RISKSTAR_HAS_WGMMA is 0, and callers check wgmma availability on the host first.
+// (fused_ffn.cu). Included from .cu files only. Where RISKSTAR_HAS_WGMMA is 0 (any target but
+// sm_90a) the MMAs trap and the fences are empty; callers check availability on the host first.
 //
 // Conventions (PTX ISA, "Asynchronous Warpgroup Level Matrix Multiply-Accumulate"):
 // - A warpgroup is 4 consecutive warps; warp w of it owns rows 16 w .. 16 w + 15 of the m64 tile.
