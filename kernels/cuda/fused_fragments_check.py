@@ -1,6 +1,6 @@
 # Checks the fused kernel's fragment index maps (fused_compact.cu: permuted contraction in warp_gemm,
 # permuted keys and P V in attention_rows) against plain numpy products, with the exact register layouts of
-# mma.m16n8k16. No GPU needed: python3 kernels/cuda/fused_fragments_check.py (prints two max errors ~1e-14).
+# mma.m16n8k16. No GPU needed: python3 kernels/cuda/fused_fragments_check.py (prints two max errors ~1e-14, then ok).
 import numpy as np
 rng = np.random.default_rng(0)
 
@@ -43,7 +43,8 @@ def gemm(A, W):  # A (16, K), W (N, K): one warp, strips of 16 columns (NT = 2)
     return out
 
 A = rng.standard_normal((16, 64)); W = rng.standard_normal((48, 64))
-print("gemm err", np.abs(gemm(A, W) - A @ W.T).max())
+gemm_error = np.abs(gemm(A, W) - A @ W.T).max()
+print("gemm err", gemm_error)
 
 def attention(Q, K, V, scale):  # Q (16, D), K, V (T, D): one warp over all keys, D = 32
     T, D = K.shape
@@ -97,4 +98,7 @@ D, T = 32, 64
 Q = rng.standard_normal((16, D)); K = rng.standard_normal((T, D)); V = rng.standard_normal((T, D))
 scale = 1 / np.sqrt(D)
 S = Q @ K.T * scale; Pm = np.exp(S - S.max(1, keepdims=True)); Pm /= Pm.sum(1, keepdims=True)
-print("attention err", np.abs(attention(Q, K, V, scale) - Pm @ V).max())
+attention_error = np.abs(attention(Q, K, V, scale) - Pm @ V).max()
+print("attention err", attention_error)
+assert gemm_error < 1e-9 and attention_error < 1e-9, (gemm_error, attention_error)
+print("ok")
