@@ -576,9 +576,11 @@ bool wgmma_enabled_by_environment() {
   return enabled;
 }
 
-std::size_t shared_bytes_for(int channels, bool warpgroups) {
-  if (warpgroups)
-    return channels == 128 ? WarpgroupLayout<128>::kSharedBytes : WarpgroupLayout<256>::kSharedBytes;
+// The mma.sync kernel's, which any supported device may run. The warpgroup kernel's layouts (160
+// and 192 KB) run only on compute capability 9.0, whose blocks take up to 227 KB.
+std::size_t shared_bytes_for(int channels) {
+  static_assert(WarpgroupLayout<128>::kSharedBytes <= 227 * 1024 &&
+                WarpgroupLayout<256>::kSharedBytes <= 227 * 1024);
   return channels == 128 ? Layout<128>::kSharedBytes : Layout<256>::kSharedBytes;
 }
 
@@ -634,9 +636,9 @@ bool fused_ffn_supports(int rows, int channels, int d_ff, std::string* why) {
     return fail("rows " + std::to_string(rows) + " not a multiple of 16");
   if (current_device_attribute(cudaDevAttrComputeCapabilityMajor) < 8)
     return fail("needs compute capability 8.0 (bf16 mma, cp.async)");
-  if (shared_bytes_for(channels, false) >
+  if (shared_bytes_for(channels) >
       static_cast<std::size_t>(current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin)))
-    return fail("needs " + std::to_string(shared_bytes_for(channels, false)) +
+    return fail("needs " + std::to_string(shared_bytes_for(channels)) +
                 " bytes of shared memory a block, more than this device has");
   wgmma_compiled_for_current_device();  // answered now, before any graph capture
   return true;
