@@ -235,12 +235,16 @@ enum class Path { fused, row, ffn };
 void check_small_batch_path(const TransformerWeights& weights, Path path, const std::string& label,
                             std::uint64_t seed) {
   const TransformerConfig& config = weights.config;
-  const std::string name =
-      path == Path::fused ? "fused" : (path == Path::row ? "row path" : "fused FFN");
+  std::string name = path == Path::fused ? "fused" : (path == Path::row ? "row path" : "fused FFN");
   std::string why;
-  if (path == Path::fused && cuda::fused_rows_per_block(config, &why) == 0) {
-    ADD_FAILURE() << label << ": fused kernel unavailable: " << why;
-    return;
+  if (path == Path::fused) {
+    const int rows = cuda::fused_rows_per_block(config, &why);
+    if (rows == 0) {
+      ADD_FAILURE() << label << ": fused kernel unavailable: " << why;
+      return;
+    }
+    name += " (" + std::to_string(rows) + " rows, " +
+            std::to_string(cuda::fused_warps_per_block(config, rows)) + " warps)";
   }
   const TransformerWeights rounded = rounded_like_bf16_path(weights);
   const CpuTransformer cpu(rounded);
@@ -314,6 +318,25 @@ bool fused_device(std::string* why) {
   return cuda::fused_rows_per_block(probe, why) > 0;
 }
 
+// Runs check() with the fused kernel's 8-warp blocks, then with its 16-warp ones (which apply at 16
+// rows a block: the models prepared in check() report which they got), and restores the setting
+// the run started with (RISKSTAR_FUSED_WARPS).
+template <typename Check>
+void for_each_fused_warp_count(Check check) {
+  const int initial = cuda::set_fused_warps(8);
+  for (int warps : {8, 16}) {
+    cuda::set_fused_warps(warps);
+    const TransformerConfig compact = transformer_preset("compact-128");
+    const int rows = cuda::fused_rows_per_block(compact, nullptr);
+    if (rows == 16) {
+      EXPECT_EQ(warps, cuda::fused_warps_per_block(compact, rows))
+          << "compact-128 at 16 rows a block does not get the " << warps << "-warp kernel";
+    }
+    check();
+  }
+  cuda::set_fused_warps(initial);
+}
+
 TEST(CudaTransformer, FusedKernelMatchesCpuOnRandomWeights) {
   REQUIRE_GPU();
   std::string why;
@@ -335,7 +358,7 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnRandomWeights) {
       {"c128-no-blocks-pre", make_config(16, 16, 128, 0, 4, 512, InputKind::cell, NormPlacement::pre)},
       {"c128-no-blocks-post", make_config(16, 16, 128, 0, 4, 512, InputKind::cell, NormPlacement::post)},
   };
-  check_small_batch_path_on_random_weights(cases, Path::fused, 301, 7);
+  for_each_fused_warp_count([&] { check_small_batch_path_on_random_weights(cases, Path::fused, 301, 7); });
 }
 
 TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
@@ -348,7 +371,8 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
                            "random-128.safetensors", "random-128-paperlabels.safetensors"}) {
     const std::filesystem::path file = directory / name;
     if (!std::filesystem::exists(file)) continue;
-    check_small_batch_path(load_transformer(file.string()), Path::fused, name, 17);
+    const TransformerWeights weights = load_transformer(file.string());
+    for_each_fused_warp_count([&] { check_small_batch_path(weights, Path::fused, name, 17); });
     ++checked;
   }
   if (checked == 0) GTEST_SKIP() << "skipped: no compact weights under " << directory;

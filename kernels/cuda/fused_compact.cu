@@ -1,5 +1,7 @@
 // The fused compact-model forward pass (see fused_compact.cuh). One cluster of 256 / M blocks per
-// query, block r owning token rows [r M, (r + 1) M); 8 warps per block.
+// query, block r owning token rows [r M, (r + 1) M); W = 8 warps per block, or 16 (16 rows only),
+// where the two warps of each 16-column strip split the matmuls' contraction and the attention's
+// keys are split twice as finely.
 //
 // Per layer, all in one block's shared memory except K and V:
 //   LN -> QKV (M, 3C) -> K (T, C) and V^T (C, T) to L2 -> cluster barrier -> attention of the own
@@ -36,6 +38,7 @@
 #include <stdexcept>
 #include <mutex>
 #include <string>
+#include <tuple>
 #include <utility>
 
 #include "kernels/cuda/cuda_check.cuh"
@@ -48,8 +51,7 @@ namespace cg = cooperative_groups;
 using bf16 = __nv_bfloat16;
 
 constexpr int kTokens = 256;
-constexpr int kWarps = 8;
-constexpr int kThreads = kWarps * 32;
+constexpr int kStripWarps = 8;  // warps of one 128-column chunk group, a 16-column strip each
 constexpr int kPad = 32;   // bf16 elements per row: row strides are 64 mod 128 bytes (no conflicts)
 constexpr int kXPad = 8;   // floats per row of the residual stream (conflict-free float2 stores)
 constexpr int kChunkBytes = kFusedChunkElements * 2;
@@ -58,14 +60,15 @@ __host__ __device__ constexpr int align16(int bytes) { return (bytes + 15) & ~15
 __host__ __device__ constexpr int align128(int bytes) { return (bytes + 127) & ~127; }
 
 // Byte offsets of one block's shared memory. `a` holds the matmul operand (LN output, then the
-// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge; `params`
+// attention output); `q` the QKV rows, then the FFN hidden rows; `s` the attention merge (and at
+// 16 warps the matmuls' split-contraction hand-over, which it always outsizes); `params`
 // two layers' small parameters; `ring` the weight ring's slots; `bars` the mbarriers (the ring's,
 // then the two parameter buffers').
 struct Layout {
   int x, a, q, s, pool, params, params_stride, ring, bars, total;
 };
 
-template <int C, int D, int MT>
+template <int C, int D, int MT, int W>
 __host__ __device__ Layout block_layout(int F, int ring_slots) {
   constexpr int M = 16 * MT;
   Layout l{};
@@ -78,7 +81,8 @@ __host__ __device__ Layout block_layout(int F, int ring_slots) {
   const int qkv = M * (3 * C + kPad), hidden = M * (F + kPad);
   offset += align16((qkv > hidden ? qkv : hidden) * 2);
   l.s = offset;
-  offset += align16(kWarps * 32 * MT * (D / 2 + 4) * 4);
+  static_assert(W * (D / 2 + 4) >= kStripWarps * 8, "the merge buffer holds ring_gemm's hand-over");
+  offset += align16(W * 32 * MT * (D / 2 + 4) * 4);
   l.pool = offset;
   offset += 2 * C * 4;
   l.params = align128(offset);
@@ -222,12 +226,20 @@ struct ParamStage {
 };
 
 // out(M, N) = A(M, K) W(N, K)^T with W's chunks from the ring (N % 128 == 0, K % 128 == 0): warp w
-// owns columns 16 w + 128 j of group j; epilogue(row, col, v_col, v_col+1) for each pair of outputs.
-template <int MT, typename Epilogue>
-__device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ring, int K, int N,
-                                          Epilogue epilogue) {
+// owns columns 16 (w % 8) + 128 j of group j; epilogue(row, col, v_col, v_col+1) for each pair of
+// outputs. With W = 16 the two warps of a strip split every chunk's contraction (warp w < 8 takes
+// its k steps 0-1, warp w + 8 steps 2-3), which halves each warp's loads and MMAs, the serial chain
+// that sets the batch-1 time; the upper warp hands its partial sums to the lower one through
+// `reduce` (8 KB per 16 rows), which adds them and runs the epilogue.
+template <int MT, int W, typename Epilogue>
+__device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ring, float* reduce,
+                                          int K, int N, Epilogue epilogue) {
+  static_assert(W == kStripWarps || W == 2 * kStripWarps, "8 or 16 warps");
   constexpr int NT = 2;
+  constexpr int SPLIT = W / kStripWarps;  // warps per 16-column strip
+  constexpr int STEPS = 4 / SPLIT;        // 32-wide k steps a warp takes of each chunk
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, q = lane & 3;
+  const int strip = warp % kStripWarps, part = warp / kStripWarps;
   const int groups = N / 128, kblocks = K / 128;
   for (int group = 0; group < groups; ++group) {
     float acc[MT][NT][4];
@@ -238,18 +250,18 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
 #pragma unroll
         for (int e = 0; e < 4; ++e) acc[mt][t][e] = 0.0f;
     for (int kb = 0; kb < kblocks; ++kb) {
-      const uint4* mine = reinterpret_cast<const uint4*>(ring.acquire()) + warp * 256 + lane;
-      uint4 b[4][NT];
+      const uint4* mine = reinterpret_cast<const uint4*>(ring.acquire()) + strip * 256 + lane;
+      uint4 b[STEPS][NT];
 #pragma unroll
-      for (int c = 0; c < 4; ++c)
+      for (int c = 0; c < STEPS; ++c)
 #pragma unroll
-        for (int t = 0; t < NT; ++t) b[c][t] = mine[(c * NT + t) * 32];
-      uint4 lo[MT][4], hi[MT][4];
+        for (int t = 0; t < NT; ++t) b[c][t] = mine[((part * STEPS + c) * NT + t) * 32];
+      uint4 lo[MT][STEPS], hi[MT][STEPS];
 #pragma unroll
       for (int mt = 0; mt < MT; ++mt)
 #pragma unroll
-        for (int c = 0; c < 4; ++c) {
-          const bf16* row = A + (mt * 16 + g) * lda + kb * 128 + c * 32 + 8 * q;
+        for (int c = 0; c < STEPS; ++c) {
+          const bf16* row = A + (mt * 16 + g) * lda + kb * 128 + (part * STEPS + c) * 32 + 8 * q;
           lo[mt][c] = load_shared16(row);
           hi[mt][c] = load_shared16(row + 8 * lda);
         }
@@ -257,7 +269,7 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
 #pragma unroll
       for (int mt = 0; mt < MT; ++mt)
 #pragma unroll
-        for (int c = 0; c < 4; ++c)
+        for (int c = 0; c < STEPS; ++c)
 #pragma unroll
           for (int t = 0; t < NT; ++t) {
             mma_16816(acc[mt][t], lo[mt][c].x, hi[mt][c].x, lo[mt][c].y, hi[mt][c].y, b[c][t].x,
@@ -266,7 +278,31 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
                       b[c][t].w);
           }
     }
-    const int col0 = group * 128 + warp * 16;
+    if constexpr (SPLIT > 1) {
+      // The upper warp's sums to the lower one. `reduce` is free again by the next group's (or
+      // matmul's) first chunk: the lower warps read it before they reach that chunk's release().
+      float4* slot = reinterpret_cast<float4*>(reduce) + (strip * 32 + lane) * MT * NT;
+      if (part == 1) {
+#pragma unroll
+        for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+          for (int t = 0; t < NT; ++t)
+            slot[mt * NT + t] = make_float4(acc[mt][t][0], acc[mt][t][1], acc[mt][t][2], acc[mt][t][3]);
+      }
+      __syncthreads();
+      if (part == 1) continue;
+#pragma unroll
+      for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+        for (int t = 0; t < NT; ++t) {
+          const float4 other = slot[mt * NT + t];
+          acc[mt][t][0] += other.x;
+          acc[mt][t][1] += other.y;
+          acc[mt][t][2] += other.z;
+          acc[mt][t][3] += other.w;
+        }
+    }
+    const int col0 = group * 128 + strip * 16;
 #pragma unroll
     for (int mt = 0; mt < MT; ++mt)
 #pragma unroll
@@ -280,13 +316,13 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
 
 // LayerNorm of the block's M rows of x (one warp per row, the row in registers); the result
 // goes to x (write_x) and/or to the bf16 operand `a` (nullptr: not written).
-template <int C>
+template <int C, int W>
 __device__ __forceinline__ void layernorm_rows(float* x, int M, const float* __restrict__ weight,
                                                const float* __restrict__ bias, float eps,
                                                bool write_x, bf16* a) {
   constexpr int V = C / 32;
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
-  for (int r = warp; r < M; r += kWarps) {
+  for (int r = warp; r < M; r += W) {
     float* row = x + r * (C + kXPad);
     float v[V];
     float sum = 0.0f;
@@ -313,11 +349,11 @@ __device__ __forceinline__ void layernorm_rows(float* x, int M, const float* __r
 // Attention of the block's M query rows: warp w takes head w / WPH and keys
 // [(w % WPH) 256 / WPH, ...); the WPH partial softmaxes of a head merge in shared memory.
 // q_rows: the block's QKV rows (Q at columns [0, C)); K (T, C) and V^T (C, T) in global memory.
-template <int C, int D, int MT>
+template <int C, int D, int MT, int W>
 __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* keys,
                                                const bf16* values_t, float* merge, bf16* out) {
   constexpr int H = C / D;
-  constexpr int WPH = kWarps / H;
+  constexpr int WPH = W / H;
   constexpr int KEYS = kTokens / WPH;
   constexpr int BLOCKS = KEYS / 32;
   constexpr int QS = 3 * C + kPad;
@@ -496,18 +532,19 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
 
 #endif  // __CUDA_ARCH__ >= 900
 
-template <int C, int D, int MT>
-__global__ void __launch_bounds__(kThreads, 1)
+template <int C, int D, int MT, int W>
+__global__ void __launch_bounds__(W * 32, 1)
     fused_forward_kernel(const __grid_constant__ FusedModel model, const float* __restrict__ risk,
                          const int* __restrict__ start, const int* __restrict__ goal,
                          float* __restrict__ out) {
 #if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
   constexpr int M = 16 * MT;
+  constexpr int kThreads = W * 32;
   constexpr int BLOCKS = kTokens / M;  // cluster size
   constexpr int XS = C + kXPad, AS = C + kPad, QS = 3 * C + kPad;
   const int F = model.d_ff;
   const int HS = F + kPad;
-  const Layout layout = block_layout<C, D, MT>(F, model.ring_slots);
+  const Layout layout = block_layout<C, D, MT, W>(F, model.ring_slots);
   extern __shared__ __align__(128) unsigned char shared[];
   float* x = reinterpret_cast<float*>(shared + layout.x);    // (M, C) residual stream
   bf16* a = reinterpret_cast<bf16*>(shared + layout.a);      // (M, C) operand / attention out
@@ -566,9 +603,9 @@ __global__ void __launch_bounds__(kThreads, 1)
   if (model.layers > 0) w = params.wait(0);
   if (model.pre_norm) {
     if (model.layers > 0)
-      layernorm_rows<C>(x, M, w.ln1_weight, w.ln1_bias, model.eps, false, a);
+      layernorm_rows<C, W>(x, M, w.ln1_weight, w.ln1_bias, model.eps, false, a);
     else
-      layernorm_rows<C>(x, M, model.final_norm_weight, model.final_norm_bias, model.eps, true,
+      layernorm_rows<C, W>(x, M, model.final_norm_weight, model.final_norm_bias, model.eps, true,
                         nullptr);
   } else {
     for (int i = tid; i < M * C; i += kThreads) {
@@ -580,7 +617,7 @@ __global__ void __launch_bounds__(kThreads, 1)
 
   for (int l = 0; l < model.layers; ++l) {
     // QKV (M, 3C) = a W_qkv^T + b.
-    ring_gemm<MT>(a, AS, ring, C, 3 * C, [&](int r, int c, float v0, float v1) {
+    ring_gemm<MT, W>(a, AS, ring, merge, C, 3 * C, [&](int r, int c, float v0, float v1) {
       *reinterpret_cast<uint32_t*>(qkv + r * QS + c) =
           pack_bf16(v0 + __bfloat162float(w.qkv_bias[c]), v1 + __bfloat162float(w.qkv_bias[c + 1]));
     });
@@ -608,10 +645,10 @@ __global__ void __launch_bounds__(kThreads, 1)
           make_uint4(packed[0], packed[1], packed[2], packed[3]);
     }
     cluster.sync();  // release/acquire at cluster scope: every block's K/V is visible
-    attention_rows<C, D, MT>(qkv, keys, values_t, merge, a);
+    attention_rows<C, D, MT, W>(qkv, keys, values_t, merge, a);
     __syncthreads();
     // x += attention W_proj^T + b.
-    ring_gemm<MT>(a, AS, ring, C, C, [&](int r, int c, float v0, float v1) {
+    ring_gemm<MT, W>(a, AS, ring, merge, C, C, [&](int r, int c, float v0, float v1) {
       float2* p = reinterpret_cast<float2*>(x + r * XS + c);
       float2 old = *p;
       old.x += v0 + w.proj_bias[c];
@@ -620,20 +657,20 @@ __global__ void __launch_bounds__(kThreads, 1)
     });
     __syncthreads();
     if (model.pre_norm)
-      layernorm_rows<C>(x, M, w.ln2_weight, w.ln2_bias, model.eps, false, a);
+      layernorm_rows<C, W>(x, M, w.ln2_weight, w.ln2_bias, model.eps, false, a);
     else
-      layernorm_rows<C>(x, M, w.ln1_weight, w.ln1_bias, model.eps, true, a);
+      layernorm_rows<C, W>(x, M, w.ln1_weight, w.ln1_bias, model.eps, true, a);
     __syncthreads();
     // hidden (M, F) = relu(a W_fc1^T + b).
     bf16* hidden = qkv;
-    ring_gemm<MT>(a, AS, ring, C, F, [&](int r, int c, float v0, float v1) {
+    ring_gemm<MT, W>(a, AS, ring, merge, C, F, [&](int r, int c, float v0, float v1) {
       *reinterpret_cast<uint32_t*>(hidden + r * HS + c) =
           pack_bf16(fmaxf(v0 + __bfloat162float(w.fc1_bias[c]), 0.0f),
                     fmaxf(v1 + __bfloat162float(w.fc1_bias[c + 1]), 0.0f));
     });
     __syncthreads();
     // x += hidden W_fc2^T + b.
-    ring_gemm<MT>(hidden, HS, ring, F, C, [&](int r, int c, float v0, float v1) {
+    ring_gemm<MT, W>(hidden, HS, ring, merge, F, C, [&](int r, int c, float v0, float v1) {
       float2* p = reinterpret_cast<float2*>(x + r * XS + c);
       float2 old = *p;
       old.x += v0 + w.fc2_bias[c];
@@ -645,12 +682,12 @@ __global__ void __launch_bounds__(kThreads, 1)
     const LayerParams next = last ? w : params.wait(l + 1);
     if (model.pre_norm) {
       if (!last)
-        layernorm_rows<C>(x, M, next.ln1_weight, next.ln1_bias, model.eps, false, a);
+        layernorm_rows<C, W>(x, M, next.ln1_weight, next.ln1_bias, model.eps, false, a);
       else
-        layernorm_rows<C>(x, M, model.final_norm_weight, model.final_norm_bias, model.eps, true,
+        layernorm_rows<C, W>(x, M, model.final_norm_weight, model.final_norm_bias, model.eps, true,
                           nullptr);
     } else {
-      layernorm_rows<C>(x, M, w.ln2_weight, w.ln2_bias, model.eps, true, last ? nullptr : a);
+      layernorm_rows<C, W>(x, M, w.ln2_weight, w.ln2_bias, model.eps, true, last ? nullptr : a);
     }
     __syncthreads();
     // Layer l's buffer is read no more: it takes layer l + 2's parameters.
@@ -676,7 +713,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   }
   cluster.sync();  // no block leaves while another still reads its partial sums
   const int warp = tid >> 5, lane = tid & 31;
-  for (int i = warp; i < M; i += kWarps) {
+  for (int i = warp; i < M; i += W) {
     const int j = row0 + i;
     const bf16* wrow = model.head_weight + static_cast<long>(j) * C;
     float sum = 0.0f;
@@ -691,48 +728,37 @@ __global__ void __launch_bounds__(kThreads, 1)
 
 using Kernel = void (*)(FusedModel, const float*, const int*, const int*, float*);
 
-template <int C, int D, int MT>
-Kernel kernel_of() {
-  return fused_forward_kernel<C, D, MT>;
-}
+// The instantiated (C, D, rows per block, warps per block) variants: 8 warps at 16 and 32 rows,
+// 16 warps at 16 rows (at 32 rows the attention's fragments would not fit 128 registers).
+#define RISKSTAR_FUSED_VARIANTS(X) \
+  X(128, 32, 1, 8) X(128, 32, 2, 8) X(128, 64, 1, 8) X(128, 64, 2, 8) \
+  X(256, 32, 1, 8) X(256, 32, 2, 8) X(256, 64, 1, 8) X(256, 64, 2, 8) \
+  X(128, 32, 1, 16) X(128, 64, 1, 16) X(256, 32, 1, 16) X(256, 64, 1, 16)
 
-// The instantiated (C, D, rows per block) variants.
-Kernel find_kernel(int channels, int head_dim, int rows) {
-#define RISKSTAR_FUSED(C, D, MT) \
-  if (channels == C && head_dim == D && rows == 16 * MT) return kernel_of<C, D, MT>();
-  RISKSTAR_FUSED(128, 32, 1)
-  RISKSTAR_FUSED(128, 32, 2)
-  RISKSTAR_FUSED(128, 64, 1)
-  RISKSTAR_FUSED(128, 64, 2)
-  RISKSTAR_FUSED(256, 32, 1)
-  RISKSTAR_FUSED(256, 32, 2)
-  RISKSTAR_FUSED(256, 64, 1)
-  RISKSTAR_FUSED(256, 64, 2)
+Kernel find_kernel(int channels, int head_dim, int rows, int warps) {
+#define RISKSTAR_FUSED(C, D, MT, W) \
+  if (channels == C && head_dim == D && rows == 16 * MT && warps == W) \
+    return fused_forward_kernel<C, D, MT, W>;
+  RISKSTAR_FUSED_VARIANTS(RISKSTAR_FUSED)
 #undef RISKSTAR_FUSED
   return nullptr;
 }
 
-int shared_bytes(int channels, int head_dim, int rows, int F, int ring_slots) {
-#define RISKSTAR_FUSED(C, D, MT) \
-  if (channels == C && head_dim == D && rows == 16 * MT) \
-    return block_layout<C, D, MT>(F, ring_slots).total;
-  RISKSTAR_FUSED(128, 32, 1)
-  RISKSTAR_FUSED(128, 32, 2)
-  RISKSTAR_FUSED(128, 64, 1)
-  RISKSTAR_FUSED(128, 64, 2)
-  RISKSTAR_FUSED(256, 32, 1)
-  RISKSTAR_FUSED(256, 32, 2)
-  RISKSTAR_FUSED(256, 64, 1)
-  RISKSTAR_FUSED(256, 64, 2)
+int shared_bytes(int channels, int head_dim, int rows, int warps, int F, int ring_slots) {
+#define RISKSTAR_FUSED(C, D, MT, W) \
+  if (channels == C && head_dim == D && rows == 16 * MT && warps == W) \
+    return block_layout<C, D, MT, W>(F, ring_slots).total;
+  RISKSTAR_FUSED_VARIANTS(RISKSTAR_FUSED)
 #undef RISKSTAR_FUSED
   return 0;
 }
+#undef RISKSTAR_FUSED_VARIANTS
 
-cudaLaunchConfig_t launch_config(int rows, int batch, int shared, cudaStream_t stream,
+cudaLaunchConfig_t launch_config(int rows, int warps, int batch, int shared, cudaStream_t stream,
                                  cudaLaunchAttribute* attribute) {
   cudaLaunchConfig_t config{};
   config.gridDim = dim3(static_cast<unsigned>(batch * (kTokens / rows)));
-  config.blockDim = dim3(kThreads);
+  config.blockDim = dim3(static_cast<unsigned>(warps * 32));
   config.dynamicSmemBytes = static_cast<size_t>(shared);
   config.stream = stream;
   attribute->id = cudaLaunchAttributeClusterDimension;
@@ -745,11 +771,11 @@ cudaLaunchConfig_t launch_config(int rows, int batch, int shared, cudaStream_t s
 }
 
 // Sets the kernel's attributes and checks that one cluster of it fits on the device.
-bool cluster_fits(Kernel kernel, int rows, int shared) {
+bool cluster_fits(Kernel kernel, int rows, int warps, int shared) {
   // The limit is the device's (not this model's size), so models of another d_ff that share the
   // kernel keep working.
   const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
-  if (shared > limit) return false;
+  if (kernel == nullptr || shared > limit) return false;
   if (cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, limit) !=
       cudaSuccess) {
     cudaGetLastError();
@@ -762,7 +788,7 @@ bool cluster_fits(Kernel kernel, int rows, int shared) {
     return false;
   }
   cudaLaunchAttribute attribute{};
-  cudaLaunchConfig_t config = launch_config(rows, 1, shared, nullptr, &attribute);
+  cudaLaunchConfig_t config = launch_config(rows, warps, 1, shared, nullptr, &attribute);
   int clusters = 0;
   if (cudaOccupancyMaxActiveClusters(&clusters, kernel, &config) != cudaSuccess) {
     cudaGetLastError();
@@ -773,12 +799,39 @@ bool cluster_fits(Kernel kernel, int rows, int shared) {
 
 // As many ring slots as fit beside the block's own buffers (at most kMaxRingSlots; fewer than 2
 // cannot overlap a load with use: 0, and the kernel does not run).
-int ring_slots_for(int channels, int head_dim, int rows, int F) {
+int ring_slots_for(int channels, int head_dim, int rows, int warps, int F) {
   if (channels % 128 != 0 || F % 128 != 0) return 0;
   const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
-  const int base = shared_bytes(channels, head_dim, rows, F, 0);
+  const int base = shared_bytes(channels, head_dim, rows, warps, F, 0);
+  if (base == 0) return 0;  // no such variant
   const int slots = std::min(kMaxRingSlots, (limit - align128(base)) / (kChunkBytes + 8));
   return slots >= 2 ? slots : 0;
+}
+
+// Whether the (rows, warps) variant runs this config here (attributes set, cluster checked once
+// per variant and d_ff).
+bool variant_fits(const TransformerConfig& config, int rows, int warps) {
+  const int C = config.d_model, D = config.head_dim(), F = config.d_ff;
+  Kernel kernel = find_kernel(C, D, rows, warps);
+  const int slots = ring_slots_for(C, D, rows, warps, F);
+  if (kernel == nullptr || slots == 0) return false;
+  static std::mutex mutex;
+  static std::map<std::tuple<int, int, int, int, int>, bool> checked;
+  std::lock_guard<std::mutex> lock(mutex);
+  const auto key = std::make_tuple(C, D, rows, warps, F);
+  auto found = checked.find(key);
+  if (found == checked.end())
+    found = checked.emplace(key, cluster_fits(kernel, rows, warps, shared_bytes(C, D, rows, warps, F, slots)))
+                .first;
+  return found->second;
+}
+
+int& fused_warps_setting() {
+  static int warps = [] {
+    const char* value = std::getenv("RISKSTAR_FUSED_WARPS");
+    return value != nullptr && std::string(value) == "16" ? 16 : 8;
+  }();
+  return warps;
 }
 
 }  // namespace
@@ -789,7 +842,7 @@ void append_fused_weight_stream(const bf16* weight, int N, int K, std::vector<bf
   stream.reserve(stream.size() + static_cast<std::size_t>(N) * K);
   for (int group = 0; group < N / 128; ++group)
     for (int kb = 0; kb < K / 128; ++kb)
-      for (int warp = 0; warp < kWarps; ++warp)
+      for (int warp = 0; warp < kStripWarps; ++warp)
         for (int c = 0; c < 4; ++c)
           for (int t = 0; t < 2; ++t)
             for (int lane = 0; lane < 32; ++lane) {
@@ -816,8 +869,8 @@ void append_fused_layer_params(const FusedLayerParams& layer, int C, int F,
     throw std::logic_error("append_fused_layer_params: the layout and its size disagree");
 }
 
-int fused_ring_slots(const TransformerConfig& config, int rows_per_block) {
-  return ring_slots_for(config.d_model, config.head_dim(), rows_per_block, config.d_ff);
+int fused_ring_slots(const TransformerConfig& config, int rows_per_block, int warps) {
+  return ring_slots_for(config.d_model, config.head_dim(), rows_per_block, warps, config.d_ff);
 }
 
 int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
@@ -838,21 +891,23 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
   // RISKSTAR_FUSED_ROWS=32 asks for 32 (benchmarks compare the two).
   const char* forced = std::getenv("RISKSTAR_FUSED_ROWS");
   const bool only32 = forced != nullptr && std::string(forced) == "32";
-  static std::mutex mutex;
-  static std::map<std::pair<int, int>, bool> checked;  // (kernel variant, F) -> fits
   for (int rows : {16, 32}) {
     if (only32 && rows == 16) continue;
-    Kernel kernel = find_kernel(C, D, rows);
-    const int slots = ring_slots_for(C, D, rows, config.d_ff);
-    if (slots == 0) continue;  // no room for the weight ring beside the block's buffers
-    const int shared = shared_bytes(C, D, rows, config.d_ff, slots);
-    std::lock_guard<std::mutex> lock(mutex);
-    const auto key = std::make_pair(C * 1000 + D * 10 + rows / 16, config.d_ff);
-    auto found = checked.find(key);
-    if (found == checked.end()) found = checked.emplace(key, cluster_fits(kernel, rows, shared)).first;
-    if (found->second) return rows;
+    if (variant_fits(config, rows, kStripWarps)) return rows;
   }
   return fail("no cluster of the fused kernel fits on this device");
+}
+
+int fused_warps_per_block(const TransformerConfig& config, int rows_per_block) {
+  if (fused_warps_setting() == 2 * kStripWarps && variant_fits(config, rows_per_block, 2 * kStripWarps))
+    return 2 * kStripWarps;
+  return kStripWarps;
+}
+
+int set_fused_warps(int warps) {
+  const int previous = fused_warps_setting();
+  fused_warps_setting() = warps == 2 * kStripWarps ? warps : kStripWarps;
+  return previous;
 }
 
 std::size_t fused_scratch_elements(int channels, int batch) {
@@ -862,13 +917,14 @@ std::size_t fused_scratch_elements(int channels, int batch) {
 bool launch_fused_forward(const FusedModel& model, const float* risk, const int* start,
                           const int* goal, int batch, float* out, cudaStream_t stream) {
   const int D = model.channels / model.heads;
-  Kernel kernel = find_kernel(model.channels, D, model.rows_per_block);
+  Kernel kernel = find_kernel(model.channels, D, model.rows_per_block, model.warps);
   if (kernel == nullptr) return false;
   if (batch <= 0) return true;
-  const int shared =
-      shared_bytes(model.channels, D, model.rows_per_block, model.d_ff, model.ring_slots);
+  const int shared = shared_bytes(model.channels, D, model.rows_per_block, model.warps, model.d_ff,
+                                  model.ring_slots);
   cudaLaunchAttribute attribute{};
-  cudaLaunchConfig_t config = launch_config(model.rows_per_block, batch, shared, stream, &attribute);
+  cudaLaunchConfig_t config =
+      launch_config(model.rows_per_block, model.warps, batch, shared, stream, &attribute);
   if (cudaLaunchKernelEx(&config, kernel, model, risk, start, goal, out) != cudaSuccess) {
     cudaGetLastError();  // a launch-configuration error is not sticky: clear it
     return false;

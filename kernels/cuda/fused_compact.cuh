@@ -44,6 +44,7 @@ struct FusedModel {
   int d_ff = 0;      // F
   int layers = 0;    // L
   int rows_per_block = 0;  // M: 16 (a cluster of 16 blocks) or 32 (a cluster of 8); 0: unset
+  int warps = 8;           // per block: 8, or 16 at 16 rows (fused_warps_per_block)
   bool pre_norm = true;
   // The weight ring: every block matrix in the order the kernel uses them (per block QKV, proj,
   // fc1, fc2), packed by append_fused_weight_stream, streamed through ring_slots (fused_ring_slots)
@@ -68,7 +69,7 @@ struct FusedModel {
   __nv_bfloat16* kv_scratch = nullptr;  // fused_scratch_elements(C, batch) values
 };
 
-// The weight ring's unit: 128 output columns (8 warps x 16) by 128 of the contraction, 32 KB.
+// The weight ring's unit: 128 output columns (8 strips x 16) by 128 of the contraction, 32 KB.
 constexpr int kFusedChunkElements = 128 * 128;
 
 // Appends the (N, K) row-major matrix `weight` (N and K multiples of 128) to `stream` in the
@@ -88,9 +89,17 @@ void append_fused_layer_params(const FusedLayerParams& layer, int C, int F,
 // attributes, so call it before any capture.
 int fused_rows_per_block(const TransformerConfig& config, std::string* why);
 
+// The warps per block the kernel runs this config with at these rows: 16 where asked for
+// (set_fused_warps(16), or RISKSTAR_FUSED_WARPS=16 at start-up; opt-in until measured on a GPU)
+// and that variant fits (16 rows only), else 8. The 16-warp blocks split each matmul's
+// contraction between two warps a strip, so a warp's serial chain, which sets the batch-1 time,
+// is about half as long. Sets the kernel's attributes, so call it before any capture.
+int fused_warps_per_block(const TransformerConfig& config, int rows_per_block);
+int set_fused_warps(int warps);  // 16, else 8, for models prepared afterwards; returns the old one
+
 // The ring slots the kernel gets for this config on the current device (2 or more wherever
-// fused_rows_per_block accepts the config with these rows).
-int fused_ring_slots(const TransformerConfig& config, int rows_per_block);
+// fused_rows_per_block and fused_warps_per_block chose these rows and warps).
+int fused_ring_slots(const TransformerConfig& config, int rows_per_block, int warps);
 
 // bf16 values of K/V scratch for `batch` queries per launch.
 std::size_t fused_scratch_elements(int channels, int batch);

@@ -373,7 +373,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     m.head_bias = head_bias_.get();
     fused_scratch_.resize(cuda::fused_scratch_elements(config_.d_model, cuda::kFusedMaxBatch));
     m.kv_scratch = fused_scratch_.get();
-    m.ring_slots = cuda::fused_ring_slots(config_, rows_per_block);
+    m.warps = cuda::fused_warps_per_block(config_, rows_per_block);
+    m.ring_slots = cuda::fused_ring_slots(config_, rows_per_block, m.warps);
     // The block matrices in the kernel's order of use, packed for the weight ring, and each block's
     // small parameters in one run of bytes (once, from the device copies).
     const int C = config_.d_model, F = config_.d_ff;
