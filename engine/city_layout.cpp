@@ -9,6 +9,7 @@
 #include <sstream>
 
 #include "engine/errors.h"
+#include "engine/input_file.h"
 
 namespace riskstar {
 
@@ -89,8 +90,8 @@ CityLayout generate_city(std::uint64_t seed, int rows, int cols, const CityOptio
 namespace {
 
 std::string read_whole_file(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) throw InputError(path + ": cannot open the layout file (check the path)");
+  std::ifstream in =
+      open_input_file(path, path + ": cannot open the layout file (check the path)", std::ios::binary);
   std::ostringstream text;
   text << in.rdbuf();
   return text.str();

@@ -1,16 +1,61 @@
 // One exception type for bad user input: its message names the file, the position and the fix.
 #pragma once
 
+#include <cstdio>
 #include <stdexcept>
 #include <string>
+#include <string_view>
 
 namespace riskstar {
+
+// `text` with every byte that would garble a one-line terminal message written as \xNN: control
+// characters (newlines included) and bytes outside well-formed UTF-8. Messages quote bytes read
+// from damaged files (a .npy header, a safetensors JSON header), which may be anything.
+inline std::string printable_text(std::string_view text) {
+  std::string out;
+  out.reserve(text.size());
+  const auto escape = [&out](unsigned char byte) {
+    char hex[5];
+    std::snprintf(hex, sizeof hex, "\\x%02x", byte);
+    out += hex;
+  };
+  for (std::size_t i = 0; i < text.size();) {
+    const auto byte = static_cast<unsigned char>(text[i]);
+    if (byte < 0x80) {
+      if (byte < 0x20 || byte == 0x7f) escape(byte);
+      else out += static_cast<char>(byte);
+      ++i;
+      continue;
+    }
+    // A well-formed UTF-8 sequence (no overlongs, surrogates or code points past U+10FFFF) stays.
+    const int length = byte >= 0xc2 && byte <= 0xdf ? 2 : byte >= 0xe0 && byte <= 0xef ? 3
+                       : byte >= 0xf0 && byte <= 0xf4 ? 4 : 0;
+    bool well_formed = length > 0 && i + length <= text.size();
+    for (int k = 1; well_formed && k < length; ++k) {
+      const auto next = static_cast<unsigned char>(text[i + k]);
+      unsigned char low = 0x80, high = 0xbf;
+      if (k == 1 && byte == 0xe0) low = 0xa0;
+      if (k == 1 && byte == 0xed) high = 0x9f;
+      if (k == 1 && byte == 0xf0) low = 0x90;
+      if (k == 1 && byte == 0xf4) high = 0x8f;
+      well_formed = next >= low && next <= high;
+    }
+    if (well_formed) {
+      out.append(text.substr(i, length));
+      i += length;
+    } else {
+      escape(byte);
+      ++i;
+    }
+  }
+  return out;
+}
 
 // Thrown for malformed files, out-of-range values and impossible queries. The command line prints
 // what() on one line and exits with status 2; nothing else is caught.
 class InputError : public std::runtime_error {
  public:
-  explicit InputError(const std::string& message) : std::runtime_error(message) {}
+  explicit InputError(const std::string& message) : std::runtime_error(printable_text(message)) {}
 };
 
 }  // namespace riskstar

@@ -7,6 +7,7 @@
 #include <sstream>
 
 #include "engine/errors.h"
+#include "engine/input_file.h"
 
 namespace riskstar {
 namespace {
@@ -97,8 +98,7 @@ std::string npy_header(const std::string& descr, const std::vector<std::size_t>&
 }
 
 NpyArray read_npy(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) throw InputError(path + ": cannot open; check the path");
+  std::ifstream in = open_input_file(path, path + ": cannot open; check the path", std::ios::binary);
   std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
   if (bytes.size() < 10 || bytes.compare(0, 6, "\x93NUMPY") != 0) {
     throw InputError(path + ": not a .npy file (bad magic); save maps with numpy.save");

@@ -6,6 +6,7 @@
 #include <sstream>
 
 #include "engine/errors.h"
+#include "engine/input_file.h"
 #include "engine/npy.h"
 
 namespace riskstar {
@@ -68,8 +69,7 @@ std::vector<RiskMap> maps_from_npy(const std::string& path) {
 }
 
 RiskMap map_from_text(const std::string& path) {
-  std::ifstream in(path);
-  if (!in) throw InputError(path + ": cannot open; check the path");
+  std::ifstream in = open_input_file(path, path + ": cannot open; check the path");
   RiskMap map;
   std::string line;
   int line_number = 0;
@@ -145,11 +145,9 @@ std::vector<int> split_indices(const std::string& path, const std::string& split
   std::string stem = path;
   if (ends_with(stem, ".npy")) stem.resize(stem.size() - 4);
   const std::string split_path = stem + "-split.txt";
-  std::ifstream in(split_path);
-  if (!in) {
-    throw InputError(split_path + ": cannot open the split file for " + path +
-                     "; --split needs <name>-split.txt beside <name>.npy (one line per map)");
-  }
+  std::ifstream in = open_input_file(
+      split_path, split_path + ": cannot open the split file for " + path +
+                      "; --split needs <name>-split.txt beside <name>.npy (one line per map)");
   std::vector<int> kept;
   std::string line;
   int index = 0;

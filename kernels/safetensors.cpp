@@ -10,6 +10,7 @@
 #include <nlohmann/json.hpp>
 
 #include "engine/errors.h"
+#include "engine/input_file.h"
 
 namespace riskstar {
 
@@ -24,8 +25,8 @@ constexpr std::uint64_t kMaxHeaderBytes = 100u << 20;
 std::size_t dtype_bytes(TensorDtype dtype) { return dtype == TensorDtype::f32 ? 4 : 2; }
 
 std::string read_whole_file(const std::string& path) {
-  std::ifstream file(path, std::ios::binary | std::ios::ate);
-  if (!file) throw InputError(path + ": cannot open the weights file (check the path)");
+  std::ifstream file = open_input_file(path, path + ": cannot open the weights file (check the path)",
+                                       std::ios::binary | std::ios::ate);
   // One read into a buffer of the file's size: the paper's model is 444 MB.
   const auto end = file.tellg();
   if (end < 0) throw InputError(path + ": not a readable file (a directory?)");

@@ -87,6 +87,37 @@ TEST(CliErrors, MalformedMap) {
   expect_error("plan --map " + npy + " --start 0,0 --goal 1,1 --min-safety 0.9", {"garbage.npy", "bad magic"});
 }
 
+// Bytes quoted from a damaged file come out escaped (\xNN), so the message stays one printable
+// line of well-formed UTF-8.
+TEST(CliErrors, DamagedHeaderBytesAreEscaped) {
+  std::string header = "{'descr': '<f4', 'fortran_order': False, 'shape': (\xad" "2, 2), }";
+  header.resize(118, ' ');
+  header += '\n';
+  std::string npy = "\x93NUMPY";
+  npy += '\x01';
+  npy += '\x00';
+  npy += static_cast<char>(header.size() & 0xff);
+  npy += static_cast<char>(header.size() >> 8);
+  npy += header + std::string(16, '\0');
+  const auto map = temp_file("damaged.npy", npy);
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9",
+               {"damaged.npy", "\\xad2"});
+  EXPECT_EQ(run_riskstar("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9").output.find('\xad'),
+            std::string::npos);
+}
+
+// A folder where a file belongs (it opens on Linux, then fails on the first read).
+TEST(CliErrors, FolderInsteadOfAFile) {
+  const auto folder = std::filesystem::path(temp_file("placeholder.txt", "0")).parent_path() / "maps.npy";
+  std::filesystem::create_directories(folder);
+  expect_error("plan --map " + folder.string() + " --start 0,0 --goal 1,1 --min-safety 0.9",
+               {"maps.npy", "is a folder, not a file"});
+  const auto map = temp_file("folder-test.txt", kExample);
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --heuristic learned --weights " +
+                   folder.parent_path().string(),
+               {folder.parent_path().string(), "is a folder, not a file"});
+}
+
 TEST(CliErrors, ValueOutsideUnitInterval) {
   const auto map = temp_file("high.txt", "0 0\n0 1.5\n");
   expect_error("plan --map " + map + " --start 0,0 --goal 1,0 --min-safety 0.9",

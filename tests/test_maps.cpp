@@ -182,5 +182,19 @@ TEST(Maps, SeedSplitsMatchTheirStacks) {
   }
 }
 
+// Error messages quote bytes from damaged files: control characters and bytes outside
+// well-formed UTF-8 become \xNN; well-formed UTF-8 (a file name in any script) stays.
+TEST(InputErrorText, EscapesWhatWouldGarbleTheLine) {
+  EXPECT_EQ(printable_text("plain 'text' (1, 2)"), "plain 'text' (1, 2)");
+  EXPECT_EQ(printable_text("caf\xc3\xa9 \xe2\x82\xac \xf0\x9f\x9a\x81"), "caf\xc3\xa9 \xe2\x82\xac \xf0\x9f\x9a\x81");
+  EXPECT_EQ(printable_text("a\nb\tc\x7f"), "a\\x0ab\\x09c\\x7f");
+  EXPECT_EQ(printable_text("lone \xc3 and \xad" "2"), "lone \\xc3 and \\xad2");
+  EXPECT_EQ(printable_text("overlong \xc0\x80, surrogate \xed\xa0\x80"),
+            "overlong \\xc0\\x80, surrogate \\xed\\xa0\\x80");
+  EXPECT_EQ(printable_text("cut \xe2\x82"), "cut \\xe2\\x82");
+  EXPECT_EQ(printable_text(std::string("nul\0here", 8)), "nul\\x00here");
+  EXPECT_STREQ(InputError("bad \xff" " byte").what(), "bad \\xff byte");
+}
+
 }  // namespace
 }  // namespace riskstar

@@ -8,6 +8,7 @@
 
 #include "engine/batch_solve.h"
 #include "engine/errors.h"
+#include "engine/input_file.h"
 #include "kernels/learned_heuristic.h"
 #include "tools/learned_provider.h"
 #include "tools/cli_options.h"
@@ -38,8 +39,7 @@ std::vector<std::string> split_csv_line(const std::string& line) {
 
 std::vector<Query> read_queries(const std::string& path, const std::vector<RiskMap>& maps,
                                 const std::string& maps_path) {
-  std::ifstream in(path);
-  if (!in) throw InputError(path + ": cannot open; check the path");
+  std::ifstream in = open_input_file(path, path + ": cannot open; check the path");
   std::string line;
   if (!std::getline(in, line)) throw InputError(path + ": empty file; the first line must be map,sx,sy,gx,gy,min_safety");
   const std::vector<std::string> header = split_csv_line(line);

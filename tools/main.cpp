@@ -32,7 +32,7 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "riskstar: %s\n", error.what());
     return 2;
   } catch (const std::exception& error) {
-    std::fprintf(stderr, "riskstar: internal error: %s\n", error.what());
+    std::fprintf(stderr, "riskstar: internal error: %s\n", riskstar::printable_text(error.what()).c_str());
     return 1;
   }
   return 0;
