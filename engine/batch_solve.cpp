@@ -8,7 +8,10 @@
 #include <cstdio>
 #include <exception>
 #include <mutex>
+#include <stdexcept>
 #include <thread>
+
+#include "engine/cases.h"
 
 namespace riskstar {
 namespace {
@@ -26,8 +29,7 @@ BatchOutcome solve_batch(std::span<const BatchQuery> queries, const BatchOptions
   }
   if (provider) outcome.no_path_corrected.assign(count, 0);
   const auto started = Clock::now();
-  const int threads = options.threads > 0 ? options.threads
-                                          : static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
+  const int threads = resolve_threads(options.threads, static_cast<int>(std::min<std::size_t>(count, 1u << 30)));
   const std::size_t batch_size = static_cast<std::size_t>(std::max(1, options.batch_size));
   const std::size_t batch_count = (count + batch_size - 1) / batch_size;
 
@@ -132,7 +134,17 @@ BatchOutcome solve_batch(std::span<const BatchQuery> queries, const BatchOptions
     }
   };
   std::vector<std::thread> pool;
-  for (int t = 0; t < threads; ++t) pool.emplace_back(worker);
+  try {
+    start_threads(pool, threads, [&](int) { worker(); }, [&] {
+      next = count;  // the running workers take no more queries
+      std::lock_guard lock(mutex);
+      if (!failure) failure = std::make_exception_ptr(std::runtime_error("a worker thread did not start"));
+      changed.notify_all();
+    });
+  } catch (...) {
+    if (producer.joinable()) producer.join();
+    throw;
+  }
 
   if (options.progress) {
     double last = 0.0;

@@ -8,6 +8,8 @@
 #include <exception>
 #include <mutex>
 #include <sstream>
+#include <string>
+#include <system_error>
 #include <thread>
 
 #include "engine/errors.h"
@@ -130,6 +132,24 @@ int resolve_threads(int threads, int count) {
   return std::max(1, std::min(threads, count));
 }
 
+void start_threads(std::vector<std::thread>& pool, int workers, const std::function<void(int worker)>& body,
+                   const std::function<void()>& stop) {
+  const std::size_t started = pool.size();
+  pool.reserve(started + static_cast<std::size_t>(std::max(0, workers)));
+  for (int worker = 0; worker < workers; ++worker) {
+    try {
+      pool.emplace_back(body, worker);
+    } catch (const std::system_error& error) {
+      stop();
+      for (std::size_t t = started; t < pool.size(); ++t) pool[t].join();
+      pool.resize(started);
+      throw InputError("the system started " + std::to_string(worker) + " of " +
+                       std::to_string(workers) + " threads (" + error.what() +
+                       "); ask for fewer with --threads");
+    }
+  }
+}
+
 void parallel_for(int count, int threads, const std::function<void(int item, int worker)>& body) {
   if (count <= 0) return;
   const int workers = resolve_threads(threads, count);
@@ -142,20 +162,20 @@ void parallel_for(int count, int threads, const std::function<void(int item, int
   std::exception_ptr first_error;
   std::mutex error_mutex;
   std::vector<std::thread> pool;
-  pool.reserve(static_cast<std::size_t>(workers));
-  for (int worker = 0; worker < workers; ++worker) {
-    pool.emplace_back([&, worker] {
-      for (int item = next++; item < count && !failed; item = next++) {
-        try {
-          body(item, worker);
-        } catch (...) {
-          std::lock_guard<std::mutex> lock(error_mutex);
-          if (!first_error) first_error = std::current_exception();
-          failed = true;
+  start_threads(
+      pool, workers,
+      [&](int worker) {
+        for (int item = next++; item < count && !failed; item = next++) {
+          try {
+            body(item, worker);
+          } catch (...) {
+            std::lock_guard<std::mutex> lock(error_mutex);
+            if (!first_error) first_error = std::current_exception();
+            failed = true;
+          }
         }
-      }
-    });
-  }
+      },
+      [&] { failed = true; });
   for (auto& thread : pool) thread.join();
   if (first_error) std::rethrow_exception(first_error);
 }

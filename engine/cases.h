@@ -4,6 +4,7 @@
 
 #include <cstdint>
 #include <functional>
+#include <thread>
 #include <vector>
 
 #include "engine/risk_map.h"
@@ -51,5 +52,11 @@ void parallel_for(int count, int threads, const std::function<void(int item, int
 
 // The worker count parallel_for will use for `threads` and `count`.
 int resolve_threads(int threads, int count);
+
+// Appends `workers` threads running body(worker) to `pool`. When the system refuses one (too
+// many asked for), it calls stop() so that the running ones finish early, joins them and throws
+// InputError saying how many started.
+void start_threads(std::vector<std::thread>& pool, int workers, const std::function<void(int worker)>& body,
+                   const std::function<void()>& stop);
 
 }  // namespace riskstar

@@ -10,6 +10,7 @@
 #include <string>
 #include <thread>
 
+#include "engine/cases.h"
 #include "engine/errors.h"
 #include "engine/wind_lbm.h"
 
@@ -278,7 +279,7 @@ std::vector<WindStatistics> simulate_wind_maps(int count, const std::function<Ci
     }
   };
   std::vector<std::thread> pool;
-  for (int t = 1; t < threads; ++t) pool.emplace_back(worker);
+  start_threads(pool, threads - 1, [&](int) { worker(); }, [&] { failed = true; });
   worker();
   for (auto& thread : pool) thread.join();
   if (first_error) std::rethrow_exception(first_error);

@@ -196,6 +196,21 @@ TEST(CliErrors, LearnedOptionsWithoutTheLearnedHeuristic) {
                {"--learned-floor max must be none or bfs"});
 }
 
+// Worker and batch counts: a negative or absurd --threads (100,000 threads made the pool abort:
+// the system refused a thread while others ran) and a --batch of 0 are refused before any work.
+TEST(CliErrors, ThreadAndBatchCountsOutOfRange) {
+  const auto map = temp_file("threads.txt", kExample);
+  const auto queries = temp_file("threads.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n");
+  const auto out = (std::filesystem::path(map).parent_path() / "threads-out.csv").string();
+  const std::string solve = "solve --maps " + map + " --queries " + queries + " --out " + out;
+  expect_error(solve + " --threads 100000", {"--threads", "100000", "0 to 1024"});
+  expect_error(solve + " --threads -1", {"--threads", "-1"});
+  expect_error(solve + " --batch 0", {"--batch", "0"});
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --threads 5000", {"--threads", "5000"});
+  expect_error("wind --count 1 --out " + out + ".npy --threads 5000", {"--threads", "5000"});
+  EXPECT_EQ(run_riskstar(solve + " --threads 2").status, 0);
+}
+
 TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {
   const auto map = temp_file("pr.txt", kExample);
   const std::string weights = std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-256.safetensors";

@@ -3,6 +3,7 @@
 
 #include <cmath>
 #include <cstdlib>
+#include <limits>
 
 #include "engine/errors.h"
 #include "kernels/learned_heuristic.h"
@@ -28,6 +29,18 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
     command->add_option("--initial-safety", flags.initial_safety, "safety sigma0 at the start")
         ->capture_default_str();
   }
+}
+
+CLI::Option* add_threads_option(CLI::App* command, int& threads, const std::string& description) {
+  return command->add_option("--threads", threads, description)
+      ->capture_default_str()
+      ->check(CLI::Range(0, kMaxThreads));
+}
+
+CLI::Option* add_batch_option(CLI::App* command, int& batch, const std::string& description) {
+  return command->add_option("--batch", batch, description)
+      ->capture_default_str()
+      ->check(CLI::Range(1, std::numeric_limits<int>::max()));
 }
 
 void add_grid_order_flag(CLI::App* command, bool& grid_order) {

@@ -59,6 +59,14 @@ inline bool uses_learned(const SearchFlags& flags) { return flags.heuristic == "
 // absent), shared by plan, solve and eval.
 void add_learned_table_flags(CLI::App* command, LearnedTableFlags& flags);
 
+// Adds --threads (0: all cores; at most kMaxThreads, so a typo cannot ask the system for more
+// threads than it starts), shared by every command that runs a pool.
+constexpr int kMaxThreads = 1024;
+CLI::Option* add_threads_option(CLI::App* command, int& threads, const std::string& description);
+
+// Adds --batch (queries per inference call, at least 1), shared by solve and eval.
+CLI::Option* add_batch_option(CLI::App* command, int& batch, const std::string& description);
+
 // Adds --grid-order (children pushed in the grid's order instead of ranked; for comparisons).
 void add_grid_order_flag(CLI::App* command, bool& grid_order);
 

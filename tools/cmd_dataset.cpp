@@ -71,7 +71,7 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--seed", args->seed, "Seed of the sample")->capture_default_str();
   command->add_option("--min-safety", args->min_safety,
                       "eps of every case (default from the file name: random* 0.9, wind* 0.8)");
-  command->add_option("--threads", args->threads, "Worker threads (default: all cores)");
+  add_threads_option(command, args->threads, "Worker threads (0: all cores)");
   command->add_option("--unreachable-cap", args->unreachable_cap,
                       "Target of cells that cannot reach the goal (default 2 * (rows + cols))");
   command->add_option("--path-value", args->path_value,

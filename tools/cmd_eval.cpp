@@ -153,10 +153,8 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--device", args->device, "learned: cpu, cuda or auto")->capture_default_str();
   add_precision_flag(command, args->precision);
   add_learned_table_flags(command, args->learned_table);
-  command->add_option("--batch", args->batch, "learned: queries per inference call")
-      ->capture_default_str()->check(CLI::PositiveNumber);
-  command->add_option("--threads", args->threads,
-                      "Worker threads over cases (1 keeps timings comparable)")->capture_default_str();
+  add_batch_option(command, args->batch, "learned: queries per inference call");
+  add_threads_option(command, args->threads, "Worker threads over cases (1 keeps timings comparable; 0: all cores)");
   command->add_option("--expert-path-value", args->expert_path_value,
                       "paper-expert: value of the optimal path's cells (the seed: 0 or 0.5)")
       ->capture_default_str();

@@ -12,6 +12,7 @@
 #include "engine/risk_map.h"
 #include "kernels/learned_heuristic.h"
 #include "kernels/transformer_config.h"
+#include "tools/cli_options.h"
 #include "tools/command.h"
 
 namespace riskstar {
@@ -97,7 +98,7 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--out", args->out, "out.npy to write, (N, m*n) float32")->required();
   command->add_option("--device", args->device, "cpu, cuda or auto")->capture_default_str();
   command->add_option("--precision", args->precision, "float32, or bf16 on CUDA")->capture_default_str();
-  command->add_option("--threads", args->threads, "CPU threads (0: all)")->capture_default_str();
+  add_threads_option(command, args->threads, "CPU threads (0: all)");
   command->callback([args] { run_infer(*args); });
 });
 

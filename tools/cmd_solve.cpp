@@ -211,8 +211,8 @@ const bool registered = register_command([](CLI::App& root) {
                       "CSV with header map,sx,sy,gx,gy,min_safety (optional initial_safety; other columns ignored)")
       ->required();
   command->add_option("--out", args->out_path, "output CSV")->required();
-  command->add_option("--threads", args->threads, "worker threads (0: all cores)")->capture_default_str();
-  command->add_option("--batch", args->batch_size, "learned: queries per inference batch")->capture_default_str();
+  add_threads_option(command, args->threads, "worker threads (0: all cores)");
+  add_batch_option(command, args->batch_size, "learned: queries per inference batch");
   add_search_flags(command, args->flags, /*per_query_safety=*/true);
   command->callback([args] { run_solve(*args); });
 });

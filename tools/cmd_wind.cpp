@@ -11,6 +11,7 @@
 #include "engine/npy.h"
 #include "engine/risk_map.h"
 #include "engine/wind_simulator.h"
+#include "tools/cli_options.h"
 #include "tools/command.h"
 
 namespace riskstar {
@@ -126,8 +127,7 @@ const bool registered = register_command([](CLI::App& root) {
                    "Flow direction in degrees: 0 blows towards +y, 90 towards +x")->capture_default_str();
   wind->add_option("--count", args->count, "Number of random cities")->capture_default_str();
   wind->add_option("--out", args->out, "Output .npy, shape (count, rows, cols) float32")->required();
-  wind->add_option("--threads", args->threads, "Worker threads, one map each (0 = all cores)")
-      ->capture_default_str();
+  add_threads_option(wind, args->threads, "Worker threads, one map each (0 = all cores)");
   wind->add_option("--roughness", args->options.roughness_length, "Roughness length z0 of the log law (m)")
       ->capture_default_str();
   wind->add_option("--reference-height", args->options.reference_height, "Height of the --speed (m)")
