@@ -3,6 +3,7 @@
 
 #include <bit>
 #include <cstring>
+#include <limits>
 #include <fstream>
 #include <sstream>
 
@@ -124,8 +125,16 @@ NpyArray read_npy(const std::string& path) {
   const std::string fortran = header_value(header, "fortran_order", path);
   NpyArray array;
   array.shape = parse_shape(header_value(header, "shape", path), path);
+  // The element count, or a clear error where the shape's product would not fit in memory at
+  // all (a damaged header can claim any shape).
   std::size_t count = 1;
-  for (std::size_t d : array.shape) count *= d;
+  for (std::size_t d : array.shape) {
+    if (d != 0 && count > (std::numeric_limits<std::size_t>::max() / 8) / d) {
+      throw InputError(path + ": .npy shape " + header_value(header, "shape", path) +
+                       " is too large for any file; the header is damaged or the array is not a map stack");
+    }
+    count *= d;
+  }
 
   std::size_t item = 0;
   if (descr == "<f8" || descr == "<i8" || descr == "<u8") item = 8;

@@ -41,6 +41,7 @@ void validate_random_map_options(const RandomMapOptions& options) {
         << " is not positive: give --size M,N with M, N >= 1";
     throw InputError(why.str());
   }
+  check_map_size(options.rows, options.cols, 1, "random maps");
   const double fractions[] = {options.free_fraction, options.risky_fraction,
                               options.building_fraction};
   const char* names[] = {"free", "risky", "building"};
@@ -66,6 +67,7 @@ std::vector<RiskMap> generate_random_maps(const RandomMapOptions& options, int c
                                           std::uint64_t seed) {
   validate_random_map_options(options);
   if (count < 0) throw InputError("random map count " + std::to_string(count) + " is negative");
+  check_map_size(options.rows, options.cols, count, "random maps");
   const int cells = options.rows * options.cols;
   const int free_cells = count_of(options.free_fraction, cells);
   const int risky_cells = std::min(count_of(options.risky_fraction, cells), cells - free_cells);

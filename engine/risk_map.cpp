@@ -57,6 +57,7 @@ std::vector<RiskMap> maps_from_npy(const std::string& path) {
   if (k == 0 || m == 0 || n == 0) {
     throw InputError(path + ": the array is empty; a map needs at least one cell");
   }
+  check_map_size(static_cast<long long>(m), static_cast<long long>(n), static_cast<long long>(k), path);
   std::vector<RiskMap> maps(k);
   for (std::size_t i = 0; i < k; ++i) {
     maps[i].rows = static_cast<int>(m);
@@ -93,6 +94,10 @@ RiskMap map_from_text(const std::string& path) {
       }
       map.risk.push_back(value);
       ++count;
+      if (map.risk.size() > static_cast<std::size_t>(kMaxMapCells)) {
+        throw InputError(path + ": more than " + std::to_string(kMaxMapCells) +
+                         " values; the planner takes maps of at most that many cells (4096 x 4096)");
+      }
     }
     if (map.rows == 0) {
       map.cols = count;
@@ -111,6 +116,18 @@ RiskMap map_from_text(const std::string& path) {
 }
 
 }  // namespace
+
+void check_map_size(long long rows, long long cols, long long maps, const std::string& where) {
+  const auto shape = [&] { return std::to_string(rows) + " x " + std::to_string(cols); };
+  if (rows > kMaxMapCells || cols > kMaxMapCells || rows * cols > kMaxMapCells) {
+    throw InputError(where + ": a " + shape() + " map is larger than the " +
+                     std::to_string(kMaxMapCells) + " cells (4096 x 4096) the planner takes; split it into tiles");
+  }
+  if (maps > kMaxStackCells / (rows * cols)) {
+    throw InputError(where + ": " + std::to_string(maps) + " maps of " + shape() + " are more than the " +
+                     std::to_string(kMaxStackCells) + " cells one stack may hold; use fewer maps per file");
+  }
+}
 
 void validate_map(const RiskMap& map, const std::string& source) {
   if (map.rows <= 0 || map.cols <= 0) {

@@ -21,6 +21,16 @@ struct RiskMap {
   bool passable(int cell) const { return risk[cell] < 1.0; }
 };
 
+// The largest map the engine takes, and the most cells a stack of maps may hold in memory. Cells
+// are indexed with int throughout (search, tables) and risks are held as doubles: 2^24 cells
+// (4096 x 4096, 128 MB) keeps every index product in range; 2^28 cells is 2 GB of risks.
+constexpr long long kMaxMapCells = 1LL << 24;
+constexpr long long kMaxStackCells = 1LL << 28;
+
+// InputError naming `where` when a rows x cols map (rows, cols >= 1) has more than kMaxMapCells
+// cells, or `maps` of them more than kMaxStackCells.
+void check_map_size(long long rows, long long cols, long long maps, const std::string& where);
+
 // Loads every map in `path`: .npy of shape (m, n) or a stack (k, m, n), float32 or float64, C or
 // Fortran order; otherwise a text/CSV grid (line x holds the n values for y = 0..n-1; commas,
 // semicolons, tabs or spaces separate; lines starting with '#' are comments).

@@ -118,6 +118,26 @@ TEST(CliErrors, FolderInsteadOfAFile) {
                {folder.parent_path().string(), "is a folder, not a file"});
 }
 
+// Shapes past what the planner takes: a damaged header's shape whose product overflows (it read
+// as a 0 x 0 grid), and maps or stacks past kMaxMapCells / kMaxStackCells (bad_alloc before).
+TEST(CliErrors, MapsPastTheSizeLimit) {
+  std::string header = "{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967296), }";
+  header.resize(118, ' ');
+  header += '\n';
+  std::string npy = "\x93NUMPY";
+  npy += '\x01';
+  npy += '\x00';
+  npy += static_cast<char>(header.size() & 0xff);
+  npy += static_cast<char>(header.size() >> 8);
+  npy += header + std::string(64, '\0');
+  const auto map = temp_file("huge-shape.npy", npy);
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9",
+               {"huge-shape.npy", "(4294967296, 4294967296)", "too large"});
+  const auto out = (std::filesystem::path(map).parent_path() / "generated.npy").string();
+  expect_error("generate random --size 5000,5000 --out " + out, {"5000 x 5000", "16777216 cells"});
+  expect_error("generate random --count 2000000 --out " + out, {"2000000 maps of 16 x 16", "268435456"});
+}
+
 TEST(CliErrors, ValueOutsideUnitInterval) {
   const auto map = temp_file("high.txt", "0 0\n0 1.5\n");
   expect_error("plan --map " + map + " --start 0,0 --goal 1,0 --min-safety 0.9",
