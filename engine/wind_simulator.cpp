@@ -94,8 +94,20 @@ Domain build_domain(const CityLayout& layout, const WindOptions& o) {
     }
   }
   const int npc = o.nodes_per_cell;
-  d.nx = static_cast<int>(std::ceil((s_max - s_min + o.pad_upstream + o.pad_downstream) * npc - 1e-9));
-  d.ny = static_cast<int>(std::ceil((p_max - p_min + 2.0 * o.pad_sides) * npc - 1e-9));
+  const double nx = std::ceil((s_max - s_min + o.pad_upstream + o.pad_downstream) * npc - 1e-9);
+  const double ny = std::ceil((p_max - p_min + 2.0 * o.pad_sides) * npc - 1e-9);
+  // Two copies of 9 float populations, the velocity and the node's cell and flags: about 90 bytes
+  // a node. Every worker thread runs its own lattice, so one stays within a few GB.
+  constexpr double kBytesPerNode = 90.0, kMaxLatticeBytes = 4e9;
+  if (nx * ny * kBytesPerNode > kMaxLatticeBytes) {
+    throw InputError("wind: a " + std::to_string(layout.rows) + " x " + std::to_string(layout.cols) +
+                     " map at " + std::to_string(npc) + " nodes per cell needs " +
+                     std::to_string(static_cast<long long>(nx * ny)) + " lattice nodes (about " +
+                     std::to_string(static_cast<int>(std::ceil(nx * ny * kBytesPerNode / 1e9))) +
+                     " GB; one simulation may take 4 GB): use a smaller --size or --nodes-per-cell");
+  }
+  d.nx = static_cast<int>(nx);
+  d.ny = static_cast<int>(ny);
   const double s0 = s_min - o.pad_upstream, p0 = p_min - o.pad_sides;
   d.cell_of_node.assign(static_cast<std::size_t>(d.nx) * d.ny, -1);
   for (int i = 0; i < d.nx; ++i) {

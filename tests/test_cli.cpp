@@ -136,6 +136,8 @@ TEST(CliErrors, MapsPastTheSizeLimit) {
   const auto out = (std::filesystem::path(map).parent_path() / "generated.npy").string();
   expect_error("generate random --size 5000,5000 --out " + out, {"5000 x 5000", "16777216 cells"});
   expect_error("generate random --count 2000000 --out " + out, {"2000000 maps of 16 x 16", "268435456"});
+  expect_error("wind --random-city 1 --size 2000,2000 --speed 5 --height 30 --out " + out,
+               {"2000 x 2000", "lattice nodes", "--nodes-per-cell"});
 }
 
 TEST(CliErrors, ValueOutsideUnitInterval) {

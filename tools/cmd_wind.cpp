@@ -60,6 +60,8 @@ void run_wind(const WindArgs& args, bool from_file, bool size_given) {
   if (args.size.size() != 2 || args.size[0] < 1 || args.size[1] < 1) {
     throw InputError("--size takes two positive numbers, rows and columns, e.g. --size 16,16");
   }
+  check_map_size(args.size[0], args.size[1], args.count, "wind --size " + std::to_string(args.size[0]) +
+                                                          "," + std::to_string(args.size[1]));
   validate_wind_options(args.options);
   std::vector<CityLayout> layouts;
   if (from_file) {
