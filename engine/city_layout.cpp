@@ -9,7 +9,7 @@
 #include <sstream>
 
 #include "engine/errors.h"
-#include "engine/input_file.h"
+#include "engine/files.h"
 
 namespace riskstar {
 

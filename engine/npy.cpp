@@ -8,7 +8,7 @@
 #include <sstream>
 
 #include "engine/errors.h"
-#include "engine/input_file.h"
+#include "engine/files.h"
 
 namespace riskstar {
 namespace {

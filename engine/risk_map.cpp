@@ -6,7 +6,7 @@
 #include <sstream>
 
 #include "engine/errors.h"
-#include "engine/input_file.h"
+#include "engine/files.h"
 #include "engine/npy.h"
 
 namespace riskstar {

@@ -10,7 +10,7 @@
 #include <nlohmann/json.hpp>
 
 #include "engine/errors.h"
-#include "engine/input_file.h"
+#include "engine/files.h"
 
 namespace riskstar {
 

@@ -233,6 +233,25 @@ TEST(CliErrors, ThreadAndBatchCountsOutOfRange) {
   EXPECT_EQ(run_riskstar(solve + " --threads 2").status, 0);
 }
 
+// Output paths are checked before the work (eval wrote its JSON only after every search; wind
+// saves after the simulations), and label values must be finite.
+TEST(CliErrors, OutputsAndLabelValuesAreCheckedFirst) {
+  const auto map = temp_file("outputs.txt", kExample);
+  const std::string missing = "/nonexistent-riskstar-folder/out";
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --json " + missing + ".json",
+               {missing + ".json", "does not exist"});
+  expect_error("wind --random-city 1 --size 16,16 --speed 5 --height 30 --out " + missing + ".npy",
+               {missing + ".npy", "does not exist"});
+  const auto folder = std::filesystem::path(map).parent_path().string();
+  expect_error("generate random --out " + folder, {folder, "is a folder"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --svg " + missing + ".svg",
+               {missing + ".svg", "does not exist"});
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics paper-expert --expert-path-value nan",
+               {"--expert-path-value nan must be a finite number"});
+  expect_error("dataset --maps " + map + " --min-safety 0.9 --path-value inf --out " + folder + "/ds",
+               {"--path-value inf must be a finite number"});
+}
+
 TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {
   const auto map = temp_file("pr.txt", kExample);
   const std::string weights = std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-256.safetensors";

@@ -37,6 +37,16 @@ CLI::Option* add_threads_option(CLI::App* command, int& threads, const std::stri
       ->check(CLI::Range(0, kMaxThreads));
 }
 
+std::function<std::string(const std::string&)> finite_number(const std::string& option) {
+  return [option](const std::string& text) -> std::string {
+    char* end = nullptr;
+    const double value = std::strtod(text.c_str(), &end);
+    if (end == text.c_str() || *end != '\0' || !std::isfinite(value))
+      return option + " " + text + " must be a finite number";
+    return {};
+  };
+}
+
 CLI::Option* add_batch_option(CLI::App* command, int& batch, const std::string& description) {
   return command->add_option("--batch", batch, description)
       ->capture_default_str()

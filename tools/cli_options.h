@@ -1,6 +1,7 @@
 // Options shared by the planning subcommands (plan, solve): parsing cells and search flags.
 #pragma once
 
+#include <functional>
 #include <optional>
 #include <string>
 
@@ -63,6 +64,9 @@ void add_learned_table_flags(CLI::App* command, LearnedTableFlags& flags);
 // threads than it starts), shared by every command that runs a pool.
 constexpr int kMaxThreads = 1024;
 CLI::Option* add_threads_option(CLI::App* command, int& threads, const std::string& description);
+
+// A CLI11 check that the value is a finite number (CLI11's own checks let NaN and inf through).
+std::function<std::string(const std::string&)> finite_number(const std::string& option);
 
 // Adds --batch (queries per inference call, at least 1), shared by solve and eval.
 CLI::Option* add_batch_option(CLI::App* command, int& batch, const std::string& description);

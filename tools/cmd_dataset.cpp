@@ -67,16 +67,18 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--target", args->target,
                       "oracle (fewest moves at the best reachable safety) or paper (the seed's "
                       "expert labels)")->capture_default_str();
-  command->add_option("--cases", args->cases, "A seeded sample of N cases (default: all)");
+  command->add_option("--cases", args->cases, "A seeded sample of N cases (default or 0: all)");
   command->add_option("--seed", args->seed, "Seed of the sample")->capture_default_str();
   command->add_option("--min-safety", args->min_safety,
                       "eps of every case (default from the file name: random* 0.9, wind* 0.8)");
   add_threads_option(command, args->threads, "Worker threads (0: all cores)");
   command->add_option("--unreachable-cap", args->unreachable_cap,
-                      "Target of cells that cannot reach the goal (default 2 * (rows + cols))");
+                      "Target of cells that cannot reach the goal (default 2 * (rows + cols))")
+      ->check(finite_number("--unreachable-cap"));
   command->add_option("--path-value", args->path_value,
                       "paper target: value on the optimal path's cells (the seed: 0 or 0.5)")
-      ->capture_default_str();
+      ->capture_default_str()
+      ->check(finite_number("--path-value"));
   add_case_filter_flags(command, args->filter);
   command->add_option("--initial-safety", args->filter.initial_safety, "sigma0")
       ->capture_default_str();

@@ -10,6 +10,7 @@
 
 #include "engine/errors.h"
 #include "engine/evaluate.h"
+#include "engine/files.h"
 #include "kernels/learned_heuristic.h"
 #include "tools/cli_options.h"
 #include "tools/command.h"
@@ -91,6 +92,7 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
 }
 
 void run_eval(const EvalArgs& args) {
+  if (!args.json.empty()) check_output_file(args.json);
   EvalOptions options;
   options.filter = args.filter;
   options.filter.min_safety = args.min_safety;
@@ -140,7 +142,7 @@ const bool registered = register_command([](CLI::App& root) {
                       "Keep the maps of this split (train, val, test) per <stem>-split.txt");
   command->add_option("--min-safety", args->min_safety, "eps of every case (the seed: random 0.9, wind 0.8)")
       ->required()->check(CLI::Range(0.0, 1.0));
-  command->add_option("--cases", args->cases, "A seeded sample of N cases (default: all)");
+  command->add_option("--cases", args->cases, "A seeded sample of N cases (default or 0: all)");
   command->add_option("--seed", args->seed, "Seed of the sample")->capture_default_str();
   command->add_option("--heuristics", args->heuristics,
                       "Comma-separated: zero, manhattan, bfs, bfs+prune, paper-expert, oracle, oracle+prune, "
@@ -157,7 +159,8 @@ const bool registered = register_command([](CLI::App& root) {
   add_threads_option(command, args->threads, "Worker threads over cases (1 keeps timings comparable; 0: all cores)");
   command->add_option("--expert-path-value", args->expert_path_value,
                       "paper-expert: value of the optimal path's cells (the seed: 0 or 0.5)")
-      ->capture_default_str();
+      ->capture_default_str()
+      ->check(finite_number("--expert-path-value"));
   add_case_filter_flags(command, args->filter);
   command->add_flag("--quiet", args->quiet, "No progress lines");
   command->add_option("--json", args->json, "Also write the rows as a JSON list to this file");

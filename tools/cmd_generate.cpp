@@ -5,6 +5,7 @@
 #include <vector>
 
 #include "engine/errors.h"
+#include "engine/files.h"
 #include "engine/random_maps.h"
 #include "tools/command.h"
 
@@ -30,6 +31,7 @@ void run_generate_random(const GenerateRandomArgs& args) {
   }
   options.rows = args.size[0];
   options.cols = args.size[1];
+  check_output_file(args.out);
   const std::vector<RiskMap> maps = generate_random_maps(options, args.count, args.seed);
   if (maps.empty()) throw InputError("--count 0 writes no maps: give --count K with K >= 1");
   save_maps(args.out, maps);

@@ -8,6 +8,7 @@
 #include <vector>
 
 #include "engine/errors.h"
+#include "engine/files.h"
 #include "engine/npy.h"
 #include "engine/risk_map.h"
 #include "kernels/learned_heuristic.h"
@@ -32,6 +33,7 @@ struct InferArgs {
 constexpr std::size_t kChunk = 4096;
 
 void run_infer(const InferArgs& args) {
+  check_output_file(args.out);
   auto weights = std::make_shared<const TransformerWeights>(load_transformer(args.weights));
   const auto& config = weights->config;
   const std::vector<RiskMap> maps = load_maps(args.maps);

@@ -8,6 +8,7 @@
 #include <nlohmann/json.hpp>
 
 #include "engine/errors.h"
+#include "engine/files.h"
 #include "engine/svg.h"
 #include "kernels/learned_heuristic.h"
 #include "tools/cli_options.h"
@@ -28,6 +29,7 @@ struct PlanArgs {
 };
 
 void run_plan(const PlanArgs& args) {
+  if (!args.svg_path.empty()) check_output_file(args.svg_path);
   const RiskMap map = load_map(args.map_path, args.index);
   const int start = parse_cell(args.start, map, "start");
   const int goal = parse_cell(args.goal, map, "goal");

@@ -8,7 +8,7 @@
 
 #include "engine/batch_solve.h"
 #include "engine/errors.h"
-#include "engine/input_file.h"
+#include "engine/files.h"
 #include "kernels/learned_heuristic.h"
 #include "tools/learned_provider.h"
 #include "tools/cli_options.h"
@@ -120,6 +120,7 @@ struct SolveArgs {
 };
 
 void run_solve(const SolveArgs& args) {
+  check_output_file(args.out_path);
   const std::vector<RiskMap> maps = load_maps(args.maps_path);
   const std::vector<Query> queries = read_queries(args.queries_path, maps, args.maps_path);
   const SearchOptions base = search_options(args.flags);

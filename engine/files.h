@@ -1,0 +1,47 @@
+// Files named on the command line: opening inputs and checking outputs, with the InputError the
+// user needs when they fail.
+#pragma once
+
+#include <unistd.h>
+
+#include <filesystem>
+#include <fstream>
+#include <string>
+#include <system_error>
+
+#include "engine/errors.h"
+
+namespace riskstar {
+
+// `path` opened for reading, or InputError: `cannot_open` (which names the path and the fix) when
+// it does not open, and its own message when it names a folder, which on Linux opens and then
+// fails on the first read (or reports a size no buffer can take).
+inline std::ifstream open_input_file(const std::string& path, const std::string& cannot_open,
+                                     std::ios::openmode mode = std::ios::in) {
+  std::error_code error;
+  if (std::filesystem::is_directory(path, error)) {
+    throw InputError(path + ": is a folder, not a file; name a file inside it");
+  }
+  std::ifstream in(path, mode);
+  if (!in) throw InputError(cannot_open);
+  return in;
+}
+
+// InputError unless `path` can be written: not a folder, in a folder that exists and takes new
+// files, and writable where it already exists. Long commands (eval, wind) check their outputs
+// before the work rather than after it.
+inline void check_output_file(const std::string& path) {
+  namespace fs = std::filesystem;
+  std::error_code error;
+  if (fs::is_directory(path, error)) throw InputError(path + ": is a folder; name the output file");
+  const fs::path parent = fs::path(path).parent_path();
+  const std::string folder = parent.empty() ? "." : parent.string();
+  if (!fs::is_directory(folder, error)) {
+    throw InputError(path + ": the folder " + folder + " does not exist; create it first");
+  }
+  if (fs::exists(path, error) ? ::access(path.c_str(), W_OK) != 0 : ::access(folder.c_str(), W_OK | X_OK) != 0) {
+    throw InputError(path + ": cannot be written (permission denied); choose another path");
+  }
+}
+
+}  // namespace riskstar
