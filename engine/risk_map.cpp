@@ -76,8 +76,29 @@ RiskMap map_from_text(const std::string& path) {
   int line_number = 0;
   while (std::getline(in, line)) {
     ++line_number;
+    if (line_number == 1 && line.rfind("\xef\xbb\xbf", 0) == 0) line.erase(0, 3);  // a UTF-8 BOM
     const auto first = line.find_first_not_of(" \t\r");
     if (first == std::string::npos || line[first] == '#') continue;
+    // Between two commas or semicolons (or before the first, after the last) there must be a value:
+    // "0,,1" is a missing cell, not two cells.
+    int field_number = 1;
+    bool empty_field = true;
+    for (char c : line) {
+      if (c == ',' || c == ';') {
+        if (empty_field) {
+          throw InputError(path + ": line " + std::to_string(line_number) + ", field " +
+                           std::to_string(field_number) + " is empty; every cell needs a risk in [0, 1]");
+        }
+        ++field_number;
+        empty_field = true;
+      } else if (c != ' ' && c != '\t' && c != '\r') {
+        empty_field = false;
+      }
+    }
+    if (empty_field && field_number > 1) {
+      throw InputError(path + ": line " + std::to_string(line_number) + ", field " +
+                       std::to_string(field_number) + " is empty; every cell needs a risk in [0, 1]");
+    }
     for (char& c : line) {
       if (c == ',' || c == ';' || c == '\t' || c == '\r') c = ' ';
     }

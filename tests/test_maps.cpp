@@ -95,6 +95,17 @@ TEST(Maps, LoadsTextAndCsvGrids) {
   EXPECT_FALSE(spaces.passable(spaces.index(0, 2)));
   const RiskMap commas = load_map(write_text("grid.csv", "0,0.5,1\r\n0.25,0,0\r\n"));
   EXPECT_EQ(commas.risk, spaces.risk);
+  // A spreadsheet's export: a UTF-8 byte-order mark before the first value.
+  const RiskMap marked = load_map(write_text("bom.csv", "\xef\xbb\xbf" "0,0.5,1\n0.25,0,0\n"));
+  EXPECT_EQ(marked.risk, spaces.risk);
+}
+
+// A missing value between separators is a missing cell, not a shorter row.
+TEST(Maps, RejectsEmptyCsvFieldsWithPosition) {
+  const auto middle = error_of([] { load_map(write_text("gap.csv", "0,0,0\n0, ,0\n")); });
+  EXPECT_NE(middle.find("gap.csv: line 2, field 2 is empty"), std::string::npos) << middle;
+  const auto trailing = error_of([] { load_map(write_text("trail.csv", "0;0;\n")); });
+  EXPECT_NE(trailing.find("line 1, field 3 is empty"), std::string::npos) << trailing;
 }
 
 TEST(Maps, SaveAndReloadRoundTrip) {
