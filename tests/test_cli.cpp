@@ -250,6 +250,8 @@ TEST(CliErrors, OutputsAndLabelValuesAreCheckedFirst) {
                {"--expert-path-value nan must be a finite number"});
   expect_error("dataset --maps " + map + " --min-safety 0.9 --path-value inf --out " + folder + "/ds",
                {"--path-value inf must be a finite number"});
+  expect_error("dataset --maps " + map + " --min-safety 0.9 --unreachable-cap -5 --out " + folder + "/ds",
+               {"--unreachable-cap -5 must be >= 0"});
 }
 
 TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {

@@ -37,12 +37,14 @@ CLI::Option* add_threads_option(CLI::App* command, int& threads, const std::stri
       ->check(CLI::Range(0, kMaxThreads));
 }
 
-std::function<std::string(const std::string&)> finite_number(const std::string& option) {
-  return [option](const std::string& text) -> std::string {
+std::function<std::string(const std::string&)> finite_number(const std::string& option,
+                                                             bool non_negative) {
+  return [option, non_negative](const std::string& text) -> std::string {
     char* end = nullptr;
     const double value = std::strtod(text.c_str(), &end);
     if (end == text.c_str() || *end != '\0' || !std::isfinite(value))
       return option + " " + text + " must be a finite number";
+    if (non_negative && value < 0.0) return option + " " + text + " must be >= 0";
     return {};
   };
 }

@@ -73,8 +73,8 @@ const bool registered = register_command([](CLI::App& root) {
                       "eps of every case (default from the file name: random* 0.9, wind* 0.8)");
   add_threads_option(command, args->threads, "Worker threads (0: all cores)");
   command->add_option("--unreachable-cap", args->unreachable_cap,
-                      "Target of cells that cannot reach the goal (default 2 * (rows + cols))")
-      ->check(finite_number("--unreachable-cap"));
+                      "Target of cells that cannot reach the goal (0 or default: 2 * (rows + cols))")
+      ->check(finite_number("--unreachable-cap", true));
   command->add_option("--path-value", args->path_value,
                       "paper target: value on the optimal path's cells (the seed: 0 or 0.5)")
       ->capture_default_str()
