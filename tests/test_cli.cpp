@@ -87,10 +87,9 @@ TEST(CliErrors, MalformedMap) {
   expect_error("plan --map " + npy + " --start 0,0 --goal 1,1 --min-safety 0.9", {"garbage.npy", "bad magic"});
 }
 
-// Bytes quoted from a damaged file come out escaped (\xNN), so the message stays one printable
-// line of well-formed UTF-8.
-TEST(CliErrors, DamagedHeaderBytesAreEscaped) {
-  std::string header = "{'descr': '<f4', 'fortran_order': False, 'shape': (\xad" "2, 2), }";
+// A version-1 float32 .npy whose header claims `shape` (any text), followed by `payload` zero bytes.
+std::string npy_with_shape(const std::string& shape, std::size_t payload) {
+  std::string header = "{'descr': '<f4', 'fortran_order': False, 'shape': " + shape + ", }";
   header.resize(118, ' ');
   header += '\n';
   std::string npy = "\x93NUMPY";
@@ -98,8 +97,13 @@ TEST(CliErrors, DamagedHeaderBytesAreEscaped) {
   npy += '\x00';
   npy += static_cast<char>(header.size() & 0xff);
   npy += static_cast<char>(header.size() >> 8);
-  npy += header + std::string(16, '\0');
-  const auto map = temp_file("damaged.npy", npy);
+  return npy + header + std::string(payload, '\0');
+}
+
+// Bytes quoted from a damaged file come out escaped (\xNN), so the message stays one printable
+// line of well-formed UTF-8.
+TEST(CliErrors, DamagedHeaderBytesAreEscaped) {
+  const auto map = temp_file("damaged.npy", npy_with_shape("(\xad" "2, 2)", 16));
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9",
                {"damaged.npy", "\\xad2"});
   EXPECT_EQ(run_riskstar("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9").output.find('\xad'),
@@ -121,16 +125,7 @@ TEST(CliErrors, FolderInsteadOfAFile) {
 // Shapes past what the planner takes: a damaged header's shape whose product overflows (it read
 // as a 0 x 0 grid), and maps or stacks past kMaxMapCells / kMaxStackCells (bad_alloc before).
 TEST(CliErrors, MapsPastTheSizeLimit) {
-  std::string header = "{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967296), }";
-  header.resize(118, ' ');
-  header += '\n';
-  std::string npy = "\x93NUMPY";
-  npy += '\x01';
-  npy += '\x00';
-  npy += static_cast<char>(header.size() & 0xff);
-  npy += static_cast<char>(header.size() >> 8);
-  npy += header + std::string(64, '\0');
-  const auto map = temp_file("huge-shape.npy", npy);
+  const auto map = temp_file("huge-shape.npy", npy_with_shape("(4294967296, 4294967296)", 64));
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9",
                {"huge-shape.npy", "(4294967296, 4294967296)", "too large"});
   const auto out = (std::filesystem::path(map).parent_path() / "generated.npy").string();
