@@ -1,0 +1,82 @@
+#!/usr/bin/env bash
+# The unmeasured opt-in kernels (bench/README.md v9 and v10) on a GPU machine in one call: the
+# CUDA tests with default settings (the fused kernel at 8 and 16 warps), the wgmma fused FFN's and
+# the resident attention's tests each in its own process, the batch-1 fused rows at 8 and 16 warps,
+# the 4096-query rows with the v9 kernels on and off (and each alone), PyTorch eager and compiled at
+# 4096, plan latency at 8 and 16 warps, then ncu of the fused kernel while time is left. Logs under
+# $OUT/logs. Every later step checks the time left against END seconds from the start.
+# BIN: a folder with stripped riskstar_tests, bench_inference_cuda and riskstar of a CUDA build of
+# this tree (-DRISKSTAR_CUDA=ON, architectures 80;90a), packed as $BIN/../pack/carry.tar.xz or
+# unpacked in $BIN. From the repository root, carrying .deps and the pack:
+#   BIN=build-attn/carry END=540 tools/gpu/pending_kernels_check.sh
+set -u
+T0=$(date +%s)
+END=${END:-540}
+BIN=${BIN:-build-attn/carry}
+OUT=${OUT:-/tmp/riskstar-pending-out}
+mkdir -p /tmp/deps && for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
+export LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
+pack="$(dirname "$BIN")/pack/carry.tar.xz"
+[ -f "$pack" ] && mkdir -p "$BIN" && tar -C "$BIN" -xJf "$pack"
+B=$BIN; L=$OUT/logs; mkdir -p "$L"
+elapsed() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
+left() { echo $(( END - $1 - ($(date +%s) - T0) )); }  # seconds left, keeping $1 in reserve
+nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$L/card.txt"
+[ -x "$B/wgmma_probe" ] && timeout 30 "$B/wgmma_probe" 2>&1 | tee "$L/probe.txt"
+export RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights
+
+tests() {  # name, gtest filter, time limit, environment...
+  local name=$1 filter=$2 limit=$3; shift 3
+  env "$@" timeout "$limit" "$B/riskstar_tests" --gtest_filter="$filter" > "$L/tests-$name.txt" 2>&1
+  echo "rc=$?" >> "$L/tests-$name.txt"
+  elapsed "tests $name"
+  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=' "$L/tests-$name.txt" | head -12
+  grep -A8 "Failure" "$L/tests-$name.txt" | head -24
+}
+bench() {  # name, benchmark filter, environment...
+  local name=$1 filter=$2; shift 2
+  env "$@" timeout 100 "$B/bench_inference_cuda" --benchmark_filter="$filter" --benchmark_repetitions=3 \
+    --benchmark_report_aggregates_only=true --benchmark_out="$L/bench-$name.json" \
+    --benchmark_out_format=json > "$L/bench-$name.txt" 2>&1
+  elapsed "bench $name"
+  grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
+}
+
+tests default 'Cuda*:FusedWeight*:LearnedHeuristic*' 200 X=1
+tests wgmma 'CudaFusedFfn*:CudaTransformer.*Ffn*' 90 RISKSTAR_FUSED_FFN_WGMMA=1
+tests resident 'CudaOp*:CudaTransformer.*Matches*' 90 RISKSTAR_CUDA_RESIDENT_ATTENTION=1
+SMALL='^(latency_e2e/compact-(128|256)/bf16/(fused/)?min|device/compact-(128|256)/bf16/fused/(1|8)/)'
+bench warps8 "$SMALL" X=1
+bench warps16 "$SMALL" RISKSTAR_FUSED_WARPS=16
+V9="RISKSTAR_FUSED_FFN_WGMMA=1 RISKSTAR_CUDA_RESIDENT_ATTENTION=1"
+LARGE='^device/compact-(128|256)/bf16/((no_)?fused_ffn/)?4096/'
+bench v9 "$LARGE" $V9
+bench base "$LARGE" X=1
+if [ "$(left 140)" -gt 60 ]; then
+  PYTHONUNBUFFERED=1 timeout "$(left 140)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
+    --presets compact-128,compact-256 --batches 4096 --precisions bf16 --compile compact-128:bf16:4096 \
+    --cuda-json "$L/bench-v9.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
+  elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
+fi
+[ "$(left 80)" -gt 40 ] && bench v9-no-projection "$LARGE" $V9 RISKSTAR_FUSED_FFN_PROJECTION=0
+[ "$(left 80)" -gt 40 ] && bench wgmma-only "$LARGE" RISKSTAR_FUSED_FFN_WGMMA=1
+[ "$(left 80)" -gt 40 ] && bench resident-only "$LARGE" RISKSTAR_CUDA_RESIDENT_ATTENTION=1
+for warps in 8 16; do
+  for query in "3 1,2 14,13" "20 2,14 13,1" "50 0,0 15,15"; do
+    [ "$(left 40)" -gt 10 ] || break
+    set -- $query
+    RISKSTAR_FUSED_WARPS=$warps "$B/riskstar" plan --map tests/data/seed-maps/wind.npy --index "$1" \
+      --start "$2" --goal "$3" --min-safety 0.8 --heuristic learned --weights weights/wind-128.safetensors \
+      --prune --device cuda --precision bf16 --repeat 300 --json > "$L/plan-$warps-$1.json" 2>&1
+    python3 -c "import json; d=json.load(open('$L/plan-$warps-$1.json')); print('plan, $warps warps, map $1:', d['latency_us'], d['heuristic_us'], d['search_us'], d['optimal'], d['device'])" 2>&1 | tail -1
+  done
+done
+for warps in 8 16; do
+  [ "$(left 10)" -gt 25 ] || break
+  RISKSTAR_FUSED_WARPS=$warps timeout "$(left 0)" ncu --clock-control none --kernel-name regex:'fused_forward' \
+    --launch-skip 20 --launch-count 1 --section SpeedOfLight --section WarpStateStats --section LaunchStats \
+    --section InstructionStats "$B/bench_inference_cuda" --benchmark_filter='^device/compact-128/bf16/fused/1/' \
+    --benchmark_min_time=0.05 > "$L/ncu-warps$warps.txt" 2>&1
+  elapsed "ncu $warps warps"
+  grep -E "Duration|Registers Per|Executed Instructions  |Issued Ipc|Warp Cycles Per Issued" "$L/ncu-warps$warps.txt" | head -8
+done
