@@ -83,22 +83,20 @@ RiskMap map_from_text(const std::string& path) {
     // "0,,1" is a missing cell, not two cells.
     int field_number = 1;
     bool empty_field = true;
+    const auto refuse_empty_field = [&] {
+      throw InputError(path + ": line " + std::to_string(line_number) + ", field " +
+                       std::to_string(field_number) + " is empty; every cell needs a risk in [0, 1]");
+    };
     for (char c : line) {
       if (c == ',' || c == ';') {
-        if (empty_field) {
-          throw InputError(path + ": line " + std::to_string(line_number) + ", field " +
-                           std::to_string(field_number) + " is empty; every cell needs a risk in [0, 1]");
-        }
+        if (empty_field) refuse_empty_field();
         ++field_number;
         empty_field = true;
       } else if (c != ' ' && c != '\t' && c != '\r') {
         empty_field = false;
       }
     }
-    if (empty_field && field_number > 1) {
-      throw InputError(path + ": line " + std::to_string(line_number) + ", field " +
-                       std::to_string(field_number) + " is empty; every cell needs a risk in [0, 1]");
-    }
+    if (empty_field && field_number > 1) refuse_empty_field();
     for (char& c : line) {
       if (c == ',' || c == ';' || c == '\t' || c == '\r') c = ' ';
     }

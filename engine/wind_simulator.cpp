@@ -265,8 +265,7 @@ std::vector<WindStatistics> simulate_wind_maps(int count, const std::function<Ci
                                         const std::function<void(int, int)>& progress) {
   validate_wind_options(options);
   if (count < 0) throw InputError("wind: the map count must be >= 0");
-  if (threads <= 0) threads = static_cast<int>(std::max(1u, std::thread::hardware_concurrency()));
-  threads = std::min(threads, std::max(1, count));
+  threads = resolve_threads(threads, count);
   std::vector<WindStatistics> maps(count);
   std::atomic<int> next{0};
   std::atomic<bool> failed{false};

@@ -775,7 +775,7 @@ bool cluster_fits(Kernel kernel, int rows, int warps, int shared) {
   // The limit is the device's (not this model's size), so models of another d_ff that share the
   // kernel keep working.
   const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
-  if (kernel == nullptr || shared > limit) return false;
+  if (shared > limit) return false;
   if (cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, limit) !=
       cudaSuccess) {
     cudaGetLastError();
