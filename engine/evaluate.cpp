@@ -102,21 +102,31 @@ std::string percent(double rate) {
 std::vector<std::string> parse_heuristic_list(const std::string& list) {
   std::vector<std::string> names;
   std::set<std::string> seen;
-  std::string name;
-  std::istringstream in(list);
-  while (std::getline(in, name, ',')) {
-    std::string trimmed;
-    for (char c : name) {
-      if (c != ' ' && c != '\t') trimmed.push_back(c);
+  std::vector<std::string> entries(1);
+  for (char c : list) {
+    if (c == ',') {
+      entries.emplace_back();
+    } else if (c != ' ' && c != '\t') {
+      entries.back().push_back(c);
     }
-    if (trimmed.empty()) continue;
+  }
+  const bool all_blank = std::all_of(entries.begin(), entries.end(),
+                                     [](const std::string& entry) { return entry.empty(); });
+  if (all_blank) {
+    throw InputError(std::string("--heuristics is empty; list some of: ") + kBuiltinNames);
+  }
+  for (std::size_t i = 0; i < entries.size(); ++i) {
+    const std::string& trimmed = entries[i];
+    if (trimmed.empty()) {
+      // A stray comma is more likely a name lost in editing than a wish to skip one.
+      throw InputError("--heuristics '" + list + "': entry " + std::to_string(i + 1) + " of " +
+                       std::to_string(entries.size()) +
+                       " is empty; separate the names with single commas");
+    }
     if (!seen.insert(trimmed).second) {
       throw InputError("heuristic '" + trimmed + "' is listed twice in --heuristics");
     }
     names.push_back(trimmed);
-  }
-  if (names.empty()) {
-    throw InputError(std::string("--heuristics is empty; list some of: ") + kBuiltinNames);
   }
   return names;
 }

@@ -27,7 +27,10 @@ void check_values(const RiskMap& map, const std::string& where) {
     for (int y = 0; y < map.cols; ++y) {
       const double r = map.risk[map.index(x, y)];
       if (r >= 0.0 && r <= 1.0) continue;  // the common case: no message to build
-      const std::string position = "(" + std::to_string(x) + ", " + std::to_string(y) + ")";
+      // Streamed rather than "(" + to_string(x) ...: g++ 12 warns falsely (-Wrestrict) on that.
+      std::ostringstream cell;
+      cell << '(' << x << ", " << y << ')';
+      const std::string position = cell.str();
       if (std::isnan(r)) {
         throw InputError(where + ": value NaN at " + position + "; every cell needs a risk in [0, 1]");
       }

@@ -80,6 +80,23 @@ TEST(Cli, SolveWritesOneRowPerQuery) {
   EXPECT_EQ(second.substr(0, 21), "0,0,0,1,1,0.95,false,");
 }
 
+TEST(Cli, SolveReadsSpreadsheetCsv) {
+  // A spreadsheet's export: byte-order mark, quoted names and values, "" inside a quoted field,
+  // CRLF line ends.
+  const auto map = temp_file("sheet.txt", kExample);
+  const auto queries = temp_file("sheet.csv",
+                                 "\xEF\xBB\xBF\"map\",\"sx\",sy,\"gx\",gy,\"min_safety\",\"note\"\r\n"
+                                 "0,\"0\",0, \"1\" ,1,\"0.9\",\"say \"\"hi\"\", then go\"\r\n");
+  const auto out = (std::filesystem::path(map).parent_path() / "sheet-out.csv").string();
+  const CommandRun run = run_riskstar("solve --maps " + map + " --queries " + queries + " --out " + out);
+  ASSERT_EQ(run.status, 0) << run.output;
+  std::ifstream in(out);
+  std::string header, first;
+  std::getline(in, header);
+  std::getline(in, first);
+  EXPECT_EQ(first.substr(0, 24), "0,0,0,1,1,0.9,true,2,0.9");
+}
+
 TEST(CliErrors, MalformedMap) {
   const auto map = temp_file("ragged.txt", "0 0 0\n0 0\n");
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9", {"ragged.txt", "line 2"});
@@ -180,6 +197,15 @@ TEST(CliErrors, BadQueriesFileNamesTheLine) {
   expect_error("solve --maps " + map + " --queries " + bad_map + " --out " + out, {"line 2", "map 3 is not in"});
   const auto word = temp_file("word.csv", "map,sx,sy,gx,gy,min_safety\n0,a,0,1,1,0.9\n");
   expect_error("solve --maps " + map + " --queries " + word + " --out " + out, {"line 2, column 'sx'", "not an integer"});
+  const auto unclosed = temp_file("unclosed.csv", "map,sx,sy,gx,gy,min_safety\n0,\"0,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + unclosed + " --out " + out,
+               {"unclosed.csv: line 2", "quote opened at character 3 is never closed"});
+  const auto after_quote = temp_file("afterquote.csv", "\"map\"x,sx,sy,gx,gy,min_safety\n");
+  expect_error("solve --maps " + map + " --queries " + after_quote + " --out " + out,
+               {"afterquote.csv: line 1", "text after the closing quote"});
+  const auto huge = temp_file("huge.csv", "map,sx,sy,gx,gy,min_safety\n0,4294967296,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + huge + " --out " + out,
+               {"line 2, column 'sx'", "too large"});
   const auto building = temp_file("bq.txt", "0 1\n0 0\n");
   const auto on_building = temp_file("onb.csv", "map,sx,sy,gx,gy,min_safety\n0,0,1,1,1,0.9\n");
   expect_error("solve --maps " + building + " --queries " + on_building + " --out " + out,

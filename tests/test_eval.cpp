@@ -147,6 +147,17 @@ TEST(Eval, BadInputs) {
   EXPECT_THROW(resolve_heuristic("astar", options), InputError);
   EXPECT_THROW(parse_heuristic_list("bfs,,bfs"), InputError);
   EXPECT_THROW(parse_heuristic_list(" , "), InputError);
+  // A stray comma, inside or at either end, names the empty entry instead of skipping it.
+  for (const char* list : {",bfs", "bfs,", "zero,,bfs"}) {
+    try {
+      parse_heuristic_list(list);
+      ADD_FAILURE() << list << " was accepted";
+    } catch (const InputError& error) {
+      EXPECT_NE(std::string(error.what()).find("is empty; separate the names with single commas"),
+                std::string::npos)
+          << error.what();
+    }
+  }
   EXPECT_EQ(parse_heuristic_list("zero, bfs+prune"), (std::vector<std::string>{"zero", "bfs+prune"}));
   // A map file without its <stem>-split.txt cannot be split.
   const auto dir = std::filesystem::temp_directory_path() / ("riskstar_eval_" + std::to_string(::getpid()));

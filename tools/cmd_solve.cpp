@@ -1,9 +1,10 @@
 // `riskstar solve`: many queries from a CSV over a stack of maps, multi-threaded, results as CSV.
 #include <atomic>
+#include <cerrno>
 #include <chrono>
 #include <cstdio>
 #include <fstream>
-#include <sstream>
+#include <limits>
 #include <thread>
 
 #include "engine/batch_solve.h"
@@ -24,16 +25,46 @@ struct Query {
   double initial_safety = 1.0;
 };
 
-std::vector<std::string> split_csv_line(const std::string& line) {
+// One CSV record (RFC 4180 without line breaks inside fields, as spreadsheets export it): a field
+// may be wrapped in double quotes, with "" for a quote inside; spaces around a field and a
+// trailing \r are dropped. `where` names the line for the error an unclosed quote gets.
+std::vector<std::string> split_csv_line(const std::string& line, const std::string& where) {
   std::vector<std::string> fields;
-  std::string field;
-  std::istringstream stream(line);
-  while (std::getline(stream, field, ',')) {
-    while (!field.empty() && (field.back() == '\r' || field.back() == ' ')) field.pop_back();
-    while (!field.empty() && field.front() == ' ') field.erase(field.begin());
+  std::size_t i = 0;
+  const std::size_t n = line.size() - (!line.empty() && line.back() == '\r');
+  while (true) {
+    while (i < n && line[i] == ' ') ++i;
+    std::string field;
+    if (i < n && line[i] == '"') {
+      const std::size_t opening = i++;
+      while (true) {
+        if (i >= n) {
+          throw InputError(where + ": the quote opened at character " + std::to_string(opening + 1) +
+                           " is never closed; close it, or write \"\" for a quote inside a field");
+        }
+        if (line[i] == '"' && i + 1 < n && line[i + 1] == '"') {
+          field.push_back('"');
+          i += 2;
+        } else if (line[i] == '"') {
+          ++i;
+          break;
+        } else {
+          field.push_back(line[i++]);
+        }
+      }
+      while (i < n && line[i] == ' ') ++i;
+      if (i < n && line[i] != ',') {
+        throw InputError(where + ": text after the closing quote at character " + std::to_string(i + 1) +
+                         "; put the whole field inside the quotes");
+      }
+    } else {
+      while (i < n && line[i] != ',') field.push_back(line[i++]);
+      while (!field.empty() && field.back() == ' ') field.pop_back();
+    }
     fields.push_back(field);
+    if (i >= n) break;
+    ++i;  // the comma
   }
-  if (!line.empty() && line.back() == ',') fields.emplace_back();
   return fields;
 }
 
@@ -42,7 +73,8 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
   std::ifstream in = open_input_file(path, path + ": cannot open; check the path");
   std::string line;
   if (!std::getline(in, line)) throw InputError(path + ": empty file; the first line must be map,sx,sy,gx,gy,min_safety");
-  const std::vector<std::string> header = split_csv_line(line);
+  if (line.rfind("\xEF\xBB\xBF", 0) == 0) line.erase(0, 3);  // a spreadsheet's UTF-8 byte-order mark
+  const std::vector<std::string> header = split_csv_line(line, path + ": line 1");
   auto column = [&](const std::string& name, bool required) {
     for (std::size_t i = 0; i < header.size(); ++i) {
       if (header[i] == name) return static_cast<int>(i);
@@ -61,15 +93,19 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
   while (std::getline(in, line)) {
     ++line_number;
     if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
-    const std::vector<std::string> fields = split_csv_line(line);
+    const std::vector<std::string> fields = split_csv_line(line, path + ": line " + std::to_string(line_number));
     auto where = [&](int c) {
       return path + ": line " + std::to_string(line_number) + ", column '" + header[c] + "'";
     };
     auto integer = [&](int c) {
       if (c >= static_cast<int>(fields.size())) throw InputError(where(c) + ": missing value");
       char* end = nullptr;
+      errno = 0;
       const long v = std::strtol(fields[c].c_str(), &end, 10);
       if (fields[c].empty() || *end != '\0') throw InputError(where(c) + ": '" + fields[c] + "' is not an integer");
+      if (errno == ERANGE || v < std::numeric_limits<int>::min() || v > std::numeric_limits<int>::max()) {
+        throw InputError(where(c) + ": " + fields[c] + " is too large for a map index or grid coordinate");
+      }
       return static_cast<int>(v);
     };
     auto real = [&](int c) {
