@@ -166,6 +166,8 @@ TEST(CliErrors, NanInMap) {
 TEST(CliErrors, StartOrGoalOffTheGrid) {
   const auto map = temp_file("off.txt", kExample);
   expect_error("plan --map " + map + " --start 2,0 --goal 1,1 --min-safety 0.9", {"start (2, 0) is off the 2 x 2 grid"});
+  expect_error("plan --map " + map + " --start 4294967296,0 --goal 1,1 --min-safety 0.9",
+               {"start (4294967296, 0) is off the 2 x 2 grid"});
   expect_error("plan --map " + map + " --start 0,0 --goal 0,-1 --min-safety 0.9", {"goal (0, -1) is off"});
   expect_error("plan --map " + map + " --start zero --goal 1,1 --min-safety 0.9", {"is not X,Y"});
 }

@@ -148,7 +148,8 @@ int parse_cell(const std::string& text, const RiskMap& map, const std::string& w
   if (xs.empty() || *end != '\0') return fail();
   const long y = std::strtol(ys.c_str(), &end, 10);
   if (ys.empty() || *end != '\0') return fail();
-  if (!map.contains(static_cast<int>(x), static_cast<int>(y))) {
+  // Compared as long: a cast first would wrap 4294967296 onto 0 (strtol saturates, never wraps).
+  if (x < 0 || x >= map.rows || y < 0 || y >= map.cols) {
     throw InputError(what + " (" + xs + ", " + ys + ") is off the " + std::to_string(map.rows) + " x " +
                      std::to_string(map.cols) + " grid; use 0 <= X < " + std::to_string(map.rows) +
                      " and 0 <= Y < " + std::to_string(map.cols));
