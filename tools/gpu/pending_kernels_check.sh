@@ -6,7 +6,8 @@
 # 4096, plan latency at 8 and 16 warps, then ncu of the fused kernel while time is left. Logs under
 # $OUT/logs. Every later step checks the time left against END seconds from the start.
 # BIN: a folder with stripped riskstar_tests, bench_inference_cuda and riskstar of a CUDA build of
-# this tree (-DRISKSTAR_CUDA=ON, architectures 80;90a), packed as $BIN/../pack/carry.tar.xz or
+# this tree (-DRISKSTAR_CUDA=ON -DRISKSTAR_NATIVE=OFF: the GPU host may lack this VM's AVX-512;
+# architectures 80;90a), packed as $BIN/../pack/carry.tar.xz or
 # unpacked in $BIN. From the repository root, carrying .deps and the pack:
 #   BIN=build-attn/carry END=540 tools/gpu/pending_kernels_check.sh
 set -u
@@ -22,6 +23,7 @@ B=$BIN; L=$OUT/logs; mkdir -p "$L"
 elapsed() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
 left() { echo $(( END - $1 - ($(date +%s) - T0) )); }  # seconds left, keeping $1 in reserve
 nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$L/card.txt"
+echo "host: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2), avx512f: $(grep -c -m1 avx512f /proc/cpuinfo)" | tee -a "$L/card.txt"
 [ -x "$B/wgmma_probe" ] && timeout 30 "$B/wgmma_probe" 2>&1 | tee "$L/probe.txt"
 export RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights
 
