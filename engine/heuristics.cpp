@@ -8,6 +8,10 @@
 #include <cstdlib>
 #include <functional>
 
+#if defined(__AVX__)
+#include <immintrin.h>
+#endif
+
 #include "engine/errors.h"
 
 namespace riskstar {
@@ -64,57 +68,63 @@ const char* heuristic_name(HeuristicKind kind) {
 
 namespace {
 
-// Word w of `set` shifted towards higher indices by k bits (cell i -> i + k).
-inline std::uint64_t shifted_up(const std::uint64_t* set, int words, int w, int k) {
-  const int q = k >> 6;
-  const int r = k & 63;
-  const int source = w - q;
-  std::uint64_t value = source >= 0 ? set[source] << r : 0;
-  if (r != 0 && source - 1 >= 0) value |= set[source - 1] >> (64 - r);
-  (void)words;
-  return value;
-}
-
-// Word w of `set` shifted towards lower indices by k bits (cell i -> i - k).
-inline std::uint64_t shifted_down(const std::uint64_t* set, int words, int w, int k) {
-  const int q = k >> 6;
-  const int r = k & 63;
-  const int source = w + q;
-  std::uint64_t value = source < words ? set[source] >> r : 0;
-  if (r != 0 && source + 1 < words) value |= set[source + 1] << (64 - r);
-  return value;
+// The passable cells (risk < 1) of `risk` as bits, 64 cells a word. Each word is built in a
+// register: or-ing bits into memory one cell at a time cost more than the search it serves.
+// With AVX (the default -march=native build on this project's machines) one compare yields 4
+// bits; g++ does not vectorise the scalar loop.
+void passable_bits(const double* risk, int cells, std::uint64_t* bits) {
+  for (int base = 0; base < cells; base += 64) {
+    const int count = std::min(64, cells - base);
+    std::uint64_t word = 0;
+    int j = 0;
+#if defined(__AVX__)
+    const __m256d one = _mm256_set1_pd(1.0);
+    for (; j + 4 <= count; j += 4) {
+      const int below = _mm256_movemask_pd(_mm256_cmp_pd(_mm256_loadu_pd(risk + base + j), one, _CMP_LT_OQ));
+      word |= static_cast<std::uint64_t>(below) << j;
+    }
+#endif
+    for (; j < count; ++j) word |= static_cast<std::uint64_t>(risk[base + j] < 1.0) << j;
+    bits[base >> 6] = word;
+  }
 }
 
 // Breadth-first search with whole frontiers as bitsets: each level is a few shifts and masks per
 // 64 cells, with no data-dependent branches. Levels can number up to the cell count, so this pays
-// only on small grids (the caller picks it for up to 1,024 cells).
+// only on small grids (the caller picks it for up to 1,024 cells: at most 16 words). The frontier
+// sits between zero words, as many as a shift by `cols` can reach past either end, so every shift
+// reads its two source words without a bounds test; `(x >> 1) >> (63 - r)` is x >> (64 - r) for
+// r = 1..63 and 0 for r = 0, where x >> 64 would be undefined.
+constexpr int kBfsMaxWords = 16;
 void bit_parallel_bfs(const RiskMap& map, int goal, const GridNeighbours& neighbours,
-                      HeuristicWorkspace& workspace, std::vector<int>& distance) {
+                      std::vector<int>& distance) {
   const int cells = map.cells();
   const int words = (cells + 63) / 64;
   const int cols = map.cols;
-  auto& bits = workspace.bits;
-  bits.assign(static_cast<std::size_t>(4 * words), 0);
-  std::uint64_t* passable = bits.data();
-  std::uint64_t* visited = passable + words;
-  std::uint64_t* frontier = visited + words;
-  std::uint64_t* next = frontier + words;
-  const double* risk = map.risk.data();
-  for (int cell = 0; cell < cells; ++cell) {
-    passable[cell >> 6] |= static_cast<std::uint64_t>(risk[cell] < 1.0) << (cell & 63);
-  }
+  const int q = cols >> 6;  // whole words in a shift by cols (at most 16: cols <= 1,024)
+  const int r = cols & 63;
+  constexpr int kPad = kBfsMaxWords + 1;
+  std::uint64_t passable[kBfsMaxWords];
+  std::uint64_t visited[kBfsMaxWords] = {};
+  std::uint64_t padded[kPad + kBfsMaxWords + kPad] = {};
+  std::uint64_t* frontier = padded + kPad;
+  passable_bits(map.risk.data(), cells, passable);
   const std::uint64_t* not_first = neighbours.not_first_column().data();
   const std::uint64_t* not_last = neighbours.not_last_column().data();
   distance.assign(static_cast<std::size_t>(cells), kUnreachable);
   distance[goal] = 0;
   frontier[goal >> 6] = visited[goal >> 6] = std::uint64_t{1} << (goal & 63);
+  int* out = distance.data();
   for (int level = 1;; ++level) {
+    std::uint64_t next[kBfsMaxWords];
     std::uint64_t any = 0;
     for (int w = 0; w < words; ++w) {
-      const std::uint64_t reached = (shifted_up(frontier, words, w, 1) & not_first[w]) |
-                                    (shifted_down(frontier, words, w, 1) & not_last[w]) |
-                                    shifted_up(frontier, words, w, cols) | shifted_down(frontier, words, w, cols);
-      next[w] = reached & passable[w] & ~visited[w];
+      const std::uint64_t up_1 = (frontier[w] << 1) | (frontier[w - 1] >> 63);
+      const std::uint64_t down_1 = (frontier[w] >> 1) | (frontier[w + 1] << 63);
+      const std::uint64_t up_cols = (frontier[w - q] << r) | ((frontier[w - q - 1] >> 1) >> (63 - r));
+      const std::uint64_t down_cols = (frontier[w + q] >> r) | ((frontier[w + q + 1] << 1) << (63 - r));
+      next[w] = ((up_1 & not_first[w]) | (down_1 & not_last[w]) | up_cols | down_cols) & passable[w] &
+                ~visited[w];
       any |= next[w];
     }
     if (any == 0) return;
@@ -122,7 +132,7 @@ void bit_parallel_bfs(const RiskMap& map, int goal, const GridNeighbours& neighb
       visited[w] |= next[w];
       frontier[w] = next[w];
       for (std::uint64_t word = next[w]; word != 0; word &= word - 1) {
-        distance[(w << 6) + std::countr_zero(word)] = level;
+        out[(w << 6) + std::countr_zero(word)] = level;
       }
     }
   }
@@ -134,7 +144,7 @@ void bfs_distance_to_goal(const RiskMap& map, int goal, const GridNeighbours& ne
                           HeuristicWorkspace& workspace, std::vector<int>& distance) {
   const int cells = map.cells();
   if (cells <= 1024) {
-    bit_parallel_bfs(map, goal, neighbours, workspace, distance);
+    bit_parallel_bfs(map, goal, neighbours, distance);
     return;
   }
   distance.assign(static_cast<std::size_t>(cells), kUnreachable);

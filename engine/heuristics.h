@@ -49,7 +49,6 @@ class GridNeighbours {
 // Scratch space for the breadth-first and Dijkstra passes (reused between queries).
 struct HeuristicWorkspace {
   std::vector<int> queue;
-  std::vector<std::uint64_t> bits;  // bitsets of the bit-parallel breadth-first search
   std::vector<int> heap_position;  // per cell scratch (queued flags of the pruning pass)
   std::vector<double> passable;    // per cell 1 or 0 (buildings), and 0 for the sentinel slot
   std::vector<std::pair<double, int>> heap;  // (value, cell) of the Dijkstra pruning pass

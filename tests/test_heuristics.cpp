@@ -34,7 +34,10 @@ std::vector<int> reference_bfs(const RiskMap& map, int goal) {
 TEST(Heuristics, BfsMatchesAPlainQueueOnManyShapes) {
   std::mt19937 rng(99);
   const std::pair<int, int> shapes[] = {{1, 1}, {1, 200}, {200, 1}, {5, 70}, {3, 300}, {2, 64}, {64, 2},
-                                        {7, 9}, {16, 16}, {33, 31}, {32, 32}, {40, 40}, {3, 500}};
+                                        {7, 9}, {16, 16}, {33, 31}, {32, 32}, {40, 40}, {3, 500},
+                                        // the bit-parallel search's edges: shifts by whole words
+                                        // (cols 64, 256, 1,024), a last word only partly used, 1,024 cells
+                                        {1, 1024}, {1024, 1}, {4, 256}, {16, 64}, {3, 341}, {31, 33}};
   GridNeighbours neighbours;
   HeuristicWorkspace workspace;
   for (const auto& [rows, cols] : shapes) {
