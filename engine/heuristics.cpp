@@ -143,7 +143,7 @@ void bit_parallel_bfs(const RiskMap& map, int goal, const GridNeighbours& neighb
 void bfs_distance_to_goal(const RiskMap& map, int goal, const GridNeighbours& neighbours,
                           HeuristicWorkspace& workspace, std::vector<int>& distance) {
   const int cells = map.cells();
-  if (cells <= 1024) {
+  if (cells <= kBfsMaxWords * 64) {
     bit_parallel_bfs(map, goal, neighbours, distance);
     return;
   }
