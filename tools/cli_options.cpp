@@ -135,21 +135,25 @@ SearchOptions search_options(const SearchFlags& flags) {
   return options;
 }
 
+bool parse_long(const std::string& text, long& value) {
+  char* end = nullptr;
+  value = std::strtol(text.c_str(), &end, 10);
+  return !text.empty() && *end == '\0';
+}
+
 int parse_cell(const std::string& text, const RiskMap& map, const std::string& what) {
   const auto comma = text.find(',');
   auto fail = [&]() -> int {
     throw InputError(what + " '" + text + "' is not X,Y; give two integers such as --" + what + " 0,3");
   };
   if (comma == std::string::npos) return fail();
-  char* end = nullptr;
   const std::string xs = text.substr(0, comma);
   const std::string ys = text.substr(comma + 1);
-  const long x = std::strtol(xs.c_str(), &end, 10);
-  if (xs.empty() || *end != '\0') return fail();
-  const long y = std::strtol(ys.c_str(), &end, 10);
-  if (ys.empty() || *end != '\0') return fail();
-  // Compared as long: a cast first would wrap 4294967296 onto 0 (strtol saturates, never wraps).
-  if (x < 0 || x >= map.rows || y < 0 || y >= map.cols) {
+  long x = 0, y = 0;
+  if (!parse_long(xs, x) || !parse_long(ys, y)) return fail();
+  // A value past int would wrap in the cast (4294967296 onto 0): only an int-sized one can be on the grid.
+  const bool int_sized = x == static_cast<int>(x) && y == static_cast<int>(y);
+  if (!int_sized || !map.contains(static_cast<int>(x), static_cast<int>(y))) {
     throw InputError(what + " (" + xs + ", " + ys + ") is off the " + std::to_string(map.rows) + " x " +
                      std::to_string(map.cols) + " grid; use 0 <= X < " + std::to_string(map.rows) +
                      " and 0 <= Y < " + std::to_string(map.cols));

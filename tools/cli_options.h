@@ -79,6 +79,10 @@ void add_grid_order_flag(CLI::App* command, bool& grid_order);
 // Adds --precision (float32 or bf16, the CUDA kernels' arithmetic), shared by plan, solve and eval.
 void add_precision_flag(CLI::App* command, std::string& precision);
 
+// A whole-string base-10 integer into `value`; false for empty text or trailing characters. Past
+// the range of long it saturates (strtol), so a range check on the result catches overflow too.
+bool parse_long(const std::string& text, long& value);
+
 // Parses "X,Y" into a flat cell index of `map`; throws InputError naming `what` and the fix.
 int parse_cell(const std::string& text, const RiskMap& map, const std::string& what);
 

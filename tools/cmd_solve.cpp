@@ -1,10 +1,8 @@
 // `riskstar solve`: many queries from a CSV over a stack of maps, multi-threaded, results as CSV.
 #include <atomic>
-#include <cerrno>
 #include <chrono>
 #include <cstdio>
 #include <fstream>
-#include <limits>
 #include <thread>
 
 #include "engine/batch_solve.h"
@@ -99,11 +97,9 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
     };
     auto integer = [&](int c) {
       if (c >= static_cast<int>(fields.size())) throw InputError(where(c) + ": missing value");
-      char* end = nullptr;
-      errno = 0;
-      const long v = std::strtol(fields[c].c_str(), &end, 10);
-      if (fields[c].empty() || *end != '\0') throw InputError(where(c) + ": '" + fields[c] + "' is not an integer");
-      if (errno == ERANGE || v < std::numeric_limits<int>::min() || v > std::numeric_limits<int>::max()) {
+      long v = 0;
+      if (!parse_long(fields[c], v)) throw InputError(where(c) + ": '" + fields[c] + "' is not an integer");
+      if (v != static_cast<int>(v)) {
         throw InputError(where(c) + ": " + fields[c] + " is too large for a map index or grid coordinate");
       }
       return static_cast<int>(v);
