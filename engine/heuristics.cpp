@@ -214,41 +214,48 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
   for (int cell = 0; cell < cells; ++cell) passable[cell] = risk[cell] < 1.0 ? 1.0 : 0.0;
   passable[cells] = 0.0;
   reach.assign(static_cast<std::size_t>(cells) + 1, 0.0);
-  auto& ring = workspace.queue;
-  auto& queued = workspace.heap_position;  // 1 while a cell waits in the ring (always for the sentinel)
-  const auto capacity = static_cast<std::size_t>(cells) + 1;  // every cell at most once, plus a spare slot
-  ring.resize(capacity);
-  queued.assign(capacity, 0);
+  // The queue is a plain array, long enough for every push the pop budget allows (each pop pushes
+  // at most 4, but a cell is pushed only while it is not waiting, so at most `cells` wait at once
+  // and pushes <= pops + cells): no wrap-around test on the tail's dependency chain.
+  const std::int64_t pop_budget = static_cast<std::int64_t>(kPruningPassRevisits) * cells + 64;
+  auto& queue = workspace.queue;
+  queue.resize(static_cast<std::size_t>(pop_budget + cells + 4));
+  auto& queued = workspace.heap_position;  // 1 while a cell waits in the queue (always for the sentinel)
+  queued.assign(static_cast<std::size_t>(cells) + 1, 0);
   queued[cells] = 1;
   double* value = reach.data();
   value[goal] = 1.0;
+  int* ring = queue.data();
   ring[0] = goal;
   queued[goal] = 1;
-  std::size_t head = 0;
-  std::size_t tail = 1;
+  std::int64_t head = 0;
+  std::int64_t tail = 1;
   // No goal of the 16 x 16 seed maps needs more than 7.6 pops a cell (wind; median 1.8); a
   // corridor of 3 x 200 cells can need more, and then Dijkstra starts over.
-  std::int64_t pops_left = static_cast<std::int64_t>(kPruningPassRevisits) * cells + 64;
   while (head != tail) {
-    if (--pops_left < 0) {
+    if (head == pop_budget) {
       max_safety_to_goal_dijkstra(map, goal, neighbours, workspace, reach, floor);
       return;
     }
-    const int cell = ring[head];
-    head = head + 1 == capacity ? 0 : head + 1;
+    const int cell = ring[head++];
     queued[cell] = 0;
     // Entering `cell` from a neighbour multiplies by S(cell) (the goal's own S included).
     const double through = value[cell] * (1.0 - risk[cell]);
     if (through < floor) continue;  // no label can use it: values below the floor may stay low
-    for (int prev : neighbours.of_or_sentinel(cell)) {
-      const double candidate = through * passable[prev];
-      const bool improves = candidate > value[prev];
-      value[prev] = improves ? candidate : value[prev];
-      const int enqueue = improves & !queued[prev];
-      queued[prev] |= enqueue;
-      ring[tail] = prev;  // written always, kept only if the tail moves past it
-      tail += static_cast<std::size_t>(enqueue);
-      tail = tail == capacity ? 0 : tail;
+    // The four neighbours are distinct cells (or the sentinel, which never improves), so their
+    // tests are independent: all four first, then the pushes, whose only chain is the tail's adds.
+    const std::array<int, 4>& prev = neighbours.of_or_sentinel(cell);
+    int enqueue[4];
+    for (int k = 0; k < 4; ++k) {
+      const double candidate = through * passable[prev[k]];
+      const bool improves = candidate > value[prev[k]];
+      value[prev[k]] = improves ? candidate : value[prev[k]];
+      enqueue[k] = improves & !queued[prev[k]];
+      queued[prev[k]] |= enqueue[k];
+    }
+    for (int k = 0; k < 4; ++k) {
+      ring[tail] = prev[k];  // written always, kept only if the tail moves past it
+      tail += enqueue[k];
     }
   }
   reach.resize(static_cast<std::size_t>(cells));
