@@ -201,7 +201,7 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
     return;
   }
   const double* risk = map.risk.data();
-  // Label correcting with a FIFO ring (Bellman-Ford-Moore): breadth-first from the goal, a cell is
+  // Label correcting with a FIFO queue (Bellman-Ford-Moore): breadth-first from the goal, a cell is
   // queued again whenever its value improves. Hop order is close to safety order on risk maps, so
   // cells are rarely revisited, and there is no heap to maintain (3x fewer instructions than an
   // indexed-heap Dijkstra on the seed maps). The result is exact: it stops only when nothing improves.
@@ -225,8 +225,8 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
   queued[cells] = 1;
   double* value = reach.data();
   value[goal] = 1.0;
-  int* ring = queue.data();
-  ring[0] = goal;
+  int* fifo = queue.data();
+  fifo[0] = goal;
   queued[goal] = 1;
   std::int64_t head = 0;
   std::int64_t tail = 1;
@@ -237,7 +237,7 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
       max_safety_to_goal_dijkstra(map, goal, neighbours, workspace, reach, floor);
       return;
     }
-    const int cell = ring[head++];
+    const int cell = fifo[head++];
     queued[cell] = 0;
     // Entering `cell` from a neighbour multiplies by S(cell) (the goal's own S included).
     const double through = value[cell] * (1.0 - risk[cell]);
@@ -254,7 +254,7 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
       queued[prev[k]] |= enqueue[k];
     }
     for (int k = 0; k < 4; ++k) {
-      ring[tail] = prev[k];  // written always, kept only if the tail moves past it
+      fifo[tail] = prev[k];  // written always, kept only if the tail moves past it
       tail += enqueue[k];
     }
   }
