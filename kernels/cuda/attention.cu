@@ -408,16 +408,14 @@ __global__ void __launch_bounds__(WARPS * 32)
                              WARPS * 32);
   }
   cp_async_commit();
+  cp_async_wait_pending(0);
+  __syncthreads();  // the block's one barrier, outside any branch: every tile has landed
 
   const int row_groups = (tokens + 15) / 16;
   for (int group = warp; group < row_groups; group += WARPS) {
     const int row0 = group * 16;
     uint32_t query[DP / 16][4];
     load_query_fragments<DP>(query, base, row0, tokens, row_stride, query_offset, head_dim, g, q);
-    if (group == warp) {  // the first pass: the tiles have landed for the whole block
-      cp_async_wait_pending(0);
-      __syncthreads();
-    }
     float acc[DP / 8][4];
 #pragma unroll
     for (int n = 0; n < DP / 8; ++n)
@@ -450,10 +448,6 @@ __global__ void __launch_bounds__(WARPS * 32)
                                     acc[n][2 * half + 1] * running_sum[half]);
       }
     }
-  }
-  if (row_groups <= warp) {  // a warp without rows still takes part in the block's one barrier
-    cp_async_wait_pending(0);
-    __syncthreads();
   }
 }
 
@@ -653,9 +647,10 @@ bool& resident_attention_setting() {
   return enabled;
 }
 
+// The resident kernel of width DP, its dynamic shared memory limit raised to the device's maximum
+// once (before the occupancy query and the first launch).
 template <int DP>
-void launch_bf16_resident(const bf16* qkv, int batch, int tokens, int channels, int heads,
-                          bf16* out, cudaStream_t stream, bool overlap_previous, size_t shared) {
+auto resident_kernel() {
   auto kernel = attention_bf16_resident_kernel<DP, kResidentWarps>;
   static const bool raised = [&] {
     CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
@@ -663,6 +658,23 @@ void launch_bf16_resident(const bf16* qkv, int batch, int tokens, int channels, 
     return true;
   }();
   (void)raised;
+  return kernel;
+}
+
+// Resident blocks a multiprocessor holds with `shared` bytes each, from the occupancy calculator:
+// registers and the per-block reservation count too, which a bare shared-memory sum misses.
+template <int DP>
+int resident_blocks_per_sm(size_t shared) {
+  int blocks = 0;
+  CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&blocks, resident_kernel<DP>(),
+                                                           kResidentWarps * 32, shared));
+  return blocks;
+}
+
+template <int DP>
+void launch_bf16_resident(const bf16* qkv, int batch, int tokens, int channels, int heads,
+                          bf16* out, cudaStream_t stream, bool overlap_previous, size_t shared) {
+  auto kernel = resident_kernel<DP>();
   const int head_dim = channels / heads;
   launch_kernel(kernel, dim3(heads, batch), dim3(kResidentWarps * 32), shared, stream,
                 overlap_previous, qkv, out, tokens, channels, head_dim,
@@ -788,7 +800,8 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
   // resident to hide the loads. The output pairs need 4-byte alignment, as in the split kernel.
   const size_t resident_shared = static_cast<size_t>(tile_count) * kKeyValueTileBytes<DP>;
   if (big_blocks >= 2L * sms && aligned && resident_attention_enabled() &&
-      3 * resident_shared <= static_cast<size_t>(device_limits().shared_per_block))
+      3 * resident_shared <= static_cast<size_t>(device_limits().shared_per_block) &&
+      resident_blocks_per_sm<DP>(resident_shared) >= 3)
     return launch_bf16_resident<DP>(qkv, batch, tokens, channels, heads, out, stream,
                                     overlap_previous, resident_shared);
   // Otherwise small grids fill more multiprocessors with one-warp blocks.

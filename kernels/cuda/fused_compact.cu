@@ -239,7 +239,9 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
   constexpr int SPLIT = W / kStripWarps;  // warps per 16-column strip
   constexpr int STEPS = 4 / SPLIT;        // 32-wide k steps a warp takes of each chunk
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31, g = lane >> 2, q = lane & 3;
-  const int strip = warp % kStripWarps, part = warp / kStripWarps;
+  // Spelled out for W = 8 (warp < 8 there, which the compiler cannot know), so that kernel's code
+  // is the measured one of v8: a runtime part * STEPS term cost it up to 4 registers.
+  const int strip = SPLIT > 1 ? warp % kStripWarps : warp, part = SPLIT > 1 ? warp / kStripWarps : 0;
   const int groups = N / 128, kblocks = K / 128;
   for (int group = 0; group < groups; ++group) {
     float acc[MT][NT][4];

@@ -385,8 +385,8 @@ __global__ void __launch_bounds__(kThreads, 1) fused_ffn_wgmma_kernel(FusedFfnAr
   constexpr int kTiles = C / 8;
   constexpr int kProjColumns = 128;  // output columns of one projection chunk: one slot
   constexpr uint32_t kCoreBytes = 128;  // one core matrix; also the stride between row groups
-  extern __shared__ __align__(128) unsigned char shared_raw[];
-  bf16* panel = reinterpret_cast<bf16*>(shared_raw);
+  extern __shared__ __align__(128) unsigned char wgmma_shared_raw[];
+  bf16* panel = reinterpret_cast<bf16*>(wgmma_shared_raw);
   bf16* stages = panel + L::kPanelElements;
   const int F = args.d_ff;
   const int proj_chunks = kProjection ? C / kProjColumns : 0;
