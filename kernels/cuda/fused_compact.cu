@@ -283,13 +283,17 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
     if constexpr (SPLIT > 1) {
       // The upper warp's sums to the lower one. `reduce` is free again by the next group's (or
       // matmul's) first chunk: the lower warps read it before they reach that chunk's release().
-      float4* slot = reinterpret_cast<float4*>(reduce) + (strip * 32 + lane) * MT * NT;
+      // Fragment-major (a fragment's 256 lanes side by side), so a warp's float4 stores and
+      // loads are consecutive 16-byte words: no bank conflicts.
+      constexpr int kLanes = kStripWarps * 32;
+      float4* slot = reinterpret_cast<float4*>(reduce) + strip * 32 + lane;
       if (part == 1) {
 #pragma unroll
         for (int mt = 0; mt < MT; ++mt)
 #pragma unroll
           for (int t = 0; t < NT; ++t)
-            slot[mt * NT + t] = make_float4(acc[mt][t][0], acc[mt][t][1], acc[mt][t][2], acc[mt][t][3]);
+            slot[(mt * NT + t) * kLanes] =
+                make_float4(acc[mt][t][0], acc[mt][t][1], acc[mt][t][2], acc[mt][t][3]);
       }
       __syncthreads();
       if (part == 1) continue;
@@ -297,7 +301,7 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
       for (int mt = 0; mt < MT; ++mt)
 #pragma unroll
         for (int t = 0; t < NT; ++t) {
-          const float4 other = slot[mt * NT + t];
+          const float4 other = slot[(mt * NT + t) * kLanes];
           acc[mt][t][0] += other.x;
           acc[mt][t][1] += other.y;
           acc[mt][t][2] += other.z;
