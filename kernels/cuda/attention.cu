@@ -661,16 +661,6 @@ auto resident_kernel() {
   return kernel;
 }
 
-// Resident blocks a multiprocessor holds with `shared` bytes each, from the occupancy calculator:
-// registers and the per-block reservation count too, which a bare shared-memory sum misses.
-template <int DP>
-int resident_blocks_per_sm(size_t shared) {
-  int blocks = 0;
-  CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&blocks, resident_kernel<DP>(),
-                                                           kResidentWarps * 32, shared));
-  return blocks;
-}
-
 template <int DP>
 void launch_bf16_resident(const bf16* qkv, int batch, int tokens, int channels, int heads,
                           bf16* out, cudaStream_t stream, bool overlap_previous, size_t shared) {
@@ -703,6 +693,28 @@ const DeviceLimits& device_limits() {
     return found;
   }();
   return limits;
+}
+
+// Sequences of more key tiles than this are never resident (three blocks would need over 228 KB).
+constexpr int kMaxResidentTiles = 16;
+
+// Resident blocks a multiprocessor holds for a sequence of `tile_count` key tiles, from the
+// occupancy calculator (registers and the per-block reservation count too, which a bare
+// shared-memory sum misses), asked once per width for every tile count rather than per launch.
+template <int DP>
+int resident_blocks_per_sm(int tile_count) {
+  static const auto table = [] {
+    std::array<int, kMaxResidentTiles + 1> found{};
+    auto kernel = resident_kernel<DP>();
+    for (int tiles = 1; tiles <= kMaxResidentTiles; ++tiles) {
+      const size_t shared = static_cast<size_t>(tiles) * kKeyValueTileBytes<DP>;
+      if (shared > static_cast<size_t>(device_limits().shared_per_block)) break;
+      CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&found[tiles], kernel,
+                                                               kResidentWarps * 32, shared));
+    }
+    return found;
+  }();
+  return tile_count <= kMaxResidentTiles ? table[tile_count] : 0;
 }
 
 constexpr int kMaxSplitStages = 8;  // cp_async_wait_pending counts up to 7 groups exactly
@@ -800,8 +812,7 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
   // resident to hide the loads. The output pairs need 4-byte alignment, as in the split kernel.
   const size_t resident_shared = static_cast<size_t>(tile_count) * kKeyValueTileBytes<DP>;
   if (big_blocks >= 2L * sms && aligned && resident_attention_enabled() &&
-      3 * resident_shared <= static_cast<size_t>(device_limits().shared_per_block) &&
-      resident_blocks_per_sm<DP>(resident_shared) >= 3)
+      resident_blocks_per_sm<DP>(tile_count) >= 3)
     return launch_bf16_resident<DP>(qkv, batch, tokens, channels, heads, out, stream,
                                     overlap_previous, resident_shared);
   // Otherwise small grids fill more multiprocessors with one-warp blocks.
