@@ -89,13 +89,16 @@ BENCHMARK(BM_cpu_forward)
     ->MeasureProcessCPUTime()  // the CPU column sums every worker thread
     ->UseRealTime();
 
-// What one planner query pays: one (map, start, goal) through LearnedHeuristic::table on one
-// thread, the HeuristicTable conversion included.
+// What one planner query pays: one (map, start, goal) through LearnedHeuristic::table, the
+// HeuristicTable conversion included. Args: preset index, threads (0: all), which share the
+// query's 64-token units.
 void BM_learned_table_single_query(benchmark::State& state) {
   const std::string preset = kPresets[state.range(0)];
+  const int threads = state.range(1) == 0 ? all_threads() : int(state.range(1));
   const auto& weights = model_for(preset);
   // The heuristic shares the cached weights without owning them.
-  LearnedHeuristic heuristic(std::shared_ptr<const TransformerWeights>(&weights, [](auto*) {}), "cpu", 1);
+  LearnedHeuristic heuristic(std::shared_ptr<const TransformerWeights>(&weights, [](auto*) {}), "cpu",
+                             threads);
   const RiskMap map = load_map(std::string(RISKSTAR_SOURCE_DIR) + "/tests/data/seed-maps/wind.npy", 0);
   int query = 0;
   for (auto _ : state) {
@@ -104,11 +107,11 @@ void BM_learned_table_single_query(benchmark::State& state) {
     ++query;
   }
   state.SetItemsProcessed(state.iterations());
-  state.SetLabel(preset);
+  state.SetLabel(preset + ", " + std::to_string(threads) + " thread(s)");
 }
 BENCHMARK(BM_learned_table_single_query)
-    ->ArgName("preset")
-    ->DenseRange(0, 2)
+    ->ArgNames({"preset", "threads"})
+    ->ArgsProduct({{0, 1, 2}, {1, 0}})
     ->Unit(benchmark::kMillisecond)
     ->UseRealTime();
 

@@ -1,12 +1,18 @@
-// The Eigen forward pass: each thread takes a contiguous slice of the batch and runs it in
-// micro-batches whose token rows are stacked, so every linear layer is one GEMM.
+// The Eigen forward pass. A micro-batch's work is cut into units: up to kUnitTokens token rows of
+// one sample. Every op runs on one unit (pooling and the head on one sample), each sample's data
+// starts at a 64-byte boundary, so a query's outputs are the same bits whatever batch it is in and
+// however many threads share the work. The threads of one call are a team: each takes a share of
+// the units, and they meet at a barrier after each layer's QKV projection, since a unit's attention
+// reads the keys and values of its whole sample.
 #include "kernels/transformer_cpu.h"
 
 #include <algorithm>
+#include <barrier>
 #include <cmath>
 #include <cstddef>
 #include <exception>
 #include <string>
+#include <system_error>
 #include <thread>
 #include <vector>
 
@@ -22,11 +28,22 @@ using ConstMatrixView = Eigen::Map<const RowMatrix>;
 using StridedView = Eigen::Map<RowMatrix, 0, Eigen::OuterStride<>>;
 using ConstStridedView = Eigen::Map<const RowMatrix, 0, Eigen::OuterStride<>>;
 using ConstVectorView = Eigen::Map<const Eigen::RowVectorXf>;
+using VectorView = Eigen::Map<Eigen::RowVectorXf>;
 
-// Scratch floats one thread may hold for the largest activation, (micro-batch * T, max(3C, F)):
-// about 32 MB. More samples per GEMM buys nothing once a GEMM has T >= 256 rows.
+// Token rows of one unit. It fixes the shape of every GEMM, and with it the rounding, so it is a
+// constant, not a function of the thread count. 64 rows keep Eigen's GEMMs near their large-matrix
+// speed (docs/inference.md) while a 16 x 16 query still splits four ways.
+constexpr int kUnitTokens = 64;
+// Floats of shared activations per micro-batch (about 32 MB): enough samples that every thread of
+// a large machine has several units between barriers.
 constexpr std::size_t kScratchFloats = std::size_t{8} << 20;
-constexpr int kMaxMicroBatch = 32;
+
+// Each sample's block of a buffer starts at a multiple of 16 floats (64 bytes, the widest packet):
+// Eigen peels scalar iterations up to the first aligned element of a reduction or GEMV, so a block
+// at a varying alignment could round differently from one batch to the next.
+std::size_t padded(std::size_t floats) { return (floats + 15) / 16 * 16; }
+
+using AlignedFloats = std::vector<float, Eigen::aligned_allocator<float>>;
 
 // out (N, M) = in (N, K) weight^T + bias, weight (M, K) row-major as nn.Linear stores it.
 void linear(const float* in, const float* weight, const float* bias, int rows, int in_features,
@@ -38,81 +55,250 @@ void linear(const float* in, const float* weight, const float* bias, int rows, i
   output.rowwise() += ConstVectorView(bias, out_features);
 }
 
+struct Norm {
+  const float* weight = nullptr;
+  const float* bias = nullptr;
+};
+
 // rows (N, C) -> LayerNorm over C, in place or into out.
-void layernorm(const float* in, const float* weight, const float* bias, int rows, int channels,
-               float eps, float* out) {
-  const ConstVectorView gain(weight, channels);
-  const ConstVectorView shift(bias, channels);
+void layernorm(const float* in, Norm norm, int rows, int channels, float eps, float* out) {
+  const ConstVectorView gain(norm.weight, channels);
+  const ConstVectorView shift(norm.bias, channels);
   for (int n = 0; n < rows; ++n) {
-    Eigen::Map<const Eigen::RowVectorXf> row(in + std::size_t(n) * channels, channels);
+    const ConstVectorView row(in + std::size_t(n) * channels, channels);
     const float mean = row.mean();
     const float variance = (row.array() - mean).square().mean();  // biased, as torch
     const float inverse = 1.0f / std::sqrt(variance + eps);
-    Eigen::Map<Eigen::RowVectorXf> result(out + std::size_t(n) * channels, channels);
+    VectorView result(out + std::size_t(n) * channels, channels);
     result = ((row.array() - mean) * inverse * gain.array() + shift.array()).matrix();
   }
 }
 
-// Per-thread buffers for one micro-batch of `samples` queries.
-// Every buffer Eigen reads or writes is aligned to its widest packet: a vectorised GEMV or
-// reduction peels scalar iterations up to the first aligned element, so with buffers at varying
-// offsets (malloc's 16 bytes against AVX's 32) the same query could round differently from one
-// call to the next. The caller's risk and output arrays go through `input` and `result` for the
-// same reason.
-using AlignedFloats = std::vector<float, Eigen::aligned_allocator<float>>;
+// The weights of one block, with the LayerNorm that follows each residual add: pre-norm's ln2
+// (before the FFN) and the next block's ln1 or ln_f; post-norm's ln1 and ln2 (of x itself).
+struct Layer {
+  const float *qkv_weight, *qkv_bias, *proj_weight, *proj_bias;
+  const float *fc1_weight, *fc1_bias, *fc2_weight, *fc2_bias;
+  Norm after_attention, after_ffn;
+};
 
-struct Scratch {
-  AlignedFloats input;   // (m, T) risk values
-  AlignedFloats x;       // (m, T, C) residual stream
-  AlignedFloats normed;  // (m, T, C)
-  AlignedFloats qkv;     // (m, T, 3C)
-  AlignedFloats mixed;   // (m, T, C)
-  AlignedFloats delta;   // (m, T, C)
-  AlignedFloats hidden;  // (m, T, F)
-  AlignedFloats result;  // (m, T) outputs
-  RowMatrix scores;      // (T, T) one head's attention
+struct Model {
+  const TransformerConfig& config;
+  const float *input_weight, *input_bias, *start_embedding, *goal_embedding, *position_embedding;
+  const float *head_weight, *head_bias;
+  Eigen::RowVectorXf weight_risk, weight_blocked;  // cell input: the two columns of W_in (C, 2)
+  bool pre_norm;
+  Norm input_norm;  // pre-norm: LN of the input stage's output (ln1 of block 0, or ln_f)
+  std::vector<Layer> layers;
 
-  Scratch(const TransformerConfig& config, int samples) {
-    const std::size_t rows = std::size_t(samples) * config.tokens();
-    const std::size_t C = config.d_model;
-    input.resize(rows);
-    result.resize(rows);
-    x.resize(rows * C);
-    normed.resize(rows * C);
-    qkv.resize(rows * 3 * C);
-    mixed.resize(rows * C);
-    delta.resize(rows * C);
-    hidden.resize(rows * config.d_ff);
-    scores.resize(config.tokens(), config.tokens());
+  explicit Model(const TransformerWeights& weights) : config(weights.config) {
+    const auto w = [&](const std::string& name) { return weights.data(name); };
+    const auto norm = [&](const std::string& prefix) {
+      return Norm{w(prefix + ".weight"), w(prefix + ".bias")};
+    };
+    const auto block = [](int layer) { return "blocks." + std::to_string(layer) + "."; };
+    input_weight = w("input.weight");
+    input_bias = w("input.bias");
+    start_embedding = w("start_embedding.weight");
+    goal_embedding = w("goal_embedding.weight");
+    position_embedding = w("position_embedding.weight");
+    head_weight = w("head.weight");
+    head_bias = w("head.bias");
+    const int C = config.d_model;
+    weight_risk.resize(C);
+    weight_blocked.resize(C);
+    if (config.input_kind == InputKind::cell) {
+      for (int c = 0; c < C; ++c) {
+        weight_risk[c] = input_weight[2 * c];
+        weight_blocked[c] = input_weight[2 * c + 1];
+      }
+    }
+    pre_norm = config.norm == NormPlacement::pre;
+    const int L = config.n_layers;
+    if (pre_norm) input_norm = norm(L == 0 ? "ln_f" : block(0) + "ln1");
+    for (int layer = 0; layer < L; ++layer) {
+      const std::string b = block(layer);
+      Layer l{w(b + "attn.qkv.weight"), w(b + "attn.qkv.bias"), w(b + "attn.proj.weight"),
+              w(b + "attn.proj.bias"),  w(b + "ffn.fc1.weight"), w(b + "ffn.fc1.bias"),
+              w(b + "ffn.fc2.weight"),  w(b + "ffn.fc2.bias"),  {}, {}};
+      if (pre_norm) {
+        l.after_attention = norm(b + "ln2");
+        l.after_ffn = norm(layer + 1 == L ? "ln_f" : block(layer + 1) + "ln1");
+      } else {
+        l.after_attention = norm(b + "ln1");
+        l.after_ffn = norm(b + "ln2");
+      }
+      layers.push_back(l);
+    }
   }
 };
 
-// qkv (m, T, 3C) -> mixed (m, T, C), head by head.
-void attention(const float* qkv, int samples, int tokens, int channels, int heads,
-               RowMatrix& scores, float* mixed) {
+// The micro-batch's activations, shared by the team; sample b's block of each starts at
+// b * padded(T * width).
+struct Activations {
+  std::size_t x_stride, qkv_stride;
+  AlignedFloats x;       // (m, T, C) residual stream
+  AlignedFloats normed;  // (m, T, C) pre-norm: the LayerNorm fed to the next sublayer
+  AlignedFloats qkv[2];  // (m, T, 3C), by layer parity: layer l + 1 writes while l's are read
+
+  Activations(const TransformerConfig& config, int samples)
+      : x_stride(padded(std::size_t(config.tokens()) * config.d_model)),
+        qkv_stride(padded(std::size_t(config.tokens()) * 3 * config.d_model)),
+        x(samples * x_stride),
+        normed(samples * x_stride),
+        qkv{AlignedFloats(samples * qkv_stride), AlignedFloats(samples * qkv_stride)} {}
+
+  static std::size_t floats_per_sample(const TransformerConfig& config) {
+    const std::size_t T = config.tokens();
+    return 2 * padded(T * config.d_model) + 2 * padded(T * 3 * config.d_model);
+  }
+};
+
+// One worker's buffers for one unit (and one sample's pooling and head).
+struct UnitScratch {
+  AlignedFloats mixed, delta, hidden, scores, pooled, head_out;
+  explicit UnitScratch(const TransformerConfig& config)
+      : mixed(kUnitTokens * config.d_model),
+        delta(kUnitTokens * config.d_model),
+        hidden(std::size_t(kUnitTokens) * config.d_ff),
+        scores(std::size_t(kUnitTokens) * config.tokens()),
+        pooled(config.d_model),
+        head_out(config.tokens()) {}
+};
+
+// Query rows t0 .. t0 + rows - 1 of one sample's qkv (T, 3C) -> mixed (rows, C), head by head.
+void attend(const float* sample_qkv, int t0, int rows, int tokens, int channels, int heads,
+            float* scores_buffer, float* mixed) {
   const int D = channels / heads;
   const float scale = 1.0f / std::sqrt(float(D));
   const Eigen::OuterStride<> qkv_stride(3 * channels);
-  const Eigen::OuterStride<> out_stride(channels);
-  for (int b = 0; b < samples; ++b) {
-    const float* base = qkv + std::size_t(b) * tokens * 3 * channels;
-    float* out = mixed + std::size_t(b) * tokens * channels;
-    for (int h = 0; h < heads; ++h) {
-      ConstStridedView q(base + h * D, tokens, D, qkv_stride);
-      ConstStridedView k(base + channels + h * D, tokens, D, qkv_stride);
-      ConstStridedView v(base + 2 * channels + h * D, tokens, D, qkv_stride);
-      scores.noalias() = (q * k.transpose()) * scale;
-      // Row softmax, shifted by the row maximum so exp never overflows.
-      const Eigen::VectorXf largest = scores.rowwise().maxCoeff();
-      scores.colwise() -= largest;
-      scores = scores.array().exp().matrix();
-      const Eigen::VectorXf totals = scores.rowwise().sum();
-      scores.array().colwise() /= totals.array();
-      StridedView result(out + h * D, tokens, D, out_stride);
-      result.noalias() = scores * v;
+  MatrixView scores(scores_buffer, rows, tokens);
+  for (int h = 0; h < heads; ++h) {
+    ConstStridedView q(sample_qkv + std::size_t(t0) * 3 * channels + h * D, rows, D, qkv_stride);
+    ConstStridedView k(sample_qkv + channels + h * D, tokens, D, qkv_stride);
+    ConstStridedView v(sample_qkv + 2 * channels + h * D, tokens, D, qkv_stride);
+    scores.noalias() = (q * k.transpose()) * scale;
+    for (int r = 0; r < rows; ++r) {  // softmax, shifted by the row maximum so exp never overflows
+      auto row = scores.row(r);
+      const float largest = row.maxCoeff();
+      row = (row.array() - largest).exp().matrix();
+      row /= row.sum();
     }
+    StridedView result(mixed + h * D, rows, D, Eigen::OuterStride<>(channels));
+    result.noalias() = scores * v;
   }
 }
+
+// A worker's view of one micro-batch: samples [sample0, sample0 + m) of the call.
+class Team {
+ public:
+  Team(const Model& model, const AlignedFloats& inputs, std::size_t input_stride, const int* start,
+       const int* goal, Activations& activations)
+      : model_(model),
+        config_(model.config),
+        inputs_(inputs),
+        input_stride_(input_stride),
+        start_(start),
+        goal_(goal),
+        act_(activations) {}
+
+  int units_per_sample() const { return (config_.tokens() + kUnitTokens - 1) / kUnitTokens; }
+
+  // Unit u of the micro-batch starting at sample0: the input stage, and block 0's QKV.
+  void input_stage(int sample0, int u, UnitScratch&) const {
+    const auto [b, t0, rows] = unit(u);
+    const int T = config_.tokens(), C = config_.d_model;
+    const int sample = sample0 + b;
+    const float* r = inputs_.data() + std::size_t(sample) * input_stride_;
+    float* x = x_rows(b, t0);
+    if (config_.input_kind == InputKind::full) {
+      // Output row t*C + c of W_in is token t, channel c, so tokens t0 .. are its rows t0*C ...
+      linear(r, model_.input_weight + std::size_t(t0) * C * T, model_.input_bias + std::size_t(t0) * C,
+             1, T, rows * C, x);
+    } else {
+      const ConstVectorView bias(model_.input_bias, C);
+      MatrixView tokens(x, rows, C);
+      for (int n = 0; n < rows; ++n) {
+        const float value = r[t0 + n];
+        tokens.row(n) = bias + value * model_.weight_risk +
+                        (value >= 1.0f ? 1.0f : 0.0f) * model_.weight_blocked;
+      }
+    }
+    MatrixView tokens(x, rows, C);
+    tokens += ConstMatrixView(model_.position_embedding + std::size_t(t0) * C, rows, C);
+    tokens.rowwise() += ConstVectorView(model_.start_embedding + std::size_t(start_[sample]) * C, C) +
+                        ConstVectorView(model_.goal_embedding + std::size_t(goal_[sample]) * C, C);
+    if (model_.pre_norm) layernorm(x, model_.input_norm, rows, C, config_.layer_norm_eps, normed_rows(b, t0));
+    if (!model_.layers.empty()) qkv_projection(0, b, t0, rows);
+  }
+
+  // Unit u's share of block `layer` after its QKV: attention, Proj, FFN, both residual adds and
+  // their LayerNorms; then the next block's QKV.
+  void block(int layer, int u, UnitScratch& scratch) const {
+    const auto [b, t0, rows] = unit(u);
+    const Layer& l = model_.layers[layer];
+    const int T = config_.tokens(), C = config_.d_model, F = config_.d_ff;
+    const float eps = config_.layer_norm_eps;
+    float* x = x_rows(b, t0);
+    float* normed = model_.pre_norm ? normed_rows(b, t0) : x;
+    attend(act_.qkv[layer % 2].data() + b * act_.qkv_stride, t0, rows, T, C, config_.n_heads,
+           scratch.scores.data(), scratch.mixed.data());
+    linear(scratch.mixed.data(), l.proj_weight, l.proj_bias, rows, C, C, scratch.delta.data());
+    MatrixView residual(x, rows, C);
+    residual += MatrixView(scratch.delta.data(), rows, C);
+    layernorm(x, l.after_attention, rows, C, eps, normed);
+    linear(normed, l.fc1_weight, l.fc1_bias, rows, C, F, scratch.hidden.data());
+    MatrixView hidden(scratch.hidden.data(), rows, F);
+    hidden = hidden.cwiseMax(0.0f);
+    linear(scratch.hidden.data(), l.fc2_weight, l.fc2_bias, rows, F, C, scratch.delta.data());
+    residual += MatrixView(scratch.delta.data(), rows, C);
+    layernorm(x, l.after_ffn, rows, C, eps, normed);
+    if (layer + 1 < int(model_.layers.size())) qkv_projection(layer + 1, b, t0, rows);
+  }
+
+  // Sample b of the micro-batch: mean over tokens, then the head (pooling first is exact: the
+  // mean and the linear map commute) -> out row sample0 + b.
+  void pool_head(int sample0, int b, UnitScratch& scratch, float* out) const {
+    const int T = config_.tokens(), C = config_.d_model;
+    const float* tokens = model_.pre_norm ? act_.normed.data() : act_.x.data();
+    VectorView pooled(scratch.pooled.data(), C);
+    pooled = ConstMatrixView(tokens + b * act_.x_stride, T, C).colwise().mean();
+    linear(scratch.pooled.data(), model_.head_weight, model_.head_bias, 1, C, T, scratch.head_out.data());
+    VectorView result(scratch.head_out.data(), T);
+    result = (result.array() * config_.output_scale + config_.output_offset).matrix();
+    std::copy_n(scratch.head_out.data(), T, out + std::size_t(sample0 + b) * T);
+  }
+
+ private:
+  struct Unit {
+    int sample, t0, rows;
+  };
+  Unit unit(int u) const {
+    const int per_sample = units_per_sample();
+    const int t0 = (u % per_sample) * kUnitTokens;
+    return {u / per_sample, t0, std::min(kUnitTokens, config_.tokens() - t0)};
+  }
+  float* x_rows(int b, int t0) const {
+    return act_.x.data() + b * act_.x_stride + std::size_t(t0) * config_.d_model;
+  }
+  float* normed_rows(int b, int t0) const {
+    return act_.normed.data() + b * act_.x_stride + std::size_t(t0) * config_.d_model;
+  }
+  void qkv_projection(int layer, int b, int t0, int rows) const {
+    const Layer& l = model_.layers[layer];
+    const int C = config_.d_model;
+    linear(model_.pre_norm ? normed_rows(b, t0) : x_rows(b, t0), l.qkv_weight, l.qkv_bias, rows, C,
+           3 * C, act_.qkv[layer % 2].data() + b * act_.qkv_stride + std::size_t(t0) * 3 * C);
+  }
+
+  const Model& model_;
+  const TransformerConfig& config_;
+  const AlignedFloats& inputs_;
+  std::size_t input_stride_;
+  const int* start_;
+  const int* goal_;
+  Activations& act_;
+};
 
 }  // namespace
 
@@ -123,145 +309,64 @@ CpuTransformer::CpuTransformer(const TransformerWeights& weights) : weights_(wei
 void CpuTransformer::forward(const float* risk, const int* start, const int* goal, int batch,
                              float* out, int threads) const {
   if (batch <= 0) return;
+  const TransformerConfig& config = weights_.config;
+  const Model model(weights_);
+  const int T = config.tokens();
+  // The risk values, each sample's at a 64-byte boundary (the full input's GEMV reads them whole).
+  const std::size_t input_stride = padded(T);
+  AlignedFloats inputs(batch * input_stride);
+  for (int b = 0; b < batch; ++b)
+    std::copy_n(risk + std::size_t(b) * T, T, inputs.begin() + b * input_stride);
+
+  const int micro_batch = std::clamp(
+      int(kScratchFloats / Activations::floats_per_sample(config)), 1, batch);
+  Activations activations(config, micro_batch);
+  const Team team(model, inputs, input_stride, start, goal, activations);
+  const int units_per_sample = team.units_per_sample();
   if (threads <= 0) threads = int(std::max(1u, std::thread::hardware_concurrency()));
-  threads = std::min(threads, batch);
-  if (threads == 1) {
-    forward_slice(risk, start, goal, 0, batch, out);
-    return;
-  }
-  // Contiguous slices as even as possible; the first `extra` slices take one more sample.
-  std::vector<std::thread> workers;
-  std::vector<std::exception_ptr> errors(threads);
-  const int base = batch / threads;
-  const int extra = batch % threads;
-  int first = 0;
-  for (int worker = 0; worker < threads; ++worker) {
-    const int count = base + (worker < extra ? 1 : 0);
-    workers.emplace_back([&, worker, first, count] {
-      try {
-        forward_slice(risk, start, goal, first, count, out);
-      } catch (...) {
-        errors[worker] = std::current_exception();
+  const int workers = std::clamp(threads, 1, micro_batch * units_per_sample);
+
+  std::barrier<> meet(workers);
+  const auto sync = [&] {
+    if (workers > 1) meet.arrive_and_wait();
+  };
+  std::vector<std::exception_ptr> errors(workers);
+  const auto work = [&](int worker) {
+    try {
+      UnitScratch scratch(config);
+      for (int sample0 = 0; sample0 < batch; sample0 += micro_batch) {
+        const int m = std::min(micro_batch, batch - sample0);
+        const int units = m * units_per_sample;
+        const int first = units * worker / workers, last = units * (worker + 1) / workers;
+        for (int u = first; u < last; ++u) team.input_stage(sample0, u, scratch);
+        sync();
+        for (int layer = 0; layer < config.n_layers; ++layer) {
+          for (int u = first; u < last; ++u) team.block(layer, u, scratch);
+          sync();
+        }
+        for (int b = m * worker / workers; b < m * (worker + 1) / workers; ++b)
+          team.pool_head(sample0, b, scratch, out);
+        sync();  // the next micro-batch overwrites what pooling reads
       }
-    });
-    first += count;
+    } catch (...) {
+      errors[worker] = std::current_exception();
+      if (workers > 1) meet.arrive_and_drop();  // the others finish (with garbage) and return
+    }
+  };
+
+  std::vector<std::thread> helpers;
+  for (int worker = 1; worker < workers; ++worker) {
+    try {
+      helpers.emplace_back(work, worker);
+    } catch (const std::system_error&) {
+      errors[worker] = std::current_exception();
+      meet.arrive_and_drop();  // stands in for the worker that could not start
+    }
   }
-  for (auto& thread : workers) thread.join();
+  work(0);
+  for (auto& helper : helpers) helper.join();
   for (const auto& error : errors)
     if (error) std::rethrow_exception(error);
-}
-
-void CpuTransformer::forward_slice(const float* risk, const int* start, const int* goal, int first,
-                                   int count, float* out) const {
-  const auto& config = weights_.config;
-  const int T = config.tokens();
-  const int C = config.d_model;
-  const int F = config.d_ff;
-  const float eps = config.layer_norm_eps;
-  const std::size_t widest = std::size_t(T) * std::max(3 * C, F);
-  const int micro_batch =
-      std::clamp(int(kScratchFloats / widest), 1, std::min(kMaxMicroBatch, count));
-  Scratch scratch(config, micro_batch);
-
-  const auto w = [&](const std::string& name) { return weights_.data(name); };
-  const auto block = [&](int layer, const char* rest) {
-    return weights_.data("blocks." + std::to_string(layer) + "." + rest);
-  };
-  const float* input_weight = w("input.weight");
-  const float* input_bias = w("input.bias");
-  const float* start_embedding = w("start_embedding.weight");
-  const float* goal_embedding = w("goal_embedding.weight");
-  const ConstMatrixView position_embedding(w("position_embedding.weight"), T, C);
-  // Cell input: the two columns of W_in (C, 2), for the features r and (r >= 1).
-  Eigen::RowVectorXf weight_risk(C);
-  Eigen::RowVectorXf weight_blocked(C);
-  if (config.input_kind == InputKind::cell) {
-    for (int c = 0; c < C; ++c) {
-      weight_risk[c] = input_weight[2 * c];
-      weight_blocked[c] = input_weight[2 * c + 1];
-    }
-  }
-  const bool pre_norm = config.norm == NormPlacement::pre;
-
-  for (int done = 0; done < count; done += micro_batch) {
-    const int m = std::min(micro_batch, count - done);
-    const int sample0 = first + done;
-    const int N = m * T;
-    std::copy_n(risk + std::size_t(sample0) * T, N, scratch.input.begin());
-    const float* r = scratch.input.data();
-    float* x = scratch.x.data();            // (m, T, C)
-    float* normed = scratch.normed.data();  // (m, T, C)
-
-    // Input stage -> x (m, T, C).
-    if (config.input_kind == InputKind::full) {
-      // (m, T) W_in^T: output row t*C + c of W_in is token t, channel c, so each sample's
-      // T*C outputs are its (T, C) tokens in row-major order.
-      linear(r, input_weight, input_bias, m, T, T * C, x);
-    } else {
-      const ConstVectorView bias(input_bias, C);
-      MatrixView tokens(x, N, C);
-      for (int n = 0; n < N; ++n) {
-        const float value = r[n];
-        tokens.row(n) = bias + value * weight_risk + (value >= 1.0f ? 1.0f : 0.0f) * weight_blocked;
-      }
-    }
-    for (int b = 0; b < m; ++b) {
-      const ConstVectorView start_row(start_embedding + std::size_t(start[sample0 + b]) * C, C);
-      const ConstVectorView goal_row(goal_embedding + std::size_t(goal[sample0 + b]) * C, C);
-      MatrixView sample(x + std::size_t(b) * T * C, T, C);
-      sample += position_embedding;
-      sample.rowwise() += start_row + goal_row;
-    }
-
-    // Blocks. Pre-norm keeps LN(x) of the next sublayer in `normed`; post-norm normalises x itself.
-    if (pre_norm) {
-      const bool no_blocks = config.n_layers == 0;
-      layernorm(x, no_blocks ? w("ln_f.weight") : block(0, "ln1.weight"),
-                no_blocks ? w("ln_f.bias") : block(0, "ln1.bias"), N, C, eps, normed);
-    }
-    for (int layer = 0; layer < config.n_layers; ++layer) {
-      const float* attention_input = pre_norm ? normed : x;
-      linear(attention_input, block(layer, "attn.qkv.weight"), block(layer, "attn.qkv.bias"), N, C,
-             3 * C, scratch.qkv.data());
-      attention(scratch.qkv.data(), m, T, C, config.n_heads, scratch.scores, scratch.mixed.data());
-      linear(scratch.mixed.data(), block(layer, "attn.proj.weight"), block(layer, "attn.proj.bias"),
-             N, C, C, scratch.delta.data());
-      MatrixView residual(x, N, C);
-      residual += MatrixView(scratch.delta.data(), N, C);
-      if (pre_norm) {
-        layernorm(x, block(layer, "ln2.weight"), block(layer, "ln2.bias"), N, C, eps, normed);
-      } else {
-        layernorm(x, block(layer, "ln1.weight"), block(layer, "ln1.bias"), N, C, eps, x);
-      }
-
-      const float* ffn_input = pre_norm ? normed : x;
-      linear(ffn_input, block(layer, "ffn.fc1.weight"), block(layer, "ffn.fc1.bias"), N, C, F,
-             scratch.hidden.data());
-      MatrixView hidden(scratch.hidden.data(), N, F);
-      hidden = hidden.cwiseMax(0.0f);
-      linear(scratch.hidden.data(), block(layer, "ffn.fc2.weight"), block(layer, "ffn.fc2.bias"), N,
-             F, C, scratch.delta.data());
-      residual += MatrixView(scratch.delta.data(), N, C);
-      if (pre_norm) {
-        const bool last = layer + 1 == config.n_layers;
-        layernorm(x, last ? w("ln_f.weight") : block(layer + 1, "ln1.weight"),
-                  last ? w("ln_f.bias") : block(layer + 1, "ln1.bias"), N, C, eps, normed);
-      } else {
-        layernorm(x, block(layer, "ln2.weight"), block(layer, "ln2.bias"), N, C, eps, x);
-      }
-    }
-
-    // Mean over tokens, then the head: (m, C) W_head^T -> (m, T).
-    const float* final_tokens = pre_norm ? normed : x;
-    RowMatrix pooled(m, C);
-    for (int b = 0; b < m; ++b)
-      pooled.row(b) = ConstMatrixView(final_tokens + std::size_t(b) * T * C, T, C).colwise().mean();
-    float* result = scratch.result.data();
-    linear(pooled.data(), w("head.weight"), w("head.bias"), m, C, T, result);
-    MatrixView outputs(result, m, T);
-    outputs = (outputs.array() * config.output_scale + config.output_offset).matrix();
-    std::copy_n(result, N, out + std::size_t(sample0) * T);
-  }
 }
 
 }  // namespace riskstar

@@ -1,5 +1,6 @@
-// The transformer heuristic's fast CPU forward pass: Eigen GEMMs over the batch, split across
-// std::threads. Agrees with cpu_ops::forward_reference to float32 rounding (docs/inference.md).
+// The transformer heuristic's fast CPU forward pass: Eigen GEMMs over units of 64 token rows,
+// shared by a team of std::threads. Agrees with cpu_ops::forward_reference to float32 rounding, and
+// a query's outputs are the same bits in any batch and with any thread count (docs/inference.md).
 #pragma once
 
 #include "kernels/transformer_config.h"
@@ -16,16 +17,13 @@ class CpuTransformer {
   const TransformerConfig& config() const { return weights_.config; }
 
   // risk (B, T) float32 risk values in [0, 1], flat index x * cols + y; start (B), goal (B) flat
-  // cell indices in [0, T) -> out (B, T) moves-to-goal estimates. `threads` workers split the batch
-  // (<= 0: one per hardware thread; never more than the batch). Safe to call from several threads.
+  // cell indices in [0, T) -> out (B, T) moves-to-goal estimates. `threads` workers share the work,
+  // a single query's too (<= 0: one per hardware thread; never more than there are 64-token units).
+  // Safe to call from several threads.
   void forward(const float* risk, const int* start, const int* goal, int batch, float* out,
                int threads = 1) const;
 
  private:
-  // Runs samples [first, first + count) with one thread's scratch buffers.
-  void forward_slice(const float* risk, const int* start, const int* goal, int first, int count,
-                     float* out) const;
-
   const TransformerWeights& weights_;
 };
 

@@ -123,10 +123,9 @@ TEST(LearnedHeuristic, BatchEqualsSingleQueries) {
   const auto tables = heuristic.tables(maps, starts, goals);
   ASSERT_EQ(tables.size(), 3u);
   for (int i = 0; i < 3; ++i) {
+    // The same bits: the CPU forward's GEMMs have the same shapes in any batch.
     const auto single = heuristic.table(*maps[i], starts[i], goals[i]);
-    ASSERT_EQ(single.values.size(), tables[i].values.size());
-    for (std::size_t t = 0; t < single.values.size(); ++t)
-      EXPECT_NEAR(tables[i].values[t], single.values[t], 1e-5 * (1 + std::abs(single.values[t])));
+    EXPECT_EQ(tables[i].values, single.values) << "query " << i;
   }
   // Different queries on one map get different tables (start and goal reach the network).
   EXPECT_NE(tables[0].values, tables[2].values);

@@ -66,7 +66,7 @@ std::vector<Case> test_cases(int maps, std::size_t per_map) {
 
 TEST(Maps32, LearnedTablesHoldTheForwardPassOutputsAndBatchesEqualSingles) {
   const auto weights = std::make_shared<const TransformerWeights>(random_transformer(config_32(), 3));
-  LearnedHeuristic heuristic(weights, "cpu", 1);
+  LearnedHeuristic heuristic(weights, "cpu", 3);  // a team of 3 threads on 16 units a query
   const std::vector<Case> cases = test_cases(2, 2);
   ASSERT_EQ(cases.size(), 4u);
   std::vector<const RiskMap*> maps;
@@ -86,9 +86,7 @@ TEST(Maps32, LearnedTablesHoldTheForwardPassOutputsAndBatchesEqualSingles) {
     ASSERT_EQ(single.values.size(), 1024u);
     EXPECT_EQ(single.values, expected) << "case " << i;
     EXPECT_FLOAT_EQ(single.unreachable, 127.5f);
-    for (std::size_t v = 0; v < expected.size(); ++v)
-      ASSERT_NEAR(tables[i].values[v], expected[v], 1e-4 * (1 + std::abs(expected[v])))
-          << "case " << i << " cell " << v;
+    EXPECT_EQ(tables[i].values, expected) << "case " << i << " in a batch of " << cases.size();
   }
 }
 

@@ -216,7 +216,7 @@ struct Variant {
 
 class EigenVsReference : public testing::TestWithParam<Variant> {};
 
-TEST_P(EigenVsReference, AgreesToFloat32RoundingWithAnyThreadCount) {
+TEST_P(EigenVsReference, AgreesToFloat32RoundingWithTheSameBitsInAnyBatchOrThreadCount) {
   const auto& variant = GetParam();
   TransformerConfig config;
   config.input_kind = variant.input_kind;
@@ -249,19 +249,26 @@ TEST_P(EigenVsReference, AgreesToFloat32RoundingWithAnyThreadCount) {
   cpu_ops::forward_reference(weights, risk.data(), start.data(), goal.data(), batch,
                              reference.data());
   const CpuTransformer model(weights);
-  for (const int threads : {1, 3}) {
+  std::vector<float> one_thread(std::size_t(batch) * T, NAN);
+  model.forward(risk.data(), start.data(), goal.data(), batch, one_thread.data(), 1);
+  const double error = relative_error(one_thread, reference);
+  EXPECT_LE(error, kEigenVsReference);
+  std::printf("%s: max abs error / max |output| %.2e\n", variant.name, error);
+  // The threads share 64-token units whose GEMMs have the same shapes however the work is split,
+  // so the outputs are the same bits: more threads than units, a ragged split, a team per query.
+  for (const int threads : {2, 3, 8}) {
     std::vector<float> eigen(std::size_t(batch) * T, NAN);
     model.forward(risk.data(), start.data(), goal.data(), batch, eigen.data(), threads);
-    const double error = relative_error(eigen, reference);
-    EXPECT_LE(error, kEigenVsReference) << threads << " threads";
-    std::printf("%s, %d threads: max abs error / max |output| %.2e\n", variant.name, threads, error);
+    EXPECT_EQ(eigen, one_thread) << threads << " threads";
   }
-  // A sample's outputs do not depend on its batch neighbours.
-  std::vector<float> alone(T);
-  model.forward(risk.data() + 2 * T, &start[2], &goal[2], 1, alone.data());
-  EXPECT_LE(relative_error(alone, std::vector<float>(reference.begin() + 2 * T,
-                                                     reference.begin() + 3 * T)),
-            kEigenVsReference);
+  // Nor do a sample's bits depend on its batch neighbours or its place in the batch.
+  for (int b = 0; b < batch; b += 3) {
+    std::vector<float> alone(T, NAN);
+    model.forward(risk.data() + std::size_t(b) * T, &start[b], &goal[b], 1, alone.data(), 2);
+    EXPECT_EQ(alone, std::vector<float>(one_thread.begin() + std::size_t(b) * T,
+                                        one_thread.begin() + std::size_t(b + 1) * T))
+        << "sample " << b;
+  }
 }
 
 INSTANTIATE_TEST_SUITE_P(
@@ -272,7 +279,9 @@ INSTANTIATE_TEST_SUITE_P(
                     Variant{"post_full_3x5", InputKind::full, NormPlacement::post, 3, 5, 16, 2, 2, 40},
                     Variant{"pre_no_blocks", InputKind::cell, NormPlacement::pre, 4, 4, 8, 0, 1, 8},
                     Variant{"post_wide_heads", InputKind::cell, NormPlacement::post, 8, 8, 48, 1, 3, 96},
-                    Variant{"compact_128", InputKind::cell, NormPlacement::pre, 16, 16, 128, 3, 4, 512, 3}),
+                    Variant{"compact_128", InputKind::cell, NormPlacement::pre, 16, 16, 128, 3, 4, 512, 3},
+                    // 130 tokens: units of 64, 64 and 2 rows.
+                    Variant{"pre_full_10x13", InputKind::full, NormPlacement::pre, 10, 13, 24, 2, 3, 40, 4}),
     [](const testing::TestParamInfo<Variant>& info) { return std::string(info.param.name); });
 
 // Goldens written by tools/train/export.py --goldens (docs/training.md "Golden sets").

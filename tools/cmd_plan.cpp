@@ -26,6 +26,7 @@ struct PlanArgs {
   bool json = false;
   std::string svg_path;
   int repeat = 1;
+  int threads = 0;
 };
 
 void run_plan(const PlanArgs& args) {
@@ -41,7 +42,7 @@ void run_plan(const PlanArgs& args) {
   SearchResult result;
   std::unique_ptr<LearnedHeuristic> model;
   if (uses_learned(args.flags)) {
-    model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, 1,
+    model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, args.threads,
                                                parse_inference_precision(args.flags.precision));
     args.flags.learned_table.apply_to(*model);
   }
@@ -144,6 +145,9 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--svg", args->svg_path, "draw the map, path and expansions to this SVG file");
   command->add_option("--repeat", args->repeat, "run the query N times and report the median end-to-end latency")
       ->capture_default_str();
+  add_threads_option(command, args->threads,
+                     "CPU inference threads, which share the one query (0: all cores; the table's "
+                     "values do not depend on it)");
   command->callback([args] { run_plan(*args); });
 });
 
