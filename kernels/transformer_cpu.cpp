@@ -1,15 +1,17 @@
-// The Eigen forward pass. A micro-batch's work is cut into units: up to kUnitTokens token rows of
-// one sample. Every op runs on one unit (pooling and the head on one sample), each sample's data
+// The Eigen forward pass. A micro-batch's work is cut into units: up to 64 (or 128) token rows of
+// one sample. Every op runs on one unit (pooling and the head on one sample), and each sample's data
 // starts at a 64-byte boundary, so a query's outputs are the same bits whatever batch it is in and
-// however many threads share the work. The threads of one call are a team: each takes a share of
-// the units, and they meet at a barrier after each layer's QKV projection, since a unit's attention
-// reads the keys and values of its whole sample.
+// however many threads share the work. A batch with a sample per thread is cut into slices, one a
+// thread; a smaller one gets a team of threads a slice, which split each micro-batch's units and
+// meet at a barrier after each block's QKV projection, since a unit's attention reads the keys and
+// values of its whole sample.
 #include "kernels/transformer_cpu.h"
 
 #include <algorithm>
 #include <barrier>
 #include <cmath>
 #include <cstddef>
+#include <cstdint>
 #include <exception>
 #include <string>
 #include <system_error>
@@ -30,10 +32,16 @@ using ConstStridedView = Eigen::Map<const RowMatrix, 0, Eigen::OuterStride<>>;
 using ConstVectorView = Eigen::Map<const Eigen::RowVectorXf>;
 using VectorView = Eigen::Map<Eigen::RowVectorXf>;
 
-// Token rows of one unit. It fixes the shape of every GEMM, and with it the rounding, so it is a
-// constant, not a function of the thread count. 64 rows keep Eigen's GEMMs near their large-matrix
-// speed (docs/inference.md) while a 16 x 16 query still splits four ways.
-constexpr int kUnitTokens = 64;
+// Token rows of one unit. They fix the shape of every GEMM, and with it the rounding, so they depend
+// on the model alone, never on the thread count. 64 rows keep Eigen's GEMMs at their large-matrix
+// speed while a 16 x 16 query splits four ways; but each GEMM repacks its weights, and where a
+// block's weights overflow the caches (the paper's 36 MB) 128-row units are faster on one thread
+// and on two (docs/inference.md, "How fast (CPU)").
+int unit_tokens(const TransformerConfig& config) {
+  const std::size_t C = config.d_model, F = config.d_ff;
+  const std::size_t block_bytes = sizeof(float) * (4 * C * C + 2 * C * F);
+  return block_bytes > (std::size_t{8} << 20) ? 128 : 64;
+}
 // Floats of shared activations per micro-batch (about 32 MB): enough samples that every thread of
 // a large machine has several units between barriers.
 constexpr std::size_t kScratchFloats = std::size_t{8} << 20;
@@ -158,10 +166,10 @@ struct Activations {
 struct UnitScratch {
   AlignedFloats mixed, delta, hidden, scores, pooled, head_out;
   explicit UnitScratch(const TransformerConfig& config)
-      : mixed(kUnitTokens * config.d_model),
-        delta(kUnitTokens * config.d_model),
-        hidden(std::size_t(kUnitTokens) * config.d_ff),
-        scores(std::size_t(kUnitTokens) * config.tokens()),
+      : mixed(std::size_t(unit_tokens(config)) * config.d_model),
+        delta(std::size_t(unit_tokens(config)) * config.d_model),
+        hidden(std::size_t(unit_tokens(config)) * config.d_ff),
+        scores(std::size_t(unit_tokens(config)) * config.tokens()),
         pooled(config.d_model),
         head_out(config.tokens()) {}
 };
@@ -202,7 +210,7 @@ class Team {
         goal_(goal),
         act_(activations) {}
 
-  int units_per_sample() const { return (config_.tokens() + kUnitTokens - 1) / kUnitTokens; }
+  int units_per_sample() const { return (config_.tokens() + unit_tokens_ - 1) / unit_tokens_; }
 
   // Unit u of the micro-batch starting at sample0: the input stage, and block 0's QKV.
   void input_stage(int sample0, int u, UnitScratch&) const {
@@ -275,8 +283,8 @@ class Team {
   };
   Unit unit(int u) const {
     const int per_sample = units_per_sample();
-    const int t0 = (u % per_sample) * kUnitTokens;
-    return {u / per_sample, t0, std::min(kUnitTokens, config_.tokens() - t0)};
+    const int t0 = (u % per_sample) * unit_tokens_;
+    return {u / per_sample, t0, std::min(unit_tokens_, config_.tokens() - t0)};
   }
   float* x_rows(int b, int t0) const {
     return act_.x.data() + b * act_.x_stride + std::size_t(t0) * config_.d_model;
@@ -293,12 +301,75 @@ class Team {
 
   const Model& model_;
   const TransformerConfig& config_;
+  const int unit_tokens_ = unit_tokens(config_);
   const AlignedFloats& inputs_;
   std::size_t input_stride_;
   const int* start_;
   const int* goal_;
   Activations& act_;
 };
+
+// Runs each worker(i), i in [0, count): the caller runs worker(0), helper threads the rest. A
+// helper that cannot start counts as dropped from `meet`; every error is rethrown after the join.
+template <typename Work>
+void run_workers(int count, std::barrier<>* meet, const Work& worker) {
+  std::vector<std::exception_ptr> errors(count);
+  const auto guarded = [&](int i) {
+    try {
+      worker(i);
+    } catch (...) {
+      errors[i] = std::current_exception();
+      if (meet) meet->arrive_and_drop();  // the others finish (with garbage) and return
+    }
+  };
+  std::vector<std::thread> helpers;
+  for (int i = 1; i < count; ++i) {
+    try {
+      helpers.emplace_back(guarded, i);
+    } catch (const std::system_error&) {
+      errors[i] = std::current_exception();
+      if (meet) meet->arrive_and_drop();  // stands in for the worker that could not start
+    }
+  }
+  guarded(0);
+  for (auto& helper : helpers) helper.join();
+  for (const auto& error : errors)
+    if (error) std::rethrow_exception(error);
+}
+
+// Samples [first, first + count) by a team of `workers` threads, which split each micro-batch's
+// units and meet at a barrier after each block's QKV and around pooling.
+void run_team(const Model& model, const AlignedFloats& inputs, std::size_t input_stride,
+              const int* start, const int* goal, int first, int count, int workers, float* out) {
+  const TransformerConfig& config = model.config;
+  const int micro_batch =
+      std::clamp(int(kScratchFloats / Activations::floats_per_sample(config)), 1, count);
+  Activations activations(config, micro_batch);
+  const Team team(model, inputs, input_stride, start, goal, activations);
+  const int units_per_sample = team.units_per_sample();
+  std::barrier<> meet(workers);
+  const auto sync = [&] {
+    if (workers > 1) meet.arrive_and_wait();
+  };
+  run_workers(workers, workers > 1 ? &meet : nullptr, [&](int worker) {
+    UnitScratch scratch(config);
+    for (int done = 0; done < count; done += micro_batch) {
+      const int m = std::min(micro_batch, count - done);
+      const int sample0 = first + done;
+      const int units = m * units_per_sample;
+      const int first_unit = units * worker / workers, last_unit = units * (worker + 1) / workers;
+      for (int u = first_unit; u < last_unit; ++u) team.input_stage(sample0, u, scratch);
+      sync();
+      for (int layer = 0; layer < config.n_layers; ++layer) {
+        for (int u = first_unit; u < last_unit; ++u) team.block(layer, u, scratch);
+        sync();
+      }
+      for (int b = m * worker / workers; b < m * (worker + 1) / workers; ++b)
+        team.pool_head(sample0, b, scratch, out);
+      sync();  // the next micro-batch overwrites what pooling reads
+    }
+  });
+}
 
 }  // namespace
 
@@ -318,55 +389,17 @@ void CpuTransformer::forward(const float* risk, const int* start, const int* goa
   for (int b = 0; b < batch; ++b)
     std::copy_n(risk + std::size_t(b) * T, T, inputs.begin() + b * input_stride);
 
-  const int micro_batch = std::clamp(
-      int(kScratchFloats / Activations::floats_per_sample(config)), 1, batch);
-  Activations activations(config, micro_batch);
-  const Team team(model, inputs, input_stride, start, goal, activations);
-  const int units_per_sample = team.units_per_sample();
+  // Teams of one thread on contiguous slices while the batch has a sample per thread (no barriers
+  // to wait at); for a smaller batch, a team a sample, of as many threads as it has units for.
   if (threads <= 0) threads = int(std::max(1u, std::thread::hardware_concurrency()));
-  const int workers = std::clamp(threads, 1, micro_batch * units_per_sample);
-
-  std::barrier<> meet(workers);
-  const auto sync = [&] {
-    if (workers > 1) meet.arrive_and_wait();
-  };
-  std::vector<std::exception_ptr> errors(workers);
-  const auto work = [&](int worker) {
-    try {
-      UnitScratch scratch(config);
-      for (int sample0 = 0; sample0 < batch; sample0 += micro_batch) {
-        const int m = std::min(micro_batch, batch - sample0);
-        const int units = m * units_per_sample;
-        const int first = units * worker / workers, last = units * (worker + 1) / workers;
-        for (int u = first; u < last; ++u) team.input_stage(sample0, u, scratch);
-        sync();
-        for (int layer = 0; layer < config.n_layers; ++layer) {
-          for (int u = first; u < last; ++u) team.block(layer, u, scratch);
-          sync();
-        }
-        for (int b = m * worker / workers; b < m * (worker + 1) / workers; ++b)
-          team.pool_head(sample0, b, scratch, out);
-        sync();  // the next micro-batch overwrites what pooling reads
-      }
-    } catch (...) {
-      errors[worker] = std::current_exception();
-      if (workers > 1) meet.arrive_and_drop();  // the others finish (with garbage) and return
-    }
-  };
-
-  std::vector<std::thread> helpers;
-  for (int worker = 1; worker < workers; ++worker) {
-    try {
-      helpers.emplace_back(work, worker);
-    } catch (const std::system_error&) {
-      errors[worker] = std::current_exception();
-      meet.arrive_and_drop();  // stands in for the worker that could not start
-    }
-  }
-  work(0);
-  for (auto& helper : helpers) helper.join();
-  for (const auto& error : errors)
-    if (error) std::rethrow_exception(error);
+  const int teams = std::clamp(threads, 1, batch);
+  const int units_per_sample = (T + unit_tokens(config) - 1) / unit_tokens(config);
+  const int workers = std::clamp(threads / teams, 1, units_per_sample);
+  run_workers(teams, nullptr, [&](int t) {
+    const int first = int(std::int64_t(batch) * t / teams);
+    const int last = int(std::int64_t(batch) * (t + 1) / teams);
+    run_team(model, inputs, input_stride, start, goal, first, last - first, workers, out);
+  });
 }
 
 }  // namespace riskstar

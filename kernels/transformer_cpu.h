@@ -1,6 +1,7 @@
-// The transformer heuristic's fast CPU forward pass: Eigen GEMMs over units of 64 token rows,
-// shared by a team of std::threads. Agrees with cpu_ops::forward_reference to float32 rounding, and
-// a query's outputs are the same bits in any batch and with any thread count (docs/inference.md).
+// The transformer heuristic's fast CPU forward pass: Eigen GEMMs over units of 64 token rows (128
+// for the widest models), shared by std::threads. Agrees with cpu_ops::forward_reference to float32
+// rounding, and a query's outputs are the same bits in any batch and with any thread count
+// (docs/inference.md).
 #pragma once
 
 #include "kernels/transformer_config.h"
@@ -17,9 +18,9 @@ class CpuTransformer {
   const TransformerConfig& config() const { return weights_.config; }
 
   // risk (B, T) float32 risk values in [0, 1], flat index x * cols + y; start (B), goal (B) flat
-  // cell indices in [0, T) -> out (B, T) moves-to-goal estimates. `threads` workers share the work,
-  // a single query's too (<= 0: one per hardware thread; never more than there are 64-token units).
-  // Safe to call from several threads.
+  // cell indices in [0, T) -> out (B, T) moves-to-goal estimates. `threads` workers (<= 0: one per
+  // hardware thread) take a slice of the batch each; when the batch is smaller, the threads of a
+  // query share its units. Safe to call from several threads.
   void forward(const float* risk, const int* start, const int* goal, int batch, float* out,
                int threads = 1) const;
 

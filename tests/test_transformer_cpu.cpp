@@ -281,7 +281,9 @@ INSTANTIATE_TEST_SUITE_P(
                     Variant{"post_wide_heads", InputKind::cell, NormPlacement::post, 8, 8, 48, 1, 3, 96},
                     Variant{"compact_128", InputKind::cell, NormPlacement::pre, 16, 16, 128, 3, 4, 512, 3},
                     // 130 tokens: units of 64, 64 and 2 rows.
-                    Variant{"pre_full_10x13", InputKind::full, NormPlacement::pre, 10, 13, 24, 2, 3, 40, 4}),
+                    Variant{"pre_full_10x13", InputKind::full, NormPlacement::pre, 10, 13, 24, 2, 3, 40, 4},
+                    // 12.6 MB of block weights: units of 128 rows (144 tokens: 128 and 16).
+                    Variant{"wide_128_row_units", InputKind::cell, NormPlacement::post, 12, 12, 512, 1, 8, 2048, 2}),
     [](const testing::TestParamInfo<Variant>& info) { return std::string(info.param.name); });
 
 // Goldens written by tools/train/export.py --goldens (docs/training.md "Golden sets").
