@@ -197,10 +197,11 @@ void attend(const float* sample_qkv, int t0, int rows, int tokens, int channels,
   }
 }
 
-// A worker's view of one micro-batch: samples [sample0, sample0 + m) of the call.
-class Team {
+// The ops on a micro-batch's units and samples, over the activations its team shares. sample0 is
+// the micro-batch's first sample in the call's batch (the row of inputs, start, goal and out).
+class MicroBatch {
  public:
-  Team(const Model& model, const AlignedFloats& inputs, std::size_t input_stride, const int* start,
+  MicroBatch(const Model& model, const AlignedFloats& inputs, std::size_t input_stride, const int* start,
        const int* goal, Activations& activations)
       : model_(model),
         config_(model.config),
@@ -213,7 +214,7 @@ class Team {
   int units_per_sample() const { return (config_.tokens() + unit_tokens_ - 1) / unit_tokens_; }
 
   // Unit u of the micro-batch starting at sample0: the input stage, and block 0's QKV.
-  void input_stage(int sample0, int u, UnitScratch&) const {
+  void input_stage(int sample0, int u) const {
     const auto [b, t0, rows] = unit(u);
     const int T = config_.tokens(), C = config_.d_model;
     const int sample = sample0 + b;
@@ -345,8 +346,8 @@ void run_team(const Model& model, const AlignedFloats& inputs, std::size_t input
   const int micro_batch =
       std::clamp(int(kScratchFloats / Activations::floats_per_sample(config)), 1, count);
   Activations activations(config, micro_batch);
-  const Team team(model, inputs, input_stride, start, goal, activations);
-  const int units_per_sample = team.units_per_sample();
+  const MicroBatch micro(model, inputs, input_stride, start, goal, activations);
+  const int units_per_sample = micro.units_per_sample();
   std::barrier<> meet(workers);
   const auto sync = [&] {
     if (workers > 1) meet.arrive_and_wait();
@@ -358,14 +359,14 @@ void run_team(const Model& model, const AlignedFloats& inputs, std::size_t input
       const int sample0 = first + done;
       const int units = m * units_per_sample;
       const int first_unit = units * worker / workers, last_unit = units * (worker + 1) / workers;
-      for (int u = first_unit; u < last_unit; ++u) team.input_stage(sample0, u, scratch);
+      for (int u = first_unit; u < last_unit; ++u) micro.input_stage(sample0, u);
       sync();
       for (int layer = 0; layer < config.n_layers; ++layer) {
-        for (int u = first_unit; u < last_unit; ++u) team.block(layer, u, scratch);
+        for (int u = first_unit; u < last_unit; ++u) micro.block(layer, u, scratch);
         sync();
       }
       for (int b = m * worker / workers; b < m * (worker + 1) / workers; ++b)
-        team.pool_head(sample0, b, scratch, out);
+        micro.pool_head(sample0, b, scratch, out);
       sync();  // the next micro-batch overwrites what pooling reads
     }
   });
