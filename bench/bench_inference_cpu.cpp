@@ -91,7 +91,7 @@ BENCHMARK(BM_cpu_forward)
 
 // What one planner query pays: one (map, start, goal) through LearnedHeuristic::table, the
 // HeuristicTable conversion included. Args: preset index, threads (0: all), which share the
-// query's 64-token units.
+// query's units (64 or 128 token rows).
 void BM_learned_table_single_query(benchmark::State& state) {
   const std::string preset = kPresets[state.range(0)];
   const int threads = state.range(1) == 0 ? all_threads() : int(state.range(1));

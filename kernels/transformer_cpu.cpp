@@ -13,12 +13,14 @@
 #include <cstddef>
 #include <cstdint>
 #include <exception>
+#include <functional>
 #include <string>
-#include <system_error>
 #include <thread>
 #include <vector>
 
 #include <Eigen/Core>
+
+#include "engine/cases.h"
 
 namespace riskstar {
 
@@ -41,6 +43,10 @@ int unit_tokens(const TransformerConfig& config) {
   const std::size_t C = config.d_model, F = config.d_ff;
   const std::size_t block_bytes = sizeof(float) * (4 * C * C + 2 * C * F);
   return block_bytes > (std::size_t{8} << 20) ? 128 : 64;
+}
+
+int units_per_sample(const TransformerConfig& config) {
+  return (config.tokens() + unit_tokens(config) - 1) / unit_tokens(config);
 }
 // Floats of shared activations per micro-batch (about 32 MB): enough samples that every thread of
 // a large machine has several units between barriers.
@@ -211,8 +217,6 @@ class MicroBatch {
         goal_(goal),
         act_(activations) {}
 
-  int units_per_sample() const { return (config_.tokens() + unit_tokens_ - 1) / unit_tokens_; }
-
   // Unit u of the micro-batch starting at sample0: the input stage, and block 0's QKV.
   void input_stage(int sample0, int u) const {
     const auto [b, t0, rows] = unit(u);
@@ -283,7 +287,7 @@ class MicroBatch {
     int sample, t0, rows;
   };
   Unit unit(int u) const {
-    const int per_sample = units_per_sample();
+    const int per_sample = units_per_sample(config_);
     const int t0 = (u % per_sample) * unit_tokens_;
     return {u / per_sample, t0, std::min(unit_tokens_, config_.tokens() - t0)};
   }
@@ -310,28 +314,27 @@ class MicroBatch {
   Activations& act_;
 };
 
-// Runs each worker(i), i in [0, count): the caller runs worker(0), helper threads the rest. A
-// helper that cannot start counts as dropped from `meet`; every error is rethrown after the join.
-template <typename Work>
-void run_workers(int count, std::barrier<>* meet, const Work& worker) {
+// Runs worker(i) for i in [0, count) at once, the members of one team that meets at `meet`: the
+// caller runs worker(0), helper threads the rest. A worker that throws leaves the barrier, so the
+// others finish (with garbage) and its error is rethrown after the join. If the system refuses a
+// helper, the members that will never arrive (the caller's share too) leave the barrier, and
+// start_threads joins the started ones and throws its InputError.
+void run_team_members(int count, std::barrier<>& meet, const std::function<void(int)>& worker) {
   std::vector<std::exception_ptr> errors(count);
   const auto guarded = [&](int i) {
     try {
       worker(i);
     } catch (...) {
       errors[i] = std::current_exception();
-      if (meet) meet->arrive_and_drop();  // the others finish (with garbage) and return
+      meet.arrive_and_drop();
     }
   };
   std::vector<std::thread> helpers;
-  for (int i = 1; i < count; ++i) {
-    try {
-      helpers.emplace_back(guarded, i);
-    } catch (const std::system_error&) {
-      errors[i] = std::current_exception();
-      if (meet) meet->arrive_and_drop();  // stands in for the worker that could not start
-    }
-  }
+  start_threads(
+      helpers, count - 1, [&](int helper) { guarded(helper + 1); },
+      [&] {
+        for (int missing = int(helpers.size()); missing < count; ++missing) meet.arrive_and_drop();
+      });
   guarded(0);
   for (auto& helper : helpers) helper.join();
   for (const auto& error : errors)
@@ -347,17 +350,17 @@ void run_team(const Model& model, const AlignedFloats& inputs, std::size_t input
       std::clamp(int(kScratchFloats / Activations::floats_per_sample(config)), 1, count);
   Activations activations(config, micro_batch);
   const MicroBatch micro(model, inputs, input_stride, start, goal, activations);
-  const int units_per_sample = micro.units_per_sample();
+  const int per_sample = units_per_sample(config);
   std::barrier<> meet(workers);
   const auto sync = [&] {
     if (workers > 1) meet.arrive_and_wait();
   };
-  run_workers(workers, workers > 1 ? &meet : nullptr, [&](int worker) {
+  run_team_members(workers, meet, [&](int worker) {
     UnitScratch scratch(config);
     for (int done = 0; done < count; done += micro_batch) {
       const int m = std::min(micro_batch, count - done);
       const int sample0 = first + done;
-      const int units = m * units_per_sample;
+      const int units = m * per_sample;
       const int first_unit = units * worker / workers, last_unit = units * (worker + 1) / workers;
       for (int u = first_unit; u < last_unit; ++u) micro.input_stage(sample0, u);
       sync();
@@ -394,9 +397,8 @@ void CpuTransformer::forward(const float* risk, const int* start, const int* goa
   // to wait at); for a smaller batch, a team a sample, of as many threads as it has units for.
   if (threads <= 0) threads = int(std::max(1u, std::thread::hardware_concurrency()));
   const int teams = std::clamp(threads, 1, batch);
-  const int units_per_sample = (T + unit_tokens(config) - 1) / unit_tokens(config);
-  const int workers = std::clamp(threads / teams, 1, units_per_sample);
-  run_workers(teams, nullptr, [&](int t) {
+  const int workers = std::clamp(threads / teams, 1, units_per_sample(config));
+  parallel_for(teams, teams, [&](int t, int) {
     const int first = int(std::int64_t(batch) * t / teams);
     const int last = int(std::int64_t(batch) * (t + 1) / teams);
     run_team(model, inputs, input_stride, start, goal, first, last - first, workers, out);
