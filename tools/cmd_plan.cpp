@@ -135,7 +135,7 @@ void run_plan(const PlanArgs& args) {
 
 const bool registered = register_command([](CLI::App& root) {
   auto args = std::make_shared<PlanArgs>();
-  CLI::App* command = root.add_subcommand("plan", "plan one path on one map");
+  CLI::App* command = root.add_subcommand("plan", "Plan one path on one map");
   command->add_option("--map", args->map_path, "risk map: .npy (m, n) or (k, m, n), or a text grid")->required();
   command->add_option("--index", args->index, "which map of a stack")->capture_default_str();
   command->add_option("--start", args->start, "start cell X,Y")->required();

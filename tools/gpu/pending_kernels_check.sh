@@ -10,6 +10,8 @@
 # architectures 80;90a), packed as $BIN/../pack/carry.tar.xz or
 # unpacked in $BIN. From the repository root, carrying .deps and the pack:
 #   BIN=build-attn/carry END=540 tools/gpu/pending_kernels_check.sh
+# SHORT=1 (about two minutes, for a small budget): only the fused kernel's tests and the batch-1
+# rows at 8 and 16 warps.
 set -u
 T0=$(date +%s)
 END=${END:-540}
@@ -44,10 +46,16 @@ bench() {  # name, benchmark filter, environment...
   grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
 }
 
+SMALL='^(latency_e2e/compact-(128|256)/bf16/(fused/)?min|device/compact-(128|256)/bf16/fused/(1|8)/)'
+if [ "${SHORT:-0}" = 1 ]; then
+  tests fused 'CudaTransformer.Fused*:FusedWeight*' 90 X=1
+  bench warps8 "$SMALL" X=1
+  bench warps16 "$SMALL" RISKSTAR_FUSED_WARPS=16
+  exit 0
+fi
 tests default 'Cuda*:FusedWeight*:LearnedHeuristic*' 200 X=1
 tests wgmma 'CudaFusedFfn*:CudaTransformer.*Ffn*' 90 RISKSTAR_FUSED_FFN_WGMMA=1
 tests resident 'CudaOp*:CudaTransformer.*Matches*' 90 RISKSTAR_CUDA_RESIDENT_ATTENTION=1
-SMALL='^(latency_e2e/compact-(128|256)/bf16/(fused/)?min|device/compact-(128|256)/bf16/fused/(1|8)/)'
 bench warps8 "$SMALL" X=1
 bench warps16 "$SMALL" RISKSTAR_FUSED_WARPS=16
 V9="RISKSTAR_FUSED_FFN_WGMMA=1 RISKSTAR_CUDA_RESIDENT_ATTENTION=1"
