@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# The large-batch defaults on a GPU machine in one call: batches 64, 512 and 4096 of the three
+# presets (bf16) on the per-op path, with the fused FFN forced on and off, under three settings in
+# two alternating rounds: the defaults, resident attention (RISKSTAR_CUDA_RESIDENT_ATTENTION=1), and
+# resident attention with the wgmma fused FFN (RISKSTAR_FUSED_FFN_WGMMA=1); then PyTorch eager and
+# torch.compile on the same weights at 512 and 4096. Logs under $OUT/logs, packed as one
+# $OUT/logs.tar.gz (the device returns a few files only).
+# BIN and the pack as in pending_kernels_check.sh. From the repository root, carrying .deps and
+# the pack:
+#   BIN=build-attn/carry END=540 tools/gpu/large_batch_sweep.sh      # ROUNDS=1 for one round
+set -u
+T0=$(date +%s)
+END=${END:-540}
+BIN=${BIN:-build-attn/carry}
+OUT=${OUT:-/tmp/riskstar-sweep-out}
+mkdir -p /tmp/deps && for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
+export LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
+pack="$(dirname "$BIN")/pack/carry.tar.xz"
+[ -f "$pack" ] && mkdir -p "$BIN" && tar -C "$BIN" -xJf "$pack"
+B=$BIN; L=$OUT/logs; mkdir -p "$L"
+elapsed() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
+left() { echo $(( END - $1 - ($(date +%s) - T0) )); }  # seconds left, keeping $1 in reserve
+finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
+trap finish EXIT
+nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$L/card.txt"
+export RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights
+
+bench() {  # name, benchmark filter, environment...
+  local name=$1 filter=$2; shift 2
+  env "$@" timeout 120 "$B/bench_inference_cuda" --benchmark_filter="$filter" --benchmark_repetitions=3 \
+    --benchmark_report_aggregates_only=true --benchmark_out="$L/bench-$name.json" \
+    --benchmark_out_format=json > "$L/bench-$name.txt" 2>&1
+  elapsed "bench $name"
+  grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
+}
+
+bench latency '^latency_e2e/[a-z0-9-]+/bf16/min' X=1
+ROWS='^device/(compact-128|compact-256|paper)/bf16/((no_)?fused_ffn/)?(64|512|4096)/'
+RESIDENT=RISKSTAR_CUDA_RESIDENT_ATTENTION=1
+for round in $(seq 1 "${ROUNDS:-2}"); do
+  [ "$(left 200)" -gt 0 ] || break
+  bench "base-$round" "$ROWS" X=1
+  bench "resident-$round" "$ROWS" $RESIDENT
+  bench "resident-wgmma-$round" "$ROWS" $RESIDENT RISKSTAR_FUSED_FFN_WGMMA=1
+done
+if [ "$(left 20)" -gt 60 ]; then
+  PYTHONUNBUFFERED=1 timeout "$(left 20)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
+    --presets compact-128,compact-256,paper --batches 512,4096 --precisions bf16 \
+    --compile compact-128:bf16:4096,compact-256:bf16:4096,compact-128:bf16:512,compact-256:bf16:512,paper:bf16:512 \
+    --cuda-json "$L/bench-resident-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
+  elapsed torch; grep -v Warning "$L/torch.txt" | tail -12
+fi
