@@ -8,6 +8,8 @@
 # BIN and the pack as in pending_kernels_check.sh. From the repository root, carrying .deps and
 # the pack:
 #   BIN=build-attn/carry END=540 tools/gpu/large_batch_sweep.sh      # ROUNDS=1 for one round
+# QUICK=1 (about a minute and a half): only the default path's rows, with and without resident
+# attention, in two alternating rounds.
 set -u
 T0=$(date +%s)
 END=${END:-540}
@@ -34,6 +36,14 @@ bench() {  # name, benchmark filter, environment...
   grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
 }
 
+if [ "${QUICK:-0}" = 1 ]; then
+  for round in 1 2; do
+    bench "quick-base-$round" '^device/(compact-128|compact-256|paper)/bf16/(64|512|4096)/' X=1
+    bench "quick-resident-$round" '^device/(compact-128|compact-256|paper)/bf16/(64|512|4096)/' \
+      RISKSTAR_CUDA_RESIDENT_ATTENTION=1
+  done
+  exit 0
+fi
 bench latency '^latency_e2e/[a-z0-9-]+/bf16/min' X=1
 ROWS='^device/(compact-128|compact-256|paper)/bf16/((no_)?fused_ffn/)?(64|512|4096)/'
 RESIDENT=RISKSTAR_CUDA_RESIDENT_ATTENTION=1
