@@ -637,8 +637,8 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
 
 constexpr int kResidentWarps = 4;
 
-// Opt-in (RISKSTAR_CUDA_RESIDENT_ATTENTION=1) until a GPU run of its tests and timings: it was
-// written in a session that got no GPU (bench/README.md "v9").
+// Opt-in (RISKSTAR_CUDA_RESIDENT_ATTENTION=1) until it is timed at 64 and 512 queries and on an
+// H100: the one GPU run so far timed it at 4096 only (bench/README.md "v9 and v10 measured").
 bool& resident_attention_setting() {
   static bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_CUDA_RESIDENT_ATTENTION");

@@ -90,10 +90,11 @@ void append_fused_layer_params(const FusedLayerParams& layer, int C, int F,
 int fused_rows_per_block(const TransformerConfig& config, std::string* why);
 
 // The warps per block the kernel runs this config with at these rows: 16 where asked for
-// (set_fused_warps(16), or RISKSTAR_FUSED_WARPS=16 at start-up; opt-in until measured on a GPU)
-// and that variant fits (16 rows only), else 8. The 16-warp blocks split each matmul's
-// contraction between two warps a strip, so a warp's serial chain, which sets the batch-1 time,
-// is about half as long. Sets the kernel's attributes, so call it before any capture.
+// (set_fused_warps(16), or RISKSTAR_FUSED_WARPS=16 at start-up) and that variant fits (16 rows
+// only), else 8. The 16-warp blocks split each matmul's contraction between two warps a strip,
+// which was meant to halve a warp's serial chain; on an H200 the hand-off's extra instructions
+// ate the gain (compact-128 batch 1: 60.2 against 59.9 us; bench/README.md "v9 and v10
+// measured"), so 8 stays the default. Sets the kernel's attributes, so call it before any capture.
 int fused_warps_per_block(const TransformerConfig& config, int rows_per_block);
 int set_fused_warps(int warps);  // 16, else 8, for models prepared afterwards; returns the old one
 

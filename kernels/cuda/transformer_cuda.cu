@@ -795,7 +795,9 @@ bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused
 
 // Measured on an H100 (bench/README.md "v7 measured"): 4.5% faster than the per-op FFN for
 // compact-128 at 4096 queries, 3-5% at 64 and 512; 18% slower for compact-256 (its mma.sync work
-// per row is twice compact-128's, where cuBLASLt's wgmma kernels run faster).
+// per row is twice compact-128's, where cuBLASLt's wgmma kernels run faster). On an H200 (session
+// 16) it was 7.9% slower at compact-128 too: the card's extra bandwidth helps the per-op path. The
+// default follows the H100, the card of the targets, until the two are timed in one sweep.
 bool CudaTransformer::fused_ffn_by_default(const TransformerConfig& config) {
   const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
   if (value != nullptr && std::string(value) == "1") return true;
