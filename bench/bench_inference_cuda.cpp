@@ -37,8 +37,22 @@ bool gpu_missing(benchmark::State& state) {
   return true;
 }
 
-const TransformerWeights& bench_weights(const std::string& preset) {
+// The run's weights and models, one per preset and (preset, precision), kept for the whole run
+// (uploads are slow for the paper size). main() destroys the models before it returns: left to
+// the static destructors at exit, their cuBLASLt handles and plans would be destroyed after
+// libraries' own exit-time teardown, and one run that way ended in "double free or corruption"
+// after its last benchmark (bench/README.md, session 16).
+std::map<std::string, TransformerWeights>& weight_cache() {
   static std::map<std::string, TransformerWeights> cache;
+  return cache;
+}
+std::map<std::pair<std::string, int>, std::unique_ptr<CudaTransformer>>& model_cache() {
+  static std::map<std::pair<std::string, int>, std::unique_ptr<CudaTransformer>> cache;
+  return cache;
+}
+
+const TransformerWeights& bench_weights(const std::string& preset) {
+  auto& cache = weight_cache();
   auto found = cache.find(preset);
   if (found != cache.end()) return found->second;
   TransformerWeights weights;
@@ -57,9 +71,8 @@ const TransformerWeights& bench_weights(const std::string& preset) {
   return cache.emplace(preset, std::move(weights)).first->second;
 }
 
-// One model per (preset, precision), kept for the whole run: uploads are slow for the paper size.
 CudaTransformer& bench_model(const std::string& preset, CudaPrecision precision) {
-  static std::map<std::pair<std::string, int>, std::unique_ptr<CudaTransformer>> cache;
+  auto& cache = model_cache();
   auto key = std::make_pair(preset, static_cast<int>(precision));
   auto found = cache.find(key);
   if (found != cache.end()) return *found->second;
@@ -270,6 +283,11 @@ bool register_all() {
 const bool registered = register_all();
 
 }  // namespace
+
+void release_bench_models() {
+  model_cache().clear();
+  weight_cache().clear();
+}
 }  // namespace riskstar
 
 #else  // no CUDA in this build: one benchmark that says so
@@ -283,4 +301,13 @@ BENCHMARK(BM_CudaNotBuilt);
 
 #endif
 
-BENCHMARK_MAIN();
+int main(int argc, char** argv) {
+  benchmark::Initialize(&argc, argv);
+  if (benchmark::ReportUnrecognizedArguments(argc, argv)) return 1;
+  benchmark::RunSpecifiedBenchmarks();
+#if defined(RISKSTAR_HAVE_CUDA)
+  riskstar::release_bench_models();
+#endif
+  benchmark::Shutdown();
+  return 0;
+}

@@ -637,12 +637,13 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
 
 constexpr int kResidentWarps = 4;
 
-// Opt-in (RISKSTAR_CUDA_RESIDENT_ATTENTION=1) until it is timed at 64 and 512 queries and on an
-// H100: the one GPU run so far timed it at 4096 only (bench/README.md "v9 and v10 measured").
+// On by default: on an H200 it was faster at every batch it applies to (compact models at 64-4096
+// queries: 2-7%; bench/README.md "v9 and v10 measured"). RISKSTAR_CUDA_RESIDENT_ATTENTION=0 turns
+// it off (A/B runs without a rebuild).
 bool& resident_attention_setting() {
   static bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_CUDA_RESIDENT_ATTENTION");
-    return value != nullptr && std::string(value) == "1";
+    return value == nullptr || std::string(value) != "0";
   }();
   return enabled;
 }

@@ -22,10 +22,10 @@ void set_split_attention(bool enabled);
 bool split_attention_enabled();
 
 // Large bf16 grids (many queries) on the resident kernel: one block per (query, head) with the
-// whole sequence's K and V in shared memory, where they fit; else the shared-tile kernel. Off
-// unless RISKSTAR_CUDA_RESIDENT_ATTENTION=1: it passed its tests and was 5-7% faster at 4096 queries
-// on an H200, but is unmeasured at smaller batches and on the H100 (bench/README.md "v9 and v10
-// measured"). Process-wide, like set_split_attention.
+// whole sequence's K and V in shared memory, where they fit; else the shared-tile kernel. On
+// unless RISKSTAR_CUDA_RESIDENT_ATTENTION=0 (2-7% faster for the compact models at 64-4096
+// queries on an H200; bench/README.md "v9 and v10 measured"). Process-wide, like
+// set_split_attention.
 void set_resident_attention(bool enabled);
 bool resident_attention_enabled();
 

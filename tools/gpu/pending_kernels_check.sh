@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# The unmeasured opt-in kernels (bench/README.md v9 and v10) on a GPU machine in one call: the
+# The opt-in kernels of bench/README.md v9 and v10 on a GPU machine in one call (first run: session
+# 16, "v9 and v10 measured"; resident attention has been the default since, so the rows without it
+# say RISKSTAR_CUDA_RESIDENT_ATTENTION=0): the
 # CUDA tests with default settings (the fused kernel at 8 and 16 warps), the wgmma fused FFN's and
 # the resident attention's tests each in its own process, the batch-1 fused rows at 8 and 16 warps,
 # the 4096-query rows with the v9 kernels on and off (and each alone), PyTorch eager and compiled at
@@ -61,7 +63,7 @@ bench warps16 "$SMALL" RISKSTAR_FUSED_WARPS=16
 V9="RISKSTAR_FUSED_FFN_WGMMA=1 RISKSTAR_CUDA_RESIDENT_ATTENTION=1"
 LARGE='^device/compact-(128|256)/bf16/((no_)?fused_ffn/)?4096/'
 bench v9 "$LARGE" $V9
-bench base "$LARGE" X=1
+bench base "$LARGE" RISKSTAR_CUDA_RESIDENT_ATTENTION=0
 if [ "$(left 140)" -gt 60 ]; then
   PYTHONUNBUFFERED=1 timeout "$(left 140)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
     --presets compact-128,compact-256 --batches 4096 --precisions bf16 --compile compact-128:bf16:4096 \
@@ -69,7 +71,7 @@ if [ "$(left 140)" -gt 60 ]; then
   elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
 fi
 [ "$(left 80)" -gt 40 ] && bench v9-no-projection "$LARGE" $V9 RISKSTAR_FUSED_FFN_PROJECTION=0
-[ "$(left 80)" -gt 40 ] && bench wgmma-only "$LARGE" RISKSTAR_FUSED_FFN_WGMMA=1
+[ "$(left 80)" -gt 40 ] && bench wgmma-only "$LARGE" RISKSTAR_FUSED_FFN_WGMMA=1 RISKSTAR_CUDA_RESIDENT_ATTENTION=0
 [ "$(left 80)" -gt 40 ] && bench resident-only "$LARGE" RISKSTAR_CUDA_RESIDENT_ATTENTION=1
 for warps in 8 16; do
   for query in "3 1,2 14,13" "20 2,14 13,1" "50 0,0 15,15"; do
