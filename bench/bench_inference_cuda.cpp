@@ -39,7 +39,7 @@ bool gpu_missing(benchmark::State& state) {
 
 // The run's weights and models, one per preset and (preset, precision), kept for the whole run
 // (uploads are slow for the paper size). main() destroys the models before it returns: left to
-// the static destructors at exit, their cuBLASLt handles and plans would be destroyed after
+// the static destructors at exit, their cuBLASLt handles and plans could be destroyed after
 // libraries' own exit-time teardown. One run ended in "double free or corruption" at exit after
 // its last benchmark (bench/README.md, session 16); it did not come back in six more, so this
 // order is the safer one, not a proven fix.

@@ -637,9 +637,9 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
 
 constexpr int kResidentWarps = 4;
 
-// On by default: on an H200 it was faster at every batch it applies to (compact models at 64-4096
-// queries: 2-7%; bench/README.md "v9 and v10 measured"). RISKSTAR_CUDA_RESIDENT_ATTENTION=0 turns
-// it off (A/B runs without a rebuild).
+// On by default: on an H200 it was faster at each batch timed (the compact models at 64, 512 and
+// 4096 queries: 2-7%; bench/README.md "v9 and v10 measured"). RISKSTAR_CUDA_RESIDENT_ATTENTION=0
+// turns it off (A/B runs without a rebuild).
 bool& resident_attention_setting() {
   static bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_CUDA_RESIDENT_ATTENTION");
