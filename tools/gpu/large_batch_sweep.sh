@@ -11,30 +11,11 @@
 # QUICK=1 (about a minute and a half): only the default path's rows, with and without resident
 # attention, in two alternating rounds.
 set -u
-T0=$(date +%s)
-END=${END:-540}
-BIN=${BIN:-build-attn/carry}
 OUT=${OUT:-/tmp/riskstar-sweep-out}
-mkdir -p /tmp/deps && for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
-export LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
-pack="$(dirname "$BIN")/pack/carry.tar.xz"
-[ -f "$pack" ] && mkdir -p "$BIN" && tar -C "$BIN" -xJf "$pack"
-B=$BIN; L=$OUT/logs; mkdir -p "$L"
-elapsed() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
-left() { echo $(( END - $1 - ($(date +%s) - T0) )); }  # seconds left, keeping $1 in reserve
+BENCH_TIMEOUT=120
+source "$(dirname "$0")/common.sh"
 finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
 trap finish EXIT
-nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$L/card.txt"
-export RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights
-
-bench() {  # name, benchmark filter, environment...
-  local name=$1 filter=$2; shift 2
-  env "$@" timeout 120 "$B/bench_inference_cuda" --benchmark_filter="$filter" --benchmark_repetitions=3 \
-    --benchmark_report_aggregates_only=true --benchmark_out="$L/bench-$name.json" \
-    --benchmark_out_format=json > "$L/bench-$name.txt" 2>&1
-  elapsed "bench $name"
-  grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
-}
 
 if [ "${QUICK:-0}" = 1 ]; then
   for round in 1 2; do

@@ -15,21 +15,10 @@
 # SHORT=1 (about two minutes, for a small budget): only the fused kernel's tests and the batch-1
 # rows at 8 and 16 warps.
 set -u
-T0=$(date +%s)
-END=${END:-540}
-BIN=${BIN:-build-attn/carry}
 OUT=${OUT:-/tmp/riskstar-pending-out}
-mkdir -p /tmp/deps && for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
-export LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
-pack="$(dirname "$BIN")/pack/carry.tar.xz"
-[ -f "$pack" ] && mkdir -p "$BIN" && tar -C "$BIN" -xJf "$pack"
-B=$BIN; L=$OUT/logs; mkdir -p "$L"
-elapsed() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
-left() { echo $(( END - $1 - ($(date +%s) - T0) )); }  # seconds left, keeping $1 in reserve
-nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$L/card.txt"
+source "$(dirname "$0")/common.sh"
 echo "host: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2), avx512f: $(grep -c -m1 avx512f /proc/cpuinfo)" | tee -a "$L/card.txt"
 [ -x "$B/wgmma_probe" ] && timeout 30 "$B/wgmma_probe" 2>&1 | tee "$L/probe.txt"
-export RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights
 
 tests() {  # name, gtest filter, time limit, environment...
   local name=$1 filter=$2 limit=$3; shift 3
@@ -38,14 +27,6 @@ tests() {  # name, gtest filter, time limit, environment...
   elapsed "tests $name"
   grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=' "$L/tests-$name.txt" | head -12
   grep -A8 "Failure" "$L/tests-$name.txt" | head -24
-}
-bench() {  # name, benchmark filter, environment...
-  local name=$1 filter=$2; shift 2
-  env "$@" timeout 100 "$B/bench_inference_cuda" --benchmark_filter="$filter" --benchmark_repetitions=3 \
-    --benchmark_report_aggregates_only=true --benchmark_out="$L/bench-$name.json" \
-    --benchmark_out_format=json > "$L/bench-$name.txt" 2>&1
-  elapsed "bench $name"
-  grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
 }
 
 SMALL='^(latency_e2e/compact-(128|256)/bf16/(fused/)?min|device/compact-(128|256)/bf16/fused/(1|8)/)'

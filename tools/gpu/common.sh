@@ -1,0 +1,24 @@
+# Shared set-up of the GPU scripts that take a carried pack (pending_kernels_check.sh,
+# large_batch_sweep.sh); sourced after the caller sets OUT. Unpacks .deps and the pack into
+# $BIN, makes $L (logs), records the card, and defines elapsed, left and bench.
+T0=$(date +%s)
+END=${END:-540}
+BIN=${BIN:-build-attn/carry}
+mkdir -p /tmp/deps && for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
+export LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
+pack="$(dirname "$BIN")/pack/carry.tar.xz"
+[ -f "$pack" ] && mkdir -p "$BIN" && tar -C "$BIN" -xJf "$pack"
+B=$BIN; L=$OUT/logs; mkdir -p "$L"
+export RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights
+elapsed() { echo "[$(( $(date +%s) - T0 )) s] $*"; }
+left() { echo $(( END - $1 - ($(date +%s) - T0) )); }  # seconds left, keeping $1 in reserve
+nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$L/card.txt"
+
+bench() {  # name, benchmark filter, environment... (each run at most BENCH_TIMEOUT seconds)
+  local name=$1 filter=$2; shift 2
+  env "$@" timeout "${BENCH_TIMEOUT:-100}" "$B/bench_inference_cuda" --benchmark_filter="$filter" \
+    --benchmark_repetitions=3 --benchmark_report_aggregates_only=true \
+    --benchmark_out="$L/bench-$name.json" --benchmark_out_format=json > "$L/bench-$name.txt" 2>&1
+  elapsed "bench $name"
+  grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
+}
