@@ -333,6 +333,7 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
       {12, 200, 256, 8}, {20, 256, 128, 4}, {20, 200, 256, 4}, {15, 130, 864, 6}};
   const bool split_setting = cuda::split_attention_enabled();
   const bool resident_setting = cuda::resident_attention_enabled();
+  const cuda::ResidentSoftmax softmax_setting = cuda::resident_softmax();
   for (Shape s : shapes) {
     const std::size_t n = std::size_t(s.batch) * s.tokens * 3 * s.channels;
     const auto qkv = operand<T>(uniform(n, -2.0f, 2.0f));
@@ -340,28 +341,43 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
     cpu_ops::attention(qkv.data(), s.batch, s.tokens, s.channels, s.heads, ref.data());
     auto d_qkv = to_device<T>(qkv);
     DeviceBuffer<T> out(ref.size());
+    using Softmax = cuda::ResidentSoftmax;
+    const Softmax softmaxes[] = {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp};
+    const char* softmax_names[] = {"classic", "lean", "packed exponent"};
     for (const bool split : {true, false}) {
       for (const bool resident : {true, false}) {
-        cuda::set_split_attention(split);
-        cuda::set_resident_attention(resident);
-        std::vector<float> first;
-        for (int repeat = 0; repeat < 2; ++repeat) {
-          poison(out);
-          cuda::launch_attention<T>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,
-                                    out.get(), nullptr);
-          const auto got = to_host(out);
-          EXPECT_LT(relative_error(got, ref), tolerance<T>())
-              << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H "
-              << s.heads << (split ? " (split kernel on" : " (split kernel off")
-              << (resident ? ", resident kernel on)" : ", resident kernel off)");
-          if (repeat == 0) first = got;
-          else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+        // The resident kernel's three softmax paths (the others ignore the setting).
+        for (int path = 0; path < (resident ? 3 : 1); ++path) {
+          cuda::set_split_attention(split);
+          cuda::set_resident_attention(resident);
+          cuda::set_resident_softmax(softmaxes[path]);
+          std::vector<float> first;
+          for (int repeat = 0; repeat < 2; ++repeat) {
+            poison(out);
+            cuda::launch_attention<T>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,
+                                      out.get(), nullptr);
+            const auto got = to_host(out);
+            const double error = relative_error(got, ref);
+            EXPECT_LT(error, tolerance<T>())
+                << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H "
+                << s.heads << (split ? " (split kernel on" : " (split kernel off")
+                << (resident ? ", resident kernel on, softmax " : ", resident kernel off")
+                << (resident ? softmax_names[path] : "") << ")";
+            if (repeat == 0) first = got;
+            else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+            // The error of each resident softmax path, for bench/README.md (large grids only:
+            // the resident kernel runs there).
+            if (repeat == 0 && resident && split && s.batch >= 12 && sizeof(T) == 2)
+              std::printf("attention bf16 B %d T %d C %d H %d, resident softmax %s: error %.3g\n",
+                          s.batch, s.tokens, s.channels, s.heads, softmax_names[path], error);
+          }
         }
       }
     }
   }
   cuda::set_split_attention(split_setting);
   cuda::set_resident_attention(resident_setting);
+  cuda::set_resident_softmax(softmax_setting);
 }
 
 // ---- residual + LayerNorm ----------------------------------------------------------------

@@ -197,6 +197,132 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
   }
 }
 
+// The resident kernel's ways from scores to P (ResidentSoftmax, attention.cuh). classic:
+// attend_key_tile (v9). lean: the scale folded into one FMA per score, ex2.approx.ftz (one MUFU
+// op, no denormal handling), no key mask on full tiles, K fragments by ldmatrix, and each row's
+// sum on the tensor cores (P times a column of ones, so the sum is that of the bf16 P that
+// multiplies V). lean_packed_exp: lean with the exponent taken of bf16 pairs
+// (ex2.approx.ftz.bf16x2: half the MUFU ops; the argument is rounded to bf16 first, so P is
+// coarser than classic's).
+using SoftmaxPath = ResidentSoftmax;
+
+__device__ __forceinline__ float exp2_approx(float x) {
+  float y;
+  asm("ex2.approx.ftz.f32 %0, %1;\n" : "=f"(y) : "f"(x));
+  return y;
+}
+
+// 2^x of a bf16 pair: the A-fragment register of P as it is. One instruction on sm_90; before
+// it (no bf16x2 exponent), two float32 ones of the same pair.
+__device__ __forceinline__ uint32_t exp2_approx_bf16x2(uint32_t x) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  uint32_t y;
+  asm("ex2.approx.ftz.bf16x2 %0, %1;\n" : "=r"(y) : "r"(x));
+  return y;
+#else
+  const __nv_bfloat162 pair = *reinterpret_cast<const __nv_bfloat162*>(&x);
+  return pack_bf16(exp2_approx(__low2float(pair)), exp2_approx(__high2float(pair)));
+#endif
+}
+
+// One staged 64-key tile (keys tile0 ..) for one warp's 16 query rows on the lean paths. The
+// running max is kept in raw score units (the scale is positive, so the max commutes with it);
+// row_sum is the C fragment of P times ones, so row_sum[0] and [2] are rows g and g + 8 whole.
+// PARTIAL: keys past `tokens` in this tile are masked.
+template <int DP, bool PACKED, bool PARTIAL>
+__device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP / 16][4],
+                                                     const bf16* key_tile, const bf16* value_tile,
+                                                     int tile0, int tokens, float scale_log2,
+                                                     int lane, float (&acc)[DP / 8][4],
+                                                     float (&row_sum)[4],
+                                                     float (&running_max)[2]) {
+  constexpr int kStride = kTileStride<DP>;
+  constexpr uint32_t kOnes = 0x3f803f80u;  // two bf16 1.0
+  const int q = lane & 3;
+  float score[kKeyTile / 8][4];
+#pragma unroll
+  for (int j = 0; j < kKeyTile / 8; ++j)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) score[j][e] = 0.0f;
+  // ldmatrix x4: lanes 8m .. 8m + 7 address matrix m's rows, keys (j + m / 2) 8 + 0..7 at dims
+  // kk 16 + (m % 2) 8: the B fragments (b0, b1) of key tiles j and j + 1.
+  const int matrix = lane >> 3;
+  const bf16* key_rows = key_tile + ((matrix >> 1) * 8 + (lane & 7)) * kStride + (matrix & 1) * 8;
+#pragma unroll
+  for (int kk = 0; kk < DP / 16; ++kk) {
+#pragma unroll
+    for (int j = 0; j < kKeyTile / 8; j += 2) {
+      const unsigned address =
+          static_cast<unsigned>(__cvta_generic_to_shared(key_rows + j * 8 * kStride + kk * 16));
+      uint32_t b0, b1, b2, b3;
+      asm volatile("ldmatrix.sync.aligned.m8n8.x4.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+                   : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3)
+                   : "r"(address));
+      mma_16816(score[j], query[kk], b0, b1);
+      mma_16816(score[j + 1], query[kk], b2, b3);
+    }
+  }
+
+  float tile_max[2] = {running_max[0], running_max[1]};
+#pragma unroll
+  for (int j = 0; j < kKeyTile / 8; ++j) {
+#pragma unroll
+    for (int e = 0; e < 4; ++e) {
+      if constexpr (PARTIAL) {
+        const int key = tile0 + j * 8 + 2 * q + (e & 1);
+        if (key >= tokens) score[j][e] = -INFINITY;
+      }
+      tile_max[e >> 1] = fmaxf(tile_max[e >> 1], score[j][e]);
+    }
+  }
+  // Every tile holds a key below `tokens`, so the new max is finite (for finite scores) and the
+  // first tile's rescale is 2^-inf = 0.
+  float rescale[2], offset[2];
+#pragma unroll
+  for (int r = 0; r < 2; ++r) {
+    tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 1));
+    tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 2));
+    rescale[r] = exp2_approx((running_max[r] - tile_max[r]) * scale_log2);
+    offset[r] = -tile_max[r] * scale_log2;
+    running_max[r] = tile_max[r];
+  }
+#pragma unroll
+  for (int n = 0; n < DP / 8; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[n][e] *= rescale[e >> 1];
+#pragma unroll
+  for (int e = 0; e < 4; ++e) row_sum[e] *= rescale[e >> 1];
+
+  // The score accumulators of two adjacent 8-key tiles are exactly the A fragment of P.
+#pragma unroll
+  for (int ks = 0; ks < kKeyTile / 16; ++ks) {
+    uint32_t p[4];
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const float* s = score[2 * ks + (i >> 1)] + 2 * (i & 1);
+      const float o = offset[i & 1];
+      if constexpr (PACKED)
+        p[i] = exp2_approx_bf16x2(pack_bf16(fmaf(s[0], scale_log2, o), fmaf(s[1], scale_log2, o)));
+      else
+        p[i] = pack_bf16(exp2_approx(fmaf(s[0], scale_log2, o)),
+                         exp2_approx(fmaf(s[1], scale_log2, o)));
+    }
+    mma_16816(row_sum, p, kOnes, kOnes);
+#pragma unroll
+    for (int n = 0; n < DP / 8; n += 2) {
+      const bf16* v = value_tile + (ks * 16 + (lane & 15)) * kStride + (n + (lane >> 4)) * 8;
+      const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(v));
+      uint32_t b0, b1, b2, b3;
+      asm volatile(
+          "ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+          : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3)
+          : "r"(address));
+      mma_16816(acc[n], p, b0, b1);
+      mma_16816(acc[n + 1], p, b2, b3);
+    }
+  }
+}
+
 // One warp owns 16 query rows; the block's WARPS warps share each staged key tile, and the next
 // tile streams in (cp.async, two stages) while this one is used. DP is the head width padded to
 // a multiple of 16 (zeros in the padding leave Q K^T unchanged). Fragment layouts are those of
@@ -378,7 +504,7 @@ __global__ void __launch_bounds__(WARPS * 32)
 // from device memory once per head rather than once per 64-row block, and the tile loop needs no
 // barrier. Warp w takes row groups w, w + WARPS, ... (16 query rows each) against all the staged
 // tiles. Needs 16-byte loads and tile_count staged tiles in shared memory (the launcher checks).
-template <int DP, int WARPS>
+template <int DP, int WARPS, SoftmaxPath PATH>
 __global__ void __launch_bounds__(WARPS * 32)
     attention_bf16_resident_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out,
                                    int tokens, int channels, int head_dim, float scale_log2) {
@@ -423,16 +549,35 @@ __global__ void __launch_bounds__(WARPS * 32)
       for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
     float running_max[2] = {-INFINITY, -INFINITY};
     float running_sum[2] = {0.0f, 0.0f};
-    for (int tile = 0; tile < tile_count; ++tile) {
-      const bf16* key_tile = tiles + 2 * tile * kTileElements;
-      attend_key_tile<DP>(query, key_tile, key_tile + kTileElements, tile * kKeyTile, tokens,
-                          scale_log2, lane, acc, running_max, running_sum);
-    }
+    if constexpr (PATH == SoftmaxPath::classic) {
+      for (int tile = 0; tile < tile_count; ++tile) {
+        const bf16* key_tile = tiles + 2 * tile * kTileElements;
+        attend_key_tile<DP>(query, key_tile, key_tile + kTileElements, tile * kKeyTile, tokens,
+                            scale_log2, lane, acc, running_max, running_sum);
+      }
 #pragma unroll
-    for (int r = 0; r < 2; ++r) {
-      running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 1);
-      running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 2);
-      running_sum[r] = 1.0f / running_sum[r];
+      for (int r = 0; r < 2; ++r) {
+        running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 1);
+        running_sum[r] += __shfl_xor_sync(0xffffffffu, running_sum[r], 2);
+        running_sum[r] = 1.0f / running_sum[r];
+      }
+    } else {
+      constexpr bool kPacked = PATH == SoftmaxPath::lean_packed_exp;
+      float row_sum[4] = {0.0f, 0.0f, 0.0f, 0.0f};
+      for (int tile = 0; tile < tile_count; ++tile) {
+        const bf16* key_tile = tiles + 2 * tile * kTileElements;
+        const int tile0 = tile * kKeyTile;
+        if (tile0 + kKeyTile <= tokens)
+          attend_key_tile_lean<DP, kPacked, false>(query, key_tile, key_tile + kTileElements, tile0,
+                                                   tokens, scale_log2, lane, acc, row_sum,
+                                                   running_max);
+        else
+          attend_key_tile_lean<DP, kPacked, true>(query, key_tile, key_tile + kTileElements, tile0,
+                                                  tokens, scale_log2, lane, acc, row_sum,
+                                                  running_max);
+      }
+      running_sum[0] = 1.0f / row_sum[0];
+      running_sum[1] = 1.0f / row_sum[2];
     }
     bf16* out_rows = out + static_cast<long>(batch_index) * tokens * channels + query_offset;
 #pragma unroll
@@ -650,9 +795,20 @@ bool& resident_attention_setting() {
 
 // The resident kernel of width DP, its dynamic shared memory limit raised to the device's maximum
 // once (before the occupancy query and the first launch).
-template <int DP>
-auto resident_kernel() {
-  auto kernel = attention_bf16_resident_kernel<DP, kResidentWarps>;
+ResidentSoftmax& resident_softmax_setting() {
+  static ResidentSoftmax path = [] {
+    const char* value = std::getenv("RISKSTAR_ATTENTION_SOFTMAX");
+    const std::string name = value == nullptr ? "" : value;
+    if (name == "lean") return ResidentSoftmax::lean;
+    if (name == "packed") return ResidentSoftmax::lean_packed_exp;
+    return ResidentSoftmax::classic;
+  }();
+  return path;
+}
+
+template <int DP, SoftmaxPath PATH>
+auto resident_kernel_raised() {
+  auto kernel = attention_bf16_resident_kernel<DP, kResidentWarps, PATH>;
   static const bool raised = [&] {
     CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
                                     current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin)));
@@ -662,10 +818,24 @@ auto resident_kernel() {
   return kernel;
 }
 
+// The resident kernel of width DP on the current softmax path, its dynamic shared memory limit
+// raised to the device's maximum once (before the occupancy query and the first launch). The
+// three paths share registers within a few and shared memory exactly, so the occupancy table is
+// the classic kernel's.
+template <int DP>
+auto resident_kernel(ResidentSoftmax path = ResidentSoftmax::classic) {
+  switch (path) {
+    case ResidentSoftmax::lean: return resident_kernel_raised<DP, SoftmaxPath::lean>();
+    case ResidentSoftmax::lean_packed_exp:
+      return resident_kernel_raised<DP, SoftmaxPath::lean_packed_exp>();
+    default: return resident_kernel_raised<DP, SoftmaxPath::classic>();
+  }
+}
+
 template <int DP>
 void launch_bf16_resident(const bf16* qkv, int batch, int tokens, int channels, int heads,
                           bf16* out, cudaStream_t stream, bool overlap_previous, size_t shared) {
-  auto kernel = resident_kernel<DP>();
+  auto kernel = resident_kernel<DP>(resident_softmax_setting());
   const int head_dim = channels / heads;
   launch_kernel(kernel, dim3(heads, batch), dim3(kResidentWarps * 32), shared, stream,
                 overlap_previous, qkv, out, tokens, channels, head_dim,
@@ -965,6 +1135,8 @@ void check_shape(int channels, int heads) {
 void set_split_attention(bool enabled) { split_attention_setting() = enabled; }
 bool split_attention_enabled() { return split_attention_setting(); }
 void set_resident_attention(bool enabled) { resident_attention_setting() = enabled; }
+void set_resident_softmax(ResidentSoftmax path) { resident_softmax_setting() = path; }
+ResidentSoftmax resident_softmax() { return resident_softmax_setting(); }
 bool resident_attention_enabled() { return resident_attention_setting(); }
 
 template <>

@@ -29,4 +29,13 @@ bool split_attention_enabled();
 void set_resident_attention(bool enabled);
 bool resident_attention_enabled();
 
+// How the resident kernel computes the softmax (bench/README.md v11). classic: the v9 kernel's
+// online softmax. lean: one FMA and one ex2.approx.ftz per score, the row sums on the tensor
+// cores, no key mask on full tiles. lean_packed_exp: lean with the exponent of bf16 pairs (half
+// the MUFU ops, the exponent's argument rounded to bf16). RISKSTAR_ATTENTION_SOFTMAX=lean or
+// packed at start-up; classic otherwise. Process-wide, like set_split_attention.
+enum class ResidentSoftmax { classic, lean, lean_packed_exp };
+void set_resident_softmax(ResidentSoftmax path);
+ResidentSoftmax resident_softmax();
+
 }  // namespace riskstar::cuda

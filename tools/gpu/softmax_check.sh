@@ -1,0 +1,59 @@
+#!/usr/bin/env bash
+# v11 (bench/README.md) on a GPU machine in one call: the lean softmax paths of the resident
+# attention kernel (RISKSTAR_ATTENTION_SOFTMAX=lean, packed) against the classic one, and the fused
+# whole-model kernel's lean softmax against the binary before it. Runs the CUDA tests under each
+# path; the large-batch rows (compact models, 512 and 4096 queries) under the three paths in two
+# alternating rounds; the batch-1 fused rows of the base and the new binary, alternating; PyTorch
+# eager and torch.compile at 4096 in the same call; then per-kernel times while time is left.
+# Logs under $OUT/logs, packed as $OUT/logs.tar.gz.
+# BIN: the new build (as in pending_kernels_check.sh, packed as $BIN/../pack/carry.tar.xz);
+# BASE: the build it is compared with (packed as $BIN/../pack/base.tar.xz). From the repository
+# root, carrying .deps and the pack:
+#   BIN=build-attn/carry BASE=build-attn/base END=540 tools/gpu/softmax_check.sh
+set -u
+OUT=${OUT:-/tmp/riskstar-softmax-out}
+BENCH_TIMEOUT=120
+source "$(dirname "$0")/common.sh"
+BASE=${BASE:-$(dirname "$BIN")/base}
+base_pack="$(dirname "$BIN")/pack/base.tar.xz"
+[ -f "$base_pack" ] && mkdir -p "$BASE" && tar -C "$BASE" -xJf "$base_pack"
+finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
+trap finish EXIT
+
+tests() {  # name, gtest filter, time limit, environment...
+  local name=$1 filter=$2 limit=$3; shift 3
+  env "$@" timeout "$limit" "$B/riskstar_tests" --gtest_filter="$filter" > "$L/tests-$name.txt" 2>&1
+  echo "rc=$?" >> "$L/tests-$name.txt"
+  elapsed "tests $name"
+  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax' "$L/tests-$name.txt" | head -30
+  grep -A8 "Failure" "$L/tests-$name.txt" | head -24
+}
+tests default 'Cuda*:FusedWeight*:LearnedHeuristic*' 200 X=1
+tests lean 'CudaTransformer.*' 90 RISKSTAR_ATTENTION_SOFTMAX=lean
+tests packed 'CudaTransformer.*' 90 RISKSTAR_ATTENTION_SOFTMAX=packed
+
+LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/)?(512|4096)/'
+SMALL='^(latency_e2e/compact-128/bf16/min|device/compact-128/bf16/fused/(1|8)/)'
+for round in 1 2; do
+  [ "$(left 200)" -gt 0 ] || break
+  for path in classic lean packed; do
+    bench "$path-$round" "$LARGE" RISKSTAR_ATTENTION_SOFTMAX=$path
+  done
+  B=$BASE bench "small-base-$round" "$SMALL" X=1
+  bench "small-new-$round" "$SMALL" X=1
+done
+if [ "$(left 100)" -gt 60 ]; then
+  PYTHONUNBUFFERED=1 timeout "$(left 100)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
+    --presets compact-128,compact-256 --batches 4096 --precisions bf16 --compile compact-128:bf16:4096 \
+    --cuda-json "$L/bench-lean-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
+  elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
+fi
+for path in classic lean; do
+  [ "$(left 10)" -gt 40 ] || break
+  RISKSTAR_ATTENTION_SOFTMAX=$path timeout "$(left 10)" ncu --clock-control none --cache-control none \
+    --metrics gpu__time_duration.sum --csv --launch-skip 300 --launch-count 60 "$B/bench_inference_cuda" \
+    --benchmark_filter='^device/compact-128/bf16/no_fused_ffn/4096/$' --benchmark_min_time=0.05 \
+    > "$L/times-$path.csv" 2> "$L/times-$path.err"
+  python3 tools/gpu/kernel_times.py "$L/times-$path.csv" > "$L/times-$path.txt"
+  elapsed "times $path"; tail -10 "$L/times-$path.txt"
+done
