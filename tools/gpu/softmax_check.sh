@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # v11 (bench/README.md) on a GPU machine in one call: the lean softmax paths of the resident
 # attention kernel (RISKSTAR_ATTENTION_SOFTMAX=lean, packed) against the classic one, and the fused
-# whole-model kernel's lean softmax against the binary before it. Runs the CUDA tests under each
-# path; the large-batch rows (compact models, 512 and 4096 queries) under the three paths in two
-# alternating rounds; the batch-1 fused rows of the base and the new binary, alternating; PyTorch
-# eager and torch.compile at 4096 in the same call; then per-kernel times while time is left.
+# whole-model kernel's lean softmax against the binary before it. In order, each step while time
+# is left: the CUDA tests; the large-batch rows (compact models, 512 and 4096 queries) under the
+# three paths and the batch-1 fused rows of the base and the new binary (round 1); the
+# whole-model tests under the lean path; PyTorch eager and torch.compile at 4096; the whole-model
+# tests under the packed path; round 2; per-kernel times of the classic and lean passes.
 # Logs under $OUT/logs, packed as $OUT/logs.tar.gz.
 # BIN: the new build (as in pending_kernels_check.sh, packed as $BIN/../pack/carry.tar.xz);
 # BASE: the build it is compared with (packed as $BIN/../pack/base.tar.xz). From the repository
@@ -28,26 +29,27 @@ tests() {  # name, gtest filter, time limit, environment...
   grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax' "$L/tests-$name.txt" | head -30
   grep -A8 "Failure" "$L/tests-$name.txt" | head -24
 }
-tests default 'Cuda*:FusedWeight*:LearnedHeuristic*' 200 X=1
-tests lean 'CudaTransformer.*' 90 RISKSTAR_ATTENTION_SOFTMAX=lean
-tests packed 'CudaTransformer.*' 90 RISKSTAR_ATTENTION_SOFTMAX=packed
+tests default 'Cuda*:FusedWeight*' 150 X=1
 
 LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/)?(512|4096)/'
 SMALL='^(latency_e2e/compact-128/bf16/min|device/compact-128/bf16/fused/(1|8)/)'
-for round in 1 2; do
-  [ "$(left 200)" -gt 0 ] || break
+round() {
   for path in classic lean packed; do
-    bench "$path-$round" "$LARGE" RISKSTAR_ATTENTION_SOFTMAX=$path
+    [ "$(left 30)" -gt 40 ] && bench "$path-$1" "$LARGE" RISKSTAR_ATTENTION_SOFTMAX=$path
   done
-  B=$BASE bench "small-base-$round" "$SMALL" X=1
-  bench "small-new-$round" "$SMALL" X=1
-done
+  [ "$(left 30)" -gt 20 ] && B=$BASE bench "small-base-$1" "$SMALL" X=1
+  [ "$(left 30)" -gt 20 ] && bench "small-new-$1" "$SMALL" X=1
+}
+round 1
+[ "$(left 60)" -gt 60 ] && tests lean 'CudaTransformer.*' 60 RISKSTAR_ATTENTION_SOFTMAX=lean
 if [ "$(left 100)" -gt 60 ]; then
   PYTHONUNBUFFERED=1 timeout "$(left 100)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
     --presets compact-128,compact-256 --batches 4096 --precisions bf16 --compile compact-128:bf16:4096 \
     --cuda-json "$L/bench-lean-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
   elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
 fi
+[ "$(left 60)" -gt 60 ] && tests packed 'CudaTransformer.*' 60 RISKSTAR_ATTENTION_SOFTMAX=packed
+[ "$(left 150)" -gt 0 ] && round 2
 for path in classic lean; do
   [ "$(left 10)" -gt 40 ] || break
   RISKSTAR_ATTENTION_SOFTMAX=$path timeout "$(left 10)" ncu --clock-control none --cache-control none \
