@@ -106,12 +106,6 @@ __device__ __forceinline__ void mma_16816(float (&c)[4], uint32_t a0, uint32_t a
       : "r"(a0), "r"(a1), "r"(a2), "r"(a3), "r"(b0), "r"(b1));
 }
 
-__device__ __forceinline__ float exp2_approx(float x) {  // 2^x, one MUFU op (denormals to 0)
-  float y;
-  asm("ex2.approx.ftz.f32 %0, %1;\n" : "=f"(y) : "f"(x));
-  return y;
-}
-
 __device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
   const __nv_bfloat162 pair = __floats2bfloat162_rn(low, high);
   return *reinterpret_cast<const uint32_t*>(&pair);
@@ -386,7 +380,7 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
   }
 
   float acc[MT][D / 8][4];
-  float running_max[MT][2], row_sum[MT][4];  // row_sum: the C fragment of P times ones
+  float running_max[MT][2], running_sum[MT][2];
 #pragma unroll
   for (int mt = 0; mt < MT; ++mt) {
 #pragma unroll
@@ -394,8 +388,7 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
 #pragma unroll
       for (int e = 0; e < 4; ++e) acc[mt][n][e] = 0.0f;
     running_max[mt][0] = running_max[mt][1] = -INFINITY;
-#pragma unroll
-    for (int e = 0; e < 4; ++e) row_sum[mt][e] = 0.0f;
+    running_sum[mt][0] = running_sum[mt][1] = 0.0f;
   }
 
   const bf16* key_base = keys + head * D + 8 * q;
@@ -436,42 +429,40 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
                     k.z, k.w);
         }
       }
-      // The running max in raw score units (the scale is positive, so the max commutes with
-      // it): each exponent is one FMA and one ex2.approx.ftz.
       float tile_max[2] = {running_max[mt][0], running_max[mt][1]};
 #pragma unroll
       for (int j = 0; j < 4; ++j)
 #pragma unroll
-        for (int e = 0; e < 4; ++e) tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[j][e]);
-      float rescale[2], offset[2];
+        for (int e = 0; e < 4; ++e) {
+          s[j][e] *= scale_log2;
+          tile_max[e >> 1] = fmaxf(tile_max[e >> 1], s[j][e]);
+        }
+      float rescale[2];
 #pragma unroll
       for (int r = 0; r < 2; ++r) {
         tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 1));
         tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 2));
-        // 0 on the first block (2^-inf)
-        rescale[r] = exp2_approx((running_max[mt][r] - tile_max[r]) * scale_log2);
-        offset[r] = -tile_max[r] * scale_log2;
+        rescale[r] = exp2f(running_max[mt][r] - tile_max[r]);  // 0 on the first block
         running_max[mt][r] = tile_max[r];
+        running_sum[mt][r] *= rescale[r];
       }
 #pragma unroll
       for (int j = 0; j < 4; ++j)
 #pragma unroll
-        for (int e = 0; e < 4; ++e) s[j][e] = exp2_approx(fmaf(s[j][e], scale_log2, offset[e >> 1]));
+        for (int e = 0; e < 4; ++e) {
+          s[j][e] = exp2f(s[j][e] - running_max[mt][e >> 1]);
+          running_sum[mt][e >> 1] += s[j][e];
+        }
 #pragma unroll
       for (int n = 0; n < D / 8; ++n)
 #pragma unroll
         for (int e = 0; e < 4; ++e) acc[mt][n][e] *= rescale[e >> 1];
-#pragma unroll
-      for (int e = 0; e < 4; ++e) row_sum[mt][e] *= rescale[e >> 1];
 #pragma unroll
       for (int ks = 0; ks < 2; ++ks) {
         const uint32_t p0 = pack_bf16(s[2 * ks][0], s[2 * ks][1]);
         const uint32_t p1 = pack_bf16(s[2 * ks][2], s[2 * ks][3]);
         const uint32_t p2 = pack_bf16(s[2 * ks + 1][0], s[2 * ks + 1][1]);
         const uint32_t p3 = pack_bf16(s[2 * ks + 1][2], s[2 * ks + 1][3]);
-        // Each row's sum on the tensor cores: P times a column of ones (two bf16 1.0 a
-        // register), the sum of the very bf16 P that multiplies V.
-        mma_16816(row_sum[mt], p0, p1, p2, p3, 0x3f803f80u, 0x3f803f80u);
 #pragma unroll
         for (int n = 0; n < D / 8; ++n) {
           const uint4 v = vf[slot][n];
@@ -481,13 +472,13 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
     }
   }
 
-  // Rows g and g + 8 whole (every column of the ones product holds the row's sum).
-  float running_sum[MT][2];
 #pragma unroll
-  for (int mt = 0; mt < MT; ++mt) {
-    running_sum[mt][0] = row_sum[mt][0];
-    running_sum[mt][1] = row_sum[mt][2];
-  }
+  for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+    for (int r = 0; r < 2; ++r) {
+      running_sum[mt][r] += __shfl_xor_sync(0xffffffffu, running_sum[mt][r], 1);
+      running_sum[mt][r] += __shfl_xor_sync(0xffffffffu, running_sum[mt][r], 2);
+    }
 
   if constexpr (WPH > 1) {
     constexpr int STRIDE = MT * (D / 2 + 4);
@@ -516,8 +507,8 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
         for (int r = 0; r < 2; ++r) {
           const float other_max = m[D / 2 + r];
           const float joint = fmaxf(running_max[mt][r], other_max);
-          mine_factor[r] = exp2_approx((running_max[mt][r] - joint) * scale_log2);  // raw units
-          their_factor[r] = exp2_approx((other_max - joint) * scale_log2);
+          mine_factor[r] = exp2f(running_max[mt][r] - joint);
+          their_factor[r] = exp2f(other_max - joint);
           running_max[mt][r] = joint;
           running_sum[mt][r] = running_sum[mt][r] * mine_factor[r] + m[D / 2 + 2 + r] * their_factor[r];
         }

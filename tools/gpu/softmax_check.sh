@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # v11 (bench/README.md) on a GPU machine in one call: the lean softmax paths of the resident
-# attention kernel (RISKSTAR_ATTENTION_SOFTMAX=lean, packed) against the classic one, and the fused
-# whole-model kernel's lean softmax against the binary before it. In order, each step while time
-# is left: the CUDA tests; the large-batch rows (compact models, 512 and 4096 queries) under the
-# three paths and the batch-1 fused rows of the base and the new binary (round 1); the
-# whole-model tests under the lean path; PyTorch eager and torch.compile at 4096; the whole-model
-# tests under the packed path; round 2; per-kernel times of the classic and lean passes.
+# attention kernel (RISKSTAR_ATTENTION_SOFTMAX=lean, packed) against the classic one, and the
+# batch-1 fused whole-model rows of two binaries (BASE and BIN: they differ where the fused kernel
+# does, e.g. with its lean softmax of ed08a63 put back). In order, each step while time is left:
+# the CUDA tests; the large-batch rows (compact models, 512 and 4096 queries) under the three
+# paths and the batch-1 fused rows of both binaries (round 1); the whole-model tests under the
+# lean path; PyTorch eager and torch.compile at 4096; the whole-model tests under the packed
+# path; round 2; per-kernel times of the classic and lean passes.
 # Logs under $OUT/logs, packed as $OUT/logs.tar.gz.
 # BIN: the new build (as in pending_kernels_check.sh, packed as $BIN/../pack/carry.tar.xz);
 # BASE: the build it is compared with (packed as $BIN/../pack/base.tar.xz). From the repository
