@@ -818,12 +818,10 @@ auto resident_kernel_raised() {
   return kernel;
 }
 
-// The resident kernel of width DP on the current softmax path, its dynamic shared memory limit
-// raised to the device's maximum once (before the occupancy query and the first launch). The
-// three paths share registers within a few and shared memory exactly, so the occupancy table is
-// the classic kernel's.
+// The resident kernel of width DP on a softmax path, its dynamic shared memory limit raised to the
+// device's maximum once (before the occupancy query and the first launch).
 template <int DP>
-auto resident_kernel(ResidentSoftmax path = ResidentSoftmax::classic) {
+auto resident_kernel(ResidentSoftmax path) {
   switch (path) {
     case ResidentSoftmax::lean: return resident_kernel_raised<DP, SoftmaxPath::lean>();
     case ResidentSoftmax::lean_packed_exp:
@@ -869,14 +867,16 @@ const DeviceLimits& device_limits() {
 // Sequences of more key tiles than this are never resident (three blocks would need over 228 KB).
 constexpr int kMaxResidentTiles = 16;
 
-// Resident blocks a multiprocessor holds for a sequence of `tile_count` key tiles, from the
-// occupancy calculator (registers and the per-block reservation count too, which a bare
-// shared-memory sum misses), asked once per width for every tile count rather than per launch.
+// Resident blocks a multiprocessor holds for a sequence of `tile_count` key tiles on the current
+// softmax path, from the occupancy calculator (registers and the per-block reservation count too,
+// which a bare shared-memory sum misses; the paths' register counts differ), asked once per width
+// and path for every tile count rather than per launch.
 template <int DP>
 int resident_blocks_per_sm(int tile_count) {
-  static const auto table = [] {
-    std::array<int, kMaxResidentTiles + 1> found{};
-    auto kernel = resident_kernel<DP>();
+  using Table = std::array<int, kMaxResidentTiles + 1>;
+  const auto count = [](ResidentSoftmax path) {
+    Table found{};
+    auto kernel = resident_kernel<DP>(path);
     for (int tiles = 1; tiles <= kMaxResidentTiles; ++tiles) {
       const size_t shared = static_cast<size_t>(tiles) * kKeyValueTileBytes<DP>;
       if (shared > static_cast<size_t>(device_limits().shared_per_block)) break;
@@ -884,7 +884,11 @@ int resident_blocks_per_sm(int tile_count) {
                                                                kResidentWarps * 32, shared));
     }
     return found;
-  }();
+  };
+  static const std::array<Table, 3> tables = {count(ResidentSoftmax::classic),
+                                              count(ResidentSoftmax::lean),
+                                              count(ResidentSoftmax::lean_packed_exp)};
+  const Table& table = tables[static_cast<int>(resident_softmax_setting())];
   return tile_count <= kMaxResidentTiles ? table[tile_count] : 0;
 }
 
