@@ -346,8 +346,9 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
     const char* softmax_names[] = {"classic", "lean", "packed exponent"};
     for (const bool split : {true, false}) {
       for (const bool resident : {true, false}) {
-        // The resident kernel's three softmax paths (the others ignore the setting).
-        for (int path = 0; path < (resident ? 3 : 1); ++path) {
+        // The resident kernel's three softmax paths (bf16 only; the other kernels ignore it).
+        const bool paths = resident && sizeof(T) == 2;
+        for (int path = 0; path < (paths ? 3 : 1); ++path) {
           cuda::set_split_attention(split);
           cuda::set_resident_attention(resident);
           cuda::set_resident_softmax(softmaxes[path]);
@@ -361,13 +362,13 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
             EXPECT_LT(error, tolerance<T>())
                 << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H "
                 << s.heads << (split ? " (split kernel on" : " (split kernel off")
-                << (resident ? ", resident kernel on, softmax " : ", resident kernel off")
-                << (resident ? softmax_names[path] : "") << ")";
+                << (resident ? ", resident kernel on" : ", resident kernel off")
+                << (paths ? std::string(", softmax ") + softmax_names[path] : "") << ")";
             if (repeat == 0) first = got;
             else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
-            // The error of each resident softmax path, for bench/README.md (large grids only:
-            // the resident kernel runs there).
-            if (repeat == 0 && resident && split && s.batch >= 12 && sizeof(T) == 2)
+            // The error of each resident softmax path, for bench/README.md (the large grids of
+            // head width up to 64: the resident kernel runs there).
+            if (repeat == 0 && paths && split && s.batch >= 12 && s.channels / s.heads <= 64)
               std::printf("attention bf16 B %d T %d C %d H %d, resident softmax %s: error %.3g\n",
                           s.batch, s.tokens, s.channels, s.heads, softmax_names[path], error);
           }

@@ -793,8 +793,7 @@ bool& resident_attention_setting() {
   return enabled;
 }
 
-// The resident kernel of width DP, its dynamic shared memory limit raised to the device's maximum
-// once (before the occupancy query and the first launch).
+// classic unless RISKSTAR_ATTENTION_SOFTMAX says lean or packed (A/B runs without a rebuild).
 ResidentSoftmax& resident_softmax_setting() {
   static ResidentSoftmax path = [] {
     const char* value = std::getenv("RISKSTAR_ATTENTION_SOFTMAX");
