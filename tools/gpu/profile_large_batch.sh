@@ -30,6 +30,7 @@ times c256-default '^device/compact-256/bf16/4096/$'
 # One launch of each family, in detail (the kernels are named by regular expression).
 for family in attention residual_layernorm fused_ffn input_cell layernorm_pool "nvjet|gemm|sm90"; do
   [ "$(left 30)" -gt 40 ] || break
+  log="$L/detail-${family%%|*}.txt"
   timeout 90 ncu --clock-control none --kernel-name "regex:$family" --launch-skip 20 --launch-count 1 \
     --section SpeedOfLight --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis \
     --section WarpStateStats --section InstructionStats --section Occupancy --section LaunchStats \
