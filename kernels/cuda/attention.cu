@@ -115,6 +115,27 @@ __device__ __forceinline__ void load_query_fragments(uint32_t (&query)[DP / 16][
   }
 }
 
+// acc += P V for keys ks 16 .. + 15 of a staged tile: p is the 16 x 16 A fragment of P, V's B
+// fragments come transposed out of ldmatrix.
+template <int DP>
+__device__ __forceinline__ void multiply_p_v(const uint32_t (&p)[4], const bf16* value_tile,
+                                             int ks, int lane, float (&acc)[DP / 8][4]) {
+  constexpr int kStride = kTileStride<DP>;
+#pragma unroll
+  for (int n = 0; n < DP / 8; n += 2) {
+    // Lanes 0-15 address keys ks*16 + 0..15 at dims n*8, lanes 16-31 the same keys at (n+1)*8;
+    // .trans hands each lane its (keys 2q, 2q+1; dim g) pairs.
+    const bf16* v = value_tile + (ks * 16 + (lane & 15)) * kStride + (n + (lane >> 4)) * 8;
+    const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(v));
+    uint32_t b0, b1, b2, b3;
+    asm volatile("ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
+                 : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3)
+                 : "r"(address));
+    mma_16816(acc[n], p, b0, b1);
+    mma_16816(acc[n + 1], p, b2, b3);
+  }
+}
+
 // One staged 64-key tile (keys tile0 ..) for one warp's 16 query rows: scores on the tensor
 // cores, the online-softmax update of running max, running sum (this lane's share) and
 // accumulator, then acc += P V with P rounded to bf16.
@@ -180,20 +201,7 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
                            pack_bf16(score[2 * ks][2], score[2 * ks][3]),
                            pack_bf16(score[2 * ks + 1][0], score[2 * ks + 1][1]),
                            pack_bf16(score[2 * ks + 1][2], score[2 * ks + 1][3])};
-#pragma unroll
-    for (int n = 0; n < DP / 8; n += 2) {
-      // Lanes 0-15 address keys ks*16 + 0..15 at dims n*8, lanes 16-31 the same keys at
-      // (n+1)*8; .trans hands each lane its (keys 2q, 2q+1; dim g) pairs.
-      const bf16* v = value_tile + (ks * 16 + (lane & 15)) * kStride + (n + (lane >> 4)) * 8;
-      const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(v));
-      uint32_t b0, b1, b2, b3;
-      asm volatile(
-          "ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
-          : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3)
-          : "r"(address));
-      mma_16816(acc[n], p, b0, b1);
-      mma_16816(acc[n + 1], p, b2, b3);
-    }
+    multiply_p_v<DP>(p, value_tile, ks, lane, acc);
   }
 }
 
@@ -308,18 +316,7 @@ __device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP 
                          exp2_approx(fmaf(s[1], scale_log2, o)));
     }
     mma_16816(row_sum, p, kOnes, kOnes);
-#pragma unroll
-    for (int n = 0; n < DP / 8; n += 2) {
-      const bf16* v = value_tile + (ks * 16 + (lane & 15)) * kStride + (n + (lane >> 4)) * 8;
-      const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(v));
-      uint32_t b0, b1, b2, b3;
-      asm volatile(
-          "ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
-          : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3)
-          : "r"(address));
-      mma_16816(acc[n], p, b0, b1);
-      mma_16816(acc[n + 1], p, b2, b3);
-    }
+    multiply_p_v<DP>(p, value_tile, ks, lane, acc);
   }
 }
 

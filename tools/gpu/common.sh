@@ -1,6 +1,7 @@
 # Shared set-up of the GPU scripts that take a carried pack (pending_kernels_check.sh,
-# large_batch_sweep.sh); sourced after the caller sets OUT. Unpacks .deps and the pack into
-# $BIN, makes $L (logs), records the card, and defines elapsed, left and bench.
+# large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh); sourced after the caller sets
+# OUT. Unpacks .deps and the pack into $BIN, makes $L (logs), records the card, and defines
+# elapsed, left, bench and tests.
 T0=$(date +%s)
 END=${END:-540}
 BIN=${BIN:-build-attn/carry}
@@ -21,4 +22,13 @@ bench() {  # name, benchmark filter, environment... (each run at most BENCH_TIME
     --benchmark_out="$L/bench-$name.json" --benchmark_out_format=json > "$L/bench-$name.txt" 2>&1
   elapsed "bench $name"
   grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
+}
+
+tests() {  # name, gtest filter, time limit, environment... (the summary lines and any failures)
+  local name=$1 filter=$2 limit=$3; shift 3
+  env "$@" timeout "$limit" "$B/riskstar_tests" --gtest_filter="$filter" > "$L/tests-$name.txt" 2>&1
+  echo "rc=$?" >> "$L/tests-$name.txt"
+  elapsed "tests $name"
+  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax' "$L/tests-$name.txt" | head -30
+  grep -A8 "Failure" "$L/tests-$name.txt" | head -24
 }

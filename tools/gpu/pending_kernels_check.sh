@@ -20,15 +20,6 @@ source "$(dirname "$0")/common.sh"
 echo "host: $(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2), avx512f: $(grep -c -m1 avx512f /proc/cpuinfo)" | tee -a "$L/card.txt"
 [ -x "$B/wgmma_probe" ] && timeout 30 "$B/wgmma_probe" 2>&1 | tee "$L/probe.txt"
 
-tests() {  # name, gtest filter, time limit, environment...
-  local name=$1 filter=$2 limit=$3; shift 3
-  env "$@" timeout "$limit" "$B/riskstar_tests" --gtest_filter="$filter" > "$L/tests-$name.txt" 2>&1
-  echo "rc=$?" >> "$L/tests-$name.txt"
-  elapsed "tests $name"
-  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=' "$L/tests-$name.txt" | head -12
-  grep -A8 "Failure" "$L/tests-$name.txt" | head -24
-}
-
 SMALL='^(latency_e2e/compact-(128|256)/bf16/(fused/)?min|device/compact-(128|256)/bf16/fused/(1|8)/)'
 if [ "${SHORT:-0}" = 1 ]; then
   tests fused 'CudaTransformer.Fused*:FusedWeight*' 90 X=1

@@ -22,14 +22,6 @@ base_pack="$(dirname "$BIN")/pack/base.tar.xz"
 finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
 trap finish EXIT
 
-tests() {  # name, gtest filter, time limit, environment...
-  local name=$1 filter=$2 limit=$3; shift 3
-  env "$@" timeout "$limit" "$B/riskstar_tests" --gtest_filter="$filter" > "$L/tests-$name.txt" 2>&1
-  echo "rc=$?" >> "$L/tests-$name.txt"
-  elapsed "tests $name"
-  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax' "$L/tests-$name.txt" | head -30
-  grep -A8 "Failure" "$L/tests-$name.txt" | head -24
-}
 tests default 'Cuda*:FusedWeight*' 150 X=1
 
 LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/)?(512|4096)/'
