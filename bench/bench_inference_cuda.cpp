@@ -10,6 +10,7 @@
 #if defined(RISKSTAR_HAVE_CUDA)
 #include <cuda_runtime.h>
 
+#include <algorithm>
 #include <chrono>
 #include <cstdlib>
 #include <filesystem>
@@ -115,21 +116,29 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL; off by default, slower in v5); fused,
 // the whole-model kernel (off by default); fused_ffn, the per-op path with the FFN sublayer as
 // one kernel (kernels/cuda/fused_ffn.cuh) at every batch size; no_fused_ffn, the per-op path
-// without it (per_op takes it where it is the default: compact-128 from 64 queries on).
-enum class Path { per_op, row_gemm, fused, fused_ffn, no_fused_ffn };
+// without it (per_op takes it where it is the default: compact-128 from 64 queries on);
+// timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
+// the warm-up pass before the timed loop makes it; the row's label names the path chosen).
+enum class Path { per_op, row_gemm, fused, fused_ffn, no_fused_ffn, timed_ffn };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row_gemm);
-  if (path == Path::fused_ffn) model.set_fused_ffn(true, 1);
-  else  // the default threshold, 64 queries (bench rows ignore RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH)
-    model.set_fused_ffn(path == Path::per_op && CudaTransformer::fused_ffn_by_default(model.config()), 64);
+  // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
+  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH).
+  using FfnChoice = CudaTransformer::FfnChoice;
+  if (path == Path::fused_ffn) model.set_ffn_choice(FfnChoice::fused, 1);
+  else if (path == Path::timed_ffn) model.set_ffn_choice(FfnChoice::timed, 64);
+  else if (path == Path::per_op)
+    model.set_ffn_choice(CudaTransformer::default_ffn_choice(model.config()), 64);
+  else model.set_ffn_choice(FfnChoice::per_op, 64);
 }
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
   state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
   state.counters["row_gemm"] = !model.fused_kernel_active() && model.row_gemm_active() && batch <= 8 ? 1 : 0;
   state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
+  if (batch > 8) state.SetLabel(model.ffn_path_name(std::min(batch, model.max_chunk())));
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
@@ -259,14 +268,16 @@ bool register_all() {
             ->Arg(64)
             ->Arg(512)
             ->Arg(4096);
-        benchmark::RegisterBenchmark(("device/" + tag + "/no_fused_ffn").c_str(), BM_DeviceBatch,
-                                     std::string(preset), precision, Path::no_fused_ffn)
-            ->UseManualTime()
-            ->Unit(benchmark::kMicrosecond)
-            ->MinTime(0.2)
-            ->Arg(64)
-            ->Arg(512)
-            ->Arg(4096);
+        for (auto [suffix, path] : {std::pair{"/no_fused_ffn", Path::no_fused_ffn},
+                                    std::pair{"/timed_ffn", Path::timed_ffn}})
+          benchmark::RegisterBenchmark(("device/" + tag + suffix).c_str(), BM_DeviceBatch,
+                                       std::string(preset), precision, path)
+              ->UseManualTime()
+              ->Unit(benchmark::kMicrosecond)
+              ->MinTime(0.2)
+              ->Arg(64)
+              ->Arg(512)
+              ->Arg(4096);
       }
       auto* device = benchmark::RegisterBenchmark(("device/" + tag).c_str(), BM_DeviceBatch,
                                                   std::string(preset), precision, Path::per_op);

@@ -7,7 +7,9 @@
 #include <cuda_runtime.h>
 #include <gtest/gtest.h>
 
+#include <algorithm>
 #include <cmath>
+#include <cstdio>
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
@@ -505,6 +507,43 @@ TEST(CudaTransformer, FusedFfnMatchesCpuOnShippedWeightsAtLargeBatch) {
     ++checked;
   }
   if (checked == 0) GTEST_SKIP() << "skipped: no shipped compact weights under " << directory;
+}
+
+// The FFN's timed choice (CudaTransformer::FfnChoice::timed): each chunk size at or above the
+// threshold is timed once on its first chunk, then keeps its path; below it runs per-op. The
+// output of the timing call, and of a second call on the chosen path, match the Eigen model and
+// each other bit for bit.
+TEST(CudaTransformer, TimedFfnChoiceMatchesCpuAndRepeats) {
+  REQUIRE_GPU();
+  const std::vector<std::string> paths = {"per-op", "fused mma.sync", "fused wgmma",
+                                          "fused wgmma + projection"};
+  for (const char* preset : {"compact-128", "compact-256"}) {
+    const TransformerWeights weights = random_transformer(transformer_preset(preset), 57);
+    const TransformerWeights rounded = rounded_like_bf16_path(weights);
+    const CpuTransformer cpu(rounded);  // keeps a reference to the weights
+    CudaTransformer model(weights, CudaPrecision::bf16, 64);
+    model.set_ffn_choice(CudaTransformer::FfnChoice::timed, 64);
+    EXPECT_EQ("untimed", model.ffn_path_name(64)) << preset;
+    EXPECT_FALSE(model.fused_ffn_applies(64)) << preset;
+    EXPECT_EQ("per-op", model.ffn_path_name(63)) << preset;
+    const int T = weights.config.tokens(), batch = 150;  // chunks of 64, 64 and 22 queries
+    const Queries q = random_queries(weights.config, batch, 58);
+    std::vector<float> ref(std::size_t(batch) * T), first(ref.size(), NAN), second(ref.size(), NAN);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, first.data());
+    const std::string chosen = model.ffn_path_name(64);
+    EXPECT_NE(std::find(paths.begin(), paths.end(), chosen), paths.end())
+        << preset << ": chose \"" << chosen << "\"";
+    EXPECT_EQ(chosen != "per-op", model.fused_ffn_applies(64)) << preset;
+    EXPECT_EQ("per-op", model.ffn_path_name(22)) << preset;
+    EXPECT_EQ("untimed", model.ffn_path_name(65)) << preset;
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
+    EXPECT_EQ(chosen, model.ffn_path_name(64)) << preset << ": the choice moved";
+    EXPECT_LT(relative_error(first, ref), 1e-2) << preset << " (" << chosen << ")";
+    EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+        << preset << ": the timing call and the next one differ (" << chosen << ")";
+    std::printf("[ timed FFN ] %s, 64 queries: %s\n", preset, chosen.c_str());
+  }
 }
 
 TEST(CudaTransformer, FusedFfnOnlyWhereSupported) {

@@ -646,13 +646,15 @@ bool fused_ffn_supports(int rows, int channels, int d_ff, std::string* why) {
 
 bool fused_ffn_wgmma_available() { return wgmma_compiled_for_current_device(); }
 
-bool fused_ffn_projection_enabled() {
-  static const bool enabled = [] {
+bool fused_ffn_projection_allowed() {
+  static const bool allowed = [] {
     const char* value = std::getenv("RISKSTAR_FUSED_FFN_PROJECTION");
     return value == nullptr || std::string(value) != "0";
   }();
-  return enabled && fused_ffn_wgmma_available() && wgmma_enabled_by_environment();
+  return allowed;
 }
+
+bool fused_ffn_wgmma_chosen() { return fused_ffn_wgmma_available() && wgmma_enabled_by_environment(); }
 
 void launch_fused_ffn(const FusedFfnArgs& args, cudaStream_t stream) {
   std::string why;
@@ -664,7 +666,7 @@ void launch_fused_ffn(const FusedFfnArgs& args, cudaStream_t stream) {
   bool warpgroups = false;
   switch (args.kernel) {
     case FusedFfnKernel::automatic:
-      warpgroups = fused_ffn_wgmma_available() && wgmma_enabled_by_environment();
+      warpgroups = fused_ffn_wgmma_chosen();
       break;
     case FusedFfnKernel::mma_sync: break;
     case FusedFfnKernel::wgmma:

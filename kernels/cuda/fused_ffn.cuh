@@ -62,10 +62,13 @@ bool fused_ffn_supports(int rows, int channels, int d_ff, std::string* why = nul
 // built with its sm_90a code.
 bool fused_ffn_wgmma_available();
 
-// Whether the engine should hand the fused FFN its attention projection (FusedFfnArgs::attention)
-// at d_model 128: the warpgroup kernel is available and chosen (RISKSTAR_FUSED_FFN_WGMMA=1), and
-// RISKSTAR_FUSED_FFN_PROJECTION is not 0.
-bool fused_ffn_projection_enabled();
+// Whether FusedFfnKernel::automatic takes the warpgroup kernel: it is available and
+// RISKSTAR_FUSED_FFN_WGMMA=1 asks for it.
+bool fused_ffn_wgmma_chosen();
+
+// Whether the warpgroup kernel should also take the attention projection at d_model 128
+// (FusedFfnArgs::attention): RISKSTAR_FUSED_FFN_PROJECTION is not 0.
+bool fused_ffn_projection_allowed();
 
 // Enqueues the sublayer on `stream` (capturable). Throws std::invalid_argument for a shape
 // fused_ffn_supports refuses, a next norm without its buffers, or the warpgroup kernel (asked for,

@@ -8,6 +8,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <map>
 #include <string>
 #include <type_traits>
 #include <vector>
@@ -56,11 +57,14 @@ class CudaTransformer::Engine {
   virtual bool fused_kernel_active() const = 0;
   virtual void set_row_gemm(bool enabled) = 0;
   virtual bool row_gemm_active() const = 0;
-  virtual void set_fused_ffn(bool enabled, int min_batch) = 0;
+  virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
   virtual bool fused_ffn_applies(int batch) const = 0;
+  virtual std::string ffn_path_name(int batch) const = 0;
 };
 
 namespace {
+
+using FfnChoice = CudaTransformer::FfnChoice;
 
 std::string size_text(const TransformerConfig& c) {
   return "d_model " + std::to_string(c.d_model) + ", " + std::to_string(c.n_heads) + " heads";
@@ -195,6 +199,8 @@ class EngineImpl final : public CudaTransformer::Engine {
   ~EngineImpl() override {
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
     if (fork_ != nullptr) cudaEventDestroy(fork_);
+    if (timing_begin_ != nullptr) cudaEventDestroy(timing_begin_);
+    if (timing_end_ != nullptr) cudaEventDestroy(timing_end_);
     if (join_ != nullptr) cudaEventDestroy(join_);
     if (side_stream_ != nullptr) cudaStreamDestroy(side_stream_);
     if (stream_ != nullptr) cudaStreamDestroy(stream_);
@@ -252,18 +258,25 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool row_gemm_active() const override { return row_gemm_enabled_ && row_gemm_supported_; }
 
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH=<queries> moves the fused FFN's threshold (A/B runs without a
-  // rebuild; its default is fused_ffn_by_default's).
+  // rebuild; 64 otherwise).
   static int fused_ffn_min_batch_from_environment() {
     const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH");
     return value != nullptr && std::atoi(value) > 0 ? std::atoi(value) : 64;
   }
-  void set_fused_ffn(bool enabled, int min_batch) override {
-    fused_ffn_enabled_ = enabled;
+  void set_ffn_choice(FfnChoice choice, int min_batch) override {
+    ffn_choice_ = choice;
     if (min_batch > 0) fused_ffn_min_batch_ = min_batch;
   }
-  bool fused_ffn_applies(int batch) const override {
-    return std::is_same_v<Scalar, __nv_bfloat16> && fused_ffn_enabled_ && fused_ffn_supported_ &&
-           batch >= fused_ffn_min_batch_;
+  bool fused_ffn_applies(int batch) const override { return ffn_path(batch) != FfnPath::per_op; }
+  std::string ffn_path_name(int batch) const override {
+    const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
+    if (timed && timed_ffn_paths_.count(batch) == 0) return "untimed";
+    switch (ffn_path(batch)) {
+      case FfnPath::per_op: return "per-op";
+      case FfnPath::fused_mma_sync: return "fused mma.sync";
+      case FfnPath::fused_wgmma: return takes_projection(FfnPath::fused_wgmma) ? "fused wgmma + projection" : "fused wgmma";
+    }
+    return "per-op";
   }
 
   void forward_device(const float* risk, const int* start, const int* goal, int batch,
@@ -532,7 +545,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   // The pre-norm FFN sublayer of block i as one kernel (bf16 only): x += fc2(relu(fc1(LN2(x)))),
   // then the next block's LN1 into normed_ or, after the last block, ln_f over x in place. With
   // `projection`, the attention sublayer's x += proj(attention_out_) comes first, in the same kernel.
-  void run_fused_ffn(int i, int rows, bool projection) {
+  void run_fused_ffn(int i, int rows, bool projection, cuda::FusedFfnKernel kernel) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       const Layer& layer = layers_[i];
       cuda::FusedFfnArgs args;
@@ -562,12 +575,85 @@ class EngineImpl final : public CudaTransformer::Engine {
       args.rows = rows;
       args.channels = config_.d_model;
       args.d_ff = config_.d_ff;
+      args.kernel = kernel;
       cuda::launch_fused_ffn(args, stream_);
     } else {
       (void)i;
       (void)rows;
       (void)projection;
+      (void)kernel;
     }
+  }
+
+  // How a chunk runs the FFN sublayer (bf16 pre-norm only): cuBLASLt per op, or one fused
+  // kernel on mma.sync or on warpgroup MMAs (at d_model 128 with the attention projection in it,
+  // unless RISKSTAR_FUSED_FFN_PROJECTION=0).
+  enum class FfnPath { per_op, fused_mma_sync, fused_wgmma };
+
+  // Whether a chunk of `count` queries may take a fused FFN at all.
+  bool ffn_path_is_open(int count) const {
+    return std::is_same_v<Scalar, __nv_bfloat16> && fused_ffn_supported_ &&
+           count >= fused_ffn_min_batch_;
+  }
+  FfnPath ffn_path(int count) const {
+    if (!ffn_path_is_open(count)) return FfnPath::per_op;
+    switch (ffn_choice_) {
+      case FfnChoice::per_op: return FfnPath::per_op;
+      case FfnChoice::fused:
+        return cuda::fused_ffn_wgmma_chosen() ? FfnPath::fused_wgmma : FfnPath::fused_mma_sync;
+      case FfnChoice::timed: {
+        const auto found = timed_ffn_paths_.find(count);
+        return found == timed_ffn_paths_.end() ? FfnPath::per_op : found->second;
+      }
+    }
+    return FfnPath::per_op;
+  }
+  bool takes_projection(FfnPath path) const {
+    return path == FfnPath::fused_wgmma && config_.d_model == 128 &&
+           cuda::fused_ffn_projection_allowed();
+  }
+
+  // The timed choice for chunks of `count` queries, on this chunk's own inputs (`out` is written
+  // by every trial; the caller's run of the chosen path then overwrites it). Each path runs once
+  // first (cuBLASLt times its own candidates on a shape's first use), then three rounds in turn;
+  // the lowest median wins.
+  void time_ffn_paths(const float* risk, const int* start, const int* goal, int count, float* out) {
+    std::vector<FfnPath> candidates = {FfnPath::per_op, FfnPath::fused_mma_sync};
+    if (cuda::fused_ffn_wgmma_available()) candidates.push_back(FfnPath::fused_wgmma);
+    if (timing_begin_ == nullptr) {
+      CUDA_CHECK(cudaEventCreate(&timing_begin_));
+      CUDA_CHECK(cudaEventCreate(&timing_end_));
+    }
+    for (FfnPath path : candidates) run_layers(risk, start, goal, count, out, path);
+    constexpr int kRounds = 3;
+    std::vector<std::vector<float>> ms(candidates.size());
+    for (int round = 0; round < kRounds; ++round)
+      for (std::size_t c = 0; c < candidates.size(); ++c) {
+        CUDA_CHECK(cudaEventRecord(timing_begin_, stream_));
+        run_layers(risk, start, goal, count, out, candidates[c]);
+        CUDA_CHECK(cudaEventRecord(timing_end_, stream_));
+        CUDA_CHECK(cudaEventSynchronize(timing_end_));
+        float elapsed = 0.0f;
+        CUDA_CHECK(cudaEventElapsedTime(&elapsed, timing_begin_, timing_end_));
+        ms[c].push_back(elapsed);
+      }
+    std::size_t best = 0;
+    float best_median = 0.0f;
+    for (std::size_t c = 0; c < candidates.size(); ++c) {
+      std::sort(ms[c].begin(), ms[c].end());
+      const float median = ms[c][kRounds / 2];
+      if (c == 0 || median < best_median) {
+        best = c;
+        best_median = median;
+      }
+    }
+    timed_ffn_paths_[count] = candidates[best];
+  }
+
+  bool stream_is_capturing() const {
+    cudaStreamCaptureStatus status = cudaStreamCaptureStatusNone;
+    CUDA_CHECK(cudaStreamIsCapturing(stream_, &status));
+    return status != cudaStreamCaptureStatusNone;
   }
 
   // One chunk of `count` <= chunk_ queries, all on device: risk (n, T), start, goal -> out (n, T).
@@ -582,6 +668,15 @@ class EngineImpl final : public CudaTransformer::Engine {
         return;
       }
     }
+    if (ffn_choice_ == FfnChoice::timed && ffn_path_is_open(count) &&
+        timed_ffn_paths_.count(count) == 0 && !stream_is_capturing())
+      time_ffn_paths(risk, start, goal, count, out);
+    run_layers(risk, start, goal, count, out, ffn_path(count));
+  }
+
+  // The per-op pass of one chunk, with the FFN sublayer as `ffn` says.
+  void run_layers(const float* risk, const int* start, const int* goal, int count, float* out,
+                  FfnPath ffn) {
     const int T = config_.tokens();
     const int C = config_.d_model;
     const int F = config_.d_ff;
@@ -592,10 +687,11 @@ class EngineImpl final : public CudaTransformer::Engine {
     // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy.
     Scalar* x_copy = pre ? nullptr : normed_.get();
     const bool prefetch = l2_prefetch_ && count <= 8;
-    const bool fused_ffn = fused_ffn_applies(count);
+    const bool fused_ffn = ffn != FfnPath::per_op;
     // The fused FFN also takes the attention projection (x crosses device memory once a block).
-    const bool fused_projection =
-        fused_ffn && C == 128 && cuda::fused_ffn_projection_enabled();
+    const bool fused_projection = takes_projection(ffn);
+    const cuda::FusedFfnKernel ffn_kernel =
+        ffn == FfnPath::fused_wgmma ? cuda::FusedFfnKernel::wgmma : cuda::FusedFfnKernel::mma_sync;
     if (prefetch) prefetch_block(0);
     run_input_stage(risk, start, goal, count, x_copy);
 
@@ -621,7 +717,7 @@ class EngineImpl final : public CudaTransformer::Engine {
                   true);
       if (fused_ffn) {
         // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
-        run_fused_ffn(i, rows, fused_projection);
+        run_fused_ffn(i, rows, fused_projection, ffn_kernel);
         continue;
       }
       if (pre) {
@@ -729,9 +825,11 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool row_gemm_enabled_ = row_gemm_enabled_by_environment();
   bool row_gemm_supported_ = false;
   bool overlap_launches_ = false;
-  // The fused FFN sublayer for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
-  // d_model 128 or 256); on by default for d_model 128 (fused_ffn_by_default).
-  bool fused_ffn_enabled_ = CudaTransformer::fused_ffn_by_default(config_);
+  // The FFN sublayer's path for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
+  // d_model 128 or 256): CudaTransformer::default_ffn_choice to start with.
+  FfnChoice ffn_choice_ = CudaTransformer::default_ffn_choice(config_);
+  std::map<int, FfnPath> timed_ffn_paths_;  // the timed choice, by chunk size
+  cudaEvent_t timing_begin_ = nullptr, timing_end_ = nullptr;
   int fused_ffn_min_batch_ = fused_ffn_min_batch_from_environment();
   bool fused_ffn_supported_ = false;
   DeviceBuffer<float> pool_partial_;     // (8, T / 16, C) the fused ln_f + pool's block sums
@@ -788,21 +886,25 @@ void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
 void CudaTransformer::set_row_gemm(bool enabled) { engine_->set_row_gemm(enabled); }
 bool CudaTransformer::row_gemm_active() const { return engine_->row_gemm_active(); }
-void CudaTransformer::set_fused_ffn(bool enabled, int min_batch) {
-  engine_->set_fused_ffn(enabled, min_batch);
+void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {
+  engine_->set_ffn_choice(choice, min_batch);
 }
 bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused_ffn_applies(batch); }
+std::string CudaTransformer::ffn_path_name(int batch) const { return engine_->ffn_path_name(batch); }
 
 // Measured on an H100 (bench/README.md "v7 measured"): 4.5% faster than the per-op FFN for
 // compact-128 at 4096 queries, 3-5% at 64 and 512; 18% slower for compact-256 (its mma.sync work
 // per row is twice compact-128's, where cuBLASLt's wgmma kernels run faster). On an H200 (session
 // 16) it was 7.9% slower at compact-128 too: the card's extra bandwidth helps the per-op path. The
-// default follows the H100, the card of the targets, until the two are timed in one sweep.
-bool CudaTransformer::fused_ffn_by_default(const TransformerConfig& config) {
+// default follows the H100, the card of the targets; the timed choice (=timed) is measured
+// against it before it replaces it.
+CudaTransformer::FfnChoice CudaTransformer::default_ffn_choice(const TransformerConfig& config) {
   const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
-  if (value != nullptr && std::string(value) == "1") return true;
-  if (value != nullptr && std::string(value) == "0") return false;
-  return config.d_model == 128;
+  const std::string setting = value == nullptr ? "" : value;
+  if (setting == "1") return FfnChoice::fused;
+  if (setting == "0") return FfnChoice::per_op;
+  if (setting == "timed") return FfnChoice::timed;
+  return config.d_model == 128 ? FfnChoice::fused : FfnChoice::per_op;
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -77,15 +77,34 @@ class CudaTransformer {
   // bf16 pre-norm models of d_model 128 or 256 (d_ff a multiple of 64) can run the FFN sublayer
   // of chunks of at least min_batch queries as one kernel (kernels/cuda/fused_ffn.cuh: LN2, fc1,
   // ReLU, fc2, the residual add and the next block's LN1 or ln_f), where the hidden activations
-  // never reach device memory. fused_ffn_applies(batch) says whether a pass of `batch` queries
-  // takes it. On by default where fused_ffn_by_default says (d_model 128: measured faster there,
-  // slower at 256). The threshold starts at 64 queries, where its 128-row blocks fill about a wave
-  // (or at RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH); min_batch > 0 replaces it, 0 keeps it.
-  void set_fused_ffn(bool enabled, int min_batch = 0);
+  // never reach device memory. Three choices for such chunks:
+  // - per_op: cuBLASLt's fc1 and fc2 and the LayerNorm kernels;
+  // - fused: the fused kernel, on mma.sync, or on warpgroup MMAs where RISKSTAR_FUSED_FFN_WGMMA=1
+  //   and the device and build have them (then, at d_model 128, with the attention projection
+  //   folded in unless RISKSTAR_FUSED_FFN_PROJECTION=0);
+  // - timed: the first chunk of each size times the per-op path, the mma.sync kernel and (where
+  //   available) the warpgroup kernel on its own inputs, then keeps the fastest for that size.
+  //   The cards disagree (bench/README.md: the fused kernel won on an H100 and lost on an H200),
+  //   and a timed choice is right on any card. It costs about 12 extra passes of that size once
+  //   (a 4096-query chunk of compact-256: well under a second). A chunk being captured into a
+  //   graph is never timed; untimed sizes run per-op.
+  // The default is default_ffn_choice's. The threshold starts at 64 queries, where the fused
+  // kernel's 128-row blocks fill about a wave (or at RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH);
+  // min_batch > 0 replaces it, 0 keeps it. fused_ffn_applies(batch) says whether a pass of
+  // `batch` queries takes a fused kernel now (in the timed choice: once its size is timed), and
+  // ffn_path_name(batch) which path it takes ("per-op", "fused mma.sync", "fused wgmma",
+  // "fused wgmma + projection", or "untimed").
+  enum class FfnChoice { per_op, fused, timed };
+  void set_ffn_choice(FfnChoice choice, int min_batch = 0);
+  void set_fused_ffn(bool enabled, int min_batch = 0) {
+    set_ffn_choice(enabled ? FfnChoice::fused : FfnChoice::per_op, min_batch);
+  }
   bool fused_ffn_applies(int batch) const;
-  // Whether a bf16 model of this config starts with the fused FFN on: RISKSTAR_CUDA_FUSED_FFN=1
-  // or =0 decides, else d_model 128 does.
-  static bool fused_ffn_by_default(const TransformerConfig& config);
+  std::string ffn_path_name(int batch) const;
+  // The choice a bf16 model of this config starts with: RISKSTAR_CUDA_FUSED_FFN=1 (fused), =0
+  // (per_op) or =timed decides, else fused for d_model 128 (measured faster there on an H100)
+  // and per_op otherwise.
+  static FfnChoice default_ffn_choice(const TransformerConfig& config);
 
   // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).
   std::size_t weight_bytes() const;

@@ -21,7 +21,22 @@ bench() {  # name, benchmark filter, environment... (each run at most BENCH_TIME
     --benchmark_repetitions=3 --benchmark_report_aggregates_only=true \
     --benchmark_out="$L/bench-$name.json" --benchmark_out_format=json > "$L/bench-$name.txt" 2>&1
   elapsed "bench $name"
-  grep -E 'median|rror' "$L/bench-$name.txt" | awk '{print $1, $2}' | sed 's/min_time:0.200\/manual_time_median//'
+  grep -E 'rror' "$L/bench-$name.txt" | head -5
+  medians "$L/bench-$name.json"
+}
+
+medians() {  # a bench JSON: each median row's name, time (us) and label (the path a row took)
+  python3 - "$1" <<'PY'
+import json, sys
+try:
+    rows = json.load(open(sys.argv[1]))["benchmarks"]
+except (OSError, ValueError, KeyError) as error:
+    sys.exit(f"{sys.argv[1]}: {error}")
+for row in rows:
+    if row.get("aggregate_name") == "median":
+        name = row["run_name"].replace("/min_time:0.200/manual_time", "")
+        print(name, f"{row['real_time']:.1f}", row.get("label", ""))
+PY
 }
 
 tests() {  # name, gtest filter, time limit, environment... (the summary lines and any failures)
@@ -29,6 +44,6 @@ tests() {  # name, gtest filter, time limit, environment... (the summary lines a
   env "$@" timeout "$limit" "$B/riskstar_tests" --gtest_filter="$filter" > "$L/tests-$name.txt" 2>&1
   echo "rc=$?" >> "$L/tests-$name.txt"
   elapsed "tests $name"
-  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax' "$L/tests-$name.txt" | head -30
+  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax|timed FFN' "$L/tests-$name.txt" | head -30
   grep -A8 "Failure" "$L/tests-$name.txt" | head -24
 }
