@@ -118,12 +118,14 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // one kernel (kernels/cuda/fused_ffn.cuh) at every batch size; no_fused_ffn, the per-op path
 // without it (per_op takes it where it is the default: compact-128 from 64 queries on);
 // timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
-// the warm-up pass before the timed loop makes it; the row's label names the path chosen).
-enum class Path { per_op, row_gemm, fused, fused_ffn, no_fused_ffn, timed_ffn };
+// the warm-up pass before the timed loop makes it; the row's label names the path chosen);
+// bf16_residual, the per-op path on the bf16 residual stream (CudaTransformer::set_bf16_residual).
+enum class Path { per_op, row_gemm, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row_gemm);
+  model.set_bf16_residual(path == Path::bf16_residual);
   // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH).
   using FfnChoice = CudaTransformer::FfnChoice;
@@ -138,7 +140,9 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
   state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
   state.counters["row_gemm"] = !model.fused_kernel_active() && model.row_gemm_active() && batch <= 8 ? 1 : 0;
   state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
-  if (batch > 8) state.SetLabel(model.ffn_path_name(std::min(batch, model.max_chunk())));
+  if (batch > 8)
+    state.SetLabel(model.ffn_path_name(std::min(batch, model.max_chunk())) +
+                   (model.bf16_residual_active() ? ", bf16 stream" : ""));
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
@@ -278,6 +282,13 @@ bool register_all() {
               ->Arg(64)
               ->Arg(512)
               ->Arg(4096);
+      }
+      if (precision == CudaPrecision::bf16) {
+        auto* row = benchmark::RegisterBenchmark(("device/" + tag + "/bf16_residual").c_str(),
+                                                 BM_DeviceBatch, std::string(preset), precision,
+                                                 Path::bf16_residual);
+        row->UseManualTime()->Unit(benchmark::kMicrosecond)->MinTime(0.2)->Arg(512);
+        if (std::string(preset) != "paper") row->Arg(64)->Arg(4096);
       }
       auto* device = benchmark::RegisterBenchmark(("device/" + tag).c_str(), BM_DeviceBatch,
                                                   std::string(preset), precision, Path::per_op);

@@ -424,6 +424,72 @@ TYPED_TEST(CudaOpTest, ResidualLayerNormMatchesReference) {
   }
 }
 
+// The bf16 residual stream (CudaTransformer::set_bf16_residual): x stored in bf16, read as
+// float32. pre_norm stores the rounded sum and normalises what it stored; post_norm stores
+// LN's output rounded.
+TEST(CudaOps, Bf16StreamResidualLayerNormMatchesReference) {
+  REQUIRE_GPU();
+  for (int channels : {128, 256, 35}) {
+    const int rows = 300;
+    const float eps = 1e-5f;
+    const std::size_t n = std::size_t(rows) * channels;
+    const auto x0 = rounded_bf16(uniform(n, -3.0f, 3.0f));
+    const auto delta = uniform(n, -1.0f, 1.0f);
+    const auto delta_bias = uniform(channels, -0.5f, 0.5f);
+    const auto weight = uniform(channels, 0.5f, 1.5f);
+    const auto bias = uniform(channels, -0.5f, 0.5f);
+    std::vector<float> delta_total(n);
+    for (std::size_t i = 0; i < n; ++i) delta_total[i] = delta[i] + delta_bias[i % channels];
+    for (auto mode : {cuda::ResidualMode::norm_only, cuda::ResidualMode::pre_norm,
+                      cuda::ResidualMode::post_norm}) {
+      std::vector<float> ref_x = x0, ref_normed(n);
+      if (mode == cuda::ResidualMode::pre_norm)
+        for (std::size_t i = 0; i < n; ++i) ref_x[i] = x0[i] + delta_total[i];
+      if (mode == cuda::ResidualMode::post_norm) {
+        cpu_ops::add_residual_layernorm(ref_x.data(), delta_total.data(), weight.data(),
+                                        bias.data(), rows, channels, eps, ref_normed.data());
+        ref_x = rounded_bf16(ref_normed);
+      } else {
+        ref_x = rounded_bf16(ref_x);
+        cpu_ops::layernorm(ref_x.data(), weight.data(), bias.data(), rows, channels, eps,
+                           ref_normed.data());
+      }
+      auto d_x = to_device<bf16>(x0);
+      auto d_delta = to_device<float>(delta), d_delta_bias = to_device<float>(delta_bias);
+      auto d_weight = to_device<float>(weight), d_bias = to_device<float>(bias);
+      DeviceBuffer<bf16> normed(n);
+      poison(normed);
+      cuda::launch_residual_layernorm<bf16>(mode, d_x.get(), d_delta.get(), d_delta_bias.get(),
+                                            d_weight.get(), d_bias.get(), rows, channels, eps,
+                                            normed.get(), nullptr);
+      // pre_norm's rounded sum is exact (same float32 sums); post_norm's rounds LN's output.
+      const double x_bound = mode == cuda::ResidualMode::post_norm ? 1e-2 : 1e-6;
+      EXPECT_LT(relative_error(to_host(d_x), ref_x), x_bound) << "C " << channels << " mode " << int(mode);
+      EXPECT_LT(relative_error(to_host(normed), ref_normed), tolerance<bf16>())
+          << "C " << channels << " mode " << int(mode);
+    }
+  }
+}
+
+TEST(CudaOps, Bf16StreamMeanPoolHeadMatchesReference) {
+  REQUIRE_GPU();
+  const int batch = 3, tokens = 256, C = 128;
+  const auto x = rounded_bf16(uniform(std::size_t(batch) * tokens * C, -2.0f, 2.0f));
+  const auto weight = rounded_bf16(uniform(std::size_t(tokens) * C, -0.1f, 0.1f));
+  const auto bias = uniform(tokens, -1.0f, 1.0f);
+  std::vector<float> ref(std::size_t(batch) * tokens);
+  cpu_ops::mean_pool_head(x.data(), weight.data(), bias.data(), batch, tokens, C, 3.5f, 2.0f,
+                          ref.data());
+  auto d_x = to_device<bf16>(x), d_weight = to_device<bf16>(weight);
+  auto d_bias = to_device<float>(bias);
+  DeviceBuffer<float> pooled(std::size_t(batch) * C), out(ref.size());
+  poison(pooled);
+  poison(out);
+  cuda::launch_mean_pool_head<bf16>(d_x.get(), d_weight.get(), d_bias.get(), batch, tokens, C,
+                                    3.5f, 2.0f, pooled.get(), out.get(), nullptr);
+  EXPECT_LT(relative_error(to_host(out), ref), 1e-5);
+}
+
 // ---- mean-pool + head --------------------------------------------------------------------
 
 TYPED_TEST(CudaOpTest, MeanPoolHeadMatchesReference) {

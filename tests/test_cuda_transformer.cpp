@@ -546,6 +546,61 @@ TEST(CudaTransformer, TimedFfnChoiceMatchesCpuAndRepeats) {
   }
 }
 
+// The bf16 residual stream (set_bf16_residual) against the Eigen model (float32 stream) and the
+// float32-stream path of the same model: random compact and paper weights, the shipped compact
+// ones, in chunks (150 queries: 64, 64, 22; the paper's model 3); repeats bit for bit. Each
+// error is printed, so the precision cost of the option is on record. Post-norm and float32
+// models refuse it.
+TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
+  REQUIRE_GPU();
+  struct Model {
+    std::string name;
+    TransformerWeights weights;
+    int batch;
+  };
+  std::vector<Model> models;
+  for (const char* preset : {"compact-128", "compact-256"})
+    models.push_back({preset, random_transformer(transformer_preset(preset), 61), 150});
+  models.push_back({"paper", random_transformer(transformer_preset("paper"), 62), 3});
+  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
+  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"})
+    if (std::filesystem::exists(directory / name))
+      models.push_back({name, load_transformer((directory / name).string()), 150});
+  for (const Model& m : models) {
+    const TransformerWeights rounded = rounded_like_bf16_path(m.weights);
+    const CpuTransformer cpu(rounded);
+    CudaTransformer model(m.weights, CudaPrecision::bf16, 64);
+    const int T = m.weights.config.tokens();
+    const Queries q = random_queries(m.weights.config, m.batch, 63);
+    std::vector<float> ref(std::size_t(m.batch) * T), stream32(ref.size(), NAN),
+        first(ref.size(), NAN), second(ref.size(), NAN);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, ref.data(), 0);
+    model.set_fused_ffn(false);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, stream32.data());
+    model.set_bf16_residual(true);
+    ASSERT_TRUE(model.bf16_residual_active()) << m.name;
+    EXPECT_FALSE(model.fused_ffn_applies(64)) << m.name << ": the fused FFN takes a float32 stream";
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, first.data());
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, second.data());
+    const double error = relative_error(first, ref), error32 = relative_error(stream32, ref);
+    std::printf("[ bf16 residual ] %s: relative error %.2e (float32 stream %.2e)\n", m.name.c_str(),
+                error, error32);
+    EXPECT_LT(error, 1e-2) << m.name;
+    EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+        << m.name << ": repeated runs differ";
+    model.set_bf16_residual(false);
+    EXPECT_FALSE(model.bf16_residual_active()) << m.name;
+  }
+  TransformerConfig post = transformer_preset("compact-128");
+  post.norm = NormPlacement::post;
+  CudaTransformer post_model(random_transformer(post, 64), CudaPrecision::bf16);
+  post_model.set_bf16_residual(true);
+  EXPECT_FALSE(post_model.bf16_residual_active());
+  CudaTransformer f32(random_transformer(transformer_preset("compact-128"), 65), CudaPrecision::f32);
+  f32.set_bf16_residual(true);
+  EXPECT_FALSE(f32.bf16_residual_active());
+}
+
 TEST(CudaTransformer, FusedFfnOnlyWhereSupported) {
   REQUIRE_GPU();
   const auto applies_when_asked = [](const TransformerConfig& config, CudaPrecision precision) {

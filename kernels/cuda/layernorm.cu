@@ -15,9 +15,9 @@ namespace {
 constexpr int kRowsPerBlock = 4;
 
 // Lane l holds channels l, l + 32, ..., (VPL of them): coalesced 128-byte accesses per step.
-template <typename OutT, int VPL>
+template <typename XT, typename OutT, int VPL>
 __global__ void __launch_bounds__(kRowsPerBlock * 32)
-    residual_layernorm_kernel(ResidualMode mode, float* __restrict__ x,
+    residual_layernorm_kernel(ResidualMode mode, XT* __restrict__ x,
                               const float* __restrict__ delta,
                               const float* __restrict__ delta_bias,
                               const float* __restrict__ weight, const float* __restrict__ bias,
@@ -25,13 +25,13 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
   const int lane = threadIdx.x & 31;
   const long row = static_cast<long>(blockIdx.x) * kRowsPerBlock + (threadIdx.x >> 5);
   if (row >= rows) return;
-  float* x_row = x + row * channels;
+  XT* x_row = x + row * channels;
   // All loads first, so the row's 3 * VPL loads are in flight together.
   float values[VPL], added[VPL];
 #pragma unroll
   for (int i = 0; i < VPL; ++i) {
     const int c = lane + 32 * i;
-    values[i] = c < channels ? x_row[c] : 0.0f;
+    values[i] = c < channels ? to_float(x_row[c]) : 0.0f;
     added[i] = 0.0f;
     if (mode != ResidualMode::norm_only && c < channels) {
       if (delta != nullptr) added[i] = delta[row * channels + c];
@@ -46,8 +46,11 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
   }
   if (mode == ResidualMode::pre_norm) {
 #pragma unroll
-    for (int i = 0; i < VPL; ++i)
-      if (lane + 32 * i < channels) x_row[lane + 32 * i] = values[i];
+    for (int i = 0; i < VPL; ++i) {
+      // The statistics below are of the stream as stored (a bf16 stream rounds first).
+      values[i] = to_float(from_float<XT>(values[i]));
+      if (lane + 32 * i < channels) x_row[lane + 32 * i] = from_float<XT>(values[i]);
+    }
   }
   const float mean = warp_sum(sum) / channels;
   float squares = 0.0f;
@@ -63,32 +66,32 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
     const int c = lane + 32 * i;
     if (c < channels) {
       const float y = (values[i] - mean) * inverse_std * weight[c] + bias[c];
-      if (mode == ResidualMode::post_norm) x_row[c] = y;
+      if (mode == ResidualMode::post_norm) x_row[c] = from_float<XT>(y);
       if (normed != nullptr) normed[row * channels + c] = from_float<OutT>(y);
     }
   }
 }
 
-template <typename OutT, int VPL>
-void launch_variant(ResidualMode mode, float* x, const float* delta, const float* delta_bias,
+template <typename XT, typename OutT, int VPL>
+void launch_variant(ResidualMode mode, XT* x, const float* delta, const float* delta_bias,
                     const float* weight, const float* bias, int rows, int channels, float eps,
                     OutT* normed, cudaStream_t stream) {
   const int blocks = (rows + kRowsPerBlock - 1) / kRowsPerBlock;
-  residual_layernorm_kernel<OutT, VPL><<<blocks, kRowsPerBlock * 32, 0, stream>>>(
+  residual_layernorm_kernel<XT, OutT, VPL><<<blocks, kRowsPerBlock * 32, 0, stream>>>(
       mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
   CUDA_CHECK(cudaGetLastError());
 }
 
 }  // namespace
 
-template <typename OutT>
-void launch_residual_layernorm(ResidualMode mode, float* x, const float* delta,
+template <typename OutT, typename XT>
+void launch_residual_layernorm(ResidualMode mode, XT* x, const float* delta,
                                const float* delta_bias, const float* weight, const float* bias,
                                int rows, int channels, float eps, OutT* normed,
                                cudaStream_t stream) {
   const int per_lane = (channels + 31) / 32;
 #define RISKSTAR_LN(VPL) \
-  return launch_variant<OutT, VPL>(mode, x, delta, delta_bias, weight, bias, rows, channels, eps, \
+  return launch_variant<XT, OutT, VPL>(mode, x, delta, delta_bias, weight, bias, rows, channels, eps, \
                                    normed, stream)
   if (per_lane <= 1) RISKSTAR_LN(1);
   if (per_lane <= 2) RISKSTAR_LN(2);
@@ -105,12 +108,14 @@ void launch_residual_layernorm(ResidualMode mode, float* x, const float* delta,
                               " is over the CUDA kernels' limit of 1024: run with --device cpu");
 }
 
-template void launch_residual_layernorm<float>(ResidualMode, float*, const float*, const float*,
-                                               const float*, const float*, int, int, float, float*,
-                                               cudaStream_t);
-template void launch_residual_layernorm<__nv_bfloat16>(ResidualMode, float*, const float*,
-                                                       const float*, const float*, const float*,
-                                                       int, int, float, __nv_bfloat16*,
-                                                       cudaStream_t);
+#define RISKSTAR_LN_INSTANCE(OutT, XT)                                                         \
+  template void launch_residual_layernorm<OutT, XT>(ResidualMode, XT*, const float*, const float*, \
+                                                    const float*, const float*, int, int, float,   \
+                                                    OutT*, cudaStream_t);
+RISKSTAR_LN_INSTANCE(float, float)
+RISKSTAR_LN_INSTANCE(__nv_bfloat16, float)
+RISKSTAR_LN_INSTANCE(float, __nv_bfloat16)
+RISKSTAR_LN_INSTANCE(__nv_bfloat16, __nv_bfloat16)
+#undef RISKSTAR_LN_INSTANCE
 
 }  // namespace riskstar::cuda

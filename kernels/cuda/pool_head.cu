@@ -18,8 +18,9 @@ constexpr int kPoolGroups = 8;     // warps per block, each summing a strided sh
 
 // pooled[b, c] = mean_t x[b, t, c]. Each warp reads 32 consecutive channels of one token per
 // step (coalesced); the warps' partial sums meet in shared memory in a fixed order.
+template <typename XT>
 __global__ void __launch_bounds__(kPoolChannels * kPoolGroups)
-    mean_pool_kernel(const float* __restrict__ x, int tokens, int channels,
+    mean_pool_kernel(const XT* __restrict__ x, int tokens, int channels,
                      float* __restrict__ pooled) {
   __shared__ float partial[kPoolGroups][kPoolChannels];
   const int lane = threadIdx.x & 31;
@@ -28,8 +29,9 @@ __global__ void __launch_bounds__(kPoolChannels * kPoolGroups)
   const long b = blockIdx.y;
   float sum = 0.0f;
   if (c < channels) {
-    const float* column = x + b * tokens * channels + c;
-    for (int t = group; t < tokens; t += kPoolGroups) sum += column[static_cast<long>(t) * channels];
+    const XT* column = x + b * tokens * channels + c;
+    for (int t = group; t < tokens; t += kPoolGroups)
+      sum += to_float(column[static_cast<long>(t) * channels]);
   }
   partial[group][lane] = sum;
   __syncthreads();
@@ -185,12 +187,12 @@ void launch_layernorm_pool_variant(const float* x, const float* norm_weight,
 
 }  // namespace
 
-template <typename Scalar>
-void launch_mean_pool_head(const float* x, const Scalar* head_weight, const float* head_bias,
+template <typename Scalar, typename XT>
+void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* head_bias,
                            int batch, int tokens, int channels, float scale, float offset,
                            float* pooled, float* out, cudaStream_t stream) {
   const dim3 pool_grid((channels + kPoolChannels - 1) / kPoolChannels, batch);
-  mean_pool_kernel<<<pool_grid, kPoolChannels * kPoolGroups, 0, stream>>>(x, tokens, channels,
+  mean_pool_kernel<XT><<<pool_grid, kPoolChannels * kPoolGroups, 0, stream>>>(x, tokens, channels,
                                                                           pooled);
   CUDA_CHECK(cudaGetLastError());
   const dim3 head_grid((tokens + kHeadWarps - 1) / kHeadWarps, batch);
@@ -200,11 +202,13 @@ void launch_mean_pool_head(const float* x, const Scalar* head_weight, const floa
   CUDA_CHECK(cudaGetLastError());
 }
 
-template void launch_mean_pool_head<float>(const float*, const float*, const float*, int, int, int,
-                                           float, float, float*, float*, cudaStream_t);
-template void launch_mean_pool_head<__nv_bfloat16>(const float*, const __nv_bfloat16*,
-                                                   const float*, int, int, int, float, float,
-                                                   float*, float*, cudaStream_t);
+#define RISKSTAR_POOL_INSTANCE(Scalar, XT)                                                    \
+  template void launch_mean_pool_head<Scalar, XT>(const XT*, const Scalar*, const float*, int, int, \
+                                                  int, float, float, float*, float*, cudaStream_t);
+RISKSTAR_POOL_INSTANCE(float, float)
+RISKSTAR_POOL_INSTANCE(__nv_bfloat16, float)
+RISKSTAR_POOL_INSTANCE(__nv_bfloat16, __nv_bfloat16)
+#undef RISKSTAR_POOL_INSTANCE
 
 std::size_t layernorm_pool_partial_floats(int batch, int tokens, int channels) {
   return static_cast<std::size_t>(batch) * ((tokens + kNormPoolRows - 1) / kNormPoolRows) * channels;

@@ -9,10 +9,10 @@
 
 namespace riskstar::cuda {
 
-// x float32 (B, T, C); head_weight (T, C) of Scalar; head_bias (T) float32; pooled (B, C) float32
-// scratch; out (B, T) float32.
-template <typename Scalar>
-void launch_mean_pool_head(const float* x, const Scalar* head_weight, const float* head_bias,
+// x (B, T, C): float32, or bf16 (a bf16 residual stream, with a bf16 head); head_weight (T, C) of
+// Scalar; head_bias (T) float32; pooled (B, C) float32 scratch (float32 sums); out (B, T) float32.
+template <typename Scalar, typename XT>
+void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* head_bias,
                            int batch, int tokens, int channels, float scale, float offset,
                            float* pooled, float* out, cudaStream_t stream);
 

@@ -60,6 +60,8 @@ class CudaTransformer::Engine {
   virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
   virtual bool fused_ffn_applies(int batch) const = 0;
   virtual std::string ffn_path_name(int batch) const = 0;
+  virtual void set_bf16_residual(bool enabled) = 0;
+  virtual bool bf16_residual_active() const = 0;
 };
 
 namespace {
@@ -151,6 +153,10 @@ class EngineImpl final : public CudaTransformer::Engine {
       layer.fc1_bias = scalars(p + "ffn.fc1.bias");
       layer.fc2_weight = scalars(p + "ffn.fc2.weight");
       layer.fc2_bias = floats(p + "ffn.fc2.bias");
+      if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+        layer.proj_bias_scalar = upload_as<Scalar>(tensor(p + "attn.proj.bias"));
+        layer.fc2_bias_scalar = upload_as<Scalar>(tensor(p + "ffn.fc2.bias"));
+      }
       layers_.push_back(std::move(layer));
     }
     if (config_.norm == NormPlacement::pre) {
@@ -193,6 +199,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       prepare_row_gemm();
       fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
                              cuda::fused_ffn_supports(T, C, F);
+      set_bf16_residual(bf16_residual_from_environment());
     }
   }
 
@@ -268,6 +275,24 @@ class EngineImpl final : public CudaTransformer::Engine {
     if (min_batch > 0) fused_ffn_min_batch_ = min_batch;
   }
   bool fused_ffn_applies(int batch) const override { return ffn_path(batch) != FfnPath::per_op; }
+
+  // RISKSTAR_CUDA_RESIDUAL=bf16 starts a bf16 model on the bf16 residual stream.
+  static bool bf16_residual_from_environment() {
+    const char* value = std::getenv("RISKSTAR_CUDA_RESIDUAL");
+    return value != nullptr && std::string(value) == "bf16";
+  }
+  void set_bf16_residual(bool enabled) override {
+    const bool supported = std::is_same_v<Scalar, __nv_bfloat16> &&
+                           config_.norm == NormPlacement::pre;
+    enabled = enabled && supported;
+    if (enabled == bf16_residual_) return;
+    bf16_residual_ = enabled;
+    if (enabled && x_bf16_.size() == 0)
+      x_bf16_.resize(static_cast<std::size_t>(chunk_) * config_.tokens() * config_.d_model);
+    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
+    graph_exec_ = nullptr;
+  }
+  bool bf16_residual_active() const override { return bf16_residual_; }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
     if (timed && timed_ffn_paths_.count(batch) == 0) return "untimed";
@@ -339,6 +364,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     DeviceBuffer<Scalar> fc1_weight, fc1_bias;
     DeviceBuffer<Scalar> fc2_weight;
     DeviceBuffer<float> fc2_bias;
+    // The bf16 stream's matmuls add their bias in the output type (bf16 models only).
+    DeviceBuffer<Scalar> proj_bias_scalar, fc2_bias_scalar;
   };
 
   // Small batches: while block i computes, a side stream pulls block i + 1's matrices (or the
@@ -592,7 +619,7 @@ class EngineImpl final : public CudaTransformer::Engine {
 
   // Whether a chunk of `count` queries may take a fused FFN at all.
   bool ffn_path_is_open(int count) const {
-    return std::is_same_v<Scalar, __nv_bfloat16> && fused_ffn_supported_ &&
+    return std::is_same_v<Scalar, __nv_bfloat16> && fused_ffn_supported_ && !bf16_residual_ &&
            count >= fused_ffn_min_batch_;
   }
   FfnPath ffn_path(int count) const {
@@ -674,9 +701,30 @@ class EngineImpl final : public CudaTransformer::Engine {
     run_layers(risk, start, goal, count, out, ffn_path(count));
   }
 
-  // The per-op pass of one chunk, with the FFN sublayer as `ffn` says.
+  // The per-op pass of one chunk, with the FFN sublayer as `ffn` says, on the float32 residual
+  // stream or (bf16_residual_active) the bf16 one, which takes the per-op FFN.
   void run_layers(const float* risk, const int* start, const int* goal, int count, float* out,
                   FfnPath ffn) {
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      if (bf16_residual_active()) {
+        run_layers_on(x_bf16_.get(), risk, start, goal, count, out, FfnPath::per_op);
+        return;
+      }
+    }
+    run_layers_on(x_.get(), risk, start, goal, count, out, ffn);
+  }
+
+  // XT: the residual stream's type, float or (pre-norm bf16 models only) __nv_bfloat16.
+  template <typename XT>
+  void run_layers_on(XT* x, const float* risk, const int* start, const int* goal, int count,
+                     float* out, FfnPath ffn) {
+    constexpr bool kBf16Stream = std::is_same_v<XT, __nv_bfloat16>;
+    // The stream's type in the matmuls that add onto it, and their biases in that type.
+    constexpr cuda::ElementType kStream = kBf16Stream ? cuda::ElementType::bf16 : cuda::ElementType::f32;
+    const auto stream_bias = [](const DeviceBuffer<float>& as_float,
+                                const DeviceBuffer<Scalar>& as_scalar) -> const void* {
+      return kBf16Stream ? static_cast<const void*>(as_scalar.get()) : as_float.get();
+    };
     const int T = config_.tokens();
     const int C = config_.d_model;
     const int F = config_.d_ff;
@@ -684,8 +732,10 @@ class EngineImpl final : public CudaTransformer::Engine {
     const float eps = config_.layer_norm_eps;
     const bool pre = config_.norm == NormPlacement::pre;
     constexpr cuda::ElementType kScalar = element_type<Scalar>();
-    // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy.
+    // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy;
+    // a bf16 stream is that copy (the input stage writes its float32 x_ as well, once a pass).
     Scalar* x_copy = pre ? nullptr : normed_.get();
+    if constexpr (kBf16Stream) x_copy = x;
     const bool prefetch = l2_prefetch_ && count <= 8;
     const bool fused_ffn = ffn != FfnPath::per_op;
     // The fused FFN also takes the attention projection (x crosses device memory once a block).
@@ -700,7 +750,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       Layer& layer = layers_[i];
       if (prefetch) prefetch_block(i + 1);
       if (pre && i == 0) {
-        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x_.get(), nullptr,
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps, normed_.get(),
                                                 stream_);
@@ -710,23 +760,23 @@ class EngineImpl final : public CudaTransformer::Engine {
                 qkv_.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias, stream_);
       cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
                                      attention_out_.get(), stream_);
-      // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the float32 stream).
+      // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
       if (!fused_projection)
-        gemm_.run(kScalar, cuda::ElementType::f32, attention_out_.get(), layer.proj_weight.get(),
-                  layer.proj_bias.get(), x_.get(), rows, C, C, cuda::GemmEpilogue::bias, stream_,
-                  true);
+        gemm_.run(kScalar, kStream, attention_out_.get(), layer.proj_weight.get(),
+                  stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
+                  cuda::GemmEpilogue::bias, stream_, true);
       if (fused_ffn) {
         // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
         run_fused_ffn(i, rows, fused_projection, ffn_kernel);
         continue;
       }
       if (pre) {
-        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x_.get(), nullptr,
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
                                                 normed_.get(), stream_);
       } else {
-        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x_.get(), nullptr,
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps,
                                                 normed_.get(), stream_);
@@ -734,36 +784,36 @@ class EngineImpl final : public CudaTransformer::Engine {
       gemm_.run(kScalar, kScalar, normed_.get(), layer.fc1_weight.get(), layer.fc1_bias.get(),
                 hidden_.get(), rows, C, F, cuda::GemmEpilogue::bias_relu, stream_);
       // x += fc2(hidden) + bias, likewise.
-      gemm_.run(kScalar, cuda::ElementType::f32, hidden_.get(), layer.fc2_weight.get(),
-                layer.fc2_bias.get(), x_.get(), rows, F, C, cuda::GemmEpilogue::bias, stream_,
-                true);
+      gemm_.run(kScalar, kStream, hidden_.get(), layer.fc2_weight.get(),
+                stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
+                cuda::GemmEpilogue::bias, stream_, true);
       const bool last = i + 1 == L;
       if (pre && !last) {
         // The next block's LN1.
-        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x_.get(), nullptr,
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layers_[i + 1].ln1_weight.get(),
                                                 layers_[i + 1].ln1_bias.get(), rows, C, eps,
                                                 normed_.get(), stream_);
       } else if (pre) {
         // x = ln_f(x): x is not needed afterwards, so ln_f's output overwrites it.
-        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x_.get(), nullptr,
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, final_norm_weight_.get(),
                                                 final_norm_bias_.get(), rows, C, eps,
                                                 static_cast<Scalar*>(nullptr), stream_);
       } else {
-        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x_.get(), nullptr,
+        cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
                                                 last ? nullptr : normed_.get(), stream_);
       }
     }
     if (pre && L == 0) {
-      cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x_.get(), nullptr,
+      cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                               nullptr, final_norm_weight_.get(),
                                               final_norm_bias_.get(), rows, C, eps,
                                               static_cast<Scalar*>(nullptr), stream_);
     }
-    cuda::launch_mean_pool_head<Scalar>(x_.get(), head_weight_.get(), head_bias_.get(), count, T,
+    cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
                                         C, config_.output_scale, config_.output_offset,
                                         pooled_.get(), out, stream_);
     if (prefetch) {
@@ -849,6 +899,9 @@ class EngineImpl final : public CudaTransformer::Engine {
   DeviceBuffer<float> head_bias_;
 
   DeviceBuffer<float> x_;              // (n, T, C) residual stream
+  // The bf16 residual stream (n, T, C), allocated when first asked for (set_bf16_residual).
+  DeviceBuffer<__nv_bfloat16> x_bf16_;
+  bool bf16_residual_ = false;
   DeviceBuffer<Scalar> normed_;        // (n, T, C) the next matmul's operand
   DeviceBuffer<Scalar> attention_out_; // (n, T, C)
   DeviceBuffer<Scalar> qkv_;           // (n, T, 3C)
@@ -890,6 +943,8 @@ void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {
   engine_->set_ffn_choice(choice, min_batch);
 }
 bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused_ffn_applies(batch); }
+void CudaTransformer::set_bf16_residual(bool enabled) { engine_->set_bf16_residual(enabled); }
+bool CudaTransformer::bf16_residual_active() const { return engine_->bf16_residual_active(); }
 std::string CudaTransformer::ffn_path_name(int batch) const { return engine_->ffn_path_name(batch); }
 
 // Measured on an H100 (bench/README.md "v7 measured"): 4.5% faster than the per-op FFN for

@@ -106,6 +106,18 @@ class CudaTransformer {
   // and per_op otherwise.
   static FfnChoice default_ffn_choice(const TransformerConfig& config);
 
+  // bf16 pre-norm models can keep the residual stream in bf16 on the per-op path, as PyTorch's
+  // bf16 model does, instead of float32: the matmuls that add onto it (proj, fc2) write bf16
+  // with the bias in bf16, the LayerNorms read it in bf16 (float32 statistics), and the pool sums
+  // it in float32. It halves the stream's device-memory traffic (at compact-128 and 4096 queries,
+  // about 3 of the roughly 9 GB a block moves: an estimate by bytes counted), at the cost of
+  // rounding the stream to bf16 after every residual add. The per-op FFN runs (the fused FFN
+  // reads a float32 stream); batches of up to 8 on the fused whole-model kernel or the row path
+  // keep their float32 stream. Off by default (RISKSTAR_CUDA_RESIDUAL=bf16 starts a model with
+  // it); post-norm and float32 models ignore it. bf16_residual_active() says whether it is on.
+  void set_bf16_residual(bool enabled);
+  bool bf16_residual_active() const;
+
   // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).
   std::size_t weight_bytes() const;
   // Matrix FLOPs of one query (the projections, the input matmul and attention's two products).

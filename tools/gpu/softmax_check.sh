@@ -24,7 +24,7 @@ trap finish EXIT
 
 tests default 'Cuda*:FusedWeight*' 150 X=1
 
-LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/|timed_ffn/)?(512|4096)/'
+LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/|timed_ffn/|bf16_residual/)?(512|4096)/'
 SMALL='^(latency_e2e/compact-128/bf16/min|device/compact-128/bf16/fused/(1|8)/)'
 round() {
   for path in classic lean packed; do
