@@ -97,6 +97,23 @@ def ours(cuda_results, preset, precision, batch):
     return seconds(entry) if entry else None
 
 
+def best_ours(cuda_results, preset, precision, batch):
+    """(seconds, path) of our fastest device row of this preset, precision and batch over every
+    path the JSON holds (the default row, /no_fused_ffn, /timed_ffn, /bf16_residual, ...)."""
+    prefix = f"device/{preset}/{precision}/"
+    best = None
+    for key, entry in cuda_results.items():
+        if not key.startswith(prefix):
+            continue
+        parts = key[len(prefix):].split("/")
+        if parts[-1] != str(batch):
+            continue
+        candidate = (seconds(entry), "/".join(parts[:-1]) or "default")
+        if best is None or candidate[0] < best[0]:
+            best = candidate
+    return best
+
+
 def ours_e2e(cuda_results, preset, precision):
     entry = cuda_results.get(f"latency_e2e/{preset}/{precision}")
     return seconds(entry) if entry else None
@@ -119,14 +136,20 @@ def main():
     cuda_results = {}
     if args.cuda_json and os.path.exists(args.cuda_json):
         with open(args.cuda_json) as f:
-            for b in json.load(f)["benchmarks"]:
-                if b.get("run_type", "iteration") == "iteration":
-                    cuda_results[benchmark_key(b["name"])] = b
+            rows = json.load(f)["benchmarks"]
+        # Single runs, or with --benchmark_repetitions the medians (which replace them).
+        for b in rows:
+            if b.get("run_type", "iteration") == "iteration":
+                cuda_results[benchmark_key(b["name"])] = b
+        for b in rows:
+            if b.get("run_type") == "aggregate" and b.get("aggregate_name") == "median":
+                cuda_results[benchmark_key(b.get("run_name", b["name"]))] = b
     compile_set = {tuple(s.split(":")) for s in args.compile.split(",") if s}
 
     card = torch.cuda.get_device_name()
     bandwidth = measure_bandwidth()
     rates = {"bf16": measure_matmul(torch.bfloat16), "float32": measure_matmul(torch.float32)}
+    best_lines = []
     lines = [f"card: {card}; torch {torch.__version__}; copy bandwidth {bandwidth / 1e12:.2f} TB/s "
              f"(read + write); matmul {rates['bf16'] / 1e12:.0f} TFLOP/s bf16, "
              f"{rates['float32'] / 1e12:.1f} TFLOP/s float32 (no TF32)", "",
@@ -182,6 +205,12 @@ def main():
                         f"{us(row.get('graph'))} | {ratio('eager')} | {ratio('compile')} | {ratio('graph')} |")
                 lines.append(line)
                 print(line, flush=True)
+                best = best_ours(cuda_results, preset, precision, batch)
+                if best and best[1] != "default":
+                    def best_ratio(key):
+                        return f"{row[key] / best[0]:.2f}" if row.get(key) else "-"
+                    best_lines.append(f"| {preset} | {precision} | {batch} | {best[1]} | {us(best[0])} | "
+                                      f"{best_ratio('eager')} | {best_ratio('compile')} | {best_ratio('graph')} |")
             e2e = ours_e2e(cuda_results, preset, precision)
             if e2e:
                 lines.append(f"| {preset} | {precision} | 1 (end to end, host to host) | {e2e * 1e6:.1f} "
@@ -189,6 +218,10 @@ def main():
             del model
             torch.cuda.empty_cache()
 
+    if best_lines:
+        lines += ["", "Where another of our paths beat the default row (same JSON):", "",
+                  "| preset | precision | batch | our fastest path | ours (us) | eager / ours | compile / ours | graph / ours |",
+                  "|---|---|---:|---|---:|---:|---:|---:|"] + best_lines
     table = "\n".join(lines)
     print("\n" + table)
     if args.out:
