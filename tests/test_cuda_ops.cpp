@@ -464,7 +464,8 @@ TEST(CudaOps, Bf16StreamResidualLayerNormMatchesReference) {
                                             normed.get(), nullptr);
       // pre_norm's rounded sum is exact (same float32 sums); post_norm's rounds LN's output.
       const double x_bound = mode == cuda::ResidualMode::post_norm ? 1e-2 : 1e-6;
-      EXPECT_LT(relative_error(to_host(d_x), ref_x), x_bound) << "C " << channels << " mode " << int(mode);
+      EXPECT_LT(relative_error(to_host(d_x), ref_x), x_bound)
+          << "C " << channels << " mode " << int(mode);
       EXPECT_LT(relative_error(to_host(normed), ref_normed), tolerance<bf16>())
           << "C " << channels << " mode " << int(mode);
     }

@@ -596,7 +596,8 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   CudaTransformer post_model(random_transformer(post, 64), CudaPrecision::bf16);
   post_model.set_bf16_residual(true);
   EXPECT_FALSE(post_model.bf16_residual_active());
-  CudaTransformer f32(random_transformer(transformer_preset("compact-128"), 65), CudaPrecision::f32);
+  CudaTransformer f32(random_transformer(transformer_preset("compact-128"), 65),
+                      CudaPrecision::f32);
   f32.set_bf16_residual(true);
   EXPECT_FALSE(f32.bf16_residual_active());
 }

@@ -654,7 +654,9 @@ bool fused_ffn_projection_allowed() {
   return allowed;
 }
 
-bool fused_ffn_wgmma_chosen() { return fused_ffn_wgmma_available() && wgmma_enabled_by_environment(); }
+bool fused_ffn_wgmma_chosen() {
+  return fused_ffn_wgmma_available() && wgmma_enabled_by_environment();
+}
 
 void launch_fused_ffn(const FusedFfnArgs& args, cudaStream_t stream) {
   std::string why;

@@ -91,8 +91,8 @@ void launch_residual_layernorm(ResidualMode mode, XT* x, const float* delta,
                                cudaStream_t stream) {
   const int per_lane = (channels + 31) / 32;
 #define RISKSTAR_LN(VPL) \
-  return launch_variant<XT, OutT, VPL>(mode, x, delta, delta_bias, weight, bias, rows, channels, eps, \
-                                   normed, stream)
+  return launch_variant<XT, OutT, VPL>(mode, x, delta, delta_bias, weight, bias, rows, channels, \
+                                       eps, normed, stream)
   if (per_lane <= 1) RISKSTAR_LN(1);
   if (per_lane <= 2) RISKSTAR_LN(2);
   if (per_lane <= 4) RISKSTAR_LN(4);
@@ -114,7 +114,6 @@ void launch_residual_layernorm(ResidualMode mode, XT* x, const float* delta,
                                                     OutT*, cudaStream_t);
 RISKSTAR_LN_INSTANCE(float, float)
 RISKSTAR_LN_INSTANCE(__nv_bfloat16, float)
-RISKSTAR_LN_INSTANCE(float, __nv_bfloat16)
 RISKSTAR_LN_INSTANCE(__nv_bfloat16, __nv_bfloat16)
 #undef RISKSTAR_LN_INSTANCE
 

@@ -202,9 +202,10 @@ void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* 
   CUDA_CHECK(cudaGetLastError());
 }
 
-#define RISKSTAR_POOL_INSTANCE(Scalar, XT)                                                    \
-  template void launch_mean_pool_head<Scalar, XT>(const XT*, const Scalar*, const float*, int, int, \
-                                                  int, float, float, float*, float*, cudaStream_t);
+#define RISKSTAR_POOL_INSTANCE(Scalar, XT)                                               \
+  template void launch_mean_pool_head<Scalar, XT>(const XT*, const Scalar*, const float*, int, \
+                                                  int, int, float, float, float*, float*,       \
+                                                  cudaStream_t);
 RISKSTAR_POOL_INSTANCE(float, float)
 RISKSTAR_POOL_INSTANCE(__nv_bfloat16, float)
 RISKSTAR_POOL_INSTANCE(__nv_bfloat16, __nv_bfloat16)

@@ -299,7 +299,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     switch (ffn_path(batch)) {
       case FfnPath::per_op: return "per-op";
       case FfnPath::fused_mma_sync: return "fused mma.sync";
-      case FfnPath::fused_wgmma: return takes_projection(FfnPath::fused_wgmma) ? "fused wgmma + projection" : "fused wgmma";
+      case FfnPath::fused_wgmma:
+        return takes_projection(FfnPath::fused_wgmma) ? "fused wgmma + projection" : "fused wgmma";
     }
     return "per-op";
   }
@@ -720,7 +721,8 @@ class EngineImpl final : public CudaTransformer::Engine {
                      float* out, FfnPath ffn) {
     constexpr bool kBf16Stream = std::is_same_v<XT, __nv_bfloat16>;
     // The stream's type in the matmuls that add onto it, and their biases in that type.
-    constexpr cuda::ElementType kStream = kBf16Stream ? cuda::ElementType::bf16 : cuda::ElementType::f32;
+    constexpr cuda::ElementType kStream =
+        kBf16Stream ? cuda::ElementType::bf16 : cuda::ElementType::f32;
     const auto stream_bias = [](const DeviceBuffer<float>& as_float,
                                 const DeviceBuffer<Scalar>& as_scalar) -> const void* {
       return kBf16Stream ? static_cast<const void*>(as_scalar.get()) : as_float.get();
@@ -945,7 +947,9 @@ void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {
 bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused_ffn_applies(batch); }
 void CudaTransformer::set_bf16_residual(bool enabled) { engine_->set_bf16_residual(enabled); }
 bool CudaTransformer::bf16_residual_active() const { return engine_->bf16_residual_active(); }
-std::string CudaTransformer::ffn_path_name(int batch) const { return engine_->ffn_path_name(batch); }
+std::string CudaTransformer::ffn_path_name(int batch) const {
+  return engine_->ffn_path_name(batch);
+}
 
 // Measured on an H100 (bench/README.md "v7 measured"): 4.5% faster than the per-op FFN for
 // compact-128 at 4096 queries, 3-5% at 64 and 512; 18% slower for compact-256 (its mma.sync work
