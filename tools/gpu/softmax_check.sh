@@ -3,8 +3,9 @@
 # attention kernel (RISKSTAR_ATTENTION_SOFTMAX=lean, packed) against the classic one, and the
 # batch-1 fused whole-model rows of two binaries (BASE and BIN: they differ where the fused kernel
 # does, e.g. with its lean softmax of ed08a63 put back). In order, each step while time is left:
-# the CUDA tests; the large-batch rows (compact models, 512 and 4096 queries) under the three
-# paths and the batch-1 fused rows of both binaries (round 1); the whole-model tests under the
+# the CUDA tests; the large-batch rows (compact models, 512 and 4096 queries: the default,
+# per-op FFN, timed FFN and bf16-residual rows of v12) under the three paths and the batch-1
+# fused rows of both binaries (round 1); the whole-model tests under the
 # lean path; PyTorch eager and torch.compile at 4096; the whole-model tests under the packed
 # path; round 2; per-kernel times of the classic and lean passes.
 # Logs under $OUT/logs, packed as $OUT/logs.tar.gz.
