@@ -14,6 +14,7 @@
 #include <chrono>
 #include <cstdlib>
 #include <filesystem>
+#include <initializer_list>
 #include <map>
 #include <memory>
 #include <random>
@@ -228,71 +229,59 @@ void BM_DeviceCopy(benchmark::State& state) {
   CUDA_CHECK(cudaEventDestroy(end));
 }
 
+// The registration both row kinds share: CUDA-event (device) or host-clock (end-to-end) times
+// handed to Google Benchmark as manual time, in microseconds, at least 0.2 s a row.
+benchmark::internal::Benchmark* timed_row(benchmark::internal::Benchmark* row) {
+  return row->UseManualTime()->Unit(benchmark::kMicrosecond)->MinTime(0.2);
+}
+
+void latency_row(const std::string& name, const char* preset, CudaPrecision precision,
+                 bool l2_prefetch, Path path) {
+  timed_row(benchmark::RegisterBenchmark(name.c_str(), BM_LatencyEndToEnd, std::string(preset),
+                                         precision, l2_prefetch, path));
+}
+
+benchmark::internal::Benchmark* device_row(const std::string& name, const char* preset,
+                                           CudaPrecision precision, Path path,
+                                           std::initializer_list<int> batches) {
+  auto* row = timed_row(benchmark::RegisterBenchmark(name.c_str(), BM_DeviceBatch,
+                                                     std::string(preset), precision, path));
+  for (int batch : batches) row->Arg(batch);
+  return row;
+}
+
 bool register_all() {
   benchmark::RegisterBenchmark("device_copy_1GiB", BM_DeviceCopy)->UseManualTime()->Unit(benchmark::kMicrosecond);
   for (const char* preset : kPresets) {
     for (CudaPrecision precision : {CudaPrecision::bf16, CudaPrecision::f32}) {
       const std::string tag = std::string(preset) + "/" + cuda_precision_name(precision);
       // The plain rows run the default (per-op) path, with or without the L2 prefetch.
-      benchmark::RegisterBenchmark(("latency_e2e/" + tag).c_str(), BM_LatencyEndToEnd,
-                                   std::string(preset), precision, false, Path::per_op)
-          ->UseManualTime()
-          ->Unit(benchmark::kMicrosecond)
-          ->MinTime(0.2);
-      benchmark::RegisterBenchmark(("latency_e2e/" + tag + "/l2_prefetch").c_str(),
-                                   BM_LatencyEndToEnd, std::string(preset), precision, true,
-                                   Path::per_op)
-          ->UseManualTime()
-          ->Unit(benchmark::kMicrosecond)
-          ->MinTime(0.2);
+      latency_row("latency_e2e/" + tag, preset, precision, false, Path::per_op);
+      latency_row("latency_e2e/" + tag + "/l2_prefetch", preset, precision, true, Path::per_op);
       // The compact bf16 models: "/row_gemm" is the row path (v5), "/fused" the whole-model
       // kernel, beside the plain (per-op) rows on the same card in the same run.
       const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
       if (fusable) {
         for (auto [suffix, path] : {std::pair{"/row_gemm", Path::row_gemm}, std::pair{"/fused", Path::fused}}) {
-          benchmark::RegisterBenchmark(("latency_e2e/" + tag + suffix).c_str(), BM_LatencyEndToEnd,
-                                       std::string(preset), precision, false, path)
-              ->UseManualTime()
-              ->Unit(benchmark::kMicrosecond)
-              ->MinTime(0.2);
-          benchmark::RegisterBenchmark(("device/" + tag + suffix).c_str(), BM_DeviceBatch,
-                                       std::string(preset), precision, path)
-              ->UseManualTime()
-              ->Unit(benchmark::kMicrosecond)
-              ->MinTime(0.2)
-              ->Arg(1)
-              ->Arg(8);
+          latency_row("latency_e2e/" + tag + suffix, preset, precision, false, path);
+          device_row("device/" + tag + suffix, preset, precision, path, {1, 8});
         }
-        benchmark::RegisterBenchmark(("device/" + tag + "/fused_ffn").c_str(), BM_DeviceBatch,
-                                     std::string(preset), precision, Path::fused_ffn)
-            ->UseManualTime()
-            ->Unit(benchmark::kMicrosecond)
-            ->MinTime(0.2)
-            ->Arg(8)
-            ->Arg(64)
-            ->Arg(512)
-            ->Arg(4096);
-        for (auto [suffix, path] : {std::pair{"/no_fused_ffn", Path::no_fused_ffn},
-                                    std::pair{"/timed_ffn", Path::timed_ffn}})
-          benchmark::RegisterBenchmark(("device/" + tag + suffix).c_str(), BM_DeviceBatch,
-                                       std::string(preset), precision, path)
-              ->UseManualTime()
-              ->Unit(benchmark::kMicrosecond)
-              ->MinTime(0.2)
-              ->Arg(64)
-              ->Arg(512)
-              ->Arg(4096);
+        device_row("device/" + tag + "/fused_ffn", preset, precision, Path::fused_ffn,
+                   {8, 64, 512, 4096});
+        device_row("device/" + tag + "/no_fused_ffn", preset, precision, Path::no_fused_ffn,
+                   {64, 512, 4096});
+        device_row("device/" + tag + "/timed_ffn", preset, precision, Path::timed_ffn,
+                   {64, 512, 4096});
       }
       if (precision == CudaPrecision::bf16) {
-        auto* row = benchmark::RegisterBenchmark(("device/" + tag + "/bf16_residual").c_str(),
-                                                 BM_DeviceBatch, std::string(preset), precision,
-                                                 Path::bf16_residual);
-        row->UseManualTime()->Unit(benchmark::kMicrosecond)->MinTime(0.2)->Arg(512);
-        if (std::string(preset) != "paper") row->Arg(64)->Arg(4096);
+        if (std::string(preset) == "paper")
+          device_row("device/" + tag + "/bf16_residual", preset, precision, Path::bf16_residual,
+                     {512});
+        else
+          device_row("device/" + tag + "/bf16_residual", preset, precision, Path::bf16_residual,
+                     {64, 512, 4096});
       }
-      auto* device = benchmark::RegisterBenchmark(("device/" + tag).c_str(), BM_DeviceBatch,
-                                                  std::string(preset), precision, Path::per_op);
-      device->UseManualTime()->Unit(benchmark::kMicrosecond)->MinTime(0.2);
+      auto* device = device_row("device/" + tag, preset, precision, Path::per_op, {});
       if (fusable) device->Arg(2)->Arg(4);
       const bool paper_f32 = std::string(preset) == "paper" && precision == CudaPrecision::f32;
       // float32 at the paper's size runs without tensor cores: 4096 queries take seconds.

@@ -383,6 +383,26 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
 
 // ---- residual + LayerNorm ----------------------------------------------------------------
 
+// Random inputs of the residual + LayerNorm tests; delta_total is delta plus its bias per channel.
+// x0 bf16-exact where the stream under test is bf16.
+struct LayerNormInputs {
+  std::vector<float> x0, delta, delta_bias, weight, bias, delta_total;
+};
+
+LayerNormInputs layernorm_inputs(int rows, int channels, bool bf16_stream) {
+  const std::size_t n = std::size_t(rows) * channels;
+  LayerNormInputs in;
+  in.x0 = uniform(n, -3.0f, 3.0f);
+  if (bf16_stream) in.x0 = rounded_bf16(in.x0);
+  in.delta = uniform(n, -1.0f, 1.0f);
+  in.delta_bias = uniform(channels, -0.5f, 0.5f);
+  in.weight = uniform(channels, 0.5f, 1.5f);
+  in.bias = uniform(channels, -0.5f, 0.5f);
+  in.delta_total.resize(n);
+  for (std::size_t i = 0; i < n; ++i) in.delta_total[i] = in.delta[i] + in.delta_bias[i % channels];
+  return in;
+}
+
 TYPED_TEST(CudaOpTest, ResidualLayerNormMatchesReference) {
   REQUIRE_GPU();
   using T = TypeParam;
@@ -390,13 +410,8 @@ TYPED_TEST(CudaOpTest, ResidualLayerNormMatchesReference) {
     const int rows = 300;
     const float eps = 1e-5f;
     const std::size_t n = std::size_t(rows) * channels;
-    const auto x0 = uniform(n, -3.0f, 3.0f);
-    const auto delta = uniform(n, -1.0f, 1.0f);
-    const auto delta_bias = uniform(channels, -0.5f, 0.5f);
-    const auto weight = uniform(channels, 0.5f, 1.5f);
-    const auto bias = uniform(channels, -0.5f, 0.5f);
-    std::vector<float> delta_total(n);
-    for (std::size_t i = 0; i < n; ++i) delta_total[i] = delta[i] + delta_bias[i % channels];
+    const LayerNormInputs in = layernorm_inputs(rows, channels, false);
+    const auto& [x0, delta, delta_bias, weight, bias, delta_total] = in;
 
     for (auto mode : {cuda::ResidualMode::norm_only, cuda::ResidualMode::pre_norm,
                       cuda::ResidualMode::post_norm}) {
@@ -433,13 +448,8 @@ TEST(CudaOps, Bf16StreamResidualLayerNormMatchesReference) {
     const int rows = 300;
     const float eps = 1e-5f;
     const std::size_t n = std::size_t(rows) * channels;
-    const auto x0 = rounded_bf16(uniform(n, -3.0f, 3.0f));
-    const auto delta = uniform(n, -1.0f, 1.0f);
-    const auto delta_bias = uniform(channels, -0.5f, 0.5f);
-    const auto weight = uniform(channels, 0.5f, 1.5f);
-    const auto bias = uniform(channels, -0.5f, 0.5f);
-    std::vector<float> delta_total(n);
-    for (std::size_t i = 0; i < n; ++i) delta_total[i] = delta[i] + delta_bias[i % channels];
+    const LayerNormInputs in = layernorm_inputs(rows, channels, true);
+    const auto& [x0, delta, delta_bias, weight, bias, delta_total] = in;
     for (auto mode : {cuda::ResidualMode::norm_only, cuda::ResidualMode::pre_norm,
                       cuda::ResidualMode::post_norm}) {
       std::vector<float> ref_x = x0, ref_normed(n);
