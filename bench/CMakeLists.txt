@@ -17,3 +17,12 @@ endforeach()
 add_executable(study_table_errors study_table_errors.cpp)
 target_compile_options(study_table_errors PRIVATE ${RISKSTAR_WARNINGS})
 target_link_libraries(study_table_errors PRIVATE riskstar_engine)
+
+# The fused kernel's phase profile (a GPU tool, not a Google Benchmark suite).
+if(TARGET riskstar_cuda)
+  add_executable(profile_fused_phases profile_fused_phases.cpp)
+  target_compile_options(profile_fused_phases PRIVATE ${RISKSTAR_WARNINGS})
+  target_link_libraries(profile_fused_phases PRIVATE riskstar_kernels riskstar_cuda CLI11::CLI11
+                        nlohmann_json::nlohmann_json)
+  target_compile_definitions(profile_fused_phases PRIVATE RISKSTAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+endif()

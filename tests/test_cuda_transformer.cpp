@@ -380,6 +380,54 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
   if (checked == 0) GTEST_SKIP() << "skipped: no compact weights under " << directory;
 }
 
+// The phase profile's stamped kernel is the plain one plus clock stores: the same table, bit for
+// bit, at both widths and head sizes it is built for; every phase is timed (none negative), and
+// the phases fit inside the launch's span.
+TEST(CudaTransformer, FusedPhaseProfileMatchesThePlainKernel) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
+  int seed = 40;
+  for (const TransformerConfig& config :
+       {transformer_preset("compact-128"), transformer_preset("compact-256"),
+        make_config(16, 16, 128, 2, 2, 256, InputKind::cell, NormPlacement::pre),
+        make_config(16, 16, 256, 1, 4, 512, InputKind::cell, NormPlacement::post)}) {
+    SCOPED_TRACE("d_model " + std::to_string(config.d_model) + ", head width " +
+                 std::to_string(config.head_dim()) + ", " + std::to_string(config.n_layers) + " layers");
+    const TransformerWeights weights = random_transformer(config, ++seed);
+    CudaTransformer model(weights, CudaPrecision::bf16);
+    model.set_fused_kernel(true);
+    ASSERT_TRUE(model.fused_kernel_active());
+    std::mt19937 rng(static_cast<unsigned>(seed));
+    std::uniform_real_distribution<float> unit(0.0f, 1.0f);
+    const int T = config.tokens();
+    std::vector<float> risk(static_cast<std::size_t>(T));
+    for (float& r : risk) r = unit(rng) < 0.2f ? 1.0f : unit(rng) * 0.9f;
+    const int start = 3, goal = T - 5;
+    std::vector<float> plain(static_cast<std::size_t>(T), std::nanf(""));
+    model.forward(risk.data(), &start, &goal, 1, plain.data());
+    const CudaTransformer::FusedPhaseProfile profile =
+        model.fused_phase_profile(risk.data(), start, goal, 5);
+    ASSERT_EQ(profile.names, cuda::fused_phase_names(config.n_layers));
+    ASSERT_EQ(profile.median_us.size(), profile.names.size());
+    ASSERT_EQ(profile.out.size(), plain.size());
+    EXPECT_EQ(std::memcmp(profile.out.data(), plain.data(), sizeof(float) * plain.size()), 0);
+    double sum = 0.0;
+    for (std::size_t p = 0; p < profile.names.size(); ++p) {
+      EXPECT_GE(profile.median_us[p], 0.0) << profile.names[p];
+      sum += profile.median_us[p];
+    }
+    EXPECT_GT(sum, 0.0);
+    // Medians of medians need not add up exactly; a sum far past the span would mean a wrong rate.
+    EXPECT_LT(sum, 1.5 * profile.kernel_us + 2.0);
+    EXPECT_GE(profile.start_spread_us, 0.0);
+  }
+  // The float32 engine has no fused kernel: an empty profile, not an error.
+  CudaTransformer f32(random_transformer(transformer_preset("compact-128"), 3), CudaPrecision::f32);
+  std::vector<float> risk(256, 0.1f);
+  EXPECT_TRUE(f32.fused_phase_profile(risk.data(), 0, 255, 3).names.empty());
+}
+
 // The weight ring's packing, checked on the host (no GPU needed): every element of a 256 x 384
 // matrix lands where the kernel's lane (g, q) of warp w reads it, found here from the element's
 // own coordinates (the inverse of append_fused_weight_stream's loops).

@@ -106,6 +106,12 @@ __device__ __forceinline__ void mma_16816(float (&c)[4], uint32_t a0, uint32_t a
       : "r"(a0), "r"(a1), "r"(a2), "r"(a3), "r"(b0), "r"(b1));
 }
 
+__device__ __forceinline__ long long global_timer() {  // nanoseconds, the same clock on every SM
+  long long t;
+  asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+  return t;
+}
+
 __device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
   const __nv_bfloat162 pair = __floats2bfloat162_rn(low, high);
   return *reinterpret_cast<const uint32_t*>(&pair);
@@ -538,7 +544,9 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
 
 #endif  // __CUDA_ARCH__ >= 900
 
-template <int C, int D, int MT, int W>
+// kStamped: the profile variant (fused_phase_names), the same code with thread 0 of every block
+// writing its clock at each phase's end to model.phase_clock.
+template <int C, int D, int MT, int W, bool kStamped>
 __global__ void __launch_bounds__(W * 32, 1)
     fused_forward_kernel(const __grid_constant__ FusedModel model, const float* __restrict__ risk,
                          const int* __restrict__ start, const int* __restrict__ goal,
@@ -564,6 +572,19 @@ __global__ void __launch_bounds__(W * 32, 1)
   const int query = blockIdx.x / BLOCKS;
   const int row0 = rank * M;
   const int tid = threadIdx.x;
+  long long* stamps = nullptr;  // this block's fused_stamp_values(layers) (kStamped only)
+  int stamp_index = 0;
+  const auto stamp = [&] {
+    if constexpr (kStamped) {
+      if (tid == 0) stamps[stamp_index] = clock64();
+      ++stamp_index;
+    }
+  };
+  if constexpr (kStamped) {
+    stamps = model.phase_clock + static_cast<long>(blockIdx.x) * fused_stamp_values(model.layers);
+    if (tid == 0) stamps[fused_stamp_values(model.layers) - 2] = global_timer();
+    stamp();
+  }
 
   uint64_t* bars = reinterpret_cast<uint64_t*>(shared + layout.bars);
   WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring), bars,
@@ -620,6 +641,7 @@ __global__ void __launch_bounds__(W * 32, 1)
     }
   }
   __syncthreads();
+  stamp();  // input stage and the first LayerNorm
 
   for (int l = 0; l < model.layers; ++l) {
     // QKV (M, 3C) = a W_qkv^T + b.
@@ -628,6 +650,7 @@ __global__ void __launch_bounds__(W * 32, 1)
           pack_bf16(v0 + __bfloat162float(w.qkv_bias[c]), v1 + __bfloat162float(w.qkv_bias[c + 1]));
     });
     __syncthreads();
+    stamp();  // QKV
     // This block's K rows and V^T columns to the query's scratch (parity l % 2).
     bf16* keys = model.kv_scratch + (static_cast<long>(query) * 2 + (l & 1)) * 2 * kTokens * C;
     bf16* values_t = keys + kTokens * C;
@@ -650,9 +673,12 @@ __global__ void __launch_bounds__(W * 32, 1)
       *reinterpret_cast<uint4*>(values_t + static_cast<long>(c) * kTokens + row0 + r8) =
           make_uint4(packed[0], packed[1], packed[2], packed[3]);
     }
+    stamp();  // K and V^T to L2 (thread 0's share)
     cluster.sync();  // release/acquire at cluster scope: every block's K/V is visible
+    stamp();  // the cluster barrier
     attention_rows<C, D, MT, W>(qkv, keys, values_t, merge, a);
     __syncthreads();
+    stamp();  // attention
     // x += attention W_proj^T + b.
     ring_gemm<MT, W>(a, AS, ring, merge, C, C, [&](int r, int c, float v0, float v1) {
       float2* p = reinterpret_cast<float2*>(x + r * XS + c);
@@ -662,11 +688,13 @@ __global__ void __launch_bounds__(W * 32, 1)
       *p = old;
     });
     __syncthreads();
+    stamp();  // proj
     if (model.pre_norm)
       layernorm_rows<C, W>(x, M, w.ln2_weight, w.ln2_bias, model.eps, false, a);
     else
       layernorm_rows<C, W>(x, M, w.ln1_weight, w.ln1_bias, model.eps, true, a);
     __syncthreads();
+    stamp();  // LN2
     // hidden (M, F) = relu(a W_fc1^T + b).
     bf16* hidden = qkv;
     ring_gemm<MT, W>(a, AS, ring, merge, C, F, [&](int r, int c, float v0, float v1) {
@@ -675,6 +703,7 @@ __global__ void __launch_bounds__(W * 32, 1)
                     fmaxf(v1 + __bfloat162float(w.fc1_bias[c + 1]), 0.0f));
     });
     __syncthreads();
+    stamp();  // fc1
     // x += hidden W_fc2^T + b.
     ring_gemm<MT, W>(hidden, HS, ring, merge, F, C, [&](int r, int c, float v0, float v1) {
       float2* p = reinterpret_cast<float2*>(x + r * XS + c);
@@ -685,6 +714,7 @@ __global__ void __launch_bounds__(W * 32, 1)
     });
     const bool last = l + 1 == model.layers;
     __syncthreads();
+    stamp();  // fc2
     const LayerParams next = last ? w : params.wait(l + 1);
     if (model.pre_norm) {
       if (!last)
@@ -696,6 +726,7 @@ __global__ void __launch_bounds__(W * 32, 1)
       layernorm_rows<C, W>(x, M, w.ln2_weight, w.ln2_bias, model.eps, true, last ? nullptr : a);
     }
     __syncthreads();
+    stamp();  // the next LayerNorm
     // Layer l's buffer is read no more: it takes layer l + 2's parameters.
     if (tid == 0 && l + 2 < model.layers) {
       fence_proxy_async();
@@ -711,6 +742,7 @@ __global__ void __launch_bounds__(W * 32, 1)
     partial[c] = sum;
   }
   cluster.sync();
+  stamp();  // the block's row sums and a cluster barrier
   for (int c = tid; c < C; c += kThreads) {
     float sum = 0.0f;
 #pragma unroll
@@ -718,6 +750,7 @@ __global__ void __launch_bounds__(W * 32, 1)
     pooled[c] = sum / kTokens;
   }
   cluster.sync();  // no block leaves while another still reads its partial sums
+  stamp();  // the pooled mean and a cluster barrier
   const int warp = tid >> 5, lane = tid & 31;
   for (int i = warp; i < M; i += W) {
     const int j = row0 + i;
@@ -728,6 +761,11 @@ __global__ void __launch_bounds__(W * 32, 1)
     sum = warp_sum(sum);
     if (lane == 0)
       out[query * kTokens + j] = (sum + model.head_bias[j]) * model.output_scale + model.output_offset;
+  }
+  if constexpr (kStamped) {
+    __syncthreads();
+    stamp();  // the head
+    if (tid == 0) stamps[fused_stamp_values(model.layers) - 1] = global_timer();
   }
 #endif
 }
@@ -741,10 +779,20 @@ using Kernel = void (*)(FusedModel, const float*, const int*, const int*, float*
   X(256, 32, 1, 8) X(256, 32, 2, 8) X(256, 64, 1, 8) X(256, 64, 2, 8) \
   X(128, 32, 1, 16) X(128, 64, 1, 16) X(256, 32, 1, 16) X(256, 64, 1, 16)
 
-Kernel find_kernel(int channels, int head_dim, int rows, int warps) {
+// The stamped variant of each kernel (fused_phase_names) exists at 16 rows and 8 warps only, the
+// shapes the engine picks by default.
+template <int C, int D, int MT, int W>
+Kernel stamped_kernel() {
+  if constexpr (MT == 1 && W == kStripWarps) return fused_forward_kernel<C, D, MT, W, true>;
+  return nullptr;
+}
+
+Kernel find_kernel(int channels, int head_dim, int rows, int warps, bool stamped = false) {
 #define RISKSTAR_FUSED(C, D, MT, W) \
-  if (channels == C && head_dim == D && rows == 16 * MT && warps == W) \
-    return fused_forward_kernel<C, D, MT, W>;
+  if (channels == C && head_dim == D && rows == 16 * MT && warps == W) { \
+    if (!stamped) return fused_forward_kernel<C, D, MT, W, false>; \
+    return stamped_kernel<C, D, MT, W>(); \
+  }
   RISKSTAR_FUSED_VARIANTS(RISKSTAR_FUSED)
 #undef RISKSTAR_FUSED
   return nullptr;
@@ -916,6 +964,17 @@ int set_fused_warps(int warps) {
   return previous;
 }
 
+std::vector<std::string> fused_phase_names(int layers) {
+  std::vector<std::string> names{"input stage + first LayerNorm"};
+  for (int l = 0; l < layers; ++l)
+    for (const char* phase : {"QKV", "K, V^T to L2", "cluster barrier", "attention", "proj",
+                              "LayerNorm 2", "fc1", "fc2", "next LayerNorm"})
+      names.push_back("layer " + std::to_string(l) + " " + phase);
+  for (const char* phase : {"row sums + cluster barrier", "pooled mean + cluster barrier", "head"})
+    names.emplace_back(phase);
+  return names;
+}
+
 std::size_t fused_scratch_elements(int channels, int batch) {
   return static_cast<std::size_t>(batch) * 2 * 2 * kTokens * channels;
 }
@@ -923,8 +982,23 @@ std::size_t fused_scratch_elements(int channels, int batch) {
 bool launch_fused_forward(const FusedModel& model, const float* risk, const int* start,
                           const int* goal, int batch, float* out, cudaStream_t stream) {
   const int D = model.channels / model.heads;
-  Kernel kernel = find_kernel(model.channels, D, model.rows_per_block, model.warps);
+  const bool stamped = model.phase_clock != nullptr;
+  Kernel kernel = find_kernel(model.channels, D, model.rows_per_block, model.warps, stamped);
   if (kernel == nullptr) return false;
+  if (stamped) {  // the stamped variant's attributes, once (the plain one's are set by variant_fits)
+    static std::mutex mutex;
+    static std::map<Kernel, bool> prepared;
+    std::lock_guard<std::mutex> lock(mutex);
+    auto found = prepared.find(kernel);
+    if (found == prepared.end())
+      found = prepared
+                  .emplace(kernel, cluster_fits(kernel, model.rows_per_block, model.warps,
+                                                shared_bytes(model.channels, D, model.rows_per_block,
+                                                             model.warps, model.d_ff,
+                                                             model.ring_slots)))
+                  .first;
+    if (!found->second) return false;
+  }
   if (batch <= 0) return true;
   const int shared = shared_bytes(model.channels, D, model.rows_per_block, model.warps, model.d_ff,
                                   model.ring_slots);

@@ -67,7 +67,17 @@ struct FusedModel {
   const __nv_bfloat16* head_weight = nullptr;  // (T, C)
   const float* head_bias = nullptr;            // (T)
   __nv_bfloat16* kv_scratch = nullptr;  // fused_scratch_elements(C, batch) values
+  // Set only to profile (16 rows, 8 warps): the kernel's stamped variant writes
+  // fused_stamp_values(layers) values for every block of the grid, block-major.
+  long long* phase_clock = nullptr;
 };
+
+// The phase profile. The stamped kernel is the plain one with thread 0 of each block writing its
+// SM clock (clock64) when the block starts and when each of the fused_phase_names(layers) phases
+// ends (after the barrier that closes it, so a phase is the block's, not one warp's), then the
+// global timer (ns) at start and end, from which the clock's rate follows.
+__host__ __device__ constexpr int fused_stamp_values(int layers) { return (2 + 9 * layers + 3) + 2; }
+std::vector<std::string> fused_phase_names(int layers);
 
 // The weight ring's unit: 128 output columns (8 strips x 16) by 128 of the contraction, 32 KB.
 constexpr int kFusedChunkElements = 128 * 128;

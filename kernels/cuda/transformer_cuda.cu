@@ -9,6 +9,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <map>
+#include <stdexcept>
 #include <string>
 #include <type_traits>
 #include <vector>
@@ -62,11 +63,14 @@ class CudaTransformer::Engine {
   virtual std::string ffn_path_name(int batch) const = 0;
   virtual void set_bf16_residual(bool enabled) = 0;
   virtual bool bf16_residual_active() const = 0;
+  virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
+                                                int runs) = 0;
 };
 
 namespace {
 
 using FfnChoice = CudaTransformer::FfnChoice;
+using FusedPhaseProfile = CudaTransformer::FusedPhaseProfile;
 
 std::string size_text(const TransformerConfig& c) {
   return "d_model " + std::to_string(c.d_model) + ", " + std::to_string(c.n_heads) + " heads";
@@ -244,6 +248,71 @@ class EngineImpl final : public CudaTransformer::Engine {
     graph_exec_ = nullptr;
   }
   bool fused_kernel_active() const override { return fused_enabled_ && fused_.rows_per_block > 0; }
+
+  FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
+                                        int runs) override {
+    FusedPhaseProfile profile;
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      if (!fused_kernel_active() || fused_.rows_per_block != 16 || fused_.warps != 8) return profile;
+      const int T = config_.tokens();
+      const int blocks = T / fused_.rows_per_block;
+      const int values = cuda::fused_stamp_values(config_.n_layers);
+      const int clocks = values - 2;  // then the global timer at start and end
+      const std::vector<std::string> names = cuda::fused_phase_names(config_.n_layers);
+      if (static_cast<int>(names.size()) != clocks - 1)
+        throw std::logic_error("fused_phase_profile: the stamps and the phase names disagree");
+      DeviceBuffer<float> risk_device;
+      risk_device.upload(risk, static_cast<std::size_t>(T));
+      const int cells[2] = {start, goal};
+      DeviceBuffer<int> cells_device;
+      cells_device.upload(cells, 2);
+      DeviceBuffer<float> out_device(static_cast<std::size_t>(T));
+      DeviceBuffer<long long> stamps_device(static_cast<std::size_t>(blocks) * values);
+      cuda::FusedModel model = fused_;
+      model.phase_clock = stamps_device.get();
+      std::vector<long long> stamps(stamps_device.size());
+      std::vector<std::vector<double>> phase_runs(names.size());
+      std::vector<double> spans, spreads;
+      const auto median = [](std::vector<double> v) {
+        std::nth_element(v.begin(), v.begin() + v.size() / 2, v.end());
+        return v[v.size() / 2];
+      };
+      for (int run = -3; run < std::max(runs, 1); ++run) {
+        if (!cuda::launch_fused_forward(model, risk_device.get(), cells_device.get(),
+                                        cells_device.get() + 1, 1, out_device.get(), stream_))
+          return profile;
+        CUDA_CHECK(cudaGetLastError());
+        CUDA_CHECK(cudaStreamSynchronize(stream_));
+        if (run < 0) continue;
+        stamps_device.download(stamps.data(), stamps.size());
+        long long first_start = stamps[clocks], last_start = first_start, last_end = 0;
+        std::vector<std::vector<double>> block_us(names.size(), std::vector<double>(blocks));
+        for (int b = 0; b < blocks; ++b) {
+          const long long* s = stamps.data() + static_cast<std::size_t>(b) * values;
+          // The SM clock's rate from the global timer over the whole block (ns per cycle).
+          const double ns_per_cycle = static_cast<double>(s[clocks + 1] - s[clocks]) /
+                                      static_cast<double>(std::max(1LL, s[clocks - 1] - s[0]));
+          for (std::size_t p = 0; p < names.size(); ++p)
+            block_us[p][b] = static_cast<double>(s[p + 1] - s[p]) * ns_per_cycle * 1e-3;
+          first_start = std::min(first_start, s[clocks]);
+          last_start = std::max(last_start, s[clocks]);
+          last_end = std::max(last_end, s[clocks + 1]);
+        }
+        for (std::size_t p = 0; p < names.size(); ++p) phase_runs[p].push_back(median(block_us[p]));
+        spans.push_back(static_cast<double>(last_end - first_start) * 1e-3);
+        spreads.push_back(static_cast<double>(last_start - first_start) * 1e-3);
+      }
+      profile.names = names;
+      for (const std::vector<double>& v : phase_runs) profile.median_us.push_back(median(v));
+      profile.kernel_us = median(spans);
+      profile.start_spread_us = median(spreads);
+      profile.out.resize(static_cast<std::size_t>(T));
+      out_device.download(profile.out.data(), profile.out.size());
+    } else {
+      (void)risk, (void)start, (void)goal, (void)runs;
+    }
+    return profile;
+  }
 
   // RISKSTAR_CUDA_ROW_GEMM=1 runs small batches on the row path (A/B runs without a rebuild);
   // RISKSTAR_CUDA_PDL=0 launches the row path's kernels without programmatic dependent launch.
@@ -947,6 +1016,11 @@ void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {
 bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused_ffn_applies(batch); }
 void CudaTransformer::set_bf16_residual(bool enabled) { engine_->set_bf16_residual(enabled); }
 bool CudaTransformer::bf16_residual_active() const { return engine_->bf16_residual_active(); }
+CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
+                                                                       int start, int goal,
+                                                                       int runs) {
+  return engine_->fused_phase_profile(risk, start, goal, runs);
+}
 std::string CudaTransformer::ffn_path_name(int batch) const {
   return engine_->ffn_path_name(batch);
 }

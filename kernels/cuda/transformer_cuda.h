@@ -7,6 +7,7 @@
 #include <cstddef>
 #include <memory>
 #include <string>
+#include <vector>
 
 #include "kernels/transformer_config.h"
 
@@ -117,6 +118,22 @@ class CudaTransformer {
   // it); post-norm and float32 models ignore it. bf16_residual_active() says whether it is on.
   void set_bf16_residual(bool enabled);
   bool bf16_residual_active() const;
+
+  // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
+  // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
+  // device copies of the query. median_us[p]: phase p's median over the runs of its median over
+  // the query's blocks. kernel_us: the median span from the first block's start to the last
+  // block's end (the global timer); start_spread_us: the median time between the first and the
+  // last block's start. out: the last run's table. names stays empty where the fused kernel is
+  // not active or has no stamped variant for its shape (16 rows, 8 warps only).
+  struct FusedPhaseProfile {
+    std::vector<std::string> names;
+    std::vector<double> median_us;
+    double kernel_us = 0.0;
+    double start_spread_us = 0.0;
+    std::vector<float> out;
+  };
+  FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal, int runs);
 
   // Bytes of weights one forward pass reads from device memory (the batch-1 floor's numerator).
   std::size_t weight_bytes() const;

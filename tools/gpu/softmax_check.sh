@@ -3,7 +3,8 @@
 # attention kernel (RISKSTAR_ATTENTION_SOFTMAX=lean, packed) against the classic one, and the
 # batch-1 fused whole-model rows of two binaries (BASE and BIN: they differ where the fused kernel
 # does, e.g. with its lean softmax of ed08a63 put back). In order, each step while time is left:
-# the CUDA tests; the large-batch rows (compact models, 512 and 4096 queries: the default,
+# the CUDA tests; the fused kernel's batch-1 phase profile of both binaries (profile_fused_phases,
+# where built); the large-batch rows (compact models, 512 and 4096 queries: the default,
 # per-op FFN, timed FFN and bf16-residual rows of v12) under the three paths and the batch-1
 # fused rows of both binaries (round 1); the whole-model tests under the
 # lean path; PyTorch eager and torch.compile at 4096; the whole-model tests under the packed
@@ -24,6 +25,15 @@ finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
 trap finish EXIT
 
 tests default 'Cuda*:FusedWeight*' 150 X=1
+
+phases() {  # name, binary folder: the fused kernel's batch-1 phase profile, shipped compact models
+  timeout 60 "$2/profile_fused_phases" --runs 500 --json "$L/phases-$1.json" \
+    weights/wind-128.safetensors weights/wind-256.safetensors > "$L/phases-$1.txt" 2>&1
+  echo "rc=$?" >> "$L/phases-$1.txt"
+  elapsed "phases $1"; grep -v '^  layer ' "$L/phases-$1.txt"
+}
+[ -x "$BASE/profile_fused_phases" ] && phases base "$BASE"
+[ -x "$BIN/profile_fused_phases" ] && phases new "$BIN"
 
 LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/|timed_ffn/|bf16_residual/)?(512|4096)/'
 SMALL='^(latency_e2e/compact-128/bf16/min|device/compact-128/bf16/fused/(1|8)/)'
