@@ -584,7 +584,10 @@ TEST(CudaTransformer, TimedFfnChoiceMatchesCpuAndRepeats) {
         << preset << ": chose \"" << chosen << "\"";
     EXPECT_EQ(chosen != "per-op", model.fused_ffn_applies(64)) << preset;
     EXPECT_EQ("per-op", model.ffn_path_name(22)) << preset;
-    EXPECT_EQ("untimed", model.ffn_path_name(65)) << preset;
+    // The choice holds for the size class 64-127; 128 queries are another class, not yet timed.
+    EXPECT_EQ(chosen, model.ffn_path_name(65)) << preset;
+    EXPECT_EQ(chosen, model.ffn_path_name(127)) << preset;
+    EXPECT_EQ("untimed", model.ffn_path_name(128)) << preset;
     model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
     EXPECT_EQ(chosen, model.ffn_path_name(64)) << preset << ": the choice moved";
     EXPECT_LT(relative_error(first, ref), 1e-2) << preset << " (" << chosen << ")";

@@ -364,7 +364,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool bf16_residual_active() const override { return bf16_residual_; }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
-    if (timed && timed_ffn_paths_.count(batch) == 0) return "untimed";
+    if (timed && timed_ffn_paths_.count(timed_size_class(batch)) == 0) return "untimed";
     switch (ffn_path(batch)) {
       case FfnPath::per_op: return "per-op";
       case FfnPath::fused_mma_sync: return "fused mma.sync";
@@ -699,7 +699,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       case FfnChoice::fused:
         return cuda::fused_ffn_wgmma_chosen() ? FfnPath::fused_wgmma : FfnPath::fused_mma_sync;
       case FfnChoice::timed: {
-        const auto found = timed_ffn_paths_.find(count);
+        const auto found = timed_ffn_paths_.find(timed_size_class(count));
         return found == timed_ffn_paths_.end() ? FfnPath::per_op : found->second;
       }
     }
@@ -744,7 +744,20 @@ class EngineImpl final : public CudaTransformer::Engine {
         best_median = median;
       }
     }
-    timed_ffn_paths_[count] = candidates[best];
+    timed_ffn_paths_[timed_size_class(count)] = candidates[best];
+  }
+
+  // The timed choice is kept per power-of-two class of chunk sizes (64-127, 128-255, ...): a
+  // caller whose batches vary pays the trials once a class, not once a size, and a class spans
+  // at most a factor of 2, across which the paths' order held wherever it was measured (the same
+  // winner at 64, 512 and 4096 queries in bench/README.md v7 and v9).
+  static int timed_size_class(int count) {
+    int size_class = 0;
+    while (count > 1) {
+      count >>= 1;
+      ++size_class;
+    }
+    return size_class;
   }
 
   bool stream_is_capturing() const {
@@ -766,7 +779,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       }
     }
     if (ffn_choice_ == FfnChoice::timed && ffn_path_is_open(count) &&
-        timed_ffn_paths_.count(count) == 0 && !stream_is_capturing())
+        timed_ffn_paths_.count(timed_size_class(count)) == 0 && !stream_is_capturing())
       time_ffn_paths(risk, start, goal, count, out);
     run_layers(risk, start, goal, count, out, ffn_path(count));
   }
@@ -949,7 +962,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   // The FFN sublayer's path for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
   // d_model 128 or 256): CudaTransformer::default_ffn_choice to start with.
   FfnChoice ffn_choice_ = CudaTransformer::default_ffn_choice(config_);
-  std::map<int, FfnPath> timed_ffn_paths_;  // the timed choice, by chunk size
+  std::map<int, FfnPath> timed_ffn_paths_;  // the timed choice, by timed_size_class
   cudaEvent_t timing_begin_ = nullptr, timing_end_ = nullptr;
   int fused_ffn_min_batch_ = fused_ffn_min_batch_from_environment();
   bool fused_ffn_supported_ = false;

@@ -83,12 +83,13 @@ class CudaTransformer {
   // - fused: the fused kernel, on mma.sync, or on warpgroup MMAs where RISKSTAR_FUSED_FFN_WGMMA=1
   //   and the device and build have them (then, at d_model 128, with the attention projection
   //   folded in unless RISKSTAR_FUSED_FFN_PROJECTION=0);
-  // - timed: the first chunk of each size times the per-op path, the mma.sync kernel and (where
-  //   available) the warpgroup kernel on its own inputs, then keeps the fastest for that size.
-  //   The cards disagree (bench/README.md: the fused kernel won on an H100 and lost on an H200),
-  //   and a timed choice is right on any card. It costs about 12 extra passes of that size once
-  //   (a 4096-query chunk of compact-256: well under a second). A chunk being captured into a
-  //   graph is never timed; untimed sizes run per-op.
+  // - timed: the first chunk of each size class (64-127 queries, 128-255, ...: powers of two)
+  //   times the per-op path, the mma.sync kernel and (where available) the warpgroup kernel on
+  //   its own inputs, then keeps the fastest for that class. The cards disagree (bench/README.md:
+  //   the fused kernel won on an H100 and lost on an H200), and a timed choice is right on any
+  //   card. It costs about 12 extra passes once a class (a 4096-query chunk of compact-256: well
+  //   under a second). A chunk being captured into a graph is never timed; untimed classes run
+  //   per-op.
   // The default is default_ffn_choice's. The threshold starts at 64 queries, where the fused
   // kernel's 128-row blocks fill about a wave (or at RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH);
   // min_batch > 0 replaces it, 0 keeps it. fused_ffn_applies(batch) says whether a pass of
