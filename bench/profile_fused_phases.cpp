@@ -72,6 +72,7 @@ std::string phase_kind(const std::string& name) {
 int profile(const std::string& path, int runs, nlohmann::json& report) {
   const TransformerWeights weights = load_transformer(path);
   CudaTransformer model(weights, CudaPrecision::bf16);
+  model.set_fused_kernel(true);  // d_model 256 runs per-op by default; the profile is of the kernel
   const int T = model.config().tokens();
   // A seeded map like the benchmarks' (a fifth of the cells buildings), the query corner to corner.
   std::mt19937_64 rng(2026);
