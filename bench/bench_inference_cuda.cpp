@@ -120,13 +120,18 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // without it (per_op takes it where it is the default: compact-128 from 64 queries on);
 // timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
 // the warm-up pass before the timed loop makes it; the row's label names the path chosen);
-// bf16_residual, the per-op path on the bf16 residual stream (CudaTransformer::set_bf16_residual).
-enum class Path { per_op, row_gemm, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual };
+// bf16_residual, the per-op path on the bf16 residual stream (CudaTransformer::set_bf16_residual);
+// fused_pool, the per-op path (per-op FFN) ending in one ln_f + pool + head kernel
+// (CudaTransformer::set_fused_final_pool).
+enum class Path {
+  per_op, row_gemm, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool
+};
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row_gemm);
   model.set_bf16_residual(path == Path::bf16_residual);
+  model.set_fused_final_pool(path == Path::fused_pool);
   // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH).
   using FfnChoice = CudaTransformer::FfnChoice;
@@ -143,7 +148,8 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
   state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
   if (batch > 8)
     state.SetLabel(model.ffn_path_name(std::min(batch, model.max_chunk())) +
-                   (model.bf16_residual_active() ? ", bf16 stream" : ""));
+                   (model.bf16_residual_active() ? ", bf16 stream" : "") +
+                   (model.fused_final_pool_active() ? ", fused final pool" : ""));
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
@@ -271,6 +277,8 @@ bool register_all() {
         device_row("device/" + tag + "/no_fused_ffn", preset, precision, Path::no_fused_ffn,
                    {64, 512, 4096});
         device_row("device/" + tag + "/timed_ffn", preset, precision, Path::timed_ffn,
+                   {64, 512, 4096});
+        device_row("device/" + tag + "/fused_pool", preset, precision, Path::fused_pool,
                    {64, 512, 4096});
       }
       if (precision == CudaPrecision::bf16) {

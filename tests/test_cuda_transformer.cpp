@@ -653,6 +653,59 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   EXPECT_FALSE(f32.bf16_residual_active());
 }
 
+// The fused end of the per-op pass (set_fused_final_pool: ln_f, pool and head in one kernel)
+// against the Eigen model and the unfused end: bf16 compact and paper models in chunks (150
+// queries: 64, 64, 22), a float32 model, and one query through the captured graph (compact-256
+// runs it per op); repeats bit for bit. Post-norm models refuse it.
+TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
+  REQUIRE_GPU();
+  struct Case {
+    std::string name;
+    TransformerConfig config;
+    CudaPrecision precision;
+    int batch;
+  };
+  const std::vector<Case> cases = {
+      {"compact-128 bf16", transformer_preset("compact-128"), CudaPrecision::bf16, 150},
+      {"compact-256 bf16", transformer_preset("compact-256"), CudaPrecision::bf16, 150},
+      {"compact-256 bf16, one query", transformer_preset("compact-256"), CudaPrecision::bf16, 1},
+      {"compact-128 float32", transformer_preset("compact-128"), CudaPrecision::f32, 150},
+      {"paper bf16", transformer_preset("paper"), CudaPrecision::bf16, 3}};
+  int seed = 70;
+  for (const Case& c : cases) {
+    const TransformerWeights weights = random_transformer(c.config, ++seed);
+    const bool bf16 = c.precision == CudaPrecision::bf16;
+    const TransformerWeights reference_weights = bf16 ? rounded_like_bf16_path(weights) : weights;
+    const CpuTransformer cpu(reference_weights);
+    CudaTransformer model(weights, c.precision, 64);
+    model.set_fused_kernel(false);  // the per-op path at every batch size
+    model.set_fused_ffn(false);
+    const int T = c.config.tokens();
+    const Queries q = random_queries(c.config, c.batch, seed + 100);
+    std::vector<float> ref(std::size_t(c.batch) * T), unfused(ref.size(), NAN),
+        first(ref.size(), NAN), second(ref.size(), NAN);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), c.batch, ref.data(), 0);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), c.batch, unfused.data());
+    model.set_fused_final_pool(true);
+    ASSERT_TRUE(model.fused_final_pool_active()) << c.name;
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), c.batch, first.data());
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), c.batch, second.data());
+    const double error = relative_error(first, ref), against_unfused = relative_error(first, unfused);
+    std::printf("[ fused final pool ] %s: relative error %.2e (unfused %.2e; fused against unfused "
+                "%.2e)\n", c.name.c_str(), error, relative_error(unfused, ref), against_unfused);
+    EXPECT_LT(error, bf16 ? 1e-2 : 2e-5) << c.name;
+    // The same ln_f arithmetic; only the pool's order of summation differs.
+    EXPECT_LT(against_unfused, 1e-5) << c.name;
+    EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+        << c.name << ": repeated runs differ";
+  }
+  TransformerConfig post = transformer_preset("compact-128");
+  post.norm = NormPlacement::post;
+  CudaTransformer post_model(random_transformer(post, 79), CudaPrecision::bf16);
+  post_model.set_fused_final_pool(true);
+  EXPECT_FALSE(post_model.fused_final_pool_active());
+}
+
 TEST(CudaTransformer, FusedFfnOnlyWhereSupported) {
   REQUIRE_GPU();
   const auto applies_when_asked = [](const TransformerConfig& config, CudaPrecision precision) {

@@ -63,6 +63,8 @@ class CudaTransformer::Engine {
   virtual std::string ffn_path_name(int batch) const = 0;
   virtual void set_bf16_residual(bool enabled) = 0;
   virtual bool bf16_residual_active() const = 0;
+  virtual void set_fused_final_pool(bool enabled) = 0;
+  virtual bool fused_final_pool_active() const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
 };
@@ -205,6 +207,7 @@ class EngineImpl final : public CudaTransformer::Engine {
                              cuda::fused_ffn_supports(T, C, F);
       set_bf16_residual(bf16_residual_from_environment());
     }
+    set_fused_final_pool(fused_final_pool_from_environment());
   }
 
   ~EngineImpl() override {
@@ -362,6 +365,24 @@ class EngineImpl final : public CudaTransformer::Engine {
     graph_exec_ = nullptr;
   }
   bool bf16_residual_active() const override { return bf16_residual_; }
+
+  // RISKSTAR_CUDA_FINAL_POOL=fused starts a model with the fused end of the pass.
+  static bool fused_final_pool_from_environment() {
+    const char* value = std::getenv("RISKSTAR_CUDA_FINAL_POOL");
+    return value != nullptr && std::string(value) == "fused";
+  }
+  void set_fused_final_pool(bool enabled) override {
+    enabled = enabled && config_.norm == NormPlacement::pre && config_.n_layers > 0;
+    fused_final_pool_ = enabled;
+    if (!enabled || final_pool_arrivals_.size() != 0) return;
+    // Sized for the largest chunk once, here and not on first use: a chunk may be running inside
+    // a graph capture, where allocations and synchronous memsets are refused.
+    const int T = config_.tokens(), C = config_.d_model;
+    final_pool_partial_.resize(cuda::layernorm_pool_partial_floats(chunk_, T, C));
+    final_pool_arrivals_.resize(static_cast<std::size_t>(chunk_));
+    CUDA_CHECK(cudaMemset(final_pool_arrivals_.get(), 0, sizeof(unsigned) * chunk_));
+  }
+  bool fused_final_pool_active() const override { return fused_final_pool_; }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
     if (timed && timed_ffn_paths_.count(timed_size_class(batch)) == 0) return "untimed";
@@ -826,6 +847,10 @@ class EngineImpl final : public CudaTransformer::Engine {
     const bool fused_projection = takes_projection(ffn);
     const cuda::FusedFfnKernel ffn_kernel =
         ffn == FfnPath::fused_wgmma ? cuda::FusedFfnKernel::wgmma : cuda::FusedFfnKernel::mma_sync;
+    // ln_f, the pool and the head in one kernel (set_fused_final_pool): on the float32 stream
+    // with the per-op FFN, whose last block leaves x un-normalised (the fused FFN applies ln_f).
+    const bool final_pool = fused_final_pool_ && pre && !kBf16Stream && !fused_ffn &&
+                            config_.n_layers > 0;
     if (prefetch) prefetch_block(0);
     run_input_stage(risk, start, goal, count, x_copy);
 
@@ -878,6 +903,8 @@ class EngineImpl final : public CudaTransformer::Engine {
                                                 nullptr, layers_[i + 1].ln1_weight.get(),
                                                 layers_[i + 1].ln1_bias.get(), rows, C, eps,
                                                 normed_.get(), stream_);
+      } else if (pre && final_pool) {
+        // ln_f comes with the pool, below.
       } else if (pre) {
         // x = ln_f(x): x is not needed afterwards, so ln_f's output overwrites it.
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
@@ -897,9 +924,18 @@ class EngineImpl final : public CudaTransformer::Engine {
                                               final_norm_bias_.get(), rows, C, eps,
                                               static_cast<Scalar*>(nullptr), stream_);
     }
-    cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
-                                        C, config_.output_scale, config_.output_offset,
-                                        pooled_.get(), out, stream_);
+    if constexpr (!kBf16Stream) {
+      if (final_pool) {
+        cuda::launch_layernorm_mean_pool_head<Scalar>(
+            x, final_norm_weight_.get(), final_norm_bias_.get(), eps, head_weight_.get(),
+            head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
+            final_pool_partial_.get(), final_pool_arrivals_.get(), out, false, stream_);
+      }
+    }
+    if (!final_pool)
+      cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
+                                          C, config_.output_scale, config_.output_offset,
+                                          pooled_.get(), out, stream_);
     if (prefetch) {
       CUDA_CHECK(cudaEventRecord(join_, side_stream_));
       CUDA_CHECK(cudaStreamWaitEvent(stream_, join_, 0));
@@ -966,6 +1002,10 @@ class EngineImpl final : public CudaTransformer::Engine {
   cudaEvent_t timing_begin_ = nullptr, timing_end_ = nullptr;
   int fused_ffn_min_batch_ = fused_ffn_min_batch_from_environment();
   bool fused_ffn_supported_ = false;
+  // The fused ln_f + pool of the per-op path (set_fused_final_pool), for chunks up to chunk_.
+  bool fused_final_pool_ = false;
+  DeviceBuffer<float> final_pool_partial_;
+  DeviceBuffer<unsigned> final_pool_arrivals_;
   DeviceBuffer<float> pool_partial_;     // (8, T / 16, C) the fused ln_f + pool's block sums
   DeviceBuffer<unsigned> pool_arrivals_; // (8) blocks of each query done with them
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
@@ -1028,6 +1068,8 @@ void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {
 }
 bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused_ffn_applies(batch); }
 void CudaTransformer::set_bf16_residual(bool enabled) { engine_->set_bf16_residual(enabled); }
+void CudaTransformer::set_fused_final_pool(bool enabled) { engine_->set_fused_final_pool(enabled); }
+bool CudaTransformer::fused_final_pool_active() const { return engine_->fused_final_pool_active(); }
 bool CudaTransformer::bf16_residual_active() const { return engine_->bf16_residual_active(); }
 CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
                                                                        int start, int goal,

@@ -120,6 +120,16 @@ class CudaTransformer {
   void set_bf16_residual(bool enabled);
   bool bf16_residual_active() const;
 
+  // Pre-norm models can end the per-op pass with one kernel: ln_f per row, the mean pool and the
+  // head (kernels/cuda/pool_head.cuh, the row path's end), instead of ln_f over the whole stream
+  // in place and then the pool reading it back. That saves a write and a read of the float32
+  // stream once a pass (at compact-128 and 4096 queries, about 1 GB: an estimate by bytes
+  // counted) and a launch. It applies where the stream is float32 and the last FFN ran per op
+  // (the fused FFN applies ln_f itself). Off by default until measured (RISKSTAR_CUDA_FINAL_POOL=
+  // fused starts a model with it); post-norm models ignore it.
+  void set_fused_final_pool(bool enabled);
+  bool fused_final_pool_active() const;
+
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
   // device copies of the query. median_us[p]: phase p's median over the runs of its median over

@@ -24,9 +24,9 @@ phases() {  # name, binary folder, grep filter of the printed lines
 phases base "$BASE" '^$'
 [ "$(left 10)" -gt 30 ] && phases new "$BIN" '^  layer '
 [ "$(left 10)" -gt 60 ] && tests v13 \
-  'CudaTransformer.FusedPhase*:CudaTransformer.TimedFfn*:CudaTransformer.Bf16*:CudaTransformer.Fused*:CudaOp*:CudaOps*' \
+  'CudaTransformer.TimedFfn*:CudaTransformer.Bf16*:CudaTransformer.Fused*:CudaOp*:CudaOps*' \
   "$(left 40)" X=1
-LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/|timed_ffn/|bf16_residual/)?4096/'
+LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/|timed_ffn/|bf16_residual/|fused_pool/)?4096/'
 for path in classic lean; do
   [ "$(left 10)" -gt 40 ] && bench "$path" "$LARGE" RISKSTAR_ATTENTION_SOFTMAX=$path
 done
