@@ -372,8 +372,13 @@ class EngineImpl final : public CudaTransformer::Engine {
     return value != nullptr && std::string(value) == "fused";
   }
   void set_fused_final_pool(bool enabled) override {
-    enabled = enabled && config_.norm == NormPlacement::pre && config_.n_layers > 0;
+    // The kernel's grid takes a query per row of blocks: at most 65,535 queries a chunk.
+    enabled = enabled && config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
+              chunk_ <= 65535;
+    if (enabled == fused_final_pool_) return;
     fused_final_pool_ = enabled;
+    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
+    graph_exec_ = nullptr;  // recaptured on the next single query
     if (!enabled || final_pool_arrivals_.size() != 0) return;
     // Sized for the largest chunk once, here and not on first use: a chunk may be running inside
     // a graph capture, where allocations and synchronous memsets are refused.
