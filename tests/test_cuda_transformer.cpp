@@ -654,9 +654,10 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
 }
 
 // The fused end of the per-op pass (set_fused_final_pool: ln_f, pool and head in one kernel)
-// against the Eigen model and the unfused end: bf16 compact and paper models in chunks (150
-// queries: 64, 64, 22), a float32 model, and one query through the captured graph (compact-256
-// runs it per op); repeats bit for bit. Post-norm models refuse it.
+// against the Eigen model and the unfused end: bf16 compact models in chunks (150 queries: 64,
+// 64, 22), the paper's model at 12 and a float32 model; repeats bit for bit. Chunks of up to 8
+// queries keep the unfused end (one query through the captured graph and 3 through the per-op
+// path: the same bits as unfused). Post-norm models refuse it.
 TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
   REQUIRE_GPU();
   struct Case {
@@ -669,8 +670,9 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
       {"compact-128 bf16", transformer_preset("compact-128"), CudaPrecision::bf16, 150},
       {"compact-256 bf16", transformer_preset("compact-256"), CudaPrecision::bf16, 150},
       {"compact-256 bf16, one query", transformer_preset("compact-256"), CudaPrecision::bf16, 1},
+      {"compact-128 bf16, 3 queries", transformer_preset("compact-128"), CudaPrecision::bf16, 3},
       {"compact-128 float32", transformer_preset("compact-128"), CudaPrecision::f32, 150},
-      {"paper bf16", transformer_preset("paper"), CudaPrecision::bf16, 3}};
+      {"paper bf16", transformer_preset("paper"), CudaPrecision::bf16, 12}};
   int seed = 70;
   for (const Case& c : cases) {
     const TransformerWeights weights = random_transformer(c.config, ++seed);
@@ -696,6 +698,10 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
     EXPECT_LT(error, bf16 ? 1e-2 : 2e-5) << c.name;
     // The same ln_f arithmetic; only the pool's order of summation differs.
     EXPECT_LT(against_unfused, 1e-5) << c.name;
+    if (c.batch <= 8) {
+      EXPECT_EQ(0, std::memcmp(first.data(), unfused.data(), first.size() * sizeof(float)))
+          << c.name << ": up to 8 queries keep the unfused end";
+    }
     EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
         << c.name << ": repeated runs differ";
   }

@@ -372,16 +372,12 @@ class EngineImpl final : public CudaTransformer::Engine {
     return value != nullptr && std::string(value) == "fused";
   }
   void set_fused_final_pool(bool enabled) override {
-    // The kernel's grid takes a query per row of blocks: at most 65,535 queries a chunk.
+    // The kernel's grid takes a query per row of blocks: at most 65,535 queries a chunk. Chunks
+    // of up to 8 queries (the single-query graph among them) keep the unfused end.
     enabled = enabled && config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
               chunk_ <= 65535;
-    if (enabled == fused_final_pool_) return;
     fused_final_pool_ = enabled;
-    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
-    graph_exec_ = nullptr;  // recaptured on the next single query
     if (!enabled || final_pool_arrivals_.size() != 0) return;
-    // Sized for the largest chunk once, here and not on first use: a chunk may be running inside
-    // a graph capture, where allocations and synchronous memsets are refused.
     const int T = config_.tokens(), C = config_.d_model;
     final_pool_partial_.resize(cuda::layernorm_pool_partial_floats(chunk_, T, C));
     final_pool_arrivals_.resize(static_cast<std::size_t>(chunk_));
@@ -853,9 +849,12 @@ class EngineImpl final : public CudaTransformer::Engine {
     const cuda::FusedFfnKernel ffn_kernel =
         ffn == FfnPath::fused_wgmma ? cuda::FusedFfnKernel::wgmma : cuda::FusedFfnKernel::mma_sync;
     // ln_f, the pool and the head in one kernel (set_fused_final_pool): on the float32 stream
-    // with the per-op FFN, whose last block leaves x un-normalised (the fused FFN applies ln_f).
+    // with the per-op FFN, whose last block leaves x un-normalised (the fused FFN applies ln_f),
+    // for chunks of more than 8 queries. At one query the kernel measured 1.8x slower than the
+    // three it merges (16.6-19.3 against 9.1 us, compact-256 on an H200, bench/README.md v5
+    // measured): a query's head then runs in one block.
     const bool final_pool = fused_final_pool_ && pre && !kBf16Stream && !fused_ffn &&
-                            config_.n_layers > 0;
+                            config_.n_layers > 0 && count > kRowGemmMaxBatch;
     if (prefetch) prefetch_block(0);
     run_input_stage(risk, start, goal, count, x_copy);
 

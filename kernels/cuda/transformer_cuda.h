@@ -124,9 +124,10 @@ class CudaTransformer {
   // head (kernels/cuda/pool_head.cuh, the row path's end), instead of ln_f over the whole stream
   // in place and then the pool reading it back. That saves a write and a read of the float32
   // stream once a pass (at compact-128 and 4096 queries, about 1 GB: an estimate by bytes
-  // counted) and a launch. It applies where the stream is float32 and the last FFN ran per op
-  // (the fused FFN applies ln_f itself). Off by default until measured (RISKSTAR_CUDA_FINAL_POOL=
-  // fused starts a model with it); post-norm models ignore it.
+  // counted) and a launch. It applies to chunks of more than 8 queries where the stream is
+  // float32 and the last FFN ran per op (the fused FFN applies ln_f itself); at one query that
+  // kernel measured slower than the three it merges (bench/README.md v5). Off by default until
+  // measured (RISKSTAR_CUDA_FINAL_POOL=fused starts a model with it); post-norm models ignore it.
   void set_fused_final_pool(bool enabled);
   bool fused_final_pool_active() const;
 
