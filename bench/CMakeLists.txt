@@ -24,5 +24,6 @@ if(TARGET riskstar_cuda)
   target_compile_options(profile_fused_phases PRIVATE ${RISKSTAR_WARNINGS})
   target_link_libraries(profile_fused_phases PRIVATE riskstar_kernels riskstar_cuda CLI11::CLI11
                         nlohmann_json::nlohmann_json)
-  target_compile_definitions(profile_fused_phases PRIVATE RISKSTAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
+  target_compile_definitions(profile_fused_phases
+                             PRIVATE RISKSTAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 endif()

@@ -2,7 +2,8 @@
 // layer's QKV, K/V hand-off, cluster barrier, attention, proj, LayerNorms, fc1, fc2, the pool and
 // the head), from the stamped variant of the kernel (CudaTransformer::fused_phase_profile). Also
 // times the plain kernel (CUDA events around forward_device) in the same process, so the stamps'
-// own cost is on record, and checks that the stamped kernel's table is the plain one's, bit for bit.
+// own cost is on record, and checks that the stamped kernel's table is the plain one's, bit for
+// bit.
 //   profile_fused_phases [--runs 300] [--json out.json] weights.safetensors...
 // Default weights: the shipped wind-128 (compact-128). Exits 1 without a GPU or where the model
 // does not take the fused kernel's stamped variant (16 rows a block, 8 warps).
@@ -82,7 +83,8 @@ int profile(const std::string& path, int runs, nlohmann::json& report) {
   const int start = 0, goal = T - 1;
   risk[start] = risk[goal] = 0.0f;
 
-  const CudaTransformer::FusedPhaseProfile phases = model.fused_phase_profile(risk.data(), start, goal, runs);
+  const CudaTransformer::FusedPhaseProfile phases =
+      model.fused_phase_profile(risk.data(), start, goal, runs);
   if (phases.names.empty()) {
     std::fprintf(stderr,
                  "%s: this model does not run the fused kernel's stamped variant here (bf16, "
@@ -121,7 +123,8 @@ int profile(const std::string& path, int runs, nlohmann::json& report) {
   }
   std::printf("  summed over the layers:\n");
   for (const std::string& kind : kinds)
-    std::printf("  %-36s %8.2f us %5.1f%%\n", kind.c_str(), by_kind[kind], 100.0 * by_kind[kind] / sum);
+    std::printf("  %-36s %8.2f us %5.1f%%\n", kind.c_str(), by_kind[kind],
+                100.0 * by_kind[kind] / sum);
   report.push_back(nlohmann::json{{"weights", path},
                     {"config", shape},
                     {"device", CudaTransformer::device_name()},
@@ -146,10 +149,12 @@ int main(int argc, char** argv) {
   app.add_option("--runs", runs, "timed launches per model")->check(CLI::Range(1, 100000));
   app.add_option("--json", json_path, "write the profile here as JSON");
   CLI11_PARSE(app, argc, argv);
-  if (paths.empty()) paths.push_back(std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-128.safetensors");
+  if (paths.empty())
+    paths.push_back(std::string(RISKSTAR_SOURCE_DIR) + "/weights/wind-128.safetensors");
   std::string why;
   if (!riskstar::CudaTransformer::device_available(&why)) {
-    std::fprintf(stderr, "profile_fused_phases: %s; run it on a machine with an NVIDIA GPU\n", why.c_str());
+    std::fprintf(stderr, "profile_fused_phases: %s; run it on a machine with an NVIDIA GPU\n",
+                 why.c_str());
     return 1;
   }
   nlohmann::json report = nlohmann::json::array();

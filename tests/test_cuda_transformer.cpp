@@ -393,7 +393,8 @@ TEST(CudaTransformer, FusedPhaseProfileMatchesThePlainKernel) {
         make_config(16, 16, 128, 2, 2, 256, InputKind::cell, NormPlacement::pre),
         make_config(16, 16, 256, 1, 4, 512, InputKind::cell, NormPlacement::post)}) {
     SCOPED_TRACE("d_model " + std::to_string(config.d_model) + ", head width " +
-                 std::to_string(config.head_dim()) + ", " + std::to_string(config.n_layers) + " layers");
+                 std::to_string(config.head_dim()) + ", " + std::to_string(config.n_layers) +
+                 " layers");
     const TransformerWeights weights = random_transformer(config, ++seed);
     CudaTransformer model(weights, CudaPrecision::bf16);
     model.set_fused_kernel(true);
@@ -692,7 +693,8 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
     ASSERT_TRUE(model.fused_final_pool_active()) << c.name;
     model.forward(q.risk.data(), q.start.data(), q.goal.data(), c.batch, first.data());
     model.forward(q.risk.data(), q.start.data(), q.goal.data(), c.batch, second.data());
-    const double error = relative_error(first, ref), against_unfused = relative_error(first, unfused);
+    const double error = relative_error(first, ref);
+    const double against_unfused = relative_error(first, unfused);
     std::printf("[ fused final pool ] %s: relative error %.2e (unfused %.2e; fused against unfused "
                 "%.2e)\n", c.name.c_str(), error, relative_error(unfused, ref), against_unfused);
     EXPECT_LT(error, bf16 ? 1e-2 : 2e-5) << c.name;

@@ -985,7 +985,7 @@ bool launch_fused_forward(const FusedModel& model, const float* risk, const int*
   const bool stamped = model.phase_clock != nullptr;
   Kernel kernel = find_kernel(model.channels, D, model.rows_per_block, model.warps, stamped);
   if (kernel == nullptr) return false;
-  if (stamped) {  // the stamped variant's attributes, once (the plain one's are set by variant_fits)
+  if (stamped) {  // the stamped variant's attributes, once (variant_fits sets the plain one's)
     static std::mutex mutex;
     static std::map<Kernel, bool> prepared;
     std::lock_guard<std::mutex> lock(mutex);

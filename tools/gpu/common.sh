@@ -44,6 +44,7 @@ tests() {  # name, gtest filter, time limit, environment... (the summary lines a
   env "$@" timeout "$limit" "$B/riskstar_tests" --gtest_filter="$filter" > "$L/tests-$name.txt" 2>&1
   echo "rc=$?" >> "$L/tests-$name.txt"
   elapsed "tests $name"
-  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax|timed FFN|bf16 residual|fused final pool' "$L/tests-$name.txt" | head -30
+  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax|timed FFN|bf16 residual|fused final pool' \
+    "$L/tests-$name.txt" | head -30
   grep -A8 "Failure" "$L/tests-$name.txt" | head -24
 }

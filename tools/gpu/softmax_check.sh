@@ -35,7 +35,8 @@ phases() {  # name, binary folder: the fused kernel's batch-1 phase profile, shi
 [ -x "$BASE/profile_fused_phases" ] && phases base "$BASE"
 [ -x "$BIN/profile_fused_phases" ] && phases new "$BIN"
 
-LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/|timed_ffn/|bf16_residual/|fused_pool/)?(512|4096)/'
+PATHS='(no_fused_ffn/|timed_ffn/|bf16_residual/|fused_pool/)?'
+LARGE="^device/compact-(128|256)/bf16/$PATHS(512|4096)/"
 SMALL='^(latency_e2e/compact-128/bf16/min|device/compact-128/bf16/fused/(1|8)/)'
 round() {
   for path in classic lean packed; do
