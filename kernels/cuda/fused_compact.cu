@@ -38,7 +38,6 @@
 #include <stdexcept>
 #include <mutex>
 #include <string>
-#include <tuple>
 #include <utility>
 
 #include "kernels/cuda/cuda_check.cuh"
@@ -862,22 +861,26 @@ int ring_slots_for(int channels, int head_dim, int rows, int warps, int F) {
   return slots >= 2 ? slots : 0;
 }
 
+// cluster_fits, asked once per kernel and shared-memory size (the attributes it sets stay set).
+bool cluster_fits_once(Kernel kernel, int rows, int warps, int shared) {
+  static std::mutex mutex;
+  static std::map<std::pair<Kernel, int>, bool> checked;
+  std::lock_guard<std::mutex> lock(mutex);
+  const auto key = std::make_pair(kernel, shared);
+  auto found = checked.find(key);
+  if (found == checked.end())
+    found = checked.emplace(key, cluster_fits(kernel, rows, warps, shared)).first;
+  return found->second;
+}
+
 // Whether the (rows, warps) variant runs this config here (attributes set, cluster checked once
-// per variant and d_ff).
+// per variant and shared-memory size).
 bool variant_fits(const TransformerConfig& config, int rows, int warps) {
   const int C = config.d_model, D = config.head_dim(), F = config.d_ff;
   Kernel kernel = find_kernel(C, D, rows, warps);
   const int slots = ring_slots_for(C, D, rows, warps, F);
   if (kernel == nullptr || slots == 0) return false;
-  static std::mutex mutex;
-  static std::map<std::tuple<int, int, int, int, int>, bool> checked;
-  std::lock_guard<std::mutex> lock(mutex);
-  const auto key = std::make_tuple(C, D, rows, warps, F);
-  auto found = checked.find(key);
-  if (found == checked.end())
-    found = checked.emplace(key, cluster_fits(kernel, rows, warps, shared_bytes(C, D, rows, warps, F, slots)))
-                .first;
-  return found->second;
+  return cluster_fits_once(kernel, rows, warps, shared_bytes(C, D, rows, warps, F, slots));
 }
 
 int& fused_warps_setting() {
@@ -985,23 +988,11 @@ bool launch_fused_forward(const FusedModel& model, const float* risk, const int*
   const bool stamped = model.phase_clock != nullptr;
   Kernel kernel = find_kernel(model.channels, D, model.rows_per_block, model.warps, stamped);
   if (kernel == nullptr) return false;
-  if (stamped) {  // the stamped variant's attributes, once (variant_fits sets the plain one's)
-    static std::mutex mutex;
-    static std::map<Kernel, bool> prepared;
-    std::lock_guard<std::mutex> lock(mutex);
-    auto found = prepared.find(kernel);
-    if (found == prepared.end())
-      found = prepared
-                  .emplace(kernel, cluster_fits(kernel, model.rows_per_block, model.warps,
-                                                shared_bytes(model.channels, D, model.rows_per_block,
-                                                             model.warps, model.d_ff,
-                                                             model.ring_slots)))
-                  .first;
-    if (!found->second) return false;
-  }
-  if (batch <= 0) return true;
   const int shared = shared_bytes(model.channels, D, model.rows_per_block, model.warps, model.d_ff,
                                   model.ring_slots);
+  // The stamped variant's attributes (variant_fits has set the plain one's).
+  if (stamped && !cluster_fits_once(kernel, model.rows_per_block, model.warps, shared)) return false;
+  if (batch <= 0) return true;
   cudaLaunchAttribute attribute{};
   cudaLaunchConfig_t config =
       launch_config(model.rows_per_block, model.warps, batch, shared, stream, &attribute);

@@ -1,7 +1,7 @@
 # Shared set-up of the GPU scripts that take a carried pack (pending_kernels_check.sh,
 # large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh); sourced after the caller sets
 # OUT. Unpacks .deps and the pack into $BIN, makes $L (logs), records the card, and defines
-# elapsed, left, bench and tests.
+# elapsed, left, bench, tests, phases, unpack_base and pack_logs_on_exit.
 T0=$(date +%s)
 END=${END:-540}
 BIN=${BIN:-build-attn/carry}
@@ -47,4 +47,24 @@ tests() {  # name, gtest filter, time limit, environment... (the summary lines a
   grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax|timed FFN|bf16 residual|fused final pool' \
     "$L/tests-$name.txt" | head -30
   grep -A8 "Failure" "$L/tests-$name.txt" | head -24
+}
+
+pack_logs_on_exit() {  # $L packed as $OUT/logs.tar.gz when the script ends (what comes back)
+  trap 'tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"' EXIT
+}
+
+unpack_base() {  # BASE (default beside BIN): the build compared with, from the pack's base.tar.xz
+  BASE=${BASE:-$(dirname "$BIN")/base}
+  local base_pack
+  base_pack="$(dirname "$BIN")/pack/base.tar.xz"
+  [ -f "$base_pack" ] && mkdir -p "$BASE" && tar -C "$BASE" -xJf "$base_pack"
+  return 0
+}
+
+phases() {  # name, binary folder, time limit, grep -E filter of the lines not printed
+  # The fused kernel's batch-1 phase profile (profile_fused_phases) of the shipped compact models.
+  timeout "$3" "$2/profile_fused_phases" --runs 500 --json "$L/phases-$1.json" \
+    weights/wind-128.safetensors weights/wind-256.safetensors > "$L/phases-$1.txt" 2>&1
+  echo "rc=$?" >> "$L/phases-$1.txt"
+  elapsed "phases $1"; grep -v -E "$4" "$L/phases-$1.txt"
 }

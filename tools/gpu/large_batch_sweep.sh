@@ -14,8 +14,7 @@ set -u
 OUT=${OUT:-/tmp/riskstar-sweep-out}
 BENCH_TIMEOUT=120
 source "$(dirname "$0")/common.sh"
-finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
-trap finish EXIT
+pack_logs_on_exit
 
 if [ "${QUICK:-0}" = 1 ]; then
   for round in 1 2; do

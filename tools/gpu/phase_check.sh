@@ -9,20 +9,11 @@ set -u
 OUT=${OUT:-/tmp/riskstar-phase-out}
 BENCH_TIMEOUT=60
 source "$(dirname "$0")/common.sh"
-BASE=${BASE:-$(dirname "$BIN")/base}
-base_pack="$(dirname "$BIN")/pack/base.tar.xz"
-[ -f "$base_pack" ] && mkdir -p "$BASE" && tar -C "$BASE" -xJf "$base_pack"
-finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
-trap finish EXIT
+unpack_base
+pack_logs_on_exit
 
-phases() {  # name, binary folder, grep filter of the printed lines
-  timeout 40 "$2/profile_fused_phases" --runs 500 --json "$L/phases-$1.json" \
-    weights/wind-128.safetensors weights/wind-256.safetensors > "$L/phases-$1.txt" 2>&1
-  echo "rc=$?" >> "$L/phases-$1.txt"
-  elapsed "phases $1"; grep -v -E "$3" "$L/phases-$1.txt"
-}
-phases base "$BASE" '^$'
-[ "$(left 10)" -gt 30 ] && phases new "$BIN" '^  layer '
+phases base "$BASE" 40 '^$'
+[ "$(left 10)" -gt 30 ] && phases new "$BIN" 40 '^  layer '
 [ "$(left 10)" -gt 60 ] && tests v13 \
   'CudaTransformer.TimedFfn*:CudaTransformer.Bf16*:CudaTransformer.Fused*:CudaOp*:CudaOps*' \
   "$(left 40)" X=1

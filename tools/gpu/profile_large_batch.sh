@@ -9,8 +9,7 @@
 set -u
 OUT=${OUT:-/tmp/riskstar-profile-out}
 source "$(dirname "$0")/common.sh"
-finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
-trap finish EXIT
+pack_logs_on_exit
 
 # Generates the bench weights once, so that every ncu run below profiles the same tensors.
 bench weights '^device/compact-128/bf16/4096/$' X=1

@@ -18,22 +18,13 @@ set -u
 OUT=${OUT:-/tmp/riskstar-softmax-out}
 BENCH_TIMEOUT=120
 source "$(dirname "$0")/common.sh"
-BASE=${BASE:-$(dirname "$BIN")/base}
-base_pack="$(dirname "$BIN")/pack/base.tar.xz"
-[ -f "$base_pack" ] && mkdir -p "$BASE" && tar -C "$BASE" -xJf "$base_pack"
-finish() { tar -C "$OUT" -czf "$OUT/logs.tar.gz" logs && rm -rf "$L"; }
-trap finish EXIT
+unpack_base
+pack_logs_on_exit
 
 tests default 'Cuda*:FusedWeight*' 150 X=1
 
-phases() {  # name, binary folder: the fused kernel's batch-1 phase profile, shipped compact models
-  timeout 60 "$2/profile_fused_phases" --runs 500 --json "$L/phases-$1.json" \
-    weights/wind-128.safetensors weights/wind-256.safetensors > "$L/phases-$1.txt" 2>&1
-  echo "rc=$?" >> "$L/phases-$1.txt"
-  elapsed "phases $1"; grep -v '^  layer ' "$L/phases-$1.txt"
-}
-[ -x "$BASE/profile_fused_phases" ] && phases base "$BASE"
-[ -x "$BIN/profile_fused_phases" ] && phases new "$BIN"
+[ -x "$BASE/profile_fused_phases" ] && phases base "$BASE" 60 '^  layer '
+[ -x "$BIN/profile_fused_phases" ] && phases new "$BIN" 60 '^  layer '
 
 PATHS='(no_fused_ffn/|timed_ffn/|bf16_residual/|fused_pool/)?'
 LARGE="^device/compact-(128|256)/bf16/$PATHS(512|4096)/"
