@@ -248,6 +248,12 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
   // is the measured one of v8: a runtime part * STEPS term cost it up to 4 registers.
   const int strip = SPLIT > 1 ? warp % kStripWarps : warp, part = SPLIT > 1 ? warp / kStripWarps : 0;
   const int groups = N / 128, kblocks = K / 128;
+  // With one k block (K = 128: QKV, proj and fc1 of d_model 128) every group multiplies the same
+  // A fragments: they stay in registers after the first group instead of being loaded again
+  // (shared-memory reads per chunk are the matmul's largest cost: all W warps read the same A).
+  // At 16 rows only; at 32 the second row tile's fragments would not fit.
+  const bool keep_a = MT == 1 && kblocks == 1;
+  uint4 lo[MT][STEPS], hi[MT][STEPS];
   for (int group = 0; group < groups; ++group) {
     float acc[MT][NT][4];
 #pragma unroll
@@ -263,15 +269,16 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
       for (int c = 0; c < STEPS; ++c)
 #pragma unroll
         for (int t = 0; t < NT; ++t) b[c][t] = mine[((part * STEPS + c) * NT + t) * 32];
-      uint4 lo[MT][STEPS], hi[MT][STEPS];
+      if (!keep_a || group == 0) {
 #pragma unroll
-      for (int mt = 0; mt < MT; ++mt)
+        for (int mt = 0; mt < MT; ++mt)
 #pragma unroll
-        for (int c = 0; c < STEPS; ++c) {
-          const bf16* row = A + (mt * 16 + g) * lda + kb * 128 + (part * STEPS + c) * 32 + 8 * q;
-          lo[mt][c] = load_shared16(row);
-          hi[mt][c] = load_shared16(row + 8 * lda);
-        }
+          for (int c = 0; c < STEPS; ++c) {
+            const bf16* row = A + (mt * 16 + g) * lda + kb * 128 + (part * STEPS + c) * 32 + 8 * q;
+            lo[mt][c] = load_shared16(row);
+            hi[mt][c] = load_shared16(row + 8 * lda);
+          }
+      }
       ring.release();  // the fragments are in registers: the slot may refill during the MMAs
 #pragma unroll
       for (int mt = 0; mt < MT; ++mt)
