@@ -113,14 +113,16 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 }
 
 // Which small-batch path a row measures (where the model takes it; others run per-op anyway):
-// per_op, the default (cuBLASLt + the LayerNorm kernels); row_gemm, the row path
+// per_op, the default (cuBLASLt + the LayerNorm kernels, on the bf16 residual stream where the
+// model takes it, bf16 pre-norm; the other per-op rows keep the float32 stream); row_gemm, the row path
 // (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL; off by default, slower in v5); fused,
 // the whole-model kernel (off by default); fused_ffn, the per-op path with the FFN sublayer as
 // one kernel (kernels/cuda/fused_ffn.cuh) at every batch size; no_fused_ffn, the per-op path
 // without it (per_op takes it where it is the default: compact-128 from 64 queries on);
 // timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
 // the warm-up pass before the timed loop makes it; the row's label names the path chosen);
-// bf16_residual, the per-op path on the bf16 residual stream (CudaTransformer::set_bf16_residual);
+// bf16_residual, the per-op path on the bf16 residual stream (CudaTransformer::set_bf16_residual;
+// the default since v14, so for bf16 pre-norm models the same path as per_op);
 // fused_pool, the per-op path (per-op FFN) ending in one ln_f + pool + head kernel
 // (CudaTransformer::set_fused_final_pool).
 enum class Path {
@@ -130,16 +132,20 @@ enum class Path {
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row_gemm);
-  model.set_bf16_residual(path == Path::bf16_residual);
   model.set_fused_final_pool(path == Path::fused_pool);
   // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
-  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH).
+  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH). Then the stream: the FFN choice and the bf16 stream
+  // exclude each other, and the later call wins, as in the engine's start-up (per_op: the
+  // defaults, the bf16 stream where the model takes it).
   using FfnChoice = CudaTransformer::FfnChoice;
   if (path == Path::fused_ffn) model.set_ffn_choice(FfnChoice::fused, 1);
   else if (path == Path::timed_ffn) model.set_ffn_choice(FfnChoice::timed, 64);
   else if (path == Path::per_op)
     model.set_ffn_choice(CudaTransformer::default_ffn_choice(model.config()), 64);
   else model.set_ffn_choice(FfnChoice::per_op, 64);
+  if (path == Path::bf16_residual) model.set_bf16_residual(true);
+  else if (path == Path::per_op) model.set_bf16_residual(CudaTransformer::default_bf16_residual());
+  else model.set_bf16_residual(false);
 }
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {

@@ -600,9 +600,9 @@ TEST(CudaTransformer, TimedFfnChoiceMatchesCpuAndRepeats) {
 
 // The bf16 residual stream (set_bf16_residual) against the Eigen model (float32 stream) and the
 // float32-stream path of the same model: random compact and paper weights, the shipped compact
-// ones, in chunks (150 queries: 64, 64, 22; the paper's model 3); repeats bit for bit. Each
-// error is printed, so the precision cost of the option is on record. Post-norm and float32
-// models refuse it.
+// ones, in chunks (150 queries: 64, 64, 22; the paper's model 12); repeats bit for bit; 3
+// queries keep the float32 stream. Each error is printed, so the precision cost of the option
+// is on record. Post-norm and float32 models refuse it.
 TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   REQUIRE_GPU();
   struct Model {
@@ -613,7 +613,7 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   std::vector<Model> models;
   for (const char* preset : {"compact-128", "compact-256"})
     models.push_back({preset, random_transformer(transformer_preset(preset), 61), 150});
-  models.push_back({"paper", random_transformer(transformer_preset("paper"), 62), 3});
+  models.push_back({"paper", random_transformer(transformer_preset("paper"), 62), 12});
   const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
   for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"})
     if (std::filesystem::exists(directory / name))
@@ -628,6 +628,8 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
         first(ref.size(), NAN), second(ref.size(), NAN);
     cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, ref.data(), 0);
     model.set_fused_ffn(false);
+    model.set_bf16_residual(false);  // the float32 stream (the bf16 one is the default)
+    EXPECT_FALSE(model.bf16_residual_active()) << m.name;
     model.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, stream32.data());
     model.set_bf16_residual(true);
     ASSERT_TRUE(model.bf16_residual_active()) << m.name;
@@ -640,8 +642,14 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
     EXPECT_LT(error, 1e-2) << m.name;
     EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
         << m.name << ": repeated runs differ";
+    // Chunks of up to 8 queries keep the float32 stream: the same bits with the option on.
+    std::vector<float> small_on(std::size_t(3) * T, NAN), small_off(small_on.size(), NAN);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, small_on.data());
     model.set_bf16_residual(false);
     EXPECT_FALSE(model.bf16_residual_active()) << m.name;
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, small_off.data());
+    EXPECT_EQ(0, std::memcmp(small_on.data(), small_off.data(), small_on.size() * sizeof(float)))
+        << m.name << ": 3 queries took the bf16 stream";
   }
   TransformerConfig post = transformer_preset("compact-128");
   post.norm = NormPlacement::post;
@@ -683,6 +691,7 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
     CudaTransformer model(weights, c.precision, 64);
     model.set_fused_kernel(false);  // the per-op path at every batch size
     model.set_fused_ffn(false);
+    model.set_bf16_residual(false);  // the fused end takes the float32 stream
     const int T = c.config.tokens();
     const Queries q = random_queries(c.config, c.batch, seed + 100);
     std::vector<float> ref(std::size_t(c.batch) * T), unfused(ref.size(), NAN),
@@ -736,16 +745,33 @@ TEST(CudaTransformer, FusedFfnOnlyWhereSupported) {
       make_config(16, 16, 512, 1, 8, 1024, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
   EXPECT_FALSE(applies_when_asked(
       make_config(16, 16, 128, 1, 4, 96, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
-  // The default, unless RISKSTAR_CUDA_FUSED_FFN says otherwise: compact-128 from 64 queries on,
-  // in bf16; never compact-256 (slower there).
+  // The defaults, unless RISKSTAR_CUDA_FUSED_FFN or RISKSTAR_CUDA_RESIDUAL say otherwise: a bf16
+  // pre-norm model runs the bf16 stream with the per-op FFN. On the float32 stream the default
+  // FFN choice takes the fused FFN for compact-128 from 64 queries on, never for compact-256
+  // (slower there). Between the bf16 stream and the fused FFN the last call wins.
   if (std::getenv("RISKSTAR_CUDA_FUSED_FFN") == nullptr &&
-      std::getenv("RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH") == nullptr) {
+      std::getenv("RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH") == nullptr &&
+      std::getenv("RISKSTAR_CUDA_RESIDUAL") == nullptr) {
     CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
+    EXPECT_TRUE(model.bf16_residual_active());
+    EXPECT_FALSE(model.fused_ffn_applies(4096));
+    model.set_bf16_residual(false);
+    model.set_ffn_choice(CudaTransformer::default_ffn_choice(compact));
     EXPECT_TRUE(model.fused_ffn_applies(64));
     EXPECT_FALSE(model.fused_ffn_applies(63));
+    model.set_bf16_residual(true);
+    EXPECT_TRUE(model.bf16_residual_active());
+    EXPECT_FALSE(model.fused_ffn_applies(64));
+    model.set_fused_ffn(true);
+    EXPECT_FALSE(model.bf16_residual_active());
+    EXPECT_TRUE(model.fused_ffn_applies(64));
     CudaTransformer wide(random_transformer(transformer_preset("compact-256"), 10), CudaPrecision::bf16);
+    EXPECT_TRUE(wide.bf16_residual_active());
+    wide.set_bf16_residual(false);
+    wide.set_ffn_choice(CudaTransformer::default_ffn_choice(wide.config()));
     EXPECT_FALSE(wide.fused_ffn_applies(4096));
     CudaTransformer f32(random_transformer(compact, 10), CudaPrecision::f32);
+    EXPECT_FALSE(f32.bf16_residual_active());
     EXPECT_FALSE(f32.fused_ffn_applies(4096));
   }
 }

@@ -790,14 +790,17 @@ bool& resident_attention_setting() {
   return enabled;
 }
 
-// classic unless RISKSTAR_ATTENTION_SOFTMAX says lean or packed (A/B runs without a rebuild).
+// lean unless RISKSTAR_ATTENTION_SOFTMAX says classic or packed (A/B runs without a rebuild):
+// on an H100, lean was 1.4-5.9% faster than classic in every row timed (the compact models at
+// 512 and 4096 queries, two rounds), and packed from 0.3% faster to 1.2% slower than lean
+// (bench/README.md v14).
 ResidentSoftmax& resident_softmax_setting() {
   static ResidentSoftmax path = [] {
     const char* value = std::getenv("RISKSTAR_ATTENTION_SOFTMAX");
     const std::string name = value == nullptr ? "" : value;
-    if (name == "lean") return ResidentSoftmax::lean;
+    if (name == "classic") return ResidentSoftmax::classic;
     if (name == "packed") return ResidentSoftmax::lean_packed_exp;
-    return ResidentSoftmax::classic;
+    return ResidentSoftmax::lean;
   }();
   return path;
 }

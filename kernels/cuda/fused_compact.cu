@@ -597,39 +597,50 @@ __global__ void __launch_bounds__(W * 32, 1)
                   model.ring_slots, model.weight_chunks, 0};
   const ParamStage params{model.layer_params, shared + layout.params, bars + model.ring_slots,
                           fused_layer_params_bytes(C, F), layout.params_stride, C, model.layers};
+  // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings. Thread
+  // t takes channel t % C of rows t / C, t / C + W 32 / C, ...: its weights, bias and start and
+  // goal embedding values are the same for all its rows. All its loads are issued before thread
+  // 0 queues the weight ring's first bulk copies (ring_slots x 32 KB, and two layers' small
+  // parameters), which the input stage's loads would otherwise wait behind: that stage took
+  // 3.8 us of a 48 us pass with its loads after the copies (H100, bench/README.md v14). Two
+  // round trips: the query's start, goal and risk values with the position embeddings, then
+  // the start and goal embedding values. The inputs may be mapped host memory (the
+  // single-query graph): the warps that share a row read its risk value once each.
+  static_assert(kThreads % C == 0 && M % (kThreads / C) == 0, "whole rows per pass");
+  constexpr int kRowsPerPass = kThreads / C, kRowsPerThread = M / kRowsPerPass;
+  float x_in[kRowsPerThread];
+  {
+    const int c = tid % C, r0 = tid / C;
+    const int s = start[query], gl = goal[query];
+    float value[kRowsPerThread], position[kRowsPerThread];
+#pragma unroll
+    for (int k = 0; k < kRowsPerThread; ++k) {
+      const int r = r0 + k * kRowsPerPass;
+      value[k] = risk[query * kTokens + row0 + r];
+      position[k] = model.position_embedding[(row0 + r) * C + c];
+    }
+    const float w_value = model.input_weight[2 * c], w_blocked = model.input_weight[2 * c + 1];
+    const float bias = model.input_bias[c], start_term = model.start_embedding[s * C + c],
+                goal_term = model.goal_embedding[gl * C + c];
+#pragma unroll
+    for (int k = 0; k < kRowsPerThread; ++k) {  // the sum in the order of the Eigen model's
+      const float blocked = value[k] >= 1.0f ? 1.0f : 0.0f;
+      x_in[k] = w_value * value[k] + w_blocked * blocked + bias + start_term + goal_term +
+                position[k];
+    }
+  }
   if (tid == 0) {
     for (int i = 0; i < model.ring_slots + 2; ++i) mbarrier_init(bars + i);
     // The initialised barriers, visible to the bulk-copy unit before it signals them.
     asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
-    ring.start();  // the first chunks and parameters load during the input stage
+    ring.start();  // the first chunks and parameters load during the first LayerNorm
     params.issue(0);
     params.issue(1);
   }
-  __syncthreads();
-
-  // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings. The
-  // block's M risk values and the query's cells are read once into shared memory (`partial` and
-  // `pooled` are free until the pool): the inputs may be mapped host memory (the single-query
-  // graph), where every read crosses the bus.
   {
-    int* cells = reinterpret_cast<int*>(pooled);
-    if (tid < M)
-      partial[tid] = risk[query * kTokens + row0 + tid];
-    else if (tid == M)
-      cells[0] = start[query];
-    else if (tid == M + 1)
-      cells[1] = goal[query];
-    __syncthreads();
-    const int s = cells[0], gl = cells[1];
-    for (int i = tid; i < M * C; i += kThreads) {
-      const int r = i / C, c = i % C;
-      const int t = row0 + r;
-      const float value = partial[r];
-      const float blocked = value >= 1.0f ? 1.0f : 0.0f;
-      x[r * XS + c] = model.input_weight[2 * c] * value + model.input_weight[2 * c + 1] * blocked +
-                      model.input_bias[c] + model.start_embedding[s * C + c] +
-                      model.goal_embedding[gl * C + c] + model.position_embedding[t * C + c];
-    }
+    const int c = tid % C, r0 = tid / C;
+#pragma unroll
+    for (int k = 0; k < kRowsPerThread; ++k) x[(r0 + k * kRowsPerPass) * XS + c] = x_in[k];
   }
   __syncthreads();
   LayerParams w{};  // the current layer's parameters (shared memory)

@@ -205,7 +205,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       prepare_row_gemm();
       fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
                              cuda::fused_ffn_supports(T, C, F);
-      set_bf16_residual(bf16_residual_from_environment());
+      set_bf16_residual(CudaTransformer::default_bf16_residual());
     }
     set_fused_final_pool(fused_final_pool_from_environment());
   }
@@ -345,18 +345,17 @@ class EngineImpl final : public CudaTransformer::Engine {
   void set_ffn_choice(FfnChoice choice, int min_batch) override {
     ffn_choice_ = choice;
     if (min_batch > 0) fused_ffn_min_batch_ = min_batch;
+    // The fused FFN reads a float32 stream: asking for it (or for the timed choice, which may
+    // take it) takes the float32 stream.
+    if (choice != FfnChoice::per_op) set_bf16_residual(false);
   }
   bool fused_ffn_applies(int batch) const override { return ffn_path(batch) != FfnPath::per_op; }
 
-  // RISKSTAR_CUDA_RESIDUAL=bf16 starts a bf16 model on the bf16 residual stream.
-  static bool bf16_residual_from_environment() {
-    const char* value = std::getenv("RISKSTAR_CUDA_RESIDUAL");
-    return value != nullptr && std::string(value) == "bf16";
-  }
   void set_bf16_residual(bool enabled) override {
     const bool supported = std::is_same_v<Scalar, __nv_bfloat16> &&
                            config_.norm == NormPlacement::pre;
     enabled = enabled && supported;
+    if (enabled) ffn_choice_ = FfnChoice::per_op;  // the bf16 stream takes the per-op FFN
     if (enabled == bf16_residual_) return;
     bf16_residual_ = enabled;
     if (enabled && x_bf16_.size() == 0)
@@ -811,7 +810,10 @@ class EngineImpl final : public CudaTransformer::Engine {
   void run_layers(const float* risk, const int* start, const int* goal, int count, float* out,
                   FfnPath ffn) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      if (bf16_residual_active()) {
+      // Chunks of up to 8 queries keep the float32 stream: at one query the bf16 one measured
+      // 1-4% slower for the paper's model and no faster for the compact ones (bench/README.md
+      // v14).
+      if (bf16_residual_active() && count > kRowGemmMaxBatch) {
         run_layers_on(x_bf16_.get(), risk, start, goal, count, out, FfnPath::per_op);
         return;
       }
@@ -1097,6 +1099,23 @@ CudaTransformer::FfnChoice CudaTransformer::default_ffn_choice(const Transformer
   if (setting == "0") return FfnChoice::per_op;
   if (setting == "timed") return FfnChoice::timed;
   return config.d_model == 128 ? FfnChoice::fused : FfnChoice::per_op;
+}
+
+// Measured on an H100 (bench/README.md v14): the bf16 stream was the fastest path in every row
+// timed, 9-15% faster than the default float32-stream path at 512 and 4096 queries for both
+// compact models (compact-128 at 4096: 10,285 against 11,542 us; compact-256: 26,365 against
+// 31,121), and 3.5% faster than the fastest float32-stream path (the timed FFN's choice, 10,660).
+// On the shipped weights its error against the Eigen model equals the float32 stream's (1.3e-3
+// and 6.3e-4); on random weights it is about twice it (1.2e-3 against 6.9e-4).
+bool CudaTransformer::default_bf16_residual() {
+  const char* value = std::getenv("RISKSTAR_CUDA_RESIDUAL");
+  const std::string setting = value == nullptr ? "" : value;
+  if (setting == "bf16") return true;
+  if (setting == "float32") return false;
+  // Unset: the bf16 stream, unless the fused FFN (which takes a float32 stream) was asked for.
+  const char* ffn = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
+  const std::string ffn_setting = ffn == nullptr ? "" : ffn;
+  return ffn_setting != "1" && ffn_setting != "timed";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

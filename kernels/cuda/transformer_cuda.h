@@ -114,11 +114,16 @@ class CudaTransformer {
   // it in float32. It halves the stream's device-memory traffic (at compact-128 and 4096 queries,
   // about 3 of the roughly 9 GB a block moves: an estimate by bytes counted), at the cost of
   // rounding the stream to bf16 after every residual add. The per-op FFN runs (the fused FFN
-  // reads a float32 stream); batches of up to 8 on the fused whole-model kernel or the row path
-  // keep their float32 stream. Off by default (RISKSTAR_CUDA_RESIDUAL=bf16 starts a model with
-  // it); post-norm and float32 models ignore it. bf16_residual_active() says whether it is on.
+  // reads a float32 stream). Chunks of up to 8 queries keep the float32 stream, on every path
+  // (at one query the bf16 stream was no faster, bench/README.md v14). Turning it on sets the FFN choice to per_op; asking for the fused
+  // or the timed FFN (set_ffn_choice) turns it off: the last call wins. On by default
+  // (default_bf16_residual: measured fastest on an H100, bench/README.md v14); post-norm and
+  // float32 models ignore it. bf16_residual_active() says whether it is on.
   void set_bf16_residual(bool enabled);
   bool bf16_residual_active() const;
+  // The stream a bf16 pre-norm model starts with: RISKSTAR_CUDA_RESIDUAL=bf16 or =float32
+  // decides; unset, bf16 unless RISKSTAR_CUDA_FUSED_FFN asks for the fused (1) or timed FFN.
+  static bool default_bf16_residual();
 
   // Pre-norm models can end the per-op pass with one kernel: ln_f per row, the mean pool and the
   // head (kernels/cuda/pool_head.cuh, the row path's end), instead of ln_f over the whole stream
