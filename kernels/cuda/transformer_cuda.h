@@ -104,8 +104,9 @@ class CudaTransformer {
   bool fused_ffn_applies(int batch) const;
   std::string ffn_path_name(int batch) const;
   // The choice a bf16 model of this config starts with: RISKSTAR_CUDA_FUSED_FFN=1 (fused), =0
-  // (per_op) or =timed decides, else fused for d_model 128 (measured faster there on an H100)
-  // and per_op otherwise.
+  // (per_op) or =timed decides, else fused for d_model 128 (measured faster there on an H100,
+  // on the float32 stream) and per_op otherwise. A bf16 pre-norm model then starts on the bf16
+  // stream (default_bf16_residual), which sets per_op.
   static FfnChoice default_ffn_choice(const TransformerConfig& config);
 
   // bf16 pre-norm models can keep the residual stream in bf16 on the per-op path, as PyTorch's

@@ -12,7 +12,7 @@ source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
 # Generates the bench weights once, so that every ncu run below profiles the same tensors.
-bench weights '^device/compact-128/bf16/4096/$' X=1
+bench weights '^device/compact-128/bf16/4096/' X=1
 
 times() {  # name, benchmark filter: one steady-state forward's kernels (after cuBLASLt's autotune)
   local name=$1 filter=$2
@@ -22,9 +22,9 @@ times() {  # name, benchmark filter: one steady-state forward's kernels (after c
   python3 tools/gpu/kernel_times.py "$L/times-$name.csv" > "$L/times-$name.txt"
   elapsed "times $name"; tail -12 "$L/times-$name.txt"
 }
-times c128-default '^device/compact-128/bf16/4096/$'
-times c128-no-fused-ffn '^device/compact-128/bf16/no_fused_ffn/4096/$'
-times c256-default '^device/compact-256/bf16/4096/$'
+times c128-default '^device/compact-128/bf16/4096/'
+times c128-no-fused-ffn '^device/compact-128/bf16/no_fused_ffn/4096/'
+times c256-default '^device/compact-256/bf16/4096/'
 
 # One launch of each family, in detail (the kernels are named by regular expression).
 for family in attention residual_layernorm fused_ffn input_cell layernorm_pool "nvjet|gemm|sm90"; do
@@ -33,7 +33,7 @@ for family in attention residual_layernorm fused_ffn input_cell layernorm_pool "
   timeout 90 ncu --clock-control none --kernel-name "regex:$family" --launch-skip 20 --launch-count 1 \
     --section SpeedOfLight --section ComputeWorkloadAnalysis --section MemoryWorkloadAnalysis \
     --section WarpStateStats --section InstructionStats --section Occupancy --section LaunchStats \
-    "$B/bench_inference_cuda" --benchmark_filter='^device/compact-128/bf16/4096/$' \
+    "$B/bench_inference_cuda" --benchmark_filter='^device/compact-128/bf16/4096/' \
     --benchmark_min_time=0.05 > "$log" 2>&1
   elapsed "detail $family"
   grep -E '^  [a-z_].*\(|Duration|Compute \(SM\) Throughput|Memory Throughput|Issue Slots Busy|Achieved Occupancy|Registers Per|Executed Ipc A' \

@@ -50,7 +50,7 @@ for path in classic lean; do
   [ "$(left 10)" -gt 40 ] || break
   RISKSTAR_ATTENTION_SOFTMAX=$path timeout "$(left 10)" ncu --clock-control none --cache-control none \
     --metrics gpu__time_duration.sum --csv --launch-skip 300 --launch-count 60 "$B/bench_inference_cuda" \
-    --benchmark_filter='^device/compact-128/bf16/no_fused_ffn/4096/$' --benchmark_min_time=0.05 \
+    --benchmark_filter='^device/compact-128/bf16/no_fused_ffn/4096/' --benchmark_min_time=0.05 \
     > "$L/times-$path.csv" 2> "$L/times-$path.err"
   python3 tools/gpu/kernel_times.py "$L/times-$path.csv" > "$L/times-$path.txt"
   elapsed "times $path"; tail -10 "$L/times-$path.txt"
