@@ -235,6 +235,14 @@ TYPED_TEST(CudaOpTest, InputStageCellMatchesReference) {
                                x.get(), x_copy.get(), nullptr);
     EXPECT_LT(relative_error(to_host(x), ref), 1e-6);
     EXPECT_LT(relative_error(to_host(x_copy), ref), tolerance<T>());
+    // The copy alone (x nullptr: a bf16 residual stream), the same bits.
+    DeviceBuffer<T> copy_only(ref.size());
+    poison(copy_only);
+    cuda::launch_input_cell<T>(d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(), d_pe.get(),
+                               d_risk.get(), d_start.get(), d_goal.get(), batch, tokens, C,
+                               nullptr, copy_only.get(), nullptr);
+    const auto with_x = to_host(x_copy), alone = to_host(copy_only);
+    EXPECT_EQ(0, std::memcmp(with_x.data(), alone.data(), with_x.size() * sizeof(T)));
   }
 }
 

@@ -168,7 +168,7 @@ __global__ void input_cell_kernel(const float* __restrict__ weight, const float*
         const int within = t * channels + c;
         const float y = weight[2 * c] * value + weight[2 * c + 1] * blocked + bias[c] + se[c] +
                         ge[c] + position_embedding[within];
-        x[base + within] = y;
+        if (x != nullptr) x[base + within] = y;
         if (x_copy != nullptr) x_copy[base + within] = from_float<Scalar>(y);
       }
     }

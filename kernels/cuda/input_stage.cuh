@@ -25,6 +25,7 @@ void launch_add_embeddings(const float* start_embedding, const float* goal_embed
                            cudaStream_t stream);
 
 // cell input: weight (C, 2), bias (C); x[b, t] = W (r, r >= 1) + bias + the three embeddings.
+// x may be nullptr where only the copy is wanted (a bf16 residual stream).
 template <typename Scalar>
 void launch_input_cell(const float* weight, const float* bias, const float* start_embedding,
                        const float* goal_embedding, const float* position_embedding,

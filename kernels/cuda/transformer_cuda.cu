@@ -569,8 +569,10 @@ class EngineImpl final : public CudaTransformer::Engine {
 
   // x (n, T, C) from the inputs, for either input kind (the full input's GEMV for up to 8
   // queries, its matmul above that).
+  // x_ (float32) and, where x_copy is given, its Scalar copy; with float_stream false the cell
+  // input writes the copy alone (the bf16 residual stream, which is that copy).
   void run_input_stage(const float* risk, const int* start, const int* goal, int count,
-                       Scalar* x_copy) {
+                       Scalar* x_copy, bool float_stream = true) {
     const int T = config_.tokens();
     const int C = config_.d_model;
     constexpr cuda::ElementType kScalar = element_type<Scalar>();
@@ -594,7 +596,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       cuda::launch_input_cell<Scalar>(input_weight_float_.get(), input_bias_.get(),
                                       start_embedding_.get(), goal_embedding_.get(),
                                       position_embedding_.get(), risk, start, goal, count, T, C,
-                                      x_.get(), x_copy, stream_);
+                                      float_stream ? x_.get() : nullptr, x_copy, stream_);
     }
   }
 
@@ -841,7 +843,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     const bool pre = config_.norm == NormPlacement::pre;
     constexpr cuda::ElementType kScalar = element_type<Scalar>();
     // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy;
-    // a bf16 stream is that copy (the input stage writes its float32 x_ as well, once a pass).
+    // a bf16 stream is that copy (the full input's matmul writes its float32 x_ as well; the
+    // cell input writes the copy alone).
     Scalar* x_copy = pre ? nullptr : normed_.get();
     if constexpr (kBf16Stream) x_copy = x;
     const bool prefetch = l2_prefetch_ && count <= 8;
@@ -858,7 +861,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     const bool final_pool = fused_final_pool_ && pre && !kBf16Stream && !fused_ffn &&
                             config_.n_layers > 0 && count > kRowGemmMaxBatch;
     if (prefetch) prefetch_block(0);
-    run_input_stage(risk, start, goal, count, x_copy);
+    run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
     for (int i = 0; i < L; ++i) {
