@@ -113,12 +113,12 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 }
 
 // Which small-batch path a row measures (where the model takes it; others run per-op anyway):
-// per_op, the default (cuBLASLt + the LayerNorm kernels, on the bf16 residual stream where the
-// model takes it, bf16 pre-norm; the other per-op rows keep the float32 stream); row_gemm, the row path
-// (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL; off by default, slower in v5); fused,
-// the whole-model kernel (off by default); fused_ffn, the per-op path with the FFN sublayer as
-// one kernel (kernels/cuda/fused_ffn.cuh) at every batch size; no_fused_ffn, the per-op path
-// without it (per_op takes it where it is the default: compact-128 from 64 queries on);
+// per_op, the default (cuBLASLt + the LayerNorm kernels; for bf16 pre-norm models on the bf16
+// residual stream above 8 queries, where the other per-op rows keep the float32 stream);
+// row_gemm, the row path (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL; off by default,
+// slower in v5); fused, the whole-model kernel (off by default); fused_ffn, the per-op path with
+// the FFN sublayer as one kernel (kernels/cuda/fused_ffn.cuh) at every batch size;
+// no_fused_ffn, the per-op FFN on the float32 stream;
 // timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
 // the warm-up pass before the timed loop makes it; the row's label names the path chosen);
 // bf16_residual, the per-op path on the bf16 residual stream (CudaTransformer::set_bf16_residual;

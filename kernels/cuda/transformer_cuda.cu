@@ -813,8 +813,8 @@ class EngineImpl final : public CudaTransformer::Engine {
                   FfnPath ffn) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       // Chunks of up to 8 queries keep the float32 stream: at one query the bf16 one measured
-      // 1-4% slower for the paper's model and no faster for the compact ones (bench/README.md
-      // v14).
+      // 1.6-2.4% slower for the paper's model and no faster for the compact ones
+      // (bench/README.md v14).
       if (bf16_residual_active() && count > kRowGemmMaxBatch) {
         run_layers_on(x_bf16_.get(), risk, start, goal, count, out, FfnPath::per_op);
         return;
@@ -1105,7 +1105,7 @@ CudaTransformer::FfnChoice CudaTransformer::default_ffn_choice(const Transformer
 }
 
 // Measured on an H100 (bench/README.md v14): the bf16 stream was the fastest path in every row
-// timed, 9-15% faster than the default float32-stream path at 512 and 4096 queries for both
+// timed, 10-15% faster than the default float32-stream path at 512 and 4096 queries for both
 // compact models (compact-128 at 4096: 10,285 against 11,542 us; compact-256: 26,365 against
 // 31,121), and 3.5% faster than the fastest float32-stream path (the timed FFN's choice, 10,660).
 // On the shipped weights its error against the Eigen model equals the float32 stream's (1.3e-3

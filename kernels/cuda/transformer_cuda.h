@@ -116,10 +116,11 @@ class CudaTransformer {
   // about 3 of the roughly 9 GB a block moves: an estimate by bytes counted), at the cost of
   // rounding the stream to bf16 after every residual add. The per-op FFN runs (the fused FFN
   // reads a float32 stream). Chunks of up to 8 queries keep the float32 stream, on every path
-  // (at one query the bf16 stream was no faster, bench/README.md v14). Turning it on sets the FFN choice to per_op; asking for the fused
-  // or the timed FFN (set_ffn_choice) turns it off: the last call wins. On by default
-  // (default_bf16_residual: measured fastest on an H100, bench/README.md v14); post-norm and
-  // float32 models ignore it. bf16_residual_active() says whether it is on.
+  // (at one query the bf16 stream was no faster, bench/README.md v14). Turning it on sets the
+  // FFN choice to per_op; asking for the fused or the timed FFN (set_ffn_choice) turns it off:
+  // the last call wins. On by default (default_bf16_residual: measured fastest on an H100,
+  // bench/README.md v14); post-norm and float32 models ignore it. bf16_residual_active() says
+  // whether it is on.
   void set_bf16_residual(bool enabled);
   bool bf16_residual_active() const;
   // The stream a bf16 pre-norm model starts with: RISKSTAR_CUDA_RESIDUAL=bf16 or =float32

@@ -19,14 +19,15 @@ phases base "$BASE" 40 '^  layer '
 phases new "$BIN" 40 '^  layer '
 tests default 'Cuda*:FusedWeight*' 150 X=1
 
-ROWS='^(latency_e2e/(compact-128|compact-256|paper)/bf16/min|device/(compact-128|compact-256)/bf16/(1|8|64|512|4096)/|device/paper/bf16/(1|512)/)'
+COMPACT='device/(compact-128|compact-256)/bf16/(1|8|64|512|4096)/'
+ROWS="^(latency_e2e/(compact-128|compact-256|paper)/bf16/min|$COMPACT|device/paper/bf16/(1|512)/)"
 for round in 1 2; do
   [ "$(left 60)" -gt 40 ] && B=$BASE bench "base-$round" "$ROWS" X=1
   [ "$(left 60)" -gt 40 ] && bench "new-$round" "$ROWS" X=1
 done
 if [ "$(left 0)" -gt 60 ]; then
-  PYTHONUNBUFFERED=1 timeout "$(left 0)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
-    --presets compact-128,compact-256 --batches 4096 --precisions bf16 \
+  PYTHONUNBUFFERED=1 timeout "$(left 0)" python3 bench/torch_inference.py \
+    --weights /tmp/bench-weights --presets compact-128,compact-256 --batches 4096 --precisions bf16 \
     --compile compact-128:bf16:4096,compact-256:bf16:4096 \
     --cuda-json "$L/bench-new-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
   elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
