@@ -122,9 +122,10 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
 // the warm-up pass before the timed loop makes it; the row's label names the path chosen);
 // bf16_residual, the per-op path on the bf16 residual stream (CudaTransformer::set_bf16_residual;
-// the default since v14, so for bf16 pre-norm models the same path as per_op);
-// fused_pool, the per-op path (per-op FFN) ending in one ln_f + pool + head kernel
-// (CudaTransformer::set_fused_final_pool).
+// the default since v14) with the unfused end (ln_f in place, then the pool and the head): for
+// bf16 pre-norm models the default path but for the end, fused by default since v15;
+// fused_pool, the per-op path on the float32 stream (per-op FFN) ending in one ln_f + pool +
+// head kernel (CudaTransformer::set_fused_final_pool).
 enum class Path {
   per_op, row_gemm, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool
 };
@@ -132,7 +133,10 @@ enum class Path {
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
   model.set_row_gemm(path == Path::row_gemm);
-  model.set_fused_final_pool(path == Path::fused_pool);
+  // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
+  // the bf16 stream.
+  model.set_fused_final_pool(path == Path::fused_pool ||
+                             (path == Path::per_op && CudaTransformer::default_fused_final_pool()));
   // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH). Then the stream: the FFN choice and the bf16 stream
   // exclude each other, and the later call wins, as in the engine's start-up (per_op: the

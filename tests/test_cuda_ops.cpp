@@ -198,7 +198,10 @@ TYPED_TEST(CudaOpTest, InputStageFullMatchesReference) {
 TYPED_TEST(CudaOpTest, InputStageCellMatchesReference) {
   REQUIRE_GPU();
   using T = TypeParam;
-  for (GridShape shape : {GridShape{16, 16, 128}, GridShape{5, 7, 40}}) {
+  // d_model a multiple of 8 takes the vector kernel (16 and 32 threads a row, and 5, which leaves
+  // threads idle); 36 the scalar one.
+  for (GridShape shape : {GridShape{16, 16, 128}, GridShape{16, 16, 256}, GridShape{5, 7, 40},
+                          GridShape{5, 7, 36}}) {
     TransformerConfig config;
     config.rows = shape.rows;
     config.cols = shape.cols;
@@ -414,7 +417,9 @@ LayerNormInputs layernorm_inputs(int rows, int channels, bool bf16_stream) {
 TYPED_TEST(CudaOpTest, ResidualLayerNormMatchesReference) {
   REQUIRE_GPU();
   using T = TypeParam;
-  for (int channels : {128, 864, 35, 1024}) {
+  // Multiples of 8 take the lane-group kernel (groups of 8, 16 with idle lanes at 96, 16 and 32
+  // lanes; 1 to 4 vectors a lane); 35 the one-warp kernel.
+  for (int channels : {128, 864, 35, 1024, 64, 96, 256, 512}) {
     const int rows = 300;
     const float eps = 1e-5f;
     const std::size_t n = std::size_t(rows) * channels;
@@ -452,7 +457,7 @@ TYPED_TEST(CudaOpTest, ResidualLayerNormMatchesReference) {
 // LN's output rounded.
 TEST(CudaOps, Bf16StreamResidualLayerNormMatchesReference) {
   REQUIRE_GPU();
-  for (int channels : {128, 256, 35}) {
+  for (int channels : {128, 256, 35, 864}) {
     const int rows = 300;
     const float eps = 1e-5f;
     const std::size_t n = std::size_t(rows) * channels;
@@ -536,13 +541,16 @@ TYPED_TEST(CudaOpTest, MeanPoolHeadMatchesReference) {
 
 // ---- fused ln_f + mean-pool + head -------------------------------------------------------
 
-TYPED_TEST(CudaOpTest, LayerNormMeanPoolHeadMatchesReference) {
-  REQUIRE_GPU();
-  using T = TypeParam;
-  for (GridShape shape : {GridShape{16, 16, 256}, GridShape{16, 16, 128}, GridShape{5, 7, 40}}) {
+// x float32, or bf16 (a bf16 residual stream). d_model a multiple of 8 takes the lane-group
+// kernel (32, 16 and 8 lanes a row; 4 vectors a lane at 864), 36 the one-warp kernel.
+template <typename T, typename XT>
+void check_layernorm_mean_pool_head() {
+  for (GridShape shape : {GridShape{16, 16, 256}, GridShape{16, 16, 128}, GridShape{5, 7, 40},
+                          GridShape{5, 7, 36}, GridShape{4, 5, 864}}) {
     const int batch = 3, tokens = shape.rows * shape.cols, C = shape.channels;
     const float eps = 1e-5f;
-    const auto x = uniform(std::size_t(batch) * tokens * C, -2.0f, 2.0f);
+    auto x = uniform(std::size_t(batch) * tokens * C, -2.0f, 2.0f);
+    if constexpr (std::is_same_v<XT, bf16>) x = rounded_bf16(x);
     const auto norm_weight = uniform(C, 0.5f, 1.5f), norm_bias = uniform(C, -0.5f, 0.5f);
     const auto weight = operand<T>(uniform(std::size_t(tokens) * C, -0.1f, 0.1f));
     const auto bias = uniform(tokens, -1.0f, 1.0f);
@@ -552,7 +560,8 @@ TYPED_TEST(CudaOpTest, LayerNormMeanPoolHeadMatchesReference) {
                        normed.data());
     cpu_ops::mean_pool_head(normed.data(), weight.data(), bias.data(), batch, tokens, C, scale,
                             offset, ref.data());
-    auto d_x = to_device<float>(x), d_bias = to_device<float>(bias);
+    auto d_x = to_device<XT>(x);
+    auto d_bias = to_device<float>(bias);
     auto d_norm_weight = to_device<float>(norm_weight), d_norm_bias = to_device<float>(norm_bias);
     auto d_weight = to_device<T>(weight);
     DeviceBuffer<float> partial(cuda::layernorm_pool_partial_floats(batch, tokens, C)),
@@ -573,6 +582,16 @@ TYPED_TEST(CudaOpTest, LayerNormMeanPoolHeadMatchesReference) {
       else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
     }
   }
+}
+
+TYPED_TEST(CudaOpTest, LayerNormMeanPoolHeadMatchesReference) {
+  REQUIRE_GPU();
+  check_layernorm_mean_pool_head<TypeParam, float>();
+}
+
+TEST(CudaOps, Bf16StreamLayerNormMeanPoolHeadMatchesReference) {
+  REQUIRE_GPU();
+  check_layernorm_mean_pool_head<bf16, bf16>();
 }
 
 // ---- row GEMM (bf16, small batches) ------------------------------------------------------

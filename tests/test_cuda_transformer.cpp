@@ -662,11 +662,12 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   EXPECT_FALSE(f32.bf16_residual_active());
 }
 
-// The fused end of the per-op pass (set_fused_final_pool: ln_f, pool and head in one kernel)
-// against the Eigen model and the unfused end: bf16 compact models in chunks (150 queries: 64,
-// 64, 22), the paper's model at 12 and a float32 model; repeats bit for bit. Chunks of up to 8
-// queries keep the unfused end (one query through the captured graph and 3 through the per-op
-// path: the same bits as unfused). Post-norm models refuse it.
+// The fused end of the per-op pass (set_fused_final_pool: ln_f, pool and head in one kernel, the
+// default) against the Eigen model and the unfused end: bf16 compact models in chunks (150
+// queries: 64, 64, 22) on both residual streams, the paper's model at 12 and a float32 model;
+// repeats bit for bit. Chunks of up to 8 queries keep the unfused end (one query through the
+// captured graph and 3 through the per-op path: the same bits as unfused). Post-norm models
+// refuse it.
 TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
   REQUIRE_GPU();
   struct Case {
@@ -674,14 +675,22 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
     TransformerConfig config;
     CudaPrecision precision;
     int batch;
+    bool bf16_stream;
   };
   const std::vector<Case> cases = {
-      {"compact-128 bf16", transformer_preset("compact-128"), CudaPrecision::bf16, 150},
-      {"compact-256 bf16", transformer_preset("compact-256"), CudaPrecision::bf16, 150},
-      {"compact-256 bf16, one query", transformer_preset("compact-256"), CudaPrecision::bf16, 1},
-      {"compact-128 bf16, 3 queries", transformer_preset("compact-128"), CudaPrecision::bf16, 3},
-      {"compact-128 float32", transformer_preset("compact-128"), CudaPrecision::f32, 150},
-      {"paper bf16", transformer_preset("paper"), CudaPrecision::bf16, 12}};
+      {"compact-128 bf16", transformer_preset("compact-128"), CudaPrecision::bf16, 150, false},
+      {"compact-256 bf16", transformer_preset("compact-256"), CudaPrecision::bf16, 150, false},
+      {"compact-128 bf16, bf16 stream", transformer_preset("compact-128"), CudaPrecision::bf16,
+       150, true},
+      {"compact-256 bf16, bf16 stream", transformer_preset("compact-256"), CudaPrecision::bf16,
+       150, true},
+      {"compact-256 bf16, one query", transformer_preset("compact-256"), CudaPrecision::bf16, 1,
+       true},
+      {"compact-128 bf16, 3 queries", transformer_preset("compact-128"), CudaPrecision::bf16, 3,
+       true},
+      {"compact-128 float32", transformer_preset("compact-128"), CudaPrecision::f32, 150, false},
+      {"paper bf16", transformer_preset("paper"), CudaPrecision::bf16, 12, false},
+      {"paper bf16, bf16 stream", transformer_preset("paper"), CudaPrecision::bf16, 12, true}};
   int seed = 70;
   for (const Case& c : cases) {
     const TransformerWeights weights = random_transformer(c.config, ++seed);
@@ -689,9 +698,12 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
     const TransformerWeights reference_weights = bf16 ? rounded_like_bf16_path(weights) : weights;
     const CpuTransformer cpu(reference_weights);
     CudaTransformer model(weights, c.precision, 64);
+    EXPECT_EQ(CudaTransformer::default_fused_final_pool(), model.fused_final_pool_active())
+        << c.name << ": a new model starts with the default end";
     model.set_fused_kernel(false);  // the per-op path at every batch size
     model.set_fused_ffn(false);
-    model.set_bf16_residual(false);  // the fused end takes the float32 stream
+    model.set_bf16_residual(c.bf16_stream);
+    model.set_fused_final_pool(false);
     const int T = c.config.tokens();
     const Queries q = random_queries(c.config, c.batch, seed + 100);
     std::vector<float> ref(std::size_t(c.batch) * T), unfused(ref.size(), NAN),
@@ -707,8 +719,10 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
     std::printf("[ fused final pool ] %s: relative error %.2e (unfused %.2e; fused against unfused "
                 "%.2e)\n", c.name.c_str(), error, relative_error(unfused, ref), against_unfused);
     EXPECT_LT(error, bf16 ? 1e-2 : 2e-5) << c.name;
-    // The same ln_f arithmetic; only the pool's order of summation differs.
-    EXPECT_LT(against_unfused, 1e-5) << c.name;
+    // The same ln_f arithmetic; only the pool's order of summation differs, and on the bf16
+    // stream the unfused end's rounding of ln_f's output to bf16 before the pool.
+    const bool stream_rounds = c.bf16_stream && bf16 && c.batch > 8;
+    EXPECT_LT(against_unfused, stream_rounds ? 2e-3 : 1e-5) << c.name;
     if (c.batch <= 8) {
       EXPECT_EQ(0, std::memcmp(first.data(), unfused.data(), first.size() * sizeof(float)))
           << c.name << ": up to 8 queries keep the unfused end";

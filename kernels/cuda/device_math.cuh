@@ -1,5 +1,6 @@
 // Device-side helpers shared by the kernels (included from .cu files only): element conversion
-// between float and the storage types, warp reductions, and the bf16 tensor-core product.
+// between float and the storage types, warp and lane-group reductions, 8-element vector loads and
+// stores, and the bf16 tensor-core product.
 #pragma once
 
 #include <cuda_bf16.h>
@@ -34,6 +35,48 @@ __device__ __forceinline__ float warp_max(float value) {
   for (int offset = 16; offset > 0; offset >>= 1)
     value = fmaxf(value, __shfl_xor_sync(0xffffffffu, value, offset));
   return value;
+}
+
+// The sum over an aligned group of G lanes (G a power of two up to 32), in a fixed order: every
+// lane of the group gets the same bits.
+template <int G>
+__device__ __forceinline__ float group_sum(float value) {
+#pragma unroll
+  for (int offset = G / 2; offset > 0; offset >>= 1)
+    value += __shfl_xor_sync(0xffffffffu, value, offset);
+  return value;
+}
+
+// Eight consecutive elements as float32, in one 16-byte access (bf16) or two (float32); p is
+// 16-byte aligned.
+__device__ __forceinline__ void load8(const float* p, float (&v)[8]) {
+  const float4 low = *reinterpret_cast<const float4*>(p);
+  const float4 high = *reinterpret_cast<const float4*>(p + 4);
+  v[0] = low.x, v[1] = low.y, v[2] = low.z, v[3] = low.w;
+  v[4] = high.x, v[5] = high.y, v[6] = high.z, v[7] = high.w;
+}
+__device__ __forceinline__ void load8(const __nv_bfloat16* p, float (&v)[8]) {
+  const uint4 bits = *reinterpret_cast<const uint4*>(p);
+  const uint32_t words[4] = {bits.x, bits.y, bits.z, bits.w};
+#pragma unroll
+  for (int i = 0; i < 4; ++i) {
+    const __nv_bfloat162 pair = *reinterpret_cast<const __nv_bfloat162*>(&words[i]);
+    v[2 * i] = __low2float(pair);
+    v[2 * i + 1] = __high2float(pair);
+  }
+}
+__device__ __forceinline__ void store8(float* p, const float (&v)[8]) {
+  *reinterpret_cast<float4*>(p) = make_float4(v[0], v[1], v[2], v[3]);
+  *reinterpret_cast<float4*>(p + 4) = make_float4(v[4], v[5], v[6], v[7]);
+}
+__device__ __forceinline__ void store8(__nv_bfloat16* p, const float (&v)[8]) {
+  uint32_t words[4];
+#pragma unroll
+  for (int i = 0; i < 4; ++i) {
+    const __nv_bfloat162 pair = __floats2bfloat162_rn(v[2 * i], v[2 * i + 1]);
+    words[i] = *reinterpret_cast<const uint32_t*>(&pair);
+  }
+  *reinterpret_cast<uint4*>(p) = make_uint4(words[0], words[1], words[2], words[3]);
 }
 
 // c += a b on the tensor cores (mma.sync m16n8k16, bf16 in, float32 accumulation): a is the 16 x 16

@@ -4,6 +4,7 @@
 #include <cuda_bf16.h>
 
 #include <algorithm>
+#include <cstdint>
 #include <stdexcept>
 
 #include "kernels/cuda/cuda_check.cuh"
@@ -175,6 +176,55 @@ __global__ void input_cell_kernel(const float* __restrict__ weight, const float*
   }
 }
 
+// The cell input for d_model a multiple of 8: thread i of a block takes vector i % VR (channels
+// 8 (i % VR) .. + 7, VR = C / 8 vectors a row) of rows i / VR, i / VR + 256 / VR, ... of the
+// block's kCellTokens tokens, with the query's weights, bias and embeddings in registers and
+// 16-byte stores: about a fifth of the scalar kernel's instructions per value (that one measured
+// compute-bound, at a third of the card's memory bandwidth, at 4096 queries). The same arithmetic
+// in the same order, value for value.
+constexpr int kCellThreads = 256;
+constexpr int kCellTokens = 32;
+
+template <typename Scalar>
+__global__ void __launch_bounds__(kCellThreads)
+    input_cell_vector_kernel(const float* __restrict__ weight, const float* __restrict__ bias,
+                             const float* __restrict__ start_embedding,
+                             const float* __restrict__ goal_embedding,
+                             const float* __restrict__ position_embedding,
+                             const float* __restrict__ risk, const int* __restrict__ start,
+                             const int* __restrict__ goal, int batch, int tokens, int channels,
+                             float* __restrict__ x, Scalar* __restrict__ x_copy) {
+  const int vectors = channels / 8;
+  const int rows_per_pass = kCellThreads / vectors;
+  const int row_in_pass = threadIdx.x / vectors;
+  if (row_in_pass >= rows_per_pass) return;
+  const int c = 8 * (threadIdx.x % vectors);
+  float w[16], b0[8];
+  load8(weight + 2 * c, *reinterpret_cast<float(*)[8]>(w));
+  load8(weight + 2 * c + 8, *reinterpret_cast<float(*)[8]>(w + 8));
+  load8(bias + c, b0);
+  for (int b = blockIdx.y; b < batch; b += gridDim.y) {
+    float se[8], ge[8];
+    load8(start_embedding + start[b] * channels + c, se);
+    load8(goal_embedding + goal[b] * channels + c, ge);
+    const long base = static_cast<long>(b) * tokens * channels;
+    const int first = blockIdx.x * kCellTokens;
+    const int end = min(first + kCellTokens, tokens);
+    for (int t = first + row_in_pass; t < end; t += rows_per_pass) {
+      const float value = risk[static_cast<long>(b) * tokens + t];
+      const float blocked = value >= 1.0f ? 1.0f : 0.0f;
+      const int within = t * channels + c;
+      float position[8], y[8];
+      load8(position_embedding + within, position);
+#pragma unroll
+      for (int e = 0; e < 8; ++e)
+        y[e] = w[2 * e] * value + w[2 * e + 1] * blocked + b0[e] + se[e] + ge[e] + position[e];
+      if (x != nullptr) store8(x + base + within, y);
+      if (x_copy != nullptr) store8(x_copy + base + within, y);
+    }
+  }
+}
+
 template <typename Scalar>
 __global__ void convert_kernel(const float* __restrict__ in, Scalar* __restrict__ out, long count) {
   for (long i = blockIdx.x * static_cast<long>(blockDim.x) + threadIdx.x; i < count;
@@ -258,6 +308,22 @@ void launch_input_cell(const float* weight, const float* bias, const float* star
                        const float* goal_embedding, const float* position_embedding,
                        const float* risk, const int* start, const int* goal, int batch, int tokens,
                        int channels, float* x, Scalar* x_copy, cudaStream_t stream) {
+  const bool aligned = reinterpret_cast<std::uintptr_t>(weight) % 16 == 0 &&
+                       reinterpret_cast<std::uintptr_t>(bias) % 16 == 0 &&
+                       reinterpret_cast<std::uintptr_t>(start_embedding) % 16 == 0 &&
+                       reinterpret_cast<std::uintptr_t>(goal_embedding) % 16 == 0 &&
+                       reinterpret_cast<std::uintptr_t>(position_embedding) % 16 == 0 &&
+                       reinterpret_cast<std::uintptr_t>(x) % 16 == 0 &&
+                       reinterpret_cast<std::uintptr_t>(x_copy) % 16 == 0;
+  if (channels % 8 == 0 && channels / 8 <= kCellThreads && aligned) {
+    const dim3 grid(static_cast<unsigned>((tokens + kCellTokens - 1) / kCellTokens),
+                    static_cast<unsigned>(std::min(batch, 65535)));
+    input_cell_vector_kernel<Scalar><<<grid, kCellThreads, 0, stream>>>(
+        weight, bias, start_embedding, goal_embedding, position_embedding, risk, start, goal,
+        batch, tokens, channels, x, x_copy);
+    CUDA_CHECK(cudaGetLastError());
+    return;
+  }
   input_cell_kernel<Scalar><<<elementwise_grid(batch, tokens), elementwise_threads(channels), 0,
                               stream>>>(weight, bias, start_embedding, goal_embedding,
                                         position_embedding, risk, start, goal, batch, tokens,

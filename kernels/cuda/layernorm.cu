@@ -1,4 +1,6 @@
-// The residual + LayerNorm kernel (see layernorm.cuh): one warp per row, the row in registers.
+// The residual + LayerNorm kernels (see layernorm.cuh), the row in registers: for d_model a
+// multiple of 8 from 64 to 1024, a group of 8 to 32 lanes per row with 16-byte accesses
+// (vector_rows.cuh); otherwise one warp per row, a channel per lane and step.
 #include "kernels/cuda/layernorm.cuh"
 
 #include <cuda_bf16.h>
@@ -8,6 +10,7 @@
 
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_math.cuh"
+#include "kernels/cuda/vector_rows.cuh"
 
 namespace riskstar::cuda {
 namespace {
@@ -38,12 +41,8 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
       if (delta_bias != nullptr) added[i] += delta_bias[c];
     }
   }
-  float sum = 0.0f;
 #pragma unroll
-  for (int i = 0; i < VPL; ++i) {
-    values[i] += added[i];
-    sum += values[i];
-  }
+  for (int i = 0; i < VPL; ++i) values[i] += added[i];
   if (mode == ResidualMode::pre_norm) {
 #pragma unroll
     for (int i = 0; i < VPL; ++i) {
@@ -52,6 +51,9 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
       if (lane + 32 * i < channels) x_row[lane + 32 * i] = from_float<XT>(values[i]);
     }
   }
+  float sum = 0.0f;
+#pragma unroll
+  for (int i = 0; i < VPL; ++i) sum += values[i];
   const float mean = warp_sum(sum) / channels;
   float squares = 0.0f;
 #pragma unroll
@@ -72,6 +74,101 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
   }
 }
 
+constexpr int kVectorWarps = 8;
+
+// The vector kernel: G lanes per row, V vectors of 8 channels a lane (vector_rows.cuh), each warp
+// kSteps x 32 / G rows with all their loads in flight together. The weight and bias of the lane's
+// channels are loaded once. Statistics in float32 as in the one-warp kernel (sum, then centred
+// squares), over the stream as stored: a bf16 stream's pre_norm sum is rounded first.
+template <typename XT, typename OutT, int G, int V>
+__global__ void __launch_bounds__(kVectorWarps * 32)
+    residual_layernorm_vector_kernel(ResidualMode mode, XT* __restrict__ x,
+                                     const float* __restrict__ delta,
+                                     const float* __restrict__ delta_bias,
+                                     const float* __restrict__ weight,
+                                     const float* __restrict__ bias, int rows, int channels,
+                                     float eps, OutT* __restrict__ normed) {
+  constexpr int kGroups = 32 / G;            // rows a warp holds at once
+  constexpr int kSteps = V <= 2 ? 2 : 1;     // of kGroups rows each, loaded together
+  const int lane = threadIdx.x & 31;
+  const int member = lane % G;
+  const long warp = static_cast<long>(blockIdx.x) * kVectorWarps + (threadIdx.x >> 5);
+  const long first_row = warp * kGroups * kSteps + lane / G;
+  bool valid[V];
+  float gamma[V][8], beta[V][8];
+#pragma unroll
+  for (int v = 0; v < V; ++v) {
+    const int c = vector_channel<G>(v, member);
+    valid[v] = c < channels;
+    if (valid[v]) {
+      load8(weight + c, gamma[v]);
+      load8(bias + c, beta[v]);
+    }
+  }
+  float values[kSteps][V][8];
+#pragma unroll
+  for (int s = 0; s < kSteps; ++s) {
+    const long row = first_row + s * kGroups;
+#pragma unroll
+    for (int v = 0; v < V; ++v) {
+      const int c = vector_channel<G>(v, member);
+#pragma unroll
+      for (int e = 0; e < 8; ++e) values[s][v][e] = 0.0f;
+      if (row >= rows || !valid[v]) continue;
+      load8(x + row * channels + c, values[s][v]);
+      if (mode == ResidualMode::norm_only) continue;
+      // x + (delta + delta_bias), the one-warp kernel's order.
+      float added[8] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f, 0.0f};
+      if (delta != nullptr) load8(delta + row * channels + c, added);
+      if (delta_bias != nullptr) {
+        float row_bias[8];
+        load8(delta_bias + c, row_bias);
+#pragma unroll
+        for (int e = 0; e < 8; ++e) added[e] += row_bias[e];
+      }
+#pragma unroll
+      for (int e = 0; e < 8; ++e) values[s][v][e] += added[e];
+    }
+  }
+#pragma unroll
+  for (int s = 0; s < kSteps; ++s) {
+    const long row = first_row + s * kGroups;
+    const bool present = row < rows;  // absent rows still take part in the group's shuffles
+    if (mode == ResidualMode::pre_norm) {
+#pragma unroll
+      for (int v = 0; v < V; ++v) {
+#pragma unroll
+        for (int e = 0; e < 8; ++e) values[s][v][e] = to_float(from_float<XT>(values[s][v][e]));
+        if (present && valid[v]) store8(x + row * channels + vector_channel<G>(v, member), values[s][v]);
+      }
+    }
+    float mean, inverse_std;
+    row_moments<G, V>(values[s], valid, channels, eps, mean, inverse_std);
+    if (!present) continue;
+#pragma unroll
+    for (int v = 0; v < V; ++v) {
+      if (!valid[v]) continue;
+      const int c = vector_channel<G>(v, member);
+      float y[8];
+#pragma unroll
+      for (int e = 0; e < 8; ++e) y[e] = (values[s][v][e] - mean) * inverse_std * gamma[v][e] + beta[v][e];
+      if (mode == ResidualMode::post_norm) store8(x + row * channels + c, y);
+      if (normed != nullptr) store8(normed + row * channels + c, y);
+    }
+  }
+}
+
+template <typename XT, typename OutT, int G, int V>
+void launch_vector_variant(ResidualMode mode, XT* x, const float* delta, const float* delta_bias,
+                           const float* weight, const float* bias, int rows, int channels,
+                           float eps, OutT* normed, cudaStream_t stream) {
+  constexpr int kRowsPerVectorBlock = kVectorWarps * (32 / G) * (V <= 2 ? 2 : 1);
+  const int blocks = (rows + kRowsPerVectorBlock - 1) / kRowsPerVectorBlock;
+  residual_layernorm_vector_kernel<XT, OutT, G, V><<<blocks, kVectorWarps * 32, 0, stream>>>(
+      mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
+  CUDA_CHECK(cudaGetLastError());
+}
+
 template <typename XT, typename OutT, int VPL>
 void launch_variant(ResidualMode mode, XT* x, const float* delta, const float* delta_bias,
                     const float* weight, const float* bias, int rows, int channels, float eps,
@@ -89,6 +186,21 @@ void launch_residual_layernorm(ResidualMode mode, XT* x, const float* delta,
                                const float* delta_bias, const float* weight, const float* bias,
                                int rows, int channels, float eps, OutT* normed,
                                cudaStream_t stream) {
+  if (vector_row_lanes(channels) != 0 &&
+      vector_aligned({x, delta, delta_bias, weight, bias, normed})) {
+    const int lanes = vector_row_lanes(channels), depth = vector_row_depth(channels);
+#define RISKSTAR_VECTOR_LN(G, V)                                                              \
+  if (lanes == G && depth == V)                                                               \
+    return launch_vector_variant<XT, OutT, G, V>(mode, x, delta, delta_bias, weight, bias, rows, \
+                                                 channels, eps, normed, stream)
+    RISKSTAR_VECTOR_LN(8, 1);
+    RISKSTAR_VECTOR_LN(16, 1);
+    RISKSTAR_VECTOR_LN(32, 1);
+    RISKSTAR_VECTOR_LN(32, 2);
+    RISKSTAR_VECTOR_LN(32, 3);
+    RISKSTAR_VECTOR_LN(32, 4);
+#undef RISKSTAR_VECTOR_LN
+  }
   const int per_lane = (channels + 31) / 32;
 #define RISKSTAR_LN(VPL) \
   return launch_variant<XT, OutT, VPL>(mode, x, delta, delta_bias, weight, bias, rows, channels, \

@@ -9,6 +9,7 @@
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
+#include "kernels/cuda/vector_rows.cuh"
 
 namespace riskstar::cuda {
 namespace {
@@ -70,9 +71,9 @@ constexpr int kHeadOutputsPerStep = 4;  // head outputs per warp in flight at on
 
 // Block (chunk, b): ln_f of rows [16 chunk, 16 chunk + 16) of query b, their column sums to
 // partial[b, chunk]; the query's last block to finish pools and runs the head.
-template <typename Scalar, int VPL>
+template <typename XT, typename Scalar, int VPL>
 __global__ void __launch_bounds__(kNormPoolWarps * 32)
-    layernorm_pool_head_kernel(const float* __restrict__ x, const float* __restrict__ norm_weight,
+    layernorm_pool_head_kernel(const XT* __restrict__ x, const float* __restrict__ norm_weight,
                                const float* __restrict__ norm_bias, float eps,
                                const Scalar* __restrict__ head_weight,
                                const float* __restrict__ head_bias, int tokens, int channels,
@@ -96,11 +97,11 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   for (int k = 0; k < kRowsPerWarp; ++k) {
     const int t = chunk * kNormPoolRows + warp * kRowsPerWarp + k;
     present[k] = t < tokens;
-    const float* x_row = x + (b * tokens + (present[k] ? t : 0)) * channels;
+    const XT* x_row = x + (b * tokens + (present[k] ? t : 0)) * channels;
 #pragma unroll
     for (int i = 0; i < VPL; ++i) {
       const int c = lane + 32 * i;
-      values[k][i] = present[k] && c < channels ? x_row[c] : 0.0f;
+      values[k][i] = present[k] && c < channels ? to_float(x_row[c]) : 0.0f;
     }
   }
   float column[VPL];
@@ -173,14 +174,148 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   }
 }
 
-template <typename Scalar, int VPL>
-void launch_layernorm_pool_variant(const float* x, const float* norm_weight,
+// The same end with the rows in lane groups (vector_rows.cuh: G lanes a row, V vectors of 8
+// channels a lane): each block's 16 rows, kSteps x 32 / G at a time per warp; each lane's column
+// sums over its rows, then over the warp's groups and the block's warps in a fixed order. The
+// head likewise: a group per output, two outputs a group per step.
+template <typename XT, typename Scalar, int G, int V>
+__global__ void __launch_bounds__(kNormPoolWarps * 32)
+    layernorm_pool_head_vector_kernel(const XT* __restrict__ x,
+                                      const float* __restrict__ norm_weight,
+                                      const float* __restrict__ norm_bias, float eps,
+                                      const Scalar* __restrict__ head_weight,
+                                      const float* __restrict__ head_bias, int tokens,
+                                      int channels, float scale, float offset,
+                                      float* __restrict__ partial, unsigned* __restrict__ arrivals,
+                                      float* __restrict__ out) {
+  constexpr int kWidth = V * G * 8;  // channels the groups cover (>= channels)
+  constexpr int kGroups = 32 / G;
+  constexpr int kSteps = (kNormPoolRows + kNormPoolWarps * kGroups - 1) / (kNormPoolWarps * kGroups);
+  __shared__ __align__(16) float warp_sums[kNormPoolWarps][kWidth];
+  __shared__ __align__(16) float pooled[kWidth];
+  __shared__ bool last;
+  const int lane = threadIdx.x & 31;
+  const int warp = threadIdx.x >> 5;
+  const int member = lane % G;
+  const int chunk = blockIdx.x;
+  const int chunks = gridDim.x;
+  const long b = blockIdx.y;
+  bool valid[V];
+  float gamma[V][8], beta[V][8];
+#pragma unroll
+  for (int v = 0; v < V; ++v) {
+    const int c = vector_channel<G>(v, member);
+    valid[v] = c < channels;
+    if (valid[v]) {
+      load8(norm_weight + c, gamma[v]);
+      load8(norm_bias + c, beta[v]);
+    }
+  }
+  wait_for_previous_kernel();  // x is the previous kernel's output
+
+  float values[kSteps][V][8];
+  bool present[kSteps];
+#pragma unroll
+  for (int s = 0; s < kSteps; ++s) {
+    const int r = (s * kNormPoolWarps + warp) * kGroups + lane / G;  // row within the block
+    const int t = chunk * kNormPoolRows + r;
+    present[s] = r < kNormPoolRows && t < tokens;
+#pragma unroll
+    for (int v = 0; v < V; ++v) {
+#pragma unroll
+      for (int e = 0; e < 8; ++e) values[s][v][e] = 0.0f;
+      if (present[s] && valid[v])
+        load8(x + (b * tokens + t) * channels + vector_channel<G>(v, member), values[s][v]);
+    }
+  }
+  float column[V][8];
+#pragma unroll
+  for (int v = 0; v < V; ++v)
+#pragma unroll
+    for (int e = 0; e < 8; ++e) column[v][e] = 0.0f;
+#pragma unroll
+  for (int s = 0; s < kSteps; ++s) {
+    float mean, inverse_std;
+    row_moments<G, V>(values[s], valid, channels, eps, mean, inverse_std);
+    if (!present[s]) continue;
+#pragma unroll
+    for (int v = 0; v < V; ++v)
+#pragma unroll
+      for (int e = 0; e < 8; ++e)
+        column[v][e] += (values[s][v][e] - mean) * inverse_std * gamma[v][e] + beta[v][e];
+  }
+#pragma unroll
+  for (int offset = G; offset < 32; offset <<= 1)
+#pragma unroll
+    for (int v = 0; v < V; ++v)
+#pragma unroll
+      for (int e = 0; e < 8; ++e) column[v][e] += __shfl_xor_sync(0xffffffffu, column[v][e], offset);
+  if (lane < G) {
+#pragma unroll
+    for (int v = 0; v < V; ++v) {
+      const int c = vector_channel<G>(v, member);
+#pragma unroll
+      for (int e = 0; e < 8; ++e) warp_sums[warp][c + e] = column[v][e];
+    }
+  }
+  __syncthreads();
+  float* block_partial = partial + (b * chunks + chunk) * channels;
+  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
+    float total = 0.0f;
+#pragma unroll
+    for (int w = 0; w < kNormPoolWarps; ++w) total += warp_sums[w][c];
+    block_partial[c] = total;
+  }
+  // The last-block reduction, as in layernorm_pool_head_kernel.
+  __threadfence();
+  __syncthreads();
+  if (threadIdx.x == 0) last = atomicAdd(&arrivals[b], 1u) == static_cast<unsigned>(chunks - 1);
+  __syncthreads();
+  if (!last) return;
+  __threadfence();
+  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
+    float total = 0.0f;
+    for (int k = 0; k < chunks; ++k) total += __ldcg(partial + (b * chunks + k) * channels + c);
+    pooled[c] = total / tokens;
+  }
+  if (threadIdx.x == 0) arrivals[b] = 0;  // ready for the next run
+  __syncthreads();
+
+  // The head: group g of warp w takes outputs (w kGroups + g) + k kStride, two at a time.
+  constexpr int kStride = kNormPoolWarps * kGroups;
+  for (int base = warp * kGroups + lane / G; base - lane / G < tokens; base += 2 * kStride) {
+    float sum[2] = {0.0f, 0.0f};
+#pragma unroll
+    for (int u = 0; u < 2; ++u) {
+      const int j = base + u * kStride;
+      if (j >= tokens) continue;
+#pragma unroll
+      for (int v = 0; v < V; ++v) {
+        if (!valid[v]) continue;
+        const int c = vector_channel<G>(v, member);
+        float w[8];
+        load8(head_weight + static_cast<long>(j) * channels + c, w);
+#pragma unroll
+        for (int e = 0; e < 8; ++e) sum[u] = fmaf(w[e], pooled[c + e], sum[u]);
+      }
+    }
+#pragma unroll
+    for (int u = 0; u < 2; ++u) {
+      const int j = base + u * kStride;
+      const float total = group_sum<G>(sum[u]);
+      if (member == 0 && j < tokens) out[b * tokens + j] = (total + head_bias[j]) * scale + offset;
+    }
+  }
+}
+
+template <typename XT, typename Scalar, int VPL>
+void launch_layernorm_pool_variant(const XT* x, const float* norm_weight,
                                    const float* norm_bias, float eps, const Scalar* head_weight,
                                    const float* head_bias, int batch, int tokens, int channels,
                                    float scale, float offset, float* partial, unsigned* arrivals,
                                    float* out, bool overlap_previous, cudaStream_t stream) {
   const dim3 grid((tokens + kNormPoolRows - 1) / kNormPoolRows, batch);
-  launch_kernel(layernorm_pool_head_kernel<Scalar, VPL>, grid, dim3(kNormPoolWarps * 32), 0, stream,
+  launch_kernel(layernorm_pool_head_kernel<XT, Scalar, VPL>, grid, dim3(kNormPoolWarps * 32), 0, stream,
                 overlap_previous, x, norm_weight, norm_bias, eps, head_weight, head_bias, tokens,
                 channels, scale, offset, partial, arrivals, out);
 }
@@ -215,16 +350,46 @@ std::size_t layernorm_pool_partial_floats(int batch, int tokens, int channels) {
   return static_cast<std::size_t>(batch) * ((tokens + kNormPoolRows - 1) / kNormPoolRows) * channels;
 }
 
-template <typename Scalar>
-void launch_layernorm_mean_pool_head(const float* x, const float* norm_weight,
+template <typename XT, typename Scalar, int G, int V>
+void launch_layernorm_pool_vector_variant(const XT* x, const float* norm_weight,
+                                          const float* norm_bias, float eps,
+                                          const Scalar* head_weight, const float* head_bias,
+                                          int batch, int tokens, int channels, float scale,
+                                          float offset, float* partial, unsigned* arrivals,
+                                          float* out, bool overlap_previous, cudaStream_t stream) {
+  const dim3 grid((tokens + kNormPoolRows - 1) / kNormPoolRows, batch);
+  launch_kernel(layernorm_pool_head_vector_kernel<XT, Scalar, G, V>, grid,
+                dim3(kNormPoolWarps * 32), 0, stream, overlap_previous, x, norm_weight, norm_bias,
+                eps, head_weight, head_bias, tokens, channels, scale, offset, partial, arrivals,
+                out);
+}
+
+template <typename Scalar, typename XT>
+void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
                                      const float* norm_bias, float eps, const Scalar* head_weight,
                                      const float* head_bias, int batch, int tokens, int channels,
                                      float scale, float offset, float* partial,
                                      unsigned* arrivals, float* out, bool overlap_previous,
                                      cudaStream_t stream) {
+  if (vector_row_lanes(channels) != 0 &&
+      vector_aligned({x, norm_weight, norm_bias, head_weight})) {
+    const int lanes = vector_row_lanes(channels), depth = vector_row_depth(channels);
+#define RISKSTAR_VECTOR_NORM_POOL(G, V)                                                        \
+  if (lanes == G && depth == V)                                                                \
+    return launch_layernorm_pool_vector_variant<XT, Scalar, G, V>(                              \
+        x, norm_weight, norm_bias, eps, head_weight, head_bias, batch, tokens, channels, scale, \
+        offset, partial, arrivals, out, overlap_previous, stream)
+    RISKSTAR_VECTOR_NORM_POOL(8, 1);
+    RISKSTAR_VECTOR_NORM_POOL(16, 1);
+    RISKSTAR_VECTOR_NORM_POOL(32, 1);
+    RISKSTAR_VECTOR_NORM_POOL(32, 2);
+    RISKSTAR_VECTOR_NORM_POOL(32, 3);
+    RISKSTAR_VECTOR_NORM_POOL(32, 4);
+#undef RISKSTAR_VECTOR_NORM_POOL
+  }
   const int per_lane = (channels + 31) / 32;
 #define RISKSTAR_NORM_POOL(VPL)                                                                 \
-  return launch_layernorm_pool_variant<Scalar, VPL>(x, norm_weight, norm_bias, eps, head_weight, \
+  return launch_layernorm_pool_variant<XT, Scalar, VPL>(x, norm_weight, norm_bias, eps, head_weight, \
                                                     head_bias, batch, tokens, channels, scale,   \
                                                     offset, partial, arrivals, out,              \
                                                     overlap_previous, stream)
@@ -239,12 +404,13 @@ void launch_layernorm_mean_pool_head(const float* x, const float* norm_weight,
                               " is over the CUDA kernels' limit of 1024: run with --device cpu");
 }
 
-template void launch_layernorm_mean_pool_head<float>(const float*, const float*, const float*,
-                                                     float, const float*, const float*, int, int,
-                                                     int, float, float, float*, unsigned*, float*,
-                                                     bool, cudaStream_t);
-template void launch_layernorm_mean_pool_head<__nv_bfloat16>(
-    const float*, const float*, const float*, float, const __nv_bfloat16*, const float*, int, int,
-    int, float, float, float*, unsigned*, float*, bool, cudaStream_t);
+#define RISKSTAR_NORM_POOL_INSTANCE(Scalar, XT)                                                  \
+  template void launch_layernorm_mean_pool_head<Scalar, XT>(                                     \
+      const XT*, const float*, const float*, float, const Scalar*, const float*, int, int, int,  \
+      float, float, float*, unsigned*, float*, bool, cudaStream_t);
+RISKSTAR_NORM_POOL_INSTANCE(float, float)
+RISKSTAR_NORM_POOL_INSTANCE(__nv_bfloat16, float)
+RISKSTAR_NORM_POOL_INSTANCE(__nv_bfloat16, __nv_bfloat16)
+#undef RISKSTAR_NORM_POOL_INSTANCE
 
 }  // namespace riskstar::cuda

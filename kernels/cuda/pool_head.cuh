@@ -16,7 +16,8 @@ void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* 
                            int batch, int tokens, int channels, float scale, float offset,
                            float* pooled, float* out, cudaStream_t stream);
 
-// Pre-norm's end in one launch: x (B, T, C) float32 -> ln_f per row (float32, the arithmetic of
+// Pre-norm's end in one launch: x (B, T, C) float32 or bf16 (a bf16 residual stream, read as
+// float32) -> ln_f per row (float32, the arithmetic of
 // the LayerNorm kernel), mean-pool, head -> out (B, T). Blocks of 16 rows each write their share
 // of the pool to `partial`; the last block of a query to arrive (a counter per query in
 // `arrivals`, which must start zeroed and is left zeroed) adds the shares in a fixed order and
@@ -25,8 +26,8 @@ void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* 
 // overlap_previous (sm_90): programmatic dependent launch, waits for the previous kernel first.
 std::size_t layernorm_pool_partial_floats(int batch, int tokens, int channels);
 
-template <typename Scalar>
-void launch_layernorm_mean_pool_head(const float* x, const float* norm_weight,
+template <typename Scalar, typename XT>
+void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
                                      const float* norm_bias, float eps, const Scalar* head_weight,
                                      const float* head_bias, int batch, int tokens, int channels,
                                      float scale, float offset, float* partial,

@@ -207,7 +207,7 @@ class EngineImpl final : public CudaTransformer::Engine {
                              cuda::fused_ffn_supports(T, C, F);
       set_bf16_residual(CudaTransformer::default_bf16_residual());
     }
-    set_fused_final_pool(fused_final_pool_from_environment());
+    set_fused_final_pool(CudaTransformer::default_fused_final_pool());
   }
 
   ~EngineImpl() override {
@@ -365,11 +365,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
   bool bf16_residual_active() const override { return bf16_residual_; }
 
-  // RISKSTAR_CUDA_FINAL_POOL=fused starts a model with the fused end of the pass.
-  static bool fused_final_pool_from_environment() {
-    const char* value = std::getenv("RISKSTAR_CUDA_FINAL_POOL");
-    return value != nullptr && std::string(value) == "fused";
-  }
   void set_fused_final_pool(bool enabled) override {
     // The kernel's grid takes a query per row of blocks: at most 65,535 queries a chunk. Chunks
     // of up to 8 queries (the single-query graph among them) keep the unfused end.
@@ -853,13 +848,13 @@ class EngineImpl final : public CudaTransformer::Engine {
     const bool fused_projection = takes_projection(ffn);
     const cuda::FusedFfnKernel ffn_kernel =
         ffn == FfnPath::fused_wgmma ? cuda::FusedFfnKernel::wgmma : cuda::FusedFfnKernel::mma_sync;
-    // ln_f, the pool and the head in one kernel (set_fused_final_pool): on the float32 stream
-    // with the per-op FFN, whose last block leaves x un-normalised (the fused FFN applies ln_f),
-    // for chunks of more than 8 queries. At one query the kernel measured 1.8x slower than the
+    // ln_f, the pool and the head in one kernel (set_fused_final_pool): with the per-op FFN,
+    // whose last block leaves x un-normalised (the fused FFN applies ln_f), on either stream, for
+    // chunks of more than 8 queries. At one query the kernel measured 1.8x slower than the
     // three it merges (16.6-19.3 against 9.1 us, compact-256 on an H200, bench/README.md v5
     // measured): a query's head then runs in one block.
-    const bool final_pool = fused_final_pool_ && pre && !kBf16Stream && !fused_ffn &&
-                            config_.n_layers > 0 && count > kRowGemmMaxBatch;
+    const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
+                            count > kRowGemmMaxBatch;
     if (prefetch) prefetch_block(0);
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
@@ -933,13 +928,11 @@ class EngineImpl final : public CudaTransformer::Engine {
                                               final_norm_bias_.get(), rows, C, eps,
                                               static_cast<Scalar*>(nullptr), stream_);
     }
-    if constexpr (!kBf16Stream) {
-      if (final_pool) {
-        cuda::launch_layernorm_mean_pool_head<Scalar>(
-            x, final_norm_weight_.get(), final_norm_bias_.get(), eps, head_weight_.get(),
-            head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
-            final_pool_partial_.get(), final_pool_arrivals_.get(), out, false, stream_);
-      }
+    if (final_pool) {
+      cuda::launch_layernorm_mean_pool_head<Scalar>(
+          x, final_norm_weight_.get(), final_norm_bias_.get(), eps, head_weight_.get(),
+          head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
+          final_pool_partial_.get(), final_pool_arrivals_.get(), out, false, stream_);
     }
     if (!final_pool)
       cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
@@ -1119,6 +1112,13 @@ bool CudaTransformer::default_bf16_residual() {
   const char* ffn = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
   const std::string ffn_setting = ffn == nullptr ? "" : ffn;
   return ffn_setting != "1" && ffn_setting != "timed";
+}
+
+// ln_f, the pool and the head fused (set_fused_final_pool) unless RISKSTAR_CUDA_FINAL_POOL=unfused:
+// the unfused end normalises the whole stream in place and reads it back (bench/README.md v15).
+bool CudaTransformer::default_fused_final_pool() {
+  const char* value = std::getenv("RISKSTAR_CUDA_FINAL_POOL");
+  return value == nullptr || std::string(value) != "unfused";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

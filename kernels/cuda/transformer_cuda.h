@@ -129,14 +129,16 @@ class CudaTransformer {
 
   // Pre-norm models can end the per-op pass with one kernel: ln_f per row, the mean pool and the
   // head (kernels/cuda/pool_head.cuh, the row path's end), instead of ln_f over the whole stream
-  // in place and then the pool reading it back. That saves a write and a read of the float32
-  // stream once a pass (at compact-128 and 4096 queries, about 1 GB: an estimate by bytes
-  // counted) and a launch. It applies to chunks of more than 8 queries where the stream is
-  // float32 and the last FFN ran per op (the fused FFN applies ln_f itself); at one query that
-  // kernel measured slower than the three it merges (bench/README.md v5). Off by default until
-  // measured (RISKSTAR_CUDA_FINAL_POOL=fused starts a model with it); post-norm models ignore it.
+  // in place and then the pool reading it back. That saves a write and a read of the stream once
+  // a pass (at compact-128 and 4096 queries, about 0.5 GB on the bf16 stream and 1 GB on the
+  // float32 one: estimates by bytes counted) and two launches. It applies to chunks of more than
+  // 8 queries whose last FFN ran per op (the fused FFN applies ln_f itself), on either stream; at
+  // one query that kernel measured slower than the three it merges (bench/README.md v5). On by
+  // default (default_fused_final_pool); post-norm models ignore it.
   void set_fused_final_pool(bool enabled);
   bool fused_final_pool_active() const;
+  // The end a model starts with: fused unless RISKSTAR_CUDA_FINAL_POOL=unfused.
+  static bool default_fused_final_pool();
 
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
