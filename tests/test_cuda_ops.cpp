@@ -199,7 +199,9 @@ TYPED_TEST(CudaOpTest, InputStageCellMatchesReference) {
   REQUIRE_GPU();
   using T = TypeParam;
   // d_model a multiple of 8 takes the vector kernel (16 and 32 threads a row, and 5, which leaves
-  // threads idle); 36 the scalar one.
+  // threads idle; 32 tokens a block at 5 queries, a query's tokens a block at 70); 36 the scalar
+  // one.
+  for (int batch : {5, 70})
   for (GridShape shape : {GridShape{16, 16, 128}, GridShape{16, 16, 256}, GridShape{5, 7, 40},
                           GridShape{5, 7, 36}}) {
     TransformerConfig config;
@@ -207,7 +209,7 @@ TYPED_TEST(CudaOpTest, InputStageCellMatchesReference) {
     config.cols = shape.cols;
     config.d_model = shape.channels;
     config.input_kind = InputKind::cell;
-    const int batch = 5, tokens = config.tokens(), C = config.d_model;
+    const int tokens = config.tokens(), C = config.d_model;
     const auto weight = uniform(std::size_t(C) * 2, -1.0f, 1.0f);
     const auto bias = uniform(C, -0.1f, 0.1f);
     const auto se = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
@@ -542,12 +544,20 @@ TYPED_TEST(CudaOpTest, MeanPoolHeadMatchesReference) {
 // ---- fused ln_f + mean-pool + head -------------------------------------------------------
 
 // x float32, or bf16 (a bf16 residual stream). d_model a multiple of 8 takes the lane-group
-// kernel (32, 16 and 8 lanes a row; 4 vectors a lane at 864), 36 the one-warp kernel.
+// kernel (32, 16 and 8 lanes a row; 4 vectors a lane at 864), 36 the one-warp kernel. The large
+// batches take the lane-group kernel's 64-row blocks (at least 8 blocks per multiprocessor of a
+// 132-multiprocessor card).
 template <typename T, typename XT>
 void check_layernorm_mean_pool_head() {
-  for (GridShape shape : {GridShape{16, 16, 256}, GridShape{16, 16, 128}, GridShape{5, 7, 40},
-                          GridShape{5, 7, 36}, GridShape{4, 5, 864}}) {
-    const int batch = 3, tokens = shape.rows * shape.cols, C = shape.channels;
+  struct Case {
+    GridShape shape;
+    int batch;
+  };
+  for (Case test : {Case{{16, 16, 256}, 3}, Case{{16, 16, 128}, 3}, Case{{5, 7, 40}, 3},
+                    Case{{5, 7, 36}, 3}, Case{{4, 5, 864}, 3}, Case{{16, 16, 128}, 300},
+                    Case{{16, 16, 256}, 300}, Case{{5, 7, 40}, 1100}}) {
+    const GridShape shape = test.shape;
+    const int batch = test.batch, tokens = shape.rows * shape.cols, C = shape.channels;
     const float eps = 1e-5f;
     auto x = uniform(std::size_t(batch) * tokens * C, -2.0f, 2.0f);
     if constexpr (std::is_same_v<XT, bf16>) x = rounded_bf16(x);

@@ -178,12 +178,16 @@ __global__ void input_cell_kernel(const float* __restrict__ weight, const float*
 
 // The cell input for d_model a multiple of 8: thread i of a block takes vector i % VR (channels
 // 8 (i % VR) .. + 7, VR = C / 8 vectors a row) of rows i / VR, i / VR + 256 / VR, ... of the
-// block's kCellTokens tokens, with the query's weights, bias and embeddings in registers and
+// block's tokens_per_block tokens, with the query's weights, bias and embeddings in registers and
 // 16-byte stores: about a fifth of the scalar kernel's instructions per value (that one measured
 // compute-bound, at a third of the card's memory bandwidth, at 4096 queries). The same arithmetic
-// in the same order, value for value.
+// in the same order, value for value. Large batches take a whole query's tokens a block, so that
+// the per-block set-up (the dependent loads of start, goal and their embedding rows) is paid once
+// a query (at 32 tokens a block it held the kernel to 1.25 TB/s of stores at 4096 queries on an
+// H200); small ones 32, for more blocks.
 constexpr int kCellThreads = 256;
 constexpr int kCellTokens = 32;
+constexpr int kCellWideBatch = 64;  // queries from which a block takes all of a query's tokens
 
 template <typename Scalar>
 __global__ void __launch_bounds__(kCellThreads)
@@ -193,7 +197,8 @@ __global__ void __launch_bounds__(kCellThreads)
                              const float* __restrict__ position_embedding,
                              const float* __restrict__ risk, const int* __restrict__ start,
                              const int* __restrict__ goal, int batch, int tokens, int channels,
-                             float* __restrict__ x, Scalar* __restrict__ x_copy) {
+                             int tokens_per_block, float* __restrict__ x,
+                             Scalar* __restrict__ x_copy) {
   const int vectors = channels / 8;
   const int rows_per_pass = kCellThreads / vectors;
   const int row_in_pass = threadIdx.x / vectors;
@@ -208,8 +213,9 @@ __global__ void __launch_bounds__(kCellThreads)
     load8(start_embedding + start[b] * channels + c, se);
     load8(goal_embedding + goal[b] * channels + c, ge);
     const long base = static_cast<long>(b) * tokens * channels;
-    const int first = blockIdx.x * kCellTokens;
-    const int end = min(first + kCellTokens, tokens);
+    const int first = blockIdx.x * tokens_per_block;
+    const int end = min(first + tokens_per_block, tokens);
+#pragma unroll 4
     for (int t = first + row_in_pass; t < end; t += rows_per_pass) {
       const float value = risk[static_cast<long>(b) * tokens + t];
       const float blocked = value >= 1.0f ? 1.0f : 0.0f;
@@ -316,11 +322,12 @@ void launch_input_cell(const float* weight, const float* bias, const float* star
                        reinterpret_cast<std::uintptr_t>(x) % 16 == 0 &&
                        reinterpret_cast<std::uintptr_t>(x_copy) % 16 == 0;
   if (channels % 8 == 0 && channels / 8 <= kCellThreads && aligned) {
-    const dim3 grid(static_cast<unsigned>((tokens + kCellTokens - 1) / kCellTokens),
+    const int tokens_per_block = batch >= kCellWideBatch ? tokens : kCellTokens;
+    const dim3 grid(static_cast<unsigned>((tokens + tokens_per_block - 1) / tokens_per_block),
                     static_cast<unsigned>(std::min(batch, 65535)));
     input_cell_vector_kernel<Scalar><<<grid, kCellThreads, 0, stream>>>(
         weight, bias, start_embedding, goal_embedding, position_embedding, risk, start, goal,
-        batch, tokens, channels, x, x_copy);
+        batch, tokens, channels, tokens_per_block, x, x_copy);
     CUDA_CHECK(cudaGetLastError());
     return;
   }

@@ -175,10 +175,11 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
 }
 
 // The same end with the rows in lane groups (vector_rows.cuh: G lanes a row, V vectors of 8
-// channels a lane): each block's 16 rows, kSteps x 32 / G at a time per warp; each lane's column
-// sums over its rows, then over the warp's groups and the block's warps in a fixed order. The
-// head likewise: a group per output, two outputs a group per step.
-template <typename XT, typename Scalar, int G, int V>
+// channels a lane): each block's kRows rows (16, or 64 for large grids), a pass of 8 x 32 / G
+// rows at a time with kUnroll passes' loads in flight; each lane's column sums over its rows,
+// then over the warp's groups and the block's warps in a fixed order. The head likewise: a group
+// per output, two outputs a group per step.
+template <typename XT, typename Scalar, int G, int V, int kRows>
 __global__ void __launch_bounds__(kNormPoolWarps * 32)
     layernorm_pool_head_vector_kernel(const XT* __restrict__ x,
                                       const float* __restrict__ norm_weight,
@@ -190,7 +191,9 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
                                       float* __restrict__ out) {
   constexpr int kWidth = V * G * 8;  // channels the groups cover (>= channels)
   constexpr int kGroups = 32 / G;
-  constexpr int kSteps = (kNormPoolRows + kNormPoolWarps * kGroups - 1) / (kNormPoolWarps * kGroups);
+  constexpr int kPassRows = kNormPoolWarps * kGroups;
+  constexpr int kPasses = (kRows + kPassRows - 1) / kPassRows;
+  constexpr int kUnroll = V <= 2 && kPasses % 2 == 0 ? 2 : 1;
   __shared__ __align__(16) float warp_sums[kNormPoolWarps][kWidth];
   __shared__ __align__(16) float pooled[kWidth];
   __shared__ bool last;
@@ -213,36 +216,38 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   }
   wait_for_previous_kernel();  // x is the previous kernel's output
 
-  float values[kSteps][V][8];
-  bool present[kSteps];
-#pragma unroll
-  for (int s = 0; s < kSteps; ++s) {
-    const int r = (s * kNormPoolWarps + warp) * kGroups + lane / G;  // row within the block
-    const int t = chunk * kNormPoolRows + r;
-    present[s] = r < kNormPoolRows && t < tokens;
-#pragma unroll
-    for (int v = 0; v < V; ++v) {
-#pragma unroll
-      for (int e = 0; e < 8; ++e) values[s][v][e] = 0.0f;
-      if (present[s] && valid[v])
-        load8(x + (b * tokens + t) * channels + vector_channel<G>(v, member), values[s][v]);
-    }
-  }
   float column[V][8];
 #pragma unroll
   for (int v = 0; v < V; ++v)
 #pragma unroll
     for (int e = 0; e < 8; ++e) column[v][e] = 0.0f;
+  for (int pass = 0; pass < kPasses; pass += kUnroll) {
+    float values[kUnroll][V][8];
+    bool present[kUnroll];
 #pragma unroll
-  for (int s = 0; s < kSteps; ++s) {
-    float mean, inverse_std;
-    row_moments<G, V>(values[s], valid, channels, eps, mean, inverse_std);
-    if (!present[s]) continue;
+    for (int u = 0; u < kUnroll; ++u) {
+      const int r = (pass + u) * kPassRows + warp * kGroups + lane / G;  // row within the block
+      const int t = chunk * kRows + r;
+      present[u] = r < kRows && t < tokens;
 #pragma unroll
-    for (int v = 0; v < V; ++v)
+      for (int v = 0; v < V; ++v) {
 #pragma unroll
-      for (int e = 0; e < 8; ++e)
-        column[v][e] += (values[s][v][e] - mean) * inverse_std * gamma[v][e] + beta[v][e];
+        for (int e = 0; e < 8; ++e) values[u][v][e] = 0.0f;
+        if (present[u] && valid[v])
+          load8(x + (b * tokens + t) * channels + vector_channel<G>(v, member), values[u][v]);
+      }
+    }
+#pragma unroll
+    for (int u = 0; u < kUnroll; ++u) {
+      float mean, inverse_std;
+      row_moments<G, V>(values[u], valid, channels, eps, mean, inverse_std);
+      if (!present[u]) continue;
+#pragma unroll
+      for (int v = 0; v < V; ++v)
+#pragma unroll
+        for (int e = 0; e < 8; ++e)
+          column[v][e] += (values[u][v][e] - mean) * inverse_std * gamma[v][e] + beta[v][e];
+    }
   }
 #pragma unroll
   for (int offset = G; offset < 32; offset <<= 1)
@@ -350,6 +355,11 @@ std::size_t layernorm_pool_partial_floats(int batch, int tokens, int channels) {
   return static_cast<std::size_t>(batch) * ((tokens + kNormPoolRows - 1) / kNormPoolRows) * channels;
 }
 
+// Rows a block of the vector kernel takes where the grid is large: 16-row blocks do too little
+// each (one 16-byte load a lane at C = 128), and the fence and arrival count of every block then
+// dominate (the 16-row kernel read the bf16 stream at 0.86 TB/s at 4096 queries on an H200).
+constexpr int kWideNormPoolRows = 64;
+
 template <typename XT, typename Scalar, int G, int V>
 void launch_layernorm_pool_vector_variant(const XT* x, const float* norm_weight,
                                           const float* norm_bias, float eps,
@@ -357,8 +367,21 @@ void launch_layernorm_pool_vector_variant(const XT* x, const float* norm_weight,
                                           int batch, int tokens, int channels, float scale,
                                           float offset, float* partial, unsigned* arrivals,
                                           float* out, bool overlap_previous, cudaStream_t stream) {
+  // 64-row blocks once they fill every multiprocessor about eight times over; the partial sums
+  // (sized for 16-row blocks) then take fewer rows.
+  static const int multiprocessors = current_device_attribute(cudaDevAttrMultiProcessorCount);
+  const long wide_blocks =
+      static_cast<long>(batch) * ((tokens + kWideNormPoolRows - 1) / kWideNormPoolRows);
+  if (wide_blocks >= 8L * multiprocessors) {
+    const dim3 grid((tokens + kWideNormPoolRows - 1) / kWideNormPoolRows, batch);
+    launch_kernel(layernorm_pool_head_vector_kernel<XT, Scalar, G, V, kWideNormPoolRows>, grid,
+                  dim3(kNormPoolWarps * 32), 0, stream, overlap_previous, x, norm_weight,
+                  norm_bias, eps, head_weight, head_bias, tokens, channels, scale, offset, partial,
+                  arrivals, out);
+    return;
+  }
   const dim3 grid((tokens + kNormPoolRows - 1) / kNormPoolRows, batch);
-  launch_kernel(layernorm_pool_head_vector_kernel<XT, Scalar, G, V>, grid,
+  launch_kernel(layernorm_pool_head_vector_kernel<XT, Scalar, G, V, kNormPoolRows>, grid,
                 dim3(kNormPoolWarps * 32), 0, stream, overlap_previous, x, norm_weight, norm_bias,
                 eps, head_weight, head_bias, tokens, channels, scale, offset, partial, arrivals,
                 out);
