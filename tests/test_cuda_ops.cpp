@@ -201,53 +201,54 @@ TYPED_TEST(CudaOpTest, InputStageCellMatchesReference) {
   // d_model a multiple of 8 takes the vector kernel (16 and 32 threads a row, and 5, which leaves
   // threads idle; 32 tokens a block at 5 queries, a query's tokens a block at 70); 36 the scalar
   // one.
-  for (int batch : {5, 70})
-  for (GridShape shape : {GridShape{16, 16, 128}, GridShape{16, 16, 256}, GridShape{5, 7, 40},
-                          GridShape{5, 7, 36}}) {
-    TransformerConfig config;
-    config.rows = shape.rows;
-    config.cols = shape.cols;
-    config.d_model = shape.channels;
-    config.input_kind = InputKind::cell;
-    const int tokens = config.tokens(), C = config.d_model;
-    const auto weight = uniform(std::size_t(C) * 2, -1.0f, 1.0f);
-    const auto bias = uniform(C, -0.1f, 0.1f);
-    const auto se = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
-    const auto ge = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
-    const auto pe = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
-    auto risk = uniform(std::size_t(batch) * tokens, 0.0f, 1.0f);
-    for (std::size_t i = 0; i < risk.size(); i += 3) risk[i] = 1.0f;  // buildings
-    std::vector<int> start(batch), goal(batch);
-    for (int b = 0; b < batch; ++b) {
-      start[b] = int(rng()() % tokens);
-      goal[b] = int(rng()() % tokens);
+  for (int batch : {5, 70}) {
+    for (GridShape shape : {GridShape{16, 16, 128}, GridShape{16, 16, 256}, GridShape{5, 7, 40},
+                            GridShape{5, 7, 36}}) {
+      TransformerConfig config;
+      config.rows = shape.rows;
+      config.cols = shape.cols;
+      config.d_model = shape.channels;
+      config.input_kind = InputKind::cell;
+      const int tokens = config.tokens(), C = config.d_model;
+      const auto weight = uniform(std::size_t(C) * 2, -1.0f, 1.0f);
+      const auto bias = uniform(C, -0.1f, 0.1f);
+      const auto se = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      const auto ge = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      const auto pe = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      auto risk = uniform(std::size_t(batch) * tokens, 0.0f, 1.0f);
+      for (std::size_t i = 0; i < risk.size(); i += 3) risk[i] = 1.0f;  // buildings
+      std::vector<int> start(batch), goal(batch);
+      for (int b = 0; b < batch; ++b) {
+        start[b] = int(rng()() % tokens);
+        goal[b] = int(rng()() % tokens);
+      }
+      std::vector<float> ref(std::size_t(batch) * tokens * C);
+      cpu_ops::input_stage(config, weight.data(), bias.data(), se.data(), ge.data(), pe.data(),
+                           risk.data(), start.data(), goal.data(), batch, ref.data());
+      auto d_weight = to_device<float>(weight), d_bias = to_device<float>(bias);
+      auto d_se = to_device<float>(se), d_ge = to_device<float>(ge), d_pe = to_device<float>(pe);
+      auto d_risk = to_device<float>(risk);
+      DeviceBuffer<int> d_start(batch), d_goal(batch);
+      CUDA_CHECK(cudaMemcpy(d_start.get(), start.data(), batch * 4, cudaMemcpyHostToDevice));
+      CUDA_CHECK(cudaMemcpy(d_goal.get(), goal.data(), batch * 4, cudaMemcpyHostToDevice));
+      DeviceBuffer<float> x(ref.size());
+      DeviceBuffer<T> x_copy(ref.size());
+      poison(x);
+      poison(x_copy);
+      cuda::launch_input_cell<T>(d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(), d_pe.get(),
+                                 d_risk.get(), d_start.get(), d_goal.get(), batch, tokens, C,
+                                 x.get(), x_copy.get(), nullptr);
+      EXPECT_LT(relative_error(to_host(x), ref), 1e-6);
+      EXPECT_LT(relative_error(to_host(x_copy), ref), tolerance<T>());
+      // The copy alone (x nullptr: a bf16 residual stream), the same bits.
+      DeviceBuffer<T> copy_only(ref.size());
+      poison(copy_only);
+      cuda::launch_input_cell<T>(d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(), d_pe.get(),
+                                 d_risk.get(), d_start.get(), d_goal.get(), batch, tokens, C,
+                                 nullptr, copy_only.get(), nullptr);
+      const auto with_x = to_host(x_copy), alone = to_host(copy_only);
+      EXPECT_EQ(0, std::memcmp(with_x.data(), alone.data(), with_x.size() * sizeof(T)));
     }
-    std::vector<float> ref(std::size_t(batch) * tokens * C);
-    cpu_ops::input_stage(config, weight.data(), bias.data(), se.data(), ge.data(), pe.data(),
-                         risk.data(), start.data(), goal.data(), batch, ref.data());
-    auto d_weight = to_device<float>(weight), d_bias = to_device<float>(bias);
-    auto d_se = to_device<float>(se), d_ge = to_device<float>(ge), d_pe = to_device<float>(pe);
-    auto d_risk = to_device<float>(risk);
-    DeviceBuffer<int> d_start(batch), d_goal(batch);
-    CUDA_CHECK(cudaMemcpy(d_start.get(), start.data(), batch * 4, cudaMemcpyHostToDevice));
-    CUDA_CHECK(cudaMemcpy(d_goal.get(), goal.data(), batch * 4, cudaMemcpyHostToDevice));
-    DeviceBuffer<float> x(ref.size());
-    DeviceBuffer<T> x_copy(ref.size());
-    poison(x);
-    poison(x_copy);
-    cuda::launch_input_cell<T>(d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(), d_pe.get(),
-                               d_risk.get(), d_start.get(), d_goal.get(), batch, tokens, C,
-                               x.get(), x_copy.get(), nullptr);
-    EXPECT_LT(relative_error(to_host(x), ref), 1e-6);
-    EXPECT_LT(relative_error(to_host(x_copy), ref), tolerance<T>());
-    // The copy alone (x nullptr: a bf16 residual stream), the same bits.
-    DeviceBuffer<T> copy_only(ref.size());
-    poison(copy_only);
-    cuda::launch_input_cell<T>(d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(), d_pe.get(),
-                               d_risk.get(), d_start.get(), d_goal.get(), batch, tokens, C,
-                               nullptr, copy_only.get(), nullptr);
-    const auto with_x = to_host(x_copy), alone = to_host(copy_only);
-    EXPECT_EQ(0, std::memcmp(with_x.data(), alone.data(), with_x.size() * sizeof(T)));
   }
 }
 

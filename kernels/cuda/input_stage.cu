@@ -204,9 +204,10 @@ __global__ void __launch_bounds__(kCellThreads)
   const int row_in_pass = threadIdx.x / vectors;
   if (row_in_pass >= rows_per_pass) return;
   const int c = 8 * (threadIdx.x % vectors);
-  float w[16], b0[8];
-  load8(weight + 2 * c, *reinterpret_cast<float(*)[8]>(w));
-  load8(weight + 2 * c + 8, *reinterpret_cast<float(*)[8]>(w + 8));
+  // weight (C, 2): channel c + e's pair is w[e / 4][2 (e % 4)] and the next one.
+  float w[2][8], b0[8];
+  load8(weight + 2 * c, w[0]);
+  load8(weight + 2 * c + 8, w[1]);
   load8(bias + c, b0);
   for (int b = blockIdx.y; b < batch; b += gridDim.y) {
     float se[8], ge[8];
@@ -224,7 +225,8 @@ __global__ void __launch_bounds__(kCellThreads)
       load8(position_embedding + within, position);
 #pragma unroll
       for (int e = 0; e < 8; ++e)
-        y[e] = w[2 * e] * value + w[2 * e + 1] * blocked + b0[e] + se[e] + ge[e] + position[e];
+        y[e] = w[e / 4][2 * (e % 4)] * value + w[e / 4][2 * (e % 4) + 1] * blocked + b0[e] +
+               se[e] + ge[e] + position[e];
       if (x != nullptr) store8(x + base + within, y);
       if (x_copy != nullptr) store8(x_copy + base + within, y);
     }

@@ -139,7 +139,8 @@ __global__ void __launch_bounds__(kVectorWarps * 32)
       for (int v = 0; v < V; ++v) {
 #pragma unroll
         for (int e = 0; e < 8; ++e) values[s][v][e] = to_float(from_float<XT>(values[s][v][e]));
-        if (present && valid[v]) store8(x + row * channels + vector_channel<G>(v, member), values[s][v]);
+        if (present && valid[v])
+          store8(x + row * channels + vector_channel<G>(v, member), values[s][v]);
       }
     }
     float mean, inverse_std;
@@ -151,7 +152,8 @@ __global__ void __launch_bounds__(kVectorWarps * 32)
       const int c = vector_channel<G>(v, member);
       float y[8];
 #pragma unroll
-      for (int e = 0; e < 8; ++e) y[e] = (values[s][v][e] - mean) * inverse_std * gamma[v][e] + beta[v][e];
+      for (int e = 0; e < 8; ++e)
+        y[e] = (values[s][v][e] - mean) * inverse_std * gamma[v][e] + beta[v][e];
       if (mode == ResidualMode::post_norm) store8(x + row * channels + c, y);
       if (normed != nullptr) store8(normed + row * channels + c, y);
     }

@@ -254,7 +254,8 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
 #pragma unroll
     for (int v = 0; v < V; ++v)
 #pragma unroll
-      for (int e = 0; e < 8; ++e) column[v][e] += __shfl_xor_sync(0xffffffffu, column[v][e], offset);
+      for (int e = 0; e < 8; ++e)
+        column[v][e] += __shfl_xor_sync(0xffffffffu, column[v][e], offset);
   if (lane < G) {
 #pragma unroll
     for (int v = 0; v < V; ++v) {
@@ -320,9 +321,9 @@ void launch_layernorm_pool_variant(const XT* x, const float* norm_weight,
                                    float scale, float offset, float* partial, unsigned* arrivals,
                                    float* out, bool overlap_previous, cudaStream_t stream) {
   const dim3 grid((tokens + kNormPoolRows - 1) / kNormPoolRows, batch);
-  launch_kernel(layernorm_pool_head_kernel<XT, Scalar, VPL>, grid, dim3(kNormPoolWarps * 32), 0, stream,
-                overlap_previous, x, norm_weight, norm_bias, eps, head_weight, head_bias, tokens,
-                channels, scale, offset, partial, arrivals, out);
+  launch_kernel(layernorm_pool_head_kernel<XT, Scalar, VPL>, grid, dim3(kNormPoolWarps * 32), 0,
+                stream, overlap_previous, x, norm_weight, norm_bias, eps, head_weight, head_bias,
+                tokens, channels, scale, offset, partial, arrivals, out);
 }
 
 }  // namespace

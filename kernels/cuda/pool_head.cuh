@@ -17,9 +17,9 @@ void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* 
                            float* pooled, float* out, cudaStream_t stream);
 
 // Pre-norm's end in one launch: x (B, T, C) float32 or bf16 (a bf16 residual stream, read as
-// float32) -> ln_f per row (float32, the arithmetic of
-// the LayerNorm kernel), mean-pool, head -> out (B, T). Blocks of 16 rows each write their share
-// of the pool to `partial`; the last block of a query to arrive (a counter per query in
+// float32) -> ln_f per row (float32, the arithmetic of the LayerNorm kernel), mean-pool, head ->
+// out (B, T). Blocks of 16 rows (64 in large grids) each write their share of the pool to
+// `partial`; the last block of a query to arrive (a counter per query in
 // `arrivals`, which must start zeroed and is left zeroed) adds the shares in a fixed order and
 // runs the head, so results do not depend on the arrival order. partial holds
 // layernorm_pool_partial_floats(B, T, C) floats; arrivals B counters. C <= 1024.
