@@ -69,6 +69,41 @@ constexpr int kNormPoolRows = 16;   // rows per block: 16 blocks per query at T 
 constexpr int kNormPoolWarps = 8;   // two rows per warp
 constexpr int kHeadOutputsPerStep = 4;  // head outputs per warp in flight at once
 
+// The block's share of the pool (its warps' column sums, added in warp order) to partial[b,
+// chunk], then the classic last-block reduction: every thread's partial is visible device-wide
+// before thread 0 counts the block in, and the query's last block to arrive adds the shares in
+// chunk order into pooled (the mean over tokens) and resets the query's counter for the next
+// run. Returns whether this block was that last one; every thread of the block calls it.
+template <int kWidth>
+__device__ bool pool_across_blocks(const float (&warp_sums)[kNormPoolWarps][kWidth],
+                                   float* __restrict__ partial, unsigned* __restrict__ arrivals,
+                                   long b, int chunk, int chunks, int channels, int tokens,
+                                   float* pooled) {
+  __shared__ bool last;
+  __syncthreads();
+  float* block_partial = partial + (b * chunks + chunk) * channels;
+  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
+    float total = 0.0f;
+#pragma unroll
+    for (int w = 0; w < kNormPoolWarps; ++w) total += warp_sums[w][c];
+    block_partial[c] = total;
+  }
+  __threadfence();
+  __syncthreads();
+  if (threadIdx.x == 0) last = atomicAdd(&arrivals[b], 1u) == static_cast<unsigned>(chunks - 1);
+  __syncthreads();
+  if (!last) return false;
+  __threadfence();
+  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
+    float total = 0.0f;
+    for (int k = 0; k < chunks; ++k) total += __ldcg(partial + (b * chunks + k) * channels + c);
+    pooled[c] = total / tokens;
+  }
+  if (threadIdx.x == 0) arrivals[b] = 0;  // every block of this query has counted
+  __syncthreads();
+  return true;
+}
+
 // Block (chunk, b): ln_f of rows [16 chunk, 16 chunk + 16) of query b, their column sums to
 // partial[b, chunk]; the query's last block to finish pools and runs the head.
 template <typename XT, typename Scalar, int VPL>
@@ -81,7 +116,6 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
                                unsigned* __restrict__ arrivals, float* __restrict__ out) {
   __shared__ float warp_sums[kNormPoolWarps][VPL * 32];
   __shared__ float pooled[VPL * 32];
-  __shared__ bool last;
   const int lane = threadIdx.x & 31;
   const int warp = threadIdx.x >> 5;
   const int chunk = blockIdx.x;
@@ -130,29 +164,9 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   }
 #pragma unroll
   for (int i = 0; i < VPL; ++i) warp_sums[warp][lane + 32 * i] = column[i];
-  __syncthreads();
-  float* block_partial = partial + (b * chunks + chunk) * channels;
-  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
-    float total = 0.0f;
-#pragma unroll
-    for (int w = 0; w < kNormPoolWarps; ++w) total += warp_sums[w][c];
-    block_partial[c] = total;
-  }
-  // The classic last-block reduction: every thread's partial is visible device-wide before
-  // thread 0 counts the block in.
-  __threadfence();
-  __syncthreads();
-  if (threadIdx.x == 0) last = atomicAdd(&arrivals[b], 1u) == static_cast<unsigned>(chunks - 1);
-  __syncthreads();
-  if (!last) return;
-  __threadfence();
-  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
-    float total = 0.0f;
-    for (int k = 0; k < chunks; ++k) total += __ldcg(partial + (b * chunks + k) * channels + c);
-    pooled[c] = total / tokens;
-  }
-  if (threadIdx.x == 0) arrivals[b] = 0;  // every block of this query has counted: ready for the next run
-  __syncthreads();
+  if (!pool_across_blocks(warp_sums, partial, arrivals, b, chunk, chunks, channels, tokens,
+                          pooled))
+    return;
 
   // The head: warp w computes outputs w, w + 8, ..., kHeadOutputsPerStep at a time.
   for (int j0 = warp * kHeadOutputsPerStep; j0 < tokens; j0 += kNormPoolWarps * kHeadOutputsPerStep) {
@@ -196,7 +210,6 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   constexpr int kUnroll = V <= 2 && kPasses % 2 == 0 ? 2 : 1;
   __shared__ __align__(16) float warp_sums[kNormPoolWarps][kWidth];
   __shared__ __align__(16) float pooled[kWidth];
-  __shared__ bool last;
   const int lane = threadIdx.x & 31;
   const int warp = threadIdx.x >> 5;
   const int member = lane % G;
@@ -264,28 +277,9 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
       for (int e = 0; e < 8; ++e) warp_sums[warp][c + e] = column[v][e];
     }
   }
-  __syncthreads();
-  float* block_partial = partial + (b * chunks + chunk) * channels;
-  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
-    float total = 0.0f;
-#pragma unroll
-    for (int w = 0; w < kNormPoolWarps; ++w) total += warp_sums[w][c];
-    block_partial[c] = total;
-  }
-  // The last-block reduction, as in layernorm_pool_head_kernel.
-  __threadfence();
-  __syncthreads();
-  if (threadIdx.x == 0) last = atomicAdd(&arrivals[b], 1u) == static_cast<unsigned>(chunks - 1);
-  __syncthreads();
-  if (!last) return;
-  __threadfence();
-  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
-    float total = 0.0f;
-    for (int k = 0; k < chunks; ++k) total += __ldcg(partial + (b * chunks + k) * channels + c);
-    pooled[c] = total / tokens;
-  }
-  if (threadIdx.x == 0) arrivals[b] = 0;  // ready for the next run
-  __syncthreads();
+  if (!pool_across_blocks(warp_sums, partial, arrivals, b, chunk, chunks, channels, tokens,
+                          pooled))
+    return;
 
   // The head: group g of warp w takes outputs (w kGroups + g) + k kStride, two at a time.
   constexpr int kStride = kNormPoolWarps * kGroups;
@@ -412,11 +406,10 @@ void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
 #undef RISKSTAR_VECTOR_NORM_POOL
   }
   const int per_lane = (channels + 31) / 32;
-#define RISKSTAR_NORM_POOL(VPL)                                                                 \
-  return launch_layernorm_pool_variant<XT, Scalar, VPL>(x, norm_weight, norm_bias, eps, head_weight, \
-                                                    head_bias, batch, tokens, channels, scale,   \
-                                                    offset, partial, arrivals, out,              \
-                                                    overlap_previous, stream)
+#define RISKSTAR_NORM_POOL(VPL)                                                                \
+  return launch_layernorm_pool_variant<XT, Scalar, VPL>(                                        \
+      x, norm_weight, norm_bias, eps, head_weight, head_bias, batch, tokens, channels, scale,   \
+      offset, partial, arrivals, out, overlap_previous, stream)
   if (per_lane <= 1) RISKSTAR_NORM_POOL(1);
   if (per_lane <= 2) RISKSTAR_NORM_POOL(2);
   if (per_lane <= 4) RISKSTAR_NORM_POOL(4);
