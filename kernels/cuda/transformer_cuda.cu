@@ -1116,8 +1116,8 @@ bool CudaTransformer::default_bf16_residual() {
 
 // ln_f, the pool and the head fused (set_fused_final_pool) unless
 // RISKSTAR_CUDA_FINAL_POOL=unfused: the unfused end normalises the whole stream in place and
-// reads it back. On an H200 at 4096 queries the fused end took 209 us where the unfused one took
-// 596 in three kernels (compact-128, bench/README.md v15).
+// reads it back. On an H100 at 4096 queries the fused end took 212 us where the unfused one took
+// 629 in three kernels (compact-128, bench/README.md v15).
 bool CudaTransformer::default_fused_final_pool() {
   const char* value = std::getenv("RISKSTAR_CUDA_FINAL_POOL");
   return value == nullptr || std::string(value) != "unfused";
