@@ -183,8 +183,8 @@ __global__ void input_cell_kernel(const float* __restrict__ weight, const float*
 // compute-bound, at a third of the card's memory bandwidth, at 4096 queries). The same arithmetic
 // in the same order, value for value. Large batches take a whole query's tokens a block, so that
 // the per-block set-up (the dependent loads of start, goal and their embedding rows) is paid once
-// a query (at 32 tokens a block it held the kernel to 1.25 TB/s of stores at 4096 queries on an
-// H200); small ones 32, for more blocks.
+// a query (at 32 tokens a block the kernel took 215 us at 4096 queries on an H200, against 135);
+// small ones 32, for more blocks.
 constexpr int kCellThreads = 256;
 constexpr int kCellTokens = 32;
 constexpr int kCellWideBatch = 64;  // queries from which a block takes all of a query's tokens
