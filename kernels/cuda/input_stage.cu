@@ -179,8 +179,9 @@ __global__ void input_cell_kernel(const float* __restrict__ weight, const float*
 // The cell input for d_model a multiple of 8: thread i of a block takes vector i % VR (channels
 // 8 (i % VR) .. + 7, VR = C / 8 vectors a row) of rows i / VR, i / VR + 256 / VR, ... of the
 // block's tokens_per_block tokens, with the query's weights, bias and embeddings in registers and
-// 16-byte stores: about a fifth of the scalar kernel's instructions per value (that one measured
-// compute-bound, at a third of the card's memory bandwidth, at 4096 queries). The same arithmetic
+// 16-byte stores: per 8 values two 16-byte loads of the position embedding, one risk value and
+// one 16-byte store, where the scalar kernel issued six loads and a store per value (it measured
+// compute-bound, at a fifth of the card's memory bandwidth, at 4096 queries). The same arithmetic
 // in the same order, value for value. Large batches take a whole query's tokens a block, so that
 // the per-block set-up (the dependent loads of start, goal and their embedding rows) is paid once
 // a query (at 32 tokens a block the kernel took 215 us at 4096 queries on an H200, against 135);
