@@ -75,6 +75,9 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
 }
 
 constexpr int kVectorWarps = 8;
+// Rows of 32 / G each that a warp of the vector kernel loads together: two where a lane holds at
+// most two vectors of a row.
+__host__ __device__ constexpr int vector_steps(int depth) { return depth <= 2 ? 2 : 1; }
 
 // The vector kernel: G lanes per row, V vectors of 8 channels a lane (vector_rows.cuh), each warp
 // kSteps x 32 / G rows with all their loads in flight together. The weight and bias of the lane's
@@ -89,7 +92,7 @@ __global__ void __launch_bounds__(kVectorWarps * 32)
                                      const float* __restrict__ bias, int rows, int channels,
                                      float eps, OutT* __restrict__ normed) {
   constexpr int kGroups = 32 / G;            // rows a warp holds at once
-  constexpr int kSteps = V <= 2 ? 2 : 1;     // of kGroups rows each, loaded together
+  constexpr int kSteps = vector_steps(V);    // of kGroups rows each, loaded together
   const int lane = threadIdx.x & 31;
   const int member = lane % G;
   const long warp = static_cast<long>(blockIdx.x) * kVectorWarps + (threadIdx.x >> 5);
@@ -164,7 +167,7 @@ template <typename XT, typename OutT, int G, int V>
 void launch_vector_variant(ResidualMode mode, XT* x, const float* delta, const float* delta_bias,
                            const float* weight, const float* bias, int rows, int channels,
                            float eps, OutT* normed, cudaStream_t stream) {
-  constexpr int kRowsPerVectorBlock = kVectorWarps * (32 / G) * (V <= 2 ? 2 : 1);
+  constexpr int kRowsPerVectorBlock = kVectorWarps * (32 / G) * vector_steps(V);
   const int blocks = (rows + kRowsPerVectorBlock - 1) / kRowsPerVectorBlock;
   residual_layernorm_vector_kernel<XT, OutT, G, V><<<blocks, kVectorWarps * 32, 0, stream>>>(
       mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
