@@ -99,15 +99,7 @@ __global__ void __launch_bounds__(kVectorWarps * 32)
   const long first_row = warp * kGroups * kSteps + lane / G;
   bool valid[V];
   float gamma[V][8], beta[V][8];
-#pragma unroll
-  for (int v = 0; v < V; ++v) {
-    const int c = vector_channel<G>(v, member);
-    valid[v] = c < channels;
-    if (valid[v]) {
-      load8(weight + c, gamma[v]);
-      load8(bias + c, beta[v]);
-    }
-  }
+  load_row_affine<G, V>(weight, bias, channels, member, valid, gamma, beta);
   float values[kSteps][V][8];
 #pragma unroll
   for (int s = 0; s < kSteps; ++s) {

@@ -218,15 +218,7 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   const long b = blockIdx.y;
   bool valid[V];
   float gamma[V][8], beta[V][8];
-#pragma unroll
-  for (int v = 0; v < V; ++v) {
-    const int c = vector_channel<G>(v, member);
-    valid[v] = c < channels;
-    if (valid[v]) {
-      load8(norm_weight + c, gamma[v]);
-      load8(norm_bias + c, beta[v]);
-    }
-  }
+  load_row_affine<G, V>(norm_weight, norm_bias, channels, member, valid, gamma, beta);
   wait_for_previous_kernel();  // x is the previous kernel's output
 
   float column[V][8];

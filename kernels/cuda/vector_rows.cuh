@@ -40,6 +40,23 @@ __device__ __forceinline__ int vector_channel(int v, int member) {
   return 8 * (v * G + member);
 }
 
+// The lane's share of a LayerNorm's weight and bias (gamma, beta) for its vectors, and which of
+// its vectors lie inside the row (valid).
+template <int G, int V>
+__device__ __forceinline__ void load_row_affine(const float* weight, const float* bias,
+                                                int channels, int member, bool (&valid)[V],
+                                                float (&gamma)[V][8], float (&beta)[V][8]) {
+#pragma unroll
+  for (int v = 0; v < V; ++v) {
+    const int c = vector_channel<G>(v, member);
+    valid[v] = c < channels;
+    if (valid[v]) {
+      load8(weight + c, gamma[v]);
+      load8(bias + c, beta[v]);
+    }
+  }
+}
+
 // The mean and 1 / std of one row from its group's values (zeros in the vectors past the row's
 // end, which `valid` marks): float32, the sum first, then the centred squares.
 template <int G, int V>
