@@ -4,11 +4,11 @@
 #include <cuda_bf16.h>
 
 #include <algorithm>
-#include <cstdint>
 #include <stdexcept>
 
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_math.cuh"
+#include "kernels/cuda/vector_rows.cuh"
 
 namespace riskstar::cuda {
 namespace {
@@ -275,8 +275,7 @@ void launch_input_full_gemv(const Scalar* weight, const float* bias, const float
                             const float* risk, const int* start, const int* goal, int batch,
                             int tokens, int channels, float* x, Scalar* x_copy,
                             cudaStream_t stream) {
-  const bool vector = (tokens * sizeof(Scalar)) % 16 == 0 &&
-                      reinterpret_cast<uintptr_t>(weight) % 16 == 0;
+  const bool vector = (tokens * sizeof(Scalar)) % 16 == 0 && vector_aligned({weight});
   const long per_query = static_cast<long>(tokens) * channels;
   // Up to 8 queries share one pass over the weight; larger batches take several passes.
   for (int first = 0; first < batch; first += 8) {
@@ -317,13 +316,8 @@ void launch_input_cell(const float* weight, const float* bias, const float* star
                        const float* goal_embedding, const float* position_embedding,
                        const float* risk, const int* start, const int* goal, int batch, int tokens,
                        int channels, float* x, Scalar* x_copy, cudaStream_t stream) {
-  const bool aligned = reinterpret_cast<std::uintptr_t>(weight) % 16 == 0 &&
-                       reinterpret_cast<std::uintptr_t>(bias) % 16 == 0 &&
-                       reinterpret_cast<std::uintptr_t>(start_embedding) % 16 == 0 &&
-                       reinterpret_cast<std::uintptr_t>(goal_embedding) % 16 == 0 &&
-                       reinterpret_cast<std::uintptr_t>(position_embedding) % 16 == 0 &&
-                       reinterpret_cast<std::uintptr_t>(x) % 16 == 0 &&
-                       reinterpret_cast<std::uintptr_t>(x_copy) % 16 == 0;
+  const bool aligned = vector_aligned(
+      {weight, bias, start_embedding, goal_embedding, position_embedding, x, x_copy});
   if (channels % 8 == 0 && channels / 8 <= kCellThreads && aligned) {
     const int tokens_per_block = batch >= kCellWideBatch ? tokens : kCellTokens;
     const dim3 grid(static_cast<unsigned>((tokens + tokens_per_block - 1) / tokens_per_block),
