@@ -395,6 +395,56 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
   cuda::set_resident_softmax(softmax_setting);
 }
 
+// Scores whose row max grows tile after tile (keys scaled up along the sequence) in half of the
+// query rows and stays at the first key in the other half, interleaved so that every warp holds
+// both: the resident kernel's lean paths rescale only when some row of a warp grew past the
+// headroom, so both branches run, and rows that did not grow take a rescale of 1.
+TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
+  REQUIRE_GPU();
+  struct Shape {
+    int batch, tokens, channels, heads;
+  };
+  // Head widths 32 and 64 on the resident kernel (as in AttentionMatchesReference), full and
+  // partial last tiles.
+  const Shape shapes[] = {{20, 256, 128, 4}, {12, 200, 256, 8}, {20, 200, 256, 4}};
+  const bool resident_setting = cuda::resident_attention_enabled();
+  const cuda::ResidentSoftmax softmax_setting = cuda::resident_softmax();
+  for (Shape s : shapes) {
+    const int D = s.channels / s.heads;
+    std::vector<float> qkv = uniform(std::size_t(s.batch) * s.tokens * 3 * s.channels, -0.3f, 0.3f);
+    for (int b = 0; b < s.batch; ++b) {
+      for (int t = 0; t < s.tokens; ++t) {
+        float* row = qkv.data() + (std::size_t(b) * s.tokens + t) * 3 * s.channels;
+        // Raw scores of about +-(0.5 * 0.04 j) D for key j: 10 log2 units a 64-key tile at D 32.
+        const float sign = t % 2 == 0 ? 1.0f : -1.0f;
+        for (int c = 0; c < s.channels; ++c) {
+          row[c] += sign * 0.5f * 32.0f / D;
+          row[s.channels + c] += 0.04f * t;
+          row[2 * s.channels + c] = row[2 * s.channels + c] * 3.0f;  // V in (-0.9, 0.9)
+        }
+      }
+    }
+    qkv = rounded_bf16(qkv);
+    std::vector<float> ref(std::size_t(s.batch) * s.tokens * s.channels);
+    cpu_ops::attention(qkv.data(), s.batch, s.tokens, s.channels, s.heads, ref.data());
+    auto d_qkv = to_device<bf16>(qkv);
+    DeviceBuffer<bf16> out(ref.size());
+    using Softmax = cuda::ResidentSoftmax;
+    cuda::set_resident_attention(true);
+    for (const Softmax path : {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp}) {
+      cuda::set_resident_softmax(path);
+      poison(out);
+      cuda::launch_attention<bf16>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,
+                                   out.get(), nullptr);
+      EXPECT_LT(relative_error(to_host(out), ref), tolerance<bf16>())
+          << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H " << s.heads
+          << ", softmax path " << static_cast<int>(path);
+    }
+  }
+  cuda::set_resident_attention(resident_setting);
+  cuda::set_resident_softmax(softmax_setting);
+}
+
 // ---- residual + LayerNorm ----------------------------------------------------------------
 
 // Random inputs of the residual + LayerNorm tests; delta_total is delta plus its bias per channel.

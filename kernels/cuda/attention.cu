@@ -115,6 +115,27 @@ __device__ __forceinline__ void load_query_fragments(uint32_t (&query)[DP / 16][
   }
 }
 
+// load_query_fragments where every (row, dim pair) is 4-byte aligned (head_dim and channels
+// multiples of 8, qkv on 16 bytes: the resident kernel's launch condition): one 32-bit load a
+// register instead of two bf16 loads and a repack. The values are the same.
+template <int DP>
+__device__ __forceinline__ void load_query_pairs(uint32_t (&query)[DP / 16][4], const bf16* base,
+                                                 int row0, int tokens, long row_stride,
+                                                 int query_offset, int head_dim, int g, int q) {
+#pragma unroll
+  for (int kk = 0; kk < DP / 16; ++kk) {
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const int row = row0 + g + (i & 1) * 8;
+      const int dim = kk * 16 + 2 * q + (i >> 1) * 8;
+      query[kk][i] = row < tokens && dim < head_dim
+                         ? *reinterpret_cast<const uint32_t*>(base + row * row_stride +
+                                                              query_offset + dim)
+                         : 0u;
+    }
+  }
+}
+
 // acc += P V for keys ks 16 .. + 15 of a staged tile: p is the 16 x 16 A fragment of P, V's B
 // fragments come transposed out of ldmatrix.
 template <int DP>
@@ -233,6 +254,9 @@ __device__ __forceinline__ uint32_t exp2_approx_bf16x2(uint32_t x) {
 #endif
 }
 
+// How far (log2 units) a row's max may grow past its offset before the lean paths rescale.
+constexpr float kLazyHeadroom = 8.0f;
+
 // One staged 64-key tile (keys tile0 ..) for one warp's 16 query rows on the lean paths. The
 // running max is kept in raw score units (the scale is positive, so the max commutes with it);
 // row_sum is the C fragment of P times ones, so row_sum[0] and [2] are rows g and g + 8 whole.
@@ -284,22 +308,32 @@ __device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP 
     }
   }
   // Every tile holds a key below `tokens`, so the new max is finite (for finite scores) and the
-  // first tile's rescale is 2^-inf = 0.
-  float rescale[2], offset[2];
+  // first tile's rescale is 2^-inf = 0. The offset moves only when some row of the warp grew by
+  // more than kLazyHeadroom (log2 units) past the max it was last rescaled to; otherwise P keeps
+  // the old offset, so P <= 2^kLazyHeadroom (bf16 keeps its relative precision there, and the
+  // sums stay far inside float32), and the tile skips the rescale of acc and row_sum.
 #pragma unroll
   for (int r = 0; r < 2; ++r) {
     tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 1));
     tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 2));
-    rescale[r] = exp2_approx((running_max[r] - tile_max[r]) * scale_log2);
-    offset[r] = -tile_max[r] * scale_log2;
-    running_max[r] = tile_max[r];
   }
+  const bool grew = (tile_max[0] - running_max[0]) * scale_log2 > kLazyHeadroom ||
+                    (tile_max[1] - running_max[1]) * scale_log2 > kLazyHeadroom;
+  if (__any_sync(0xffffffffu, grew)) {
+    float rescale[2];
 #pragma unroll
-  for (int n = 0; n < DP / 8; ++n)
+    for (int r = 0; r < 2; ++r) {
+      rescale[r] = exp2_approx((running_max[r] - tile_max[r]) * scale_log2);
+      running_max[r] = tile_max[r];
+    }
 #pragma unroll
-    for (int e = 0; e < 4; ++e) acc[n][e] *= rescale[e >> 1];
+    for (int n = 0; n < DP / 8; ++n)
 #pragma unroll
-  for (int e = 0; e < 4; ++e) row_sum[e] *= rescale[e >> 1];
+      for (int e = 0; e < 4; ++e) acc[n][e] *= rescale[e >> 1];
+#pragma unroll
+    for (int e = 0; e < 4; ++e) row_sum[e] *= rescale[e >> 1];
+  }
+  const float offset[2] = {-running_max[0] * scale_log2, -running_max[1] * scale_log2};
 
   // The score accumulators of two adjacent 8-key tiles are exactly the A fragment of P.
 #pragma unroll
@@ -497,10 +531,11 @@ __global__ void __launch_bounds__(WARPS * 32)
 }
 
 // Large grids (many queries): one block per (query, head) keeps the whole sequence's K and V in
-// shared memory, every tile copied at once (one cp.async group), so each K and V row is read
-// from device memory once per head rather than once per 64-row block, and the tile loop needs no
-// barrier. Warp w takes row groups w, w + WARPS, ... (16 query rows each) against all the staged
-// tiles. Needs 16-byte loads and tile_count staged tiles in shared memory (the launcher checks).
+// shared memory, every tile requested at once (one cp.async group a tile), so each K and V row is
+// read from device memory once per head rather than once per 64-row block. Warp w takes row
+// groups w, w + WARPS, ... (16 query rows each) against all the staged tiles; only the first
+// pass waits, tile by tile. Needs 16-byte loads and tile_count staged tiles in shared memory (the
+// launcher checks).
 template <int DP, int WARPS, SoftmaxPath PATH>
 __global__ void __launch_bounds__(WARPS * 32)
     attention_bf16_resident_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out,
@@ -529,16 +564,35 @@ __global__ void __launch_bounds__(WARPS * 32)
     stage_key_value_tile<DP>(key_tile, key_tile + kTileElements, base, tile * kKeyTile, tokens,
                              row_stride, key_offset, value_offset, head_dim, threadIdx.x,
                              WARPS * 32);
+    cp_async_commit();  // one group a tile
   }
-  cp_async_commit();
-  cp_async_wait_pending(0);
-  __syncthreads();  // the block's one barrier, outside any branch: every tile has landed
-
+  // Each warp's first Q goes out beside the K and V copies, and every later one a row group
+  // ahead, so that no row group starts by waiting on device memory.
   const int row_groups = (tokens + 15) / 16;
+  uint32_t query[DP / 16][4];
+  if (warp < row_groups)
+    load_query_pairs<DP>(query, base, warp * 16, tokens, row_stride, query_offset, head_dim, g, q);
+  // Where every warp has a row group, each warp's first one takes each tile as it lands (a
+  // wait and a barrier a tile, the same count in every warp); otherwise all tiles at once.
+  const bool staggered = row_groups >= WARPS;
+  if (!staggered) {
+    cp_async_wait_pending(0);
+    __syncthreads();
+  }
+
   for (int group = warp; group < row_groups; group += WARPS) {
     const int row0 = group * 16;
-    uint32_t query[DP / 16][4];
-    load_query_fragments<DP>(query, base, row0, tokens, row_stride, query_offset, head_dim, g, q);
+    const bool first_pass = staggered && group == warp;
+    const auto await_tile = [&](int tile) {
+      if (first_pass) {
+        cp_async_wait_pending(tile_count - 1 - tile);  // counts past 7 wait for more: never wrong
+        __syncthreads();  // every thread's copies of this tile have landed
+      }
+    };
+    uint32_t next_query[DP / 16][4] = {};
+    if (group + WARPS < row_groups)
+      load_query_pairs<DP>(next_query, base, row0 + 16 * WARPS, tokens, row_stride, query_offset,
+                           head_dim, g, q);
     float acc[DP / 8][4];
 #pragma unroll
     for (int n = 0; n < DP / 8; ++n)
@@ -548,6 +602,7 @@ __global__ void __launch_bounds__(WARPS * 32)
     float running_sum[2] = {0.0f, 0.0f};
     if constexpr (PATH == SoftmaxPath::classic) {
       for (int tile = 0; tile < tile_count; ++tile) {
+        await_tile(tile);
         const bf16* key_tile = tiles + 2 * tile * kTileElements;
         attend_key_tile<DP>(query, key_tile, key_tile + kTileElements, tile * kKeyTile, tokens,
                             scale_log2, lane, acc, running_max, running_sum);
@@ -562,6 +617,7 @@ __global__ void __launch_bounds__(WARPS * 32)
       constexpr bool kPacked = PATH == SoftmaxPath::lean_packed_exp;
       float row_sum[4] = {0.0f, 0.0f, 0.0f, 0.0f};
       for (int tile = 0; tile < tile_count; ++tile) {
+        await_tile(tile);
         const bf16* key_tile = tiles + 2 * tile * kTileElements;
         const int tile0 = tile * kKeyTile;
         if (tile0 + kKeyTile <= tokens)
@@ -590,6 +646,10 @@ __global__ void __launch_bounds__(WARPS * 32)
                                     acc[n][2 * half + 1] * running_sum[half]);
       }
     }
+#pragma unroll
+    for (int kk = 0; kk < DP / 16; ++kk)
+#pragma unroll
+      for (int i = 0; i < 4; ++i) query[kk][i] = next_query[kk][i];
   }
 }
 
