@@ -3,12 +3,13 @@
 # (Q a row group ahead, the first pass tile by tile, the lazy rescale) against the build before
 # them. In order, while time is left: the attention and whole-model CUDA tests of the new build;
 # the compact models' bf16 rows at 512 and 4096 queries of both builds, in two alternating
-# rounds; ncu's per-kernel times of one compact-256 pass at 4096 (new build); ncu's detail of
-# one resident attention launch of that pass (speed of light, occupancy, every warp-stall reason)
-# on both builds; the new kernel's SASS where the machine has cuobjdump. Logs under $OUT/logs,
-# packed as $OUT/logs.tar.gz. Same pack and carry as softmax_check.sh (BASE: the build before,
-# BIN: the new one):
-#   BIN=build-attn/carry BASE=build-attn/base END=480 tools/gpu/attention_check.sh
+# rounds; PyTorch eager and torch.compile at 4096 against the new rows; ncu's per-kernel times
+# of one compact-256 pass at 4096 (new build); ncu's detail of one resident attention launch of
+# that pass (speed of light, occupancy, every warp-stall reason) on both builds; the new
+# kernel's SASS where the machine has cuobjdump. Logs under $OUT/logs, packed as
+# $OUT/logs.tar.gz. Same pack and carry as softmax_check.sh (BASE: the build before, BIN: the
+# new one):
+#   BIN=build-attn/carry BASE=build-attn/base END=540 tools/gpu/attention_check.sh
 set -u
 OUT=${OUT:-/tmp/riskstar-attention-out}
 BENCH_TIMEOUT=100
@@ -23,6 +24,14 @@ for round in 1 2; do
   [ "$(left 200)" -gt 40 ] && B=$BASE bench "base-$round" "$ROWS" X=1
   [ "$(left 200)" -gt 40 ] && bench "new-$round" "$ROWS" X=1
 done
+
+if [ "$(left 150)" -gt 60 ]; then
+  PYTHONUNBUFFERED=1 timeout "$(left 150)" python3 bench/torch_inference.py \
+    --weights /tmp/bench-weights --presets compact-128,compact-256 --batches 4096 --precisions bf16 \
+    --compile compact-128:bf16:4096,compact-256:bf16:4096 \
+    --cuda-json "$L/bench-new-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
+  elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
+fi
 
 FILTER='^device/compact-256/bf16/4096/'
 if [ "$(left 120)" -gt 30 ]; then  # one steady-state pass's kernels (after cuBLASLt's autotune)
