@@ -228,11 +228,11 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
 
 // The resident kernel's ways from scores to P (ResidentSoftmax, attention.cuh). classic:
 // attend_key_tile (v9). lean: the scale folded into one FMA per score, ex2.approx.ftz (one MUFU
-// op, no denormal handling), no key mask on full tiles, K fragments by ldmatrix, and each row's
+// op, no denormal handling), no key mask on full tiles, K fragments by ldmatrix, each row's
 // sum on the tensor cores (P times a column of ones, so the sum is that of the bf16 P that
-// multiplies V). lean_packed_exp: lean with the exponent taken of bf16 pairs
-// (ex2.approx.ftz.bf16x2: half the MUFU ops; the argument is rounded to bf16 first, so P is
-// coarser than classic's).
+// multiplies V), and the lazy rescale (kLazyHeadroom). lean_packed_exp: lean with the exponent
+// taken of bf16 pairs (ex2.approx.ftz.bf16x2: half the MUFU ops; the argument is rounded to bf16
+// first, so P is coarser than classic's).
 using SoftmaxPath = ResidentSoftmax;
 
 __device__ __forceinline__ float exp2_approx(float x) {

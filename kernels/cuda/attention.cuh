@@ -31,7 +31,8 @@ bool resident_attention_enabled();
 
 // How the resident kernel computes the softmax (bench/README.md v11). classic: the v9 kernel's
 // online softmax. lean: one FMA and one ex2.approx.ftz per score, the row sums on the tensor
-// cores, no key mask on full tiles. lean_packed_exp: lean with the exponent of bf16 pairs (half
+// cores, no key mask on full tiles, the accumulators rescaled only when a row's max outgrew its
+// offset by a headroom (v16). lean_packed_exp: lean with the exponent of bf16 pairs (half
 // the MUFU ops, the exponent's argument rounded to bf16). lean unless
 // RISKSTAR_ATTENTION_SOFTMAX=classic or packed at start-up (lean measured fastest on an H100,
 // bench/README.md v14). Process-wide, like set_split_attention.
