@@ -398,7 +398,8 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
 // Scores whose row max grows tile after tile (keys scaled up along the sequence) in half of the
 // query rows and stays at the first key in the other half, interleaved so that every warp holds
 // both: the resident kernel's lean paths rescale only when some row of a warp grew past the
-// headroom, so both branches run, and rows that did not grow take a rescale of 1.
+// headroom, so both branches run, and rows that did not grow take a rescale of 1. The growing
+// rows span about 200 log2 units, so a P that kept a stale offset would overflow float32.
 TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
   REQUIRE_GPU();
   struct Shape {
@@ -411,15 +412,17 @@ TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
   const cuda::ResidentSoftmax softmax_setting = cuda::resident_softmax();
   for (Shape s : shapes) {
     const int D = s.channels / s.heads;
-    std::vector<float> qkv = uniform(std::size_t(s.batch) * s.tokens * 3 * s.channels, -0.3f, 0.3f);
+    std::vector<float> qkv =
+        uniform(std::size_t(s.batch) * s.tokens * 3 * s.channels, -0.3f, 0.3f);
     for (int b = 0; b < s.batch; ++b) {
       for (int t = 0; t < s.tokens; ++t) {
         float* row = qkv.data() + (std::size_t(b) * s.tokens + t) * 3 * s.channels;
-        // Raw scores of about +-(0.5 * 0.04 j) D for key j: 10 log2 units a 64-key tile at D 32.
+        // Raw scores of about +-3.2 j for key j at every width: 52 log2 units a 64-key tile at
+        // D 32, 37 at D 64.
         const float sign = t % 2 == 0 ? 1.0f : -1.0f;
         for (int c = 0; c < s.channels; ++c) {
           row[c] += sign * 0.5f * 32.0f / D;
-          row[s.channels + c] += 0.04f * t;
+          row[s.channels + c] += 0.2f * t;
           row[2 * s.channels + c] = row[2 * s.channels + c] * 3.0f;  // V in (-0.9, 0.9)
         }
       }
