@@ -92,8 +92,10 @@ __device__ __forceinline__ void stage_key_value_tile(bf16* key_tile, bf16* value
 }
 
 // The A fragments of query rows row0 .. row0 + 15 (rows past `tokens` and dims past head_dim are
-// zero).
-template <int DP>
+// zero). PAIRS: every (row, dim pair) is 4-byte aligned (head_dim and channels multiples of 8,
+// qkv on 16 bytes: the resident kernel's launch condition), so each register is one 32-bit load
+// instead of two bf16 loads and a repack. The values are the same.
+template <int DP, bool PAIRS = false>
 __device__ __forceinline__ void load_query_fragments(uint32_t (&query)[DP / 16][4],
                                                      const bf16* base, int row0, int tokens,
                                                      long row_stride, int query_offset,
@@ -104,34 +106,20 @@ __device__ __forceinline__ void load_query_fragments(uint32_t (&query)[DP / 16][
     for (int i = 0; i < 4; ++i) {
       const int row = row0 + g + (i & 1) * 8;
       const int dim = kk * 16 + 2 * q + (i >> 1) * 8;
-      float low = 0.0f, high = 0.0f;
-      if (row < tokens) {
-        const bf16* p = base + row * row_stride + query_offset;
-        if (dim < head_dim) low = __bfloat162float(p[dim]);
-        if (dim + 1 < head_dim) high = __bfloat162float(p[dim + 1]);
+      if constexpr (PAIRS) {
+        query[kk][i] = row < tokens && dim < head_dim
+                           ? *reinterpret_cast<const uint32_t*>(base + row * row_stride +
+                                                                query_offset + dim)
+                           : 0u;
+      } else {
+        float low = 0.0f, high = 0.0f;
+        if (row < tokens) {
+          const bf16* p = base + row * row_stride + query_offset;
+          if (dim < head_dim) low = __bfloat162float(p[dim]);
+          if (dim + 1 < head_dim) high = __bfloat162float(p[dim + 1]);
+        }
+        query[kk][i] = pack_bf16(low, high);
       }
-      query[kk][i] = pack_bf16(low, high);
-    }
-  }
-}
-
-// load_query_fragments where every (row, dim pair) is 4-byte aligned (head_dim and channels
-// multiples of 8, qkv on 16 bytes: the resident kernel's launch condition): one 32-bit load a
-// register instead of two bf16 loads and a repack. The values are the same.
-template <int DP>
-__device__ __forceinline__ void load_query_pairs(uint32_t (&query)[DP / 16][4], const bf16* base,
-                                                 int row0, int tokens, long row_stride,
-                                                 int query_offset, int head_dim, int g, int q) {
-#pragma unroll
-  for (int kk = 0; kk < DP / 16; ++kk) {
-#pragma unroll
-    for (int i = 0; i < 4; ++i) {
-      const int row = row0 + g + (i & 1) * 8;
-      const int dim = kk * 16 + 2 * q + (i >> 1) * 8;
-      query[kk][i] = row < tokens && dim < head_dim
-                         ? *reinterpret_cast<const uint32_t*>(base + row * row_stride +
-                                                              query_offset + dim)
-                         : 0u;
     }
   }
 }
@@ -571,7 +559,8 @@ __global__ void __launch_bounds__(WARPS * 32)
   const int row_groups = (tokens + 15) / 16;
   uint32_t query[DP / 16][4];
   if (warp < row_groups)
-    load_query_pairs<DP>(query, base, warp * 16, tokens, row_stride, query_offset, head_dim, g, q);
+    load_query_fragments<DP, true>(query, base, warp * 16, tokens, row_stride, query_offset,
+                                   head_dim, g, q);
   // Where every warp has a row group, each warp's first one takes each tile as it lands (a
   // wait and a barrier a tile, the same count in every warp); otherwise all tiles at once.
   const bool staggered = row_groups >= WARPS;
@@ -591,8 +580,8 @@ __global__ void __launch_bounds__(WARPS * 32)
     };
     uint32_t next_query[DP / 16][4] = {};
     if (group + WARPS < row_groups)
-      load_query_pairs<DP>(next_query, base, row0 + 16 * WARPS, tokens, row_stride, query_offset,
-                           head_dim, g, q);
+      load_query_fragments<DP, true>(next_query, base, row0 + 16 * WARPS, tokens, row_stride,
+                                     query_offset, head_dim, g, q);
     float acc[DP / 8][4];
 #pragma unroll
     for (int n = 0; n < DP / 8; ++n)
