@@ -73,6 +73,12 @@ DeviceBuffer<T> to_device(const std::vector<float>& v) {
   return buffer;
 }
 
+DeviceBuffer<int> to_device(const std::vector<int>& v) {
+  DeviceBuffer<int> buffer(v.size());
+  buffer.upload(v.data(), v.size());
+  return buffer;
+}
+
 template <typename T>
 std::vector<float> to_host(const DeviceBuffer<T>& buffer) {
   CUDA_CHECK(cudaDeviceSynchronize());
@@ -161,9 +167,7 @@ TYPED_TEST(CudaOpTest, InputStageFullMatchesReference) {
       auto d_bias = to_device<float>(bias);
       auto d_se = to_device<float>(se), d_ge = to_device<float>(ge), d_pe = to_device<float>(pe);
       auto d_risk = to_device<float>(risk);
-      DeviceBuffer<int> d_start(batch), d_goal(batch);
-      CUDA_CHECK(cudaMemcpy(d_start.get(), start.data(), batch * 4, cudaMemcpyHostToDevice));
-      CUDA_CHECK(cudaMemcpy(d_goal.get(), goal.data(), batch * 4, cudaMemcpyHostToDevice));
+      const auto d_start = to_device(start), d_goal = to_device(goal);
       DeviceBuffer<float> x(ref.size());
       DeviceBuffer<T> x_copy(ref.size());
       DeviceBuffer<T> risk_operand(risk.size());
@@ -228,9 +232,7 @@ TYPED_TEST(CudaOpTest, InputStageCellMatchesReference) {
       auto d_weight = to_device<float>(weight), d_bias = to_device<float>(bias);
       auto d_se = to_device<float>(se), d_ge = to_device<float>(ge), d_pe = to_device<float>(pe);
       auto d_risk = to_device<float>(risk);
-      DeviceBuffer<int> d_start(batch), d_goal(batch);
-      CUDA_CHECK(cudaMemcpy(d_start.get(), start.data(), batch * 4, cudaMemcpyHostToDevice));
-      CUDA_CHECK(cudaMemcpy(d_goal.get(), goal.data(), batch * 4, cudaMemcpyHostToDevice));
+      const auto d_start = to_device(start), d_goal = to_device(goal);
       DeviceBuffer<float> x(ref.size());
       DeviceBuffer<T> x_copy(ref.size());
       poison(x);
