@@ -3,6 +3,8 @@
 
 #include <algorithm>
 #include <cstdint>
+#include <cstdlib>
+#include <cstdio>
 #include <stdexcept>
 #include <string>
 
@@ -24,6 +26,37 @@ int address_alignment(const void* pointer) {
   while (alignment > 1 && address % static_cast<std::uintptr_t>(alignment) != 0) alignment /= 2;
   return alignment;
 }
+
+// Off unless RISKSTAR_LT_SPLIT_K=1 (until measured): the autotune also times split-K variants of
+// the heuristic's candidates for small outputs (see add_split_k_variants).
+bool split_k_variants_setting() {
+  static const bool enabled = [] {
+    const char* value = std::getenv("RISKSTAR_LT_SPLIT_K");
+    return value != nullptr && std::string(value) == "1";
+  }();
+  return enabled;
+}
+
+// RISKSTAR_LT_REPORT=1: each autotuned shape's first heuristic pick and the choice, on stderr.
+bool report_setting() {
+  static const bool enabled = [] {
+    const char* value = std::getenv("RISKSTAR_LT_REPORT");
+    return value != nullptr && std::string(value) == "1";
+  }();
+  return enabled;
+}
+
+template <typename T>
+T config_attribute(const cublasLtMatmulAlgo_t& algorithm, cublasLtMatmulAlgoConfigAttributes_t what) {
+  T value{};
+  std::size_t written = 0;
+  cublasLtMatmulAlgoConfigGetAttribute(&algorithm, what, &value, sizeof(value), &written);
+  return value;
+}
+
+// Outputs of at most this many elements (batch 1 to a few queries: M = 256 rows and up) fill too
+// few output tiles for the card's multiprocessors, which is where splitting the contraction pays.
+constexpr std::size_t kSplitKMaxOutputs = std::size_t{1} << 22;
 
 }  // namespace
 
@@ -110,8 +143,47 @@ LtGemm::Plan& LtGemm::plan(ElementType in_type, ElementType out_type, int rows, 
   }
   for (int i = 0; i < found_count; ++i) plan.candidates[i] = results[i].algo;
   plan.candidate_count = found_count;
+  if (split_k_variants_setting() && static_cast<std::size_t>(rows) * out_features <= kSplitKMaxOutputs) {
+    for (int i = 0; i < found_count; ++i) add_split_k_variants(plan, results[i].algo, in_features);
+  }
   plan.algorithm = results[0].algo;
   return plans_.emplace(key, plan).first->second;
+}
+
+// Copies of `base` (if it supports split-K, computes the whole contraction in one pass, and can
+// reduce in float32 through the workspace) with the contraction split 2 to 16 ways (at least 64
+// values a part), each checked by cuBLASLt for this plan and workspace. The float32 reduction
+// runs in a fixed order, unlike the in-place one, so float32 results still repeat bit for bit.
+void LtGemm::add_split_k_variants(Plan& plan, const cublasLtMatmulAlgo_t& base, int in_features) {
+  int32_t supported = 0;
+  std::size_t written = 0;
+  cublasLtMatmulAlgoCapGetAttribute(&base, CUBLASLT_ALGO_CAP_SPLITK_SUPPORT, &supported,
+                                    sizeof(supported), &written);
+  uint32_t schemes = 0;
+  cublasLtMatmulAlgoCapGetAttribute(&base, CUBLASLT_ALGO_CAP_REDUCTION_SCHEME_MASK, &schemes,
+                                    sizeof(schemes), &written);
+  if (supported == 0 || (schemes & CUBLASLT_REDUCTION_SCHEME_COMPUTE_TYPE) == 0 ||
+      config_attribute<int32_t>(base, CUBLASLT_ALGO_CONFIG_SPLITK_NUM) > 1)
+    return;
+  constexpr int32_t kSplits[] = {2, 3, 4, 6, 8, 12, 16};
+  for (int32_t splits : kSplits) {
+    if (in_features / splits < 64) break;
+    cublasLtMatmulAlgo_t variant = base;
+    const uint32_t scheme = CUBLASLT_REDUCTION_SCHEME_COMPUTE_TYPE;
+    if (cublasLtMatmulAlgoConfigSetAttribute(&variant, CUBLASLT_ALGO_CONFIG_SPLITK_NUM, &splits,
+                                             sizeof(splits)) != CUBLAS_STATUS_SUCCESS ||
+        cublasLtMatmulAlgoConfigSetAttribute(&variant, CUBLASLT_ALGO_CONFIG_REDUCTION_SCHEME,
+                                             &scheme, sizeof(scheme)) != CUBLAS_STATUS_SUCCESS)
+      continue;
+    cublasLtMatmulHeuristicResult_t checked{};
+    if (cublasLtMatmulAlgoCheck(handle_, plan.operation, plan.weight_layout, plan.in_layout,
+                                plan.out_layout, plan.out_layout, &variant,
+                                &checked) != CUBLAS_STATUS_SUCCESS ||
+        checked.workspaceSize > workspace_bytes_)
+      continue;
+    if (plan.candidate_count == Plan::kMaxCandidates) return;
+    plan.candidates[plan.candidate_count++] = variant;
+  }
 }
 
 void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
@@ -140,7 +212,8 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
       cudaEvent_t begin, end;
       CUDA_CHECK(cudaEventCreate(&begin));
       CUDA_CHECK(cudaEventCreate(&end));
-      float best = 0.0f;
+      float best = 0.0f, first = 0.0f;  // ms for 5 launches
+      int best_index = 0;
       for (int candidate = 0; candidate < chosen.candidate_count; ++candidate) {
         const cublasLtMatmulAlgo_t& algorithm = chosen.candidates[candidate];
         auto launch = [&] {
@@ -156,10 +229,22 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
         CUDA_CHECK(cudaEventSynchronize(end));
         float ms = 0.0f;
         CUDA_CHECK(cudaEventElapsedTime(&ms, begin, end));
+        if (candidate == 0) first = ms;
         if (best == 0.0f || ms < best) {
           best = ms;
+          best_index = candidate;
           chosen.algorithm = algorithm;
         }
+      }
+      if (report_setting()) {
+        std::fprintf(stderr,
+                     "cuBLASLt %d x %d -> %d: heuristic first %.2f us, chosen %.2f us (candidate "
+                     "%d of %d, algo %d, tile %u, split-K %d)\n",
+                     rows, in_features, out_features, first * 200.0f, best * 200.0f, best_index,
+                     chosen.candidate_count,
+                     config_attribute<int32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_ID),
+                     config_attribute<uint32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_TILE_ID),
+                     config_attribute<int32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_SPLITK_NUM));
       }
       CUDA_CHECK(cudaEventDestroy(begin));
       CUDA_CHECK(cudaEventDestroy(end));

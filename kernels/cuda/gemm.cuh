@@ -41,11 +41,15 @@ class LtGemm {
     cublasLtMatrixLayout_t in_layout = nullptr;
     cublasLtMatrixLayout_t out_layout = nullptr;
     cublasLtMatmulAlgo_t algorithm{};
-    cublasLtMatmulAlgo_t candidates[32]{};  // the heuristic's picks, best first
+    // The heuristic's picks, best first, then any split-K variants of them. (A fixed array: nvcc
+    // 13.0's front end fails on a std::vector of this type under C++20.)
+    static constexpr int kMaxCandidates = 32 * 8;
+    cublasLtMatmulAlgo_t candidates[kMaxCandidates]{};
     int candidate_count = 0;
     bool tuned = false;
   };
   using PlanKey = std::tuple<int, int, int, int, int, int, int, int>;
+  void add_split_k_variants(Plan& plan, const cublasLtMatmulAlgo_t& base, int in_features);
   Plan& plan(ElementType in_type, ElementType out_type, int rows, int in_features,
              int out_features, GemmEpilogue epilogue, int alignment);
 
