@@ -20,11 +20,27 @@ pack_logs_on_exit
 tests attention '*Attention*:CudaTransformer.*' 200 X=1
 
 ROWS='^device/(compact-128|compact-256)/bf16/(512|4096)/'
+# The SM clock and board power every 200 ms while the rows run (is the event-timed pass slower
+# than ncu's serialised kernel sum because the clock drops under sustained load?).
+nvidia-smi --query-gpu=timestamp,clocks.sm,power.draw,power.limit --format=csv,noheader,nounits \
+  -lms 200 > "$L/clocks.csv" 2>&1 &
+CLOCKS=$!
 for round in 1 2; do
   [ "$(left 200)" -gt 40 ] && B=$BASE bench "base-$round" "$ROWS" X=1
   [ "$(left 200)" -gt 40 ] && bench "new-$round" "$ROWS" X=1
 done
 
+kill "$CLOCKS" 2> /dev/null
+python3 - "$L/clocks.csv" <<'PY'
+import statistics, sys
+rows = [line.split(", ") for line in open(sys.argv[1]) if line.count(",") == 3]
+clock = [float(r[1]) for r in rows if r[1].strip().replace(".", "").isdigit()]
+power = [float(r[2]) for r in rows if r[2].strip().replace(".", "").isdigit()]
+if clock and power:
+    print(f"while the rows ran: SM clock min {min(clock):.0f} median {statistics.median(clock):.0f} "
+          f"max {max(clock):.0f} MHz; power median {statistics.median(power):.0f} max "
+          f"{max(power):.0f} W (limit {rows[0][3].strip()} W; {len(clock)} samples)")
+PY
 if [ "$(left 150)" -gt 60 ]; then
   PYTHONUNBUFFERED=1 timeout "$(left 150)" python3 bench/torch_inference.py \
     --weights /tmp/bench-weights --presets compact-128,compact-256 --batches 4096 --precisions bf16 \

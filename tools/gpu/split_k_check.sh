@@ -2,7 +2,8 @@
 # The cuBLASLt autotune with split-K variants of its candidates (RISKSTAR_LT_SPLIT_K=1, gemm.cu)
 # against the plain autotune, one binary, in alternating rounds: the batch-1 and batch-8 rows
 # whose projections have small outputs (the paper configuration and compact-256 on the per-op
-# path), then the CUDA tests with the variants on, and each shape's pick (RISKSTAR_LT_REPORT=1).
+# path), each shape's pick (RISKSTAR_LT_REPORT=1), ncu's per-kernel times of one paper pass at
+# batch 1 both ways, then the CUDA tests with the variants on.
 # Logs under $OUT/logs, packed as $OUT/logs.tar.gz. Carry build-attn/pack and .deps:
 #   BIN=build-attn/carry END=300 tools/gpu/split_k_check.sh
 set -u
@@ -17,5 +18,16 @@ for round in 1 2; do
   [ "$(left 120)" -gt 30 ] && bench "split-$round" "$ROWS" RISKSTAR_LT_SPLIT_K=1 RISKSTAR_LT_REPORT=1
 done
 grep -h '^cuBLASLt' "$L"/bench-split-1.txt 2> /dev/null | sort -u | head -24
+# One steady-state paper pass at batch 1, kernel by kernel (serialised), both ways. The skip
+# passes the autotune's trial launches (thousands with the variants on).
+for split in 0 1; do
+  [ "$(left 60)" -gt 60 ] || break
+  env RISKSTAR_LT_SPLIT_K=$split timeout "$(left 60)" ncu --clock-control none \
+    --cache-control none --metrics gpu__time_duration.sum --csv --launch-skip 15000 \
+    --launch-count 60 "$B/bench_inference_cuda" --benchmark_filter='^device/paper/bf16/1/' \
+    --benchmark_min_time=1 > "$L/times-paper1-split$split.csv" 2> "$L/times-paper1-split$split.err"
+  python3 tools/gpu/kernel_times.py "$L/times-paper1-split$split.csv" > "$L/times-paper1-split$split.txt"
+  elapsed "times paper batch 1, split-K $split"; grep -A12 '^total' "$L/times-paper1-split$split.txt"
+done
 [ "$(left 0)" -gt 60 ] && tests split-k 'CudaOp*:CudaTransformer.*' "$(left 10)" RISKSTAR_LT_SPLIT_K=1
 elapsed done
