@@ -12,7 +12,7 @@ BENCH_TIMEOUT=90
 source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
-ROWS='^latency_e2e/(paper|compact-256)/bf16/min_time|^device/(paper|compact-256)/bf16/(1|8)/min_time'
+ROWS='^latency_e2e/(paper|compact-128|compact-256)/bf16/min_time|^device/(paper|compact-256)/bf16/(1|8)/min_time'
 for round in 1 2; do
   [ "$(left 120)" -gt 30 ] && bench "plain-$round" "$ROWS" RISKSTAR_LT_SPLIT_K=0
   [ "$(left 120)" -gt 30 ] && bench "split-$round" "$ROWS" RISKSTAR_LT_SPLIT_K=1 RISKSTAR_LT_REPORT=1
