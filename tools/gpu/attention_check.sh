@@ -10,6 +10,7 @@
 # $OUT/logs.tar.gz. Same pack and carry as softmax_check.sh (BASE: the build before, BIN: the
 # new one):
 #   BIN=build-attn/carry BASE=build-attn/base END=540 tools/gpu/attention_check.sh
+# SKIP_BASE=1 leaves out the base build's rows (the new build's standing against PyTorch only).
 set -u
 OUT=${OUT:-/tmp/riskstar-attention-out}
 BENCH_TIMEOUT=100
@@ -26,7 +27,7 @@ nvidia-smi --query-gpu=timestamp,clocks.sm,power.draw,power.limit --format=csv,n
   -lms 200 > "$L/clocks.csv" 2>&1 &
 CLOCKS=$!
 for round in 1 2; do
-  [ "$(left 200)" -gt 40 ] && B=$BASE bench "base-$round" "$ROWS" X=1
+  [ -z "${SKIP_BASE:-}" ] && [ "$(left 200)" -gt 40 ] && B=$BASE bench "base-$round" "$ROWS" X=1
   [ "$(left 200)" -gt 40 ] && bench "new-$round" "$ROWS" X=1
 done
 
