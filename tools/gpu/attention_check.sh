@@ -43,11 +43,7 @@ if clock and power:
           f"{max(power):.0f} W (limit {rows[0][3].strip()} W; {len(clock)} samples)")
 PY
 if [ "$(left 150)" -gt 60 ]; then
-  PYTHONUNBUFFERED=1 timeout "$(left 150)" python3 bench/torch_inference.py \
-    --weights /tmp/bench-weights --presets compact-128,compact-256 --batches 4096 --precisions bf16 \
-    --compile compact-128:bf16:4096,compact-256:bf16:4096 \
-    --cuda-json "$L/bench-new-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
-  elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
+  torch_rows 150 "$L/bench-new-1.json" compact-128,compact-256 4096 compact-128:bf16:4096,compact-256:bf16:4096
 fi
 
 FILTER='^device/compact-256/bf16/4096/'

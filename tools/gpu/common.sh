@@ -1,7 +1,7 @@
 # Shared set-up of the GPU scripts that take a carried pack (pending_kernels_check.sh,
 # large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh); sourced after the caller sets
 # OUT. Unpacks .deps and the pack into $BIN, makes $L (logs), records the card, and defines
-# elapsed, left, bench, tests, phases, unpack_base and pack_logs_on_exit.
+# elapsed, left, bench, tests, torch_rows, phases, unpack_base and pack_logs_on_exit.
 T0=$(date +%s)
 END=${END:-540}
 BIN=${BIN:-build-attn/carry}
@@ -47,6 +47,14 @@ tests() {  # name, gtest filter, time limit, environment... (the summary lines a
   grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax|timed FFN|bf16 residual|fused final pool' \
     "$L/tests-$name.txt" | head -30
   grep -A8 "Failure" "$L/tests-$name.txt" | head -24
+}
+
+torch_rows() {  # seconds kept in reserve, our rows' JSON, presets, batches, torch.compile list
+  # PyTorch eager, torch.compile and CUDA-graph rows of the same weights, bf16, beside ours.
+  PYTHONUNBUFFERED=1 timeout "$(left "$1")" python3 bench/torch_inference.py \
+    --weights /tmp/bench-weights --presets "$3" --batches "$4" --precisions bf16 --compile "$5" \
+    --cuda-json "$2" --out "$L/torch.md" > "$L/torch.txt" 2>&1
+  elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
 }
 
 pack_logs_on_exit() {  # $L packed as $OUT/logs.tar.gz when the script ends (what comes back)

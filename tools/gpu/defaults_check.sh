@@ -26,10 +26,6 @@ for round in 1 2; do
   [ "$(left 60)" -gt 40 ] && bench "new-$round" "$ROWS" X=1
 done
 if [ "$(left 0)" -gt 60 ]; then
-  PYTHONUNBUFFERED=1 timeout "$(left 0)" python3 bench/torch_inference.py \
-    --weights /tmp/bench-weights --presets compact-128,compact-256 --batches 4096 --precisions bf16 \
-    --compile compact-128:bf16:4096,compact-256:bf16:4096 \
-    --cuda-json "$L/bench-new-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
-  elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
+  torch_rows 0 "$L/bench-new-1.json" compact-128,compact-256 4096 compact-128:bf16:4096,compact-256:bf16:4096
 fi
 elapsed done

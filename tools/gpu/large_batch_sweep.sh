@@ -35,9 +35,6 @@ for round in $(seq 1 "${ROUNDS:-2}"); do
   bench "resident-wgmma-$round" "$ROWS" $RESIDENT RISKSTAR_FUSED_FFN_WGMMA=1
 done
 if [ "$(left 20)" -gt 60 ]; then
-  PYTHONUNBUFFERED=1 timeout "$(left 20)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
-    --presets compact-128,compact-256,paper --batches 512,4096 --precisions bf16 \
-    --compile compact-128:bf16:4096,compact-256:bf16:4096,compact-128:bf16:512,compact-256:bf16:512,paper:bf16:512 \
-    --cuda-json "$L/bench-resident-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
-  elapsed torch; grep -v Warning "$L/torch.txt" | tail -12
+  torch_rows 20 "$L/bench-resident-1.json" compact-128,compact-256,paper 512,4096 \
+    compact-128:bf16:4096,compact-256:bf16:4096,compact-128:bf16:512,compact-256:bf16:512,paper:bf16:512
 fi

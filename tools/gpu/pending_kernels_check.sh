@@ -37,10 +37,7 @@ LARGE='^device/compact-(128|256)/bf16/((no_)?fused_ffn/)?4096/'
 bench v9 "$LARGE" $V9
 bench base "$LARGE" RISKSTAR_CUDA_RESIDENT_ATTENTION=0
 if [ "$(left 140)" -gt 60 ]; then
-  PYTHONUNBUFFERED=1 timeout "$(left 140)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
-    --presets compact-128,compact-256 --batches 4096 --precisions bf16 --compile compact-128:bf16:4096 \
-    --cuda-json "$L/bench-v9.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
-  elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
+  torch_rows 140 "$L/bench-v9.json" compact-128,compact-256 4096 compact-128:bf16:4096
 fi
 [ "$(left 80)" -gt 40 ] && bench v9-no-projection "$LARGE" $V9 RISKSTAR_FUSED_FFN_PROJECTION=0
 [ "$(left 80)" -gt 40 ] && bench wgmma-only "$LARGE" RISKSTAR_FUSED_FFN_WGMMA=1 RISKSTAR_CUDA_RESIDENT_ATTENTION=0

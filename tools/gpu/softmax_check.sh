@@ -39,10 +39,7 @@ round() {
 round 1
 [ "$(left 60)" -gt 60 ] && tests lean 'CudaTransformer.*' 60 RISKSTAR_ATTENTION_SOFTMAX=lean
 if [ "$(left 100)" -gt 60 ]; then
-  PYTHONUNBUFFERED=1 timeout "$(left 100)" python3 bench/torch_inference.py --weights /tmp/bench-weights \
-    --presets compact-128,compact-256 --batches 4096 --precisions bf16 --compile compact-128:bf16:4096 \
-    --cuda-json "$L/bench-lean-1.json" --out "$L/torch.md" > "$L/torch.txt" 2>&1
-  elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
+  torch_rows 100 "$L/bench-lean-1.json" compact-128,compact-256 4096 compact-128:bf16:4096
 fi
 [ "$(left 60)" -gt 60 ] && tests packed 'CudaTransformer.*' 60 RISKSTAR_ATTENTION_SOFTMAX=packed
 [ "$(left 150)" -gt 0 ] && round 2
