@@ -2,8 +2,9 @@
 # The cuBLASLt autotune with split-K variants of its candidates (RISKSTAR_LT_SPLIT_K=1, gemm.cu)
 # against the plain autotune, one binary, in alternating rounds: the batch-1 and batch-8 rows
 # whose projections have small outputs (the paper configuration and compact-256 on the per-op
-# path), each shape's pick (RISKSTAR_LT_REPORT=1), ncu's per-kernel times of one paper pass at
-# batch 1 both ways, then the CUDA tests with the variants on.
+# path), each shape's pick (RISKSTAR_LT_REPORT=1) and ncu's per-kernel times of one paper pass
+# at batch 1 both ways; between the rounds, the CUDA tests (TESTS, default all of them) with the
+# variants on.
 # Logs under $OUT/logs, packed as $OUT/logs.tar.gz. Carry build-attn/pack and .deps:
 #   BIN=build-attn/carry END=300 tools/gpu/split_k_check.sh
 set -u
@@ -13,10 +14,14 @@ source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
 ROWS='^latency_e2e/(paper|compact-128|compact-256)/bf16/min_time|^device/(paper|compact-256)/bf16/(1|8)/min_time'
-for round in 1 2; do
-  [ "$(left 120)" -gt 30 ] && bench "plain-$round" "$ROWS" RISKSTAR_LT_SPLIT_K=0
-  [ "$(left 120)" -gt 30 ] && bench "split-$round" "$ROWS" RISKSTAR_LT_SPLIT_K=1 RISKSTAR_LT_REPORT=1
-done
+round() {
+  [ "$(left 120)" -gt 30 ] && bench "plain-$1" "$ROWS" RISKSTAR_LT_SPLIT_K=0
+  [ "$(left 120)" -gt 30 ] && bench "split-$1" "$ROWS" RISKSTAR_LT_SPLIT_K=1 RISKSTAR_LT_REPORT=1
+}
+round 1
+[ "$(left 150)" -gt 30 ] && tests split-k "${TESTS:-CudaOp*:CudaTransformer.*}" "$(left 150)" \
+  RISKSTAR_LT_SPLIT_K=1
+round 2
 grep -h '^cuBLASLt' "$L"/bench-split-1.txt 2> /dev/null | sort -u | head -24
 # One steady-state paper pass at batch 1, kernel by kernel (serialised), both ways. The skip
 # passes the autotune's trial launches (thousands with the variants on).
@@ -29,5 +34,4 @@ for split in 0 1; do
   python3 tools/gpu/kernel_times.py "$L/times-paper1-split$split.csv" > "$L/times-paper1-split$split.txt"
   elapsed "times paper batch 1, split-K $split"; grep -A12 '^total' "$L/times-paper1-split$split.txt"
 done
-[ "$(left 0)" -gt 60 ] && tests split-k 'CudaOp*:CudaTransformer.*' "$(left 10)" RISKSTAR_LT_SPLIT_K=1
 elapsed done
