@@ -27,22 +27,21 @@ int address_alignment(const void* pointer) {
   return alignment;
 }
 
+bool environment_is_one(const char* name) {
+  const char* value = std::getenv(name);
+  return value != nullptr && std::string(value) == "1";
+}
+
 // Off unless RISKSTAR_LT_SPLIT_K=1 (until measured): the autotune also times split-K variants of
 // the heuristic's candidates for small outputs (see add_split_k_variants).
 bool split_k_variants_setting() {
-  static const bool enabled = [] {
-    const char* value = std::getenv("RISKSTAR_LT_SPLIT_K");
-    return value != nullptr && std::string(value) == "1";
-  }();
+  static const bool enabled = environment_is_one("RISKSTAR_LT_SPLIT_K");
   return enabled;
 }
 
 // RISKSTAR_LT_REPORT=1: each autotuned shape's first heuristic pick and the choice, on stderr.
 bool report_setting() {
-  static const bool enabled = [] {
-    const char* value = std::getenv("RISKSTAR_LT_REPORT");
-    return value != nullptr && std::string(value) == "1";
-  }();
+  static const bool enabled = environment_is_one("RISKSTAR_LT_REPORT");
   return enabled;
 }
 
