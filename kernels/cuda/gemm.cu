@@ -27,21 +27,27 @@ int address_alignment(const void* pointer) {
   return alignment;
 }
 
-bool environment_is_one(const char* name) {
+std::string environment(const char* name) {
   const char* value = std::getenv(name);
-  return value != nullptr && std::string(value) == "1";
+  return value == nullptr ? "" : value;
 }
 
 // Off unless RISKSTAR_LT_SPLIT_K=1 (until measured): the autotune also times split-K variants of
-// the heuristic's candidates for small outputs (see add_split_k_variants).
-bool split_k_variants_setting() {
-  static const bool enabled = environment_is_one("RISKSTAR_LT_SPLIT_K");
-  return enabled;
+// the heuristic's candidates for small outputs (see add_split_k_variants). =force (for tests)
+// chooses among the variants alone wherever a shape has any, so every such shape runs split.
+enum class SplitK { off, on, forced };
+SplitK split_k_setting() {
+  static const SplitK setting = [] {
+    const std::string value = environment("RISKSTAR_LT_SPLIT_K");
+    return value == "1" ? SplitK::on : value == "force" ? SplitK::forced : SplitK::off;
+  }();
+  return setting;
 }
 
-// RISKSTAR_LT_REPORT=1: each autotuned shape's first heuristic pick and the choice, on stderr.
+// RISKSTAR_LT_REPORT=1: each autotuned shape's first candidate (the heuristic's first pick, or
+// with =force the first variant) and the choice, on stderr.
 bool report_setting() {
-  static const bool enabled = environment_is_one("RISKSTAR_LT_REPORT");
+  static const bool enabled = environment("RISKSTAR_LT_REPORT") == "1";
   return enabled;
 }
 
@@ -142,10 +148,17 @@ LtGemm::Plan& LtGemm::plan(ElementType in_type, ElementType out_type, int rows, 
   }
   for (int i = 0; i < found_count; ++i) plan.candidates[i] = results[i].algo;
   plan.candidate_count = found_count;
-  if (split_k_variants_setting() && static_cast<std::size_t>(rows) * out_features <= kSplitKMaxOutputs) {
-    for (int i = 0; i < found_count; ++i) add_split_k_variants(plan, results[i].algo, in_features);
-  }
   plan.algorithm = results[0].algo;
+  if (split_k_setting() != SplitK::off &&
+      static_cast<std::size_t>(rows) * out_features <= kSplitKMaxOutputs) {
+    for (int i = 0; i < found_count; ++i) add_split_k_variants(plan, results[i].algo, in_features);
+    if (split_k_setting() == SplitK::forced && plan.candidate_count > found_count) {
+      std::copy(plan.candidates + found_count, plan.candidates + plan.candidate_count,
+                plan.candidates);
+      plan.candidate_count -= found_count;
+      plan.algorithm = plan.candidates[0];
+    }
+  }
   return plans_.emplace(key, plan).first->second;
 }
 
@@ -237,7 +250,7 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
       }
       if (report_setting()) {
         std::fprintf(stderr,
-                     "cuBLASLt %d x %d -> %d: heuristic first %.2f us, chosen %.2f us (candidate "
+                     "cuBLASLt %d x %d -> %d: first candidate %.2f us, chosen %.2f us (candidate "
                      "%d of %d, algo %d, tile %u, split-K %d)\n",
                      rows, in_features, out_features, first * 200.0f, best * 200.0f, best_index,
                      chosen.candidate_count,

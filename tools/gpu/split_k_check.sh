@@ -4,7 +4,7 @@
 # whose projections have small outputs (the paper configuration and compact-256 on the per-op
 # path), each shape's pick (RISKSTAR_LT_REPORT=1) and ncu's per-kernel times of one paper pass
 # at batch 1 both ways; between the rounds, the CUDA tests (TESTS, default all of them) with the
-# variants on.
+# variants forced wherever a shape has any (RISKSTAR_LT_SPLIT_K=force).
 # Logs under $OUT/logs, packed as $OUT/logs.tar.gz. Carry build-attn/pack and .deps:
 #   BIN=build-attn/carry END=300 tools/gpu/split_k_check.sh
 set -u
@@ -19,8 +19,14 @@ round() {
   [ "$(left 120)" -gt 30 ] && bench "split-$1" "$ROWS" RISKSTAR_LT_SPLIT_K=1 RISKSTAR_LT_REPORT=1
 }
 round 1
-[ "$(left 150)" -gt 30 ] && tests split-k "${TESTS:-CudaOp*:CudaTransformer.*}" "$(left 150)" \
-  RISKSTAR_LT_SPLIT_K=1
+# The tests with every small shape that has variants forced onto one (RISKSTAR_LT_SPLIT_K=force):
+# bias, ReLU and accumulate epilogues, float32 repeatability and whole models, split wherever
+# cuBLASLt allows it.
+[ "$(left 150)" -gt 30 ] && tests split-k-forced "${TESTS:-CudaOp*:CudaTransformer.*}" \
+  "$(left 150)" RISKSTAR_LT_SPLIT_K=force RISKSTAR_LT_REPORT=1
+grep -c '^cuBLASLt' "$L/tests-split-k-forced.txt" 2> /dev/null | sed 's/^/shapes tuned in the tests: /'
+grep '^cuBLASLt' "$L/tests-split-k-forced.txt" 2> /dev/null | grep -c 'split-K 1)' |
+  sed 's/^/of them unsplit (no variants): /'
 round 2
 grep -h '^cuBLASLt' "$L"/bench-split-1.txt 2> /dev/null | sort -u | head -24
 # One steady-state paper pass at batch 1, kernel by kernel (serialised), both ways. The skip
