@@ -52,7 +52,8 @@ bool report_setting() {
 }
 
 template <typename T>
-T config_attribute(const cublasLtMatmulAlgo_t& algorithm, cublasLtMatmulAlgoConfigAttributes_t what) {
+T config_attribute(const cublasLtMatmulAlgo_t& algorithm,
+                   cublasLtMatmulAlgoConfigAttributes_t what) {
   T value{};
   std::size_t written = 0;
   cublasLtMatmulAlgoConfigGetAttribute(&algorithm, what, &value, sizeof(value), &written);

@@ -30,7 +30,8 @@ class LtGemm {
   // memory and keeps the fastest (small batches, where the heuristic's first pick is often not
   // the best), otherwise it takes the first. With RISKSTAR_LT_SPLIT_K=1 it also times, for
   // outputs of up to 4M elements, each candidate with its contraction split 2 to 16 ways
-  // (float32 reduction in the workspace; gemm.cu). RISKSTAR_LT_REPORT=1 prints each choice. The choice is fixed afterwards, so float32 runs repeat bit for bit.
+  // (float32 reduction in the workspace; gemm.cu). RISKSTAR_LT_REPORT=1 prints each choice.
+  // The choice is fixed afterwards, so float32 runs repeat bit for bit.
   // accumulate: out += in weight^T [+ bias] instead of out = ... (the residual add, fused).
   void run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
            const void* bias, void* out, int rows, int in_features, int out_features,

@@ -43,7 +43,8 @@ if clock and power:
           f"{max(power):.0f} W (limit {rows[0][3].strip()} W; {len(clock)} samples)")
 PY
 if [ "$(left 150)" -gt 60 ]; then
-  torch_rows 150 "$L/bench-new-1.json" compact-128,compact-256 4096 compact-128:bf16:4096,compact-256:bf16:4096
+  torch_rows 150 "$L/bench-new-1.json" compact-128,compact-256 4096 \
+    compact-128:bf16:4096,compact-256:bf16:4096
 fi
 
 FILTER='^device/compact-256/bf16/4096/'

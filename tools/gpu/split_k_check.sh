@@ -13,7 +13,8 @@ BENCH_TIMEOUT=90
 source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
-ROWS='^latency_e2e/(paper|compact-128|compact-256)/bf16/min_time|^device/(paper|compact-256)/bf16/(1|8)/min_time'
+ROWS='^latency_e2e/(paper|compact-128|compact-256)/bf16/min_time'
+ROWS+='|^device/(paper|compact-256)/bf16/(1|8)/min_time'
 round() {
   [ "$(left 120)" -gt 30 ] && bench "plain-$1" "$ROWS" RISKSTAR_LT_SPLIT_K=0
   [ "$(left 120)" -gt 30 ] && bench "split-$1" "$ROWS" RISKSTAR_LT_SPLIT_K=1 RISKSTAR_LT_REPORT=1
