@@ -32,20 +32,8 @@ std::string environment(const char* name) {
   return value == nullptr ? "" : value;
 }
 
-// Off unless RISKSTAR_LT_SPLIT_K=1 (until measured): the autotune also times split-K variants of
-// the heuristic's candidates for small outputs (see add_split_k_variants). =force (for tests)
-// chooses among the variants alone wherever a shape has any, so every such shape runs split.
-enum class SplitK { off, on, forced };
-SplitK split_k_setting() {
-  static const SplitK setting = [] {
-    const std::string value = environment("RISKSTAR_LT_SPLIT_K");
-    return value == "1" ? SplitK::on : value == "force" ? SplitK::forced : SplitK::off;
-  }();
-  return setting;
-}
-
-// RISKSTAR_LT_REPORT=1: each autotuned shape's first candidate (the heuristic's first pick, or
-// with =force the first variant) and the choice, on stderr.
+// RISKSTAR_LT_REPORT=1: each autotuned shape's first candidate (the heuristic's first pick) and
+// the choice, on stderr.
 bool report_setting() {
   static const bool enabled = environment("RISKSTAR_LT_REPORT") == "1";
   return enabled;
@@ -59,10 +47,6 @@ T config_attribute(const cublasLtMatmulAlgo_t& algorithm,
   cublasLtMatmulAlgoConfigGetAttribute(&algorithm, what, &value, sizeof(value), &written);
   return value;
 }
-
-// Outputs of at most this many elements (batch 1 to a few queries: M = 256 rows and up) fill too
-// few output tiles for the card's multiprocessors, which is where splitting the contraction pays.
-constexpr std::size_t kSplitKMaxOutputs = std::size_t{1} << 22;
 
 }  // namespace
 
@@ -150,53 +134,7 @@ LtGemm::Plan& LtGemm::plan(ElementType in_type, ElementType out_type, int rows, 
   for (int i = 0; i < found_count; ++i) plan.candidates[i] = results[i].algo;
   plan.candidate_count = found_count;
   plan.algorithm = results[0].algo;
-  if (split_k_setting() != SplitK::off &&
-      static_cast<std::size_t>(rows) * out_features <= kSplitKMaxOutputs) {
-    for (int i = 0; i < found_count; ++i) add_split_k_variants(plan, results[i].algo, in_features);
-    if (split_k_setting() == SplitK::forced && plan.candidate_count > found_count) {
-      std::copy(plan.candidates + found_count, plan.candidates + plan.candidate_count,
-                plan.candidates);
-      plan.candidate_count -= found_count;
-      plan.algorithm = plan.candidates[0];
-    }
-  }
   return plans_.emplace(key, plan).first->second;
-}
-
-// Copies of `base` (if it supports split-K, computes the whole contraction in one pass, and can
-// reduce in float32 through the workspace) with the contraction split 2 to 16 ways (at least 64
-// values a part), each checked by cuBLASLt for this plan and workspace. The float32 reduction
-// runs in a fixed order, unlike the in-place one, so float32 results still repeat bit for bit.
-void LtGemm::add_split_k_variants(Plan& plan, const cublasLtMatmulAlgo_t& base, int in_features) {
-  int32_t supported = 0;
-  std::size_t written = 0;
-  cublasLtMatmulAlgoCapGetAttribute(&base, CUBLASLT_ALGO_CAP_SPLITK_SUPPORT, &supported,
-                                    sizeof(supported), &written);
-  uint32_t schemes = 0;
-  cublasLtMatmulAlgoCapGetAttribute(&base, CUBLASLT_ALGO_CAP_REDUCTION_SCHEME_MASK, &schemes,
-                                    sizeof(schemes), &written);
-  if (supported == 0 || (schemes & CUBLASLT_REDUCTION_SCHEME_COMPUTE_TYPE) == 0 ||
-      config_attribute<int32_t>(base, CUBLASLT_ALGO_CONFIG_SPLITK_NUM) > 1)
-    return;
-  constexpr int32_t kSplits[] = {2, 3, 4, 6, 8, 12, 16};
-  for (int32_t splits : kSplits) {
-    if (in_features / splits < 64) break;
-    cublasLtMatmulAlgo_t variant = base;
-    const uint32_t scheme = CUBLASLT_REDUCTION_SCHEME_COMPUTE_TYPE;
-    if (cublasLtMatmulAlgoConfigSetAttribute(&variant, CUBLASLT_ALGO_CONFIG_SPLITK_NUM, &splits,
-                                             sizeof(splits)) != CUBLAS_STATUS_SUCCESS ||
-        cublasLtMatmulAlgoConfigSetAttribute(&variant, CUBLASLT_ALGO_CONFIG_REDUCTION_SCHEME,
-                                             &scheme, sizeof(scheme)) != CUBLAS_STATUS_SUCCESS)
-      continue;
-    cublasLtMatmulHeuristicResult_t checked{};
-    if (cublasLtMatmulAlgoCheck(handle_, plan.operation, plan.weight_layout, plan.in_layout,
-                                plan.out_layout, plan.out_layout, &variant,
-                                &checked) != CUBLAS_STATUS_SUCCESS ||
-        checked.workspaceSize > workspace_bytes_)
-      continue;
-    if (plan.candidate_count == Plan::kMaxCandidates) return;
-    plan.candidates[plan.candidate_count++] = variant;
-  }
 }
 
 void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, const void* weight,

@@ -28,10 +28,9 @@ class LtGemm {
   // The first call for a shape picks the algorithm (not capturable; later calls are): for outputs
   // up to 64 MB it times the heuristic's first 32 candidates (split-K among them) on scratch
   // memory and keeps the fastest (small batches, where the heuristic's first pick is often not
-  // the best), otherwise it takes the first. With RISKSTAR_LT_SPLIT_K=1 it also times, for
-  // outputs of up to 4M elements, each candidate with its contraction split 2 to 16 ways
-  // (float32 reduction in the workspace; gemm.cu). RISKSTAR_LT_REPORT=1 prints each choice.
-  // The choice is fixed afterwards, so float32 runs repeat bit for bit.
+  // the best), otherwise it takes the first. RISKSTAR_LT_REPORT=1 prints each choice. (Split-K
+  // copies of every candidate, timed beside them, never won at batch 1 or 8 on an H100:
+  // bench/README.md "v17 measured".) The choice is fixed afterwards, so float32 runs repeat bit for bit.
   // accumulate: out += in weight^T [+ bias] instead of out = ... (the residual add, fused).
   void run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
            const void* bias, void* out, int rows, int in_features, int out_features,
@@ -44,15 +43,11 @@ class LtGemm {
     cublasLtMatrixLayout_t in_layout = nullptr;
     cublasLtMatrixLayout_t out_layout = nullptr;
     cublasLtMatmulAlgo_t algorithm{};
-    // The heuristic's picks, best first, then any split-K variants of them. (A fixed array: nvcc
-    // 13.0's front end fails on a std::vector of this type under C++20.)
-    static constexpr int kMaxCandidates = 32 * 8;
-    cublasLtMatmulAlgo_t candidates[kMaxCandidates]{};
+    cublasLtMatmulAlgo_t candidates[32]{};  // the heuristic's picks, best first
     int candidate_count = 0;
     bool tuned = false;
   };
   using PlanKey = std::tuple<int, int, int, int, int, int, int, int>;
-  void add_split_k_variants(Plan& plan, const cublasLtMatmulAlgo_t& base, int in_features);
   Plan& plan(ElementType in_type, ElementType out_type, int rows, int in_features,
              int out_features, GemmEpilogue epilogue, int alignment);
 
