@@ -1,9 +1,12 @@
 #!/usr/bin/env python3
 """Summarises an `ncu --csv --metrics gpu__time_duration.sum` log: one line per kernel launch
-(order, duration in us, short name), then the total and the time per kernel family."""
+(order, duration in us, short name), then the total and the time per kernel family.
+--from-last REGEX keeps only the launches from the last one whose name matches REGEX (the first
+kernel of a pass) to the end: one steady-state pass out of a log of many."""
+import argparse
 import collections
 import csv
-import sys
+import re
 
 
 def short(name):
@@ -13,7 +16,7 @@ def short(name):
     return name[:70]
 
 
-def main(path):
+def main(path, from_last=None):
     rows = []
     with open(path) as f:
         lines = [line for line in f if line.startswith('"')]
@@ -27,6 +30,12 @@ def main(path):
     if not rows:
         print(f"{path}: no kernel timings (see the .err file beside it)")
         return
+    if from_last:
+        starts = [i for i, row in enumerate(rows) if re.search(from_last, row[2])]
+        if not starts:
+            print(f"{path}: no launch matches {from_last!r}")
+            return
+        rows = rows[starts[-1]:]
     families = collections.defaultdict(float)
     for i, us, name in rows:
         print(f"{i:4d} {us:9.2f} us  {name}")
@@ -37,4 +46,8 @@ def main(path):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("csv")
+    parser.add_argument("--from-last", metavar="REGEX")
+    arguments = parser.parse_args()
+    main(arguments.csv, arguments.from_last)
