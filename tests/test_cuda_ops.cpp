@@ -136,8 +136,11 @@ TYPED_TEST(CudaOpTest, InputStageFullMatchesReference) {
   REQUIRE_GPU();
   using T = TypeParam;
   cuda::LtGemm gemm;
-  for (GridShape shape : {GridShape{16, 16, 32}, GridShape{5, 7, 24}}) {
-    for (int batch : {1, 3, 8, 13}) {
+  // 16 x 16 in bf16 is one 16-byte chunk of each weight row a lane; 24 x 24 takes three, the
+  // last one partial, over more rows (36,864) than one wave of warps takes at once on an H100;
+  // 5 x 7 has rows off the 16-byte grid (the scalar kernel).
+  for (GridShape shape : {GridShape{16, 16, 32}, GridShape{24, 24, 64}, GridShape{5, 7, 24}}) {
+    for (int batch : {1, 2, 3, 8, 13}) {
       TransformerConfig config;
       config.rows = shape.rows;
       config.cols = shape.cols;

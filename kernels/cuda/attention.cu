@@ -81,6 +81,9 @@ __device__ __forceinline__ void stage_key_value_tile(bf16* key_tile, bf16* value
                                                      int value_offset, int head_dim, int thread,
                                                      int threads) {
   constexpr int kStride = kTileStride<DP>;
+  // Unrolled so that a warp staging a tile alone (the split kernel: 36 steps a lane at head
+  // width 144) has several steps' index arithmetic and copies in flight at once.
+#pragma unroll 4
   for (int idx = thread; idx < kKeyTile * (DP / 8); idx += threads) {
     const int key = idx / (DP / 8);
     const int dim0 = (idx - key * (DP / 8)) * 8;
@@ -708,7 +711,9 @@ __global__ void __launch_bounds__(SPLIT * 32)
   for (int i = 0; i < prefetched; ++i) load_tile(i, first_tile + i);
 
   uint32_t query[DP / 16][4];
-  load_query_fragments<DP>(query, base, row0, tokens, row_stride, query_offset, head_dim, g, q);
+  // 4-byte pairs: the launcher's alignment rule is the resident kernel's.
+  load_query_fragments<DP, true>(query, base, row0, tokens, row_stride, query_offset, head_dim,
+                                 g, q);
 
   float acc[DP / 8][4];
 #pragma unroll

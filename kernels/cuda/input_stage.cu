@@ -258,8 +258,14 @@ void launch_gemv_variant(const Scalar* weight, const float* bias, const float* s
                                     static_cast<int>(shared)));
   const long rows = static_cast<long>(tokens) * channels;
   const long wanted = (rows + kGemvWarps * kGemvRowsPerWarp - 1) / (kGemvWarps * kGemvRowsPerWarp);
-  const int blocks =
-      static_cast<int>(std::max<long>(1, std::min<long>(wanted, multiprocessor_count() * 8L)));
+  // One wave of as many blocks as are resident at once (the rows are walked grid-stride). 8 a
+  // multiprocessor, where 5 fit at 48 registers a thread, made 1.6 waves: 2-3% slower on an H200
+  // (bench/README.md v18).
+  int resident = 0;
+  CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&resident, kernel, kGemvWarps * 32,
+                                                           shared));
+  const long wave = static_cast<long>(std::max(resident, 1)) * multiprocessor_count();
+  const int blocks = static_cast<int>(std::max<long>(1, std::min<long>(wanted, wave)));
   kernel<<<blocks, kGemvWarps * 32, shared, stream>>>(weight, bias, start_embedding,
                                                       goal_embedding, position_embedding, risk,
                                                       start, goal, batch, tokens, channels, x,
