@@ -15,7 +15,6 @@
 #include <random>
 #include <stdexcept>
 #include <string>
-#include <utility>
 #include <vector>
 
 #include "kernels/cuda/attention.cuh"
@@ -352,7 +351,6 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
       // last tiles at head widths 32 and 64; head width 144 stays on the shared-tile kernel
       {12, 200, 256, 8}, {20, 256, 128, 4}, {20, 200, 256, 4}, {15, 130, 864, 6}};
   const bool split_setting = cuda::split_attention_enabled();
-  const int keys_setting = cuda::split_key_tile();
   const bool resident_setting = cuda::resident_attention_enabled();
   const cuda::ResidentSoftmax softmax_setting = cuda::resident_softmax();
   for (Shape s : shapes) {
@@ -365,15 +363,12 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
     using Softmax = cuda::ResidentSoftmax;
     const Softmax softmaxes[] = {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp};
     const char* softmax_names[] = {"classic", "lean", "packed exponent"};
-    // The split kernel on 64- and 32-key tiles (set_split_key_tile; the others ignore it).
-    for (const auto [split, keys] :
-         {std::pair{true, 64}, std::pair{true, 32}, std::pair{false, 64}}) {
+    for (const bool split : {true, false}) {
       for (const bool resident : {true, false}) {
         // The resident kernel's three softmax paths (bf16 only; the other kernels ignore it).
         const bool paths = resident && sizeof(T) == 2;
         for (int path = 0; path < (paths ? 3 : 1); ++path) {
           cuda::set_split_attention(split);
-          cuda::set_split_key_tile(keys);
           cuda::set_resident_attention(resident);
           cuda::set_resident_softmax(softmaxes[path]);
           std::vector<float> first;
@@ -385,16 +380,14 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
             const double error = relative_error(got, ref);
             EXPECT_LT(error, tolerance<T>())
                 << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H "
-                << s.heads << (split ? " (split kernel on, " + std::to_string(keys) + "-key tiles"
-                                     : std::string(" (split kernel off"))
+                << s.heads << (split ? " (split kernel on" : " (split kernel off")
                 << (resident ? ", resident kernel on" : ", resident kernel off")
                 << (paths ? std::string(", softmax ") + softmax_names[path] : "") << ")";
             if (repeat == 0) first = got;
             else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
             // The error of each resident softmax path, for bench/README.md (the large grids of
             // head width up to 64: the resident kernel runs there).
-            if (repeat == 0 && paths && split && keys == 64 && s.batch >= 12 &&
-                s.channels / s.heads <= 64)
+            if (repeat == 0 && paths && split && s.batch >= 12 && s.channels / s.heads <= 64)
               std::printf("attention bf16 B %d T %d C %d H %d, resident softmax %s: error %.3g\n",
                           s.batch, s.tokens, s.channels, s.heads, softmax_names[path], error);
           }
@@ -403,19 +396,8 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
     }
   }
   cuda::set_split_attention(split_setting);
-  cuda::set_split_key_tile(keys_setting);
   cuda::set_resident_attention(resident_setting);
   cuda::set_resident_softmax(softmax_setting);
-}
-
-TEST(CudaOps, SplitKeyTileTakesOnly32Or64) {
-  const int setting = cuda::split_key_tile();
-  EXPECT_THROW(cuda::set_split_key_tile(48), std::invalid_argument);
-  EXPECT_THROW(cuda::set_split_key_tile(0), std::invalid_argument);
-  EXPECT_EQ(setting, cuda::split_key_tile());
-  cuda::set_split_key_tile(32);
-  EXPECT_EQ(32, cuda::split_key_tile());
-  cuda::set_split_key_tile(setting);
 }
 
 // Scores whose row max grows tile after tile (keys scaled up along the sequence) in half of the

@@ -65,16 +65,16 @@ __device__ __forceinline__ void cp_async_wait_pending(int pending) {
 template <int DP>
 constexpr int kTileStride = DP + 8;
 
-// Bytes of one staged tile of KT keys (64 unless said) of K and V.
-template <int DP, int KT = kKeyTile>
-constexpr std::size_t kKeyValueTileBytes = sizeof(bf16) * 2 * KT * kTileStride<DP>;
+// Bytes of one staged 64-key tile of K and V.
+template <int DP>
+constexpr std::size_t kKeyValueTileBytes = sizeof(bf16) * 2 * kKeyTile * kTileStride<DP>;
 
-// Threads `thread` of `threads` copy keys tile0 .. tile0 + KT - 1 of K and V (16-byte cp.async;
-// keys past `tokens` and dims past head_dim are zero-filled). The caller commits the group.
+// Threads `thread` of `threads` copy keys tile0 .. tile0 + 63 of K and V (16-byte cp.async; keys
+// past `tokens` and dims past head_dim are zero-filled). The caller commits the group.
 // attention_bf16_kernel keeps its own copy of this loop and of attend_key_tile's body: calling
 // them there moves ptxas's schedule and register counts (e.g. 91 -> 95 registers at DP 32, one
 // warp), and that kernel's timings are the measured baseline.
-template <int DP, int KT = kKeyTile>
+template <int DP>
 __device__ __forceinline__ void stage_key_value_tile(bf16* key_tile, bf16* value_tile,
                                                      const bf16* base, int tile0, int tokens,
                                                      long row_stride, int key_offset,
@@ -84,7 +84,7 @@ __device__ __forceinline__ void stage_key_value_tile(bf16* key_tile, bf16* value
   // Unrolled so that a warp staging a tile alone (the split kernel: 36 steps a lane at head
   // width 144) has several steps' index arithmetic and copies in flight at once.
 #pragma unroll 4
-  for (int idx = thread; idx < KT * (DP / 8); idx += threads) {
+  for (int idx = thread; idx < kKeyTile * (DP / 8); idx += threads) {
     const int key = idx / (DP / 8);
     const int dim0 = (idx - key * (DP / 8)) * 8;
     const bool valid = tile0 + key < tokens && dim0 < head_dim;
@@ -148,10 +148,10 @@ __device__ __forceinline__ void multiply_p_v(const uint32_t (&p)[4], const bf16*
   }
 }
 
-// One staged tile of KT keys (tile0 ..; 64 unless said) for one warp's 16 query rows: scores on
-// the tensor cores, the online-softmax update of running max, running sum (this lane's share)
-// and accumulator, then acc += P V with P rounded to bf16.
-template <int DP, int KT = kKeyTile>
+// One staged 64-key tile (keys tile0 ..) for one warp's 16 query rows: scores on the tensor
+// cores, the online-softmax update of running max, running sum (this lane's share) and
+// accumulator, then acc += P V with P rounded to bf16.
+template <int DP>
 __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16][4],
                                                 const bf16* key_tile, const bf16* value_tile,
                                                 int tile0, int tokens, float scale_log2, int lane,
@@ -160,15 +160,15 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
   constexpr int kStride = kTileStride<DP>;
   const int g = lane >> 2;
   const int q = lane & 3;
-  float score[KT / 8][4];
+  float score[kKeyTile / 8][4];
 #pragma unroll
-  for (int j = 0; j < KT / 8; ++j)
+  for (int j = 0; j < kKeyTile / 8; ++j)
 #pragma unroll
     for (int e = 0; e < 4; ++e) score[j][e] = 0.0f;
 #pragma unroll
   for (int kk = 0; kk < DP / 16; ++kk) {
 #pragma unroll
-    for (int j = 0; j < KT / 8; ++j) {
+    for (int j = 0; j < kKeyTile / 8; ++j) {
       const bf16* k = key_tile + (j * 8 + g) * kStride + kk * 16 + 2 * q;
       mma_16816(score[j], query[kk], load_pair(k), load_pair(k + 8));
     }
@@ -176,7 +176,7 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
 
   float tile_max[2] = {running_max[0], running_max[1]};
 #pragma unroll
-  for (int j = 0; j < KT / 8; ++j) {
+  for (int j = 0; j < kKeyTile / 8; ++j) {
 #pragma unroll
     for (int e = 0; e < 4; ++e) {
       const int key = tile0 + j * 8 + 2 * q + (e & 1);
@@ -194,7 +194,7 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
     running_sum[r] *= rescale[r];
   }
 #pragma unroll
-  for (int j = 0; j < KT / 8; ++j) {
+  for (int j = 0; j < kKeyTile / 8; ++j) {
 #pragma unroll
     for (int e = 0; e < 4; ++e) {
       score[j][e] = exp2f(score[j][e] - running_max[e >> 1]);
@@ -208,7 +208,7 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
 
   // The score accumulators of two adjacent 8-key tiles are exactly the A fragment of P.
 #pragma unroll
-  for (int ks = 0; ks < KT / 16; ++ks) {
+  for (int ks = 0; ks < kKeyTile / 16; ++ks) {
     const uint32_t p[4] = {pack_bf16(score[2 * ks][0], score[2 * ks][1]),
                            pack_bf16(score[2 * ks][2], score[2 * ks][3]),
                            pack_bf16(score[2 * ks + 1][0], score[2 * ks + 1][1]),
@@ -656,12 +656,12 @@ template <int SPLIT>
 constexpr std::size_t kSplitStatisticsBytes = sizeof(float) * SPLIT * 2 * 16;
 
 // Where the statistics start: past the tile slots (`stages` for each warp with tiles, warps
-// 0 .. min(SPLIT, tile_count) - 1; tiles of KT keys) and past the accumulators that overlay them.
-template <int DP, int SPLIT, int KT>
+// 0 .. min(SPLIT, tile_count) - 1) and past the accumulators that overlay them.
+template <int DP, int SPLIT>
 __host__ __device__ constexpr std::size_t split_statistics_offset(int tile_count, int stages) {
   const std::size_t slots =
       static_cast<std::size_t>(tile_count < SPLIT ? tile_count : SPLIT) * stages *
-      kKeyValueTileBytes<DP, KT>;
+      kKeyValueTileBytes<DP>;
   return slots > kSplitPartialBytes<DP, SPLIT> ? slots : kSplitPartialBytes<DP, SPLIT>;
 }
 
@@ -671,13 +671,12 @@ __host__ __device__ constexpr std::size_t split_statistics_offset(int tile_count
 // chain is ceil(tile_count / SPLIT) tiles instead of tile_count. Each warp stages its own tiles
 // in `stages` slots of its own (all of its tiles at once where they fit), issued before anything
 // else. The warps' (max, sum, accumulator) partials are merged through shared memory in warp
-// order, so repeated runs are bit-identical. Needs 16-byte loads (the launcher checks). Tiles of
-// KT keys: 64, or 32 for twice the warps on the same keys (RISKSTAR_CUDA_SPLIT_KEYS).
-template <int DP, int SPLIT, int KT>
+// order, so repeated runs are bit-identical. Needs 16-byte loads (the launcher checks).
+template <int DP, int SPLIT>
 __global__ void __launch_bounds__(SPLIT * 32)
     attention_bf16_split_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out, int tokens,
                                 int channels, int head_dim, float scale_log2, int stages) {
-  constexpr int kTileElements = KT * kTileStride<DP>;
+  constexpr int kTileElements = kKeyTile * kTileStride<DP>;
   extern __shared__ __align__(16) unsigned char shared_bytes[];
 
   const int batch_index = blockIdx.z;
@@ -692,7 +691,7 @@ __global__ void __launch_bounds__(SPLIT * 32)
   const int key_offset = channels + head * head_dim;
   const int value_offset = 2 * channels + head * head_dim;
   const int row0 = blockIdx.x * 16;
-  const int tile_count = (tokens + KT - 1) / KT;
+  const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
   const int tiles_each = tile_count / SPLIT;
   const int extra = tile_count - tiles_each * SPLIT;
   const int my_tiles = tiles_each + (warp < extra ? 1 : 0);
@@ -704,8 +703,8 @@ __global__ void __launch_bounds__(SPLIT * 32)
 
   auto load_tile = [&](int slot, int tile) {
     bf16* key_tile = slots + 2 * slot * kTileElements;
-    stage_key_value_tile<DP, KT>(key_tile, key_tile + kTileElements, base, tile * KT, tokens,
-                                 row_stride, key_offset, value_offset, head_dim, lane, 32);
+    stage_key_value_tile<DP>(key_tile, key_tile + kTileElements, base, tile * kKeyTile, tokens,
+                             row_stride, key_offset, value_offset, head_dim, lane, 32);
     cp_async_commit();
   };
   const int prefetched = min(my_tiles, stages);
@@ -730,8 +729,8 @@ __global__ void __launch_bounds__(SPLIT * 32)
     cp_async_wait_pending(min(my_tiles - 1 - i, stages - 1));
     __syncwarp();  // every lane's copies of tile i are visible to the whole warp
     const bf16* key_tile = slots + 2 * slot * kTileElements;
-    attend_key_tile<DP, KT>(query, key_tile, key_tile + kTileElements, (first_tile + i) * KT,
-                            tokens, scale_log2, lane, acc, running_max, running_sum);
+    attend_key_tile<DP>(query, key_tile, key_tile + kTileElements, (first_tile + i) * kKeyTile,
+                        tokens, scale_log2, lane, acc, running_max, running_sum);
     if (i + stages < my_tiles) {
       __syncwarp();  // the whole warp is done with this slot before it is refilled
       load_tile(slot, first_tile + i + stages);
@@ -741,7 +740,7 @@ __global__ void __launch_bounds__(SPLIT * 32)
   // Statistics first (their own area), then every warp knows every share's max and sum.
   float* partial_acc = reinterpret_cast<float*>(shared_bytes);  // [SPLIT][16][DP + 8]
   float* partial_max = reinterpret_cast<float*>(
-      shared_bytes + split_statistics_offset<DP, SPLIT, KT>(tile_count, stages));  // [SPLIT][16]
+      shared_bytes + split_statistics_offset<DP, SPLIT>(tile_count, stages));  // [SPLIT][16]
   float* partial_sum = partial_max + SPLIT * 16;                               // [SPLIT][16]
 #pragma unroll
   for (int r = 0; r < 2; ++r) {
@@ -894,15 +893,6 @@ void launch_bf16_resident(const bf16* qkv, int batch, int tokens, int channels, 
                 kLog2e / std::sqrt(static_cast<float>(head_dim)));
 }
 
-// 64 unless RISKSTAR_CUDA_SPLIT_KEYS=32 (opt-in until measured; bench/README.md v18).
-int& split_key_tile_setting() {
-  static int keys = [] {
-    const char* value = std::getenv("RISKSTAR_CUDA_SPLIT_KEYS");
-    return value != nullptr && std::string(value) == "32" ? 32 : kKeyTile;
-  }();
-  return keys;
-}
-
 bool& split_attention_setting() {
   static bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_CUDA_SPLIT_ATTENTION");
@@ -965,26 +955,25 @@ struct SplitPlan {
 };
 
 // Shared memory of a split block whose warps with tiles have `stages` slots each.
-template <int DP, int SPLIT, int KT>
+template <int DP, int SPLIT>
 size_t split_shared_bytes(int tile_count, int stages) {
-  return split_statistics_offset<DP, SPLIT, KT>(tile_count, stages) +
-         kSplitStatisticsBytes<SPLIT>;
+  return split_statistics_offset<DP, SPLIT>(tile_count, stages) + kSplitStatisticsBytes<SPLIT>;
 }
 
 // Resident SPLIT-warp blocks per multiprocessor for every stage count (index: stages), from the
 // occupancy calculator, so registers and the per-block reservation count too. Raises each split
 // kernel's dynamic shared memory limit to the device's maximum on the way.
-template <int DP, int SPLIT, int KT>
+template <int DP, int SPLIT>
 const std::array<int, kMaxSplitStages + 1>& split_blocks_per_sm(int tile_count) {
   // Indexed by (busy warps, stages): busy = min(SPLIT, tile_count) takes values 1 .. SPLIT.
   static const auto table = [] {
     std::array<std::array<int, kMaxSplitStages + 1>, SPLIT + 1> found{};
-    auto kernel = attention_bf16_split_kernel<DP, SPLIT, KT>;
+    auto kernel = attention_bf16_split_kernel<DP, SPLIT>;
     const int limit = device_limits().shared_per_block;
     CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize, limit));
     for (int busy = 1; busy <= SPLIT; ++busy) {
       for (int stages = 1; stages <= kMaxSplitStages; ++stages) {
-        const size_t shared = split_shared_bytes<DP, SPLIT, KT>(busy, stages);
+        const size_t shared = split_shared_bytes<DP, SPLIT>(busy, stages);
         if (shared > static_cast<size_t>(limit)) break;
         CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&found[busy][stages], kernel,
                                                                  SPLIT * 32, shared));
@@ -997,49 +986,26 @@ const std::array<int, kMaxSplitStages + 1>& split_blocks_per_sm(int tile_count) 
 
 // The most stages (up to one per tile of the warp) with which every block of the split grid is
 // resident at once; split = 0 where even one stage leaves blocks waiting for a second wave.
-// tile_count counts tiles of KT keys.
-template <int DP, int SPLIT, int KT>
+template <int DP, int SPLIT>
 SplitPlan plan_split(long blocks, int tile_count) {
   const int tiles_per_warp = (tile_count + SPLIT - 1) / SPLIT;
-  const auto& resident = split_blocks_per_sm<DP, SPLIT, KT>(tile_count);
+  const auto& resident = split_blocks_per_sm<DP, SPLIT>(tile_count);
   for (int stages = std::min(tiles_per_warp, kMaxSplitStages); stages >= 1; --stages) {
     if (blocks <= static_cast<long>(resident[stages]) * device_limits().multiprocessors)
-      return {SPLIT, stages, split_shared_bytes<DP, SPLIT, KT>(tile_count, stages)};
+      return {SPLIT, stages, split_shared_bytes<DP, SPLIT>(tile_count, stages)};
   }
   return {};
 }
 
-template <int DP, int SPLIT, int KT>
+template <int DP, int SPLIT>
 void launch_bf16_split(const bf16* qkv, int batch, int tokens, int channels, int heads,
                        bf16* out, cudaStream_t stream, bool overlap_previous,
                        const SplitPlan& plan) {
   const int head_dim = channels / heads;
   const dim3 grid((tokens + 15) / 16, heads, batch);
-  launch_kernel(attention_bf16_split_kernel<DP, SPLIT, KT>, grid, dim3(SPLIT * 32), plan.shared,
+  launch_kernel(attention_bf16_split_kernel<DP, SPLIT>, grid, dim3(SPLIT * 32), plan.shared,
                 stream, overlap_previous, qkv, out, tokens, channels, head_dim,
                 kLog2e / std::sqrt(static_cast<float>(head_dim)), plan.stages);
-}
-
-// The split kernel on tiles of KT keys, if a split fits (false: nothing launched). SPLIT is the
-// largest power of two up to 8 that leaves fewer than half of its warps without a tile, then the
-// next ones down until one fits.
-template <int DP, int KT>
-bool try_split(const bf16* qkv, int batch, int tokens, int channels, int heads, bf16* out,
-               cudaStream_t stream, bool overlap_previous) {
-  const int tile_count = (tokens + KT - 1) / KT;
-  const long blocks = static_cast<long>((tokens + 15) / 16) * heads * batch;
-  SplitPlan plan;
-  if (tile_count > 4) plan = plan_split<DP, 8, KT>(blocks, tile_count);
-  if (plan.split == 0 && tile_count > 2) plan = plan_split<DP, 4, KT>(blocks, tile_count);
-  if (plan.split == 0) plan = plan_split<DP, 2, KT>(blocks, tile_count);
-  const bool o = overlap_previous;
-  const int B = batch, T = tokens, C = channels, H = heads;
-  switch (plan.split) {
-    case 8: launch_bf16_split<DP, 8, KT>(qkv, B, T, C, H, out, stream, o, plan); return true;
-    case 4: launch_bf16_split<DP, 4, KT>(qkv, B, T, C, H, out, stream, o, plan); return true;
-    case 2: launch_bf16_split<DP, 2, KT>(qkv, B, T, C, H, out, stream, o, plan); return true;
-    default: return false;
-  }
 }
 
 template <int DP>
@@ -1051,16 +1017,23 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
   // Blocks of the shared-tile kernel with four warps (64 rows each).
   const long big_blocks = static_cast<long>(tile_count) * heads * batch;
   // Small grids (a single query): split each row group's keys among warps where there are keys
-  // to split and the split grid fits in one wave (try_split), on 32-key tiles first where
-  // set_split_key_tile(32) asks for them.
+  // to split and the split grid fits in one wave. SPLIT is the largest power of two up to 8 that
+  // leaves fewer than half of its warps without a tile, then the next ones down until one fits.
   const bool aligned = vector_loads && reinterpret_cast<std::uintptr_t>(out) % 4 == 0;
   if (big_blocks < 2L * sms && aligned && tile_count >= 2 && split_attention_enabled()) {
-    if (split_key_tile() == 32 &&
-        try_split<DP, 32>(qkv, batch, tokens, channels, heads, out, stream, overlap_previous))
-      return;
-    if (try_split<DP, kKeyTile>(qkv, batch, tokens, channels, heads, out, stream,
-                                overlap_previous))
-      return;
+    const long blocks = static_cast<long>((tokens + 15) / 16) * heads * batch;
+    SplitPlan plan;
+    if (tile_count > 4) plan = plan_split<DP, 8>(blocks, tile_count);
+    if (plan.split == 0 && tile_count > 2) plan = plan_split<DP, 4>(blocks, tile_count);
+    if (plan.split == 0) plan = plan_split<DP, 2>(blocks, tile_count);
+    const bool o = overlap_previous;
+    const int B = batch, T = tokens, C = channels, H = heads;
+    switch (plan.split) {
+      case 8: return launch_bf16_split<DP, 8>(qkv, B, T, C, H, out, stream, o, plan);
+      case 4: return launch_bf16_split<DP, 4>(qkv, B, T, C, H, out, stream, o, plan);
+      case 2: return launch_bf16_split<DP, 2>(qkv, B, T, C, H, out, stream, o, plan);
+      default: break;
+    }
   }
   // Large grids keep each head's whole K and V in shared memory where three such blocks fit a
   // multiprocessor (T = 256 at head widths up to 64); with fewer, too few warps would be
@@ -1217,13 +1190,6 @@ void check_shape(int channels, int heads) {
 }  // namespace
 
 void set_split_attention(bool enabled) { split_attention_setting() = enabled; }
-void set_split_key_tile(int keys) {
-  if (keys != 32 && keys != kKeyTile)
-    throw std::invalid_argument("split attention key tiles are 32 or 64 keys, not " +
-                                std::to_string(keys));
-  split_key_tile_setting() = keys;
-}
-int split_key_tile() { return split_key_tile_setting(); }
 bool split_attention_enabled() { return split_attention_setting(); }
 void set_resident_attention(bool enabled) { resident_attention_setting() = enabled; }
 void set_resident_softmax(ResidentSoftmax path) { resident_softmax_setting() = path; }

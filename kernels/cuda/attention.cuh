@@ -21,14 +21,6 @@ void launch_attention(const Scalar* qkv, int batch, int tokens, int channels, in
 void set_split_attention(bool enabled);
 bool split_attention_enabled();
 
-// The split kernel's key tiles: 64 keys (one warp's share is whole 64-key tiles), or 32, which
-// puts twice the warps on the same keys, for the single query whose warps each wait on one long
-// chain (the paper's head width 144). 64 unless RISKSTAR_CUDA_SPLIT_KEYS=32 (opt-in until
-// measured; bench/README.md v18); where 32-key tiles fit no split, 64 are tried. Throws
-// std::invalid_argument for other counts. Process-wide, like set_split_attention.
-void set_split_key_tile(int keys);
-int split_key_tile();
-
 // Large bf16 grids (many queries) on the resident kernel: one block per (query, head) with the
 // whole sequence's K and V in shared memory, where they fit; else the shared-tile kernel. On
 // unless RISKSTAR_CUDA_RESIDENT_ATTENTION=0 (2-7% faster for the compact models at 64-4096
