@@ -30,7 +30,8 @@ class LtGemm {
   // memory and keeps the fastest (small batches, where the heuristic's first pick is often not
   // the best), otherwise it takes the first. RISKSTAR_LT_REPORT=1 prints each choice. (Split-K
   // copies of every candidate, timed beside them, never won at batch 1 or 8 on an H100:
-  // bench/README.md "v17 measured".) The choice is fixed afterwards, so float32 runs repeat bit for bit.
+  // bench/README.md "v17 measured".) The choice is fixed afterwards, so float32 runs repeat bit
+  // for bit.
   // accumulate: out += in weight^T [+ bias] instead of out = ... (the residual add, fused).
   void run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
            const void* bias, void* out, int rows, int in_features, int out_features,

@@ -259,8 +259,8 @@ void launch_gemv_variant(const Scalar* weight, const float* bias, const float* s
   const long rows = static_cast<long>(tokens) * channels;
   const long wanted = (rows + kGemvWarps * kGemvRowsPerWarp - 1) / (kGemvWarps * kGemvRowsPerWarp);
   // One wave of as many blocks as are resident at once (the rows are walked grid-stride). 8 a
-  // multiprocessor, where 5 fit at 48 registers a thread, made 1.6 waves: 2-3% slower on an H200
-  // (bench/README.md v18).
+  // multiprocessor, where 5 fit at 48 registers a thread, made 1.6 waves: the kernel 2-3% slower
+  // on an H200 (bench/README.md v18).
   int resident = 0;
   CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&resident, kernel, kGemvWarps * 32,
                                                            shared));

@@ -24,7 +24,8 @@ for row in latency_e2e/paper/bf16/min_time device/paper/bf16/1/; do
   name=$(echo "$row" | cut -d/ -f1)
   timeout "$(left 60)" ncu --clock-control none --cache-control none \
     --metrics gpu__time_duration.sum --csv --launch-count 4000 \
-    "$B/bench_inference_cuda" --benchmark_filter="^$row" > "$L/times-$name.csv" 2> "$L/times-$name.err"
+    "$B/bench_inference_cuda" --benchmark_filter="^$row" > "$L/times-$name.csv" \
+    2> "$L/times-$name.err"
   python3 tools/gpu/kernel_times.py "$L/times-$name.csv" --from-last input_full_gemv \
     > "$L/times-$name.txt"
   elapsed "times $name"; grep -A14 '^total' "$L/times-$name.txt"
@@ -37,8 +38,10 @@ detail() {  # name, kernel regex, launches to skip
     --section WarpStateStats --section LaunchStats "$B/bench_inference_cuda" \
     --benchmark_filter='^device/paper/bf16/1/' > "$L/detail-$1.txt" 2>&1
   elapsed "detail $1"
-  grep -E ' (Duration|DRAM Throughput|L2 Cache Throughput|Memory Throughput|Compute \(SM\) Throughput|Achieved Occupancy|Grid Size|Registers Per Thread|Warp Cycles Per Issued) ' \
-    "$L/detail-$1.txt" | head -9
+  local wanted='Duration|DRAM Throughput|L2 Cache Throughput|Memory Throughput'
+  wanted+='|Compute \(SM\) Throughput|Achieved Occupancy|Grid Size|Registers Per Thread'
+  wanted+='|Warp Cycles Per Issued'
+  grep -E " ($wanted) " "$L/detail-$1.txt" | head -9
 }
 # Past the autotune's trial launches (at most 32 candidates x 6 launches a shape) and into the
 # steady state; four consecutive matmul launches are one of each of the block's four.

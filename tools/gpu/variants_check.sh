@@ -16,7 +16,8 @@ BENCH_TIMEOUT=60
 source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 V=build-attn/variants
-[ -f build-attn/pack/variants.tar.xz ] && mkdir -p "$V" && tar -C "$V" -xJf build-attn/pack/variants.tar.xz
+packed=build-attn/pack/variants.tar.xz
+[ -f "$packed" ] && mkdir -p "$V" && tar -C "$V" -xJf "$packed"
 FILTER=${FILTER:-^device/paper/bf16/1/}
 
 # A build may be named FOLDER:VARIABLE=VALUE, that folder's binary with that variable set.
@@ -36,9 +37,10 @@ for build in "$@"; do
     --metrics gpu__time_duration.sum,dram__throughput.avg.pct_of_peak_sustained_elapsed \
     "$V/$(folder "$build")/bench_inference_cuda" --benchmark_filter="$FILTER" \
     > "$L/kernel-$(label "$build").txt" 2>&1
-  elapsed "$KERNEL in $build:" "$(grep -E 'gpu__time_duration.sum' "$L/kernel-$(label "$build").txt" |
-    awk '{print $NF}' | tr '\n' ' ')us; DRAM % of peak: $(grep -E 'dram__throughput' \
-    "$L/kernel-$(label "$build").txt" | awk '{print $NF}' | tr '\n' ' ')"
+  log="$L/kernel-$(label "$build").txt"
+  elapsed "$KERNEL in $build:" \
+    "$(grep -E 'gpu__time_duration.sum' "$log" | awk '{print $NF}' | tr '\n' ' ')us;" \
+    "DRAM % of peak: $(grep -E 'dram__throughput' "$log" | awk '{print $NF}' | tr '\n' ' ')"
 done
 if [ -n "${DETAIL_KERNEL:-}" ] && [ "$(left 10)" -gt 25 ]; then
   env "$(setting "$1")" timeout 60 ncu --clock-control none --kernel-name "regex:$DETAIL_KERNEL" \
@@ -48,14 +50,18 @@ if [ -n "${DETAIL_KERNEL:-}" ] && [ "$(left 10)" -gt 25 ]; then
     --section SchedulerStats "$V/$(folder "$1")/bench_inference_cuda" --benchmark_filter="$FILTER" \
     > "$L/detail.txt" 2>&1
   elapsed "detail $DETAIL_KERNEL in $1"
-  grep -E '^ +(Duration|DRAM Throughput|L1/TEX Cache Throughput|L2 Cache Throughput|Compute \(SM\) Throughput|Achieved Occupancy|Grid Size|Block Size|Registers Per Thread|Dynamic Shared Memory Per Block|Warp Cycles Per Issued Instruction|Executed Instructions|Issue Slots Busy|No Eligible) ' \
-    "$L/detail.txt" | head -16
+  wanted='Duration|DRAM Throughput|L1/TEX Cache Throughput|L2 Cache Throughput'
+  wanted+='|Compute \(SM\) Throughput|Achieved Occupancy|Grid Size|Block Size|Registers Per Thread'
+  wanted+='|Dynamic Shared Memory Per Block|Warp Cycles Per Issued Instruction'
+  wanted+='|Executed Instructions|Issue Slots Busy|No Eligible'
+  grep -E "^ +($wanted) " "$L/detail.txt" | head -16
   grep -E 'On average, each warp' -A1 "$L/detail.txt" | head -6
 fi
 if [ -n "${PROFILE_ROW:-}" ] && [ "$(left 10)" -gt 25 ]; then
   env "$(setting "$1")" timeout "$(left 10)" ncu --clock-control none --cache-control none \
-    --metrics gpu__time_duration.sum --csv --launch-count 4000 "$V/$(folder "$1")/bench_inference_cuda" \
-    --benchmark_filter="^$PROFILE_ROW" > "$L/times.csv" 2> "$L/times.err"
+    --metrics gpu__time_duration.sum --csv --launch-count 4000 \
+    "$V/$(folder "$1")/bench_inference_cuda" --benchmark_filter="^$PROFILE_ROW" \
+    > "$L/times.csv" 2> "$L/times.err"
   python3 tools/gpu/kernel_times.py "$L/times.csv" --from-last "${PASS_START:-.}" > "$L/times.txt"
   elapsed "times of $PROFILE_ROW in $1"; cat "$L/times.txt"
 fi
