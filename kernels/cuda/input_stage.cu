@@ -23,7 +23,10 @@ int multiprocessor_count() {
 
 // Each warp owns kGemvRowsPerWarp consecutive weight rows (row j = t*C + c makes token t, channel
 // c) at a time and dots them with the NB risk vectors held in shared memory. kVector: rows are
-// 16-byte multiples, so each lane streams whole 16-byte chunks.
+// 16-byte multiples, so each lane streams whole 16-byte chunks. The lanes that store a row's
+// result fetch its bias and embeddings together with the weights; fetched after the reduction,
+// they cost every row group a second trip to memory (H100: the kernel 47.5 -> 45.2 us, DRAM at
+// 73% -> 78% of peak; bench/README.md v18).
 template <typename Scalar, int NB, bool kVector>
 __global__ void __launch_bounds__(kGemvWarps * 32)
     input_full_gemv_kernel(const Scalar* __restrict__ weight, const float* __restrict__ bias,
@@ -44,7 +47,21 @@ __global__ void __launch_bounds__(kGemvWarps * 32)
   const long warp_stride = static_cast<long>(gridDim.x) * kGemvWarps;
   constexpr int R = kGemvRowsPerWarp;
 
+  // Lane i stores pair i = (row mine_r, query mine_b) of each row group (see the end of the loop).
+  const int mine_r = lane / NB;
+  const int mine_b = lane - mine_r * NB;
+  const bool storing = lane < R * NB && mine_b < batch;
+  const int mine_start = storing ? start[mine_b] : 0;
+  const int mine_goal = storing ? goal[mine_b] : 0;
+
   for (long row0 = warp_index * R; row0 < rows; row0 += warp_stride * R) {
+    const long mine_row = row0 + mine_r;
+    float addend = 0.0f;
+    if (storing && mine_row < rows) {
+      const int c = static_cast<int>(mine_row % channels);
+      addend = bias[mine_row] + start_embedding[mine_start * channels + c] +
+               goal_embedding[mine_goal * channels + c] + position_embedding[mine_row];
+    }
     float acc[R][NB];
 #pragma unroll
     for (int r = 0; r < R; ++r)
@@ -98,13 +115,10 @@ __global__ void __launch_bounds__(kGemvWarps * 32)
     for (int r = 0; r < R; ++r) {
 #pragma unroll
       for (int b = 0; b < NB; ++b) {
-        const long row = row0 + r;
-        if (lane == r * NB + b && row < rows && b < batch) {
-          const int c = static_cast<int>(row % channels);
-          const float value = acc[r][b] + bias[row] + start_embedding[start[b] * channels + c] +
-                              goal_embedding[goal[b] * channels + c] + position_embedding[row];
-          x[b * rows + row] = value;
-          if (x_copy != nullptr) x_copy[b * rows + row] = from_float<Scalar>(value);
+        if (lane == r * NB + b && storing && mine_row < rows) {
+          const float value = acc[r][b] + addend;
+          x[b * rows + mine_row] = value;
+          if (x_copy != nullptr) x_copy[b * rows + mine_row] = from_float<Scalar>(value);
         }
       }
     }
