@@ -256,6 +256,26 @@ TEST(CliErrors, ThreadAndBatchCountsOutOfRange) {
   EXPECT_EQ(run_riskstar(solve + " --threads 2").status, 0);
 }
 
+// Counts and seeds are unsigned, and CLI11 wraps "-3" to 2^64 - 3: eval and dataset took
+// `--cases -3` for every case of the file, and a negative seed ran as one nobody typed.
+TEST(CliErrors, NegativeCountsAndSeedsAreRefused) {
+  const auto map = temp_file("negative.txt", kExample);
+  const auto folder = std::filesystem::path(map).parent_path().string();
+  const std::string eval = "eval --maps " + map + " --min-safety 0.9 --heuristics bfs --quiet";
+  expect_error(eval + " --cases -3", {"--cases -3 must be a whole number >= 0"});
+  expect_error(eval + " --seed -1", {"--seed -1 must be a whole number >= 0"});
+  expect_error(eval + " --seed 99999999999999999999", {"--seed 99999999999999999999 is past 2^64 - 1"});
+  expect_error("dataset --maps " + map + " --min-safety 0.9 --cases -2 --out " + folder + "/ds-negative",
+               {"--cases -2 must be a whole number >= 0"});
+  expect_error("generate random --seed -5 --out " + folder + "/negative.npy",
+               {"--seed -5 must be a whole number >= 0"});
+  expect_error("wind --random-city -2 --size 16,16 --speed 5 --height 30 --out " + folder + "/negative.npy",
+               {"--random-city -2 must be a whole number >= 0"});
+  const CommandRun largest = run_riskstar("generate random --count 1 --size 4,4 --seed 18446744073709551615 --out " +
+                                          folder + "/largest-seed.npy");
+  EXPECT_EQ(largest.status, 0) << largest.output;
+}
+
 // Output paths are checked before the work (eval wrote its JSON only after every search; wind
 // saves after the simulations), and label values must be finite.
 TEST(CliErrors, OutputsAndLabelValuesAreCheckedFirst) {

@@ -1,6 +1,7 @@
 // Shared option handling for plan and solve.
 #include "tools/cli_options.h"
 
+#include <cerrno>
 #include <cmath>
 #include <cstdlib>
 #include <limits>
@@ -45,6 +46,17 @@ std::function<std::string(const std::string&)> finite_number(const std::string& 
     if (end == text.c_str() || *end != '\0' || !std::isfinite(value))
       return option + " " + text + " must be a finite number";
     if (non_negative && value < 0.0) return option + " " + text + " must be >= 0";
+    return {};
+  };
+}
+
+std::function<std::string(const std::string&)> non_negative_integer(const std::string& option) {
+  return [option](const std::string& text) -> std::string {
+    const bool digits = !text.empty() && text.find_first_not_of("0123456789") == std::string::npos;
+    if (!digits) return option + " " + text + " must be a whole number >= 0";
+    errno = 0;
+    std::strtoull(text.c_str(), nullptr, 10);
+    if (errno == ERANGE) return option + " " + text + " is past 2^64 - 1";
     return {};
   };
 }

@@ -70,6 +70,10 @@ CLI::Option* add_threads_option(CLI::App* command, int& threads, const std::stri
 std::function<std::string(const std::string&)> finite_number(const std::string& option,
                                                              bool non_negative = false);
 
+// A CLI11 check for unsigned options (counts and seeds): CLI11 wraps "-1" to 2^64 - 1, which
+// would run every case or a seed nobody typed, so a sign or anything but base-10 digits is refused.
+std::function<std::string(const std::string&)> non_negative_integer(const std::string& option);
+
 // Adds --batch (queries per inference call, at least 1), shared by solve and eval.
 CLI::Option* add_batch_option(CLI::App* command, int& batch, const std::string& description);
 

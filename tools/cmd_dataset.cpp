@@ -67,8 +67,11 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--target", args->target,
                       "oracle (fewest moves at the best reachable safety) or paper (the seed's "
                       "expert labels)")->capture_default_str();
-  command->add_option("--cases", args->cases, "A seeded sample of N cases (default or 0: all)");
-  command->add_option("--seed", args->seed, "Seed of the sample")->capture_default_str();
+  command->add_option("--cases", args->cases, "A seeded sample of N cases (default or 0: all)")
+      ->check(non_negative_integer("--cases"));
+  command->add_option("--seed", args->seed, "Seed of the sample")
+      ->capture_default_str()
+      ->check(non_negative_integer("--seed"));
   command->add_option("--min-safety", args->min_safety,
                       "eps of every case (default from the file name: random* 0.9, wind* 0.8)");
   add_threads_option(command, args->threads, "Worker threads (0: all cores)");

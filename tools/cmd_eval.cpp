@@ -142,8 +142,11 @@ const bool registered = register_command([](CLI::App& root) {
                       "Keep the maps of this split (train, val, test) per <stem>-split.txt");
   command->add_option("--min-safety", args->min_safety, "eps of every case (the seed: random 0.9, wind 0.8)")
       ->required()->check(CLI::Range(0.0, 1.0));
-  command->add_option("--cases", args->cases, "A seeded sample of N cases (default or 0: all)");
-  command->add_option("--seed", args->seed, "Seed of the sample")->capture_default_str();
+  command->add_option("--cases", args->cases, "A seeded sample of N cases (default or 0: all)")
+      ->check(non_negative_integer("--cases"));
+  command->add_option("--seed", args->seed, "Seed of the sample")
+      ->capture_default_str()
+      ->check(non_negative_integer("--seed"));
   command->add_option("--heuristics", args->heuristics,
                       "Comma-separated: zero, manhattan, bfs, bfs+prune, paper-expert, oracle, oracle+prune, "
                       "learned, learned+prune")

@@ -7,6 +7,7 @@
 #include "engine/errors.h"
 #include "engine/files.h"
 #include "engine/random_maps.h"
+#include "tools/cli_options.h"
 #include "tools/command.h"
 
 namespace riskstar {
@@ -51,7 +52,8 @@ const bool registered = register_command([](CLI::App& root) {
   random->add_option("--size", args->size, "Rows,columns")->delimiter(',')->expected(2)
       ->capture_default_str();
   random->add_option("--seed", args->seed, "Seed of the portable random stream")
-      ->capture_default_str();
+      ->capture_default_str()
+      ->check(non_negative_integer("--seed"));
   random->add_option("--free", args->options.free_fraction, "Fraction of cells with R = 0")
       ->capture_default_str();
   random->add_option("--risky", args->options.risky_fraction,

@@ -118,7 +118,8 @@ const bool registered = register_command([](CLI::App& root) {
   CLI::Option* layout = wind->add_option("--layout", args->layout_path,
                                          "Layout: MovingAI .map, PGM (gray = height) or text grid of heights (m)");
   CLI::Option* random = wind->add_option("--random-city", args->random_seed,
-                                         "Seed of the random city generator (map k uses seed + k)");
+                                         "Seed of the random city generator (map k uses seed + k)")
+                                   ->check(non_negative_integer("--random-city"));
   layout->excludes(random);
   random->excludes(layout);
   CLI::Option* size = wind->add_option("--size", args->size, "Rows,columns of a random city")
