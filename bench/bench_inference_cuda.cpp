@@ -164,7 +164,7 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
 
 // Host risk map in, host table out: what the planner waits for per query.
 void BM_LatencyEndToEnd(benchmark::State& state, std::string preset, CudaPrecision precision,
-                        bool l2_prefetch, Path path) {
+                        CudaTransformer::L2Prefetch l2_prefetch, Path path) {
   if (gpu_missing(state)) return;
   CudaTransformer& model = bench_model(preset, precision);
   model.set_l2_prefetch(l2_prefetch);
@@ -193,7 +193,7 @@ void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision p
   if (gpu_missing(state)) return;
   const int batch = static_cast<int>(state.range(0));
   CudaTransformer& model = bench_model(preset, precision);
-  model.set_l2_prefetch(false);
+  model.set_l2_prefetch(CudaTransformer::L2Prefetch::off);
   select_path(model, path);
   const HostQueries q = make_queries(model.config(), batch, 2);
   cuda::DeviceBuffer<float> risk(q.risk.size()), out(q.risk.size());
@@ -252,7 +252,7 @@ benchmark::internal::Benchmark* timed_row(benchmark::internal::Benchmark* row) {
 }
 
 void latency_row(const std::string& name, const char* preset, CudaPrecision precision,
-                 bool l2_prefetch, Path path) {
+                 CudaTransformer::L2Prefetch l2_prefetch, Path path) {
   timed_row(benchmark::RegisterBenchmark(name.c_str(), BM_LatencyEndToEnd, std::string(preset),
                                          precision, l2_prefetch, path));
 }
@@ -271,15 +271,20 @@ bool register_all() {
   for (const char* preset : kPresets) {
     for (CudaPrecision precision : {CudaPrecision::bf16, CudaPrecision::f32}) {
       const std::string tag = std::string(preset) + "/" + cuda_precision_name(precision);
-      // The plain rows run the default (per-op) path, with or without the L2 prefetch.
-      latency_row("latency_e2e/" + tag, preset, precision, false, Path::per_op);
-      latency_row("latency_e2e/" + tag + "/l2_prefetch", preset, precision, true, Path::per_op);
+      // The plain rows run the default path; "/l2_prefetch" and "/l2_ahead" add the L2 prefetch
+      // of the next block's matrices or of each matrix ahead of its use (set_l2_prefetch).
+      using L2Prefetch = CudaTransformer::L2Prefetch;
+      latency_row("latency_e2e/" + tag, preset, precision, L2Prefetch::off, Path::per_op);
+      latency_row("latency_e2e/" + tag + "/l2_prefetch", preset, precision,
+                  L2Prefetch::next_block, Path::per_op);
+      latency_row("latency_e2e/" + tag + "/l2_ahead", preset, precision, L2Prefetch::ahead_of_use,
+                  Path::per_op);
       // The compact bf16 models: "/row_gemm" is the row path (v5), "/fused" the whole-model
       // kernel, beside the plain (per-op) rows on the same card in the same run.
       const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
       if (fusable) {
         for (auto [suffix, path] : {std::pair{"/row_gemm", Path::row_gemm}, std::pair{"/fused", Path::fused}}) {
-          latency_row("latency_e2e/" + tag + suffix, preset, precision, false, path);
+          latency_row("latency_e2e/" + tag + suffix, preset, precision, L2Prefetch::off, path);
           device_row("device/" + tag + suffix, preset, precision, path, {1, 8});
         }
         device_row("device/" + tag + "/fused_ffn", preset, precision, Path::fused_ffn,

@@ -8,6 +8,7 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstring>
+#include <initializer_list>
 #include <map>
 #include <stdexcept>
 #include <string>
@@ -53,7 +54,7 @@ class CudaTransformer::Engine {
   virtual const TransformerConfig& config() const = 0;
   virtual CudaPrecision precision() const = 0;
   virtual int max_chunk() const = 0;
-  virtual void set_l2_prefetch(bool enabled) = 0;
+  virtual void set_l2_prefetch(CudaTransformer::L2Prefetch mode) = 0;
   virtual void set_fused_kernel(bool enabled) = 0;
   virtual bool fused_kernel_active() const = 0;
   virtual void set_row_gemm(bool enabled) = 0;
@@ -227,9 +228,9 @@ class EngineImpl final : public CudaTransformer::Engine {
   int max_chunk() const override { return chunk_; }
   cudaStream_t stream() const override { return stream_; }
   std::size_t weight_bytes() const override { return weight_bytes_; }
-  void set_l2_prefetch(bool enabled) override {
-    if (enabled == l2_prefetch_) return;
-    l2_prefetch_ = enabled;
+  void set_l2_prefetch(CudaTransformer::L2Prefetch mode) override {
+    if (mode == l2_prefetch_) return;
+    l2_prefetch_ = mode;
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
     graph_exec_ = nullptr;  // recaptured on the next single query
   }
@@ -454,23 +455,33 @@ class EngineImpl final : public CudaTransformer::Engine {
     DeviceBuffer<Scalar> proj_bias_scalar, fc2_bias_scalar;
   };
 
-  // Small batches: while block i computes, a side stream pulls block i + 1's matrices (or the
-  // head's after the last block) into L2. Forked from and joined back to stream_ (also in capture).
-  void prefetch_block(int i) {
-    const long C = config_.d_model, F = config_.d_ff;
-    std::vector<cuda::PrefetchRange> ranges;
-    if (i < config_.n_layers) {
-      const Layer& layer = layers_[i];
-      ranges = {{layer.qkv_weight.get(), sizeof(Scalar) * 3 * C * C},
-                {layer.proj_weight.get(), sizeof(Scalar) * C * C},
-                {layer.fc1_weight.get(), sizeof(Scalar) * F * C},
-                {layer.fc2_weight.get(), sizeof(Scalar) * C * F}};
-    } else {
-      ranges = {{head_weight_.get(), sizeof(Scalar) * C * config_.tokens()}};
-    }
+  // Small batches (set_l2_prefetch): a side stream, forked from stream_ here and joined back at
+  // the end of the pass (also in capture), pulls `ranges` into L2 while stream_ goes on.
+  void prefetch_into_l2(std::initializer_list<cuda::PrefetchRange> ranges) {
     CUDA_CHECK(cudaEventRecord(fork_, stream_));
     CUDA_CHECK(cudaStreamWaitEvent(side_stream_, fork_, 0));
-    cuda::launch_l2_prefetch(ranges.data(), static_cast<int>(ranges.size()), side_stream_);
+    cuda::launch_l2_prefetch(ranges.begin(), static_cast<int>(ranges.size()), side_stream_);
+  }
+  // Block i's matrices; the head's for i == n_layers.
+  cuda::PrefetchRange qkv_matrix(int i) const {
+    const long C = config_.d_model;
+    if (i == config_.n_layers) return {head_weight_.get(), sizeof(Scalar) * C * config_.tokens()};
+    return {layers_[i].qkv_weight.get(), sizeof(Scalar) * 3 * C * C};
+  }
+  cuda::PrefetchRange proj_matrix(int i) const {
+    const long C = config_.d_model;
+    return {layers_[i].proj_weight.get(), sizeof(Scalar) * C * C};
+  }
+  cuda::PrefetchRange fc1_matrix(int i) const {
+    return {layers_[i].fc1_weight.get(), sizeof(Scalar) * config_.d_ff * config_.d_model};
+  }
+  cuda::PrefetchRange fc2_matrix(int i) const {
+    return {layers_[i].fc2_weight.get(), sizeof(Scalar) * config_.d_model * config_.d_ff};
+  }
+  // L2Prefetch::next_block: while block i - 1 computes, block i's matrices (or the head's).
+  void prefetch_block(int i) {
+    if (i == config_.n_layers) prefetch_into_l2({qkv_matrix(i)});
+    else prefetch_into_l2({qkv_matrix(i), proj_matrix(i), fc1_matrix(i), fc2_matrix(i)});
   }
 
   // The fused kernel's view of the weights (bf16 engine, supported configs only); rows_per_block
@@ -842,7 +853,10 @@ class EngineImpl final : public CudaTransformer::Engine {
     // cell input writes the copy alone).
     Scalar* x_copy = pre ? nullptr : normed_.get();
     if constexpr (kBf16Stream) x_copy = x;
-    const bool prefetch = l2_prefetch_ && count <= 8;
+    using L2Prefetch = CudaTransformer::L2Prefetch;
+    const L2Prefetch prefetch = count <= 8 ? l2_prefetch_ : L2Prefetch::off;
+    const bool block_ahead = prefetch == L2Prefetch::next_block;
+    const bool ahead_of_use = prefetch == L2Prefetch::ahead_of_use;
     const bool fused_ffn = ffn != FfnPath::per_op;
     // The fused FFN also takes the attention projection (x crosses device memory once a block).
     const bool fused_projection = takes_projection(ffn);
@@ -855,13 +869,14 @@ class EngineImpl final : public CudaTransformer::Engine {
     // measured): a query's head then runs in one block.
     const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
                             count > kRowGemmMaxBatch;
-    if (prefetch) prefetch_block(0);
+    if (block_ahead) prefetch_block(0);
+    if (ahead_of_use) prefetch_into_l2({qkv_matrix(0)});  // beside the input stage
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
     for (int i = 0; i < L; ++i) {
       Layer& layer = layers_[i];
-      if (prefetch) prefetch_block(i + 1);
+      if (block_ahead) prefetch_block(i + 1);
       if (pre && i == 0) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
@@ -871,6 +886,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       // normed_ now holds LN1(x) (pre) or x (post), in Scalar.
       gemm_.run(kScalar, kScalar, normed_.get(), layer.qkv_weight.get(), layer.qkv_bias.get(),
                 qkv_.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias, stream_);
+      if (ahead_of_use) prefetch_into_l2({proj_matrix(i), fc1_matrix(i), fc2_matrix(i)});
       cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
                                      attention_out_.get(), stream_);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
@@ -878,6 +894,7 @@ class EngineImpl final : public CudaTransformer::Engine {
         gemm_.run(kScalar, kStream, attention_out_.get(), layer.proj_weight.get(),
                   stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
                   cuda::GemmEpilogue::bias, stream_, true);
+      if (ahead_of_use) prefetch_into_l2({qkv_matrix(i + 1)});
       if (fused_ffn) {
         // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
         run_fused_ffn(i, rows, fused_projection, ffn_kernel);
@@ -938,7 +955,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
                                           C, config_.output_scale, config_.output_offset,
                                           pooled_.get(), out, stream_);
-    if (prefetch) {
+    if (prefetch != L2Prefetch::off) {
       CUDA_CHECK(cudaEventRecord(join_, side_stream_));
       CUDA_CHECK(cudaStreamWaitEvent(stream_, join_, 0));
     }
@@ -987,7 +1004,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   cudaStream_t stream_ = nullptr;
   cudaStream_t side_stream_ = nullptr;  // L2 prefetches
   cudaEvent_t fork_ = nullptr, join_ = nullptr;
-  bool l2_prefetch_ = false;  // measured slower at batch 1 on an H100 (bench/README.md)
+  CudaTransformer::L2Prefetch l2_prefetch_ = CudaTransformer::L2Prefetch::off;
   // fused_enabled_by_default: on for d_model 128 (bench/README.md, "v4 measured", "v5 measured").
   bool fused_enabled_ = fused_enabled_by_default(config_);
   cuda::FusedModel fused_;
@@ -1060,7 +1077,7 @@ int CudaTransformer::max_chunk() const { return engine_->max_chunk(); }
 void* CudaTransformer::stream() const { return engine_->stream(); }
 void CudaTransformer::synchronize() const { CUDA_CHECK(cudaStreamSynchronize(engine_->stream())); }
 std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes(); }
-void CudaTransformer::set_l2_prefetch(bool enabled) { engine_->set_l2_prefetch(enabled); }
+void CudaTransformer::set_l2_prefetch(L2Prefetch mode) { engine_->set_l2_prefetch(mode); }
 void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel(enabled); }
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
 void CudaTransformer::set_row_gemm(bool enabled) { engine_->set_row_gemm(enabled); }

@@ -51,9 +51,15 @@ class CudaTransformer {
   void* stream() const;
   void synchronize() const;
 
-  // Small batches (<= 8): prefetch each block's matrices into L2 on a side stream during the
-  // block before. Off by default: on an H100 it made batch 1 slower (bench/README.md).
-  void set_l2_prefetch(bool enabled);
+  // Small batches (<= 8): weight matrices pulled into L2 on a side stream (forked from and
+  // joined back to stream(), in the graph too) before their matmuls run. next_block: each
+  // block's four matrices during the block before; on an H100 it made batch 1 slower (paper:
+  // 480 against 429 us, bench/README.md v2). ahead_of_use: proj, fc1 and fc2 from the start of
+  // attention (which moves little memory: 2% of DRAM's peak at the paper's batch 1, v18) and the
+  // next block's QKV (or the head) from the start of LN2, so at most about one block's matrices
+  // wait in L2 at once (bench/README.md v19). Off by default.
+  enum class L2Prefetch { off, next_block, ahead_of_use };
+  void set_l2_prefetch(L2Prefetch mode);
 
   // bf16 compact models (cell input, 256 tokens, d_model 128 or 256) run batches of up to 8
   // queries as one fused whole-model kernel (kernels/cuda/fused_compact.cuh) where the device
