@@ -186,6 +186,15 @@ TEST(CliErrors, ThresholdOutsideUnitInterval) {
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety nan", {"--min-safety"});
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --initial-safety 2",
                {"initial safety", "outside [0, 1]"});
+  expect_error("eval --maps " + map + " --min-safety 0 --heuristics bfs", {"minimal safety 0 is outside (0, 1]"});
+  // dataset takes its default from a wind* or random* file name only when --min-safety is absent:
+  // a given 0, negative or NaN threshold once fell back to that default without a word.
+  const auto wind = temp_file("wind-eps.txt", kExample);
+  const std::string dataset = "dataset --maps " + wind + " --quiet --out " +
+                              (std::filesystem::path(wind).parent_path() / "ds-eps").string();
+  expect_error(dataset + " --min-safety 0", {"minimal safety 0 is outside (0, 1]"});
+  expect_error(dataset + " --min-safety -0.5", {"minimal safety -0.5 is outside (0, 1]"});
+  expect_error(dataset + " --min-safety nan", {"minimal safety nan is outside (0, 1]"});
 }
 
 TEST(CliErrors, BadQueriesFileNamesTheLine) {

@@ -1,6 +1,7 @@
 // `riskstar dataset`: the training directory (maps, cases, eps, targets, meta.json) for a split.
 #include <cstdio>
 #include <memory>
+#include <optional>
 #include <string>
 
 #include "engine/dataset.h"
@@ -17,7 +18,7 @@ struct DatasetArgs {
   std::string target = "oracle";
   std::size_t cases = 0;
   std::uint64_t seed = 0;
-  double min_safety = 0.0;
+  std::optional<double> min_safety;  // absent: the default from the file name
   int threads = 0;
   float unreachable_cap = 0.0f;
   float path_value = 0.0f;
@@ -30,8 +31,8 @@ void run_dataset(DatasetArgs& args) {
   DatasetOptions options;
   options.target = parse_target(args.target);
   options.filter = args.filter;
-  if (args.min_safety > 0.0) {
-    options.filter.min_safety = args.min_safety;
+  if (args.min_safety) {
+    options.filter.min_safety = *args.min_safety;  // checked with the filter, even 0 or NaN
   } else {
     options.filter.min_safety = default_min_safety_for(args.maps);
     if (options.filter.min_safety <= 0.0) {
