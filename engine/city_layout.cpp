@@ -60,6 +60,11 @@ CityLayout generate_city(std::uint64_t seed, int rows, int cols, const CityOptio
   if (!(options.footprint_coverage >= 0.0 && options.footprint_coverage < 1.0)) {
     throw InputError("random city: footprint coverage must be in [0, 1)");
   }
+  // A median of 0, below 0 or NaN would put every building at min_height without a word.
+  if (!(options.median_height > 0.0 && std::isfinite(options.median_height))) {
+    throw InputError("random city: the median building height must be a finite number of metres > 0 "
+                     "(the default is 20)");
+  }
   CityLayout city;
   city.rows = rows;
   city.cols = cols;

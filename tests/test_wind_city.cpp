@@ -62,6 +62,11 @@ TEST(CityLayout, GeneratorIsSeededAndCoversWhatItIsAskedTo) {
   }
   EXPECT_GT(solid_low, solid_high);
   EXPECT_THROW(generate_city(1, 0, 5), InputError);
+  for (double median : {0.0, -1.0, std::nan("")}) {  // each once gave a city of 3 m buildings
+    CityOptions bad;
+    bad.median_height = median;
+    EXPECT_THROW(generate_city(1, 8, 8, bad), InputError) << median;
+  }
 }
 
 TEST(CityLayout, LoadsMovingAiMaps) {
@@ -150,6 +155,9 @@ TEST(WindCommand, BadInputExitsTwoWithAClearMessage) {
   EXPECT_NE(err.find("roughness length"), std::string::npos) << err;
   EXPECT_EQ(run_riskstar("wind --speed 5 --height 30 --out " + temp_path("x.npy"), err), 2);
   EXPECT_NE(err.find("--layout FILE or --random-city SEED"), std::string::npos) << err;
+  EXPECT_EQ(run_riskstar("wind --random-city 1 --size 8,8 --speed 5 --height 30 --median-height -1 --out " +
+                         temp_path("x.npy"), err), 2);
+  EXPECT_NE(err.find("median building height"), std::string::npos) << err;
 }
 
 }  // namespace
