@@ -115,8 +115,7 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // Which small-batch path a row measures (where the model takes it; others run per-op anyway):
 // per_op, the default (cuBLASLt + the LayerNorm kernels; for bf16 pre-norm models on the bf16
 // residual stream above 8 queries, where the other per-op rows keep the float32 stream);
-// row_gemm, the row path (kernels/cuda/row_gemm.cuh, the LayerNorms fused, PDL; off by default,
-// slower in v5); fused, the whole-model kernel (off by default); fused_ffn, the per-op path with
+// fused, the whole-model kernel (on by default for compact-128 only); fused_ffn, the per-op path with
 // the FFN sublayer as one kernel (kernels/cuda/fused_ffn.cuh) at every batch size;
 // no_fused_ffn, the per-op FFN on the float32 stream;
 // timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
@@ -127,12 +126,11 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // fused_pool, the per-op path on the float32 stream (per-op FFN) ending in one ln_f + pool +
 // head kernel (CudaTransformer::set_fused_final_pool).
 enum class Path {
-  per_op, row_gemm, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool
+  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool
 };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
-  model.set_row_gemm(path == Path::row_gemm);
   // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
   // the bf16 stream.
   model.set_fused_final_pool(path == Path::fused_pool ||
@@ -154,7 +152,6 @@ void select_path(CudaTransformer& model, Path path) {
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
   state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
-  state.counters["row_gemm"] = !model.fused_kernel_active() && model.row_gemm_active() && batch <= 8 ? 1 : 0;
   state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
   if (batch > 8)
     state.SetLabel(model.ffn_path_name(std::min(batch, model.max_chunk())) +
@@ -279,14 +276,13 @@ bool register_all() {
                   L2Prefetch::next_block, Path::per_op);
       latency_row("latency_e2e/" + tag + "/l2_ahead", preset, precision, L2Prefetch::ahead_of_use,
                   Path::per_op);
-      // The compact bf16 models: "/row_gemm" is the row path (v5), "/fused" the whole-model
-      // kernel, beside the plain (per-op) rows on the same card in the same run.
+      // The compact bf16 models: "/fused" is the whole-model kernel, beside the plain (per-op)
+      // rows on the same card in the same run.
       const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
       if (fusable) {
-        for (auto [suffix, path] : {std::pair{"/row_gemm", Path::row_gemm}, std::pair{"/fused", Path::fused}}) {
-          latency_row("latency_e2e/" + tag + suffix, preset, precision, L2Prefetch::off, path);
-          device_row("device/" + tag + suffix, preset, precision, path, {1, 8});
-        }
+        latency_row("latency_e2e/" + tag + "/fused", preset, precision, L2Prefetch::off,
+                    Path::fused);
+        device_row("device/" + tag + "/fused", preset, precision, Path::fused, {1, 8});
         device_row("device/" + tag + "/fused_ffn", preset, precision, Path::fused_ffn,
                    {8, 64, 512, 4096});
         device_row("device/" + tag + "/no_fused_ffn", preset, precision, Path::no_fused_ffn,

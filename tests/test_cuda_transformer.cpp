@@ -259,19 +259,18 @@ TEST(CudaTransformer, BackendAgreesWithCpuBackend) {
 }
 
 // One of the bf16 paths beside cuBLASLt's per-op one (Path::fused, the whole-model kernel;
-// Path::row, the row GEMM with the LayerNorms fused and programmatic dependent launch;
 // Path::ffn, the fused FFN sublayer, here with its threshold at one query) on device-resident inputs:
 // the output poisoned with NaN bytes before every run, the 1e-2 bf16 bound against the Eigen model
 // on bf16-rounded weights, repeated runs bit-identical (no atomics, fixed reduction orders), the
 // host path (batch 1: the graph) identical to forward_device, the path still taken at the end (a
 // launch the device refused would fall back to the per-op path), and the cuBLASLt per-op path on
 // the same model within the bound.
-enum class Path { fused, row, ffn };
+enum class Path { fused, ffn };
 
 void check_small_batch_path(const TransformerWeights& weights, Path path, const std::string& label,
                             std::uint64_t seed) {
   const TransformerConfig& config = weights.config;
-  std::string name = path == Path::fused ? "fused" : (path == Path::row ? "row path" : "fused FFN");
+  std::string name = path == Path::fused ? "fused" : "fused FFN";
   std::string why;
   if (path == Path::fused) {
     const int rows = cuda::fused_rows_per_block(config, &why);
@@ -286,11 +285,10 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   const CpuTransformer cpu(rounded);
   CudaTransformer model(weights, CudaPrecision::bf16, 8);
   model.set_fused_kernel(path == Path::fused);
-  model.set_row_gemm(path == Path::row);
   model.set_fused_ffn(path == Path::ffn, 1);
   const auto active = [&] {
     if (path == Path::ffn) return model.fused_ffn_applies(1);
-    return path == Path::fused ? model.fused_kernel_active() : model.row_gemm_active();
+    return model.fused_kernel_active();
   };
   ASSERT_TRUE(active()) << label << ": the " << name << " does not take this model";
   const int T = config.tokens();
@@ -326,7 +324,6 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   }
   EXPECT_TRUE(active()) << label << ": the " << name << " was refused at launch";
   model.set_fused_kernel(false);
-  model.set_row_gemm(false);
   model.set_fused_ffn(false);
   EXPECT_FALSE(active());
   const Queries q = random_queries(config, 3, seed);
@@ -508,42 +505,6 @@ TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {
   const TransformerWeights small = random_transformer(
       make_config(5, 7, 128, 1, 4, 256, InputKind::cell, NormPlacement::pre), 8);
   EXPECT_FALSE(fused_when_asked(small, CudaPrecision::bf16));
-}
-
-TEST(CudaTransformer, RowGemmMatchesCpuOnRandomWeights) {
-  REQUIRE_GPU();
-  const std::vector<Case> cases = {
-      {"compact-128", transformer_preset("compact-128")},
-      {"compact-256", transformer_preset("compact-256")},
-      {"full-16x16-c128-pre", make_config(16, 16, 128, 2, 4, 512, InputKind::full, NormPlacement::pre)},
-      {"c512-h8-ff1024-pre", make_config(16, 16, 512, 1, 8, 1024, InputKind::cell, NormPlacement::pre)},
-      {"c64-no-blocks-pre", make_config(16, 16, 64, 0, 2, 128, InputKind::cell, NormPlacement::pre)},
-  };
-  check_small_batch_path_on_random_weights(cases, Path::row, 501, 13);
-}
-
-TEST(CudaTransformer, RowGemmOnlyWhereSupported) {
-  REQUIRE_GPU();
-  const auto row_path_when_asked = [](const TransformerConfig& config, CudaPrecision precision) {
-    CudaTransformer model(random_transformer(config, 9), precision);
-    model.set_row_gemm(true);
-    return model.row_gemm_active();
-  };
-  const TransformerConfig compact = transformer_preset("compact-128");
-  EXPECT_TRUE(row_path_when_asked(compact, CudaPrecision::bf16));
-  EXPECT_FALSE(row_path_when_asked(compact, CudaPrecision::f32));
-  TransformerConfig post = compact;
-  post.norm = NormPlacement::post;
-  EXPECT_FALSE(row_path_when_asked(post, CudaPrecision::bf16));
-  // 35 tokens (rows not a multiple of 32) and d_model 96 (not a multiple of 64).
-  EXPECT_FALSE(row_path_when_asked(
-      make_config(5, 7, 128, 1, 4, 256, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
-  EXPECT_FALSE(row_path_when_asked(
-      make_config(16, 16, 96, 1, 4, 256, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
-  // Switched off, it stays off.
-  CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
-  model.set_row_gemm(false);
-  EXPECT_FALSE(model.row_gemm_active());
 }
 
 TEST(CudaTransformer, FusedFfnMatchesCpuOnRandomWeights) {

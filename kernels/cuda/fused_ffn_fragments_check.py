@@ -2,18 +2,38 @@
 # shared-memory layouts of the LN2 panel and of the fc1 / fc2 chunk slots (the cp.async copies),
 # the ldmatrix.x4 row addresses, the reuse of fc1's accumulators as fc2's A fragments, the bias
 # and ReLU columns, and the epilogue's (row, column) map, against plain products in float64.
-# Reuses the ldmatrix and mma models of row_gemm_fragments_check.py.
 # Run: python3 kernels/cuda/fused_ffn_fragments_check.py (prints the max error, ~1e-13, and "ok").
-import os
-import sys
-
 import numpy as np
-
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from row_gemm_fragments_check import ldmatrix_x4, mma  # noqa: E402
 
 CHUNK = 64
 rng = np.random.default_rng(1)
+
+
+def ldmatrix_x4(smem, row_address):
+    # row_address[lane] = flat element index of the 8-element row that lane supplies (lanes 8i..8i+7:
+    # matrix i). Returns regs[lane][i] = (lo, hi) pair: matrix i, row lane // 4, cols 2 (lane % 4), +1.
+    regs = [[None] * 4 for _ in range(32)]
+    for i in range(4):
+        rows = [smem[row_address[8 * i + r]: row_address[8 * i + r] + 8] for r in range(8)]
+        for lane in range(32):
+            g, q = lane >> 2, lane & 3
+            regs[lane][i] = rows[g][2 * q: 2 * q + 2]
+    return regs
+
+
+def mma(c, a, b0, b1):
+    # c[lane] 4 floats; a[lane] 4 pairs; b0/b1[lane] pairs: mma.m16n8k16 row.col
+    A = np.zeros((16, 16)); B = np.zeros((16, 8))
+    for lane in range(32):
+        g, q = lane >> 2, lane & 3
+        A[g, 2 * q:2 * q + 2] = a[lane][0]; A[g + 8, 2 * q:2 * q + 2] = a[lane][1]
+        A[g, 2 * q + 8:2 * q + 10] = a[lane][2]; A[g + 8, 2 * q + 8:2 * q + 10] = a[lane][3]
+        B[2 * q:2 * q + 2, g] = b0[lane]; B[2 * q + 8:2 * q + 10, g] = b1[lane]
+    D = A @ B
+    for lane in range(32):
+        g, q = lane >> 2, lane & 3
+        c[lane][0] += D[g, 2 * q]; c[lane][1] += D[g, 2 * q + 1]
+        c[lane][2] += D[g + 8, 2 * q]; c[lane][3] += D[g + 8, 2 * q + 1]
 
 
 def warp_rows(panel_rows, fc1, fc1_bias, fc2, C, F):

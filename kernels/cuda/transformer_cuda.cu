@@ -18,7 +18,6 @@
 #include "engine/errors.h"
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/cuda_check.cuh"
-#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/fused_ffn.cuh"
@@ -27,7 +26,6 @@
 #include "kernels/cuda/l2_prefetch.cuh"
 #include "kernels/cuda/layernorm.cuh"
 #include "kernels/cuda/pool_head.cuh"
-#include "kernels/cuda/row_gemm.cuh"
 #include "kernels/learned_heuristic.h"
 #include "kernels/safetensors.h"
 
@@ -57,8 +55,6 @@ class CudaTransformer::Engine {
   virtual void set_l2_prefetch(CudaTransformer::L2Prefetch mode) = 0;
   virtual void set_fused_kernel(bool enabled) = 0;
   virtual bool fused_kernel_active() const = 0;
-  virtual void set_row_gemm(bool enabled) = 0;
-  virtual bool row_gemm_active() const = 0;
   virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
   virtual bool fused_ffn_applies(int batch) const = 0;
   virtual std::string ffn_path_name(int batch) const = 0;
@@ -112,8 +108,9 @@ DeviceBuffer<Scalar> upload_as(const std::vector<float>& values) {
   return buffer;
 }
 
-// Queries per pass the row path takes (1..8: 256..2048 rows, where cuBLASLt's launches dominate).
-constexpr int kRowGemmMaxBatch = 8;
+// Queries per pass that count as a small batch (1..8: 256..2048 rows, where launches dominate):
+// they keep the float32 stream and the unfused end of the pass (bench/README.md v5, v14).
+constexpr int kSmallBatchMax = 8;
 
 template <typename Scalar>
 class EngineImpl final : public CudaTransformer::Engine {
@@ -203,7 +200,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     CUDA_CHECK(cudaEventCreateWithFlags(&join_, cudaEventDisableTiming));
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       prepare_fused();
-      prepare_row_gemm();
       fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
                              cuda::fused_ffn_supports(T, C, F);
       set_bf16_residual(CudaTransformer::default_bf16_residual());
@@ -317,25 +313,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     }
     return profile;
   }
-
-  // RISKSTAR_CUDA_ROW_GEMM=1 runs small batches on the row path (A/B runs without a rebuild);
-  // RISKSTAR_CUDA_PDL=0 launches the row path's kernels without programmatic dependent launch.
-  static bool row_gemm_enabled_by_environment() {
-    const char* value = std::getenv("RISKSTAR_CUDA_ROW_GEMM");
-    return value != nullptr && std::string(value) == "1";
-  }
-  static bool overlap_enabled_by_environment() {
-    const char* value = std::getenv("RISKSTAR_CUDA_PDL");
-    return value == nullptr || std::string(value) != "0";
-  }
-
-  void set_row_gemm(bool enabled) override {
-    if (enabled == row_gemm_enabled_) return;
-    row_gemm_enabled_ = enabled;
-    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
-    graph_exec_ = nullptr;
-  }
-  bool row_gemm_active() const override { return row_gemm_enabled_ && row_gemm_supported_; }
 
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH=<queries> moves the fused FFN's threshold (A/B runs without a
   // rebuild; 64 otherwise).
@@ -549,30 +526,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     m.rows_per_block = rows_per_block;
   }
 
-  // The row path applies to bf16 pre-norm models whose every matmul shape the row GEMM runs for
-  // 1..kRowGemmMaxBatch queries (T a multiple of 32, C and d_ff multiples of 64, C <= 512); its
-  // scratch (the pool's partial sums and arrival counters) is allocated here.
-  void prepare_row_gemm() {
-    const int T = config_.tokens(), C = config_.d_model, F = config_.d_ff;
-    row_gemm_supported_ = false;
-    if (config_.norm != NormPlacement::pre || T % 32 != 0 || C > 1024) return;
-    const int max_count = std::min(chunk_, kRowGemmMaxBatch);
-    for (int count = 1; count <= max_count; ++count) {
-      const int rows = count * T;
-      if (config_.n_layers > 0 &&
-          !(cuda::row_gemm_supports(rows, C, 3 * C, true) &&
-            cuda::row_gemm_supports(rows, C, C, false) &&
-            cuda::row_gemm_supports(rows, C, F, true) &&
-            cuda::row_gemm_supports(rows, F, C, false)))
-        return;
-    }
-    pool_partial_.resize(cuda::layernorm_pool_partial_floats(max_count, T, C));
-    pool_arrivals_.resize(max_count);
-    CUDA_CHECK(cudaMemset(pool_arrivals_.get(), 0, max_count * sizeof(unsigned)));
-    overlap_launches_ = cuda::device_overlaps_launches() && overlap_enabled_by_environment();
-    row_gemm_supported_ = true;
-  }
-
   // x (n, T, C) from the inputs, for either input kind (the full input's GEMV for up to 8
   // queries, its matmul above that).
   // x_ (float32) and, where x_copy is given, its Scalar copy; with float_stream false the cell
@@ -604,68 +557,6 @@ class EngineImpl final : public CudaTransformer::Engine {
                                       position_embedding_.get(), risk, start, goal, count, T, C,
                                       float_stream ? x_.get() : nullptr, x_copy, stream_);
     }
-  }
-
-  // The small-batch pre-norm path: per block LN1+QKV, attention, proj (+= x), LN2+fc1+ReLU,
-  // fc2 (+= x), then ln_f+pool+head: 5 launches per block and 2 around them, each launched with
-  // programmatic dependent launch on sm_90 (so it loads its weights while the previous kernel
-  // finishes). The rounding points are the per-op bf16 path's: LN in float32 rounded to bf16
-  // once, bf16 QKV and FFN hidden, float32 residual stream, ln_f in float32.
-  void run_chunk_row_gemm(const float* risk, const int* start, const int* goal, int count,
-                          float* out) {
-    const int T = config_.tokens();
-    const int C = config_.d_model;
-    const int F = config_.d_ff;
-    const int rows = count * T;
-    const float eps = config_.layer_norm_eps;
-    const bool overlap = overlap_launches_;
-    run_input_stage(risk, start, goal, count, nullptr);
-    for (Layer& layer : layers_) {
-      cuda::RowGemmArgs qkv;
-      qkv.layernorm_x = x_.get();
-      qkv.layernorm_weight = layer.ln1_weight.get();
-      qkv.layernorm_bias = layer.ln1_bias.get();
-      qkv.layernorm_eps = eps;
-      qkv.weight = layer.qkv_weight.get();
-      qkv.bias = layer.qkv_bias.get();
-      qkv.out = qkv_.get();
-      qkv.rows = rows;
-      qkv.in_features = C;
-      qkv.out_features = 3 * C;
-      qkv.epilogue = cuda::RowGemmEpilogue::bias;
-      cuda::launch_row_gemm(qkv, overlap, stream_);
-      cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
-                                     attention_out_.get(), stream_, overlap);
-      cuda::RowGemmArgs proj;
-      proj.a = attention_out_.get();
-      proj.weight = layer.proj_weight.get();
-      proj.bias = layer.proj_bias.get();
-      proj.out = x_.get();
-      proj.rows = rows;
-      proj.in_features = C;
-      proj.out_features = C;
-      proj.epilogue = cuda::RowGemmEpilogue::add_residual;
-      cuda::launch_row_gemm(proj, overlap, stream_);
-      cuda::RowGemmArgs fc1 = qkv;
-      fc1.layernorm_weight = layer.ln2_weight.get();
-      fc1.layernorm_bias = layer.ln2_bias.get();
-      fc1.weight = layer.fc1_weight.get();
-      fc1.bias = layer.fc1_bias.get();
-      fc1.out = hidden_.get();
-      fc1.out_features = F;
-      fc1.epilogue = cuda::RowGemmEpilogue::bias_relu;
-      cuda::launch_row_gemm(fc1, overlap, stream_);
-      cuda::RowGemmArgs fc2 = proj;
-      fc2.a = hidden_.get();
-      fc2.weight = layer.fc2_weight.get();
-      fc2.bias = layer.fc2_bias.get();
-      fc2.in_features = F;
-      cuda::launch_row_gemm(fc2, overlap, stream_);
-    }
-    cuda::launch_layernorm_mean_pool_head<Scalar>(
-        x_.get(), final_norm_weight_.get(), final_norm_bias_.get(), eps, head_weight_.get(),
-        head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
-        pool_partial_.get(), pool_arrivals_.get(), out, overlap, stream_);
   }
 
   // The pre-norm FFN sublayer of block i as one kernel (bf16 only): x += fc2(relu(fc1(LN2(x)))),
@@ -802,10 +693,6 @@ class EngineImpl final : public CudaTransformer::Engine {
         if (cuda::launch_fused_forward(fused_, risk, start, goal, count, out, stream_)) return;
         fused_.rows_per_block = 0;  // refused at launch: the per-op path from now on
       }
-      if (row_gemm_active() && count <= kRowGemmMaxBatch) {
-        run_chunk_row_gemm(risk, start, goal, count, out);
-        return;
-      }
     }
     if (ffn_choice_ == FfnChoice::timed && ffn_path_is_open(count) &&
         timed_ffn_paths_.count(timed_size_class(count)) == 0 && !stream_is_capturing())
@@ -821,7 +708,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       // Chunks of up to 8 queries keep the float32 stream: at one query the bf16 one measured
       // 1.6-2.4% slower for the paper's model and no faster for the compact ones
       // (bench/README.md v14).
-      if (bf16_residual_active() && count > kRowGemmMaxBatch) {
+      if (bf16_residual_active() && count > kSmallBatchMax) {
         run_layers_on(x_bf16_.get(), risk, start, goal, count, out, FfnPath::per_op);
         return;
       }
@@ -868,7 +755,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     // three it merges (16.6-19.3 against 9.1 us, compact-256 on an H200, bench/README.md v5
     // measured): a query's head then runs in one block.
     const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
-                            count > kRowGemmMaxBatch;
+                            count > kSmallBatchMax;
     if (block_ahead) prefetch_block(0);
     if (ahead_of_use) prefetch_into_l2({qkv_matrix(0)});  // beside the input stage
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
@@ -1008,12 +895,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   // fused_enabled_by_default: on for d_model 128 (bench/README.md, "v4 measured", "v5 measured").
   bool fused_enabled_ = fused_enabled_by_default(config_);
   cuda::FusedModel fused_;
-  // The row path (row GEMM, fused LayerNorms, PDL) for bf16 pre-norm batches of up to 8; off
-  // unless RISKSTAR_CUDA_ROW_GEMM=1 or set_row_gemm(true): on an H100 it was slower than the
-  // cuBLASLt path (compact-256 batch 1, 183 against 125 us end to end; bench/README.md "v5").
-  bool row_gemm_enabled_ = row_gemm_enabled_by_environment();
-  bool row_gemm_supported_ = false;
-  bool overlap_launches_ = false;
   // The FFN sublayer's path for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
   // d_model 128 or 256): CudaTransformer::default_ffn_choice to start with.
   FfnChoice ffn_choice_ = CudaTransformer::default_ffn_choice(config_);
@@ -1025,8 +906,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool fused_final_pool_ = false;
   DeviceBuffer<float> final_pool_partial_;
   DeviceBuffer<unsigned> final_pool_arrivals_;
-  DeviceBuffer<float> pool_partial_;     // (8, T / 16, C) the fused ln_f + pool's block sums
-  DeviceBuffer<unsigned> pool_arrivals_; // (8) blocks of each query done with them
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
   DeviceBuffer<__nv_bfloat16> fused_weight_stream_;  // the fused kernel's weight ring source
   DeviceBuffer<unsigned char> fused_layer_params_;     // its blocks' small parameters
@@ -1080,8 +959,6 @@ std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes
 void CudaTransformer::set_l2_prefetch(L2Prefetch mode) { engine_->set_l2_prefetch(mode); }
 void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel(enabled); }
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
-void CudaTransformer::set_row_gemm(bool enabled) { engine_->set_row_gemm(enabled); }
-bool CudaTransformer::row_gemm_active() const { return engine_->row_gemm_active(); }
 void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {
   engine_->set_ffn_choice(choice, min_batch);
 }

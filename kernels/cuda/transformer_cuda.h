@@ -70,17 +70,6 @@ class CudaTransformer {
   void set_fused_kernel(bool enabled);
   bool fused_kernel_active() const;
 
-  // bf16 pre-norm models (cell or full input) run batches of up to 8 queries on the row path:
-  // a hand-written tensor-core matmul (kernels/cuda/row_gemm.cuh) with the LayerNorms fused in
-  // front of QKV and fc1 and ln_f fused into the pool + head, launched with programmatic
-  // dependent launch on sm_90; the batch-1 graph replays it. row_gemm_active() says whether the
-  // model and device take it. Off unless set_row_gemm(true) (or RISKSTAR_CUDA_ROW_GEMM=1): it
-  // measured slower than the cuBLASLt per-op path on an H100 (bench/README.md "v5 measured").
-  // float32, post-norm and larger batches always use the per-op path, and the fused whole-model
-  // kernel, where enabled, takes precedence.
-  void set_row_gemm(bool enabled);
-  bool row_gemm_active() const;
-
   // bf16 pre-norm models of d_model 128 or 256 (d_ff a multiple of 64) can run the FFN sublayer
   // of chunks of at least min_batch queries as one kernel (kernels/cuda/fused_ffn.cuh: LN2, fc1,
   // ReLU, fc2, the residual add and the next block's LN1 or ln_f), where the hidden activations
@@ -134,8 +123,8 @@ class CudaTransformer {
   static bool default_bf16_residual();
 
   // Pre-norm models can end the per-op pass with one kernel: ln_f per row, the mean pool and the
-  // head (kernels/cuda/pool_head.cuh, the row path's end), instead of ln_f over the whole stream
-  // in place and then the pool reading it back. That saves a write and a read of the stream once
+  // head (kernels/cuda/pool_head.cuh), instead of ln_f over the whole stream in place and then
+  // the pool reading it back. That saves a write and a read of the stream once
   // a pass (at compact-128 and 4096 queries, about 0.5 GB on the bf16 stream and 1 GB on the
   // float32 one: estimates by bytes counted) and two launches. It applies to chunks of more than
   // 8 queries whose last FFN ran per op (the fused FFN applies ln_f itself), on either stream; at
