@@ -4,6 +4,7 @@
 
 #include <algorithm>
 #include <atomic>
+#include <charconv>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -399,6 +400,55 @@ std::string format_json(const EvalReport& report) {
     list.push_back(item);
   }
   return list.dump(2) + "\n";
+}
+
+// RFC 4180: a field with a comma, quote or line break is quoted, its quotes doubled.
+std::string csv_field(const std::string& text) {
+  if (text.find_first_of(",\"\r\n") == std::string::npos) return text;
+  std::string quoted = "\"";
+  for (char c : text) {
+    if (c == '"') quoted += '"';
+    quoted += c;
+  }
+  return quoted + "\"";
+}
+
+std::string format_csv(const EvalReport& report) {
+  auto number = [](double value) -> std::string {  // the shortest text that reads back exactly
+    if (std::isnan(value)) return "";
+    char text[32];
+    const auto end = std::to_chars(text, text + sizeof text, value).ptr;
+    return std::string(text, end);
+  };
+  std::string csv =
+      "heuristic,paper_mode,cases,mean_expanded,mean_generated,mean_heuristic_us,mean_search_us,"
+      "mean_time_us,mean_moves,optimal_rate,win_rate_time,win_rate_expanded,no_path,"
+      "mean_seed_length,constraint_breaks,maps,split,min_safety\n";
+  for (const HeuristicRow& row : report.rows) {
+    const std::string fields[] = {
+        csv_field(row.heuristic),
+        row.paper_mode ? "true" : "false",
+        std::to_string(row.cases),
+        number(row.mean_expanded),
+        number(row.mean_generated),
+        number(row.mean_heuristic_us),
+        number(row.mean_search_us),
+        number(row.mean_time_us),
+        number(row.mean_moves),
+        number(row.optimal_rate),
+        number(row.win_rate_time),
+        number(row.win_rate_expanded),
+        std::to_string(row.no_path),
+        row.paper_mode ? number(row.mean_seed_length) : "",
+        row.paper_mode ? std::to_string(row.constraint_breaks) : "",
+        csv_field(report.maps),
+        csv_field(report.split),
+        number(report.min_safety),
+    };
+    for (std::size_t i = 0; i < std::size(fields); ++i) csv += (i ? "," : "") + fields[i];
+    csv += "\n";
+  }
+  return csv;
 }
 
 }  // namespace riskstar

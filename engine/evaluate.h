@@ -93,5 +93,8 @@ std::string format_markdown(const EvalReport& report);
 // mean_search_us, mean_moves, optimal_rate, win_rate_time, win_rate_expanded (null for
 // manhattan), plus no_path, mean_time_us, and in paper mode mean_seed_length, constraint_breaks.
 std::string format_json(const EvalReport& report);
+// The --csv table: a header, then one row per heuristic with the JSON keys as columns (and the
+// paper-mode ones empty outside paper mode; NaN rates empty), strings quoted where RFC 4180 asks.
+std::string format_csv(const EvalReport& report);
 
 }  // namespace riskstar

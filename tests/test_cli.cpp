@@ -292,6 +292,8 @@ TEST(CliErrors, OutputsAndLabelValuesAreCheckedFirst) {
   const std::string missing = "/nonexistent-riskstar-folder/out";
   expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --json " + missing + ".json",
                {missing + ".json", "does not exist"});
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --csv " + missing + ".csv",
+               {missing + ".csv", "does not exist"});
   expect_error("wind --random-city 1 --size 16,16 --speed 5 --height 30 --out " + missing + ".npy",
                {missing + ".npy", "does not exist"});
   const auto folder = std::filesystem::path(map).parent_path().string();

@@ -7,11 +7,15 @@
 #include <sys/wait.h>
 #include <unistd.h>
 
+#include <algorithm>
 #include <array>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
 #include <fstream>
+#include <sstream>
+#include <string>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 
@@ -82,6 +86,34 @@ TEST(Eval, EveryHeuristicOnTheSameCases) {
   }
   EXPECT_TRUE(json[1]["win_rate_time"].is_null());  // manhattan against itself
   EXPECT_EQ(json[5]["heuristic"], "oracle");
+
+  // The CSV: the same rows and numbers as the JSON, one line each after the header.
+  std::istringstream csv(format_csv(report));
+  std::string line;
+  std::getline(csv, line);
+  EXPECT_EQ(line.rfind("heuristic,paper_mode,cases,mean_expanded,", 0), 0u) << line;
+  const auto columns = std::count(line.begin(), line.end(), ',');
+  std::vector<std::string> lines;
+  while (std::getline(csv, line)) lines.push_back(line);
+  ASSERT_EQ(lines.size(), names.size());
+  for (std::size_t i = 0; i < lines.size(); ++i) {
+    EXPECT_EQ(std::count(lines[i].begin(), lines[i].end(), ','), columns) << lines[i];
+    EXPECT_EQ(lines[i].rfind(json[i]["heuristic"].get<std::string>() + ",false," +
+                                 std::to_string(json[i]["cases"].get<std::size_t>()) + ",", 0),
+              0u) << lines[i];
+  }
+  // win_rate_time and win_rate_expanded (columns 10 and 11): empty for manhattan, whose rates
+  // are NaN, and numbers for the oracle.
+  auto field = [](const std::string& row, int index) {
+    std::istringstream fields(row);
+    std::string value;
+    for (int i = 0; i <= index; ++i) std::getline(fields, value, ',');
+    return value;
+  };
+  EXPECT_EQ(field(lines[1], 10), "") << lines[1];
+  EXPECT_EQ(field(lines[1], 11), "") << lines[1];
+  EXPECT_NE(field(lines[5], 10), "") << lines[5];
+  EXPECT_DOUBLE_EQ(std::stod(field(lines[5], 11)), json[5]["win_rate_expanded"].get<double>());
 }
 
 TEST(Eval, SampleIsSharedAndSeeded) {

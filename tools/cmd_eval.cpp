@@ -1,5 +1,5 @@
 // `riskstar eval`: every listed heuristic on one seeded sample of the seed's cases, as the
-// paper's table in Markdown (and JSON with --json).
+// paper's table in Markdown (and JSON with --json, CSV with --csv).
 #include <algorithm>
 #include <cstdio>
 #include <fstream>
@@ -38,6 +38,7 @@ struct EvalArgs {
   CaseFilter filter;
   bool quiet = false;
   std::string json;
+  std::string csv;
 };
 
 // "learned" and "learned+prune": the exported model behind --weights on --device, one model
@@ -93,6 +94,7 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
 
 void run_eval(const EvalArgs& args) {
   if (!args.json.empty()) check_output_file(args.json);
+  if (!args.csv.empty()) check_output_file(args.csv);
   EvalOptions options;
   options.filter = args.filter;
   options.filter.min_safety = args.min_safety;
@@ -131,6 +133,11 @@ void run_eval(const EvalArgs& args) {
     out << format_json(report);
     if (!out) throw InputError(args.json + ": cannot write the JSON report");
   }
+  if (!args.csv.empty()) {
+    std::ofstream out(args.csv);
+    out << format_csv(report);
+    if (!out) throw InputError(args.csv + ": cannot write the CSV report");
+  }
 }
 
 const bool registered = register_command([](CLI::App& root) {
@@ -167,6 +174,7 @@ const bool registered = register_command([](CLI::App& root) {
   add_case_filter_flags(command, args->filter);
   command->add_flag("--quiet", args->quiet, "No progress lines");
   command->add_option("--json", args->json, "Also write the rows as a JSON list to this file");
+  command->add_option("--csv", args->csv, "Also write the rows as CSV (a header, a row per heuristic) to this file");
   command->callback([args] { run_eval(*args); });
 });
 
