@@ -50,14 +50,15 @@ enum class InferencePrecision { float32, bf16 };
 InferencePrecision parse_inference_precision(const std::string& name);
 
 // Defined by the CUDA library (kernels/cuda/), and called only in builds where RISKSTAR_HAVE_CUDA
-// is defined. Returns nullptr and sets *why_unavailable (one line: "no CUDA device: ...") when no
-// GPU can run the model; throws InputError for a model the kernels do not support.
+// is defined. Returns nullptr and sets *why_unavailable (one line: "no CUDA device: ...", or why
+// the kernels do not support this model, e.g. d_model over 1024) when no GPU can run the model.
 std::unique_ptr<InferenceBackend> make_cuda_backend(std::shared_ptr<const TransformerWeights> weights,
                                                     InferencePrecision precision,
                                                     std::string* why_unavailable);
 
-// `device`: "cpu"; "cuda" (throws InputError when this build has no CUDA or no GPU is usable);
-// "auto" (CUDA when usable, else the CPU after one line on stderr saying why). Throws InputError
+// `device`: "cpu"; "cuda" (throws InputError when this build has no CUDA, no GPU is usable or the
+// kernels do not support the model); "auto" (CUDA when usable for the model, else the CPU after
+// one line on stderr saying why). Throws InputError
 // for any other name, and for bf16 on "cpu" (the CPU runs float32; "auto" falls back to float32
 // and says so).
 std::unique_ptr<InferenceBackend> make_inference_backend(

@@ -18,6 +18,7 @@
 #include <random>
 #include <stdexcept>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "engine/errors.h"
@@ -806,6 +807,21 @@ TEST(CudaTransformer, RejectsUnsupportedWidth) {
   TransformerConfig wide = make_config(4, 4, 1040, 1, 4, 64, InputKind::cell, NormPlacement::pre);
   const TransformerWeights weights = random_transformer(wide, 1);
   EXPECT_THROW(CudaTransformer(weights, CudaPrecision::f32), InputError);
+  // Through the backends: "auto" runs such a model on the CPU (after one line saying why) and
+  // "cuda" stops with the reason, for a d_model over 1024 and for a head over 256 wide.
+  const TransformerWeights one_head =
+      random_transformer(make_config(4, 4, 512, 1, 1, 64, InputKind::cell, NormPlacement::pre), 2);
+  for (const auto& [model, reason] : {std::pair{&weights, "d_model up to 1024"},
+                                      std::pair{&one_head, "support up to 256"}}) {
+    const auto shared = std::make_shared<const TransformerWeights>(*model);
+    EXPECT_STREQ(make_inference_backend(shared, "auto", 1)->device(), "cpu") << reason;
+    try {
+      make_inference_backend(shared, "cuda", 1);
+      ADD_FAILURE() << "--device cuda took an unsupported model (" << reason << ")";
+    } catch (const InputError& error) {
+      EXPECT_NE(std::string(error.what()).find(reason), std::string::npos) << error.what();
+    }
+  }
 }
 
 }  // namespace

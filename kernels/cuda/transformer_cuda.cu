@@ -75,15 +75,20 @@ std::string size_text(const TransformerConfig& c) {
   return "d_model " + std::to_string(c.d_model) + ", " + std::to_string(c.n_heads) + " heads";
 }
 
-void check_supported(const TransformerConfig& config, const std::string& source) {
+// Why the CUDA kernels cannot run this model (empty when they can).
+std::string unsupported_reason(const TransformerConfig& config, const std::string& source) {
   const std::string where = source.empty() ? std::string("model") : source;
   if (config.d_model > 1024)
-    throw InputError(where + ": " + size_text(config) +
-                     ": the CUDA kernels support d_model up to 1024; run with --device cpu");
+    return where + ": " + size_text(config) + ": the CUDA kernels support d_model up to 1024";
   if (config.head_dim() > 256)
-    throw InputError(where + ": " + size_text(config) + " give head width " +
-                     std::to_string(config.head_dim()) +
-                     "; the CUDA kernels support up to 256; run with --device cpu");
+    return where + ": " + size_text(config) + " give head width " +
+           std::to_string(config.head_dim()) + "; the CUDA kernels support up to 256";
+  return {};
+}
+
+void check_supported(const TransformerConfig& config, const std::string& source) {
+  const std::string reason = unsupported_reason(config, source);
+  if (!reason.empty()) throw InputError(reason + "; run with --device cpu");
 }
 
 template <typename Scalar>
@@ -1099,7 +1104,10 @@ std::unique_ptr<InferenceBackend> make_cuda_backend(std::shared_ptr<const Transf
                                                     InferencePrecision precision,
                                                     std::string* why_unavailable) {
   std::string why;
-  if (!CudaTransformer::device_available(&why)) {
+  // A model the kernels cannot run leaves the GPU unusable for it, as no GPU would: "auto" goes
+  // to the CPU with this reason, "cuda" stops with it.
+  if (!CudaTransformer::device_available(&why) ||
+      !(why = unsupported_reason(weights->config, weights->source)).empty()) {
     if (why_unavailable != nullptr) *why_unavailable = why;
     return nullptr;
   }
