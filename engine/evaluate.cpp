@@ -402,6 +402,8 @@ std::string format_json(const EvalReport& report) {
   return list.dump(2) + "\n";
 }
 
+namespace {
+
 // RFC 4180: a field with a comma, quote or line break is quoted, its quotes doubled.
 std::string csv_field(const std::string& text) {
   if (text.find_first_of(",\"\r\n") == std::string::npos) return text;
@@ -412,6 +414,8 @@ std::string csv_field(const std::string& text) {
   }
   return quoted + "\"";
 }
+
+}  // namespace
 
 std::string format_csv(const EvalReport& report) {
   auto number = [](double value) -> std::string {  // the shortest text that reads back exactly
