@@ -11,7 +11,9 @@ CHECKS = sorted((pathlib.Path(__file__).resolve().parents[2] / "kernels" / "cuda
 
 
 def test_there_are_checks():
-    assert len(CHECKS) >= 4, CHECKS
+    # fused_fragments (the fused whole-model kernel), fused_ffn_fragments and fused_ffn_wgmma
+    # (the fused FFN's two kernels); the glob must not come back short.
+    assert len(CHECKS) >= 3, CHECKS
 
 
 @pytest.mark.parametrize("script", CHECKS, ids=lambda path: path.stem)
