@@ -31,8 +31,8 @@ std::string render_svg(const RiskMap& map, int start, int goal, const SearchResu
         << "\" stroke-width=\"" << stroke << "\"/>\n";
   };
   for (int cell : result.path) outline(cell, "red", 2.0);
-  outline(start, "yellow", 3.0);
-  outline(goal, "limegreen", 3.0);
+  if (start >= 0) outline(start, "yellow", 3.0);
+  if (goal >= 0) outline(goal, "limegreen", 3.0);
   if (!result.expansions_per_cell.empty()) {
     const int font = std::max(7, cell_px / 3);
     for (int cell = 0; cell < map.cells(); ++cell) {

@@ -63,6 +63,41 @@ TEST(Cli, PlanReportsNoPathAndWritesSvg) {
   EXPECT_NE(text.find("fill=\"blue\""), std::string::npos) << "expansion counts are drawn";
 }
 
+// render draws a map alone, or a path as solve writes it (its ends marked as start and goal);
+// a path that leaves the grid, crosses a building or jumps is refused with the cell it names.
+TEST(Cli, RenderDrawsAMapAndASolvedPath) {
+  const auto map = temp_file("render.txt", kExample);
+  const auto folder = std::filesystem::path(map).parent_path();
+  const auto read = [](const std::string& path) {
+    std::ifstream in(path);
+    return std::string((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  };
+  const auto count = [](const std::string& text, const std::string& what) {
+    std::size_t n = 0;
+    for (auto at = text.find(what); at != std::string::npos; at = text.find(what, at + 1)) ++n;
+    return n;
+  };
+  const std::string bare = (folder / "render-bare.svg").string();
+  CommandRun run = run_riskstar("render --map " + map + " --out " + bare);
+  ASSERT_EQ(run.status, 0) << run.output;
+  EXPECT_EQ(count(read(bare), "<rect"), 4u) << "one per cell, nothing marked";
+  const std::string drawn = (folder / "render-path.svg").string();
+  run = run_riskstar("render --map " + map + " --path '0:0;1:0;1:1' --out " + drawn);
+  ASSERT_EQ(run.status, 0) << run.output;
+  EXPECT_NE(run.output.find("a path of 2 moves"), std::string::npos) << run.output;
+  const std::string text = read(drawn);
+  EXPECT_EQ(count(text, "stroke=\"red\""), 3u);
+  EXPECT_EQ(count(text, "stroke=\"yellow\""), 1u);
+  EXPECT_EQ(count(text, "stroke=\"limegreen\""), 1u);
+  const std::string out = " --out " + (folder / "render-bad.svg").string();
+  expect_error("render --map " + map + " --path '0:0;1:1'" + out, {"--path cell 1 (1, 1)", "not one move"});
+  expect_error("render --map " + map + " --path '0:0;0:5'" + out, {"--path cell 1 (0, 5)", "off the 2 x 2 grid"});
+  expect_error("render --map " + map + " --path '0,0'" + out, {"--path cell 0 '0,0' is not X:Y"});
+  const auto walled = temp_file("render-walled.txt", "0 1\n0 0\n");
+  expect_error("render --map " + walled + " --path '0:0;0:1'" + out, {"--path cell 1 (0, 1)", "building"});
+  expect_error("render --map " + map + " --out /nonexistent-riskstar-folder/r.svg", {"does not exist"});
+}
+
 TEST(Cli, SolveWritesOneRowPerQuery) {
   const auto map = temp_file("example3.txt", kExample);
   const auto queries = temp_file("queries.csv", "map,sx,sy,gx,gy,min_safety,note\n0,0,0,1,1,0.9,a\n0,0,0,1,1,0.95,b\n");
