@@ -1,6 +1,6 @@
 # riskstar: exact risk-constrained path planning (ASD A*) with a learned transformer heuristic.
 cmake_minimum_required(VERSION 3.25)
-project(riskstar LANGUAGES CXX)
+project(riskstar VERSION 0.1.0 LANGUAGES CXX)
 
 set(CMAKE_CXX_STANDARD 20)
 set(CMAKE_CXX_STANDARD_REQUIRED ON)

@@ -132,6 +132,13 @@ TEST(Cli, SolveReadsSpreadsheetCsv) {
   EXPECT_EQ(first.substr(0, 24), "0,0,0,1,1,0.9,true,2,0.9");
 }
 
+TEST(CliErrors, UnknownCommandNamesTheCommands) {
+  expect_error("plna --map x", {"unknown command 'plna'", "plan", "render", "solve"});
+  const CommandRun version = run_riskstar("--version");
+  EXPECT_EQ(version.status, 0) << version.output;
+  EXPECT_EQ(version.output.rfind("riskstar ", 0), 0u) << version.output;
+}
+
 TEST(CliErrors, MalformedMap) {
   const auto map = temp_file("ragged.txt", "0 0 0\n0 0\n");
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9", {"ragged.txt", "line 2"});

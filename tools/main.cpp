@@ -1,6 +1,7 @@
-// The `riskstar` command line: plan, solve, generate, dataset, eval, wind (see README.md).
+// The `riskstar` command line: plan, solve, render, generate, dataset, eval, wind (see README.md).
 #include <cstdio>
 #include <exception>
+#include <string>
 #include <vector>
 
 #include "engine/errors.h"
@@ -23,7 +24,23 @@ bool register_command(CommandSetup setup) {
 int main(int argc, char** argv) {
   CLI::App app{"riskstar: shortest risk-constrained drone paths on grid risk maps (ASD A*)"};
   app.require_subcommand(1);
+  app.set_version_flag("--version", "riskstar " RISKSTAR_VERSION);
   for (const auto& setup : riskstar::registry()) setup(app);
+  // A mistyped command: CLI11 alone would only say that a subcommand is required.
+  if (argc > 1 && argv[1][0] != '-') {
+    std::string names;
+    bool known = false;
+    for (const CLI::App* command : app.get_subcommands([](const CLI::App*) { return true; })) {
+      known = known || command->get_name() == argv[1];
+      if (!command->get_group().empty())  // hidden ones (infer, for tests) stay unlisted
+        names += (names.empty() ? "" : ", ") + command->get_name();
+    }
+    if (!known) {
+      std::fprintf(stderr, "riskstar: unknown command '%s'; the commands are %s (riskstar --help)\n",
+                   riskstar::printable_text(argv[1]).c_str(), names.c_str());
+      return 2;
+    }
+  }
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& error) {
