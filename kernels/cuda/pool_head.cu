@@ -28,6 +28,7 @@ __global__ void __launch_bounds__(kPoolChannels * kPoolGroups)
   const int group = threadIdx.x >> 5;
   const int c = blockIdx.x * kPoolChannels + lane;
   const long b = blockIdx.y;
+  wait_for_previous_kernel();  // x is the previous kernel's output
   float sum = 0.0f;
   if (c < channels) {
     const XT* column = x + b * tokens * channels + c;
@@ -56,6 +57,7 @@ __global__ void __launch_bounds__(kHeadWarps * 32)
   const int j = blockIdx.x * kHeadWarps + (threadIdx.x >> 5);
   const long b = blockIdx.y;
   if (j >= tokens) return;
+  wait_for_previous_kernel();  // pooled is the pool kernel's output
   const float* p = pooled + b * channels;
   const Scalar* w = head_weight + static_cast<long>(j) * channels;
   float sum = 0.0f;
@@ -317,22 +319,20 @@ void launch_layernorm_pool_variant(const XT* x, const float* norm_weight,
 template <typename Scalar, typename XT>
 void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* head_bias,
                            int batch, int tokens, int channels, float scale, float offset,
-                           float* pooled, float* out, cudaStream_t stream) {
+                           float* pooled, float* out, cudaStream_t stream, bool overlap_previous) {
   const dim3 pool_grid((channels + kPoolChannels - 1) / kPoolChannels, batch);
-  mean_pool_kernel<XT><<<pool_grid, kPoolChannels * kPoolGroups, 0, stream>>>(x, tokens, channels,
-                                                                          pooled);
-  CUDA_CHECK(cudaGetLastError());
+  launch_kernel(mean_pool_kernel<XT>, pool_grid, dim3(kPoolChannels * kPoolGroups), 0, stream,
+                overlap_previous, x, tokens, channels, pooled);
   const dim3 head_grid((tokens + kHeadWarps - 1) / kHeadWarps, batch);
-  head_kernel<Scalar><<<head_grid, kHeadWarps * 32, 0, stream>>>(pooled, head_weight, head_bias,
-                                                                 tokens, channels, scale, offset,
-                                                                 out);
-  CUDA_CHECK(cudaGetLastError());
+  launch_kernel(head_kernel<Scalar>, head_grid, dim3(kHeadWarps * 32), 0, stream,
+                overlap_previous, pooled, head_weight, head_bias, tokens, channels, scale, offset,
+                out);
 }
 
 #define RISKSTAR_POOL_INSTANCE(Scalar, XT)                                               \
   template void launch_mean_pool_head<Scalar, XT>(const XT*, const Scalar*, const float*, int, \
                                                   int, int, float, float, float*, float*,       \
-                                                  cudaStream_t);
+                                                  cudaStream_t, bool);
 RISKSTAR_POOL_INSTANCE(float, float)
 RISKSTAR_POOL_INSTANCE(__nv_bfloat16, float)
 RISKSTAR_POOL_INSTANCE(__nv_bfloat16, __nv_bfloat16)

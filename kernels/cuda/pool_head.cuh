@@ -11,10 +11,13 @@ namespace riskstar::cuda {
 
 // x (B, T, C): float32, or bf16 (a bf16 residual stream, with a bf16 head); head_weight (T, C) of
 // Scalar; head_bias (T) float32; pooled (B, C) float32 scratch (float32 sums); out (B, T) float32.
+// overlap_previous (sm_90 only): both kernels by programmatic dependent launch, each waiting for
+// the one before it ahead of its reads.
 template <typename Scalar, typename XT>
 void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* head_bias,
                            int batch, int tokens, int channels, float scale, float offset,
-                           float* pooled, float* out, cudaStream_t stream);
+                           float* pooled, float* out, cudaStream_t stream,
+                           bool overlap_previous = false);
 
 // Pre-norm's end in one launch: x (B, T, C) float32 or bf16 (a bf16 residual stream, read as
 // float32) -> ln_f per row (float32, the arithmetic of the LayerNorm kernel), mean-pool, head ->

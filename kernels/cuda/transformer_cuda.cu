@@ -18,6 +18,7 @@
 #include "engine/errors.h"
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/fused_ffn.cuh"
@@ -53,6 +54,7 @@ class CudaTransformer::Engine {
   virtual CudaPrecision precision() const = 0;
   virtual int max_chunk() const = 0;
   virtual void set_l2_prefetch(CudaTransformer::L2Prefetch mode) = 0;
+  virtual void set_dependent_launch(bool enabled) = 0;
   virtual void set_fused_kernel(bool enabled) = 0;
   virtual bool fused_kernel_active() const = 0;
   virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
@@ -234,6 +236,12 @@ class EngineImpl final : public CudaTransformer::Engine {
     l2_prefetch_ = mode;
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
     graph_exec_ = nullptr;  // recaptured on the next single query
+  }
+  void set_dependent_launch(bool enabled) override {
+    if (enabled == dependent_launch_) return;
+    dependent_launch_ = enabled;
+    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
+    graph_exec_ = nullptr;
   }
 
   // RISKSTAR_CUDA_FUSED=1 asks for the fused kernel wherever it applies, =0 nowhere; unset, it is
@@ -749,6 +757,9 @@ class EngineImpl final : public CudaTransformer::Engine {
     const L2Prefetch prefetch = count <= 8 ? l2_prefetch_ : L2Prefetch::off;
     const bool block_ahead = prefetch == L2Prefetch::next_block;
     const bool ahead_of_use = prefetch == L2Prefetch::ahead_of_use;
+    // set_dependent_launch: our kernels of a small batch's per-op pass start while the kernel
+    // before them finishes (each waits for it before touching its output).
+    const bool overlap = dependent_launch_ && overlap_supported_ && count <= kSmallBatchMax;
     const bool fused_ffn = ffn != FfnPath::per_op;
     // The fused FFN also takes the attention projection (x crosses device memory once a block).
     const bool fused_projection = takes_projection(ffn);
@@ -773,14 +784,14 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps, normed_.get(),
-                                                stream_);
+                                                stream_, overlap);
       }
       // normed_ now holds LN1(x) (pre) or x (post), in Scalar.
       gemm_.run(kScalar, kScalar, normed_.get(), layer.qkv_weight.get(), layer.qkv_bias.get(),
                 qkv_.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias, stream_);
       if (ahead_of_use) prefetch_into_l2({proj_matrix(i), fc1_matrix(i), fc2_matrix(i)});
       cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
-                                     attention_out_.get(), stream_);
+                                     attention_out_.get(), stream_, overlap);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
       if (!fused_projection)
         gemm_.run(kScalar, kStream, attention_out_.get(), layer.proj_weight.get(),
@@ -796,12 +807,12 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_);
+                                                normed_.get(), stream_, overlap);
       } else {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_);
+                                                normed_.get(), stream_, overlap);
       }
       gemm_.run(kScalar, kScalar, normed_.get(), layer.fc1_weight.get(), layer.fc1_bias.get(),
                 hidden_.get(), rows, C, F, cuda::GemmEpilogue::bias_relu, stream_);
@@ -815,7 +826,7 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layers_[i + 1].ln1_weight.get(),
                                                 layers_[i + 1].ln1_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_);
+                                                normed_.get(), stream_, overlap);
       } else if (pre && final_pool) {
         // ln_f comes with the pool, below.
       } else if (pre) {
@@ -823,19 +834,19 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, final_norm_weight_.get(),
                                                 final_norm_bias_.get(), rows, C, eps,
-                                                static_cast<Scalar*>(nullptr), stream_);
+                                                static_cast<Scalar*>(nullptr), stream_, overlap);
       } else {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
-                                                last ? nullptr : normed_.get(), stream_);
+                                                last ? nullptr : normed_.get(), stream_, overlap);
       }
     }
     if (pre && L == 0) {
       cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                               nullptr, final_norm_weight_.get(),
                                               final_norm_bias_.get(), rows, C, eps,
-                                              static_cast<Scalar*>(nullptr), stream_);
+                                              static_cast<Scalar*>(nullptr), stream_, overlap);
     }
     if (final_pool) {
       cuda::launch_layernorm_mean_pool_head<Scalar>(
@@ -846,7 +857,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     if (!final_pool)
       cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
                                           C, config_.output_scale, config_.output_offset,
-                                          pooled_.get(), out, stream_);
+                                          pooled_.get(), out, stream_, overlap);
     if (prefetch != L2Prefetch::off) {
       CUDA_CHECK(cudaEventRecord(join_, side_stream_));
       CUDA_CHECK(cudaStreamWaitEvent(stream_, join_, 0));
@@ -897,6 +908,8 @@ class EngineImpl final : public CudaTransformer::Engine {
   cudaStream_t side_stream_ = nullptr;  // L2 prefetches
   cudaEvent_t fork_ = nullptr, join_ = nullptr;
   CudaTransformer::L2Prefetch l2_prefetch_ = CudaTransformer::L2Prefetch::off;
+  bool dependent_launch_ = false;  // set_dependent_launch (v19, not yet measured)
+  const bool overlap_supported_ = cuda::device_overlaps_launches();
   // fused_enabled_by_default: on for d_model 128 (bench/README.md, "v4 measured", "v5 measured").
   bool fused_enabled_ = fused_enabled_by_default(config_);
   cuda::FusedModel fused_;
@@ -962,6 +975,7 @@ void* CudaTransformer::stream() const { return engine_->stream(); }
 void CudaTransformer::synchronize() const { CUDA_CHECK(cudaStreamSynchronize(engine_->stream())); }
 std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes(); }
 void CudaTransformer::set_l2_prefetch(L2Prefetch mode) { engine_->set_l2_prefetch(mode); }
+void CudaTransformer::set_dependent_launch(bool enabled) { engine_->set_dependent_launch(enabled); }
 void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel(enabled); }
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
 void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {

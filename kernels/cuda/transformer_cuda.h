@@ -61,6 +61,14 @@ class CudaTransformer {
   enum class L2Prefetch { off, next_block, ahead_of_use };
   void set_l2_prefetch(L2Prefetch mode);
 
+  // Small batches (<= 8) on the per-op path, sm_90: our kernels (the LayerNorms, attention, the
+  // pool and the head) by programmatic dependent launch, so each one's launch and its weight loads
+  // overlap the end of the kernel before it, which it waits for before it touches that kernel's
+  // output; the graph keeps the overlap as programmatic edges. cuBLASLt's matmuls launch as
+  // before. v5 measured 3-8 us saved over 22 launches on the row path, the only user then
+  // (bench/README.md v19). Off by default: not yet measured on the per-op path.
+  void set_dependent_launch(bool enabled);
+
   // bf16 compact models (cell input, 256 tokens, d_model 128 or 256) run batches of up to 8
   // queries as one fused whole-model kernel (kernels/cuda/fused_compact.cuh) where the device
   // supports it. fused_kernel_active() says whether it is in use; set_fused_kernel(false) keeps
