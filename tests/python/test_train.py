@@ -119,3 +119,27 @@ def test_model_card_measures_the_exported_file(datasets, tmp_path):
     assert row["MAE reach"] == pytest.approx(result["val"]["val_mae_reachable"], abs=1e-3)
     text = open(card).read()
     assert "## Validation (measured)" in text and "a note" in text and "6 steps" in text
+
+
+def test_bad_arguments_and_files_are_one_line_and_status_2(datasets, tmp_path, capsys):
+    # Ranges argparse does not check (nan included), a missing dataset, and a damaged checkpoint:
+    # each one line naming the option or file, exit status 2, no traceback.
+    from riskstar_train import export, train as train_module
+    train, _ = datasets
+    common = ["--data", train, "--out", str(tmp_path / "bad")] + TINY
+    for extra, message in ((["--steps", "-5"], "--steps -5 must be at least 1"),
+                           (["--steps", "2", "--lr", "nan"], "--lr nan must be a finite number > 0"),
+                           (["--steps", "2", "--batch-size", "0"], "--batch-size 0 must be at least 1"),
+                           (["--steps", "2", "--warmup", "1"], "--warmup 1.0 must lie in [0, 1)"),
+                           ([], "give exactly one of --steps N or --time-budget SECONDS")):
+        with pytest.raises(SystemExit) as stopped:
+            train_module.main(common + extra)
+        assert stopped.value.code == 2, extra
+        assert message in capsys.readouterr().err, extra
+    assert train_module.main(["--data", str(tmp_path / "none"), "--out", str(tmp_path / "x"), "--steps", "2"]) == 2
+    assert "not a riskstar dataset directory" in capsys.readouterr().err
+    damaged = tmp_path / "damaged.pt"
+    damaged.write_bytes(b"garbage\n")
+    assert export.main(["--checkpoint", str(damaged), "--out", str(tmp_path / "w.safetensors")]) == 2
+    err = capsys.readouterr().err
+    assert "damaged.pt: not a checkpoint torch can read" in err and "Traceback" not in err

@@ -5,6 +5,7 @@ import inspect
 import json
 import os
 import struct
+import sys
 from typing import Any, Dict, Mapping, Optional, Tuple
 
 import numpy as np
@@ -112,10 +113,19 @@ def read_safetensors(path: str) -> Tuple[Dict[str, np.ndarray], Dict[str, str], 
 
 
 def load_checkpoint(path: str) -> Dict[str, Any]:
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"{path}: no such checkpoint (train.py writes OUT/checkpoint.pt)")
     # Our own file: PyTorch 2.6+ defaults to weights_only=True, which refuses its numpy RNG arrays.
-    if "weights_only" in inspect.signature(torch.load).parameters:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    return torch.load(path, map_location="cpu")
+    keywords = {"weights_only": False} if "weights_only" in inspect.signature(torch.load).parameters else {}
+    try:
+        state = torch.load(path, map_location="cpu", **keywords)
+    except Exception as error:  # unpickling fails in many ways on a damaged file
+        raise ValueError(f"{path}: not a checkpoint torch can read ({type(error).__name__}: {error}); "
+                         "give the checkpoint.pt that train.py wrote") from error
+    missing = [key for key in ("model", "model_config") if not isinstance(state, dict) or key not in state]
+    if missing:
+        raise ValueError(f"{path}: not a train.py checkpoint (no {', '.join(missing)})")
+    return state
 
 
 def model_tensors(model: RiskTransformer) -> Dict[str, np.ndarray]:
@@ -251,6 +261,15 @@ def set_table_rule(path: str, offset: Optional[float] = None, floor: Optional[st
 
 
 def main(argv: Optional[list] = None) -> int:
+    # Bad input (a missing or broken checkpoint or weights file) is one line and status 2.
+    try:
+        return _main(argv)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"export.py: {error}", file=sys.stderr)
+        return 2
+
+
+def _main(argv: Optional[list] = None) -> int:
     import argparse
     parser = argparse.ArgumentParser(
         description="Export a training checkpoint to a riskstar weights file (safetensors), or write the "

@@ -292,10 +292,50 @@ def resolve_model_config(args, train: CaseDataset) -> ModelConfig:
                        unreachable_cap=train.unreachable_cap)
 
 
-def run(argv: Optional[List[str]] = None) -> Dict[str, Any]:
-    args = build_parser().parse_args(argv)
+def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Refuses values the run would trip over later (or silently misuse) with one line naming the
+    option: argparse checks the types, not the ranges, and lets nan and inf through."""
+    def bad(option: str, value: Any, needs: str) -> None:
+        parser.error(f"{option} {value} {needs}")
+
     if (args.steps is None) == (args.time_budget is None):
-        raise SystemExit("train.py: give exactly one of --steps N or --time-budget SECONDS")
+        parser.error("give exactly one of --steps N or --time-budget SECONDS")
+    for option, value in (("--steps", args.steps), ("--batch-size", args.batch_size),
+                          ("--eval-every", args.eval_every), ("--log-every", args.log_every),
+                          ("--checkpoint-every", args.checkpoint_every), ("--stop-at", args.stop_at),
+                          ("--d-model", args.d_model), ("--n-heads", args.n_heads), ("--d-ff", args.d_ff)):
+        if value is not None and value < 1:
+            bad(option, value, "must be at least 1")
+    if args.n_layers is not None and args.n_layers < 0:
+        bad("--n-layers", args.n_layers, "must be at least 0")
+    if args.val_cases < 1:
+        bad("--val-cases", args.val_cases, "must be at least 1")
+    for option, value in (("--time-budget", args.time_budget), ("--lr", args.lr),
+                          ("--output-scale", args.output_scale)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            bad(option, value, "must be a finite number > 0")
+    for option, value in (("--weight-decay", args.weight_decay), ("--grad-clip", args.grad_clip),
+                          ("--alpha", args.alpha)):
+        if not (math.isfinite(value) and value >= 0):
+            bad(option, value, "must be a finite number >= 0")
+    if not math.isfinite(args.beta):
+        bad("--beta", args.beta, "must be a finite number of moves")
+    if not (0 <= args.min_lr_ratio <= 1):
+        bad("--min-lr-ratio", args.min_lr_ratio, "must lie in [0, 1]")
+    if not (0 <= args.warmup < 1):
+        bad("--warmup", args.warmup, "must lie in [0, 1)")
+    if args.dropout is not None and not (0 <= args.dropout < 1):
+        bad("--dropout", args.dropout, "must lie in [0, 1)")
+    if args.output_offset is not None and not math.isfinite(args.output_offset):
+        bad("--output-offset", args.output_offset, "must be a finite number")
+    if not (math.isfinite(args.riskstar_eval_timeout) and args.riskstar_eval_timeout > 0):
+        bad("--riskstar-eval-timeout", args.riskstar_eval_timeout, "must be a finite number > 0")
+
+
+def run(argv: Optional[List[str]] = None) -> Dict[str, Any]:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_arguments(parser, args)
     wall_start = time.time()
     dist_info = Distributed(args.device)
     device = dist_info.device
@@ -499,5 +539,11 @@ def _format_val(step: int, v: Dict[str, float]) -> str:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    run(argv)
+    # Bad input (a missing or malformed dataset, a model config that cannot be built) is one line
+    # and status 2, not a traceback; anything else is a bug and keeps its traceback.
+    try:
+        run(argv)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"train.py: {error}", file=sys.stderr)
+        return 2
     return 0
