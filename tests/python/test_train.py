@@ -1,6 +1,8 @@
 """A tiny training run on a synthetic dataset: the loss falls, a resumed run equals an uninterrupted one."""
 import json
 import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -102,8 +104,6 @@ def test_dataset_reader_gathers_cases_and_rejects_bad_files(datasets, tmp_path):
 
 
 def test_model_card_measures_the_exported_file(datasets, tmp_path):
-    import subprocess
-    import sys
     train, val = datasets
     run_dir = str(tmp_path / "run")
     result = run(["--data", train, "--val-data", val, "--out", run_dir, "--steps", "6", "--log-every", "3"] + TINY)
@@ -143,3 +143,8 @@ def test_bad_arguments_and_files_are_one_line_and_status_2(datasets, tmp_path, c
     assert export.main(["--checkpoint", str(damaged), "--out", str(tmp_path / "w.safetensors")]) == 2
     err = capsys.readouterr().err
     assert "damaged.pt: not a checkpoint torch can read" in err and "Traceback" not in err
+    script = os.path.join(os.path.dirname(__file__), "..", "..", "tools", "train", "model_card.py")
+    card = subprocess.run([sys.executable, script, "--name", "x", "--run", str(tmp_path / "none"),
+                           "--weights", str(damaged), "--out", str(tmp_path / "card.md")],
+                          capture_output=True, text=True)
+    assert card.returncode == 2 and "result.json: not found" in card.stderr, card.stderr

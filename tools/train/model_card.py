@@ -57,7 +57,28 @@ def main() -> int:
     p.add_argument("--command", default="", help="the command line that trained the model (for the card)")
     p.add_argument("--note", action="append", default=[], help="a line for the card's Run section (repeatable)")
     args = p.parse_args()
-    with open(os.path.join(args.run, "result.json")) as f:
+    if args.eval_cases < 1:
+        p.error(f"--eval-cases {args.eval_cases} must be at least 1")
+    for item in args.eval:
+        label, equals, path = item.partition("=")
+        if not (label and equals and path):
+            p.error(f"--eval {item!r} is not LABEL=DIR (e.g. --eval val=/tmp/wind-val)")
+    # Bad input (a run without result.json, a missing or damaged file) is one line and status 2.
+    try:
+        return write_card(args)
+    except (FileNotFoundError, ValueError) as error:
+        print(f"model_card.py: {error}", file=sys.stderr)
+        return 2
+
+
+def write_card(args: argparse.Namespace) -> int:
+    result_path = os.path.join(args.run, "result.json")
+    if not os.path.isfile(result_path):
+        raise FileNotFoundError(f"{result_path}: not found; --run takes the --out directory of a "
+                                "finished train.py run")
+    if not os.path.isfile(args.weights):
+        raise FileNotFoundError(f"{args.weights}: no such weights file")
+    with open(result_path) as f:
         result = json.load(f)
     train_args = result.get("args", {})
     cfg = result["model_config"]
