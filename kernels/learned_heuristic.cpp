@@ -123,27 +123,31 @@ HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& con
   return table;
 }
 
-void LearnedHeuristic::check_query(const RiskMap& map, int start, int goal, std::size_t index) const {
+void LearnedHeuristic::check_query(const RiskMap& map, int start, int goal,
+                                   std::optional<std::size_t> index) const {
   const auto& config = weights_->config;
   const int T = config.tokens();
+  // A batch names the query; a single query (plan) needs no number.
+  const std::string query = index ? "query " + std::to_string(*index) : std::string("the query");
+  const std::string its_map = index ? "the map of " + query : std::string("the map");
   if (map.rows != config.rows || map.cols != config.cols)
-    throw InputError("learned heuristic: the map of query " + std::to_string(index) + " is " +
+    throw InputError("learned heuristic: " + its_map + " is " +
                      std::to_string(map.rows) + " x " + std::to_string(map.cols) + " but " +
                      model_name(*weights_) + " was trained for " + std::to_string(config.rows) +
                      " x " + std::to_string(config.cols) + " maps: use weights trained on this map size");
   if (int(map.risk.size()) != T)
-    throw InputError("learned heuristic: the map of query " + std::to_string(index) + " holds " +
+    throw InputError("learned heuristic: " + its_map + " holds " +
                      std::to_string(map.risk.size()) + " values for " + std::to_string(T) + " cells");
   for (const int cell : {start, goal})
     if (cell < 0 || cell >= T)
-      throw InputError("learned heuristic: query " + std::to_string(index) + " names cell " +
+      throw InputError("learned heuristic: " + query + " names cell " +
                        std::to_string(cell) + ", outside the " + std::to_string(config.rows) + " x " +
                        std::to_string(config.cols) + " grid");
 }
 
 void LearnedHeuristic::begin_table(const RiskMap& map, int start, int goal) {
   if (single_in_flight_) throw std::logic_error("LearnedHeuristic::begin_table: a query is already in flight");
-  check_query(map, start, goal, 0);
+  check_query(map, start, goal, std::nullopt);
   single_risk_.resize(map.risk.size());
   std::transform(map.risk.begin(), map.risk.end(), single_risk_.begin(), [](double r) { return float(r); });
   backend_->begin_forward_one(single_risk_.data(), start, goal);
@@ -172,7 +176,9 @@ std::vector<HeuristicTable> LearnedHeuristic::tables(std::span<const RiskMap* co
                      std::to_string(starts.size()) + " starts and " + std::to_string(goals.size()) +
                      " goals: give one map, start and goal per query");
   const int T = config.tokens();
-  for (std::size_t i = 0; i < maps.size(); ++i) check_query(*maps[i], starts[i], goals[i], i);
+  for (std::size_t i = 0; i < maps.size(); ++i)
+    check_query(*maps[i], starts[i], goals[i],
+                maps.size() == 1 ? std::nullopt : std::optional<std::size_t>(i));
 
   std::vector<HeuristicTable> result;
   result.reserve(maps.size());

@@ -3,6 +3,7 @@
 #pragma once
 
 #include <memory>
+#include <optional>
 #include <span>
 #include <string>
 #include <vector>
@@ -109,8 +110,9 @@ class LearnedHeuristic {
   std::unique_ptr<InferenceBackend> backend_;
   float table_offset_ = 0.0f;
   TableFloor table_floor_ = TableFloor::none;
-  // Throws InputError when the query does not fit the model (index names it in the message).
-  void check_query(const RiskMap& map, int start, int goal, std::size_t index) const;
+  // Throws InputError when the query does not fit the model (index, in a batch of several, names
+  // it in the message).
+  void check_query(const RiskMap& map, int start, int goal, std::optional<std::size_t> index) const;
 
   std::vector<float> single_risk_, single_outputs_;  // begin_table / finish_table staging
   bool single_in_flight_ = false;

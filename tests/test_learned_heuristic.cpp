@@ -158,11 +158,18 @@ TEST(LearnedHeuristic, RejectsAMapOfAnotherSizeAndCellsOffTheGrid) {
   LearnedHeuristic heuristic(random_model(4, 5), "cpu", 1);
   const auto map = map_with(8, 8, 0.0);
   auto message = error_of([&] { heuristic.table(map, 0, 1); });
-  EXPECT_NE(message.find("is 8 x 8 but the model was trained for 4 x 5 maps"), std::string::npos)
+  EXPECT_NE(message.find("the map is 8 x 8 but the model was trained for 4 x 5 maps"),
+            std::string::npos)
       << message;
   const auto small = map_with(4, 5, 0.0);
   message = error_of([&] { heuristic.table(small, 0, 20); });
-  EXPECT_NE(message.find("names cell 20, outside the 4 x 5 grid"), std::string::npos) << message;
+  EXPECT_NE(message.find("the query names cell 20, outside the 4 x 5 grid"), std::string::npos)
+      << message;
+  // In a batch of several the message names the query.
+  const std::vector<const RiskMap*> pair = {&small, &map};
+  const std::vector<int> zeros = {0, 0}, ones = {1, 1};
+  message = error_of([&] { heuristic.tables(pair, zeros, ones); });
+  EXPECT_NE(message.find("the map of query 1 is 8 x 8"), std::string::npos) << message;
   const std::vector<const RiskMap*> maps = {&small};
   const std::vector<int> two = {0, 1};
   message = error_of([&] { heuristic.tables(maps, two, two); });
