@@ -10,6 +10,7 @@
 
 #include "engine/errors.h"
 #include "engine/files.h"
+#include "engine/risk_map.h"
 
 namespace riskstar {
 
@@ -136,6 +137,7 @@ CityLayout parse_movingai(const std::string& path, const std::string& text, cons
   if (!map_started || height < 1 || width < 1) {
     throw InputError(path + ": MovingAI header incomplete: need 'height H', 'width W' and 'map' lines");
   }
+  check_map_size(height, width, 1, path + " (MovingAI header)");  // before allocating its cells
   CityLayout city;
   city.rows = height;
   city.cols = width;
@@ -184,6 +186,10 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
     std::size_t start = pos;
     while (pos < text.size() && std::isdigit(static_cast<unsigned char>(text[pos]))) ++pos;
     if (start == pos) throw InputError(path + ": PGM header: expected the " + std::string(what));
+    if (pos - start > 9) {  // past any size the planner takes, and past what stol may hold
+      throw InputError(path + ": PGM header: the " + std::string(what) + " " +
+                       text.substr(start, pos - start) + " is too large");
+    }
     return std::stol(text.substr(start, pos - start));
   };
   const long width = next_number("width");
@@ -192,6 +198,7 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
   if (width < 1 || height < 1 || maxval < 1 || maxval > 65535) {
     throw InputError(path + ": PGM header: width, height must be >= 1 and maxval in [1, 65535]");
   }
+  check_map_size(height, width, 1, path + " (PGM header)");  // before allocating its cells
   CityLayout city;
   city.rows = static_cast<int>(height);
   city.cols = static_cast<int>(width);

@@ -101,6 +101,18 @@ TEST(CityLayout, LoadsAsciiAndBinaryPgm) {
   EXPECT_EQ(load_city_layout(ascii, half).at(1, 0), 15.0);
   const std::string truncated = write_file("trunc.pgm", "P5\n3 2\n255\n\x01\x02");
   EXPECT_NE(error_of(truncated).find("truncated"), std::string::npos) << error_of(truncated);
+  // A header's size is checked before its cells are allocated: these were std::bad_alloc and
+  // std::out_of_range, reported as internal errors.
+  const std::string huge = write_file("huge.pgm", "P2\n100000 100000\n255\n");
+  EXPECT_NE(error_of(huge).find("100000 x 100000 map is larger than"), std::string::npos)
+      << error_of(huge);
+  const std::string past_long = write_file("past_long.pgm", "P2\n99999999999999999999 2\n255\n");
+  EXPECT_NE(error_of(past_long).find("the width 99999999999999999999 is too large"),
+            std::string::npos)
+      << error_of(past_long);
+  const std::string wide = write_file("wide.map", "type octile\nheight 5000\nwidth 5000\nmap\n");
+  EXPECT_NE(error_of(wide).find("5000 x 5000 map is larger than"), std::string::npos)
+      << error_of(wide);
 }
 
 TEST(CityLayout, LoadsTextGridsAndRoundTrips) {
