@@ -231,17 +231,21 @@ class EngineImpl final : public CudaTransformer::Engine {
   int max_chunk() const override { return chunk_; }
   cudaStream_t stream() const override { return stream_; }
   std::size_t weight_bytes() const override { return weight_bytes_; }
+  // A setting that changes the pass drops the captured single-query graph; the next single
+  // query captures it again.
+  void drop_single_query_graph() {
+    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
+    graph_exec_ = nullptr;
+  }
   void set_l2_prefetch(CudaTransformer::L2Prefetch mode) override {
     if (mode == l2_prefetch_) return;
     l2_prefetch_ = mode;
-    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
-    graph_exec_ = nullptr;  // recaptured on the next single query
+    drop_single_query_graph();
   }
   void set_dependent_launch(bool enabled) override {
     if (enabled == dependent_launch_) return;
     dependent_launch_ = enabled;
-    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
-    graph_exec_ = nullptr;
+    drop_single_query_graph();
   }
 
   // RISKSTAR_CUDA_FUSED=1 asks for the fused kernel wherever it applies, =0 nowhere; unset, it is
@@ -257,8 +261,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   void set_fused_kernel(bool enabled) override {
     if (enabled == fused_enabled_) return;
     fused_enabled_ = enabled;
-    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
-    graph_exec_ = nullptr;
+    drop_single_query_graph();
   }
   bool fused_kernel_active() const override { return fused_enabled_ && fused_.rows_per_block > 0; }
 
@@ -351,8 +354,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     bf16_residual_ = enabled;
     if (enabled && x_bf16_.size() == 0)
       x_bf16_.resize(static_cast<std::size_t>(chunk_) * config_.tokens() * config_.d_model);
-    if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
-    graph_exec_ = nullptr;
+    drop_single_query_graph();
   }
   bool bf16_residual_active() const override { return bf16_residual_; }
 
@@ -754,7 +756,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     Scalar* x_copy = pre ? nullptr : normed_.get();
     if constexpr (kBf16Stream) x_copy = x;
     using L2Prefetch = CudaTransformer::L2Prefetch;
-    const L2Prefetch prefetch = count <= 8 ? l2_prefetch_ : L2Prefetch::off;
+    const L2Prefetch prefetch = count <= kSmallBatchMax ? l2_prefetch_ : L2Prefetch::off;
     const bool block_ahead = prefetch == L2Prefetch::next_block;
     const bool ahead_of_use = prefetch == L2Prefetch::ahead_of_use;
     // set_dependent_launch: our kernels of a small batch's per-op pass start while the kernel
