@@ -161,11 +161,9 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
 
 // Host risk map in, host table out: what the planner waits for per query.
 void BM_LatencyEndToEnd(benchmark::State& state, std::string preset, CudaPrecision precision,
-                        CudaTransformer::L2Prefetch l2_prefetch, Path path, bool dependent_launch) {
+                        Path path) {
   if (gpu_missing(state)) return;
   CudaTransformer& model = bench_model(preset, precision);
-  model.set_l2_prefetch(l2_prefetch);
-  model.set_dependent_launch(dependent_launch);
   select_path(model, path);
   const int T = model.config().tokens();
   // Rotate among 16 queries so no run reuses the last one's inputs.
@@ -191,8 +189,6 @@ void BM_DeviceBatch(benchmark::State& state, std::string preset, CudaPrecision p
   if (gpu_missing(state)) return;
   const int batch = static_cast<int>(state.range(0));
   CudaTransformer& model = bench_model(preset, precision);
-  model.set_l2_prefetch(CudaTransformer::L2Prefetch::off);
-  model.set_dependent_launch(false);
   select_path(model, path);
   const HostQueries q = make_queries(model.config(), batch, 2);
   cuda::DeviceBuffer<float> risk(q.risk.size()), out(q.risk.size());
@@ -251,9 +247,9 @@ benchmark::internal::Benchmark* timed_row(benchmark::internal::Benchmark* row) {
 }
 
 void latency_row(const std::string& name, const char* preset, CudaPrecision precision,
-                 CudaTransformer::L2Prefetch l2_prefetch, Path path, bool dependent_launch = false) {
+                 Path path) {
   timed_row(benchmark::RegisterBenchmark(name.c_str(), BM_LatencyEndToEnd, std::string(preset),
-                                         precision, l2_prefetch, path, dependent_launch));
+                                         precision, path));
 }
 
 benchmark::internal::Benchmark* device_row(const std::string& name, const char* preset,
@@ -270,23 +266,14 @@ bool register_all() {
   for (const char* preset : kPresets) {
     for (CudaPrecision precision : {CudaPrecision::bf16, CudaPrecision::f32}) {
       const std::string tag = std::string(preset) + "/" + cuda_precision_name(precision);
-      // The plain rows run the default path; "/l2_prefetch" and "/l2_ahead" add the L2 prefetch
-      // of the next block's matrices or of each matrix ahead of its use (set_l2_prefetch), and
-      // "/pdl" our kernels by programmatic dependent launch (set_dependent_launch).
-      using L2Prefetch = CudaTransformer::L2Prefetch;
-      latency_row("latency_e2e/" + tag, preset, precision, L2Prefetch::off, Path::per_op);
-      latency_row("latency_e2e/" + tag + "/l2_prefetch", preset, precision,
-                  L2Prefetch::next_block, Path::per_op);
-      latency_row("latency_e2e/" + tag + "/l2_ahead", preset, precision, L2Prefetch::ahead_of_use,
-                  Path::per_op);
-      latency_row("latency_e2e/" + tag + "/pdl", preset, precision, L2Prefetch::off,
-                  Path::per_op, true);
+      // The plain rows run the per-op path: the default but for compact-128 bf16, whose default
+      // is the "/fused" row.
+      latency_row("latency_e2e/" + tag, preset, precision, Path::per_op);
       // The compact bf16 models: "/fused" is the whole-model kernel, beside the plain (per-op)
       // rows on the same card in the same run.
       const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
       if (fusable) {
-        latency_row("latency_e2e/" + tag + "/fused", preset, precision, L2Prefetch::off,
-                    Path::fused);
+        latency_row("latency_e2e/" + tag + "/fused", preset, precision, Path::fused);
         device_row("device/" + tag + "/fused", preset, precision, Path::fused, {1, 8});
         device_row("device/" + tag + "/fused_ffn", preset, precision, Path::fused_ffn,
                    {8, 64, 512, 4096});

@@ -643,7 +643,7 @@ void check_layernorm_mean_pool_head() {
       cuda::launch_layernorm_mean_pool_head<T>(d_x.get(), d_norm_weight.get(), d_norm_bias.get(),
                                                eps, d_weight.get(), d_bias.get(), batch, tokens,
                                                C, scale, offset, partial.get(), arrivals.get(),
-                                               out.get(), false, nullptr);
+                                               out.get(), nullptr);
       const auto got = to_host(out);
       EXPECT_LT(relative_error(got, ref), 1e-5) << "C " << C << " T " << tokens;
       if (repeat == 0) first = got;

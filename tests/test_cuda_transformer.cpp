@@ -173,52 +173,6 @@ TEST(CudaTransformer, MatchesCpuOnRandomWeightsBf16) {
   }
 }
 
-// How the pass is scheduled must not change a bit of it: the L2 prefetches only read weights on
-// a side stream that joins the pass at its end, and programmatic dependent launch only moves
-// when our kernels start (each waits for the kernel before it). Each setting gives the bits of
-// none, through the graph (batch 1, captured then replayed) and through the chunked path (chunks
-// of 4: 6 queries in a full and a partial chunk), in both precisions.
-TEST(CudaTransformer, LaunchSchedulingLeavesTheOutputsUnchanged) {
-  REQUIRE_GPU();
-  using L2Prefetch = CudaTransformer::L2Prefetch;
-  struct Setting {
-    const char* name;
-    L2Prefetch prefetch;
-    bool dependent_launch;
-  };
-  const Setting settings[] = {{"L2 prefetch of the next block", L2Prefetch::next_block, false},
-                              {"L2 prefetch ahead of use", L2Prefetch::ahead_of_use, false},
-                              {"dependent launch", L2Prefetch::off, true},
-                              {"both", L2Prefetch::ahead_of_use, true}};
-  std::uint64_t seed = 71;
-  for (const Case& c : small_cases()) {
-    const TransformerWeights weights = random_transformer(c.config, seed++);
-    const int T = c.config.tokens();
-    for (CudaPrecision precision : {CudaPrecision::f32, CudaPrecision::bf16}) {
-      CudaTransformer model(weights, precision, 4);
-      model.set_fused_kernel(false);  // the per-op path, where these settings apply
-      for (int batch : {1, 3, 6}) {
-        const Queries q = random_queries(c.config, batch, seed + batch);
-        std::vector<float> plain(std::size_t(batch) * T, NAN);
-        model.set_l2_prefetch(L2Prefetch::off);
-        model.set_dependent_launch(false);
-        model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, plain.data());
-        for (const Setting& setting : settings) {
-          model.set_l2_prefetch(setting.prefetch);
-          model.set_dependent_launch(setting.dependent_launch);
-          for (int repeat = 0; repeat < 2; ++repeat) {
-            std::vector<float> out(plain.size(), NAN);
-            model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, out.data());
-            EXPECT_EQ(0, std::memcmp(plain.data(), out.data(), out.size() * sizeof(float)))
-                << c.name << " " << cuda_precision_name(precision) << " batch " << batch << ", "
-                << setting.name << ", run " << repeat << ": differs from the plain schedule";
-          }
-        }
-      }
-    }
-  }
-}
-
 TEST(CudaTransformer, MatchesCpuOnPaperConfig) {
   REQUIRE_GPU();
   const TransformerWeights weights = random_transformer(transformer_preset("paper"), 7);

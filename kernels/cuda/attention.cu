@@ -15,7 +15,6 @@
 #include <string>
 
 #include "kernels/cuda/cuda_check.cuh"
-#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
 
 namespace riskstar::cuda {
@@ -372,8 +371,6 @@ __global__ void __launch_bounds__(WARPS * 32)
   const int value_offset = 2 * channels + head * head_dim;
   const int row0 = (blockIdx.x * WARPS + warp) * 16;
   const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
-  wait_for_previous_kernel();  // qkv is the previous kernel's output
-  allow_next_kernel();
 
   auto load_tile = [&](int stage, int tile0) {
     bf16* key_tile = tiles + (2 * stage) * kTileElements;
@@ -547,8 +544,6 @@ __global__ void __launch_bounds__(WARPS * 32)
   const int key_offset = channels + head * head_dim;
   const int value_offset = 2 * channels + head * head_dim;
   const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
-  wait_for_previous_kernel();  // qkv is the previous kernel's output
-  allow_next_kernel();
 
   for (int tile = 0; tile < tile_count; ++tile) {
     bf16* key_tile = tiles + 2 * tile * kTileElements;
@@ -698,8 +693,6 @@ __global__ void __launch_bounds__(SPLIT * 32)
   const int first_tile = warp * tiles_each + min(warp, extra);
   // Only warps with tiles have slots: warps 0 .. min(SPLIT, tile_count) - 1.
   bf16* slots = reinterpret_cast<bf16*>(shared_bytes) + warp * stages * 2 * kTileElements;
-  wait_for_previous_kernel();  // qkv is the previous kernel's output
-  allow_next_kernel();
 
   auto load_tile = [&](int slot, int tile) {
     bf16* key_tile = slots + 2 * slot * kTileElements;
@@ -814,7 +807,7 @@ bool vector_loads_fit(const bf16* qkv, int channels, int head_dim) {
 
 template <int DP, int WARPS>
 void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, int heads,
-                         bf16* out, cudaStream_t stream, bool overlap_previous) {
+                         bf16* out, cudaStream_t stream) {
   const int head_dim = channels / heads;
   const size_t shared = sizeof(bf16) * 4 * kKeyTile * (DP + 8);  // 2 stages of K and V
   auto kernel = attention_bf16_kernel<DP, WARPS>;
@@ -826,9 +819,10 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
   (void)raised;
   const bool vector_loads = vector_loads_fit(qkv, channels, head_dim);
   const dim3 grid((tokens + 16 * WARPS - 1) / (16 * WARPS), heads, batch);
-  launch_kernel(kernel, grid, dim3(WARPS * 32), shared, stream, overlap_previous, qkv, out, tokens,
-                channels, head_dim, kLog2e / std::sqrt(static_cast<float>(head_dim)),
-                vector_loads);
+  kernel<<<grid, WARPS * 32, shared, stream>>>(qkv, out, tokens, channels, head_dim,
+                                              kLog2e / std::sqrt(static_cast<float>(head_dim)),
+                                              vector_loads);
+  CUDA_CHECK(cudaGetLastError());
 }
 
 constexpr int kResidentWarps = 4;
@@ -885,12 +879,12 @@ auto resident_kernel(ResidentSoftmax path) {
 
 template <int DP>
 void launch_bf16_resident(const bf16* qkv, int batch, int tokens, int channels, int heads,
-                          bf16* out, cudaStream_t stream, bool overlap_previous, size_t shared) {
+                          bf16* out, cudaStream_t stream, size_t shared) {
   auto kernel = resident_kernel<DP>(resident_softmax_setting());
   const int head_dim = channels / heads;
-  launch_kernel(kernel, dim3(heads, batch), dim3(kResidentWarps * 32), shared, stream,
-                overlap_previous, qkv, out, tokens, channels, head_dim,
-                kLog2e / std::sqrt(static_cast<float>(head_dim)));
+  kernel<<<dim3(heads, batch), kResidentWarps * 32, shared, stream>>>(
+      qkv, out, tokens, channels, head_dim, kLog2e / std::sqrt(static_cast<float>(head_dim)));
+  CUDA_CHECK(cudaGetLastError());
 }
 
 bool& split_attention_setting() {
@@ -999,18 +993,18 @@ SplitPlan plan_split(long blocks, int tile_count) {
 
 template <int DP, int SPLIT>
 void launch_bf16_split(const bf16* qkv, int batch, int tokens, int channels, int heads,
-                       bf16* out, cudaStream_t stream, bool overlap_previous,
-                       const SplitPlan& plan) {
+                       bf16* out, cudaStream_t stream, const SplitPlan& plan) {
   const int head_dim = channels / heads;
   const dim3 grid((tokens + 15) / 16, heads, batch);
-  launch_kernel(attention_bf16_split_kernel<DP, SPLIT>, grid, dim3(SPLIT * 32), plan.shared,
-                stream, overlap_previous, qkv, out, tokens, channels, head_dim,
-                kLog2e / std::sqrt(static_cast<float>(head_dim)), plan.stages);
+  attention_bf16_split_kernel<DP, SPLIT><<<grid, SPLIT * 32, plan.shared, stream>>>(
+      qkv, out, tokens, channels, head_dim, kLog2e / std::sqrt(static_cast<float>(head_dim)),
+      plan.stages);
+  CUDA_CHECK(cudaGetLastError());
 }
 
 template <int DP>
 void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int heads, bf16* out,
-                       cudaStream_t stream, bool overlap_previous) {
+                       cudaStream_t stream) {
   const int sms = device_limits().multiprocessors;
   const bool vector_loads = vector_loads_fit(qkv, channels, channels / heads);
   const int tile_count = (tokens + kKeyTile - 1) / kKeyTile;
@@ -1026,12 +1020,11 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
     if (tile_count > 4) plan = plan_split<DP, 8>(blocks, tile_count);
     if (plan.split == 0 && tile_count > 2) plan = plan_split<DP, 4>(blocks, tile_count);
     if (plan.split == 0) plan = plan_split<DP, 2>(blocks, tile_count);
-    const bool o = overlap_previous;
     const int B = batch, T = tokens, C = channels, H = heads;
     switch (plan.split) {
-      case 8: return launch_bf16_split<DP, 8>(qkv, B, T, C, H, out, stream, o, plan);
-      case 4: return launch_bf16_split<DP, 4>(qkv, B, T, C, H, out, stream, o, plan);
-      case 2: return launch_bf16_split<DP, 2>(qkv, B, T, C, H, out, stream, o, plan);
+      case 8: return launch_bf16_split<DP, 8>(qkv, B, T, C, H, out, stream, plan);
+      case 4: return launch_bf16_split<DP, 4>(qkv, B, T, C, H, out, stream, plan);
+      case 2: return launch_bf16_split<DP, 2>(qkv, B, T, C, H, out, stream, plan);
       default: break;
     }
   }
@@ -1042,12 +1035,12 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
   if (big_blocks >= 2L * sms && aligned && resident_attention_enabled() &&
       resident_blocks_per_sm<DP>(tile_count) >= 3)
     return launch_bf16_resident<DP>(qkv, batch, tokens, channels, heads, out, stream,
-                                    overlap_previous, resident_shared);
+                                    resident_shared);
   // Otherwise small grids fill more multiprocessors with one-warp blocks.
   if (big_blocks < 2L * sms)
-    launch_bf16_variant<DP, 1>(qkv, batch, tokens, channels, heads, out, stream, overlap_previous);
+    launch_bf16_variant<DP, 1>(qkv, batch, tokens, channels, heads, out, stream);
   else
-    launch_bf16_variant<DP, 4>(qkv, batch, tokens, channels, heads, out, stream, overlap_previous);
+    launch_bf16_variant<DP, 4>(qkv, batch, tokens, channels, heads, out, stream);
 }
 
 // ---- float32, CUDA cores -------------------------------------------------------------------
@@ -1198,8 +1191,7 @@ bool resident_attention_enabled() { return resident_attention_setting(); }
 
 template <>
 void launch_attention<float>(const float* qkv, int batch, int tokens, int channels, int heads,
-                             float* out, cudaStream_t stream, bool /*overlap_previous*/) {
-  // The float32 kernel never overlaps: it has no wait, so it is always launched plainly.
+                             float* out, cudaStream_t stream) {
   check_shape(channels, heads);
   const int per_lane = (channels / heads + 31) / 32;
   switch (per_lane) {
@@ -1215,17 +1207,16 @@ void launch_attention<float>(const float* qkv, int batch, int tokens, int channe
 
 template <>
 void launch_attention<bf16>(const bf16* qkv, int batch, int tokens, int channels, int heads,
-                            bf16* out, cudaStream_t stream, bool overlap_previous) {
+                            bf16* out, cudaStream_t stream) {
   check_shape(channels, heads);
   const int head_dim = channels / heads;
-  const bool o = overlap_previous;
-  if (head_dim <= 32) return launch_bf16_width<32>(qkv, batch, tokens, channels, heads, out, stream, o);
-  if (head_dim <= 64) return launch_bf16_width<64>(qkv, batch, tokens, channels, heads, out, stream, o);
+  if (head_dim <= 32) return launch_bf16_width<32>(qkv, batch, tokens, channels, heads, out, stream);
+  if (head_dim <= 64) return launch_bf16_width<64>(qkv, batch, tokens, channels, heads, out, stream);
   if (head_dim <= 128)
-    return launch_bf16_width<128>(qkv, batch, tokens, channels, heads, out, stream, o);
+    return launch_bf16_width<128>(qkv, batch, tokens, channels, heads, out, stream);
   if (head_dim <= 144)
-    return launch_bf16_width<144>(qkv, batch, tokens, channels, heads, out, stream, o);
-  return launch_bf16_width<256>(qkv, batch, tokens, channels, heads, out, stream, o);
+    return launch_bf16_width<144>(qkv, batch, tokens, channels, heads, out, stream);
+  return launch_bf16_width<256>(qkv, batch, tokens, channels, heads, out, stream);
 }
 
 }  // namespace riskstar::cuda

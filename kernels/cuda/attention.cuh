@@ -8,11 +8,10 @@
 
 namespace riskstar::cuda {
 
-// Head width D = channels / heads must be at most 256. overlap_previous (bf16 on sm_90 only):
-// programmatic dependent launch, the kernel waits for the previous one before reading qkv.
+// Head width D = channels / heads must be at most 256.
 template <typename Scalar>
 void launch_attention(const Scalar* qkv, int batch, int tokens, int channels, int heads,
-                      Scalar* out, cudaStream_t stream, bool overlap_previous = false);
+                      Scalar* out, cudaStream_t stream);
 
 // Small bf16 grids (a single query) on the split-key kernel (each warp a share of the keys,
 // merged in a fixed order) or on the one-warp kernel. On unless RISKSTAR_CUDA_SPLIT_ATTENTION=0:

@@ -9,7 +9,6 @@
 #include <string>
 
 #include "kernels/cuda/cuda_check.cuh"
-#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
 #include "kernels/cuda/vector_rows.cuh"
 
@@ -29,7 +28,6 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
   const int lane = threadIdx.x & 31;
   const long row = static_cast<long>(blockIdx.x) * kRowsPerBlock + (threadIdx.x >> 5);
   if (row >= rows) return;
-  wait_for_previous_kernel();  // x (and delta) are the previous kernel's output
   XT* x_row = x + row * channels;
   // All loads first, so the row's 3 * VPL loads are in flight together.
   float values[VPL], added[VPL];
@@ -102,7 +100,6 @@ __global__ void __launch_bounds__(kVectorWarps * 32)
   bool valid[V];
   float gamma[V][8], beta[V][8];
   load_row_affine<G, V>(weight, bias, channels, member, valid, gamma, beta);
-  wait_for_previous_kernel();  // the weights above no kernel writes; x is the previous one's output
   float values[kSteps][V][8];
 #pragma unroll
   for (int s = 0; s < kSteps; ++s) {
@@ -161,22 +158,22 @@ __global__ void __launch_bounds__(kVectorWarps * 32)
 template <typename XT, typename OutT, int G, int V>
 void launch_vector_variant(ResidualMode mode, XT* x, const float* delta, const float* delta_bias,
                            const float* weight, const float* bias, int rows, int channels,
-                           float eps, OutT* normed, cudaStream_t stream, bool overlap_previous) {
+                           float eps, OutT* normed, cudaStream_t stream) {
   constexpr int kRowsPerVectorBlock = kVectorWarps * (32 / G) * vector_steps(V);
   const int blocks = (rows + kRowsPerVectorBlock - 1) / kRowsPerVectorBlock;
-  launch_kernel(residual_layernorm_vector_kernel<XT, OutT, G, V>, dim3(blocks),
-                dim3(kVectorWarps * 32), 0, stream, overlap_previous, mode, x, delta, delta_bias,
-                weight, bias, rows, channels, eps, normed);
+  residual_layernorm_vector_kernel<XT, OutT, G, V><<<blocks, kVectorWarps * 32, 0, stream>>>(
+      mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
+  CUDA_CHECK(cudaGetLastError());
 }
 
 template <typename XT, typename OutT, int VPL>
 void launch_variant(ResidualMode mode, XT* x, const float* delta, const float* delta_bias,
                     const float* weight, const float* bias, int rows, int channels, float eps,
-                    OutT* normed, cudaStream_t stream, bool overlap_previous) {
+                    OutT* normed, cudaStream_t stream) {
   const int blocks = (rows + kRowsPerBlock - 1) / kRowsPerBlock;
-  launch_kernel(residual_layernorm_kernel<XT, OutT, VPL>, dim3(blocks), dim3(kRowsPerBlock * 32),
-                0, stream, overlap_previous, mode, x, delta, delta_bias, weight, bias, rows,
-                channels, eps, normed);
+  residual_layernorm_kernel<XT, OutT, VPL><<<blocks, kRowsPerBlock * 32, 0, stream>>>(
+      mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
+  CUDA_CHECK(cudaGetLastError());
 }
 
 }  // namespace
@@ -185,14 +182,14 @@ template <typename OutT, typename XT>
 void launch_residual_layernorm(ResidualMode mode, XT* x, const float* delta,
                                const float* delta_bias, const float* weight, const float* bias,
                                int rows, int channels, float eps, OutT* normed,
-                               cudaStream_t stream, bool overlap_previous) {
+                               cudaStream_t stream) {
   if (vector_row_lanes(channels) != 0 &&
       vector_aligned({x, delta, delta_bias, weight, bias, normed})) {
     const int lanes = vector_row_lanes(channels), depth = vector_row_depth(channels);
 #define RISKSTAR_VECTOR_LN(G, V)                                                              \
   if (lanes == G && depth == V)                                                               \
     return launch_vector_variant<XT, OutT, G, V>(mode, x, delta, delta_bias, weight, bias, rows, \
-                                                 channels, eps, normed, stream, overlap_previous)
+                                                 channels, eps, normed, stream)
     RISKSTAR_VECTOR_LN(8, 1);
     RISKSTAR_VECTOR_LN(16, 1);
     RISKSTAR_VECTOR_LN(32, 1);
@@ -204,7 +201,7 @@ void launch_residual_layernorm(ResidualMode mode, XT* x, const float* delta,
   const int per_lane = (channels + 31) / 32;
 #define RISKSTAR_LN(VPL) \
   return launch_variant<XT, OutT, VPL>(mode, x, delta, delta_bias, weight, bias, rows, channels, \
-                                       eps, normed, stream, overlap_previous)
+                                       eps, normed, stream)
   if (per_lane <= 1) RISKSTAR_LN(1);
   if (per_lane <= 2) RISKSTAR_LN(2);
   if (per_lane <= 4) RISKSTAR_LN(4);
@@ -223,7 +220,7 @@ void launch_residual_layernorm(ResidualMode mode, XT* x, const float* delta,
 #define RISKSTAR_LN_INSTANCE(OutT, XT)                                                         \
   template void launch_residual_layernorm<OutT, XT>(ResidualMode, XT*, const float*, const float*, \
                                                     const float*, const float*, int, int, float,   \
-                                                    OutT*, cudaStream_t, bool);
+                                                    OutT*, cudaStream_t);
 RISKSTAR_LN_INSTANCE(float, float)
 RISKSTAR_LN_INSTANCE(__nv_bfloat16, float)
 RISKSTAR_LN_INSTANCE(__nv_bfloat16, __nv_bfloat16)

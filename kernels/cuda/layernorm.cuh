@@ -18,12 +18,10 @@ enum class ResidualMode {
 // rounded in post_norm); delta (N, C) float32 and delta_bias (C) float32 (ignored in norm_only;
 // either may be nullptr: nothing added); weight, bias (C); normed (N, C) of OutT, or nullptr when
 // only x is wanted (post_norm). channels <= 1024. XT is float or __nv_bfloat16.
-// overlap_previous (sm_90 only): programmatic dependent launch; the kernel loads its weight and
-// bias, then waits for the previous kernel before it touches x, delta or normed.
 template <typename OutT, typename XT>
 void launch_residual_layernorm(ResidualMode mode, XT* x, const float* delta,
                                const float* delta_bias, const float* weight, const float* bias,
                                int rows, int channels, float eps, OutT* normed,
-                               cudaStream_t stream, bool overlap_previous = false);
+                               cudaStream_t stream);
 
 }  // namespace riskstar::cuda

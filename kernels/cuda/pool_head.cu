@@ -7,7 +7,6 @@
 #include <string>
 
 #include "kernels/cuda/cuda_check.cuh"
-#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
 #include "kernels/cuda/vector_rows.cuh"
 
@@ -28,7 +27,6 @@ __global__ void __launch_bounds__(kPoolChannels * kPoolGroups)
   const int group = threadIdx.x >> 5;
   const int c = blockIdx.x * kPoolChannels + lane;
   const long b = blockIdx.y;
-  wait_for_previous_kernel();  // x is the previous kernel's output
   float sum = 0.0f;
   if (c < channels) {
     const XT* column = x + b * tokens * channels + c;
@@ -57,7 +55,6 @@ __global__ void __launch_bounds__(kHeadWarps * 32)
   const int j = blockIdx.x * kHeadWarps + (threadIdx.x >> 5);
   const long b = blockIdx.y;
   if (j >= tokens) return;
-  wait_for_previous_kernel();  // pooled is the pool kernel's output
   const float* p = pooled + b * channels;
   const Scalar* w = head_weight + static_cast<long>(j) * channels;
   float sum = 0.0f;
@@ -123,7 +120,6 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   const int chunk = blockIdx.x;
   const int chunks = gridDim.x;
   const long b = blockIdx.y;
-  wait_for_previous_kernel();  // x is the previous kernel's output
 
   // Both rows' loads first, then each row as layernorm.cu normalises it (same sums, same order).
   constexpr int kRowsPerWarp = kNormPoolRows / kNormPoolWarps;
@@ -221,7 +217,6 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   bool valid[V];
   float gamma[V][8], beta[V][8];
   load_row_affine<G, V>(norm_weight, norm_bias, channels, member, valid, gamma, beta);
-  wait_for_previous_kernel();  // x is the previous kernel's output
 
   float column[V][8];
 #pragma unroll
@@ -307,11 +302,12 @@ void launch_layernorm_pool_variant(const XT* x, const float* norm_weight,
                                    const float* norm_bias, float eps, const Scalar* head_weight,
                                    const float* head_bias, int batch, int tokens, int channels,
                                    float scale, float offset, float* partial, unsigned* arrivals,
-                                   float* out, bool overlap_previous, cudaStream_t stream) {
+                                   float* out, cudaStream_t stream) {
   const dim3 grid((tokens + kNormPoolRows - 1) / kNormPoolRows, batch);
-  launch_kernel(layernorm_pool_head_kernel<XT, Scalar, VPL>, grid, dim3(kNormPoolWarps * 32), 0,
-                stream, overlap_previous, x, norm_weight, norm_bias, eps, head_weight, head_bias,
-                tokens, channels, scale, offset, partial, arrivals, out);
+  layernorm_pool_head_kernel<XT, Scalar, VPL><<<grid, kNormPoolWarps * 32, 0, stream>>>(
+      x, norm_weight, norm_bias, eps, head_weight, head_bias, tokens, channels, scale, offset,
+      partial, arrivals, out);
+  CUDA_CHECK(cudaGetLastError());
 }
 
 }  // namespace
@@ -319,20 +315,22 @@ void launch_layernorm_pool_variant(const XT* x, const float* norm_weight,
 template <typename Scalar, typename XT>
 void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* head_bias,
                            int batch, int tokens, int channels, float scale, float offset,
-                           float* pooled, float* out, cudaStream_t stream, bool overlap_previous) {
+                           float* pooled, float* out, cudaStream_t stream) {
   const dim3 pool_grid((channels + kPoolChannels - 1) / kPoolChannels, batch);
-  launch_kernel(mean_pool_kernel<XT>, pool_grid, dim3(kPoolChannels * kPoolGroups), 0, stream,
-                overlap_previous, x, tokens, channels, pooled);
+  mean_pool_kernel<XT><<<pool_grid, kPoolChannels * kPoolGroups, 0, stream>>>(x, tokens, channels,
+                                                                          pooled);
+  CUDA_CHECK(cudaGetLastError());
   const dim3 head_grid((tokens + kHeadWarps - 1) / kHeadWarps, batch);
-  launch_kernel(head_kernel<Scalar>, head_grid, dim3(kHeadWarps * 32), 0, stream,
-                overlap_previous, pooled, head_weight, head_bias, tokens, channels, scale, offset,
-                out);
+  head_kernel<Scalar><<<head_grid, kHeadWarps * 32, 0, stream>>>(pooled, head_weight, head_bias,
+                                                                 tokens, channels, scale, offset,
+                                                                 out);
+  CUDA_CHECK(cudaGetLastError());
 }
 
 #define RISKSTAR_POOL_INSTANCE(Scalar, XT)                                               \
   template void launch_mean_pool_head<Scalar, XT>(const XT*, const Scalar*, const float*, int, \
                                                   int, int, float, float, float*, float*,       \
-                                                  cudaStream_t, bool);
+                                                  cudaStream_t);
 RISKSTAR_POOL_INSTANCE(float, float)
 RISKSTAR_POOL_INSTANCE(__nv_bfloat16, float)
 RISKSTAR_POOL_INSTANCE(__nv_bfloat16, __nv_bfloat16)
@@ -354,7 +352,7 @@ void launch_layernorm_pool_vector_variant(const XT* x, const float* norm_weight,
                                           const Scalar* head_weight, const float* head_bias,
                                           int batch, int tokens, int channels, float scale,
                                           float offset, float* partial, unsigned* arrivals,
-                                          float* out, bool overlap_previous, cudaStream_t stream) {
+                                          float* out, cudaStream_t stream) {
   // 64-row blocks once they fill every multiprocessor about eight times over; the partial sums
   // (sized for 16-row blocks) then take fewer rows.
   static const int multiprocessors = current_device_attribute(cudaDevAttrMultiProcessorCount);
@@ -362,17 +360,19 @@ void launch_layernorm_pool_vector_variant(const XT* x, const float* norm_weight,
       static_cast<long>(batch) * ((tokens + kWideNormPoolRows - 1) / kWideNormPoolRows);
   if (wide_blocks >= 8L * multiprocessors) {
     const dim3 grid((tokens + kWideNormPoolRows - 1) / kWideNormPoolRows, batch);
-    launch_kernel(layernorm_pool_head_vector_kernel<XT, Scalar, G, V, kWideNormPoolRows>, grid,
-                  dim3(kNormPoolWarps * 32), 0, stream, overlap_previous, x, norm_weight,
-                  norm_bias, eps, head_weight, head_bias, tokens, channels, scale, offset, partial,
-                  arrivals, out);
+    layernorm_pool_head_vector_kernel<XT, Scalar, G, V, kWideNormPoolRows>
+        <<<grid, kNormPoolWarps * 32, 0, stream>>>(x, norm_weight, norm_bias, eps, head_weight,
+                                                   head_bias, tokens, channels, scale, offset,
+                                                   partial, arrivals, out);
+    CUDA_CHECK(cudaGetLastError());
     return;
   }
   const dim3 grid((tokens + kNormPoolRows - 1) / kNormPoolRows, batch);
-  launch_kernel(layernorm_pool_head_vector_kernel<XT, Scalar, G, V, kNormPoolRows>, grid,
-                dim3(kNormPoolWarps * 32), 0, stream, overlap_previous, x, norm_weight, norm_bias,
-                eps, head_weight, head_bias, tokens, channels, scale, offset, partial, arrivals,
-                out);
+  layernorm_pool_head_vector_kernel<XT, Scalar, G, V, kNormPoolRows>
+      <<<grid, kNormPoolWarps * 32, 0, stream>>>(x, norm_weight, norm_bias, eps, head_weight,
+                                                 head_bias, tokens, channels, scale, offset,
+                                                 partial, arrivals, out);
+  CUDA_CHECK(cudaGetLastError());
 }
 
 template <typename Scalar, typename XT>
@@ -380,8 +380,7 @@ void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
                                      const float* norm_bias, float eps, const Scalar* head_weight,
                                      const float* head_bias, int batch, int tokens, int channels,
                                      float scale, float offset, float* partial,
-                                     unsigned* arrivals, float* out, bool overlap_previous,
-                                     cudaStream_t stream) {
+                                     unsigned* arrivals, float* out, cudaStream_t stream) {
   if (vector_row_lanes(channels) != 0 &&
       vector_aligned({x, norm_weight, norm_bias, head_weight})) {
     const int lanes = vector_row_lanes(channels), depth = vector_row_depth(channels);
@@ -389,7 +388,7 @@ void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
   if (lanes == G && depth == V)                                                                \
     return launch_layernorm_pool_vector_variant<XT, Scalar, G, V>(                              \
         x, norm_weight, norm_bias, eps, head_weight, head_bias, batch, tokens, channels, scale, \
-        offset, partial, arrivals, out, overlap_previous, stream)
+        offset, partial, arrivals, out, stream)
     RISKSTAR_VECTOR_NORM_POOL(8, 1);
     RISKSTAR_VECTOR_NORM_POOL(16, 1);
     RISKSTAR_VECTOR_NORM_POOL(32, 1);
@@ -402,7 +401,7 @@ void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
 #define RISKSTAR_NORM_POOL(VPL)                                                                \
   return launch_layernorm_pool_variant<XT, Scalar, VPL>(                                        \
       x, norm_weight, norm_bias, eps, head_weight, head_bias, batch, tokens, channels, scale,   \
-      offset, partial, arrivals, out, overlap_previous, stream)
+      offset, partial, arrivals, out, stream)
   if (per_lane <= 1) RISKSTAR_NORM_POOL(1);
   if (per_lane <= 2) RISKSTAR_NORM_POOL(2);
   if (per_lane <= 4) RISKSTAR_NORM_POOL(4);
@@ -417,7 +416,7 @@ void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
 #define RISKSTAR_NORM_POOL_INSTANCE(Scalar, XT)                                                  \
   template void launch_layernorm_mean_pool_head<Scalar, XT>(                                     \
       const XT*, const float*, const float*, float, const Scalar*, const float*, int, int, int,  \
-      float, float, float*, unsigned*, float*, bool, cudaStream_t);
+      float, float, float*, unsigned*, float*, cudaStream_t);
 RISKSTAR_NORM_POOL_INSTANCE(float, float)
 RISKSTAR_NORM_POOL_INSTANCE(__nv_bfloat16, float)
 RISKSTAR_NORM_POOL_INSTANCE(__nv_bfloat16, __nv_bfloat16)

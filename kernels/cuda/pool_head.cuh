@@ -11,13 +11,10 @@ namespace riskstar::cuda {
 
 // x (B, T, C): float32, or bf16 (a bf16 residual stream, with a bf16 head); head_weight (T, C) of
 // Scalar; head_bias (T) float32; pooled (B, C) float32 scratch (float32 sums); out (B, T) float32.
-// overlap_previous (sm_90 only): both kernels by programmatic dependent launch, each waiting for
-// the one before it ahead of its reads.
 template <typename Scalar, typename XT>
 void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* head_bias,
                            int batch, int tokens, int channels, float scale, float offset,
-                           float* pooled, float* out, cudaStream_t stream,
-                           bool overlap_previous = false);
+                           float* pooled, float* out, cudaStream_t stream);
 
 // Pre-norm's end in one launch: x (B, T, C) float32 or bf16 (a bf16 residual stream, read as
 // float32) -> ln_f per row (float32, the arithmetic of the LayerNorm kernel), mean-pool, head ->
@@ -26,7 +23,6 @@ void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* 
 // `arrivals`, which must start zeroed and is left zeroed) adds the shares in a fixed order and
 // runs the head, so results do not depend on the arrival order. partial holds
 // layernorm_pool_partial_floats(B, T, C) floats; arrivals B counters. C <= 1024.
-// overlap_previous (sm_90): programmatic dependent launch, waits for the previous kernel first.
 std::size_t layernorm_pool_partial_floats(int batch, int tokens, int channels);
 
 template <typename Scalar, typename XT>
@@ -34,7 +30,6 @@ void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
                                      const float* norm_bias, float eps, const Scalar* head_weight,
                                      const float* head_bias, int batch, int tokens, int channels,
                                      float scale, float offset, float* partial,
-                                     unsigned* arrivals, float* out, bool overlap_previous,
-                                     cudaStream_t stream);
+                                     unsigned* arrivals, float* out, cudaStream_t stream);
 
 }  // namespace riskstar::cuda

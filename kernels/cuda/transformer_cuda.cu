@@ -18,13 +18,11 @@
 #include "engine/errors.h"
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/cuda_check.cuh"
-#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/fused_ffn.cuh"
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
-#include "kernels/cuda/l2_prefetch.cuh"
 #include "kernels/cuda/layernorm.cuh"
 #include "kernels/cuda/pool_head.cuh"
 #include "kernels/learned_heuristic.h"
@@ -53,8 +51,6 @@ class CudaTransformer::Engine {
   virtual const TransformerConfig& config() const = 0;
   virtual CudaPrecision precision() const = 0;
   virtual int max_chunk() const = 0;
-  virtual void set_l2_prefetch(CudaTransformer::L2Prefetch mode) = 0;
-  virtual void set_dependent_launch(bool enabled) = 0;
   virtual void set_fused_kernel(bool enabled) = 0;
   virtual bool fused_kernel_active() const = 0;
   virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
@@ -202,9 +198,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     single_staging_in_ = PinnedBuffer<float>(T + 2);
     single_staging_out_ = PinnedBuffer<float>(T);
     CUDA_CHECK(cudaStreamCreateWithFlags(&stream_, cudaStreamNonBlocking));
-    CUDA_CHECK(cudaStreamCreateWithFlags(&side_stream_, cudaStreamNonBlocking));
-    CUDA_CHECK(cudaEventCreateWithFlags(&fork_, cudaEventDisableTiming));
-    CUDA_CHECK(cudaEventCreateWithFlags(&join_, cudaEventDisableTiming));
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       prepare_fused();
       fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
@@ -216,11 +209,8 @@ class EngineImpl final : public CudaTransformer::Engine {
 
   ~EngineImpl() override {
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
-    if (fork_ != nullptr) cudaEventDestroy(fork_);
     if (timing_begin_ != nullptr) cudaEventDestroy(timing_begin_);
     if (timing_end_ != nullptr) cudaEventDestroy(timing_end_);
-    if (join_ != nullptr) cudaEventDestroy(join_);
-    if (side_stream_ != nullptr) cudaStreamDestroy(side_stream_);
     if (stream_ != nullptr) cudaStreamDestroy(stream_);
   }
 
@@ -236,16 +226,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   void drop_single_query_graph() {
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
     graph_exec_ = nullptr;
-  }
-  void set_l2_prefetch(CudaTransformer::L2Prefetch mode) override {
-    if (mode == l2_prefetch_) return;
-    l2_prefetch_ = mode;
-    drop_single_query_graph();
-  }
-  void set_dependent_launch(bool enabled) override {
-    if (enabled == dependent_launch_) return;
-    dependent_launch_ = enabled;
-    drop_single_query_graph();
   }
 
   // RISKSTAR_CUDA_FUSED=1 asks for the fused kernel wherever it applies, =0 nowhere; unset, it is
@@ -446,35 +426,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     // The bf16 stream's matmuls add their bias in the output type (bf16 models only).
     DeviceBuffer<Scalar> proj_bias_scalar, fc2_bias_scalar;
   };
-
-  // Small batches (set_l2_prefetch): a side stream, forked from stream_ here and joined back at
-  // the end of the pass (also in capture), pulls `ranges` into L2 while stream_ goes on.
-  void prefetch_into_l2(std::initializer_list<cuda::PrefetchRange> ranges) {
-    CUDA_CHECK(cudaEventRecord(fork_, stream_));
-    CUDA_CHECK(cudaStreamWaitEvent(side_stream_, fork_, 0));
-    cuda::launch_l2_prefetch(ranges.begin(), static_cast<int>(ranges.size()), side_stream_);
-  }
-  // Block i's matrices; the head's for i == n_layers.
-  cuda::PrefetchRange qkv_matrix(int i) const {
-    const long C = config_.d_model;
-    if (i == config_.n_layers) return {head_weight_.get(), sizeof(Scalar) * C * config_.tokens()};
-    return {layers_[i].qkv_weight.get(), sizeof(Scalar) * 3 * C * C};
-  }
-  cuda::PrefetchRange proj_matrix(int i) const {
-    const long C = config_.d_model;
-    return {layers_[i].proj_weight.get(), sizeof(Scalar) * C * C};
-  }
-  cuda::PrefetchRange fc1_matrix(int i) const {
-    return {layers_[i].fc1_weight.get(), sizeof(Scalar) * config_.d_ff * config_.d_model};
-  }
-  cuda::PrefetchRange fc2_matrix(int i) const {
-    return {layers_[i].fc2_weight.get(), sizeof(Scalar) * config_.d_model * config_.d_ff};
-  }
-  // L2Prefetch::next_block: while block i - 1 computes, block i's matrices (or the head's).
-  void prefetch_block(int i) {
-    if (i == config_.n_layers) prefetch_into_l2({qkv_matrix(i)});
-    else prefetch_into_l2({qkv_matrix(i), proj_matrix(i), fc1_matrix(i), fc2_matrix(i)});
-  }
 
   // The fused kernel's view of the weights (bf16 engine, supported configs only); rows_per_block
   // stays 0 otherwise.
@@ -755,13 +706,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     // cell input writes the copy alone).
     Scalar* x_copy = pre ? nullptr : normed_.get();
     if constexpr (kBf16Stream) x_copy = x;
-    using L2Prefetch = CudaTransformer::L2Prefetch;
-    const L2Prefetch prefetch = count <= kSmallBatchMax ? l2_prefetch_ : L2Prefetch::off;
-    const bool block_ahead = prefetch == L2Prefetch::next_block;
-    const bool ahead_of_use = prefetch == L2Prefetch::ahead_of_use;
-    // set_dependent_launch: our kernels of a small batch's per-op pass start while the kernel
-    // before them finishes (each waits for it before touching its output).
-    const bool overlap = dependent_launch_ && overlap_supported_ && count <= kSmallBatchMax;
     const bool fused_ffn = ffn != FfnPath::per_op;
     // The fused FFN also takes the attention projection (x crosses device memory once a block).
     const bool fused_projection = takes_projection(ffn);
@@ -774,32 +718,27 @@ class EngineImpl final : public CudaTransformer::Engine {
     // measured): a query's head then runs in one block.
     const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
                             count > kSmallBatchMax;
-    if (block_ahead) prefetch_block(0);
-    if (ahead_of_use) prefetch_into_l2({qkv_matrix(0)});  // beside the input stage
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
     for (int i = 0; i < L; ++i) {
       Layer& layer = layers_[i];
-      if (block_ahead) prefetch_block(i + 1);
       if (pre && i == 0) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps, normed_.get(),
-                                                stream_, overlap);
+                                                stream_);
       }
       // normed_ now holds LN1(x) (pre) or x (post), in Scalar.
       gemm_.run(kScalar, kScalar, normed_.get(), layer.qkv_weight.get(), layer.qkv_bias.get(),
                 qkv_.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias, stream_);
-      if (ahead_of_use) prefetch_into_l2({proj_matrix(i), fc1_matrix(i), fc2_matrix(i)});
       cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
-                                     attention_out_.get(), stream_, overlap);
+                                     attention_out_.get(), stream_);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
       if (!fused_projection)
         gemm_.run(kScalar, kStream, attention_out_.get(), layer.proj_weight.get(),
                   stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
                   cuda::GemmEpilogue::bias, stream_, true);
-      if (ahead_of_use) prefetch_into_l2({qkv_matrix(i + 1)});
       if (fused_ffn) {
         // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
         run_fused_ffn(i, rows, fused_projection, ffn_kernel);
@@ -809,12 +748,12 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_, overlap);
+                                                normed_.get(), stream_);
       } else {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_, overlap);
+                                                normed_.get(), stream_);
       }
       gemm_.run(kScalar, kScalar, normed_.get(), layer.fc1_weight.get(), layer.fc1_bias.get(),
                 hidden_.get(), rows, C, F, cuda::GemmEpilogue::bias_relu, stream_);
@@ -828,7 +767,7 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layers_[i + 1].ln1_weight.get(),
                                                 layers_[i + 1].ln1_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_, overlap);
+                                                normed_.get(), stream_);
       } else if (pre && final_pool) {
         // ln_f comes with the pool, below.
       } else if (pre) {
@@ -836,34 +775,30 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, final_norm_weight_.get(),
                                                 final_norm_bias_.get(), rows, C, eps,
-                                                static_cast<Scalar*>(nullptr), stream_, overlap);
+                                                static_cast<Scalar*>(nullptr), stream_);
       } else {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
-                                                last ? nullptr : normed_.get(), stream_, overlap);
+                                                last ? nullptr : normed_.get(), stream_);
       }
     }
     if (pre && L == 0) {
       cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                               nullptr, final_norm_weight_.get(),
                                               final_norm_bias_.get(), rows, C, eps,
-                                              static_cast<Scalar*>(nullptr), stream_, overlap);
+                                              static_cast<Scalar*>(nullptr), stream_);
     }
     if (final_pool) {
       cuda::launch_layernorm_mean_pool_head<Scalar>(
           x, final_norm_weight_.get(), final_norm_bias_.get(), eps, head_weight_.get(),
           head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
-          final_pool_partial_.get(), final_pool_arrivals_.get(), out, false, stream_);
+          final_pool_partial_.get(), final_pool_arrivals_.get(), out, stream_);
     }
     if (!final_pool)
       cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
                                           C, config_.output_scale, config_.output_offset,
-                                          pooled_.get(), out, stream_, overlap);
-    if (prefetch != L2Prefetch::off) {
-      CUDA_CHECK(cudaEventRecord(join_, side_stream_));
-      CUDA_CHECK(cudaStreamWaitEvent(stream_, join_, 0));
-    }
+                                          pooled_.get(), out, stream_);
   }
 
   void capture_single_query_graph() {
@@ -907,11 +842,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   std::size_t weight_bytes_ = 0;
   int chunk_ = 1;
   cudaStream_t stream_ = nullptr;
-  cudaStream_t side_stream_ = nullptr;  // L2 prefetches
-  cudaEvent_t fork_ = nullptr, join_ = nullptr;
-  CudaTransformer::L2Prefetch l2_prefetch_ = CudaTransformer::L2Prefetch::off;
-  bool dependent_launch_ = false;  // set_dependent_launch (v19, not yet measured)
-  const bool overlap_supported_ = cuda::device_overlaps_launches();
   // fused_enabled_by_default: on for d_model 128 (bench/README.md, "v4 measured", "v5 measured").
   bool fused_enabled_ = fused_enabled_by_default(config_);
   cuda::FusedModel fused_;
@@ -976,8 +906,6 @@ int CudaTransformer::max_chunk() const { return engine_->max_chunk(); }
 void* CudaTransformer::stream() const { return engine_->stream(); }
 void CudaTransformer::synchronize() const { CUDA_CHECK(cudaStreamSynchronize(engine_->stream())); }
 std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes(); }
-void CudaTransformer::set_l2_prefetch(L2Prefetch mode) { engine_->set_l2_prefetch(mode); }
-void CudaTransformer::set_dependent_launch(bool enabled) { engine_->set_dependent_launch(enabled); }
 void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel(enabled); }
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
 void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {

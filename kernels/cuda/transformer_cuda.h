@@ -51,24 +51,6 @@ class CudaTransformer {
   void* stream() const;
   void synchronize() const;
 
-  // Small batches (<= 8): weight matrices pulled into L2 on a side stream (forked from and
-  // joined back to stream(), in the graph too) before their matmuls run. next_block: each
-  // block's four matrices during the block before; on an H100 it made batch 1 slower (paper:
-  // 480 against 429 us, bench/README.md v2). ahead_of_use: proj, fc1 and fc2 from the start of
-  // attention (which moves little memory: 2% of DRAM's peak at the paper's batch 1, v18) and the
-  // next block's QKV (or the head) from the start of LN2, so at most about one block's matrices
-  // wait in L2 at once (bench/README.md v19). Off by default.
-  enum class L2Prefetch { off, next_block, ahead_of_use };
-  void set_l2_prefetch(L2Prefetch mode);
-
-  // Small batches (<= 8) on the per-op path, sm_90: our kernels (the LayerNorms, attention, the
-  // pool and the head) by programmatic dependent launch, so each one's launch and its weight loads
-  // overlap the end of the kernel before it, which it waits for before it touches that kernel's
-  // output; the graph keeps the overlap as programmatic edges. cuBLASLt's matmuls launch as
-  // before. v5 measured 3-8 us saved over 22 launches on the row path, the only user then
-  // (bench/README.md v19). Off by default: not yet measured on the per-op path.
-  void set_dependent_launch(bool enabled);
-
   // bf16 compact models (cell input, 256 tokens, d_model 128 or 256) run batches of up to 8
   // queries as one fused whole-model kernel (kernels/cuda/fused_compact.cuh) where the device
   // supports it. fused_kernel_active() says whether it is in use; set_fused_kernel(false) keeps
