@@ -51,6 +51,29 @@ TEST(Cli, PlanPrintsJsonWithTheDocumentedKeys) {
   for (const char* key : {"expanded", "generated", "heuristic_us", "search_us"}) EXPECT_TRUE(json.contains(key));
 }
 
+// A "no path" answer says whether buildings separate start and goal (no threshold helps) or every
+// route is below the threshold; --json says it as route_exists.
+TEST(Cli, PlanSaysWhetherBuildingsCutTheGoalOff) {
+  const auto walled = temp_file("walled.txt", "0 1 0\n1 0 0\n0 0 0\n");
+  const CommandRun cut = run_riskstar("plan --map " + walled + " --start 0,0 --goal 2,2 --min-safety 0.5");
+  ASSERT_EQ(cut.status, 0) << cut.output;
+  EXPECT_NE(cut.output.find("no path: buildings cut (0,0) off from (2,2)"), std::string::npos) << cut.output;
+  const CommandRun cut_json =
+      run_riskstar("plan --map " + walled + " --start 0,0 --goal 2,2 --min-safety 0.5 --json");
+  ASSERT_EQ(cut_json.status, 0) << cut_json.output;
+  EXPECT_EQ(nlohmann::json::parse(cut_json.output)["route_exists"], false) << cut_json.output;
+
+  const auto map = temp_file("example3.txt", kExample);
+  const CommandRun unsafe = run_riskstar("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.95 --json");
+  ASSERT_EQ(unsafe.status, 0) << unsafe.output;
+  const auto json = nlohmann::json::parse(unsafe.output);
+  EXPECT_EQ(json["status"], "no_path");
+  EXPECT_EQ(json["route_exists"], true) << unsafe.output;
+  const CommandRun found = run_riskstar("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.5 --json");
+  ASSERT_EQ(found.status, 0) << found.output;
+  EXPECT_FALSE(nlohmann::json::parse(found.output).contains("route_exists")) << found.output;
+}
+
 TEST(Cli, PlanReportsNoPathAndWritesSvg) {
   const auto map = temp_file("example2.txt", kExample);
   const auto svg = (std::filesystem::path(map).parent_path() / "plan.svg").string();

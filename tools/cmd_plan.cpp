@@ -9,6 +9,7 @@
 
 #include "engine/errors.h"
 #include "engine/files.h"
+#include "engine/heuristics.h"
 #include "engine/svg.h"
 #include "kernels/learned_heuristic.h"
 #include "tools/cli_options.h"
@@ -28,6 +29,18 @@ struct PlanArgs {
   int repeat = 1;
   int threads = 0;
 };
+
+// Whether buildings leave any route at all between start and goal, whatever its safety: a "no
+// path" answer says which of the two it is, since the fixes differ (another threshold or another
+// cell).
+bool route_exists(const RiskMap& map, int start, int goal) {
+  GridNeighbours neighbours;
+  neighbours.reset(map.rows, map.cols);
+  HeuristicWorkspace workspace;
+  std::vector<int> hops;
+  bfs_distance_to_goal(map, goal, neighbours, workspace, hops);
+  return hops[start] < kUnreachable;
+}
 
 void run_plan(const PlanArgs& args) {
   if (!args.svg_path.empty()) check_output_file(args.svg_path);
@@ -84,6 +97,7 @@ void run_plan(const PlanArgs& args) {
     exact_moves = reference.found() ? reference.moves : -1;
   }
   if (!args.svg_path.empty()) write_svg(args.svg_path, map, start, goal, result);
+  const bool cut_off = result.status == SearchStatus::no_path && !route_exists(map, start, goal);
 
   if (args.json) {
     nlohmann::json path = nlohmann::json::array();
@@ -95,6 +109,7 @@ void run_plan(const PlanArgs& args) {
         {"path", path},                 {"expanded", result.expanded},
         {"generated", result.generated}, {"heuristic_us", result.heuristic_us},
         {"search_us", result.search_us}, {"latency_us", latency_us}};
+    if (result.status == SearchStatus::no_path) out["route_exists"] = !cut_off;
     if (model) {
       out["exact_moves"] = exact_moves >= 0 ? nlohmann::json(exact_moves) : nlohmann::json(nullptr);
       out["optimal"] = result.found() ? result.moves == exact_moves : exact_moves < 0;
@@ -112,6 +127,9 @@ void run_plan(const PlanArgs& args) {
   } else if (result.status == SearchStatus::no_path && model && exact_moves >= 0) {
     // The table marked a cell unreachable that is not: the line below gives the exact answer.
     std::printf("no path found by the learned search\n");
+  } else if (cut_off) {
+    std::printf("no path: buildings cut (%d,%d) off from (%d,%d), so no route joins them at any safety\n",
+                map.x_of(start), map.y_of(start), map.x_of(goal), map.y_of(goal));
   } else if (result.status == SearchStatus::no_path) {
     std::printf("no feasible path: every route from (%d,%d) to (%d,%d) has safety below %.6g\n", map.x_of(start),
                 map.y_of(start), map.x_of(goal), map.y_of(goal), options.min_safety);
