@@ -62,6 +62,22 @@ Queries random_queries(const TransformerConfig& config, int batch, std::uint64_t
   return q;
 }
 
+// forward_device on device copies of the batch's queries, the output poisoned (NaN bytes)
+// before the run: the output, back on the host.
+std::vector<float> forward_on_device(CudaTransformer& model, const Queries& q, int batch) {
+  cuda::DeviceBuffer<float> risk, out(q.risk.size());
+  cuda::DeviceBuffer<int> start, goal;
+  risk.upload(q.risk.data(), q.risk.size());
+  start.upload(q.start.data(), q.start.size());
+  goal.upload(q.goal.data(), q.goal.size());
+  CUDA_CHECK(cudaMemset(out.get(), 0xFF, out.size() * sizeof(float)));
+  model.forward_device(risk.get(), start.get(), goal.get(), batch, out.get());
+  model.synchronize();
+  std::vector<float> result(out.size());
+  out.download(result.data(), result.size());
+  return result;
+}
+
 double relative_error(const std::vector<float>& out, const std::vector<float>& ref) {
   double diff = 0.0, norm = 0.0;
   for (std::size_t i = 0; i < out.size(); ++i) {
@@ -263,18 +279,9 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
     const Queries q = random_queries(config, batch, seed + batch);
     std::vector<float> ref(std::size_t(batch) * T);
     cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
-    cuda::DeviceBuffer<float> risk(q.risk.size()), out(ref.size());
-    cuda::DeviceBuffer<int> start(batch), goal(batch);
-    risk.upload(q.risk.data(), q.risk.size());
-    start.upload(q.start.data(), batch);
-    goal.upload(q.goal.data(), batch);
     std::vector<float> first;
     for (int repeat = 0; repeat < 2; ++repeat) {
-      CUDA_CHECK(cudaMemset(out.get(), 0xFF, out.size() * sizeof(float)));
-      model.forward_device(risk.get(), start.get(), goal.get(), batch, out.get());
-      model.synchronize();
-      std::vector<float> result(ref.size());
-      out.download(result.data(), result.size());
+      const std::vector<float> result = forward_on_device(model, q, batch);
       EXPECT_LT(relative_error(result, ref), 1e-2) << label << " " << name << " batch " << batch;
       if (repeat == 0) first = result;
       else
@@ -622,6 +629,115 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
                       CudaPrecision::f32);
   f32.set_bf16_residual(true);
   EXPECT_FALSE(f32.bf16_residual_active());
+}
+
+// Chunks spread over several lanes (set_lanes: a workspace and a stream each, forked from the
+// model's stream and joined back) give the bits of the same cut on one lane, on the host path and
+// on device pointers, with the output poisoned before each run; against the Eigen model within the
+// precision's bound; and repeat bit for bit. 75 queries in chunks of 16 (16, 16, 16, 16, 11), 37
+// (16, 16, 5: the last on the small-batch path) and, in chunks of 4, 11 (4, 4, 3: the small-batch
+// path, the fused kernel among them, on three lanes at once), with 3 lanes, so that lanes take
+// several chunks; then the budget's layout on 2 lanes, and the single-query graph captured again.
+TEST(CudaTransformer, LanesGiveTheBitsOfOneLane) {
+  REQUIRE_GPU();
+  struct Case {
+    std::string name;
+    TransformerConfig config;
+    CudaPrecision precision;
+    double tolerance;
+  };
+  TransformerConfig post = transformer_preset("compact-128");
+  post.norm = NormPlacement::post;
+  const std::vector<Case> cases = {
+      {"compact-256 bf16", transformer_preset("compact-256"), CudaPrecision::bf16, 1e-2},
+      {"compact-128 bf16", transformer_preset("compact-128"), CudaPrecision::bf16, 1e-2},
+      {"compact-128 float32", transformer_preset("compact-128"), CudaPrecision::f32, 1e-4},
+      {"compact-128-post bf16", post, CudaPrecision::bf16, 1e-2},
+      {"full-16x16-pre bf16",
+       make_config(16, 16, 64, 1, 2, 256, InputKind::full, NormPlacement::pre),
+       CudaPrecision::bf16, 1e-2},
+  };
+  struct Layout {
+    int chunk, batch;
+  };
+  std::uint64_t seed = 81;
+  for (const Case& c : cases) {
+    const TransformerWeights weights = random_transformer(c.config, seed++);
+    const TransformerWeights reference =  // CpuTransformer keeps a reference to its weights
+        c.precision == CudaPrecision::bf16 ? rounded_like_bf16_path(weights) : weights;
+    const CpuTransformer cpu(reference);
+    CudaTransformer model(weights, c.precision, 16);
+    ASSERT_EQ(1, model.lanes()) << c.name << ": a model built with a chunk has one lane";
+    const int T = c.config.tokens();
+    for (const Layout layout : {Layout{16, 75}, Layout{16, 37}, Layout{4, 11}}) {
+      const int batch = layout.batch;
+      const std::string where = c.name + ", batch " + std::to_string(batch) + " in chunks of " +
+                                std::to_string(layout.chunk);
+      const Queries q = random_queries(c.config, batch, seed * 7 + batch);
+      std::vector<float> ref(std::size_t(batch) * T);
+      cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+      const auto on_device = [&] { return forward_on_device(model, q, batch); };
+      const auto on_host = [&] {
+        std::vector<float> result(ref.size(), NAN);
+        model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, result.data());
+        return result;
+      };
+      model.set_lanes(layout.chunk, 1);
+      const std::vector<float> one_lane = on_device();
+      EXPECT_LT(relative_error(one_lane, ref), c.tolerance) << where;
+      model.set_lanes(layout.chunk, 3);
+      ASSERT_EQ(3, model.lanes()) << where;
+      ASSERT_EQ(layout.chunk, model.max_chunk()) << where;
+      for (int repeat = 0; repeat < 2; ++repeat) {
+        const std::vector<float> device = on_device(), host = on_host();
+        EXPECT_EQ(0, std::memcmp(one_lane.data(), device.data(), device.size() * sizeof(float)))
+            << where << ": 3 lanes on device pointers differ from one lane (repeat " << repeat
+            << ")";
+        EXPECT_EQ(0, std::memcmp(one_lane.data(), host.data(), host.size() * sizeof(float)))
+            << where << ": 3 lanes on the host path differ from one lane (repeat " << repeat
+            << ")";
+      }
+    }
+    model.set_lanes(0, 2);
+    EXPECT_EQ(2, model.lanes()) << c.name;
+    EXPECT_GE(model.max_chunk(), 1) << c.name;
+    const Queries q = random_queries(c.config, 20, seed);
+    std::vector<float> ref(std::size_t(20) * T), out(ref.size(), NAN);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), 20, ref.data(), 0);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), 20, out.data());
+    EXPECT_LT(relative_error(out, ref), c.tolerance) << c.name << " on the budget's layout";
+    std::vector<float> single(T, NAN);  // the single-query graph, captured again after set_lanes
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), 1, single.data());
+    EXPECT_LT(relative_error(single, std::vector<float>(ref.begin(), ref.begin() + T)),
+              c.tolerance)
+        << c.name << " single query after set_lanes";
+  }
+}
+
+// A model built without a chunk has two lanes (unless RISKSTAR_CUDA_LANES says otherwise) and cuts
+// a batch whose halves have 65,536 token rows in two even where one pass would hold it: 512
+// queries of compact-128 (256 tokens each) against the Eigen model, on the host path and on device
+// pointers (the same bits), and 300 queries (one pass: the halves are too small).
+TEST(CudaTransformer, DefaultLanesCutLargeBatchesInTwo) {
+  REQUIRE_GPU();
+  const TransformerWeights weights = random_transformer(transformer_preset("compact-128"), 91);
+  const TransformerWeights rounded = rounded_like_bf16_path(weights);
+  const CpuTransformer cpu(rounded);
+  CudaTransformer model(weights, CudaPrecision::bf16);
+  if (std::getenv("RISKSTAR_CUDA_LANES") == nullptr) {
+    EXPECT_EQ(2, model.lanes());
+  }
+  const int T = weights.config.tokens();
+  for (int batch : {512, 300}) {
+    const Queries q = random_queries(weights.config, batch, 92 + batch);
+    std::vector<float> ref(std::size_t(batch) * T), host(ref.size(), NAN), device(ref.size());
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, host.data());
+    EXPECT_LT(relative_error(host, ref), 1e-2) << "batch " << batch;
+    device = forward_on_device(model, q, batch);
+    EXPECT_EQ(0, std::memcmp(host.data(), device.data(), host.size() * sizeof(float)))
+        << "batch " << batch << ": the host path and forward_device differ";
+  }
 }
 
 // The fused end of the per-op pass (set_fused_final_pool: ln_f, pool and head in one kernel, the

@@ -139,7 +139,8 @@ LtGemm::Plan& LtGemm::plan(ElementType in_type, ElementType out_type, int rows, 
 
 void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
                  const void* bias, void* out, int rows, int in_features, int out_features,
-                 GemmEpilogue epilogue, cudaStream_t stream, bool accumulate) {
+                 GemmEpilogue epilogue, cudaStream_t stream, bool accumulate, void* workspace) {
+  if (workspace == nullptr) workspace = workspace_;
   int alignment = std::min({address_alignment(in), address_alignment(weight),
                             address_alignment(out)});
   // Each row must start on the alignment as well.
@@ -170,7 +171,7 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
         auto launch = [&] {
           return cublasLtMatmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,
                                 chosen.in_layout, &zero, scratch, chosen.out_layout, scratch,
-                                chosen.out_layout, &algorithm, workspace_, workspace_bytes_,
+                                chosen.out_layout, &algorithm, workspace, workspace_bytes_,
                                 stream);
         };
         if (launch() != CUBLAS_STATUS_SUCCESS) continue;  // this candidate cannot run here
@@ -205,7 +206,7 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
   // C = D = out: with beta 1 the product lands on top of what out holds.
   CUDA_CHECK(cublasLtMatmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,
                             chosen.in_layout, accumulate ? &one : &zero, out, chosen.out_layout,
-                            out, chosen.out_layout, &chosen.algorithm, workspace_,
+                            out, chosen.out_layout, &chosen.algorithm, workspace,
                             workspace_bytes_, stream));
 }
 

@@ -33,9 +33,14 @@ class LtGemm {
   // bench/README.md "v17 measured".) The choice is fixed afterwards, so float32 runs repeat bit
   // for bit.
   // accumulate: out += in weight^T [+ bias] instead of out = ... (the residual add, fused).
+  // workspace: workspace_bytes() of device memory for this call's algorithm (and its tuning) in
+  // place of the object's own, so that calls on concurrent streams never share one; nullptr
+  // takes the object's (calls on one stream, or streams ordered by events).
   void run(ElementType in_type, ElementType out_type, const void* in, const void* weight,
            const void* bias, void* out, int rows, int in_features, int out_features,
-           GemmEpilogue epilogue, cudaStream_t stream, bool accumulate = false);
+           GemmEpilogue epilogue, cudaStream_t stream, bool accumulate = false,
+           void* workspace = nullptr);
+  std::size_t workspace_bytes() const { return workspace_bytes_; }
 
  private:
   struct Plan {

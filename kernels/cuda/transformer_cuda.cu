@@ -10,6 +10,7 @@
 #include <cstring>
 #include <initializer_list>
 #include <map>
+#include <memory>
 #include <stdexcept>
 #include <string>
 #include <type_traits>
@@ -51,6 +52,8 @@ class CudaTransformer::Engine {
   virtual const TransformerConfig& config() const = 0;
   virtual CudaPrecision precision() const = 0;
   virtual int max_chunk() const = 0;
+  virtual void set_lanes(int chunk, int lanes) = 0;
+  virtual int lanes() const = 0;
   virtual void set_fused_kernel(bool enabled) = 0;
   virtual bool fused_kernel_active() const = 0;
   virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
@@ -115,6 +118,16 @@ DeviceBuffer<Scalar> upload_as(const std::vector<float>& values) {
 // they keep the float32 stream and the unfused end of the pass (bench/README.md v5, v14).
 constexpr int kSmallBatchMax = 8;
 
+// A batch that one pass holds but whose halves have at least this many token rows runs as one
+// chunk a lane (where the engine has two or more): each half's kernels still fill the card, and
+// the other lane's kernels fill their tails. On an H100 (bench/README.md "v20") halves of 256
+// queries of 256 tokens made 512 queries 8.4-9.2% faster for compact-128, 0.8-1.3% for
+// compact-256 and 2.5-3.3% for the paper's model, and halves of 2048 moved 4096 queries by -0.6%
+// to +1.6%, while halves of 32 queries made 64 of the compact models 10-27% slower.
+constexpr long kMinLaneRows = 65536;
+// Lanes of an engine built without a chunk (RISKSTAR_CUDA_LANES overrides).
+constexpr int kDefaultLanes = 2;
+
 template <typename Scalar>
 class EngineImpl final : public CudaTransformer::Engine {
  public:
@@ -173,31 +186,19 @@ class EngineImpl final : public CudaTransformer::Engine {
     head_weight_ = scalars("head.weight");
     head_bias_ = floats("head.bias");
 
-    // Workspace per query: x (float); normed, attention out (Scalar); qkv; FFN hidden.
-    const std::size_t per_query =
-        static_cast<std::size_t>(T) *
-        (C * sizeof(float) + 2 * C * sizeof(Scalar) + 3 * C * sizeof(Scalar) +
-         F * sizeof(Scalar));
-    const std::size_t budget = std::size_t{6} << 30;
-    chunk_ = max_chunk > 0 ? max_chunk
-                           : static_cast<int>(std::clamp<std::size_t>(budget / per_query, 1, 4096));
-    const std::size_t rows = static_cast<std::size_t>(chunk_) * T;
-    x_.resize(rows * C);
-    normed_.resize(rows * C);
-    attention_out_.resize(rows * C);
-    qkv_.resize(rows * 3 * C);
-    hidden_.resize(rows * F);
-    pooled_.resize(static_cast<std::size_t>(chunk_) * C);
-    risk_operand_.resize(rows);
-    chunk_risk_.resize(rows);
-    chunk_start_.resize(chunk_);
-    chunk_goal_.resize(chunk_);
-    chunk_out_.resize(rows);
+    CUDA_CHECK(cudaStreamCreateWithFlags(&stream_, cudaStreamNonBlocking));
+    CUDA_CHECK(cudaEventCreateWithFlags(&fork_, cudaEventDisableTiming));
+    int lanes = 1;
+    if (max_chunk <= 0) {
+      max_chunk = positive_environment("RISKSTAR_CUDA_CHUNK");
+      lanes = positive_environment("RISKSTAR_CUDA_LANES");
+      if (lanes == 0) lanes = kDefaultLanes;
+    }
+    allocate_lanes(max_chunk, lanes);
     // The single-query graph's own inputs: T floats, then start and goal as ints.
     single_inputs_.resize(T + 2);
     single_staging_in_ = PinnedBuffer<float>(T + 2);
     single_staging_out_ = PinnedBuffer<float>(T);
-    CUDA_CHECK(cudaStreamCreateWithFlags(&stream_, cudaStreamNonBlocking));
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       prepare_fused();
       fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
@@ -211,6 +212,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
     if (timing_begin_ != nullptr) cudaEventDestroy(timing_begin_);
     if (timing_end_ != nullptr) cudaEventDestroy(timing_end_);
+    lanes_.clear();  // their streams and events before the engine's stream
+    if (fork_ != nullptr) cudaEventDestroy(fork_);
     if (stream_ != nullptr) cudaStreamDestroy(stream_);
   }
 
@@ -332,8 +335,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     if (enabled) ffn_choice_ = FfnChoice::per_op;  // the bf16 stream takes the per-op FFN
     if (enabled == bf16_residual_) return;
     bf16_residual_ = enabled;
-    if (enabled && x_bf16_.size() == 0)
-      x_bf16_.resize(static_cast<std::size_t>(chunk_) * config_.tokens() * config_.d_model);
+    if (enabled) allocate_lane_extras();
     drop_single_query_graph();
   }
   bool bf16_residual_active() const override { return bf16_residual_; }
@@ -344,11 +346,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     enabled = enabled && config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
               chunk_ <= 65535;
     fused_final_pool_ = enabled;
-    if (!enabled || final_pool_arrivals_.size() != 0) return;
-    const int T = config_.tokens(), C = config_.d_model;
-    final_pool_partial_.resize(cuda::layernorm_pool_partial_floats(chunk_, T, C));
-    final_pool_arrivals_.resize(static_cast<std::size_t>(chunk_));
-    CUDA_CHECK(cudaMemset(final_pool_arrivals_.get(), 0, sizeof(unsigned) * chunk_));
+    if (enabled) allocate_lane_extras();
   }
   bool fused_final_pool_active() const override { return fused_final_pool_; }
   std::string ffn_path_name(int batch) const override {
@@ -363,13 +361,38 @@ class EngineImpl final : public CudaTransformer::Engine {
     return "per-op";
   }
 
+  // How a batch is cut: into chunks of chunk_ queries (the last one shorter) where it is larger
+  // than that; else, with more than one lane, into up to as many parts as there are lanes, each
+  // of at least kMinLaneRows token rows (ceil(batch / parts) queries, the last one shorter); else
+  // one chunk. Returns the chunks' size; *chunks gets their count.
+  int chunk_size(int batch, int* chunks) const {
+    if (batch <= 0) {
+      *chunks = 0;
+      return 1;
+    }
+    int size = chunk_;
+    if (batch <= chunk_) {
+      const long rows = static_cast<long>(batch) * config_.tokens();
+      const long parts = std::min<long>(static_cast<long>(lanes_.size()), rows / kMinLaneRows);
+      size = (batch + std::max<long>(parts, 1) - 1) / std::max<long>(parts, 1);
+    }
+    *chunks = (batch + size - 1) / size;
+    return size;
+  }
+
   void forward_device(const float* risk, const int* start, const int* goal, int batch,
                       float* out) override {
     const long T = config_.tokens();
-    for (int first = 0; first < batch; first += chunk_) {
-      const int count = std::min(chunk_, batch - first);
+    int chunks = 0;
+    const int size = chunk_size(batch, &chunks);
+    fork_lanes(chunks);
+    for (int k = 0; k < chunks; ++k) {
+      const int first = k * size;
+      const int count = std::min(size, batch - first);
+      lane_ = lanes_[k % lanes_.size()].get();
       run_chunk(risk + first * T, start + first, goal + first, count, out + first * T);
     }
+    join_lanes(chunks);
   }
 
   // The single-query graph: inputs through pinned staging, H2D, forward, D2H, replayed (the fused
@@ -397,21 +420,185 @@ class EngineImpl final : public CudaTransformer::Engine {
       finish_single_query(out);
       return;
     }
-    for (int first = 0; first < batch; first += chunk_) {
-      const int count = std::min(chunk_, batch - first);
-      const std::size_t values = static_cast<std::size_t>(count) * T;
-      CUDA_CHECK(cudaMemcpyAsync(chunk_risk_.get(), risk + static_cast<std::size_t>(first) * T,
-                                 values * sizeof(float), cudaMemcpyHostToDevice, stream_));
-      CUDA_CHECK(cudaMemcpyAsync(chunk_start_.get(), start + first, count * sizeof(int),
-                                 cudaMemcpyHostToDevice, stream_));
-      CUDA_CHECK(cudaMemcpyAsync(chunk_goal_.get(), goal + first, count * sizeof(int),
-                                 cudaMemcpyHostToDevice, stream_));
-      run_chunk(chunk_risk_.get(), chunk_start_.get(), chunk_goal_.get(), count,
-                chunk_out_.get());
-      CUDA_CHECK(cudaMemcpyAsync(out + static_cast<std::size_t>(first) * T, chunk_out_.get(),
-                                 values * sizeof(float), cudaMemcpyDeviceToHost, stream_));
+    // Rounds of one chunk a lane: each lane's copies in and its pass, then the copies out (to
+    // pageable memory: each waits for its lane), so the lanes' passes overlap.
+    int chunks = 0;
+    const int size = chunk_size(batch, &chunks);
+    const int lane_count = static_cast<int>(lanes_.size());
+    for (int round = 0; round < chunks; round += lane_count) {
+      const int round_chunks = std::min(lane_count, chunks - round);
+      fork_lanes(round_chunks);
+      for (int j = 0; j < round_chunks; ++j) {
+        const int first = (round + j) * size;
+        const int count = std::min(size, batch - first);
+        lane_ = lanes_[j].get();
+        const cudaStream_t stream = lane_->stream;
+        const std::size_t values = static_cast<std::size_t>(count) * T;
+        CUDA_CHECK(cudaMemcpyAsync(lane_->chunk_risk.get(),
+                                   risk + static_cast<std::size_t>(first) * T,
+                                   values * sizeof(float), cudaMemcpyHostToDevice, stream));
+        CUDA_CHECK(cudaMemcpyAsync(lane_->chunk_start.get(), start + first, count * sizeof(int),
+                                   cudaMemcpyHostToDevice, stream));
+        CUDA_CHECK(cudaMemcpyAsync(lane_->chunk_goal.get(), goal + first, count * sizeof(int),
+                                   cudaMemcpyHostToDevice, stream));
+        run_chunk(lane_->chunk_risk.get(), lane_->chunk_start.get(), lane_->chunk_goal.get(),
+                  count, lane_->chunk_out.get());
+      }
+      for (int j = 0; j < round_chunks; ++j) {
+        const int first = (round + j) * size;
+        const int count = std::min(size, batch - first);
+        CUDA_CHECK(cudaMemcpyAsync(out + static_cast<std::size_t>(first) * T,
+                                   lanes_[j]->chunk_out.get(),
+                                   static_cast<std::size_t>(count) * T * sizeof(float),
+                                   cudaMemcpyDeviceToHost, lanes_[j]->stream));
+      }
+      join_lanes(round_chunks);
       CUDA_CHECK(cudaStreamSynchronize(stream_));
     }
+  }
+
+  // Lanes 1 .. chunks - 1 start after everything enqueued on stream_ so far (the caller's order);
+  // join_lanes makes stream_ wait for them again, so that whatever the caller enqueues next
+  // (another pass, whose lanes reuse these workspaces) comes after. lane_ is lane 0 in between
+  // and afterwards.
+  void fork_lanes(int chunks) {
+    lane_ = lanes_[0].get();
+    if (chunks <= 1 || lanes_.size() <= 1) return;
+    for (std::size_t j = 1; j < lanes_.size() && static_cast<int>(j) < chunks; ++j)
+      allocate_lane(*lanes_[j]);
+    CUDA_CHECK(cudaEventRecord(fork_, stream_));
+    for (std::size_t j = 1; j < lanes_.size() && static_cast<int>(j) < chunks; ++j)
+      CUDA_CHECK(cudaStreamWaitEvent(lanes_[j]->stream, fork_, 0));
+  }
+  void join_lanes(int chunks) {
+    for (std::size_t j = 1; j < lanes_.size() && static_cast<int>(j) < chunks; ++j) {
+      CUDA_CHECK(cudaEventRecord(lanes_[j]->done, lanes_[j]->stream));
+      CUDA_CHECK(cudaStreamWaitEvent(stream_, lanes_[j]->done, 0));
+    }
+    lane_ = lanes_[0].get();
+  }
+
+  void set_lanes(int chunk, int lanes) override {
+    CUDA_CHECK(cudaStreamSynchronize(stream_));
+    allocate_lanes(chunk, lanes);
+    set_fused_final_pool(fused_final_pool_);  // its grid limit is on the chunk
+    drop_single_query_graph();
+  }
+  int lanes() const override { return static_cast<int>(lanes_.size()); }
+
+ private:
+  // One pass's device workspace and the stream it runs on. Lane 0 runs on stream_ (the
+  // single-query graph, the host path's first chunk of each round, and every caller-visible
+  // order); the chunks of a batch go round the lanes, whose streams fork from stream_ and join
+  // it again (fork_lanes, join_lanes). A lane's cuBLASLt workspace is its own (lane 0 takes the
+  // LtGemm's), so concurrent matmuls never share one.
+  struct Lane {
+    Lane() = default;
+    Lane(const Lane&) = delete;
+    Lane& operator=(const Lane&) = delete;
+    ~Lane() {
+      if (done != nullptr) cudaEventDestroy(done);
+      if (owns_stream && stream != nullptr) cudaStreamDestroy(stream);
+    }
+    cudaStream_t stream = nullptr;
+    bool owns_stream = false;  // lane 0 runs on the engine's stream_
+    cudaEvent_t done = nullptr;
+    DeviceBuffer<float> x;               // (n, T, C) residual stream
+    DeviceBuffer<__nv_bfloat16> x_bf16;  // the bf16 residual stream, once asked for
+    DeviceBuffer<Scalar> normed;         // (n, T, C) the next matmul's operand
+    DeviceBuffer<Scalar> attention_out;  // (n, T, C)
+    DeviceBuffer<Scalar> qkv;            // (n, T, 3C)
+    DeviceBuffer<Scalar> hidden;         // (n, T, F)
+    DeviceBuffer<float> pooled;          // (n, C)
+    DeviceBuffer<Scalar> risk_operand;   // (n, T) the input matmul's operand
+    DeviceBuffer<float> chunk_risk;      // host path inputs and outputs
+    DeviceBuffer<int> chunk_start, chunk_goal;
+    DeviceBuffer<float> chunk_out;
+    // The fused ln_f + pool of the per-op path (set_fused_final_pool).
+    DeviceBuffer<float> final_pool_partial;
+    DeviceBuffer<unsigned> final_pool_arrivals;
+    DeviceBuffer<unsigned char> gemm_workspace;  // empty in lane 0
+    DeviceBuffer<__nv_bfloat16> fused_scratch;   // the fused kernel's K/V; empty in lane 0
+  };
+
+  static int positive_environment(const char* name) {
+    const char* value = std::getenv(name);
+    return value != nullptr && std::atoi(value) > 0 ? std::atoi(value) : 0;
+  }
+
+  // The workspaces: `lanes` of them (at least 1), each for passes of chunk_ queries, where
+  // chunk_ is `chunk` or (0) the most that fits a 6 GB budget over all lanes, at most 4096.
+  // Lane 0's buffers come now, the others' on first use (allocate_lane).
+  void allocate_lanes(int chunk, int lanes) {
+    const int T = config_.tokens();
+    const int C = config_.d_model;
+    const int F = config_.d_ff;
+    lanes = std::max(lanes, 1);
+    // Per query: x (float); normed, attention out (Scalar); qkv; FFN hidden.
+    const std::size_t per_query =
+        static_cast<std::size_t>(T) *
+        (C * sizeof(float) + 2 * C * sizeof(Scalar) + 3 * C * sizeof(Scalar) +
+         F * sizeof(Scalar));
+    const std::size_t budget = (std::size_t{6} << 30) / static_cast<std::size_t>(lanes);
+    chunk_ = chunk > 0 ? chunk
+                       : static_cast<int>(std::clamp<std::size_t>(budget / per_query, 1, 4096));
+    lanes_.clear();
+    for (int j = 0; j < lanes; ++j) {
+      auto lane = std::make_unique<Lane>();
+      lane->owns_stream = j > 0;
+      if (j == 0) lane->stream = stream_;
+      else CUDA_CHECK(cudaStreamCreateWithFlags(&lane->stream, cudaStreamNonBlocking));
+      CUDA_CHECK(cudaEventCreateWithFlags(&lane->done, cudaEventDisableTiming));
+      lanes_.push_back(std::move(lane));
+    }
+    lane_ = lanes_[0].get();
+    allocate_lane(*lanes_[0]);
+  }
+
+  // A lane's buffers, on its first use (lanes past the first only where a batch needs them: a
+  // planner's single queries never do).
+  void allocate_lane(Lane& lane) {
+    if (lane.x.size() != 0) return;
+    const int T = config_.tokens(), C = config_.d_model, F = config_.d_ff;
+    const std::size_t rows = static_cast<std::size_t>(chunk_) * T;
+    if (&lane != lanes_[0].get()) lane.gemm_workspace.resize(gemm_.workspace_bytes());
+    lane.x.resize(rows * C);
+    lane.normed.resize(rows * C);
+    lane.attention_out.resize(rows * C);
+    lane.qkv.resize(rows * 3 * C);
+    lane.hidden.resize(rows * F);
+    lane.pooled.resize(static_cast<std::size_t>(chunk_) * C);
+    lane.risk_operand.resize(rows);
+    lane.chunk_risk.resize(rows);
+    lane.chunk_start.resize(chunk_);
+    lane.chunk_goal.resize(chunk_);
+    lane.chunk_out.resize(rows);
+    allocate_lane_extras();
+  }
+
+  // What the bf16 stream, the fused end and the fused kernel need in each allocated lane, once
+  // they are on.
+  void allocate_lane_extras() {
+    const int T = config_.tokens(), C = config_.d_model;
+    for (auto& lane : lanes_) {
+      if (lane->x.size() == 0) continue;
+      if (bf16_residual_ && lane->x_bf16.size() == 0)
+        lane->x_bf16.resize(static_cast<std::size_t>(chunk_) * T * C);
+      // Lane 0's fused kernel takes the engine's K/V scratch (the single-query graph's).
+      if (fused_.rows_per_block > 0 && lane.get() != lanes_[0].get() &&
+          lane->fused_scratch.size() == 0)
+        lane->fused_scratch.resize(
+            cuda::fused_scratch_elements(config_.d_model, cuda::kFusedMaxBatch));
+      if (fused_final_pool_ && lane->final_pool_arrivals.size() == 0) {
+        lane->final_pool_partial.resize(cuda::layernorm_pool_partial_floats(chunk_, T, C));
+        lane->final_pool_arrivals.resize(static_cast<std::size_t>(chunk_));
+        CUDA_CHECK(cudaMemset(lane->final_pool_arrivals.get(), 0, sizeof(unsigned) * chunk_));
+      }
+    }
+  }
+
+  void* lane_gemm_workspace() {
+    return lane_->gemm_workspace.size() == 0 ? nullptr : lane_->gemm_workspace.get();
   }
 
  private:
@@ -493,9 +680,9 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
 
   // x (n, T, C) from the inputs, for either input kind (the full input's GEMV for up to 8
-  // queries, its matmul above that).
-  // x_ (float32) and, where x_copy is given, its Scalar copy; with float_stream false the cell
-  // input writes the copy alone (the bf16 residual stream, which is that copy).
+  // queries, its matmul above that): the lane's x (float32) and, where x_copy is given, its
+  // Scalar copy; with float_stream false the cell input writes the copy alone (the bf16 residual
+  // stream, which is that copy).
   void run_input_stage(const float* risk, const int* start, const int* goal, int count,
                        Scalar* x_copy, bool float_stream = true) {
     const int T = config_.tokens();
@@ -506,33 +693,35 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_input_full_gemv<Scalar>(input_weight_scalar_.get(), input_bias_.get(),
                                              start_embedding_.get(), goal_embedding_.get(),
                                              position_embedding_.get(), risk, start, goal, count,
-                                             T, C, x_.get(), x_copy, stream_);
+                                             T, C, lane_->x.get(), x_copy, lane_->stream);
       } else {
-        cuda::launch_convert<Scalar>(risk, risk_operand_.get(), static_cast<long>(count) * T,
-                                     stream_);
-        gemm_.run(kScalar, cuda::ElementType::f32, risk_operand_.get(),
-                  input_weight_scalar_.get(), input_bias_.get(), x_.get(), count, T, T * C,
-                  cuda::GemmEpilogue::bias, stream_);
+        cuda::launch_convert<Scalar>(risk, lane_->risk_operand.get(), static_cast<long>(count) * T,
+                                     lane_->stream);
+        gemm_.run(kScalar, cuda::ElementType::f32, lane_->risk_operand.get(),
+                  input_weight_scalar_.get(), input_bias_.get(), lane_->x.get(), count, T, T * C,
+                  cuda::GemmEpilogue::bias, lane_->stream, false, lane_gemm_workspace());
         cuda::launch_add_embeddings<Scalar>(start_embedding_.get(), goal_embedding_.get(),
                                             position_embedding_.get(), start, goal, count, T, C,
-                                            x_.get(), x_copy, stream_);
+                                            lane_->x.get(), x_copy, lane_->stream);
       }
     } else {
       cuda::launch_input_cell<Scalar>(input_weight_float_.get(), input_bias_.get(),
                                       start_embedding_.get(), goal_embedding_.get(),
                                       position_embedding_.get(), risk, start, goal, count, T, C,
-                                      float_stream ? x_.get() : nullptr, x_copy, stream_);
+                                      float_stream ? lane_->x.get() : nullptr, x_copy,
+                                      lane_->stream);
     }
   }
 
   // The pre-norm FFN sublayer of block i as one kernel (bf16 only): x += fc2(relu(fc1(LN2(x)))),
-  // then the next block's LN1 into normed_ or, after the last block, ln_f over x in place. With
-  // `projection`, the attention sublayer's x += proj(attention_out_) comes first, in the same kernel.
+  // then the next block's LN1 into the lane's normed or, after the last block, ln_f over x in
+  // place. With `projection`, the attention sublayer's x += proj(attention out) comes first, in the
+  // same kernel.
   void run_fused_ffn(int i, int rows, bool projection, cuda::FusedFfnKernel kernel) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       const Layer& layer = layers_[i];
       cuda::FusedFfnArgs args;
-      args.x = x_.get();
+      args.x = lane_->x.get();
       args.ln_weight = layer.ln2_weight.get();
       args.ln_bias = layer.ln2_bias.get();
       args.eps = config_.layer_norm_eps;
@@ -541,7 +730,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       args.fc2_weight = layer.fc2_weight.get();
       args.fc2_bias = layer.fc2_bias.get();
       if (projection) {
-        args.attention = attention_out_.get();
+        args.attention = lane_->attention_out.get();
         args.proj_weight = layer.proj_weight.get();
         args.proj_bias = layer.proj_bias.get();
       }
@@ -549,7 +738,7 @@ class EngineImpl final : public CudaTransformer::Engine {
         args.next = cuda::FfnNextNorm::bf16_normed;
         args.next_weight = layers_[i + 1].ln1_weight.get();
         args.next_bias = layers_[i + 1].ln1_bias.get();
-        args.next_normed = normed_.get();
+        args.next_normed = lane_->normed.get();
       } else {
         args.next = cuda::FfnNextNorm::float32_in_place;
         args.next_weight = final_norm_weight_.get();
@@ -559,7 +748,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       args.channels = config_.d_model;
       args.d_ff = config_.d_ff;
       args.kernel = kernel;
-      cuda::launch_fused_ffn(args, stream_);
+      cuda::launch_fused_ffn(args, lane_->stream);
     } else {
       (void)i;
       (void)rows;
@@ -612,9 +801,9 @@ class EngineImpl final : public CudaTransformer::Engine {
     std::vector<std::vector<float>> ms(candidates.size());
     for (int round = 0; round < kRounds; ++round)
       for (std::size_t c = 0; c < candidates.size(); ++c) {
-        CUDA_CHECK(cudaEventRecord(timing_begin_, stream_));
+        CUDA_CHECK(cudaEventRecord(timing_begin_, lane_->stream));
         run_layers(risk, start, goal, count, out, candidates[c]);
-        CUDA_CHECK(cudaEventRecord(timing_end_, stream_));
+        CUDA_CHECK(cudaEventRecord(timing_end_, lane_->stream));
         CUDA_CHECK(cudaEventSynchronize(timing_end_));
         float elapsed = 0.0f;
         CUDA_CHECK(cudaEventElapsedTime(&elapsed, timing_begin_, timing_end_));
@@ -656,7 +845,10 @@ class EngineImpl final : public CudaTransformer::Engine {
   void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       if (fused_kernel_active() && count <= cuda::kFusedMaxBatch) {
-        if (cuda::launch_fused_forward(fused_, risk, start, goal, count, out, stream_)) return;
+        cuda::FusedModel model = fused_;
+        if (lane_->fused_scratch.size() != 0) model.kv_scratch = lane_->fused_scratch.get();
+        if (cuda::launch_fused_forward(model, risk, start, goal, count, out, lane_->stream))
+          return;
         fused_.rows_per_block = 0;  // refused at launch: the per-op path from now on
       }
     }
@@ -675,11 +867,11 @@ class EngineImpl final : public CudaTransformer::Engine {
       // 1.6-2.4% slower for the paper's model and no faster for the compact ones
       // (bench/README.md v14).
       if (bf16_residual_active() && count > kSmallBatchMax) {
-        run_layers_on(x_bf16_.get(), risk, start, goal, count, out, FfnPath::per_op);
+        run_layers_on(lane_->x_bf16.get(), risk, start, goal, count, out, FfnPath::per_op);
         return;
       }
     }
-    run_layers_on(x_.get(), risk, start, goal, count, out, ffn);
+    run_layers_on(lane_->x.get(), risk, start, goal, count, out, ffn);
   }
 
   // XT: the residual stream's type, float or (pre-norm bf16 models only) __nv_bfloat16.
@@ -702,9 +894,9 @@ class EngineImpl final : public CudaTransformer::Engine {
     const bool pre = config_.norm == NormPlacement::pre;
     constexpr cuda::ElementType kScalar = element_type<Scalar>();
     // Post-norm feeds x itself to the first qkv matmul, so the input stage writes its Scalar copy;
-    // a bf16 stream is that copy (the full input's matmul writes its float32 x_ as well; the
+    // a bf16 stream is that copy (the full input's matmul writes its float32 x as well; the
     // cell input writes the copy alone).
-    Scalar* x_copy = pre ? nullptr : normed_.get();
+    Scalar* x_copy = pre ? nullptr : lane_->normed.get();
     if constexpr (kBf16Stream) x_copy = x;
     const bool fused_ffn = ffn != FfnPath::per_op;
     // The fused FFN also takes the attention projection (x crosses device memory once a block).
@@ -726,19 +918,20 @@ class EngineImpl final : public CudaTransformer::Engine {
       if (pre && i == 0) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
-                                                layer.ln1_bias.get(), rows, C, eps, normed_.get(),
-                                                stream_);
+                                                layer.ln1_bias.get(), rows, C, eps,
+                                                lane_->normed.get(), lane_->stream);
       }
-      // normed_ now holds LN1(x) (pre) or x (post), in Scalar.
-      gemm_.run(kScalar, kScalar, normed_.get(), layer.qkv_weight.get(), layer.qkv_bias.get(),
-                qkv_.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias, stream_);
-      cuda::launch_attention<Scalar>(qkv_.get(), count, T, C, config_.n_heads,
-                                     attention_out_.get(), stream_);
+      // normed now holds LN1(x) (pre) or x (post), in Scalar.
+      gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.qkv_weight.get(), layer.qkv_bias.get(),
+                lane_->qkv.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias, lane_->stream, false,
+                lane_gemm_workspace());
+      cuda::launch_attention<Scalar>(lane_->qkv.get(), count, T, C, config_.n_heads,
+                                     lane_->attention_out.get(), lane_->stream);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
       if (!fused_projection)
-        gemm_.run(kScalar, kStream, attention_out_.get(), layer.proj_weight.get(),
+        gemm_.run(kScalar, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
                   stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
-                  cuda::GemmEpilogue::bias, stream_, true);
+                  cuda::GemmEpilogue::bias, lane_->stream, true, lane_gemm_workspace());
       if (fused_ffn) {
         // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
         run_fused_ffn(i, rows, fused_projection, ffn_kernel);
@@ -748,26 +941,27 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_);
+                                                lane_->normed.get(), lane_->stream);
       } else {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_);
+                                                lane_->normed.get(), lane_->stream);
       }
-      gemm_.run(kScalar, kScalar, normed_.get(), layer.fc1_weight.get(), layer.fc1_bias.get(),
-                hidden_.get(), rows, C, F, cuda::GemmEpilogue::bias_relu, stream_);
+      gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.fc1_weight.get(), layer.fc1_bias.get(),
+                lane_->hidden.get(), rows, C, F, cuda::GemmEpilogue::bias_relu, lane_->stream,
+                false, lane_gemm_workspace());
       // x += fc2(hidden) + bias, likewise.
-      gemm_.run(kScalar, kStream, hidden_.get(), layer.fc2_weight.get(),
+      gemm_.run(kScalar, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
                 stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
-                cuda::GemmEpilogue::bias, stream_, true);
+                cuda::GemmEpilogue::bias, lane_->stream, true, lane_gemm_workspace());
       const bool last = i + 1 == L;
       if (pre && !last) {
         // The next block's LN1.
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layers_[i + 1].ln1_weight.get(),
                                                 layers_[i + 1].ln1_bias.get(), rows, C, eps,
-                                                normed_.get(), stream_);
+                                                lane_->normed.get(), lane_->stream);
       } else if (pre && final_pool) {
         // ln_f comes with the pool, below.
       } else if (pre) {
@@ -775,42 +969,44 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, final_norm_weight_.get(),
                                                 final_norm_bias_.get(), rows, C, eps,
-                                                static_cast<Scalar*>(nullptr), stream_);
+                                                static_cast<Scalar*>(nullptr), lane_->stream);
       } else {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
-                                                last ? nullptr : normed_.get(), stream_);
+                                                last ? nullptr : lane_->normed.get(),
+                                                lane_->stream);
       }
     }
     if (pre && L == 0) {
       cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                               nullptr, final_norm_weight_.get(),
                                               final_norm_bias_.get(), rows, C, eps,
-                                              static_cast<Scalar*>(nullptr), stream_);
+                                              static_cast<Scalar*>(nullptr), lane_->stream);
     }
     if (final_pool) {
       cuda::launch_layernorm_mean_pool_head<Scalar>(
           x, final_norm_weight_.get(), final_norm_bias_.get(), eps, head_weight_.get(),
           head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
-          final_pool_partial_.get(), final_pool_arrivals_.get(), out, stream_);
+          lane_->final_pool_partial.get(), lane_->final_pool_arrivals.get(), out, lane_->stream);
     }
     if (!final_pool)
       cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
                                           C, config_.output_scale, config_.output_offset,
-                                          pooled_.get(), out, stream_);
+                                          lane_->pooled.get(), out, lane_->stream);
   }
 
   void capture_single_query_graph() {
+    lane_ = lanes_[0].get();  // on stream_, which the capture records
     const int T = config_.tokens();
     float* risk = single_inputs_.get();
     const int* start = reinterpret_cast<const int*>(single_inputs_.get() + T);
     const int* goal = start + 1;
     // One eager run first: cuBLASLt picks its algorithms and kernels set their attributes, which
     // must not happen inside a capture.
-    CUDA_CHECK(cudaMemsetAsync(single_inputs_.get(), 0, sizeof(float) * (T + 2), stream_));
-    run_chunk(risk, start, goal, 1, chunk_out_.get());
-    CUDA_CHECK(cudaStreamSynchronize(stream_));
+    CUDA_CHECK(cudaMemsetAsync(single_inputs_.get(), 0, sizeof(float) * (T + 2), lane_->stream));
+    run_chunk(risk, start, goal, 1, lane_->chunk_out.get());
+    CUDA_CHECK(cudaStreamSynchronize(lane_->stream));
 
     cudaGraph_t graph = nullptr;
     CUDA_CHECK(cudaStreamBeginCapture(stream_, cudaStreamCaptureModeThreadLocal));
@@ -827,10 +1023,10 @@ class EngineImpl final : public CudaTransformer::Engine {
       run_chunk(staged_in, staged_start, staged_start + 1, 1, staged_out);
     } else {
       CUDA_CHECK(cudaMemcpyAsync(single_inputs_.get(), single_staging_in_.get(),
-                                 sizeof(float) * (T + 2), cudaMemcpyHostToDevice, stream_));
-      run_chunk(risk, start, goal, 1, chunk_out_.get());
-      CUDA_CHECK(cudaMemcpyAsync(single_staging_out_.get(), chunk_out_.get(), sizeof(float) * T,
-                                 cudaMemcpyDeviceToHost, stream_));
+                                 sizeof(float) * (T + 2), cudaMemcpyHostToDevice, lane_->stream));
+      run_chunk(risk, start, goal, 1, lane_->chunk_out.get());
+      CUDA_CHECK(cudaMemcpyAsync(single_staging_out_.get(), lane_->chunk_out.get(),
+                                 sizeof(float) * T, cudaMemcpyDeviceToHost, lane_->stream));
     }
     CUDA_CHECK(cudaStreamEndCapture(stream_, &graph));
     const cudaError_t status = cudaGraphInstantiate(&graph_exec_, graph, 0);
@@ -854,8 +1050,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool fused_ffn_supported_ = false;
   // The fused ln_f + pool of the per-op path (set_fused_final_pool), for chunks up to chunk_.
   bool fused_final_pool_ = false;
-  DeviceBuffer<float> final_pool_partial_;
-  DeviceBuffer<unsigned> final_pool_arrivals_;
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
   DeviceBuffer<__nv_bfloat16> fused_weight_stream_;  // the fused kernel's weight ring source
   DeviceBuffer<unsigned char> fused_layer_params_;     // its blocks' small parameters
@@ -870,19 +1064,10 @@ class EngineImpl final : public CudaTransformer::Engine {
   DeviceBuffer<Scalar> head_weight_;
   DeviceBuffer<float> head_bias_;
 
-  DeviceBuffer<float> x_;              // (n, T, C) residual stream
-  // The bf16 residual stream (n, T, C), allocated when first asked for (set_bf16_residual).
-  DeviceBuffer<__nv_bfloat16> x_bf16_;
   bool bf16_residual_ = false;
-  DeviceBuffer<Scalar> normed_;        // (n, T, C) the next matmul's operand
-  DeviceBuffer<Scalar> attention_out_; // (n, T, C)
-  DeviceBuffer<Scalar> qkv_;           // (n, T, 3C)
-  DeviceBuffer<Scalar> hidden_;        // (n, T, F)
-  DeviceBuffer<float> pooled_;         // (n, C)
-  DeviceBuffer<Scalar> risk_operand_;  // (n, T) the input matmul's operand
-  DeviceBuffer<float> chunk_risk_;     // host path inputs and outputs
-  DeviceBuffer<int> chunk_start_, chunk_goal_;
-  DeviceBuffer<float> chunk_out_;
+  std::vector<std::unique_ptr<Lane>> lanes_;  // lanes_[0] runs on stream_
+  Lane* lane_ = nullptr;  // the lane run_chunk and what it calls enqueue on
+  cudaEvent_t fork_ = nullptr;
   DeviceBuffer<float> single_inputs_;
   PinnedBuffer<float> single_staging_in_;
   PinnedBuffer<float> single_staging_out_;
@@ -903,6 +1088,8 @@ CudaTransformer::~CudaTransformer() = default;
 const TransformerConfig& CudaTransformer::config() const { return engine_->config(); }
 CudaPrecision CudaTransformer::precision() const { return engine_->precision(); }
 int CudaTransformer::max_chunk() const { return engine_->max_chunk(); }
+void CudaTransformer::set_lanes(int chunk, int lanes) { engine_->set_lanes(chunk, lanes); }
+int CudaTransformer::lanes() const { return engine_->lanes(); }
 void* CudaTransformer::stream() const { return engine_->stream(); }
 void CudaTransformer::synchronize() const { CUDA_CHECK(cudaStreamSynchronize(engine_->stream())); }
 std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes(); }

@@ -20,8 +20,8 @@ const char* cuda_precision_name(CudaPrecision precision);
 class CudaTransformer {
  public:
   // Copies the weights to the current GPU in `precision` (the float32 TransformerWeights are not
-  // kept). max_chunk > 0 caps the queries per pass (the workspace grows with it); 0 picks one from
-  // a memory budget. Throws InputError for a model the kernels do not support (d_model > 1024,
+  // kept). max_chunk > 0 caps the queries per pass (the workspace grows with it) on one lane; 0
+  // picks the lanes and the chunk (set_lanes). Throws InputError for a model the kernels do not support (d_model > 1024,
   // head width > 256) and std::runtime_error for a CUDA failure.
   CudaTransformer(const TransformerWeights& weights, CudaPrecision precision, int max_chunk = 0);
   ~CudaTransformer();
@@ -31,6 +31,20 @@ class CudaTransformer {
   const TransformerConfig& config() const;
   CudaPrecision precision() const;
   int max_chunk() const;
+
+  // A batch runs in chunks of max_chunk() queries (the last one shorter) that go round lanes()
+  // workspaces, each on its own stream (forked from stream() and joined back into it), so that
+  // one chunk's kernels fill the tails of another's. With two lanes or more, a batch that one
+  // pass holds but whose halves have at least 65,536 token rows (256 queries of 256 tokens) runs
+  // as one chunk a lane (bench/README.md "v20": on an H100, 512 queries 0.8-9.2% faster, 4096
+  // queries within 1%). An engine built without max_chunk has 2 lanes of the most queries that
+  // fit the memory budget between them (at most 4096 each), or RISKSTAR_CUDA_CHUNK queries and
+  // RISKSTAR_CUDA_LANES lanes; with max_chunk, one lane. Lanes past the first get their buffers
+  // when a batch first needs them. set_lanes reallocates the workspaces: `chunk` queries a pass
+  // (0: from the budget) on `lanes` lanes. Results do not depend on the lanes for the same cut;
+  // they may on the cut (cuBLASLt picks its algorithm per shape).
+  void set_lanes(int chunk, int lanes);
+  int lanes() const;
 
   // End to end from host memory: risk (B, T), start (B), goal (B) -> out (B, T). B == 1 replays
   // the captured graph (H2D, forward, D2H); larger batches run chunk by chunk. Blocks until done.
