@@ -22,6 +22,7 @@
 #include <vector>
 
 #include "engine/errors.h"
+#include "kernels/cuda/batch_cut.h"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
@@ -718,6 +719,64 @@ TEST(CudaTransformer, LanesGiveTheBitsOfOneLane) {
 // a batch whose halves have 65,536 token rows in two even where one pass would hold it: 512
 // queries of compact-128 (256 tokens each) against the Eigen model, on the host path and on device
 // pointers (the same bits), and 300 queries (one pass: the halves are too small).
+// The cut of a batch into passes (no GPU needed): the layouts bench/README.md "v20" measured,
+// then the rule's invariants over many batches, pass sizes, lanes and token counts.
+TEST(BatchCut, CutsAsMeasured) {
+  struct Case {
+    int batch, pass_queries, lanes, tokens, chunk_queries, chunks;
+  };
+  const std::vector<Case> cases = {
+      {512, 4096, 2, 256, 256, 2},    // halves of 65,536 rows
+      {511, 4096, 2, 256, 511, 1},    // halves below 65,536 rows: one pass
+      {300, 4096, 2, 256, 300, 1},
+      {64, 4096, 2, 256, 64, 1},
+      {4096, 4096, 2, 256, 2048, 2},  // compact-128 at 4096
+      {4096, 2184, 2, 256, 2184, 2},  // compact-256: a pass, then 1,912
+      {4096, 645, 2, 256, 645, 7},    // the paper's model: 6 passes and 226
+      {512, 4096, 1, 256, 512, 1},    // one lane: one pass
+      {1000, 4096, 3, 256, 334, 3},   // three lanes, 256,000 rows: thirds
+      {1000, 4096, 8, 256, 334, 3},   // no part below 65,536 rows
+      {150, 64, 1, 256, 64, 3},       // chunks of a pass: 64, 64, 22
+      {1, 4096, 2, 256, 1, 1},
+      {5000, 4096, 2, 35, 4096, 2},   // a 5 x 7 grid
+  };
+  for (const Case& c : cases) {
+    const cuda::BatchCut cut = cuda::cut_batch(c.batch, c.pass_queries, c.lanes, c.tokens);
+    EXPECT_EQ(c.chunk_queries, cut.chunk_queries) << c.batch << " queries, passes of "
+                                                  << c.pass_queries << ", " << c.lanes << " lanes";
+    EXPECT_EQ(c.chunks, cut.chunks) << c.batch << " queries, passes of " << c.pass_queries << ", "
+                                    << c.lanes << " lanes";
+  }
+  EXPECT_EQ(0, cuda::cut_batch(0, 4096, 2, 256).chunks);
+  EXPECT_EQ(0, cuda::cut_batch(-3, 4096, 2, 256).chunks);
+
+  for (int tokens : {35, 256, 1024}) {
+    for (int pass_queries : {1, 7, 64, 300, 4096}) {
+      for (int lanes = 1; lanes <= 4; ++lanes) {
+        for (int batch = 1; batch <= 1200; batch += (batch < 80 ? 1 : 37)) {
+          const cuda::BatchCut cut = cuda::cut_batch(batch, pass_queries, lanes, tokens);
+          const std::string where = std::to_string(batch) + " queries of " +
+                                    std::to_string(tokens) + " tokens, passes of " +
+                                    std::to_string(pass_queries) + ", " + std::to_string(lanes) +
+                                    " lanes";
+          ASSERT_GE(cut.chunk_queries, 1) << where;
+          EXPECT_LE(cut.chunk_queries, pass_queries) << where << ": a chunk larger than a pass";
+          EXPECT_GE(long(cut.chunks) * cut.chunk_queries, batch) << where << ": queries left out";
+          EXPECT_LT(long(cut.chunks - 1) * cut.chunk_queries, batch) << where << ": an empty chunk";
+          if (batch <= pass_queries && cut.chunks > 1) {
+            EXPECT_LE(cut.chunks, lanes) << where << ": more parts than lanes";
+            EXPECT_GE(long(cut.chunk_queries) * tokens, cuda::kMinLaneRows)
+                << where << ": a part below kMinLaneRows";
+          }
+          if (batch <= pass_queries && long(batch) * tokens < 2 * cuda::kMinLaneRows) {
+            EXPECT_EQ(1, cut.chunks) << where << ": halves below kMinLaneRows";
+          }
+        }
+      }
+    }
+  }
+}
+
 TEST(CudaTransformer, DefaultLanesCutLargeBatchesInTwo) {
   REQUIRE_GPU();
   const TransformerWeights weights = random_transformer(transformer_preset("compact-128"), 91);

@@ -18,6 +18,7 @@
 
 #include "engine/errors.h"
 #include "kernels/cuda/attention.cuh"
+#include "kernels/cuda/batch_cut.h"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
@@ -118,13 +119,6 @@ DeviceBuffer<Scalar> upload_as(const std::vector<float>& values) {
 // they keep the float32 stream and the unfused end of the pass (bench/README.md v5, v14).
 constexpr int kSmallBatchMax = 8;
 
-// A batch that one pass holds but whose halves have at least this many token rows runs as one
-// chunk a lane (where the engine has two or more): each half's kernels still fill the card, and
-// the other lane's kernels fill their tails. On an H100 (bench/README.md "v20") halves of 256
-// queries of 256 tokens made 512 queries 8.4-9.2% faster for compact-128, 0.8-1.3% for
-// compact-256 and 2.5-3.3% for the paper's model, and halves of 2048 moved 4096 queries by -0.6%
-// to +1.6%, while halves of 32 queries made 64 of the compact models 10-27% slower.
-constexpr long kMinLaneRows = 65536;
 // Lanes of an engine built without a chunk (RISKSTAR_CUDA_LANES overrides).
 constexpr int kDefaultLanes = 2;
 
@@ -361,23 +355,12 @@ class EngineImpl final : public CudaTransformer::Engine {
     return "per-op";
   }
 
-  // How a batch is cut: into chunks of chunk_ queries (the last one shorter) where it is larger
-  // than that; else, with more than one lane, into up to as many parts as there are lanes, each
-  // of at least kMinLaneRows token rows (ceil(batch / parts) queries, the last one shorter); else
-  // one chunk. Returns the chunks' size; *chunks gets their count.
+  // How a batch is cut (batch_cut.h): returns the chunks' size; *chunks gets their count.
   int chunk_size(int batch, int* chunks) const {
-    if (batch <= 0) {
-      *chunks = 0;
-      return 1;
-    }
-    int size = chunk_;
-    if (batch <= chunk_) {
-      const long rows = static_cast<long>(batch) * config_.tokens();
-      const long parts = std::min<long>(static_cast<long>(lanes_.size()), rows / kMinLaneRows);
-      size = (batch + std::max<long>(parts, 1) - 1) / std::max<long>(parts, 1);
-    }
-    *chunks = (batch + size - 1) / size;
-    return size;
+    const cuda::BatchCut cut = cuda::cut_batch(batch, chunk_, static_cast<int>(lanes_.size()),
+                                               config_.tokens());
+    *chunks = cut.chunks;
+    return cut.chunk_queries;
   }
 
   void forward_device(const float* risk, const int* start, const int* goal, int batch,
