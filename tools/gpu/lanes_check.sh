@@ -4,9 +4,10 @@
 # kernels. Stages (arguments, in order; default: tests sweep):
 #   tests  the CUDA tests (CudaTransformer.*, the op tests, the fused FFN's; or TEST_FILTER);
 #   sweep  bench rows ROWS (default the compact models at 4096 queries, bf16) under each
-#          CHUNKxLANES of COMBOS (0x1: the default layout), ROUNDS rounds (default 2) of 3
-#          repetitions, a table of medians per round;
-#   torch  the rows again under BEST (a CHUNKxLANES) and the default beside PyTorch eager and
+#          CHUNKxLANES of COMBOS (CHUNK 0: the most queries the budget gives each lane; 0x2 is
+#          the default layout since v20, 0x1 one lane, the table's base), ROUNDS rounds
+#          (default 2) of 3 repetitions, a table of medians per round;
+#   torch  the rows again under BEST (a CHUNKxLANES) and 0x1 beside PyTorch eager and
 #          torch.compile on the same weights (bench/torch_inference.py), the ratio table.
 # Pack here: build bench_inference_cuda and riskstar_tests (-DRISKSTAR_CUDA=ON
 # -DRISKSTAR_NATIVE=OFF "-DCMAKE_CUDA_ARCHITECTURES=80;90a"), strip them into build-cuda/gpu-bin,
@@ -52,7 +53,7 @@ for path in sorted(glob.glob(f"{folder}/{prefix}-*.json")):
             name = row["run_name"].split("/min_time")[0]
             cells[(name, combo)][int(rnd)] = row["real_time"]
 base = {name: min(v.values()) for (name, combo), v in cells.items() if combo == "0x1"}
-print(f"{'row':34} {'chunk x lanes':>13}  medians per round (us)   vs default")
+print(f"{'row':34} {'chunk x lanes':>13}  medians per round (us)   vs 0x1")
 for (name, combo), v in sorted(cells.items(), key=lambda kv: (kv[0][0], int(kv[0][1].split('x')[0]), kv[0][1])):
     best = min(v.values())
     ratio = f"{base[name] / best:.3f}x" if name in base else ""
