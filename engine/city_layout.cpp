@@ -279,6 +279,15 @@ CityLayout parse_text_grid(const std::string& path, const std::string& text) {
 }  // namespace
 
 CityLayout load_city_layout(const std::string& path, const LayoutFileOptions& options) {
+  // A negative or NaN scale made every roof open ground without a word.
+  if (!(std::isfinite(options.pgm_metres_per_level) && options.pgm_metres_per_level > 0.0)) {
+    throw InputError("--pgm-scale " + exact_number(options.pgm_metres_per_level) +
+                     " must be a height in metres per gray level > 0 (default 1)");
+  }
+  if (!(std::isfinite(options.tree_height) && options.tree_height >= 0.0)) {
+    throw InputError("--tree-height " + exact_number(options.tree_height) +
+                     " must be a height in metres >= 0 (default 15)");
+  }
   const std::string text = read_whole_file(path);
   if (text.empty()) throw InputError(path + ": the layout file is empty");
   if (starts_with(text, "type ")) return parse_movingai(path, text, options);
@@ -301,6 +310,7 @@ void save_city_layout(const std::string& path, const CityLayout& layout) {
     }
     out << '\n';
   }
+  close_output_file(out, path);
 }
 
 }  // namespace riskstar

@@ -19,6 +19,7 @@
 #include <nlohmann/json.hpp>
 
 #include "engine/errors.h"
+#include "engine/files.h"
 #include "engine/npy.h"
 #include "engine/search.h"
 
@@ -296,7 +297,7 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
   }
   std::ofstream meta_file(dir + "meta.json");
   meta_file << meta.dump(2) << "\n";
-  if (!meta_file) throw InputError(dir + "meta.json: cannot write");
+  close_output_file(meta_file, dir + "meta.json");
   return summary;
 }
 

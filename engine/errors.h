@@ -1,6 +1,7 @@
 // One exception type for bad user input: its message names the file, the position and the fix.
 #pragma once
 
+#include <charconv>
 #include <cstdio>
 #include <stdexcept>
 #include <string>
@@ -49,6 +50,13 @@ inline std::string printable_text(std::string_view text) {
     }
   }
   return out;
+}
+
+// `value` as the shortest text that reads back to it exactly, for messages about a value read from
+// the user: 1.0000001 (outside [0, 1]) must not print as "1", which %g would.
+inline std::string exact_number(double value) {
+  char text[32];
+  return std::string(text, std::to_chars(text, text + sizeof text, value).ptr);
 }
 
 // Thrown for malformed files, out-of-range values and impossible queries. The command line prints

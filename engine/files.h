@@ -44,4 +44,15 @@ inline void check_output_file(const std::string& path) {
   }
 }
 
+// Flushes and closes `out`, then InputError if any write to `path` failed: a full disk or a device
+// that refuses writes shows only when the buffer is flushed, so the check before the close misses
+// it for outputs smaller than the buffer.
+inline void close_output_file(std::ofstream& out, const std::string& path) {
+  out.close();
+  if (!out) {
+    throw InputError(path + ": write failed (disk full or a device that refuses writes); free "
+                     "space or choose another path");
+  }
+}
+
 }  // namespace riskstar

@@ -118,18 +118,14 @@ void validate_query(const RiskMap& map, int start, int goal, const SearchOptions
   };
   check_cell(start, "start");
   check_cell(goal, "goal");
-  auto number = [](double value) {
-    char text[32];
-    std::snprintf(text, sizeof text, "%g", value);
-    return std::string(text);
-  };
   if (!(options.min_safety > 0.0 && options.min_safety <= 1.0)) {
-    throw InputError(source + ": minimal safety " + number(options.min_safety) +
+    throw InputError(source + ": minimal safety " + exact_number(options.min_safety) +
                      " is outside (0, 1]; pass a threshold such as --min-safety 0.9");
   }
-  if (!(options.initial_safety >= 0.0 && options.initial_safety <= 1.0)) {
-    throw InputError(source + ": initial safety " + number(options.initial_safety) +
-                     " is outside [0, 1]; the default is 1");
+  // At 0 every path has safety 0, below any threshold: an answer known before the search.
+  if (!(options.initial_safety > 0.0 && options.initial_safety <= 1.0)) {
+    throw InputError(source + ": initial safety " + exact_number(options.initial_safety) +
+                     " is outside (0, 1]; the default is 1");
   }
   if (options.label_budget < 0) {
     throw InputError("label budget " + std::to_string(options.label_budget) + " is negative; use 0 for none");

@@ -7,6 +7,7 @@
 #include <sstream>
 
 #include "engine/errors.h"
+#include "engine/files.h"
 
 namespace riskstar {
 
@@ -51,7 +52,7 @@ void write_svg(const std::string& path, const RiskMap& map, int start, int goal,
   std::ofstream out(path);
   if (!out) throw InputError(path + ": cannot open for writing; check that the folder exists");
   out << render_svg(map, start, goal, result);
-  if (!out) throw InputError(path + ": write failed");
+  close_output_file(out, path);
 }
 
 }  // namespace riskstar

@@ -46,7 +46,8 @@ void validate_wind_options(const WindOptions& o) {
   };
   require(std::isfinite(o.speed) && o.speed >= 0.0, "--speed must be a wind speed >= 0 m/s");
   require(std::isfinite(o.assessment_height) && o.assessment_height > 0.0, "--height must be > 0 m");
-  require(std::isfinite(o.direction_degrees), "--direction must be an angle in degrees");
+  require(std::abs(o.direction_degrees) <= 360.0,
+          "--direction must be an angle in [-360, 360] degrees (0 blows towards +y, 90 towards +x)");
   log_law_speed(1.0, o.reference_height, o.assessment_height, o.roughness_length);  // throws if z <= z0
   require(o.risk.max_airspeed > 0.0, "the drone's maximum airspeed must be > 0 m/s");
   require(o.risk.gust_ratio_scale > 0.0 && o.risk.turbulence_ratio_scale > 0.0, "risk scales must be > 0");

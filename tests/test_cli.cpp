@@ -230,7 +230,10 @@ TEST(CliErrors, NanInMap) {
 
 TEST(CliErrors, StartOrGoalOffTheGrid) {
   const auto map = temp_file("off.txt", kExample);
-  expect_error("plan --map " + map + " --start 2,0 --goal 1,1 --min-safety 0.9", {"start (2, 0) is off the 2 x 2 grid"});
+  expect_error("plan --map " + map + " --start 2,0 --goal 1,1 --min-safety 0.9",
+               {"off.txt: start (2, 0) is off the 2 x 2 grid"});
+  expect_error("render --map " + map + " --path '0:0;0:2' --out " + map + ".svg",
+               {"off.txt: --path cell 1 (0, 2) is off the 2 x 2 grid"});
   expect_error("plan --map " + map + " --start 4294967296,0 --goal 1,1 --min-safety 0.9",
                {"start (4294967296, 0) is off the 2 x 2 grid"});
   expect_error("plan --map " + map + " --start 0,0 --goal 0,-1 --min-safety 0.9", {"goal (0, -1) is off"});
@@ -250,7 +253,15 @@ TEST(CliErrors, ThresholdOutsideUnitInterval) {
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 1.2", {"outside (0, 1]"});
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety nan", {"--min-safety"});
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --initial-safety 2",
-               {"initial safety", "outside [0, 1]"});
+               {"initial safety", "outside (0, 1]"});
+  // At 0 no path clears any threshold: refused rather than answered "no path" every time.
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --initial-safety 0",
+               {"eps.txt", "initial safety 0 is outside (0, 1]"});
+  // The value as given, not rounded to 6 digits (which printed "1 is outside (0, 1]").
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 1.0000001",
+               {"minimal safety 1.0000001 is outside (0, 1]"});
+  expect_error("eval --maps " + map + " --min-safety 1.5 --heuristics bfs",
+               {"minimal safety 1.5 is outside (0, 1]"});
   expect_error("eval --maps " + map + " --min-safety 0 --heuristics bfs", {"minimal safety 0 is outside (0, 1]"});
   // dataset takes its default from a wind* or random* file name only when --min-safety is absent:
   // a given 0, negative or NaN threshold once fell back to that default without a word.
@@ -286,6 +297,63 @@ TEST(CliErrors, BadQueriesFileNamesTheLine) {
   const auto on_building = temp_file("onb.csv", "map,sx,sy,gx,gy,min_safety\n0,0,1,1,1,0.9\n");
   expect_error("solve --maps " + building + " --queries " + on_building + " --out " + out,
                {"onb.csv: line 2", "on a building"});
+}
+
+// A row with more fields than the header (a trailing comma makes one), a column named twice and a
+// byte 0 inside a number were read without a word; an --out that is the queries file overwrote it.
+TEST(CliErrors, SolveRefusesLooseCsv) {
+  const auto map = temp_file("loose.txt", kExample);
+  const auto out = (std::filesystem::path(map).parent_path() / "loose-out.csv").string();
+  const std::string solve = "solve --maps " + map + " --out " + out + " --queries ";
+  expect_error(solve + temp_file("extra.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9,7\n"),
+               {"extra.csv: line 2 has 7 fields but the header names 6 columns"});
+  expect_error(solve + temp_file("trailing.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9,\n"),
+               {"trailing.csv: line 2 has 7 fields"});
+  expect_error(solve + temp_file("twice.csv", "map,sx,sy,gx,gy,min_safety,map\n0,0,0,1,1,0.9,0\n"),
+               {"twice.csv: line 1", "names 'map' twice (columns 1 and 7)"});
+  std::string nul_row = "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9";
+  nul_row += '\0';
+  nul_row += "\n";
+  expect_error(solve + temp_file("nul.csv", nul_row), {"nul.csv: line 2, column 'min_safety'", "not a number"});
+  const auto queries = temp_file("self.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + queries + " --out " + queries,
+               {"self.csv: is also the input", "name another --out"});
+  std::ifstream kept(queries);
+  std::string header;
+  std::getline(kept, header);
+  EXPECT_EQ("map,sx,sy,gx,gy,min_safety", header) << "the queries file was overwritten";
+  // Extra named columns stay allowed (and ignored).
+  const auto named = temp_file("named.csv", "map,sx,sy,gx,gy,min_safety,note\n0,0,0,1,1,0.9,x\n");
+  EXPECT_EQ(0, run_riskstar(solve + named).status);
+}
+
+// CLI11 reads an empty value as 0 for a number and as "not given" for a file name: --initial-safety
+// '' planned at safety 0 and --svg '' wrote nothing, both with status 0.
+TEST(CliErrors, EmptyValuesAreRefused) {
+  const auto map = temp_file("empty.txt", kExample);
+  const std::string plan = "plan --map " + map + " --start 0,0 --goal 1,1";
+  expect_error(plan + " --min-safety 0.9 --initial-safety ''",
+               {"--initial-safety was given an empty value"});
+  expect_error(plan + " --min-safety=", {"--min-safety was given an empty value"});
+  expect_error(plan + " --min-safety 0.9 --svg ''", {"--svg was given an empty value"});
+  expect_error(plan + " --min-safety 0.9 --label-budget ''", {"--label-budget was given an empty value"});
+  expect_error("plan --map '' --start 0,0 --goal 1,1 --min-safety 0.9", {"--map was given an empty value"});
+  EXPECT_EQ(0, run_riskstar(plan + " --min-safety 0.9").status);
+}
+
+// CLI11's own refusals are one line with where to look, like the commands' errors.
+TEST(CliErrors, OptionParseErrorsAreOneLine) {
+  const auto map = temp_file("parse.txt", kExample);
+  const std::string plan = "plan --map " + map + " --start 0,0 --goal 1,1";
+  for (const std::string& tail : {std::string(" --min-safety abc"), std::string(" --min-safety 0.9 --bogus"),
+                                  std::string("")}) {
+    const CommandRun run = run_riskstar(plan + tail);
+    EXPECT_GE(run.status, 100) << tail << ": " << run.output;
+    EXPECT_EQ(1, std::count(run.output.begin(), run.output.end(), '\n')) << tail << ": " << run.output;
+    EXPECT_NE(run.output.find("riskstar plan --help"), std::string::npos) << run.output;
+  }
+  expect_error(plan + " --min-safety 0.9 --label-budget 99999999999999999999",
+               {"--label-budget 99999999999999999999 is past 9223372036854775807"});
 }
 
 TEST(CliErrors, UnknownHeuristic) {
@@ -371,6 +439,42 @@ TEST(CliErrors, OutputsAndLabelValuesAreCheckedFirst) {
                {"--path-value inf must be a finite number"});
   expect_error("dataset --maps " + map + " --min-safety 0.9 --unreachable-cap -5 --out " + folder + "/ds",
                {"--unreachable-cap -5 must be >= 0"});
+  // The side outputs of wind were found missing only after the simulation.
+  const std::string wind = "wind --random-city 1 --size 8,8 --speed 5 --height 30 --out " + folder + "/w.npy";
+  expect_error(wind + " --stats-out " + missing + ".npy", {missing + ".npy", "does not exist"});
+  expect_error(wind + " --layouts-out " + missing + ".npy", {missing + ".npy", "does not exist"});
+}
+
+// A write that fails only when the file is flushed (a full disk: /dev/full) was reported as
+// written by solve and eval, status 0.
+TEST(CliErrors, FailedWritesAreReported) {
+  if (!std::filesystem::exists("/dev/full")) GTEST_SKIP() << "skipped: no /dev/full on this system";
+  const auto map = temp_file("full.txt", kExample);
+  const auto queries = temp_file("full.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + queries + " --out /dev/full",
+               {"/dev/full: write failed"});
+  const std::string eval = "eval --maps " + std::string(RISKSTAR_TEST_DATA) +
+                           "/seed-maps/wind.npy --cases 5 --min-safety 0.8 --heuristics bfs --quiet";
+  for (const std::string& report : {std::string(" --json"), std::string(" --csv")}) {
+    const CommandRun run = run_riskstar(eval + report + " /dev/full");  // after the table on stdout
+    EXPECT_EQ(2, run.status) << report << ": " << run.output;
+    EXPECT_NE(run.output.find("riskstar: /dev/full: write failed"), std::string::npos) << run.output;
+  }
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --svg /dev/full",
+               {"/dev/full: write failed"});
+}
+
+// Layout scales and the flow direction: a negative or NaN --pgm-scale made every roof ground, and
+// --direction 1e30 ran.
+TEST(CliErrors, WindLayoutScalesAndDirection) {
+  const auto layout = temp_file("scale.pgm", "P2\n4 4\n255\n0 0 0 0\n0 90 90 0\n0 90 90 0\n0 0 0 0\n");
+  const auto out = (std::filesystem::path(layout).parent_path() / "scale-out.npy").string();
+  const std::string wind = "wind --layout " + layout + " --speed 5 --height 30 --out " + out;
+  expect_error(wind + " --pgm-scale -1", {"--pgm-scale -1 must be a height in metres per gray level > 0"});
+  expect_error(wind + " --pgm-scale nan", {"--pgm-scale nan"});
+  expect_error(wind + " --tree-height -1", {"--tree-height -1 must be a height in metres >= 0"});
+  expect_error(wind + " --direction 1e30", {"--direction must be an angle in [-360, 360] degrees"});
+  expect_error(wind + " --direction nan", {"--direction must be an angle"});
 }
 
 TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {

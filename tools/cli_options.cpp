@@ -24,7 +24,8 @@ void add_search_flags(CLI::App* command, SearchFlags& flags, bool per_query_safe
   command->add_flag("--paper-mode", flags.paper_mode, "the seed implementation's rules (3-decimal safety, FIFO ties)");
   add_grid_order_flag(command, flags.grid_order);
   command->add_option("--label-budget", flags.label_budget, "give up after this many labels (0: no limit)")
-      ->capture_default_str();
+      ->capture_default_str()
+      ->check(non_negative_integer("--label-budget", std::numeric_limits<std::int64_t>::max()));
   if (!per_query_safety) {
     command->add_option("--min-safety", flags.min_safety, "minimal safety eps in (0, 1]")->required();
     command->add_option("--initial-safety", flags.initial_safety, "safety sigma0 at the start")
@@ -50,13 +51,17 @@ std::function<std::string(const std::string&)> finite_number(const std::string& 
   };
 }
 
-std::function<std::string(const std::string&)> non_negative_integer(const std::string& option) {
-  return [option](const std::string& text) -> std::string {
+std::function<std::string(const std::string&)> non_negative_integer(const std::string& option,
+                                                                    unsigned long long largest) {
+  return [option, largest](const std::string& text) -> std::string {
     const bool digits = !text.empty() && text.find_first_not_of("0123456789") == std::string::npos;
     if (!digits) return option + " " + text + " must be a whole number >= 0";
     errno = 0;
-    std::strtoull(text.c_str(), nullptr, 10);
-    if (errno == ERANGE) return option + " " + text + " is past 2^64 - 1";
+    const unsigned long long value = std::strtoull(text.c_str(), nullptr, 10);
+    if (errno == ERANGE || value > largest) {
+      const std::string limit = largest == ~0ull ? "2^64 - 1" : std::to_string(largest);
+      return option + " " + text + " is past " + limit + ", the most it takes";
+    }
     return {};
   };
 }
@@ -149,11 +154,13 @@ SearchOptions search_options(const SearchFlags& flags) {
 
 bool parse_long(const std::string& text, long& value) {
   char* end = nullptr;
-  value = std::strtol(text.c_str(), &end, 10);
-  return !text.empty() && *end == '\0';
+  value = std::strtol(text.c_str(), &end, 10);  // out of range: LONG_MIN or LONG_MAX, which callers refuse
+  // The end of the text, not the first NUL: a byte 0 inside a field is not the end of a number.
+  return !text.empty() && end == text.c_str() + text.size();
 }
 
-int parse_cell(const std::string& text, const RiskMap& map, const std::string& what) {
+int parse_cell(const std::string& text, const RiskMap& map, const std::string& what,
+               const std::string& map_path) {
   const auto comma = text.find(',');
   auto fail = [&]() -> int {
     throw InputError(what + " '" + text + "' is not X,Y; give two integers such as --" + what + " 0,3");
@@ -166,7 +173,7 @@ int parse_cell(const std::string& text, const RiskMap& map, const std::string& w
   // A value past int would wrap in the cast (4294967296 onto 0): only an int-sized one can be on the grid.
   const bool int_sized = x == static_cast<int>(x) && y == static_cast<int>(y);
   if (!int_sized || !map.contains(static_cast<int>(x), static_cast<int>(y))) {
-    throw InputError(what + " (" + xs + ", " + ys + ") is off the " + std::to_string(map.rows) + " x " +
+    throw InputError(map_path + ": " + what + " (" + xs + ", " + ys + ") is off the " + std::to_string(map.rows) + " x " +
                      std::to_string(map.cols) + " grid; use 0 <= X < " + std::to_string(map.rows) +
                      " and 0 <= Y < " + std::to_string(map.cols));
   }

@@ -71,8 +71,10 @@ std::function<std::string(const std::string&)> finite_number(const std::string& 
                                                              bool non_negative = false);
 
 // A CLI11 check for unsigned options (counts and seeds): CLI11 wraps "-1" to 2^64 - 1, which
-// would run every case or a seed nobody typed, so a sign or anything but base-10 digits is refused.
-std::function<std::string(const std::string&)> non_negative_integer(const std::string& option);
+// would run every case or a seed nobody typed, so a sign or anything but base-10 digits is refused,
+// and so is a value past `largest` (CLI11 saturated 10^20 into a signed option without a word).
+std::function<std::string(const std::string&)> non_negative_integer(
+    const std::string& option, unsigned long long largest = ~0ull);
 
 // Adds --batch (queries per inference call, at least 1), shared by solve and eval.
 CLI::Option* add_batch_option(CLI::App* command, int& batch, const std::string& description);
@@ -87,7 +89,9 @@ void add_precision_flag(CLI::App* command, std::string& precision);
 // the range of long it saturates (strtol), so a range check on the result catches overflow too.
 bool parse_long(const std::string& text, long& value);
 
-// Parses "X,Y" into a flat cell index of `map`; throws InputError naming `what` and the fix.
-int parse_cell(const std::string& text, const RiskMap& map, const std::string& what);
+// Parses "X,Y" into a flat cell index of `map` (read from `map_path`); throws InputError naming
+// the map file, `what` and the fix.
+int parse_cell(const std::string& text, const RiskMap& map, const std::string& what,
+               const std::string& map_path);
 
 }  // namespace riskstar

@@ -131,12 +131,12 @@ void run_eval(const EvalArgs& args) {
   if (!args.json.empty()) {
     std::ofstream out(args.json);
     out << format_json(report);
-    if (!out) throw InputError(args.json + ": cannot write the JSON report");
+    close_output_file(out, args.json);
   }
   if (!args.csv.empty()) {
     std::ofstream out(args.csv);
     out << format_csv(report);
-    if (!out) throw InputError(args.csv + ": cannot write the CSV report");
+    close_output_file(out, args.csv);
   }
 }
 
@@ -147,8 +147,10 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--maps", args->maps, "Risk maps (.npy stack or text)")->required();
   command->add_option("--split", args->split,
                       "Keep the maps of this split (train, val, test) per <stem>-split.txt");
-  command->add_option("--min-safety", args->min_safety, "eps of every case (the seed: random 0.9, wind 0.8)")
-      ->required()->check(CLI::Range(0.0, 1.0));
+  // Checked with the case filter (validate_case_filter): (0, 1], NaN refused, one message.
+  command->add_option("--min-safety", args->min_safety,
+                      "eps of every case in (0, 1] (the seed: random 0.9, wind 0.8)")
+      ->required();
   command->add_option("--cases", args->cases, "A seeded sample of N cases (default or 0: all)")
       ->check(non_negative_integer("--cases"));
   command->add_option("--seed", args->seed, "Seed of the sample")

@@ -45,8 +45,8 @@ bool route_exists(const RiskMap& map, int start, int goal) {
 void run_plan(const PlanArgs& args) {
   if (!args.svg_path.empty()) check_output_file(args.svg_path);
   const RiskMap map = load_map(args.map_path, args.index);
-  const int start = parse_cell(args.start, map, "start");
-  const int goal = parse_cell(args.goal, map, "goal");
+  const int start = parse_cell(args.start, map, "start", args.map_path);
+  const int goal = parse_cell(args.goal, map, "goal", args.map_path);
   SearchOptions options = search_options(args.flags);
   options.record_expansions = !args.svg_path.empty();
   validate_query(map, start, goal, options, args.map_path);

@@ -32,7 +32,7 @@ std::string describe(const RiskMap& map, int cell) {
 
 // "x:y;x:y;..." (solve's path column) into cells: each on the grid and off the buildings, each
 // one move from the one before.
-std::vector<int> parse_path(const std::string& text, const RiskMap& map) {
+std::vector<int> parse_path(const std::string& text, const RiskMap& map, const std::string& map_path) {
   std::vector<int> cells;
   std::size_t begin = 0;
   while (begin <= text.size()) {
@@ -48,12 +48,12 @@ std::vector<int> parse_path(const std::string& text, const RiskMap& map) {
     }
     if (x != static_cast<int>(x) || y != static_cast<int>(y) ||
         !map.contains(static_cast<int>(x), static_cast<int>(y))) {
-      throw InputError(what + " (" + std::to_string(x) + ", " + std::to_string(y) + ") is off the " +
+      throw InputError(map_path + ": " + what + " (" + std::to_string(x) + ", " + std::to_string(y) + ") is off the " +
                        std::to_string(map.rows) + " x " + std::to_string(map.cols) + " grid");
     }
     const int cell = map.index(static_cast<int>(x), static_cast<int>(y));
     if (!map.passable(cell)) {
-      throw InputError(what + " " + describe(map, cell) +
+      throw InputError(map_path + ": " + what + " " + describe(map, cell) +
                        " is on a building (risk 1); a path cannot cross one");
     }
     if (!cells.empty()) {
@@ -70,10 +70,11 @@ std::vector<int> parse_path(const std::string& text, const RiskMap& map) {
   return cells;
 }
 
-int parse_endpoint(const std::string& text, const RiskMap& map, const char* what) {
-  const int cell = parse_cell(text, map, what);
+int parse_endpoint(const std::string& text, const RiskMap& map, const char* what,
+                   const std::string& map_path) {
+  const int cell = parse_cell(text, map, what, map_path);
   if (!map.passable(cell)) {
-    throw InputError(std::string(what) + " " + describe(map, cell) +
+    throw InputError(map_path + ": " + what + " " + describe(map, cell) +
                      " is on a building (risk 1); choose a cell with risk < 1");
   }
   return cell;
@@ -83,12 +84,12 @@ void run_render(const RenderArgs& args) {
   check_output_file(args.out);
   const RiskMap map = load_map(args.map_path, args.index);
   SearchResult drawn;
-  if (!args.path.empty()) drawn.path = parse_path(args.path, map);
+  if (!args.path.empty()) drawn.path = parse_path(args.path, map, args.map_path);
   // The path's ends stand for start and goal unless those are given.
   int start = drawn.path.empty() ? -1 : drawn.path.front();
   int goal = drawn.path.empty() ? -1 : drawn.path.back();
-  if (!args.start.empty()) start = parse_endpoint(args.start, map, "start");
-  if (!args.goal.empty()) goal = parse_endpoint(args.goal, map, "goal");
+  if (!args.start.empty()) start = parse_endpoint(args.start, map, "start", args.map_path);
+  if (!args.goal.empty()) goal = parse_endpoint(args.goal, map, "goal", args.map_path);
   write_svg(args.out, map, start, goal, drawn);
   std::printf("wrote %s (%d x %d map", args.out.c_str(), map.rows, map.cols);
   if (!drawn.path.empty())

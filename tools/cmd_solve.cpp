@@ -2,6 +2,7 @@
 #include <atomic>
 #include <chrono>
 #include <cstdio>
+#include <filesystem>
 #include <fstream>
 #include <thread>
 
@@ -73,6 +74,16 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
   if (!std::getline(in, line)) throw InputError(path + ": empty file; the first line must be map,sx,sy,gx,gy,min_safety");
   if (line.rfind("\xEF\xBB\xBF", 0) == 0) line.erase(0, 3);  // a spreadsheet's UTF-8 byte-order mark
   const std::vector<std::string> header = split_csv_line(line, path + ": line 1");
+  // A name twice would leave which of the two columns counts to the order of a lookup.
+  for (std::size_t i = 0; i < header.size(); ++i) {
+    for (std::size_t j = 0; j < i; ++j) {
+      if (header[i] == header[j] && !header[i].empty()) {
+        throw InputError(path + ": line 1: the header names '" + header[i] +
+                         "' twice (columns " + std::to_string(j + 1) + " and " +
+                         std::to_string(i + 1) + "); keep one");
+      }
+    }
+  }
   auto column = [&](const std::string& name, bool required) {
     for (std::size_t i = 0; i < header.size(); ++i) {
       if (header[i] == name) return static_cast<int>(i);
@@ -92,13 +103,22 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
     ++line_number;
     if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
     const std::vector<std::string> fields = split_csv_line(line, path + ": line " + std::to_string(line_number));
+    if (fields.size() > header.size()) {
+      throw InputError(path + ": line " + std::to_string(line_number) + " has " +
+                       std::to_string(fields.size()) + " fields but the header names " +
+                       std::to_string(header.size()) +
+                       " columns; remove the extra fields (a trailing comma makes one) or name "
+                       "them in the header");
+    }
     auto where = [&](int c) {
       return path + ": line " + std::to_string(line_number) + ", column '" + header[c] + "'";
     };
     auto integer = [&](int c) {
       if (c >= static_cast<int>(fields.size())) throw InputError(where(c) + ": missing value");
       long v = 0;
-      if (!parse_long(fields[c], v)) throw InputError(where(c) + ": '" + fields[c] + "' is not an integer");
+      if (!parse_long(fields[c], v)) {
+        throw InputError(where(c) + ": '" + fields[c] + "' is not an integer");
+      }
       if (v != static_cast<int>(v)) {
         throw InputError(where(c) + ": " + fields[c] + " is too large for a map index or grid coordinate");
       }
@@ -108,7 +128,9 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
       if (c >= static_cast<int>(fields.size())) throw InputError(where(c) + ": missing value");
       char* end = nullptr;
       const double v = std::strtod(fields[c].c_str(), &end);
-      if (fields[c].empty() || *end != '\0') throw InputError(where(c) + ": '" + fields[c] + "' is not a number");
+      if (fields[c].empty() || end != fields[c].c_str() + fields[c].size()) {
+        throw InputError(where(c) + ": '" + fields[c] + "' is not a number");
+      }
       return v;
     };
     Query q;
@@ -153,6 +175,13 @@ struct SolveArgs {
 
 void run_solve(const SolveArgs& args) {
   check_output_file(args.out_path);
+  for (const std::string* input : {&args.queries_path, &args.maps_path}) {
+    std::error_code error;
+    if (std::filesystem::equivalent(args.out_path, *input, error)) {
+      throw InputError(args.out_path + ": is also the input " + *input +
+                       "; writing the results there would overwrite it, so name another --out");
+    }
+  }
   const std::vector<RiskMap> maps = load_maps(args.maps_path);
   const std::vector<Query> queries = read_queries(args.queries_path, maps, args.maps_path);
   const SearchOptions base = search_options(args.flags);
@@ -211,7 +240,7 @@ void run_solve(const SolveArgs& args) {
     }
     out << '\n';
   }
-  if (!out) throw InputError(args.out_path + ": write failed (disk full?)");
+  close_output_file(out, args.out_path);
   std::fprintf(stderr, "solve: %zu queries (%zu found) in %.3f s on %d threads, %.0f queries/s; wrote %s\n",
                queries.size(), found, outcome.seconds, threads,
                static_cast<double>(queries.size()) / std::max(outcome.seconds, 1e-9), args.out_path.c_str());

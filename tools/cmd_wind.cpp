@@ -58,6 +58,8 @@ void write_layouts(const std::string& path, const std::vector<CityLayout>& layou
 
 void run_wind(const WindArgs& args, bool from_file, bool size_given) {
   check_output_file(args.out);
+  if (!args.statistics_out.empty()) check_output_file(args.statistics_out);
+  if (!args.layouts_out.empty()) check_output_file(args.layouts_out);
   if (args.count < 1) throw InputError("--count " + std::to_string(args.count) + ": give K >= 1 maps");
   if (args.size.size() != 2 || args.size[0] < 1 || args.size[1] < 1) {
     throw InputError("--size takes two positive numbers, rows and columns, e.g. --size 16,16");

@@ -19,6 +19,44 @@ bool register_command(CommandSetup setup) {
   registry().push_back(std::move(setup));
   return true;
 }
+
+namespace {
+// CLI11 reads an empty value as 0 for a number (--initial-safety '' planned at safety 0) and as
+// "not given" for a file name (--svg '' wrote nothing), so an empty argument is refused before
+// parsing: one line naming the option. Returns false after printing it.
+bool refuse_empty_arguments(int argc, char** argv) {
+  for (int i = 1; i < argc; ++i) {
+    const std::string argument = argv[i];
+    const std::size_t equals = argument.find('=');
+    const bool option_with_equals = argument.rfind("--", 0) == 0 && equals != std::string::npos;
+    if (!argument.empty() && !(option_with_equals && equals + 1 == argument.size())) continue;
+    const std::string option = option_with_equals ? argument.substr(0, equals)
+                               : (i > 1 && argv[i - 1][0] == '-') ? std::string(argv[i - 1])
+                                                                  : std::string();
+    if (option.empty()) {
+      std::fprintf(stderr, "riskstar: argument %d is empty; remove it or give a value\n", i);
+    } else {
+      std::fprintf(stderr, "riskstar: %s was given an empty value; give one (--help lists what "
+                   "each option takes)\n", printable_text(option).c_str());
+    }
+    return false;
+  }
+  return true;
+}
+
+// CLI11's refusals (an option value it cannot convert or that fails a check, a missing or
+// unknown option) as one line, like the command's own errors, with where to look; the exit
+// code stays CLI11's (100 and up).
+std::string one_line_failure(const CLI::App* app, const CLI::Error& error) {
+  std::string message = error.what();
+  for (char& c : message) {
+    if (c == '\n') c = ' ';
+  }
+  std::string help = "riskstar --help";
+  for (const CLI::App* command : app->get_subcommands()) help = "riskstar " + command->get_name() + " --help";
+  return "riskstar: " + printable_text(message) + " (" + help + " lists the options)\n";
+}
+}  // namespace
 }  // namespace riskstar
 
 int main(int argc, char** argv) {
@@ -26,6 +64,8 @@ int main(int argc, char** argv) {
   app.require_subcommand(1);
   app.set_version_flag("--version", "riskstar " RISKSTAR_VERSION);
   for (const auto& setup : riskstar::registry()) setup(app);
+  app.failure_message(riskstar::one_line_failure);
+  if (!riskstar::refuse_empty_arguments(argc, argv)) return 2;
   // A mistyped command: CLI11 alone would only say that a subcommand is required.
   if (argc > 1 && argv[1][0] != '-') {
     std::string names;
