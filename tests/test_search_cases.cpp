@@ -331,11 +331,13 @@ TEST(SearchCases, InvalidQueriesThrowInputError) {
   for (double eps : {0.0, -0.1, 1.0000001, std::numeric_limits<double>::quiet_NaN()}) {
     EXPECT_NE(message_of(0, 5, options_for(eps)), "") << "eps " << eps;
   }
-  for (double sigma0 : {-0.01, 1.01, std::numeric_limits<double>::quiet_NaN()}) {
+  // sigma0 0 leaves every path below any eps: refused like eps 0 (the search itself answers it).
+  for (double sigma0 : {-0.01, 0.0, 1.01, std::numeric_limits<double>::quiet_NaN()}) {
     EXPECT_NE(message_of(0, 5, options_for(0.9, HeuristicKind::manhattan, sigma0)), "")
         << "sigma0 " << sigma0;
   }
-  EXPECT_EQ(message_of(0, 5, options_for(1.0, HeuristicKind::manhattan, 0.0)), "");  // both bounds ok
+  EXPECT_EQ(message_of(0, 5, options_for(1.0, HeuristicKind::manhattan, 1.0)), "");  // upper bounds in
+  EXPECT_EQ(message_of(0, 5, options_for(1e-300, HeuristicKind::manhattan, 1e-300)), "");
 
   // A map of buildings only has no valid query at all.
   const RiskMap buildings = make_map(3, 3, std::vector<double>(9, 1.0));
