@@ -1,11 +1,14 @@
-// NumPy .npy reader and writer: parses the header dict by hand (descr, fortran_order, shape).
+// NumPy .npy reader and writer: parses the header dict by hand, as strictly as numpy does.
 #include "engine/npy.h"
 
+#include <algorithm>
 #include <bit>
+#include <cctype>
 #include <cstring>
-#include <limits>
 #include <fstream>
-#include <sstream>
+#include <limits>
+#include <string_view>
+#include <utility>
 
 #include "engine/errors.h"
 #include "engine/files.h"
@@ -13,49 +16,207 @@
 namespace riskstar {
 namespace {
 
-std::string header_value(const std::string& header, const std::string& key, const std::string& path) {
-  const auto at = header.find("'" + key + "'");
-  if (at == std::string::npos) {
-    throw InputError(path + ": .npy header has no '" + key + "' entry; re-save the array with numpy.save");
-  }
-  const auto colon = header.find(':', at);
-  if (colon == std::string::npos) throw InputError(path + ": malformed .npy header near '" + key + "'");
-  std::size_t begin = colon + 1;
-  while (begin < header.size() && header[begin] == ' ') ++begin;
-  std::size_t end = begin;
-  if (begin < header.size() && header[begin] == '(') {
-    end = header.find(')', begin);
-    if (end == std::string::npos) throw InputError(path + ": malformed shape in .npy header");
-    return header.substr(begin, end - begin + 1);
-  }
-  if (begin < header.size() && header[begin] == '\'') {
-    end = header.find('\'', begin + 1);
-    if (end == std::string::npos) throw InputError(path + ": malformed '" + key + "' in .npy header");
-    return header.substr(begin + 1, end - begin - 1);
-  }
-  while (end < header.size() && header[end] != ',' && header[end] != '}') ++end;
-  return header.substr(begin, end - begin);
-}
+// Python's whitespace between tokens (a header is padded with spaces and ends in a newline).
+bool is_space(char c) { return c == ' ' || c == '\t' || c == '\n' || c == '\r' || c == '\f'; }
 
-std::vector<std::size_t> parse_shape(const std::string& text, const std::string& path) {
+// The header dict, read as numpy reads it (a Python dict literal, then checked): exactly the keys
+// descr (a dtype string), fortran_order (True or False) and shape (a tuple of non-negative
+// integers), each once. Anything looser would let riskstar and numpy read one file differently.
+struct NpyHeader {
+  std::string descr;
+  bool fortran_order = false;
   std::vector<std::size_t> shape;
-  std::string inner = text.substr(1, text.size() - 2);
-  std::stringstream stream(inner);
-  std::string item;
-  while (std::getline(stream, item, ',')) {
-    const auto first = item.find_first_not_of(' ');
-    if (first == std::string::npos) continue;
-    try {
-      std::size_t used = 0;
-      const long long value = std::stoll(item.substr(first), &used);
-      if (value < 0) throw std::invalid_argument("negative");
-      shape.push_back(static_cast<std::size_t>(value));
-    } catch (const std::exception&) {
-      throw InputError(path + ": bad dimension '" + item + "' in .npy shape " + text);
+  std::string shape_text;  // as written, for messages
+};
+
+class HeaderParser {
+ public:
+  // `offset`: where the dict starts in the file, so positions in messages are file offsets.
+  // `long_suffix`: versions 1 and 2 may come from Python 2, whose integers can end in 'L' (numpy
+  // strips it there too).
+  HeaderParser(std::string_view text, std::size_t offset, bool long_suffix, const std::string& path)
+      : text_(text), offset_(offset), long_suffix_(long_suffix), path_(path) {}
+
+  NpyHeader parse() {
+    NpyHeader header;
+    bool seen_descr = false, seen_fortran = false, seen_shape = false;
+    skip_space();
+    if (!take('{')) fail("does not start with '{' (byte " + byte() + ")");
+    skip_space();
+    while (!take('}')) {
+      const std::size_t key_at = at_;
+      const std::string key = read_key();
+      skip_space();
+      if (!take(':')) fail("has no ':' after the key '" + key + "' (byte " + byte() + ")");
+      skip_space();
+      bool* seen = key == "descr" ? &seen_descr : key == "fortran_order" ? &seen_fortran
+                   : key == "shape" ? &seen_shape : nullptr;
+      if (!seen) {
+        fail("has the unexpected key '" + key + "' (byte " + byte(key_at) +
+             "); it holds exactly descr, fortran_order and shape");
+      }
+      if (*seen) {
+        fail("repeats the key '" + key + "' (byte " + byte(key_at) +
+             "), so readers disagree on its value (numpy takes the last)");
+      }
+      *seen = true;
+      if (key == "descr") header.descr = read_descr();
+      else if (key == "fortran_order") header.fortran_order = read_bool(key);
+      else read_shape(header);
+      skip_space();
+      if (take(',')) {
+        skip_space();
+      } else if (at_ >= text_.size() || text_[at_] != '}') {
+        fail("needs ',' or '}' after the value of '" + key + "' (byte " + byte() + ")");
+      }
+    }
+    skip_space();
+    if (at_ != text_.size()) fail("has text after its closing '}' (byte " + byte() + ")");
+    if (!seen_descr) fail("has no 'descr' entry");
+    if (!seen_fortran) fail("has no 'fortran_order' entry");
+    if (!seen_shape) fail("has no 'shape' entry");
+    return header;
+  }
+
+ private:
+  [[noreturn]] void fail(const std::string& what) const {
+    throw InputError(path_ + ": .npy header " + what + "; re-save the array with numpy.save");
+  }
+  std::string byte(std::size_t at) const { return std::to_string(offset_ + at); }
+  std::string byte() const { return byte(at_); }
+
+  void skip_space() {
+    while (at_ < text_.size() && is_space(text_[at_])) ++at_;
+  }
+  bool take(char c) {
+    if (at_ < text_.size() && text_[at_] == c) {
+      ++at_;
+      return true;
+    }
+    return false;
+  }
+  // Scans a value from `from`, skipping nested brackets and quoted strings: the index of the first
+  // ',' or '}' outside them, or with `closing`, of the bracket that closes the one at `from`.
+  std::size_t value_end(std::size_t from, bool closing = false) const {
+    int depth = 0;
+    char quote = 0;
+    for (std::size_t end = from; end < text_.size(); ++end) {
+      const char c = text_[end];
+      if (quote) {
+        if (c == quote) quote = 0;
+      } else if (c == '\'' || c == '"') {
+        quote = c;
+      } else if (c == '(' || c == '[' || c == '{') {
+        ++depth;
+      } else if (c == ')' || c == ']' || c == '}') {
+        if (depth == 0) return end;
+        if (--depth == 0 && closing) return end;
+      } else if (c == ',' && depth == 0) {
+        return end;
+      }
+    }
+    return text_.size();
+  }
+  // The value starting here as written (shortened), for messages.
+  std::string value_text() const {
+    if (at_ >= text_.size()) return "the end of the header";
+    std::string value(text_.substr(at_, value_end(at_) - at_));
+    while (!value.empty() && is_space(value.back())) value.pop_back();
+    if (value.empty()) return std::string{'\'', text_[at_], '\''};
+    if (value.size() > 40) value = value.substr(0, 40) + "...";
+    return value;
+  }
+  // A quoted string ('...' or "..."), without escapes (no header needs one); false if none is here.
+  bool read_string(std::string& out) {
+    if (at_ >= text_.size() || (text_[at_] != '\'' && text_[at_] != '"')) return false;
+    const char quote = text_[at_];
+    const std::size_t end = text_.find(quote, at_ + 1);
+    if (end == std::string_view::npos) fail("has an unterminated string (byte " + byte() + ")");
+    out = std::string(text_.substr(at_ + 1, end - at_ - 1));
+    if (out.find('\\') != std::string::npos) fail("has an escape in a string (byte " + byte() + ")");
+    at_ = end + 1;
+    return true;
+  }
+  std::string read_key() {
+    std::string key;
+    if (!read_string(key)) fail("needs a quoted key at byte " + byte() + ", not " + value_text());
+    return key;
+  }
+  std::string read_descr() {
+    std::string descr;
+    if (!read_string(descr)) {
+      fail("'descr' is " + value_text() +
+           ", not a dtype string such as '<f4' (structured arrays are not maps)");
+    }
+    return descr;
+  }
+  bool read_bool(const std::string& key) {
+    for (const bool value : {true, false}) {
+      const std::string_view word = value ? "True" : "False";
+      const std::size_t end = at_ + word.size();
+      const bool word_ends =  // "Falsey" is a name, not False
+          end >= text_.size() || !(std::isalnum(static_cast<unsigned char>(text_[end])) || text_[end] == '_');
+      if (text_.substr(at_, word.size()) == word && word_ends) {
+        at_ = end;
+        return value;
+      }
+    }
+    fail("'" + key + "' is " + value_text() + ", not True or False");
+  }
+  void read_shape(NpyHeader& header) {
+    const std::size_t begin = at_;
+    if (!take('(')) fail("'shape' is " + value_text() + ", not a tuple such as (16, 16)");
+    const std::size_t close = value_end(begin, true);
+    if (close >= text_.size() || text_[close] != ')') {
+      fail("has an unterminated shape (byte " + byte(begin) + ")");
+    }
+    header.shape_text = std::string(text_.substr(begin, close - begin + 1));
+    bool trailing_comma = false;
+    skip_space();
+    while (!take(')')) {
+      std::size_t end = at_;
+      while (end < close && text_[end] != ',') ++end;
+      std::string item(text_.substr(at_, end - at_));
+      while (!item.empty() && is_space(item.back())) item.pop_back();
+      header.shape.push_back(parse_dimension(item, header.shape_text));
+      at_ = end;
+      trailing_comma = take(',');
+      skip_space();
+    }
+    // "(16)" is the number 16 in Python, not a tuple: numpy refuses it.
+    if (header.shape.size() == 1 && !trailing_comma) {
+      fail("'shape' is " + header.shape_text + ", not a tuple (a one-dimensional shape is written (16,))");
     }
   }
-  return shape;
-}
+  std::size_t parse_dimension(std::string item, const std::string& shape_text) const {
+    if (long_suffix_ && item.size() > 1 && item.back() == 'L') item.pop_back();
+    const bool digits =
+        !item.empty() && std::all_of(item.begin(), item.end(), [](char c) { return c >= '0' && c <= '9'; });
+    // Python reads "03" as a syntax error, not 3 (only zeros may lead: "00" is 0).
+    const bool leading_zero =
+        item.size() > 1 && item[0] == '0' && item.find_first_not_of('0') != std::string::npos;
+    if (!digits || leading_zero) {
+      throw InputError(path_ + ": bad dimension '" + item + "' in .npy shape " + shape_text +
+                       "; dimensions are non-negative integers, re-save the array with numpy.save");
+    }
+    std::size_t value = 0;
+    for (char c : item) {
+      const auto digit = static_cast<std::size_t>(c - '0');
+      if (value > (std::numeric_limits<std::size_t>::max() - digit) / 10) {
+        throw InputError(path_ + ": .npy shape " + shape_text +
+                         " is too large for any file; the header is damaged or the array is not a map stack");
+      }
+      value = value * 10 + digit;
+    }
+    return value;
+  }
+
+  std::string_view text_;
+  std::size_t offset_;
+  bool long_suffix_;
+  const std::string& path_;
+  std::size_t at_ = 0;
+};
 
 template <typename T>
 T load_le(const char* bytes) {
@@ -120,17 +281,18 @@ NpyArray read_npy(const std::string& path) {
   if (header_start + header_length > bytes.size()) {
     throw InputError(path + ": truncated .npy header (file is " + std::to_string(bytes.size()) + " bytes)");
   }
-  const std::string header = bytes.substr(header_start, header_length);
-  const std::string descr = header_value(header, "descr", path);
-  const std::string fortran = header_value(header, "fortran_order", path);
+  const std::string_view dict = std::string_view(bytes).substr(header_start, header_length);
+  const NpyHeader header = HeaderParser(dict, header_start, major <= 2, path).parse();
+  const std::string& descr = header.descr;
   NpyArray array;
-  array.shape = parse_shape(header_value(header, "shape", path), path);
+  array.descr = descr;
+  array.shape = header.shape;
   // The element count, or a clear error where the shape's product would not fit in memory at
   // all (a damaged header can claim any shape).
   std::size_t count = 1;
   for (std::size_t d : array.shape) {
     if (d != 0 && count > (std::numeric_limits<std::size_t>::max() / 8) / d) {
-      throw InputError(path + ": .npy shape " + header_value(header, "shape", path) +
+      throw InputError(path + ": .npy shape " + header.shape_text +
                        " is too large for any file; the header is damaged or the array is not a map stack");
     }
     count *= d;
@@ -162,7 +324,7 @@ NpyArray read_npy(const std::string& path) {
     else if (descr == "|i1") raw[i] = static_cast<signed char>(*p);
     else raw[i] = static_cast<unsigned char>(*p);
   }
-  if (fortran.find("True") != std::string::npos && array.shape.size() > 1) {
+  if (header.fortran_order && array.shape.size() > 1) {
     // Fortran order: the first index varies fastest. Reorder into C order.
     const std::size_t rank = array.shape.size();
     array.values.resize(count);

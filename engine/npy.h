@@ -11,9 +11,12 @@ namespace riskstar {
 struct NpyArray {
   std::vector<std::size_t> shape;
   std::vector<double> values;
+  std::string descr;  // the stored dtype as the header names it: "<f8", "<i4", "|b1"
 };
 
-// Reads a float32/float64/int32/int64/uint8 array in either C or Fortran order.
+// Reads a float (<f4, <f8), integer (<i4, <i8, <u4, <u8, |i1, |u1) or bool (|b1) array in either C
+// or Fortran order. The header must be what numpy itself accepts: a dict literal with exactly the
+// keys descr, fortran_order (True or False) and shape (a tuple of non-negative integers), each once.
 // Throws InputError naming `path` for a bad magic, header, dtype or a truncated payload.
 NpyArray read_npy(const std::string& path);
 

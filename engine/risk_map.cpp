@@ -4,6 +4,7 @@
 #include <cmath>
 #include <fstream>
 #include <sstream>
+#include <utility>
 
 #include "engine/errors.h"
 #include "engine/files.h"
@@ -14,12 +15,6 @@ namespace {
 
 bool ends_with(const std::string& text, const std::string& suffix) {
   return text.size() >= suffix.size() && text.compare(text.size() - suffix.size(), suffix.size(), suffix) == 0;
-}
-
-std::string format_value(double value) {
-  std::ostringstream out;
-  out << value;
-  return out.str();
 }
 
 void check_values(const RiskMap& map, const std::string& where) {
@@ -35,19 +30,37 @@ void check_values(const RiskMap& map, const std::string& where) {
         throw InputError(where + ": value NaN at " + position + "; every cell needs a risk in [0, 1]");
       }
       if (std::isinf(r)) {
-        throw InputError(where + ": value " + format_value(r) + " at " + position +
+        throw InputError(where + ": value " + exact_number(r) + " at " + position +
                          " is not finite; every cell needs a risk in [0, 1]");
       }
       if (r < 0.0 || r > 1.0) {
-        throw InputError(where + ": value " + format_value(r) + " at " + position +
+        throw InputError(where + ": value " + exact_number(r) + " at " + position +
                          " is outside [0, 1]; risk is 1 - safety (1 marks a building)");
       }
     }
   }
 }
 
+// numpy's name for a dtype read_npy reads but a map may not hold ("" for the map dtypes).
+std::string non_map_dtype(const std::string& descr) {
+  if (descr == "<f4" || descr == "<f8") return "";
+  static const std::pair<const char*, const char*> names[] = {
+      {"<i4", "int32"}, {"<i8", "int64"}, {"<u4", "uint32"}, {"<u8", "uint64"},
+      {"|i1", "int8"},  {"|u1", "uint8"}, {"|b1", "bool"}};
+  for (const auto& [stored, name] : names) {
+    if (descr == stored) return name;
+  }
+  return descr;
+}
+
 std::vector<RiskMap> maps_from_npy(const std::string& path) {
   NpyArray array = read_npy(path);
+  // Of whole numbers only 0 and 1 are risks: an integer or bool array is a mask or a count saved by
+  // mistake far more often than a map, so it is refused rather than converted.
+  if (const std::string name = non_map_dtype(array.descr); !name.empty()) {
+    throw InputError(path + ": unsupported dtype '" + array.descr + "' (" + name + ") for a risk map; " +
+                     "use float32 or float64 (little-endian), e.g. array.astype('float32')");
+  }
   if (array.shape.size() != 2 && array.shape.size() != 3) {
     std::string dims;
     for (auto d : array.shape) dims += (dims.empty() ? "" : ", ") + std::to_string(d);

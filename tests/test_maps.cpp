@@ -8,6 +8,8 @@
 #include <filesystem>
 #include <fstream>
 #include <limits>
+#include <utility>
+#include <vector>
 
 #include "engine/errors.h"
 #include "engine/npy.h"
@@ -24,23 +26,39 @@ std::filesystem::path temp_dir() {
   return dir;
 }
 
+// Writes a .npy with the header dict `dict` as given (padded as numpy pads it) and `payload`, in
+// format `version` 1, 2 or 3 (a 2- or 4-byte header length), so tests control every header byte.
+std::string write_npy_with_header(const std::string& name, std::string dict, const std::string& payload,
+                                  int version = 1) {
+  const auto path = (temp_dir() / name).string();
+  const std::size_t prefix = version == 1 ? 10 : 12;
+  dict.append((64 - (prefix + dict.size() + 1) % 64) % 64, ' ');
+  dict.push_back('\n');
+  std::string bytes = std::string("\x93NUMPY", 6);
+  bytes.push_back(static_cast<char>(version));
+  bytes.push_back('\0');
+  for (std::size_t i = 0; i < prefix - 8; ++i) {  // the header length, little-endian
+    bytes.push_back(static_cast<char>((dict.size() >> (8 * i)) & 0xff));
+  }
+  bytes += dict + payload;
+  std::ofstream(path, std::ios::binary) << bytes;
+  return path;
+}
+
+template <typename T>
+std::string bytes_of(const std::vector<T>& values) {
+  return std::string(reinterpret_cast<const char*>(values.data()), values.size() * sizeof(T));
+}
+
 // Writes a .npy by hand so tests control dtype, order and truncation independently of write_npy.
 template <typename T>
 std::string write_raw_npy(const std::string& name, const std::string& descr, const std::string& shape,
                           bool fortran, const std::vector<T>& values, std::size_t drop_bytes = 0) {
-  const auto path = (temp_dir() / name).string();
-  std::string header = "{'descr': '" + descr + "', 'fortran_order': " + (fortran ? "True" : "False") +
-                       ", 'shape': " + shape + ", }";
-  header.append((64 - (10 + header.size() + 1) % 64) % 64, ' ');
-  header.push_back('\n');
-  std::string bytes = std::string("\x93NUMPY\x01\x00", 8);
-  bytes.push_back(static_cast<char>(header.size() & 0xff));
-  bytes.push_back(static_cast<char>(header.size() >> 8));
-  bytes += header;
-  bytes.append(reinterpret_cast<const char*>(values.data()), values.size() * sizeof(T));
-  bytes.resize(bytes.size() - drop_bytes);
-  std::ofstream(path, std::ios::binary) << bytes;
-  return path;
+  const std::string dict = "{'descr': '" + descr + "', 'fortran_order': " + (fortran ? "True" : "False") +
+                           ", 'shape': " + shape + ", }";
+  std::string payload = bytes_of(values);
+  payload.resize(payload.size() - drop_bytes);
+  return write_npy_with_header(name, dict, payload);
 }
 
 std::string write_text(const std::string& name, const std::string& text) {
@@ -160,6 +178,125 @@ TEST(Maps, RejectsMalformedFiles) {
                 .find("unsupported dtype"),
             std::string::npos);
   EXPECT_NE(error_of([] { load_map("/nonexistent/map.npy"); }).find("cannot open"), std::string::npos);
+}
+
+// A risk is a fraction: integer and bool arrays (a mask or a count saved by mistake) are refused
+// as maps with the fix, while read_npy still reads them for the files that hold integers (cases).
+TEST(Maps, RejectsIntegerAndBoolDtypesWithTheFix) {
+  const std::vector<std::int32_t> int32s = {0, 1, 0, 0};
+  const auto i4 = write_raw_npy("i4.npy", "<i4", "(2, 2)", false, int32s);
+  const auto message = error_of([&] { load_maps(i4); });
+  EXPECT_NE(message.find("i4.npy: unsupported dtype '<i4' (int32) for a risk map"), std::string::npos) << message;
+  EXPECT_NE(message.find("use float32 or float64"), std::string::npos) << message;
+  EXPECT_NE(message.find("astype('float32')"), std::string::npos) << message;
+  EXPECT_EQ(read_npy(i4).values, (std::vector<double>{0, 1, 0, 0}));
+  EXPECT_EQ(read_npy(i4).descr, "<i4");
+  const std::vector<std::int64_t> int64s = {0, 0, 0, 0};
+  EXPECT_NE(error_of([&] { load_map(write_raw_npy("i8.npy", "<i8", "(2, 2)", false, int64s)); })
+                .find("unsupported dtype '<i8' (int64)"),
+            std::string::npos);
+  const std::vector<std::uint8_t> bytes = {0, 1, 0, 1};
+  EXPECT_NE(error_of([&] { load_map(write_raw_npy("u1.npy", "|u1", "(2, 2)", false, bytes)); })
+                .find("unsupported dtype '|u1' (uint8)"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("b1.npy", "|b1", "(1, 2, 2)", false, bytes)); })
+                .find("unsupported dtype '|b1' (bool)"),
+            std::string::npos);
+}
+
+// numpy reads a header as a Python dict literal, where a repeated key keeps its last value; a
+// reader taking the first would see other data in the same file, so a repeat is refused.
+TEST(Maps, RejectsRepeatedHeaderKeys) {
+  const std::string zeros = bytes_of(std::vector<double>(4, 0.0));
+  const auto descr = error_of([&] {
+    load_maps(write_npy_with_header(
+        "dup.npy", "{'descr': '<f8', 'descr': '<i4', 'fortran_order': False, 'shape': (2, 2), }", zeros));
+  });
+  EXPECT_NE(descr.find("dup.npy: .npy header repeats the key 'descr' (byte 27)"), std::string::npos) << descr;
+  EXPECT_NE(descr.find("re-save the array with numpy.save"), std::string::npos) << descr;
+  const auto shape = error_of([&] {
+    load_maps(write_npy_with_header(
+        "dup2.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), 'shape': (1, 4)}", zeros));
+  });
+  EXPECT_NE(shape.find("repeats the key 'shape'"), std::string::npos) << shape;
+}
+
+// What numpy refuses in a header is refused here too: exactly descr, fortran_order (True or False)
+// and shape (a tuple of non-negative integers), nothing after the dict.
+TEST(Maps, RejectsHeaderValuesNumpyRefuses) {
+  const std::string zeros = bytes_of(std::vector<double>(4, 0.0));
+  const auto refusal = [&](const std::string& name, const std::string& dict) {
+    return error_of([&] { load_maps(write_npy_with_header(name, dict, zeros)); });
+  };
+  const auto real = refusal("real.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2.0, 2), }");
+  EXPECT_NE(real.find("real.npy: bad dimension '2.0' in .npy shape (2.0, 2)"), std::string::npos) << real;
+  EXPECT_NE(real.find("non-negative integers"), std::string::npos) << real;
+  const auto one = refusal("one.npy", "{'descr': '<f8', 'fortran_order': 1, 'shape': (2, 2), }");
+  EXPECT_NE(one.find("one.npy: .npy header 'fortran_order' is 1, not True or False"), std::string::npos) << one;
+  EXPECT_NE(refusal("quoted.npy", "{'descr': '<f8', 'fortran_order': 'True', 'shape': (2, 2), }")
+                .find("'fortran_order' is 'True', not True or False"),
+            std::string::npos);
+  EXPECT_NE(refusal("list.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': [2, 2], }")
+                .find("'shape' is [2, 2], not a tuple"),
+            std::string::npos);
+  EXPECT_NE(refusal("int.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (4), }")
+                .find("'shape' is (4), not a tuple"),
+            std::string::npos);
+  EXPECT_NE(refusal("neg.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, -2), }")
+                .find("bad dimension '-2'"),
+            std::string::npos);
+  EXPECT_NE(refusal("extra.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), 'x': 1}")
+                .find("unexpected key 'x'"),
+            std::string::npos);
+  EXPECT_NE(refusal("after.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), } 7")
+                .find("text after its closing '}'"),
+            std::string::npos);
+  EXPECT_NE(refusal("nokey.npy", "{'descr': '<f8', 'shape': (2, 2), }").find("no 'fortran_order' entry"),
+            std::string::npos);
+  EXPECT_NE(refusal("struct.npy", "{'descr': [('a', '<f8')], 'fortran_order': False, 'shape': (2, 2), }")
+                .find("'descr' is [('a', '<f8')], not a dtype string"),
+            std::string::npos);
+}
+
+// Headers numpy reads are read the same: any key order, either quote, no trailing comma, format
+// versions 2 and 3, and Python 2's 'L' on integers in versions 1 and 2.
+TEST(Maps, ReadsEveryHeaderNumpyReads) {
+  const std::vector<double> values = {0.0, 0.25, 0.5, 1.0};
+  const std::string payload = bytes_of(values);
+  const std::vector<std::pair<std::string, int>> headers = {
+      {"{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), }", 1},
+      {"{'shape': (2, 2), 'fortran_order': False, 'descr': '<f8'}", 1},
+      {"{\"descr\": \"<f8\", \"fortran_order\": False, \"shape\": (2, 2)}", 1},
+      {"{ 'descr' :'<f8',\n\t'fortran_order':False , 'shape':( 2 ,2 , ) , }", 1},
+      {"{'descr': '<f8', 'fortran_order': False, 'shape': (2L, 2L), }", 1},
+      {"{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), }", 2},
+      {"{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), }", 3},
+  };
+  for (std::size_t i = 0; i < headers.size(); ++i) {
+    const auto& [dict, version] = headers[i];
+    const auto path = write_npy_with_header("ok" + std::to_string(i) + ".npy", dict, payload, version);
+    EXPECT_EQ(load_map(path).risk, values) << dict << " (version " << version << ")";
+  }
+  // Python 3 has no 'L' suffix: a version 3 header with one is refused.
+  const auto v3 =
+      write_npy_with_header("long3.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2L, 2), }", payload, 3);
+  EXPECT_NE(error_of([&] { load_map(v3); }).find("bad dimension '2L'"), std::string::npos);
+}
+
+// Out of range by one ulp must print as out of range: "value 1 ... is outside [0, 1]" contradicts
+// itself, so values are printed with every digit needed to read them back exactly.
+TEST(Maps, OutOfRangeValuesPrintEveryDigit) {
+  const std::vector<double> above = {0.0, 0.0, 0.0, std::nextafter(1.0, 2.0)};
+  const auto f8 = error_of([&] { load_maps(write_raw_npy("ulp.npy", "<f8", "(2, 2)", false, above)); });
+  EXPECT_NE(f8.find("ulp.npy: value 1.0000000000000002 at (1, 1) is outside [0, 1]"), std::string::npos) << f8;
+  const std::vector<float> above32 = {0.0f, 1.0000001f, 0.0f, 0.0f};
+  const auto f4 = error_of([&] { load_maps(write_raw_npy("ulp32.npy", "<f4", "(2, 2)", false, above32)); });
+  EXPECT_NE(f4.find("value 1.0000001192092896 at (0, 1) is outside [0, 1]"), std::string::npos) << f4;
+  const std::vector<double> below = {-1e-300, 0.0, 0.0, 0.0};
+  const auto tiny = error_of([&] { load_maps(write_raw_npy("tiny.npy", "<f8", "(2, 2)", false, below)); });
+  EXPECT_NE(tiny.find("value -1e-300 at (0, 0) is outside [0, 1]"), std::string::npos) << tiny;
+  const auto text = error_of([] { load_map(write_text("ulp.txt", "0 0\n0 1.0000000000000002\n")); });
+  EXPECT_NE(text.find("ulp.txt: value 1.0000000000000002 at (1, 1) is outside [0, 1]"), std::string::npos) << text;
 }
 
 TEST(Maps, IndexOutOfRangeNamesTheValidRange) {
