@@ -2,6 +2,7 @@
 #include "kernels/learned_heuristic.h"
 
 #include <algorithm>
+#include <cmath>
 #include <cstdio>
 #include <stdexcept>
 #include <thread>
@@ -109,13 +110,21 @@ LearnedHeuristic::LearnedHeuristic(std::shared_ptr<const TransformerWeights> wei
 
 HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& config,
                                                     const float* outputs, float table_offset,
-                                                    TableFloor floor) {
+                                                    TableFloor floor, const std::string& what) {
   HeuristicTable table;
   // Training targets hold unreachable_cap for unreachable cells and at most cap - 1 otherwise:
   // the midpoint separates the two (shifted with the values, so the offset never unmarks a cell).
   table.values.resize(static_cast<std::size_t>(config.tokens()));
-  std::transform(outputs, outputs + config.tokens(), table.values.begin(),
-                 [table_offset](float y) { return y - table_offset; });
+  for (int cell = 0; cell < config.tokens(); ++cell) {
+    const float y = outputs[cell];
+    if (!std::isfinite(y))
+      throw InputError("learned heuristic: " + what + " gave " +
+                       (std::isnan(y) ? "NaN" : y > 0 ? "inf" : "-inf") + " for cell (" + std::to_string(cell / config.cols) + ", " +
+                       std::to_string(cell % config.cols) + "): its forward pass overflowed float32 "
+                       "(or bf16 on the GPU) on this input, so no table can come of it; check the "
+                       "weights for huge values, or compare with --device cpu --precision float32");
+    table.values[std::size_t(cell)] = y - table_offset;
+  }
   table.unreachable = config.unreachable_cap - 0.5f - table_offset;
   table.round_up = false;    // round to nearest (DESIGN.md section 5)
   table.consistent = false;  // a network's table is not consistent in general
@@ -159,7 +168,8 @@ HeuristicTable LearnedHeuristic::finish_table() {
   single_in_flight_ = false;
   single_outputs_.resize(static_cast<std::size_t>(weights_->config.tokens()));
   backend_->finish_forward_one(single_outputs_.data());
-  return table_from_outputs(weights_->config, single_outputs_.data(), table_offset_, table_floor_);
+  return table_from_outputs(weights_->config, single_outputs_.data(), table_offset_, table_floor_,
+                            model_name(*weights_));
 }
 
 HeuristicTable LearnedHeuristic::table(const RiskMap& map, int start, int goal) {
@@ -193,8 +203,11 @@ std::vector<HeuristicTable> LearnedHeuristic::tables(std::span<const RiskMap* co
                      risk.begin() + std::ptrdiff_t(i * T), [](double r) { return float(r); });
     backend_->forward(risk.data(), starts.data() + first, goals.data() + first, int(count),
                       outputs.data());
-    for (std::size_t i = 0; i < count; ++i)
-      result.push_back(table_from_outputs(config, outputs.data() + i * T, table_offset_, table_floor_));
+    for (std::size_t i = 0; i < count; ++i) {
+      const std::string query = maps.size() == 1 ? std::string() : " on query " + std::to_string(first + i);
+      result.push_back(table_from_outputs(config, outputs.data() + i * T, table_offset_, table_floor_,
+                                          model_name(*weights_) + query));
+    }
   }
   return result;
 }

@@ -101,9 +101,13 @@ class LearnedHeuristic {
 
   // The table for one query's outputs (T values): values = outputs - table_offset, unreachable =
   // unreachable_cap - 0.5 (tested before the offset), round to nearest (round_up false),
-  // consistency not assumed, floored with the hop distance when `floor` is bfs.
+  // consistency not assumed, floored with the hop distance when `floor` is bfs. Throws InputError
+  // naming `what` (the model and the query) and the cell when an output is NaN or infinite: finite
+  // weights can still overflow float32 (or bf16 on the GPU) on some input, and the search must not
+  // round a NaN into a heuristic.
   static HeuristicTable table_from_outputs(const TransformerConfig& config, const float* outputs,
-                                           float table_offset = 0.0f, TableFloor floor = TableFloor::none);
+                                           float table_offset = 0.0f, TableFloor floor = TableFloor::none,
+                                           const std::string& what = "the model");
 
  private:
   std::shared_ptr<const TransformerWeights> weights_;

@@ -185,17 +185,43 @@ SafetensorsFile read_safetensors(const std::string& path) {
                        " bytes) but its data_offsets span " +
                        std::to_string(entry.end - entry.begin) + " bytes: the header is corrupted");
   }
-  // Tensors may not share bytes: sort by start and compare neighbours.
+  // The reference format's rule: in offset order each tensor begins where the previous one ended,
+  // the first at 0, and the last ends where the file does. A header length off by one still parses
+  // (the JSON ends in padding spaces) but shifts every tensor by a byte; this is what catches it.
   std::vector<const TensorEntry*> by_offset;
   for (const auto& entry : entries) by_offset.push_back(&entry);
-  std::sort(by_offset.begin(), by_offset.end(),
-            [](const TensorEntry* a, const TensorEntry* b) { return a->begin < b->begin; });
-  for (std::size_t i = 1; i < by_offset.size(); ++i) {
-    const auto& previous = *by_offset[i - 1];
-    const auto& current = *by_offset[i];
-    if (current.begin < previous.end && current.end > current.begin && previous.end > previous.begin)
-      throw InputError(path + ": tensors " + previous.name + " and " + current.name +
+  std::sort(by_offset.begin(), by_offset.end(), [](const TensorEntry* a, const TensorEntry* b) {
+    return a->begin != b->begin ? a->begin < b->begin : a->end < b->end;
+  });
+  const std::string data_start = std::to_string(8 + header_size);
+  std::uint64_t covered = 0;  // tensors so far cover data bytes [0, covered)
+  const TensorEntry* previous = nullptr;
+  for (const TensorEntry* current : by_offset) {
+    if (current->begin < covered)
+      throw InputError(path + ": tensors " + previous->name + " and " + current->name +
                        " overlap in the data section: the header is corrupted");
+    if (current->begin > covered)
+      throw InputError(path + ": data bytes [" + std::to_string(covered) + ", " +
+                       std::to_string(current->begin) + "), " +
+                       (previous ? "between tensors " + previous->name + " and " + current->name
+                                 : "before the first tensor, " + current->name) +
+                       ", belong to no tensor (safetensors packs tensors back to back from data byte "
+                       "0, which is file byte " + data_start + "): the header is corrupted; "
+                       "re-export the model");
+    covered = current->end;
+    previous = current;
+  }
+  if (covered != data_size) {
+    const std::string extra = std::to_string(data_size - covered);
+    throw InputError(path + ": the data section (file byte " + data_start + " on) is " +
+                     std::to_string(data_size) + " bytes long but the tensors end at data byte " +
+                     std::to_string(covered) +
+                     (previous ? " (the end of " + previous->name + ")" : std::string()) +
+                     ", leaving " + extra + (extra == "1" ? " byte that belongs" : " bytes that belong") +
+                     " to no tensor: the header length " +
+                     std::to_string(header_size) + " is " + extra +
+                     " too small (which shifts every tensor) or bytes were appended; the file is "
+                     "corrupted: re-export the model");
   }
 
   for (const auto& entry : entries) {

@@ -35,7 +35,10 @@ struct SafetensorsFile {
 // the file is shorter than 8 bytes; the header length runs past the end of the file; the header
 // is not a JSON object; an entry lacks dtype/shape/data_offsets or has the wrong JSON types; a
 // dtype is not F32 or BF16; data_offsets are reversed, out of the data section, do not match
-// product(shape) * sizeof(dtype), or overlap another tensor; `__metadata__` is not a string map.
+// product(shape) * sizeof(dtype), overlap another tensor, or do not cover the data section exactly
+// (the reference rule: in offset order from 0, each tensor begins where the previous one ended, and
+// the last ends at the end of the file; a gap, trailing bytes or a header length off by one is
+// refused); `__metadata__` is not a string map. Values are not checked (NaN passes).
 SafetensorsFile read_safetensors(const std::string& path);
 
 // Formats a shape as "[96, 32]" for messages.

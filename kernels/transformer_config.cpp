@@ -2,7 +2,11 @@
 #include "kernels/transformer_config.h"
 
 #include <algorithm>
+#include <bit>
+#include <charconv>
 #include <cmath>
+#include <cstdint>
+#include <limits>
 #include <random>
 #include <set>
 #include <stdexcept>
@@ -36,7 +40,38 @@ float read_float(const nlohmann::json& config, const char* key, const std::strin
   const auto& value = config[key];
   if (!value.is_number())
     throw InputError(source + ": config \"" + key + "\" is " + value.dump() + ", expected a number");
-  return value.get<float>();
+  // Narrowing a double outside float's range is undefined behaviour: refuse it first.
+  const auto number = value.get<double>();
+  if (!(std::abs(number) <= double(std::numeric_limits<float>::max())))
+    throw InputError(source + ": config \"" + key + "\" is " + value.dump() +
+                     ", outside float32's range (the model computes in float32): the config is "
+                     "corrupted; re-export the model");
+  return static_cast<float>(number);
+}
+
+// The shortest text that reads back to `value` as a float ("-5", "1e-05", "inf", "NaN" as the map
+// loader writes it): std::to_string prints 1e-30 as 0.000000.
+std::string float_text(float value) {
+  if (std::isnan(value)) return "NaN";
+  char text[32];
+  return std::string(text, std::to_chars(text, text + sizeof text, value).ptr);
+}
+
+// Index of the first NaN or infinity among `count` values, or `count`. Blocks without an early exit
+// vectorise (the largest exponent field of the block), and only a flagged block is searched again.
+std::size_t first_non_finite(const float* values, std::size_t count) {
+  constexpr std::uint32_t kExponent = 0x7f800000u;  // all ones: NaN or infinity
+  constexpr std::size_t kBlock = 4096;
+  for (std::size_t first = 0; first < count; first += kBlock) {
+    const std::size_t last = std::min(count, first + kBlock);
+    std::uint32_t largest = 0;
+    for (std::size_t i = first; i < last; ++i)
+      largest = std::max(largest, std::bit_cast<std::uint32_t>(values[i]) & kExponent);
+    if (largest != kExponent) continue;
+    for (std::size_t i = first; i < last; ++i)
+      if (!std::isfinite(values[i])) return i;
+  }
+  return count;
 }
 
 std::string read_string(const nlohmann::json& config, const char* key, const std::string& source) {
@@ -91,14 +126,47 @@ void validate_transformer_config(const TransformerConfig& config, const std::str
   if (config.d_model % config.n_heads != 0)
     throw InputError(source + ": config d_model " + std::to_string(config.d_model) +
                      " is not divisible by n_heads " + std::to_string(config.n_heads));
-  if (!(config.layer_norm_eps > 0.0f) || !std::isfinite(config.layer_norm_eps))
-    throw InputError(source + ": config layer_norm_eps must be a positive number");
-  if (!std::isfinite(config.output_scale) || !std::isfinite(config.output_offset) ||
-      !std::isfinite(config.unreachable_cap))
-    throw InputError(source + ": config output_scale, output_offset and unreachable_cap must be finite");
-  if (!(std::abs(config.table_offset) <= 8.0f))
-    throw InputError(source + ": config table_offset " + std::to_string(config.table_offset) +
-                     " must be a number in [-8, 8] (moves subtracted before rounding)");
+  // The table's numbers (docs/model-format.md): each key, its value and the range that means something.
+  const auto check = [&](const char* key, float value, bool allowed, const char* range) {
+    if (!allowed)
+      throw InputError(source + ": config \"" + key + "\" is " + float_text(value) + ", expected " +
+                       range + ": the config is corrupted; re-export the model");
+  };
+  const auto finite = [](float value) { return std::isfinite(value); };
+  check("layer_norm_eps", config.layer_norm_eps,
+        finite(config.layer_norm_eps) && config.layer_norm_eps > 0.0f,
+        "a finite number > 0 (LayerNorm's epsilon, 1e-5 in training)");
+  check("output_scale", config.output_scale, finite(config.output_scale) && config.output_scale > 0.0f,
+        "a finite number > 0 (it multiplies the head's outputs: 0 makes every table constant, as "
+        "training never does)");
+  check("output_offset", config.output_offset, finite(config.output_offset),
+        "a finite number (moves added to every output)");
+  check("unreachable_cap", config.unreachable_cap,
+        finite(config.unreachable_cap) && config.unreachable_cap >= 2.0f,
+        "a finite number >= 2 (the dataset's target for cells that cannot reach the goal: outputs "
+        "at or above unreachable_cap - 0.5 mark a cell unreachable)");
+  check("table_offset", config.table_offset, std::abs(config.table_offset) <= 8.0f,
+        "a number in [-8, 8] (moves subtracted before rounding)");
+}
+
+void check_weights_finite(const TransformerWeights& weights) {
+  const std::string source = weights.source.empty() ? "transformer weights" : weights.source;
+  for (const auto& [name, tensor] : weights.tensors) {
+    const std::size_t count = tensor.values.size();
+    const std::size_t at = first_non_finite(tensor.values.data(), count);
+    if (at == count) continue;
+    std::size_t bad = 0;  // only on the way to an error: a second pass is fine
+    for (const float value : tensor.values) bad += !std::isfinite(value);
+    std::string where = "element " + std::to_string(at);
+    if (tensor.shape.size() == 2 && tensor.shape[1] > 0)
+      where += " (row " + std::to_string(at / tensor.shape[1]) + ", column " +
+               std::to_string(at % tensor.shape[1]) + ")";
+    throw InputError(source + ": tensor " + name + " " + shape_string(tensor.shape) + " holds " +
+                     float_text(tensor.values[at]) + " at " + where + "; " + std::to_string(bad) +
+                     " of its " + std::to_string(count) + (bad == 1 ? " values is" : " values are") +
+                     " not finite, so no table would be (training diverged or the file is "
+                     "corrupted): re-export the model from a checkpoint with finite weights");
+  }
 }
 
 TransformerConfig parse_transformer_config(const std::string& json_text, const std::string& source) {
@@ -306,6 +374,7 @@ TransformerWeights load_transformer(const std::string& path) {
   weights.source = path;
   // Dtypes were checked by the reader: only F32 and BF16 get this far.
   validate_transformer_weights(weights);
+  check_weights_finite(weights);  // here, not in validate: that runs again in every backend
   return weights;
 }
 
@@ -356,6 +425,7 @@ TransformerWeights random_transformer(const TransformerConfig& config, std::uint
 
 void save_transformer(const std::string& path, const TransformerWeights& weights, TensorDtype dtype) {
   validate_transformer_weights(weights);
+  check_weights_finite(weights);
   const std::map<std::string, std::string> metadata = {
       {"format", kFormatName},
       {"version", kFormatVersion},

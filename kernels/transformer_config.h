@@ -53,14 +53,18 @@ struct TransformerConfig {
 
 // Parses the `config` string of `__metadata__`. Unknown keys (provenance: target, steps, ...) are
 // ignored; a missing or mistyped key, or an impossible value (d_model not divisible by n_heads,
-// non-positive sizes, negative n_layers, an unknown input_kind or norm) throws InputError naming
-// `source`. n_layers may be 0 (input stage, ln_f and head only), as the training code allows.
+// non-positive sizes, negative n_layers, an unknown input_kind or norm, a number outside float32,
+// or one of the ranges validate_transformer_config checks) throws InputError naming `source`, the
+// key, the value and the range. n_layers may be 0 (input stage, ln_f and head only), as the
+// training code allows.
 TransformerConfig parse_transformer_config(const std::string& json_text, const std::string& source);
 
 // The config as the JSON object string the format stores (no provenance keys).
 std::string transformer_config_json(const TransformerConfig& config);
 
-// Throws InputError naming `source` when the config is impossible (see parse_transformer_config).
+// Throws InputError naming `source` when the config is impossible (see parse_transformer_config):
+// besides the sizes, layer_norm_eps and output_scale must be finite and > 0, output_offset finite,
+// unreachable_cap finite and >= 2, table_offset in [-8, 8].
 void validate_transformer_config(const TransformerConfig& config, const std::string& source);
 
 // Presets used by tests and benchmarks: "paper" (full input, 6 x 864, 6 heads, FFN 4C, pre-norm,
@@ -95,13 +99,21 @@ struct TransformerWeights {
 
 // Reads and checks `path`: `__metadata__.format` must be "riskstar-transformer", version "1";
 // the config must parse; each expected tensor must be present with its exact shape and an F32 or
-// BF16 dtype; no other tensor may be present. Messages name the file, the tensor and the fix:
+// BF16 dtype; no other tensor may be present; every weight must be finite (check_weights_finite).
+// Messages name the file, the tensor and the fix:
 // "model.safetensors: tensor blocks.1.attn.qkv.weight has shape [96, 32], expected [96, 33] for
 // d_model 33: the file does not match its config".
 TransformerWeights load_transformer(const std::string& path);
 
-// Checks in-memory weights the same way (used by load_transformer and by code that builds them).
+// Checks in-memory weights the same way (used by load_transformer and by code that builds them),
+// except for the values: every backend calls it, and a scan of 111M weights each time is not free.
 void validate_transformer_weights(const TransformerWeights& weights);
+
+// Throws InputError naming the file, the tensor and the first NaN or infinite element (its row and
+// column for a matrix) and how many there are: one such weight makes every table NaN. One pass over
+// the values (load_transformer and save_transformer call it; in-memory models are checked at their
+// outputs, LearnedHeuristic::table_from_outputs).
+void check_weights_finite(const TransformerWeights& weights);
 
 // A model with random weights for tests and benchmarks: linear weights uniform in
 // +-1/sqrt(fan_in) (PyTorch's default), embeddings N(0, 0.02)-like, LayerNorm weight near 1.

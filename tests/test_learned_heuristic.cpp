@@ -2,6 +2,7 @@
 // unreachable threshold, rounding), batches agree with single queries, bad queries and devices are
 // rejected with a clear message.
 #include <cmath>
+#include <limits>
 #include <memory>
 #include <random>
 #include <stdexcept>
@@ -203,8 +204,9 @@ TEST(LearnedHeuristic, DeviceChoice) {
 
 // A model whose head ignores its input and outputs fixed values: head.weight 0, head.bias = the
 // table we want. Its tables must reach the planner cell by cell.
-std::shared_ptr<const TransformerWeights> constant_model(const std::vector<float>& outputs) {
-  auto weights = random_transformer(config_for(16, 16), 9);
+std::shared_ptr<const TransformerWeights> constant_model(const std::vector<float>& outputs,
+                                                         TransformerConfig config = config_for(16, 16)) {
+  auto weights = random_transformer(config, 9);
   auto& head = weights.tensors.at("head.weight").values;
   std::fill(head.begin(), head.end(), 0.0f);
   weights.tensors.at("head.bias").values = outputs;
@@ -240,6 +242,35 @@ TEST(LearnedHeuristic, PlannerFindsTheOptimalPathWithAManhattanTableFromTheModel
   LearnedHeuristic capped(constant_model(std::vector<float>(map.cells(), 40.0f)), "cpu", 1);
   const auto blocked = planner.plan(map, start, goal, options, capped.table(map, start, goal));
   EXPECT_FALSE(blocked.found());
+}
+
+// A NaN or infinite output must never reach the search's rounding (NaN to int is undefined): the
+// table is refused, naming the model and the cell (x, y).
+TEST(LearnedHeuristic, NonFiniteOutputsAreRefusedNotRounded) {
+  const auto config = config_for(2, 3);
+  for (const float bad : {std::nanf(""), std::numeric_limits<float>::infinity(),
+                          -std::numeric_limits<float>::infinity()}) {
+    const float outputs[] = {2.4f, 39.6f, 12.0f, 1.0f, bad, 3.0f};
+    const auto message = error_of([&] { LearnedHeuristic::table_from_outputs(config, outputs); });
+    const std::string text = std::isnan(bad) ? "NaN" : bad > 0 ? "inf" : "-inf";
+    EXPECT_NE(message.find("learned heuristic: the model gave " + text + " for cell (1, 1)"), std::string::npos)
+        << message;
+  }
+  // Finite weights whose forward pass overflows float32: (0 * pooled + 3e38) * 4 is inf.
+  auto scaled = config_for(16, 16);
+  scaled.output_scale = 4.0f;
+  LearnedHeuristic overflowing(constant_model(std::vector<float>(256, 3e38f), scaled), "cpu", 1);
+  const RiskMap& map = wind_maps().at(0);
+  auto message = error_of([&] { overflowing.table(map, 0, 255); });
+  EXPECT_NE(message.find("the model gave inf for cell (0, 0): its forward pass overflowed float32"),
+            std::string::npos) << message;
+  const std::vector<const RiskMap*> maps = {&map, &map};
+  const std::vector<int> starts = {0, 1}, goals = {255, 254};
+  message = error_of([&] { overflowing.tables(maps, starts, goals); });
+  EXPECT_NE(message.find("the model on query 0 gave inf"), std::string::npos) << message;
+  overflowing.begin_table(map, 0, 255);
+  message = error_of([&] { overflowing.finish_table(); });
+  EXPECT_NE(message.find("the model gave inf"), std::string::npos) << message;
 }
 
 // Planner::prepare_goal (the goal passes run while the GPU infers) must not change any answer:

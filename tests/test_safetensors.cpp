@@ -6,6 +6,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <limits>
 #include <random>
 #include <string>
 
@@ -150,6 +151,38 @@ TEST(Safetensors, RejectsOffsetsOutOfBoundsMismatchedOrOverlapping) {
   EXPECT_NE(error_of([&] { read_safetensors(path); }).find("end before they begin"), std::string::npos);
 }
 
+// The reference format's rule: tensors cover the data section exactly, back to back from byte 0.
+TEST(Safetensors, RejectsTrailingBytesAndGapsInTheDataSection) {
+  const auto path = temp_path("coverage.safetensors");
+  const std::string one = R"({"w": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]}})";
+  write_bytes(path, raw_file(one, "abcdXY"));
+  auto message = error_of([&] { read_safetensors(path); });
+  EXPECT_NE(message.find(path + ": the data section (file byte " + std::to_string(8 + one.size()) +
+                         " on) is 6 bytes long but the tensors end at data byte 4 (the end of w), "
+                         "leaving 2 bytes that belong to no tensor"),
+            std::string::npos) << message;
+  EXPECT_NE(message.find("re-export the model"), std::string::npos) << message;
+  write_bytes(path, raw_file(R"({"v": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]},
+                                 "w": {"dtype": "F32", "shape": [1], "data_offsets": [8, 12]}})",
+                             "abcdefghijkl"));
+  message = error_of([&] { read_safetensors(path); });
+  EXPECT_NE(message.find("data bytes [4, 8), between tensors v and w, belong to no tensor"), std::string::npos)
+      << message;
+  write_bytes(path, raw_file(R"({"w": {"dtype": "F32", "shape": [1], "data_offsets": [4, 8]}})", "abcdefgh"));
+  message = error_of([&] { read_safetensors(path); });
+  EXPECT_NE(message.find("data bytes [0, 4), before the first tensor, w, belong to no tensor"), std::string::npos)
+      << message;
+  write_bytes(path, raw_file("{}", "abcd"));  // no tensors, yet data
+  message = error_of([&] { read_safetensors(path); });
+  EXPECT_NE(message.find("tensors end at data byte 0, leaving 4 bytes"), std::string::npos) << message;
+  // Empty tensors take no bytes and may sit anywhere a tensor boundary is.
+  write_bytes(path, raw_file(R"({"e": {"dtype": "F32", "shape": [0], "data_offsets": [4, 4]},
+                                 "v": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]},
+                                 "w": {"dtype": "BF16", "shape": [2], "data_offsets": [4, 8]}})",
+                             std::string(8, '\0')));
+  EXPECT_EQ(read_safetensors(path).tensors.size(), 3u);
+}
+
 TEST(TransformerLoader, LoadsWhatItSavedInF32AndBf16) {
   const auto weights = random_transformer(small_config(), 7);
   const auto path = temp_path("model.safetensors");
@@ -179,6 +212,94 @@ TEST(TransformerLoader, TruncatedModelFile) {
   write_bytes(path, bytes.substr(0, 100));  // cut inside the header
   message = error_of([&] { load_transformer(path); });
   EXPECT_NE(message.find("runs past the end of the file (100 bytes)"), std::string::npos) << message;
+}
+
+// The fuzzed case: a header length one short still parses (the JSON ends in padding spaces) and
+// used to load every tensor shifted by a byte; trailing bytes used to be ignored.
+TEST(TransformerLoader, HeaderLengthOneShortOrTrailingBytes) {
+  const auto path = temp_path("shifted.safetensors");
+  save_transformer(path, random_transformer(small_config(), 1));
+  const auto bytes = read_bytes(path);
+  std::uint64_t header_length = 0;
+  std::memcpy(&header_length, bytes.data(), 8);
+  // Eight more padding spaces keep the data aligned and make the header end in one for certain.
+  const std::string header = bytes.substr(8, header_length) + std::string(8, ' ');
+  const std::string data = bytes.substr(8 + header_length);
+  write_bytes(path, raw_file(header, data));
+  ASSERT_NO_THROW(load_transformer(path));
+  write_bytes(path, raw_file(header, data, header.size() - 1));
+  auto message = error_of([&] { load_transformer(path); });
+  EXPECT_NE(message.find(path + ": the data section (file byte " + std::to_string(8 + header.size() - 1) +
+                         " on) is " + std::to_string(data.size() + 1) + " bytes long but the tensors end at data byte " +
+                         std::to_string(data.size())),
+            std::string::npos) << message;
+  EXPECT_NE(message.find("the header length " + std::to_string(header.size() - 1) + " is 1 too small"),
+            std::string::npos) << message;
+  write_bytes(path, raw_file(header, data + std::string(16, '\0')));
+  message = error_of([&] { load_transformer(path); });
+  EXPECT_NE(message.find("leaving 16 bytes that belong to no tensor"), std::string::npos) << message;
+}
+
+// What the exporter writes (tools/train/riskstar_train/export.py: back to back, header padded with
+// spaces) must keep loading: every shipped model and every golden fixture.
+TEST(TransformerLoader, EveryShippedAndGoldenModelLoads) {
+  int loaded = 0;
+  for (const std::string& folder : {std::string(RISKSTAR_SOURCE_DIR) + "/weights",
+                                    std::string(RISKSTAR_TEST_DATA) + "/golden"}) {
+    for (const auto& entry : std::filesystem::directory_iterator(folder)) {
+      if (entry.path().extension() != ".safetensors") continue;
+      EXPECT_NO_THROW(load_transformer(entry.path().string())) << entry.path();
+      ++loaded;
+    }
+  }
+  EXPECT_GE(loaded, 12);  // 6 shipped, 6 golden when this was written
+}
+
+// A NaN or infinite weight makes every table NaN (and NaN to int is undefined): refused at load,
+// naming the tensor, the element and its row and column.
+TEST(TransformerLoader, NonFiniteWeightsNameTheTensorAndTheElement) {
+  const auto path = temp_path("nonfinite.safetensors");
+  const auto write_with = [&](const std::string& name, std::size_t at, float value, TensorDtype dtype) {
+    auto weights = random_transformer(small_config(), 10);
+    auto& values = weights.tensors.at(name).values;
+    if (at < values.size()) values[at] = value;
+    else std::fill(values.begin(), values.end(), value);  // past the end: every value
+    write_safetensors(path, weights.tensors,
+                      {{"format", "riskstar-transformer"}, {"version", "1"},
+                       {"config", transformer_config_json(weights.config)}},
+                      dtype);
+  };
+  write_with("blocks.0.ffn.fc1.weight", 0, std::nanf(""), TensorDtype::f32);
+  auto message = error_of([&] { load_transformer(path); });
+  EXPECT_NE(message.find(path + ": tensor blocks.0.ffn.fc1.weight [12, 8] holds NaN at element 0 (row 0, "
+                                "column 0); 1 of its 96 values is not finite"),
+            std::string::npos) << message;
+  EXPECT_NE(message.find("re-export the model from a checkpoint with finite weights"), std::string::npos) << message;
+  write_with("head.bias", std::size_t(-1), std::numeric_limits<float>::infinity(), TensorDtype::f32);
+  message = error_of([&] { load_transformer(path); });
+  EXPECT_NE(message.find("tensor head.bias [20] holds inf at element 0; 20 of its 20 values are not finite"),
+            std::string::npos) << message;
+  // Anywhere in a tensor, in BF16 too (widened exactly, NaN stays NaN).
+  write_with("blocks.1.attn.qkv.weight", 8 * 17 + 5, -std::numeric_limits<float>::infinity(), TensorDtype::bf16);
+  message = error_of([&] { load_transformer(path); });
+  EXPECT_NE(message.find("tensor blocks.1.attn.qkv.weight [24, 8] holds -inf at element 141 (row 17, column 5)"),
+            std::string::npos) << message;
+  // Nothing writes such a file either.
+  auto weights = random_transformer(small_config(), 11);
+  weights.tensors.at("input.bias").values[7] = std::nanf("");
+  EXPECT_NE(error_of([&] { save_transformer(path, weights); })
+                .find("transformer weights: tensor input.bias [8] holds NaN at element 7; 1 of its 8 values"),
+            std::string::npos);
+  // Deep in a large tensor (the scan goes by blocks of thousands): a full-input W_in of 8 x 8 maps.
+  auto full = small_config();
+  full.rows = 8;
+  full.cols = 8;
+  full.input_kind = InputKind::full;
+  auto big = random_transformer(full, 12);
+  big.tensors.at("input.weight").values[20000] = std::nanf("");  // (T*C, T) = (512, 64)
+  EXPECT_NE(error_of([&] { save_transformer(path, big); })
+                .find("tensor input.weight [512, 64] holds NaN at element 20000 (row 312, column 32)"),
+            std::string::npos);
 }
 
 TEST(TransformerLoader, MissingTensor) {
@@ -307,7 +428,7 @@ TEST(TransformerLoader, ConfigErrorsNameTheKey) {
   offset_config.table_offset = 0.25f;
   EXPECT_EQ(parse_transformer_config(transformer_config_json(offset_config), "m").table_offset, 0.25f);
   EXPECT_NE(error_of([&] { parse_transformer_config(with("{", "{\"table_offset\":9,"), "m"); })
-                .find("table_offset 9.000000 must be a number in [-8, 8]"),
+                .find("m: config \"table_offset\" is 9, expected a number in [-8, 8]"),
             std::string::npos);
   // table_floor is optional ("none" when absent, and then not written), round-trips, and is checked.
   EXPECT_EQ(parse_transformer_config(json, "m").table_floor, TableFloor::none);
@@ -321,6 +442,51 @@ TEST(TransformerLoader, ConfigErrorsNameTheKey) {
   EXPECT_NE(error_of([&] { parse_transformer_config(with("{", "{\"table_offset\":\"x\","), "m"); })
                 .find("config \"table_offset\" is \"x\", expected a number"),
             std::string::npos);
+}
+
+// The numbers of the config that mean something only in a range (docs/model-format.md): each
+// message names the key, the value and the range.
+TEST(TransformerLoader, ConfigNumbersOutsideTheirRangeNameKeyValueAndRange) {
+  const auto json = transformer_config_json(small_config());
+  const auto with = [&](const std::string& key, const std::string& value) {
+    auto text = json;
+    const auto at = text.find("\"" + key + "\":");
+    EXPECT_NE(at, std::string::npos) << key << " not in " << text;
+    const auto end = text.find_first_of(",}", at);
+    return text.replace(at, end - at, "\"" + key + "\":" + value);
+  };
+  struct Bad {
+    const char* key;
+    const char* value;
+    const char* expected;
+  };
+  const Bad bad[] = {
+      {"unreachable_cap", "-5", "config \"unreachable_cap\" is -5, expected a finite number >= 2"},
+      {"unreachable_cap", "1.5", "config \"unreachable_cap\" is 1.5, expected a finite number >= 2"},
+      {"unreachable_cap", "1e39", "config \"unreachable_cap\" is 1e+39, outside float32's range"},
+      {"output_scale", "0", "config \"output_scale\" is 0, expected a finite number > 0"},
+      {"output_scale", "-2.5", "config \"output_scale\" is -2.5, expected a finite number > 0"},
+      {"output_offset", "1e308", "config \"output_offset\" is 1e+308, outside float32's range"},
+      {"layer_norm_eps", "0", "config \"layer_norm_eps\" is 0, expected a finite number > 0"},
+      {"layer_norm_eps", "-1e-30", "config \"layer_norm_eps\" is -1e-30, expected a finite number > 0"},
+  };
+  for (const auto& [key, value, expected] : bad) {
+    const auto message = error_of([&] { parse_transformer_config(with(key, value), "m"); });
+    EXPECT_NE(message.find(std::string("m: ") + expected), std::string::npos) << message;
+  }
+  // The edges of the ranges are fine.
+  EXPECT_EQ(parse_transformer_config(with("unreachable_cap", "2"), "m").unreachable_cap, 2.0f);
+  EXPECT_EQ(parse_transformer_config(with("output_offset", "-1000"), "m").output_offset, -1000.0f);
+  EXPECT_EQ(parse_transformer_config(with("output_scale", "1e-3"), "m").output_scale, 1e-3f);
+  // In a weights file: the message names the file (the fuzzed case, an unreachable_cap of -5).
+  const auto weights = random_transformer(small_config(), 13);
+  const auto path = temp_path("cap.safetensors");
+  write_safetensors(path, weights.tensors,
+                    {{"format", "riskstar-transformer"}, {"version", "1"},
+                     {"config", with("unreachable_cap", "-5")}});
+  const auto message = error_of([&] { load_transformer(path); });
+  EXPECT_NE(message.find(path + ": config \"unreachable_cap\" is -5, expected a finite number >= 2"),
+            std::string::npos) << message;
 }
 
 }  // namespace
