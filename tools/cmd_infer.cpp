@@ -54,16 +54,16 @@ void run_infer(const InferArgs& args) {
     const double* row = &cases.values[3 * i];
     for (int j = 0; j < 3; ++j)
       if (row[j] != std::floor(row[j]))
-        throw InputError(args.cases + ": value " + std::to_string(row[j]) + " at (" +
+        throw InputError(args.cases + ": value " + exact_number(row[j]) + " at (" +
                          std::to_string(i) + ", " + std::to_string(j) + ") is not an integer");
     if (row[0] < 0 || row[0] >= double(maps.size()))
-      throw InputError(args.cases + ": map index " + std::to_string(std::int64_t(row[0])) +
+      throw InputError(args.cases + ": map index " + exact_number(row[0]) +
                        " at row " + std::to_string(i) + " is outside [0, " +
                        std::to_string(maps.size()) + ") of " + args.maps);
     for (int j = 1; j < 3; ++j)
       if (row[j] < 0 || row[j] >= T)
         throw InputError(args.cases + ": " + (j == 1 ? "start" : "goal") + " cell " +
-                         std::to_string(std::int64_t(row[j])) + " at row " + std::to_string(i) +
+                         exact_number(row[j]) + " at row " + std::to_string(i) +
                          " is outside [0, " + std::to_string(T) + ") of a " +
                          std::to_string(config.rows) + " x " + std::to_string(config.cols) + " map");
     map_of[i] = int(row[0]);
