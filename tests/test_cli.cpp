@@ -136,6 +136,17 @@ TEST(Cli, SolveWritesOneRowPerQuery) {
   EXPECT_EQ(first.substr(0, 24), "0,0,0,1,1,0.9,true,2,0.9");
   EXPECT_EQ(first.substr(first.rfind(',') + 1), "0:0;1:0;1:1");
   EXPECT_EQ(second.substr(0, 21), "0,0,0,1,1,0.95,false,");
+
+  // Threshold and safety in full: to 9 and 12 digits a path that meets its threshold exactly
+  // printed 0.333333333 and 0.333333333333, below the query's 0.33333333333333337.
+  const auto exact_map = temp_file("exact.txt", "0 0.6666666666666666\n");
+  const auto exact_queries = temp_file("exact.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,0,1,0.33333333333333337\n");
+  ASSERT_EQ(0, run_riskstar("solve --maps " + exact_map + " --queries " + exact_queries + " --out " + out).status);
+  std::ifstream exact_in(out);
+  std::getline(exact_in, header);
+  std::getline(exact_in, first);
+  const std::string expected = "0,0,0,0,1,0.33333333333333337,true,1,0.33333333333333337,";
+  EXPECT_EQ(first.substr(0, expected.size()), expected);
 }
 
 TEST(Cli, SolveReadsSpreadsheetCsv) {

@@ -223,12 +223,12 @@ void run_solve(const SolveArgs& args) {
     const char* found_text = r.status == SearchStatus::found ? "true"
                              : r.status == SearchStatus::no_path ? "false" : "budget_exceeded";
     found += r.found();
-    std::snprintf(buffer, sizeof buffer, "%d,%d,%d,%d,%d,%.9g,%s,", q.map, q.sx, q.sy, q.gx, q.gy, q.min_safety,
-                  found_text);
-    out << buffer;
+    // Safeties in their shortest exact form, as plan --json prints them: rounded to 12 digits a
+    // feasible path's safety could print below its own threshold.
+    std::snprintf(buffer, sizeof buffer, "%d,%d,%d,%d,%d,", q.map, q.sx, q.sy, q.gx, q.gy);
+    out << buffer << exact_number(q.min_safety) << ',' << found_text << ',';
     if (r.found()) {
-      std::snprintf(buffer, sizeof buffer, "%d,%.12g,", r.moves, r.safety);
-      out << buffer;
+      out << r.moves << ',' << exact_number(r.safety) << ',';
     } else {
       out << ",,";
     }
