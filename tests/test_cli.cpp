@@ -249,6 +249,8 @@ TEST(CliErrors, StartOrGoalOffTheGrid) {
                {"start (4294967296, 0) is off the 2 x 2 grid"});
   expect_error("plan --map " + map + " --start 0,0 --goal 0,-1 --min-safety 0.9", {"goal (0, -1) is off"});
   expect_error("plan --map " + map + " --start zero --goal 1,1 --min-safety 0.9", {"is not X,Y"});
+  expect_error("plan --map " + map + " --start ' , ' --goal 1,1 --min-safety 0.9", {"is not X,Y"});
+  EXPECT_EQ(0, run_riskstar("plan --map " + map + " --start ' 0 , 0 ' --goal '1,1 ' --min-safety 0.9").status);
 }
 
 TEST(CliErrors, StartOrGoalOnABuilding) {

@@ -166,8 +166,14 @@ int parse_cell(const std::string& text, const RiskMap& map, const std::string& w
     throw InputError(what + " '" + text + "' is not X,Y; give two integers such as --" + what + " 0,3");
   };
   if (comma == std::string::npos) return fail();
-  const std::string xs = text.substr(0, comma);
-  const std::string ys = text.substr(comma + 1);
+  // Spaces around either number are dropped, as solve's CSV fields drop them: ' 3 , 4' is 3,4.
+  const auto trimmed = [](std::string part) {
+    part.erase(0, part.find_first_not_of(' '));
+    part.erase(part.find_last_not_of(' ') + 1);
+    return part;
+  };
+  const std::string xs = trimmed(text.substr(0, comma));
+  const std::string ys = trimmed(text.substr(comma + 1));
   long x = 0, y = 0;
   if (!parse_long(xs, x) || !parse_long(ys, y)) return fail();
   // A value past int would wrap in the cast (4294967296 onto 0): only an int-sized one can be on the grid.
