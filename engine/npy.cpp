@@ -236,7 +236,7 @@ void write_array(const std::string& path, const std::vector<std::size_t>& shape,
   std::size_t count = 1;
   for (std::size_t d : shape) count *= d;
   out.write(reinterpret_cast<const char*>(data), static_cast<std::streamsize>(count * sizeof(T)));
-  if (!out) throw InputError(path + ": write failed (disk full?)");
+  close_output_file(out, path);
 }
 
 }  // namespace

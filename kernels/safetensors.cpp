@@ -281,7 +281,7 @@ void write_safetensors(const std::string& path, const std::map<std::string, Host
                  static_cast<std::streamsize>(bits.size() * 2));
     }
   }
-  if (!file) throw InputError(path + ": write failed (disk full?)");
+  close_output_file(file, path);
 }
 
 }  // namespace riskstar

@@ -475,6 +475,7 @@ TEST(CliErrors, FailedWritesAreReported) {
   }
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --svg /dev/full",
                {"/dev/full: write failed"});
+  expect_error("generate random --size 2,2 --count 1 --out /dev/full", {"/dev/full: write failed"});
 }
 
 // Layout scales and the flow direction: a negative or NaN --pgm-scale made every roof ground, and
