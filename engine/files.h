@@ -44,6 +44,26 @@ inline void check_output_file(const std::string& path) {
   }
 }
 
+// InputError when `output` and `other` name one file (through links, "./" or ".."): writing the
+// output would destroy `other` (an input the command reads, or another output). `other_role`
+// says what it is: "the input", "the --csv output".
+inline void check_not_same_file(const std::string& output, const std::string& other,
+                                const std::string& other_role) {
+  namespace fs = std::filesystem;
+  if (output.empty() || other.empty()) return;
+  std::error_code error;
+  bool same = fs::equivalent(output, other, error);
+  if (error) {  // one of them does not exist yet: compare where they would be
+    std::error_code a, b;
+    const fs::path left = fs::weakly_canonical(output, a), right = fs::weakly_canonical(other, b);
+    same = !a && !b && left == right;
+  }
+  if (same) {
+    throw InputError(output + ": is also " + other_role + " " + other +
+                     "; writing there would overwrite it, so name another output");
+  }
+}
+
 // Flushes and closes `out`, then InputError if any write to `path` failed: a full disk or a device
 // that refuses writes shows only when the buffer is flushed, so the check before the close misses
 // it for outputs smaller than the buffer.

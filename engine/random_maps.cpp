@@ -58,7 +58,7 @@ void validate_random_map_options(const RandomMapOptions& options) {
     throw InputError(why.str());
   }
   if (!(options.max_risk >= 0.0 && options.max_risk < 1.0)) {
-    why << "max risk " << options.max_risk << " is outside [0, 1): risk 1 is a building";
+    why << "max risk " << exact_number(options.max_risk) << " is outside [0, 1): risk 1 is a building";
     throw InputError(why.str());
   }
 }

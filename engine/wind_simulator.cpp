@@ -5,6 +5,7 @@
 #include <atomic>
 #include <cmath>
 #include <exception>
+#include <limits>
 #include <mutex>
 #include <optional>
 #include <string>
@@ -149,14 +150,25 @@ std::optional<WindStatistics> simulate_once(const CityLayout& layout, const Doma
   setup.inflow_velocity = o.lattice_speed;
   setup.sponge_nodes = std::min(3, o.pad_downstream) * npc;
   setup.sponge_viscosity = std::max(0.1, setup.viscosity);
+  // Step counts in double first: --spinup-passes 1e7 or --lattice-speed 1e-9 wrapped the int count
+  // around and ran a few steps without a word (inf too), so counts past int are refused.
+  const double map_length = (domain.nx / static_cast<double>(npc)) - o.pad_upstream - o.pad_downstream;
+  const auto step_count = [&](double passes, double length, const char* option) {
+    const double steps = std::ceil(passes * length * npc / o.lattice_speed);
+    if (!(steps <= static_cast<double>(std::numeric_limits<int>::max()))) {
+      throw InputError("wind: " + std::string(option) + " " + exact_number(passes) + " at lattice speed " +
+                       exact_number(o.lattice_speed) + " is " + exact_number(steps) +
+                       " lattice steps, more than 2^31 - 1 (about " +
+                       std::to_string(std::numeric_limits<int>::max() / 1000000) +
+                       " million); ask for fewer passes or a faster lattice (--lattice-speed)");
+    }
+    return static_cast<int>(steps);
+  };
+  const int spinup_steps = step_count(o.spinup_passes, o.pad_upstream + map_length, "--spinup-passes");
+  const int averaging_steps =
+      std::max(o.sample_interval, step_count(o.averaging_passes, map_length, "--averaging-passes"));
   LatticeBoltzmann2D lattice(setup);
   lattice.initialise(o.lattice_speed, 0.0);
-
-  const double map_length = (domain.nx / static_cast<double>(npc)) - o.pad_upstream - o.pad_downstream;
-  const int spinup_steps =
-      static_cast<int>(std::ceil(o.spinup_passes * (o.pad_upstream + map_length) * npc / o.lattice_speed));
-  const int averaging_steps = std::max(
-      o.sample_interval, static_cast<int>(std::ceil(o.averaging_passes * map_length * npc / o.lattice_speed)));
   constexpr int kCheckEvery = 512;  // steps between stability checks
   for (int done = 0; done < spinup_steps; done += kCheckEvery) {
     lattice.advance(std::min(kCheckEvery, spinup_steps - done));

@@ -8,6 +8,8 @@
 
 #include <array>
 #include <cstdio>
+#include <cstdlib>
+#include <iterator>
 #include <filesystem>
 #include <fstream>
 
@@ -330,7 +332,7 @@ TEST(CliErrors, SolveRefusesLooseCsv) {
   expect_error(solve + temp_file("nul.csv", nul_row), {"nul.csv: line 2, column 'min_safety'", "not a number"});
   const auto queries = temp_file("self.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n");
   expect_error("solve --maps " + map + " --queries " + queries + " --out " + queries,
-               {"self.csv: is also the input", "name another --out"});
+               {"self.csv: is also the input", "name another output"});
   std::ifstream kept(queries);
   std::string header;
   std::getline(kept, header);
@@ -476,6 +478,60 @@ TEST(CliErrors, FailedWritesAreReported) {
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --svg /dev/full",
                {"/dev/full: write failed"});
   expect_error("generate random --size 2,2 --count 1 --out /dev/full", {"/dev/full: write failed"});
+}
+
+// An output naming an input (or another output) destroyed it: eval --json over the maps, render
+// over its map, dataset over the maps.npy it reads, two wind outputs in one file.
+TEST(CliErrors, OutputsNeverOverwriteInputs) {
+  const auto map = temp_file("overwrite.txt", kExample);
+  const auto folder = std::filesystem::path(map).parent_path();
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --json " + map,
+               {"overwrite.txt: is also the input"});
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --json " + (folder / "r").string() +
+                   " --csv " + (folder / "." / "r").string(),
+               {"is also the --json output"});
+  expect_error("render --map " + map + " --out " + map, {"is also the input"});
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --svg " + map, {"is also the input"});
+  const auto dataset_dir = folder / "ds-self";
+  std::filesystem::create_directories(dataset_dir);
+  std::filesystem::copy_file(map, dataset_dir / "maps.npy", std::filesystem::copy_options::overwrite_existing);
+  expect_error("dataset --maps " + (dataset_dir / "maps.npy").string() + " --min-safety 0.9 --quiet --out " +
+                   dataset_dir.string(),
+               {"maps.npy: is also the input"});
+  const std::string w = (folder / "w-self.npy").string();
+  expect_error("wind --random-city 1 --size 8,8 --speed 5 --height 30 --out " + w + " --stats-out " + w,
+               {"is also the --out output"});
+  std::ifstream kept(map);
+  std::string first_line;
+  std::getline(kept, first_line);
+  EXPECT_EQ("0 0.1", first_line) << "the map was overwritten";
+}
+
+// Standard output to a full disk exited 0; --device went unused with an exact heuristic; step
+// counts past int wrapped round (wind --spinup-passes 1e7 ran as 0); float options past float32.
+TEST(CliErrors, MoreSilentPassesFromTheSecondFuzzRound) {
+  const auto map = temp_file("round2.txt", kExample);
+  const std::string plan = "plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9";
+  if (std::filesystem::exists("/dev/full")) {
+    // stdout to the full device, stderr to a file (run_riskstar sends both to its pipe).
+    const auto errors = std::filesystem::path(map).parent_path() / "full-stderr.txt";
+    const int raw = std::system((std::string(RISKSTAR_BINARY) + " " + plan + " > /dev/full 2> " +
+                                 errors.string()).c_str());
+    EXPECT_TRUE(WIFEXITED(raw) && WEXITSTATUS(raw) == 2) << raw;
+    std::ifstream in(errors);
+    const std::string message((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+    EXPECT_NE(message.find("writing to standard output failed"), std::string::npos) << message;
+  }
+  expect_error(plan + " --device cuda", {"--device is only used with --heuristic learned"});
+  const std::string wind = "wind --random-city 1 --size 8,8 --speed 5 --height 30 --quiet --out " +
+                           (std::filesystem::path(map).parent_path() / "steps.npy").string();
+  expect_error(wind + " --spinup-passes 1e7", {"--spinup-passes 1e+07", "more than 2^31 - 1"});
+  expect_error(wind + " --averaging-passes inf", {"--averaging-passes inf"});
+  expect_error(wind + " --lattice-speed 1e-9", {"lattice steps, more than 2^31 - 1"});
+  const std::string dataset = "dataset --maps " + map + " --min-safety 0.9 --quiet --out " +
+                              (std::filesystem::path(map).parent_path() / "ds-r2").string();
+  expect_error(dataset + " --unreachable-cap 1e39", {"--unreachable-cap 1e39 must be a finite number"});
+  expect_error(dataset + " --target paper --path-value -1", {"--path-value -1 must be >= 0"});
 }
 
 // Layout scales and the flow direction: a negative or NaN --pgm-scale made every roof ground, and

@@ -44,8 +44,9 @@ std::function<std::string(const std::string&)> finite_number(const std::string& 
   return [option, non_negative](const std::string& text) -> std::string {
     char* end = nullptr;
     const double value = std::strtod(text.c_str(), &end);
-    if (end == text.c_str() || *end != '\0' || !std::isfinite(value))
-      return option + " " + text + " must be a finite number";
+    // The options it checks are float32: 1e39 would become inf.
+    if (end == text.c_str() || *end != '\0' || !(std::abs(value) <= std::numeric_limits<float>::max()))
+      return option + " " + text + " must be a finite number (float32: |x| < 3.4e38)";
     if (non_negative && value < 0.0) return option + " " + text + " must be >= 0";
     return {};
   };
@@ -141,6 +142,8 @@ SearchOptions search_options(const SearchFlags& flags) {
     if (flags.learned_table.floor) throw InputError("--learned-floor is only used with --heuristic learned");
     if (flags.precision != "float32")
       throw InputError("--precision is only used with --heuristic learned");
+    if (flags.device != "auto")
+      throw InputError("--device is only used with --heuristic learned (the search runs on the CPU)");
     options.heuristic = parse_heuristic(flags.heuristic);
   }
   options.min_safety = flags.min_safety;

@@ -65,8 +65,8 @@ void add_learned_table_flags(CLI::App* command, LearnedTableFlags& flags);
 constexpr int kMaxThreads = 1024;
 CLI::Option* add_threads_option(CLI::App* command, int& threads, const std::string& description);
 
-// A CLI11 check that the value is a finite number, >= 0 where `non_negative` (CLI11's own checks
-// let NaN and inf through).
+// A CLI11 check that the value is a finite float32 number, >= 0 where `non_negative` (CLI11's own
+// checks let NaN and inf through, and 1e39 would become inf in a float).
 std::function<std::string(const std::string&)> finite_number(const std::string& option,
                                                              bool non_negative = false);
 

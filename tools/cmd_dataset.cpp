@@ -6,6 +6,7 @@
 
 #include "engine/dataset.h"
 #include "engine/errors.h"
+#include "engine/files.h"
 #include "tools/cli_options.h"
 #include "tools/command.h"
 
@@ -48,6 +49,8 @@ void run_dataset(DatasetArgs& args) {
   options.unreachable_cap = args.unreachable_cap;
   options.path_value = args.path_value;
   options.progress = !args.quiet;
+  for (const char* file : {"maps.npy", "targets.npy", "cases.npy", "eps.npy", "meta.json"})
+    check_not_same_file(args.out + "/" + file, args.maps, "the input");
   const MapSet set = load_map_set(args.maps, args.split);
   const DatasetSummary summary = write_dataset(set, options, args.out);
   std::fprintf(stderr,
@@ -82,7 +85,7 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--path-value", args->path_value,
                       "paper target: value on the optimal path's cells (the seed: 0 or 0.5)")
       ->capture_default_str()
-      ->check(finite_number("--path-value"));
+      ->check(finite_number("--path-value", true));
   add_case_filter_flags(command, args->filter);
   command->add_option("--initial-safety", args->filter.initial_safety, "sigma0")
       ->capture_default_str();

@@ -95,6 +95,9 @@ HeuristicResolver learned_resolver(const EvalArgs& args) {
 void run_eval(const EvalArgs& args) {
   if (!args.json.empty()) check_output_file(args.json);
   if (!args.csv.empty()) check_output_file(args.csv);
+  check_not_same_file(args.json, args.maps, "the input");
+  check_not_same_file(args.csv, args.maps, "the input");
+  check_not_same_file(args.csv, args.json, "the --json output");
   EvalOptions options;
   options.filter = args.filter;
   options.filter.min_safety = args.min_safety;
@@ -172,7 +175,7 @@ const bool registered = register_command([](CLI::App& root) {
   command->add_option("--expert-path-value", args->expert_path_value,
                       "paper-expert: value of the optimal path's cells (the seed: 0 or 0.5)")
       ->capture_default_str()
-      ->check(finite_number("--expert-path-value"));
+      ->check(finite_number("--expert-path-value", true));
   add_case_filter_flags(command, args->filter);
   command->add_flag("--quiet", args->quiet, "No progress lines");
   command->add_option("--json", args->json, "Also write the rows as a JSON list to this file");

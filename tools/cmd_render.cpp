@@ -82,6 +82,7 @@ int parse_endpoint(const std::string& text, const RiskMap& map, const char* what
 
 void run_render(const RenderArgs& args) {
   check_output_file(args.out);
+  check_not_same_file(args.out, args.map_path, "the input");
   const RiskMap map = load_map(args.map_path, args.index);
   SearchResult drawn;
   if (!args.path.empty()) drawn.path = parse_path(args.path, map, args.map_path);

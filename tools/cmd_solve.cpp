@@ -2,7 +2,6 @@
 #include <atomic>
 #include <chrono>
 #include <cstdio>
-#include <filesystem>
 #include <fstream>
 #include <thread>
 
@@ -175,13 +174,8 @@ struct SolveArgs {
 
 void run_solve(const SolveArgs& args) {
   check_output_file(args.out_path);
-  for (const std::string* input : {&args.queries_path, &args.maps_path}) {
-    std::error_code error;
-    if (std::filesystem::equivalent(args.out_path, *input, error)) {
-      throw InputError(args.out_path + ": is also the input " + *input +
-                       "; writing the results there would overwrite it, so name another --out");
-    }
-  }
+  check_not_same_file(args.out_path, args.queries_path, "the input");
+  check_not_same_file(args.out_path, args.maps_path, "the input");
   const std::vector<RiskMap> maps = load_maps(args.maps_path);
   const std::vector<Query> queries = read_queries(args.queries_path, maps, args.maps_path);
   const SearchOptions base = search_options(args.flags);

@@ -60,6 +60,11 @@ void run_wind(const WindArgs& args, bool from_file, bool size_given) {
   check_output_file(args.out);
   if (!args.statistics_out.empty()) check_output_file(args.statistics_out);
   if (!args.layouts_out.empty()) check_output_file(args.layouts_out);
+  for (const std::string* output : {&args.out, &args.statistics_out, &args.layouts_out})
+    check_not_same_file(*output, args.layout_path, "the input");
+  check_not_same_file(args.statistics_out, args.out, "the --out output");
+  check_not_same_file(args.layouts_out, args.out, "the --out output");
+  check_not_same_file(args.layouts_out, args.statistics_out, "the --stats-out output");
   if (args.count < 1) throw InputError("--count " + std::to_string(args.count) + ": give K >= 1 maps");
   if (args.size.size() != 2 || args.size[0] < 1 || args.size[1] < 1) {
     throw InputError("--size takes two positive numbers, rows and columns, e.g. --size 16,16");

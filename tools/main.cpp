@@ -1,6 +1,8 @@
 // The `riskstar` command line: plan, solve, render, generate, dataset, eval, wind (see README.md).
 #include <cstdio>
 #include <exception>
+#include <iostream>
+#include <new>
 #include <string>
 #include <vector>
 
@@ -88,9 +90,21 @@ int main(int argc, char** argv) {
   } catch (const riskstar::InputError& error) {
     std::fprintf(stderr, "riskstar: %s\n", error.what());
     return 2;
+  } catch (const std::bad_alloc&) {
+    std::fprintf(stderr, "riskstar: out of memory; give this command smaller or fewer maps (eval and "
+                 "dataset hold every qualifying start-goal pair, 16 bytes each, before --cases "
+                 "samples them: a 128 x 128 map has up to 268 million)\n");
+    return 1;
   } catch (const std::exception& error) {
     std::fprintf(stderr, "riskstar: internal error: %s\n", riskstar::printable_text(error.what()).c_str());
     return 1;
+  }
+  // Results printed to a full disk or a closed pipe would otherwise exit 0.
+  std::cout.flush();
+  if (!std::cout || std::fflush(stdout) != 0 || std::ferror(stdout)) {
+    std::fprintf(stderr, "riskstar: writing to standard output failed (disk full or a closed pipe); "
+                 "redirect it elsewhere\n");
+    return 2;
   }
   return 0;
 }
