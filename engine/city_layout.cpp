@@ -166,6 +166,14 @@ CityLayout parse_movingai(const std::string& path, const std::string& text, cons
       city.height[city.index(x, y)] = h;
     }
   }
+  // Rows past the header's height were dropped without a word: the header or the grid is wrong.
+  while (std::getline(in, line)) {
+    ++line_number;
+    if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+    throw InputError(path + ": line " + std::to_string(line_number) + " is a map row past the " +
+                     std::to_string(height) + " the header's 'height " + std::to_string(height) +
+                     "' announces; fix the height or remove the extra rows");
+  }
   return city;
 }
 
@@ -278,7 +286,7 @@ CityLayout parse_text_grid(const std::string& path, const std::string& text) {
 
 }  // namespace
 
-CityLayout load_city_layout(const std::string& path, const LayoutFileOptions& options) {
+void validate_layout_file_options(const LayoutFileOptions& options) {
   // A negative or NaN scale made every roof open ground without a word.
   if (!(std::isfinite(options.pgm_metres_per_level) && options.pgm_metres_per_level > 0.0)) {
     throw InputError("--pgm-scale " + exact_number(options.pgm_metres_per_level) +
@@ -288,6 +296,10 @@ CityLayout load_city_layout(const std::string& path, const LayoutFileOptions& op
     throw InputError("--tree-height " + exact_number(options.tree_height) +
                      " must be a height in metres >= 0 (default 15)");
   }
+}
+
+CityLayout load_city_layout(const std::string& path, const LayoutFileOptions& options) {
+  validate_layout_file_options(options);
   const std::string text = read_whole_file(path);
   if (text.empty()) throw InputError(path + ": the layout file is empty");
   if (starts_with(text, "type ")) return parse_movingai(path, text, options);

@@ -54,6 +54,11 @@ struct LayoutFileOptions {
 // Throws InputError naming the file, the line or position, and what is expected.
 CityLayout load_city_layout(const std::string& path, const LayoutFileOptions& options = {});
 
+// InputError unless --pgm-scale is finite and > 0 and --tree-height finite and >= 0
+// (load_city_layout calls it; wind calls it up front, so a bad value is refused even for a
+// random city that does not use it).
+void validate_layout_file_options(const LayoutFileOptions& options);
+
 // Writes the heights as a text grid that load_city_layout reads back ("inf" for unbounded).
 void save_city_layout(const std::string& path, const CityLayout& layout);
 

@@ -19,12 +19,12 @@ namespace riskstar {
 
 double log_law_speed(double reference_speed, double reference_height, double height, double roughness_length) {
   if (!(roughness_length > 0.0)) {
-    throw InputError("wind: roughness length " + std::to_string(roughness_length) + " m must be > 0");
+    throw InputError("wind: roughness length " + exact_number(roughness_length) + " m must be > 0");
   }
   if (!(height > roughness_length) || !(reference_height > roughness_length)) {
     throw InputError("wind: the log law needs heights above the roughness length z0 = " +
-                     std::to_string(roughness_length) + " m (got height " + std::to_string(height) +
-                     " m, reference " + std::to_string(reference_height) + " m)");
+                     exact_number(roughness_length) + " m (got height " + exact_number(height) +
+                     " m, reference " + exact_number(reference_height) + " m)");
   }
   return reference_speed * std::log(height / roughness_length) / std::log(reference_height / roughness_length);
 }
@@ -49,15 +49,21 @@ void validate_wind_options(const WindOptions& o) {
   require(std::isfinite(o.assessment_height) && o.assessment_height > 0.0, "--height must be > 0 m");
   require(std::abs(o.direction_degrees) <= 360.0,
           "--direction must be an angle in [-360, 360] degrees (0 blows towards +y, 90 towards +x)");
+  require(std::isfinite(o.reference_height) && o.reference_height > 0.0,
+          "--reference-height " + exact_number(o.reference_height) + " must be a height > 0 m");
+  require(std::isfinite(o.roughness_length) && o.roughness_length > 0.0,
+          "--roughness " + exact_number(o.roughness_length) + " must be a length > 0 m");
   log_law_speed(1.0, o.reference_height, o.assessment_height, o.roughness_length);  // throws if z <= z0
-  require(o.risk.max_airspeed > 0.0, "the drone's maximum airspeed must be > 0 m/s");
+  require(std::isfinite(o.risk.max_airspeed) && o.risk.max_airspeed > 0.0,
+          "--max-airspeed must be the drone's maximum airspeed, finite and > 0 m/s");
   require(o.risk.gust_ratio_scale > 0.0 && o.risk.turbulence_ratio_scale > 0.0, "risk scales must be > 0");
   require(o.risk.gust_exponent > 0.0 && o.risk.turbulence_exponent > 0.0, "risk exponents must be > 0");
   require(o.risk.gust_peak_factor >= 0.0, "the gust peak factor must be >= 0");
   require(o.risk.max_open_risk > 0.0 && o.risk.max_open_risk < 1.0, "max open-cell risk must be in (0, 1)");
   require(o.nodes_per_cell >= 2 && o.nodes_per_cell <= 64, "--nodes-per-cell must be in [2, 64]");
   require(o.lattice_speed > 0.0 && o.lattice_speed <= 0.2, "the lattice speed must be in (0, 0.2] (Mach < 0.35)");
-  require(o.cell_reynolds > 0.0, "the cell Reynolds number must be > 0");
+  require(std::isfinite(o.cell_reynolds) && o.cell_reynolds > 0.0,
+          "--cell-reynolds " + exact_number(o.cell_reynolds) + " must be finite and > 0");
   require(o.vertical_exchange >= 0.0 && o.vertical_exchange <= 2.0, "the vertical exchange rate must be in [0, 2]");
   require(o.smagorinsky >= 0.0 && o.smagorinsky <= 0.5, "the Smagorinsky constant must be in [0, 0.5]");
   require(o.pad_upstream >= 1 && o.pad_downstream >= 2 && o.pad_sides >= 0, "padding: upstream >= 1, downstream >= 2, sides >= 0 cells");

@@ -545,6 +545,15 @@ TEST(CliErrors, WindLayoutScalesAndDirection) {
   expect_error(wind + " --tree-height -1", {"--tree-height -1 must be a height in metres >= 0"});
   expect_error(wind + " --direction 1e30", {"--direction must be an angle in [-360, 360] degrees"});
   expect_error(wind + " --direction nan", {"--direction must be an angle"});
+  // Checked even where no layout file uses them, and the lattice options name themselves.
+  const std::string city = "wind --random-city 1 --size 8,8 --speed 5 --height 30 --out " + out;
+  expect_error(city + " --pgm-scale -1", {"--pgm-scale -1"});
+  expect_error(city + " --cell-reynolds inf", {"--cell-reynolds inf must be finite"});
+  expect_error(city + " --reference-height nan", {"--reference-height nan must be a height"});
+  // A MovingAI map with more rows than its header's height: the extra rows were dropped.
+  const auto tall = temp_file("tall.map", "type octile\nheight 2\nwidth 3\nmap\n...\n.@.\n...\n");
+  expect_error("wind --layout " + tall + " --speed 5 --height 30 --out " + out,
+               {"tall.map: line 7 is a map row past the 2"});
 }
 
 TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {

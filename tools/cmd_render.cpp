@@ -48,7 +48,7 @@ std::vector<int> parse_path(const std::string& text, const RiskMap& map, const s
     }
     if (x != static_cast<int>(x) || y != static_cast<int>(y) ||
         !map.contains(static_cast<int>(x), static_cast<int>(y))) {
-      throw InputError(map_path + ": " + what + " (" + std::to_string(x) + ", " + std::to_string(y) + ") is off the " +
+      throw InputError(map_path + ": " + what + " (" + step.substr(0, colon) + ", " + step.substr(colon + 1) + ") is off the " +
                        std::to_string(map.rows) + " x " + std::to_string(map.cols) + " grid");
     }
     const int cell = map.index(static_cast<int>(x), static_cast<int>(y));

@@ -72,6 +72,7 @@ void run_wind(const WindArgs& args, bool from_file, bool size_given) {
   check_map_size(args.size[0], args.size[1], args.count, "wind --size " + std::to_string(args.size[0]) +
                                                           "," + std::to_string(args.size[1]));
   validate_wind_options(args.options);
+  validate_layout_file_options(args.file);
   std::vector<CityLayout> layouts;
   if (from_file) {
     if (args.count != 1) {
