@@ -11,6 +11,7 @@
 #include <string>
 #include <system_error>
 #include <thread>
+#include <unordered_map>
 
 #include "engine/errors.h"
 #include "engine/random_maps.h"
@@ -54,14 +55,17 @@ int optimal_moves_from_front(std::span<const FrontEntry> front, double initial_s
 
 }  // namespace
 
-std::vector<Case> select_cases(const RiskMap& map, int map_index, const CaseFilter& filter) {
-  validate_case_filter(filter);
+namespace {
+
+// Calls visit(case) for each case of `map` that passes `filter`, in select_cases' order; stops
+// early when visit returns false.
+void for_each_case(const RiskMap& map, int map_index, const CaseFilter& filter,
+                   const std::function<bool(const Case&)>& visit) {
   const int cells = map.cells();
   std::vector<int> endpoints;  // passable cells with R <= the bound: candidate starts and goals
   for (int cell = 0; cell < cells; ++cell) {
     if (map.passable(cell) && map.risk[cell] <= filter.max_endpoint_risk) endpoints.push_back(cell);
   }
-  std::vector<Case> cases;
   GoalFronts fronts;
   Planner planner;  // only for ambiguous pairs
   SearchOptions exact;
@@ -86,11 +90,41 @@ std::vector<Case> select_cases(const RiskMap& map, int map_index, const CaseFilt
         const SearchResult result = planner.plan(map, start, goal, exact);
         moves = result.found() ? result.moves : -1;
       }
-      if (moves >= 0 && moves >= filter.min_moves) {
-        cases.push_back({map_index, start, goal, moves});
-      }
+      if (moves >= 0 && moves >= filter.min_moves && !visit({map_index, start, goal, moves})) return;
     }
   }
+}
+
+// The positions sample_cases keeps out of `total`, sorted: the same draws of its partial
+// Fisher-Yates, with only the swapped positions stored (a map from position to its content).
+std::vector<std::size_t> sampled_positions(std::size_t total, std::size_t count, std::uint64_t seed) {
+  std::unordered_map<std::size_t, std::size_t> moved;
+  const auto at = [&moved](std::size_t i) {
+    const auto found = moved.find(i);
+    return found == moved.end() ? i : found->second;
+  };
+  PortableRandom random(seed);
+  std::vector<std::size_t> kept(count);
+  for (std::size_t i = 0; i < count; ++i) {
+    const std::size_t j = i + static_cast<std::size_t>(random.below(total - i));
+    const std::size_t at_i = at(i), at_j = at(j);
+    kept[i] = at_j;
+    moved[j] = at_i;
+    moved.erase(i);  // position i is never read again
+  }
+  std::sort(kept.begin(), kept.end());
+  return kept;
+}
+
+}  // namespace
+
+std::vector<Case> select_cases(const RiskMap& map, int map_index, const CaseFilter& filter) {
+  validate_case_filter(filter);
+  std::vector<Case> cases;
+  for_each_case(map, map_index, filter, [&cases](const Case& c) {
+    cases.push_back(c);
+    return true;
+  });
   return cases;
 }
 
@@ -107,6 +141,65 @@ std::vector<Case> select_cases(const std::vector<RiskMap>& maps, const CaseFilte
   all.reserve(total);
   for (const auto& cases : per_map) all.insert(all.end(), cases.begin(), cases.end());
   return all;
+}
+
+std::vector<Case> select_sampled_cases(const std::vector<RiskMap>& maps, const CaseFilter& filter,
+                                       int threads, std::size_t count, std::uint64_t seed,
+                                       std::size_t* qualifying, std::size_t budget_cases) {
+  validate_case_filter(filter);
+  // Pass 1: every map's cases, kept while all of them fit the budget; counted in any case.
+  std::vector<std::vector<Case>> per_map(maps.size());
+  std::vector<std::size_t> counts(maps.size(), 0);
+  std::atomic<std::size_t> kept{0};
+  std::atomic<bool> over_budget{false};
+  parallel_for(static_cast<int>(maps.size()), threads, [&](int item, int) {
+    std::vector<Case>& cases = per_map[item];
+    for_each_case(maps[item], item, filter, [&](const Case& c) {
+      ++counts[item];
+      if (!over_budget.load(std::memory_order_relaxed)) {
+        if (kept.fetch_add(1, std::memory_order_relaxed) < budget_cases) {
+          cases.push_back(c);
+        } else {
+          over_budget = true;
+        }
+      }
+      return true;
+    });
+    if (over_budget) std::vector<Case>().swap(cases);  // pass 2 keeps what it needs
+  });
+  std::size_t total = 0;
+  for (std::size_t n : counts) total += n;
+  if (qualifying != nullptr) *qualifying = total;
+  if (!over_budget) {
+    std::vector<Case> all;
+    all.reserve(total);
+    for (const auto& cases : per_map) all.insert(all.end(), cases.begin(), cases.end());
+    if (count > 0) sample_cases(all, count, seed);
+    return all;
+  }
+  if (count == 0 || count >= total) return select_cases(maps, filter, threads);  // all are wanted
+  // Pass 2: each map keeps the cases at the sampled positions that fall inside its range.
+  const std::vector<std::size_t> positions = sampled_positions(total, count, seed);
+  std::vector<std::size_t> first_position(maps.size() + 1, 0);
+  for (std::size_t m = 0; m < maps.size(); ++m) first_position[m + 1] = first_position[m] + counts[m];
+  parallel_for(static_cast<int>(maps.size()), threads, [&](int item, int) {
+    auto next = std::lower_bound(positions.begin(), positions.end(), first_position[item]);
+    const auto end = std::lower_bound(next, positions.end(), first_position[item + 1]);
+    if (next == end) return;
+    std::size_t position = first_position[item];
+    std::vector<Case>& cases = per_map[item];
+    for_each_case(maps[item], item, filter, [&](const Case& c) {
+      if (position++ == *next) {
+        cases.push_back(c);
+        if (++next == end) return false;
+      }
+      return true;
+    });
+  });
+  std::vector<Case> sample;
+  sample.reserve(count);
+  for (const auto& cases : per_map) sample.insert(sample.end(), cases.begin(), cases.end());
+  return sample;
 }
 
 void sample_cases(std::vector<Case>& cases, std::size_t count, std::uint64_t seed) {

@@ -45,6 +45,17 @@ std::vector<Case> select_cases(const std::vector<RiskMap>& maps, const CaseFilte
 // order. The same seed and input give the same sample on every platform.
 void sample_cases(std::vector<Case>& cases, std::size_t count, std::uint64_t seed);
 
+// select_cases then sample_cases (count 0: every case), with the same result, in bounded memory:
+// the full list is kept only while it holds at most `budget_cases` cases (16 bytes each). Past
+// that the maps are searched twice, once to count their cases and once to keep the sampled ones,
+// so sampling a 128 x 128 map (up to 268 million pairs) needs memory for the sample only (every
+// case, where all are asked for, still takes 16 bytes each). *qualifying gets the number of cases
+// before sampling.
+std::vector<Case> select_sampled_cases(const std::vector<RiskMap>& maps, const CaseFilter& filter,
+                                       int threads, std::size_t count, std::uint64_t seed,
+                                       std::size_t* qualifying,
+                                       std::size_t budget_cases = std::size_t{1} << 26);
+
 // Runs body(item, worker) for item = 0..count-1 on `threads` std::threads (<= 0: hardware
 // threads, capped at count), items handed out in order; worker is in [0, threads). The first
 // exception thrown by a body is rethrown after all threads stop.

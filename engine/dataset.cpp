@@ -181,9 +181,9 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
   summary.maps = set.maps.size();
   summary.unreachable_cap = cap;
   const auto selection_started = Clock::now();
-  std::vector<Case> cases = select_cases(set.maps, options.filter, options.threads);
-  const std::size_t qualifying = cases.size();
-  if (options.max_cases > 0) sample_cases(cases, options.max_cases, options.seed);
+  std::size_t qualifying = 0;
+  std::vector<Case> cases = select_sampled_cases(set.maps, options.filter, options.threads,
+                                                options.max_cases, options.seed, &qualifying);
   summary.cases = cases.size();
   summary.selection_seconds = seconds_since(selection_started);
   if (cases.empty()) {

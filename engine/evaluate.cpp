@@ -177,9 +177,9 @@ EvalReport evaluate(const MapSet& set, const std::vector<std::string>& names,
   report.maps = set.path;
   report.split = set.split.empty() ? "all" : set.split;
   report.min_safety = options.filter.min_safety;
-  std::vector<Case> cases = select_cases(set.maps, options.filter, options.threads);
-  report.qualifying_cases = cases.size();
-  if (options.max_cases > 0) sample_cases(cases, options.max_cases, options.seed);
+  std::vector<Case> cases = select_sampled_cases(set.maps, options.filter, options.threads,
+                                                options.max_cases, options.seed,
+                                                &report.qualifying_cases);
   report.cases = cases.size();
   if (cases.empty()) {
     throw InputError(set.path + ": no case of its " + std::to_string(set.maps.size()) +

@@ -213,5 +213,51 @@ TEST(CaseFilter, BadThresholdsSayWhatIsWrong) {
   EXPECT_THROW(select_cases(ring(), 0, filter), InputError);
 }
 
+
+// The bounded-memory sampler against select_cases + sample_cases on the same maps: with a budget
+// that holds every case (one pass) and with budgets that force the two passes, for several sample
+// sizes, seeds and thread counts, the same cases in the same order.
+TEST(CaseSampling, BoundedMemorySamplerMatchesSelectThenSample) {
+  RandomMapOptions options;
+  options.rows = 9;
+  options.cols = 8;
+  options.max_risk = 0.05;
+  CaseFilter filter;
+  filter.min_safety = 0.9;
+  filter.min_manhattan = 4;
+  filter.min_moves = 5;
+  filter.max_endpoint_risk = 0.03;
+  const std::vector<RiskMap> maps = generate_random_maps(options, 7, 41);
+  const std::vector<Case> every = select_cases(maps, filter, 1);
+  ASSERT_GT(every.size(), 300u);
+  const auto same = [](const std::vector<Case>& a, const std::vector<Case>& b) {
+    if (a.size() != b.size()) return false;
+    for (std::size_t i = 0; i < a.size(); ++i) {
+      if (std::tie(a[i].map, a[i].start, a[i].goal, a[i].optimal_moves) !=
+          std::tie(b[i].map, b[i].start, b[i].goal, b[i].optimal_moves))
+        return false;
+    }
+    return true;
+  };
+  for (std::size_t count : {std::size_t{0}, std::size_t{1}, std::size_t{37}, every.size() - 1, every.size(),
+                            every.size() + 5}) {
+    for (std::uint64_t seed : {0u, 9u}) {
+      std::vector<Case> expected = every;
+      if (count > 0) sample_cases(expected, count, seed);
+      for (std::size_t budget : {std::size_t{1} << 26, every.size(), std::size_t{50}, std::size_t{0}}) {
+        for (int threads : {1, 3}) {
+          std::size_t qualifying = 0;
+          const std::vector<Case> got =
+              select_sampled_cases(maps, filter, threads, count, seed, &qualifying, budget);
+          EXPECT_EQ(every.size(), qualifying);
+          EXPECT_TRUE(same(expected, got)) << "count " << count << ", seed " << seed << ", budget "
+                                           << budget << ", threads " << threads << ": "
+                                           << got.size() << " cases against " << expected.size();
+        }
+      }
+    }
+  }
+}
+
 }  // namespace
 }  // namespace riskstar
