@@ -92,8 +92,8 @@ int main(int argc, char** argv) {
     return 2;
   } catch (const std::bad_alloc&) {
     std::fprintf(stderr, "riskstar: out of memory; give this command smaller or fewer maps (eval and "
-                 "dataset hold every qualifying start-goal pair, 16 bytes each, before --cases "
-                 "samples them: a 128 x 128 map has up to 268 million)\n");
+                 "dataset without --cases keep every qualifying start-goal pair, 16 bytes each: "
+                 "a 128 x 128 map has up to 268 million; --cases N samples them in bounded memory)\n");
     return 1;
   } catch (const std::exception& error) {
     std::fprintf(stderr, "riskstar: internal error: %s\n", riskstar::printable_text(error.what()).c_str());
