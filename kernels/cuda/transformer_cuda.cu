@@ -1168,8 +1168,10 @@ bool CudaTransformer::device_available(std::string* why) {
   const cudaError_t status = cudaGetDeviceCount(&count);
   if (status != cudaSuccess || count == 0) {
     if (why != nullptr)
-      *why = std::string("no CUDA device: ") +
-             (status != cudaSuccess ? cudaGetErrorString(status) : "the driver reports none");
+      // Without a GPU the runtime's own words are "driver version is insufficient", which reads
+      // as a call for a driver update: say first that no usable GPU was found.
+      *why = std::string("no usable CUDA GPU on this machine (the CUDA runtime says: ") +
+             (status != cudaSuccess ? cudaGetErrorString(status) : "no device") + ")";
     cudaGetLastError();  // clear the sticky-free error so later calls start clean
     return false;
   }
