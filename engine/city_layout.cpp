@@ -230,6 +230,15 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
       try {
         value = next_number("gray value");
       } catch (const InputError&) {
+        const bool junk = pos < text.size() && !std::isdigit(static_cast<unsigned char>(text[pos])) &&
+                          !std::isspace(static_cast<unsigned char>(text[pos]));
+        if (!junk && pos < text.size()) throw;  // a number too large: its own message
+        if (junk) {  // something other than a number where value i belongs
+          const std::size_t end = std::min(text.find_first_of(" \t\r\n", pos), pos + 20);
+          throw InputError(path + ": PGM value " + std::to_string(i) + " (row " + std::to_string(i / width) +
+                           ", column " + std::to_string(i % width) + ") is '" + text.substr(pos, end - pos) +
+                           "', not a gray level; a P2 raster holds whole numbers 0.." + std::to_string(maxval));
+        }
         throw InputError(path + ": PGM raster has " + std::to_string(i) + " values, expected " + std::to_string(count));
       }
       if (value > maxval) {
@@ -303,6 +312,10 @@ CityLayout load_city_layout(const std::string& path, const LayoutFileOptions& op
   const std::string text = read_whole_file(path);
   if (text.empty()) throw InputError(path + ": the layout file is empty");
   if (starts_with(text, "type ")) return parse_movingai(path, text, options);
+  if (starts_with(text, "height ") || starts_with(text, "width ")) {
+    throw InputError(path + ": a MovingAI map starts with its 'type octile' line, then height, width "
+                     "and map; add the type line");
+  }
   if (text.size() >= 2 && text[0] == 'P' && (text[1] == '2' || text[1] == '5')) return parse_pgm(path, text, options);
   if (text.size() >= 2 && text[0] == 'P' && std::isdigit(static_cast<unsigned char>(text[1]))) {
     throw InputError(path + ": only gray PGM images (P2, P5) are layouts; convert colour images to PGM first");

@@ -554,6 +554,12 @@ TEST(CliErrors, WindLayoutScalesAndDirection) {
   const auto tall = temp_file("tall.map", "type octile\nheight 2\nwidth 3\nmap\n...\n.@.\n...\n");
   expect_error("wind --layout " + tall + " --speed 5 --height 30 --out " + out,
                {"tall.map: line 7 is a map row past the 2"});
+  const auto untyped = temp_file("untyped.map", "height 2\nwidth 3\nmap\n...\n...\n");
+  expect_error("wind --layout " + untyped + " --speed 5 --height 30 --out " + out,
+               {"untyped.map: a MovingAI map starts with its 'type octile' line"});
+  const auto junk = temp_file("junk.pgm", "P2\n2 2\n255\n0 1\nx 3\n");
+  expect_error("wind --layout " + junk + " --speed 5 --height 30 --out " + out,
+               {"junk.pgm: PGM value 2 (row 1, column 0) is 'x'"});
 }
 
 TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {
