@@ -96,11 +96,8 @@ CityLayout generate_city(std::uint64_t seed, int rows, int cols, const CityOptio
 namespace {
 
 std::string read_whole_file(const std::string& path) {
-  std::ifstream in =
-      open_input_file(path, path + ": cannot open the layout file (check the path)", std::ios::binary);
-  std::ostringstream text;
-  text << in.rdbuf();
-  return text.str();
+  return read_input_file(path, path + ": cannot open the layout file (check the path)",
+                         std::uintmax_t{1} << 30, "a layout of at most 2^24 cells");
 }
 
 bool starts_with(const std::string& text, const std::string& prefix) {

@@ -4,8 +4,10 @@
 
 #include <unistd.h>
 
+#include <cstdint>
 #include <filesystem>
 #include <fstream>
+#include <sstream>
 #include <string>
 #include <system_error>
 
@@ -25,6 +27,36 @@ inline std::ifstream open_input_file(const std::string& path, const std::string&
   std::ifstream in(path, mode);
   if (!in) throw InputError(cannot_open);
   return in;
+}
+
+// The whole of `path` (opened as open_input_file does), or InputError when it holds more than
+// `limit` bytes, `what` saying what the most is: a regular file is refused by its size before any
+// read; a device or pipe (/dev/zero, an endless /dev/stdin) is read up to the limit and refused
+// there, where it once grew until memory ran out.
+inline std::string read_input_file(const std::string& path, const std::string& cannot_open,
+                                   std::uintmax_t limit, const std::string& what) {
+  std::ifstream in = open_input_file(path, cannot_open, std::ios::binary);
+  const auto too_large = [&](const std::string& size) {
+    return InputError(path + ": " + size + " bytes, more than the " + std::to_string(limit) +
+                      " this input may hold (" + what + "); check the path");
+  };
+  std::error_code error;
+  std::string bytes;
+  char chunk[1 << 16];
+  if (std::filesystem::is_regular_file(path, error)) {
+    const std::uintmax_t size = std::filesystem::file_size(path, error);
+    if (!error && size > limit) throw too_large(std::to_string(size));
+    if (!error) bytes.reserve(static_cast<std::size_t>(size));
+  } else {
+    // Of unknown size: room for the limit at once (pages are taken only as bytes arrive), so
+    // that growing never holds two copies.
+    bytes.reserve(static_cast<std::size_t>(limit) + sizeof chunk);
+  }
+  while (in.read(chunk, sizeof chunk) || in.gcount() > 0) {
+    bytes.append(chunk, static_cast<std::size_t>(in.gcount()));
+    if (bytes.size() > limit) throw too_large("at least " + std::to_string(bytes.size()));
+  }
+  return bytes;
 }
 
 // InputError unless `path` can be written: not a folder, in a folder that exists and takes new
@@ -55,7 +87,9 @@ inline void check_not_same_file(const std::string& output, const std::string& ot
   bool same = fs::equivalent(output, other, error);
   if (error) {  // one of them does not exist yet: compare where they would be
     std::error_code a, b;
-    const fs::path left = fs::weakly_canonical(output, a), right = fs::weakly_canonical(other, b);
+    // absolute first: weakly_canonical leaves "s.npy" relative where nothing of it exists yet.
+    const fs::path left = fs::weakly_canonical(fs::absolute(output), a).lexically_normal();
+    const fs::path right = fs::weakly_canonical(fs::absolute(other), b).lexically_normal();
     same = !a && !b && left == right;
   }
   if (same) {

@@ -259,9 +259,9 @@ std::string npy_header(const std::string& descr, const std::vector<std::size_t>&
   return header + dict;
 }
 
-NpyArray read_npy(const std::string& path) {
-  std::ifstream in = open_input_file(path, path + ": cannot open; check the path", std::ios::binary);
-  std::string bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes) {
+  const std::string bytes = read_input_file(path, path + ": cannot open; check the path", max_bytes,
+                                            "an array of at most " + std::to_string(max_bytes) + " bytes");
   if (bytes.size() < 10 || bytes.compare(0, 6, "\x93NUMPY") != 0) {
     throw InputError(path + ": not a .npy file (bad magic); save maps with numpy.save");
   }

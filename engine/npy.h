@@ -18,7 +18,8 @@ struct NpyArray {
 // or Fortran order. The header must be what numpy itself accepts: a dict literal with exactly the
 // keys descr, fortran_order (True or False) and shape (a tuple of non-negative integers), each once.
 // Throws InputError naming `path` for a bad magic, header, dtype or a truncated payload.
-NpyArray read_npy(const std::string& path);
+// A file of more than `max_bytes` (a device or pipe: more than it is read) is refused.
+NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes = std::uintmax_t{1} << 34);
 
 // The .npy v1.0 header (magic, length, dict padded to 64 bytes as numpy writes it) of a C-order
 // array with dtype `descr` ("<f4", "<i4") and `shape`: for writers that stream the payload.

@@ -54,7 +54,8 @@ std::string non_map_dtype(const std::string& descr) {
 }
 
 std::vector<RiskMap> maps_from_npy(const std::string& path) {
-  NpyArray array = read_npy(path);
+  // A stack holds at most kMaxStackCells cells, 8 bytes each as float64, after a small header.
+  NpyArray array = read_npy(path, static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20));
   // Of whole numbers only 0 and 1 are risks: an integer or bool array is a mask or a count saved by
   // mistake far more often than a map, so it is refused rather than converted.
   if (const std::string name = non_map_dtype(array.descr); !name.empty()) {
@@ -86,7 +87,9 @@ std::vector<RiskMap> maps_from_npy(const std::string& path) {
 }
 
 RiskMap map_from_text(const std::string& path) {
-  std::ifstream in = open_input_file(path, path + ": cannot open; check the path");
+  // One map of at most kMaxMapCells cells, each a number of a few dozen characters at most.
+  std::istringstream in(read_input_file(path, path + ": cannot open; check the path",
+                                        std::uintmax_t{1} << 30, "a text map of at most 2^24 cells"));
   RiskMap map;
   std::string line;
   int line_number = 0;
@@ -190,13 +193,17 @@ RiskMap load_map(const std::string& path, int index) {
   return std::move(maps[static_cast<std::size_t>(index)]);
 }
 
+std::string split_file_of(const std::string& path) {
+  std::string stem = path;
+  if (ends_with(stem, ".npy")) stem.resize(stem.size() - 4);
+  return stem + "-split.txt";
+}
+
 std::vector<int> split_indices(const std::string& path, const std::string& split, int map_count) {
   if (split != "train" && split != "val" && split != "test") {
     throw InputError("unknown split '" + split + "'; use train, val or test");
   }
-  std::string stem = path;
-  if (ends_with(stem, ".npy")) stem.resize(stem.size() - 4);
-  const std::string split_path = stem + "-split.txt";
+  const std::string split_path = split_file_of(path);
   std::ifstream in = open_input_file(
       split_path, split_path + ": cannot open the split file for " + path +
                       "; --split needs <name>-split.txt beside <name>.npy (one line per map)");

@@ -44,6 +44,9 @@ RiskMap load_map(const std::string& path, int index = 0);
 // (train, val or test). Returns the kept maps' indices into the stack, in array order.
 std::vector<int> split_indices(const std::string& path, const std::string& split, int map_count);
 
+// The split file that --split reads beside the maps at `path`: <stem>-split.txt.
+std::string split_file_of(const std::string& path);
+
 // Checks shape and values; `source` names the file in the message.
 void validate_map(const RiskMap& map, const std::string& source);
 

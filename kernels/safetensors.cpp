@@ -25,17 +25,10 @@ constexpr std::uint64_t kMaxHeaderBytes = 100u << 20;
 std::size_t dtype_bytes(TensorDtype dtype) { return dtype == TensorDtype::f32 ? 4 : 2; }
 
 std::string read_whole_file(const std::string& path) {
-  std::ifstream file = open_input_file(path, path + ": cannot open the weights file (check the path)",
-                                       std::ios::binary | std::ios::ate);
-  // One read into a buffer of the file's size: the paper's model is 444 MB.
-  const auto end = file.tellg();
-  if (end < 0) throw InputError(path + ": not a readable file (a directory?)");
-  const auto size = static_cast<std::size_t>(end);
-  std::string contents(size, '\0');
-  file.seekg(0);
-  file.read(contents.data(), static_cast<std::streamsize>(size));
-  if (!file) throw InputError(path + ": read error after " + std::to_string(file.gcount()) + " bytes");
-  return contents;
+  // The paper's model is 444 MB as float32 (2 GiB: 500M parameters); a device or pipe is read up
+  // to the limit.
+  return read_input_file(path, path + ": cannot open the weights file (check the path)",
+                         std::uintmax_t{1} << 31, "a weights file of at most 2 GiB");
 }
 
 std::uint64_t read_le_u64(const char* bytes) {

@@ -501,6 +501,19 @@ TEST(CliErrors, OutputsNeverOverwriteInputs) {
   const std::string w = (folder / "w-self.npy").string();
   expect_error("wind --random-city 1 --size 8,8 --speed 5 --height 30 --out " + w + " --stats-out " + w,
                {"is also the --out output"});
+  // Two spellings of one file that does not exist yet (relative, through "./").
+  const CommandRun spelled = run_riskstar("wind --random-city 1 --size 8,8 --speed 5 --height 30 --quiet "
+                                          "--out w-new.npy --layouts-out ./w-new.npy");
+  EXPECT_EQ(2, spelled.status) << spelled.output;
+  EXPECT_NE(spelled.output.find("is also the --out output"), std::string::npos) << spelled.output;
+  std::filesystem::remove("w-new.npy");
+  // eval's split file is an input too.
+  const auto stack = folder / "split-self.txt";
+  std::filesystem::copy_file(map, stack, std::filesystem::copy_options::overwrite_existing);
+  std::ofstream(folder / "split-self.txt-split.txt") << "test\n";
+  expect_error("eval --maps " + stack.string() + " --split test --min-safety 0.9 --heuristics bfs --csv " +
+                   (folder / "split-self.txt-split.txt").string(),
+               {"is also the split file"});
   std::ifstream kept(map);
   std::string first_line;
   std::getline(kept, first_line);
@@ -523,6 +536,9 @@ TEST(CliErrors, MoreSilentPassesFromTheSecondFuzzRound) {
     EXPECT_NE(message.find("writing to standard output failed"), std::string::npos) << message;
   }
   expect_error(plan + " --device cuda", {"--device is only used with --heuristic learned"});
+  // An endless input is read up to its limit and refused (it grew until memory ran out).
+  expect_error("plan --map /dev/zero --start 0,0 --goal 1,1 --min-safety 0.9",
+               {"/dev/zero: at least", "more than the 1073741824 this input may hold"});
   const std::string wind = "wind --random-city 1 --size 8,8 --speed 5 --height 30 --quiet --out " +
                            (std::filesystem::path(map).parent_path() / "steps.npy").string();
   expect_error(wind + " --spinup-passes 1e7", {"--spinup-passes 1e+07", "more than 2^31 - 1"});

@@ -11,6 +11,7 @@
 #include "engine/errors.h"
 #include "engine/evaluate.h"
 #include "engine/files.h"
+#include "engine/risk_map.h"
 #include "kernels/learned_heuristic.h"
 #include "tools/cli_options.h"
 #include "tools/command.h"
@@ -98,6 +99,10 @@ void run_eval(const EvalArgs& args) {
   check_not_same_file(args.json, args.maps, "the input");
   check_not_same_file(args.csv, args.maps, "the input");
   check_not_same_file(args.csv, args.json, "the --json output");
+  if (!args.split.empty()) {
+    check_not_same_file(args.json, split_file_of(args.maps), "the split file");
+    check_not_same_file(args.csv, split_file_of(args.maps), "the split file");
+  }
   EvalOptions options;
   options.filter = args.filter;
   options.filter.min_safety = args.min_safety;

@@ -68,7 +68,8 @@ std::vector<std::string> split_csv_line(const std::string& line, const std::stri
 
 std::vector<Query> read_queries(const std::string& path, const std::vector<RiskMap>& maps,
                                 const std::string& maps_path) {
-  std::ifstream in = open_input_file(path, path + ": cannot open; check the path");
+  std::istringstream in(read_input_file(path, path + ": cannot open; check the path",
+                                        std::uintmax_t{1} << 32, "a queries file of at most 4 GiB"));
   std::string line;
   if (!std::getline(in, line)) throw InputError(path + ": empty file; the first line must be map,sx,sy,gx,gy,min_safety");
   if (line.rfind("\xEF\xBB\xBF", 0) == 0) line.erase(0, 3);  // a spreadsheet's UTF-8 byte-order mark
