@@ -38,7 +38,7 @@ std::vector<std::string> split_csv_line(const std::string& line, const std::stri
       while (true) {
         if (i >= n) {
           throw InputError(where + ": the quote opened at character " + std::to_string(opening + 1) +
-                           " is never closed; close it, or write \"\" for a quote inside a field");
+                           " is never closed on this line; close it, or write \"\" for a quote inside a field (a field may not span lines)");
         }
         if (line[i] == '"' && i + 1 < n && line[i + 1] == '"') {
           field.push_back('"');
