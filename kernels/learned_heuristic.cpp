@@ -117,12 +117,14 @@ HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& con
   table.values.resize(static_cast<std::size_t>(config.tokens()));
   for (int cell = 0; cell < config.tokens(); ++cell) {
     const float y = outputs[cell];
-    if (!std::isfinite(y))
-      throw InputError("learned heuristic: " + what + " gave " +
-                       (std::isnan(y) ? "NaN" : y > 0 ? "inf" : "-inf") + " for cell (" + std::to_string(cell / config.cols) + ", " +
-                       std::to_string(cell % config.cols) + "): its forward pass overflowed float32 "
+    if (!std::isfinite(y)) {
+      const std::string value = std::isnan(y) ? "NaN" : y > 0 ? "inf" : "-inf";
+      throw InputError("learned heuristic: " + what + " gave " + value + " for cell (" +
+                       std::to_string(cell / config.cols) + ", " + std::to_string(cell % config.cols) +
+                       "): its forward pass overflowed float32 "
                        "(or bf16 on the GPU) on this input, so no table can come of it; check the "
                        "weights for huge values, or compare with --device cpu --precision float32");
+    }
     table.values[std::size_t(cell)] = y - table_offset;
   }
   table.unreachable = config.unreachable_cap - 0.5f - table_offset;

@@ -51,8 +51,9 @@ enum class InferencePrecision { float32, bf16 };
 InferencePrecision parse_inference_precision(const std::string& name);
 
 // Defined by the CUDA library (kernels/cuda/), and called only in builds where RISKSTAR_HAVE_CUDA
-// is defined. Returns nullptr and sets *why_unavailable (one line: "no usable CUDA GPU on this machine (...)", or why
-// the kernels do not support this model, e.g. d_model over 1024) when no GPU can run the model.
+// is defined. Returns nullptr and sets *why_unavailable (one line: "no usable CUDA GPU on this
+// machine (...)", or why the kernels do not support this model, e.g. d_model over 1024) when no
+// GPU can run the model.
 std::unique_ptr<InferenceBackend> make_cuda_backend(std::shared_ptr<const TransformerWeights> weights,
                                                     InferencePrecision precision,
                                                     std::string* why_unavailable);

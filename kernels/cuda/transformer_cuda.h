@@ -21,8 +21,8 @@ class CudaTransformer {
  public:
   // Copies the weights to the current GPU in `precision` (the float32 TransformerWeights are not
   // kept). max_chunk > 0 caps the queries per pass (the workspace grows with it) on one lane; 0
-  // picks the lanes and the chunk (set_lanes). Throws InputError for a model the kernels do not support (d_model > 1024,
-  // head width > 256) and std::runtime_error for a CUDA failure.
+  // picks the lanes and the chunk (set_lanes). Throws InputError for a model the kernels do not
+  // support (d_model > 1024, head width > 256) and std::runtime_error for a CUDA failure.
   CudaTransformer(const TransformerWeights& weights, CudaPrecision precision, int max_chunk = 0);
   ~CudaTransformer();
   CudaTransformer(const CudaTransformer&) = delete;
