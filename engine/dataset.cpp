@@ -1,5 +1,5 @@
 // Dataset generation: case selection, per-case targets on a thread pool, targets streamed into
-// targets.npy at their final offsets.
+// targets.npy at their final offsets, every file renamed into place once all are written.
 #include "engine/dataset.h"
 
 #include <fcntl.h>
@@ -14,7 +14,11 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <mutex>
+#include <stdexcept>
+#include <string_view>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 
@@ -93,6 +97,58 @@ class StreamedRows {
   int fd_ = -1;
 };
 
+// The dataset's files, each written under a temporary name beside its final one
+// (.<name>.partial-<pid>) and renamed into place only once every one is written and closed: a run
+// that fails leaves the previous files as they were and removes its temporaries; one killed before
+// the renames leaves only hidden temporaries. meta.json marks a complete dataset: the old one is
+// removed before the first rename and the new one renamed last, so a kill between renames leaves
+// a folder without one.
+class DatasetFiles {
+ public:
+  static constexpr const char* kNames[] = {"maps.npy", "cases.npy", "eps.npy", "targets.npy", "meta.json"};
+
+  explicit DatasetFiles(const std::string& dir) {
+    for (const char* name : kNames) {
+      final_.push_back(dir + "/" + name);
+      temporary_.push_back(dir + "/." + name + ".partial-" + std::to_string(::getpid()));
+    }
+  }
+  ~DatasetFiles() {
+    // unlink, not remove: never a folder that merely holds a temporary name.
+    for (const std::string& path : temporary_) ::unlink(path.c_str());
+  }
+  DatasetFiles(const DatasetFiles&) = delete;
+  DatasetFiles& operator=(const DatasetFiles&) = delete;
+
+  // Where to write the file that `name` (one of kNames) will be.
+  const std::string& temporary(std::string_view name) const { return temporary_[index_of(name)]; }
+
+  void commit() {
+    const std::string& meta = final_.back();
+    if (::unlink(meta.c_str()) != 0 && errno != ENOENT) {
+      throw InputError(meta + ": cannot remove the previous dataset's meta.json (" + std::strerror(errno) +
+                       "); check that the output directory is writable");
+    }
+    for (std::size_t i = 0; i < final_.size(); ++i) {
+      if (::rename(temporary_[i].c_str(), final_[i].c_str()) != 0) {
+        throw InputError(final_[i] + ": cannot move the finished file into place (" + std::strerror(errno) +
+                         "); the folder holds no meta.json, an incomplete dataset: fix the folder and rerun");
+      }
+    }
+    temporary_.clear();
+  }
+
+ private:
+  static std::size_t index_of(std::string_view name) {
+    for (std::size_t i = 0; i < std::size(kNames); ++i) {
+      if (name == kNames[i]) return i;
+    }
+    throw std::logic_error("not a dataset file: " + std::string(name));
+  }
+
+  std::vector<std::string> final_, temporary_;
+};
+
 // Progress on stderr, at most about once a second, from any worker.
 class Progress {
  public:
@@ -163,6 +219,10 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
                              const std::string& out_dir) {
   validate_case_filter(options.filter);
   if (set.maps.empty()) throw InputError(set.path + ": holds no maps");
+  std::error_code error;
+  if (std::filesystem::is_directory(out_dir, error)) {  // a missing folder is created below
+    for (const char* name : DatasetFiles::kNames) check_output_file(out_dir + "/" + name);
+  }
   const int rows = set.maps[0].rows, cols = set.maps[0].cols;
   for (std::size_t i = 0; i < set.maps.size(); ++i) {
     if (set.maps[i].rows != rows || set.maps[i].cols != cols) {
@@ -196,10 +256,9 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
                  set.maps.size(), qualifying, cases.size(), summary.selection_seconds);
   }
 
-  std::error_code error;
   std::filesystem::create_directories(out_dir, error);
   if (error) throw InputError(out_dir + ": cannot create the output directory (" + error.message() + ")");
-  const std::string dir = out_dir + "/";
+  DatasetFiles files(out_dir);
 
   // Cases come in map order: map m owns rows [first[m], first[m + 1]).
   std::vector<std::size_t> first(set.maps.size() + 1, 0);
@@ -207,7 +266,7 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
   for (std::size_t m = 0; m < set.maps.size(); ++m) first[m + 1] += first[m];
 
   const auto targets_started = Clock::now();
-  StreamedRows targets(dir + "targets.npy", cases.size(), static_cast<std::size_t>(cells));
+  StreamedRows targets(files.temporary("targets.npy"), cases.size(), static_cast<std::size_t>(cells));
   Progress progress(options.progress, cases.size());
   constexpr std::size_t kChunk = 2048;  // rows per write: bounded memory for any case count
   parallel_for(static_cast<int>(set.maps.size()), options.threads, [&](int m, int) {
@@ -260,7 +319,7 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
   targets.close();
   summary.target_seconds = seconds_since(targets_started);
 
-  save_maps(dir + "maps.npy", set.maps);
+  save_maps(files.temporary("maps.npy"), set.maps);
   std::vector<std::int32_t> case_array(cases.size() * 3);
   std::vector<float> eps(cases.size(), static_cast<float>(options.filter.min_safety));
   for (std::size_t i = 0; i < cases.size(); ++i) {
@@ -268,8 +327,8 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
     case_array[3 * i + 1] = cases[i].start;
     case_array[3 * i + 2] = cases[i].goal;
   }
-  write_npy(dir + "cases.npy", {cases.size(), 3}, case_array.data());
-  write_npy(dir + "eps.npy", {cases.size()}, eps.data());
+  write_npy(files.temporary("cases.npy"), {cases.size(), 3}, case_array.data());
+  write_npy(files.temporary("eps.npy"), {cases.size()}, eps.data());
 
   nlohmann::json meta = {
       {"rows", rows},
@@ -295,9 +354,11 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
     meta["path_value"] = options.path_value;
     meta["optimal_path_from"] = "exact ASD A* (bfs heuristic, pruning)";
   }
-  std::ofstream meta_file(dir + "meta.json");
+  const std::string& meta_path = files.temporary("meta.json");
+  std::ofstream meta_file(meta_path);
   meta_file << meta.dump(2) << "\n";
-  close_output_file(meta_file, dir + "meta.json");
+  close_output_file(meta_file, meta_path);
+  files.commit();
   return summary;
 }
 

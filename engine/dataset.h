@@ -56,9 +56,12 @@ struct DatasetSummary {
 };
 
 // Selects the cases of `set`, computes their targets on `threads` threads and writes maps.npy,
-// cases.npy, eps.npy, targets.npy and meta.json into `out_dir` (created if missing). targets.npy
-// is streamed: each map's rows are written at their final offset as soon as they are computed, so
-// memory stays O(cases of one map) per thread at any scale. Oracle: fewest moves for the best
+// cases.npy, eps.npy, targets.npy and meta.json into `out_dir` (created if missing). Each is written
+// as `out_dir`/.<name>.partial-<pid> and renamed into place once all five are complete; on failure
+// the temporaries are removed and the previous files are left as they were. The old meta.json is
+// removed before the first rename and the new one renamed last: a folder with a meta.json holds one
+// run's complete dataset. targets.npy is streamed: each map's rows are written at their final
+// offset as soon as they are computed, so memory stays O(cases of one map) per thread at any scale. Oracle: fewest moves for the best
 // safety reachable from the start; paper: the seed's expert labels on the exact optimal path.
 // Cells that cannot reach the goal hold the cap; finite values are clamped to cap - 1.
 DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,

@@ -2,6 +2,8 @@
 #pragma once
 
 #include <charconv>
+#include <cmath>
+#include <concepts>
 #include <cstdio>
 #include <stdexcept>
 #include <string>
@@ -52,10 +54,14 @@ inline std::string printable_text(std::string_view text) {
   return out;
 }
 
-// `value` as the shortest text that reads back to it exactly, for messages about a value read from
-// the user: 1.0000001 (outside [0, 1]) must not print as "1", which %g would.
-inline std::string exact_number(double value) {
-  char text[32];
+// `value` as the shortest text that reads back to it exactly (a float as a float: 1e-05, not
+// 9.999999747378752e-06), for messages about a value read from the user: 1.0000001 (outside
+// [0, 1]) must not print as "1", which %g would. NaN of either sign prints as NaN, as the map
+// loader writes it; infinities as inf and -inf.
+template <std::floating_point Number>
+std::string exact_number(Number value) {
+  if (std::isnan(value)) return "NaN";
+  char text[64];
   return std::string(text, std::to_chars(text, text + sizeof text, value).ptr);
 }
 

@@ -5,8 +5,10 @@
 #include <bit>
 #include <cctype>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <limits>
+#include <optional>
 #include <string_view>
 #include <utility>
 
@@ -259,26 +261,68 @@ std::string npy_header(const std::string& descr, const std::vector<std::size_t>&
   return header + dict;
 }
 
-NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes) {
-  const std::string bytes = read_input_file(path, path + ": cannot open; check the path", max_bytes,
-                                            "an array of at most " + std::to_string(max_bytes) + " bytes");
+NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHeaderCheck& check) {
+  std::ifstream in = open_input_file(path, path + ": cannot open; check the path", std::ios::binary);
+  const std::string limit_text =
+      " this input may hold (an array of at most " + std::to_string(max_bytes) + " bytes); ";
+  // A regular file is refused by its size before any read; of a device or pipe only what the
+  // header says is read, and that is checked against max_bytes first.
+  std::error_code error;
+  std::optional<std::uintmax_t> file_size;
+  if (std::filesystem::is_regular_file(path, error)) {
+    const std::uintmax_t size = std::filesystem::file_size(path, error);
+    if (!error) file_size = size;
+  }
+  if (file_size && *file_size > max_bytes) {
+    throw InputError(path + ": " + std::to_string(*file_size) + " bytes, more than the " +
+                     std::to_string(max_bytes) + limit_text + "check the path");
+  }
+  // Reads up to `count` more bytes (fewer at the end of the input) onto `bytes`.
+  std::string bytes;
+  const auto read_more = [&](std::size_t count) {
+    char chunk[1 << 16];
+    while (count > 0) {
+      in.read(chunk, static_cast<std::streamsize>(std::min(count, sizeof chunk)));
+      const auto got = static_cast<std::size_t>(in.gcount());
+      if (got == 0) return;
+      bytes.append(chunk, got);
+      count -= got;
+    }
+  };
+
+  read_more(10);
   if (bytes.size() < 10 || bytes.compare(0, 6, "\x93NUMPY") != 0) {
     throw InputError(path + ": not a .npy file (bad magic); save maps with numpy.save");
   }
+  // numpy reads versions 1.0, 2.0 and 3.0 and refuses every other (numpy.lib.format._check_version).
   const int major = static_cast<unsigned char>(bytes[6]);
+  const int minor = static_cast<unsigned char>(bytes[7]);
+  if (major < 1 || major > 3 || minor != 0) {
+    throw InputError(path + ": unsupported .npy format version " + std::to_string(major) + "." +
+                     std::to_string(minor) + " (numpy reads 1.0, 2.0 and 3.0); re-save the array with numpy.save");
+  }
+  // Version 1 has a 2-byte header length, versions 2 and 3 a 4-byte one; 3 differs from 2 only in
+  // its header's encoding (UTF-8, not Latin-1), which no header a map can have tells apart.
   std::size_t header_length = 0;
   std::size_t header_start = 0;
   if (major == 1) {
     header_length = static_cast<unsigned char>(bytes[8]) | (static_cast<unsigned char>(bytes[9]) << 8);
     header_start = 10;
-  } else if (major == 2 || major == 3) {
+  } else {
+    read_more(2);
     if (bytes.size() < 12) throw InputError(path + ": truncated .npy header");
     header_length = load_le<std::uint32_t>(bytes.data() + 8);
     header_start = 12;
-  } else {
-    throw InputError(path + ": unsupported .npy format version " + std::to_string(major));
   }
-  if (header_start + header_length > bytes.size()) {
+  if (file_size && header_start + header_length > *file_size) {
+    throw InputError(path + ": truncated .npy header (file is " + std::to_string(*file_size) + " bytes)");
+  }
+  if (header_start + header_length > max_bytes) {
+    throw InputError(path + ": .npy header of " + std::to_string(header_length) + " bytes is more than the " +
+                     std::to_string(max_bytes) + limit_text + "the header is damaged");
+  }
+  read_more(header_length);
+  if (bytes.size() < header_start + header_length) {
     throw InputError(path + ": truncated .npy header (file is " + std::to_string(bytes.size()) + " bytes)");
   }
   const std::string_view dict = std::string_view(bytes).substr(header_start, header_length);
@@ -306,7 +350,22 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes) {
     throw InputError(path + ": unsupported dtype '" + descr +
                      "'; use float32 or float64 (little-endian), e.g. array.astype('float32')");
   }
+  // Everything the header decides is checked before the payload is read: a huge file is refused
+  // at once, not after it was read whole.
+  if (check) check(array);
   const std::size_t payload = header_start + header_length;
+  if (count * item > max_bytes - payload) {  // payload <= max_bytes: checked with the header
+    throw InputError(path + ": .npy shape " + header.shape_text + " of '" + descr + "' needs " +
+                     std::to_string(count * item) + " bytes after the " + std::to_string(payload) +
+                     " of the header, more than the " +
+                     std::to_string(max_bytes) + limit_text + "the header is damaged or the array is too large");
+  }
+  if (file_size && *file_size - payload < count * item) {
+    throw InputError(path + ": truncated data: shape needs " + std::to_string(count * item) +
+                     " bytes, file has " + std::to_string(*file_size - payload));
+  }
+  if (file_size) bytes.reserve(payload + count * item);
+  read_more(count * item);  // numpy too ignores any bytes after the array
   if (bytes.size() - payload < count * item) {
     throw InputError(path + ": truncated data: shape needs " + std::to_string(count * item) +
                      " bytes, file has " + std::to_string(bytes.size() - payload));

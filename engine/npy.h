@@ -2,6 +2,7 @@
 #pragma once
 
 #include <cstdint>
+#include <functional>
 #include <string>
 #include <vector>
 
@@ -14,12 +15,19 @@ struct NpyArray {
   std::string descr;  // the stored dtype as the header names it: "<f8", "<i4", "|b1"
 };
 
+// Called with the header's shape and dtype (values still empty) before any of the payload is
+// read: throws InputError to refuse the array by its header alone (a map stack past its cap).
+using NpyHeaderCheck = std::function<void(const NpyArray& header)>;
+
 // Reads a float (<f4, <f8), integer (<i4, <i8, <u4, <u8, |i1, |u1) or bool (|b1) array in either C
-// or Fortran order. The header must be what numpy itself accepts: a dict literal with exactly the
-// keys descr, fortran_order (True or False) and shape (a tuple of non-negative integers), each once.
-// Throws InputError naming `path` for a bad magic, header, dtype or a truncated payload.
-// A file of more than `max_bytes` (a device or pipe: more than it is read) is refused.
-NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes = std::uintmax_t{1} << 34);
+// or Fortran order, format version 1.0, 2.0 or 3.0 (what numpy reads). The header must be what
+// numpy itself accepts: a dict literal with exactly the keys descr, fortran_order (True or False)
+// and shape (a tuple of non-negative integers), each once. Throws InputError naming `path` for a
+// bad magic, version, header, dtype or a truncated payload. A regular file of more than
+// `max_bytes`, or a header whose array needs more, is refused before the payload is read, and so
+// is a header that `check` refuses; of a device or pipe only the header's array is read.
+NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes = std::uintmax_t{1} << 34,
+                  const NpyHeaderCheck& check = {});
 
 // The .npy v1.0 header (magic, length, dict padded to 64 bytes as numpy writes it) of a C-order
 // array with dtype `descr` ("<f4", "<i4") and `shape`: for writers that stream the payload.

@@ -54,27 +54,34 @@ std::string non_map_dtype(const std::string& descr) {
 }
 
 std::vector<RiskMap> maps_from_npy(const std::string& path) {
+  // Checked on the header, before the payload is read: a file past the cap is refused at once.
+  const auto check_header = [&path](const NpyArray& header) {
+    // Of whole numbers only 0 and 1 are risks: an integer or bool array is a mask or a count saved
+    // by mistake far more often than a map, so it is refused rather than converted.
+    if (const std::string name = non_map_dtype(header.descr); !name.empty()) {
+      throw InputError(path + ": unsupported dtype '" + header.descr + "' (" + name + ") for a risk map; " +
+                       "use float32 or float64 (little-endian), e.g. array.astype('float32')");
+    }
+    const std::vector<std::size_t>& shape = header.shape;
+    if (shape.size() != 2 && shape.size() != 3) {
+      std::string dims;
+      for (auto d : shape) dims += (dims.empty() ? "" : ", ") + std::to_string(d);
+      throw InputError(path + ": array has shape (" + dims +
+                       "); expected one map (m, n) or a stack (k, m, n)");
+    }
+    const std::size_t k = shape.size() == 3 ? shape[0] : 1;
+    const std::size_t m = shape[shape.size() - 2], n = shape[shape.size() - 1];
+    if (k == 0 || m == 0 || n == 0) {
+      throw InputError(path + ": the array is empty; a map needs at least one cell");
+    }
+    // Each dimension is at most the element count read_npy accepted, so it fits a long long.
+    check_map_size(static_cast<long long>(m), static_cast<long long>(n), static_cast<long long>(k), path);
+  };
   // A stack holds at most kMaxStackCells cells, 8 bytes each as float64, after a small header.
-  NpyArray array = read_npy(path, static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20));
-  // Of whole numbers only 0 and 1 are risks: an integer or bool array is a mask or a count saved by
-  // mistake far more often than a map, so it is refused rather than converted.
-  if (const std::string name = non_map_dtype(array.descr); !name.empty()) {
-    throw InputError(path + ": unsupported dtype '" + array.descr + "' (" + name + ") for a risk map; " +
-                     "use float32 or float64 (little-endian), e.g. array.astype('float32')");
-  }
-  if (array.shape.size() != 2 && array.shape.size() != 3) {
-    std::string dims;
-    for (auto d : array.shape) dims += (dims.empty() ? "" : ", ") + std::to_string(d);
-    throw InputError(path + ": array has shape (" + dims +
-                     "); expected one map (m, n) or a stack (k, m, n)");
-  }
+  NpyArray array = read_npy(path, static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20), check_header);
   const std::size_t k = array.shape.size() == 3 ? array.shape[0] : 1;
   const std::size_t m = array.shape[array.shape.size() - 2];
   const std::size_t n = array.shape[array.shape.size() - 1];
-  if (k == 0 || m == 0 || n == 0) {
-    throw InputError(path + ": the array is empty; a map needs at least one cell");
-  }
-  check_map_size(static_cast<long long>(m), static_cast<long long>(n), static_cast<long long>(k), path);
   std::vector<RiskMap> maps(k);
   for (std::size_t i = 0; i < k; ++i) {
     maps[i].rows = static_cast<int>(m);

@@ -3,7 +3,6 @@
 
 #include <algorithm>
 #include <bit>
-#include <charconv>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -47,14 +46,6 @@ float read_float(const nlohmann::json& config, const char* key, const std::strin
                      ", outside float32's range (the model computes in float32): the config is "
                      "corrupted; re-export the model");
   return static_cast<float>(number);
-}
-
-// The shortest text that reads back to `value` as a float ("-5", "1e-05", "inf", "NaN" as the map
-// loader writes it): std::to_string prints 1e-30 as 0.000000.
-std::string float_text(float value) {
-  if (std::isnan(value)) return "NaN";
-  char text[32];
-  return std::string(text, std::to_chars(text, text + sizeof text, value).ptr);
 }
 
 // Index of the first NaN or infinity among `count` values, or `count`. Blocks without an early exit
@@ -129,7 +120,7 @@ void validate_transformer_config(const TransformerConfig& config, const std::str
   // The table's numbers (docs/model-format.md): each key, its value and the range that means something.
   const auto check = [&](const char* key, float value, bool allowed, const char* range) {
     if (!allowed)
-      throw InputError(source + ": config \"" + key + "\" is " + float_text(value) + ", expected " +
+      throw InputError(source + ": config \"" + key + "\" is " + exact_number(value) + ", expected " +
                        range + ": the config is corrupted; re-export the model");
   };
   const auto finite = [](float value) { return std::isfinite(value); };
@@ -162,7 +153,7 @@ void check_weights_finite(const TransformerWeights& weights) {
       where += " (row " + std::to_string(at / tensor.shape[1]) + ", column " +
                std::to_string(at % tensor.shape[1]) + ")";
     throw InputError(source + ": tensor " + name + " " + shape_string(tensor.shape) + " holds " +
-                     float_text(tensor.values[at]) + " at " + where + "; " + std::to_string(bad) +
+                     exact_number(tensor.values[at]) + " at " + where + "; " + std::to_string(bad) +
                      " of its " + std::to_string(count) + (bad == 1 ? " values is" : " values are") +
                      " not finite, so no table would be (training diverged or the file is "
                      "corrupted): re-export the model from a checkpoint with finite weights");

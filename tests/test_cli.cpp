@@ -285,7 +285,7 @@ TEST(CliErrors, ThresholdOutsideUnitInterval) {
                               (std::filesystem::path(wind).parent_path() / "ds-eps").string();
   expect_error(dataset + " --min-safety 0", {"minimal safety 0 is outside (0, 1]"});
   expect_error(dataset + " --min-safety -0.5", {"minimal safety -0.5 is outside (0, 1]"});
-  expect_error(dataset + " --min-safety nan", {"minimal safety nan is outside (0, 1]"});
+  expect_error(dataset + " --min-safety nan", {"minimal safety NaN is outside (0, 1]"});
 }
 
 TEST(CliErrors, BadQueriesFileNamesTheLine) {
@@ -557,7 +557,7 @@ TEST(CliErrors, WindLayoutScalesAndDirection) {
   const auto out = (std::filesystem::path(layout).parent_path() / "scale-out.npy").string();
   const std::string wind = "wind --layout " + layout + " --speed 5 --height 30 --out " + out;
   expect_error(wind + " --pgm-scale -1", {"--pgm-scale -1 must be a height in metres per gray level > 0"});
-  expect_error(wind + " --pgm-scale nan", {"--pgm-scale nan"});
+  expect_error(wind + " --pgm-scale nan", {"--pgm-scale NaN"});
   expect_error(wind + " --tree-height -1", {"--tree-height -1 must be a height in metres >= 0"});
   expect_error(wind + " --direction 1e30", {"--direction must be an angle in [-360, 360] degrees"});
   expect_error(wind + " --direction nan", {"--direction must be an angle"});
@@ -565,7 +565,7 @@ TEST(CliErrors, WindLayoutScalesAndDirection) {
   const std::string city = "wind --random-city 1 --size 8,8 --speed 5 --height 30 --out " + out;
   expect_error(city + " --pgm-scale -1", {"--pgm-scale -1"});
   expect_error(city + " --cell-reynolds inf", {"--cell-reynolds inf must be finite"});
-  expect_error(city + " --reference-height nan", {"--reference-height nan must be a height"});
+  expect_error(city + " --reference-height nan", {"--reference-height NaN must be a height"});
   // A MovingAI map with more rows than its header's height: the extra rows were dropped.
   const auto tall = temp_file("tall.map", "type octile\nheight 2\nwidth 3\nmap\n...\n.@.\n...\n");
   expect_error("wind --layout " + tall + " --speed 5 --height 30 --out " + out,

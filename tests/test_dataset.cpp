@@ -4,21 +4,29 @@
 
 #include "test_support.h"
 
+#include <signal.h>
+#include <sys/resource.h>
 #include <sys/wait.h>
 #include <unistd.h>
 
 #include <array>
 #include <cmath>
+#include <cstdint>
 #include <cstdio>
 #include <cstdlib>
 #include <filesystem>
 #include <fstream>
 #include <iterator>
 #include <limits>
+#include <set>
+#include <string>
+#include <utility>
+#include <vector>
 
 #include <nlohmann/json.hpp>
 
 #include "engine/dataset.h"
+#include "engine/errors.h"
 #include "engine/npy.h"
 #include "engine/random_maps.h"
 #include "engine/search.h"
@@ -27,6 +35,7 @@ namespace riskstar {
 namespace {
 
 using test_support::CommandRun;
+using test_support::error_of;
 using test_support::run_riskstar;
 
 std::string temp_dir(const std::string& name) {
@@ -194,6 +203,102 @@ TEST(Dataset, SampleIsSeededAndThreadsDoNotChangeTheFiles) {
   }
   EXPECT_NE(file_bytes(a + "/cases.npy"), file_bytes(c + "/cases.npy"));
   for (const auto& dir : {a, b, c}) std::filesystem::remove_all(dir);
+}
+
+// The names in a folder, hidden ones included.
+std::set<std::string> entries(const std::string& dir) {
+  std::set<std::string> names;
+  for (const auto& entry : std::filesystem::directory_iterator(dir)) names.insert(entry.path().filename().string());
+  return names;
+}
+
+const std::set<std::string> kDatasetFiles = {"cases.npy", "eps.npy", "maps.npy", "meta.json", "targets.npy"};
+
+// FNV-1a of a file's bytes: a pinned fingerprint of what the writer wrote.
+std::uint64_t fingerprint(const std::string& path) {
+  std::uint64_t hash = 14695981039346656037ull;
+  for (const char byte : file_bytes(path)) hash = (hash ^ static_cast<unsigned char>(byte)) * 1099511628211ull;
+  return hash;
+}
+
+// The files are written under temporary names and renamed into place when all are complete: a
+// finished run leaves exactly the five files, byte for byte what the writer wrote before it used
+// temporaries (fingerprints pinned from that writer), also when it replaces an older dataset.
+TEST(Dataset, FinishedRunLeavesOnlyTheDatasetFilesWithUnchangedBytes) {
+  DatasetOptions options = small_options(TargetKind::oracle);
+  options.max_cases = 40;
+  options.seed = 5;
+  const std::string dir = temp_dir("finished");
+  write_dataset(small_set(), options, dir);
+  EXPECT_EQ(entries(dir), kDatasetFiles);
+  const std::vector<std::pair<std::string, std::uint64_t>> pinned = {
+      {"cases.npy", 11182161703190607492ull}, {"eps.npy", 7232402990638129427ull},
+      {"maps.npy", 7481487920104821050ull},   {"meta.json", 13516075232540258270ull},
+      {"targets.npy", 2198257773500836220ull}};
+  for (const auto& [file, hash] : pinned) {
+    EXPECT_EQ(fingerprint(dir + "/" + file), hash) << file;
+  }
+  // Over an older dataset (another sample): the same files as in a fresh folder.
+  options.seed = 6;
+  const std::string fresh = temp_dir("finished_fresh");
+  write_dataset(small_set(), options, fresh);
+  write_dataset(small_set(), options, dir);
+  EXPECT_EQ(entries(dir), kDatasetFiles);
+  for (const auto& file : kDatasetFiles) EXPECT_EQ(fingerprint(dir + "/" + file), fingerprint(fresh + "/" + file)) << file;
+  std::filesystem::remove_all(dir);
+  std::filesystem::remove_all(fresh);
+}
+
+// A run that fails leaves the previous dataset byte for byte and no temporary behind: where the
+// disk refuses the targets (RLIMIT_FSIZE stands in for a full disk) and where a later file cannot
+// be created after the targets were complete. A killed run once left a full-size targets.npy,
+// partly zero, beside the older cases.npy and meta.json.
+TEST(Dataset, FailedRunLeavesThePreviousDatasetUntouched) {
+  DatasetOptions options = small_options(TargetKind::oracle);
+  options.max_cases = 40;
+  options.seed = 5;
+  const std::string dir = temp_dir("failed");
+  write_dataset(small_set(), options, dir);
+  std::vector<std::uint64_t> before;
+  for (const auto& file : kDatasetFiles) before.push_back(fingerprint(dir + "/" + file));
+  const auto expect_untouched = [&](const std::set<std::string>& extra) {
+    std::set<std::string> expected = kDatasetFiles;
+    expected.insert(extra.begin(), extra.end());
+    EXPECT_EQ(entries(dir), expected);
+    std::size_t i = 0;
+    for (const auto& file : kDatasetFiles) EXPECT_EQ(fingerprint(dir + "/" + file), before[i++]) << file;
+  };
+  options.seed = 6;  // another sample: every file would change
+
+  // The disk refuses the targets file past 4 KiB (it needs about 10).
+  rlimit limit{};
+  ASSERT_EQ(::getrlimit(RLIMIT_FSIZE, &limit), 0);
+  const rlimit saved = limit;
+  limit.rlim_cur = 4096;
+  const auto old_handler = ::signal(SIGXFSZ, SIG_IGN);  // EFBIG instead of the signal
+  ASSERT_EQ(::setrlimit(RLIMIT_FSIZE, &limit), 0);
+  const std::string full = error_of([&] { write_dataset(small_set(), options, dir); });
+  ::setrlimit(RLIMIT_FSIZE, &saved);
+  ::signal(SIGXFSZ, old_handler);
+  EXPECT_NE(full.find("the targets file"), std::string::npos) << full;
+  expect_untouched({});
+
+  // maps.npy's temporary name (dataset.h) is taken by a folder: the finished targets go too.
+  const std::string blocker = ".maps.npy.partial-" + std::to_string(::getpid());
+  std::filesystem::create_directories(dir + "/" + blocker + "/inside");
+  const std::string blocked = error_of([&] { write_dataset(small_set(), options, dir); });
+  EXPECT_NE(blocked.find("cannot open for writing"), std::string::npos) << blocked;
+  expect_untouched({blocker});
+  std::filesystem::remove_all(dir + "/" + blocker);
+
+  // A final name taken by a folder is refused before any work, with nothing written.
+  const std::string other = temp_dir("failed_folder");
+  std::filesystem::create_directories(other + "/meta.json");
+  const std::string folder = error_of([&] { write_dataset(small_set(), options, other); });
+  EXPECT_NE(folder.find("meta.json: is a folder"), std::string::npos) << folder;
+  EXPECT_EQ(entries(other), (std::set<std::string>{"meta.json"}));
+  std::filesystem::remove_all(dir);
+  std::filesystem::remove_all(other);
 }
 
 TEST(DatasetCommand, SeedTestSplitSample) {

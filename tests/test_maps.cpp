@@ -27,16 +27,17 @@ std::filesystem::path temp_dir() {
 }
 
 // Writes a .npy with the header dict `dict` as given (padded as numpy pads it) and `payload`, in
-// format `version` 1, 2 or 3 (a 2- or 4-byte header length), so tests control every header byte.
+// format `version`.`minor` (a 2-byte header length for version 1, else 4), so tests control every
+// header byte.
 std::string write_npy_with_header(const std::string& name, std::string dict, const std::string& payload,
-                                  int version = 1) {
+                                  int version = 1, int minor = 0) {
   const auto path = (temp_dir() / name).string();
   const std::size_t prefix = version == 1 ? 10 : 12;
   dict.append((64 - (prefix + dict.size() + 1) % 64) % 64, ' ');
   dict.push_back('\n');
   std::string bytes = std::string("\x93NUMPY", 6);
   bytes.push_back(static_cast<char>(version));
-  bytes.push_back('\0');
+  bytes.push_back(static_cast<char>(minor));
   for (std::size_t i = 0; i < prefix - 8; ++i) {  // the header length, little-endian
     bytes.push_back(static_cast<char>((dict.size() >> (8 * i)) & 0xff));
   }
@@ -283,6 +284,64 @@ TEST(Maps, ReadsEveryHeaderNumpyReads) {
   EXPECT_NE(error_of([&] { load_map(v3); }).find("bad dimension '2L'"), std::string::npos);
 }
 
+// numpy reads format versions 1.0, 2.0 and 3.0 and refuses every other (numpy.lib.format's
+// _check_version): a minor byte other than 0 is refused too, not read as its major version.
+TEST(Maps, RefusesFormatVersionsNumpyRefuses) {
+  const std::string payload = bytes_of(std::vector<double>(4, 0.0));
+  const std::string dict = "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), }";
+  const std::vector<std::pair<int, int>> versions = {{1, 1}, {2, 1}, {3, 1}, {1, 255}, {0, 0}, {4, 0}, {255, 0}};
+  for (const auto& [major, minor] : versions) {
+    const std::string version = std::to_string(major) + "." + std::to_string(minor);
+    const auto path = write_npy_with_header("v" + version + ".npy", dict, payload, major, minor);
+    const auto message = error_of([&] { load_maps(path); });
+    EXPECT_NE(message.find(path + ": unsupported .npy format version " + version), std::string::npos) << message;
+    EXPECT_NE(message.find("re-save the array with numpy.save"), std::string::npos) << message;
+  }
+  for (const int major : {1, 2, 3}) {  // x.0 reads
+    const auto path = write_npy_with_header(std::to_string(major) + ".0.npy", dict, payload, major, 0);
+    EXPECT_EQ(load_map(path).risk, std::vector<double>(4, 0.0)) << major;
+  }
+}
+
+// What the header decides is checked before any of the payload is read: a stack past the cap, a
+// map past the planner's size, a dtype or rank no map has, a payload past the read limit. Each
+// file here holds 32 bytes of data, so a reader that read first would complain of truncation.
+TEST(Maps, RefusesByTheHeaderBeforeReadingThePayload) {
+  const std::string few = bytes_of(std::vector<double>(4, 0.0));
+  const auto refusal = [&](const std::string& name, const std::string& descr, const std::string& shape) {
+    const auto path = write_npy_with_header(
+        name, "{'descr': '" + descr + "', 'fortran_order': False, 'shape': " + shape + ", }", few);
+    return error_of([&] { load_maps(path); });
+  };
+  const auto stack = refusal("stack.npy", "<f4", "(17, 4096, 4096)");
+  EXPECT_NE(stack.find("stack.npy: 17 maps of 4096 x 4096 are more than the 268435456 cells one stack "
+                       "may hold; use fewer maps per file"),
+            std::string::npos)
+      << stack;
+  const auto wide = refusal("wide.npy", "<f8", "(2, 4097, 4096)");
+  EXPECT_NE(wide.find("wide.npy: a 4097 x 4096 map is larger than the 16777216 cells"), std::string::npos) << wide;
+  const auto ints = refusal("ints.npy", "<i4", "(64, 64)");
+  EXPECT_NE(ints.find("ints.npy: unsupported dtype '<i4' (int32) for a risk map"), std::string::npos) << ints;
+  const auto rank = refusal("rank4.npy", "<f8", "(2, 2, 2, 2)");
+  EXPECT_NE(rank.find("expected one map (m, n) or a stack (k, m, n)"), std::string::npos) << rank;
+  const auto empty = refusal("empty3.npy", "<f8", "(0, 64, 64)");
+  EXPECT_NE(empty.find("the array is empty"), std::string::npos) << empty;
+  // read_npy's own limit, by the size the header implies (any array, not only maps).
+  const auto path = write_npy_with_header("long.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (1000,), }", few);
+  const auto limit = error_of([&] { read_npy(path, 4096); });
+  EXPECT_NE(limit.find(path + ": .npy shape (1000,) of '<f8' needs 8000 bytes after the 128 of the header, "
+                              "more than the 4096 this input may hold"),
+            std::string::npos)
+      << limit;
+  // The largest element count read_npy takes, whose size with the header would wrap around.
+  const auto wrap = write_npy_with_header(
+      "wrap.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2305843009213693951,), }", few);
+  EXPECT_NE(error_of([&] { read_npy(wrap, 4096); }).find("needs 18446744073709551608 bytes"), std::string::npos);
+  // Within the limits, a short payload is still truncated data.
+  EXPECT_NE(refusal("short2.npy", "<f8", "(2, 4)").find("truncated data: shape needs 64 bytes, file has 32"),
+            std::string::npos);
+}
+
 // Out of range by one ulp must print as out of range: "value 1 ... is outside [0, 1]" contradicts
 // itself, so values are printed with every digit needed to read them back exactly.
 TEST(Maps, OutOfRangeValuesPrintEveryDigit) {
@@ -342,6 +401,23 @@ TEST(InputErrorText, EscapesWhatWouldGarbleTheLine) {
   EXPECT_EQ(printable_text("cut \xe2\x82"), "cut \\xe2\\x82");
   EXPECT_EQ(printable_text(std::string("nul\0here", 8)), "nul\\x00here");
   EXPECT_STREQ(InputError("bad \xff" " byte").what(), "bad \\xff byte");
+}
+
+// One formatter for every number a message quotes (the transformer config and weights messages
+// had their own): shortest exact text in the value's own precision, and NaN whatever its sign.
+TEST(InputErrorText, ExactNumberIsShortestInItsOwnPrecision) {
+  EXPECT_EQ(exact_number(std::nextafter(1.0, 2.0)), "1.0000000000000002");
+  EXPECT_EQ(exact_number(0.9), "0.9");
+  EXPECT_EQ(exact_number(-5.0), "-5");
+  EXPECT_EQ(exact_number(1e-5f), "1e-05");  // not 9.999999747378752e-06, as a double would print
+  EXPECT_EQ(exact_number(-1e-30f), "-1e-30");
+  EXPECT_EQ(exact_number(std::nextafter(1.0f, 2.0f)), "1.0000001");
+  EXPECT_EQ(exact_number(std::numeric_limits<float>::infinity()), "inf");
+  EXPECT_EQ(exact_number(-std::numeric_limits<double>::infinity()), "-inf");
+  for (const double nan : {std::numeric_limits<double>::quiet_NaN(), -std::numeric_limits<double>::quiet_NaN()}) {
+    EXPECT_EQ(exact_number(nan), "NaN");
+    EXPECT_EQ(exact_number(static_cast<float>(nan)), "NaN");
+  }
 }
 
 }  // namespace
