@@ -522,7 +522,12 @@ class EngineImpl final : public CudaTransformer::Engine {
         static_cast<std::size_t>(T) *
         (C * sizeof(float) + 2 * C * sizeof(Scalar) + 3 * C * sizeof(Scalar) +
          F * sizeof(Scalar));
-    const std::size_t budget = (std::size_t{6} << 30) / static_cast<std::size_t>(lanes);
+    // 6 GiB over the lanes, or a quarter of what the device has free if that is less (a small
+    // or shared card still builds an engine; docs/inference.md "Device memory").
+    std::size_t free_bytes = 0, total_bytes = 0;
+    CUDA_CHECK(cudaMemGetInfo(&free_bytes, &total_bytes));
+    const std::size_t budget =
+        std::min(std::size_t{6} << 30, free_bytes / 4) / static_cast<std::size_t>(lanes);
     chunk_ = chunk > 0 ? chunk
                        : static_cast<int>(std::clamp<std::size_t>(budget / per_query, 1, 4096));
     lanes_.clear();
