@@ -2,11 +2,11 @@
 # Session 29 on a GPU machine in one call: the resident attention kernel's emulated exponents
 # (RISKSTAR_ATTENTION_SOFTMAX=emulated, RISKSTAR_ATTENTION_EMULATED_PAIRS=2, 4 or 8 of a lane's 16
 # P pairs a tile on the FMA pipe) against lean, and the first GPU run of the lanes' final build.
-# In order, each step while time is left: the CUDA tests (default paths), the attention tests
-# under each emulated setting, the batch-1 end-to-end rows; round 1 of the large-batch rows
-# (compact models at 512 and 4096 queries, bf16) under lean (with the paper's rows beside them),
-# each emulated setting and one lane (RISKSTAR_CUDA_LANES=1); PyTorch eager and torch.compile on
-# the same weights beside round 1's lean rows; round 2.
+# In order, each step while time is left: the CUDA tests (default paths, emulated at 4 pairs
+# included); round 1 of the large-batch rows (compact models at 512 and 4096 queries, bf16) under
+# lean (with the paper's rows beside them), each emulated setting and one lane
+# (RISKSTAR_CUDA_LANES=1); the batch-1 end-to-end rows; the attention tests at 2 and 8 emulated
+# pairs; PyTorch eager and torch.compile on the same weights beside round 1's lean rows; round 2.
 # Logs under $OUT/logs, packed as $OUT/logs.tar.gz. Pack here (Release, -DRISKSTAR_CUDA=ON
 # -DRISKSTAR_NATIVE=OFF "-DCMAKE_CUDA_ARCHITECTURES=80;90a"; ninja riskstar_tests
 # bench_inference_cuda; strip both into build-attn/carry; tar -C build-attn/carry -cJf
@@ -20,11 +20,6 @@ export PATH=$PATH:/usr/local/cuda/bin
 pack_logs_on_exit
 
 tests default '*Cuda*:BatchCut*' 240
-for pairs in 2 8; do
-  tests "emulated$pairs" 'CudaOps.Attention*' 60 RISKSTAR_ATTENTION_SOFTMAX=emulated \
-    RISKSTAR_ATTENTION_EMULATED_PAIRS=$pairs
-done
-bench e2e '^latency_e2e/' X=1
 
 COMPACT='^device/compact-(128|256)/bf16/(512|4096)/'
 round() {
@@ -33,13 +28,18 @@ round() {
   else
     [ "$(left 20)" -gt 30 ] && bench "lean-$1" "$COMPACT" RISKSTAR_ATTENTION_SOFTMAX=lean
   fi
-  for pairs in 2 4 8; do
+  for pairs in 4 2 8; do
     [ "$(left 20)" -gt 30 ] && bench "emulated$pairs-$1" "$COMPACT" \
       RISKSTAR_ATTENTION_SOFTMAX=emulated RISKSTAR_ATTENTION_EMULATED_PAIRS=$pairs
   done
   [ "$(left 20)" -gt 30 ] && bench "one-lane-$1" "$COMPACT" RISKSTAR_CUDA_LANES=1
 }
 round 1
+[ "$(left 20)" -gt 40 ] && bench e2e '^latency_e2e/' X=1
+for pairs in 2 8; do
+  [ "$(left 20)" -gt 40 ] && tests "emulated$pairs" 'CudaOps.Attention*' 60 \
+    RISKSTAR_ATTENTION_SOFTMAX=emulated RISKSTAR_ATTENTION_EMULATED_PAIRS=$pairs
+done
 if [ "$(left 60)" -gt 90 ]; then
   torch_rows 60 "$L/bench-lean-1.json" compact-128,compact-256,paper 512,4096 \
     compact-128:bf16:4096,compact-256:bf16:4096,paper:bf16:512
