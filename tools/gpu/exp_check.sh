@@ -19,12 +19,13 @@ source "$(dirname "$0")/common.sh"
 export PATH=$PATH:/usr/local/cuda/bin
 pack_logs_on_exit
 
-tests default '*Cuda*:BatchCut*' 240
+tests default '*Cuda*:BatchCut*' "${TESTS_LIMIT:-240}"  # TESTS_LIMIT, LEAN_ROWS: short calls
 
 COMPACT='^device/compact-(128|256)/bf16/(512|4096)/'
 round() {
   if [ "$1" = 1 ]; then
-    bench lean-1 '^device/(compact-128|compact-256|paper)/bf16/(512|4096)/' RISKSTAR_ATTENTION_SOFTMAX=lean
+    bench lean-1 "${LEAN_ROWS:-^device/(compact-128|compact-256|paper)/bf16/(512|4096)/}" \
+      RISKSTAR_ATTENTION_SOFTMAX=lean
   else
     [ "$(left 20)" -gt 30 ] && bench "lean-$1" "$COMPACT" RISKSTAR_ATTENTION_SOFTMAX=lean
   fi
