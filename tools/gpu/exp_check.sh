@@ -19,13 +19,14 @@ source "$(dirname "$0")/common.sh"
 export PATH=$PATH:/usr/local/cuda/bin
 pack_logs_on_exit
 
-tests default '*Cuda*:BatchCut*' "${TESTS_LIMIT:-240}"  # TESTS_LIMIT, LEAN_ROWS: short calls
+# TESTS_FILTER, TESTS_LIMIT and LEAN_ROWS narrow a short call.
+tests default "${TESTS_FILTER:-*Cuda*:BatchCut*}" "${TESTS_LIMIT:-240}"
 
 COMPACT='^device/compact-(128|256)/bf16/(512|4096)/'
 round() {
   if [ "$1" = 1 ]; then
-    bench lean-1 "${LEAN_ROWS:-^device/(compact-128|compact-256|paper)/bf16/(512|4096)/}" \
-      RISKSTAR_ATTENTION_SOFTMAX=lean
+    local rows=${LEAN_ROWS:-'^device/(compact-128|compact-256|paper)/bf16/(512|4096)/'}
+    [ "$(left 20)" -gt 30 ] && bench lean-1 "$rows" RISKSTAR_ATTENTION_SOFTMAX=lean
   else
     [ "$(left 20)" -gt 30 ] && bench "lean-$1" "$COMPACT" RISKSTAR_ATTENTION_SOFTMAX=lean
   fi
