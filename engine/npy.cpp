@@ -314,9 +314,6 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
     header_length = load_le<std::uint32_t>(bytes.data() + 8);
     header_start = 12;
   }
-  if (file_size && header_start + header_length > *file_size) {
-    throw InputError(path + ": truncated .npy header (file is " + std::to_string(*file_size) + " bytes)");
-  }
   if (header_start + header_length > max_bytes) {
     throw InputError(path + ": .npy header of " + std::to_string(header_length) + " bytes is more than the " +
                      std::to_string(max_bytes) + limit_text + "the header is damaged");
@@ -360,11 +357,8 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
                      " of the header, more than the " +
                      std::to_string(max_bytes) + limit_text + "the header is damaged or the array is too large");
   }
-  if (file_size && *file_size - payload < count * item) {
-    throw InputError(path + ": truncated data: shape needs " + std::to_string(count * item) +
-                     " bytes, file has " + std::to_string(*file_size - payload));
-  }
-  if (file_size) bytes.reserve(payload + count * item);
+  // A file too short for its header's shape is refused below, once its bytes are read.
+  if (file_size && *file_size >= payload + count * item) bytes.reserve(payload + count * item);
   read_more(count * item);  // numpy too ignores any bytes after the array
   if (bytes.size() - payload < count * item) {
     throw InputError(path + ": truncated data: shape needs " + std::to_string(count * item) +

@@ -510,7 +510,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
 
   // The workspaces: `lanes` of them (at least 1), each for passes of chunk_ queries, where
-  // chunk_ is `chunk` or (0) the most that fits a 6 GB budget over all lanes, at most 4096.
+  // chunk_ is `chunk` or (0) the most that fits the budget over all lanes, at most 4096.
   // Lane 0's buffers come now, the others' on first use (allocate_lane).
   void allocate_lanes(int chunk, int lanes) {
     const int T = config_.tokens();
@@ -522,15 +522,17 @@ class EngineImpl final : public CudaTransformer::Engine {
         static_cast<std::size_t>(T) *
         (C * sizeof(float) + 2 * C * sizeof(Scalar) + 3 * C * sizeof(Scalar) +
          F * sizeof(Scalar));
-    // 6 GiB over the lanes, or a quarter of what the device has free if that is less (a small
-    // or shared card still builds an engine; docs/inference.md "Device memory").
-    std::size_t free_bytes = 0, total_bytes = 0;
-    CUDA_CHECK(cudaMemGetInfo(&free_bytes, &total_bytes));
-    const std::size_t budget =
-        std::min(std::size_t{6} << 30, free_bytes / 4) / static_cast<std::size_t>(lanes);
-    chunk_ = chunk > 0 ? chunk
-                       : static_cast<int>(std::clamp<std::size_t>(budget / per_query, 1, 4096));
-    lanes_.clear();
+    lanes_.clear();  // first: the old workspaces must not count against the free memory
+    chunk_ = chunk;
+    if (chunk_ <= 0) {
+      // 6 GiB over the lanes, or a quarter of what the device has free if that is less (a small
+      // or shared card still builds an engine; docs/inference.md "Device memory").
+      std::size_t free_bytes = 0, total_bytes = 0;
+      CUDA_CHECK(cudaMemGetInfo(&free_bytes, &total_bytes));
+      const std::size_t budget =
+          std::min(std::size_t{6} << 30, free_bytes / 4) / static_cast<std::size_t>(lanes);
+      chunk_ = static_cast<int>(std::clamp<std::size_t>(budget / per_query, 1, 4096));
+    }
     for (int j = 0; j < lanes; ++j) {
       auto lane = std::make_unique<Lane>();
       lane->owns_stream = j > 0;
