@@ -43,7 +43,7 @@ bool gpu_missing(benchmark::State& state) {
 // (uploads are slow for the paper size). main() destroys the models before it returns: left to
 // the static destructors at exit, their cuBLASLt handles and plans could be destroyed after
 // libraries' own exit-time teardown. One run ended in "double free or corruption" at exit after
-// its last benchmark (bench/README.md, session 16); it did not come back in six more, so this
+// its last benchmark (bench/HISTORY.md, "v9 and v10 measured"); it did not come back in six more, so this
 // order is the safer one, not a proven fix.
 std::map<std::string, TransformerWeights>& weight_cache() {
   static std::map<std::string, TransformerWeights> cache;

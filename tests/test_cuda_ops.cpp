@@ -386,7 +386,7 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
                 << (paths ? std::string(", softmax ") + softmax_names[path] : "") << ")";
             if (repeat == 0) first = got;
             else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
-            // The error of each resident softmax path, for bench/README.md (the large grids of
+            // The error of each resident softmax path, for bench/HISTORY.md (the large grids of
             // head width up to 64: the resident kernel runs there).
             if (repeat == 0 && paths && split && s.batch >= 12 && s.channels / s.heads <= 64)
               std::printf("attention bf16 B %d T %d C %d H %d, resident softmax %s: error %.3g\n",

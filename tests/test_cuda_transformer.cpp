@@ -719,7 +719,7 @@ TEST(CudaTransformer, LanesGiveTheBitsOfOneLane) {
 // a batch whose halves have 65,536 token rows in two even where one pass would hold it: 512
 // queries of compact-128 (256 tokens each) against the Eigen model, on the host path and on device
 // pointers (the same bits), and 300 queries (one pass: the halves are too small).
-// The cut of a batch into passes (no GPU needed): the layouts bench/README.md "v20" measured,
+// The cut of a batch into passes (no GPU needed): the layouts bench/HISTORY.md "v20" measured,
 // then the rule's invariants over many batches, pass sizes, lanes and token counts.
 TEST(BatchCut, CutsAsMeasured) {
   struct Case {

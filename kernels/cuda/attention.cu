@@ -225,7 +225,7 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
 // first, so P is coarser than classic's). lean_emulated_exp: lean with EMULATED of each full
 // tile's 16 P pairs a lane taken by exp2_polynomial on the FMA pipe, the rest on the MUFU: at
 // head width 32 a tile's 32 exponents a lane take a scheduler's special-function unit about 256
-// cycles against about 200 issue cycles for the rest of the tile (bench/README.md v16), so
+// cycles against about 200 issue cycles for the rest of the tile (bench/HISTORY.md v16), so
 // moving a few to the FMA pipe (about 10 instructions each) shortens the longer of the two.
 using SoftmaxPath = ResidentSoftmax;
 
@@ -862,7 +862,7 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
 constexpr int kResidentWarps = 4;
 
 // On by default: on an H200 it was faster at each batch timed (the compact models at 64, 512 and
-// 4096 queries: 2-7%; bench/README.md "v9 and v10 measured"). RISKSTAR_CUDA_RESIDENT_ATTENTION=0
+// 4096 queries: 2-7%; bench/HISTORY.md "v9 and v10 measured"). RISKSTAR_CUDA_RESIDENT_ATTENTION=0
 // turns it off (A/B runs without a rebuild).
 bool& resident_attention_setting() {
   static bool enabled = [] {
@@ -875,7 +875,7 @@ bool& resident_attention_setting() {
 // lean unless RISKSTAR_ATTENTION_SOFTMAX says classic or packed (A/B runs without a rebuild):
 // on an H100, lean was 1.4-5.9% faster than classic in every row timed (the compact models at
 // 512 and 4096 queries, two rounds), and packed from 0.3% faster to 1.2% slower than lean
-// (bench/README.md v14).
+// (bench/HISTORY.md v14).
 ResidentSoftmax& resident_softmax_setting() {
   static ResidentSoftmax path = [] {
     const char* value = std::getenv("RISKSTAR_ATTENTION_SOFTMAX");

@@ -15,7 +15,7 @@ void launch_attention(const Scalar* qkv, int batch, int tokens, int channels, in
 
 // Small bf16 grids (a single query) on the split-key kernel (each warp a share of the keys,
 // merged in a fixed order) or on the one-warp kernel. On unless RISKSTAR_CUDA_SPLIT_ATTENTION=0:
-// on an H100 it took paper bf16 batch 1 from 444 to 367 us end to end (bench/README.md, v6).
+// on an H100 it took paper bf16 batch 1 from 444 to 367 us end to end (bench/HISTORY.md, v6).
 // Process-wide; set it before launching, not while kernels are being enqueued on other threads.
 void set_split_attention(bool enabled);
 bool split_attention_enabled();
@@ -23,19 +23,19 @@ bool split_attention_enabled();
 // Large bf16 grids (many queries) on the resident kernel: one block per (query, head) with the
 // whole sequence's K and V in shared memory, where they fit; else the shared-tile kernel. On
 // unless RISKSTAR_CUDA_RESIDENT_ATTENTION=0 (2-7% faster for the compact models at 64-4096
-// queries on an H200; bench/README.md "v9 and v10 measured"). Process-wide, like
+// queries on an H200; bench/HISTORY.md "v9 and v10 measured"). Process-wide, like
 // set_split_attention.
 void set_resident_attention(bool enabled);
 bool resident_attention_enabled();
 
-// How the resident kernel computes the softmax (bench/README.md v11). classic: the v9 kernel's
+// How the resident kernel computes the softmax (bench/HISTORY.md v11). classic: the v9 kernel's
 // online softmax. lean: one FMA and one ex2.approx.ftz per score, the row sums on the tensor
 // cores, no key mask on full tiles, the accumulators rescaled only when a row's max outgrew its
 // offset by a headroom (v16). lean_packed_exp: lean with the exponent of bf16 pairs (half
 // the MUFU ops, the exponent's argument rounded to bf16). lean_emulated_exp: lean with a few of
 // each tile's exponents as a polynomial on the FMA pipe (RISKSTAR_ATTENTION_EMULATED_PAIRS of a
 // lane's 16 P pairs: 2, 4 or 8). lean unless RISKSTAR_ATTENTION_SOFTMAX=classic, packed or
-// emulated at start-up (lean measured fastest on an H100, bench/README.md v14).
+// emulated at start-up (lean measured fastest on an H100, bench/HISTORY.md v14).
 // Process-wide, like set_split_attention.
 enum class ResidentSoftmax { classic, lean, lean_packed_exp, lean_emulated_exp };
 void set_resident_softmax(ResidentSoftmax path);

@@ -8,7 +8,7 @@ namespace riskstar::cuda {
 
 // A batch that one pass holds but whose halves have at least this many token rows runs as one
 // chunk a lane (where the engine has two or more): each half's kernels still fill the card, and
-// the other lane's kernels fill their tails. On an H100 (bench/README.md "v20") halves of 256
+// the other lane's kernels fill their tails. On an H100 (bench/HISTORY.md "v20") halves of 256
 // queries of 256 tokens made 512 queries 8.4-9.2% faster for compact-128, 0.8-1.3% for
 // compact-256 and 2.5-3.3% for the paper's model, and halves of 2048 moved 4096 queries by -0.6%
 // to +1.6%, while halves of 32 queries made 64 of the compact models 10-27% slower.

@@ -19,7 +19,7 @@
 // the next chunk with one bulk copy (cp.async.bulk, completion on the slot's mbarrier), so the next
 // matmul's weights arrive while the block runs LayerNorm, attention or the cluster barrier, and a
 // matmul waits on L2 only when the ring runs dry (measured: 68.6 -> 53.1 us at batch 1 for
-// compact-128 against fragments loaded from L2 straight into registers, the same bits; bench/README.md
+// compact-128 against fragments loaded from L2 straight into registers, the same bits; bench/HISTORY.md
 // v8). Each block's small parameters (LayerNorms, biases) arrive the same way, one bulk copy a layer,
 // a layer before use, into two shared buffers. The contraction index is permuted within each
 // 32-wide chunk (lane q takes k 8q..8q+7 for both A and B; a dot product does not care about the
@@ -602,7 +602,7 @@ __global__ void __launch_bounds__(W * 32, 1)
   // goal embedding values are the same for all its rows. All its loads are issued before thread
   // 0 queues the weight ring's first bulk copies (ring_slots x 32 KB, and two layers' small
   // parameters), which the input stage's loads would otherwise wait behind: that stage took
-  // 3.8 us of a 48 us pass with its loads after the copies (H100, bench/README.md v14). Two
+  // 3.8 us of a 48 us pass with its loads after the copies (H100, bench/HISTORY.md v14). Two
   // round trips: the query's start, goal and risk values with the position embeddings, then
   // the start and goal embedding values. The inputs may be mapped host memory (the
   // single-query graph): the warps that share a row read its risk value once each.

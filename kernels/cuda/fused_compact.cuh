@@ -103,7 +103,7 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why);
 // (set_fused_warps(16), or RISKSTAR_FUSED_WARPS=16 at start-up) and that variant fits (16 rows
 // only), else 8. The 16-warp blocks split each matmul's contraction between two warps a strip,
 // which was meant to halve a warp's serial chain; on an H200 the hand-off's extra instructions
-// ate the gain (compact-128 batch 1: 60.2 against 59.9 us; bench/README.md "v9 and v10
+// ate the gain (compact-128 batch 1: 60.2 against 59.9 us; bench/HISTORY.md "v9 and v10
 // measured"), so 8 stays the default. Sets the kernel's attributes, so call it before any capture.
 int fused_warps_per_block(const TransformerConfig& config, int rows_per_block);
 int set_fused_warps(int warps);  // 16, else 8, for models prepared afterwards; returns the old one

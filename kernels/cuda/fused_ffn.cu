@@ -567,7 +567,7 @@ bool wgmma_compiled_for_current_device() {
 }
 
 // Opt-in (RISKSTAR_FUSED_FFN_WGMMA=1): its tests pass, but on the one card it has run on (an H200)
-// the per-op FFN was faster still (bench/README.md "v9 and v10 measured"); an H100 run decides.
+// the per-op FFN was faster still (bench/HISTORY.md "v9 and v10 measured"); an H100 run decides.
 bool wgmma_enabled_by_environment() {
   static const bool enabled = [] {
     const char* value = std::getenv("RISKSTAR_FUSED_FFN_WGMMA");

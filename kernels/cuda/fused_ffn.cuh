@@ -26,7 +26,7 @@ enum class FfnNextNorm {
 
 // Which kernel runs the sublayer: automatic takes the warpgroup (wgmma) kernel where
 // fused_ffn_wgmma_available() and RISKSTAR_FUSED_FFN_WGMMA=1 (opt-in: 6% faster than mma.sync on an
-// H200, where the per-op FFN beat both; bench/README.md "v9 and v10 measured"), else the mma.sync
+// H200, where the per-op FFN beat both; bench/HISTORY.md "v9 and v10 measured"), else the mma.sync
 // one.
 enum class FusedFfnKernel { automatic, mma_sync, wgmma };
 

@@ -30,7 +30,7 @@ class LtGemm {
   // memory and keeps the fastest (small batches, where the heuristic's first pick is often not
   // the best), otherwise it takes the first. RISKSTAR_LT_REPORT=1 prints each choice. (Split-K
   // copies of every candidate, timed beside them, never won at batch 1 or 8 on an H100:
-  // bench/README.md "v17 measured".) The choice is fixed afterwards, so float32 runs repeat bit
+  // bench/HISTORY.md "v17 measured".) The choice is fixed afterwards, so float32 runs repeat bit
   // for bit.
   // accumulate: out += in weight^T [+ bias] instead of out = ... (the residual add, fused).
   // workspace: workspace_bytes() of device memory for this call's algorithm (and its tuning) in

@@ -26,7 +26,7 @@ int multiprocessor_count() {
 // 16-byte multiples, so each lane streams whole 16-byte chunks. The lanes that store a row's
 // result fetch its bias and embeddings together with the weights; fetched after the reduction,
 // they cost every row group a second trip to memory (H100: the kernel 47.5 -> 45.2 us, DRAM at
-// 73% -> 78% of peak; bench/README.md v18).
+// 73% -> 78% of peak; bench/HISTORY.md v18).
 template <typename Scalar, int NB, bool kVector>
 __global__ void __launch_bounds__(kGemvWarps * 32)
     input_full_gemv_kernel(const Scalar* __restrict__ weight, const float* __restrict__ bias,
@@ -274,7 +274,7 @@ void launch_gemv_variant(const Scalar* weight, const float* bias, const float* s
   const long wanted = (rows + kGemvWarps * kGemvRowsPerWarp - 1) / (kGemvWarps * kGemvRowsPerWarp);
   // One wave of as many blocks as are resident at once (the rows are walked grid-stride). 8 a
   // multiprocessor, where 5 fit at 48 registers a thread, made 1.6 waves: the kernel 2-3% slower
-  // on an H200 (bench/README.md v18).
+  // on an H200 (bench/HISTORY.md v18).
   int resident = 0;
   CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&resident, kernel, kGemvWarps * 32,
                                                            shared));

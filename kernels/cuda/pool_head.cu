@@ -343,7 +343,7 @@ std::size_t layernorm_pool_partial_floats(int batch, int tokens, int channels) {
 // Rows a block of the vector kernel takes where the grid is large: 16-row blocks do little each
 // (one 16-byte load a lane at C = 128) beside every block's fence, arrival count and barriers
 // (the 16-row kernel read the bf16 stream at 0.86 TB/s at 4096 queries on an H200; 64-row
-// blocks took 209 us against 310, bench/README.md v15).
+// blocks took 209 us against 310, bench/HISTORY.md v15).
 constexpr int kWideNormPoolRows = 64;
 
 template <typename XT, typename Scalar, int G, int V>

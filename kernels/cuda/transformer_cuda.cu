@@ -116,7 +116,7 @@ DeviceBuffer<Scalar> upload_as(const std::vector<float>& values) {
 }
 
 // Queries per pass that count as a small batch (1..8: 256..2048 rows, where launches dominate):
-// they keep the float32 stream and the unfused end of the pass (bench/README.md v5, v14).
+// they keep the float32 stream and the unfused end of the pass (bench/HISTORY.md v5, v14).
 constexpr int kSmallBatchMax = 8;
 
 // Lanes of an engine built without a chunk (RISKSTAR_CUDA_LANES overrides).
@@ -227,7 +227,7 @@ class EngineImpl final : public CudaTransformer::Engine {
 
   // RISKSTAR_CUDA_FUSED=1 asks for the fused kernel wherever it applies, =0 nowhere; unset, it is
   // on for d_model 128, the one size where it measured faster than the per-op path (H100, batch
-  // 1: 76.2 against 91.7 us end to end; compact-256: 240 against 125; bench/README.md "v5 measured").
+  // 1: 76.2 against 91.7 us end to end; compact-256: 240 against 125; bench/HISTORY.md "v5 measured").
   static bool fused_enabled_by_default(const TransformerConfig& config) {
     const char* value = std::getenv("RISKSTAR_CUDA_FUSED");
     if (value != nullptr && std::string(value) == "1") return true;
@@ -815,7 +815,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   // The timed choice is kept per power-of-two class of chunk sizes (64-127, 128-255, ...): a
   // caller whose batches vary pays the trials once a class, not once a size, and a class spans
   // at most a factor of 2, across which the paths' order held wherever it was measured (the same
-  // winner at 64, 512 and 4096 queries in bench/README.md v7 and v9).
+  // winner at 64, 512 and 4096 queries in bench/HISTORY.md v7 and v9).
   static int timed_size_class(int count) {
     int size_class = 0;
     while (count > 1) {
@@ -855,7 +855,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       // Chunks of up to 8 queries keep the float32 stream: at one query the bf16 one measured
       // 1.6-2.4% slower for the paper's model and no faster for the compact ones
-      // (bench/README.md v14).
+      // (bench/HISTORY.md v14).
       if (bf16_residual_active() && count > kSmallBatchMax) {
         run_layers_on(lane_->x_bf16.get(), risk, start, goal, count, out, FfnPath::per_op);
         return;
@@ -896,7 +896,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     // ln_f, the pool and the head in one kernel (set_fused_final_pool): with the per-op FFN,
     // whose last block leaves x un-normalised (the fused FFN applies ln_f), on either stream, for
     // chunks of more than 8 queries. At one query the kernel measured 1.8x slower than the
-    // three it merges (16.6-19.3 against 9.1 us, compact-256 on an H200, bench/README.md v5
+    // three it merges (16.6-19.3 against 9.1 us, compact-256 on an H200, bench/HISTORY.md v5
     // measured): a query's head then runs in one block.
     const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
                             count > kSmallBatchMax;
@@ -1028,7 +1028,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   std::size_t weight_bytes_ = 0;
   int chunk_ = 1;
   cudaStream_t stream_ = nullptr;
-  // fused_enabled_by_default: on for d_model 128 (bench/README.md, "v4 measured", "v5 measured").
+  // fused_enabled_by_default: on for d_model 128 (bench/HISTORY.md, "v4 measured", "v5 measured").
   bool fused_enabled_ = fused_enabled_by_default(config_);
   cuda::FusedModel fused_;
   // The FFN sublayer's path for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
@@ -1102,7 +1102,7 @@ std::string CudaTransformer::ffn_path_name(int batch) const {
   return engine_->ffn_path_name(batch);
 }
 
-// Measured on an H100 (bench/README.md "v7 measured"): 4.5% faster than the per-op FFN for
+// Measured on an H100 (bench/HISTORY.md "v7 measured"): 4.5% faster than the per-op FFN for
 // compact-128 at 4096 queries, 3-5% at 64 and 512; 18% slower for compact-256 (its mma.sync work
 // per row is twice compact-128's, where cuBLASLt's wgmma kernels run faster). On an H200 (session
 // 16) it was 7.9% slower at compact-128 too: the card's extra bandwidth helps the per-op path. The
@@ -1117,7 +1117,7 @@ CudaTransformer::FfnChoice CudaTransformer::default_ffn_choice(const Transformer
   return config.d_model == 128 ? FfnChoice::fused : FfnChoice::per_op;
 }
 
-// Measured on an H100 (bench/README.md v14): the bf16 stream was the fastest path in every row
+// Measured on an H100 (bench/HISTORY.md v14): the bf16 stream was the fastest path in every row
 // timed, 10-15% faster than the default float32-stream path at 512 and 4096 queries for both
 // compact models (compact-128 at 4096: 10,285 against 11,542 us; compact-256: 26,365 against
 // 31,121), and 3.5% faster than the fastest float32-stream path (the timed FFN's choice, 10,660).
@@ -1137,7 +1137,7 @@ bool CudaTransformer::default_bf16_residual() {
 // ln_f, the pool and the head fused (set_fused_final_pool) unless
 // RISKSTAR_CUDA_FINAL_POOL=unfused: the unfused end normalises the whole stream in place and
 // reads it back. On an H100 at 4096 queries the fused end took 212 us where the unfused one took
-// 629 in three kernels (compact-128, bench/README.md v15).
+// 629 in three kernels (compact-128, bench/HISTORY.md v15).
 bool CudaTransformer::default_fused_final_pool() {
   const char* value = std::getenv("RISKSTAR_CUDA_FINAL_POOL");
   return value == nullptr || std::string(value) != "unfused";

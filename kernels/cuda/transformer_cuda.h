@@ -36,7 +36,7 @@ class CudaTransformer {
   // workspaces, each on its own stream (forked from stream() and joined back into it), so that
   // one chunk's kernels fill the tails of another's. With two lanes or more, a batch that one
   // pass holds but whose halves have at least 65,536 token rows (256 queries of 256 tokens) runs
-  // as one chunk a lane (bench/README.md "v20": on an H100, 512 queries 0.8-9.2% faster, 4096
+  // as one chunk a lane (bench/HISTORY.md "v20": on an H100, 512 queries 0.8-9.2% faster, 4096
   // queries within 1%). An engine built without max_chunk has 2 lanes of the most queries that
   // fit the memory budget between them (at most 4096 each), or RISKSTAR_CUDA_CHUNK queries and
   // RISKSTAR_CUDA_LANES lanes; with max_chunk, one lane. Lanes past the first get their buffers
@@ -69,7 +69,7 @@ class CudaTransformer {
   // queries as one fused whole-model kernel (kernels/cuda/fused_compact.cuh) where the device
   // supports it. fused_kernel_active() says whether it is in use; set_fused_kernel(false) keeps
   // the per-op path (benchmarks and tests compare the two). On by default for d_model 128 only:
-  // faster than the per-op path there and slower for compact-256 (bench/README.md, "v5
+  // faster than the per-op path there and slower for compact-256 (bench/HISTORY.md, "v5
   // measured"); RISKSTAR_CUDA_FUSED=1 asks for it wherever it applies, =0 nowhere.
   void set_fused_kernel(bool enabled);
   bool fused_kernel_active() const;
@@ -84,7 +84,7 @@ class CudaTransformer {
   //   folded in unless RISKSTAR_FUSED_FFN_PROJECTION=0);
   // - timed: the first chunk of each size class (64-127 queries, 128-255, ...: powers of two)
   //   times the per-op path, the mma.sync kernel and (where available) the warpgroup kernel on
-  //   its own inputs, then keeps the fastest for that class. The cards disagree (bench/README.md:
+  //   its own inputs, then keeps the fastest for that class. The cards disagree (bench/HISTORY.md:
   //   the fused kernel won on an H100 and lost on an H200), and a timed choice is right on any
   //   card. It costs about 12 extra passes once a class (a 4096-query chunk of compact-256: well
   //   under a second). A chunk being captured into a graph is never timed; untimed classes run
@@ -115,10 +115,10 @@ class CudaTransformer {
   // about 3 of the roughly 9 GB a block moves: an estimate by bytes counted), at the cost of
   // rounding the stream to bf16 after every residual add. The per-op FFN runs (the fused FFN
   // reads a float32 stream). Chunks of up to 8 queries keep the float32 stream, on every path
-  // (at one query the bf16 stream was no faster, bench/README.md v14). Turning it on sets the
+  // (at one query the bf16 stream was no faster, bench/HISTORY.md v14). Turning it on sets the
   // FFN choice to per_op; asking for the fused or the timed FFN (set_ffn_choice) turns it off:
   // the last call wins. On by default (default_bf16_residual: measured fastest on an H100,
-  // bench/README.md v14); post-norm and float32 models ignore it. bf16_residual_active() says
+  // bench/HISTORY.md v14); post-norm and float32 models ignore it. bf16_residual_active() says
   // whether it is on.
   void set_bf16_residual(bool enabled);
   bool bf16_residual_active() const;
@@ -132,7 +132,7 @@ class CudaTransformer {
   // a pass (at compact-128 and 4096 queries, about 0.5 GB on the bf16 stream and 1 GB on the
   // float32 one: estimates by bytes counted) and two launches. It applies to chunks of more than
   // 8 queries whose last FFN ran per op (the fused FFN applies ln_f itself), on either stream; at
-  // one query that kernel measured slower than the three it merges (bench/README.md v5). On by
+  // one query that kernel measured slower than the three it merges (bench/HISTORY.md v5). On by
   // default (default_fused_final_pool); post-norm models ignore it.
   void set_fused_final_pool(bool enabled);
   bool fused_final_pool_active() const;

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# v16 (bench/README.md) on a GPU machine in one call: the resident attention kernel's changes
+# v16 (bench/HISTORY.md) on a GPU machine in one call: the resident attention kernel's changes
 # (Q a row group ahead, the first pass tile by tile, the lazy rescale) against the build before
 # them. In order, while time is left: the attention and whole-model CUDA tests of the new build;
 # the compact models' bf16 rows at 512 and 4096 queries of both builds, in two alternating

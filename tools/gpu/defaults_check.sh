@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# v14 (bench/README.md) on a GPU machine in one call: the defaults that v14 changed (the bf16
+# v14 (bench/HISTORY.md) on a GPU machine in one call: the defaults that v14 changed (the bf16
 # residual stream and the lean softmax for bf16 pre-norm models, the fused kernel's input stage
 # ahead of its weight copies) against the build before them. In order, each step while time is
 # left: the fused kernel's batch-1 phase profile of both binaries; the CUDA tests of the new

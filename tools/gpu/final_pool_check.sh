@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# v15 (bench/README.md) on a GPU machine in one call: the lane-group LayerNorm, final-pool and
+# v15 (bench/HISTORY.md) on a GPU machine in one call: the lane-group LayerNorm, final-pool and
 # cell-input kernels and the fused end on the bf16 stream (the default now) against the build
 # before them. In order, while time is left: the CUDA tests of the new build; the large-batch
 # rows of both (the default path, the bf16 stream with the unfused end, the float32 stream with

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The opt-in kernels of bench/README.md v9 and v10 on a GPU machine in one call (first run: session
+# The opt-in kernels of bench/HISTORY.md v9 and v10 on a GPU machine in one call (first run: session
 # 16, "v9 and v10 measured"; resident attention has been the default since, so the rows without it
 # say RISKSTAR_CUDA_RESIDENT_ATTENTION=0): the
 # CUDA tests with default settings (the fused kernel at 8 and 16 warps), the wgmma fused FFN's and

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The short form of softmax_check.sh for a call with little device time (v13, bench/README.md):
+# The short form of softmax_check.sh for a call with little device time (v13, bench/HISTORY.md):
 # the fused kernel's batch-1 phase profile of both binaries first (BASE in full, BIN without the
 # per-layer rows), then the GPU tests of v11-v13, then the large-batch rows under the classic and
 # the lean softmax, each step while time is left. Logs under $OUT/logs, packed as $OUT/logs.tar.gz.

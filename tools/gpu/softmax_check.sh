@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# v11 (bench/README.md) on a GPU machine in one call: the lean softmax paths of the resident
+# v11 (bench/HISTORY.md) on a GPU machine in one call: the lean softmax paths of the resident
 # attention kernel (RISKSTAR_ATTENTION_SOFTMAX=lean, packed) against the classic one, and the
 # batch-1 fused whole-model rows of two binaries (BASE and BIN: they differ where the fused kernel
 # does, e.g. with its lean softmax of ed08a63 put back). In order, each step while time is left:
