@@ -54,8 +54,10 @@ std::string non_map_dtype(const std::string& descr) {
 }
 
 std::vector<RiskMap> maps_from_npy(const std::string& path) {
+  // Stack count, rows and cols: derived once, by the header check, which read_npy runs before it returns.
+  std::size_t k = 0, m = 0, n = 0;
   // Checked on the header, before the payload is read: a file past the cap is refused at once.
-  const auto check_header = [&path](const NpyArray& header) {
+  const auto check_header = [&](const NpyArray& header) {
     // Of whole numbers only 0 and 1 are risks: an integer or bool array is a mask or a count saved
     // by mistake far more often than a map, so it is refused rather than converted.
     if (const std::string name = non_map_dtype(header.descr); !name.empty()) {
@@ -69,8 +71,9 @@ std::vector<RiskMap> maps_from_npy(const std::string& path) {
       throw InputError(path + ": array has shape (" + dims +
                        "); expected one map (m, n) or a stack (k, m, n)");
     }
-    const std::size_t k = shape.size() == 3 ? shape[0] : 1;
-    const std::size_t m = shape[shape.size() - 2], n = shape[shape.size() - 1];
+    k = shape.size() == 3 ? shape[0] : 1;
+    m = shape[shape.size() - 2];
+    n = shape[shape.size() - 1];
     if (k == 0 || m == 0 || n == 0) {
       throw InputError(path + ": the array is empty; a map needs at least one cell");
     }
@@ -78,10 +81,7 @@ std::vector<RiskMap> maps_from_npy(const std::string& path) {
     check_map_size(static_cast<long long>(m), static_cast<long long>(n), static_cast<long long>(k), path);
   };
   // A stack holds at most kMaxStackCells cells, 8 bytes each as float64, after a small header.
-  NpyArray array = read_npy(path, static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20), check_header);
-  const std::size_t k = array.shape.size() == 3 ? array.shape[0] : 1;
-  const std::size_t m = array.shape[array.shape.size() - 2];
-  const std::size_t n = array.shape[array.shape.size() - 1];
+  const NpyArray array = read_npy(path, static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20), check_header);
   std::vector<RiskMap> maps(k);
   for (std::size_t i = 0; i < k; ++i) {
     maps[i].rows = static_cast<int>(m);
