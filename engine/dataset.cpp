@@ -3,11 +3,13 @@
 #include "engine/dataset.h"
 
 #include <fcntl.h>
+#include <signal.h>
 #include <unistd.h>
 
 #include <algorithm>
 #include <atomic>
 #include <cerrno>
+#include <charconv>
 #include <chrono>
 #include <cmath>
 #include <cstdio>
@@ -100,17 +102,18 @@ class StreamedRows {
 // The dataset's files, each written under a temporary name beside its final one
 // (.<name>.partial-<pid>) and renamed into place only once every one is written and closed: a run
 // that fails leaves the previous files as they were and removes its temporaries; one killed before
-// the renames leaves only hidden temporaries. meta.json marks a complete dataset: the old one is
-// removed before the first rename and the new one renamed last, so a kill between renames leaves
-// a folder without one.
+// the renames leaves only hidden temporaries, which a later run in the folder removes when that
+// process is gone. meta.json marks a complete dataset: the old one is removed before the first
+// rename and the new one renamed last, so a kill between renames leaves a folder without one.
 class DatasetFiles {
  public:
   static constexpr const char* kNames[] = {"maps.npy", "cases.npy", "eps.npy", "targets.npy", "meta.json"};
 
   explicit DatasetFiles(const std::string& dir) {
+    remove_stale_temporaries(dir);
     for (const char* name : kNames) {
       final_.push_back(dir + "/" + name);
-      temporary_.push_back(dir + "/." + name + ".partial-" + std::to_string(::getpid()));
+      temporary_.push_back(dir + "/" + temporary_prefix(name) + std::to_string(::getpid()));
     }
   }
   ~DatasetFiles() {
@@ -139,6 +142,35 @@ class DatasetFiles {
   }
 
  private:
+  // A temporary's name but for the pid of the run writing it.
+  static std::string temporary_prefix(std::string_view name) { return "." + std::string(name) + ".partial-"; }
+
+  // The pid in `file` where it is a temporary name a run gives one of kNames, with the pid as that
+  // run writes it (no sign, no leading zero); else 0.
+  static pid_t temporary_owner(const std::string& file) {
+    for (const char* name : kNames) {
+      const std::string prefix = temporary_prefix(name);
+      if (file.compare(0, prefix.size(), prefix) != 0) continue;
+      const std::string digits = file.substr(prefix.size());
+      pid_t pid = 0;
+      const auto parsed = std::from_chars(digits.data(), digits.data() + digits.size(), pid);
+      if (parsed.ec == std::errc() && pid > 0 && std::to_string(pid) == digits) return pid;
+    }
+    return 0;
+  }
+
+  // Removes the temporaries in `dir` of runs that are gone (killed before they could remove their
+  // own). A live process's are left: another run may be writing them. Nothing else is touched, and
+  // what cannot be listed or removed is left as it is: stale files are no reason to fail this run.
+  static void remove_stale_temporaries(const std::string& dir) {
+    std::error_code error;
+    for (std::filesystem::directory_iterator entry(dir, error), end; !error && entry != end; entry.increment(error)) {
+      const pid_t pid = temporary_owner(entry->path().filename().string());
+      // unlink, not remove: never a folder, even one under a temporary's name.
+      if (pid > 0 && ::kill(pid, 0) == -1 && errno == ESRCH) ::unlink(entry->path().c_str());
+    }
+  }
+
   static std::size_t index_of(std::string_view name) {
     for (std::size_t i = 0; i < std::size(kNames); ++i) {
       if (name == kNames[i]) return i;

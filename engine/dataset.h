@@ -58,7 +58,8 @@ struct DatasetSummary {
 // Selects the cases of `set`, computes their targets on `threads` threads and writes maps.npy,
 // cases.npy, eps.npy, targets.npy and meta.json into `out_dir` (created if missing). Each is written
 // as `out_dir`/.<name>.partial-<pid> and renamed into place once all five are complete; on failure
-// the temporaries are removed and the previous files are left as they were. The old meta.json is
+// the temporaries are removed and the previous files are left as they were. A later run removes
+// those a killed run left where no process has their pid (a live one's are its own). The old meta.json is
 // removed before the first rename and the new one renamed last: a folder with a meta.json holds one
 // run's complete dataset. targets.npy is streamed: each map's rows are written at their final
 // offset as soon as they are computed, so memory stays O(cases of one map) per thread at any scale. Oracle: fewest moves for the best

@@ -10,6 +10,7 @@
 #include <unistd.h>
 
 #include <array>
+#include <cerrno>
 #include <cmath>
 #include <cstdint>
 #include <cstdio>
@@ -299,6 +300,54 @@ TEST(Dataset, FailedRunLeavesThePreviousDatasetUntouched) {
   EXPECT_EQ(entries(other), (std::set<std::string>{"meta.json"}));
   std::filesystem::remove_all(dir);
   std::filesystem::remove_all(other);
+}
+
+// A run killed by SIGKILL leaves its hidden temporaries behind; a later run in the folder removes
+// those of processes that are gone, and only those: a live process's (another run writing) and
+// every name the writer does not give stay.
+TEST(Dataset, LaterRunRemovesTheTemporariesOfDeadRuns) {
+  // A pid no process has: a child's, exited and reaped.
+  const pid_t dead = ::fork();
+  ASSERT_GE(dead, 0);
+  if (dead == 0) ::_exit(0);
+  ASSERT_EQ(::waitpid(dead, nullptr, 0), dead);
+  // A live pid other than this process's (whose temporaries this run writes itself): a child that
+  // waits until its pipe closes.
+  int pipe_ends[2];
+  ASSERT_EQ(::pipe(pipe_ends), 0);
+  const pid_t live = ::fork();
+  ASSERT_GE(live, 0);
+  if (live == 0) {
+    ::close(pipe_ends[1]);
+    char byte;
+    while (::read(pipe_ends[0], &byte, 1) < 0 && errno == EINTR) {
+    }
+    ::_exit(0);
+  }
+  ::close(pipe_ends[0]);
+  ASSERT_NE(live, dead);
+
+  const std::string dir = temp_dir("stale");
+  std::filesystem::create_directories(dir);
+  const std::string d = std::to_string(dead);
+  const std::set<std::string> stale = {".maps.npy.partial-" + d, ".targets.npy.partial-" + d,
+                                       ".meta.json.partial-" + d};
+  const std::set<std::string> kept = {".targets.npy.partial-" + std::to_string(live),  // a live run's
+                                      // Not a temporary's name as a run writes it:
+                                      ".maps.npy.partial-0" + d, ".maps.npy.partial-" + d + ".bak",
+                                      ".maps.npy.partial-", ".maps.npy.partial-99999999999999999999",
+                                      "maps.npy.partial-" + d, ".other.npy.partial-" + d};
+  for (const auto& names : {stale, kept}) {
+    for (const auto& name : names) std::ofstream(dir + "/" + name) << "left by a run";
+  }
+  write_dataset(small_set(), small_options(TargetKind::oracle), dir);
+  ::close(pipe_ends[1]);
+  ASSERT_EQ(::waitpid(live, nullptr, 0), live);
+  std::set<std::string> expected = kDatasetFiles;
+  expected.insert(kept.begin(), kept.end());
+  EXPECT_EQ(entries(dir), expected);
+  for (const auto& name : kept) EXPECT_EQ(file_bytes(dir + "/" + name), "left by a run") << name;
+  std::filesystem::remove_all(dir);
 }
 
 TEST(DatasetCommand, SeedTestSplitSample) {
