@@ -43,11 +43,12 @@ std::string file_stem(const std::string& path) {
 }
 
 
-// targets.npy opened once; workers write disjoint row ranges with pwrite.
+// targets.npy opened once; workers write disjoint row ranges with pwrite. `path` is where it is
+// written, `shown_as` what messages call it (its final name, not the temporary's).
 class StreamedRows {
  public:
-  StreamedRows(const std::string& path, std::size_t rows, std::size_t cols)
-      : path_(path), cols_(cols) {
+  StreamedRows(const std::string& path, const std::string& shown_as, std::size_t rows, std::size_t cols)
+      : shown_as_(shown_as), cols_(cols) {
     fd_ = ::open(path.c_str(), O_WRONLY | O_CREAT | O_TRUNC, 0644);
     if (fd_ < 0) fail("cannot create");
     const std::string header = npy_header("<f4", {rows, cols});
@@ -76,7 +77,7 @@ class StreamedRows {
 
  private:
   [[noreturn]] void fail(const char* what) {
-    throw InputError(path_ + ": " + what + " the targets file (" + std::strerror(errno) +
+    throw InputError(shown_as_ + ": " + what + " the targets file (" + std::strerror(errno) +
                      "); check that the output directory is writable and has space");
   }
   void write_at(const void* data, std::size_t bytes, std::size_t offset) {
@@ -93,7 +94,7 @@ class StreamedRows {
     }
   }
 
-  std::string path_;
+  std::string shown_as_;
   std::size_t cols_;
   std::size_t header_bytes_ = 0;
   int fd_ = -1;
@@ -123,8 +124,10 @@ class DatasetFiles {
   DatasetFiles(const DatasetFiles&) = delete;
   DatasetFiles& operator=(const DatasetFiles&) = delete;
 
-  // Where to write the file that `name` (one of kNames) will be.
+  // Where to write the file that `name` (one of kNames) will be, and what messages call it
+  // meanwhile: its final path, the one the user named, not the hidden temporary.
   const std::string& temporary(std::string_view name) const { return temporary_[index_of(name)]; }
+  const std::string& final_path(std::string_view name) const { return final_[index_of(name)]; }
 
   void commit() {
     const std::string& meta = final_.back();
@@ -298,7 +301,8 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
   for (std::size_t m = 0; m < set.maps.size(); ++m) first[m + 1] += first[m];
 
   const auto targets_started = Clock::now();
-  StreamedRows targets(files.temporary("targets.npy"), cases.size(), static_cast<std::size_t>(cells));
+  StreamedRows targets(files.temporary("targets.npy"), files.final_path("targets.npy"), cases.size(),
+                       static_cast<std::size_t>(cells));
   Progress progress(options.progress, cases.size());
   constexpr std::size_t kChunk = 2048;  // rows per write: bounded memory for any case count
   parallel_for(static_cast<int>(set.maps.size()), options.threads, [&](int m, int) {
@@ -351,7 +355,7 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
   targets.close();
   summary.target_seconds = seconds_since(targets_started);
 
-  save_maps(files.temporary("maps.npy"), set.maps);
+  save_maps(files.temporary("maps.npy"), set.maps, files.final_path("maps.npy"));
   std::vector<std::int32_t> case_array(cases.size() * 3);
   std::vector<float> eps(cases.size(), static_cast<float>(options.filter.min_safety));
   for (std::size_t i = 0; i < cases.size(); ++i) {
@@ -359,8 +363,8 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
     case_array[3 * i + 1] = cases[i].start;
     case_array[3 * i + 2] = cases[i].goal;
   }
-  write_npy(files.temporary("cases.npy"), {cases.size(), 3}, case_array.data());
-  write_npy(files.temporary("eps.npy"), {cases.size()}, eps.data());
+  write_npy(files.temporary("cases.npy"), {cases.size(), 3}, case_array.data(), files.final_path("cases.npy"));
+  write_npy(files.temporary("eps.npy"), {cases.size()}, eps.data(), files.final_path("eps.npy"));
 
   nlohmann::json meta = {
       {"rows", rows},
@@ -386,10 +390,9 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
     meta["path_value"] = options.path_value;
     meta["optimal_path_from"] = "exact ASD A* (bfs heuristic, pruning)";
   }
-  const std::string& meta_path = files.temporary("meta.json");
-  std::ofstream meta_file(meta_path);
+  std::ofstream meta_file(files.temporary("meta.json"));
   meta_file << meta.dump(2) << "\n";
-  close_output_file(meta_file, meta_path);
+  close_output_file(meta_file, files.final_path("meta.json"));
   files.commit();
   return summary;
 }

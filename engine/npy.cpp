@@ -229,16 +229,17 @@ T load_le(const char* bytes) {
 
 template <typename T>
 void write_array(const std::string& path, const std::vector<std::size_t>& shape, const T* data,
-                 const char* descr) {
+                 const char* descr, const std::string& shown_as) {
   static_assert(std::endian::native == std::endian::little, "the .npy writer assumes little-endian");
+  const std::string& shown = shown_as.empty() ? path : shown_as;
   std::ofstream out(path, std::ios::binary);
-  if (!out) throw InputError(path + ": cannot open for writing; check that the folder exists");
+  if (!out) throw InputError(shown + ": cannot open for writing; check that the folder exists");
   const std::string header = npy_header(descr, shape);
   out.write(header.data(), static_cast<std::streamsize>(header.size()));
   std::size_t count = 1;
   for (std::size_t d : shape) count *= d;
   out.write(reinterpret_cast<const char*>(data), static_cast<std::streamsize>(count * sizeof(T)));
-  close_output_file(out, path);
+  close_output_file(out, shown);
 }
 
 }  // namespace
@@ -397,12 +398,14 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
   return array;
 }
 
-void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const float* data) {
-  write_array(path, shape, data, "<f4");
+void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const float* data,
+               const std::string& shown_as) {
+  write_array(path, shape, data, "<f4", shown_as);
 }
 
-void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const std::int32_t* data) {
-  write_array(path, shape, data, "<i4");
+void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const std::int32_t* data,
+               const std::string& shown_as) {
+  write_array(path, shape, data, "<i4", shown_as);
 }
 
 }  // namespace riskstar

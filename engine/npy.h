@@ -34,7 +34,11 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes = std::uintm
 std::string npy_header(const std::string& descr, const std::vector<std::size_t>& shape);
 
 // Writers for the arrays the project exports (little-endian, C order, format version 1.0).
-void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const float* data);
-void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const std::int32_t* data);
+// `shown_as`, where given, is the name messages give the file instead of `path`: a file written
+// under a temporary name and renamed later is the one the user asked for, not the temporary.
+void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const float* data,
+               const std::string& shown_as = "");
+void write_npy(const std::string& path, const std::vector<std::size_t>& shape, const std::int32_t* data,
+               const std::string& shown_as = "");
 
 }  // namespace riskstar

@@ -236,19 +236,20 @@ std::vector<int> split_indices(const std::string& path, const std::string& split
   return kept;
 }
 
-void save_maps(const std::string& path, const std::vector<RiskMap>& maps) {
-  if (maps.empty()) throw InputError(path + ": no maps to save");
+void save_maps(const std::string& path, const std::vector<RiskMap>& maps, const std::string& shown_as) {
+  const std::string& shown = shown_as.empty() ? path : shown_as;
+  if (maps.empty()) throw InputError(shown + ": no maps to save");
   const RiskMap& first = maps.front();
   std::vector<float> values;
   values.reserve(maps.size() * first.risk.size());
   for (const RiskMap& map : maps) {
     if (map.rows != first.rows || map.cols != first.cols) {
-      throw InputError(path + ": maps of different shapes cannot share one stack");
+      throw InputError(shown + ": maps of different shapes cannot share one stack");
     }
     for (double r : map.risk) values.push_back(static_cast<float>(r));
   }
   write_npy(path, {maps.size(), static_cast<std::size_t>(first.rows), static_cast<std::size_t>(first.cols)},
-            values.data());
+            values.data(), shown_as);
 }
 
 }  // namespace riskstar

@@ -50,7 +50,8 @@ std::string split_file_of(const std::string& path);
 // Checks shape and values; `source` names the file in the message.
 void validate_map(const RiskMap& map, const std::string& source);
 
-// Writes maps as a float32 .npy of shape (k, m, n); all maps must share one shape.
-void save_maps(const std::string& path, const std::vector<RiskMap>& maps);
+// Writes maps as a float32 .npy of shape (k, m, n); all maps must share one shape. `shown_as`, where
+// given, is the name messages give the file instead of `path` (as write_npy's).
+void save_maps(const std::string& path, const std::vector<RiskMap>& maps, const std::string& shown_as = "");
 
 }  // namespace riskstar

@@ -253,7 +253,8 @@ TEST(Dataset, FinishedRunLeavesOnlyTheDatasetFilesWithUnchangedBytes) {
 // A run that fails leaves the previous dataset byte for byte and no temporary behind: where the
 // disk refuses the targets (RLIMIT_FSIZE stands in for a full disk) and where a later file cannot
 // be created after the targets were complete. A killed run once left a full-size targets.npy,
-// partly zero, beside the older cases.npy and meta.json.
+// partly zero, beside the older cases.npy and meta.json. The messages name the file the user asked
+// for (out/targets.npy), not the hidden temporary it was being written as.
 TEST(Dataset, FailedRunLeavesThePreviousDatasetUntouched) {
   DatasetOptions options = small_options(TargetKind::oracle);
   options.max_cases = 40;
@@ -281,16 +282,22 @@ TEST(Dataset, FailedRunLeavesThePreviousDatasetUntouched) {
   const std::string full = error_of([&] { write_dataset(small_set(), options, dir); });
   ::setrlimit(RLIMIT_FSIZE, &saved);
   ::signal(SIGXFSZ, old_handler);
+  EXPECT_EQ(full.rfind(dir + "/targets.npy: cannot ", 0), 0u) << full;
   EXPECT_NE(full.find("the targets file"), std::string::npos) << full;
+  EXPECT_EQ(full.find(".partial-"), std::string::npos) << full;
   expect_untouched({});
 
-  // maps.npy's temporary name (dataset.h) is taken by a folder: the finished targets go too.
-  const std::string blocker = ".maps.npy.partial-" + std::to_string(::getpid());
-  std::filesystem::create_directories(dir + "/" + blocker + "/inside");
-  const std::string blocked = error_of([&] { write_dataset(small_set(), options, dir); });
-  EXPECT_NE(blocked.find("cannot open for writing"), std::string::npos) << blocked;
-  expect_untouched({blocker});
-  std::filesystem::remove_all(dir + "/" + blocker);
+  // A later file's temporary name (dataset.h) is taken by a folder: the finished targets go too.
+  for (const auto& [file, failure] : {std::pair{"maps.npy", "cannot open for writing"},
+                                      std::pair{"meta.json", "write failed"}}) {
+    const std::string blocker = "." + std::string(file) + ".partial-" + std::to_string(::getpid());
+    std::filesystem::create_directories(dir + "/" + blocker + "/inside");
+    const std::string blocked = error_of([&] { write_dataset(small_set(), options, dir); });
+    EXPECT_EQ(blocked.rfind(dir + "/" + file + ": " + failure, 0), 0u) << blocked;
+    EXPECT_EQ(blocked.find(".partial-"), std::string::npos) << blocked;
+    expect_untouched({blocker});
+    std::filesystem::remove_all(dir + "/" + blocker);
+  }
 
   // A final name taken by a folder is refused before any work, with nothing written.
   const std::string other = temp_dir("failed_folder");
