@@ -69,6 +69,32 @@ DatasetOptions small_options(TargetKind target) {
   return options;
 }
 
+// small_options' oracle targets for a seeded sample of 40 cases, a quick dataset of pinned bytes.
+DatasetOptions sampled_options() {
+  DatasetOptions options = small_options(TargetKind::oracle);
+  options.max_cases = 40;
+  options.seed = 5;
+  return options;
+}
+
+// The exact search a target is checked against: ASD A* at small_options' eps, bfs heuristic, pruning.
+SearchOptions exact_search() {
+  SearchOptions exact;
+  exact.min_safety = 0.9;
+  exact.heuristic = HeuristicKind::bfs;
+  exact.prune = true;
+  return exact;
+}
+
+// Row i of a cases.npy.
+struct StoredCase {
+  int map, start, goal;
+};
+StoredCase case_at(const NpyArray& cases, std::size_t i) {
+  return {static_cast<int>(cases.values[3 * i]), static_cast<int>(cases.values[3 * i + 1]),
+          static_cast<int>(cases.values[3 * i + 2])};
+}
+
 nlohmann::json read_json(const std::string& path) {
   std::ifstream in(path);
   return nlohmann::json::parse(in);
@@ -99,19 +125,13 @@ TEST(Dataset, OracleRoundTrip) {
   }
 
   Planner planner;
-  SearchOptions exact;
-  exact.min_safety = 0.9;
-  exact.heuristic = HeuristicKind::bfs;
-  exact.prune = true;
   for (std::size_t i = 0; i < summary.cases; ++i) {
-    const int m = static_cast<int>(cases.values[3 * i]);
-    const int start = static_cast<int>(cases.values[3 * i + 1]);
-    const int goal = static_cast<int>(cases.values[3 * i + 2]);
+    const auto [m, start, goal] = case_at(cases, i);
     ASSERT_GE(m, 0);
     ASSERT_LT(m, 3);
     EXPECT_FLOAT_EQ(eps.values[i], 0.9f);
     const RiskMap& map = set.maps[m];
-    const SearchResult truth = planner.plan(map, start, goal, exact);
+    const SearchResult truth = planner.plan(map, start, goal, exact_search());
     ASSERT_TRUE(truth.found());
     const double* row = &targets.values[i * 64];
     EXPECT_EQ(row[start], truth.moves);
@@ -165,15 +185,12 @@ TEST(Dataset, PaperTargetFollowsTheExpertRules) {
   const NpyArray cases = read_npy(dir + "/cases.npy");
   const NpyArray targets = read_npy(dir + "/targets.npy");
   Planner planner;
-  SearchOptions exact;
-  exact.min_safety = 0.9;
-  exact.heuristic = HeuristicKind::bfs;
-  exact.prune = true;
   for (std::size_t i = 0; i < summary.cases; ++i) {
-    const RiskMap& map = set.maps[static_cast<int>(cases.values[3 * i])];
-    const int start = static_cast<int>(cases.values[3 * i + 1]);
-    const int goal = static_cast<int>(cases.values[3 * i + 2]);
-    const SearchResult truth = planner.plan(map, start, goal, exact);
+    const auto [m, start, goal] = case_at(cases, i);
+    ASSERT_GE(m, 0);
+    ASSERT_LT(m, 3);
+    const RiskMap& map = set.maps[m];
+    const SearchResult truth = planner.plan(map, start, goal, exact_search());
     const HeuristicTable oracle = oracle_table(map, start, goal, 0.9);
     std::vector<char> on_path(64, 0);
     for (int v : truth.path) on_path[v] = 1;
@@ -189,9 +206,7 @@ TEST(Dataset, PaperTargetFollowsTheExpertRules) {
 }
 
 TEST(Dataset, SampleIsSeededAndThreadsDoNotChangeTheFiles) {
-  DatasetOptions options = small_options(TargetKind::oracle);
-  options.max_cases = 40;
-  options.seed = 5;
+  DatasetOptions options = sampled_options();
   const std::string a = temp_dir("a"), b = temp_dir("b"), c = temp_dir("c");
   options.threads = 1;
   EXPECT_EQ(write_dataset(small_set(), options, a).cases, 40u);
@@ -226,9 +241,7 @@ std::uint64_t fingerprint(const std::string& path) {
 // finished run leaves exactly the five files, byte for byte what the writer wrote before it used
 // temporaries (fingerprints pinned from that writer), also when it replaces an older dataset.
 TEST(Dataset, FinishedRunLeavesOnlyTheDatasetFilesWithUnchangedBytes) {
-  DatasetOptions options = small_options(TargetKind::oracle);
-  options.max_cases = 40;
-  options.seed = 5;
+  DatasetOptions options = sampled_options();
   const std::string dir = temp_dir("finished");
   write_dataset(small_set(), options, dir);
   EXPECT_EQ(entries(dir), kDatasetFiles);
@@ -256,9 +269,7 @@ TEST(Dataset, FinishedRunLeavesOnlyTheDatasetFilesWithUnchangedBytes) {
 // partly zero, beside the older cases.npy and meta.json. The messages name the file the user asked
 // for (out/targets.npy), not the hidden temporary it was being written as.
 TEST(Dataset, FailedRunLeavesThePreviousDatasetUntouched) {
-  DatasetOptions options = small_options(TargetKind::oracle);
-  options.max_cases = 40;
-  options.seed = 5;
+  DatasetOptions options = sampled_options();
   const std::string dir = temp_dir("failed");
   write_dataset(small_set(), options, dir);
   std::vector<std::uint64_t> before;

@@ -62,6 +62,13 @@ std::string write_raw_npy(const std::string& name, const std::string& descr, con
   return write_npy_with_header(name, dict, payload);
 }
 
+// The message of the InputError load_maps throws for a C-order .npy that write_raw_npy writes.
+template <typename T>
+std::string load_error(const std::string& name, const std::string& descr, const std::string& shape,
+                       const std::vector<T>& values, std::size_t drop_bytes = 0) {
+  return error_of([&] { load_maps(write_raw_npy(name, descr, shape, false, values, drop_bytes)); });
+}
+
 std::string write_text(const std::string& name, const std::string& text) {
   const auto path = (temp_dir() / name).string();
   std::ofstream(path) << text;
@@ -147,10 +154,10 @@ TEST(Maps, RejectsValueOutsideUnitIntervalWithPosition) {
 
 TEST(Maps, RejectsNanAndInfinityWithPosition) {
   const std::vector<double> values = {0.0, std::numeric_limits<double>::quiet_NaN(), 0.0, 0.0};
-  const auto message = error_of([&] { load_maps(write_raw_npy("nan.npy", "<f8", "(2, 2)", false, values)); });
+  const auto message = load_error("nan.npy", "<f8", "(2, 2)", values);
   EXPECT_NE(message.find("NaN at (0, 1)"), std::string::npos) << message;
   const std::vector<double> inf = {0.0, 0.0, std::numeric_limits<double>::infinity(), 0.0};
-  const auto stack = error_of([&] { load_maps(write_raw_npy("inf.npy", "<f8", "(1, 2, 2)", false, inf)); });
+  const auto stack = load_error("inf.npy", "<f8", "(1, 2, 2)", inf);
   EXPECT_NE(stack.find("not finite"), std::string::npos) << stack;
   EXPECT_NE(stack.find("(1, 0)"), std::string::npos) << stack;
   EXPECT_NE(error_of([] { load_map(write_text("nan.txt", "0 nan\n")); }).find("NaN at (0, 1)"), std::string::npos);
@@ -165,19 +172,12 @@ TEST(Maps, RejectsMalformedFiles) {
             std::string::npos);
   EXPECT_NE(error_of([] { load_map(write_text("bad.npy", "not numpy")); }).find("bad magic"), std::string::npos);
   const std::vector<double> four = {0, 0, 0, 0};
-  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("short.npy", "<f8", "(2, 2)", false, four, 5)); })
-                .find("truncated data"),
+  EXPECT_NE(load_error("short.npy", "<f8", "(2, 2)", four, 5).find("truncated data"), std::string::npos);
+  EXPECT_NE(load_error("rank1.npy", "<f8", "(4,)", four).find("expected one map (m, n) or a stack (k, m, n)"),
             std::string::npos);
-  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("rank1.npy", "<f8", "(4,)", false, four)); })
-                .find("expected one map (m, n) or a stack (k, m, n)"),
-            std::string::npos);
-  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("zero.npy", "<f8", "(0, 4)", false, std::vector<double>{})); })
-                .find("empty"),
-            std::string::npos);
+  EXPECT_NE(load_error("zero.npy", "<f8", "(0, 4)", std::vector<double>{}).find("empty"), std::string::npos);
   const std::vector<std::int16_t> shorts = {0, 0, 0, 0};
-  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("i2.npy", "<i2", "(2, 2)", false, shorts)); })
-                .find("unsupported dtype"),
-            std::string::npos);
+  EXPECT_NE(load_error("i2.npy", "<i2", "(2, 2)", shorts).find("unsupported dtype"), std::string::npos);
   EXPECT_NE(error_of([] { load_map("/nonexistent/map.npy"); }).find("cannot open"), std::string::npos);
 }
 
@@ -200,8 +200,7 @@ TEST(Maps, RejectsIntegerAndBoolDtypesWithTheFix) {
   EXPECT_NE(error_of([&] { load_map(write_raw_npy("u1.npy", "|u1", "(2, 2)", false, bytes)); })
                 .find("unsupported dtype '|u1' (uint8)"),
             std::string::npos);
-  EXPECT_NE(error_of([&] { load_maps(write_raw_npy("b1.npy", "|b1", "(1, 2, 2)", false, bytes)); })
-                .find("unsupported dtype '|b1' (bool)"),
+  EXPECT_NE(load_error("b1.npy", "|b1", "(1, 2, 2)", bytes).find("unsupported dtype '|b1' (bool)"),
             std::string::npos);
 }
 
@@ -226,37 +225,36 @@ TEST(Maps, RejectsRepeatedHeaderKeys) {
 // and shape (a tuple of non-negative integers), nothing after the dict.
 TEST(Maps, RejectsHeaderValuesNumpyRefuses) {
   const std::string zeros = bytes_of(std::vector<double>(4, 0.0));
-  const auto refusal = [&](const std::string& name, const std::string& dict) {
-    return error_of([&] { load_maps(write_npy_with_header(name, dict, zeros)); });
+  struct Refused {
+    const char* file;
+    const char* dict;
+    const char* says;  // after "<path>: "
   };
-  const auto real = refusal("real.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2.0, 2), }");
-  EXPECT_NE(real.find("real.npy: bad dimension '2.0' in .npy shape (2.0, 2)"), std::string::npos) << real;
-  EXPECT_NE(real.find("non-negative integers"), std::string::npos) << real;
-  const auto one = refusal("one.npy", "{'descr': '<f8', 'fortran_order': 1, 'shape': (2, 2), }");
-  EXPECT_NE(one.find("one.npy: .npy header 'fortran_order' is 1, not True or False"), std::string::npos) << one;
-  EXPECT_NE(refusal("quoted.npy", "{'descr': '<f8', 'fortran_order': 'True', 'shape': (2, 2), }")
-                .find("'fortran_order' is 'True', not True or False"),
-            std::string::npos);
-  EXPECT_NE(refusal("list.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': [2, 2], }")
-                .find("'shape' is [2, 2], not a tuple"),
-            std::string::npos);
-  EXPECT_NE(refusal("int.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (4), }")
-                .find("'shape' is (4), not a tuple"),
-            std::string::npos);
-  EXPECT_NE(refusal("neg.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, -2), }")
-                .find("bad dimension '-2'"),
-            std::string::npos);
-  EXPECT_NE(refusal("extra.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), 'x': 1}")
-                .find("unexpected key 'x'"),
-            std::string::npos);
-  EXPECT_NE(refusal("after.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), } 7")
-                .find("text after its closing '}'"),
-            std::string::npos);
-  EXPECT_NE(refusal("nokey.npy", "{'descr': '<f8', 'shape': (2, 2), }").find("no 'fortran_order' entry"),
-            std::string::npos);
-  EXPECT_NE(refusal("struct.npy", "{'descr': [('a', '<f8')], 'fortran_order': False, 'shape': (2, 2), }")
-                .find("'descr' is [('a', '<f8')], not a dtype string"),
-            std::string::npos);
+  const Refused refused[] = {
+      {"real.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2.0, 2), }",
+       "bad dimension '2.0' in .npy shape (2.0, 2); dimensions are non-negative integers"},
+      {"one.npy", "{'descr': '<f8', 'fortran_order': 1, 'shape': (2, 2), }",
+       ".npy header 'fortran_order' is 1, not True or False"},
+      {"quoted.npy", "{'descr': '<f8', 'fortran_order': 'True', 'shape': (2, 2), }",
+       ".npy header 'fortran_order' is 'True', not True or False"},
+      {"list.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': [2, 2], }",
+       ".npy header 'shape' is [2, 2], not a tuple"},
+      {"int.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (4), }",
+       ".npy header 'shape' is (4), not a tuple"},
+      {"neg.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, -2), }", "bad dimension '-2'"},
+      {"extra.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), 'x': 1}",
+       ".npy header has the unexpected key 'x'"},
+      {"after.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2, 2), } 7",
+       ".npy header has text after its closing '}'"},
+      {"nokey.npy", "{'descr': '<f8', 'shape': (2, 2), }", ".npy header has no 'fortran_order' entry"},
+      {"struct.npy", "{'descr': [('a', '<f8')], 'fortran_order': False, 'shape': (2, 2), }",
+       ".npy header 'descr' is [('a', '<f8')], not a dtype string"},
+  };
+  for (const auto& [file, dict, says] : refused) {
+    const auto path = write_npy_with_header(file, dict, zeros);
+    const auto message = error_of([&] { load_maps(path); });
+    EXPECT_EQ(message.rfind(path + ": " + says, 0), 0u) << message;
+  }
 }
 
 // Headers numpy reads are read the same: any key order, either quote, no trailing comma, format
@@ -307,38 +305,32 @@ TEST(Maps, RefusesFormatVersionsNumpyRefuses) {
 // map past the planner's size, a dtype or rank no map has, a payload past the read limit. Each
 // file here holds 32 bytes of data, so a reader that read first would complain of truncation.
 TEST(Maps, RefusesByTheHeaderBeforeReadingThePayload) {
-  const std::string few = bytes_of(std::vector<double>(4, 0.0));
-  const auto refusal = [&](const std::string& name, const std::string& descr, const std::string& shape) {
-    const auto path = write_npy_with_header(
-        name, "{'descr': '" + descr + "', 'fortran_order': False, 'shape': " + shape + ", }", few);
-    return error_of([&] { load_maps(path); });
-  };
-  const auto stack = refusal("stack.npy", "<f4", "(17, 4096, 4096)");
+  const std::vector<double> few(4, 0.0);
+  const auto stack = load_error("stack.npy", "<f4", "(17, 4096, 4096)", few);
   EXPECT_NE(stack.find("stack.npy: 17 maps of 4096 x 4096 are more than the 268435456 cells one stack "
                        "may hold; use fewer maps per file"),
             std::string::npos)
       << stack;
-  const auto wide = refusal("wide.npy", "<f8", "(2, 4097, 4096)");
+  const auto wide = load_error("wide.npy", "<f8", "(2, 4097, 4096)", few);
   EXPECT_NE(wide.find("wide.npy: a 4097 x 4096 map is larger than the 16777216 cells"), std::string::npos) << wide;
-  const auto ints = refusal("ints.npy", "<i4", "(64, 64)");
+  const auto ints = load_error("ints.npy", "<i4", "(64, 64)", few);
   EXPECT_NE(ints.find("ints.npy: unsupported dtype '<i4' (int32) for a risk map"), std::string::npos) << ints;
-  const auto rank = refusal("rank4.npy", "<f8", "(2, 2, 2, 2)");
+  const auto rank = load_error("rank4.npy", "<f8", "(2, 2, 2, 2)", few);
   EXPECT_NE(rank.find("expected one map (m, n) or a stack (k, m, n)"), std::string::npos) << rank;
-  const auto empty = refusal("empty3.npy", "<f8", "(0, 64, 64)");
+  const auto empty = load_error("empty3.npy", "<f8", "(0, 64, 64)", few);
   EXPECT_NE(empty.find("the array is empty"), std::string::npos) << empty;
   // read_npy's own limit, by the size the header implies (any array, not only maps).
-  const auto path = write_npy_with_header("long.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (1000,), }", few);
+  const auto path = write_raw_npy("long.npy", "<f8", "(1000,)", false, few);
   const auto limit = error_of([&] { read_npy(path, 4096); });
   EXPECT_NE(limit.find(path + ": .npy shape (1000,) of '<f8' needs 8000 bytes after the 128 of the header, "
                               "more than the 4096 this input may hold"),
             std::string::npos)
       << limit;
   // The largest element count read_npy takes, whose size with the header would wrap around.
-  const auto wrap = write_npy_with_header(
-      "wrap.npy", "{'descr': '<f8', 'fortran_order': False, 'shape': (2305843009213693951,), }", few);
+  const auto wrap = write_raw_npy("wrap.npy", "<f8", "(2305843009213693951,)", false, few);
   EXPECT_NE(error_of([&] { read_npy(wrap, 4096); }).find("needs 18446744073709551608 bytes"), std::string::npos);
   // Within the limits, a short payload is still truncated data.
-  EXPECT_NE(refusal("short2.npy", "<f8", "(2, 4)").find("truncated data: shape needs 64 bytes, file has 32"),
+  EXPECT_NE(load_error("short2.npy", "<f8", "(2, 4)", few).find("truncated data: shape needs 64 bytes, file has 32"),
             std::string::npos);
 }
 
@@ -346,13 +338,13 @@ TEST(Maps, RefusesByTheHeaderBeforeReadingThePayload) {
 // itself, so values are printed with every digit needed to read them back exactly.
 TEST(Maps, OutOfRangeValuesPrintEveryDigit) {
   const std::vector<double> above = {0.0, 0.0, 0.0, std::nextafter(1.0, 2.0)};
-  const auto f8 = error_of([&] { load_maps(write_raw_npy("ulp.npy", "<f8", "(2, 2)", false, above)); });
+  const auto f8 = load_error("ulp.npy", "<f8", "(2, 2)", above);
   EXPECT_NE(f8.find("ulp.npy: value 1.0000000000000002 at (1, 1) is outside [0, 1]"), std::string::npos) << f8;
   const std::vector<float> above32 = {0.0f, 1.0000001f, 0.0f, 0.0f};
-  const auto f4 = error_of([&] { load_maps(write_raw_npy("ulp32.npy", "<f4", "(2, 2)", false, above32)); });
+  const auto f4 = load_error("ulp32.npy", "<f4", "(2, 2)", above32);
   EXPECT_NE(f4.find("value 1.0000001192092896 at (0, 1) is outside [0, 1]"), std::string::npos) << f4;
   const std::vector<double> below = {-1e-300, 0.0, 0.0, 0.0};
-  const auto tiny = error_of([&] { load_maps(write_raw_npy("tiny.npy", "<f8", "(2, 2)", false, below)); });
+  const auto tiny = load_error("tiny.npy", "<f8", "(2, 2)", below);
   EXPECT_NE(tiny.find("value -1e-300 at (0, 0) is outside [0, 1]"), std::string::npos) << tiny;
   const auto text = error_of([] { load_map(write_text("ulp.txt", "0 0\n0 1.0000000000000002\n")); });
   EXPECT_NE(text.find("ulp.txt: value 1.0000000000000002 at (1, 1) is outside [0, 1]"), std::string::npos) << text;
