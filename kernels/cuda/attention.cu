@@ -384,7 +384,7 @@ template <int DP, int WARPS>
 __global__ void __launch_bounds__(WARPS * 32)
     attention_bf16_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out, int tokens,
                           int channels, int head_dim, float scale_log2, bool vector_loads) {
-  constexpr int kStride = DP + 8;  // + 16 bytes: conflict-free fragment and ldmatrix reads
+  constexpr int kStride = kTileStride<DP>;
   constexpr int kTileElements = kKeyTile * kStride;
   extern __shared__ __align__(16) unsigned char shared_bytes[];
   bf16* tiles = reinterpret_cast<bf16*>(shared_bytes);  // [stage][K, V][kKeyTile][kStride]
@@ -457,75 +457,8 @@ __global__ void __launch_bounds__(WARPS * 32)
     __syncthreads();  // this tile is in shared memory for every warp
     const bf16* key_tile = tiles + (2 * stage) * kTileElements;
     const bf16* value_tile = key_tile + kTileElements;
-
-    float score[kKeyTile / 8][4];
-#pragma unroll
-    for (int j = 0; j < kKeyTile / 8; ++j)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) score[j][e] = 0.0f;
-#pragma unroll
-    for (int kk = 0; kk < DP / 16; ++kk) {
-#pragma unroll
-      for (int j = 0; j < kKeyTile / 8; ++j) {
-        const bf16* k = key_tile + (j * 8 + g) * kStride + kk * 16 + 2 * q;
-        mma_16816(score[j], query[kk], load_pair(k), load_pair(k + 8));
-      }
-    }
-
-    float tile_max[2] = {running_max[0], running_max[1]};
-#pragma unroll
-    for (int j = 0; j < kKeyTile / 8; ++j) {
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const int key = tile0 + j * 8 + 2 * q + (e & 1);
-        score[j][e] = key < tokens ? score[j][e] * scale_log2 : -INFINITY;
-        tile_max[e >> 1] = fmaxf(tile_max[e >> 1], score[j][e]);
-      }
-    }
-    float rescale[2];
-#pragma unroll
-    for (int r = 0; r < 2; ++r) {
-      tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 1));
-      tile_max[r] = fmaxf(tile_max[r], __shfl_xor_sync(0xffffffffu, tile_max[r], 2));
-      rescale[r] = exp2f(running_max[r] - tile_max[r]);  // 0 on the first tile
-      running_max[r] = tile_max[r];
-      running_sum[r] *= rescale[r];
-    }
-#pragma unroll
-    for (int j = 0; j < kKeyTile / 8; ++j) {
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        score[j][e] = exp2f(score[j][e] - running_max[e >> 1]);
-        running_sum[e >> 1] += score[j][e];
-      }
-    }
-#pragma unroll
-    for (int n = 0; n < DP / 8; ++n)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) acc[n][e] *= rescale[e >> 1];
-
-    // The score accumulators of two adjacent 8-key tiles are exactly the A fragment of P.
-#pragma unroll
-    for (int ks = 0; ks < kKeyTile / 16; ++ks) {
-      const uint32_t p[4] = {pack_bf16(score[2 * ks][0], score[2 * ks][1]),
-                             pack_bf16(score[2 * ks][2], score[2 * ks][3]),
-                             pack_bf16(score[2 * ks + 1][0], score[2 * ks + 1][1]),
-                             pack_bf16(score[2 * ks + 1][2], score[2 * ks + 1][3])};
-#pragma unroll
-      for (int n = 0; n < DP / 8; n += 2) {
-        // Lanes 0-15 address keys ks*16 + 0..15 at dims n*8, lanes 16-31 the same keys at
-        // (n+1)*8; .trans hands each lane its (keys 2q, 2q+1; dim g) pairs.
-        const bf16* v = value_tile + (ks * 16 + (lane & 15)) * kStride + (n + (lane >> 4)) * 8;
-        const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(v));
-        uint32_t b0, b1, b2, b3;
-        asm volatile(
-            "ldmatrix.sync.aligned.m8n8.x4.trans.shared.b16 {%0, %1, %2, %3}, [%4];\n"
-            : "=r"(b0), "=r"(b1), "=r"(b2), "=r"(b3)
-            : "r"(address));
-        mma_16816(acc[n], p, b0, b1);
-        mma_16816(acc[n + 1], p, b2, b3);
-      }
-    }
+    attend_key_tile<DP>(query, key_tile, value_tile, tile0, tokens, scale_log2, lane, acc,
+                        running_max, running_sum);
     __syncthreads();  // every warp is done with this stage before the next load overwrites it
   }
 
