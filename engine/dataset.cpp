@@ -145,8 +145,11 @@ class DatasetFiles {
   }
 
  private:
-  // A temporary's name but for the pid of the run writing it.
-  static std::string temporary_prefix(std::string_view name) { return "." + std::string(name) + ".partial-"; }
+  // A temporary's name but for the pid of the run writing it. Appended, not "." + name + ...: g++ 12
+  // warns falsely (-Wrestrict) on that.
+  static std::string temporary_prefix(std::string_view name) {
+    return std::string(".").append(name).append(".partial-");
+  }
 
   // The pid in `file` where it is a temporary name a run gives one of kNames, with the pid as that
   // run writes it (no sign, no leading zero); else 0.
