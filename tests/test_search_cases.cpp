@@ -14,17 +14,12 @@
 #include "engine/search.h"
 #include "tests/oracles/boost_rcsp.h"
 #include "tests/oracles/brute_force.h"
+#include "tests/test_support.h"
 
 namespace riskstar {
 namespace {
 
-RiskMap make_map(int rows, int cols, std::vector<double> risk) {
-  RiskMap map;
-  map.rows = rows;
-  map.cols = cols;
-  map.risk = std::move(risk);
-  return map;
-}
+using test_support::make_map;
 
 SearchOptions options_for(double eps, HeuristicKind heuristic = HeuristicKind::manhattan,
                           double sigma0 = 1.0) {

@@ -1,5 +1,5 @@
-// Helpers the test files share: running the riskstar binary, and catching the message of an
-// InputError (the project's "bad input, here is how to fix it" error).
+// Helpers the test files share: running the riskstar binary, catching the message of an
+// InputError (the project's "bad input, here is how to fix it" error), and small maps.
 #pragma once
 
 #include <sys/wait.h>
@@ -7,10 +7,13 @@
 #include <array>
 #include <cstdio>
 #include <string>
+#include <utility>
+#include <vector>
 
 #include <gtest/gtest.h>
 
 #include "engine/errors.h"
+#include "engine/risk_map.h"
 
 namespace riskstar::test_support {
 
@@ -42,6 +45,15 @@ std::string error_of(Action action) {
   }
   ADD_FAILURE() << "no InputError thrown";
   return "";
+}
+
+// A rows x cols map of the given risks (flat index x * cols + y).
+inline RiskMap make_map(int rows, int cols, std::vector<double> risk) {
+  RiskMap map;
+  map.rows = rows;
+  map.cols = cols;
+  map.risk = std::move(risk);
+  return map;
 }
 
 }  // namespace riskstar::test_support

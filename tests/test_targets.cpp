@@ -12,19 +12,14 @@
 #include "engine/search.h"
 #include "engine/targets.h"
 #include "oracles/brute_force.h"
+#include "tests/test_support.h"
 
 namespace riskstar {
 namespace {
 
 constexpr float kInf = std::numeric_limits<float>::infinity();
 
-RiskMap make_map(int rows, int cols, std::vector<double> risk) {
-  RiskMap map;
-  map.rows = rows;
-  map.cols = cols;
-  map.risk = std::move(risk);
-  return map;
-}
+using test_support::make_map;
 
 // The paper's worked 2 x 2 example: g00 = 0, g01 = 0.1, g10 = 0.05, g11 (goal) = 0.05, eps 0.9.
 // Flat index x * 2 + y: g00 = 0, g01 = 1, g10 = 2, g11 = 3.
