@@ -11,6 +11,7 @@
 
 #include "engine/errors.h"
 #include "engine/files.h"
+#include "kernels/strict_json.h"
 
 namespace riskstar {
 
@@ -129,13 +130,9 @@ SafetensorsFile read_safetensors(const std::string& path) {
   if (header_size < 2 || bytes[8] != '{')
     throw InputError(path + ": header does not start with '{': not a safetensors file");
 
-  nlohmann::json header;
-  try {
-    header = nlohmann::json::parse(bytes.begin() + 8, bytes.begin() + 8 + static_cast<std::ptrdiff_t>(header_size));
-  } catch (const nlohmann::json::exception& error) {  // parse_error, or out_of_range for a number overflow
-    throw InputError(path + ": header is not valid JSON (" + error.what() +
-                     "): the file is corrupted or not a safetensors file");
-  }
+  const nlohmann::json header =
+      parse_strict_json(std::string_view(bytes).substr(8, header_size), path + ": header",
+                        ": the file is corrupted or not a safetensors file");
   if (!header.is_object()) throw InputError(path + ": header is not a JSON object");
 
   const char* data = bytes.data() + 8 + header_size;

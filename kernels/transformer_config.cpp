@@ -13,6 +13,7 @@
 #include <nlohmann/json.hpp>
 
 #include "engine/errors.h"
+#include "kernels/strict_json.h"
 
 namespace riskstar {
 
@@ -161,12 +162,8 @@ void check_weights_finite(const TransformerWeights& weights) {
 }
 
 TransformerConfig parse_transformer_config(const std::string& json_text, const std::string& source) {
-  nlohmann::json config;
-  try {
-    config = nlohmann::json::parse(json_text);
-  } catch (const nlohmann::json::exception& error) {  // parse_error, or out_of_range for a number overflow
-    throw InputError(source + ": __metadata__ config is not valid JSON (" + error.what() + ")");
-  }
+  const nlohmann::json config = parse_strict_json(json_text, source + ": __metadata__ config",
+                                                  ": the config is corrupted; re-export the model");
   if (!config.is_object()) throw InputError(source + ": __metadata__ config is not a JSON object");
   TransformerConfig parsed;
   parsed.rows = read_int(config, "rows", source);

@@ -16,6 +16,7 @@
 
 #include "engine/errors.h"
 #include "kernels/safetensors.h"
+#include "kernels/strict_json.h"
 #include "kernels/transformer_config.h"
 
 namespace riskstar {
@@ -181,6 +182,27 @@ TEST(Safetensors, RejectsTrailingBytesAndGapsInTheDataSection) {
                                  "w": {"dtype": "BF16", "shape": [2], "data_offsets": [4, 8]}})",
                              std::string(8, '\0')));
   EXPECT_EQ(read_safetensors(path).tensors.size(), 3u);
+}
+
+// A header value nested 100,000 lists deep parsed, and dump() in the message about it then recursed
+// until the stack overflowed: a crash, not a message. The model config string likewise.
+TEST(Safetensors, DeeplyNestedJsonIsRefusedNotACrash) {
+  const std::string deep = std::string(100000, '[') + std::string(100000, ']');
+  const auto path = temp_path("deep.safetensors");
+  write_bytes(path, raw_file("{\"x\":{\"dtype\":\"F32\",\"shape\":" + deep + ",\"data_offsets\":[0,4]}}",
+                             std::string(4, '\0')));
+  auto message = error_of([&] { read_safetensors(path); });
+  EXPECT_NE(message.find(path + ": header nests lists or objects more than 64 levels deep: the file is "
+                                "corrupted or not a safetensors file"),
+            std::string::npos) << message.substr(0, 300);
+  message = error_of([&] { parse_transformer_config("{\"rows\":" + deep + "}", "m"); });
+  EXPECT_NE(message.find("m: __metadata__ config nests lists or objects more than 64 levels deep"),
+            std::string::npos) << message.substr(0, 300);
+  // 64 levels are fine (a header needs 3, a config 1).
+  EXPECT_NO_THROW(parse_strict_json(std::string(64, '[') + std::string(64, ']'), "j", ""));
+  EXPECT_NE(error_of([&] { parse_strict_json(std::string(65, '[') + std::string(65, ']'), "j", ""); })
+                .find("j nests lists or objects more than 64 levels deep"),
+            std::string::npos);
 }
 
 TEST(TransformerLoader, LoadsWhatItSavedInF32AndBf16) {
