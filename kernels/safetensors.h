@@ -33,12 +33,13 @@ struct SafetensorsFile {
 
 // Reads `path`. Throws InputError naming the file (and the tensor, where one is at fault) when:
 // the file is shorter than 8 bytes; the header length runs past the end of the file; the header
-// is not a JSON object; an entry lacks dtype/shape/data_offsets or has the wrong JSON types; a
-// dtype is not F32 or BF16; data_offsets are reversed, out of the data section, do not match
-// product(shape) * sizeof(dtype), overlap another tensor, or do not cover the data section exactly
-// (the reference rule: in offset order from 0, each tensor begins where the previous one ended, and
-// the last ends at the end of the file; a gap, trailing bytes or a header length off by one is
-// refused); `__metadata__` is not a string map. Values are not checked (NaN passes).
+// is not a JSON object, names a key twice in one object or nests past kMaxJsonDepth; an entry
+// lacks dtype/shape/data_offsets or has the wrong JSON types; a dtype is not F32 or BF16;
+// data_offsets are reversed, out of the data section, do not match product(shape) *
+// sizeof(dtype), overlap another tensor, or do not cover the data section exactly (the reference
+// rule: in offset order from 0, each tensor begins where the previous one ended, and the last ends
+// at the end of the file; a gap, trailing bytes or a header length off by one is refused);
+// `__metadata__` is not a string map. Values are not checked (NaN passes).
 SafetensorsFile read_safetensors(const std::string& path);
 
 // Formats a shape as "[96, 32]" for messages.

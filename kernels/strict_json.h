@@ -1,5 +1,5 @@
 // JSON read from a file the user gave (a safetensors header, a model config): nlohmann's parser
-// with a limit on nesting.
+// plus the two things it lets through that a loader must refuse.
 #pragma once
 
 #include <string>
@@ -14,8 +14,10 @@ namespace riskstar {
 // stack on a shape of 100,000 nested lists.
 inline constexpr int kMaxJsonDepth = 64;
 
-// Parses `text`. Throws InputError "<what> is not valid JSON (...)<fix>" or "<what> nests lists or
-// objects more than 64 levels deep<fix>".
+// Parses `text`. Throws InputError "<what> is not valid JSON (...)<fix>", "<what> nests lists or
+// objects more than 64 levels deep<fix>" or, for a key given twice in one object (which of the two
+// counts differs from reader to reader: nlohmann and Python keep the last, the safetensors library
+// refuses the file), "<what> names "KEY" twice in <the object>...<fix>".
 nlohmann::json parse_strict_json(std::string_view text, const std::string& what, const std::string& fix);
 
 }  // namespace riskstar

@@ -205,6 +205,40 @@ TEST(Safetensors, DeeplyNestedJsonIsRefusedNotACrash) {
             std::string::npos);
 }
 
+// A key given twice in one object was read as the last of the two without a word (the safetensors
+// library refuses such a file): a tensor listed twice, with another shape the first time; a
+// "dtype" given twice in one entry; a metadata or config key twice.
+TEST(Safetensors, KeysGivenTwiceAreRefused) {
+  const auto path = temp_path("twice.safetensors");
+  const std::string entry = "{\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":[0,8]}";
+  write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":[1,2],\"data_offsets\":[0,8]},\"a\":" +
+                                 entry + "}", std::string(8, '\0')));
+  auto message = error_of([&] { read_safetensors(path); });
+  EXPECT_NE(message.find(path + ": header names \"a\" twice in the top-level object (JSON readers "
+                                "differ on which one counts): the file is corrupted"),
+            std::string::npos) << message;
+  write_bytes(path, raw_file("{\"a\":{\"dtype\":\"BF16\",\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":[0,8]}}",
+                             std::string(8, '\0')));
+  message = error_of([&] { read_safetensors(path); });
+  EXPECT_NE(message.find(path + ": header names \"dtype\" twice in the object at \"a\""), std::string::npos)
+      << message;
+  write_bytes(path, raw_file("{\"__metadata__\":{\"version\":\"2\",\"version\":\"1\"},\"a\":" + entry + "}",
+                             std::string(8, '\0')));
+  message = error_of([&] { read_safetensors(path); });
+  EXPECT_NE(message.find(path + ": header names \"version\" twice in the object at \"__metadata__\""),
+            std::string::npos) << message;
+  // The same entry twice is refused too: it is not what a writer makes.
+  write_bytes(path, raw_file("{\"a\":" + entry + ",\"a\":" + entry + "}", std::string(8, '\0')));
+  EXPECT_NE(error_of([&] { read_safetensors(path); }).find("names \"a\" twice"), std::string::npos);
+  // In the config: the later table_offset counted.
+  auto config = transformer_config_json(small_config());
+  config.insert(1, "\"table_offset\":5,\"table_offset\":0.5,");
+  message = error_of([&] { parse_transformer_config(config, "m"); });
+  EXPECT_NE(message.find("m: __metadata__ config names \"table_offset\" twice in the top-level object"),
+            std::string::npos) << message;
+  EXPECT_NO_THROW(parse_strict_json("{\"a\":{\"k\":1},\"b\":{\"k\":1},\"c\":[{\"k\":1},{\"k\":2}]}", "j", ""));
+}
+
 TEST(TransformerLoader, LoadsWhatItSavedInF32AndBf16) {
   const auto weights = random_transformer(small_config(), 7);
   const auto path = temp_path("model.safetensors");
