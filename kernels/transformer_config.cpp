@@ -108,10 +108,12 @@ void validate_transformer_config(const TransformerConfig& config, const std::str
   positive(config.n_heads, "n_heads");
   positive(config.d_ff, "d_ff");
   // The forward pass indexes activations and W_in with 32-bit ints: keep every size inside them.
-  const long long tokens = (long long)config.rows * config.cols;
-  const long long widest = std::max({3LL * config.d_model, (long long)config.d_ff,
-                                     config.input_kind == InputKind::full ? tokens * config.d_model : 0LL});
-  if (tokens * widest >= (1LL << 31))
+  // In double: tokens * tokens * d_model reaches 2^72, past every integer type, and a wrapped
+  // product once passed this check (4096 x 4096 maps with d_model 65536 wrap to 0).
+  const double tokens = double(config.rows) * config.cols;
+  const double widest = std::max({3.0 * config.d_model, double(config.d_ff),
+                                  config.input_kind == InputKind::full ? tokens * config.d_model : 0.0});
+  if (tokens * widest >= double(1LL << 31))
     throw InputError(source + ": config is too large (" + std::to_string(config.rows) + " x " +
                      std::to_string(config.cols) + " maps, d_model " + std::to_string(config.d_model) +
                      ", d_ff " + std::to_string(config.d_ff) + "): a tensor would pass 2^31 values");

@@ -500,6 +500,25 @@ TEST(TransformerLoader, ConfigErrorsNameTheKey) {
             std::string::npos);
 }
 
+// Sizes whose product passes 2^63 wrapped around in the size check (signed overflow) and passed it:
+// 4096 x 4096 maps of full input with d_model 65536 (a product of 2^64), and 2^24 x 2^24 maps.
+TEST(TransformerLoader, ConfigSizesTooLargeForAnyIntegerAreRefused) {
+  auto config = small_config();
+  config.rows = config.cols = 4096;
+  config.input_kind = InputKind::full;
+  config.d_model = 65536;
+  config.n_heads = 1;
+  config.d_ff = 1;
+  EXPECT_NE(error_of([&] { validate_transformer_config(config, "m"); })
+                .find("m: config is too large (4096 x 4096 maps, d_model 65536, d_ff 1)"),
+            std::string::npos);
+  config.rows = config.cols = config.d_model = 1 << 24;
+  config.input_kind = InputKind::cell;
+  EXPECT_NE(error_of([&] { parse_transformer_config(transformer_config_json(config), "m"); })
+                .find("m: config is too large"),
+            std::string::npos);
+}
+
 // The numbers of the config that mean something only in a range (docs/model-format.md): each
 // message names the key, the value and the range.
 TEST(TransformerLoader, ConfigNumbersOutsideTheirRangeNameKeyValueAndRange) {
