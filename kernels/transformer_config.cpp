@@ -5,6 +5,7 @@
 #include <bit>
 #include <cmath>
 #include <cstdint>
+#include <functional>
 #include <limits>
 #include <random>
 #include <set>
@@ -246,41 +247,54 @@ TransformerConfig transformer_preset(const std::string& name) {
   return config;
 }
 
-std::vector<TensorSpec> expected_tensors(const TransformerConfig& config) {
+namespace {
+
+// Calls visit(spec) for every tensor a config requires, in the order of docs/model-format.md. A
+// visitor, not a list: a corrupted n_layers of 2^24 asks for 201M tensors, and a file can hold a
+// few million at most (its header is at most 100 MB), so the loader stops at the first one missing
+// instead of listing them all (which took minutes and gigabytes).
+void for_each_expected_tensor(const TransformerConfig& config,
+                              const std::function<void(TensorSpec&&)>& visit) {
   const auto T = static_cast<std::size_t>(config.tokens());
   const auto C = static_cast<std::size_t>(config.d_model);
   const auto F = static_cast<std::size_t>(config.d_ff);
-  std::vector<TensorSpec> specs;
   if (config.input_kind == InputKind::full) {
-    specs.push_back({"input.weight", {T * C, T}});
-    specs.push_back({"input.bias", {T * C}});
+    visit({"input.weight", {T * C, T}});
+    visit({"input.bias", {T * C}});
   } else {
-    specs.push_back({"input.weight", {C, 2}});
-    specs.push_back({"input.bias", {C}});
+    visit({"input.weight", {C, 2}});
+    visit({"input.bias", {C}});
   }
-  specs.push_back({"start_embedding.weight", {T, C}});
-  specs.push_back({"goal_embedding.weight", {T, C}});
-  specs.push_back({"position_embedding.weight", {T, C}});
+  visit({"start_embedding.weight", {T, C}});
+  visit({"goal_embedding.weight", {T, C}});
+  visit({"position_embedding.weight", {T, C}});
   for (int layer = 0; layer < config.n_layers; ++layer) {
-    specs.push_back({block_name(layer, "ln1.weight"), {C}});
-    specs.push_back({block_name(layer, "ln1.bias"), {C}});
-    specs.push_back({block_name(layer, "attn.qkv.weight"), {3 * C, C}});
-    specs.push_back({block_name(layer, "attn.qkv.bias"), {3 * C}});
-    specs.push_back({block_name(layer, "attn.proj.weight"), {C, C}});
-    specs.push_back({block_name(layer, "attn.proj.bias"), {C}});
-    specs.push_back({block_name(layer, "ln2.weight"), {C}});
-    specs.push_back({block_name(layer, "ln2.bias"), {C}});
-    specs.push_back({block_name(layer, "ffn.fc1.weight"), {F, C}});
-    specs.push_back({block_name(layer, "ffn.fc1.bias"), {F}});
-    specs.push_back({block_name(layer, "ffn.fc2.weight"), {C, F}});
-    specs.push_back({block_name(layer, "ffn.fc2.bias"), {C}});
+    visit({block_name(layer, "ln1.weight"), {C}});
+    visit({block_name(layer, "ln1.bias"), {C}});
+    visit({block_name(layer, "attn.qkv.weight"), {3 * C, C}});
+    visit({block_name(layer, "attn.qkv.bias"), {3 * C}});
+    visit({block_name(layer, "attn.proj.weight"), {C, C}});
+    visit({block_name(layer, "attn.proj.bias"), {C}});
+    visit({block_name(layer, "ln2.weight"), {C}});
+    visit({block_name(layer, "ln2.bias"), {C}});
+    visit({block_name(layer, "ffn.fc1.weight"), {F, C}});
+    visit({block_name(layer, "ffn.fc1.bias"), {F}});
+    visit({block_name(layer, "ffn.fc2.weight"), {C, F}});
+    visit({block_name(layer, "ffn.fc2.bias"), {C}});
   }
   if (config.norm == NormPlacement::pre) {
-    specs.push_back({"ln_f.weight", {C}});
-    specs.push_back({"ln_f.bias", {C}});
+    visit({"ln_f.weight", {C}});
+    visit({"ln_f.bias", {C}});
   }
-  specs.push_back({"head.weight", {T, C}});
-  specs.push_back({"head.bias", {T}});
+  visit({"head.weight", {T, C}});
+  visit({"head.bias", {T}});
+}
+
+}  // namespace
+
+std::vector<TensorSpec> expected_tensors(const TransformerConfig& config) {
+  std::vector<TensorSpec> specs;
+  for_each_expected_tensor(config, [&specs](TensorSpec&& spec) { specs.push_back(std::move(spec)); });
   return specs;
 }
 
@@ -313,9 +327,9 @@ void validate_transformer_weights(const TransformerWeights& weights) {
       std::string(" for input_kind ") + input_kind_name(config.input_kind) + ", " +
       std::to_string(config.rows) + " x " + std::to_string(config.cols) + " maps, d_model " +
       std::to_string(config.d_model) + ", d_ff " + std::to_string(config.d_ff);
-  std::set<std::string> expected_names;
-  for (const auto& spec : expected_tensors(config)) {
-    expected_names.insert(spec.name);
+  std::size_t expected_count = 0;
+  for_each_expected_tensor(config, [&](TensorSpec&& spec) {
+    ++expected_count;
     const auto found = weights.tensors.find(spec.name);
     if (found == weights.tensors.end())
       throw InputError(source + ": tensor " + spec.name + " is missing (shape " +
@@ -330,7 +344,12 @@ void validate_transformer_weights(const TransformerWeights& weights) {
       throw InputError(source + ": tensor " + spec.name + " holds " +
                        std::to_string(tensor.values.size()) + " values for shape " +
                        shape_string(tensor.shape));
-  }
+  });
+  // Every expected tensor is there (their names are distinct), so only a larger count leaves
+  // extras, and then the expected names are fewer than the file's.
+  if (weights.tensors.size() == expected_count) return;
+  std::set<std::string> expected_names;
+  for_each_expected_tensor(config, [&](TensorSpec&& spec) { expected_names.insert(std::move(spec.name)); });
   for (const auto& [name, tensor] : weights.tensors) {
     if (!expected_names.count(name))
       throw InputError(source + ": unexpected tensor " + name + " (shape " +

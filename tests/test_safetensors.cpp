@@ -1,6 +1,7 @@
 // The safetensors reader and the transformer loader: good files round-trip, and every kind of bad
 // file (truncated, wrong header, bad JSON, missing/extra tensor, wrong shape or dtype) is rejected
 // with a message that names the file, the tensor and what is wrong.
+#include <chrono>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -368,6 +369,23 @@ TEST(TransformerLoader, MissingTensor) {
   const auto message = error_of([&] { load_transformer(path); });
   EXPECT_NE(message.find(path + ": tensor blocks.1.ffn.fc2.bias is missing (shape [8] expected"),
             std::string::npos) << message;
+}
+
+// A config n_layers of 2^24 in a file of 2 blocks: the loader listed the 201M tensors the config
+// asks for before it looked for the first (minutes and tens of gigabytes for a 10 kB file).
+TEST(TransformerLoader, AHugeLayerCountStopsAtTheFirstMissingBlock) {
+  const auto weights = random_transformer(small_config(), 21);
+  auto config = small_config();
+  config.n_layers = 1 << 24;
+  const auto path = temp_path("layers.safetensors");
+  write_safetensors(path, weights.tensors,
+                    {{"format", "riskstar-transformer"}, {"version", "1"},
+                     {"config", transformer_config_json(config)}});
+  const auto start = std::chrono::steady_clock::now();
+  const auto message = error_of([&] { load_transformer(path); });
+  const std::chrono::duration<double> took = std::chrono::steady_clock::now() - start;
+  EXPECT_NE(message.find(path + ": tensor blocks.2.ln1.weight is missing"), std::string::npos) << message;
+  EXPECT_LT(took.count(), 5.0);
 }
 
 TEST(TransformerLoader, ExtraTensor) {
