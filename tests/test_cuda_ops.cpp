@@ -360,15 +360,13 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
     auto d_qkv = to_device<T>(qkv);
     DeviceBuffer<T> out(ref.size());
     using Softmax = cuda::ResidentSoftmax;
-    const Softmax softmaxes[] = {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp,
-                                 Softmax::lean_emulated_exp};
-    const char* softmax_names[] = {"classic", "lean", "packed exponent", "emulated exponent"};
-    constexpr int kPaths = sizeof(softmaxes) / sizeof(softmaxes[0]);
+    const Softmax softmaxes[] = {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp};
+    const char* softmax_names[] = {"classic", "lean", "packed exponent"};
     for (const bool split : {true, false}) {
       for (const bool resident : {true, false}) {
-        // The resident kernel's softmax paths (bf16 only; the other kernels ignore it).
+        // The resident kernel's three softmax paths (bf16 only; the other kernels ignore it).
         const bool paths = resident && sizeof(T) == 2;
-        for (int path = 0; path < (paths ? kPaths : 1); ++path) {
+        for (int path = 0; path < (paths ? 3 : 1); ++path) {
           cuda::set_split_attention(split);
           cuda::set_resident_attention(resident);
           cuda::set_resident_softmax(softmaxes[path]);
@@ -440,8 +438,7 @@ TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
     DeviceBuffer<bf16> out(ref.size());
     using Softmax = cuda::ResidentSoftmax;
     cuda::set_resident_attention(true);
-    for (const Softmax path : {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp,
-                               Softmax::lean_emulated_exp}) {
+    for (const Softmax path : {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp}) {
       cuda::set_resident_softmax(path);
       poison(out);
       cuda::launch_attention<bf16>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,

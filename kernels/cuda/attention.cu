@@ -222,11 +222,7 @@ __device__ __forceinline__ void attend_key_tile(const uint32_t (&query)[DP / 16]
 // sum on the tensor cores (P times a column of ones, so the sum is that of the bf16 P that
 // multiplies V), and the lazy rescale (kLazyHeadroom). lean_packed_exp: lean with the exponent
 // taken of bf16 pairs (ex2.approx.ftz.bf16x2: half the MUFU ops; the argument is rounded to bf16
-// first, so P is coarser than classic's). lean_emulated_exp: lean with EMULATED of each full
-// tile's 16 P pairs a lane taken by exp2_polynomial on the FMA pipe, the rest on the MUFU: at
-// head width 32 a tile's 32 exponents a lane take a scheduler's special-function unit about 256
-// cycles against about 200 issue cycles for the rest of the tile (bench/HISTORY.md v16), so
-// moving a few to the FMA pipe (about 10 instructions each) shortens the longer of the two.
+// first, so P is coarser than classic's).
 using SoftmaxPath = ResidentSoftmax;
 
 __device__ __forceinline__ float exp2_approx(float x) {
@@ -248,22 +244,6 @@ __device__ __forceinline__ uint32_t exp2_approx_bf16x2(uint32_t x) {
 #endif
 }
 
-// 2^x without the special-function unit: x rounded to the nearest integer j by adding 1.5 * 2^23
-// (j lands in the low mantissa bits), 2^(x - j) by a cubic on [-0.5, 0.5] (relative error
-// 1.0e-4, fitted for minimax relative error with p(0) = 1, so integers come out exact), and j
-// added to the exponent field. Below -126 the result is about 2^-126 rather than 0 (callers
-// pass no masked keys), and a NaN stays NaN.
-__device__ __forceinline__ float exp2_polynomial(float x) {
-  constexpr float kRound = 12582912.0f;  // 1.5 * 2^23
-  const float clamped = fmaxf(x, -126.0f);
-  const float shifted = clamped + kRound;
-  const float fraction = clamped - (shifted - kRound);
-  const float power = fmaf(fmaf(fmaf(0.05500880f, fraction, 0.24221087f), fraction, 0.69328290f),
-                           fraction, 1.0f);
-  const float y = __int_as_float(__float_as_int(power) + (__float_as_int(shifted) << 23));
-  return x == x ? y : x;
-}
-
 // How far (log2 units) a row's max may grow past its offset before the lean paths rescale.
 constexpr float kLazyHeadroom = 8.0f;
 
@@ -271,9 +251,7 @@ constexpr float kLazyHeadroom = 8.0f;
 // running max is kept in raw score units (the scale is positive, so the max commutes with it);
 // row_sum is the C fragment of P times ones, so row_sum[0] and [2] are rows g and g + 8 whole.
 // PARTIAL: keys past `tokens` in this tile are masked.
-// EMULATED: how many of each lane's 16 P pairs a full tile takes by exp2_polynomial (spread
-// evenly over the tile; 0 on lean and packed).
-template <int DP, bool PACKED, int EMULATED, bool PARTIAL>
+template <int DP, bool PACKED, bool PARTIAL>
 __device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP / 16][4],
                                                      const bf16* key_tile, const bf16* value_tile,
                                                      int tile0, int tokens, float scale_log2,
@@ -355,15 +333,6 @@ __device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP 
     for (int i = 0; i < 4; ++i) {
       const float* s = score[2 * ks + (i >> 1)] + 2 * (i & 1);
       const float o = offset[i & 1];
-      constexpr int kPairs = kKeyTile / 16 * 4;
-      const int pair = ks * 4 + i;
-      if constexpr (EMULATED > 0 && !PARTIAL) {
-        if (pair % (kPairs / EMULATED) == 0) {
-          p[i] = pack_bf16(exp2_polynomial(fmaf(s[0], scale_log2, o)),
-                           exp2_polynomial(fmaf(s[1], scale_log2, o)));
-          continue;
-        }
-      }
       if constexpr (PACKED)
         p[i] = exp2_approx_bf16x2(pack_bf16(fmaf(s[0], scale_log2, o), fmaf(s[1], scale_log2, o)));
       else
@@ -487,8 +456,8 @@ __global__ void __launch_bounds__(WARPS * 32)
 // read from device memory once per head rather than once per 64-row block. Warp w takes row
 // groups w, w + WARPS, ... (16 query rows each) against all the staged tiles; only the first
 // pass waits, tile by tile. Needs 16-byte loads and tile_count staged tiles in shared memory (the
-// launcher checks). EMULATED: lean_emulated_exp's polynomial pairs a full tile (ignored otherwise).
-template <int DP, int WARPS, SoftmaxPath PATH, int EMULATED = 0>
+// launcher checks).
+template <int DP, int WARPS, SoftmaxPath PATH>
 __global__ void __launch_bounds__(WARPS * 32)
     attention_bf16_resident_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out,
                                    int tokens, int channels, int head_dim, float scale_log2) {
@@ -566,22 +535,19 @@ __global__ void __launch_bounds__(WARPS * 32)
       }
     } else {
       constexpr bool kPacked = PATH == SoftmaxPath::lean_packed_exp;
-      constexpr int kEmulated = PATH == SoftmaxPath::lean_emulated_exp ? EMULATED : 0;
       float row_sum[4] = {0.0f, 0.0f, 0.0f, 0.0f};
       for (int tile = 0; tile < tile_count; ++tile) {
         await_tile(tile);
         const bf16* key_tile = tiles + 2 * tile * kTileElements;
         const int tile0 = tile * kKeyTile;
         if (tile0 + kKeyTile <= tokens)
-          attend_key_tile_lean<DP, kPacked, kEmulated, false>(query, key_tile,
-                                                              key_tile + kTileElements, tile0,
-                                                              tokens, scale_log2, lane, acc,
-                                                              row_sum, running_max);
+          attend_key_tile_lean<DP, kPacked, false>(query, key_tile, key_tile + kTileElements, tile0,
+                                                   tokens, scale_log2, lane, acc, row_sum,
+                                                   running_max);
         else
-          attend_key_tile_lean<DP, kPacked, kEmulated, true>(query, key_tile,
-                                                             key_tile + kTileElements, tile0,
-                                                             tokens, scale_log2, lane, acc,
-                                                             row_sum, running_max);
+          attend_key_tile_lean<DP, kPacked, true>(query, key_tile, key_tile + kTileElements, tile0,
+                                                  tokens, scale_log2, lane, acc, row_sum,
+                                                  running_max);
       }
       running_sum[0] = 1.0f / row_sum[0];
       running_sum[1] = 1.0f / row_sum[2];
@@ -815,26 +781,14 @@ ResidentSoftmax& resident_softmax_setting() {
     const std::string name = value == nullptr ? "" : value;
     if (name == "classic") return ResidentSoftmax::classic;
     if (name == "packed") return ResidentSoftmax::lean_packed_exp;
-    if (name == "emulated") return ResidentSoftmax::lean_emulated_exp;
     return ResidentSoftmax::lean;
   }();
   return path;
 }
 
-// lean_emulated_exp's polynomial pairs a full tile (of a lane's 16): 4 unless
-// RISKSTAR_ATTENTION_EMULATED_PAIRS says 2 or 8 (A/B runs without a rebuild).
-int emulated_pairs_setting() {
-  static const int pairs = [] {
-    const char* value = std::getenv("RISKSTAR_ATTENTION_EMULATED_PAIRS");
-    const std::string name = value == nullptr ? "" : value;
-    return name == "2" ? 2 : name == "8" ? 8 : 4;
-  }();
-  return pairs;
-}
-
-template <int DP, SoftmaxPath PATH, int EMULATED = 0>
+template <int DP, SoftmaxPath PATH>
 auto resident_kernel_raised() {
-  auto kernel = attention_bf16_resident_kernel<DP, kResidentWarps, PATH, EMULATED>;
+  auto kernel = attention_bf16_resident_kernel<DP, kResidentWarps, PATH>;
   static const bool raised = [&] {
     CUDA_CHECK(cudaFuncSetAttribute(kernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
                                     current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin)));
@@ -852,12 +806,6 @@ auto resident_kernel(ResidentSoftmax path) {
     case ResidentSoftmax::lean: return resident_kernel_raised<DP, SoftmaxPath::lean>();
     case ResidentSoftmax::lean_packed_exp:
       return resident_kernel_raised<DP, SoftmaxPath::lean_packed_exp>();
-    case ResidentSoftmax::lean_emulated_exp:
-      switch (emulated_pairs_setting()) {
-        case 2: return resident_kernel_raised<DP, SoftmaxPath::lean_emulated_exp, 2>();
-        case 8: return resident_kernel_raised<DP, SoftmaxPath::lean_emulated_exp, 8>();
-        default: return resident_kernel_raised<DP, SoftmaxPath::lean_emulated_exp, 4>();
-      }
     default: return resident_kernel_raised<DP, SoftmaxPath::classic>();
   }
 }
@@ -917,9 +865,9 @@ int resident_blocks_per_sm(int tile_count) {
     }
     return found;
   };
-  static const std::array<Table, 4> tables = {
-      count(ResidentSoftmax::classic), count(ResidentSoftmax::lean),
-      count(ResidentSoftmax::lean_packed_exp), count(ResidentSoftmax::lean_emulated_exp)};
+  static const std::array<Table, 3> tables = {count(ResidentSoftmax::classic),
+                                              count(ResidentSoftmax::lean),
+                                              count(ResidentSoftmax::lean_packed_exp)};
   const Table& table = tables[static_cast<int>(resident_softmax_setting())];
   return tile_count <= kMaxResidentTiles ? table[tile_count] : 0;
 }

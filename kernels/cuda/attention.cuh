@@ -32,12 +32,11 @@ bool resident_attention_enabled();
 // online softmax. lean: one FMA and one ex2.approx.ftz per score, the row sums on the tensor
 // cores, no key mask on full tiles, the accumulators rescaled only when a row's max outgrew its
 // offset by a headroom (v16). lean_packed_exp: lean with the exponent of bf16 pairs (half
-// the MUFU ops, the exponent's argument rounded to bf16). lean_emulated_exp: lean with a few of
-// each tile's exponents as a polynomial on the FMA pipe (RISKSTAR_ATTENTION_EMULATED_PAIRS of a
-// lane's 16 P pairs: 2, 4 or 8). lean unless RISKSTAR_ATTENTION_SOFTMAX=classic, packed or
-// emulated at start-up (lean measured fastest on an H100, bench/HISTORY.md v14).
-// Process-wide, like set_split_attention.
-enum class ResidentSoftmax { classic, lean, lean_packed_exp, lean_emulated_exp };
+// the MUFU ops, the exponent's argument rounded to bf16). lean unless
+// RISKSTAR_ATTENTION_SOFTMAX=classic or packed at start-up (lean measured fastest on an H100,
+// bench/HISTORY.md v14; a share of the exponents as a polynomial on the FMA pipe measured
+// slower at every share, "v21 measured"). Process-wide, like set_split_attention.
+enum class ResidentSoftmax { classic, lean, lean_packed_exp };
 void set_resident_softmax(ResidentSoftmax path);
 ResidentSoftmax resident_softmax();
 
