@@ -168,13 +168,14 @@ struct Activations {
   }
 };
 
-// One worker's buffers for one unit (and one sample's pooling and head).
+// One worker's buffers for one unit (and one sample's pooling and head). Without blocks d_ff sizes
+// no tensor the file holds, so nothing bounds it (a 9 kB file said 8388607: 2 GB a worker).
 struct UnitScratch {
   AlignedFloats mixed, delta, hidden, scores, pooled, head_out;
   explicit UnitScratch(const TransformerConfig& config)
       : mixed(std::size_t(unit_tokens(config)) * config.d_model),
         delta(std::size_t(unit_tokens(config)) * config.d_model),
-        hidden(std::size_t(unit_tokens(config)) * config.d_ff),
+        hidden(config.n_layers > 0 ? std::size_t(unit_tokens(config)) * config.d_ff : 0),
         scores(std::size_t(unit_tokens(config)) * config.tokens()),
         pooled(config.d_model),
         head_out(config.tokens()) {}

@@ -3,6 +3,7 @@
 // tests/data/golden/ (docs/training.md). Error measure: max |ours - theirs| / max |theirs|.
 #include <algorithm>
 #include <cmath>
+#include <limits>
 #include <random>
 #include <string>
 #include <vector>
@@ -285,6 +286,25 @@ INSTANTIATE_TEST_SUITE_P(
                     // 12.6 MB of block weights: units of 128 rows (144 tokens: 128 and 16).
                     Variant{"wide_128_row_units", InputKind::cell, NormPlacement::post, 12, 12, 512, 1, 8, 2048, 2}),
     [](const testing::TestParamInfo<Variant>& info) { return std::string(info.param.name); });
+
+// Without blocks d_ff sizes no tensor, yet each worker's FFN scratch took unit rows * d_ff floats:
+// 2 GB a worker and 19 s a query for a 9 kB file whose config said d_ff 8388607; 1 TB here
+// (std::bad_alloc).
+TEST(CpuTransformer, AModelWithoutBlocksTakesNoScratchForItsFfnWidth) {
+  TransformerConfig config;
+  config.rows = config.cols = 1;
+  config.d_model = 8;
+  config.n_heads = 2;
+  config.n_layers = 0;
+  config.d_ff = std::numeric_limits<int>::max();
+  const auto weights = random_transformer(config, 5);
+  const float risk = 0.25f;
+  const int cell = 0;
+  float reference = NAN, eigen = NAN;
+  cpu_ops::forward_reference(weights, &risk, &cell, &cell, 1, &reference);
+  CpuTransformer(weights).forward(&risk, &cell, &cell, 1, &eigen, 2);
+  EXPECT_NEAR(eigen, reference, 1e-5f * std::max(1.0f, std::abs(reference)));
+}
 
 // Goldens written by tools/train/export.py --goldens (docs/training.md "Golden sets").
 class PytorchGolden : public testing::TestWithParam<const char*> {};
