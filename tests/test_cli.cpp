@@ -594,6 +594,22 @@ TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {
                {"--precision is given but --heuristics lists neither learned nor learned+prune"});
 }
 
+// solve opened (and so emptied) its --out file before it loaded the weights: a rerun with a bad
+// weights file failed with the right message and destroyed the results of the run before.
+TEST(CliErrors, SolveKeepsAnEarlierOutputWhenTheWeightsAreBad) {
+  const auto map = temp_file("keep.txt", kExample);
+  const auto queries = temp_file("keep.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n");
+  const auto out = temp_file("keep-out.csv", "earlier results\n");
+  const auto bad = temp_file("keep.safetensors", "not a model");
+  expect_error("solve --maps " + map + " --queries " + queries + " --out " + out +
+                   " --heuristic learned --device cpu --weights " + bad,
+               {"keep.safetensors", "not a safetensors file"});
+  std::ifstream kept(out);
+  std::string line;
+  std::getline(kept, line);
+  EXPECT_EQ(line, "earlier results");
+}
+
 // Bad weights files through the command: one line naming the file and what to do, exit status 2.
 // The broken files are the shipped model edited in place (its header, or cut short).
 TEST(CliErrors, BadWeightsFiles) {

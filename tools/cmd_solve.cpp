@@ -181,8 +181,6 @@ void run_solve(const SolveArgs& args) {
   const std::vector<RiskMap> maps = load_maps(args.maps_path);
   const std::vector<Query> queries = read_queries(args.queries_path, maps, args.maps_path);
   const SearchOptions base = search_options(args.flags);
-  std::ofstream out(args.out_path);
-  if (!out) throw InputError(args.out_path + ": cannot open for writing; check that the folder exists");
 
   std::vector<BatchQuery> batch(queries.size());
   for (std::size_t i = 0; i < queries.size(); ++i) {
@@ -209,6 +207,9 @@ void run_solve(const SolveArgs& args) {
   }
   const BatchOutcome outcome = solve_batch(batch, options, model ? &provider : nullptr);
 
+  // Opened only now: a bad weights file or a failed batch must leave an earlier output as it was.
+  std::ofstream out(args.out_path);
+  if (!out) throw InputError(args.out_path + ": cannot open for writing; check that the folder exists");
   out << "map,sx,sy,gx,gy,min_safety,found,moves,safety,expanded,generated,heuristic_us,search_us,path\n";
   char buffer[256];
   std::size_t found = 0;
