@@ -134,6 +134,15 @@ HeuristicTable LearnedHeuristic::table_from_outputs(const TransformerConfig& con
   return table;
 }
 
+void check_map_fits_model(const TransformerWeights& weights, const RiskMap& map, const std::string& its_map) {
+  const auto& config = weights.config;
+  if (map.rows != config.rows || map.cols != config.cols)
+    throw InputError("learned heuristic: " + its_map + " is " +
+                     std::to_string(map.rows) + " x " + std::to_string(map.cols) + " but " +
+                     model_name(weights) + " was trained for " + std::to_string(config.rows) +
+                     " x " + std::to_string(config.cols) + " maps: use weights trained on this map size");
+}
+
 void LearnedHeuristic::check_query(const RiskMap& map, int start, int goal,
                                    std::optional<std::size_t> index) const {
   const auto& config = weights_->config;
@@ -141,11 +150,7 @@ void LearnedHeuristic::check_query(const RiskMap& map, int start, int goal,
   // A batch names the query; a single query (plan) needs no number.
   const std::string query = index ? "query " + std::to_string(*index) : std::string("the query");
   const std::string its_map = index ? "the map of " + query : std::string("the map");
-  if (map.rows != config.rows || map.cols != config.cols)
-    throw InputError("learned heuristic: " + its_map + " is " +
-                     std::to_string(map.rows) + " x " + std::to_string(map.cols) + " but " +
-                     model_name(*weights_) + " was trained for " + std::to_string(config.rows) +
-                     " x " + std::to_string(config.cols) + " maps: use weights trained on this map size");
+  check_map_fits_model(*weights_, map, its_map);
   if (int(map.risk.size()) != T)
     throw InputError("learned heuristic: " + its_map + " holds " +
                      std::to_string(map.risk.size()) + " values for " + std::to_string(T) + " cells");

@@ -67,6 +67,11 @@ std::unique_ptr<InferenceBackend> make_inference_backend(
     std::shared_ptr<const TransformerWeights> weights, const std::string& device, int threads,
     InferencePrecision precision = InferencePrecision::float32);
 
+// Throws InputError when `map` is not the size `weights` were trained for, naming both sizes and the
+// weights file; `its_map` says which map ("the map", "map 3 of wind.npy"). Commands check their
+// maps with it before any work, as LearnedHeuristic checks every query.
+void check_map_fits_model(const TransformerWeights& weights, const RiskMap& map, const std::string& its_map);
+
 class LearnedHeuristic {
  public:
   // Loads and checks `weights_path` (load_transformer) and picks the backend for `device`.

@@ -15,6 +15,8 @@
 
 #include <nlohmann/json.hpp>
 
+#include "kernels/transformer_config.h"
+
 namespace {
 
 using riskstar::test_support::CommandRun;
@@ -592,6 +594,31 @@ TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {
                {"--precision bf16 runs on the CUDA kernels only", "--device cuda"});
   expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --precision bf16",
                {"--precision is given but --heuristics lists neither learned nor learned+prune"});
+}
+
+// eval drew its cases (17 s for the seed's wind maps in a Debug build) before the first inference
+// found that the model was trained for another map size; solve named the batch's "query 0" instead
+// of a map. Both check the maps against the model first now.
+TEST(CliErrors, AModelForAnotherMapSizeIsRefusedBeforeAnyWork) {
+  riskstar::TransformerConfig config;
+  config.rows = 4;
+  config.cols = 5;
+  config.d_model = 8;
+  config.n_layers = 1;
+  config.n_heads = 2;
+  config.d_ff = 12;
+  const auto model = temp_file("four-by-five.safetensors", "");
+  riskstar::save_transformer(model, riskstar::random_transformer(config, 3));
+  const std::string wind = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/wind.npy";
+  const std::string too_small = "is 16 x 16 but " + model + " was trained for 4 x 5 maps";
+  expect_error("eval --maps " + wind + " --min-safety 0.8 --cases 2 --quiet --heuristics learned "
+               "--device cpu --weights " + model,
+               {"learned heuristic: map 0 of " + wind + " " + too_small});
+  const auto queries = temp_file("size.csv", "map,sx,sy,gx,gy,min_safety\n3,0,0,1,1,0.9\n");
+  const auto out = temp_file("size-out.csv", "");
+  expect_error("solve --maps " + wind + " --queries " + queries + " --out " + out +
+                   " --heuristic learned --device cpu --weights " + model,
+               {"learned heuristic: map 0 of " + wind + " " + too_small});
 }
 
 // solve opened (and so emptied) its --out file before it loaded the weights: a rerun with a bad

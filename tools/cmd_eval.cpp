@@ -42,10 +42,13 @@ struct EvalArgs {
   std::string csv;
 };
 
+// The model behind --weights, loaded by the first learned heuristic resolved (null before).
+using SharedWeights = std::shared_ptr<std::shared_ptr<const TransformerWeights>>;
+
 // "learned" and "learned+prune": the exported model behind --weights on --device, one model
-// object per worker (the weights are loaded once and shared), `batch` queries per inference call.
-HeuristicResolver learned_resolver(const EvalArgs& args) {
-  auto weights = std::make_shared<std::shared_ptr<const TransformerWeights>>();
+// object per worker (the weights are loaded once, into `weights`, and shared), `batch` queries per
+// inference call.
+HeuristicResolver learned_resolver(const EvalArgs& args, SharedWeights weights) {
   return [&args, weights](const std::string& name, HeuristicSpec& spec) {
     if (name != "learned" && name != "learned+prune") return false;
     if (args.weights.empty()) {
@@ -126,9 +129,16 @@ void run_eval(const EvalArgs& args) {
   if (args.precision != "float32" && !lists_learned) {
     throw InputError("--precision is given but --heuristics lists neither learned nor learned+prune");
   }
-  const HeuristicResolver learned = learned_resolver(args);
+  const auto weights = std::make_shared<std::shared_ptr<const TransformerWeights>>();
+  const HeuristicResolver learned = learned_resolver(args, weights);
   for (const std::string& name : names) resolve_heuristic(name, options, learned);  // fail early
   const MapSet set = load_map_set(args.maps, args.split);
+  // Before the cases are drawn (seconds to minutes), not at the first inference.
+  if (*weights) {
+    for (std::size_t i = 0; i < set.maps.size(); ++i)
+      check_map_fits_model(**weights, set.maps[i],
+                           "map " + std::to_string(set.source_index[i]) + " of " + args.maps);
+  }
   const EvalReport report = evaluate(set, names, options, learned);
   std::printf("%s: split %s, eps %g, %zu of %zu qualifying cases (seed %llu), exact optimum %.2f "
               "moves on average\n\n",

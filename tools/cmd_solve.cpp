@@ -202,6 +202,8 @@ void run_solve(const SolveArgs& args) {
     model = std::make_unique<LearnedHeuristic>(args.flags.weights, args.flags.device, threads,
                                                parse_inference_precision(args.flags.precision));
     args.flags.learned_table.apply_to(*model);
+    for (std::size_t i = 0; i < maps.size(); ++i)
+      check_map_fits_model(model->weights(), maps[i], "map " + std::to_string(i) + " of " + args.maps_path);
     provider = learned_table_provider(*model);
     std::fprintf(stderr, "solve: learned heuristic on %s\n", model->backend().description().c_str());
   }
