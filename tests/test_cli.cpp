@@ -170,6 +170,26 @@ TEST(Cli, SolveReadsSpreadsheetCsv) {
   EXPECT_EQ(first.substr(0, 24), "0,0,0,1,1,0.9,true,2,0.9");
 }
 
+// Lines that end in a lone \r (the classic Mac line end) read as one line: a header and no
+// queries, status 0 (or a header naming '0' twice). They end lines now, as \n and \r\n do.
+TEST(Cli, SolveReadsClassicMacLineEnds) {
+  const auto map = temp_file("mac.txt", kExample);
+  const auto out = (std::filesystem::path(map).parent_path() / "mac-out.csv").string();
+  const auto one = temp_file("mac-one.csv", "map,sx,sy,gx,gy,min_safety,note\r1,2,3,4,5,0.8,x\r");
+  expect_error("solve --maps " + map + " --queries " + one + " --out " + out,
+               {"mac-one.csv: line 2, column 'map': map 1 is not in"});
+  const auto two = temp_file("mac.csv", "map,sx,sy,gx,gy,min_safety\r0,0,0,1,1,0.9\r\r0,0,0,1,1,0.95");
+  const CommandRun run = run_riskstar("solve --maps " + map + " --queries " + two + " --out " + out);
+  ASSERT_EQ(run.status, 0) << run.output;
+  std::ifstream in(out);
+  std::string header, first, second;
+  std::getline(in, header);
+  std::getline(in, first);
+  std::getline(in, second);
+  EXPECT_EQ(first.substr(0, 19), "0,0,0,1,1,0.9,true,");
+  EXPECT_EQ(second.substr(0, 21), "0,0,0,1,1,0.95,false,");
+}
+
 TEST(CliErrors, UnknownCommandNamesTheCommands) {
   expect_error("plna --map x", {"unknown command 'plna'", "plan", "render", "solve"});
   const CommandRun version = run_riskstar("--version");

@@ -1,9 +1,10 @@
 // `riskstar solve`: many queries from a CSV over a stack of maps, multi-threaded, results as CSV.
+#include <algorithm>
 #include <atomic>
 #include <chrono>
 #include <cstdio>
 #include <fstream>
-#include <sstream>
+#include <string_view>
 #include <thread>
 
 #include "engine/batch_solve.h"
@@ -24,13 +25,32 @@ struct Query {
   double initial_safety = 1.0;
 };
 
+// The lines of a text: each ends at \n, \r\n or a lone \r (the classic Mac line end, which some
+// spreadsheets still write; read as one line, such a file once gave a header and no queries).
+class LineReader {
+ public:
+  explicit LineReader(std::string_view text) : text_(text) {}
+  // The next line, without its end; false after the last (a final line end starts no line).
+  bool next(std::string_view& line) {
+    if (at_ >= text_.size()) return false;
+    const std::size_t end = std::min(text_.find_first_of("\r\n", at_), text_.size());
+    line = text_.substr(at_, end - at_);
+    at_ = end + (text_.compare(end, 2, "\r\n") == 0 ? 2 : 1);
+    return true;
+  }
+
+ private:
+  std::string_view text_;
+  std::size_t at_ = 0;
+};
+
 // One CSV record (RFC 4180 without line breaks inside fields, as spreadsheets export it): a field
-// may be wrapped in double quotes, with "" for a quote inside; spaces around a field and a
-// trailing \r are dropped. `where` names the line for the error an unclosed quote gets.
-std::vector<std::string> split_csv_line(const std::string& line, const std::string& where) {
+// may be wrapped in double quotes, with "" for a quote inside; spaces around a field are dropped.
+// `where` names the line for the error an unclosed quote gets.
+std::vector<std::string> split_csv_line(std::string_view line, const std::string& where) {
   std::vector<std::string> fields;
   std::size_t i = 0;
-  const std::size_t n = line.size() - (!line.empty() && line.back() == '\r');
+  const std::size_t n = line.size();
   while (true) {
     while (i < n && line[i] == ' ') ++i;
     std::string field;
@@ -69,11 +89,12 @@ std::vector<std::string> split_csv_line(const std::string& line, const std::stri
 
 std::vector<Query> read_queries(const std::string& path, const std::vector<RiskMap>& maps,
                                 const std::string& maps_path) {
-  std::istringstream in(read_input_file(path, path + ": cannot open; check the path",
-                                        std::uintmax_t{1} << 32, "a queries file of at most 4 GiB"));
-  std::string line;
-  if (!std::getline(in, line)) throw InputError(path + ": empty file; the first line must be map,sx,sy,gx,gy,min_safety");
-  if (line.rfind("\xEF\xBB\xBF", 0) == 0) line.erase(0, 3);  // a spreadsheet's UTF-8 byte-order mark
+  const std::string text = read_input_file(path, path + ": cannot open; check the path",
+                                           std::uintmax_t{1} << 32, "a queries file of at most 4 GiB");
+  LineReader in(text);
+  std::string_view line;
+  if (!in.next(line)) throw InputError(path + ": empty file; the first line must be map,sx,sy,gx,gy,min_safety");
+  if (line.starts_with("\xEF\xBB\xBF")) line.remove_prefix(3);  // a spreadsheet's UTF-8 byte-order mark
   const std::vector<std::string> header = split_csv_line(line, path + ": line 1");
   // A name twice would leave which of the two columns counts to the order of a lookup.
   for (std::size_t i = 0; i < header.size(); ++i) {
@@ -100,9 +121,9 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
 
   std::vector<Query> queries;
   int line_number = 1;
-  while (std::getline(in, line)) {
+  while (in.next(line)) {
     ++line_number;
-    if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
+    if (line.find_first_not_of(" \t") == std::string::npos) continue;
     const std::vector<std::string> fields = split_csv_line(line, path + ": line " + std::to_string(line_number));
     if (fields.size() > header.size()) {
       throw InputError(path + ": line " + std::to_string(line_number) + " has " +
