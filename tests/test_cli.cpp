@@ -4,9 +4,12 @@
 
 #include "test_support.h"
 
+#include <sys/resource.h>
 #include <sys/wait.h>
+#include <unistd.h>
 
 #include <array>
+#include <chrono>
 #include <cstdio>
 #include <cstdlib>
 #include <iterator>
@@ -614,6 +617,55 @@ TEST(CliErrors, PrecisionIsForTheLearnedHeuristicOnCuda) {
                {"--precision bf16 runs on the CUDA kernels only", "--device cuda"});
   expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --precision bf16",
                {"--precision is given but --heuristics lists neither learned nor learned+prune"});
+}
+
+// The largest resident memory (kB) of `riskstar arguments`: run from a child process of its own, so
+// that getrusage's RUSAGE_CHILDREN sees that run alone.
+long peak_memory_kb(const std::string& arguments) {
+  int pipe_ends[2];
+  if (::pipe(pipe_ends) != 0) return -1;
+  const pid_t child = ::fork();
+  if (child == 0) {
+    run_riskstar(arguments);
+    rusage usage{};
+    ::getrusage(RUSAGE_CHILDREN, &usage);
+    const long peak = usage.ru_maxrss;
+    const bool written = ::write(pipe_ends[1], &peak, sizeof peak) == sizeof peak;
+    ::_exit(written ? 0 : 1);
+  }
+  ::close(pipe_ends[1]);
+  long peak = -1;
+  if (::read(pipe_ends[0], &peak, sizeof peak) != sizeof peak) peak = -1;
+  ::close(pipe_ends[0]);
+  ::waitpid(child, nullptr, 0);
+  return peak;
+}
+
+// A queries file is read in time and memory in proportion to its size: the header's names were
+// compared pair by pair (20 s for 60,000 columns; a header of a million commas never finished),
+// and every field of a line was kept, 32 bytes for each comma of a line of commas (4.5 GB for
+// 100 MB).
+TEST(CliErrors, WideOrCommaFloodedQueriesFilesAreReadInLinearTimeAndMemory) {
+  const auto map = temp_file("wide.txt", kExample);
+  const auto out = temp_file("wide-out.csv", "");
+  const std::string solve = "solve --maps " + map + " --out " + out + " --queries ";
+  // 65,536 columns (the most), names alike in their first 120 bytes, so each comparison is slow.
+  std::string header = "map,sx,sy,gx,gy,min_safety";
+  for (int i = 0; i < 65530; ++i) header += "," + std::string(120, 'c') + std::to_string(i);
+  const auto wide = temp_file("wide.csv", header + "\n0,0,0,1,1,0.9\n");
+  const auto start = std::chrono::steady_clock::now();
+  const CommandRun run = run_riskstar(solve + wide);
+  const std::chrono::duration<double> took = std::chrono::steady_clock::now() - start;
+  EXPECT_EQ(run.status, 0) << run.output;
+  EXPECT_LT(took.count(), 5.0);
+  expect_error(solve + temp_file("commas-header.csv", "map,sx,sy,gx,gy,min_safety" + std::string(1000000, ',') + "\n"),
+               {"commas-header.csv: line 1: the header names 1000006 columns, more than the 65536"});
+  const long peak = peak_memory_kb(
+      solve + temp_file("commas.csv", "map,sx,sy,gx,gy,min_safety\n" + std::string(50000000, ',') + "\n"));
+  EXPECT_GT(peak, 0);
+  EXPECT_LT(peak, 800000) << "kB";
+  expect_error(solve + temp_file("some-commas.csv", "map,sx,sy,gx,gy,min_safety\n" + std::string(1000, ',') + "\n"),
+               {"some-commas.csv: line 2 has 1001 fields but the header names 6 columns"});
 }
 
 // eval drew its cases (17 s for the seed's wind maps in a Debug build) before the first inference

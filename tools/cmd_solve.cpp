@@ -6,6 +6,7 @@
 #include <fstream>
 #include <string_view>
 #include <thread>
+#include <unordered_map>
 
 #include "engine/batch_solve.h"
 #include "engine/errors.h"
@@ -44,16 +45,27 @@ class LineReader {
   std::size_t at_ = 0;
 };
 
+// Columns a queries header may name (a spreadsheet's own limit is 16,384): a line of nothing but
+// commas is a field each, and every one was kept, 32 bytes for each byte of the line.
+constexpr std::size_t kMaxColumns = std::size_t{1} << 16;
+
 // One CSV record (RFC 4180 without line breaks inside fields, as spreadsheets export it): a field
 // may be wrapped in double quotes, with "" for a quote inside; spaces around a field are dropped.
-// `where` names the line for the error an unclosed quote gets.
-std::vector<std::string> split_csv_line(std::string_view line, const std::string& where) {
-  std::vector<std::string> fields;
+struct CsvRecord {
+  std::vector<std::string> fields;  // the first `kept` (split_csv_line's argument) fields
+  std::size_t count = 0;            // all the fields of the line
+};
+
+// The record of `line`, keeping its first `kept` fields and counting the others. `where` names the
+// line for the error an unclosed quote gets.
+CsvRecord split_csv_line(std::string_view line, const std::string& where, std::size_t kept) {
+  CsvRecord record;
   std::size_t i = 0;
   const std::size_t n = line.size();
   while (true) {
     while (i < n && line[i] == ' ') ++i;
     std::string field;
+    const bool keep = record.count < kept;
     if (i < n && line[i] == '"') {
       const std::size_t opening = i++;
       while (true) {
@@ -62,13 +74,14 @@ std::vector<std::string> split_csv_line(std::string_view line, const std::string
                            " is never closed on this line; close it, or write \"\" for a quote inside a field (a field may not span lines)");
         }
         if (line[i] == '"' && i + 1 < n && line[i + 1] == '"') {
-          field.push_back('"');
+          if (keep) field.push_back('"');
           i += 2;
         } else if (line[i] == '"') {
           ++i;
           break;
         } else {
-          field.push_back(line[i++]);
+          if (keep) field.push_back(line[i]);
+          ++i;
         }
       }
       while (i < n && line[i] == ' ') ++i;
@@ -77,14 +90,17 @@ std::vector<std::string> split_csv_line(std::string_view line, const std::string
                          "; put the whole field inside the quotes");
       }
     } else {
-      while (i < n && line[i] != ',') field.push_back(line[i++]);
+      const std::size_t end = std::min(line.find(',', i), n);
+      if (keep) field.assign(line.substr(i, end - i));
+      i = end;
       while (!field.empty() && field.back() == ' ') field.pop_back();
     }
-    fields.push_back(field);
+    if (keep) record.fields.push_back(std::move(field));
+    ++record.count;
     if (i >= n) break;
     ++i;  // the comma
   }
-  return fields;
+  return record;
 }
 
 std::vector<Query> read_queries(const std::string& path, const std::vector<RiskMap>& maps,
@@ -95,15 +111,23 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
   std::string_view line;
   if (!in.next(line)) throw InputError(path + ": empty file; the first line must be map,sx,sy,gx,gy,min_safety");
   if (line.starts_with("\xEF\xBB\xBF")) line.remove_prefix(3);  // a spreadsheet's UTF-8 byte-order mark
-  const std::vector<std::string> header = split_csv_line(line, path + ": line 1");
-  // A name twice would leave which of the two columns counts to the order of a lookup.
+  const CsvRecord header_record = split_csv_line(line, path + ": line 1", kMaxColumns);
+  if (header_record.count > kMaxColumns) {
+    throw InputError(path + ": line 1: the header names " + std::to_string(header_record.count) +
+                     " columns, more than the " + std::to_string(kMaxColumns) +
+                     " a queries file may have; keep map,sx,sy,gx,gy,min_safety (and initial_safety) "
+                     "and drop the others");
+  }
+  const std::vector<std::string>& header = header_record.fields;
+  // A name twice would leave which of the two columns counts to the order of a lookup. (By a map:
+  // comparing every pair took 20 s for 60,000 columns.)
+  std::unordered_map<std::string_view, std::size_t> first_column;
   for (std::size_t i = 0; i < header.size(); ++i) {
-    for (std::size_t j = 0; j < i; ++j) {
-      if (header[i] == header[j] && !header[i].empty()) {
-        throw InputError(path + ": line 1: the header names '" + header[i] +
-                         "' twice (columns " + std::to_string(j + 1) + " and " +
-                         std::to_string(i + 1) + "); keep one");
-      }
+    if (header[i].empty()) continue;
+    const auto [seen, added] = first_column.emplace(header[i], i);
+    if (!added) {
+      throw InputError(path + ": line 1: the header names '" + header[i] + "' twice (columns " +
+                       std::to_string(seen->second + 1) + " and " + std::to_string(i + 1) + "); keep one");
     }
   }
   auto column = [&](const std::string& name, bool required) {
@@ -124,10 +148,11 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
   while (in.next(line)) {
     ++line_number;
     if (line.find_first_not_of(" \t") == std::string::npos) continue;
-    const std::vector<std::string> fields = split_csv_line(line, path + ": line " + std::to_string(line_number));
-    if (fields.size() > header.size()) {
+    const CsvRecord record = split_csv_line(line, path + ": line " + std::to_string(line_number), header.size());
+    const std::vector<std::string>& fields = record.fields;
+    if (record.count > header.size()) {
       throw InputError(path + ": line " + std::to_string(line_number) + " has " +
-                       std::to_string(fields.size()) + " fields but the header names " +
+                       std::to_string(record.count) + " fields but the header names " +
                        std::to_string(header.size()) +
                        " columns; remove the extra fields (a trailing comma makes one) or name "
                        "them in the header");
