@@ -54,6 +54,29 @@ inline std::string printable_text(std::string_view text) {
   return out;
 }
 
+// The longest message, in bytes. Messages quote what they read (a JSON token, a CSV field, a
+// tensor name), which a damaged file can make megabytes long: a 5 MB unterminated string in a
+// weights header came back as a 5 MB line.
+inline constexpr std::size_t kMaxMessageBytes = 2000;
+
+// `text` (printable, as printable_text leaves it) cut to about kMaxMessageBytes by leaving out its
+// middle, so that what a message names first (the file) and says last (the fix) both stay. The
+// cuts fall between characters: never inside a UTF-8 sequence or an \xNN escape.
+inline std::string shortened_text(std::string text) {
+  if (text.size() <= kMaxMessageBytes) return text;
+  const auto character_start = [&text](std::size_t at) {
+    while (at > 0 && (static_cast<unsigned char>(text[at]) & 0xc0) == 0x80) --at;  // UTF-8 continuation
+    for (std::size_t back = 1; back <= 3 && back <= at; ++back) {
+      if (text[at - back] == '\\' && text[at - back + 1] == 'x') return at - back;  // inside \xNN
+    }
+    return at;
+  };
+  const std::size_t head = character_start(kMaxMessageBytes / 2);
+  const std::size_t tail = character_start(text.size() - kMaxMessageBytes / 2);
+  return text.substr(0, head) + " [... " + std::to_string(tail - head) + " bytes left out ...] " +
+         text.substr(tail);
+}
+
 // `value` as the shortest text that reads back to it exactly (a float as a float: 1e-05, not
 // 9.999999747378752e-06), for messages about a value read from the user: 1.0000001 (outside
 // [0, 1]) must not print as "1", which %g would. NaN of either sign prints as NaN, as the map
@@ -69,7 +92,8 @@ std::string exact_number(Number value) {
 // what() on one line and exits with status 2; nothing else is caught.
 class InputError : public std::runtime_error {
  public:
-  explicit InputError(const std::string& message) : std::runtime_error(printable_text(message)) {}
+  explicit InputError(const std::string& message)
+      : std::runtime_error(shortened_text(printable_text(message))) {}
 };
 
 }  // namespace riskstar

@@ -395,6 +395,36 @@ TEST(InputErrorText, EscapesWhatWouldGarbleTheLine) {
   EXPECT_STREQ(InputError("bad \xff" " byte").what(), "bad \\xff byte");
 }
 
+// A message quoting a megabyte of a damaged file (an unterminated JSON string, a CSV field) was a
+// megabyte long; now its middle goes, the file's name at the start and the fix at the end stay,
+// and the cuts never split a character or an \xNN escape.
+TEST(InputErrorText, LongMessagesLoseTheirMiddle) {
+  const std::string start = "queries.csv: line 2, column 'sx': '";
+  const std::string end = "' is not an integer";
+  const std::string what = InputError(start + std::string(5000000, '7') + end).what();
+  EXPECT_LE(what.size(), kMaxMessageBytes + 40);
+  EXPECT_TRUE(what.starts_with(start)) << what.substr(0, 100);
+  EXPECT_TRUE(what.ends_with("7" + end)) << what.substr(what.size() - 100);
+  EXPECT_NE(what.find(" [... 4998054 bytes left out ...] "), std::string::npos);
+  for (const std::string unit : {"\xc3\xa9", "\x01", "\xe2\x82\xac"}) {
+    for (std::size_t pad = 0; pad < 4; ++pad) {
+      std::string text = std::string(pad, '.');
+      while (text.size() < 9000) text += unit;
+      const std::string shortened = InputError(text).what();
+      EXPECT_EQ(printable_text(shortened), shortened) << "a UTF-8 sequence was split";
+      const std::size_t gap = shortened.find(" [... ");
+      ASSERT_NE(gap, std::string::npos);
+      const std::string after = shortened.substr(shortened.find(" ...] ") + 6);
+      if (unit == "\x01") {  // the escapes stay whole on both sides of the gap
+        EXPECT_EQ(shortened.substr(gap - 4, 4), "\\x01");
+        EXPECT_EQ(after.substr(0, 4), "\\x01");
+      }
+    }
+  }
+  const std::string short_message(kMaxMessageBytes, 'a');
+  EXPECT_EQ(InputError(short_message).what(), short_message);
+}
+
 // One formatter for every number a message quotes (the transformer config and weights messages
 // had their own): shortest exact text in the value's own precision, and NaN whatever its sign.
 TEST(InputErrorText, ExactNumberIsShortestInItsOwnPrecision) {

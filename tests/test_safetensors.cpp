@@ -126,6 +126,16 @@ TEST(Safetensors, RejectsBadJson) {
   EXPECT_NE(error_of([&] { read_safetensors(path); }).find("non-integer or negative"), std::string::npos);
 }
 
+// nlohmann quotes the token it stopped in: a 5 MB unterminated string made a 5 MB message.
+TEST(Safetensors, AHugeBadTokenGivesAShortMessage) {
+  const auto path = temp_path("long-token.safetensors");
+  write_bytes(path, raw_file("{\"" + std::string(5000000, 'n'), ""));
+  const auto message = error_of([&] { read_safetensors(path); });
+  EXPECT_LT(message.size(), 2100u);
+  EXPECT_TRUE(message.starts_with(path + ": header is not valid JSON")) << message.substr(0, 200);
+  EXPECT_TRUE(message.ends_with("the file is corrupted or not a safetensors file")) << message;
+}
+
 TEST(Safetensors, RejectsAnUnsupportedDtype) {
   const auto path = temp_path("dtype.safetensors");
   write_bytes(path, raw_file(R"({"w": {"dtype": "F16", "shape": [2], "data_offsets": [0, 4]}})", "abcd"));
