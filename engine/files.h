@@ -28,33 +28,45 @@ inline std::ifstream open_input_file(const std::string& path, const std::string&
   return in;
 }
 
+// The InputError for an input of `size` bytes (a number, or "at least N") past its `limit`.
+inline InputError input_too_large(const std::string& path, const std::string& size, std::uintmax_t limit,
+                                  const std::string& what) {
+  return InputError(path + ": " + size + " bytes, more than the " + std::to_string(limit) +
+                    " this input may hold (" + what + "); check the path");
+}
+
+// Bytes read at a time from an input.
+inline constexpr std::size_t kInputChunkBytes = std::size_t{1} << 16;
+
+// Appends the rest of `in` to `bytes`, or InputError once `bytes` passes `limit` (an endless
+// /dev/zero once grew until memory ran out). For a device or pipe, reserve `limit` +
+// kInputChunkBytes first: pages are taken only as bytes arrive, and growing never holds two copies.
+inline void read_rest_of_input(std::istream& in, std::string& bytes, const std::string& path,
+                               std::uintmax_t limit, const std::string& what) {
+  char chunk[kInputChunkBytes];
+  while (in.read(chunk, sizeof chunk) || in.gcount() > 0) {
+    bytes.append(chunk, static_cast<std::size_t>(in.gcount()));
+    if (bytes.size() > limit) throw input_too_large(path, "at least " + std::to_string(bytes.size()), limit, what);
+  }
+}
+
 // The whole of `path` (opened as open_input_file does), or InputError when it holds more than
 // `limit` bytes, `what` saying what the most is: a regular file is refused by its size before any
 // read; a device or pipe (/dev/zero, an endless /dev/stdin) is read up to the limit and refused
-// there, where it once grew until memory ran out.
+// there.
 inline std::string read_input_file(const std::string& path, const std::string& cannot_open,
                                    std::uintmax_t limit, const std::string& what) {
   std::ifstream in = open_input_file(path, cannot_open, std::ios::binary);
-  const auto too_large = [&](const std::string& size) {
-    return InputError(path + ": " + size + " bytes, more than the " + std::to_string(limit) +
-                      " this input may hold (" + what + "); check the path");
-  };
   std::error_code error;
   std::string bytes;
-  char chunk[1 << 16];
   if (std::filesystem::is_regular_file(path, error)) {
     const std::uintmax_t size = std::filesystem::file_size(path, error);
-    if (!error && size > limit) throw too_large(std::to_string(size));
+    if (!error && size > limit) throw input_too_large(path, std::to_string(size), limit, what);
     if (!error) bytes.reserve(static_cast<std::size_t>(size));
   } else {
-    // Of unknown size: room for the limit at once (pages are taken only as bytes arrive), so
-    // that growing never holds two copies.
-    bytes.reserve(static_cast<std::size_t>(limit) + sizeof chunk);
+    bytes.reserve(static_cast<std::size_t>(limit) + kInputChunkBytes);
   }
-  while (in.read(chunk, sizeof chunk) || in.gcount() > 0) {
-    bytes.append(chunk, static_cast<std::size_t>(in.gcount()));
-    if (bytes.size() > limit) throw too_large("at least " + std::to_string(bytes.size()));
-  }
+  read_rest_of_input(in, bytes, path, limit, what);
   return bytes;
 }
 

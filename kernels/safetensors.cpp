@@ -4,6 +4,7 @@
 #include <algorithm>
 #include <bit>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <limits>
 
@@ -25,17 +26,40 @@ constexpr std::uint64_t kMaxHeaderBytes = 100u << 20;
 
 std::size_t dtype_bytes(TensorDtype dtype) { return dtype == TensorDtype::f32 ? 4 : 2; }
 
-std::string read_whole_file(const std::string& path) {
-  // The paper's model is 444 MB as float32 (2 GiB: 500M parameters); a device or pipe is read up
-  // to the limit.
-  return read_input_file(path, path + ": cannot open the weights file (check the path)",
-                         std::uintmax_t{1} << 31, "a weights file of at most 2 GiB");
-}
-
 std::uint64_t read_le_u64(const char* bytes) {
   std::uint64_t value = 0;
   std::memcpy(&value, bytes, sizeof value);
   return value;
+}
+
+// The bytes of a weights file, at most 2 GiB (the paper's model is 444 MB as float32; 2 GiB is
+// 500M parameters). A regular file is read whole, its size checked first. A device or pipe is read
+// in steps, the header length, the header, then the rest, stopping where its first bytes cannot
+// begin a safetensors file: /dev/zero (a header length of 0) was read to the limit, 2.2 GB and
+// 2.3 s, before the message it now gets at once. The checks in read_safetensors then see the
+// bytes read so far as the whole file.
+std::string read_weights_bytes(const std::string& path) {
+  constexpr std::uintmax_t kLimit = std::uintmax_t{1} << 31;
+  const std::string what = "a weights file of at most 2 GiB";
+  const std::string cannot_open = path + ": cannot open the weights file (check the path)";
+  std::error_code error;
+  if (std::filesystem::is_regular_file(path, error)) return read_input_file(path, cannot_open, kLimit, what);
+  std::ifstream in = open_input_file(path, cannot_open, std::ios::binary);
+  std::string bytes;
+  const auto read_up_to = [&](std::size_t size) {  // false at the end of the input
+    const std::size_t before = bytes.size();
+    bytes.resize(size);
+    in.read(bytes.data() + before, static_cast<std::streamsize>(size - before));
+    bytes.resize(before + static_cast<std::size_t>(in.gcount()));
+    return bytes.size() == size;
+  };
+  if (!read_up_to(8)) return bytes;
+  const std::uint64_t header_size = read_le_u64(bytes.data());
+  if (header_size < 2 || header_size > kMaxHeaderBytes) return bytes;
+  if (!read_up_to(8 + header_size) || bytes[8] != '{') return bytes;
+  bytes.reserve(static_cast<std::size_t>(kLimit) + kInputChunkBytes);
+  read_rest_of_input(in, bytes, path, kLimit, what);
+  return bytes;
 }
 
 // Header entry of one tensor, before its data is read.
@@ -116,17 +140,21 @@ std::uint16_t float_to_bf16(float value) {
 }
 
 SafetensorsFile read_safetensors(const std::string& path) {
-  const std::string bytes = read_whole_file(path);
+  const std::string bytes = read_weights_bytes(path);
   const std::uint64_t file_size = bytes.size();
   if (file_size < 8)
     throw InputError(path + ": file is " + std::to_string(file_size) +
                      " bytes, too short for a safetensors file (8-byte header length, then the "
                      "JSON header): it is truncated or not a safetensors file");
   const std::uint64_t header_size = read_le_u64(bytes.data());
-  if (header_size > file_size - 8 || header_size > kMaxHeaderBytes)
+  if (header_size > file_size - 8)
     throw InputError(path + ": header length " + std::to_string(header_size) +
                      " runs past the end of the file (" + std::to_string(file_size) +
                      " bytes): the file is truncated or not a safetensors file");
+  if (header_size > kMaxHeaderBytes)
+    throw InputError(path + ": header length " + std::to_string(header_size) + " is more than the " +
+                     std::to_string(kMaxHeaderBytes) +
+                     " bytes a safetensors header may have: the file is corrupted or not a safetensors file");
   if (header_size < 2 || bytes[8] != '{')
     throw InputError(path + ": header does not start with '{': not a safetensors file");
 

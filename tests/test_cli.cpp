@@ -668,6 +668,23 @@ TEST(CliErrors, WideOrCommaFloodedQueriesFilesAreReadInLinearTimeAndMemory) {
                {"some-commas.csv: line 2 has 1001 fields but the header names 6 columns"});
 }
 
+// A weights "file" that is a device was read to the 2 GiB limit before its first bytes were looked
+// at: /dev/zero took 2.2 GB and 2.3 s to be refused, /dev/urandom 5 s. Its header length (0, or
+// one of petabytes) settles it after 8 bytes now.
+TEST(CliErrors, AWeightsDeviceIsRefusedByItsFirstBytes) {
+  const std::string wind = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/wind.npy";
+  const std::string plan = "plan --map " + wind + " --start 0,0 --goal 15,15 --min-safety 0.8 "
+                           "--heuristic learned --device cpu --weights ";
+  expect_error(plan + "/dev/zero", {"/dev/zero: header does not start with '{': not a safetensors file"});
+  expect_error(plan + "/dev/urandom", {"/dev/urandom: header length", "not a safetensors file"});
+  const long peak = peak_memory_kb(plan + "/dev/zero");
+  EXPECT_GT(peak, 0);
+  EXPECT_LT(peak, 1000000) << "kB";
+  // A pipe of a whole model still loads.
+  const CommandRun run = run_riskstar(plan + "/dev/stdin < " + RISKSTAR_SOURCE_DIR + "/weights/wind-128.safetensors");
+  EXPECT_EQ(run.status, 0) << run.output;
+}
+
 // eval drew its cases (17 s for the seed's wind maps in a Debug build) before the first inference
 // found that the model was trained for another map size; solve named the batch's "query 0" instead
 // of a map. Both check the maps against the model first now.

@@ -102,6 +102,13 @@ TEST(Safetensors, RejectsAFileShorterThanItsHeaderLength) {
   const auto message = error_of([&] { read_safetensors(path); });
   EXPECT_NE(message.find(path), std::string::npos) << message;
   EXPECT_NE(message.find("header length 5000 runs past the end"), std::string::npos) << message;
+  // One that fits the file but not the format's limit says so (it said "runs past the end").
+  write_bytes(path, raw_file("{}", std::string((100 << 20) + 1, ' '), (100 << 20) + 1));
+  EXPECT_NE(error_of([&] { read_safetensors(path); })
+                .find(path + ": header length 104857601 is more than the 104857600 bytes a safetensors "
+                             "header may have"),
+            std::string::npos);
+  std::filesystem::remove(path);
 }
 
 TEST(Safetensors, RejectsSomethingThatIsNotSafetensors) {
