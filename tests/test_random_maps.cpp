@@ -1,4 +1,6 @@
 // The random-map generator: exact proportions, the risk bound, reproducibility, any m x n.
+#include <unistd.h>
+
 #include <gtest/gtest.h>
 
 #include <algorithm>
@@ -109,7 +111,8 @@ TEST(RandomMaps, AnyShape) {
 
 TEST(RandomMaps, SavedMapsReloadUnchanged) {
   const auto maps = generate_random_maps(RandomMapOptions{}, 2, 11);
-  const std::string path = ::testing::TempDir() + "/riskstar_random_maps.npy";
+  // The pid keeps two test runs on one machine off each other's file.
+  const std::string path = ::testing::TempDir() + "/riskstar_random_maps_" + std::to_string(::getpid()) + ".npy";
   save_maps(path, maps);
   const auto loaded = load_maps(path);
   ASSERT_EQ(loaded.size(), 2u);
