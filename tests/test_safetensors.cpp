@@ -1,6 +1,8 @@
 // The safetensors reader and the transformer loader: good files round-trip, and every kind of bad
 // file (truncated, wrong header, bad JSON, missing/extra tensor, wrong shape or dtype) is rejected
 // with a message that names the file, the tensor and what is wrong.
+#include <unistd.h>
+
 #include <chrono>
 #include <cmath>
 #include <cstdint>
@@ -26,7 +28,9 @@ namespace {
 using test_support::error_of;
 
 std::string temp_path(const std::string& name) {
-  return (std::filesystem::path(testing::TempDir()) / ("riskstar-st-" + name)).string();
+  // The pid keeps two test runs on one machine off each other's files.
+  return (std::filesystem::path(testing::TempDir()) /
+          ("riskstar-st-" + std::to_string(::getpid()) + "-" + name)).string();
 }
 
 std::string read_bytes(const std::string& path) {
