@@ -339,6 +339,17 @@ TEST(CliErrors, BadQueriesFileNamesTheLine) {
                {"onb.csv: line 2", "on a building"});
 }
 
+// A UTF-16 file (PowerShell's > writes one) read as bytes: "header has no 'map' column", of a
+// header that shows map,sx,... in any editor.
+TEST(CliErrors, SolveNamesAUtf16QueriesFile) {
+  const auto map = temp_file("utf16.txt", kExample);
+  const auto out = (std::filesystem::path(map).parent_path() / "utf16-out.csv").string();
+  std::string utf16 = "\xFF\xFE";
+  for (const char c : std::string("map,sx,sy,gx,gy,min_safety\r\n0,0,0,1,1,0.9\r\n")) utf16 += std::string{c, '\0'};
+  expect_error("solve --maps " + map + " --out " + out + " --queries " + temp_file("utf16.csv", utf16),
+               {"utf16.csv: is UTF-16 text", "save it as UTF-8"});
+}
+
 // A row with more fields than the header (a trailing comma makes one), a column named twice and a
 // byte 0 inside a number were read without a word; an --out that is the queries file overwrote it.
 TEST(CliErrors, SolveRefusesLooseCsv) {
