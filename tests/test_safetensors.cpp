@@ -261,6 +261,19 @@ TEST(Safetensors, KeysGivenTwiceAreRefused) {
   EXPECT_NO_THROW(parse_strict_json("{\"a\":{\"k\":1},\"b\":{\"k\":1},\"c\":[{\"k\":1},{\"k\":2}]}", "j", ""));
 }
 
+// The first strict parse used nlohmann's parser callback, whose DOM builder rescans the enclosing
+// object after each member object: a header of a million tensors took minutes, of 100,000 tensors
+// half a minute. Now the checks sit in a SAX handler in front of nlohmann's plain DOM builder.
+TEST(Safetensors, StrictParsingTakesTimeInProportionToTheHeader) {
+  std::string json = "{";
+  for (int i = 0; i < 100000; ++i) json += (i ? ",\"t" : "\"t") + std::to_string(i) + "\":{\"shape\":[1]}";
+  json += "}";
+  const auto start = std::chrono::steady_clock::now();
+  EXPECT_EQ(parse_strict_json(json, "j", "").size(), 100000u);
+  const std::chrono::duration<double> took = std::chrono::steady_clock::now() - start;
+  EXPECT_LT(took.count(), 5.0);
+}
+
 TEST(TransformerLoader, LoadsWhatItSavedInF32AndBf16) {
   const auto weights = random_transformer(small_config(), 7);
   const auto path = temp_path("model.safetensors");
