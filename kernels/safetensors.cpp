@@ -24,6 +24,9 @@ namespace {
 // A header bigger than this is not a header (the format's own readers cap it at 100 MB).
 constexpr std::uint64_t kMaxHeaderBytes = 100u << 20;
 
+// What to do about a damaged weights file, after the message that says what is wrong with it.
+constexpr const char* kCopyOrExport = "; copy the file again or re-export the model";
+
 std::size_t dtype_bytes(TensorDtype dtype) { return dtype == TensorDtype::f32 ? 4 : 2; }
 
 std::uint64_t read_le_u64(const char* bytes) {
@@ -74,14 +77,15 @@ struct TensorEntry {
 TensorEntry parse_entry(const std::string& path, const std::string& name,
                         const nlohmann::json& entry) {
   const std::string where = path + ": tensor " + name;
-  if (!entry.is_object()) throw InputError(where + ": header entry is not a JSON object");
+  const std::string corrupted = std::string(": the header is corrupted") + kCopyOrExport;
+  if (!entry.is_object()) throw InputError(where + ": header entry is not a JSON object" + corrupted);
   for (const char* key : {"dtype", "shape", "data_offsets"}) {
-    if (!entry.contains(key)) throw InputError(where + ": header entry has no \"" + key + "\"");
+    if (!entry.contains(key)) throw InputError(where + ": header entry has no \"" + key + "\"" + corrupted);
   }
   TensorEntry parsed;
   parsed.name = name;
   const auto& dtype = entry["dtype"];
-  if (!dtype.is_string()) throw InputError(where + ": \"dtype\" is not a string");
+  if (!dtype.is_string()) throw InputError(where + ": \"dtype\" is not a string" + corrupted);
   const auto dtype_text = dtype.get<std::string>();
   if (dtype_text == "F32") {
     parsed.dtype = TensorDtype::f32;
@@ -92,17 +96,18 @@ TensorEntry parse_entry(const std::string& path, const std::string& name,
                      "; riskstar reads F32 or BF16: export the model as float32 or bfloat16");
   }
   const auto& shape = entry["shape"];
-  if (!shape.is_array()) throw InputError(where + ": \"shape\" is not a list");
+  if (!shape.is_array()) throw InputError(where + ": \"shape\" is not a list" + corrupted);
   for (const auto& extent : shape) {
     if (!extent.is_number_unsigned())
-      throw InputError(where + ": \"shape\" " + shape.dump() + " holds a non-integer or negative extent");
+      throw InputError(where + ": \"shape\" " + shape.dump() + " holds a non-integer or negative extent" +
+                       corrupted);
     parsed.shape.push_back(extent.get<std::size_t>());
   }
   const auto& offsets = entry["data_offsets"];
   if (!offsets.is_array() || offsets.size() != 2 || !offsets[0].is_number_unsigned() ||
       !offsets[1].is_number_unsigned())
     throw InputError(where + ": \"data_offsets\" " + offsets.dump() +
-                     " is not a pair of non-negative integers [begin, end]");
+                     " is not a pair of non-negative integers [begin, end]" + corrupted);
   parsed.begin = offsets[0].get<std::uint64_t>();
   parsed.end = offsets[1].get<std::uint64_t>();
   return parsed;
@@ -145,23 +150,25 @@ SafetensorsFile read_safetensors(const std::string& path) {
   if (file_size < 8)
     throw InputError(path + ": file is " + std::to_string(file_size) +
                      " bytes, too short for a safetensors file (8-byte header length, then the "
-                     "JSON header): it is truncated or not a safetensors file");
+                     "JSON header): it is truncated or not a safetensors file" + kCopyOrExport);
   const std::uint64_t header_size = read_le_u64(bytes.data());
   if (header_size > file_size - 8)
     throw InputError(path + ": header length " + std::to_string(header_size) +
                      " runs past the end of the file (" + std::to_string(file_size) +
-                     " bytes): the file is truncated or not a safetensors file");
+                     " bytes): the file is truncated or not a safetensors file" + kCopyOrExport);
   if (header_size > kMaxHeaderBytes)
     throw InputError(path + ": header length " + std::to_string(header_size) + " is more than the " +
                      std::to_string(kMaxHeaderBytes) +
-                     " bytes a safetensors header may have: the file is corrupted or not a safetensors file");
+                     " bytes a safetensors header may have: the file is corrupted or not a safetensors file" +
+                     kCopyOrExport);
   if (header_size < 2 || bytes[8] != '{')
-    throw InputError(path + ": header does not start with '{': not a safetensors file");
+    throw InputError(path + ": header does not start with '{': not a safetensors file" + std::string(kCopyOrExport));
 
   const nlohmann::json header =
       parse_strict_json(std::string_view(bytes).substr(8, header_size), path + ": header",
-                        ": the file is corrupted or not a safetensors file");
-  if (!header.is_object()) throw InputError(path + ": header is not a JSON object");
+                        std::string(": the file is corrupted or not a safetensors file") + kCopyOrExport);
+  if (!header.is_object())
+    throw InputError(path + ": header is not a JSON object: not a safetensors file" + kCopyOrExport);
 
   const char* data = bytes.data() + 8 + header_size;
   const std::uint64_t data_size = file_size - 8 - header_size;
@@ -170,11 +177,12 @@ SafetensorsFile read_safetensors(const std::string& path) {
   std::vector<TensorEntry> entries;
   for (const auto& [name, value] : header.items()) {
     if (name == "__metadata__") {
-      if (!value.is_object()) throw InputError(path + ": __metadata__ is not a JSON object");
+      if (!value.is_object())
+        throw InputError(path + ": __metadata__ is not a JSON object: the header is corrupted" + kCopyOrExport);
       for (const auto& [key, text] : value.items()) {
         if (!text.is_string())
           throw InputError(path + ": __metadata__ key \"" + key + "\" is not a string (safetensors "
-                           "metadata maps strings to strings)");
+                           "metadata maps strings to strings): the header is corrupted" + kCopyOrExport);
         file.metadata[key] = text.get<std::string>();
       }
       continue;
@@ -186,22 +194,24 @@ SafetensorsFile read_safetensors(const std::string& path) {
     const std::string where = path + ": tensor " + entry.name;
     if (entry.end < entry.begin)
       throw InputError(where + " has data_offsets [" + std::to_string(entry.begin) + ", " +
-                       std::to_string(entry.end) + "] that end before they begin");
+                       std::to_string(entry.end) + "] that end before they begin: the header is corrupted" +
+                       kCopyOrExport);
     if (entry.end > data_size)
       throw InputError(where + " has data_offsets [" + std::to_string(entry.begin) + ", " +
                        std::to_string(entry.end) + "] past the end of the data (" +
-                       std::to_string(data_size) + " bytes): the file is truncated");
+                       std::to_string(data_size) + " bytes): the file is truncated" + kCopyOrExport);
     // Overflow-checked: a corrupted shape must not wrap around to a plausible size.
     std::uint64_t expected = dtype_bytes(entry.dtype);
     for (auto extent : entry.shape)
       if (__builtin_mul_overflow(expected, std::uint64_t(extent), &expected))
         throw InputError(where + " has shape " + shape_string(entry.shape) +
-                         ", too large for any file: the header is corrupted");
+                         ", too large for any file: the header is corrupted" + kCopyOrExport);
     if (entry.end - entry.begin != expected)
       throw InputError(where + " has shape " + shape_string(entry.shape) + " of " +
                        dtype_name(entry.dtype) + " (" + std::to_string(expected) +
                        " bytes) but its data_offsets span " +
-                       std::to_string(entry.end - entry.begin) + " bytes: the header is corrupted");
+                       std::to_string(entry.end - entry.begin) + " bytes: the header is corrupted" +
+                       kCopyOrExport);
   }
   // The reference format's rule: in offset order each tensor begins where the previous one ended,
   // the first at 0, and the last ends where the file does. A header length off by one still parses
@@ -217,7 +227,7 @@ SafetensorsFile read_safetensors(const std::string& path) {
   for (const TensorEntry* current : by_offset) {
     if (current->begin < covered)
       throw InputError(path + ": tensors " + previous->name + " and " + current->name +
-                       " overlap in the data section: the header is corrupted");
+                       " overlap in the data section: the header is corrupted" + kCopyOrExport);
     if (current->begin > covered)
       throw InputError(path + ": data bytes [" + std::to_string(covered) + ", " +
                        std::to_string(current->begin) + "), " +

@@ -23,24 +23,27 @@ namespace {
 constexpr const char* kFormatName = "riskstar-transformer";
 constexpr const char* kFormatVersion = "1";
 
+// What to do about a config the loader cannot use, after the message that says why.
+constexpr const char* kReexport = ": the config is corrupted; re-export the model";
+
 int read_int(const nlohmann::json& config, const char* key, const std::string& source,
              long long smallest = 1) {
-  if (!config.contains(key)) throw InputError(source + ": config has no \"" + key + "\"");
+  if (!config.contains(key)) throw InputError(source + ": config has no \"" + key + "\"" + kReexport);
   const auto& value = config[key];
   if (!value.is_number_integer())
-    throw InputError(source + ": config \"" + key + "\" is " + value.dump() + ", expected an integer");
+    throw InputError(source + ": config \"" + key + "\" is " + value.dump() + ", expected an integer" + kReexport);
   const auto number = value.get<long long>();
   if (number < smallest || number > (1 << 24))
     throw InputError(source + ": config \"" + key + "\" is " + value.dump() + ", expected a " +
-                     (smallest > 0 ? "positive size" : "non-negative count"));
+                     (smallest > 0 ? "positive size" : "non-negative count") + " up to 2^24" + kReexport);
   return static_cast<int>(number);
 }
 
 float read_float(const nlohmann::json& config, const char* key, const std::string& source) {
-  if (!config.contains(key)) throw InputError(source + ": config has no \"" + key + "\"");
+  if (!config.contains(key)) throw InputError(source + ": config has no \"" + key + "\"" + kReexport);
   const auto& value = config[key];
   if (!value.is_number())
-    throw InputError(source + ": config \"" + key + "\" is " + value.dump() + ", expected a number");
+    throw InputError(source + ": config \"" + key + "\" is " + value.dump() + ", expected a number" + kReexport);
   // Narrowing a double outside float's range is undefined behaviour: refuse it first.
   const auto number = value.get<double>();
   if (!(std::abs(number) <= double(std::numeric_limits<float>::max())))
@@ -68,10 +71,10 @@ std::size_t first_non_finite(const float* values, std::size_t count) {
 }
 
 std::string read_string(const nlohmann::json& config, const char* key, const std::string& source) {
-  if (!config.contains(key)) throw InputError(source + ": config has no \"" + key + "\"");
+  if (!config.contains(key)) throw InputError(source + ": config has no \"" + key + "\"" + kReexport);
   const auto& value = config[key];
   if (!value.is_string())
-    throw InputError(source + ": config \"" + key + "\" is " + value.dump() + ", expected a string");
+    throw InputError(source + ": config \"" + key + "\" is " + value.dump() + ", expected a string" + kReexport);
   return value.get<std::string>();
 }
 
@@ -98,14 +101,14 @@ void validate_transformer_config(const TransformerConfig& config, const std::str
   const auto positive = [&](int value, const char* key) {
     if (value < 1)
       throw InputError(source + ": config \"" + key + "\" is " + std::to_string(value) +
-                       ", expected a positive size");
+                       ", expected a positive size" + kReexport);
   };
   positive(config.rows, "rows");
   positive(config.cols, "cols");
   positive(config.d_model, "d_model");
   if (config.n_layers < 0)
     throw InputError(source + ": config \"n_layers\" is " + std::to_string(config.n_layers) +
-                     ", expected a non-negative count");
+                     ", expected a non-negative count" + kReexport);
   positive(config.n_heads, "n_heads");
   positive(config.d_ff, "d_ff");
   // The forward pass indexes activations and W_in with 32-bit ints: keep every size inside them.
@@ -117,10 +120,11 @@ void validate_transformer_config(const TransformerConfig& config, const std::str
   if (tokens * widest >= double(1LL << 31))
     throw InputError(source + ": config is too large (" + std::to_string(config.rows) + " x " +
                      std::to_string(config.cols) + " maps, d_model " + std::to_string(config.d_model) +
-                     ", d_ff " + std::to_string(config.d_ff) + "): a tensor would pass 2^31 values");
+                     ", d_ff " + std::to_string(config.d_ff) + "): a tensor would pass 2^31 values" +
+                     kReexport);
   if (config.d_model % config.n_heads != 0)
     throw InputError(source + ": config d_model " + std::to_string(config.d_model) +
-                     " is not divisible by n_heads " + std::to_string(config.n_heads));
+                     " is not divisible by n_heads " + std::to_string(config.n_heads) + kReexport);
   // The table's numbers (docs/model-format.md): each key, its value and the range that means something.
   const auto check = [&](const char* key, float value, bool allowed, const char* range) {
     if (!allowed)
@@ -167,7 +171,7 @@ void check_weights_finite(const TransformerWeights& weights) {
 TransformerConfig parse_transformer_config(const std::string& json_text, const std::string& source) {
   const nlohmann::json config = parse_strict_json(json_text, source + ": __metadata__ config",
                                                   ": the config is corrupted; re-export the model");
-  if (!config.is_object()) throw InputError(source + ": __metadata__ config is not a JSON object");
+  if (!config.is_object()) throw InputError(source + ": __metadata__ config is not a JSON object" + kReexport);
   TransformerConfig parsed;
   parsed.rows = read_int(config, "rows", source);
   parsed.cols = read_int(config, "cols", source);
@@ -181,7 +185,7 @@ TransformerConfig parse_transformer_config(const std::string& json_text, const s
   } else if (input_kind == "cell") {
     parsed.input_kind = InputKind::cell;
   } else {
-    throw InputError(source + ": config input_kind \"" + input_kind + "\" is not \"full\" or \"cell\"");
+    throw InputError(source + ": config input_kind \"" + input_kind + "\" is not \"full\" or \"cell\"" + kReexport);
   }
   const auto norm = read_string(config, "norm", source);
   if (norm == "pre") {
@@ -189,7 +193,7 @@ TransformerConfig parse_transformer_config(const std::string& json_text, const s
   } else if (norm == "post") {
     parsed.norm = NormPlacement::post;
   } else {
-    throw InputError(source + ": config norm \"" + norm + "\" is not \"pre\" or \"post\"");
+    throw InputError(source + ": config norm \"" + norm + "\" is not \"pre\" or \"post\"" + kReexport);
   }
   parsed.layer_norm_eps = read_float(config, "layer_norm_eps", source);
   parsed.output_scale = read_float(config, "output_scale", source);
@@ -339,7 +343,7 @@ void validate_transformer_weights(const TransformerWeights& weights) {
     if (tensor.shape != spec.shape)
       throw InputError(source + ": tensor " + spec.name + " has shape " +
                        shape_string(tensor.shape) + ", expected " + shape_string(spec.shape) +
-                       config_words + ": the file does not match its config");
+                       config_words + ": the file does not match its config; re-export the model");
     if (tensor.values.size() != tensor.elements())
       throw InputError(source + ": tensor " + spec.name + " holds " +
                        std::to_string(tensor.values.size()) + " values for shape " +
@@ -357,7 +361,8 @@ void validate_transformer_weights(const TransformerWeights& weights) {
                        input_kind_name(config.input_kind) + "-input " +
                        norm_placement_name(config.norm) + "-norm model with " +
                        std::to_string(config.n_layers) +
-                       " blocks: the file does not match its config (wrong n_layers or norm?)");
+                       " blocks: the file does not match its config (wrong n_layers or norm?); "
+                       "re-export the model");
   }
 }
 
@@ -372,7 +377,7 @@ TransformerWeights load_transformer(const std::string& path) {
   };
   if (metadata_value("format") != kFormatName)
     throw InputError(path + ": __metadata__ format is \"" + metadata_value("format") +
-                     "\", expected \"" + kFormatName + "\": not a riskstar model");
+                     "\", expected \"" + kFormatName + "\": not a riskstar model (export it with tools/train/export.py)");
   if (metadata_value("version") != kFormatVersion)
     throw InputError(path + ": format version \"" + metadata_value("version") +
                      "\" is not supported (this build reads version " + kFormatVersion +

@@ -9,6 +9,7 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <functional>
 #include <limits>
 #include <random>
 #include <string>
@@ -144,7 +145,8 @@ TEST(Safetensors, AHugeBadTokenGivesAShortMessage) {
   const auto message = error_of([&] { read_safetensors(path); });
   EXPECT_LT(message.size(), 2100u);
   EXPECT_TRUE(message.starts_with(path + ": header is not valid JSON")) << message.substr(0, 200);
-  EXPECT_TRUE(message.ends_with("the file is corrupted or not a safetensors file")) << message;
+  EXPECT_TRUE(message.ends_with("the file is corrupted or not a safetensors file; copy the file again or "
+                                "re-export the model")) << message;
 }
 
 TEST(Safetensors, RejectsAnUnsupportedDtype) {
@@ -614,6 +616,97 @@ TEST(TransformerLoader, ConfigNumbersOutsideTheirRangeNameKeyValueAndRange) {
   const auto message = error_of([&] { load_transformer(path); });
   EXPECT_NE(message.find(path + ": config \"unreachable_cap\" is -5, expected a finite number >= 2"),
             std::string::npos) << message;
+}
+
+// The project's standard for bad input: each message names the file and says what to do. Many of the
+// loader's named what was wrong and stopped there ("header entry has no \"dtype\"", "config
+// \"n_heads\" is 0, expected a positive size", "the file is truncated"); each now ends in the fix
+// (copy the file again, re-export the model, export it with tools/train/export.py).
+TEST(TransformerLoader, EveryRefusalNamesTheFileAndWhatToDo) {
+  const auto model = random_transformer(small_config(), 31);
+  const auto config = transformer_config_json(model.config);
+  const std::map<std::string, std::string> metadata = {
+      {"format", "riskstar-transformer"}, {"version", "1"}, {"config", config}};
+  const auto path = temp_path("refusal.safetensors");
+  save_transformer(path, model);
+  const std::string good = read_bytes(path);
+  const std::string entry = "{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":[0,4]}";
+  const std::string four(4, '\0');
+  // Each case writes the file at `path` its own way.
+  const std::vector<std::pair<const char*, std::function<void()>>> cases = {
+      {"truncated to 5 bytes", [&] { write_bytes(path, good.substr(0, 5)); }},
+      {"truncated in the header", [&] { write_bytes(path, good.substr(0, 100)); }},
+      {"truncated in the data", [&] { write_bytes(path, good.substr(0, good.size() - 3)); }},
+      {"trailing bytes", [&] { write_bytes(path, good + "xyz"); }},
+      {"no '{'", [&] { write_bytes(path, raw_file("[1]", "")); }},
+      {"bad JSON", [&] { write_bytes(path, raw_file("{\"a\":", "")); }},
+      {"entry not an object", [&] { write_bytes(path, raw_file("{\"a\":1}", "")); }},
+      {"entry without dtype", [&] { write_bytes(path, raw_file("{\"a\":{\"shape\":[1],\"data_offsets\":[0,4]}}", four)); }},
+      {"dtype not a string", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":1,\"shape\":[1],\"data_offsets\":[0,4]}}", four)); }},
+      {"dtype I32", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"I32\",\"shape\":[1],\"data_offsets\":[0,4]}}", four)); }},
+      {"shape not a list", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":1,\"data_offsets\":[0,4]}}", four)); }},
+      {"negative extent", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":[-1],\"data_offsets\":[0,4]}}", four)); }},
+      {"offsets not a pair", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":[0]}}", four)); }},
+      {"offsets reversed", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":[4,0]}}", four)); }},
+      {"offsets past the end", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":[4,8]}}", four)); }},
+      {"size mismatch", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":[2],\"data_offsets\":[0,4]}}", four)); }},
+      {"shape too large", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":[4294967296,4294967296],\"data_offsets\":[0,4]}}", four)); }},
+      {"overlap", [&] { write_bytes(path, raw_file("{\"a\":" + entry + ",\"b\":" + entry + "}", four)); }},
+      {"gap", [&] { write_bytes(path, raw_file("{\"a\":{\"dtype\":\"F32\",\"shape\":[1],\"data_offsets\":[4,8]}}", four + four)); }},
+      {"key twice", [&] { write_bytes(path, raw_file("{\"a\":" + entry + ",\"a\":" + entry + "}", four)); }},
+      {"nested 65 deep", [&] { write_bytes(path, raw_file("{\"a\":" + std::string(65, '[') + std::string(65, ']') + "}", "")); }},
+      {"__metadata__ not an object", [&] { write_bytes(path, raw_file("{\"__metadata__\":1,\"a\":" + entry + "}", four)); }},
+      {"metadata value not a string", [&] { write_bytes(path, raw_file("{\"__metadata__\":{\"version\":1},\"a\":" + entry + "}", four)); }},
+      {"no format", [&] { write_safetensors(path, model.tensors, {}); }},
+      {"another format", [&] { write_safetensors(path, model.tensors, {{"format", "other"}, {"version", "1"}, {"config", config}}); }},
+      {"another version", [&] { write_safetensors(path, model.tensors, {{"format", "riskstar-transformer"}, {"version", "9"}, {"config", config}}); }},
+  };
+  const auto with_config = [&](const std::string& text) {
+    return [&, text] {
+      write_safetensors(path, model.tensors, {{"format", "riskstar-transformer"}, {"version", "1"}, {"config", text}});
+    };
+  };
+  const auto replaced = [&](const std::string& from, const std::string& to) {
+    std::string text = config;
+    const auto at = text.find(from);
+    EXPECT_NE(at, std::string::npos) << from;
+    return text.replace(at, from.size(), to);
+  };
+  const std::vector<std::pair<const char*, std::function<void()>>> config_cases = {
+      {"config not JSON", with_config("{")},
+      {"config not an object", with_config("[1]")},
+      {"config without d_ff", with_config(replaced("\"d_ff\":12,", ""))},
+      {"d_ff a string", with_config(replaced("\"d_ff\":12", "\"d_ff\":\"12\""))},
+      {"n_heads 0", with_config(replaced("\"n_heads\":2", "\"n_heads\":0"))},
+      {"n_layers -1", with_config(replaced("\"n_layers\":2", "\"n_layers\":-1"))},
+      {"d_model not divisible", with_config(replaced("\"n_heads\":2", "\"n_heads\":3"))},
+      {"unknown input_kind", with_config(replaced("\"cell\"", "\"pixel\""))},
+      {"unknown norm", with_config(replaced("\"pre\"", "\"mid\""))},
+      {"layer_norm_eps not a number", with_config(replaced("\"layer_norm_eps\":", "\"layer_norm_eps\":\"x\",\"_\":"))},
+      {"too large", with_config(replaced("\"d_model\":8", "\"d_model\":16777216"))},
+      {"unreachable_cap 1", with_config(replaced("\"unreachable_cap\":64.0", "\"unreachable_cap\":1"))},
+      {"too few layers in the file", with_config(replaced("\"n_layers\":2", "\"n_layers\":3"))},
+      {"too many layers in the file", with_config(replaced("\"n_layers\":2", "\"n_layers\":1"))},
+      {"another d_ff", with_config(replaced("\"d_ff\":12", "\"d_ff\":14"))},
+  };
+  int checked = 0;
+  for (const auto& list : {cases, config_cases}) {
+    for (const auto& [name, write] : list) {
+      write();
+      const auto message = error_of([&] { load_transformer(path); });
+      EXPECT_TRUE(message.starts_with(path + ": ")) << name << ": " << message;
+      EXPECT_NE(message.find("export"), std::string::npos) << name << ": " << message;
+      ++checked;
+    }
+  }
+  EXPECT_EQ(checked, 41);
+  // NaN weights (their message names the fix already) and a good file, for contrast.
+  auto nan_model = model;
+  nan_model.tensors.at("head.bias").values[1] = NAN;
+  write_safetensors(path, nan_model.tensors, metadata);
+  EXPECT_NE(error_of([&] { load_transformer(path); }).find("re-export the model"), std::string::npos);
+  write_bytes(path, good);
+  EXPECT_NO_THROW(load_transformer(path));
 }
 
 }  // namespace
