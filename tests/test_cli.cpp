@@ -339,6 +339,32 @@ TEST(CliErrors, BadQueriesFileNamesTheLine) {
                {"onb.csv: line 2", "on a building"});
 }
 
+// solve's messages about a query said what was wrong but not what to do, and a threshold out of
+// range was told to "pass a threshold such as --min-safety 0.9", an option solve does not have
+// (its thresholds are a column); 1e-400 was quoted as 0.
+TEST(CliErrors, SolveMessagesSayWhatToDoInTheCsv) {
+  const auto map = temp_file("todo.txt", kExample);
+  const auto out = (std::filesystem::path(map).parent_path() / "todo-out.csv").string();
+  const std::string solve = "solve --maps " + map + " --out " + out + " --queries ";
+  const std::string header = "map,sx,sy,gx,gy,min_safety,initial_safety\n";
+  const std::pair<std::string, std::string> cases[] = {
+      {"0,0,0,1,1,1.5,1", "line 2, column 'min_safety': 1.5 is outside (0, 1]; give the least safety a path may keep, such as 0.9"},
+      {"0,0,0,1,1,1e-400,1", "column 'min_safety': 1e-400 is outside (0, 1]"},
+      {"0,0,0,1,1,0.9,0", "column 'initial_safety': 0 is outside (0, 1]; give the safety at the start"},
+      {"0,0,0,1,1,0.9", "column 'initial_safety': missing value; give every row a value in each column"},
+      {"0,0,x,1,1,0.9,1", "column 'sy': 'x' is not an integer; give a whole number"},
+      {"0,0,0,1,1,high,1", "column 'min_safety': 'high' is not a number; give the least safety"},
+      {"0,0,0,2,1,0.9,1", "line 2: goal (2, 1) is off the 2 x 2 grid; use 0 <= x < 2 and 0 <= y < 2"},
+      {"1,0,0,1,1,0.9,1", "map 1 is not in " + map + " (it holds 1 maps: use 0..0)"},
+  };
+  for (const auto& [row, expected] : cases) {
+    const CommandRun run = run_riskstar(solve + temp_file("todo.csv", header + row + "\n"));
+    EXPECT_EQ(run.status, 2) << row;
+    EXPECT_NE(run.output.find(expected), std::string::npos) << row << "\n" << run.output;
+    EXPECT_EQ(run.output.find("--min-safety"), std::string::npos) << row << "\n" << run.output;
+  }
+}
+
 // A UTF-16 file (PowerShell's > writes one) read as bytes: "header has no 'map' column", of a
 // header that shows map,sx,... in any editor.
 TEST(CliErrors, SolveNamesAUtf16QueriesFile) {

@@ -165,24 +165,31 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
     auto where = [&](int c) {
       return path + ": line " + std::to_string(line_number) + ", column '" + header[c] + "'";
     };
+    auto missing = [&](int c) {
+      return InputError(where(c) + ": missing value; give every row a value in each column the header names");
+    };
     auto integer = [&](int c) {
-      if (c >= static_cast<int>(fields.size())) throw InputError(where(c) + ": missing value");
+      if (c >= static_cast<int>(fields.size())) throw missing(c);
       long v = 0;
       if (!parse_long(fields[c], v)) {
-        throw InputError(where(c) + ": '" + fields[c] + "' is not an integer");
+        throw InputError(where(c) + ": '" + fields[c] + "' is not an integer; give a whole number such as 3");
       }
       if (v != static_cast<int>(v)) {
-        throw InputError(where(c) + ": " + fields[c] + " is too large for a map index or grid coordinate");
+        throw InputError(where(c) + ": " + fields[c] + " is too large for a map index or grid coordinate; "
+                         "give one that fits the maps");
       }
       return static_cast<int>(v);
     };
-    auto real = [&](int c) {
-      if (c >= static_cast<int>(fields.size())) throw InputError(where(c) + ": missing value");
+    // A safety in (0, 1]: checked here, against the text as written (1e-400 reads as 0), with the
+    // fix a CSV needs (validate_query's names the --min-safety option of plan).
+    auto safety = [&](int c, const char* fix) {
+      if (c >= static_cast<int>(fields.size())) throw missing(c);
       char* end = nullptr;
       const double v = std::strtod(fields[c].c_str(), &end);
       if (fields[c].empty() || end != fields[c].c_str() + fields[c].size()) {
-        throw InputError(where(c) + ": '" + fields[c] + "' is not a number");
+        throw InputError(where(c) + ": '" + fields[c] + "' is not a number; " + fix);
       }
+      if (!(v > 0.0 && v <= 1.0)) throw InputError(where(c) + ": " + fields[c] + " is outside (0, 1]; " + fix);
       return v;
     };
     Query q;
@@ -191,21 +198,22 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
     q.sy = integer(c_sy);
     q.gx = integer(c_gx);
     q.gy = integer(c_gy);
-    q.min_safety = real(c_eps);
-    if (c_sigma >= 0) q.initial_safety = real(c_sigma);
+    q.min_safety = safety(c_eps, "give the least safety a path may keep, such as 0.9");
+    if (c_sigma >= 0) q.initial_safety = safety(c_sigma, "give the safety at the start, such as 1 (the default)");
     if (q.map < 0 || q.map >= static_cast<int>(maps.size())) {
       throw InputError(where(c_map) + ": map " + std::to_string(q.map) + " is not in " + maps_path + " (it holds " +
-                       std::to_string(maps.size()) + " maps: 0.." + std::to_string(maps.size() - 1) + ")");
+                       std::to_string(maps.size()) + " maps: use 0.." + std::to_string(maps.size() - 1) + ")");
     }
     const RiskMap& map = maps[q.map];
     const std::string source = path + ": line " + std::to_string(line_number);
+    const std::string use = "; use 0 <= x < " + std::to_string(map.rows) + " and 0 <= y < " + std::to_string(map.cols);
     if (!map.contains(q.sx, q.sy)) {
       throw InputError(source + ": start (" + std::to_string(q.sx) + ", " + std::to_string(q.sy) + ") is off the " +
-                       std::to_string(map.rows) + " x " + std::to_string(map.cols) + " grid");
+                       std::to_string(map.rows) + " x " + std::to_string(map.cols) + " grid" + use);
     }
     if (!map.contains(q.gx, q.gy)) {
       throw InputError(source + ": goal (" + std::to_string(q.gx) + ", " + std::to_string(q.gy) + ") is off the " +
-                       std::to_string(map.rows) + " x " + std::to_string(map.cols) + " grid");
+                       std::to_string(map.rows) + " x " + std::to_string(map.cols) + " grid" + use);
     }
     SearchOptions check;
     check.min_safety = q.min_safety;
