@@ -582,6 +582,21 @@ TEST(CliErrors, OutputsNeverOverwriteInputs) {
   EXPECT_EQ("0 0.1", first_line) << "the map was overwritten";
 }
 
+// infer wrote its outputs over whichever input --out named: the maps, the cases or the weights.
+TEST(CliErrors, InferNeverOverwritesItsInputs) {
+  const auto maps = temp_file("infer-maps.txt", kExample);
+  const auto cases = temp_file("infer-cases.npy", "cases");
+  const auto weights = temp_file("infer-weights.safetensors", "weights");
+  const std::string infer = "infer --weights " + weights + " --maps " + maps + " --cases " + cases + " --out ";
+  expect_error(infer + maps, {"infer-maps.txt: is also the input"});
+  expect_error(infer + cases, {"infer-cases.npy: is also the input"});
+  expect_error(infer + weights, {"infer-weights.safetensors: is also the input"});
+  std::ifstream kept(maps);
+  std::string first_line;
+  std::getline(kept, first_line);
+  EXPECT_EQ("0 0.1", first_line) << "the maps were overwritten";
+}
+
 // Standard output to a full disk exited 0; --device went unused with an exact heuristic; step
 // counts past int wrapped round (wind --spinup-passes 1e7 ran as 0); float options past float32.
 TEST(CliErrors, MoreSilentPassesFromTheSecondFuzzRound) {

@@ -34,6 +34,8 @@ constexpr std::size_t kChunk = 4096;
 
 void run_infer(const InferArgs& args) {
   check_output_file(args.out);
+  for (const std::string* input : {&args.weights, &args.maps, &args.cases})
+    check_not_same_file(args.out, *input, "the input");
   auto weights = std::make_shared<const TransformerWeights>(load_transformer(args.weights));
   const auto& config = weights->config;
   const std::vector<RiskMap> maps = load_maps(args.maps);
