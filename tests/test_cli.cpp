@@ -597,6 +597,23 @@ TEST(CliErrors, InferNeverOverwritesItsInputs) {
   EXPECT_EQ("0 0.1", first_line) << "the maps were overwritten";
 }
 
+// plan --svg and eval --json or --csv naming the model wrote the report over the weights.
+TEST(CliErrors, ReportsNeverOverwriteTheWeights) {
+  const auto map = temp_file("report-weights.txt", kExample);
+  const auto weights = temp_file("report-weights.safetensors", "weights");
+  expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --heuristic learned --weights " +
+                   weights + " --svg " + weights,
+               {"report-weights.safetensors: is also the --weights model"});
+  const std::string eval =
+      "eval --maps " + map + " --min-safety 0.9 --heuristics learned --quiet --weights " + weights;
+  expect_error(eval + " --json " + weights, {"report-weights.safetensors: is also the --weights model"});
+  expect_error(eval + " --csv " + weights, {"report-weights.safetensors: is also the --weights model"});
+  std::ifstream kept(weights);
+  std::string text;
+  std::getline(kept, text);
+  EXPECT_EQ("weights", text) << "the weights were overwritten";
+}
+
 // Standard output to a full disk exited 0; --device went unused with an exact heuristic; step
 // counts past int wrapped round (wind --spinup-passes 1e7 ran as 0); float options past float32.
 TEST(CliErrors, MoreSilentPassesFromTheSecondFuzzRound) {

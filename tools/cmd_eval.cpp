@@ -102,6 +102,8 @@ void run_eval(const EvalArgs& args) {
   check_not_same_file(args.json, args.maps, "the input");
   check_not_same_file(args.csv, args.maps, "the input");
   check_not_same_file(args.csv, args.json, "the --json output");
+  check_not_same_file(args.json, args.weights, "the --weights model");
+  check_not_same_file(args.csv, args.weights, "the --weights model");
   if (!args.split.empty()) {
     check_not_same_file(args.json, split_file_of(args.maps), "the split file");
     check_not_same_file(args.csv, split_file_of(args.maps), "the split file");

@@ -45,6 +45,7 @@ bool route_exists(const RiskMap& map, int start, int goal) {
 void run_plan(const PlanArgs& args) {
   if (!args.svg_path.empty()) check_output_file(args.svg_path);
   check_not_same_file(args.svg_path, args.map_path, "the input");
+  check_not_same_file(args.svg_path, args.flags.weights, "the --weights model");
   const RiskMap map = load_map(args.map_path, args.index);
   const int start = parse_cell(args.start, map, "start", args.map_path);
   const int goal = parse_cell(args.goal, map, "goal", args.map_path);
