@@ -251,7 +251,7 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
 CityLayout parse_text_grid(const std::string& path, const std::string& text) {
   std::istringstream in(text);
   std::string line;
-  std::vector<std::vector<double>> rows;
+  CityLayout city;  // heights appended row by row: no per-row vectors for a file of one-value lines
   int line_number = 0;
   while (std::getline(in, line)) {
     ++line_number;
@@ -260,33 +260,37 @@ CityLayout parse_text_grid(const std::string& path, const std::string& text) {
     for (char& c : line)
       if (c == ',' || c == ';' || c == '\t' || c == '\r') c = ' ';
     std::istringstream words(line);
-    std::vector<double> values;
     std::string word;
+    int count = 0;
     while (words >> word) {
       char* end = nullptr;
       const double value = std::strtod(word.c_str(), &end);
-      const int x = static_cast<int>(rows.size());
-      const std::string where = path + ": line " + std::to_string(line_number) + " (x = " + std::to_string(x) +
-                                ", y = " + std::to_string(values.size()) + ")";
+      const auto where = [&] {
+        return path + ": line " + std::to_string(line_number) + " (x = " + std::to_string(city.rows) +
+               ", y = " + std::to_string(count) + ")";
+      };
       if (end == word.c_str() || *end != '\0') {
-        throw InputError(where + ": '" + word + "' is not a number (heights in metres, 'inf' for unbounded)");
+        throw InputError(where() + ": '" + word + "' is not a number (heights in metres, 'inf' for unbounded)");
       }
       if (std::isnan(value) || value < 0.0) {
-        throw InputError(where + ": height " + word + " must be >= 0 metres");
+        throw InputError(where() + ": height " + word + " must be >= 0 metres");
       }
-      values.push_back(value);
+      city.height.push_back(value);
+      ++count;
+      // A gigabyte of "0\n" lines took 30 GB before the size check further on refused it.
+      if (city.height.size() > static_cast<std::size_t>(kMaxMapCells)) {
+        throw InputError(path + ": more than " + std::to_string(kMaxMapCells) +
+                         " heights; a layout has at most that many cells (4096 x 4096), split it into tiles");
+      }
     }
-    if (!rows.empty() && values.size() != rows.front().size()) {
-      throw InputError(path + ": line " + std::to_string(line_number) + " has " + std::to_string(values.size()) +
-                       " values, the first row has " + std::to_string(rows.front().size()));
+    if (city.rows > 0 && count != city.cols) {
+      throw InputError(path + ": line " + std::to_string(line_number) + " has " + std::to_string(count) +
+                       " values, the first row has " + std::to_string(city.cols));
     }
-    rows.push_back(std::move(values));
+    if (city.rows == 0) city.cols = count;
+    ++city.rows;
   }
-  if (rows.empty() || rows.front().empty()) throw InputError(path + ": the layout grid is empty");
-  CityLayout city;
-  city.rows = static_cast<int>(rows.size());
-  city.cols = static_cast<int>(rows.front().size());
-  for (const auto& row : rows) city.height.insert(city.height.end(), row.begin(), row.end());
+  if (city.rows == 0 || city.cols == 0) throw InputError(path + ": the layout grid is empty");
   return city;
 }
 

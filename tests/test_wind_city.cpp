@@ -131,6 +131,20 @@ TEST(CityLayout, LoadsTextGridsAndRoundTrips) {
   EXPECT_NE(error_of(temp_path("does_not_exist.txt")).find("cannot open"), std::string::npos);
 }
 
+// A text grid of more cells than a layout may have was read whole before any size check: a
+// gigabyte of one-value lines took 30 GB. It stops at the first height past the limit.
+TEST(CityLayout, TextGridPastTheCellLimitIsRefusedWhileReading) {
+  std::string lines;
+  lines.reserve(2 * ((std::size_t{1} << 24) + 1));
+  for (std::size_t i = 0; i <= (std::size_t{1} << 24); ++i) lines += "0\n";
+  const std::string path = write_file("tall-city.txt", lines);
+  EXPECT_NE(error_of(path).find("tall-city.txt: more than 16777216 heights; a layout has at most that many "
+                                "cells (4096 x 4096)"),
+            std::string::npos)
+      << error_of(path);
+  std::filesystem::remove(path);
+}
+
 // Runs the binary; returns its exit status and fills `stderr_text`.
 int run_riskstar(const std::string& arguments, std::string& stderr_text) {
   const std::string log = temp_path("cli_stderr.txt");
