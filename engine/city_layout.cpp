@@ -269,7 +269,7 @@ CityLayout parse_text_grid(const std::string& path, const std::string& text) {
         return path + ": line " + std::to_string(line_number) + " (x = " + std::to_string(city.rows) +
                ", y = " + std::to_string(count) + ")";
       };
-      if (end == word.c_str() || *end != '\0') {
+      if (end != word.c_str() + word.size()) {  // the whole word, not up to a NUL byte
         throw InputError(where() + ": '" + word + "' is not a number (heights in metres, 'inf' for unbounded)");
       }
       if (std::isnan(value) || value < 0.0) {

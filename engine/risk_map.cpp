@@ -132,7 +132,8 @@ RiskMap map_from_text(const std::string& path) {
     while (fields >> field) {
       char* end = nullptr;
       const double value = std::strtod(field.c_str(), &end);
-      if (end == field.c_str() || *end != '\0') {
+      // The whole field, not up to a NUL byte: "0.5", NUL, "7" is damage, not 0.5.
+      if (end != field.c_str() + field.size()) {
         throw InputError(path + ": line " + std::to_string(line_number) + ", column " +
                          std::to_string(count + 1) + ": '" + field +
                          "' is not a number; each line holds one row of risks in [0, 1]");

@@ -181,6 +181,12 @@ TEST(Maps, RejectsMalformedFiles) {
   EXPECT_NE(error_of([] { load_map("/nonexistent/map.npy"); }).find("cannot open"), std::string::npos);
 }
 
+// strtod stops at a NUL byte as at the end of the text: "0.5", NUL, "7" was read as 0.5.
+TEST(Maps, ANulByteInsideAValueIsRefused) {
+  const auto message = error_of([] { load_map(write_text("nul.txt", std::string("0 0.5\0" "7\n", 8))); });
+  EXPECT_NE(message.find("nul.txt: line 1, column 2: '0.5\\x007' is not a number"), std::string::npos) << message;
+}
+
 // A risk is a fraction: integer and bool arrays (a mask or a count saved by mistake) are refused
 // as maps with the fix, while read_npy still reads them for the files that hold integers (cases).
 TEST(Maps, RejectsIntegerAndBoolDtypesWithTheFix) {

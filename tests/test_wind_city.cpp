@@ -131,6 +131,14 @@ TEST(CityLayout, LoadsTextGridsAndRoundTrips) {
   EXPECT_NE(error_of(temp_path("does_not_exist.txt")).find("cannot open"), std::string::npos);
 }
 
+// strtod stops at a NUL byte as at the end of the text: "50", NUL, "7" was read as 50 metres.
+TEST(CityLayout, ANulByteInsideAHeightIsRefused) {
+  const std::string path = write_file("nul-city.txt", std::string("0 50\0" "7\n", 7));
+  EXPECT_NE(error_of(path).find("nul-city.txt: line 1 (x = 0, y = 1): '50\\x007' is not a number"),
+            std::string::npos)
+      << error_of(path);
+}
+
 // A text grid of more cells than a layout may have was read whole before any size check: a
 // gigabyte of one-value lines took 30 GB. It stops at the first height past the limit.
 TEST(CityLayout, TextGridPastTheCellLimitIsRefusedWhileReading) {
