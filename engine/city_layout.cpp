@@ -257,8 +257,26 @@ CityLayout parse_text_grid(const std::string& path, const std::string& text) {
     ++line_number;
     std::size_t first = line.find_first_not_of(" \t\r");
     if (first == std::string::npos || line[first] == '#') continue;
-    for (char& c : line)
-      if (c == ',' || c == ';' || c == '\t' || c == '\r') c = ' ';
+    // As in text risk maps: "0,,40" is a missing height, not a row one cell shorter.
+    int field = 1;
+    bool empty_field = true;
+    const auto refuse_empty_field = [&] {
+      throw InputError(path + ": line " + std::to_string(line_number) + ", field " + std::to_string(field) +
+                       " is empty; every cell needs a height in metres");
+    };
+    for (char& c : line) {
+      if (c == ',' || c == ';') {
+        if (empty_field) refuse_empty_field();
+        ++field;
+        empty_field = true;
+        c = ' ';
+      } else if (c == ' ' || c == '\t' || c == '\r') {
+        c = ' ';
+      } else {
+        empty_field = false;
+      }
+    }
+    if (empty_field && field > 1) refuse_empty_field();
     std::istringstream words(line);
     std::string word;
     int count = 0;

@@ -131,6 +131,23 @@ TEST(CityLayout, LoadsTextGridsAndRoundTrips) {
   EXPECT_NE(error_of(temp_path("does_not_exist.txt")).find("cannot open"), std::string::npos);
 }
 
+// A missing height between separators is a missing cell, as in text risk maps: "0,,40" was a
+// row of two heights, and a grid with the gap in every row loaded one column narrower.
+TEST(CityLayout, EmptyTextGridFieldsAreRefusedWithTheirPosition) {
+  const std::string gap = write_file("gap-city.csv", "0,,40\n0,,40\n");
+  EXPECT_NE(error_of(gap).find("gap-city.csv: line 1, field 2 is empty; every cell needs a height"),
+            std::string::npos)
+      << error_of(gap);
+  const std::string trailing = write_file("trail-city.csv", "0,40\n0;40;\n");
+  EXPECT_NE(error_of(trailing).find("trail-city.csv: line 2, field 3 is empty"), std::string::npos)
+      << error_of(trailing);
+  const std::string leading = write_file("lead-city.csv", " ,0,40\n");
+  EXPECT_NE(error_of(leading).find("lead-city.csv: line 1, field 1 is empty"), std::string::npos)
+      << error_of(leading);
+  const CityLayout spaced = load_city_layout(write_file("spaced-city.csv", "0 , 40\n\t5;\t6\n"));
+  EXPECT_EQ(spaced.height, (std::vector<double>{0, 40, 5, 6}));
+}
+
 // strtod stops at a NUL byte as at the end of the text: "50", NUL, "7" was read as 50 metres.
 TEST(CityLayout, ANulByteInsideAHeightIsRefused) {
   const std::string path = write_file("nul-city.txt", std::string("0 50\0" "7\n", 7));
