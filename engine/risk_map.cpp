@@ -218,7 +218,9 @@ std::vector<int> split_indices(const std::string& path, const std::string& split
   std::vector<int> kept;
   std::string line;
   int index = 0;
+  bool first_line = true;
   while (std::getline(in, line)) {
+    if (std::exchange(first_line, false) && line.rfind("\xef\xbb\xbf", 0) == 0) line.erase(0, 3);  // a UTF-8 BOM
     if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
     std::istringstream fields(line);
     std::string word;

@@ -375,6 +375,16 @@ TEST(Maps, SplitKeepsMapsOfTheNamedSplit) {
   EXPECT_NE(error_of([&] { split_indices(lonely, "train", 3); }).find("lonely-split.txt"), std::string::npos);
 }
 
+// A split file saved by Notepad starts with a UTF-8 byte-order mark: its first line was refused
+// as "starts with 'train'" (the mark invisible in the message), where text maps skip it.
+TEST(Maps, SplitFileMayStartWithAByteOrderMark) {
+  const std::vector<double> values(2 * 4, 0.0);
+  const auto path = write_raw_npy("marked.npy", "<f8", "(2, 2, 2)", false, values);
+  write_text("marked-split.txt", "\xef\xbb\xbftrain\r\ntest\r\n");
+  EXPECT_EQ(split_indices(path, "train", 2), (std::vector<int>{0}));
+  EXPECT_EQ(split_indices(path, "test", 2), (std::vector<int>{1}));
+}
+
 TEST(Maps, SeedSplitsMatchTheirStacks) {
   for (const std::string name : {"random", "wind"}) {
     const std::string path = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/" + name + ".npy";

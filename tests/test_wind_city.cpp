@@ -148,6 +148,17 @@ TEST(CityLayout, EmptyTextGridFieldsAreRefusedWithTheirPosition) {
   EXPECT_EQ(spaced.height, (std::vector<double>{0, 40, 5, 6}));
 }
 
+// A layout saved by Notepad starts with a UTF-8 byte-order mark: its first height was refused as
+// "'0' is not a number" (the mark invisible in the message), where text maps skip it.
+TEST(CityLayout, LayoutsMayStartWithAByteOrderMark) {
+  const CityLayout grid = load_city_layout(write_file("marked-city.txt", "\xef\xbb\xbf" "0 40\r\n5 0\r\n"));
+  EXPECT_EQ(grid.height, (std::vector<double>{0, 40, 5, 0}));
+  const CityLayout movingai =
+      load_city_layout(write_file("marked-city.map", "\xef\xbb\xbftype octile\nheight 1\nwidth 2\nmap\n.@\n"));
+  EXPECT_EQ(movingai.cols, 2);
+  EXPECT_TRUE(std::isinf(movingai.at(0, 1)));
+}
+
 // strtod stops at a NUL byte as at the end of the text: "50", NUL, "7" was read as 50 metres.
 TEST(CityLayout, ANulByteInsideAHeightIsRefused) {
   const std::string path = write_file("nul-city.txt", std::string("0 50\0" "7\n", 7));
