@@ -630,6 +630,9 @@ TEST(CliErrors, MoreSilentPassesFromTheSecondFuzzRound) {
     EXPECT_NE(message.find("writing to standard output failed"), std::string::npos) << message;
   }
   expect_error(plan + " --device cuda", {"--device is only used with --heuristic learned"});
+  // eval ran its exact heuristics and took --device cuda without a word.
+  expect_error("eval --maps " + map + " --min-safety 0.9 --heuristics bfs --device cuda",
+               {"--device is given but --heuristics lists neither learned nor learned+prune"});
   // An endless input is read up to its limit and refused (it grew until memory ran out).
   expect_error("plan --map /dev/zero --start 0,0 --goal 1,1 --min-safety 0.9",
                {"/dev/zero: at least", "more than the 1073741824 this input may hold"});

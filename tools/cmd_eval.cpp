@@ -131,6 +131,10 @@ void run_eval(const EvalArgs& args) {
   if (args.precision != "float32" && !lists_learned) {
     throw InputError("--precision is given but --heuristics lists neither learned nor learned+prune");
   }
+  if (args.device != "auto" && !lists_learned) {
+    throw InputError("--device is given but --heuristics lists neither learned nor learned+prune (the "
+                     "search runs on the CPU)");
+  }
   const auto weights = std::make_shared<std::shared_ptr<const TransformerWeights>>();
   const HeuristicResolver learned = learned_resolver(args, weights);
   for (const std::string& name : names) resolve_heuristic(name, options, learned);  // fail early
