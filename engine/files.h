@@ -87,6 +87,30 @@ inline void check_output_file(const std::string& path) {
   }
 }
 
+// InputError unless `path` is a folder, or one that can be made (create_directories): the nearest
+// part of it that exists must be a folder, writable where more has to be made inside it. Commands
+// that create their output folder late (dataset, after the cases are drawn) check it first.
+inline void check_output_folder(const std::string& path) {
+  namespace fs = std::filesystem;
+  std::error_code error;
+  const fs::path wanted = fs::absolute(path, error).lexically_normal();
+  for (fs::path at = wanted; !at.empty(); at = at.parent_path()) {
+    if (!fs::exists(at, error)) {
+      if (at == at.parent_path()) break;
+      continue;
+    }
+    if (!fs::is_directory(at, error)) {
+      throw InputError(path + ": " + (at == wanted ? std::string("is") : at.string() + " is") +
+                       " a file, not a folder; the output is a folder, so choose another path");
+    }
+    if (at != wanted && ::access(at.c_str(), W_OK | X_OK) != 0) {
+      throw InputError(path + ": the folder " + at.string() +
+                       " cannot be written (permission denied); choose another path");
+    }
+    return;
+  }
+}
+
 // InputError when `output` and `other` name one file (through links, "./" or ".."): writing the
 // output would destroy `other` (an input the command reads, or another output). `other_role`
 // says what it is: "the input", "the --csv output".

@@ -400,5 +400,24 @@ TEST(DatasetCommand, BadInputExitsTwoWithAHint) {
   std::filesystem::remove_all(dir);
 }
 
+// --out naming a file (or a path through one) failed with "cannot create the output directory
+// (Not a directory)" only after the cases were drawn, minutes for the seed's maps.
+TEST(DatasetCommand, AFileWhereTheOutputFolderBelongsIsRefusedFirst) {
+  const std::string dir = temp_dir("file-out");
+  std::filesystem::create_directories(dir);
+  std::ofstream(dir + "/city.txt") << "0 0 0\n0 0 0\n0 0 0\n";
+  const std::string dataset = "dataset --maps " + dir + "/city.txt --min-safety 0.5 --min-moves 0 "
+                              "--min-manhattan 0 --out ";
+  for (const std::string& out : {dir + "/city.txt", dir + "/city.txt/ds"}) {
+    const CommandRun run = run_riskstar(dataset + out);
+    EXPECT_EQ(run.status, 2) << run.output;
+    EXPECT_NE(run.output.find(out + ": "), std::string::npos) << run.output;
+    EXPECT_NE(run.output.find("is a file, not a folder; the output is a folder"), std::string::npos)
+        << run.output;
+    EXPECT_EQ(run.output.find("qualifying cases"), std::string::npos) << "cases were drawn first: " << run.output;
+  }
+  std::filesystem::remove_all(dir);
+}
+
 }  // namespace
 }  // namespace riskstar

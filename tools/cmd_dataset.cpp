@@ -49,6 +49,7 @@ void run_dataset(DatasetArgs& args) {
   options.unreachable_cap = args.unreachable_cap;
   options.path_value = args.path_value;
   options.progress = !args.quiet;
+  check_output_folder(args.out);  // it is made after the cases are drawn, which may take minutes
   for (const char* file : {"maps.npy", "targets.npy", "cases.npy", "eps.npy", "meta.json"})
     check_not_same_file(args.out + "/" + file, args.maps, "the input");
   const MapSet set = load_map_set(args.maps, args.split);
