@@ -119,7 +119,8 @@ CityLayout parse_movingai(const std::string& path, const std::string& text, cons
     if (key == "type") continue;
     if (key == "height" || key == "width") {
       int value = -1;
-      if (!(words >> value) || value < 1) {
+      std::string rest;  // "height 3.5" was read as 3, "width 8x" as 8
+      if (!(words >> value) || value < 1 || (words >> rest)) {
         throw InputError(path + ": line " + std::to_string(line_number) + ": '" + line +
                          "' needs a positive integer after '" + key + "'");
       }

@@ -159,6 +159,20 @@ TEST(CityLayout, LayoutsMayStartWithAByteOrderMark) {
   EXPECT_TRUE(std::isinf(movingai.at(0, 1)));
 }
 
+// A MovingAI header value with more after the integer was read up to it: "height 3.5" as 3,
+// "height 3x" as 3, "height 3 4" as 3.
+TEST(CityLayout, MovingAiHeaderValuesAreWholeIntegers) {
+  for (const std::string header : {"height 3.5", "height 3x", "height 3 4"}) {
+    const std::string path =
+        write_file("junk-header.map", "type octile\n" + header + "\nwidth 3\nmap\n...\n...\n...\n");
+    const std::string message = "junk-header.map: line 2: '" + header + "' needs a positive integer after 'height'";
+    EXPECT_NE(error_of(path).find(message), std::string::npos)
+        << error_of(path);
+  }
+  const std::string spaced = write_file("spaced-header.map", "type octile\nheight  1 \r\nwidth 2\t\nmap\n..\n");
+  EXPECT_EQ(load_city_layout(spaced).cols, 2);
+}
+
 // strtod stops at a NUL byte as at the end of the text: "50", NUL, "7" was read as 50 metres.
 TEST(CityLayout, ANulByteInsideAHeightIsRefused) {
   const std::string path = write_file("nul-city.txt", std::string("0 50\0" "7\n", 7));
