@@ -245,6 +245,17 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
       }
       city.height[i] = static_cast<double>(value) * options.pgm_metres_per_level;
     }
+    // A plain PGM holds one image: values past width x height were dropped without a word.
+    while (pos < text.size() && (std::isspace(static_cast<unsigned char>(text[pos])) || text[pos] == '#')) {
+      if (text[pos] == '#') pos = std::min(text.find('\n', pos), text.size());
+      else ++pos;
+    }
+    if (pos < text.size()) {
+      throw InputError(path + ": PGM raster has more than the " + std::to_string(count) +
+                       " values its header announces (width " + std::to_string(width) + ", height " +
+                       std::to_string(height) + "; the first extra at byte " + std::to_string(pos) +
+                       "); fix the size or remove the extra values");
+    }
   }
   return city;
 }

@@ -173,6 +173,17 @@ TEST(CityLayout, MovingAiHeaderValuesAreWholeIntegers) {
   EXPECT_EQ(load_city_layout(spaced).cols, 2);
 }
 
+// A plain (P2) PGM holds one image: values past its width x height were dropped without a word.
+TEST(CityLayout, PlainPgmWithValuesPastItsSizeIsRefused) {
+  const std::string extra = write_file("extra.pgm", "P2\n3 1\n255\n0 1 2\n4\n");
+  EXPECT_NE(error_of(extra).find("extra.pgm: PGM raster has more than the 3 values its header announces (width 3, "
+                                 "height 1; the first extra at byte 17)"),
+            std::string::npos)
+      << error_of(extra);
+  const std::string trailing = write_file("trailing.pgm", "P2\n2 2\n255\n0 1\n2 3\r\n# done\n\n");
+  EXPECT_EQ(load_city_layout(trailing).height, (std::vector<double>{0, 1, 2, 3}));
+}
+
 // strtod stops at a NUL byte as at the end of the text: "50", NUL, "7" was read as 50 metres.
 TEST(CityLayout, ANulByteInsideAHeightIsRefused) {
   const std::string path = write_file("nul-city.txt", std::string("0 50\0" "7\n", 7));
