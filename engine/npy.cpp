@@ -220,6 +220,9 @@ class HeaderParser {
   std::size_t at_ = 0;
 };
 
+// What to do about a file that ends early: a copy or download cut short, or a save that died.
+constexpr const char* kTruncatedFix = "; the file is cut short: copy it again or re-save the array with numpy.save";
+
 template <typename T>
 T load_le(const char* bytes) {
   T value;
@@ -311,7 +314,7 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
     header_start = 10;
   } else {
     read_more(2);
-    if (bytes.size() < 12) throw InputError(path + ": truncated .npy header");
+    if (bytes.size() < 12) throw InputError(path + ": truncated .npy header" + kTruncatedFix);
     header_length = load_le<std::uint32_t>(bytes.data() + 8);
     header_start = 12;
   }
@@ -321,7 +324,8 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
   }
   read_more(header_length);
   if (bytes.size() < header_start + header_length) {
-    throw InputError(path + ": truncated .npy header (file is " + std::to_string(bytes.size()) + " bytes)");
+    throw InputError(path + ": truncated .npy header (file is " + std::to_string(bytes.size()) + " bytes)" +
+                     kTruncatedFix);
   }
   const std::string_view dict = std::string_view(bytes).substr(header_start, header_length);
   const NpyHeader header = HeaderParser(dict, header_start, major <= 2, path).parse();
@@ -363,7 +367,7 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
   read_more(count * item);  // numpy too ignores any bytes after the array
   if (bytes.size() - payload < count * item) {
     throw InputError(path + ": truncated data: shape needs " + std::to_string(count * item) +
-                     " bytes, file has " + std::to_string(bytes.size() - payload));
+                     " bytes, file has " + std::to_string(bytes.size() - payload) + kTruncatedFix);
   }
   std::vector<double> raw(count);
   const char* data = bytes.data() + payload;

@@ -172,7 +172,16 @@ TEST(Maps, RejectsMalformedFiles) {
             std::string::npos);
   EXPECT_NE(error_of([] { load_map(write_text("bad.npy", "not numpy")); }).find("bad magic"), std::string::npos);
   const std::vector<double> four = {0, 0, 0, 0};
-  EXPECT_NE(load_error("short.npy", "<f8", "(2, 2)", four, 5).find("truncated data"), std::string::npos);
+  // A file cut short says what to do about it.
+  EXPECT_NE(load_error("short.npy", "<f8", "(2, 2)", four, 5)
+                .find("truncated data: shape needs 32 bytes, file has 27; the file is cut short: copy it again or "
+                      "re-save the array with numpy.save"),
+            std::string::npos);
+  const std::string cut_header("\x93NUMPY\x01\x00\x40\x00{'descr'", 17);  // a 64-byte header, 7 bytes of it
+  const auto header = error_of([&] { load_map(write_text("short-header.npy", cut_header)); });
+  EXPECT_NE(header.find("short-header.npy: truncated .npy header (file is 17 bytes); the file is cut short"),
+            std::string::npos)
+      << header;
   EXPECT_NE(load_error("rank1.npy", "<f8", "(4,)", four).find("expected one map (m, n) or a stack (k, m, n)"),
             std::string::npos);
   EXPECT_NE(load_error("zero.npy", "<f8", "(0, 4)", std::vector<double>{}).find("empty"), std::string::npos);
