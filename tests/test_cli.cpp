@@ -597,7 +597,7 @@ TEST(CliErrors, InferNeverOverwritesItsInputs) {
   EXPECT_EQ("0 0.1", first_line) << "the maps were overwritten";
 }
 
-// plan --svg and eval --json or --csv naming the model wrote the report over the weights.
+// plan --svg, eval --json or --csv and solve --out naming the model wrote the report over the weights.
 TEST(CliErrors, ReportsNeverOverwriteTheWeights) {
   const auto map = temp_file("report-weights.txt", kExample);
   const auto weights = temp_file("report-weights.safetensors", "weights");
@@ -608,6 +608,10 @@ TEST(CliErrors, ReportsNeverOverwriteTheWeights) {
       "eval --maps " + map + " --min-safety 0.9 --heuristics learned --quiet --weights " + weights;
   expect_error(eval + " --json " + weights, {"report-weights.safetensors: is also the --weights model"});
   expect_error(eval + " --csv " + weights, {"report-weights.safetensors: is also the --weights model"});
+  const auto queries = temp_file("report-weights.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + queries + " --heuristic learned --weights " + weights +
+                   " --out " + weights,
+               {"report-weights.safetensors: is also the --weights model"});
   std::ifstream kept(weights);
   std::string text;
   std::getline(kept, text);

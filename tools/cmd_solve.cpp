@@ -237,6 +237,7 @@ void run_solve(const SolveArgs& args) {
   check_output_file(args.out_path);
   check_not_same_file(args.out_path, args.queries_path, "the input");
   check_not_same_file(args.out_path, args.maps_path, "the input");
+  check_not_same_file(args.out_path, args.flags.weights, "the --weights model");
   const std::vector<RiskMap> maps = load_maps(args.maps_path);
   const std::vector<Query> queries = read_queries(args.queries_path, maps, args.maps_path);
   const SearchOptions base = search_options(args.flags);
