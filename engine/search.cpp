@@ -5,6 +5,7 @@
 #include <array>
 #include <chrono>
 #include <cstdio>
+#include <cstring>
 #include <cmath>
 #include <limits>
 #include <queue>
@@ -50,6 +51,10 @@ struct TableLookup {
   const float* real_values = nullptr;  // null: no fractions to rank by
   int operator()(int cell) const { return h[cell]; }
   float real(int cell) const { return real_values ? real_values[cell] : 0.0f; }
+  bool has_real() const { return real_values != nullptr; }
+  void of_neighbours(int cell, const std::array<int, 4>& around, int (&out)[4]) const {
+    for (int k = 0; k < 4; ++k) out[k] = h[around[k] == kNone ? cell : around[k]];
+  }
 };
 struct ManhattanTo {
   const int* xs;
@@ -57,7 +62,19 @@ struct ManhattanTo {
   int goal_x;
   int goal_y;
   int operator()(int cell) const { return std::abs(xs[cell] - goal_x) + std::abs(ys[cell] - goal_y); }
+  // h of the four neighbours in GridNeighbours::of order (up y + 1, right x + 1, left x - 1,
+  // down y - 1) from the cell's own: each step changes one distance by one (off-grid slots get
+  // a value too, which the caller drops).
+  void of_neighbours(int cell, const std::array<int, 4>&, int (&h)[4]) const {
+    const int x = xs[cell], y = ys[cell];
+    const int own = std::abs(x - goal_x) + std::abs(y - goal_y);
+    h[0] = own + (y >= goal_y ? 1 : -1);
+    h[1] = own + (x >= goal_x ? 1 : -1);
+    h[2] = own + (x <= goal_x ? 1 : -1);
+    h[3] = own + (y <= goal_y ? 1 : -1);
+  }
   float real(int) const { return 0.0f; }
+  static constexpr bool has_real() { return false; }
 };
 
 // A child an expansion is about to push, with what ranks it among its siblings.
@@ -136,6 +153,7 @@ struct Planner::Impl {
   std::vector<Label> labels;
   std::vector<int> bucket_head;   // per f: the label popped next
   std::vector<int> bucket_tail;   // per f: the newest label (FIFO ties only)
+  std::size_t buckets_used = 0;   // the buckets the last exact search may have left labels in
   std::vector<int> heuristic;     // per cell: integer h, kUnreachable where the goal cannot be reached
   std::vector<int> floor;         // per cell: hop distance to the goal (HeuristicTable::floor_with_bfs)
   std::vector<float> floored_values;  // the table's real values raised to `floor`
@@ -171,7 +189,6 @@ struct Planner::Impl {
 
   void prepare(const RiskMap& map) {
     neighbours.reset(map.rows, map.cols);
-    labels.clear();
   }
 
   void compute_reach(const RiskMap& map, int goal, const SearchOptions& options) {
@@ -201,8 +218,8 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
   SearchResult result;
   const int cells = map.cells();
   if (options.prune && !reach_ready) compute_reach(map, goal, options);
-  result.heuristic_us = microseconds_since(heuristic_started);
-  const auto search_started = Clock::now();
+  const auto search_started = Clock::now();  // also the end of the heuristic's share: one clock read
+  result.heuristic_us = std::chrono::duration<double, std::micro>(search_started - heuristic_started).count();
 
   const double eps = options.min_safety;
   const bool prune = options.prune;
@@ -224,26 +241,41 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
     return false;
   };
 
-  std::fill(bucket_head.begin(), bucket_head.end(), kNone);
+  // Only the buckets the last search used can hold labels (all of them if it threw).
+  std::fill(bucket_head.begin(), bucket_head.begin() + std::min(buckets_used, bucket_head.size()), kNone);
+  buckets_used = bucket_head.size();
   const bool fifo = options.fifo_ties;
   int cursor = std::numeric_limits<int>::max();  // lowest bucket that may be non-empty
+  int highest_f = -1;
+  // The label pool keeps its size between searches; label_count is its part in use. An expansion
+  // adds at most four labels, so room for four is made before each (grow_pool).
+  int label_count = 0;
+  if (labels.size() < 1024) labels.resize(1024);
+  Label* pool = labels.data();
+  auto grow_pool = [&] {
+    if (label_count + 4 > static_cast<int>(labels.size())) {
+      labels.resize(2 * labels.size());
+      pool = labels.data();
+    }
+  };
   auto push = [&](int cell, int g, double s, int parent, int f) __attribute__((always_inline)) {
     if (f >= static_cast<int>(bucket_head.size())) {
       const auto size = static_cast<std::size_t>(std::max(f + 1, 2 * static_cast<int>(bucket_head.size())));
       bucket_head.resize(size, kNone);
       bucket_tail.resize(size, kNone);
     }
-    const int index = static_cast<int>(labels.size());
+    const int index = label_count++;
     if (!fifo) {
-      labels.push_back(Label{s, cell, g, parent, bucket_head[f]});
+      pool[index] = Label{s, cell, g, parent, bucket_head[f]};
       bucket_head[f] = index;
     } else {
-      labels.push_back(Label{s, cell, g, parent, kNone});
+      pool[index] = Label{s, cell, g, parent, kNone};
       if (bucket_head[f] == kNone) bucket_head[f] = index;
-      else labels[bucket_tail[f]].next = index;
+      else pool[bucket_tail[f]].next = index;
       bucket_tail[f] = index;
     }
     cursor = std::min(cursor, f);
+    highest_f = std::max(highest_f, f);
   };
 
   const double sigma0 = options.initial_safety;
@@ -256,13 +288,21 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
     push(start, 0, sigma0, kNone, start_h);
     result.generated = 1;
   }
+  // Consistent h without real values (manhattan, bfs): the four neighbours are tested without
+  // branches on the map's data, and ranked by a sorting network over integer keys.
+  const bool branch_free = consistent && !heuristic_of.has_real();
+  // Sort keys from the slack's bits (see the expansion): for FIFO the bits flipped (descending
+  // slack), without ranking none kept (grid order).
+  constexpr std::uint64_t kSlackMask = (std::uint64_t{1} << 62) - 1;
+  const std::uint64_t slack_flip = fifo ? kSlackMask : 0;
+  const std::uint64_t slack_kept = rank ? kSlackMask : 0;
   while (true) {
     // Pop from the lowest non-empty bucket (its head: the newest label, or the oldest with FIFO).
     const int bucket_count = static_cast<int>(bucket_head.size());
     while (cursor < bucket_count && bucket_head[cursor] == kNone) ++cursor;
     if (cursor >= bucket_count) break;
     const int index = bucket_head[cursor];
-    const Label label = labels[index];
+    const Label label = pool[index];
     bucket_head[cursor] = label.next;
     if (label.cell == goal) {
       finish_path(result, index);
@@ -284,27 +324,75 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
     ++result.expanded;
     if (options.record_expansions) ++result.expansions_per_cell[label.cell];
     const int g = label.g + 1;
-    Child children[4];
+    grow_pool();
     int child_count = 0;
-    for (int next : neighbours.of(label.cell)) {
-      if (next == kNone) continue;
-      const double s = label.safety * (1.0 - risk[next]);
-      if (!(s >= eps) || s <= 0.0) continue;
-      if constexpr (consistent) {
-        if (s <= best_expanded_safety[next]) continue;
-      } else {
-        if (dominated_by_front(next, g, s)) continue;
+    if (branch_free) {
+      // A test that fails on the map's data costs a mispredicted branch, more than the work, so
+      // each neighbour computes everything (an off-grid one reads the parent's cell instead) and
+      // keeps it by a mask. Ranking: children of different h land in different buckets, so only
+      // the order among equal h matters, and there the rank is the slack (rank_children without
+      // real values). A key of the slack's bits (a double in [0, 1]: 62 bits, ordered as
+      // integers) over the neighbour's slot gives the same order as that stable sort: ascending
+      // slack for LIFO (best pushed last), descending for FIFO, ties in grid order.
+      const std::array<int, 4>& around = neighbours.of(label.cell);
+      Child candidates[4];
+      std::uint64_t keys[4];
+      int around_h[4];
+      heuristic_of.of_neighbours(label.cell, around, around_h);
+      for (int k = 0; k < 4; ++k) {
+        const int next = around[k];
+        const int at = next == kNone ? label.cell : next;
+        const double s = label.safety * (1.0 - risk[at]);
+        const double slack = prune ? s * reach[at] : s;
+        const int h = around_h[k];
+        const bool keep = (next != kNone) & (s >= eps) & (s > 0.0) & (s > best_expanded_safety[at]) &
+                          (!prune | (slack >= prune_below)) & (h < kUnreachable) & (h < f_limit - g);
+        candidates[k] = Child{at, h, s, 0.0f, slack};
+        std::uint64_t slack_bits;
+        std::memcpy(&slack_bits, &slack, sizeof slack_bits);
+        const std::uint64_t rank_bits = ((slack_bits & kSlackMask) ^ slack_flip) & slack_kept;
+        // A child not kept gets the largest key (all ones), so it sorts after every kept one.
+        keys[k] = (rank_bits << 2 | static_cast<std::uint64_t>(k)) | (std::uint64_t{0} - !keep);
+        child_count += keep;
       }
-      const double slack = prune ? s * reach[next] : s;
-      if (prune && slack < prune_below) continue;
-      const int h = heuristic_of(next);
-      if (h >= kUnreachable || g + h >= f_limit) continue;
-      children[child_count++] = Child{next, h, s, heuristic_of.real(next), slack};
-    }
-    // LIFO pops the last pushed first, FIFO the first.
-    if (rank) rank_children(children, child_count, fifo);
-    for (int i = 0; i < child_count; ++i) {
-      push(children[i].cell, g, children[i].safety, index, g + children[i].h);
+      // Compare-exchange by masks: the compiler turns std::min on these into a branch that the
+      // data mispredict.
+      const auto order = [&keys](int i, int j) {
+        const std::uint64_t swap = (keys[i] ^ keys[j]) & (std::uint64_t{0} - (keys[j] < keys[i]));
+        keys[i] ^= swap;
+        keys[j] ^= swap;
+      };
+      order(0, 1);
+      order(2, 3);
+      order(0, 2);
+      order(1, 3);
+      order(1, 2);
+      for (int i = 0; i < child_count; ++i) {
+        const Child& child = candidates[keys[i] & 3];
+        push(child.cell, g, child.safety, index, g + child.h);
+      }
+    } else {
+      Child children[4];
+      for (int next : neighbours.of(label.cell)) {
+        if (next == kNone) continue;
+        const double s = label.safety * (1.0 - risk[next]);
+        if (!(s >= eps) || s <= 0.0) continue;
+        if constexpr (consistent) {
+          if (s <= best_expanded_safety[next]) continue;
+        } else {
+          if (dominated_by_front(next, g, s)) continue;
+        }
+        const double slack = prune ? s * reach[next] : s;
+        if (prune && slack < prune_below) continue;
+        const int h = heuristic_of(next);
+        if (h >= kUnreachable || g + h >= f_limit) continue;
+        children[child_count++] = Child{next, h, s, heuristic_of.real(next), slack};
+      }
+      // LIFO pops the last pushed first, FIFO the first.
+      if (rank) rank_children(children, child_count, fifo);
+      for (int i = 0; i < child_count; ++i) {
+        push(children[i].cell, g, children[i].safety, index, g + children[i].h);
+      }
     }
     result.generated += child_count;
     if (budget > 0 && result.generated > budget) {
@@ -312,6 +400,7 @@ SearchResult Planner::Impl::run_exact(const RiskMap& map, int start, int goal, c
       break;
     }
   }
+  buckets_used = static_cast<std::size_t>(highest_f + 1);
   result.search_us = microseconds_since(search_started);
   return result;
 }
@@ -378,6 +467,7 @@ SearchResult Planner::Impl::run_paper(const RiskMap& map, int start, int goal, c
     return static_cast<int>(labels.size()) - 1;
   };
 
+  labels.clear();
   const double eps = options.min_safety;
   const double sigma0 = options.initial_safety;
   const int root = new_label(start, 0, sigma0, kNone, real_heuristic[start]);

@@ -10,6 +10,7 @@
 #include <gtest/gtest.h>
 
 #include "engine/errors.h"
+#include "engine/heuristics.h"
 #include "engine/risk_map.h"
 #include "engine/search.h"
 #include "tests/oracles/boost_rcsp.h"
@@ -645,6 +646,55 @@ TEST(SearchCases, ChildrenOfEqualFPopInOrderOfSafetySlack) {
       EXPECT_EQ(result.expanded, 4);  // the safe corridor straight to the goal
     }
   }
+}
+
+
+// The consistent search without real values (manhattan, bfs) tests neighbours without branches
+// and ranks them by a sorting network over keys (engine/search.cpp); a table of the same integers
+// with real values takes the general loop (insertion sort). Both must make the same search: the
+// same pops in the same order, so the same path, expansions and labels, in every tie mode.
+TEST(SearchCases, BranchFreeExpansionMakesTheSameSearchAsTheGeneralLoop) {
+  std::mt19937_64 rng(20261224);
+  std::uniform_real_distribution<double> uniform(0.0, 1.0);
+  Planner fast_planner, general_planner;
+  int compared = 0;
+  for (int trial = 0; trial < 300; ++trial) {
+    const int rows = 2 + static_cast<int>(rng() % 15), cols = 2 + static_cast<int>(rng() % 15);
+    std::vector<double> risk(static_cast<std::size_t>(rows * cols));
+    for (double& r : risk) {
+      const double u = uniform(rng);
+      // Free cells, a few levels of risk (so that slacks tie), buildings.
+      r = u < 0.45 ? 0.0 : u < 0.6 ? 0.02 : u < 0.75 ? 0.05 * uniform(rng) : u < 0.85 ? 0.2 : 1.0;
+    }
+    const RiskMap map = make_map(rows, cols, risk);
+    const int start = static_cast<int>(rng() % risk.size()), goal = static_cast<int>(rng() % risk.size());
+    if (!map.passable(start) || !map.passable(goal)) continue;
+    for (HeuristicKind kind : {HeuristicKind::manhattan, HeuristicKind::bfs}) {
+      SearchOptions options = options_for(0.5 + 0.45 * uniform(rng), kind, trial % 5 == 0 ? 0.97 : 1.0);
+      // The same h as a table of integer values (their real values tie wherever h ties).
+      std::vector<int> h;
+      GridNeighbours neighbours;
+      neighbours.reset(rows, cols);
+      HeuristicWorkspace workspace;
+      fill_heuristic(map, goal, kind, neighbours, workspace, h);
+      HeuristicTable table;
+      table.consistent = true;
+      for (int value : h) table.values.push_back(value >= kUnreachable ? table.unreachable : static_cast<float>(value));
+      for (int tie_mode = 0; tie_mode < 8; ++tie_mode) {
+        options.fifo_ties = tie_mode & 1;
+        options.rank_children = tie_mode & 2;
+        options.prune = tie_mode & 4;
+        const SearchResult fast = fast_planner.plan(map, start, goal, options);
+        const SearchResult general = general_planner.plan(map, start, goal, options, table);
+        ASSERT_EQ(fast.status, general.status) << "trial " << trial << ", mode " << tie_mode;
+        EXPECT_EQ(fast.path, general.path) << "trial " << trial << ", mode " << tie_mode;
+        EXPECT_EQ(fast.expanded, general.expanded) << "trial " << trial << ", mode " << tie_mode;
+        EXPECT_EQ(fast.generated, general.generated) << "trial " << trial << ", mode " << tie_mode;
+        ++compared;
+      }
+    }
+  }
+  EXPECT_GT(compared, 1000);
 }
 
 }  // namespace
