@@ -19,6 +19,7 @@
 #include <nlohmann/json.hpp>
 
 #include "kernels/transformer_config.h"
+#include "tools/out_of_memory.h"
 
 namespace {
 
@@ -431,6 +432,25 @@ TEST(CliErrors, OptionParseErrorsAreOneLine) {
   }
   expect_error(plan + " --min-safety 0.9 --label-budget 99999999999999999999",
                {"--label-budget 99999999999999999999 is past 9223372036854775807"});
+}
+
+// The out-of-memory line names what bounds memory in that command: plan and solve have no --cases,
+// their search's labels are capped by --label-budget.
+TEST(CliErrors, OutOfMemoryHintFitsTheCommand) {
+  for (const std::string command : {"plan", "solve"}) {
+    const std::string message = riskstar::out_of_memory_message(command);
+    EXPECT_NE(message.find("--label-budget N"), std::string::npos) << message;
+    EXPECT_EQ(message.find("--cases"), std::string::npos) << message;
+  }
+  EXPECT_NE(riskstar::out_of_memory_message("plan").find("higher --min-safety"), std::string::npos);
+  EXPECT_NE(riskstar::out_of_memory_message("solve").find("min_safety values in the queries"), std::string::npos);
+  for (const std::string command : {"eval", "dataset"}) {
+    const std::string message = riskstar::out_of_memory_message(command);
+    EXPECT_NE(message.find("--cases N samples them in bounded memory"), std::string::npos) << message;
+    EXPECT_EQ(message.find("--label-budget"), std::string::npos) << message;
+  }
+  const std::string wind = riskstar::out_of_memory_message("wind");
+  EXPECT_EQ(wind, "riskstar: out of memory; give this command smaller or fewer maps\n");
 }
 
 TEST(CliErrors, UnknownHeuristic) {

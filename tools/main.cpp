@@ -8,6 +8,7 @@
 
 #include "engine/errors.h"
 #include "tools/command.h"
+#include "tools/out_of_memory.h"
 
 namespace riskstar {
 namespace {
@@ -91,9 +92,9 @@ int main(int argc, char** argv) {
     std::fprintf(stderr, "riskstar: %s\n", error.what());
     return 2;
   } catch (const std::bad_alloc&) {
-    std::fprintf(stderr, "riskstar: out of memory; give this command smaller or fewer maps (eval and "
-                 "dataset without --cases keep every qualifying start-goal pair, 16 bytes each: "
-                 "a 128 x 128 map has up to 268 million; --cases N samples them in bounded memory)\n");
+    std::string command;
+    for (const CLI::App* parsed : app.get_subcommands()) command = parsed->get_name();
+    std::fputs(riskstar::out_of_memory_message(command).c_str(), stderr);
     return 1;
   } catch (const std::exception& error) {
     std::fprintf(stderr, "riskstar: internal error: %s\n", riskstar::printable_text(error.what()).c_str());
