@@ -44,10 +44,13 @@ void validate_random_map_options(const RandomMapOptions& options) {
   check_map_size(options.rows, options.cols, 1, "random maps");
   const double fractions[] = {options.free_fraction, options.risky_fraction,
                               options.building_fraction};
-  const char* names[] = {"free", "risky", "building"};
+  const char* options_named[] = {"--free", "--risky", "--buildings"};
+  const char* cells_named[] = {"free", "risky", "building"};
+  const char* examples[] = {"0.5", "0.3", "0.2"};
   for (int i = 0; i < 3; ++i) {
     if (!(fractions[i] >= 0.0 && fractions[i] <= 1.0)) {
-      why << names[i] << " fraction " << fractions[i] << " is outside [0, 1]";
+      why << options_named[i] << " " << exact_number(fractions[i]) << " is outside [0, 1]; give the share of "
+          << cells_named[i] << " cells, such as " << examples[i];
       throw InputError(why.str());
     }
   }
@@ -58,7 +61,8 @@ void validate_random_map_options(const RandomMapOptions& options) {
     throw InputError(why.str());
   }
   if (!(options.max_risk >= 0.0 && options.max_risk < 1.0)) {
-    why << "max risk " << exact_number(options.max_risk) << " is outside [0, 1): risk 1 is a building";
+    why << "--max-risk " << exact_number(options.max_risk)
+        << " is outside [0, 1): risk 1 is a building; give the risky cells' highest risk, such as 0.01";
     throw InputError(why.str());
   }
 }

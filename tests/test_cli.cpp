@@ -256,6 +256,26 @@ TEST(CliErrors, MapsPastTheSizeLimit) {
                {"2000 x 2000", "lattice nodes", "--nodes-per-cell"});
 }
 
+// generate random's refusals name the option typed and what it takes; a --buildings left out is
+// never blamed for what --free and --risky leave.
+TEST(CliErrors, GenerateRandomNamesTheOption) {
+  const auto folder = std::filesystem::path(temp_file("generate-named.txt", "")).parent_path();
+  const std::string out = " --out " + (folder / "named.npy").string();
+  expect_error("generate random --size 4,4 --free nan" + out,
+               {"--free NaN is outside [0, 1]; give the share of free cells, such as 0.5"});
+  expect_error("generate random --size 4,4 --risky 2" + out, {"--risky 2 is outside [0, 1]; give the share of risky cells"});
+  expect_error("generate random --size 4,4 --free 0.5 --buildings -0.5" + out,
+               {"--buildings -0.5 is outside [0, 1]; give the share of building cells"});
+  expect_error("generate random --size 4,4 --free 0.9 --risky 0.3" + out,
+               {"sum to 1.2", "adjust --free, --risky or --buildings"});
+  expect_error("generate random --size 4,4 --max-risk nan" + out, {"--max-risk NaN is outside [0, 1)", "such as 0.01"});
+  for (const std::string count : {"-1", "0"}) {
+    expect_error("generate random --size 4,4 --count " + count + out,
+                 {"--count " + count + " is below 1; give the number of maps to write, such as --count 10"});
+  }
+  EXPECT_FALSE(std::filesystem::exists(folder / "named.npy"));
+}
+
 TEST(CliErrors, ValueOutsideUnitInterval) {
   const auto map = temp_file("high.txt", "0 0\n0 1.5\n");
   expect_error("plan --map " + map + " --start 0,0 --goal 1,0 --min-safety 0.9",

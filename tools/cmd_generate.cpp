@@ -1,4 +1,5 @@
 // `riskstar generate random`: seeded random risk maps per the seed's generator, saved as .npy.
+#include <algorithm>
 #include <cstdio>
 #include <memory>
 #include <string>
@@ -26,15 +27,19 @@ void run_generate_random(const GenerateRandomArgs& args) {
   if (args.size.size() != 2) {
     throw InputError("--size takes two numbers, rows and columns, e.g. --size 16,16");
   }
+  if (args.count < 1) {
+    throw InputError("--count " + std::to_string(args.count) +
+                     " is below 1; give the number of maps to write, such as --count 10");
+  }
   RandomMapOptions options = args.options;
   if (!args.buildings_given) {
-    options.building_fraction = 1.0 - options.free_fraction - options.risky_fraction;
+    // Not below 0: --free 0.9 --risky 0.3 is refused as a sum past 1, not as a --buildings never typed.
+    options.building_fraction = std::max(0.0, 1.0 - options.free_fraction - options.risky_fraction);
   }
   options.rows = args.size[0];
   options.cols = args.size[1];
   check_output_file(args.out);
   const std::vector<RiskMap> maps = generate_random_maps(options, args.count, args.seed);
-  if (maps.empty()) throw InputError("--count 0 writes no maps: give --count K with K >= 1");
   save_maps(args.out, maps);
   std::fprintf(stderr, "wrote %d random %d x %d maps (seed %llu) to %s\n", args.count,
                options.rows, options.cols, static_cast<unsigned long long>(args.seed),
