@@ -273,7 +273,10 @@ DatasetSummary write_dataset(const MapSet& set, const DatasetOptions& options,
   const int cells = rows * cols;
   const float cap = options.unreachable_cap > 0.0f ? options.unreachable_cap
                                                    : static_cast<float>(2 * (rows + cols));
-  if (!(cap >= 2.0f)) throw InputError("unreachable cap must be >= 2, got " + std::to_string(cap));
+  if (!(cap >= 2.0f)) {
+    throw InputError("--unreachable-cap " + exact_number(cap) + " is below 2; give at least 2 moves, "
+                     "or 0 for the default 2 * (rows + cols)");
+  }
 
   DatasetSummary summary;
   summary.maps = set.maps.size();

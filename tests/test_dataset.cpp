@@ -400,6 +400,21 @@ TEST(DatasetCommand, BadInputExitsTwoWithAHint) {
   std::filesystem::remove_all(dir);
 }
 
+// A cap below 2 names --unreachable-cap and what it takes (it said "unreachable cap must be >= 2,
+// got 1.000000").
+TEST(DatasetCommand, UnreachableCapBelowTwoNamesTheOption) {
+  const std::string maps = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/random.npy";
+  const std::string dir = temp_dir("cap");
+  const CommandRun run = run_riskstar("dataset --maps " + maps + " --target oracle --unreachable-cap 1.5 --out " + dir);
+  EXPECT_EQ(run.status, 2) << run.output;
+  EXPECT_NE(run.output.find("--unreachable-cap 1.5 is below 2; give at least 2 moves, or 0 for the default "
+                            "2 * (rows + cols)"),
+            std::string::npos)
+      << run.output;
+  EXPECT_FALSE(std::filesystem::exists(dir + "/meta.json"));
+  std::filesystem::remove_all(dir);
+}
+
 // --out naming a file (or a path through one) failed with "cannot create the output directory
 // (Not a directory)" only after the cases were drawn, minutes for the seed's maps.
 TEST(DatasetCommand, AFileWhereTheOutputFolderBelongsIsRefusedFirst) {
