@@ -25,12 +25,15 @@ void validate_case_filter(const CaseFilter& filter) {
   if (!(filter.min_safety > 0.0 && filter.min_safety <= 1.0)) {
     why << "minimal safety " << exact_number(filter.min_safety) << " is outside (0, 1]; pass e.g. --min-safety 0.9";
   } else if (!(filter.initial_safety > 0.0 && filter.initial_safety <= 1.0)) {
-    why << "initial safety " << exact_number(filter.initial_safety) << " is outside (0, 1]; the default is 1";
+    why << "--initial-safety " << exact_number(filter.initial_safety)
+        << " is outside (0, 1]; give the start's safety sigma0, such as 1 (the default)";
   } else if (!(filter.max_endpoint_risk >= 0.0 && filter.max_endpoint_risk <= 1.0)) {
-    why << "endpoint risk bound " << exact_number(filter.max_endpoint_risk) << " is outside [0, 1]";
-  } else if (filter.min_manhattan < 0 || filter.min_moves < 0) {
-    why << "minimal Manhattan distance " << filter.min_manhattan << " and minimal moves "
-        << filter.min_moves << " must be >= 0";
+    why << "--max-endpoint-risk " << exact_number(filter.max_endpoint_risk)
+        << " is outside [0, 1]; give the highest risk a start or goal may have, such as 0.1 (the default)";
+  } else if (filter.min_manhattan < 0) {
+    why << "--min-manhattan " << filter.min_manhattan << " is negative; give a distance of 0 or more";
+  } else if (filter.min_moves < 0) {
+    why << "--min-moves " << filter.min_moves << " is negative; give a number of moves of 0 or more";
   } else {
     return;
   }

@@ -276,6 +276,22 @@ TEST(CliErrors, GenerateRandomNamesTheOption) {
   EXPECT_FALSE(std::filesystem::exists(folder / "named.npy"));
 }
 
+// eval's and dataset's case filter names the option that is out of range and what it takes.
+TEST(CliErrors, CaseFilterNamesTheOption) {
+  const std::string maps = std::string(RISKSTAR_TEST_DATA) + "/seed-maps/random.npy";
+  const auto folder = std::filesystem::path(temp_file("filter-named.txt", "")).parent_path();
+  const std::string eval = "eval --maps " + maps + " --min-safety 0.9 --heuristics manhattan";
+  const std::string dataset = "dataset --maps " + maps + " --target oracle --out " + (folder / "filter-ds").string();
+  for (const std::string& command : {eval, dataset}) {
+    expect_error(command + " --max-endpoint-risk 2",
+                 {"--max-endpoint-risk 2 is outside [0, 1]; give the highest risk a start or goal may have, "
+                  "such as 0.1 (the default)"});
+    expect_error(command + " --min-manhattan -1", {"--min-manhattan -1 is negative; give a distance of 0 or more"});
+    expect_error(command + " --min-moves -3", {"--min-moves -3 is negative; give a number of moves of 0 or more"});
+  }
+  expect_error(dataset + " --initial-safety 1.5", {"--initial-safety 1.5 is outside (0, 1]; give the start's safety"});
+}
+
 TEST(CliErrors, ValueOutsideUnitInterval) {
   const auto map = temp_file("high.txt", "0 0\n0 1.5\n");
   expect_error("plan --map " + map + " --start 0,0 --goal 1,0 --min-safety 0.9",
