@@ -49,11 +49,12 @@ void GridNeighbours::reset(int rows, int cols) {
   }
 }
 
-HeuristicKind parse_heuristic(const std::string& name) {
+HeuristicKind parse_heuristic(const std::string& name, const std::string& also_accepted) {
   if (name == "zero") return HeuristicKind::zero;
   if (name == "manhattan") return HeuristicKind::manhattan;
   if (name == "bfs") return HeuristicKind::bfs;
-  throw InputError("unknown heuristic '" + name + "'; use zero, manhattan or bfs");
+  throw InputError("unknown heuristic '" + name + "'; use zero, manhattan" +
+                   (also_accepted.empty() ? " or bfs" : ", bfs or " + also_accepted));
 }
 
 const char* heuristic_name(HeuristicKind kind) {

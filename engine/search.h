@@ -18,8 +18,9 @@ enum class HeuristicKind {
   table,      // a caller-supplied per-cell table (learned, oracle, expert): consistency not assumed
 };
 
-// Parses "zero", "manhattan", "bfs"; throws InputError otherwise.
-HeuristicKind parse_heuristic(const std::string& name);
+// Parses "zero", "manhattan", "bfs"; throws InputError otherwise, listing them and then
+// `also_accepted`, the names the caller takes besides (plan's "learned").
+HeuristicKind parse_heuristic(const std::string& name, const std::string& also_accepted = "");
 const char* heuristic_name(HeuristicKind kind);
 
 struct SearchOptions {

@@ -492,7 +492,12 @@ TEST(CliErrors, OutOfMemoryHintFitsTheCommand) {
 TEST(CliErrors, UnknownHeuristic) {
   const auto map = temp_file("h.txt", kExample);
   expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9 --heuristic astral",
-               {"unknown heuristic 'astral'"});
+               {"unknown heuristic 'astral'; use zero, manhattan, bfs or learned (with --weights)"});
+  // solve takes the same names; a learned-only option beside the typo does not hide it.
+  const auto queries = temp_file("h-queries.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n");
+  expect_error("solve --maps " + map + " --queries " + queries + " --heuristic lerned --weights w.safetensors --out " +
+                   temp_file("h-out.csv", ""),
+               {"unknown heuristic 'lerned'; use zero, manhattan, bfs or learned (with --weights)"});
 }
 
 TEST(CliErrors, LearnedOptionsWithoutTheLearnedHeuristic) {

@@ -134,6 +134,8 @@ SearchOptions search_options(const SearchFlags& flags) {
     parse_inference_precision(flags.precision);  // a bad name fails here, before any map is read
     options.heuristic = HeuristicKind::table;
   } else {
+    // First: a mistyped name is the thing to fix, not the learned-only options given with it.
+    options.heuristic = parse_heuristic(flags.heuristic, "learned (with --weights)");
     if (!flags.weights.empty()) {
       throw InputError("--weights is only used with --heuristic learned");
     }
@@ -144,7 +146,6 @@ SearchOptions search_options(const SearchFlags& flags) {
       throw InputError("--precision is only used with --heuristic learned");
     if (flags.device != "auto")
       throw InputError("--device is only used with --heuristic learned (the search runs on the CPU)");
-    options.heuristic = parse_heuristic(flags.heuristic);
   }
   options.min_safety = flags.min_safety;
   options.initial_safety = flags.initial_safety;
