@@ -70,6 +70,16 @@ inline std::string read_input_file(const std::string& path, const std::string& c
   return bytes;
 }
 
+// InputError when `text`, the bytes of the text input `path`, starts with a UTF-16 byte-order mark:
+// Windows PowerShell's > and Out-File write UTF-16, whose every other byte, read as UTF-8, is a NUL.
+// `how_to_save` names the ways to save it as UTF-8 that fit the file, in parentheses.
+inline void refuse_utf16_text(const std::string& text, const std::string& path, const std::string& how_to_save) {
+  if (text.starts_with("\xFF\xFE") || text.starts_with("\xFE\xFF")) {
+    throw InputError(path + ": is UTF-16 text (it starts with a UTF-16 byte-order mark); save it as UTF-8 " +
+                     how_to_save);
+  }
+}
+
 // InputError unless `path` can be written: not a folder, in a folder that exists and takes new
 // files, and writable where it already exists. Long commands (eval, wind) check their outputs
 // before the work rather than after it.

@@ -95,8 +95,10 @@ std::vector<RiskMap> maps_from_npy(const std::string& path) {
 
 RiskMap map_from_text(const std::string& path) {
   // One map of at most kMaxMapCells cells, each a number of a few dozen characters at most.
-  std::istringstream in(read_input_file(path, path + ": cannot open; check the path",
-                                        std::uintmax_t{1} << 30, "a text map of at most 2^24 cells"));
+  std::string text = read_input_file(path, path + ": cannot open; check the path", std::uintmax_t{1} << 30,
+                                     "a text map of at most 2^24 cells");
+  refuse_utf16_text(text, path, "(Out-File -Encoding utf8, or Notepad's Save As with Encoding UTF-8)");
+  std::istringstream in(std::move(text));
   RiskMap map;
   std::string line;
   int line_number = 0;

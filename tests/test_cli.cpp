@@ -413,6 +413,26 @@ TEST(CliErrors, SolveNamesAUtf16QueriesFile) {
                {"utf16.csv: is UTF-16 text", "save it as UTF-8"});
 }
 
+// Text maps and layouts saved as UTF-16 (either byte order) say so and how to save them as UTF-8,
+// as solve's queries do: they read as "'\xff\xfe0\x00' is not a number".
+TEST(CliErrors, Utf16MapsAndLayoutsSaySaveAsUtf8) {
+  const auto utf16 = [](const std::string& text, bool big_endian) {
+    std::string out = big_endian ? "\xFE\xFF" : "\xFF\xFE";
+    for (const char c : text) out += big_endian ? std::string{'\0', c} : std::string{c, '\0'};
+    return out;
+  };
+  const std::string save = "is UTF-16 text (it starts with a UTF-16 byte-order mark); save it as UTF-8 "
+                           "(Out-File -Encoding utf8, or Notepad's Save As with Encoding UTF-8)";
+  const auto out = std::filesystem::path(temp_file("utf16-dummy.txt", "")).parent_path();
+  for (const bool big_endian : {false, true}) {
+    const auto map = temp_file("utf16-map.txt", utf16(kExample, big_endian));
+    expect_error("plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.5", {map + ": " + save});
+    const auto layout = temp_file("utf16-city.txt", utf16("0 0 0\r\n0 10 0\r\n0 0 0\r\n", big_endian));
+    expect_error("wind --layout " + layout + " --speed 5 --height 10 --out " + (out / "utf16-wind.npy").string(),
+                 {layout + ": " + save});
+  }
+}
+
 // A row with more fields than the header (a trailing comma makes one), a column named twice and a
 // byte 0 inside a number were read without a word; an --out that is the queries file overwrote it.
 TEST(CliErrors, SolveRefusesLooseCsv) {

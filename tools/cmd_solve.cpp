@@ -107,11 +107,8 @@ std::vector<Query> read_queries(const std::string& path, const std::vector<RiskM
                                 const std::string& maps_path) {
   const std::string text = read_input_file(path, path + ": cannot open; check the path",
                                            std::uintmax_t{1} << 32, "a queries file of at most 4 GiB");
-  // Windows PowerShell's > and Out-File write UTF-16; read as bytes its header named no 'map'.
-  if (text.starts_with("\xFF\xFE") || text.starts_with("\xFE\xFF")) {
-    throw InputError(path + ": is UTF-16 text (it starts with a UTF-16 byte-order mark); save it as "
-                     "UTF-8 (a spreadsheet's \"CSV UTF-8\", or Out-File -Encoding utf8)");
-  }
+  // Read as bytes, a UTF-16 header named no 'map'.
+  refuse_utf16_text(text, path, "(a spreadsheet's \"CSV UTF-8\", or Out-File -Encoding utf8)");
   LineReader in(text);
   std::string_view line;
   if (!in.next(line)) throw InputError(path + ": empty file; the first line must be map,sx,sy,gx,gy,min_safety");
