@@ -179,6 +179,7 @@ CityLayout parse_movingai(const std::string& path, const std::string& text, cons
 CityLayout parse_pgm(const std::string& path, const std::string& text, const LayoutFileOptions& options) {
   const bool binary = text[1] == '5';
   std::size_t pos = 2;
+  std::size_t number_start = pos;  // where next_number's digits began
   auto next_number = [&](const char* what) {
     while (pos < text.size()) {
       if (text[pos] == '#') {
@@ -190,6 +191,7 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
       }
     }
     std::size_t start = pos;
+    number_start = start;
     while (pos < text.size() && std::isdigit(static_cast<unsigned char>(text[pos]))) ++pos;
     if (start == pos) throw InputError(path + ": PGM header: expected the " + std::string(what));
     if (pos - start > 9) {  // past any size the planner takes, and past what stol may hold
@@ -224,6 +226,13 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
     }
   } else {
     for (std::size_t i = 0; i < count; ++i) {
+      // Something other than a number where value i belongs, quoted from `from`.
+      const auto refuse_value = [&](std::size_t from) {
+        const std::size_t end = std::min(text.find_first_of(" \t\r\n", from), from + 20);
+        throw InputError(path + ": PGM value " + std::to_string(i) + " (row " + std::to_string(i / width) +
+                         ", column " + std::to_string(i % width) + ") is '" + text.substr(from, end - from) +
+                         "', not a gray level; a P2 raster holds whole numbers 0.." + std::to_string(maxval));
+      };
       long value = 0;
       try {
         value = next_number("gray value");
@@ -231,13 +240,12 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
         const bool junk = pos < text.size() && !std::isdigit(static_cast<unsigned char>(text[pos])) &&
                           !std::isspace(static_cast<unsigned char>(text[pos]));
         if (!junk && pos < text.size()) throw;  // a number too large: its own message
-        if (junk) {  // something other than a number where value i belongs
-          const std::size_t end = std::min(text.find_first_of(" \t\r\n", pos), pos + 20);
-          throw InputError(path + ": PGM value " + std::to_string(i) + " (row " + std::to_string(i / width) +
-                           ", column " + std::to_string(i % width) + ") is '" + text.substr(pos, end - pos) +
-                           "', not a gray level; a P2 raster holds whole numbers 0.." + std::to_string(maxval));
-        }
+        if (junk) refuse_value(pos);
         throw InputError(path + ": PGM raster has " + std::to_string(i) + " values, expected " + std::to_string(count));
+      }
+      // "1.5" or "12abc" is value i, not a 1 followed by a bad value i + 1 (or, last, an extra value).
+      if (pos < text.size() && !std::isspace(static_cast<unsigned char>(text[pos])) && text[pos] != '#') {
+        refuse_value(number_start);
       }
       if (value > maxval) {
         throw InputError(path + ": PGM value " + std::to_string(value) + " at (" + std::to_string(i / width) + ", " +

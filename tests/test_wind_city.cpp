@@ -184,6 +184,26 @@ TEST(CityLayout, PlainPgmWithValuesPastItsSizeIsRefused) {
   EXPECT_EQ(load_city_layout(trailing).height, (std::vector<double>{0, 1, 2, 3}));
 }
 
+// A P2 value with something after its digits ("1.5") is that value, at its own row and column: it
+// was reported as the next value ('.5' at column 2 for the 1.5 at column 1), or as an extra value
+// at some byte when it was the last.
+TEST(CityLayout, PlainPgmValueWithAFractionIsReportedWhereItIs) {
+  const std::string middle = write_file("fraction.pgm", "P2\n3 2\n255\n0 10 20\n30 1.5 255\n");
+  EXPECT_NE(error_of(middle).find("fraction.pgm: PGM value 4 (row 1, column 1) is '1.5', not a gray level; "
+                                  "a P2 raster holds whole numbers 0..255"),
+            std::string::npos)
+      << error_of(middle);
+  const std::string last = write_file("fraction-last.pgm", "P2\n3 2\n255\n0 10 20\n30 40 1.5\n");
+  EXPECT_NE(error_of(last).find("fraction-last.pgm: PGM value 5 (row 1, column 2) is '1.5', not a gray level"),
+            std::string::npos)
+      << error_of(last);
+  const std::string letters = write_file("letters.pgm", "P2\n3 1\n255\n0 10abc 20\n");
+  EXPECT_NE(error_of(letters).find("PGM value 1 (row 0, column 1) is '10abc'"), std::string::npos) << error_of(letters);
+  // A comment right after a value is still a comment.
+  EXPECT_EQ(load_city_layout(write_file("comment.pgm", "P2\n2 1\n255\n5# five\n7\n")).height,
+            (std::vector<double>{5, 7}));
+}
+
 // strtod stops at a NUL byte as at the end of the text: "50", NUL, "7" was read as 50 metres.
 TEST(CityLayout, ANulByteInsideAHeightIsRefused) {
   const std::string path = write_file("nul-city.txt", std::string("0 50\0" "7\n", 7));
