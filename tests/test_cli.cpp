@@ -121,7 +121,8 @@ TEST(Cli, RenderDrawsAMapAndASolvedPath) {
   EXPECT_EQ(count(text, "stroke=\"yellow\""), 1u);
   EXPECT_EQ(count(text, "stroke=\"limegreen\""), 1u);
   const std::string out = " --out " + (folder / "render-bad.svg").string();
-  expect_error("render --map " + map + " --path '0:0;1:1'" + out, {"--path cell 1 (1, 1)", "not one move"});
+  expect_error("render --map " + map + " --path '0:0;1:1'" + out,
+               {map + ": --path cell 1 (1, 1) is not one move from (0, 0); a path steps to a 4-neighbour"});
   expect_error("render --map " + map + " --path '0:0;0:5'" + out, {"--path cell 1 (0, 5)", "off the 2 x 2 grid"});
   expect_error("render --map " + map + " --path '0,0'" + out, {"--path cell 0 '0,0' is not X:Y"});
   const auto walled = temp_file("render-walled.txt", "0 1\n0 0\n");

@@ -60,7 +60,7 @@ std::vector<int> parse_path(const std::string& text, const RiskMap& map, const s
       const int dx = std::abs(map.x_of(cell) - map.x_of(cells.back()));
       const int dy = std::abs(map.y_of(cell) - map.y_of(cells.back()));
       if (dx + dy != 1) {
-        throw InputError(what + " " + describe(map, cell) + " is not one move from " +
+        throw InputError(map_path + ": " + what + " " + describe(map, cell) + " is not one move from " +
                          describe(map, cells.back()) + "; a path steps to a 4-neighbour each move");
       }
     }
