@@ -114,7 +114,8 @@ std::vector<std::string> parse_heuristic_list(const std::string& list) {
   const bool all_blank = std::all_of(entries.begin(), entries.end(),
                                      [](const std::string& entry) { return entry.empty(); });
   if (all_blank) {
-    throw InputError(std::string("--heuristics is empty; list some of: ") + kBuiltinNames);
+    throw InputError(std::string("--heuristics is empty; list some of: ") + kBuiltinNames +
+                     ", learned, learned+prune (with --weights)");
   }
   for (std::size_t i = 0; i < entries.size(); ++i) {
     const std::string& trimmed = entries[i];

@@ -179,6 +179,9 @@ TEST(Eval, BadInputs) {
   EXPECT_THROW(resolve_heuristic("astar", options), InputError);
   EXPECT_THROW(parse_heuristic_list("bfs,,bfs"), InputError);
   EXPECT_THROW(parse_heuristic_list(" , "), InputError);
+  // An empty list names every heuristic eval takes, the learned ones too.
+  EXPECT_NE(test_support::error_of([] { parse_heuristic_list(" "); }).find("learned, learned+prune (with --weights)"),
+            std::string::npos);
   // A stray comma, inside or at either end, names the empty entry instead of skipping it.
   for (const char* list : {",bfs", "bfs,", "zero,,bfs"}) {
     try {
