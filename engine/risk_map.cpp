@@ -222,6 +222,7 @@ std::vector<int> split_indices(const std::string& path, const std::string& split
   int index = 0;
   bool first_line = true;
   while (std::getline(in, line)) {
+    if (first_line) refuse_utf16_text(line, split_path, "(Out-File -Encoding utf8, or Notepad's Save As with Encoding UTF-8)");
     if (std::exchange(first_line, false) && line.rfind("\xef\xbb\xbf", 0) == 0) line.erase(0, 3);  // a UTF-8 BOM
     if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
     std::istringstream fields(line);

@@ -392,6 +392,10 @@ TEST(Maps, SplitFileMayStartWithAByteOrderMark) {
   write_text("marked-split.txt", "\xef\xbb\xbftrain\r\ntest\r\n");
   EXPECT_EQ(split_indices(path, "train", 2), (std::vector<int>{0}));
   EXPECT_EQ(split_indices(path, "test", 2), (std::vector<int>{1}));
+  // Saved as UTF-16 (PowerShell's default), it is named as such, with how to save it as UTF-8.
+  write_text("marked-split.txt", std::string("\xff\xfet\0r\0a\0i\0n\0\n\0", 14));
+  EXPECT_NE(error_of([&] { split_indices(path, "train", 2); }).find("marked-split.txt: is UTF-16 text"),
+            std::string::npos);
 }
 
 TEST(Maps, SeedSplitsMatchTheirStacks) {
