@@ -200,9 +200,22 @@ CityLayout parse_pgm(const std::string& path, const std::string& text, const Lay
     }
     return std::stol(text.substr(start, pos - start));
   };
-  const long width = next_number("width");
-  const long height = next_number("height");
-  const long maxval = next_number("maximum gray value");
+  // A header number must end at white space or a comment: "2x" was read as 2, and the next value
+  // then blamed for the 'x'.
+  const auto header_number = [&](const char* what) {
+    const long value = next_number(what);
+    if (pos < text.size() && !std::isspace(static_cast<unsigned char>(text[pos])) && text[pos] != '#') {
+      const std::size_t end = std::min(text.find_first_of(" \t\r\n", pos), number_start + 24);
+      throw InputError(path + ": PGM header: the " + std::string(what) + " '" +
+                       text.substr(number_start, end - number_start) +
+                       "' is not a whole number; the header is P2 or P5, then width, height and maximum "
+                       "gray value, separated by spaces");
+    }
+    return value;
+  };
+  const long width = header_number("width");
+  const long height = header_number("height");
+  const long maxval = header_number("maximum gray value");
   if (width < 1 || height < 1 || maxval < 1 || maxval > 65535) {
     throw InputError(path + ": PGM header: width, height must be >= 1 and maxval in [1, 65535]");
   }

@@ -110,6 +110,9 @@ TEST(CityLayout, LoadsAsciiAndBinaryPgm) {
   EXPECT_NE(error_of(past_long).find("the width 99999999999999999999 is too large"),
             std::string::npos)
       << error_of(past_long);
+  const std::string junk_width = write_file("junk_width.pgm", "P2\n2x 2\n255\n0 1\n2 3\n");
+  EXPECT_NE(error_of(junk_width).find("the width '2x' is not a whole number"), std::string::npos)
+      << error_of(junk_width);
   const std::string wide = write_file("wide.map", "type octile\nheight 5000\nwidth 5000\nmap\n");
   EXPECT_NE(error_of(wide).find("5000 x 5000 map is larger than"), std::string::npos)
       << error_of(wide);
