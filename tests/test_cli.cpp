@@ -34,6 +34,14 @@ std::string temp_file(const std::string& name, const std::string& text) {
   return path;
 }
 
+// The first line of a file (to check that a refused command left an input as it was).
+std::string first_line_of(const std::string& path) {
+  std::ifstream in(path);
+  std::string line;
+  std::getline(in, line);
+  return line;
+}
+
 // The paper's 2 x 2 example: g00 R = 0, g01 R = 0.1, g10 R = 0.05, g11 R = 0.05.
 const std::string kExample = "0 0.1\n0.05 0.05\n";
 
@@ -453,10 +461,7 @@ TEST(CliErrors, SolveRefusesLooseCsv) {
   const auto queries = temp_file("self.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,1,1,0.9\n");
   expect_error("solve --maps " + map + " --queries " + queries + " --out " + queries,
                {"self.csv: is also the input", "name another output"});
-  std::ifstream kept(queries);
-  std::string header;
-  std::getline(kept, header);
-  EXPECT_EQ("map,sx,sy,gx,gy,min_safety", header) << "the queries file was overwritten";
+  EXPECT_EQ("map,sx,sy,gx,gy,min_safety", first_line_of(queries)) << "the queries file was overwritten";
   // Extra named columns stay allowed (and ignored).
   const auto named = temp_file("named.csv", "map,sx,sy,gx,gy,min_safety,note\n0,0,0,1,1,0.9,x\n");
   EXPECT_EQ(0, run_riskstar(solve + named).status);
@@ -658,10 +663,7 @@ TEST(CliErrors, OutputsNeverOverwriteInputs) {
   expect_error("eval --maps " + stack.string() + " --split test --min-safety 0.9 --heuristics bfs --csv " +
                    (folder / "split-self.txt-split.txt").string(),
                {"is also the split file"});
-  std::ifstream kept(map);
-  std::string first_line;
-  std::getline(kept, first_line);
-  EXPECT_EQ("0 0.1", first_line) << "the map was overwritten";
+  EXPECT_EQ("0 0.1", first_line_of(map)) << "the map was overwritten";
 }
 
 // infer wrote its outputs over whichever input --out named: the maps, the cases or the weights.
@@ -673,10 +675,7 @@ TEST(CliErrors, InferNeverOverwritesItsInputs) {
   expect_error(infer + maps, {"infer-maps.txt: is also the input"});
   expect_error(infer + cases, {"infer-cases.npy: is also the input"});
   expect_error(infer + weights, {"infer-weights.safetensors: is also the input"});
-  std::ifstream kept(maps);
-  std::string first_line;
-  std::getline(kept, first_line);
-  EXPECT_EQ("0 0.1", first_line) << "the maps were overwritten";
+  EXPECT_EQ("0 0.1", first_line_of(maps)) << "the maps were overwritten";
 }
 
 // plan --svg, eval --json or --csv and solve --out naming the model wrote the report over the weights.
@@ -694,10 +693,7 @@ TEST(CliErrors, ReportsNeverOverwriteTheWeights) {
   expect_error("solve --maps " + map + " --queries " + queries + " --heuristic learned --weights " + weights +
                    " --out " + weights,
                {"report-weights.safetensors: is also the --weights model"});
-  std::ifstream kept(weights);
-  std::string text;
-  std::getline(kept, text);
-  EXPECT_EQ("weights", text) << "the weights were overwritten";
+  EXPECT_EQ("weights", first_line_of(weights)) << "the weights were overwritten";
 }
 
 // Standard output to a full disk exited 0; --device went unused with an exact heuristic; step
@@ -878,10 +874,7 @@ TEST(CliErrors, SolveKeepsAnEarlierOutputWhenTheWeightsAreBad) {
   expect_error("solve --maps " + map + " --queries " + queries + " --out " + out +
                    " --heuristic learned --device cpu --weights " + bad,
                {"keep.safetensors", "not a safetensors file"});
-  std::ifstream kept(out);
-  std::string line;
-  std::getline(kept, line);
-  EXPECT_EQ(line, "earlier results");
+  EXPECT_EQ(first_line_of(out), "earlier results");
 }
 
 // Bad weights files through the command: one line naming the file and what to do, exit status 2.
