@@ -42,19 +42,22 @@ void validate_random_map_options(const RandomMapOptions& options) {
     throw InputError(why.str());
   }
   check_map_size(options.rows, options.cols, 1, "random maps");
-  const double fractions[] = {options.free_fraction, options.risky_fraction,
-                              options.building_fraction};
-  const char* options_named[] = {"--free", "--risky", "--buildings"};
-  const char* cells_named[] = {"free", "risky", "building"};
-  const char* examples[] = {"0.5", "0.3", "0.2"};
-  for (int i = 0; i < 3; ++i) {
-    if (!(fractions[i] >= 0.0 && fractions[i] <= 1.0)) {
-      why << options_named[i] << " " << exact_number(fractions[i]) << " is outside [0, 1]; give the share of "
-          << cells_named[i] << " cells, such as " << examples[i];
+  const struct {
+    double value;
+    const char* option;
+    const char* cells;
+    const char* example;
+  } fractions[] = {{options.free_fraction, "--free", "free", "0.5"},
+                   {options.risky_fraction, "--risky", "risky", "0.3"},
+                   {options.building_fraction, "--buildings", "building", "0.2"}};
+  for (const auto& fraction : fractions) {
+    if (!(fraction.value >= 0.0 && fraction.value <= 1.0)) {
+      why << fraction.option << " " << exact_number(fraction.value) << " is outside [0, 1]; give the share of "
+          << fraction.cells << " cells, such as " << fraction.example;
       throw InputError(why.str());
     }
   }
-  const double sum = fractions[0] + fractions[1] + fractions[2];
+  const double sum = fractions[0].value + fractions[1].value + fractions[2].value;
   if (std::abs(sum - 1.0) > 1e-9) {
     why << "free + risky + building fractions sum to " << sum
         << ", not 1: adjust --free, --risky or --buildings";
