@@ -34,13 +34,16 @@ std::string temp_file(const std::string& name, const std::string& text) {
   return path;
 }
 
-// The first line of a file (to check that a refused command left an input as it was).
-std::string first_line_of(const std::string& path) {
+// The first `count` lines of a file, "" for each one it lacks (a results CSV's header and rows).
+std::vector<std::string> lines_of(const std::string& path, int count) {
   std::ifstream in(path);
-  std::string line;
-  std::getline(in, line);
-  return line;
+  std::vector<std::string> lines(static_cast<std::size_t>(count));
+  for (std::string& line : lines) std::getline(in, line);
+  return lines;
 }
+
+// The first line of a file (to check that a refused command left an input as it was).
+std::string first_line_of(const std::string& path) { return lines_of(path, 1)[0]; }
 
 // The paper's 2 x 2 example: g00 R = 0, g01 R = 0.1, g10 R = 0.05, g11 R = 0.05.
 const std::string kExample = "0 0.1\n0.05 0.05\n";
@@ -144,11 +147,10 @@ TEST(Cli, SolveWritesOneRowPerQuery) {
   const auto out = (std::filesystem::path(map).parent_path() / "out.csv").string();
   const CommandRun run = run_riskstar("solve --maps " + map + " --queries " + queries + " --out " + out + " --threads 2");
   ASSERT_EQ(run.status, 0) << run.output;
-  std::ifstream in(out);
-  std::string header, first, second;
-  std::getline(in, header);
-  std::getline(in, first);
-  std::getline(in, second);
+  const std::vector<std::string> rows = lines_of(out, 3);
+  const std::string& header = rows[0];
+  const std::string& first = rows[1];
+  const std::string& second = rows[2];
   EXPECT_EQ(header, "map,sx,sy,gx,gy,min_safety,found,moves,safety,expanded,generated,heuristic_us,search_us,path");
   EXPECT_EQ(first.substr(0, 24), "0,0,0,1,1,0.9,true,2,0.9");
   EXPECT_EQ(first.substr(first.rfind(',') + 1), "0:0;1:0;1:1");
@@ -159,11 +161,9 @@ TEST(Cli, SolveWritesOneRowPerQuery) {
   const auto exact_map = temp_file("exact.txt", "0 0.6666666666666666\n");
   const auto exact_queries = temp_file("exact.csv", "map,sx,sy,gx,gy,min_safety\n0,0,0,0,1,0.33333333333333337\n");
   ASSERT_EQ(0, run_riskstar("solve --maps " + exact_map + " --queries " + exact_queries + " --out " + out).status);
-  std::ifstream exact_in(out);
-  std::getline(exact_in, header);
-  std::getline(exact_in, first);
+  const std::string exact_row = lines_of(out, 2)[1];
   const std::string expected = "0,0,0,0,1,0.33333333333333337,true,1,0.33333333333333337,";
-  EXPECT_EQ(first.substr(0, expected.size()), expected);
+  EXPECT_EQ(exact_row.substr(0, expected.size()), expected);
 }
 
 TEST(Cli, SolveReadsSpreadsheetCsv) {
@@ -176,11 +176,7 @@ TEST(Cli, SolveReadsSpreadsheetCsv) {
   const auto out = (std::filesystem::path(map).parent_path() / "sheet-out.csv").string();
   const CommandRun run = run_riskstar("solve --maps " + map + " --queries " + queries + " --out " + out);
   ASSERT_EQ(run.status, 0) << run.output;
-  std::ifstream in(out);
-  std::string header, first;
-  std::getline(in, header);
-  std::getline(in, first);
-  EXPECT_EQ(first.substr(0, 24), "0,0,0,1,1,0.9,true,2,0.9");
+  EXPECT_EQ(lines_of(out, 2)[1].substr(0, 24), "0,0,0,1,1,0.9,true,2,0.9");
 }
 
 // Lines that end in a lone \r (the classic Mac line end) read as one line: a header and no
@@ -194,11 +190,9 @@ TEST(Cli, SolveReadsClassicMacLineEnds) {
   const auto two = temp_file("mac.csv", "map,sx,sy,gx,gy,min_safety\r0,0,0,1,1,0.9\r\r0,0,0,1,1,0.95");
   const CommandRun run = run_riskstar("solve --maps " + map + " --queries " + two + " --out " + out);
   ASSERT_EQ(run.status, 0) << run.output;
-  std::ifstream in(out);
-  std::string header, first, second;
-  std::getline(in, header);
-  std::getline(in, first);
-  std::getline(in, second);
+  const std::vector<std::string> rows = lines_of(out, 3);
+  const std::string& first = rows[1];
+  const std::string& second = rows[2];
   EXPECT_EQ(first.substr(0, 19), "0,0,0,1,1,0.9,true,");
   EXPECT_EQ(second.substr(0, 21), "0,0,0,1,1,0.95,false,");
 }
