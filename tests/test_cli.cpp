@@ -690,6 +690,28 @@ TEST(CliErrors, ReportsNeverOverwriteTheWeights) {
   EXPECT_EQ("weights", first_line_of(weights)) << "the weights were overwritten";
 }
 
+#if defined(RISKSTAR_HAVE_CUDA)
+// A CUDA build opens cuBLASLt only when it builds a CUDA model: linked, the 540 MB library was
+// mapped at every start, 70 ms and 210 MB of resident memory for a command as small as --version.
+// The loader's own trace (LD_DEBUG=libs) lists what a command loads.
+TEST(Cli, CommandsWithoutACudaModelNeverLoadCublasLt) {
+  const auto map = temp_file("no-cublaslt.txt", kExample);
+  for (const std::string& arguments :
+       {std::string("--version"), "plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9"}) {
+    const std::string command = "LD_DEBUG=libs " + std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
+    FILE* pipe = popen(command.c_str(), "r");
+    ASSERT_NE(pipe, nullptr);
+    std::string trace;
+    std::array<char, 4096> buffer{};
+    while (std::fgets(buffer.data(), buffer.size(), pipe)) trace += buffer.data();
+    EXPECT_EQ(pclose(pipe), 0) << trace;
+    // The linked CUDA runtime shows that the trace is there at all.
+    EXPECT_NE(trace.find("libcudart"), std::string::npos) << arguments << ": no loader trace\n" << trace;
+    EXPECT_EQ(trace.find("libcublasLt"), std::string::npos) << arguments << " loaded cuBLASLt";
+  }
+}
+#endif
+
 // Standard output to a full disk exited 0; --device went unused with an exact heuristic; step
 // counts past int wrapped round (wind --spinup-passes 1e7 ran as 0); float options past float32.
 TEST(CliErrors, MoreSilentPassesFromTheSecondFuzzRound) {

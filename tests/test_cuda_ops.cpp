@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "kernels/cuda/attention.cuh"
+#include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_ffn.cuh"
 #include "kernels/cuda/gemm.cuh"
@@ -39,6 +40,15 @@ using cuda::DeviceBuffer;
     std::string why_;                                                              \
     if (!CudaTransformer::device_available(&why_)) GTEST_SKIP() << "skipped: " << why_; \
   } while (0)
+
+// cuBLASLt is opened at run time (kernels/cuda/cublas_lt.h); no GPU is needed to open it and
+// resolve every entry point the projections call.
+TEST(CublasLt, OpensWithEveryEntryPointTheProjectionsCall) {
+  std::string why;
+  ASSERT_TRUE(cuda::cublas_lt_available(&why)) << why;
+  EXPECT_STREQ(cuda::cublas_lt().GetStatusName(CUBLAS_STATUS_NOT_INITIALIZED),
+               "CUBLAS_STATUS_NOT_INITIALIZED");
+}
 
 std::mt19937_64& rng() {
   static std::mt19937_64 generator(std::random_device{}());

@@ -4,6 +4,8 @@
 #include <stdexcept>
 #include <string>
 
+#include "kernels/cuda/cublas_lt.h"
+
 namespace riskstar::cuda {
 
 void fail_cuda(cudaError_t status, const char* expression, const char* file, int line) {
@@ -19,9 +21,9 @@ void fail_cuda(cudaError_t status, const char* expression, const char* file, int
 }
 
 void fail_cublas(cublasStatus_t status, const char* expression, const char* file, int line) {
-  throw std::runtime_error(std::string("cuBLAS error ") + cublasLtGetStatusName(status) + " (" +
-                           cublasLtGetStatusString(status) + ") in " + expression + " at " + file +
-                           ":" + std::to_string(line));
+  throw std::runtime_error(std::string("cuBLAS error ") + cublas_lt().GetStatusName(status) + " (" +
+                           cublas_lt().GetStatusString(status) + ") in " + expression + " at " +
+                           file + ":" + std::to_string(line));
 }
 
 }  // namespace riskstar::cuda

@@ -8,6 +8,7 @@
 #include <stdexcept>
 #include <string>
 
+#include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/cuda_check.cuh"
 
 namespace riskstar::cuda {
@@ -44,26 +45,26 @@ T config_attribute(const cublasLtMatmulAlgo_t& algorithm,
                    cublasLtMatmulAlgoConfigAttributes_t what) {
   T value{};
   std::size_t written = 0;
-  cublasLtMatmulAlgoConfigGetAttribute(&algorithm, what, &value, sizeof(value), &written);
+  cublas_lt().MatmulAlgoConfigGetAttribute(&algorithm, what, &value, sizeof(value), &written);
   return value;
 }
 
 }  // namespace
 
 LtGemm::LtGemm(std::size_t workspace_bytes) : workspace_bytes_(workspace_bytes) {
-  CUDA_CHECK(cublasLtCreate(&handle_));
+  CUDA_CHECK(cublas_lt().Create(&handle_));
   CUDA_CHECK(cudaMalloc(&workspace_, workspace_bytes_));
 }
 
 LtGemm::~LtGemm() {
   for (auto& [key, plan] : plans_) {
-    cublasLtMatrixLayoutDestroy(plan.weight_layout);
-    cublasLtMatrixLayoutDestroy(plan.in_layout);
-    cublasLtMatrixLayoutDestroy(plan.out_layout);
-    cublasLtMatmulDescDestroy(plan.operation);
+    cublas_lt().MatrixLayoutDestroy(plan.weight_layout);
+    cublas_lt().MatrixLayoutDestroy(plan.in_layout);
+    cublas_lt().MatrixLayoutDestroy(plan.out_layout);
+    cublas_lt().MatmulDescDestroy(plan.operation);
   }
   cudaFree(workspace_);
-  cublasLtDestroy(handle_);
+  cublas_lt().Destroy(handle_);
 }
 
 LtGemm::Plan& LtGemm::plan(ElementType in_type, ElementType out_type, int rows, int in_features,
@@ -76,60 +77,61 @@ LtGemm::Plan& LtGemm::plan(ElementType in_type, ElementType out_type, int rows, 
   // Row-major out (N, M) = in (N, K) W^T is column-major out^T (M, N) = W^T-op (M, K) in^T (K, N),
   // with W stored (M, K) row-major = (K, M) column-major, transposed by the operation.
   Plan plan;
-  CUDA_CHECK(cublasLtMatmulDescCreate(&plan.operation, CUBLAS_COMPUTE_32F, CUDA_R_32F));
+  CUDA_CHECK(cublas_lt().MatmulDescCreate(&plan.operation, CUBLAS_COMPUTE_32F, CUDA_R_32F));
   const cublasOperation_t transpose = CUBLAS_OP_T;
   const cublasOperation_t keep = CUBLAS_OP_N;
-  CUDA_CHECK(cublasLtMatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_TRANSA, &transpose,
-                                            sizeof(transpose)));
-  CUDA_CHECK(cublasLtMatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_TRANSB, &keep,
-                                            sizeof(keep)));
+  CUDA_CHECK(cublas_lt().MatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_TRANSA,
+                                                &transpose, sizeof(transpose)));
+  CUDA_CHECK(cublas_lt().MatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_TRANSB, &keep,
+                                                sizeof(keep)));
   cublasLtEpilogue_t lt_epilogue = CUBLASLT_EPILOGUE_DEFAULT;
   if (epilogue == GemmEpilogue::bias) lt_epilogue = CUBLASLT_EPILOGUE_BIAS;
   if (epilogue == GemmEpilogue::bias_relu) lt_epilogue = CUBLASLT_EPILOGUE_RELU_BIAS;
-  CUDA_CHECK(cublasLtMatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_EPILOGUE,
-                                            &lt_epilogue, sizeof(lt_epilogue)));
+  CUDA_CHECK(cublas_lt().MatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_EPILOGUE,
+                                                &lt_epilogue, sizeof(lt_epilogue)));
   if (epilogue != GemmEpilogue::none) {
     const cudaDataType_t bias_type = data_type(out_type);
-    CUDA_CHECK(cublasLtMatmulDescSetAttribute(plan.operation, CUBLASLT_MATMUL_DESC_BIAS_DATA_TYPE,
-                                              &bias_type, sizeof(bias_type)));
+    CUDA_CHECK(cublas_lt().MatmulDescSetAttribute(
+        plan.operation, CUBLASLT_MATMUL_DESC_BIAS_DATA_TYPE, &bias_type, sizeof(bias_type)));
   }
-  CUDA_CHECK(cublasLtMatrixLayoutCreate(&plan.weight_layout, data_type(in_type), in_features,
-                                        out_features, in_features));
-  CUDA_CHECK(cublasLtMatrixLayoutCreate(&plan.in_layout, data_type(in_type), in_features, rows,
-                                        in_features));
-  CUDA_CHECK(cublasLtMatrixLayoutCreate(&plan.out_layout, data_type(out_type), out_features, rows,
-                                        out_features));
+  CUDA_CHECK(cublas_lt().MatrixLayoutCreate(&plan.weight_layout, data_type(in_type), in_features,
+                                            out_features, in_features));
+  CUDA_CHECK(cublas_lt().MatrixLayoutCreate(&plan.in_layout, data_type(in_type), in_features, rows,
+                                            in_features));
+  CUDA_CHECK(cublas_lt().MatrixLayoutCreate(&plan.out_layout, data_type(out_type), out_features,
+                                            rows, out_features));
 
   cublasLtMatmulPreference_t preference = nullptr;
-  CUDA_CHECK(cublasLtMatmulPreferenceCreate(&preference));
-  CUDA_CHECK(cublasLtMatmulPreferenceSetAttribute(
-      preference, CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES, &workspace_bytes_,
-      sizeof(workspace_bytes_)));
+  CUDA_CHECK(cublas_lt().MatmulPreferenceCreate(&preference));
+  CUDA_CHECK(cublas_lt().MatmulPreferenceSetAttribute(preference,
+                                                      CUBLASLT_MATMUL_PREF_MAX_WORKSPACE_BYTES,
+                                                      &workspace_bytes_, sizeof(workspace_bytes_)));
   // In-place split-K reductions add partial sums in whatever order blocks finish; the others are
   // deterministic, so repeated float32 runs stay bit-identical.
   const std::uint32_t reductions = CUBLASLT_REDUCTION_SCHEME_MASK & ~CUBLASLT_REDUCTION_SCHEME_INPLACE;
-  CUDA_CHECK(cublasLtMatmulPreferenceSetAttribute(
+  CUDA_CHECK(cublas_lt().MatmulPreferenceSetAttribute(
       preference, CUBLASLT_MATMUL_PREF_REDUCTION_SCHEME_MASK, &reductions, sizeof(reductions)));
   const std::uint32_t align = static_cast<std::uint32_t>(alignment);
   for (auto attribute : {CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_A_BYTES,
                          CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_B_BYTES,
                          CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_C_BYTES,
                          CUBLASLT_MATMUL_PREF_MIN_ALIGNMENT_D_BYTES})
-    CUDA_CHECK(cublasLtMatmulPreferenceSetAttribute(preference, attribute, &align, sizeof(align)));
+    CUDA_CHECK(
+        cublas_lt().MatmulPreferenceSetAttribute(preference, attribute, &align, sizeof(align)));
 
   // 32, not 8: at M = 256 rows (batch 1) the split-K variants sit further down the list.
   constexpr int kCandidates = 32;
   cublasLtMatmulHeuristicResult_t results[kCandidates] = {};
   int found_count = 0;
-  const cublasStatus_t status = cublasLtMatmulAlgoGetHeuristic(
-      handle_, plan.operation, plan.weight_layout, plan.in_layout, plan.out_layout,
-      plan.out_layout, preference, kCandidates, results, &found_count);
-  cublasLtMatmulPreferenceDestroy(preference);
+  const cublasStatus_t status = cublas_lt().MatmulAlgoGetHeuristic(
+      handle_, plan.operation, plan.weight_layout, plan.in_layout, plan.out_layout, plan.out_layout,
+      preference, kCandidates, results, &found_count);
+  cublas_lt().MatmulPreferenceDestroy(preference);
   if (status != CUBLAS_STATUS_SUCCESS || found_count == 0) {
     throw std::runtime_error("cuBLASLt has no algorithm for a " + std::to_string(rows) + " x " +
                              std::to_string(in_features) + " -> " + std::to_string(out_features) +
                              " projection (alignment " + std::to_string(alignment) +
-                             " bytes); status " + cublasLtGetStatusName(status));
+                             " bytes); status " + cublas_lt().GetStatusName(status));
   }
   for (int i = 0; i < found_count; ++i) plan.candidates[i] = results[i].algo;
   plan.candidate_count = found_count;
@@ -149,8 +151,8 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
     alignment /= 2;
   Plan& chosen = plan(in_type, out_type, rows, in_features, out_features, epilogue, alignment);
   if (epilogue != GemmEpilogue::none) {
-    CUDA_CHECK(cublasLtMatmulDescSetAttribute(chosen.operation, CUBLASLT_MATMUL_DESC_BIAS_POINTER,
-                                              &bias, sizeof(bias)));
+    CUDA_CHECK(cublas_lt().MatmulDescSetAttribute(
+        chosen.operation, CUBLASLT_MATMUL_DESC_BIAS_POINTER, &bias, sizeof(bias)));
   }
   const float one = 1.0f;
   const float zero = 0.0f;
@@ -169,10 +171,10 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
       for (int candidate = 0; candidate < chosen.candidate_count; ++candidate) {
         const cublasLtMatmulAlgo_t& algorithm = chosen.candidates[candidate];
         auto launch = [&] {
-          return cublasLtMatmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,
-                                chosen.in_layout, &zero, scratch, chosen.out_layout, scratch,
-                                chosen.out_layout, &algorithm, workspace, workspace_bytes_,
-                                stream);
+          return cublas_lt().Matmul(handle_, chosen.operation, &one, weight, chosen.weight_layout,
+                                    in, chosen.in_layout, &zero, scratch, chosen.out_layout,
+                                    scratch, chosen.out_layout, &algorithm, workspace,
+                                    workspace_bytes_, stream);
         };
         if (launch() != CUBLAS_STATUS_SUCCESS) continue;  // this candidate cannot run here
         CUDA_CHECK(cudaEventRecord(begin, stream));
@@ -204,10 +206,10 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
     }
   }
   // C = D = out: with beta 1 the product lands on top of what out holds.
-  CUDA_CHECK(cublasLtMatmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,
-                            chosen.in_layout, accumulate ? &one : &zero, out, chosen.out_layout,
-                            out, chosen.out_layout, &chosen.algorithm, workspace,
-                            workspace_bytes_, stream));
+  CUDA_CHECK(cublas_lt().Matmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,
+                                chosen.in_layout, accumulate ? &one : &zero, out, chosen.out_layout,
+                                out, chosen.out_layout, &chosen.algorithm, workspace,
+                                workspace_bytes_, stream));
 }
 
 }  // namespace riskstar::cuda

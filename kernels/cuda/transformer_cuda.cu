@@ -19,6 +19,7 @@
 #include "engine/errors.h"
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/batch_cut.h"
+#include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
@@ -1182,7 +1183,7 @@ bool CudaTransformer::device_available(std::string* why) {
     cudaGetLastError();  // clear the sticky-free error so later calls start clean
     return false;
   }
-  return true;
+  return cuda::cublas_lt_available(why);
 }
 
 std::string CudaTransformer::device_name() {

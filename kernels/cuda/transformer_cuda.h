@@ -160,7 +160,8 @@ class CudaTransformer {
   // Matrix FLOPs of one query (the projections, the input matmul and attention's two products).
   double flops_per_query() const;
 
-  // True when a CUDA device is usable; otherwise false and *why is one line saying why.
+  // True when a CUDA device is usable (and cuBLASLt opens); otherwise false and *why is one line
+  // saying why.
   static bool device_available(std::string* why);
   // "NVIDIA H100 80GB HBM3" for the current device.
   static std::string device_name();
