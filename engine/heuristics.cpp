@@ -197,7 +197,8 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
   const int cells = map.cells();
   if (cells > kPruningPassMaxCells) {
     // A random 300 x 300 map needs 13 to 20 FIFO pops a cell, and Dijkstra is 2x faster there;
-    // at 100 x 80 (4 to 6 pops a cell) FIFO still is.
+    // at 100 x 80 (4 to 6 pops a cell) FIFO still is. With the radix heap the two meet at about
+    // 112 x 112 on the random generator's maps (floor 0 or 0.3; FIFO stays ahead at floor 0.8).
     max_safety_to_goal_dijkstra(map, goal, neighbours, workspace, reach, floor);
     return;
   }
@@ -265,29 +266,38 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
 void max_safety_to_goal_dijkstra(const RiskMap& map, int goal, const GridNeighbours& neighbours,
                                  HeuristicWorkspace& workspace, std::vector<double>& reach, double floor) {
   const int cells = map.cells();
-  reach.assign(static_cast<std::size_t>(cells), 0.0);
+  // One slot past the grid for off-grid neighbours (of_or_sentinel), and buildings, like it,
+  // marked settled from the start: a neighbour is then taken on one test, whose outcome is data.
+  reach.assign(static_cast<std::size_t>(cells) + 1, 0.0);
   auto& settled = workspace.heap_position;
-  settled.assign(static_cast<std::size_t>(cells), 0);
-  auto& heap = workspace.heap;  // a max-heap on value; stale entries are skipped when popped
+  settled.resize(static_cast<std::size_t>(cells) + 1);
+  for (int c = 0; c < cells; ++c) settled[c] = map.risk[c] >= 1.0;
+  settled[cells] = 1;
+  // The largest value first, as the smallest key: the bits of a non-negative double grow with it,
+  // so 1.0's bits minus a value's are a key that falls as the value rises. Values only fall along
+  // a path (factors in [0, 1]), so keys never fall below the last one popped, as the heap needs.
+  const auto key_of = [](double value) {
+    return std::bit_cast<std::uint64_t>(1.0) - std::bit_cast<std::uint64_t>(value);
+  };
+  auto& heap = workspace.heap;  // stale entries (a cell improved after it was pushed) are skipped
   heap.clear();
   reach[goal] = 1.0;
-  heap.emplace_back(1.0, goal);
+  heap.push(key_of(1.0), goal);
   while (!heap.empty()) {
-    std::pop_heap(heap.begin(), heap.end());
-    const auto [value, cell] = heap.back();
-    heap.pop_back();
+    const int cell = heap.pop().second;
     if (settled[cell]) continue;
     settled[cell] = 1;
-    // Factors are in [0, 1], so values only fall along a path: the largest open value is final.
-    const double through = value * (1.0 - map.risk[cell]);
+    // The first pop of a cell carries its largest value, which is final.
+    const double through = reach[cell] * (1.0 - map.risk[cell]);
     if (through < floor) continue;  // as in the label-correcting pass: values below floor may stay low
-    for (int prev : neighbours.of(cell)) {
-      if (prev < 0 || settled[prev] || through <= reach[prev] || !map.passable(prev)) continue;
-      reach[prev] = through;
-      heap.emplace_back(through, prev);
-      std::push_heap(heap.begin(), heap.end());
+    for (int prev : neighbours.of_or_sentinel(cell)) {
+      if ((through > reach[prev]) & !settled[prev]) {
+        reach[prev] = through;
+        heap.push(key_of(through), prev);
+      }
     }
   }
+  reach.resize(static_cast<std::size_t>(cells));
 }
 
 int integer_heuristic(float value, float unreachable, bool round_up) {

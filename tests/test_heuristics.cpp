@@ -3,6 +3,9 @@
 #include <gtest/gtest.h>
 
 #include <deque>
+#include <functional>
+#include <limits>
+#include <queue>
 #include <random>
 
 #include "engine/heuristics.h"
@@ -135,6 +138,40 @@ TEST(Heuristics, PruningPassesMatchBellmanFord) {
   max_safety_to_goal(big, goal, neighbours, workspace, fifo, 0.3);
   max_safety_to_goal_dijkstra(big, goal, neighbours, workspace, dijkstra, 0.3);
   EXPECT_EQ(fifo, dijkstra);
+}
+
+// The radix heap behind the Dijkstra pass against std::priority_queue: random pushes (never below
+// the last key popped, as Dijkstra's keys are) interleaved with pops, over narrow key ranges (many
+// equal keys) and the whole 64-bit range.
+TEST(Heuristics, RadixHeapPopsInKeyOrder) {
+  std::mt19937_64 rng(11);
+  for (const std::uint64_t span : {std::uint64_t{3}, std::uint64_t{1000}, std::numeric_limits<std::uint64_t>::max()}) {
+    RadixHeap<int> heap;
+    std::priority_queue<std::uint64_t, std::vector<std::uint64_t>, std::greater<>> reference;
+    std::uint64_t last = 0;
+    for (int step = 0; step < 20000; ++step) {
+      if (reference.empty() || rng() % 3 != 0) {
+        constexpr std::uint64_t kMax = std::numeric_limits<std::uint64_t>::max();
+        const std::uint64_t widest = std::min(span, kMax - last);  // keys from last to last + widest
+        const std::uint64_t key = last + (widest == kMax ? rng() : rng() % (widest + 1));
+        heap.push(key, step);
+        reference.push(key);
+      } else {
+        ASSERT_EQ(heap.size(), reference.size());
+        last = heap.pop().first;
+        ASSERT_EQ(last, reference.top()) << "step " << step << ", span " << span;
+        reference.pop();
+      }
+    }
+    while (!reference.empty()) {
+      ASSERT_EQ(heap.pop().first, reference.top());
+      reference.pop();
+    }
+    EXPECT_TRUE(heap.empty());
+    heap.clear();  // and it starts over from key 0
+    heap.push(0, 1);
+    EXPECT_EQ(heap.pop(), (std::pair<std::uint64_t, int>{0, 1}));
+  }
 }
 
 }  // namespace
