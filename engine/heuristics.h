@@ -78,7 +78,7 @@ void max_safety_to_goal(const RiskMap& map, int goal, const GridNeighbours& neig
 inline constexpr int kPruningPassRevisits = 8;
 inline constexpr int kPruningPassMaxCells = 16384;
 // The same values by Dijkstra over max products: every cell settled once, in a radix heap on the
-// values' bits (1.6-1.9x faster than a binary heap on 256 x 256 to 1000 x 1000 maps).
+// values' bits (1.3-2.1x faster than a binary heap on 256 x 256 to 1000 x 1000 maps).
 void max_safety_to_goal_dijkstra(const RiskMap& map, int goal, const GridNeighbours& neighbours,
                                  HeuristicWorkspace& workspace, std::vector<double>& reach, double floor = 0.0);
 
