@@ -148,22 +148,33 @@ void bfs_distance_to_goal(const RiskMap& map, int goal, const GridNeighbours& ne
     bit_parallel_bfs(map, goal, neighbours, distance);
     return;
   }
-  distance.assign(static_cast<std::size_t>(cells), kUnreachable);
+  // Buildings and the off-grid slot one past the grid (of_or_sentinel) start as visited
+  // (kBlocked), so a neighbour is new on one test instead of three. On maps with many buildings
+  // that test is what mispredicts, and one is cheaper than three.
+  constexpr int kBlocked = -1;
+  distance.resize(static_cast<std::size_t>(cells) + 1);
+  const double* risk = map.risk.data();
+  for (int cell = 0; cell < cells; ++cell) distance[cell] = risk[cell] < 1.0 ? kUnreachable : kBlocked;
+  distance[cells] = kBlocked;
   auto& queue = workspace.queue;
   queue.resize(static_cast<std::size_t>(cells));
+  int* at = distance.data();
+  int* fifo = queue.data();
   int head = 0;
   int tail = 0;
-  distance[goal] = 0;
-  queue[tail++] = goal;
+  at[goal] = 0;
+  fifo[tail++] = goal;
   while (head < tail) {
-    const int cell = queue[head++];
-    const int d = distance[cell] + 1;
-    for (int next : neighbours.of(cell)) {
-      if (next < 0 || distance[next] != kUnreachable || !map.passable(next)) continue;
-      distance[next] = d;
-      queue[tail++] = next;
+    const int cell = fifo[head++];
+    const int d = at[cell] + 1;
+    for (int next : neighbours.of_or_sentinel(cell)) {
+      if (at[next] != kUnreachable) continue;
+      at[next] = d;
+      fifo[tail++] = next;
     }
   }
+  distance.resize(static_cast<std::size_t>(cells));
+  for (int& value : distance) value = value == kBlocked ? kUnreachable : value;
 }
 
 void fill_heuristic(const RiskMap& map, int goal, HeuristicKind kind, const GridNeighbours& neighbours,
