@@ -3,7 +3,9 @@
 // Queries: the seed's case filter (DESIGN.md section 4) on the clean test split of the seed random
 // maps (eps 0.9) and wind maps (eps 0.8): start and goal with R <= 0.1, Manhattan distance >= 10,
 // feasible, optimal path longer than 16 moves. A seeded uniform sample of the qualifying ordered
-// pairs (RISKSTAR_BENCH_CASES per map kind, default 2000).
+// pairs (RISKSTAR_BENCH_CASES per map kind, default 2000). KIND random256: the same filter on four
+// generated 256 x 256 maps (eps 0.3, a tenth as many cases), pruned modes only, where the goal's
+// passes rather than the search are most of a query.
 //
 // One benchmark iteration plans every query once. Counters: cpu_us_per_query and wall_us_per_query
 // (the timed loop's thread CPU time and wall time over the queries it planned; on a shared machine
@@ -32,6 +34,7 @@
 #include <benchmark/benchmark.h>
 
 #include "engine/heuristics.h"
+#include "engine/random_maps.h"
 #include "engine/risk_map.h"
 #include "engine/search.h"
 #include "tests/oracles/boost_rcsp.h"
@@ -53,15 +56,14 @@ struct CaseSet {
   std::vector<BenchCase> cases;
 };
 
-// The seed's case filter, with the exact optimum from bfs + pruning (checked against Boost below).
-CaseSet select_cases(const std::string& kind, double min_safety, int wanted, std::uint64_t seed) {
+// The seed's case filter on `maps`, with the exact optimum from bfs + pruning (checked against
+// Boost below on the seed's maps).
+CaseSet select_cases(const std::string& kind, std::vector<RiskMap> maps, double min_safety, int wanted,
+                     std::uint64_t seed) {
   CaseSet set;
   set.kind = kind;
   set.min_safety = min_safety;
-  const std::string path = std::string(RISKSTAR_SOURCE_DIR) + "/tests/data/seed-maps/" + kind + ".npy";
-  const std::vector<RiskMap> all = load_maps(path);
-  for (int index : split_indices(path, "test", static_cast<int>(all.size()))) set.maps.push_back(all[index]);
-  if (set.maps.empty()) throw std::runtime_error(path + ": the test split is empty");
+  set.maps = std::move(maps);
 
   SearchOptions options;
   options.min_safety = min_safety;
@@ -95,12 +97,34 @@ int cases_per_kind() {
   return text != nullptr && std::atoi(text) > 0 ? std::atoi(text) : 2000;
 }
 
+// The test split of a seed map stack (tests/data/seed-maps/<kind>.npy).
+std::vector<RiskMap> seed_test_maps(const std::string& kind) {
+  const std::string path = std::string(RISKSTAR_SOURCE_DIR) + "/tests/data/seed-maps/" + kind + ".npy";
+  const std::vector<RiskMap> all = load_maps(path);
+  std::vector<RiskMap> maps;
+  for (int index : split_indices(path, "test", static_cast<int>(all.size()))) maps.push_back(all[index]);
+  if (maps.empty()) throw std::runtime_error(path + ": the test split is empty");
+  return maps;
+}
+
 const CaseSet& random_cases() {
-  static const CaseSet set = select_cases("random", 0.9, cases_per_kind(), 1);
+  static const CaseSet set = select_cases("random", seed_test_maps("random"), 0.9, cases_per_kind(), 1);
   return set;
 }
 const CaseSet& wind_cases() {
-  static const CaseSet set = select_cases("wind", 0.8, cases_per_kind(), 2);
+  static const CaseSet set = select_cases("wind", seed_test_maps("wind"), 0.8, cases_per_kind(), 2);
+  return set;
+}
+// Large maps, where the goal's passes (the pruning pass and the BFS table) are most of a query:
+// four 256 x 256 maps of the seed generator's mix (riskstar generate random --size 256,256
+// --seed 2026), eps 0.3, a tenth as many cases.
+const CaseSet& large_random_cases() {
+  static const CaseSet set = [] {
+    RandomMapOptions options;
+    options.rows = options.cols = 256;
+    return select_cases("random256", generate_random_maps(options, 4, 2026), 0.3,
+                        std::max(1, cases_per_kind() / 10), 3);
+  }();
   return set;
 }
 
@@ -259,6 +283,17 @@ void register_all() {
     benchmark::RegisterBenchmark(("boost_rcsp/" + set->kind).c_str(), bench_boost, set)
         ->Unit(benchmark::kMillisecond);
   }
+  // Without pruning a 256 x 256 query can take millions of labels: the pruned modes only.
+  const CaseSet* large = &large_random_cases();
+  std::fprintf(stderr, "%s: %zu cases from %zu generated maps, eps %.2f\n", large->kind.c_str(), large->cases.size(),
+               large->maps.size(), large->min_safety);
+  for (const EngineMode& mode : modes) {
+    if (!mode.prune || mode.paper_mode || !mode.rank_children) continue;
+    benchmark::RegisterBenchmark(("search/" + large->kind + "/" + mode.name).c_str(), bench_engine, large, mode)
+        ->Unit(benchmark::kMillisecond);
+  }
+  benchmark::RegisterBenchmark(("prune_pass/" + large->kind).c_str(), bench_prune_pass, large)
+      ->Unit(benchmark::kMillisecond);
 }
 
 }  // namespace
