@@ -39,7 +39,7 @@ for stage in $stages; do
   case $stage in
     tests)
       log "tests"
-      timeout "${TEST_TIMEOUT:-120}" "$bin/riskstar_tests" --gtest_filter='CublasLt.*:CudaTransformer.*:*CudaOpTest*' 2>&1 | tee "$OUT/tests.log" |
+      timeout "${TEST_TIMEOUT:-120}" "$bin/riskstar_tests" --gtest_filter='CublasLt.*:Cuda*.*' 2>&1 | tee "$OUT/tests.log" |
         grep -E "^\[  (FAILED|PASSED|SKIPPED) |OK \]|FAILED  \]|Failure|error|Expected|Which is|skipped" | head -80
       log "tests: $(grep -E '^\[  PASSED|^\[  FAILED' "$OUT/tests.log" | tr '\n' ' ')" ;;
     bench)
