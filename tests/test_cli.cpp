@@ -698,7 +698,8 @@ TEST(Cli, CommandsWithoutACudaModelNeverLoadCublasLt) {
   const auto map = temp_file("no-cublaslt.txt", kExample);
   for (const std::string& arguments :
        {std::string("--version"), "plan --map " + map + " --start 0,0 --goal 1,1 --min-safety 0.9"}) {
-    const std::string command = "LD_DEBUG=libs " + std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
+    const std::string command =
+        "env -u LD_DEBUG_OUTPUT LD_DEBUG=libs " + std::string(RISKSTAR_BINARY) + " " + arguments + " 2>&1";
     FILE* pipe = popen(command.c_str(), "r");
     ASSERT_NE(pipe, nullptr);
     std::string trace;
