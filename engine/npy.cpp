@@ -371,17 +371,20 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
   }
   std::vector<double> raw(count);
   const char* data = bytes.data() + payload;
-  for (std::size_t i = 0; i < count; ++i) {
-    const char* p = data + i * item;
-    if (descr == "<f8") raw[i] = load_le<double>(p);
-    else if (descr == "<f4") raw[i] = load_le<float>(p);
-    else if (descr == "<i8") raw[i] = static_cast<double>(load_le<std::int64_t>(p));
-    else if (descr == "<u8") raw[i] = static_cast<double>(load_le<std::uint64_t>(p));
-    else if (descr == "<i4") raw[i] = load_le<std::int32_t>(p);
-    else if (descr == "<u4") raw[i] = load_le<std::uint32_t>(p);
-    else if (descr == "|i1") raw[i] = static_cast<signed char>(*p);
-    else raw[i] = static_cast<unsigned char>(*p);
-  }
+  // One loop per dtype, the dtype chosen once: comparing descr for every element was a third of
+  // the read of a 65 MB float32 stack (159 -> 101 ms; wind.npy 2.6 -> 2.1 ms, most of the rest
+  // the first touch of the buffers' pages).
+  const auto convert = [&]<typename T>(T) {
+    for (std::size_t i = 0; i < count; ++i) raw[i] = static_cast<double>(load_le<T>(data + i * sizeof(T)));
+  };
+  if (descr == "<f8") convert(double{});
+  else if (descr == "<f4") convert(float{});
+  else if (descr == "<i8") convert(std::int64_t{});
+  else if (descr == "<u8") convert(std::uint64_t{});
+  else if (descr == "<i4") convert(std::int32_t{});
+  else if (descr == "<u4") convert(std::uint32_t{});
+  else if (descr == "|i1") convert(std::int8_t{});
+  else convert(std::uint8_t{});  // |u1, and |b1 (0 or 1)
   if (header.fortran_order && array.shape.size() > 1) {
     // Fortran order: the first index varies fastest. Reorder into C order.
     const std::size_t rank = array.shape.size();

@@ -219,6 +219,27 @@ TEST(Maps, RejectsIntegerAndBoolDtypesWithTheFix) {
             std::string::npos);
 }
 
+// Every dtype read_npy takes converts exactly, signs and the unsigned types' top values included
+// (each has its own conversion loop).
+TEST(Maps, ReadNpyConvertsEveryDtypeExactly) {
+  const auto read = [](const std::string& descr, const auto& values) {
+    return read_npy(write_raw_npy("dtype.npy", descr, "(4,)", false, values)).values;
+  };
+  EXPECT_EQ(read("<f8", std::vector<double>{-0.5, 0.1, 1e300, 0.0}), (std::vector<double>{-0.5, 0.1, 1e300, 0.0}));
+  EXPECT_EQ(read("<f4", std::vector<float>{-0.5f, 0.1f, 3e38f, 0.0f}),
+            (std::vector<double>{-0.5, double(0.1f), double(3e38f), 0.0}));
+  EXPECT_EQ(read("<i8", std::vector<std::int64_t>{-3, 0, 7, std::int64_t{1} << 40}),
+            (std::vector<double>{-3, 0, 7, 1099511627776.0}));
+  EXPECT_EQ(read("<u8", std::vector<std::uint64_t>{0, 7, std::uint64_t{1} << 63, 3}),
+            (std::vector<double>{0, 7, 9223372036854775808.0, 3}));
+  EXPECT_EQ(read("<i4", std::vector<std::int32_t>{-2147483647 - 1, -1, 0, 2147483647}),
+            (std::vector<double>{-2147483648.0, -1, 0, 2147483647.0}));
+  EXPECT_EQ(read("<u4", std::vector<std::uint32_t>{0, 1, 4294967295u, 5}), (std::vector<double>{0, 1, 4294967295.0, 5}));
+  EXPECT_EQ(read("|i1", std::vector<std::int8_t>{-128, -1, 0, 127}), (std::vector<double>{-128, -1, 0, 127}));
+  EXPECT_EQ(read("|u1", std::vector<std::uint8_t>{0, 1, 200, 255}), (std::vector<double>{0, 1, 200, 255}));
+  EXPECT_EQ(read("|b1", std::vector<std::uint8_t>{0, 1, 1, 0}), (std::vector<double>{0, 1, 1, 0}));
+}
+
 // numpy reads a header as a Python dict literal, where a repeated key keeps its last value; a
 // reader taking the first would see other data in the same file, so a repeat is refused.
 TEST(Maps, RejectsRepeatedHeaderKeys) {
