@@ -362,7 +362,7 @@ void validate_layout_file_options(const LayoutFileOptions& options) {
 CityLayout load_city_layout(const std::string& path, const LayoutFileOptions& options) {
   validate_layout_file_options(options);
   std::string text = read_whole_file(path);
-  refuse_utf16_text(text, path, "(Out-File -Encoding utf8, or Notepad's Save As with Encoding UTF-8)");
+  refuse_utf16_text(text, path);
   if (starts_with(text, "\xef\xbb\xbf")) text.erase(0, 3);  // a UTF-8 BOM (Notepad), as text maps allow
   if (text.empty()) throw InputError(path + ": the layout file is empty");
   if (starts_with(text, "type ")) return parse_movingai(path, text, options);

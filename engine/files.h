@@ -72,8 +72,11 @@ inline std::string read_input_file(const std::string& path, const std::string& c
 
 // InputError when `text`, the bytes of the text input `path`, starts with a UTF-16 byte-order mark:
 // Windows PowerShell's > and Out-File write UTF-16, whose every other byte, read as UTF-8, is a NUL.
-// `how_to_save` names the ways to save it as UTF-8 that fit the file, in parentheses.
-inline void refuse_utf16_text(const std::string& text, const std::string& path, const std::string& how_to_save) {
+// `how_to_save` names the ways to save it as UTF-8 that fit the file, in parentheses (by default
+// those of a text file edited by hand).
+inline void refuse_utf16_text(const std::string& text, const std::string& path,
+                              const std::string& how_to_save =
+                                  "(Out-File -Encoding utf8, or Notepad's Save As with Encoding UTF-8)") {
   if (text.starts_with("\xFF\xFE") || text.starts_with("\xFE\xFF")) {
     throw InputError(path + ": is UTF-16 text (it starts with a UTF-16 byte-order mark); save it as UTF-8 " +
                      how_to_save);

@@ -97,7 +97,7 @@ RiskMap map_from_text(const std::string& path) {
   // One map of at most kMaxMapCells cells, each a number of a few dozen characters at most.
   std::string text = read_input_file(path, path + ": cannot open; check the path", std::uintmax_t{1} << 30,
                                      "a text map of at most 2^24 cells");
-  refuse_utf16_text(text, path, "(Out-File -Encoding utf8, or Notepad's Save As with Encoding UTF-8)");
+  refuse_utf16_text(text, path);
   std::istringstream in(std::move(text));
   RiskMap map;
   std::string line;
@@ -222,7 +222,7 @@ std::vector<int> split_indices(const std::string& path, const std::string& split
   int index = 0;
   bool first_line = true;
   while (std::getline(in, line)) {
-    if (first_line) refuse_utf16_text(line, split_path, "(Out-File -Encoding utf8, or Notepad's Save As with Encoding UTF-8)");
+    if (first_line) refuse_utf16_text(line, split_path);
     if (std::exchange(first_line, false) && line.rfind("\xef\xbb\xbf", 0) == 0) line.erase(0, 3);  // a UTF-8 BOM
     if (line.find_first_not_of(" \t\r") == std::string::npos) continue;
     std::istringstream fields(line);

@@ -41,6 +41,12 @@ std::string error_of(const std::string& path) {
   return "";
 }
 
+// Loading `path` throws an InputError whose message holds `fragment`.
+void expect_refused(const std::string& path, const std::string& fragment) {
+  const std::string message = error_of(path);
+  EXPECT_NE(message.find(fragment), std::string::npos) << path << ": missing '" << fragment << "' in: " << message;
+}
+
 TEST(CityLayout, GeneratorIsSeededAndCoversWhatItIsAskedTo) {
   const CityLayout a = generate_city(7, 16, 16), b = generate_city(7, 16, 16), c = generate_city(8, 16, 16);
   EXPECT_EQ(a.height, b.height);
@@ -80,9 +86,9 @@ TEST(CityLayout, LoadsMovingAiMaps) {
   EXPECT_TRUE(std::isinf(city.at(1, 1)));
   EXPECT_EQ(city.at(1, 2), 0.0);  // water is open air for a drone
   const std::string bad = write_file("bad.map", "type octile\nheight 1\nwidth 3\nmap\n.X.\n");
-  EXPECT_NE(error_of(bad).find("unknown terrain 'X'"), std::string::npos) << error_of(bad);
+  expect_refused(bad, "unknown terrain 'X'");
   const std::string short_map = write_file("short.map", "type octile\nheight 3\nwidth 2\nmap\n..\n..\n");
-  EXPECT_NE(error_of(short_map).find("header says 3"), std::string::npos) << error_of(short_map);
+  expect_refused(short_map, "header says 3");
 }
 
 TEST(CityLayout, LoadsAsciiAndBinaryPgm) {
@@ -100,22 +106,17 @@ TEST(CityLayout, LoadsAsciiAndBinaryPgm) {
   half.pgm_metres_per_level = 0.5;
   EXPECT_EQ(load_city_layout(ascii, half).at(1, 0), 15.0);
   const std::string truncated = write_file("trunc.pgm", "P5\n3 2\n255\n\x01\x02");
-  EXPECT_NE(error_of(truncated).find("truncated"), std::string::npos) << error_of(truncated);
+  expect_refused(truncated, "truncated");
   // A header's size is checked before its cells are allocated: these were std::bad_alloc and
   // std::out_of_range, reported as internal errors.
   const std::string huge = write_file("huge.pgm", "P2\n100000 100000\n255\n");
-  EXPECT_NE(error_of(huge).find("100000 x 100000 map is larger than"), std::string::npos)
-      << error_of(huge);
+  expect_refused(huge, "100000 x 100000 map is larger than");
   const std::string past_long = write_file("past_long.pgm", "P2\n99999999999999999999 2\n255\n");
-  EXPECT_NE(error_of(past_long).find("the width 99999999999999999999 is too large"),
-            std::string::npos)
-      << error_of(past_long);
+  expect_refused(past_long, "the width 99999999999999999999 is too large");
   const std::string junk_width = write_file("junk_width.pgm", "P2\n2x 2\n255\n0 1\n2 3\n");
-  EXPECT_NE(error_of(junk_width).find("the width '2x' is not a whole number"), std::string::npos)
-      << error_of(junk_width);
+  expect_refused(junk_width, "the width '2x' is not a whole number");
   const std::string wide = write_file("wide.map", "type octile\nheight 5000\nwidth 5000\nmap\n");
-  EXPECT_NE(error_of(wide).find("5000 x 5000 map is larger than"), std::string::npos)
-      << error_of(wide);
+  expect_refused(wide, "5000 x 5000 map is larger than");
 }
 
 TEST(CityLayout, LoadsTextGridsAndRoundTrips) {
@@ -128,25 +129,21 @@ TEST(CityLayout, LoadsTextGridsAndRoundTrips) {
   save_city_layout(copy, city);
   EXPECT_EQ(load_city_layout(copy).height, city.height);
   const std::string ragged = write_file("ragged.txt", "0 1 2\n3 4\n");
-  EXPECT_NE(error_of(ragged).find("has 2 values, the first row has 3"), std::string::npos) << error_of(ragged);
+  expect_refused(ragged, "has 2 values, the first row has 3");
   const std::string negative = write_file("negative.txt", "0 -3\n");
-  EXPECT_NE(error_of(negative).find("must be >= 0"), std::string::npos) << error_of(negative);
-  EXPECT_NE(error_of(temp_path("does_not_exist.txt")).find("cannot open"), std::string::npos);
+  expect_refused(negative, "must be >= 0");
+  expect_refused(temp_path("does_not_exist.txt"), "cannot open");
 }
 
 // A missing height between separators is a missing cell, as in text risk maps: "0,,40" was a
 // row of two heights, and a grid with the gap in every row loaded one column narrower.
 TEST(CityLayout, EmptyTextGridFieldsAreRefusedWithTheirPosition) {
   const std::string gap = write_file("gap-city.csv", "0,,40\n0,,40\n");
-  EXPECT_NE(error_of(gap).find("gap-city.csv: line 1, field 2 is empty; every cell needs a height"),
-            std::string::npos)
-      << error_of(gap);
+  expect_refused(gap, "gap-city.csv: line 1, field 2 is empty; every cell needs a height");
   const std::string trailing = write_file("trail-city.csv", "0,40\n0;40;\n");
-  EXPECT_NE(error_of(trailing).find("trail-city.csv: line 2, field 3 is empty"), std::string::npos)
-      << error_of(trailing);
+  expect_refused(trailing, "trail-city.csv: line 2, field 3 is empty");
   const std::string leading = write_file("lead-city.csv", " ,0,40\n");
-  EXPECT_NE(error_of(leading).find("lead-city.csv: line 1, field 1 is empty"), std::string::npos)
-      << error_of(leading);
+  expect_refused(leading, "lead-city.csv: line 1, field 1 is empty");
   const CityLayout spaced = load_city_layout(write_file("spaced-city.csv", "0 , 40\n\t5;\t6\n"));
   EXPECT_EQ(spaced.height, (std::vector<double>{0, 40, 5, 6}));
 }
@@ -169,8 +166,7 @@ TEST(CityLayout, MovingAiHeaderValuesAreWholeIntegers) {
     const std::string path =
         write_file("junk-header.map", "type octile\n" + header + "\nwidth 3\nmap\n...\n...\n...\n");
     const std::string message = "junk-header.map: line 2: '" + header + "' needs a positive integer after 'height'";
-    EXPECT_NE(error_of(path).find(message), std::string::npos)
-        << error_of(path);
+    expect_refused(path, message);
   }
   const std::string spaced = write_file("spaced-header.map", "type octile\nheight  1 \r\nwidth 2\t\nmap\n..\n");
   EXPECT_EQ(load_city_layout(spaced).cols, 2);
@@ -179,10 +175,8 @@ TEST(CityLayout, MovingAiHeaderValuesAreWholeIntegers) {
 // A plain (P2) PGM holds one image: values past its width x height were dropped without a word.
 TEST(CityLayout, PlainPgmWithValuesPastItsSizeIsRefused) {
   const std::string extra = write_file("extra.pgm", "P2\n3 1\n255\n0 1 2\n4\n");
-  EXPECT_NE(error_of(extra).find("extra.pgm: PGM raster has more than the 3 values its header announces (width 3, "
-                                 "height 1; the first extra at byte 17)"),
-            std::string::npos)
-      << error_of(extra);
+  expect_refused(extra, "extra.pgm: PGM raster has more than the 3 values its header announces (width 3, "
+                        "height 1; the first extra at byte 17)");
   const std::string trailing = write_file("trailing.pgm", "P2\n2 2\n255\n0 1\n2 3\r\n# done\n\n");
   EXPECT_EQ(load_city_layout(trailing).height, (std::vector<double>{0, 1, 2, 3}));
 }
@@ -192,16 +186,12 @@ TEST(CityLayout, PlainPgmWithValuesPastItsSizeIsRefused) {
 // at some byte when it was the last.
 TEST(CityLayout, PlainPgmValueWithAFractionIsReportedWhereItIs) {
   const std::string middle = write_file("fraction.pgm", "P2\n3 2\n255\n0 10 20\n30 1.5 255\n");
-  EXPECT_NE(error_of(middle).find("fraction.pgm: PGM value 4 (row 1, column 1) is '1.5', not a gray level; "
-                                  "a P2 raster holds whole numbers 0..255"),
-            std::string::npos)
-      << error_of(middle);
+  expect_refused(middle, "fraction.pgm: PGM value 4 (row 1, column 1) is '1.5', not a gray level; "
+                         "a P2 raster holds whole numbers 0..255");
   const std::string last = write_file("fraction-last.pgm", "P2\n3 2\n255\n0 10 20\n30 40 1.5\n");
-  EXPECT_NE(error_of(last).find("fraction-last.pgm: PGM value 5 (row 1, column 2) is '1.5', not a gray level"),
-            std::string::npos)
-      << error_of(last);
+  expect_refused(last, "fraction-last.pgm: PGM value 5 (row 1, column 2) is '1.5', not a gray level");
   const std::string letters = write_file("letters.pgm", "P2\n3 1\n255\n0 10abc 20\n");
-  EXPECT_NE(error_of(letters).find("PGM value 1 (row 0, column 1) is '10abc'"), std::string::npos) << error_of(letters);
+  expect_refused(letters, "PGM value 1 (row 0, column 1) is '10abc'");
   // A comment right after a value is still a comment.
   EXPECT_EQ(load_city_layout(write_file("comment.pgm", "P2\n2 1\n255\n5# five\n7\n")).height,
             (std::vector<double>{5, 7}));
@@ -210,9 +200,7 @@ TEST(CityLayout, PlainPgmValueWithAFractionIsReportedWhereItIs) {
 // strtod stops at a NUL byte as at the end of the text: "50", NUL, "7" was read as 50 metres.
 TEST(CityLayout, ANulByteInsideAHeightIsRefused) {
   const std::string path = write_file("nul-city.txt", std::string("0 50\0" "7\n", 7));
-  EXPECT_NE(error_of(path).find("nul-city.txt: line 1 (x = 0, y = 1): '50\\x007' is not a number"),
-            std::string::npos)
-      << error_of(path);
+  expect_refused(path, "nul-city.txt: line 1 (x = 0, y = 1): '50\\x007' is not a number");
 }
 
 // A text grid of more cells than a layout may have was read whole before any size check: a
@@ -222,10 +210,8 @@ TEST(CityLayout, TextGridPastTheCellLimitIsRefusedWhileReading) {
   lines.reserve(2 * ((std::size_t{1} << 24) + 1));
   for (std::size_t i = 0; i <= (std::size_t{1} << 24); ++i) lines += "0\n";
   const std::string path = write_file("tall-city.txt", lines);
-  EXPECT_NE(error_of(path).find("tall-city.txt: more than 16777216 heights; a layout has at most that many "
-                                "cells (4096 x 4096)"),
-            std::string::npos)
-      << error_of(path);
+  expect_refused(path, "tall-city.txt: more than 16777216 heights; a layout has at most that many "
+                       "cells (4096 x 4096)");
   std::filesystem::remove(path);
 }
 
