@@ -632,6 +632,71 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   EXPECT_FALSE(f32.bf16_residual_active());
 }
 
+// The projection, residual add and LN2 in one kernel on the bf16 stream (set_projection_norm)
+// against the Eigen model and the per-op pair: random compact weights and the shipped ones in
+// chunks (150 queries: 64, 64, 22); repeats bit for bit; 3 queries (the float32 stream) are
+// untouched by it. The paper's width, float32 and post-norm models refuse it.
+TEST(CudaTransformer, ProjectionNormMatchesCpu) {
+  REQUIRE_GPU();
+  struct Model {
+    std::string name;
+    TransformerWeights weights;
+  };
+  std::vector<Model> models;
+  for (const char* preset : {"compact-128", "compact-256"})
+    models.push_back({preset, random_transformer(transformer_preset(preset), 81)});
+  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
+  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"})
+    if (std::filesystem::exists(directory / name))
+      models.push_back({name, load_transformer((directory / name).string())});
+  const int batch = 150;
+  for (const Model& m : models) {
+    const TransformerWeights rounded = rounded_like_bf16_path(m.weights);
+    const CpuTransformer cpu(rounded);
+    CudaTransformer model(m.weights, CudaPrecision::bf16, 64);
+    model.set_fused_kernel(false);
+    model.set_bf16_residual(true);
+    const int T = m.weights.config.tokens();
+    const Queries q = random_queries(m.weights.config, batch, 82);
+    std::vector<float> ref(std::size_t(batch) * T), pair(ref.size(), NAN), first(ref.size(), NAN),
+        second(ref.size(), NAN);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    model.set_projection_norm(false);
+    EXPECT_FALSE(model.projection_norm_active()) << m.name;
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, pair.data());
+    model.set_projection_norm(true);
+    ASSERT_TRUE(model.projection_norm_active()) << m.name;
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, first.data());
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
+    const double error = relative_error(first, ref), against_pair = relative_error(first, pair);
+    std::printf("[ projection norm ] %s: relative error %.2e (per-op pair %.2e; fused against "
+                "the pair %.2e)\n", m.name.c_str(), error, relative_error(pair, ref), against_pair);
+    EXPECT_LT(error, 1e-2) << m.name;
+    // The same rounding points; only the products' and the statistics' order of summation
+    // differ, which flips a bf16 rounding of the stream now and then.
+    EXPECT_LT(against_pair, 5e-3) << m.name;
+    EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+        << m.name << ": repeated runs differ";
+    std::vector<float> small_on(std::size_t(3) * T, NAN), small_off(small_on.size(), NAN);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, small_on.data());
+    model.set_projection_norm(false);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, small_off.data());
+    EXPECT_EQ(0, std::memcmp(small_on.data(), small_off.data(), small_on.size() * sizeof(float)))
+        << m.name << ": 3 queries took the fused projection";
+  }
+  CudaTransformer paper(random_transformer(transformer_preset("paper"), 83), CudaPrecision::bf16);
+  paper.set_projection_norm(true);
+  EXPECT_FALSE(paper.projection_norm_active()) << "d_model 864";
+  CudaTransformer f32(random_transformer(transformer_preset("compact-128"), 84), CudaPrecision::f32);
+  f32.set_projection_norm(true);
+  EXPECT_FALSE(f32.projection_norm_active()) << "float32";
+  TransformerConfig post = transformer_preset("compact-128");
+  post.norm = NormPlacement::post;
+  CudaTransformer post_model(random_transformer(post, 85), CudaPrecision::bf16);
+  post_model.set_projection_norm(true);
+  EXPECT_FALSE(post_model.projection_norm_active()) << "post-norm";
+}
+
 // Chunks spread over several lanes (set_lanes: a workspace and a stream each, forked from the
 // model's stream and joined back) give the bits of the same cut on one lane, on the host path and
 // on device pointers, with the output poisoned before each run; against the Eigen model within the
