@@ -124,21 +124,17 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // the default since v14) with the unfused end (ln_f in place, then the pool and the head): for
 // bf16 pre-norm models the default path but for the end, fused by default since v15;
 // fused_pool, the per-op path on the float32 stream (per-op FFN) ending in one ln_f + pool +
-// head kernel (CudaTransformer::set_fused_final_pool); projection_norm, the default path with
-// the attention projection, its residual add and LN2 in one kernel on the bf16 stream
-// (CudaTransformer::set_projection_norm).
+// head kernel (CudaTransformer::set_fused_final_pool).
 enum class Path {
-  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, projection_norm
+  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool
 };
 
 void select_path(CudaTransformer& model, Path path) {
-  // projection_norm is the default path but for that one setting.
-  const bool defaults = path == Path::per_op || path == Path::projection_norm;
   model.set_fused_kernel(path == Path::fused);
   // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
   // the bf16 stream.
   model.set_fused_final_pool(path == Path::fused_pool ||
-                             (defaults && CudaTransformer::default_fused_final_pool()));
+                             (path == Path::per_op && CudaTransformer::default_fused_final_pool()));
   // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH). Then the stream: the FFN choice and the bf16 stream
   // exclude each other, and the later call wins, as in the engine's start-up (per_op: the
@@ -146,14 +142,12 @@ void select_path(CudaTransformer& model, Path path) {
   using FfnChoice = CudaTransformer::FfnChoice;
   if (path == Path::fused_ffn) model.set_ffn_choice(FfnChoice::fused, 1);
   else if (path == Path::timed_ffn) model.set_ffn_choice(FfnChoice::timed, 64);
-  else if (defaults)
+  else if (path == Path::per_op)
     model.set_ffn_choice(CudaTransformer::default_ffn_choice(model.config()), 64);
   else model.set_ffn_choice(FfnChoice::per_op, 64);
   if (path == Path::bf16_residual) model.set_bf16_residual(true);
-  else if (defaults) model.set_bf16_residual(CudaTransformer::default_bf16_residual());
+  else if (path == Path::per_op) model.set_bf16_residual(CudaTransformer::default_bf16_residual());
   else model.set_bf16_residual(false);
-  model.set_projection_norm(path == Path::projection_norm ||
-                            (defaults && CudaTransformer::default_projection_norm()));
 }
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
@@ -162,10 +156,7 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
   if (batch > 8)
     state.SetLabel(model.ffn_path_name(std::min(batch, model.max_chunk())) +
                    (model.bf16_residual_active() ? ", bf16 stream" : "") +
-                   (model.fused_final_pool_active() ? ", fused final pool" : "") +
-                   (model.projection_norm_active() && model.bf16_residual_active()
-                        ? ", fused projection norm"
-                        : ""));
+                   (model.fused_final_pool_active() ? ", fused final pool" : ""));
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
@@ -292,8 +283,6 @@ bool register_all() {
                    {64, 512, 4096});
         device_row("device/" + tag + "/fused_pool", preset, precision, Path::fused_pool,
                    {64, 512, 4096});
-        device_row("device/" + tag + "/projection_norm", preset, precision,
-                   Path::projection_norm, {64, 512, 4096});
       }
       if (precision == CudaPrecision::bf16) {
         if (std::string(preset) == "paper")

@@ -25,7 +25,6 @@
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
 #include "kernels/cuda/pool_head.cuh"
-#include "kernels/cuda/projection_norm.cuh"
 #include "kernels/cuda/transformer_cuda.h"
 #include "kernels/safetensors.h"
 #include "kernels/transformer_ops_cpu.h"
@@ -838,91 +837,6 @@ TEST(CudaFusedFfn, RefusesOtherShapes) {
   EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
   args.kernel = cuda::FusedFfnKernel::mma_sync;  // a projection on the mma.sync kernel
   EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
-}
-
-// ---- the attention sublayer's projection, residual add and LN2 in one kernel --------------
-
-// x = bf16(x + attention proj^T + bias); normed = bf16(LN(x)): against cpu_ops::linear, the add
-// rounded to bf16 and cpu_ops::layernorm of what was stored. Rows below a tile (64), a partial
-// last tile, and enough tiles that each persistent block takes several.
-TEST(CudaProjectionNorm, MatchesReference) {
-  REQUIRE_GPU();
-  struct Shape {
-    int rows, channels;
-  };
-  const float eps = 1e-5f;
-  for (Shape s : {Shape{48, 128}, Shape{300, 256}, Shape{40000, 128}, Shape{20032, 256},
-                  Shape{1024, 256}}) {
-    const int N = s.rows, C = s.channels;
-    const std::string where = std::to_string(N) + " rows, C " + std::to_string(C);
-    const std::size_t n = std::size_t(N) * C;
-    const auto attention = rounded_bf16(uniform(n, -1.0f, 1.0f));
-    const auto weight = rounded_bf16(uniform(std::size_t(C) * C, -0.15f, 0.15f));
-    const auto proj_bias = rounded_bf16(uniform(C, -0.5f, 0.5f));
-    const auto x0 = rounded_bf16(uniform(n, -3.0f, 3.0f));
-    const auto ln_weight = uniform(C, 0.5f, 1.5f), ln_bias = uniform(C, -0.5f, 0.5f);
-
-    std::vector<float> ref_x(n), ref_normed(n);
-    cpu_ops::linear(attention.data(), weight.data(), proj_bias.data(), N, C, C, ref_x.data());
-    for (std::size_t i = 0; i < n; ++i) ref_x[i] = x0[i] + ref_x[i];
-    ref_x = rounded_bf16(ref_x);
-    cpu_ops::layernorm(ref_x.data(), ln_weight.data(), ln_bias.data(), N, C, eps,
-                       ref_normed.data());
-
-    auto d_attention = to_device<bf16>(attention), d_weight = to_device<bf16>(weight);
-    auto d_proj_bias = to_device<bf16>(proj_bias);
-    auto d_ln_weight = to_device<float>(ln_weight), d_ln_bias = to_device<float>(ln_bias);
-    std::vector<float> first_x, first_normed;
-    for (int repeat = 0; repeat < 2; ++repeat) {
-      auto d_x = to_device<bf16>(x0);
-      DeviceBuffer<bf16> normed(n);
-      poison(normed);
-      cuda::ProjectionNormArgs args;
-      args.attention = d_attention.get();
-      args.proj_weight = d_weight.get();
-      args.proj_bias = d_proj_bias.get();
-      args.x = d_x.get();
-      args.ln_weight = d_ln_weight.get();
-      args.ln_bias = d_ln_bias.get();
-      args.eps = eps;
-      args.normed = normed.get();
-      args.rows = N;
-      args.channels = C;
-      cuda::launch_projection_norm(args, nullptr);
-      const auto got_x = to_host(d_x), got_normed = to_host(normed);
-      // x: only the products' summation order differs (a rounding flips now and then).
-      const double x_error = relative_error(got_x, ref_x);
-      const double normed_error = relative_error(got_normed, ref_normed);
-      EXPECT_LT(x_error, 1e-3) << where;
-      EXPECT_LT(normed_error, tolerance<bf16>()) << where;
-      if (repeat == 0) {
-        std::printf("[ INFO     ] %s: x error %.2e, normed error %.2e\n", where.c_str(), x_error,
-                    normed_error);
-        first_x = got_x;
-        first_normed = got_normed;
-      } else {
-        EXPECT_EQ(0, std::memcmp(first_x.data(), got_x.data(), n * 4)) << where << ": x repeats";
-        EXPECT_EQ(0, std::memcmp(first_normed.data(), got_normed.data(), n * 4))
-            << where << ": normed repeats";
-      }
-    }
-  }
-}
-
-TEST(CudaProjectionNorm, RefusesOtherShapes) {
-  REQUIRE_GPU();
-  EXPECT_TRUE(cuda::projection_norm_supports(256, 128));
-  EXPECT_TRUE(cuda::projection_norm_supports(300, 256));
-  std::string why;
-  EXPECT_FALSE(cuda::projection_norm_supports(256, 864, &why));  // the paper's width
-  EXPECT_NE(why.find("d_model 864"), std::string::npos) << why;
-  EXPECT_FALSE(cuda::projection_norm_supports(256, 64));
-  EXPECT_FALSE(cuda::projection_norm_supports(0, 128, &why));
-  EXPECT_NE(why.find("rows 0"), std::string::npos) << why;
-  cuda::ProjectionNormArgs args;
-  args.rows = 256;
-  args.channels = 128;  // every buffer missing
-  EXPECT_THROW(cuda::launch_projection_norm(args, nullptr), std::invalid_argument);
 }
 
 }  // namespace

@@ -28,7 +28,6 @@
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
 #include "kernels/cuda/pool_head.cuh"
-#include "kernels/cuda/projection_norm.cuh"
 #include "kernels/learned_heuristic.h"
 #include "kernels/safetensors.h"
 
@@ -66,8 +65,6 @@ class CudaTransformer::Engine {
   virtual bool bf16_residual_active() const = 0;
   virtual void set_fused_final_pool(bool enabled) = 0;
   virtual bool fused_final_pool_active() const = 0;
-  virtual void set_projection_norm(bool enabled) = 0;
-  virtual bool projection_norm_active() const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
 };
@@ -204,7 +201,6 @@ class EngineImpl final : public CudaTransformer::Engine {
       set_bf16_residual(CudaTransformer::default_bf16_residual());
     }
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
-    set_projection_norm(CudaTransformer::default_projection_norm());
   }
 
   ~EngineImpl() override {
@@ -348,13 +344,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     if (enabled) allocate_lane_extras();
   }
   bool fused_final_pool_active() const override { return fused_final_pool_; }
-
-  void set_projection_norm(bool enabled) override {
-    projection_norm_ = enabled && std::is_same_v<Scalar, __nv_bfloat16> &&
-                       config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
-                       cuda::projection_norm_supports(config_.tokens(), config_.d_model);
-  }
-  bool projection_norm_active() const override { return projection_norm_; }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
     if (timed && timed_ffn_paths_.count(timed_size_class(batch)) == 0) return "untimed";
@@ -929,40 +918,22 @@ class EngineImpl final : public CudaTransformer::Engine {
                 lane_gemm_workspace());
       cuda::launch_attention<Scalar>(lane_->qkv.get(), count, T, C, config_.n_heads,
                                      lane_->attention_out.get(), lane_->stream);
-      // x += proj(attention) + bias, then LN2, in one kernel (set_projection_norm) on the bf16
-      // stream; otherwise the add in the matmul's epilogue (beta 1 on the stream) and LN2 below.
-      const bool projection_norm = kBf16Stream && pre && projection_norm_ && !fused_ffn;
-      if (projection_norm) {
-        if constexpr (kBf16Stream && std::is_same_v<Scalar, __nv_bfloat16>) {
-          cuda::ProjectionNormArgs args;
-          args.attention = lane_->attention_out.get();
-          args.proj_weight = layer.proj_weight.get();
-          args.proj_bias = layer.proj_bias_scalar.get();
-          args.x = x;
-          args.ln_weight = layer.ln2_weight.get();
-          args.ln_bias = layer.ln2_bias.get();
-          args.eps = eps;
-          args.normed = lane_->normed.get();
-          args.rows = rows;
-          args.channels = C;
-          cuda::launch_projection_norm(args, lane_->stream);
-        }
-      } else if (!fused_projection) {
+      // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
+      if (!fused_projection)
         gemm_.run(kScalar, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
                   stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
                   cuda::GemmEpilogue::bias, lane_->stream, true, lane_gemm_workspace());
-      }
       if (fused_ffn) {
         // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
         run_fused_ffn(i, rows, fused_projection, ffn_kernel);
         continue;
       }
-      if (pre && !projection_norm) {
+      if (pre) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
                                                 lane_->normed.get(), lane_->stream);
-      } else if (!pre) {
+      } else {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::post_norm, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps,
@@ -1070,8 +1041,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool fused_ffn_supported_ = false;
   // The fused ln_f + pool of the per-op path (set_fused_final_pool), for chunks up to chunk_.
   bool fused_final_pool_ = false;
-  // The projection, residual add and LN2 in one kernel on the bf16 stream (set_projection_norm).
-  bool projection_norm_ = false;
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
   DeviceBuffer<__nv_bfloat16> fused_weight_stream_;  // the fused kernel's weight ring source
   DeviceBuffer<unsigned char> fused_layer_params_;     // its blocks' small parameters
@@ -1125,8 +1094,6 @@ void CudaTransformer::set_bf16_residual(bool enabled) { engine_->set_bf16_residu
 void CudaTransformer::set_fused_final_pool(bool enabled) { engine_->set_fused_final_pool(enabled); }
 bool CudaTransformer::fused_final_pool_active() const { return engine_->fused_final_pool_active(); }
 bool CudaTransformer::bf16_residual_active() const { return engine_->bf16_residual_active(); }
-void CudaTransformer::set_projection_norm(bool enabled) { engine_->set_projection_norm(enabled); }
-bool CudaTransformer::projection_norm_active() const { return engine_->projection_norm_active(); }
 CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
                                                                        int start, int goal,
                                                                        int runs) {
@@ -1175,12 +1142,6 @@ bool CudaTransformer::default_bf16_residual() {
 bool CudaTransformer::default_fused_final_pool() {
   const char* value = std::getenv("RISKSTAR_CUDA_FINAL_POOL");
   return value == nullptr || std::string(value) != "unfused";
-}
-
-// Off unless RISKSTAR_CUDA_PROJECTION_NORM=1: not yet measured against the per-op pair on a GPU.
-bool CudaTransformer::default_projection_norm() {
-  const char* value = std::getenv("RISKSTAR_CUDA_PROJECTION_NORM");
-  return value != nullptr && std::string(value) == "1";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -139,17 +139,6 @@ class CudaTransformer {
   // The end a model starts with: fused unless RISKSTAR_CUDA_FINAL_POOL=unfused.
   static bool default_fused_final_pool();
 
-  // On the bf16 residual stream (chunks of more than 8 queries), bf16 pre-norm models of
-  // d_model 128 or 256 can run the attention sublayer's output projection, its residual add and
-  // LN2 as one kernel (kernels/cuda/projection_norm.cuh) instead of the proj matmul adding onto
-  // the stream and the LayerNorm kernel reading it back: one read of the stream less a block
-  // (0.54 GB at compact-256 and 4096 queries). projection_norm_active() says whether the model
-  // takes it (set, and the model and device fit); others keep the pair.
-  void set_projection_norm(bool enabled);
-  bool projection_norm_active() const;
-  // The setting a model starts with: RISKSTAR_CUDA_PROJECTION_NORM=1 turns it on.
-  static bool default_projection_norm();
-
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
   // device copies of the query. median_us[p]: phase p's median over the runs of its median over
