@@ -10,6 +10,7 @@
 
 #include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/skinny_gemm.cuh"
 
 namespace riskstar::cuda {
 namespace {
@@ -37,6 +38,12 @@ std::string environment(const char* name) {
 // the choice, on stderr.
 bool report_setting() {
   static const bool enabled = environment("RISKSTAR_LT_REPORT") == "1";
+  return enabled;
+}
+
+// RISKSTAR_SKINNY_GEMM=0: cuBLASLt only (the skinny kernel's variants are not timed).
+bool skinny_setting() {
+  static const bool enabled = environment("RISKSTAR_SKINNY_GEMM") != "0";
   return enabled;
 }
 
@@ -158,19 +165,32 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
   const float zero = 0.0f;
   if (!chosen.tuned) {
     chosen.tuned = true;
+    if (skinny_setting() && in_type == ElementType::bf16 && alignment >= 16)
+      for (const SkinnyVariant& v :
+           skinny_gemm_variants(in_type, rows, in_features, out_features, in, weight, out))
+        chosen.skinny_variants.emplace_back(v.n_tile, v.split);
     const std::size_t out_bytes =
         static_cast<std::size_t>(rows) * out_features * element_bytes(out_type);
-    if (chosen.candidate_count > 1 && out_bytes <= (std::size_t{64} << 20)) {
+    const int skinny_count = static_cast<int>(chosen.skinny_variants.size());
+    if (chosen.candidate_count + skinny_count > 1 && out_bytes <= (std::size_t{64} << 20)) {
       void* scratch = nullptr;
       CUDA_CHECK(cudaMalloc(&scratch, out_bytes));
       cudaEvent_t begin, end;
       CUDA_CHECK(cudaEventCreate(&begin));
       CUDA_CHECK(cudaEventCreate(&end));
-      float best = 0.0f, first = 0.0f;  // ms for 5 launches
+      float best = 0.0f, first = 0.0f, best_skinny = 0.0f;  // ms for 5 launches
       int best_index = 0;
-      for (int candidate = 0; candidate < chosen.candidate_count; ++candidate) {
-        const cublasLtMatmulAlgo_t& algorithm = chosen.candidates[candidate];
+      // Candidates 0 .. candidate_count - 1 are cuBLASLt's, then the skinny variants.
+      for (int candidate = 0; candidate < chosen.candidate_count + skinny_count; ++candidate) {
+        const bool skinny = candidate >= chosen.candidate_count;
+        const cublasLtMatmulAlgo_t& algorithm = chosen.candidates[skinny ? 0 : candidate];
         auto launch = [&] {
+          if (skinny) {
+            const auto [n_tile, split] = chosen.skinny_variants[candidate - chosen.candidate_count];
+            launch_skinny_gemm({n_tile, split}, out_type, in, weight, bias, scratch, rows,
+                               in_features, out_features, epilogue, false, stream);
+            return CUBLAS_STATUS_SUCCESS;
+          }
           return cublas_lt().Matmul(handle_, chosen.operation, &one, weight, chosen.weight_layout,
                                     in, chosen.in_layout, &zero, scratch, chosen.out_layout,
                                     scratch, chosen.out_layout, &algorithm, workspace,
@@ -184,26 +204,38 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
         float ms = 0.0f;
         CUDA_CHECK(cudaEventElapsedTime(&ms, begin, end));
         if (candidate == 0) first = ms;
+        if (skinny && (best_skinny == 0.0f || ms < best_skinny)) best_skinny = ms;
         if (best == 0.0f || ms < best) {
           best = ms;
           best_index = candidate;
-          chosen.algorithm = algorithm;
+          chosen.skinny = skinny ? candidate - chosen.candidate_count : -1;
+          if (!skinny) chosen.algorithm = algorithm;
         }
       }
       if (report_setting()) {
         std::fprintf(stderr,
                      "cuBLASLt %d x %d -> %d: first candidate %.2f us, chosen %.2f us (candidate "
-                     "%d of %d, algo %d, tile %u, split-K %d)\n",
+                     "%d of %d, algo %d, tile %u, split-K %d)",
                      rows, in_features, out_features, first * 200.0f, best * 200.0f, best_index,
                      chosen.candidate_count,
                      config_attribute<int32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_ID),
                      config_attribute<uint32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_TILE_ID),
                      config_attribute<int32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_SPLITK_NUM));
+        if (skinny_count > 0)
+          std::fprintf(stderr, "; skinny best %.2f us%s", best_skinny * 200.0f,
+                       chosen.skinny >= 0 ? " (chosen)" : "");
+        std::fprintf(stderr, "\n");
       }
       CUDA_CHECK(cudaEventDestroy(begin));
       CUDA_CHECK(cudaEventDestroy(end));
       CUDA_CHECK(cudaFree(scratch));
     }
+  }
+  if (chosen.skinny >= 0) {
+    const auto [n_tile, split] = chosen.skinny_variants[chosen.skinny];
+    launch_skinny_gemm({n_tile, split}, out_type, in, weight, bias, out, rows, in_features,
+                       out_features, epilogue, accumulate, stream);
+    return;
   }
   // C = D = out: with beta 1 the product lands on top of what out holds.
   CUDA_CHECK(cublas_lt().Matmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,
