@@ -41,6 +41,15 @@ bool report_setting() {
   return enabled;
 }
 
+// How candidates are timed: graph (the default) replays 5 launches captured in a CUDA graph, the
+// device's time as the single-query graph and the chunked passes see it; eager (RISKSTAR_LT_TUNE=
+// eager) times 5 launches from the host, which at a few microseconds a launch measures the host's
+// launch cost as much as the kernel.
+bool graph_tuning() {
+  static const bool enabled = environment("RISKSTAR_LT_TUNE") != "eager";
+  return enabled;
+}
+
 // RISKSTAR_SKINNY_GEMM=0: cuBLASLt only (the skinny kernel's variants are not timed).
 bool skinny_setting() {
   static const bool enabled = environment("RISKSTAR_SKINNY_GEMM") != "0";
@@ -173,6 +182,11 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
         static_cast<std::size_t>(rows) * out_features * element_bytes(out_type);
     const int skinny_count = static_cast<int>(chosen.skinny_variants.size());
     if (chosen.candidate_count + skinny_count > 1 && out_bytes <= (std::size_t{64} << 20)) {
+      // The inputs may come from work still queued on `stream`; the timing runs on a stream of
+      // its own (the legacy stream cannot be captured) once that work is done.
+      CUDA_CHECK(cudaStreamSynchronize(stream));
+      cudaStream_t timing = nullptr;
+      CUDA_CHECK(cudaStreamCreateWithFlags(&timing, cudaStreamNonBlocking));
       void* scratch = nullptr;
       CUDA_CHECK(cudaMalloc(&scratch, out_bytes));
       cudaEvent_t begin, end;
@@ -188,19 +202,37 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
           if (skinny) {
             const auto [n_tile, split] = chosen.skinny_variants[candidate - chosen.candidate_count];
             launch_skinny_gemm({n_tile, split}, out_type, in, weight, bias, scratch, rows,
-                               in_features, out_features, epilogue, false, stream);
+                               in_features, out_features, epilogue, false, timing);
             return CUBLAS_STATUS_SUCCESS;
           }
           return cublas_lt().Matmul(handle_, chosen.operation, &one, weight, chosen.weight_layout,
                                     in, chosen.in_layout, &zero, scratch, chosen.out_layout,
                                     scratch, chosen.out_layout, &algorithm, workspace,
-                                    workspace_bytes_, stream);
+                                    workspace_bytes_, timing);
         };
         if (launch() != CUBLAS_STATUS_SUCCESS) continue;  // this candidate cannot run here
-        CUDA_CHECK(cudaEventRecord(begin, stream));
-        for (int rep = 0; rep < 5; ++rep) CUDA_CHECK(launch());
-        CUDA_CHECK(cudaEventRecord(end, stream));
+        cudaGraphExec_t replay = nullptr;
+        if (graph_tuning()) {
+          cudaGraph_t graph = nullptr;
+          CUDA_CHECK(cudaStreamBeginCapture(timing, cudaStreamCaptureModeThreadLocal));
+          bool captured = true;
+          for (int rep = 0; rep < 5 && captured; ++rep) captured = launch() == CUBLAS_STATUS_SUCCESS;
+          captured = cudaStreamEndCapture(timing, &graph) == cudaSuccess && captured;
+          if (captured) captured = cudaGraphInstantiate(&replay, graph, 0) == cudaSuccess;
+          if (graph != nullptr) cudaGraphDestroy(graph);
+          if (!captured) {  // a candidate that cannot be captured cannot serve a graph either
+            if (replay != nullptr) cudaGraphExecDestroy(replay);
+            cudaGetLastError();
+            continue;
+          }
+          CUDA_CHECK(cudaGraphLaunch(replay, timing));  // the first replay uploads the graph
+        }
+        CUDA_CHECK(cudaEventRecord(begin, timing));
+        if (replay != nullptr) CUDA_CHECK(cudaGraphLaunch(replay, timing));
+        else for (int rep = 0; rep < 5; ++rep) CUDA_CHECK(launch());
+        CUDA_CHECK(cudaEventRecord(end, timing));
         CUDA_CHECK(cudaEventSynchronize(end));
+        if (replay != nullptr) CUDA_CHECK(cudaGraphExecDestroy(replay));
         float ms = 0.0f;
         CUDA_CHECK(cudaEventElapsedTime(&ms, begin, end));
         if (candidate == 0) first = ms;
@@ -229,6 +261,7 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
       CUDA_CHECK(cudaEventDestroy(begin));
       CUDA_CHECK(cudaEventDestroy(end));
       CUDA_CHECK(cudaFree(scratch));
+      CUDA_CHECK(cudaStreamDestroy(timing));
     }
   }
   if (chosen.skinny >= 0) {
