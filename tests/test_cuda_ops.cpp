@@ -25,7 +25,6 @@
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
 #include "kernels/cuda/pool_head.cuh"
-#include "kernels/cuda/skinny_gemm.cuh"
 #include "kernels/cuda/transformer_cuda.h"
 #include "kernels/safetensors.h"
 #include "kernels/transformer_ops_cpu.h"
@@ -838,100 +837,6 @@ TEST(CudaFusedFfn, RefusesOtherShapes) {
   EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
   args.kernel = cuda::FusedFfnKernel::mma_sync;  // a projection on the mma.sync kernel
   EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
-}
-
-// ---- the few-row projections (skinny_gemm.cuh) -------------------------------------------
-
-// Every variant the device offers, for each epilogue, into bf16 and float32, with and without
-// accumulate, against cpu_ops: the paper's four shapes at one query, a partial row tile, 8
-// compact-256 queries and a shape only the 32-column tiles take; outputs poisoned before each
-// run; repeated float32 runs bit-identical.
-TEST(CudaSkinnyGemm, EveryVariantMatchesReference) {
-  REQUIRE_GPU();
-  struct Shape {
-    int rows, in, out;
-  };
-  int runs = 0;
-  for (Shape s : {Shape{256, 864, 2592}, Shape{256, 864, 864}, Shape{256, 864, 3456},
-                  Shape{256, 3456, 864}, Shape{300, 128, 384}, Shape{2048, 256, 1024},
-                  Shape{64, 64, 96}}) {
-    const std::string where =
-        std::to_string(s.rows) + " x " + std::to_string(s.in) + " -> " + std::to_string(s.out);
-    const auto in = rounded_bf16(uniform(std::size_t(s.rows) * s.in, -1.0f, 1.0f));
-    const auto weight = rounded_bf16(uniform(std::size_t(s.out) * s.in, -0.1f, 0.1f));
-    const auto bias = rounded_bf16(uniform(s.out, -0.5f, 0.5f));
-    const auto residual = uniform(std::size_t(s.rows) * s.out, -1.0f, 1.0f);
-    auto d_in = to_device<bf16>(in), d_weight = to_device<bf16>(weight);
-    auto d_bias16 = to_device<bf16>(bias);
-    auto d_bias32 = to_device<float>(bias);
-    DeviceBuffer<bf16> out16(residual.size());
-    DeviceBuffer<float> out32(residual.size());
-    const auto variants = cuda::skinny_gemm_variants(cuda::ElementType::bf16, s.rows, s.in, s.out,
-                                                     d_in.get(), d_weight.get(), out32.get());
-    ASSERT_FALSE(variants.empty()) << where;
-    for (auto epilogue : {cuda::GemmEpilogue::none, cuda::GemmEpilogue::bias,
-                          cuda::GemmEpilogue::bias_relu}) {
-      std::vector<float> ref(residual.size());
-      const float* b = epilogue == cuda::GemmEpilogue::none ? nullptr : bias.data();
-      if (epilogue == cuda::GemmEpilogue::bias_relu)
-        cpu_ops::linear_relu(in.data(), weight.data(), b, s.rows, s.in, s.out, ref.data());
-      else
-        cpu_ops::linear(in.data(), weight.data(), b, s.rows, s.in, s.out, ref.data());
-      std::vector<float> accumulated(ref.size());
-      for (std::size_t i = 0; i < ref.size(); ++i) accumulated[i] = residual[i] + ref[i];
-      for (const auto& v : variants) {
-        const std::string which = where + ", tile " + std::to_string(v.n_tile) + ", split " +
-                                  std::to_string(v.split) + ", epilogue " +
-                                  std::to_string(int(epilogue));
-        const void* b16 = b ? d_bias16.get() : nullptr;
-        const void* b32 = b ? d_bias32.get() : nullptr;
-        poison(out16);
-        cuda::launch_skinny_gemm(v, cuda::ElementType::bf16, d_in.get(), d_weight.get(), b16,
-                                 out16.get(), s.rows, s.in, s.out, epilogue, false, nullptr);
-        EXPECT_LT(relative_error(to_host(out16), ref), tolerance<bf16>()) << which;
-        std::vector<float> first;
-        for (int repeat = 0; repeat < 2; ++repeat) {
-          poison(out32);
-          cuda::launch_skinny_gemm(v, cuda::ElementType::f32, d_in.get(), d_weight.get(), b32,
-                                   out32.get(), s.rows, s.in, s.out, epilogue, false, nullptr);
-          const auto got = to_host(out32);
-          // float32 output of bf16 operands: only the order of summation differs.
-          EXPECT_LT(relative_error(got, ref), 1e-5) << which;
-          if (repeat == 0) first = got;
-          else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << which;
-        }
-        auto onto32 = to_device<float>(residual);
-        cuda::launch_skinny_gemm(v, cuda::ElementType::f32, d_in.get(), d_weight.get(), b32,
-                                 onto32.get(), s.rows, s.in, s.out, epilogue, true, nullptr);
-        EXPECT_LT(relative_error(to_host(onto32), accumulated), 1e-5) << which << ", accumulate";
-        auto onto16 = to_device<bf16>(residual);
-        cuda::launch_skinny_gemm(v, cuda::ElementType::bf16, d_in.get(), d_weight.get(), b16,
-                                 onto16.get(), s.rows, s.in, s.out, epilogue, true, nullptr);
-        EXPECT_LT(relative_error(to_host(onto16), accumulated), tolerance<bf16>())
-            << which << ", accumulate in bf16";
-        ++runs;
-      }
-    }
-  }
-  std::printf("[ INFO     ] %d variant runs\n", runs);
-}
-
-TEST(CudaSkinnyGemm, OffersVariantsOnlyWhereItApplies) {
-  REQUIRE_GPU();
-  DeviceBuffer<bf16> buffer(4096 * 256);
-  const void* p = buffer.get();
-  EXPECT_FALSE(cuda::skinny_gemm_variants(cuda::ElementType::bf16, 256, 864, 864, p, p, p).empty());
-  EXPECT_TRUE(cuda::skinny_gemm_variants(cuda::ElementType::f32, 256, 864, 864, p, p, p).empty());
-  EXPECT_TRUE(cuda::skinny_gemm_variants(cuda::ElementType::bf16, 0, 864, 864, p, p, p).empty());
-  EXPECT_TRUE(cuda::skinny_gemm_variants(cuda::ElementType::bf16, 4096, 256, 256, p, p, p).empty());
-  EXPECT_TRUE(cuda::skinny_gemm_variants(cuda::ElementType::bf16, 256, 40, 256, p, p, p).empty());
-  EXPECT_TRUE(cuda::skinny_gemm_variants(cuda::ElementType::bf16, 256, 256, 120, p, p, p).empty());
-  const auto* misaligned = static_cast<const unsigned char*>(p) + 8;
-  EXPECT_TRUE(
-      cuda::skinny_gemm_variants(cuda::ElementType::bf16, 256, 256, 256, misaligned, p, p).empty());
-  // N 96: only the 32-column tiles.
-  for (const auto& v : cuda::skinny_gemm_variants(cuda::ElementType::bf16, 64, 64, 96, p, p, p))
-    EXPECT_EQ(v.n_tile, 32);
 }
 
 }  // namespace

@@ -1,4 +1,4 @@
-// Shared-memory staging helpers of the fused FFN and skinny matmul kernels: 16-byte
+// Shared-memory staging helpers of the fused FFN kernels (fused_ffn.cu): 16-byte
 // cp.async copies with their group bookkeeping, the proxy fence before wgmma reads what they
 // wrote, and the ldmatrix.x4 loads of mma.m16n8k16's A and B fragments. Included from .cu files
 // only. (attention.cu keeps its own variants: a predicated copy, and a commit whose machine
@@ -14,13 +14,6 @@ namespace riskstar::cuda {
 __device__ __forceinline__ void cp_async_16(void* shared, const void* global) {
   const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(shared));
   asm volatile("cp.async.cg.shared.global [%0], [%1], 16;\n" ::"r"(address), "l"(global));
-}
-// valid false: the 16 bytes are zero-filled and nothing is read (global must still be a valid
-// address to form; the callers pass the buffer's start).
-__device__ __forceinline__ void cp_async_16_or_zero(void* shared, const void* global, bool valid) {
-  const unsigned address = static_cast<unsigned>(__cvta_generic_to_shared(shared));
-  asm volatile("cp.async.cg.shared.global [%0], [%1], 16, %2;\n" ::"r"(address), "l"(global),
-               "r"(valid ? 16 : 0));
 }
 // "memory": no shared-memory access moves across a commit or a wait.
 __device__ __forceinline__ void cp_async_commit() {

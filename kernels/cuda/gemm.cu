@@ -10,7 +10,6 @@
 
 #include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/cuda_check.cuh"
-#include "kernels/cuda/skinny_gemm.cuh"
 
 namespace riskstar::cuda {
 namespace {
@@ -47,12 +46,6 @@ bool report_setting() {
 // launch cost as much as the kernel.
 bool graph_tuning() {
   static const bool enabled = environment("RISKSTAR_LT_TUNE") != "eager";
-  return enabled;
-}
-
-// RISKSTAR_SKINNY_GEMM=0: cuBLASLt only (the skinny kernel's variants are not timed).
-bool skinny_setting() {
-  static const bool enabled = environment("RISKSTAR_SKINNY_GEMM") != "0";
   return enabled;
 }
 
@@ -174,14 +167,9 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
   const float zero = 0.0f;
   if (!chosen.tuned) {
     chosen.tuned = true;
-    if (skinny_setting() && in_type == ElementType::bf16 && alignment >= 16)
-      for (const SkinnyVariant& v :
-           skinny_gemm_variants(in_type, rows, in_features, out_features, in, weight, out))
-        chosen.skinny_variants.emplace_back(v.n_tile, v.split);
     const std::size_t out_bytes =
         static_cast<std::size_t>(rows) * out_features * element_bytes(out_type);
-    const int skinny_count = static_cast<int>(chosen.skinny_variants.size());
-    if (chosen.candidate_count + skinny_count > 1 && out_bytes <= (std::size_t{64} << 20)) {
+    if (chosen.candidate_count > 1 && out_bytes <= (std::size_t{64} << 20)) {
       // The inputs may come from work still queued on `stream`; the timing runs on a stream of
       // its own (the legacy stream cannot be captured) once that work is done.
       CUDA_CHECK(cudaStreamSynchronize(stream));
@@ -192,19 +180,11 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
       cudaEvent_t begin, end;
       CUDA_CHECK(cudaEventCreate(&begin));
       CUDA_CHECK(cudaEventCreate(&end));
-      float best = 0.0f, first = 0.0f, best_skinny = 0.0f;  // ms for 5 launches
+      float best = 0.0f, first = 0.0f;  // ms for 5 launches
       int best_index = 0;
-      // Candidates 0 .. candidate_count - 1 are cuBLASLt's, then the skinny variants.
-      for (int candidate = 0; candidate < chosen.candidate_count + skinny_count; ++candidate) {
-        const bool skinny = candidate >= chosen.candidate_count;
-        const cublasLtMatmulAlgo_t& algorithm = chosen.candidates[skinny ? 0 : candidate];
+      for (int candidate = 0; candidate < chosen.candidate_count; ++candidate) {
+        const cublasLtMatmulAlgo_t& algorithm = chosen.candidates[candidate];
         auto launch = [&] {
-          if (skinny) {
-            const auto [n_tile, split] = chosen.skinny_variants[candidate - chosen.candidate_count];
-            launch_skinny_gemm({n_tile, split}, out_type, in, weight, bias, scratch, rows,
-                               in_features, out_features, epilogue, false, timing);
-            return CUBLAS_STATUS_SUCCESS;
-          }
           return cublas_lt().Matmul(handle_, chosen.operation, &one, weight, chosen.weight_layout,
                                     in, chosen.in_layout, &zero, scratch, chosen.out_layout,
                                     scratch, chosen.out_layout, &algorithm, workspace,
@@ -227,48 +207,43 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
           }
           CUDA_CHECK(cudaGraphLaunch(replay, timing));  // the first replay uploads the graph
         }
+        // Four replays, so that one replay's start-up weighs a quarter.
+        constexpr int kReplays = 4;
         CUDA_CHECK(cudaEventRecord(begin, timing));
-        if (replay != nullptr) CUDA_CHECK(cudaGraphLaunch(replay, timing));
-        else for (int rep = 0; rep < 5; ++rep) CUDA_CHECK(launch());
+        if (replay != nullptr)
+          for (int r = 0; r < kReplays; ++r) CUDA_CHECK(cudaGraphLaunch(replay, timing));
+        else
+          for (int rep = 0; rep < 5; ++rep) CUDA_CHECK(launch());
         CUDA_CHECK(cudaEventRecord(end, timing));
         CUDA_CHECK(cudaEventSynchronize(end));
-        if (replay != nullptr) CUDA_CHECK(cudaGraphExecDestroy(replay));
         float ms = 0.0f;
         CUDA_CHECK(cudaEventElapsedTime(&ms, begin, end));
+        if (replay != nullptr) {
+          CUDA_CHECK(cudaGraphExecDestroy(replay));
+          ms /= kReplays;
+        }
         if (candidate == 0) first = ms;
-        if (skinny && (best_skinny == 0.0f || ms < best_skinny)) best_skinny = ms;
         if (best == 0.0f || ms < best) {
           best = ms;
           best_index = candidate;
-          chosen.skinny = skinny ? candidate - chosen.candidate_count : -1;
-          if (!skinny) chosen.algorithm = algorithm;
+          chosen.algorithm = algorithm;
         }
       }
       if (report_setting()) {
         std::fprintf(stderr,
                      "cuBLASLt %d x %d -> %d: first candidate %.2f us, chosen %.2f us (candidate "
-                     "%d of %d, algo %d, tile %u, split-K %d)",
+                     "%d of %d, algo %d, tile %u, split-K %d)\n",
                      rows, in_features, out_features, first * 200.0f, best * 200.0f, best_index,
                      chosen.candidate_count,
                      config_attribute<int32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_ID),
                      config_attribute<uint32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_TILE_ID),
                      config_attribute<int32_t>(chosen.algorithm, CUBLASLT_ALGO_CONFIG_SPLITK_NUM));
-        if (skinny_count > 0)
-          std::fprintf(stderr, "; skinny best %.2f us%s", best_skinny * 200.0f,
-                       chosen.skinny >= 0 ? " (chosen)" : "");
-        std::fprintf(stderr, "\n");
       }
       CUDA_CHECK(cudaEventDestroy(begin));
       CUDA_CHECK(cudaEventDestroy(end));
       CUDA_CHECK(cudaFree(scratch));
       CUDA_CHECK(cudaStreamDestroy(timing));
     }
-  }
-  if (chosen.skinny >= 0) {
-    const auto [n_tile, split] = chosen.skinny_variants[chosen.skinny];
-    launch_skinny_gemm({n_tile, split}, out_type, in, weight, bias, out, rows, in_features,
-                       out_features, epilogue, accumulate, stream);
-    return;
   }
   // C = D = out: with beta 1 the product lands on top of what out holds.
   CUDA_CHECK(cublas_lt().Matmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,

@@ -9,7 +9,6 @@
 #include <cstddef>
 #include <map>
 #include <tuple>
-#include <vector>
 
 namespace riskstar::cuda {
 
@@ -29,10 +28,11 @@ class LtGemm {
   // The first call for a shape picks the algorithm (not capturable; later calls are): for outputs
   // up to 64 MB it times the heuristic's first 32 candidates (split-K among them) on scratch
   // memory and keeps the fastest (small batches, where the heuristic's first pick is often not
-  // the best), otherwise it takes the first. Where the skinny kernel takes the shape (bf16
-  // operands, up to 2048 rows: skinny_gemm.cuh), its variants are timed beside the candidates and
-  // the fastest of all runs; RISKSTAR_SKINNY_GEMM=0 leaves them out. RISKSTAR_LT_REPORT=1 prints
-  // each choice. (Split-K
+  // the best), otherwise it takes the first. Each candidate is timed as a CUDA graph of 5
+  // launches, on a stream of its own once `stream` has drained: the device's time, as
+  // the single-query graph sees it (RISKSTAR_LT_TUNE=eager times 5 launches from the host, which
+  // at a few microseconds a kernel weighs cuBLASLt's host cost as much as the kernel's; bench/
+  // HISTORY.md v24). RISKSTAR_LT_REPORT=1 prints each choice. (Split-K
   // copies of every candidate, timed beside them, never won at batch 1 or 8 on an H100:
   // bench/HISTORY.md "v17 measured".) The choice is fixed afterwards, so float32 runs repeat bit
   // for bit.
@@ -56,8 +56,6 @@ class LtGemm {
     cublasLtMatmulAlgo_t candidates[32]{};  // the heuristic's picks, best first
     int candidate_count = 0;
     bool tuned = false;
-    int skinny = -1;  // index into skinny_variants where the skinny kernel won the timing
-    std::vector<std::pair<int, int>> skinny_variants;  // (n_tile, split) timed beside cuBLASLt
   };
   using PlanKey = std::tuple<int, int, int, int, int, int, int, int>;
   Plan& plan(ElementType in_type, ElementType out_type, int rows, int in_features,
