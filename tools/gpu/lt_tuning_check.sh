@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call for LtGemm's candidate timing (kernels/cuda/gemm.cuh): the CUDA tests, then the
 # small-batch rows with candidates timed as graph replays (the default) beside host-timed launches
-# (RISKSTAR_LT_TUNE=eager), three rounds interleaved, each shape's choice (RISKSTAR_LT_REPORT=1)
+# (RISKSTAR_LT_TUNE=eager), two rounds interleaved, each shape's choice (RISKSTAR_LT_REPORT=1)
 # kept in $OUT/choices-*.txt; then `riskstar plan` with the learned heuristic on the GPU.
 # Carry .deps, build-attn/pack (stripped riskstar_tests and bench_inference_cuda of this tree:
 #   ninja -C build-attn riskstar_tests bench_inference_cuda riskstar, strip, tar -cJf
@@ -16,7 +16,7 @@ tools/gpu/cuda_check.sh tests
 export LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
 bin=build-cuda/gpu-bin
 rows='^(latency_e2e/(paper|compact-256|compact-128)/bf16(/fused)?/|device/(paper|compact-256)/bf16/(1|8)/)'
-for round in 1 2 3; do
+for round in 1 2; do
   for tune in graph eager; do
     echo "== round $round, tune $tune"
     RISKSTAR_LT_TUNE=$tune RISKSTAR_LT_REPORT=1 RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights \
