@@ -230,6 +230,30 @@ T load_le(const char* bytes) {
   return value;
 }
 
+// n little-endian elements of T at data, as float64. One loop per dtype, the dtype chosen once:
+// comparing descr for every element was a third of the read of a 65 MB float32 stack (159 -> 101
+// ms; wind.npy 2.6 -> 2.1 ms).
+template <typename T>
+void convert_le(const char* data, double* out, std::size_t n) {
+  for (std::size_t i = 0; i < n; ++i) out[i] = static_cast<double>(load_le<T>(data + i * sizeof(T)));
+}
+
+using Converter = void (*)(const char*, double*, std::size_t);
+
+Converter converter_for(const std::string& descr) {
+  if (descr == "<f8") return convert_le<double>;
+  if (descr == "<f4") return convert_le<float>;
+  if (descr == "<i8") return convert_le<std::int64_t>;
+  if (descr == "<u8") return convert_le<std::uint64_t>;
+  if (descr == "<i4") return convert_le<std::int32_t>;
+  if (descr == "<u4") return convert_le<std::uint32_t>;
+  if (descr == "|i1") return convert_le<std::int8_t>;
+  return convert_le<std::uint8_t>;  // |u1, and |b1 (0 or 1)
+}
+
+// Elements a streamed read converts at a time: 512 KB of float64.
+constexpr std::size_t kStreamElements = std::size_t{1} << 16;
+
 template <typename T>
 void write_array(const std::string& path, const std::vector<std::size_t>& shape, const T* data,
                  const char* descr, const std::string& shown_as) {
@@ -265,7 +289,8 @@ std::string npy_header(const std::string& descr, const std::vector<std::size_t>&
   return header + dict;
 }
 
-NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHeaderCheck& check) {
+NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHeaderCheck& check,
+                  const NpyChunkSink& sink) {
   std::ifstream in = open_input_file(path, path + ": cannot open; check the path", std::ios::binary);
   const std::string limit_text =
       " this input may hold (an array of at most " + std::to_string(max_bytes) + " bytes); ";
@@ -362,30 +387,33 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
                      " of the header, more than the " +
                      std::to_string(max_bytes) + limit_text + "the header is damaged or the array is too large");
   }
+  const Converter convert = converter_for(descr);
+  const auto refuse_truncated = [&](std::size_t got) {
+    throw InputError(path + ": truncated data: shape needs " + std::to_string(count * item) +
+                     " bytes, file has " + std::to_string(got) + kTruncatedFix);
+  };
+  const bool fortran = header.fortran_order && array.shape.size() > 1;
+  if (sink && !fortran) {
+    // Streamed: a chunk of the payload at a time, never the whole array in memory.
+    std::vector<double> converted(std::min(count, kStreamElements));
+    for (std::size_t done = 0; done < count;) {
+      const std::size_t n = std::min(kStreamElements, count - done);
+      bytes.clear();
+      read_more(n * item);
+      if (bytes.size() < n * item) refuse_truncated(done * item + bytes.size());
+      convert(bytes.data(), converted.data(), n);
+      sink(done, converted.data(), n);
+      done += n;
+    }
+    return array;
+  }
   // A file too short for its header's shape is refused below, once its bytes are read.
   if (file_size && *file_size >= payload + count * item) bytes.reserve(payload + count * item);
   read_more(count * item);  // numpy too ignores any bytes after the array
-  if (bytes.size() - payload < count * item) {
-    throw InputError(path + ": truncated data: shape needs " + std::to_string(count * item) +
-                     " bytes, file has " + std::to_string(bytes.size() - payload) + kTruncatedFix);
-  }
+  if (bytes.size() - payload < count * item) refuse_truncated(bytes.size() - payload);
   std::vector<double> raw(count);
-  const char* data = bytes.data() + payload;
-  // One loop per dtype, the dtype chosen once: comparing descr for every element was a third of
-  // the read of a 65 MB float32 stack (159 -> 101 ms; wind.npy 2.6 -> 2.1 ms, most of the rest
-  // the first touch of the buffers' pages).
-  const auto convert = [&]<typename T>(T) {
-    for (std::size_t i = 0; i < count; ++i) raw[i] = static_cast<double>(load_le<T>(data + i * sizeof(T)));
-  };
-  if (descr == "<f8") convert(double{});
-  else if (descr == "<f4") convert(float{});
-  else if (descr == "<i8") convert(std::int64_t{});
-  else if (descr == "<u8") convert(std::uint64_t{});
-  else if (descr == "<i4") convert(std::int32_t{});
-  else if (descr == "<u4") convert(std::uint32_t{});
-  else if (descr == "|i1") convert(std::int8_t{});
-  else convert(std::uint8_t{});  // |u1, and |b1 (0 or 1)
-  if (header.fortran_order && array.shape.size() > 1) {
+  convert(bytes.data() + payload, raw.data(), count);
+  if (fortran) {
     // Fortran order: the first index varies fastest. Reorder into C order.
     const std::size_t rank = array.shape.size();
     array.values.resize(count);
@@ -401,6 +429,10 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
     }
   } else {
     array.values = std::move(raw);
+  }
+  if (sink) {
+    sink(0, array.values.data(), count);
+    array.values = {};
   }
   return array;
 }

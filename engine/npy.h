@@ -19,6 +19,12 @@ struct NpyArray {
 // read: throws InputError to refuse the array by its header alone (a map stack past its cap).
 using NpyHeaderCheck = std::function<void(const NpyArray& header)>;
 
+// Where given, receives the values in C order, `count` of them from element `first` on, in
+// order and without gaps, and NpyArray::values stays empty. A C-order array is then read and
+// converted a chunk at a time (memory: one chunk, not the array); a Fortran-order one is
+// reordered whole first and passed in one call.
+using NpyChunkSink = std::function<void(std::size_t first, const double* values, std::size_t count)>;
+
 // Reads a float (<f4, <f8), integer (<i4, <i8, <u4, <u8, |i1, |u1) or bool (|b1) array in either C
 // or Fortran order, format version 1.0, 2.0 or 3.0 (what numpy reads). The header must be what
 // numpy itself accepts: a dict literal with exactly the keys descr, fortran_order (True or False)
@@ -27,7 +33,7 @@ using NpyHeaderCheck = std::function<void(const NpyArray& header)>;
 // `max_bytes`, or a header whose array needs more, is refused before the payload is read, and so
 // is a header that `check` refuses; of a device or pipe only the header's array is read.
 NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes = std::uintmax_t{1} << 34,
-                  const NpyHeaderCheck& check = {});
+                  const NpyHeaderCheck& check = {}, const NpyChunkSink& sink = {});
 
 // The .npy v1.0 header (magic, length, dict padded to 64 bytes as numpy writes it) of a C-order
 // array with dtype `descr` ("<f4", "<i4") and `shape`: for writers that stream the payload.

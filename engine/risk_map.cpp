@@ -1,6 +1,7 @@
 // Loading, validating and saving risk maps (.npy stacks and text grids).
 #include "engine/risk_map.h"
 
+#include <algorithm>
 #include <cmath>
 #include <fstream>
 #include <sstream>
@@ -17,28 +18,37 @@ bool ends_with(const std::string& text, const std::string& suffix) {
   return text.size() >= suffix.size() && text.compare(text.size() - suffix.size(), suffix.size(), suffix) == 0;
 }
 
+bool is_risk(double r) { return r >= 0.0 && r <= 1.0; }  // false for NaN too
+
+// The message for a value outside [0, 1] (NaN and infinities included) at cell (x, y).
+[[noreturn]] void refuse_value(double r, const std::string& where, long long x, long long y) {
+  // Streamed rather than "(" + to_string(x) ...: g++ 12 warns falsely (-Wrestrict) on that.
+  std::ostringstream cell;
+  cell << '(' << x << ", " << y << ')';
+  const std::string position = cell.str();
+  if (std::isnan(r)) {
+    throw InputError(where + ": value NaN at " + position + "; every cell needs a risk in [0, 1]");
+  }
+  if (std::isinf(r)) {
+    throw InputError(where + ": value " + exact_number(r) + " at " + position +
+                     " is not finite; every cell needs a risk in [0, 1]");
+  }
+  throw InputError(where + ": value " + exact_number(r) + " at " + position +
+                   " is outside [0, 1]; risk is 1 - safety (1 marks a building)");
+}
+
 void check_values(const RiskMap& map, const std::string& where) {
   for (int x = 0; x < map.rows; ++x) {
     for (int y = 0; y < map.cols; ++y) {
       const double r = map.risk[map.index(x, y)];
-      if (r >= 0.0 && r <= 1.0) continue;  // the common case: no message to build
-      // Streamed rather than "(" + to_string(x) ...: g++ 12 warns falsely (-Wrestrict) on that.
-      std::ostringstream cell;
-      cell << '(' << x << ", " << y << ')';
-      const std::string position = cell.str();
-      if (std::isnan(r)) {
-        throw InputError(where + ": value NaN at " + position + "; every cell needs a risk in [0, 1]");
-      }
-      if (std::isinf(r)) {
-        throw InputError(where + ": value " + exact_number(r) + " at " + position +
-                         " is not finite; every cell needs a risk in [0, 1]");
-      }
-      if (r < 0.0 || r > 1.0) {
-        throw InputError(where + ": value " + exact_number(r) + " at " + position +
-                         " is outside [0, 1]; risk is 1 - safety (1 marks a building)");
-      }
+      if (!is_risk(r)) refuse_value(r, where, x, y);
     }
   }
+}
+
+// How messages name map i of a stack of k in `path`.
+std::string map_name(const std::string& path, std::size_t i, std::size_t k) {
+  return k > 1 ? path + ": map " + std::to_string(i) : path;
 }
 
 // numpy's name for a dtype read_npy reads but a map may not hold ("" for the map dtypes).
@@ -53,9 +63,13 @@ std::string non_map_dtype(const std::string& descr) {
   return descr;
 }
 
-std::vector<RiskMap> maps_from_npy(const std::string& path) {
+// The maps of a .npy stack (keep < 0: all of them; else only map `keep`, the others checked and
+// dropped as they stream past). Every value is checked either way, and the first bad one in
+// array order is reported, so both give the same message for the same file.
+std::vector<RiskMap> maps_from_npy(const std::string& path, long long keep = -1) {
   // Stack count, rows and cols: derived once, by the header check, which read_npy runs before it returns.
   std::size_t k = 0, m = 0, n = 0;
+  std::vector<RiskMap> maps;
   // Checked on the header, before the payload is read: a file past the cap is refused at once.
   const auto check_header = [&](const NpyArray& header) {
     // Of whole numbers only 0 and 1 are risks: an integer or bool array is a mask or a count saved
@@ -79,17 +93,41 @@ std::vector<RiskMap> maps_from_npy(const std::string& path) {
     }
     // Each dimension is at most the element count read_npy accepted, so it fits a long long.
     check_map_size(static_cast<long long>(m), static_cast<long long>(n), static_cast<long long>(k), path);
+    if (keep >= static_cast<long long>(k)) {
+      throw InputError(path + ": map index " + std::to_string(keep) + " is out of range; the file holds " +
+                       std::to_string(k) + " map(s), use --index 0.." + std::to_string(k - 1));
+    }
+    maps.resize(keep < 0 ? k : 1);
+    for (RiskMap& map : maps) {
+      map.rows = static_cast<int>(m);
+      map.cols = static_cast<int>(n);
+      map.risk.resize(m * n);
+    }
+  };
+  // Each streamed chunk is checked and copied where it belongs: values and maps are never both
+  // held whole (a 65 MB float32 stack once peaked at 16 bytes a cell, as float64 twice).
+  const auto take = [&](std::size_t first, const double* values, std::size_t count) {
+    const std::size_t cells = m * n;
+    for (std::size_t done = 0; done < count;) {
+      const std::size_t element = first + done;
+      const std::size_t i = element / cells, offset = element % cells;
+      const std::size_t run = std::min(count - done, cells - offset);  // within map i
+      for (std::size_t j = 0; j < run; ++j) {
+        if (!is_risk(values[done + j])) {
+          const std::size_t cell = offset + j;
+          refuse_value(values[done + j], map_name(path, i, k), static_cast<long long>(cell / n),
+                       static_cast<long long>(cell % n));
+        }
+      }
+      if (keep < 0 || static_cast<long long>(i) == keep) {
+        std::copy(values + done, values + done + run,
+                  maps[keep < 0 ? i : 0].risk.begin() + static_cast<std::ptrdiff_t>(offset));
+      }
+      done += run;
+    }
   };
   // A stack holds at most kMaxStackCells cells, 8 bytes each as float64, after a small header.
-  const NpyArray array = read_npy(path, static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20), check_header);
-  std::vector<RiskMap> maps(k);
-  for (std::size_t i = 0; i < k; ++i) {
-    maps[i].rows = static_cast<int>(m);
-    maps[i].cols = static_cast<int>(n);
-    maps[i].risk.assign(array.values.begin() + static_cast<std::ptrdiff_t>(i * m * n),
-                        array.values.begin() + static_cast<std::ptrdiff_t>((i + 1) * m * n));
-    check_values(maps[i], k > 1 ? path + ": map " + std::to_string(i) : path);
-  }
+  read_npy(path, static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20), check_header, take);
   return maps;
 }
 
@@ -194,6 +232,7 @@ std::vector<RiskMap> load_maps(const std::string& path) {
 }
 
 RiskMap load_map(const std::string& path, int index) {
+  if (ends_with(path, ".npy") && index >= 0) return std::move(maps_from_npy(path, index)[0]);
   std::vector<RiskMap> maps = load_maps(path);
   if (index < 0 || index >= static_cast<int>(maps.size())) {
     throw InputError(path + ": map index " + std::to_string(index) + " is out of range; the file holds " +

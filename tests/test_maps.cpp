@@ -392,6 +392,53 @@ TEST(Maps, IndexOutOfRangeNamesTheValidRange) {
   EXPECT_NE(error_of([&] { load_map(path, 2); }).find("--index 0..1"), std::string::npos);
 }
 
+// load_map(path, K) streams the stack, keeping map K only: it gives the map load_maps gives, in C
+// and Fortran order and in both float dtypes, and still reports a bad value in any other map, with
+// load_maps' message. The stack is larger than one streamed chunk (65,536 values), so maps and bad
+// values straddle chunk boundaries.
+TEST(Maps, OneMapOfAStackIsTheMapTheWholeStackHolds) {
+  const std::size_t k = 7, m = 97, n = 101;  // 68,579 values: two chunks, the boundary in map 6
+  std::vector<double> c_order(k * m * n);
+  for (std::size_t i = 0; i < c_order.size(); ++i) c_order[i] = static_cast<double>(i % 1000) / 999.0;
+  std::vector<double> f_order(c_order.size());
+  for (std::size_t i = 0; i < k; ++i)
+    for (std::size_t x = 0; x < m; ++x)
+      for (std::size_t y = 0; y < n; ++y) f_order[i + k * (x + m * y)] = c_order[(i * m + x) * n + y];
+  const std::vector<float> c_float(c_order.begin(), c_order.end());
+  const std::vector<std::string> paths = {
+      write_raw_npy("stream-c.npy", "<f8", "(7, 97, 101)", false, c_order),
+      write_raw_npy("stream-f.npy", "<f8", "(7, 97, 101)", true, f_order),
+      write_raw_npy("stream-c32.npy", "<f4", "(7, 97, 101)", false, c_float)};
+  for (const std::string& path : paths) {
+    const auto all = load_maps(path);
+    ASSERT_EQ(all.size(), k) << path;
+    for (int index : {0, 5, 6}) {
+      const RiskMap one = load_map(path, index);
+      EXPECT_EQ(one.rows, static_cast<int>(m)) << path;
+      EXPECT_EQ(one.cols, static_cast<int>(n)) << path;
+      EXPECT_EQ(one.risk, all[static_cast<std::size_t>(index)].risk) << path << ", map " << index;
+    }
+  }
+  // A bad value just past the first chunk (map 6, cell 65,536 - 6 * 9,797 = 6,754: (66, 88)) and
+  // one in the first map: the same message from either loader, whichever map is kept.
+  for (const std::size_t bad : {std::size_t{65536}, std::size_t{0}}) {
+    std::vector<double> broken = c_order;
+    broken[bad] = 1.5;
+    const auto path = write_raw_npy("stream-bad.npy", "<f8", "(7, 97, 101)", false, broken);
+    const std::string whole = error_of([&] { load_maps(path); });
+    EXPECT_NE(whole.find(bad == 0 ? "map 0: value 1.5 at (0, 0)" : "map 6: value 1.5 at (66, 88)"),
+              std::string::npos)
+        << whole;
+    for (int index : {0, 3, 6}) EXPECT_EQ(error_of([&] { load_map(path, index); }), whole);
+  }
+  // A payload cut short in the second chunk: the streamed read says how many bytes it found.
+  const auto cut = write_raw_npy("stream-cut.npy", "<f8", "(7, 97, 101)", false, c_order, 800);
+  const std::string short_message = error_of([&] { load_map(cut, 2); });
+  EXPECT_NE(short_message.find("shape needs 548632 bytes, file has 547832"), std::string::npos)
+      << short_message;
+  EXPECT_EQ(error_of([&] { load_maps(cut); }), short_message);
+}
+
 TEST(Maps, SplitKeepsMapsOfTheNamedSplit) {
   const std::vector<double> values(3 * 4, 0.0);
   const auto path = write_raw_npy("three.npy", "<f8", "(3, 2, 2)", false, values);
