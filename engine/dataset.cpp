@@ -223,18 +223,20 @@ MapSet load_map_set(const std::string& path, const std::string& split) {
   MapSet set;
   set.path = path;
   set.split = split;
-  std::vector<RiskMap> all = load_maps(path);
   if (split.empty()) {
-    set.maps = std::move(all);
+    set.maps = load_maps(path);
     for (std::size_t i = 0; i < set.maps.size(); ++i) set.source_index.push_back(static_cast<int>(i));
     return set;
   }
-  set.source_index = split_indices(path, split, static_cast<int>(all.size()));
-  if (set.source_index.empty()) {
-    throw InputError(path + ": no map is in split '" + split +
-                     "' of its split file; pick another --split or omit it to use every map");
-  }
-  for (int index : set.source_index) set.maps.push_back(std::move(all[index]));
+  // Only the split's maps are kept (the rest are checked as they stream past).
+  set.maps = load_maps(path, [&](int map_count) {
+    set.source_index = split_indices(path, split, map_count);
+    if (set.source_index.empty()) {
+      throw InputError(path + ": no map is in split '" + split +
+                       "' of its split file; pick another --split or omit it to use every map");
+    }
+    return set.source_index;
+  });
   return set;
 }
 

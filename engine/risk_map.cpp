@@ -5,6 +5,7 @@
 #include <cmath>
 #include <fstream>
 #include <sstream>
+#include <stdexcept>
 #include <utility>
 
 #include "engine/errors.h"
@@ -63,13 +64,15 @@ std::string non_map_dtype(const std::string& descr) {
   return descr;
 }
 
-// The maps of a .npy stack (keep < 0: all of them; else only map `keep`, the others checked and
-// dropped as they stream past). Every value is checked either way, and the first bad one in
-// array order is reported, so both give the same message for the same file.
-std::vector<RiskMap> maps_from_npy(const std::string& path, long long keep = -1) {
+// The maps of a .npy stack that `choose` picks (all of them without it); the others are checked
+// and dropped as they stream past. Every value is checked either way, and the first bad one in
+// array order is reported, so any choice gives the same message for the same file.
+std::vector<RiskMap> maps_from_npy(const std::string& path, const MapChooser& choose = {}) {
   // Stack count, rows and cols: derived once, by the header check, which read_npy runs before it returns.
   std::size_t k = 0, m = 0, n = 0;
   std::vector<RiskMap> maps;
+  std::vector<int> slot;  // map i of the file -> its place in `maps`, or -1 where not kept
+  int previous = -1;
   // Checked on the header, before the payload is read: a file past the cap is refused at once.
   const auto check_header = [&](const NpyArray& header) {
     // Of whole numbers only 0 and 1 are risks: an integer or bool array is a mask or a count saved
@@ -93,11 +96,22 @@ std::vector<RiskMap> maps_from_npy(const std::string& path, long long keep = -1)
     }
     // Each dimension is at most the element count read_npy accepted, so it fits a long long.
     check_map_size(static_cast<long long>(m), static_cast<long long>(n), static_cast<long long>(k), path);
-    if (keep >= static_cast<long long>(k)) {
-      throw InputError(path + ": map index " + std::to_string(keep) + " is out of range; the file holds " +
-                       std::to_string(k) + " map(s), use --index 0.." + std::to_string(k - 1));
+    slot.assign(k, -1);
+    if (choose) {
+      int kept = 0;
+      for (int index : choose(static_cast<int>(k))) {
+        if (index < 0 || index >= static_cast<int>(k) || (kept > 0 && index <= previous)) {
+          throw std::logic_error("a map chooser returned " + std::to_string(index) +
+                                 ": indices must rise and lie inside the stack");
+        }
+        previous = index;
+        slot[static_cast<std::size_t>(index)] = kept++;
+      }
+      maps.resize(static_cast<std::size_t>(kept));
+    } else {
+      for (std::size_t i = 0; i < k; ++i) slot[i] = static_cast<int>(i);
+      maps.resize(k);
     }
-    maps.resize(keep < 0 ? k : 1);
     for (RiskMap& map : maps) {
       map.rows = static_cast<int>(m);
       map.cols = static_cast<int>(n);
@@ -119,9 +133,9 @@ std::vector<RiskMap> maps_from_npy(const std::string& path, long long keep = -1)
                        static_cast<long long>(cell % n));
         }
       }
-      if (keep < 0 || static_cast<long long>(i) == keep) {
+      if (slot[i] >= 0) {
         std::copy(values + done, values + done + run,
-                  maps[keep < 0 ? i : 0].risk.begin() + static_cast<std::ptrdiff_t>(offset));
+                  maps[static_cast<std::size_t>(slot[i])].risk.begin() + static_cast<std::ptrdiff_t>(offset));
       }
       done += run;
     }
@@ -226,20 +240,26 @@ void validate_map(const RiskMap& map, const std::string& source) {
   check_values(map, source);
 }
 
-std::vector<RiskMap> load_maps(const std::string& path) {
-  if (ends_with(path, ".npy")) return maps_from_npy(path);
-  return {map_from_text(path)};
+std::vector<RiskMap> load_maps(const std::string& path, const MapChooser& choose) {
+  if (ends_with(path, ".npy")) return maps_from_npy(path, choose);
+  std::vector<RiskMap> maps = {map_from_text(path)};
+  if (!choose) return maps;
+  const std::vector<int> kept = choose(1);
+  if (kept.size() > 1 || (kept.size() == 1 && kept[0] != 0))
+    throw std::logic_error("a map chooser picked a map a text file does not hold");
+  if (kept.empty()) maps.clear();
+  return maps;
 }
 
 RiskMap load_map(const std::string& path, int index) {
-  if (ends_with(path, ".npy") && index >= 0) return std::move(maps_from_npy(path, index)[0]);
-  std::vector<RiskMap> maps = load_maps(path);
-  if (index < 0 || index >= static_cast<int>(maps.size())) {
-    throw InputError(path + ": map index " + std::to_string(index) + " is out of range; the file holds " +
-                     std::to_string(maps.size()) + " map(s), use --index 0.." +
-                     std::to_string(maps.size() - 1));
-  }
-  return std::move(maps[static_cast<std::size_t>(index)]);
+  std::vector<RiskMap> maps = load_maps(path, [&](int count) {
+    if (index < 0 || index >= count) {
+      throw InputError(path + ": map index " + std::to_string(index) + " is out of range; the file holds " +
+                       std::to_string(count) + " map(s), use --index 0.." + std::to_string(count - 1));
+    }
+    return std::vector<int>{index};
+  });
+  return std::move(maps[0]);
 }
 
 std::string split_file_of(const std::string& path) {

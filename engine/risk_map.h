@@ -1,6 +1,7 @@
 // Risk maps: an m x n grid of risk R in [0, 1] (safety S = 1 - R; R = 1 is a building).
 #pragma once
 
+#include <functional>
 #include <string>
 #include <vector>
 
@@ -35,9 +36,17 @@ void check_map_size(long long rows, long long cols, long long maps, const std::s
 // Fortran order; otherwise a text/CSV grid (line x holds the n values for y = 0..n-1; commas,
 // semicolons, tabs or spaces separate; lines starting with '#' are comments).
 // Every value is validated: finite and inside [0, 1]. Throws InputError naming file and position.
-std::vector<RiskMap> load_maps(const std::string& path);
+// A C-order .npy is read a chunk at a time straight into the maps (8 bytes a cell in all).
+//
+// With `choose`, only the maps it picks are kept: it is called once with the file's map count,
+// before any value is read, and returns the indices to keep in rising order (or throws
+// InputError to refuse the count). The result holds those maps in that order. Every value of
+// the file is still checked, so a bad one in a map not kept is reported as without `choose`.
+using MapChooser = std::function<std::vector<int>(int map_count)>;
+std::vector<RiskMap> load_maps(const std::string& path, const MapChooser& choose = {});
 
-// Loads one map: `index` selects it from a stack (0 for a single map).
+// Loads one map: `index` selects it from a stack (0 for a single map); the others are checked,
+// not kept.
 RiskMap load_map(const std::string& path, int index = 0);
 
 // Keeps the maps whose line in `<stem>-split.txt` beside `path` (`<stem>.npy`) starts with `split`

@@ -8,6 +8,7 @@
 #include <filesystem>
 #include <fstream>
 #include <limits>
+#include <stdexcept>
 #include <utility>
 #include <vector>
 
@@ -437,6 +438,38 @@ TEST(Maps, OneMapOfAStackIsTheMapTheWholeStackHolds) {
   EXPECT_NE(short_message.find("shape needs 548632 bytes, file has 547832"), std::string::npos)
       << short_message;
   EXPECT_EQ(error_of([&] { load_maps(cut); }), short_message);
+}
+
+// A chooser keeps the maps it names, in order, after seeing the count; it may refuse the count;
+// indices that fall or leave the stack are a programming error.
+TEST(Maps, AChooserKeepsTheMapsItNames) {
+  std::vector<double> values(5 * 2 * 2);
+  for (std::size_t i = 0; i < values.size(); ++i) values[i] = static_cast<double>(i) / 20.0;
+  const auto path = write_raw_npy("choose.npy", "<f8", "(5, 2, 2)", false, values);
+  int seen = 0;
+  const auto kept = load_maps(path, [&](int count) {
+    seen = count;
+    return std::vector<int>{1, 4};
+  });
+  EXPECT_EQ(seen, 5);
+  ASSERT_EQ(kept.size(), 2u);
+  EXPECT_DOUBLE_EQ(kept[0].risk[0], 4.0 / 20.0);
+  EXPECT_DOUBLE_EQ(kept[1].risk[3], 19.0 / 20.0);
+  EXPECT_TRUE(load_maps(path, [](int) { return std::vector<int>{}; }).empty());
+  EXPECT_THROW(load_maps(path, [](int) { return std::vector<int>{3, 2}; }), std::logic_error);
+  EXPECT_THROW(load_maps(path, [](int) { return std::vector<int>{5}; }), std::logic_error);
+  EXPECT_NE(error_of([&] {
+              load_maps(path, [](int count) -> std::vector<int> {
+                throw InputError("refused " + std::to_string(count));
+              });
+            }).find("refused 5"),
+            std::string::npos);
+  const auto text = write_text("choose.txt", "0 0.5\n1 0\n");
+  EXPECT_EQ(load_maps(text, [](int count) {
+              EXPECT_EQ(count, 1);
+              return std::vector<int>{0};
+            }).size(),
+            1u);
 }
 
 TEST(Maps, SplitKeepsMapsOfTheNamedSplit) {
