@@ -72,7 +72,6 @@ std::vector<RiskMap> maps_from_npy(const std::string& path, const MapChooser& ch
   std::size_t k = 0, m = 0, n = 0;
   std::vector<RiskMap> maps;
   std::vector<int> slot;  // map i of the file -> its place in `maps`, or -1 where not kept
-  int previous = -1;
   // Checked on the header, before the payload is read: a file past the cap is refused at once.
   const auto check_header = [&](const NpyArray& header) {
     // Of whole numbers only 0 and 1 are risks: an integer or bool array is a mask or a count saved
@@ -98,9 +97,9 @@ std::vector<RiskMap> maps_from_npy(const std::string& path, const MapChooser& ch
     check_map_size(static_cast<long long>(m), static_cast<long long>(n), static_cast<long long>(k), path);
     slot.assign(k, -1);
     if (choose) {
-      int kept = 0;
+      int kept = 0, previous = -1;
       for (int index : choose(static_cast<int>(k))) {
-        if (index < 0 || index >= static_cast<int>(k) || (kept > 0 && index <= previous)) {
+        if (index <= previous || index >= static_cast<int>(k)) {
           throw std::logic_error("a map chooser returned " + std::to_string(index) +
                                  ": indices must rise and lie inside the stack");
         }
