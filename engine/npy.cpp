@@ -271,6 +271,8 @@ void write_array(const std::string& path, const std::vector<std::size_t>& shape,
 
 }  // namespace
 
+bool starts_as_npy(std::string_view bytes) { return bytes.substr(0, 6) == std::string_view("\x93NUMPY", 6); }
+
 std::string npy_header(const std::string& descr, const std::vector<std::size_t>& shape) {
   // Python's tuple repr: "(7,)" for one dimension, "(7, 256)" for more.
   std::string dims;
@@ -292,8 +294,6 @@ std::string npy_header(const std::string& descr, const std::vector<std::size_t>&
 NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHeaderCheck& check,
                   const NpyChunkSink& sink) {
   std::ifstream in = open_input_file(path, path + ": cannot open; check the path", std::ios::binary);
-  const std::string limit_text =
-      " this input may hold (an array of at most " + std::to_string(max_bytes) + " bytes); ";
   // A regular file is refused by its size before any read; of a device or pipe only what the
   // header says is read, and that is checked against max_bytes first.
   std::error_code error;
@@ -302,6 +302,13 @@ NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes, const NpyHe
     const std::uintmax_t size = std::filesystem::file_size(path, error);
     if (!error) file_size = size;
   }
+  return read_npy(in, path, file_size, max_bytes, check, sink);
+}
+
+NpyArray read_npy(std::istream& in, const std::string& path, std::optional<std::uintmax_t> file_size,
+                  std::uintmax_t max_bytes, const NpyHeaderCheck& check, const NpyChunkSink& sink) {
+  const std::string limit_text =
+      " this input may hold (an array of at most " + std::to_string(max_bytes) + " bytes); ";
   if (file_size && *file_size > max_bytes) {
     throw InputError(path + ": " + std::to_string(*file_size) + " bytes, more than the " +
                      std::to_string(max_bytes) + limit_text + "check the path");

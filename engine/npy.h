@@ -3,7 +3,10 @@
 
 #include <cstdint>
 #include <functional>
+#include <istream>
+#include <optional>
 #include <string>
+#include <string_view>
 #include <vector>
 
 namespace riskstar {
@@ -34,6 +37,15 @@ using NpyChunkSink = std::function<void(std::size_t first, const double* values,
 // is a header that `check` refuses; of a device or pipe only the header's array is read.
 NpyArray read_npy(const std::string& path, std::uintmax_t max_bytes = std::uintmax_t{1} << 34,
                   const NpyHeaderCheck& check = {}, const NpyChunkSink& sink = {});
+
+// The same from a stream already open at the array's first byte, which messages call `path`;
+// `size` is its length where known (a regular file, bytes in memory), checked against max_bytes.
+NpyArray read_npy(std::istream& in, const std::string& path, std::optional<std::uintmax_t> size,
+                  std::uintmax_t max_bytes, const NpyHeaderCheck& check = {},
+                  const NpyChunkSink& sink = {});
+
+// Whether `bytes` begin as a .npy file does ("\x93NUMPY").
+bool starts_as_npy(std::string_view bytes);
 
 // The .npy v1.0 header (magic, length, dict padded to 64 bytes as numpy writes it) of a C-order
 // array with dtype `descr` ("<f4", "<i4") and `shape`: for writers that stream the payload.

@@ -3,9 +3,11 @@
 
 #include <algorithm>
 #include <cmath>
+#include <filesystem>
 #include <fstream>
 #include <sstream>
 #include <stdexcept>
+#include <string_view>
 #include <utility>
 
 #include "engine/errors.h"
@@ -67,7 +69,9 @@ std::string non_map_dtype(const std::string& descr) {
 // The maps of a .npy stack that `choose` picks (all of them without it); the others are checked
 // and dropped as they stream past. Every value is checked either way, and the first bad one in
 // array order is reported, so any choice gives the same message for the same file.
-std::vector<RiskMap> maps_from_npy(const std::string& path, const MapChooser& choose = {}) {
+// bytes: the file's content where it was read already (a pipe read whole), else nullptr.
+std::vector<RiskMap> maps_from_npy(const std::string& path, const MapChooser& choose = {},
+                                   const std::string* bytes = nullptr) {
   // Stack count, rows and cols: derived once, by the header check, which read_npy runs before it returns.
   std::size_t k = 0, m = 0, n = 0;
   std::vector<RiskMap> maps;
@@ -140,14 +144,20 @@ std::vector<RiskMap> maps_from_npy(const std::string& path, const MapChooser& ch
     }
   };
   // A stack holds at most kMaxStackCells cells, 8 bytes each as float64, after a small header.
-  read_npy(path, static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20), check_header, take);
+  const std::uintmax_t limit = static_cast<std::uintmax_t>(kMaxStackCells) * 8 + (1 << 20);
+  if (bytes != nullptr) {
+    std::istringstream in(*bytes);
+    read_npy(in, path, bytes->size(), limit, check_header, take);
+  } else {
+    read_npy(path, limit, check_header, take);
+  }
   return maps;
 }
 
-RiskMap map_from_text(const std::string& path) {
-  // One map of at most kMaxMapCells cells, each a number of a few dozen characters at most.
-  std::string text = read_input_file(path, path + ": cannot open; check the path", std::uintmax_t{1} << 30,
-                                     "a text map of at most 2^24 cells");
+// One map of at most kMaxMapCells cells, each a number of a few dozen characters at most.
+constexpr std::uintmax_t kMaxTextMapBytes = std::uintmax_t{1} << 30;
+
+RiskMap map_from_text(const std::string& path, std::string text) {
   refuse_utf16_text(text, path);
   std::istringstream in(std::move(text));
   RiskMap map;
@@ -241,7 +251,25 @@ void validate_map(const RiskMap& map, const std::string& source) {
 
 std::vector<RiskMap> load_maps(const std::string& path, const MapChooser& choose) {
   if (ends_with(path, ".npy")) return maps_from_npy(path, choose);
-  std::vector<RiskMap> maps = {map_from_text(path)};
+  // Under any other name the content decides, so that a .npy renamed, or piped in through
+  // /dev/stdin, still loads as one. A regular file is sniffed by its first bytes; a pipe or
+  // device is read once, whole, as text would be.
+  const std::string cannot_open = path + ": cannot open; check the path";
+  const std::string what = "a text map of at most 2^24 cells (or a .npy piped in)";
+  std::string text;
+  std::error_code error;
+  if (std::filesystem::is_regular_file(path, error)) {
+    std::ifstream in = open_input_file(path, cannot_open, std::ios::binary);
+    char head[6] = {};
+    in.read(head, sizeof head);
+    if (starts_as_npy(std::string_view(head, static_cast<std::size_t>(in.gcount()))))
+      return maps_from_npy(path, choose);
+    text = read_input_file(path, cannot_open, kMaxTextMapBytes, what);
+  } else {
+    text = read_input_file(path, cannot_open, kMaxTextMapBytes, what);
+    if (starts_as_npy(text)) return maps_from_npy(path, choose, &text);
+  }
+  std::vector<RiskMap> maps = {map_from_text(path, std::move(text))};
   if (!choose) return maps;
   const std::vector<int> kept = choose(1);
   if (kept.size() > 1 || (kept.size() == 1 && kept[0] != 0))

@@ -34,7 +34,9 @@ void check_map_size(long long rows, long long cols, long long maps, const std::s
 
 // Loads every map in `path`: .npy of shape (m, n) or a stack (k, m, n), float32 or float64, C or
 // Fortran order; otherwise a text/CSV grid (line x holds the n values for y = 0..n-1; commas,
-// semicolons, tabs or spaces separate; lines starting with '#' are comments).
+// semicolons, tabs or spaces separate; lines starting with '#' are comments). A name ending in
+// .npy is read as .npy; any other name by its content (the .npy magic first), so a renamed .npy,
+// or one piped through /dev/stdin (read whole, at most 1 GiB), loads as well.
 // Every value is validated: finite and inside [0, 1]. Throws InputError naming file and position.
 // A C-order .npy is read a chunk at a time straight into the maps (8 bytes a cell in all).
 //

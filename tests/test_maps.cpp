@@ -1,5 +1,6 @@
 // Map loading and validation: .npy variants (dtype, rank, order), text grids, and every bad input.
 #include <gtest/gtest.h>
+#include <sys/stat.h>
 
 #include "test_support.h"
 
@@ -7,8 +8,10 @@
 #include <cstring>
 #include <filesystem>
 #include <fstream>
+#include <iterator>
 #include <limits>
 #include <stdexcept>
+#include <thread>
 #include <utility>
 #include <vector>
 
@@ -470,6 +473,49 @@ TEST(Maps, AChooserKeepsTheMapsItNames) {
               return std::vector<int>{0};
             }).size(),
             1u);
+}
+
+// Under a name without .npy the content decides: a renamed .npy and one piped through a FIFO (as
+// /dev/stdin would be) load as the .npy does, and text through a FIFO loads as text.
+TEST(Maps, ANpyUnderAnotherNameOrThroughAPipeIsStillANpy) {
+  std::vector<double> values(3 * 2 * 4);
+  for (std::size_t i = 0; i < values.size(); ++i) values[i] = static_cast<double>(i) / 30.0;
+  const auto npy = write_raw_npy("renamed.npy", "<f8", "(3, 2, 4)", false, values);
+  const auto expected = load_maps(npy);
+  const auto renamed = (temp_dir() / "renamed.maps").string();
+  std::filesystem::copy_file(npy, renamed, std::filesystem::copy_options::overwrite_existing);
+  const auto from_renamed = load_maps(renamed);
+  ASSERT_EQ(from_renamed.size(), 3u);
+  for (std::size_t i = 0; i < 3; ++i) EXPECT_EQ(from_renamed[i].risk, expected[i].risk);
+  EXPECT_EQ(load_map(renamed, 2).risk, expected[2].risk);
+
+  std::ifstream file(npy, std::ios::binary);
+  const std::string npy_bytes((std::istreambuf_iterator<char>(file)), std::istreambuf_iterator<char>());
+  const auto through_pipe = [](const std::string& bytes) {
+    const auto fifo = (temp_dir() / "maps.fifo").string();
+    std::filesystem::remove(fifo);
+    EXPECT_EQ(::mkfifo(fifo.c_str(), 0600), 0);
+    std::thread writer([&] { std::ofstream(fifo, std::ios::binary) << bytes; });
+    std::vector<RiskMap> maps;
+    try {
+      maps = load_maps(fifo);
+    } catch (...) {
+      writer.join();
+      throw;
+    }
+    writer.join();
+    return maps;
+  };
+  const auto piped = through_pipe(npy_bytes);
+  ASSERT_EQ(piped.size(), 3u);
+  for (std::size_t i = 0; i < 3; ++i) EXPECT_EQ(piped[i].risk, expected[i].risk);
+  const auto text = through_pipe("0 0.5\n0.25 1\n");
+  ASSERT_EQ(text.size(), 1u);
+  EXPECT_EQ(text[0].rows, 2);
+  EXPECT_DOUBLE_EQ(text[0].risk[1], 0.5);
+  // Cut short in the pipe: the .npy message, not a text one.
+  const std::string cut = error_of([&] { through_pipe(npy_bytes.substr(0, npy_bytes.size() - 8)); });
+  EXPECT_NE(cut.find("truncated data"), std::string::npos) << cut;
 }
 
 TEST(Maps, SplitKeepsMapsOfTheNamedSplit) {
