@@ -49,6 +49,26 @@ void check_values(const RiskMap& map, const std::string& where) {
   }
 }
 
+// Map i of a file of `count` maps -> its place among the maps `choose` keeps, or -1 where it is
+// not kept; every map, in order, without `choose`.
+std::vector<int> kept_slots(const MapChooser& choose, std::size_t count) {
+  std::vector<int> slot(count, -1);
+  if (!choose) {
+    for (std::size_t i = 0; i < count; ++i) slot[i] = static_cast<int>(i);
+    return slot;
+  }
+  int kept = 0, previous = -1;
+  for (int index : choose(static_cast<int>(count))) {
+    if (index <= previous || index >= static_cast<int>(count)) {
+      throw std::logic_error("a map chooser returned " + std::to_string(index) +
+                             ": indices must rise and lie inside the stack");
+    }
+    previous = index;
+    slot[static_cast<std::size_t>(index)] = kept++;
+  }
+  return slot;
+}
+
 // How messages name map i of a stack of k in `path`.
 std::string map_name(const std::string& path, std::size_t i, std::size_t k) {
   return k > 1 ? path + ": map " + std::to_string(i) : path;
@@ -99,22 +119,9 @@ std::vector<RiskMap> maps_from_npy(const std::string& path, const MapChooser& ch
     }
     // Each dimension is at most the element count read_npy accepted, so it fits a long long.
     check_map_size(static_cast<long long>(m), static_cast<long long>(n), static_cast<long long>(k), path);
-    slot.assign(k, -1);
-    if (choose) {
-      int kept = 0, previous = -1;
-      for (int index : choose(static_cast<int>(k))) {
-        if (index <= previous || index >= static_cast<int>(k)) {
-          throw std::logic_error("a map chooser returned " + std::to_string(index) +
-                                 ": indices must rise and lie inside the stack");
-        }
-        previous = index;
-        slot[static_cast<std::size_t>(index)] = kept++;
-      }
-      maps.resize(static_cast<std::size_t>(kept));
-    } else {
-      for (std::size_t i = 0; i < k; ++i) slot[i] = static_cast<int>(i);
-      maps.resize(k);
-    }
+    slot = kept_slots(choose, k);
+    const auto kept = std::count_if(slot.begin(), slot.end(), [](int place) { return place >= 0; });
+    maps.resize(static_cast<std::size_t>(kept));
     for (RiskMap& map : maps) {
       map.rows = static_cast<int>(m);
       map.cols = static_cast<int>(n);
@@ -270,11 +277,7 @@ std::vector<RiskMap> load_maps(const std::string& path, const MapChooser& choose
     if (starts_as_npy(text)) return maps_from_npy(path, choose, &text);
   }
   std::vector<RiskMap> maps = {map_from_text(path, std::move(text))};
-  if (!choose) return maps;
-  const std::vector<int> kept = choose(1);
-  if (kept.size() > 1 || (kept.size() == 1 && kept[0] != 0))
-    throw std::logic_error("a map chooser picked a map a text file does not hold");
-  if (kept.empty()) maps.clear();
+  if (kept_slots(choose, 1)[0] < 0) maps.clear();
   return maps;
 }
 
