@@ -124,17 +124,20 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // the default since v14) with the unfused end (ln_f in place, then the pool and the head): for
 // bf16 pre-norm models the default path but for the end, fused by default since v15;
 // fused_pool, the per-op path on the float32 stream (per-op FFN) ending in one ln_f + pool +
-// head kernel (CudaTransformer::set_fused_final_pool).
+// head kernel (CudaTransformer::set_fused_final_pool); unfused_norm, the default path with the
+// LayerNorm kernels and cuBLASLt in place of the normed matmuls (CudaTransformer::set_norm_matmul).
 enum class Path {
-  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool
+  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, unfused_norm
 };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
+  model.set_norm_matmul(path != Path::unfused_norm && CudaTransformer::default_norm_matmul());
   // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
   // the bf16 stream.
   model.set_fused_final_pool(path == Path::fused_pool ||
-                             (path == Path::per_op && CudaTransformer::default_fused_final_pool()));
+                             ((path == Path::per_op || path == Path::unfused_norm) &&
+                              CudaTransformer::default_fused_final_pool()));
   // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH). Then the stream: the FFN choice and the bf16 stream
   // exclude each other, and the later call wins, as in the engine's start-up (per_op: the
@@ -142,11 +145,12 @@ void select_path(CudaTransformer& model, Path path) {
   using FfnChoice = CudaTransformer::FfnChoice;
   if (path == Path::fused_ffn) model.set_ffn_choice(FfnChoice::fused, 1);
   else if (path == Path::timed_ffn) model.set_ffn_choice(FfnChoice::timed, 64);
-  else if (path == Path::per_op)
+  else if (path == Path::per_op || path == Path::unfused_norm)
     model.set_ffn_choice(CudaTransformer::default_ffn_choice(model.config()), 64);
   else model.set_ffn_choice(FfnChoice::per_op, 64);
   if (path == Path::bf16_residual) model.set_bf16_residual(true);
-  else if (path == Path::per_op) model.set_bf16_residual(CudaTransformer::default_bf16_residual());
+  else if (path == Path::per_op || path == Path::unfused_norm)
+    model.set_bf16_residual(CudaTransformer::default_bf16_residual());
   else model.set_bf16_residual(false);
 }
 
@@ -156,7 +160,9 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
   if (batch > 8)
     state.SetLabel(model.ffn_path_name(std::min(batch, model.max_chunk())) +
                    (model.bf16_residual_active() ? ", bf16 stream" : "") +
-                   (model.fused_final_pool_active() ? ", fused final pool" : ""));
+                   (model.fused_final_pool_active() ? ", fused final pool" : "") +
+                   (model.norm_matmul_active() && model.bf16_residual_active() ? ", normed matmuls"
+                                                                               : ""));
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
@@ -282,6 +288,8 @@ bool register_all() {
         device_row("device/" + tag + "/timed_ffn", preset, precision, Path::timed_ffn,
                    {64, 512, 4096});
         device_row("device/" + tag + "/fused_pool", preset, precision, Path::fused_pool,
+                   {64, 512, 4096});
+        device_row("device/" + tag + "/unfused_norm", preset, precision, Path::unfused_norm,
                    {64, 512, 4096});
       }
       if (precision == CudaPrecision::bf16) {

@@ -24,6 +24,7 @@
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
+#include "kernels/cuda/norm_matmul.cuh"
 #include "kernels/cuda/pool_head.cuh"
 #include "kernels/cuda/transformer_cuda.h"
 #include "kernels/safetensors.h"
@@ -684,6 +685,93 @@ TEST(CudaOps, Bf16StreamLayerNormMeanPoolHeadMatchesReference) {
 // the warpgroup (wgmma) one where the device and the build have it (a line says when not), at
 // d_model 128 also with the attention projection first (the reference's LN2 then reads
 // x1 = x + (attention proj^T + bias)).
+// The normed matmul (LN as the matmul's prologue, sm_90a) against cpu_ops::layernorm rounded to
+// bf16, then cpu_ops::linear(_relu): row counts that leave partial 256-row tiles and more tiles
+// than multiprocessors, both widths, with and without bias and ReLU; the output poisoned before
+// each run, repeats bit-identical.
+TEST(CudaOps, NormMatmulMatchesReference) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!cuda::norm_matmul_supports(256, 768, &why)) GTEST_SKIP() << "skipped: " << why;
+  struct Shape {
+    int rows, channels, outputs;
+    bool relu, bias;
+  };
+  const float eps = 1e-5f;
+  // 34,000 and 70,001 rows: more 256-row tiles than an H100 or H200 has multiprocessors.
+  for (Shape s : {Shape{300, 128, 384, false, true}, Shape{1000, 256, 768, false, true},
+                  Shape{77, 256, 1024, true, true}, Shape{2000, 256, 1024, true, true},
+                  Shape{34000, 256, 128, false, true}, Shape{70001, 128, 128, true, false},
+                  Shape{256, 256, 128, false, true}}) {
+    const int N = s.rows, C = s.channels, M = s.outputs;
+    const std::string where = std::to_string(N) + " rows, C " + std::to_string(C) + ", " +
+                              std::to_string(M) + " outputs" + (s.relu ? ", relu" : "") +
+                              (s.bias ? "" : ", no bias");
+    // The stream as stored (bf16), with an offset per row so that the mean matters.
+    std::vector<float> x = uniform(std::size_t(N) * C, -2.0f, 2.0f);
+    const auto offsets = uniform(N, -4.0f, 4.0f);
+    for (int r = 0; r < N; ++r)
+      for (int c = 0; c < C; ++c) x[std::size_t(r) * C + c] += offsets[r];
+    x = rounded_bf16(x);
+    const auto gamma = uniform(C, 0.5f, 1.5f), beta = uniform(C, -0.5f, 0.5f);
+    const auto weight = rounded_bf16(uniform(std::size_t(M) * C, -0.1f, 0.1f));
+    const auto bias = rounded_bf16(uniform(M, -0.3f, 0.3f));
+    std::vector<float> normed(x.size()), ref(std::size_t(N) * M);
+    cpu_ops::layernorm(x.data(), gamma.data(), beta.data(), N, C, eps, normed.data());
+    normed = rounded_bf16(normed);
+    if (s.relu)
+      cpu_ops::linear_relu(normed.data(), weight.data(), s.bias ? bias.data() : nullptr, N, C, M,
+                           ref.data());
+    else
+      cpu_ops::linear(normed.data(), weight.data(), s.bias ? bias.data() : nullptr, N, C, M,
+                      ref.data());
+
+    auto d_x = to_device<bf16>(x);
+    auto d_gamma = to_device<float>(gamma), d_beta = to_device<float>(beta);
+    auto d_weight = to_device<bf16>(weight), d_bias = to_device<bf16>(bias);
+    DeviceBuffer<bf16> image(d_weight.size()), out(ref.size());
+    cuda::prepare_norm_matmul_weight(d_weight.get(), M, C, image.get(), nullptr);
+    cuda::NormMatmulArgs args;
+    args.x = d_x.get();
+    args.ln_weight = d_gamma.get();
+    args.ln_bias = d_beta.get();
+    args.eps = eps;
+    args.weight_image = image.get();
+    args.bias = s.bias ? d_bias.get() : nullptr;
+    args.relu = s.relu;
+    args.out = out.get();
+    args.rows = N;
+    args.channels = C;
+    args.outputs = M;
+    std::vector<float> first;
+    for (int repeat = 0; repeat < 2; ++repeat) {
+      poison(out);
+      cuda::launch_norm_matmul(args, nullptr);
+      const auto got = to_host(out);
+      const double error = relative_error(got, ref);
+      if (repeat == 0) std::printf("[ normed matmul ] %s: relative error %.2e\n", where.c_str(), error);
+      // bf16 rounding of the output alone is up to 2^-9 relative.
+      EXPECT_LT(error, 4e-3) << where;
+      if (repeat == 0) first = got;
+      else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
+    }
+  }
+}
+
+TEST(CudaOps, NormMatmulRefusesOtherShapes) {
+  REQUIRE_GPU();
+  std::string why;
+  EXPECT_FALSE(cuda::norm_matmul_supports(864, 2592, &why));  // the paper's width
+  EXPECT_NE(why.find("d_model"), std::string::npos) << why;
+  EXPECT_FALSE(cuda::norm_matmul_supports(256, 200, &why));
+  EXPECT_NE(why.find("multiple of 128"), std::string::npos) << why;
+  cuda::NormMatmulArgs args;
+  args.rows = 256;
+  args.channels = 96;
+  args.outputs = 256;
+  EXPECT_THROW(cuda::launch_norm_matmul(args, nullptr), std::invalid_argument);
+}
+
 TEST(CudaFusedFfn, MatchesReference) {
   REQUIRE_GPU();
   struct Shape {

@@ -632,6 +632,60 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   EXPECT_FALSE(f32.bf16_residual_active());
 }
 
+// LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; the default on the bf16 stream where
+// the device has sm_90a) against the CPU model and against the LayerNorm kernels + cuBLASLt.
+TEST(CudaTransformer, NormMatmulMatchesCpu) {
+  REQUIRE_GPU();
+  struct Model {
+    std::string name;
+    TransformerWeights weights;
+  };
+  std::vector<Model> models;
+  models.push_back({"compact-128", random_transformer(transformer_preset("compact-128"), 71)});
+  models.push_back({"compact-256", random_transformer(transformer_preset("compact-256"), 72)});
+  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
+  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"})
+    if (std::filesystem::exists(directory / name))
+      models.push_back({name, load_transformer((directory / name).string())});
+  const int batch = 150;
+  for (const Model& m : models) {
+    CudaTransformer model(m.weights, CudaPrecision::bf16, 64);
+    model.set_bf16_residual(true);
+    model.set_norm_matmul(true);
+    if (!model.norm_matmul_active()) {
+      std::printf("[ NOTE     ] %s: no normed matmul here (compute capability 9.0 and an sm_90a "
+                  "build): not checked\n", m.name.c_str());
+      continue;
+    }
+    const TransformerWeights rounded = rounded_like_bf16_path(m.weights);
+    const CpuTransformer cpu(rounded);
+    const int T = m.weights.config.tokens();
+    const Queries q = random_queries(m.weights.config, batch, 73);
+    std::vector<float> ref(std::size_t(batch) * T), first(ref.size(), NAN),
+        second(ref.size(), NAN), unfused(ref.size(), NAN);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, first.data());
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
+    model.set_norm_matmul(false);
+    EXPECT_FALSE(model.norm_matmul_active());
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, unfused.data());
+    const double error = relative_error(first, ref), unfused_error = relative_error(unfused, ref);
+    std::printf("[ normed matmul ] %s: relative error %.2e (LayerNorm kernels + cuBLASLt %.2e)\n",
+                m.name.c_str(), error, unfused_error);
+    EXPECT_LT(error, 1e-2) << m.name;
+    EXPECT_LT(error, 2.0 * unfused_error + 1e-3) << m.name;
+    EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+        << m.name << ": repeated runs differ";
+  }
+  // Where it does not apply: the paper's width, and float32 models.
+  CudaTransformer paper(random_transformer(transformer_preset("paper"), 74), CudaPrecision::bf16, 8);
+  paper.set_norm_matmul(true);
+  EXPECT_FALSE(paper.norm_matmul_active());
+  CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 75), CudaPrecision::f32);
+  f32.set_norm_matmul(true);
+  EXPECT_FALSE(f32.norm_matmul_active());
+}
+
 // Chunks spread over several lanes (set_lanes: a workspace and a stream each, forked from the
 // model's stream and joined back) give the bits of the same cut on one lane, on the host path and
 // on device pointers, with the output poisoned before each run; against the Eigen model within the

@@ -1,4 +1,4 @@
-// Shared-memory staging helpers of the fused FFN kernels (fused_ffn.cu): 16-byte
+// Shared-memory staging helpers of the fused FFN and normed-matmul kernels: 16-byte
 // cp.async copies with their group bookkeeping, the proxy fence before wgmma reads what they
 // wrote, and the ldmatrix.x4 loads of mma.m16n8k16's A and B fragments. Included from .cu files
 // only. (attention.cu keeps its own variants: a predicated copy, and a commit whose machine
@@ -56,6 +56,85 @@ __device__ __forceinline__ void load_b_pair(uint32_t (&r)[4], const __nv_bfloat1
                                             int n0, int k0, int lane) {
   const int m = lane >> 3;
   ldmatrix_x4(r, tile + (n0 + (m >> 1) * 8 + (lane & 7)) * stride + k0 + (m & 1) * 8);
+}
+
+// ---- mbarriers and bulk copies (sm_90): a ring of shared-memory slots filled by one thread ----
+// Device code for compute capability 9.0 only: elsewhere these compile to nothing (callers are
+// launched on sm_90 only).
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+#define RISKSTAR_HAS_BULK_COPY 1
+#else
+#define RISKSTAR_HAS_BULK_COPY 0
+#endif
+
+__device__ __forceinline__ uint32_t shared_address_of(const void* p) {
+  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
+}
+
+// An mbarrier whose phase completes after `arrivals` arrivals (and the bytes they expect).
+__device__ __forceinline__ void mbarrier_init_count(uint64_t* bar, uint32_t arrivals) {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;\n" ::"r"(shared_address_of(bar)),
+               "r"(arrivals)
+               : "memory");
+#else
+  (void)bar, (void)arrivals;
+#endif
+}
+
+__device__ __forceinline__ void mbarrier_arrive_here(uint64_t* bar) {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile("mbarrier.arrive.shared::cta.b64 _, [%0];\n" ::"r"(shared_address_of(bar))
+               : "memory");
+#else
+  (void)bar;
+#endif
+}
+
+// Waits until the phase of parity `parity` of the mbarrier has completed.
+__device__ __forceinline__ void mbarrier_wait_parity(uint64_t* bar, uint32_t parity) {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile(
+      "{\n"
+      ".reg .pred ready;\n"
+      "WAIT_PARITY:\n"
+      "mbarrier.try_wait.parity.shared::cta.b64 ready, [%0], %1;\n"
+      "@!ready bra WAIT_PARITY;\n"
+      "}\n" ::"r"(shared_address_of(bar)),
+      "r"(parity)
+      : "memory");
+#else
+  (void)bar, (void)parity;
+#endif
+}
+
+// One bulk copy of `bytes` (a multiple of 16) global -> shared, counted by the mbarrier `bar`:
+// the issuing thread arrives on it expecting the bytes, so its phase completes once they land.
+__device__ __forceinline__ void bulk_copy_counted(void* destination, const void* source,
+                                                  uint32_t bytes, uint64_t* bar) {
+#if RISKSTAR_HAS_BULK_COPY
+  const uint32_t bar_address = shared_address_of(bar);
+  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar_address),
+               "r"(bytes)
+               : "memory");
+  asm volatile(
+      "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];\n" ::"r"(
+          shared_address_of(destination)),
+      "l"(source), "r"(bytes), "r"(bar_address)
+      : "memory");
+#else
+  (void)destination, (void)source, (void)bytes, (void)bar;
+#endif
+}
+
+// Asks L2 to fetch `bytes` (a multiple of 16) from global memory ahead of their loads.
+__device__ __forceinline__ void prefetch_to_l2(const void* source, uint32_t bytes) {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile("cp.async.bulk.prefetch.L2.global [%0], %1;\n" ::"l"(source), "r"(bytes)
+               : "memory");
+#else
+  (void)source, (void)bytes;
+#endif
 }
 
 }  // namespace riskstar::cuda

@@ -294,14 +294,6 @@ __global__ void __launch_bounds__(kThreads, 1) fused_ffn_kernel(FusedFfnArgs arg
 
 // ---- the warpgroup variant (sm_90a) -------------------------------------------------------------
 
-// Element offset of (row, k) in a K-major tile of `rows` rows stored as core matrices: the 8 x 8
-// matrix (row / 8, k / 8) is 64 contiguous elements (8 rows of 16 bytes), and the matrices of one
-// k group follow each other along the rows. So the descriptor's stride (next 8 rows) is 128
-// bytes and its leading offset (next 8 k) is rows * 16 bytes.
-__host__ __device__ constexpr int core_matrix_offset(int row, int k, int rows) {
-  return ((k >> 3) * (rows >> 3) + (row >> 3)) * 64 + (row & 7) * 8 + (k & 7);
-}
-
 constexpr int kWarpgroupRows = 64;
 // The projection's variant is built for d_model 128 only: at 256 its 128 accumulators a thread
 // and the projection epilogue spill (ptxas, sm_90a).
@@ -548,24 +540,6 @@ __global__ void __launch_bounds__(kThreads, 1) fused_ffn_wgmma_kernel(FusedFfnAr
   if (active) add_and_normalise<C, !kProjection>(args, row0, lane, out);
 }
 
-// 1 where this binary holds the sm_90a code of the warpgroup kernel for the current device.
-__global__ void wgmma_compiled_kernel(int* compiled) { *compiled = RISKSTAR_HAS_WGMMA; }
-
-bool wgmma_compiled_for_current_device() {
-  static const bool compiled = [] {
-    if (current_device_attribute(cudaDevAttrComputeCapabilityMajor) != 9 ||
-        current_device_attribute(cudaDevAttrComputeCapabilityMinor) != 0)
-      return false;
-    DeviceBuffer<int> flag(1);
-    wgmma_compiled_kernel<<<1, 1>>>(flag.get());
-    CUDA_CHECK(cudaGetLastError());
-    int host = 0;
-    flag.download(&host, 1);
-    return host == 1;
-  }();
-  return compiled;
-}
-
 // Opt-in (RISKSTAR_FUSED_FFN_WGMMA=1): its tests pass, but on the one card it has run on (an H200)
 // the per-op FFN was faster still (bench/HISTORY.md "v9 and v10 measured"); an H100 run decides.
 bool wgmma_enabled_by_environment() {
@@ -621,7 +595,25 @@ void launch_variant(const FusedFfnArgs& args, bool warpgroups, cudaStream_t stre
     launch_with_shared(fused_ffn_kernel<C>, Layout<C>::kSharedBytes, args, stream);
 }
 
+// 1 where this binary holds the sm_90a code of the warpgroup kernels for the current device.
+__global__ void wgmma_compiled_kernel(int* compiled) { *compiled = RISKSTAR_HAS_WGMMA; }
+
 }  // namespace
+
+bool wgmma_compiled_for_current_device() {
+  static const bool compiled = [] {
+    if (current_device_attribute(cudaDevAttrComputeCapabilityMajor) != 9 ||
+        current_device_attribute(cudaDevAttrComputeCapabilityMinor) != 0)
+      return false;
+    DeviceBuffer<int> flag(1);
+    wgmma_compiled_kernel<<<1, 1>>>(flag.get());
+    CUDA_CHECK(cudaGetLastError());
+    int host = 0;
+    flag.download(&host, 1);
+    return host == 1;
+  }();
+  return compiled;
+}
 
 bool fused_ffn_supports(int rows, int channels, int d_ff, std::string* why) {
   auto fail = [&](const std::string& reason) {

@@ -27,6 +27,7 @@
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
+#include "kernels/cuda/norm_matmul.cuh"
 #include "kernels/cuda/pool_head.cuh"
 #include "kernels/learned_heuristic.h"
 #include "kernels/safetensors.h"
@@ -65,6 +66,8 @@ class CudaTransformer::Engine {
   virtual bool bf16_residual_active() const = 0;
   virtual void set_fused_final_pool(bool enabled) = 0;
   virtual bool fused_final_pool_active() const = 0;
+  virtual void set_norm_matmul(bool enabled) = 0;
+  virtual bool norm_matmul_active() const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
 };
@@ -196,9 +199,11 @@ class EngineImpl final : public CudaTransformer::Engine {
     single_staging_out_ = PinnedBuffer<float>(T);
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       prepare_fused();
+      prepare_norm_matmul();
       fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
                              cuda::fused_ffn_supports(T, C, F);
       set_bf16_residual(CudaTransformer::default_bf16_residual());
+      set_norm_matmul(CudaTransformer::default_norm_matmul());
     }
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
   }
@@ -344,6 +349,9 @@ class EngineImpl final : public CudaTransformer::Engine {
     if (enabled) allocate_lane_extras();
   }
   bool fused_final_pool_active() const override { return fused_final_pool_; }
+
+  void set_norm_matmul(bool enabled) override { norm_matmul_ = enabled && norm_matmul_supported_; }
+  bool norm_matmul_active() const override { return norm_matmul_; }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
     if (timed && timed_ffn_paths_.count(timed_size_class(batch)) == 0) return "untimed";
@@ -603,7 +611,52 @@ class EngineImpl final : public CudaTransformer::Engine {
     DeviceBuffer<float> fc2_bias;
     // The bf16 stream's matmuls add their bias in the output type (bf16 models only).
     DeviceBuffer<Scalar> proj_bias_scalar, fc2_bias_scalar;
+    // qkv and fc1 in the normed matmul's order (prepare_norm_matmul; bf16 models it supports).
+    DeviceBuffer<Scalar> qkv_image, fc1_image;
   };
+
+  // The normed matmul's weight images: where the model is bf16, pre-norm and of a shape the
+  // kernel takes on this device; norm_matmul_supported_ stays false otherwise.
+  void prepare_norm_matmul() {
+    const int C = config_.d_model, F = config_.d_ff;
+    norm_matmul_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
+                             cuda::norm_matmul_supports(C, 3 * C) &&
+                             cuda::norm_matmul_supports(C, F);
+    if (!norm_matmul_supported_) return;
+    for (Layer& l : layers_) {
+      l.qkv_image.resize(l.qkv_weight.size());
+      l.fc1_image.resize(l.fc1_weight.size());
+      cuda::prepare_norm_matmul_weight(l.qkv_weight.get(), 3 * C, C, l.qkv_image.get(), stream_);
+      cuda::prepare_norm_matmul_weight(l.fc1_weight.get(), F, C, l.fc1_image.get(), stream_);
+    }
+    CUDA_CHECK(cudaStreamSynchronize(stream_));
+  }
+
+  // out = epilogue(bf16(LN(x)) weight^T + bias) on the lane's stream (the bf16 stream only).
+  void run_norm_matmul(const __nv_bfloat16* x, const DeviceBuffer<float>& ln_weight,
+                       const DeviceBuffer<float>& ln_bias, const DeviceBuffer<Scalar>& image,
+                       const DeviceBuffer<Scalar>& bias, int rows, int outputs, bool relu,
+                       Scalar* out) {
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      cuda::NormMatmulArgs args;
+      args.x = x;
+      args.ln_weight = ln_weight.get();
+      args.ln_bias = ln_bias.get();
+      args.eps = config_.layer_norm_eps;
+      args.weight_image = image.get();
+      args.bias = bias.get();
+      args.relu = relu;
+      args.out = out;
+      args.rows = rows;
+      args.channels = config_.d_model;
+      args.outputs = outputs;
+      cuda::launch_norm_matmul(args, lane_->stream);
+    } else {
+      (void)x, (void)ln_weight, (void)ln_bias, (void)image, (void)bias, (void)rows,
+          (void)outputs, (void)relu, (void)out;
+      throw std::logic_error("the normed matmul runs on the bf16 stream only");
+    }
+  }
 
   // The fused kernel's view of the weights (bf16 engine, supported configs only); rows_per_block
   // stays 0 otherwise.
@@ -901,21 +954,30 @@ class EngineImpl final : public CudaTransformer::Engine {
     // measured): a query's head then runs in one block.
     const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
                             count > kSmallBatchMax;
+    // LN1 + QKV and LN2 + fc1 as normed matmuls: the normed rows never reach device memory.
+    bool normed_matmuls = false;
+    if constexpr (kBf16Stream) normed_matmuls = norm_matmul_ && pre && !fused_ffn;
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
     for (int i = 0; i < L; ++i) {
       Layer& layer = layers_[i];
-      if (pre && i == 0) {
+      if (pre && i == 0 && !normed_matmuls) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps,
                                                 lane_->normed.get(), lane_->stream);
       }
-      // normed now holds LN1(x) (pre) or x (post), in Scalar.
-      gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.qkv_weight.get(), layer.qkv_bias.get(),
-                lane_->qkv.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias, lane_->stream, false,
-                lane_gemm_workspace());
+      // normed now holds LN1(x) (pre) or x (post), in Scalar; or the normed matmul makes it.
+      if constexpr (kBf16Stream) {
+        if (normed_matmuls)
+          run_norm_matmul(x, layer.ln1_weight, layer.ln1_bias, layer.qkv_image, layer.qkv_bias,
+                          rows, 3 * C, false, lane_->qkv.get());
+      }
+      if (!normed_matmuls)
+        gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.qkv_weight.get(),
+                  layer.qkv_bias.get(), lane_->qkv.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias,
+                  lane_->stream, false, lane_gemm_workspace());
       cuda::launch_attention<Scalar>(lane_->qkv.get(), count, T, C, config_.n_heads,
                                      lane_->attention_out.get(), lane_->stream);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
@@ -928,7 +990,11 @@ class EngineImpl final : public CudaTransformer::Engine {
         run_fused_ffn(i, rows, fused_projection, ffn_kernel);
         continue;
       }
-      if (pre) {
+      if (pre && normed_matmuls) {
+        if constexpr (kBf16Stream)
+          run_norm_matmul(x, layer.ln2_weight, layer.ln2_bias, layer.fc1_image, layer.fc1_bias,
+                          rows, F, true, lane_->hidden.get());
+      } else if (pre) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
                                                 layer.ln2_bias.get(), rows, C, eps,
@@ -939,15 +1005,18 @@ class EngineImpl final : public CudaTransformer::Engine {
                                                 layer.ln1_bias.get(), rows, C, eps,
                                                 lane_->normed.get(), lane_->stream);
       }
-      gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.fc1_weight.get(), layer.fc1_bias.get(),
-                lane_->hidden.get(), rows, C, F, cuda::GemmEpilogue::bias_relu, lane_->stream,
-                false, lane_gemm_workspace());
+      if (!normed_matmuls)
+        gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.fc1_weight.get(),
+                  layer.fc1_bias.get(), lane_->hidden.get(), rows, C, F,
+                  cuda::GemmEpilogue::bias_relu, lane_->stream, false, lane_gemm_workspace());
       // x += fc2(hidden) + bias, likewise.
       gemm_.run(kScalar, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
                 stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
                 cuda::GemmEpilogue::bias, lane_->stream, true, lane_gemm_workspace());
       const bool last = i + 1 == L;
-      if (pre && !last) {
+      if (pre && !last && normed_matmuls) {
+        // The next block's QKV normalises x itself.
+      } else if (pre && !last) {
         // The next block's LN1.
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layers_[i + 1].ln1_weight.get(),
@@ -1056,6 +1125,9 @@ class EngineImpl final : public CudaTransformer::Engine {
   DeviceBuffer<float> head_bias_;
 
   bool bf16_residual_ = false;
+  // LN1 + QKV and LN2 + fc1 as normed matmuls on the bf16 stream (set_norm_matmul).
+  bool norm_matmul_supported_ = false;
+  bool norm_matmul_ = false;
   std::vector<std::unique_ptr<Lane>> lanes_;  // lanes_[0] runs on stream_
   Lane* lane_ = nullptr;  // the lane run_chunk and what it calls enqueue on
   cudaEvent_t fork_ = nullptr;
@@ -1094,6 +1166,8 @@ void CudaTransformer::set_bf16_residual(bool enabled) { engine_->set_bf16_residu
 void CudaTransformer::set_fused_final_pool(bool enabled) { engine_->set_fused_final_pool(enabled); }
 bool CudaTransformer::fused_final_pool_active() const { return engine_->fused_final_pool_active(); }
 bool CudaTransformer::bf16_residual_active() const { return engine_->bf16_residual_active(); }
+void CudaTransformer::set_norm_matmul(bool enabled) { engine_->set_norm_matmul(enabled); }
+bool CudaTransformer::norm_matmul_active() const { return engine_->norm_matmul_active(); }
 CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
                                                                        int start, int goal,
                                                                        int runs) {
@@ -1142,6 +1216,12 @@ bool CudaTransformer::default_bf16_residual() {
 bool CudaTransformer::default_fused_final_pool() {
   const char* value = std::getenv("RISKSTAR_CUDA_FINAL_POOL");
   return value == nullptr || std::string(value) != "unfused";
+}
+
+// The normed matmul (kernels/cuda/norm_matmul.cuh) unless RISKSTAR_CUDA_NORM_MATMUL=0.
+bool CudaTransformer::default_norm_matmul() {
+  const char* value = std::getenv("RISKSTAR_CUDA_NORM_MATMUL");
+  return value == nullptr || std::string(value) != "0";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -139,6 +139,18 @@ class CudaTransformer {
   // The end a model starts with: fused unless RISKSTAR_CUDA_FINAL_POOL=unfused.
   static bool default_fused_final_pool();
 
+  // bf16 pre-norm models of d_model 128 or 256 (3 C and d_ff multiples of 128) can run LN1 + QKV
+  // and LN2 + fc1 of the bf16 stream's per-op pass as normed matmuls
+  // (kernels/cuda/norm_matmul.cuh: the LayerNorm as the matmul's prologue, on warpgroup MMAs),
+  // so that the normed rows never reach device memory: at compact-256 and 4096 queries about
+  // 2.1 GB of the 14.2 GB a block moves (bytes counted). It needs a compute capability 9.0
+  // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off.
+  // default_norm_matmul: on unless RISKSTAR_CUDA_NORM_MATMUL=0. Chunks of up to 8 queries keep
+  // the float32 stream, and so the LayerNorm kernels and cuBLASLt.
+  void set_norm_matmul(bool enabled);
+  bool norm_matmul_active() const;
+  static bool default_norm_matmul();
+
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
   // device copies of the query. median_us[p]: phase p's median over the runs of its median over
