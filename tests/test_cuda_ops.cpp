@@ -686,7 +686,7 @@ TEST(CudaOps, Bf16StreamLayerNormMeanPoolHeadMatchesReference) {
 // d_model 128 also with the attention projection first (the reference's LN2 then reads
 // x1 = x + (attention proj^T + bias)).
 // The normed matmul (LN as the matmul's prologue, sm_90a) against cpu_ops::layernorm rounded to
-// bf16, then cpu_ops::linear(_relu): row counts that leave partial 256-row tiles and more tiles
+// bf16, then cpu_ops::linear(_relu): row counts that leave partial 192-row tiles and more tiles
 // than multiprocessors, both widths, with and without bias and ReLU; the output poisoned before
 // each run, repeats bit-identical.
 TEST(CudaOps, NormMatmulMatchesReference) {
@@ -698,7 +698,7 @@ TEST(CudaOps, NormMatmulMatchesReference) {
     bool relu, bias;
   };
   const float eps = 1e-5f;
-  // 34,000 and 70,001 rows: more 256-row tiles than an H100 or H200 has multiprocessors.
+  // 34,000 and 70,001 rows: more 192-row tiles than an H100 or H200 has multiprocessors.
   for (Shape s : {Shape{300, 128, 384, false, true}, Shape{1000, 256, 768, false, true},
                   Shape{77, 256, 1024, true, true}, Shape{2000, 256, 1024, true, true},
                   Shape{34000, 256, 128, false, true}, Shape{70001, 128, 128, true, false},

@@ -1,24 +1,30 @@
 // The normed matmul (see norm_matmul.cuh). One persistent block per multiprocessor walks tiles of
-// 256 token rows; per tile:
-//   1. each of four consumer warpgroups normalises its 64 rows: 16-byte loads of the bf16 stream,
-//      float32 statistics in registers (a row sits in 4 lanes: two shuffles per statistic), the
-//      normed row rounded to bf16 into the warpgroup's panel in shared memory (core matrices, the
-//      layout wgmma reads without swizzle);
+// 128 token rows; per tile:
+//   1. a loader warp bulk-copies the tile's rows of the bf16 stream into shared memory (the next
+//      tile's rows are prefetched into L2 meanwhile); each of two consumer warpgroups normalises its
+//      64 rows from there in float32 (a row sits in the four lanes of a quad: two shuffles per
+//      statistic) straight into the A fragments of its warpgroup MMAs, in registers;
 //   2. per 128 output columns, the weight arrives in 16 KB slots (128 columns x 64 channels) of a
-//      ring that one producer thread fills with bulk copies (cp.async.bulk, completion counted by
-//      each slot's "full" mbarrier); each warpgroup runs wgmma m64n128k16 with both operands in
-//      shared memory, and each warp releases a slot on its "empty" mbarrier once its products
-//      have read it. The four warpgroups walk the same slots;
-//   3. bias, ReLU, bf16, and the stores, straight from the accumulators.
-// The weight is read from L2 once per 256 rows (its 0.4-0.5 MB stay resident there); the next
-// tile's rows are prefetched into L2 while this one runs. Every output is written by one thread
-// after a fixed order of products: repeated runs are bit-identical.
+//      ring that a producer warp fills with bulk copies (completion counted by each slot's "full"
+//      mbarrier); each warpgroup runs wgmma m64n128k16 with A in registers and the slot in shared
+//      memory, and each warp releases a slot on its "empty" mbarrier once its products have read
+//      it. Both warpgroups walk the same slots, the second half a column tile behind the first,
+//      so that one's epilogue and normalisation overlap the other's products;
+//   3. bias, ReLU, bf16, and the stores, through a small staging area per warp so that they
+//      leave in whole 128-byte lines.
+// The channels are taken in a permuted order, the same for the rows and the weight (the image
+// prepare_norm_matmul_weight writes), so that each lane's 16-byte loads of a row land in its A
+// fragment registers as they are: the sum over channels does not depend on their order, but the
+// float32 accumulation order does, so results match the per-op path to rounding, not bit for bit.
+// Every output is written by one thread after a fixed order of products: repeated runs are
+// bit-identical.
 #include "kernels/cuda/norm_matmul.cuh"
 
 #include <cuda_bf16.h>
 
 #include <algorithm>
 #include <cstdint>
+#include <cstdlib>
 #include <stdexcept>
 #include <string>
 
@@ -31,35 +37,43 @@ namespace {
 
 using bf16 = __nv_bfloat16;
 
-constexpr int kGroups = 4;  // consumer warpgroups
+// Two consumer warpgroups, a ring producer warp and a row loader warp: 10 warps, at most 3 on a
+// scheduler, so 168 registers a thread (the A fragments take 64 at d_model 256, the accumulators
+// 64).
+constexpr int kGroups = 2;
 constexpr int kGroupRows = 64;
 constexpr int kBlockRows = kGroups * kGroupRows;
 constexpr int kConsumerWarps = 4 * kGroups;
-constexpr int kThreads = 32 * kConsumerWarps + 32;  // and one producer warp
-constexpr int kTileColumns = 128;                    // one wgmma n128 accumulator
-constexpr int kSlotDepth = 64;                       // channels of one ring slot
+constexpr int kProducerWarp = kConsumerWarps;
+constexpr int kLoaderWarp = kConsumerWarps + 1;
+constexpr int kThreads = 32 * (kConsumerWarps + 2);
+constexpr int kTileColumns = 128;  // one wgmma n128 accumulator
+constexpr int kSlotDepth = 64;     // channels of one ring slot
 constexpr int kSlotElements = kTileColumns * kSlotDepth;
 constexpr uint32_t kSlotBytes = kSlotElements * sizeof(bf16);
-constexpr uint32_t kCoreBytes = 128;  // one core matrix; the stride between 8-row groups
 constexpr std::size_t kSharedLimit = 227 * 1024;  // a compute capability 9.0 block's most
+// Each consumer warp's output staging: 16 rows x 64 columns of bf16, so that the stores leave in
+// whole 128-byte lines (4-byte stores straight from the accumulators, 8 rows x 16 bytes an
+// instruction, took a compact-256 pass from 21.4 to 29.6 ms on an H200).
+constexpr int kStageColumns = 64;
+constexpr int kStageElements = 16 * kStageColumns;
 
-// Shared memory: the panel (four warpgroups' 64 x C normed rows), as many 16 KB ring slots as fit
-// beside it (C 256: 6; C 128: 10), then each slot's two mbarriers.
+// Shared memory: the tile's rows (kBlockRows x C, as in device memory), each consumer warp's
+// staging, as many 16 KB ring slots as fit (C 256: 9; C 128: 11), then the mbarriers: each
+// slot's full and empty, and the rows' full and empty.
 template <int C>
 struct Layout {
-  static constexpr int kPanelElements = kBlockRows * C;
-  static constexpr std::size_t kPanelBytes = sizeof(bf16) * kPanelElements;
-  static constexpr int kSlots = static_cast<int>((kSharedLimit - kPanelBytes - 1024) / kSlotBytes);
-  static constexpr std::size_t kBarrierOffset = kPanelBytes + std::size_t{kSlots} * kSlotBytes;
-  static constexpr std::size_t kSharedBytes = kBarrierOffset + 2 * kSlots * sizeof(uint64_t);
+  static constexpr std::size_t kRowBytes = sizeof(bf16) * kBlockRows * C;
+  static constexpr std::size_t kStagingBytes = sizeof(bf16) * kConsumerWarps * kStageElements;
+  static constexpr int kSlots =
+      static_cast<int>((kSharedLimit - kRowBytes - kStagingBytes - 1024) / kSlotBytes);
+  static constexpr std::size_t kStagingOffset = kRowBytes;
+  static constexpr std::size_t kRingOffset = kRowBytes + kStagingBytes;
+  static constexpr std::size_t kBarrierOffset = kRingOffset + std::size_t{kSlots} * kSlotBytes;
+  static constexpr std::size_t kSharedBytes = kBarrierOffset + (2 * kSlots + 2) * sizeof(uint64_t);
 };
-static_assert(Layout<256>::kSlots >= 4 && Layout<256>::kSharedBytes <= kSharedLimit);
+static_assert(Layout<256>::kSlots >= 8 && Layout<256>::kSharedBytes <= kSharedLimit);
 static_assert(Layout<128>::kSharedBytes <= kSharedLimit);
-
-// The four warps of warpgroup `group` meet (named barriers 1-4; 0 is __syncthreads).
-__device__ __forceinline__ void warpgroup_barrier(int group) {
-  asm volatile("bar.sync %0, 128;\n" ::"r"(1 + group) : "memory");
-}
 
 __device__ __forceinline__ float low_bf16(uint32_t pair) { return __uint_as_float(pair << 16); }
 __device__ __forceinline__ float high_bf16(uint32_t pair) {
@@ -71,97 +85,118 @@ __device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
   return *reinterpret_cast<const uint32_t*>(&pair);
 }
 
-// 1. LN of one warp's 16 rows of the warpgroup (rows 16 w .. 16 w + 15 of its 64) into the
-// panel, two halves of 8 rows: lane l holds row l % 8 of the half, 8-channel vectors l / 8,
-// l / 8 + 4, ... (a row's four lanes read 64 contiguous bytes a step, and the 8 lanes that
-// store one vector of 8 rows fill one 128-byte core matrix). One half at a time: both at once
-// spill at d_model 256 (96 registers a thread for 17 warps). Rows past the end normalise zeros,
-// so the products read finite values; their outputs are not stored.
+// The channel order: logical k (the MMA's) of k16 step s = 2t + u, offset kk, is stored channel
+// 32 t + 8 q + 4 u + 2 (kk / 8) + kk % 2 with q = (kk % 8) / 2. So lane 4g + q's 16-byte chunk
+// 4t + q of a row holds, as four bf16 pairs, its A fragment registers a0/a2 (row g) or a1/a3
+// (row g + 8) of steps 2t and 2t + 1.
+__host__ __device__ constexpr int stored_channel(int k) {
+  const int s = k / 16, kk = k % 16;
+  return 32 * (s / 2) + 8 * ((kk % 8) / 2) + 4 * (s % 2) + 2 * (kk / 8) + kk % 2;
+}
+
+// 1. LN of a warp's 16 rows (g and g + 8 for lane 4g + q) from the tile's rows in shared memory,
+// rounded to bf16 into the A fragments of the C / 16 k16 steps: a[s] = {a0, a1, a2, a3}. Rows past
+// the end normalise zeros, so the products read finite values; their outputs are not stored.
 template <int C>
-__device__ __forceinline__ void normalise_rows(const NormMatmulArgs& args, long group_row0,
-                                               int warp_in_group, int lane, bf16* group_panel) {
-  constexpr int kVectors = C / 32;  // a lane's vectors of one row
-  const int row_in_half = lane & 7;
-  const int part = lane >> 3;
-#pragma unroll 1
-  for (int half = 0; half < 2; ++half) {
-    const int r = warp_in_group * 16 + half * 8 + row_in_half;
-    const long row = group_row0 + r;
-    uint32_t raw[kVectors][4];
+__device__ __forceinline__ void normalise_into_fragments(const NormMatmulArgs& args,
+                                                         const bf16* rows, long warp_row0,
+                                                         int warp_row_in_tile, int lane,
+                                                         uint32_t (&a)[C / 16][4]) {
+  constexpr int kChunks = C / 32;  // a lane's 16-byte chunks of one row
+  const int g = lane >> 2, q = lane & 3;
 #pragma unroll
-    for (int i = 0; i < kVectors; ++i) {
-      const uint4 v = row < args.rows ? __ldg(reinterpret_cast<const uint4*>(
-                                            args.x + row * C + 8 * (part + 4 * i)))
-                                      : make_uint4(0u, 0u, 0u, 0u);
-      raw[i][0] = v.x, raw[i][1] = v.y, raw[i][2] = v.z, raw[i][3] = v.w;
+  for (int half = 0; half < 2; ++half) {
+    const int r = warp_row_in_tile + g + 8 * half;
+    const bool valid = warp_row0 + g + 8 * half < args.rows;
+    uint32_t raw[kChunks][4];
+#pragma unroll
+    for (int t = 0; t < kChunks; ++t) {
+      const uint4 v = valid ? *reinterpret_cast<const uint4*>(rows + r * C + 8 * (4 * t + q))
+                            : make_uint4(0u, 0u, 0u, 0u);
+      raw[t][0] = v.x, raw[t][1] = v.y, raw[t][2] = v.z, raw[t][3] = v.w;
     }
     float sum = 0.0f;
 #pragma unroll
-    for (int i = 0; i < kVectors; ++i)
+    for (int t = 0; t < kChunks; ++t)
 #pragma unroll
-      for (int e = 0; e < 4; ++e) sum += low_bf16(raw[i][e]) + high_bf16(raw[i][e]);
-    sum += __shfl_xor_sync(0xffffffffu, sum, 8);
-    sum += __shfl_xor_sync(0xffffffffu, sum, 16);
+      for (int e = 0; e < 4; ++e) sum += low_bf16(raw[t][e]) + high_bf16(raw[t][e]);
+    sum += __shfl_xor_sync(0xffffffffu, sum, 1);
+    sum += __shfl_xor_sync(0xffffffffu, sum, 2);
     const float mean = sum / C;
     float squares = 0.0f;
 #pragma unroll
-    for (int i = 0; i < kVectors; ++i)
+    for (int t = 0; t < kChunks; ++t)
 #pragma unroll
       for (int e = 0; e < 4; ++e) {
-        const float c0 = low_bf16(raw[i][e]) - mean, c1 = high_bf16(raw[i][e]) - mean;
+        const float c0 = low_bf16(raw[t][e]) - mean, c1 = high_bf16(raw[t][e]) - mean;
         squares += c0 * c0 + c1 * c1;
       }
-    squares += __shfl_xor_sync(0xffffffffu, squares, 8);
-    squares += __shfl_xor_sync(0xffffffffu, squares, 16);
+    squares += __shfl_xor_sync(0xffffffffu, squares, 1);
+    squares += __shfl_xor_sync(0xffffffffu, squares, 2);
     const float inverse_std = rsqrtf(squares / C + args.eps);
 #pragma unroll
-    for (int i = 0; i < kVectors; ++i) {
-      const int c0 = 8 * (part + 4 * i);
+    for (int t = 0; t < kChunks; ++t) {
+      const int c0 = 8 * (4 * t + q);
       const float4 g0 = __ldg(reinterpret_cast<const float4*>(args.ln_weight + c0));
       const float4 g1 = __ldg(reinterpret_cast<const float4*>(args.ln_weight + c0 + 4));
       const float4 b0 = __ldg(reinterpret_cast<const float4*>(args.ln_bias + c0));
       const float4 b1 = __ldg(reinterpret_cast<const float4*>(args.ln_bias + c0 + 4));
       const float gamma[8] = {g0.x, g0.y, g0.z, g0.w, g1.x, g1.y, g1.z, g1.w};
       const float beta[8] = {b0.x, b0.y, b0.z, b0.w, b1.x, b1.y, b1.z, b1.w};
-      uint32_t normed[4];
 #pragma unroll
       for (int e = 0; e < 4; ++e) {
-        const float y0 = (low_bf16(raw[i][e]) - mean) * inverse_std * gamma[2 * e] + beta[2 * e];
+        const float y0 = (low_bf16(raw[t][e]) - mean) * inverse_std * gamma[2 * e] + beta[2 * e];
         const float y1 =
-            (high_bf16(raw[i][e]) - mean) * inverse_std * gamma[2 * e + 1] + beta[2 * e + 1];
-        normed[e] = pack_bf16(y0, y1);
+            (high_bf16(raw[t][e]) - mean) * inverse_std * gamma[2 * e + 1] + beta[2 * e + 1];
+        // pair e: step 2t + e / 2, register a0/a1 (e even) or a2/a3 (e odd), row half.
+        a[2 * t + e / 2][2 * (e % 2) + half] = pack_bf16(y0, y1);
       }
-      *reinterpret_cast<uint4*>(group_panel + core_matrix_offset(r, c0, kGroupRows)) =
-          make_uint4(normed[0], normed[1], normed[2], normed[3]);
     }
   }
 }
 
 // 3. One warp's 16 rows x 128 columns of the accumulator (the mma.m16n8k16 C layout, n8 tile by
 // n8 tile: lane 4g + q holds rows g and g + 8, columns 8 j + 2q and + 1) with bias and ReLU, in
-// bf16.
+// bf16, 64 columns at a time through the warp's staging: 16-byte chunk c of staged row r sits at
+// chunk c ^ (r % 8), so that both the 4-byte writes (8 rows of one chunk) and the 16-byte reads
+// (8 chunks of one row) fall on distinct banks; then each 8 lanes store one row's 128 bytes.
 __device__ __forceinline__ void store_tile(const NormMatmulArgs& args, const float (&acc)[16][4],
-                                           long warp_row0, int column0, int lane) {
+                                           long warp_row0, int column0, int lane, bf16* staging) {
   const int g = lane >> 2, q = lane & 3;
-  const long row = warp_row0 + g;
   const int N = args.outputs;
 #pragma unroll
-  for (int j = 0; j < 16; ++j) {
-    const int column = column0 + 8 * j + 2 * q;
-    float b0 = 0.0f, b1 = 0.0f;
-    if (args.bias != nullptr) {
-      const __nv_bfloat162 pair = *reinterpret_cast<const __nv_bfloat162*>(args.bias + column);
-      b0 = __low2float(pair);
-      b1 = __high2float(pair);
-    }
-    float v[4] = {acc[j][0] + b0, acc[j][1] + b1, acc[j][2] + b0, acc[j][3] + b1};
-    if (args.relu)
+  for (int half = 0; half < 2; ++half) {
+    __syncwarp();  // the last half's reads are done
 #pragma unroll
-      for (int e = 0; e < 4; ++e) v[e] = fmaxf(v[e], 0.0f);
-    if (row < args.rows)
-      *reinterpret_cast<uint32_t*>(args.out + row * N + column) = pack_bf16(v[0], v[1]);
-    if (row + 8 < args.rows)
-      *reinterpret_cast<uint32_t*>(args.out + (row + 8) * N + column) = pack_bf16(v[2], v[3]);
+    for (int jj = 0; jj < kStageColumns / 8; ++jj) {
+      const int j = half * (kStageColumns / 8) + jj;
+      const int column = column0 + 8 * j + 2 * q;
+      float b0 = 0.0f, b1 = 0.0f;
+      if (args.bias != nullptr) {
+        const __nv_bfloat162 pair = *reinterpret_cast<const __nv_bfloat162*>(args.bias + column);
+        b0 = __low2float(pair);
+        b1 = __high2float(pair);
+      }
+      float v[4] = {acc[j][0] + b0, acc[j][1] + b1, acc[j][2] + b0, acc[j][3] + b1};
+      if (args.relu)
+#pragma unroll
+        for (int e = 0; e < 4; ++e) v[e] = fmaxf(v[e], 0.0f);
+      const int chunk = (jj ^ g) * 8 + 2 * q;  // rows g and g + 8 share g % 8
+      *reinterpret_cast<uint32_t*>(staging + g * kStageColumns + chunk) = pack_bf16(v[0], v[1]);
+      *reinterpret_cast<uint32_t*>(staging + (g + 8) * kStageColumns + chunk) =
+          pack_bf16(v[2], v[3]);
+    }
+    __syncwarp();
+#pragma unroll
+    for (int pass = 0; pass < 4; ++pass) {
+      const int r = pass * 4 + (lane >> 3), c = lane & 7;
+      const uint4 chunk =
+          *reinterpret_cast<const uint4*>(staging + r * kStageColumns + ((c ^ (r & 7)) * 8));
+      const long row = warp_row0 + r;
+      if (row < args.rows)
+        *reinterpret_cast<uint4*>(args.out + row * N + column0 + half * kStageColumns + 8 * c) =
+            chunk;
+    }
   }
 }
 
@@ -172,11 +207,15 @@ __global__ void __launch_bounds__(kThreads, 1)
   // elsewhere the wgmma helpers trap.
   using L = Layout<C>;
   constexpr int kDepthSlots = C / kSlotDepth;  // slots per 128 output columns
+  constexpr uint32_t kCoreBytes = 128;         // one core matrix; the stride between 8-row groups
   extern __shared__ __align__(128) unsigned char norm_matmul_shared[];
-  bf16* panel = reinterpret_cast<bf16*>(norm_matmul_shared);
-  bf16* ring = panel + L::kPanelElements;
+  bf16* rows = reinterpret_cast<bf16*>(norm_matmul_shared);
+  bf16* staging = reinterpret_cast<bf16*>(norm_matmul_shared + L::kStagingOffset);
+  bf16* ring = reinterpret_cast<bf16*>(norm_matmul_shared + L::kRingOffset);
   uint64_t* full = reinterpret_cast<uint64_t*>(norm_matmul_shared + L::kBarrierOffset);
   uint64_t* empty = full + L::kSlots;
+  uint64_t* rows_full = empty + L::kSlots;
+  uint64_t* rows_empty = rows_full + 1;
   const int warp = threadIdx.x >> 5;
   const int lane = threadIdx.x & 31;
   const int column_tiles = args.outputs / kTileColumns;
@@ -185,30 +224,25 @@ __global__ void __launch_bounds__(kThreads, 1)
       mbarrier_init_count(full + s, 1);
       mbarrier_init_count(empty + s, kConsumerWarps);
     }
+    mbarrier_init_count(rows_full, 1);
+    mbarrier_init_count(rows_empty, kConsumerWarps);
 #if RISKSTAR_HAS_BULK_COPY
     asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
 #endif
   }
   __syncthreads();
 
-  if (warp == kConsumerWarps) {
-    // The producer: the weight image in ring order, once per row tile, each slot refilled once
-    // all 16 consumer warps have released it; the next tile's rows head for L2 meanwhile.
+  const auto tile_rows = [&](int tile) {
+    const long left = args.rows - static_cast<long>(tile) * kBlockRows;
+    return left < kBlockRows ? left : static_cast<long>(kBlockRows);
+  };
+  if (warp == kProducerWarp) {
+    // The weight image in ring order, once per row tile; each slot is refilled once all consumer
+    // warps have released it.
     if (lane != 0) return;
     const int slots_per_tile = column_tiles * kDepthSlots;
     long use = 0;
-    for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x) {
-      const int next = tile + gridDim.x;
-      if (next < row_tiles) {
-        const long first = static_cast<long>(next) * kBlockRows;
-        const long left = args.rows - first;
-        const long count = left < kBlockRows ? left : kBlockRows;
-        const uint32_t bytes = static_cast<uint32_t>(count * C * sizeof(bf16));
-        constexpr uint32_t kPiece = 16384;
-        for (uint32_t offset = 0; offset < bytes; offset += kPiece)
-          prefetch_to_l2(reinterpret_cast<const unsigned char*>(args.x + first * C) + offset,
-                         bytes - offset < kPiece ? bytes - offset : kPiece);
-      }
+    for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x)
       for (int i = 0; i < slots_per_tile; ++i, ++use) {
         const int slot = static_cast<int>(use % L::kSlots);
         if (use >= L::kSlots)
@@ -217,31 +251,52 @@ __global__ void __launch_bounds__(kThreads, 1)
                           args.weight_image + static_cast<long>(i) * kSlotElements, kSlotBytes,
                           full + slot);
       }
+    return;
+  }
+  if (warp == kLoaderWarp) {
+    // The tile's rows, once every consumer warp has normalised the last tile's; the next tile's
+    // rows head for L2 meanwhile.
+    if (lane != 0) return;
+    int n = 0;
+    for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x, ++n) {
+      if (n > 0) mbarrier_wait_parity(rows_empty, static_cast<uint32_t>(n - 1) & 1u);
+      const uint32_t bytes = static_cast<uint32_t>(tile_rows(tile) * C * sizeof(bf16));
+      bulk_copy_counted(rows, args.x + static_cast<long>(tile) * kBlockRows * C, bytes, rows_full);
+      const int next = tile + gridDim.x;
+      if (next < row_tiles)
+        prefetch_to_l2(args.x + static_cast<long>(next) * kBlockRows * C,
+                       static_cast<uint32_t>(tile_rows(next) * C * sizeof(bf16)));
     }
     return;
   }
 
   const int group = warp / 4;
   const int warp_in_group = warp % 4;
-  bf16* group_panel = panel + group * kGroupRows * C;
+  const int warp_row_in_tile = group * kGroupRows + warp_in_group * 16;
+  bf16* warp_staging = staging + warp * kStageElements;
   long use = 0;
-  for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x) {
-    const long group_row0 = static_cast<long>(tile) * kBlockRows + group * kGroupRows;
-    // 1. The warpgroup's rows into its panel, once its last products are done with it.
-    warpgroup_barrier(group);
-    normalise_rows<C>(args, group_row0, warp_in_group, lane, group_panel);
-    fence_proxy_async();  // the panel's stores, before the tensor cores read them
-    warpgroup_barrier(group);
+  int n = 0;
+  for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x, ++n) {
+    const long warp_row0 = static_cast<long>(tile) * kBlockRows + warp_row_in_tile;
+    // 1. The warp's rows into its A fragments (the last tile's products are done with them).
+    uint32_t a[C / 16][4];
+    mbarrier_wait_parity(rows_full, static_cast<uint32_t>(n) & 1u);
+    normalise_into_fragments<C>(args, rows, warp_row0, warp_row_in_tile, lane, a);
+    __syncwarp();
+    if (lane == 0) mbarrier_arrive_here(rows_empty);
+    // The second warpgroup starts half a column tile behind the first (named barrier 1: the first
+    // arrives once it has issued that much, the second waits for it).
+    const bool first_tile = tile == static_cast<int>(blockIdx.x);
+    if (first_tile && group == 1) asm volatile("bar.sync 1, 256;\n" ::: "memory");
     // 2. Column tile by column tile; a slot is released once the products after it are issued
     // and its own have finished (at most two slots' products in flight).
     for (int column_tile = 0; column_tile < column_tiles; ++column_tile) {
-      // Zeroed here, though the first product ignores them, so that the accumulators are dead
-      // between tiles: the normalisation's registers come from the same 96 a thread (17 warps).
       float acc[16][4];
 #pragma unroll
       for (int j = 0; j < 16; ++j)
 #pragma unroll
         for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+#pragma unroll
       for (int d = 0; d < kDepthSlots; ++d, ++use) {
         const int slot = static_cast<int>(use % L::kSlots);
         mbarrier_wait_parity(full + slot, static_cast<uint32_t>(use / L::kSlots) & 1u);
@@ -250,29 +305,30 @@ __global__ void __launch_bounds__(kThreads, 1)
 #pragma unroll
         for (int ks = 0; ks < kSlotDepth / 16; ++ks) {
           const int step = d * (kSlotDepth / 16) + ks;  // k16 step over C
-          const uint64_t a = wgmma_descriptor(group_panel + step * 2 * (kGroupRows / 8) * 64,
-                                              kGroupRows * 16, kCoreBytes);
           const uint64_t b = wgmma_descriptor(weight_slot + ks * 2 * (kTileColumns / 8) * 64,
                                               kTileColumns * 16, kCoreBytes);
-          wgmma_m64n128k16_ss(acc, a, b, step > 0);
+          if (!(args.diagnose & 4)) wgmma_m64n128k16_rs(acc, a[step], b, step > 0);
         }
         wgmma_commit();
         if (d > 0) {
           wgmma_wait<1>();
           if (lane == 0) mbarrier_arrive_here(empty + (use - 1) % L::kSlots);
         }
+        if (first_tile && group == 0 && column_tile == 0 && d == kDepthSlots / 2 - 1)
+          asm volatile("bar.arrive 1, 256;\n" ::: "memory");
       }
       wgmma_wait<0>();
       wgmma_pin(acc);
       if (lane == 0) mbarrier_arrive_here(empty + (use - 1) % L::kSlots);
       // 3. This warp's 16 rows of the tile.
-      store_tile(args, acc, group_row0 + warp_in_group * 16, column_tile * kTileColumns, lane);
+      if (!(args.diagnose & 1) || acc[0][0] == 1.2345f)
+        store_tile(args, acc, warp_row0, column_tile * kTileColumns, lane, warp_staging);
     }
   }
 }
 
-// Element (n, k) of the weight (N, C) goes to slot (n / 128) * (C / 64) + k / 64, at its core
-// matrix offset within the slot's 128 x 64 tile.
+// Element (n, k) of the image's slot (n / 128) * (C / 64) + k / 64, at its core-matrix offset in
+// the slot's 128 x 64 tile, is the weight's (n, stored_channel(k)).
 __global__ void weight_image_kernel(const bf16* __restrict__ weight, int outputs, int channels,
                                     bf16* __restrict__ image) {
   const long i = static_cast<long>(blockIdx.x) * blockDim.x + threadIdx.x;
@@ -280,7 +336,7 @@ __global__ void weight_image_kernel(const bf16* __restrict__ weight, int outputs
   const int n = static_cast<int>(i / channels), k = static_cast<int>(i % channels);
   const long slot = static_cast<long>(n / kTileColumns) * (channels / kSlotDepth) + k / kSlotDepth;
   image[slot * kSlotElements + core_matrix_offset(n % kTileColumns, k % kSlotDepth, kTileColumns)] =
-      weight[i];
+      weight[static_cast<long>(n) * channels + stored_channel(k)];
 }
 
 template <int C>
@@ -338,6 +394,15 @@ void launch_norm_matmul(const NormMatmulArgs& args, cudaStream_t stream) {
                                 "and out are all needed");
   if (args.rows < 0) throw std::invalid_argument("normed matmul: negative rows");
   if (args.rows == 0) return;
+  static const int diagnose = [] {
+    const char* v = std::getenv("RISKSTAR_NORM_MATMUL_DIAG");
+    return v == nullptr ? 0 : std::atoi(v);
+  }();
+  NormMatmulArgs a = args;
+  a.diagnose = diagnose;
+  if (args.channels == 128) return launch_for<128>(a, stream);
+  launch_for<256>(a, stream);
+  return;
   if (args.channels == 128) return launch_for<128>(args, stream);
   launch_for<256>(args, stream);
 }
