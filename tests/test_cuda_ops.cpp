@@ -764,7 +764,7 @@ TEST(CudaOps, NormMatmulRefusesOtherShapes) {
   EXPECT_FALSE(cuda::norm_matmul_supports(864, 2592, &why));  // the paper's width
   EXPECT_NE(why.find("d_model"), std::string::npos) << why;
   EXPECT_FALSE(cuda::norm_matmul_supports(256, 200, &why));
-  EXPECT_NE(why.find("multiple of 128"), std::string::npos) << why;
+  EXPECT_NE(why.find("multiple of 64"), std::string::npos) << why;
   cuda::NormMatmulArgs args;
   args.rows = 256;
   args.channels = 96;

@@ -4,9 +4,9 @@
 //      tile's rows are prefetched into L2 meanwhile); each of two consumer warpgroups normalises its
 //      64 rows from there in float32 (a row sits in the four lanes of a quad: two shuffles per
 //      statistic) straight into the A fragments of its warpgroup MMAs, in registers;
-//   2. per 128 output columns, the weight arrives in 16 KB slots (128 columns x 64 channels) of a
+//   2. per 64 output columns, the weight arrives in 8 KB slots (64 columns x 64 channels) of a
 //      ring that a producer warp fills with bulk copies (completion counted by each slot's "full"
-//      mbarrier); each warpgroup runs wgmma m64n128k16 with A in registers and the slot in shared
+//      mbarrier); each warpgroup runs wgmma m64n64k16 with A in registers and the slot in shared
 //      memory, and each warp releases a slot on its "empty" mbarrier once its products have read
 //      it. Both warpgroups walk the same slots, the second half a column tile behind the first,
 //      so that one's epilogue and normalisation overlap the other's products;
@@ -47,7 +47,7 @@ constexpr int kConsumerWarps = 4 * kGroups;
 constexpr int kProducerWarp = kConsumerWarps;
 constexpr int kLoaderWarp = kConsumerWarps + 1;
 constexpr int kThreads = 32 * (kConsumerWarps + 2);
-constexpr int kTileColumns = 128;  // one wgmma n128 accumulator
+constexpr int kTileColumns = 64;  // one wgmma n64 accumulator (n128 spills at d_model 256)
 constexpr int kSlotDepth = 64;     // channels of one ring slot
 constexpr int kSlotElements = kTileColumns * kSlotDepth;
 constexpr uint32_t kSlotBytes = kSlotElements * sizeof(bf16);
@@ -55,24 +55,29 @@ constexpr std::size_t kSharedLimit = 227 * 1024;  // a compute capability 9.0 bl
 // Each consumer warp's output staging: 16 rows x 64 columns of bf16, so that the stores leave in
 // whole 128-byte lines (4-byte stores straight from the accumulators, 8 rows x 16 bytes an
 // instruction, took a compact-256 pass from 21.4 to 29.6 ms on an H200).
-constexpr int kStageColumns = 64;
+constexpr int kStageColumns = kTileColumns;
 constexpr int kStageElements = 16 * kStageColumns;
 
+constexpr int kMaxOutputs = 2048;  // the bias, staged in shared memory
+
 // Shared memory: the tile's rows (kBlockRows x C, as in device memory), each consumer warp's
-// staging, as many 16 KB ring slots as fit (C 256: 9; C 128: 11), then the mbarriers: each
-// slot's full and empty, and the rows' full and empty.
+// staging, the bias, as many 8 KB ring slots as fit (C 256: 16; C 128: 20), then the mbarriers:
+// each slot's full and empty, and the rows' full and empty.
 template <int C>
 struct Layout {
   static constexpr std::size_t kRowBytes = sizeof(bf16) * kBlockRows * C;
   static constexpr std::size_t kStagingBytes = sizeof(bf16) * kConsumerWarps * kStageElements;
-  static constexpr int kSlots =
-      static_cast<int>((kSharedLimit - kRowBytes - kStagingBytes - 1024) / kSlotBytes);
+  static constexpr std::size_t kBiasBytes = sizeof(float) * kMaxOutputs;
+  static constexpr int kSlots = std::min<int>(
+      20, static_cast<int>((kSharedLimit - kRowBytes - kStagingBytes - kBiasBytes - 1024) /
+                           kSlotBytes));
   static constexpr std::size_t kStagingOffset = kRowBytes;
-  static constexpr std::size_t kRingOffset = kRowBytes + kStagingBytes;
+  static constexpr std::size_t kBiasOffset = kRowBytes + kStagingBytes;
+  static constexpr std::size_t kRingOffset = kBiasOffset + kBiasBytes;
   static constexpr std::size_t kBarrierOffset = kRingOffset + std::size_t{kSlots} * kSlotBytes;
   static constexpr std::size_t kSharedBytes = kBarrierOffset + (2 * kSlots + 2) * sizeof(uint64_t);
 };
-static_assert(Layout<256>::kSlots >= 8 && Layout<256>::kSharedBytes <= kSharedLimit);
+static_assert(Layout<256>::kSlots >= 12 && Layout<256>::kSharedBytes <= kSharedLimit);
 static_assert(Layout<128>::kSharedBytes <= kSharedLimit);
 
 __device__ __forceinline__ float low_bf16(uint32_t pair) { return __uint_as_float(pair << 16); }
@@ -155,48 +160,36 @@ __device__ __forceinline__ void normalise_into_fragments(const NormMatmulArgs& a
   }
 }
 
-// 3. One warp's 16 rows x 128 columns of the accumulator (the mma.m16n8k16 C layout, n8 tile by
-// n8 tile: lane 4g + q holds rows g and g + 8, columns 8 j + 2q and + 1) with bias and ReLU, in
-// bf16, 64 columns at a time through the warp's staging: 16-byte chunk c of staged row r sits at
+// 3. One warp's 16 rows x 64 columns of the accumulator (the mma.m16n8k16 C layout, n8 tile by
+// n8 tile: lane 4g + q holds rows g and g + 8, columns 8 j + 2q and + 1) plus the bias (float32,
+// staged), ReLU, in bf16, through the warp's staging: 16-byte chunk c of staged row r sits at
 // chunk c ^ (r % 8), so that both the 4-byte writes (8 rows of one chunk) and the 16-byte reads
 // (8 chunks of one row) fall on distinct banks; then each 8 lanes store one row's 128 bytes.
-__device__ __forceinline__ void store_tile(const NormMatmulArgs& args, const float (&acc)[16][4],
-                                           long warp_row0, int column0, int lane, bf16* staging) {
+__device__ __forceinline__ void store_tile(const NormMatmulArgs& args, const float (&acc)[8][4],
+                                           const float* bias, long warp_row0, int column0,
+                                           int lane, bf16* staging) {
   const int g = lane >> 2, q = lane & 3;
-  const int N = args.outputs;
+  __syncwarp();  // the last tile's reads of the staging are done
 #pragma unroll
-  for (int half = 0; half < 2; ++half) {
-    __syncwarp();  // the last half's reads are done
+  for (int j = 0; j < kTileColumns / 8; ++j) {
+    const float2 b = *reinterpret_cast<const float2*>(bias + column0 + 8 * j + 2 * q);
+    float v[4] = {acc[j][0] + b.x, acc[j][1] + b.y, acc[j][2] + b.x, acc[j][3] + b.y};
+    if (args.relu)
 #pragma unroll
-    for (int jj = 0; jj < kStageColumns / 8; ++jj) {
-      const int j = half * (kStageColumns / 8) + jj;
-      const int column = column0 + 8 * j + 2 * q;
-      float b0 = 0.0f, b1 = 0.0f;
-      if (args.bias != nullptr) {
-        const __nv_bfloat162 pair = *reinterpret_cast<const __nv_bfloat162*>(args.bias + column);
-        b0 = __low2float(pair);
-        b1 = __high2float(pair);
-      }
-      float v[4] = {acc[j][0] + b0, acc[j][1] + b1, acc[j][2] + b0, acc[j][3] + b1};
-      if (args.relu)
+      for (int e = 0; e < 4; ++e) v[e] = fmaxf(v[e], 0.0f);
+    const int chunk = (j ^ g) * 8 + 2 * q;  // rows g and g + 8 share g % 8
+    *reinterpret_cast<uint32_t*>(staging + g * kStageColumns + chunk) = pack_bf16(v[0], v[1]);
+    *reinterpret_cast<uint32_t*>(staging + (g + 8) * kStageColumns + chunk) = pack_bf16(v[2], v[3]);
+  }
+  __syncwarp();
 #pragma unroll
-        for (int e = 0; e < 4; ++e) v[e] = fmaxf(v[e], 0.0f);
-      const int chunk = (jj ^ g) * 8 + 2 * q;  // rows g and g + 8 share g % 8
-      *reinterpret_cast<uint32_t*>(staging + g * kStageColumns + chunk) = pack_bf16(v[0], v[1]);
-      *reinterpret_cast<uint32_t*>(staging + (g + 8) * kStageColumns + chunk) =
-          pack_bf16(v[2], v[3]);
-    }
-    __syncwarp();
-#pragma unroll
-    for (int pass = 0; pass < 4; ++pass) {
-      const int r = pass * 4 + (lane >> 3), c = lane & 7;
-      const uint4 chunk =
-          *reinterpret_cast<const uint4*>(staging + r * kStageColumns + ((c ^ (r & 7)) * 8));
-      const long row = warp_row0 + r;
-      if (row < args.rows)
-        *reinterpret_cast<uint4*>(args.out + row * N + column0 + half * kStageColumns + 8 * c) =
-            chunk;
-    }
+  for (int pass = 0; pass < 4; ++pass) {
+    const int r = pass * 4 + (lane >> 3), c = lane & 7;
+    const uint4 chunk =
+        *reinterpret_cast<const uint4*>(staging + r * kStageColumns + ((c ^ (r & 7)) * 8));
+    const long row = warp_row0 + r;
+    if (row < args.rows)
+      *reinterpret_cast<uint4*>(args.out + row * args.outputs + column0 + 8 * c) = chunk;
   }
 }
 
@@ -206,12 +199,13 @@ __global__ void __launch_bounds__(kThreads, 1)
   // Built for every target, but launched only where wgmma_compiled_for_current_device():
   // elsewhere the wgmma helpers trap.
   using L = Layout<C>;
-  constexpr int kDepthSlots = C / kSlotDepth;  // slots per 128 output columns
+  constexpr int kDepthSlots = C / kSlotDepth;  // slots per column tile
   constexpr uint32_t kCoreBytes = 128;         // one core matrix; the stride between 8-row groups
   extern __shared__ __align__(128) unsigned char norm_matmul_shared[];
   bf16* rows = reinterpret_cast<bf16*>(norm_matmul_shared);
   bf16* staging = reinterpret_cast<bf16*>(norm_matmul_shared + L::kStagingOffset);
   bf16* ring = reinterpret_cast<bf16*>(norm_matmul_shared + L::kRingOffset);
+  float* bias = reinterpret_cast<float*>(norm_matmul_shared + L::kBiasOffset);
   uint64_t* full = reinterpret_cast<uint64_t*>(norm_matmul_shared + L::kBarrierOffset);
   uint64_t* empty = full + L::kSlots;
   uint64_t* rows_full = empty + L::kSlots;
@@ -270,6 +264,10 @@ __global__ void __launch_bounds__(kThreads, 1)
     return;
   }
 
+  // The bias in float32 (zeros without one), once; named barrier 2 holds the consumer warps.
+  for (int i = threadIdx.x; i < args.outputs; i += 32 * kConsumerWarps)
+    bias[i] = args.bias != nullptr ? __bfloat162float(args.bias[i]) : 0.0f;
+  asm volatile("bar.sync 2, %0;\n" ::"n"(32 * kConsumerWarps) : "memory");
   const int group = warp / 4;
   const int warp_in_group = warp % 4;
   const int warp_row_in_tile = group * kGroupRows + warp_in_group * 16;
@@ -291,9 +289,9 @@ __global__ void __launch_bounds__(kThreads, 1)
     // 2. Column tile by column tile; a slot is released once the products after it are issued
     // and its own have finished (at most two slots' products in flight).
     for (int column_tile = 0; column_tile < column_tiles; ++column_tile) {
-      float acc[16][4];
+      float acc[8][4];
 #pragma unroll
-      for (int j = 0; j < 16; ++j)
+      for (int j = 0; j < 8; ++j)
 #pragma unroll
         for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
 #pragma unroll
@@ -307,7 +305,7 @@ __global__ void __launch_bounds__(kThreads, 1)
           const int step = d * (kSlotDepth / 16) + ks;  // k16 step over C
           const uint64_t b = wgmma_descriptor(weight_slot + ks * 2 * (kTileColumns / 8) * 64,
                                               kTileColumns * 16, kCoreBytes);
-          if (!(args.diagnose & 4)) wgmma_m64n128k16_rs(acc, a[step], b, step > 0);
+          if (!(args.diagnose & 4)) wgmma_m64n64k16_rs(acc, a[step], b, step > 0);
         }
         wgmma_commit();
         if (d > 0) {
@@ -322,13 +320,13 @@ __global__ void __launch_bounds__(kThreads, 1)
       if (lane == 0) mbarrier_arrive_here(empty + (use - 1) % L::kSlots);
       // 3. This warp's 16 rows of the tile.
       if (!(args.diagnose & 1) || acc[0][0] == 1.2345f)
-        store_tile(args, acc, warp_row0, column_tile * kTileColumns, lane, warp_staging);
+        store_tile(args, acc, bias, warp_row0, column_tile * kTileColumns, lane, warp_staging);
     }
   }
 }
 
-// Element (n, k) of the image's slot (n / 128) * (C / 64) + k / 64, at its core-matrix offset in
-// the slot's 128 x 64 tile, is the weight's (n, stored_channel(k)).
+// Element (n, k) of the image's slot (n / 64) * (C / 64) + k / 64, at its core-matrix offset in
+// the slot's 64 x 64 tile, is the weight's (n, stored_channel(k)).
 __global__ void weight_image_kernel(const bf16* __restrict__ weight, int outputs, int channels,
                                     bf16* __restrict__ image) {
   const long i = static_cast<long>(blockIdx.x) * blockDim.x + threadIdx.x;
@@ -364,8 +362,8 @@ bool norm_matmul_supports(int channels, int outputs, std::string* why) {
   };
   if (channels != 128 && channels != 256)
     return fail("d_model " + std::to_string(channels) + " (it takes 128 or 256)");
-  if (outputs <= 0 || outputs % kTileColumns != 0)
-    return fail(std::to_string(outputs) + " outputs, not a positive multiple of 128");
+  if (outputs <= 0 || outputs % kTileColumns != 0 || outputs > kMaxOutputs)
+    return fail(std::to_string(outputs) + " outputs, not a multiple of 64 up to 2048");
   if (!wgmma_compiled_for_current_device())
     return fail("needs a compute capability 9.0 device and a build for sm_90a "
                 "(CMAKE_CUDA_ARCHITECTURES with 90a)");
@@ -377,7 +375,7 @@ void prepare_norm_matmul_weight(const bf16* weight, int outputs, int channels, b
   if (outputs <= 0 || outputs % kTileColumns != 0 || channels <= 0 || channels % kSlotDepth != 0)
     throw std::invalid_argument("normed matmul weight: " + std::to_string(outputs) + " x " +
                                 std::to_string(channels) +
-                                " (outputs a multiple of 128, channels of 64)");
+                                " (outputs and channels multiples of 64)");
   const long elements = static_cast<long>(outputs) * channels;
   const int threads = 256;
   weight_image_kernel<<<static_cast<unsigned>((elements + threads - 1) / threads), threads, 0,

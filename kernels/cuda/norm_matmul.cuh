@@ -30,14 +30,14 @@ struct NormMatmulArgs {
   int diagnose = 0;  // TEMPORARY: 1 no stores, 2 no normalisation, 4 no products
 };
 
-// Whether the kernel runs this shape here: d_model 128 or 256, N a positive multiple of 128, a
+// Whether the kernel runs this shape here: d_model 128 or 256, N a multiple of 64 up to 2048, a
 // compute capability 9.0 device and a binary built with sm_90a. Otherwise false, with *why
 // saying which rule failed. Answers the device question once: call it before any graph capture.
 bool norm_matmul_supports(int channels, int outputs, std::string* why = nullptr);
 
-// The weight (N, C), nn.Linear's layout, in the order the kernel's ring reads it: tiles of 128
-// output columns x 64 channels, each 16 KB of core matrices, column tile by column tile. `image`
-// holds N * C elements. Enqueued on `stream`; once per weight, at model load.
+// The weight (N, C), nn.Linear's layout, in the order the kernel's ring reads it: tiles of 64
+// output columns x 64 channels, each 8 KB of core matrices, column tile by column tile, with the
+// channels in the kernel's permuted order. `image` holds N * C elements. Enqueued on `stream`; once per weight, at model load.
 void prepare_norm_matmul_weight(const __nv_bfloat16* weight, int outputs, int channels,
                                 __nv_bfloat16* image, cudaStream_t stream);
 

@@ -139,7 +139,7 @@ class CudaTransformer {
   // The end a model starts with: fused unless RISKSTAR_CUDA_FINAL_POOL=unfused.
   static bool default_fused_final_pool();
 
-  // bf16 pre-norm models of d_model 128 or 256 (3 C and d_ff multiples of 128) can run LN1 + QKV
+  // bf16 pre-norm models of d_model 128 or 256 (d_ff a multiple of 64) can run LN1 + QKV
   // and LN2 + fc1 of the bf16 stream's per-op pass as normed matmuls
   // (kernels/cuda/norm_matmul.cuh: the LayerNorm as the matmul's prologue, on warpgroup MMAs),
   // so that the normed rows never reach device memory: at compact-256 and 4096 queries about
