@@ -124,19 +124,19 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // the default since v14) with the unfused end (ln_f in place, then the pool and the head): for
 // bf16 pre-norm models the default path but for the end, fused by default since v15;
 // fused_pool, the per-op path on the float32 stream (per-op FFN) ending in one ln_f + pool +
-// head kernel (CudaTransformer::set_fused_final_pool); unfused_norm, the default path with the
-// LayerNorm kernels and cuBLASLt in place of the normed matmuls (CudaTransformer::set_norm_matmul).
+// head kernel (CudaTransformer::set_fused_final_pool); norm_matmul, the default path with
+// LN1 + QKV and LN2 + fc1 as normed matmuls (CudaTransformer::set_norm_matmul; opt-in).
 enum class Path {
-  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, unfused_norm
+  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, norm_matmul
 };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
-  model.set_norm_matmul(path != Path::unfused_norm && CudaTransformer::default_norm_matmul());
+  model.set_norm_matmul(path == Path::norm_matmul || CudaTransformer::default_norm_matmul());
   // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
   // the bf16 stream.
   model.set_fused_final_pool(path == Path::fused_pool ||
-                             ((path == Path::per_op || path == Path::unfused_norm) &&
+                             ((path == Path::per_op || path == Path::norm_matmul) &&
                               CudaTransformer::default_fused_final_pool()));
   // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH). Then the stream: the FFN choice and the bf16 stream
@@ -145,11 +145,11 @@ void select_path(CudaTransformer& model, Path path) {
   using FfnChoice = CudaTransformer::FfnChoice;
   if (path == Path::fused_ffn) model.set_ffn_choice(FfnChoice::fused, 1);
   else if (path == Path::timed_ffn) model.set_ffn_choice(FfnChoice::timed, 64);
-  else if (path == Path::per_op || path == Path::unfused_norm)
+  else if (path == Path::per_op || path == Path::norm_matmul)
     model.set_ffn_choice(CudaTransformer::default_ffn_choice(model.config()), 64);
   else model.set_ffn_choice(FfnChoice::per_op, 64);
   if (path == Path::bf16_residual) model.set_bf16_residual(true);
-  else if (path == Path::per_op || path == Path::unfused_norm)
+  else if (path == Path::per_op || path == Path::norm_matmul)
     model.set_bf16_residual(CudaTransformer::default_bf16_residual());
   else model.set_bf16_residual(false);
 }
@@ -289,7 +289,7 @@ bool register_all() {
                    {64, 512, 4096});
         device_row("device/" + tag + "/fused_pool", preset, precision, Path::fused_pool,
                    {64, 512, 4096});
-        device_row("device/" + tag + "/unfused_norm", preset, precision, Path::unfused_norm,
+        device_row("device/" + tag + "/norm_matmul", preset, precision, Path::norm_matmul,
                    {64, 512, 4096});
       }
       if (precision == CudaPrecision::bf16) {

@@ -632,8 +632,8 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   EXPECT_FALSE(f32.bf16_residual_active());
 }
 
-// LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; the default on the bf16 stream where
-// the device has sm_90a) against the CPU model and against the LayerNorm kernels + cuBLASLt.
+// LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; opt-in, on the bf16 stream where the
+// device has sm_90a) against the CPU model and against the LayerNorm kernels + cuBLASLt.
 TEST(CudaTransformer, NormMatmulMatchesCpu) {
   REQUIRE_GPU();
   struct Model {

@@ -24,7 +24,6 @@
 
 #include <algorithm>
 #include <cstdint>
-#include <cstdlib>
 #include <stdexcept>
 #include <string>
 
@@ -305,7 +304,7 @@ __global__ void __launch_bounds__(kThreads, 1)
           const int step = d * (kSlotDepth / 16) + ks;  // k16 step over C
           const uint64_t b = wgmma_descriptor(weight_slot + ks * 2 * (kTileColumns / 8) * 64,
                                               kTileColumns * 16, kCoreBytes);
-          if (!(args.diagnose & 4)) wgmma_m64n64k16_rs(acc, a[step], b, step > 0);
+          wgmma_m64n64k16_rs(acc, a[step], b, step > 0);
         }
         wgmma_commit();
         if (d > 0) {
@@ -319,8 +318,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       wgmma_pin(acc);
       if (lane == 0) mbarrier_arrive_here(empty + (use - 1) % L::kSlots);
       // 3. This warp's 16 rows of the tile.
-      if (!(args.diagnose & 1) || acc[0][0] == 1.2345f)
-        store_tile(args, acc, bias, warp_row0, column_tile * kTileColumns, lane, warp_staging);
+      store_tile(args, acc, bias, warp_row0, column_tile * kTileColumns, lane, warp_staging);
     }
   }
 }
@@ -392,15 +390,6 @@ void launch_norm_matmul(const NormMatmulArgs& args, cudaStream_t stream) {
                                 "and out are all needed");
   if (args.rows < 0) throw std::invalid_argument("normed matmul: negative rows");
   if (args.rows == 0) return;
-  static const int diagnose = [] {
-    const char* v = std::getenv("RISKSTAR_NORM_MATMUL_DIAG");
-    return v == nullptr ? 0 : std::atoi(v);
-  }();
-  NormMatmulArgs a = args;
-  a.diagnose = diagnose;
-  if (args.channels == 128) return launch_for<128>(a, stream);
-  launch_for<256>(a, stream);
-  return;
   if (args.channels == 128) return launch_for<128>(args, stream);
   launch_for<256>(args, stream);
 }

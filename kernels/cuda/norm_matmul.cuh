@@ -27,7 +27,6 @@ struct NormMatmulArgs {
   bool relu = false;
   __nv_bfloat16* out = nullptr;  // (rows, N), row-major
   int rows = 0, channels = 0, outputs = 0;
-  int diagnose = 0;  // TEMPORARY: 1 no stores, 2 no normalisation, 4 no products
 };
 
 // Whether the kernel runs this shape here: d_model 128 or 256, N a multiple of 64 up to 2048, a

@@ -1218,10 +1218,12 @@ bool CudaTransformer::default_fused_final_pool() {
   return value == nullptr || std::string(value) != "unfused";
 }
 
-// The normed matmul (kernels/cuda/norm_matmul.cuh) unless RISKSTAR_CUDA_NORM_MATMUL=0.
+// Off unless RISKSTAR_CUDA_NORM_MATMUL=1: measured slower than the LayerNorm kernels + cuBLASLt
+// for compact-256 at 4096 queries (24.9 against 21.4 ms on an H200, bench/HISTORY.md "v25") and
+// within 1-3% either way for compact-128.
 bool CudaTransformer::default_norm_matmul() {
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_MATMUL");
-  return value == nullptr || std::string(value) != "0";
+  return value != nullptr && std::string(value) == "1";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -144,9 +144,10 @@ class CudaTransformer {
   // (kernels/cuda/norm_matmul.cuh: the LayerNorm as the matmul's prologue, on warpgroup MMAs),
   // so that the normed rows never reach device memory: at compact-256 and 4096 queries about
   // 2.1 GB of the 14.2 GB a block moves (bytes counted). It needs a compute capability 9.0
-  // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off.
-  // default_norm_matmul: on unless RISKSTAR_CUDA_NORM_MATMUL=0. Chunks of up to 8 queries keep
-  // the float32 stream, and so the LayerNorm kernels and cuBLASLt.
+  // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off. Off by default
+  // (default_norm_matmul: RISKSTAR_CUDA_NORM_MATMUL=1 turns it on): it measured slower than the
+  // LayerNorm kernels + cuBLASLt at compact-256 (bench/HISTORY.md "v25"). Chunks of up to 8
+  // queries keep the float32 stream, and so the LayerNorm kernels and cuBLASLt.
   void set_norm_matmul(bool enabled);
   bool norm_matmul_active() const;
   static bool default_norm_matmul();
