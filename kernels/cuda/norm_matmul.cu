@@ -38,7 +38,7 @@ using bf16 = __nv_bfloat16;
 
 // Two consumer warpgroups, a ring producer warp and a row loader warp: 10 warps, at most 3 on a
 // scheduler, so 168 registers a thread (the A fragments take 64 at d_model 256, the accumulators
-// 64).
+// 32; ptxas still spills about 250 bytes there).
 constexpr int kGroups = 2;
 constexpr int kGroupRows = 64;
 constexpr int kBlockRows = kGroups * kGroupRows;
@@ -60,7 +60,7 @@ constexpr int kStageElements = 16 * kStageColumns;
 constexpr int kMaxOutputs = 2048;  // the bias, staged in shared memory
 
 // Shared memory: the tile's rows (kBlockRows x C, as in device memory), each consumer warp's
-// staging, the bias, as many 8 KB ring slots as fit (C 256: 16; C 128: 20), then the mbarriers:
+// staging, the bias, as many 8 KB ring slots as fit (C 256: 17; C 128: 20), then the mbarriers:
 // each slot's full and empty, and the rows' full and empty.
 template <int C>
 struct Layout {
