@@ -36,16 +36,35 @@ namespace {
 
 using bf16 = __nv_bfloat16;
 
-// Two consumer warpgroups, a ring producer warp and a row loader warp: 10 warps, at most 3 on a
-// scheduler, so 168 registers a thread (the A fragments take 64 at d_model 256, the accumulators
-// 32; ptxas still spills about 250 bytes there).
+// Two consumer warpgroups and a third whose first warp fills the ring and whose second loads the
+// rows. The third gives its registers to the consumers (setmaxnreg: 40 a thread there, 232 in the
+// consumers), which hold the A fragments (64 a thread at d_model 256) and two accumulator tiles
+// (32 each). At the 168 a thread that 12 warps get evenly, ptxas spilled about 250 bytes with
+// one accumulator tile.
 constexpr int kGroups = 2;
 constexpr int kGroupRows = 64;
 constexpr int kBlockRows = kGroups * kGroupRows;
 constexpr int kConsumerWarps = 4 * kGroups;
 constexpr int kProducerWarp = kConsumerWarps;
 constexpr int kLoaderWarp = kConsumerWarps + 1;
-constexpr int kThreads = 32 * (kConsumerWarps + 2);
+constexpr int kThreads = 32 * (kConsumerWarps + 4);
+constexpr int kProducerRegisters = 40;
+constexpr int kConsumerRegisters = 232;
+static_assert(kConsumerWarps * 32 * kConsumerRegisters + 128 * kProducerRegisters <= 65536);
+
+// setmaxnreg (sm_90a): the executing warpgroup's registers a thread, lowered or raised.
+template <int Registers>
+__device__ __forceinline__ void lower_registers() {
+#if RISKSTAR_HAS_WGMMA
+  asm volatile("setmaxnreg.dec.sync.aligned.u32 %0;\n" ::"n"(Registers));
+#endif
+}
+template <int Registers>
+__device__ __forceinline__ void raise_registers() {
+#if RISKSTAR_HAS_WGMMA
+  asm volatile("setmaxnreg.inc.sync.aligned.u32 %0;\n" ::"n"(Registers));
+#endif
+}
 constexpr int kTileColumns = 64;  // one wgmma n64 accumulator (n128 spills at d_model 256)
 constexpr int kSlotDepth = 64;     // channels of one ring slot
 constexpr int kSlotElements = kTileColumns * kSlotDepth;
@@ -161,14 +180,14 @@ __device__ __forceinline__ void normalise_into_fragments(const NormMatmulArgs& a
 
 // 3. One warp's 16 rows x 64 columns of the accumulator (the mma.m16n8k16 C layout, n8 tile by
 // n8 tile: lane 4g + q holds rows g and g + 8, columns 8 j + 2q and + 1) plus the bias (float32,
-// staged), ReLU, in bf16, through the warp's staging: 16-byte chunk c of staged row r sits at
-// chunk c ^ (r % 8), so that both the 4-byte writes (8 rows of one chunk) and the 16-byte reads
-// (8 chunks of one row) fall on distinct banks; then each 8 lanes store one row's 128 bytes.
-__device__ __forceinline__ void store_tile(const NormMatmulArgs& args, const float (&acc)[8][4],
-                                           const float* bias, long warp_row0, int column0,
-                                           int lane, bf16* staging) {
+// staged), ReLU, in bf16, into the warp's staging: 16-byte chunk c of staged row r sits at chunk
+// c ^ (r % 8), so that both these 4-byte writes (8 rows of one chunk) and flush_tile's 16-byte
+// reads (8 chunks of one row) fall on distinct banks.
+__device__ __forceinline__ void stage_tile(const NormMatmulArgs& args, const float (&acc)[8][4],
+                                           const float* bias, int column0, int lane,
+                                           bf16* staging) {
   const int g = lane >> 2, q = lane & 3;
-  __syncwarp();  // the last tile's reads of the staging are done
+  __syncwarp();  // the last flush's reads of the staging are done
 #pragma unroll
   for (int j = 0; j < kTileColumns / 8; ++j) {
     const float2 b = *reinterpret_cast<const float2*>(bias + column0 + 8 * j + 2 * q);
@@ -181,6 +200,11 @@ __device__ __forceinline__ void store_tile(const NormMatmulArgs& args, const flo
     *reinterpret_cast<uint32_t*>(staging + (g + 8) * kStageColumns + chunk) = pack_bf16(v[2], v[3]);
   }
   __syncwarp();
+}
+
+// The staged tile to device memory: each 8 lanes store one row's 128 bytes.
+__device__ __forceinline__ void flush_tile(const NormMatmulArgs& args, long warp_row0, int column0,
+                                           int lane, const bf16* staging) {
 #pragma unroll
   for (int pass = 0; pass < 4; ++pass) {
     const int r = pass * 4 + (lane >> 3), c = lane & 7;
@@ -215,10 +239,10 @@ __global__ void __launch_bounds__(kThreads, 1)
   if (threadIdx.x == 0) {
     for (int s = 0; s < L::kSlots; ++s) {
       mbarrier_init_count(full + s, 1);
-      mbarrier_init_count(empty + s, kConsumerWarps);
+      mbarrier_init_count(empty + s, 32 * kConsumerWarps);
     }
     mbarrier_init_count(rows_full, 1);
-    mbarrier_init_count(rows_empty, kConsumerWarps);
+    mbarrier_init_count(rows_empty, 32 * kConsumerWarps);
 #if RISKSTAR_HAS_BULK_COPY
     asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
 #endif
@@ -229,10 +253,9 @@ __global__ void __launch_bounds__(kThreads, 1)
     const long left = args.rows - static_cast<long>(tile) * kBlockRows;
     return left < kBlockRows ? left : static_cast<long>(kBlockRows);
   };
-  if (warp == kProducerWarp) {
-    // The weight image in ring order, once per row tile; each slot is refilled once all consumer
-    // warps have released it.
-    if (lane != 0) return;
+  // The weight image in ring order, once per row tile; each slot is refilled once every consumer
+  // thread has released it.
+  const auto fill_ring = [&]() {
     const int slots_per_tile = column_tiles * kDepthSlots;
     long use = 0;
     for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x)
@@ -244,12 +267,10 @@ __global__ void __launch_bounds__(kThreads, 1)
                           args.weight_image + static_cast<long>(i) * kSlotElements, kSlotBytes,
                           full + slot);
       }
-    return;
-  }
-  if (warp == kLoaderWarp) {
-    // The tile's rows, once every consumer warp has normalised the last tile's; the next tile's
-    // rows head for L2 meanwhile.
-    if (lane != 0) return;
+  };
+  // The tile's rows, once every consumer warp has normalised the last tile's; the next tile's
+  // rows head for L2 meanwhile.
+  const auto load_rows = [&]() {
     int n = 0;
     for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x, ++n) {
       if (n > 0) mbarrier_wait_parity(rows_empty, static_cast<uint32_t>(n - 1) & 1u);
@@ -260,8 +281,14 @@ __global__ void __launch_bounds__(kThreads, 1)
         prefetch_to_l2(args.x + static_cast<long>(next) * kBlockRows * C,
                        static_cast<uint32_t>(tile_rows(next) * C * sizeof(bf16)));
     }
+  };
+  if (warp >= kConsumerWarps) {
+    lower_registers<kProducerRegisters>();
+    if (warp == kProducerWarp && lane == 0) fill_ring();
+    if (warp == kLoaderWarp && lane == 0) load_rows();
     return;
   }
+  raise_registers<kConsumerRegisters>();
 
   // The bias in float32 (zeros without one), once; named barrier 2 holds the consumer warps.
   for (int i = threadIdx.x; i < args.outputs; i += 32 * kConsumerWarps)
@@ -273,32 +300,33 @@ __global__ void __launch_bounds__(kThreads, 1)
   bf16* warp_staging = staging + warp * kStageElements;
   long use = 0;
   int n = 0;
+  float acc[8][4];  // the first product of a column tile ignores what it holds
+#pragma unroll
+  for (int j = 0; j < 8; ++j)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
   for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x, ++n) {
     const long warp_row0 = static_cast<long>(tile) * kBlockRows + warp_row_in_tile;
     // 1. The warp's rows into its A fragments (the last tile's products are done with them).
     uint32_t a[C / 16][4];
     mbarrier_wait_parity(rows_full, static_cast<uint32_t>(n) & 1u);
     normalise_into_fragments<C>(args, rows, warp_row0, warp_row_in_tile, lane, a);
-    __syncwarp();
-    if (lane == 0) mbarrier_arrive_here(rows_empty);
-    // The second warpgroup starts half a column tile behind the first (named barrier 1: the first
-    // arrives once it has issued that much, the second waits for it).
-    const bool first_tile = tile == static_cast<int>(blockIdx.x);
-    if (first_tile && group == 1) asm volatile("bar.sync 1, 256;\n" ::: "memory");
-    // 2. Column tile by column tile; a slot is released once the products after it are issued
-    // and its own have finished (at most two slots' products in flight).
-    for (int column_tile = 0; column_tile < column_tiles; ++column_tile) {
-      float acc[8][4];
+    mbarrier_arrive_here(rows_empty);
+    // 2. Column tile by column tile: once a tile's products are done, its slots are released and
+    // its outputs staged; then the next tile's products are issued, and the staged outputs go to
+    // device memory while they run. (Reading one accumulator tile while another's products run
+    // makes ptxas serialise the products: C7514.)
+    const auto issue = [&](int column_tile) {
+      const long first = use + static_cast<long>(column_tile) * kDepthSlots;
+      // The column tile's slots first: no wait between the products of one group.
 #pragma unroll
-      for (int j = 0; j < 8; ++j)
+      for (int d = 0; d < kDepthSlots; ++d)
+        mbarrier_wait_parity(full + (first + d) % L::kSlots,
+                             static_cast<uint32_t>((first + d) / L::kSlots) & 1u);
+      wgmma_fence();
 #pragma unroll
-        for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
-#pragma unroll
-      for (int d = 0; d < kDepthSlots; ++d, ++use) {
-        const int slot = static_cast<int>(use % L::kSlots);
-        mbarrier_wait_parity(full + slot, static_cast<uint32_t>(use / L::kSlots) & 1u);
-        const bf16* weight_slot = ring + slot * kSlotElements;
-        wgmma_fence();
+      for (int d = 0; d < kDepthSlots; ++d) {
+        const bf16* weight_slot = ring + static_cast<int>((first + d) % L::kSlots) * kSlotElements;
 #pragma unroll
         for (int ks = 0; ks < kSlotDepth / 16; ++ks) {
           const int step = d * (kSlotDepth / 16) + ks;  // k16 step over C
@@ -306,20 +334,22 @@ __global__ void __launch_bounds__(kThreads, 1)
                                               kTileColumns * 16, kCoreBytes);
           wgmma_m64n64k16_rs(acc, a[step], b, step > 0);
         }
-        wgmma_commit();
-        if (d > 0) {
-          wgmma_wait<1>();
-          if (lane == 0) mbarrier_arrive_here(empty + (use - 1) % L::kSlots);
-        }
-        if (first_tile && group == 0 && column_tile == 0 && d == kDepthSlots / 2 - 1)
-          asm volatile("bar.arrive 1, 256;\n" ::: "memory");
       }
+      wgmma_commit();
+    };
+    issue(0);
+    for (int column_tile = 0; column_tile < column_tiles; ++column_tile) {
       wgmma_wait<0>();
       wgmma_pin(acc);
-      if (lane == 0) mbarrier_arrive_here(empty + (use - 1) % L::kSlots);
+      const long first = use + static_cast<long>(column_tile) * kDepthSlots;
+#pragma unroll
+      for (int d = 0; d < kDepthSlots; ++d) mbarrier_arrive_here(empty + (first + d) % L::kSlots);
       // 3. This warp's 16 rows of the tile.
-      store_tile(args, acc, bias, warp_row0, column_tile * kTileColumns, lane, warp_staging);
+      stage_tile(args, acc, bias, column_tile * kTileColumns, lane, warp_staging);
+      if (column_tile + 1 < column_tiles) issue(column_tile + 1);
+      flush_tile(args, warp_row0, column_tile * kTileColumns, lane, warp_staging);
     }
+    use += static_cast<long>(column_tiles) * kDepthSlots;
   }
 }
 
