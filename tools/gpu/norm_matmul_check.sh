@@ -7,7 +7,8 @@
 # Carry .deps and build-attn/pack (stripped riskstar_tests and bench_inference_cuda of this tree:
 #   ninja -C build-attn riskstar_tests bench_inference_cuda, strip, tar -cJf
 #   build-attn/pack/carry.tar.xz).
-# Usage, from the repository root: OUT=... [STAGES="own rows torch tests ncu"] tools/gpu/norm_matmul_check.sh
+# Usage, from the repository root:
+#   OUT=... [STAGES="own rows torch tests ncu"] [ROUNDS=2] tools/gpu/norm_matmul_check.sh
 set -u -o pipefail
 OUT=${OUT:-/tmp/riskstar-gpu-out}
 STAGES=${STAGES:-own rows torch tests ncu}
@@ -23,11 +24,11 @@ for stage in $STAGES; do
   case $stage in
     own)
       echo "== own tests"
-      timeout 90 "$bin/riskstar_tests" --gtest_filter='*NormMatmul*' 2>&1 | tee "$OUT/own-tests.log" |
+      timeout 60 "$bin/riskstar_tests" --gtest_filter='*NormMatmul*' 2>&1 | tee "$OUT/own-tests.log" |
         grep -E "normed matmul|OK \]|FAILED|Failure|Expected|Which is|skipped|NOTE" | cut -c1-200
       echo "rc ${PIPESTATUS[0]}" ;;
     rows)
-      for round in 1 2; do
+      for round in $(seq 1 "${ROUNDS:-2}"); do
         echo "== rows, round $round"
         RISKSTAR_BENCH_WEIGHTS=$weights timeout 150 "$bin/bench_inference_cuda" --benchmark_filter="$rows" \
           --benchmark_out="$OUT/bench-$round.json" --benchmark_out_format=json 2>&1 |
