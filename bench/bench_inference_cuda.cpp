@@ -124,20 +124,26 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // the default since v14) with the unfused end (ln_f in place, then the pool and the head): for
 // bf16 pre-norm models the default path but for the end, fused by default since v15;
 // fused_pool, the per-op path on the float32 stream (per-op FFN) ending in one ln_f + pool +
-// head kernel (CudaTransformer::set_fused_final_pool); norm_matmul, the default path with
-// LN1 + QKV and LN2 + fc1 as normed matmuls (CudaTransformer::set_norm_matmul; opt-in).
+// head kernel (CudaTransformer::set_fused_final_pool); norm_matmul and layernorm_kernels, the
+// default path with LN1 + QKV and LN2 + fc1 as normed matmuls (CudaTransformer::set_norm_matmul;
+// the default for compact-128) and as the LayerNorm kernels + cuBLASLt (the default for
+// compact-256).
 enum class Path {
-  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, norm_matmul
+  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, norm_matmul,
+  layernorm_kernels
 };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
-  model.set_norm_matmul(path == Path::norm_matmul || CudaTransformer::default_norm_matmul());
+  model.set_norm_matmul(path == Path::norm_matmul ||
+                        (path != Path::layernorm_kernels &&
+                         CudaTransformer::default_norm_matmul(model.config())));
+  const bool default_stream =
+      path == Path::per_op || path == Path::norm_matmul || path == Path::layernorm_kernels;
   // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
   // the bf16 stream.
   model.set_fused_final_pool(path == Path::fused_pool ||
-                             ((path == Path::per_op || path == Path::norm_matmul) &&
-                              CudaTransformer::default_fused_final_pool()));
+                             (default_stream && CudaTransformer::default_fused_final_pool()));
   // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
   // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH). Then the stream: the FFN choice and the bf16 stream
   // exclude each other, and the later call wins, as in the engine's start-up (per_op: the
@@ -145,11 +151,11 @@ void select_path(CudaTransformer& model, Path path) {
   using FfnChoice = CudaTransformer::FfnChoice;
   if (path == Path::fused_ffn) model.set_ffn_choice(FfnChoice::fused, 1);
   else if (path == Path::timed_ffn) model.set_ffn_choice(FfnChoice::timed, 64);
-  else if (path == Path::per_op || path == Path::norm_matmul)
+  else if (default_stream)
     model.set_ffn_choice(CudaTransformer::default_ffn_choice(model.config()), 64);
   else model.set_ffn_choice(FfnChoice::per_op, 64);
   if (path == Path::bf16_residual) model.set_bf16_residual(true);
-  else if (path == Path::per_op || path == Path::norm_matmul)
+  else if (default_stream)
     model.set_bf16_residual(CudaTransformer::default_bf16_residual());
   else model.set_bf16_residual(false);
 }
@@ -291,6 +297,8 @@ bool register_all() {
                    {64, 512, 4096});
         device_row("device/" + tag + "/norm_matmul", preset, precision, Path::norm_matmul,
                    {64, 512, 4096});
+        device_row("device/" + tag + "/layernorm_kernels", preset, precision,
+                   Path::layernorm_kernels, {64, 512, 4096});
       }
       if (precision == CudaPrecision::bf16) {
         if (std::string(preset) == "paper")

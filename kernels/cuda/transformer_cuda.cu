@@ -203,7 +203,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
                              cuda::fused_ffn_supports(T, C, F);
       set_bf16_residual(CudaTransformer::default_bf16_residual());
-      set_norm_matmul(CudaTransformer::default_norm_matmul());
+      set_norm_matmul(CudaTransformer::default_norm_matmul(config_));
     }
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
   }
@@ -1218,12 +1218,15 @@ bool CudaTransformer::default_fused_final_pool() {
   return value == nullptr || std::string(value) != "unfused";
 }
 
-// Off unless RISKSTAR_CUDA_NORM_MATMUL=1: measured slower than the LayerNorm kernels + cuBLASLt
-// for compact-256 at 4096 queries (24.9 against 21.4 ms on an H200, bench/HISTORY.md "v25") and
-// within 1-3% either way for compact-128.
-bool CudaTransformer::default_norm_matmul() {
+// RISKSTAR_CUDA_NORM_MATMUL=1 or =0 decides; unset, on for d_model 128 only. Measured on an H200
+// (bench/HISTORY.md "v25e", beside the LayerNorm kernels + cuBLASLt in one run): compact-128
+// 2.5% faster at 4096 queries and 3.4% at 512, compact-256 3.4% and 5.7% slower.
+bool CudaTransformer::default_norm_matmul(const TransformerConfig& config) {
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_MATMUL");
-  return value != nullptr && std::string(value) == "1";
+  const std::string setting = value == nullptr ? "" : value;
+  if (setting == "1") return true;
+  if (setting == "0") return false;
+  return config.d_model == 128;
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

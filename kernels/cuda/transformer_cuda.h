@@ -144,13 +144,14 @@ class CudaTransformer {
   // (kernels/cuda/norm_matmul.cuh: the LayerNorm as the matmul's prologue, on warpgroup MMAs),
   // so that the normed rows never reach device memory: at compact-256 and 4096 queries about
   // 2.1 GB of the 14.2 GB a block moves (bytes counted). It needs a compute capability 9.0
-  // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off. Off by default
-  // (default_norm_matmul: RISKSTAR_CUDA_NORM_MATMUL=1 turns it on): it measured slower than the
-  // LayerNorm kernels + cuBLASLt at compact-256 (bench/HISTORY.md "v25"). Chunks of up to 8
-  // queries keep the float32 stream, and so the LayerNorm kernels and cuBLASLt.
+  // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off. The default
+  // (default_norm_matmul) is on for d_model 128, where it measured 2.5-3.4% faster than the
+  // LayerNorm kernels + cuBLASLt, and off for d_model 256, where it measured 3.4-5.7% slower (an
+  // H200, bench/HISTORY.md "v25e"); RISKSTAR_CUDA_NORM_MATMUL=1 or =0 overrides it. Chunks of up
+  // to 8 queries keep the float32 stream, and so the LayerNorm kernels and cuBLASLt.
   void set_norm_matmul(bool enabled);
   bool norm_matmul_active() const;
-  static bool default_norm_matmul();
+  static bool default_norm_matmul(const TransformerConfig& config);
 
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One device call for the normed matmul (kernels/cuda/norm_matmul.cuh): its own tests first (with
 # a timeout: a ring that never fills would hang), then the large-batch rows of both compact models
-# with it (`/norm_matmul`, opt-in) beside the default (the LayerNorm kernels + cuBLASLt), two rounds,
+# with it (`/norm_matmul`) beside the LayerNorm kernels + cuBLASLt (`/layernorm_kernels`), two rounds,
 # eager PyTorch on the same weights, the rest of the CUDA tests, and ncu's per-kernel times and
 # DRAM bytes of one compact-256 4096-query pass each way.
 # Carry .deps and build-attn/pack (stripped riskstar_tests and bench_inference_cuda of this tree:
@@ -19,7 +19,7 @@ export OUT LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/li
 bin=build-cuda/gpu-bin
 weights=/tmp/bench-weights
 nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$OUT/card.txt"
-rows='^device/compact-(128|256)/bf16(/norm_matmul)?/(512|4096)/'
+rows='^device/compact-(128|256)/bf16/(norm_matmul|layernorm_kernels)/(512|4096)/'
 for stage in $STAGES; do
   case $stage in
     own)
@@ -45,7 +45,7 @@ for stage in $STAGES; do
       echo "rc $?"
       grep -E "^\[  (FAILED|PASSED|SKIPPED) |FAILED  \]|Failure|normed matmul|bf16 residual" "$OUT/tests.log" | head -40 ;;
     ncu)
-      for variant in "" /norm_matmul; do
+      for variant in /layernorm_kernels /norm_matmul; do
         echo "== ncu compact-256 4096$variant"
         RISKSTAR_BENCH_WEIGHTS=$weights timeout 120 ncu --clock-control none --cache-control none \
           --metrics gpu__time_duration.sum,dram__bytes_read.sum,dram__bytes_write.sum --csv \
