@@ -632,8 +632,19 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   EXPECT_FALSE(f32.bf16_residual_active());
 }
 
-// LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; opt-in, on the bf16 stream where the
-// device has sm_90a) against the CPU model and against the LayerNorm kernels + cuBLASLt.
+// The normed matmul's default: d_model 128 only (measured faster there, slower at 256:
+// bench/HISTORY.md "v25"). No GPU needed.
+TEST(CudaTransformer, NormMatmulIsTheDefaultForDModel128Only) {
+  if (std::getenv("RISKSTAR_CUDA_NORM_MATMUL") != nullptr)
+    GTEST_SKIP() << "skipped: RISKSTAR_CUDA_NORM_MATMUL is set";
+  EXPECT_TRUE(CudaTransformer::default_norm_matmul(transformer_preset("compact-128")));
+  EXPECT_FALSE(CudaTransformer::default_norm_matmul(transformer_preset("compact-256")));
+  EXPECT_FALSE(CudaTransformer::default_norm_matmul(transformer_preset("paper")));
+}
+
+// LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; on the bf16 stream where the device
+// has sm_90a, the default for d_model 128) against the CPU model and against the LayerNorm
+// kernels + cuBLASLt.
 TEST(CudaTransformer, NormMatmulMatchesCpu) {
   REQUIRE_GPU();
   struct Model {
