@@ -4,14 +4,14 @@
 //      tile's rows are prefetched into L2 meanwhile); each of two consumer warpgroups normalises its
 //      64 rows from there in float32 (a row sits in the four lanes of a quad: two shuffles per
 //      statistic) straight into the A fragments of its warpgroup MMAs, in registers;
-//   2. per 64 output columns, the weight arrives in 8 KB slots (64 columns x 64 channels) of a
-//      ring that a producer warp fills with bulk copies (completion counted by each slot's "full"
-//      mbarrier); each warpgroup runs wgmma m64n64k16 with A in registers and the slot in shared
-//      memory, and each warp releases a slot on its "empty" mbarrier once its products have read
-//      it. Both warpgroups walk the same slots, the second half a column tile behind the first,
-//      so that one's epilogue and normalisation overlap the other's products;
-//   3. bias, ReLU, bf16, and the stores, through a small staging area per warp so that they
-//      leave in whole 128-byte lines.
+//   2. per 64 output columns (a column tile), the weight arrives in 8 KB slots (64 columns x 64
+//      channels) of a ring that a producer warp fills with bulk copies (completion counted by each
+//      slot's "full" mbarrier); each warpgroup waits for the column tile's slots, then issues its
+//      wgmma m64n64k16 (A in registers, the slots in shared memory) as one commit group. Both
+//      warpgroups walk the same slots; every consumer thread releases a slot on its "empty"
+//      mbarrier once the group has finished;
+//   3. bias, ReLU and bf16 into a small staging area per warp; then the next column tile's
+//      products are issued, and the staged outputs leave in whole 128-byte lines while they run.
 // The channels are taken in a permuted order, the same for the rows and the weight (the image
 // prepare_norm_matmul_weight writes), so that each lane's 16-byte loads of a row land in its A
 // fragment registers as they are: the sum over channels does not depend on their order, but the
@@ -38,9 +38,9 @@ using bf16 = __nv_bfloat16;
 
 // Two consumer warpgroups and a third whose first warp fills the ring and whose second loads the
 // rows. The third gives its registers to the consumers (setmaxnreg: 40 a thread there, 232 in the
-// consumers), which hold the A fragments (64 a thread at d_model 256) and two accumulator tiles
-// (32 each). At the 168 a thread that 12 warps get evenly, ptxas spilled about 250 bytes with
-// one accumulator tile.
+// consumers), which hold the A fragments (64 a thread at d_model 256) and an accumulator tile
+// (32). ptxas, whose -v report is the guide here: spills, or products serialised (C7514, C7518,
+// C7519), each cost the earlier versions (bench/HISTORY.md "v25").
 constexpr int kGroups = 2;
 constexpr int kGroupRows = 64;
 constexpr int kBlockRows = kGroups * kGroupRows;
@@ -65,7 +65,9 @@ __device__ __forceinline__ void raise_registers() {
   asm volatile("setmaxnreg.inc.sync.aligned.u32 %0;\n" ::"n"(Registers));
 #endif
 }
-constexpr int kTileColumns = 64;  // one wgmma n64 accumulator (n128 spills at d_model 256)
+// One wgmma n64 accumulator: n128 would need 16 KB slots, too few of which fit beside the rows
+// and the staging at d_model 256.
+constexpr int kTileColumns = 64;
 constexpr int kSlotDepth = 64;     // channels of one ring slot
 constexpr int kSlotElements = kTileColumns * kSlotDepth;
 constexpr uint32_t kSlotBytes = kSlotElements * sizeof(bf16);
