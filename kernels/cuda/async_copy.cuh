@@ -71,14 +71,15 @@ __device__ __forceinline__ uint32_t shared_address_of(const void* p) {
   return static_cast<uint32_t>(__cvta_generic_to_shared(p));
 }
 
-// An mbarrier whose phase completes after `arrivals` arrivals (and the bytes they expect).
-__device__ __forceinline__ void mbarrier_init_count(uint64_t* bar, uint32_t arrivals) {
+// An mbarrier whose phase completes after `Arrivals` arrivals (and the bytes they expect).
+template <uint32_t Arrivals>
+__device__ __forceinline__ void mbarrier_init_count(uint64_t* bar) {
 #if RISKSTAR_HAS_BULK_COPY
   asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;\n" ::"r"(shared_address_of(bar)),
-               "r"(arrivals)
+               "n"(Arrivals)
                : "memory");
 #else
-  (void)bar, (void)arrivals;
+  (void)bar;
 #endif
 }
 

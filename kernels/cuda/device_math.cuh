@@ -13,6 +13,12 @@ namespace riskstar::cuda {
 __device__ __forceinline__ float to_float(float value) { return value; }
 __device__ __forceinline__ float to_float(__nv_bfloat16 value) { return __bfloat162float(value); }
 
+// Two floats as one register of bf16 (low half = first): an mma A or B fragment register.
+__device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
+  const __nv_bfloat162 pair = __floats2bfloat162_rn(low, high);
+  return *reinterpret_cast<const uint32_t*>(&pair);
+}
+
 template <typename T>
 __device__ __forceinline__ T from_float(float value);
 template <>

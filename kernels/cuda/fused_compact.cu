@@ -40,6 +40,7 @@
 #include <string>
 #include <utility>
 
+#include "kernels/cuda/async_copy.cuh"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_math.cuh"
 
@@ -111,54 +112,9 @@ __device__ __forceinline__ long long global_timer() {  // nanoseconds, the same 
   return t;
 }
 
-__device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
-  const __nv_bfloat162 pair = __floats2bfloat162_rn(low, high);
-  return *reinterpret_cast<const uint32_t*>(&pair);
-}
 
 __device__ __forceinline__ uint4 load_shared16(const bf16* p) {
   return *reinterpret_cast<const uint4*>(p);
-}
-
-__device__ __forceinline__ uint32_t shared_address(const void* p) {
-  return static_cast<uint32_t>(__cvta_generic_to_shared(p));
-}
-
-// One bulk copy global -> shared whose completion (`bytes` of transactions) the mbarrier `bar`
-// counts; the issuing thread also arrives on it, which completes its phase once the bytes land.
-__device__ __forceinline__ void bulk_copy_to_shared(void* destination, const void* source, int bytes,
-                                                    uint64_t* bar) {
-  const uint32_t bar_address = shared_address(bar);
-  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar_address),
-               "r"(bytes)
-               : "memory");
-  asm volatile(
-      "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];\n" ::"r"(
-          shared_address(destination)),
-      "l"(source), "r"(bytes), "r"(bar_address)
-      : "memory");
-}
-
-// Waits until the phase of parity `parity` of the mbarrier has completed.
-__device__ __forceinline__ void mbarrier_wait(uint64_t* bar, uint32_t parity) {
-  asm volatile(
-      "{\n"
-      ".reg .pred ready;\n"
-      "WAIT:\n"
-      "mbarrier.try_wait.parity.shared::cta.b64 ready, [%0], %1;\n"
-      "@!ready bra WAIT;\n"
-      "}\n" ::"r"(shared_address(bar)),
-      "r"(parity)
-      : "memory");
-}
-
-__device__ __forceinline__ void mbarrier_init(uint64_t* bar) {
-  asm volatile("mbarrier.init.shared::cta.b64 [%0], 1;\n" ::"r"(shared_address(bar)) : "memory");
-}
-
-// The block's reads of a buffer (generic proxy) before a bulk copy's writes into it (async proxy).
-__device__ __forceinline__ void fence_proxy_async() {
-  asm volatile("fence.proxy.async.shared::cta;\n" ::: "memory");
 }
 
 // The weight ring. Chunk i lands in slot i % slots; its mbarrier completes one phase per fill,
@@ -177,7 +133,7 @@ struct WeightRing {
 
   __device__ void issue(int chunk) const {
     const int slot = chunk % slot_count;
-    bulk_copy_to_shared(slots + static_cast<long>(slot) * kFusedChunkElements,
+    bulk_copy_counted(slots + static_cast<long>(slot) * kFusedChunkElements,
                         stream + static_cast<long>(chunk) * kFusedChunkElements, kChunkBytes,
                         full + slot);
   }
@@ -185,7 +141,7 @@ struct WeightRing {
   // The next chunk, once it has landed.
   __device__ const bf16* acquire() const {
     const int slot = consumed % slot_count;
-    mbarrier_wait(full + slot, static_cast<uint32_t>(consumed / slot_count) & 1u);
+    mbarrier_wait_parity(full + slot, static_cast<uint32_t>(consumed / slot_count) & 1u);
     return slots + static_cast<long>(slot) * kFusedChunkElements;
   }
 
@@ -217,12 +173,12 @@ struct ParamStage {
 
   __device__ void issue(int layer) const {
     if (layer >= layers) return;
-    bulk_copy_to_shared(buffers + (layer & 1) * stride, stream + static_cast<long>(layer) * bytes,
+    bulk_copy_counted(buffers + (layer & 1) * stride, stream + static_cast<long>(layer) * bytes,
                         bytes, bars + (layer & 1));
   }
 
   __device__ LayerParams wait(int layer) const {
-    mbarrier_wait(bars + (layer & 1), static_cast<uint32_t>(layer >> 1) & 1u);
+    mbarrier_wait_parity(bars + (layer & 1), static_cast<uint32_t>(layer >> 1) & 1u);
     const float* f = reinterpret_cast<const float*>(buffers + (layer & 1) * stride);
     const int C = channels;
     const bf16* h = reinterpret_cast<const bf16*>(f + 6 * C);
@@ -630,7 +586,7 @@ __global__ void __launch_bounds__(W * 32, 1)
     }
   }
   if (tid == 0) {
-    for (int i = 0; i < model.ring_slots + 2; ++i) mbarrier_init(bars + i);
+    for (int i = 0; i < model.ring_slots + 2; ++i) mbarrier_init_count<1>(bars + i);
     // The initialised barriers, visible to the bulk-copy unit before it signals them.
     asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
     ring.start();  // the first chunks and parameters load during the first LayerNorm

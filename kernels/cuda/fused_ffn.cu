@@ -59,11 +59,6 @@ struct Layout {
       sizeof(bf16) * (kPanelElements + static_cast<std::size_t>(kStages) * kStageElements);
 };
 
-// Two floats as one register of bf16 (low half = first).
-__device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
-  const __nv_bfloat162 pair = __floats2bfloat162_rn(low, high);
-  return *reinterpret_cast<const uint32_t*>(&pair);
-}
 
 // 1. LN2 of one warp's 16 rows (float32, the per-op LayerNorm kernel's summation order), rounded
 // to bf16 into the block's panel at element panel_offset(r, c) for row r of the warp, channel c:

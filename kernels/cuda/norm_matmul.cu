@@ -29,6 +29,7 @@
 
 #include "kernels/cuda/async_copy.cuh"
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/device_math.cuh"
 #include "kernels/cuda/wgmma.cuh"
 
 namespace riskstar::cuda {
@@ -105,10 +106,6 @@ __device__ __forceinline__ float high_bf16(uint32_t pair) {
   return __uint_as_float(pair & 0xFFFF0000u);
 }
 
-__device__ __forceinline__ uint32_t pack_bf16(float low, float high) {
-  const __nv_bfloat162 pair = __floats2bfloat162_rn(low, high);
-  return *reinterpret_cast<const uint32_t*>(&pair);
-}
 
 // The channel order: logical k (the MMA's) of k16 step s = 2t + u, offset kk, is stored channel
 // 32 t + 8 q + 4 u + 2 (kk / 8) + kk % 2 with q = (kk % 8) / 2. So lane 4g + q's 16-byte chunk
@@ -240,11 +237,11 @@ __global__ void __launch_bounds__(kThreads, 1)
   const int column_tiles = args.outputs / kTileColumns;
   if (threadIdx.x == 0) {
     for (int s = 0; s < L::kSlots; ++s) {
-      mbarrier_init_count(full + s, 1);
-      mbarrier_init_count(empty + s, 32 * kConsumerWarps);
+      mbarrier_init_count<1>(full + s);
+      mbarrier_init_count<32 * kConsumerWarps>(empty + s);
     }
-    mbarrier_init_count(rows_full, 1);
-    mbarrier_init_count(rows_empty, 32 * kConsumerWarps);
+    mbarrier_init_count<1>(rows_full);
+    mbarrier_init_count<32 * kConsumerWarps>(rows_empty);
 #if RISKSTAR_HAS_BULK_COPY
     asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
 #endif
