@@ -632,30 +632,26 @@ class EngineImpl final : public CudaTransformer::Engine {
     CUDA_CHECK(cudaStreamSynchronize(stream_));
   }
 
-  // out = epilogue(bf16(LN(x)) weight^T + bias) on the lane's stream (the bf16 stream only).
+  // out = epilogue(bf16(LN(x)) weight^T + bias) on the lane's stream. Called from the bf16
+  // stream's pass only, so it is instantiated for the bf16 engine alone.
   void run_norm_matmul(const __nv_bfloat16* x, const DeviceBuffer<float>& ln_weight,
-                       const DeviceBuffer<float>& ln_bias, const DeviceBuffer<Scalar>& image,
-                       const DeviceBuffer<Scalar>& bias, int rows, int outputs, bool relu,
-                       Scalar* out) {
-    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      cuda::NormMatmulArgs args;
-      args.x = x;
-      args.ln_weight = ln_weight.get();
-      args.ln_bias = ln_bias.get();
-      args.eps = config_.layer_norm_eps;
-      args.weight_image = image.get();
-      args.bias = bias.get();
-      args.relu = relu;
-      args.out = out;
-      args.rows = rows;
-      args.channels = config_.d_model;
-      args.outputs = outputs;
-      cuda::launch_norm_matmul(args, lane_->stream);
-    } else {
-      (void)x, (void)ln_weight, (void)ln_bias, (void)image, (void)bias, (void)rows,
-          (void)outputs, (void)relu, (void)out;
-      throw std::logic_error("the normed matmul runs on the bf16 stream only");
-    }
+                       const DeviceBuffer<float>& ln_bias,
+                       const DeviceBuffer<__nv_bfloat16>& image,
+                       const DeviceBuffer<__nv_bfloat16>& bias, int rows, int outputs, bool relu,
+                       __nv_bfloat16* out) {
+    cuda::NormMatmulArgs args;
+    args.x = x;
+    args.ln_weight = ln_weight.get();
+    args.ln_bias = ln_bias.get();
+    args.eps = config_.layer_norm_eps;
+    args.weight_image = image.get();
+    args.bias = bias.get();
+    args.relu = relu;
+    args.out = out;
+    args.rows = rows;
+    args.channels = config_.d_model;
+    args.outputs = outputs;
+    cuda::launch_norm_matmul(args, lane_->stream);
   }
 
   // The fused kernel's view of the weights (bf16 engine, supported configs only); rows_per_block
