@@ -371,13 +371,14 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
     auto d_qkv = to_device<T>(qkv);
     DeviceBuffer<T> out(ref.size());
     using Softmax = cuda::ResidentSoftmax;
-    const Softmax softmaxes[] = {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp};
-    const char* softmax_names[] = {"classic", "lean", "packed exponent"};
+    const Softmax softmaxes[] = {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp,
+                                 Softmax::bounded};
+    const char* softmax_names[] = {"classic", "lean", "packed exponent", "bounded"};
     for (const bool split : {true, false}) {
       for (const bool resident : {true, false}) {
-        // The resident kernel's three softmax paths (bf16 only; the other kernels ignore it).
+        // The resident kernel's four softmax paths (bf16 only; the other kernels ignore it).
         const bool paths = resident && sizeof(T) == 2;
-        for (int path = 0; path < (paths ? 3 : 1); ++path) {
+        for (int path = 0; path < (paths ? 4 : 1); ++path) {
           cuda::set_split_attention(split);
           cuda::set_resident_attention(resident);
           cuda::set_resident_softmax(softmaxes[path]);
@@ -449,7 +450,8 @@ TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
     DeviceBuffer<bf16> out(ref.size());
     using Softmax = cuda::ResidentSoftmax;
     cuda::set_resident_attention(true);
-    for (const Softmax path : {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp}) {
+    for (const Softmax path :
+         {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp, Softmax::bounded}) {
       cuda::set_resident_softmax(path);
       poison(out);
       cuda::launch_attention<bf16>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,
@@ -457,6 +459,88 @@ TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
       EXPECT_LT(relative_error(to_host(out), ref), tolerance<bf16>())
           << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H " << s.heads
           << ", softmax path " << static_cast<int>(path);
+    }
+  }
+  cuda::set_resident_attention(resident_setting);
+  cuda::set_resident_softmax(softmax_setting);
+}
+
+// The bounded softmax path where its bound is far too loose for some row groups and tight for
+// the others: one key of every head is long (norm about 100) and lies along a direction u; the
+// rows of odd row groups point against u (|q| about 10), so their bound sits about 250 log2 units
+// above their row max and their warps (1 and 3 of each block) must take the lean path again;
+// the rows of even groups lean slightly along u and stay within the bound's range. The premise
+// (both kinds present) is checked on the host with the kernel's formula.
+TEST(CudaOps, AttentionBoundedFallbackMatchesReference) {
+  REQUIRE_GPU();
+  struct Shape {
+    int batch, tokens, channels, heads;
+  };
+  const Shape shapes[] = {{20, 256, 128, 4}, {12, 200, 256, 8}, {20, 200, 256, 4}};
+  const bool resident_setting = cuda::resident_attention_enabled();
+  const cuda::ResidentSoftmax softmax_setting = cuda::resident_softmax();
+  for (Shape s : shapes) {
+    const int D = s.channels / s.heads;
+    const int long_key = 37 % s.tokens;
+    std::vector<float> qkv =
+        uniform(std::size_t(s.batch) * s.tokens * 3 * s.channels, -0.3f, 0.3f);
+    const float direction = 1.0f / std::sqrt(static_cast<float>(D));  // u = (1, ..., 1) / sqrt(D)
+    for (int b = 0; b < s.batch; ++b) {
+      for (int t = 0; t < s.tokens; ++t) {
+        float* row = qkv.data() + (std::size_t(b) * s.tokens + t) * 3 * s.channels;
+        const bool loose = (t / 16) % 2 == 1;
+        for (int c = 0; c < s.channels; ++c) {
+          row[c] += (loose ? -20.0f : 0.2f) * direction;
+          if (t == long_key) row[s.channels + c] = 100.0f * direction;
+        }
+      }
+    }
+    qkv = rounded_bf16(qkv);
+    // The kernel's bound distance G = (|q| max |k| - max_j q.k_j) log2(e) / sqrt(D), per row.
+    int tight_groups = 0, loose_groups = 0;
+    for (int b = 0; b < s.batch; ++b) {
+      for (int h = 0; h < s.heads; ++h) {
+        const float* base = qkv.data() + std::size_t(b) * s.tokens * 3 * s.channels + h * D;
+        auto dot = [&](int i, int ci, int j, int cj) {
+          double sum = 0.0;
+          for (int d = 0; d < D; ++d)
+            sum += double(base[i * 3 * s.channels + ci + d]) * base[j * 3 * s.channels + cj + d];
+          return sum;
+        };
+        double key_norm = 0.0;
+        for (int j = 0; j < s.tokens; ++j)
+          key_norm = std::max(key_norm, std::sqrt(dot(j, s.channels, j, s.channels)));
+        for (int group = 0; group * 16 < s.tokens; ++group) {
+          double largest_gap = 0.0;
+          for (int i = group * 16; i < std::min(s.tokens, group * 16 + 16); ++i) {
+            double row_max = -INFINITY;
+            for (int j = 0; j < s.tokens; ++j)
+              row_max = std::max(row_max, dot(i, 0, j, s.channels));
+            const double gap = (std::sqrt(dot(i, 0, i, 0)) * key_norm - row_max) *
+                               1.4426950408889634 / std::sqrt(double(D));
+            largest_gap = std::max(largest_gap, gap);
+          }
+          tight_groups += largest_gap < 120.0;
+          loose_groups += largest_gap > 200.0;
+        }
+      }
+    }
+    EXPECT_GT(tight_groups, 0) << "no row group the bound holds for: the test lost its premise";
+    EXPECT_GT(loose_groups, 0) << "no row group the bound is too loose for: the test lost its premise";
+    std::vector<float> ref(std::size_t(s.batch) * s.tokens * s.channels);
+    cpu_ops::attention(qkv.data(), s.batch, s.tokens, s.channels, s.heads, ref.data());
+    auto d_qkv = to_device<bf16>(qkv);
+    DeviceBuffer<bf16> out(ref.size());
+    cuda::set_resident_attention(true);
+    for (const auto path : {cuda::ResidentSoftmax::lean, cuda::ResidentSoftmax::bounded}) {
+      cuda::set_resident_softmax(path);
+      poison(out);
+      cuda::launch_attention<bf16>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,
+                                   out.get(), nullptr);
+      EXPECT_LT(relative_error(to_host(out), ref), tolerance<bf16>())
+          << "batch " << s.batch << " T " << s.tokens << " C " << s.channels << " H " << s.heads
+          << ", softmax path " << static_cast<int>(path) << " (" << tight_groups << " tight and "
+          << loose_groups << " loose row groups)";
     }
   }
   cuda::set_resident_attention(resident_setting);

@@ -7,6 +7,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cfloat>
 #include <cmath>
 #include <cstddef>
 #include <cstdint>
@@ -243,27 +244,19 @@ __device__ __forceinline__ uint32_t exp2_approx_bf16x2(uint32_t x) {
 // How far (log2 units) a row's max may grow past its offset before the lean paths rescale.
 constexpr float kLazyHeadroom = 8.0f;
 
-// One staged 64-key tile (keys tile0 ..) for one warp's 16 query rows on the lean paths. The
-// running max is kept in raw score units (the scale is positive, so the max commutes with it);
-// row_sum is the C fragment of P times ones, so row_sum[0] and [2] are rows g and g + 8 whole.
-// PARTIAL: keys past `tokens` in this tile are masked.
-template <int DP, bool PACKED, bool PARTIAL>
-__device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP / 16][4],
-                                                     const bf16* key_tile, const bf16* value_tile,
-                                                     int tile0, int tokens, float scale_log2,
-                                                     int lane, float (&acc)[DP / 8][4],
-                                                     float (&row_sum)[4],
-                                                     float (&running_max)[2]) {
+// The raw scores of one staged 64-key tile against a warp's 16 query rows, on the tensor cores
+// (the C fragments of eight 8-key tiles).
+// ldmatrix x4: lanes 8m .. 8m + 7 address matrix m's rows, keys (j + m / 2) 8 + 0..7 at dims
+// kk 16 + (m % 2) 8: the B fragments (b0, b1) of key tiles j and j + 1.
+template <int DP>
+__device__ __forceinline__ void score_key_tile(const uint32_t (&query)[DP / 16][4],
+                                               const bf16* key_tile, int lane,
+                                               float (&score)[kKeyTile / 8][4]) {
   constexpr int kStride = kTileStride<DP>;
-  constexpr uint32_t kOnes = 0x3f803f80u;  // two bf16 1.0
-  const int q = lane & 3;
-  float score[kKeyTile / 8][4];
 #pragma unroll
   for (int j = 0; j < kKeyTile / 8; ++j)
 #pragma unroll
     for (int e = 0; e < 4; ++e) score[j][e] = 0.0f;
-  // ldmatrix x4: lanes 8m .. 8m + 7 address matrix m's rows, keys (j + m / 2) 8 + 0..7 at dims
-  // kk 16 + (m % 2) 8: the B fragments (b0, b1) of key tiles j and j + 1.
   const int matrix = lane >> 3;
   const bf16* key_rows = key_tile + ((matrix >> 1) * 8 + (lane & 7)) * kStride + (matrix & 1) * 8;
 #pragma unroll
@@ -280,7 +273,61 @@ __device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP 
       mma_16816(score[j + 1], query[kk], b2, b3);
     }
   }
+}
 
+// P = 2^(score scale_log2 + offset) of one tile, rounded to bf16 (the score accumulators of two
+// adjacent 8-key tiles are exactly the A fragment of P), then row_sum += P ones (on the tensor
+// cores, so the sum is that of the bf16 P that multiplies V) and acc += P V.
+template <int DP, bool PACKED>
+__device__ __forceinline__ void accumulate_key_tile(const float (&score)[kKeyTile / 8][4],
+                                                    const float (&offset)[2], float scale_log2,
+                                                    const bf16* value_tile, int lane,
+                                                    float (&acc)[DP / 8][4],
+                                                    float (&row_sum)[4]) {
+  constexpr uint32_t kOnes = 0x3f803f80u;  // two bf16 1.0
+#pragma unroll
+  for (int ks = 0; ks < kKeyTile / 16; ++ks) {
+    uint32_t p[4];
+#pragma unroll
+    for (int i = 0; i < 4; ++i) {
+      const float* s = score[2 * ks + (i >> 1)] + 2 * (i & 1);
+      const float o = offset[i & 1];
+      if constexpr (PACKED)
+        p[i] = exp2_approx_bf16x2(pack_bf16(fmaf(s[0], scale_log2, o), fmaf(s[1], scale_log2, o)));
+      else
+        p[i] = pack_bf16(exp2_approx(fmaf(s[0], scale_log2, o)),
+                         exp2_approx(fmaf(s[1], scale_log2, o)));
+    }
+    mma_16816(row_sum, p, kOnes, kOnes);
+    multiply_p_v<DP>(p, value_tile, ks, lane, acc);
+  }
+}
+
+// Keys past `tokens` in a partial tile score -inf, so that P is 0 there.
+__device__ __forceinline__ void mask_partial_tile(float (&score)[kKeyTile / 8][4], int tile0,
+                                                  int tokens, int lane) {
+  const int q = lane & 3;
+#pragma unroll
+  for (int j = 0; j < kKeyTile / 8; ++j)
+#pragma unroll
+    for (int e = 0; e < 4; ++e)
+      if (tile0 + j * 8 + 2 * q + (e & 1) >= tokens) score[j][e] = -INFINITY;
+}
+
+// One staged 64-key tile (keys tile0 ..) for one warp's 16 query rows on the lean paths. The
+// running max is kept in raw score units (the scale is positive, so the max commutes with it);
+// row_sum is the C fragment of P times ones, so row_sum[0] and [2] are rows g and g + 8 whole.
+// PARTIAL: keys past `tokens` in this tile are masked.
+template <int DP, bool PACKED, bool PARTIAL>
+__device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP / 16][4],
+                                                     const bf16* key_tile, const bf16* value_tile,
+                                                     int tile0, int tokens, float scale_log2,
+                                                     int lane, float (&acc)[DP / 8][4],
+                                                     float (&row_sum)[4],
+                                                     float (&running_max)[2]) {
+  float score[kKeyTile / 8][4];
+  score_key_tile<DP>(query, key_tile, lane, score);
+  const int q = lane & 3;
   float tile_max[2] = {running_max[0], running_max[1]};
 #pragma unroll
   for (int j = 0; j < kKeyTile / 8; ++j) {
@@ -320,24 +367,86 @@ __device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP 
     for (int e = 0; e < 4; ++e) row_sum[e] *= rescale[e >> 1];
   }
   const float offset[2] = {-running_max[0] * scale_log2, -running_max[1] * scale_log2};
+  accumulate_key_tile<DP, PACKED>(score, offset, scale_log2, value_tile, lane, acc, row_sum);
+}
 
-  // The score accumulators of two adjacent 8-key tiles are exactly the A fragment of P.
+// The bounded softmax path (ResidentSoftmax::bounded) takes P = 2^(s scale_log2 - b + headroom)
+// with b = scale_log2 |q| max_j |k_j| for each query row: Cauchy-Schwarz puts every score of the
+// row at most b, so no running max is needed and no tile waits on one. P is at most 2^headroom;
+// the trained compact models put the row max 10-25 log2 units under b in the median and up to 161
+// (bench/HISTORY.md v26), where P still is a normal float32. A row group whose sums fall under
+// kBoundedLeastSum (the bound too loose), or whose sums or accumulators are not finite, is run
+// again on the lean path.
+constexpr float kBoundedHeadroom = 96.0f;
+constexpr float kBoundedLeastSum = 0x1p-80f;
+
+// The largest |k| over the staged keys of a resident block (padding keys and dims are zero), once
+// every tile has landed; every thread of the block gets it.
+template <int DP, int WARPS>
+__device__ __forceinline__ float largest_key_norm(const bf16* tiles, int tile_count) {
+  constexpr int kStride = kTileStride<DP>;
+  constexpr int kTileElements = kKeyTile * kStride;
+  __shared__ float warp_largest[WARPS];
+  float largest = 0.0f;
+  for (int key = threadIdx.x; key < tile_count * kKeyTile; key += WARPS * 32) {
+    const bf16* row = tiles + 2 * (key / kKeyTile) * kTileElements + (key % kKeyTile) * kStride;
+    float squares = 0.0f;
 #pragma unroll
-  for (int ks = 0; ks < kKeyTile / 16; ++ks) {
-    uint32_t p[4];
+    for (int d = 0; d < DP; d += 8) {
+      const uint4 chunk = *reinterpret_cast<const uint4*>(row + d);
+      for (const uint32_t pair : {chunk.x, chunk.y, chunk.z, chunk.w}) {
+        const float low = __uint_as_float(pair << 16), high = __uint_as_float(pair & 0xffff0000u);
+        squares = fmaf(low, low, fmaf(high, high, squares));
+      }
+    }
+    largest = fmaxf(largest, squares);
+  }
+#pragma unroll
+  for (int offset = 16; offset > 0; offset >>= 1)
+    largest = fmaxf(largest, __shfl_xor_sync(0xffffffffu, largest, offset));
+  if ((threadIdx.x & 31) == 0) warp_largest[threadIdx.x >> 5] = largest;
+  __syncthreads();
+  largest = warp_largest[0];
+#pragma unroll
+  for (int w = 1; w < WARPS; ++w) largest = fmaxf(largest, warp_largest[w]);
+  return sqrtf(largest);
+}
+
+// The bounded path's offsets -b + headroom for rows g and g + 8 of a warp's row group, from its
+// Q fragments (a quad holds a row's dims).
+template <int DP>
+__device__ __forceinline__ void bounded_offsets(const uint32_t (&query)[DP / 16][4],
+                                                float key_norm, float scale_log2,
+                                                float (&offset)[2]) {
+  float squares[2] = {0.0f, 0.0f};
+#pragma unroll
+  for (int kk = 0; kk < DP / 16; ++kk)
 #pragma unroll
     for (int i = 0; i < 4; ++i) {
-      const float* s = score[2 * ks + (i >> 1)] + 2 * (i & 1);
-      const float o = offset[i & 1];
-      if constexpr (PACKED)
-        p[i] = exp2_approx_bf16x2(pack_bf16(fmaf(s[0], scale_log2, o), fmaf(s[1], scale_log2, o)));
-      else
-        p[i] = pack_bf16(exp2_approx(fmaf(s[0], scale_log2, o)),
-                         exp2_approx(fmaf(s[1], scale_log2, o)));
+      const uint32_t pair = query[kk][i];
+      const float low = __uint_as_float(pair << 16), high = __uint_as_float(pair & 0xffff0000u);
+      squares[i & 1] = fmaf(low, low, fmaf(high, high, squares[i & 1]));
     }
-    mma_16816(row_sum, p, kOnes, kOnes);
-    multiply_p_v<DP>(p, value_tile, ks, lane, acc);
+#pragma unroll
+  for (int r = 0; r < 2; ++r) {
+    squares[r] += __shfl_xor_sync(0xffffffffu, squares[r], 1);
+    squares[r] += __shfl_xor_sync(0xffffffffu, squares[r], 2);
+    offset[r] = kBoundedHeadroom - sqrtf(squares[r]) * key_norm * scale_log2;
   }
+}
+
+// Whether a bounded pass is good for this lane's rows: sums at least kBoundedLeastSum and
+// finite, accumulators finite (comparisons with NaN are false).
+template <int DP>
+__device__ __forceinline__ bool bounded_pass_holds(const float (&acc)[DP / 8][4],
+                                                   const float (&row_sum)[4]) {
+  bool holds = row_sum[0] >= kBoundedLeastSum && row_sum[0] <= FLT_MAX &&
+               row_sum[2] >= kBoundedLeastSum && row_sum[2] <= FLT_MAX;
+#pragma unroll
+  for (int n = 0; n < DP / 8; ++n)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) holds = holds && fabsf(acc[n][e]) <= FLT_MAX;
+  return holds;
 }
 
 // One warp owns 16 query rows; the block's WARPS warps share each staged key tile, and the next
@@ -454,7 +563,7 @@ __global__ void __launch_bounds__(WARPS * 32)
 // pass waits, tile by tile. Needs 16-byte loads and tile_count staged tiles in shared memory (the
 // launcher checks).
 template <int DP, int WARPS, SoftmaxPath PATH>
-__global__ void __launch_bounds__(WARPS * 32)
+__global__ void __launch_bounds__(WARPS * 32, PATH == SoftmaxPath::bounded && DP == 32 ? 5 : 0)
     attention_bf16_resident_kernel(const bf16* __restrict__ qkv, bf16* __restrict__ out,
                                    int tokens, int channels, int head_dim, float scale_log2) {
   constexpr int kTileElements = kKeyTile * kTileStride<DP>;
@@ -490,11 +599,14 @@ __global__ void __launch_bounds__(WARPS * 32)
                                    head_dim, g, q);
   // Where every warp has a row group, each warp's first one takes each tile as it lands (a
   // wait and a barrier a tile, the same count in every warp); otherwise all tiles at once.
-  const bool staggered = row_groups >= WARPS;
+  // (The bounded path needs every key's norm first.)
+  const bool staggered = row_groups >= WARPS && PATH != SoftmaxPath::bounded;
   if (!staggered) {
     cp_async_wait_pending(0);
     __syncthreads();
   }
+  float key_norm = 0.0f;
+  if constexpr (PATH == SoftmaxPath::bounded) key_norm = largest_key_norm<DP, WARPS>(tiles, tile_count);
 
   for (int group = warp; group < row_groups; group += WARPS) {
     const int row0 = group * 16;
@@ -532,18 +644,45 @@ __global__ void __launch_bounds__(WARPS * 32)
     } else {
       constexpr bool kPacked = PATH == SoftmaxPath::lean_packed_exp;
       float row_sum[4] = {0.0f, 0.0f, 0.0f, 0.0f};
-      for (int tile = 0; tile < tile_count; ++tile) {
-        await_tile(tile);
-        const bf16* key_tile = tiles + 2 * tile * kTileElements;
-        const int tile0 = tile * kKeyTile;
-        if (tile0 + kKeyTile <= tokens)
-          attend_key_tile_lean<DP, kPacked, false>(query, key_tile, key_tile + kTileElements, tile0,
-                                                   tokens, scale_log2, lane, acc, row_sum,
-                                                   running_max);
-        else
-          attend_key_tile_lean<DP, kPacked, true>(query, key_tile, key_tile + kTileElements, tile0,
-                                                  tokens, scale_log2, lane, acc, row_sum,
-                                                  running_max);
+      const auto lean_pass = [&] {
+        for (int tile = 0; tile < tile_count; ++tile) {
+          await_tile(tile);
+          const bf16* key_tile = tiles + 2 * tile * kTileElements;
+          const int tile0 = tile * kKeyTile;
+          if (tile0 + kKeyTile <= tokens)
+            attend_key_tile_lean<DP, kPacked, false>(query, key_tile, key_tile + kTileElements,
+                                                     tile0, tokens, scale_log2, lane, acc, row_sum,
+                                                     running_max);
+          else
+            attend_key_tile_lean<DP, kPacked, true>(query, key_tile, key_tile + kTileElements,
+                                                    tile0, tokens, scale_log2, lane, acc, row_sum,
+                                                    running_max);
+        }
+      };
+      if constexpr (PATH == SoftmaxPath::bounded) {
+        float offset[2];
+        bounded_offsets<DP>(query, key_norm, scale_log2, offset);
+        for (int tile = 0; tile < tile_count; ++tile) {
+          const bf16* key_tile = tiles + 2 * tile * kTileElements;
+          const int tile0 = tile * kKeyTile;
+          float score[kKeyTile / 8][4];
+          score_key_tile<DP>(query, key_tile, lane, score);
+          if (tile0 + kKeyTile > tokens) mask_partial_tile(score, tile0, tokens, lane);
+          accumulate_key_tile<DP, false>(score, offset, scale_log2, key_tile + kTileElements, lane,
+                                         acc, row_sum);
+        }
+        if (!__all_sync(0xffffffffu, bounded_pass_holds<DP>(acc, row_sum))) {
+          // The bound was too loose (or the sums overflowed) for some row: the lean path again.
+#pragma unroll
+          for (int n = 0; n < DP / 8; ++n)
+#pragma unroll
+            for (int e = 0; e < 4; ++e) acc[n][e] = 0.0f;
+#pragma unroll
+          for (int e = 0; e < 4; ++e) row_sum[e] = 0.0f;
+          lean_pass();
+        }
+      } else {
+        lean_pass();
       }
       running_sum[0] = 1.0f / row_sum[0];
       running_sum[1] = 1.0f / row_sum[2];
@@ -777,6 +916,7 @@ ResidentSoftmax& resident_softmax_setting() {
     const std::string name = value == nullptr ? "" : value;
     if (name == "classic") return ResidentSoftmax::classic;
     if (name == "packed") return ResidentSoftmax::lean_packed_exp;
+    if (name == "bounded") return ResidentSoftmax::bounded;
     return ResidentSoftmax::lean;
   }();
   return path;
@@ -802,6 +942,7 @@ auto resident_kernel(ResidentSoftmax path) {
     case ResidentSoftmax::lean: return resident_kernel_raised<DP, SoftmaxPath::lean>();
     case ResidentSoftmax::lean_packed_exp:
       return resident_kernel_raised<DP, SoftmaxPath::lean_packed_exp>();
+    case ResidentSoftmax::bounded: return resident_kernel_raised<DP, SoftmaxPath::bounded>();
     default: return resident_kernel_raised<DP, SoftmaxPath::classic>();
   }
 }
@@ -861,9 +1002,9 @@ int resident_blocks_per_sm(int tile_count) {
     }
     return found;
   };
-  static const std::array<Table, 3> tables = {count(ResidentSoftmax::classic),
-                                              count(ResidentSoftmax::lean),
-                                              count(ResidentSoftmax::lean_packed_exp)};
+  static const std::array<Table, 4> tables = {
+      count(ResidentSoftmax::classic), count(ResidentSoftmax::lean),
+      count(ResidentSoftmax::lean_packed_exp), count(ResidentSoftmax::bounded)};
   const Table& table = tables[static_cast<int>(resident_softmax_setting())];
   return tile_count <= kMaxResidentTiles ? table[tile_count] : 0;
 }

@@ -35,8 +35,12 @@ bool resident_attention_enabled();
 // the MUFU ops, the exponent's argument rounded to bf16). lean unless
 // RISKSTAR_ATTENTION_SOFTMAX=classic or packed at start-up (lean measured fastest on an H100,
 // bench/HISTORY.md v14; a share of the exponents as a polynomial on the FMA pipe measured
-// slower at every share, "v21 measured"). Process-wide, like set_split_attention.
-enum class ResidentSoftmax { classic, lean, lean_packed_exp };
+// slower at every share, "v21 measured"). bounded: the lean path's P, but offset by a bound on
+// each row's scores (|q| times the head's largest |k|, Cauchy-Schwarz) instead of a running max,
+// so the tiles need no max, no shuffles and no rescale; a row group whose bound proves too loose
+// for float32 runs again on the lean path (RISKSTAR_ATTENTION_SOFTMAX=bounded; bench/HISTORY.md
+// v26). Process-wide, like set_split_attention.
+enum class ResidentSoftmax { classic, lean, lean_packed_exp, bounded };
 void set_resident_softmax(ResidentSoftmax path);
 ResidentSoftmax resident_softmax();
 
