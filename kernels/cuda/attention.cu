@@ -600,13 +600,14 @@ __global__ void __launch_bounds__(WARPS * 32, PATH == SoftmaxPath::bounded && DP
   // Where every warp has a row group, each warp's first one takes each tile as it lands (a
   // wait and a barrier a tile, the same count in every warp); otherwise all tiles at once.
   // (The bounded path needs every key's norm first.)
-  const bool staggered = row_groups >= WARPS && PATH != SoftmaxPath::bounded;
+  constexpr bool kBounded = PATH == SoftmaxPath::bounded || PATH == SoftmaxPath::bounded_pipelined;
+  const bool staggered = row_groups >= WARPS && !kBounded;
   if (!staggered) {
     cp_async_wait_pending(0);
     __syncthreads();
   }
   float key_norm = 0.0f;
-  if constexpr (PATH == SoftmaxPath::bounded) key_norm = largest_key_norm<DP, WARPS>(tiles, tile_count);
+  if constexpr (kBounded) key_norm = largest_key_norm<DP, WARPS>(tiles, tile_count);
 
   for (int group = warp; group < row_groups; group += WARPS) {
     const int row0 = group * 16;
@@ -659,17 +660,36 @@ __global__ void __launch_bounds__(WARPS * 32, PATH == SoftmaxPath::bounded && DP
                                                     running_max);
         }
       };
-      if constexpr (PATH == SoftmaxPath::bounded) {
+      if constexpr (PATH == SoftmaxPath::bounded || PATH == SoftmaxPath::bounded_pipelined) {
         float offset[2];
         bounded_offsets<DP>(query, key_norm, scale_log2, offset);
-        for (int tile = 0; tile < tile_count; ++tile) {
-          const bf16* key_tile = tiles + 2 * tile * kTileElements;
+        const auto finish_tile = [&](float (&score)[kKeyTile / 8][4], int tile) {
           const int tile0 = tile * kKeyTile;
-          float score[kKeyTile / 8][4];
-          score_key_tile<DP>(query, key_tile, lane, score);
           if (tile0 + kKeyTile > tokens) mask_partial_tile(score, tile0, tokens, lane);
-          accumulate_key_tile<DP, false>(score, offset, scale_log2, key_tile + kTileElements, lane,
-                                         acc, row_sum);
+          accumulate_key_tile<DP, false>(score, offset, scale_log2,
+                                         tiles + (2 * tile + 1) * kTileElements, lane, acc, row_sum);
+        };
+        if constexpr (PATH == SoftmaxPath::bounded) {
+          for (int tile = 0; tile < tile_count; ++tile) {
+            float score[kKeyTile / 8][4];
+            score_key_tile<DP>(query, tiles + 2 * tile * kTileElements, lane, score);
+            finish_tile(score, tile);
+          }
+        } else {
+          // The next tile's scores are issued before this tile's exponents, so that the tensor
+          // cores work on them while the special-function unit works on this one.
+          float even[kKeyTile / 8][4], odd[kKeyTile / 8][4];
+          score_key_tile<DP>(query, tiles, lane, even);
+          for (int tile = 0; tile < tile_count; tile += 2) {
+            const bool has_odd = tile + 1 < tile_count;
+            if (has_odd) score_key_tile<DP>(query, tiles + 2 * (tile + 1) * kTileElements, lane, odd);
+            finish_tile(even, tile);
+            if (has_odd) {
+              if (tile + 2 < tile_count)
+                score_key_tile<DP>(query, tiles + 2 * (tile + 2) * kTileElements, lane, even);
+              finish_tile(odd, tile + 1);
+            }
+          }
         }
         if (!__all_sync(0xffffffffu, bounded_pass_holds<DP>(acc, row_sum))) {
           // The bound was too loose (or the sums overflowed) for some row: the lean path again.
@@ -917,6 +937,7 @@ ResidentSoftmax& resident_softmax_setting() {
     if (name == "classic") return ResidentSoftmax::classic;
     if (name == "packed") return ResidentSoftmax::lean_packed_exp;
     if (name == "bounded") return ResidentSoftmax::bounded;
+    if (name == "bounded_pipelined") return ResidentSoftmax::bounded_pipelined;
     return ResidentSoftmax::lean;
   }();
   return path;
@@ -943,6 +964,8 @@ auto resident_kernel(ResidentSoftmax path) {
     case ResidentSoftmax::lean_packed_exp:
       return resident_kernel_raised<DP, SoftmaxPath::lean_packed_exp>();
     case ResidentSoftmax::bounded: return resident_kernel_raised<DP, SoftmaxPath::bounded>();
+    case ResidentSoftmax::bounded_pipelined:
+      return resident_kernel_raised<DP, SoftmaxPath::bounded_pipelined>();
     default: return resident_kernel_raised<DP, SoftmaxPath::classic>();
   }
 }
@@ -1002,9 +1025,10 @@ int resident_blocks_per_sm(int tile_count) {
     }
     return found;
   };
-  static const std::array<Table, 4> tables = {
+  static const std::array<Table, 5> tables = {
       count(ResidentSoftmax::classic), count(ResidentSoftmax::lean),
-      count(ResidentSoftmax::lean_packed_exp), count(ResidentSoftmax::bounded)};
+      count(ResidentSoftmax::lean_packed_exp), count(ResidentSoftmax::bounded),
+      count(ResidentSoftmax::bounded_pipelined)};
   const Table& table = tables[static_cast<int>(resident_softmax_setting())];
   return tile_count <= kMaxResidentTiles ? table[tile_count] : 0;
 }

@@ -39,8 +39,9 @@ bool resident_attention_enabled();
 // each row's scores (|q| times the head's largest |k|, Cauchy-Schwarz) instead of a running max,
 // so the tiles need no max, no shuffles and no rescale; a row group whose bound proves too loose
 // for float32 runs again on the lean path (RISKSTAR_ATTENTION_SOFTMAX=bounded; bench/HISTORY.md
-// v26). Process-wide, like set_split_attention.
-enum class ResidentSoftmax { classic, lean, lean_packed_exp, bounded };
+// v26). bounded_pipelined: bounded with the next tile's scores issued before this tile's
+// exponents (=bounded_pipelined). Process-wide, like set_split_attention.
+enum class ResidentSoftmax { classic, lean, lean_packed_exp, bounded, bounded_pipelined };
 void set_resident_softmax(ResidentSoftmax path);
 ResidentSoftmax resident_softmax();
 

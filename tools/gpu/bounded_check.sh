@@ -9,7 +9,7 @@
 #   ninja -C build-attn riskstar_tests bench_inference_cuda, strip, tar -cJf
 #   build-attn/pack/carry.tar.xz).
 # Usage, from the repository root:
-#   OUT=... [STAGES="tests rows ncu torch"] [ROUNDS=2] tools/gpu/bounded_check.sh
+#   OUT=... [STAGES="tests rows ncu torch"] [ROUNDS=2] [TRAINED_ROUNDS=1] tools/gpu/bounded_check.sh
 set -u -o pipefail
 OUT=${OUT:-/tmp/riskstar-gpu-out}
 STAGES=${STAGES:-tests rows ncu torch}
@@ -37,7 +37,8 @@ for stage in $STAGES; do
     rows)
       for round in $(seq 1 "${ROUNDS:-2}"); do
         for weights in random trained; do
-          for path in lean bounded; do
+          [ "$weights" = trained ] && [ "$round" -gt "${TRAINED_ROUNDS:-1}" ] && continue
+          for path in lean bounded bounded_pipelined; do
             folder=/tmp/bench-weights; [ "$weights" = trained ] && folder=/tmp/trained-weights
             echo "== rows, round $round, $weights weights, $path"
             RISKSTAR_ATTENTION_SOFTMAX=$path RISKSTAR_BENCH_WEIGHTS=$folder timeout 120 "$bin/bench_inference_cuda" \
@@ -47,7 +48,7 @@ for stage in $STAGES; do
         done
       done ;;
     ncu)
-      for path in lean bounded; do
+      for path in lean bounded bounded_pipelined; do
         echo "== ncu, one compact-256 4096-query attention launch, $path"
         RISKSTAR_ATTENTION_SOFTMAX=$path RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights timeout 90 ncu \
           --clock-control none --kernel-name "$attention_kernel" --launch-skip 20 --launch-count 1 \
