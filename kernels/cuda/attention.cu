@@ -381,12 +381,14 @@ constexpr float kBoundedHeadroom = 96.0f;
 constexpr float kBoundedLeastSum = 0x1p-80f;
 
 // The largest |k| over the staged keys of a resident block (padding keys and dims are zero), once
-// every tile has landed; every thread of the block gets it.
+// every tile has landed; every thread of the block gets it. Each warp's partial goes to
+// warp_largest, past the tiles in dynamic shared memory (static shared memory would not leave the
+// kernel the device's whole opt-in amount, which its launcher raises the limit to).
 template <int DP, int WARPS>
-__device__ __forceinline__ float largest_key_norm(const bf16* tiles, int tile_count) {
+__device__ __forceinline__ float largest_key_norm(const bf16* tiles, int tile_count,
+                                                  float* warp_largest) {
   constexpr int kStride = kTileStride<DP>;
   constexpr int kTileElements = kKeyTile * kStride;
-  __shared__ float warp_largest[WARPS];
   float largest = 0.0f;
   for (int key = threadIdx.x; key < tile_count * kKeyTile; key += WARPS * 32) {
     const bf16* row = tiles + 2 * (key / kKeyTile) * kTileElements + (key % kKeyTile) * kStride;
@@ -607,7 +609,10 @@ __global__ void __launch_bounds__(WARPS * 32, PATH == SoftmaxPath::bounded && DP
     __syncthreads();
   }
   float key_norm = 0.0f;
-  if constexpr (kBounded) key_norm = largest_key_norm<DP, WARPS>(tiles, tile_count);
+  if constexpr (kBounded) {
+    float* warp_largest = reinterpret_cast<float*>(tiles + 2 * tile_count * kTileElements);
+    key_norm = largest_key_norm<DP, WARPS>(tiles, tile_count, warp_largest);
+  }
 
   for (int group = warp; group < row_groups; group += WARPS) {
     const int row0 = group * 16;
@@ -915,6 +920,13 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
 
 constexpr int kResidentWarps = 4;
 
+// A resident block's dynamic shared memory: its staged tiles, then one float a warp (the bounded
+// paths' partial key norms).
+template <int DP>
+constexpr size_t resident_shared_bytes(int tile_count) {
+  return static_cast<size_t>(tile_count) * kKeyValueTileBytes<DP> + kResidentWarps * sizeof(float);
+}
+
 // On by default: on an H200 it was faster at each batch timed (the compact models at 64, 512 and
 // 4096 queries: 2-7%; bench/HISTORY.md "v9 and v10 measured"). RISKSTAR_CUDA_RESIDENT_ATTENTION=0
 // turns it off (A/B runs without a rebuild).
@@ -1018,7 +1030,7 @@ int resident_blocks_per_sm(int tile_count) {
     Table found{};
     auto kernel = resident_kernel<DP>(path);
     for (int tiles = 1; tiles <= kMaxResidentTiles; ++tiles) {
-      const size_t shared = static_cast<size_t>(tiles) * kKeyValueTileBytes<DP>;
+      const size_t shared = resident_shared_bytes<DP>(tiles);
       if (shared > static_cast<size_t>(device_limits().shared_per_block)) break;
       CUDA_CHECK(cudaOccupancyMaxActiveBlocksPerMultiprocessor(&found[tiles], kernel,
                                                                kResidentWarps * 32, shared));
@@ -1125,7 +1137,7 @@ void launch_bf16_width(const bf16* qkv, int batch, int tokens, int channels, int
   // Large grids keep each head's whole K and V in shared memory where three such blocks fit a
   // multiprocessor (T = 256 at head widths up to 64); with fewer, too few warps would be
   // resident to hide the loads. The output pairs need 4-byte alignment, as in the split kernel.
-  const size_t resident_shared = static_cast<size_t>(tile_count) * kKeyValueTileBytes<DP>;
+  const size_t resident_shared = resident_shared_bytes<DP>(tile_count);
   if (big_blocks >= 2L * sms && aligned && resident_attention_enabled() &&
       resident_blocks_per_sm<DP>(tile_count) >= 3)
     return launch_bf16_resident<DP>(qkv, batch, tokens, channels, heads, out, stream,

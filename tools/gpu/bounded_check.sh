@@ -28,7 +28,10 @@ for stage in $STAGES; do
     tests)
       echo "== all CUDA tests (default softmax), then the whole model on bounded"
       timeout 200 "$bin/riskstar_tests" --gtest_filter='CublasLt.*:Cuda*.*' > "$OUT/tests.log" 2>&1
-      echo "rc $?"
+      rc=$?
+      echo "rc $rc"
+      grep -m3 -B2 -A6 "Failure" "$OUT/tests.log" | cut -c1-240
+      [ "$rc" != 0 ] && [ -n "${STOP_ON_FAILURE:-}" ] && { echo "== tests failed: stopping"; exit 1; }
       grep -E "^\[  (FAILED|PASSED|SKIPPED) |FAILED  \]|Failure|Expected|Which is|resident softmax" "$OUT/tests.log" | head -40
       RISKSTAR_ATTENTION_SOFTMAX=bounded timeout 120 "$bin/riskstar_tests" --gtest_filter='CudaTransformer.*' \
         > "$OUT/tests-bounded.log" 2>&1
