@@ -17,6 +17,8 @@ mkdir -p "$OUT" build-cuda/gpu-bin /tmp/deps /tmp/trained-weights
 tar -C build-cuda/gpu-bin -xJf build-attn/pack/carry.tar.xz
 for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
 export OUT LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
+# Everything under $OUT leaves as one archive (a call returns a limited number of files).
+trap 'tar -C "$OUT" -czf /tmp/bounded-check.tgz . && rm -rf "${OUT:?}"/* && mv /tmp/bounded-check.tgz "$OUT/"' EXIT
 cp weights/wind-128.safetensors /tmp/trained-weights/compact-128.safetensors
 cp weights/wind-256.safetensors /tmp/trained-weights/compact-256.safetensors
 bin=build-cuda/gpu-bin
