@@ -43,7 +43,8 @@ for stage in $STAGES; do
       for round in $(seq 1 "${ROUNDS:-2}"); do
         for weights in random trained; do
           [ "$weights" = trained ] && [ "$round" -gt "${TRAINED_ROUNDS:-1}" ] && continue
-          for path in lean bounded bounded_pipelined; do
+          paths="lean bounded bounded_pipelined"; [ "$weights" = trained ] && paths="lean bounded"
+          for path in $paths; do
             folder=/tmp/bench-weights; [ "$weights" = trained ] && folder=/tmp/trained-weights
             echo "== rows, round $round, $weights weights, $path"
             RISKSTAR_ATTENTION_SOFTMAX=$path RISKSTAR_BENCH_WEIGHTS=$folder timeout 120 "$bin/bench_inference_cuda" \
@@ -53,7 +54,7 @@ for stage in $STAGES; do
         done
       done ;;
     ncu)
-      for path in lean bounded bounded_pipelined; do
+      for path in ${NCU_PATHS:-lean bounded}; do
         echo "== ncu, one compact-256 4096-query attention launch, $path"
         RISKSTAR_ATTENTION_SOFTMAX=$path RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights timeout 90 ncu \
           --clock-control none --kernel-name "$attention_kernel" --launch-skip 20 --launch-count 1 \
