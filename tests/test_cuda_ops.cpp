@@ -372,14 +372,13 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
     DeviceBuffer<T> out(ref.size());
     using Softmax = cuda::ResidentSoftmax;
     const Softmax softmaxes[] = {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp,
-                                 Softmax::bounded, Softmax::bounded_pipelined};
-    const char* softmax_names[] = {"classic", "lean", "packed exponent", "bounded",
-                                   "bounded, pipelined"};
+                                 Softmax::bounded};
+    const char* softmax_names[] = {"classic", "lean", "packed exponent", "bounded"};
     for (const bool split : {true, false}) {
       for (const bool resident : {true, false}) {
-        // The resident kernel's five softmax paths (bf16 only; the other kernels ignore it).
+        // The resident kernel's four softmax paths (bf16 only; the other kernels ignore it).
         const bool paths = resident && sizeof(T) == 2;
-        for (int path = 0; path < (paths ? 5 : 1); ++path) {
+        for (int path = 0; path < (paths ? 4 : 1); ++path) {
           cuda::set_split_attention(split);
           cuda::set_resident_attention(resident);
           cuda::set_resident_softmax(softmaxes[path]);
@@ -452,8 +451,7 @@ TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
     using Softmax = cuda::ResidentSoftmax;
     cuda::set_resident_attention(true);
     for (const Softmax path :
-         {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp, Softmax::bounded,
-          Softmax::bounded_pipelined}) {
+         {Softmax::classic, Softmax::lean, Softmax::lean_packed_exp, Softmax::bounded}) {
       cuda::set_resident_softmax(path);
       poison(out);
       cuda::launch_attention<bf16>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,
@@ -534,8 +532,7 @@ TEST(CudaOps, AttentionBoundedFallbackMatchesReference) {
     auto d_qkv = to_device<bf16>(qkv);
     DeviceBuffer<bf16> out(ref.size());
     cuda::set_resident_attention(true);
-    for (const auto path : {cuda::ResidentSoftmax::lean, cuda::ResidentSoftmax::bounded,
-                            cuda::ResidentSoftmax::bounded_pipelined}) {
+    for (const auto path : {cuda::ResidentSoftmax::lean, cuda::ResidentSoftmax::bounded}) {
       cuda::set_resident_softmax(path);
       poison(out);
       cuda::launch_attention<bf16>(d_qkv.get(), s.batch, s.tokens, s.channels, s.heads,

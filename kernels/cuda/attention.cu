@@ -602,7 +602,7 @@ __global__ void __launch_bounds__(WARPS * 32, PATH == SoftmaxPath::bounded && DP
   // Where every warp has a row group, each warp's first one takes each tile as it lands (a
   // wait and a barrier a tile, the same count in every warp); otherwise all tiles at once.
   // (The bounded path needs every key's norm first.)
-  constexpr bool kBounded = PATH == SoftmaxPath::bounded || PATH == SoftmaxPath::bounded_pipelined;
+  constexpr bool kBounded = PATH == SoftmaxPath::bounded;
   const bool staggered = row_groups >= WARPS && !kBounded;
   if (!staggered) {
     cp_async_wait_pending(0);
@@ -665,36 +665,18 @@ __global__ void __launch_bounds__(WARPS * 32, PATH == SoftmaxPath::bounded && DP
                                                     running_max);
         }
       };
-      if constexpr (PATH == SoftmaxPath::bounded || PATH == SoftmaxPath::bounded_pipelined) {
+      if constexpr (PATH == SoftmaxPath::bounded) {
         float offset[2];
         bounded_offsets<DP>(query, key_norm, scale_log2, offset);
-        const auto finish_tile = [&](float (&score)[kKeyTile / 8][4], int tile) {
+        // Every tile has landed (no stagger on this path).
+        for (int tile = 0; tile < tile_count; ++tile) {
+          const bf16* key_tile = tiles + 2 * tile * kTileElements;
           const int tile0 = tile * kKeyTile;
+          float score[kKeyTile / 8][4];
+          score_key_tile<DP>(query, key_tile, lane, score);
           if (tile0 + kKeyTile > tokens) mask_partial_tile(score, tile0, tokens, lane);
-          accumulate_key_tile<DP, false>(score, offset, scale_log2,
-                                         tiles + (2 * tile + 1) * kTileElements, lane, acc, row_sum);
-        };
-        if constexpr (PATH == SoftmaxPath::bounded) {
-          for (int tile = 0; tile < tile_count; ++tile) {
-            float score[kKeyTile / 8][4];
-            score_key_tile<DP>(query, tiles + 2 * tile * kTileElements, lane, score);
-            finish_tile(score, tile);
-          }
-        } else {
-          // The next tile's scores are issued before this tile's exponents, so that the tensor
-          // cores work on them while the special-function unit works on this one.
-          float even[kKeyTile / 8][4], odd[kKeyTile / 8][4];
-          score_key_tile<DP>(query, tiles, lane, even);
-          for (int tile = 0; tile < tile_count; tile += 2) {
-            const bool has_odd = tile + 1 < tile_count;
-            if (has_odd) score_key_tile<DP>(query, tiles + 2 * (tile + 1) * kTileElements, lane, odd);
-            finish_tile(even, tile);
-            if (has_odd) {
-              if (tile + 2 < tile_count)
-                score_key_tile<DP>(query, tiles + 2 * (tile + 2) * kTileElements, lane, even);
-              finish_tile(odd, tile + 1);
-            }
-          }
+          accumulate_key_tile<DP, false>(score, offset, scale_log2, key_tile + kTileElements, lane,
+                                         acc, row_sum);
         }
         if (!__all_sync(0xffffffffu, bounded_pass_holds<DP>(acc, row_sum))) {
           // The bound was too loose (or the sums overflowed) for some row: the lean path again.
@@ -938,19 +920,19 @@ bool& resident_attention_setting() {
   return enabled;
 }
 
-// lean unless RISKSTAR_ATTENTION_SOFTMAX says classic or packed (A/B runs without a rebuild):
-// on an H100, lean was 1.4-5.9% faster than classic in every row timed (the compact models at
-// 512 and 4096 queries, two rounds), and packed from 0.3% faster to 1.2% slower than lean
-// (bench/HISTORY.md v14).
+// bounded unless RISKSTAR_ATTENTION_SOFTMAX says classic, lean or packed (A/B runs without a
+// rebuild): on an H100, bounded made the compact models' passes at 512 and 4096 queries 0.8-2.2%
+// faster than lean in every row timed, on random and on the shipped trained weights (bench/
+// HISTORY.md v26); lean was 1.4-5.9% faster than classic, and packed from 0.3% faster to 1.2%
+// slower than lean (v14).
 ResidentSoftmax& resident_softmax_setting() {
   static ResidentSoftmax path = [] {
     const char* value = std::getenv("RISKSTAR_ATTENTION_SOFTMAX");
     const std::string name = value == nullptr ? "" : value;
     if (name == "classic") return ResidentSoftmax::classic;
+    if (name == "lean") return ResidentSoftmax::lean;
     if (name == "packed") return ResidentSoftmax::lean_packed_exp;
-    if (name == "bounded") return ResidentSoftmax::bounded;
-    if (name == "bounded_pipelined") return ResidentSoftmax::bounded_pipelined;
-    return ResidentSoftmax::lean;
+    return ResidentSoftmax::bounded;
   }();
   return path;
 }
@@ -976,8 +958,6 @@ auto resident_kernel(ResidentSoftmax path) {
     case ResidentSoftmax::lean_packed_exp:
       return resident_kernel_raised<DP, SoftmaxPath::lean_packed_exp>();
     case ResidentSoftmax::bounded: return resident_kernel_raised<DP, SoftmaxPath::bounded>();
-    case ResidentSoftmax::bounded_pipelined:
-      return resident_kernel_raised<DP, SoftmaxPath::bounded_pipelined>();
     default: return resident_kernel_raised<DP, SoftmaxPath::classic>();
   }
 }
@@ -1037,10 +1017,9 @@ int resident_blocks_per_sm(int tile_count) {
     }
     return found;
   };
-  static const std::array<Table, 5> tables = {
+  static const std::array<Table, 4> tables = {
       count(ResidentSoftmax::classic), count(ResidentSoftmax::lean),
-      count(ResidentSoftmax::lean_packed_exp), count(ResidentSoftmax::bounded),
-      count(ResidentSoftmax::bounded_pipelined)};
+      count(ResidentSoftmax::lean_packed_exp), count(ResidentSoftmax::bounded)};
   const Table& table = tables[static_cast<int>(resident_softmax_setting())];
   return tile_count <= kMaxResidentTiles ? table[tile_count] : 0;
 }

@@ -31,17 +31,15 @@ bool resident_attention_enabled();
 // How the resident kernel computes the softmax (bench/HISTORY.md v11). classic: the v9 kernel's
 // online softmax. lean: one FMA and one ex2.approx.ftz per score, the row sums on the tensor
 // cores, no key mask on full tiles, the accumulators rescaled only when a row's max outgrew its
-// offset by a headroom (v16). lean_packed_exp: lean with the exponent of bf16 pairs (half
-// the MUFU ops, the exponent's argument rounded to bf16). lean unless
-// RISKSTAR_ATTENTION_SOFTMAX=classic or packed at start-up (lean measured fastest on an H100,
-// bench/HISTORY.md v14; a share of the exponents as a polynomial on the FMA pipe measured
-// slower at every share, "v21 measured"). bounded: the lean path's P, but offset by a bound on
-// each row's scores (|q| times the head's largest |k|, Cauchy-Schwarz) instead of a running max,
-// so the tiles need no max, no shuffles and no rescale; a row group whose bound proves too loose
-// for float32 runs again on the lean path (RISKSTAR_ATTENTION_SOFTMAX=bounded; bench/HISTORY.md
-// v26). bounded_pipelined: bounded with the next tile's scores issued before this tile's
-// exponents (=bounded_pipelined). Process-wide, like set_split_attention.
-enum class ResidentSoftmax { classic, lean, lean_packed_exp, bounded, bounded_pipelined };
+// offset by a headroom (v16). lean_packed_exp: lean with the exponent of bf16 pairs (half the
+// MUFU ops, the exponent's argument rounded to bf16). bounded: lean's P, offset not by a running
+// max but by a bound on each row's scores (|q| times the head's largest |k|, Cauchy-Schwarz), so
+// the tiles need no max, no shuffles and no rescale; a row group whose bound proves too loose for
+// float32 runs again on the lean path (v26). bounded unless RISKSTAR_ATTENTION_SOFTMAX=classic,
+// lean or packed at start-up (bounded measured fastest on an H100, 0.8-2.2% a compact pass over
+// lean, v26; a share of the exponents as a polynomial on the FMA pipe measured slower at every
+// share, "v21 measured"). Process-wide, like set_split_attention.
+enum class ResidentSoftmax { classic, lean, lean_packed_exp, bounded };
 void set_resident_softmax(ResidentSoftmax path);
 ResidentSoftmax resident_softmax();
 
