@@ -411,6 +411,13 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
   cuda::set_resident_softmax(softmax_setting);
 }
 
+// Shapes on the resident attention kernel (as in AttentionMatchesReference): head widths 32 and
+// 64, full and partial last tiles.
+struct ResidentShape {
+  int batch, tokens, channels, heads;
+};
+constexpr ResidentShape kResidentShapes[] = {{20, 256, 128, 4}, {12, 200, 256, 8}, {20, 200, 256, 4}};
+
 // Scores whose row max grows tile after tile (keys scaled up along the sequence) in half of the
 // query rows and stays at the first key in the other half, interleaved so that every warp holds
 // both: the resident kernel's lean paths rescale only when some row of a warp grew past the
@@ -418,15 +425,9 @@ TYPED_TEST(CudaOpTest, AttentionMatchesReference) {
 // rows span about 200 log2 units, so a P that kept a stale offset would overflow float32.
 TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
   REQUIRE_GPU();
-  struct Shape {
-    int batch, tokens, channels, heads;
-  };
-  // Head widths 32 and 64 on the resident kernel (as in AttentionMatchesReference), full and
-  // partial last tiles.
-  const Shape shapes[] = {{20, 256, 128, 4}, {12, 200, 256, 8}, {20, 200, 256, 4}};
   const bool resident_setting = cuda::resident_attention_enabled();
   const cuda::ResidentSoftmax softmax_setting = cuda::resident_softmax();
-  for (Shape s : shapes) {
+  for (const ResidentShape s : kResidentShapes) {
     const int D = s.channels / s.heads;
     std::vector<float> qkv =
         uniform(std::size_t(s.batch) * s.tokens * 3 * s.channels, -0.3f, 0.3f);
@@ -473,13 +474,9 @@ TEST(CudaOps, AttentionGrowingRowMaxMatchesReference) {
 // (both kinds present) is checked on the host with the kernel's formula.
 TEST(CudaOps, AttentionBoundedFallbackMatchesReference) {
   REQUIRE_GPU();
-  struct Shape {
-    int batch, tokens, channels, heads;
-  };
-  const Shape shapes[] = {{20, 256, 128, 4}, {12, 200, 256, 8}, {20, 200, 256, 4}};
   const bool resident_setting = cuda::resident_attention_enabled();
   const cuda::ResidentSoftmax softmax_setting = cuda::resident_softmax();
-  for (Shape s : shapes) {
+  for (const ResidentShape s : kResidentShapes) {
     const int D = s.channels / s.heads;
     const int long_key = 37 % s.tokens;
     std::vector<float> qkv =

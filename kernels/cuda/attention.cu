@@ -373,7 +373,7 @@ __device__ __forceinline__ void attend_key_tile_lean(const uint32_t (&query)[DP 
 // The bounded softmax path (ResidentSoftmax::bounded) takes P = 2^(s scale_log2 - b + headroom)
 // with b = scale_log2 |q| max_j |k_j| for each query row: Cauchy-Schwarz puts every score of the
 // row at most b, so no running max is needed and no tile waits on one. P is at most 2^headroom;
-// the trained compact models put the row max 10-25 log2 units under b in the median and up to 161
+// the shipped compact models put the row max 9-25 log2 units under b in the median and at most 161
 // (bench/HISTORY.md v26), where P still is a normal float32. A row group whose sums fall under
 // kBoundedLeastSum (the bound too loose), or whose sums or accumulators are not finite, is run
 // again on the lean path.
@@ -562,7 +562,8 @@ __global__ void __launch_bounds__(WARPS * 32)
 // shared memory, every tile requested at once (one cp.async group a tile), so each K and V row is
 // read from device memory once per head rather than once per 64-row block. Warp w takes row
 // groups w, w + WARPS, ... (16 query rows each) against all the staged tiles; only the first
-// pass waits, tile by tile. Needs 16-byte loads and tile_count staged tiles in shared memory (the
+// pass waits, tile by tile (on the bounded path, which needs the largest key norm first, every
+// tile is waited for at once). Needs 16-byte loads and tile_count staged tiles in shared memory (the
 // launcher checks).
 template <int DP, int WARPS, SoftmaxPath PATH>
 __global__ void __launch_bounds__(WARPS * 32, PATH == SoftmaxPath::bounded && DP == 32 ? 5 : 0)
@@ -903,7 +904,7 @@ void launch_bf16_variant(const bf16* qkv, int batch, int tokens, int channels, i
 constexpr int kResidentWarps = 4;
 
 // A resident block's dynamic shared memory: its staged tiles, then one float a warp (the bounded
-// paths' partial key norms).
+// path's partial key norms).
 template <int DP>
 constexpr size_t resident_shared_bytes(int tile_count) {
   return static_cast<size_t>(tile_count) * kKeyValueTileBytes<DP> + kResidentWarps * sizeof(float);
