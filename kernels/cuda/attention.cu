@@ -397,7 +397,7 @@ __device__ __forceinline__ float largest_key_norm(const bf16* tiles, int tile_co
     for (int d = 0; d < DP; d += 8) {
       const uint4 chunk = *reinterpret_cast<const uint4*>(row + d);
       for (const uint32_t pair : {chunk.x, chunk.y, chunk.z, chunk.w}) {
-        const float low = __uint_as_float(pair << 16), high = __uint_as_float(pair & 0xffff0000u);
+        const float low = low_bf16(pair), high = high_bf16(pair);
         squares = fmaf(low, low, fmaf(high, high, squares));
       }
     }
@@ -425,8 +425,7 @@ __device__ __forceinline__ void bounded_offsets(const uint32_t (&query)[DP / 16]
   for (int kk = 0; kk < DP / 16; ++kk)
 #pragma unroll
     for (int i = 0; i < 4; ++i) {
-      const uint32_t pair = query[kk][i];
-      const float low = __uint_as_float(pair << 16), high = __uint_as_float(pair & 0xffff0000u);
+      const float low = low_bf16(query[kk][i]), high = high_bf16(query[kk][i]);
       squares[i & 1] = fmaf(low, low, fmaf(high, high, squares[i & 1]));
     }
 #pragma unroll

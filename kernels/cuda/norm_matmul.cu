@@ -101,12 +101,6 @@ struct Layout {
 static_assert(Layout<256>::kSlots >= 12 && Layout<256>::kSharedBytes <= kSharedLimit);
 static_assert(Layout<128>::kSharedBytes <= kSharedLimit);
 
-__device__ __forceinline__ float low_bf16(uint32_t pair) { return __uint_as_float(pair << 16); }
-__device__ __forceinline__ float high_bf16(uint32_t pair) {
-  return __uint_as_float(pair & 0xFFFF0000u);
-}
-
-
 // The channel order: logical k (the MMA's) of k16 step s = 2t + u, offset kk, is stored channel
 // 32 t + 8 q + 4 u + 2 (kk / 8) + kk % 2 with q = (kk % 8) / 2. So lane 4g + q's 16-byte chunk
 // 4t + q of a row holds, as four bf16 pairs, its A fragment registers a0/a2 (row g) or a1/a3
