@@ -767,8 +767,9 @@ TEST(CudaOps, Bf16StreamLayerNormMeanPoolHeadMatchesReference) {
 // d_model 128 also with the attention projection first (the reference's LN2 then reads
 // x1 = x + (attention proj^T + bias)).
 // The normed matmul (LN as the matmul's prologue, sm_90a) against cpu_ops::layernorm rounded to
-// bf16, then cpu_ops::linear(_relu): row counts that leave partial 192-row tiles and more tiles
-// than multiprocessors, both widths, with and without bias and ReLU; the output poisoned before
+// bf16, then cpu_ops::linear(_relu): row counts that leave partial 128-row tiles and more tiles
+// than multiprocessors (so that blocks take several tiles), column tile counts that leave groups
+// of four, two and one, both widths, with and without bias and ReLU; the output poisoned before
 // each run, repeats bit-identical.
 TEST(CudaOps, NormMatmulMatchesReference) {
   REQUIRE_GPU();
@@ -779,11 +780,13 @@ TEST(CudaOps, NormMatmulMatchesReference) {
     bool relu, bias;
   };
   const float eps = 1e-5f;
-  // 34,000 and 70,001 rows: more 192-row tiles than an H100 or H200 has multiprocessors.
+  // From 17,000 rows: more 128-row tiles than an H100 or H200 has multiprocessors.
   for (Shape s : {Shape{300, 128, 384, false, true}, Shape{1000, 256, 768, false, true},
                   Shape{77, 256, 1024, true, true}, Shape{2000, 256, 1024, true, true},
                   Shape{34000, 256, 128, false, true}, Shape{70001, 128, 128, true, false},
-                  Shape{256, 256, 128, false, true}}) {
+                  Shape{256, 256, 128, false, true}, Shape{20000, 256, 1024, true, true},
+                  Shape{20001, 128, 384, false, true}, Shape{17000, 256, 320, false, false},
+                  Shape{300, 256, 192, true, true}}) {
     const int N = s.rows, C = s.channels, M = s.outputs;
     const std::string where = std::to_string(N) + " rows, C " + std::to_string(C) + ", " +
                               std::to_string(M) + " outputs" + (s.relu ? ", relu" : "") +

@@ -7,11 +7,12 @@
 //   2. per 64 output columns (a column tile), the weight arrives in 8 KB slots (64 columns x 64
 //      channels) of a ring that a producer warp fills with bulk copies (completion counted by each
 //      slot's "full" mbarrier); each warpgroup waits for the column tile's slots, then issues its
-//      wgmma m64n64k16 (A in registers, the slots in shared memory) as one commit group. Both
-//      warpgroups walk the same slots; every consumer thread releases a slot on its "empty"
-//      mbarrier once the group has finished;
-//   3. bias, ReLU and bf16 into a small staging area per warp; then the next column tile's
-//      products are issued, and the staged outputs leave in whole 128-byte lines while they run.
+//      wgmma m64n64k16 (A in registers, the slots in shared memory) as one commit group, into one
+//      of two accumulator tiles. Both warpgroups walk the same slots; each consumer warp releases
+//      a slot on its "empty" mbarrier once the group has finished;
+//   3. while the next column tile's products run into the other accumulator tile: bias, ReLU and
+//      bf16 into a small staging area per warp, and the staged outputs leave in whole 128-byte
+//      lines.
 // The channels are taken in a permuted order, the same for the rows and the weight (the image
 // prepare_norm_matmul_weight writes), so that each lane's 16-byte loads of a row land in its A
 // fragment registers as they are: the sum over channels does not depend on their order, but the
@@ -26,6 +27,7 @@
 #include <cstdint>
 #include <stdexcept>
 #include <string>
+#include <type_traits>
 
 #include "kernels/cuda/async_copy.cuh"
 #include "kernels/cuda/cuda_check.cuh"
@@ -39,9 +41,9 @@ using bf16 = __nv_bfloat16;
 
 // Two consumer warpgroups and a third whose first warp fills the ring and whose second loads the
 // rows. The third gives its registers to the consumers (setmaxnreg: 40 a thread there, 232 in the
-// consumers), which hold the A fragments (64 a thread at d_model 256) and an accumulator tile
-// (32). ptxas, whose -v report is the guide here: spills, or products serialised (C7514, C7518,
-// C7519), each cost the earlier versions (bench/HISTORY.md "v25").
+// consumers), which hold the A fragments (64 a thread at d_model 256) and two accumulator tiles
+// (32 each). ptxas, whose -v report is the guide here: spills, or products serialised (C7514,
+// C7518, C7519), each cost the earlier versions (bench/HISTORY.md "v25", "v27").
 constexpr int kGroups = 2;
 constexpr int kGroupRows = 64;
 constexpr int kBlockRows = kGroups * kGroupRows;
@@ -232,7 +234,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   if (threadIdx.x == 0) {
     for (int s = 0; s < L::kSlots; ++s) {
       mbarrier_init_count<1>(full + s);
-      mbarrier_init_count<32 * kConsumerWarps>(empty + s);
+      mbarrier_init_count<kConsumerWarps>(empty + s);
     }
     mbarrier_init_count<1>(rows_full);
     mbarrier_init_count<32 * kConsumerWarps>(rows_empty);
@@ -293,11 +295,14 @@ __global__ void __launch_bounds__(kThreads, 1)
   bf16* warp_staging = staging + warp * kStageElements;
   long use = 0;
   int n = 0;
-  float acc[8][4];  // the first product of a column tile ignores what it holds
+  // Two accumulator tiles: while one column tile's outputs are staged and stored, the next one's
+  // products run (one group in flight, the other drained), so the tensor cores never wait for the
+  // epilogue. Neither tile is touched while a group that writes it is in flight (C7514).
+  float acc0[8][4], acc1[8][4];  // the first product of a column tile ignores what they hold
 #pragma unroll
   for (int j = 0; j < 8; ++j)
 #pragma unroll
-    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+    for (int e = 0; e < 4; ++e) acc0[j][e] = acc1[j][e] = 0.0f;
   for (int tile = blockIdx.x; tile < row_tiles; tile += gridDim.x, ++n) {
     const long warp_row0 = static_cast<long>(tile) * kBlockRows + warp_row_in_tile;
     // 1. The warp's rows into its A fragments (the last tile's products are done with them).
@@ -305,13 +310,10 @@ __global__ void __launch_bounds__(kThreads, 1)
     mbarrier_wait_parity(rows_full, static_cast<uint32_t>(n) & 1u);
     normalise_into_fragments<C>(args, rows, warp_row0, warp_row_in_tile, lane, a);
     mbarrier_arrive_here(rows_empty);
-    // 2. Column tile by column tile: once a tile's products are done, its slots are released and
-    // its outputs staged; then the next tile's products are issued, and the staged outputs go to
-    // device memory while they run. (Reading one accumulator tile while another's products run
-    // makes ptxas serialise the products: C7514.)
-    const auto issue = [&](int column_tile) {
+    // 2. A column tile's products: its slots first (no wait between the products of one group:
+    // C7519), then its C / 16 products as one commit group.
+    const auto issue = [&](int column_tile, float(&acc)[8][4]) {
       const long first = use + static_cast<long>(column_tile) * kDepthSlots;
-      // The column tile's slots first: no wait between the products of one group.
 #pragma unroll
       for (int d = 0; d < kDepthSlots; ++d)
         mbarrier_wait_parity(full + (first + d) % L::kSlots,
@@ -330,18 +332,44 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
       wgmma_commit();
     };
-    issue(0);
-    for (int column_tile = 0; column_tile < column_tiles; ++column_tile) {
-      wgmma_wait<0>();
+    // 3. A finished column tile: its slots released (one arrival a warp: the warp's wait above
+    // covers its lanes), this warp's 16 rows of it staged and stored.
+    const auto drain = [&](int column_tile, float(&acc)[8][4]) {
       wgmma_pin(acc);
       const long first = use + static_cast<long>(column_tile) * kDepthSlots;
+      if (lane == 0)
 #pragma unroll
-      for (int d = 0; d < kDepthSlots; ++d) mbarrier_arrive_here(empty + (first + d) % L::kSlots);
-      // 3. This warp's 16 rows of the tile.
+        for (int d = 0; d < kDepthSlots; ++d) mbarrier_arrive_here(empty + (first + d) % L::kSlots);
       stage_tile(args, acc, bias, column_tile * kTileColumns, lane, warp_staging);
-      if (column_tile + 1 < column_tiles) issue(column_tile + 1);
       flush_tile(args, warp_row0, column_tile * kTileColumns, lane, warp_staging);
+    };
+    // Column tiles in straight-line groups of up to four, each ending with nothing in flight:
+    // ptxas tracks which group a wait retires only within straight-line code, and serialises
+    // every product where a group stays in flight across a loop's back edge (C7514).
+    const auto run_group = [&](auto tiles, int first_tile) {
+      constexpr int kTiles = decltype(tiles)::value;
+      issue(first_tile, acc0);
+#pragma unroll
+      for (int i = 0; i < kTiles; ++i) {
+        if (i + 1 < kTiles) {
+          if (i % 2 == 0) issue(first_tile + i + 1, acc1);
+          else issue(first_tile + i + 1, acc0);
+          wgmma_wait<1>();
+        } else {
+          wgmma_wait<0>();
+        }
+        if (i % 2 == 0) drain(first_tile + i, acc0);
+        else drain(first_tile + i, acc1);
+      }
+    };
+    int column_tile = 0;
+    for (; column_tile + 4 <= column_tiles; column_tile += 4)
+      run_group(std::integral_constant<int, 4>{}, column_tile);
+    if (column_tiles - column_tile >= 2) {
+      run_group(std::integral_constant<int, 2>{}, column_tile);
+      column_tile += 2;
     }
+    if (column_tile < column_tiles) run_group(std::integral_constant<int, 1>{}, column_tile);
     use += static_cast<long>(column_tiles) * kDepthSlots;
   }
 }

@@ -1,0 +1,96 @@
+#!/usr/bin/env bash
+# One device call comparing builds of the normed matmul (kernels/cuda/norm_matmul.cuh): the
+# builds' own tests (each build that carries riskstar_tests; a timeout: a ring that never fills
+# would hang), then the large-batch rows of
+# both compact models with the normed matmul (`/norm_matmul`) for every build in alternating
+# rounds, the LayerNorm kernels + cuBLASLt (`/layernorm_kernels`) beside them from the first, and
+# ncu's view of the last build's normed matmul launches at compact-256 and 4096 queries, and on an
+# H100 eager PyTorch on the bench's weights (compact-256 at 512 and 4096 queries).
+# Carry .deps and build-attn/pack, which holds one stripped riskstar_tests + bench_inference_cuda
+# pair per build as <name>.tar.xz (scratch's pack step: ninja -C build-attn riskstar_tests
+# bench_inference_cuda, strip, tar -cJf build-attn/pack/<name>.tar.xz).
+# Usage, from the repository root:
+#   OUT=... PACKS="base new" [STAGES="own rows ncu torch tests"] [ROUNDS=2] [OWN_REPEAT=1]
+#   [DEFAULT_ROWS=1: each build's default rows instead] [TORCH_PRESETS=compact-256]
+#   tools/gpu/norm_matmul_ab.sh
+# The tests stage runs every CUDA test on the build after the first whose compact-256 rows at
+# 4096 queries were fastest.
+set -u -o pipefail
+OUT=${OUT:-/tmp/riskstar-gpu-out}
+PACKS=${PACKS:-base carry}
+STAGES=${STAGES:-own rows ncu}
+mkdir -p "$OUT" /tmp/deps
+for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
+export LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
+# Everything under $OUT leaves as one archive (a call returns a limited number of files).
+trap 'tar -C "$OUT" -czf /tmp/norm-matmul-ab.tgz . && rm -rf "${OUT:?}"/* && mv /tmp/norm-matmul-ab.tgz "$OUT/"' EXIT
+for pack in $PACKS; do
+  mkdir -p "build-cuda/gpu-$pack" && tar -C "build-cuda/gpu-$pack" -xJf "build-attn/pack/$pack.tar.xz"
+done
+first=${PACKS%% *}
+last=${PACKS##* }
+export RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights
+nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$OUT/card.txt"
+T0=$(date +%s)
+for stage in $STAGES; do
+  case $stage in
+    own)
+      for pack in $PACKS; do
+        [ -x "build-cuda/gpu-$pack/riskstar_tests" ] || continue
+        echo "== [$(( $(date +%s) - T0 )) s] $pack: the normed matmul's own tests, ${OWN_REPEAT:-1} rounds"
+        timeout 150 "build-cuda/gpu-$pack/riskstar_tests" --gtest_filter='*NormMatmul*' \
+          --gtest_repeat="${OWN_REPEAT:-1}" > "$OUT/own-tests-$pack.log" 2>&1
+        echo "rc $?"
+        grep -E "normed matmul|FAILED|Failure|Expected|Which is|skipped" "$OUT/own-tests-$pack.log" |
+          sort | uniq -c | sort -rn | cut -c1-160 | head -24
+      done ;;
+    rows)
+      for round in $(seq 1 "${ROUNDS:-2}"); do
+        for pack in $PACKS; do
+          paths='(norm_matmul)/'; [ "$pack" = "$first" ] && paths='(norm_matmul|layernorm_kernels)/'
+          [ -n "${DEFAULT_ROWS:-}" ] && paths=''  # each build's default path
+          echo "== [$(( $(date +%s) - T0 )) s] rows, round $round, $pack"
+          timeout 150 "build-cuda/gpu-$pack/bench_inference_cuda" \
+            --benchmark_filter="^device/compact-(128|256)/bf16/$paths(512|4096)/" \
+            --benchmark_out="$OUT/bench-$round-$pack.json" --benchmark_out_format=json 2>&1 |
+            grep -E "^device" | cut -c1-100
+        done
+      done ;;
+    ncu)
+      echo "== [$(( $(date +%s) - T0 )) s] ncu, $last, compact-256 4096, four normed matmul launches"
+      timeout 120 ncu --kernel-name regex:norm_matmul_kernel --launch-skip 16 --launch-count 4 \
+        --section SpeedOfLight --section Occupancy --section WarpStateStats \
+        "build-cuda/gpu-$last/bench_inference_cuda" \
+        --benchmark_filter='^device/compact-256/bf16/norm_matmul/4096/' --benchmark_min_time=0.1 \
+        > "$OUT/ncu.txt" 2> "$OUT/ncu.err"
+      echo "rc $?"
+      grep -E "norm_matmul_kernel|Duration|Memory Throughput|DRAM Throughput|Compute \(SM\) Throughput|Stall|Warp Cycles Per Issued" "$OUT/ncu.txt" |
+        sed 's/ \{2,\}/ /g' | cut -c1-140 | head -60 ;;
+    torch)
+      grep -q H100 "$OUT/card.txt" || { echo "== torch: not an H100, skipped"; continue; }
+      echo "== [$(( $(date +%s) - T0 )) s] eager PyTorch, compact models, same weights"
+      PYTHONUNBUFFERED=1 timeout 200 python3 bench/torch_inference.py --weights /tmp/bench-weights \
+        --presets ${TORCH_PRESETS:-compact-256} --batches 512,4096 --precisions bf16 --compile "" \
+        --out "$OUT/torch.md" > "$OUT/torch.txt" 2>&1
+      grep -v Warning "$OUT/torch.txt" | tail -8 ;;
+    tests)
+      # On the build (after the first) whose compact-256 rows at 4096 queries took least in the
+      # rows stage, or the last without them.
+      pick=$(python3 - "$OUT" $PACKS <<'PY'
+import glob, json, sys
+out, packs = sys.argv[1], sys.argv[2:]
+best = (float("inf"), packs[-1])
+for pack in packs[1:]:
+    times = [row["real_time"] for path in glob.glob(f"{out}/bench-*-{pack}.json")
+             for row in json.load(open(path))["benchmarks"] if "compact-256" in row["name"] and "/4096/" in row["name"]]
+    if times: best = min(best, (sum(times) / len(times), pack))
+print(best[1])
+PY
+)
+      echo "== [$(( $(date +%s) - T0 )) s] $pick: all CUDA tests"
+      timeout 240 "build-cuda/gpu-$pick/riskstar_tests" --gtest_filter='CublasLt.*:Cuda*.*' > "$OUT/tests.log" 2>&1
+      echo "rc $?"
+      grep -E "^\[  (FAILED|PASSED|SKIPPED) |FAILED  \]|Failure" "$OUT/tests.log" | head -30 ;;
+  esac
+done
+echo "== [$(( $(date +%s) - T0 )) s] done"
