@@ -1214,9 +1214,10 @@ bool CudaTransformer::default_fused_final_pool() {
   return value == nullptr || std::string(value) != "unfused";
 }
 
-// RISKSTAR_CUDA_NORM_MATMUL=1 or =0 decides; unset, on for d_model 128 only. Measured on an H200
-// (bench/HISTORY.md "v25e", beside the LayerNorm kernels + cuBLASLt in one run): compact-128
-// 2.5% faster at 4096 queries and 3.4% at 512, compact-256 3.4% and 5.7% slower.
+// RISKSTAR_CUDA_NORM_MATMUL=1 or =0 decides; unset, on for d_model 128 only. Measured beside the
+// LayerNorm kernels + cuBLASLt in one run (bench/HISTORY.md "v25e", "v26", "v27"): compact-128
+// faster on an H200 and an H100; compact-256, since v27, 1.6-4.3% faster on an H100 but 1.9-2.9%
+// slower on an H200 (where the LayerNorms' traffic costs less), so off there.
 bool CudaTransformer::default_norm_matmul(const TransformerConfig& config) {
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_MATMUL");
   const std::string setting = value == nullptr ? "" : value;

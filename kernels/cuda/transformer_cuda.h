@@ -145,9 +145,10 @@ class CudaTransformer {
   // so that the normed rows never reach device memory: at compact-256 and 4096 queries about
   // 2.1 GB of the 14.2 GB a block moves (bytes counted). It needs a compute capability 9.0
   // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off. The default
-  // (default_norm_matmul) is on for d_model 128, where it measured 2.5-3.4% faster than the
-  // LayerNorm kernels + cuBLASLt, and off for d_model 256, where it measured 3.4-5.7% slower (an
-  // H200, bench/HISTORY.md "v25e"); RISKSTAR_CUDA_NORM_MATMUL=1 or =0 overrides it. Chunks of up
+  // (default_norm_matmul) is on for d_model 128, where it measured faster than the LayerNorm
+  // kernels + cuBLASLt on an H200 and an H100, and off for d_model 256, where since v27 it is
+  // 1.6-4.3% faster on an H100 but 1.9-2.9% slower on an H200 (bench/HISTORY.md "v25e", "v27");
+  // RISKSTAR_CUDA_NORM_MATMUL=1 or =0 overrides it. Chunks of up
   // to 8 queries keep the float32 stream, and so the LayerNorm kernels and cuBLASLt.
   void set_norm_matmul(bool enabled);
   bool norm_matmul_active() const;
