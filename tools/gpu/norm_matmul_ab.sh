@@ -1,20 +1,20 @@
 #!/usr/bin/env bash
-# One device call comparing builds of the normed matmul (kernels/cuda/norm_matmul.cuh): the
-# builds' own tests (each build that carries riskstar_tests; a timeout: a ring that never fills
-# would hang), then the large-batch rows of
-# both compact models with the normed matmul (`/norm_matmul`) for every build in alternating
-# rounds, the LayerNorm kernels + cuBLASLt (`/layernorm_kernels`) beside them from the first, and
-# ncu's view of the last build's normed matmul launches at compact-256 and 4096 queries, and on an
-# H100 eager PyTorch on the bench's weights (compact-256 at 512 and 4096 queries).
-# Carry .deps and build-attn/pack, which holds one stripped riskstar_tests + bench_inference_cuda
-# pair per build as <name>.tar.xz (scratch's pack step: ninja -C build-attn riskstar_tests
-# bench_inference_cuda, strip, tar -cJf build-attn/pack/<name>.tar.xz).
+# One device call comparing builds of the normed matmul (kernels/cuda/norm_matmul.cuh), by stage:
+#   own    each build's own tests, where the build carries riskstar_tests (with a timeout: a ring
+#          that never fills would hang);
+#   rows   the large-batch rows of both compact models in alternating rounds: `/norm_matmul` for
+#          every build and `/layernorm_kernels` (LayerNorm kernels + cuBLASLt) for the first, or
+#          with DEFAULT_ROWS=1 each build's default rows;
+#   ncu    the last build's normed matmul launches at compact-256 and 4096 queries;
+#   torch  on an H100 only, eager PyTorch on the bench's weights (TORCH_PRESETS, 512 and 4096);
+#   tests  every CUDA test, on the build after the first whose compact-256 rows at 4096 queries
+#          took least (or the last, without rows).
+# Carry .deps and build-attn/pack, which holds one pack per build, <name>.tar.xz: the stripped
+# bench_inference_cuda and, for the own and tests stages, riskstar_tests of that tree
+# (ninja -C build-attn riskstar_tests bench_inference_cuda, then strip and tar -cJf).
 # Usage, from the repository root:
 #   OUT=... PACKS="base new" [STAGES="own rows ncu torch tests"] [ROUNDS=2] [OWN_REPEAT=1]
-#   [DEFAULT_ROWS=1: each build's default rows instead] [TORCH_PRESETS=compact-256]
-#   tools/gpu/norm_matmul_ab.sh
-# The tests stage runs every CUDA test on the build after the first whose compact-256 rows at
-# 4096 queries were fastest.
+#   [DEFAULT_ROWS=1] [TORCH_PRESETS=compact-256] tools/gpu/norm_matmul_ab.sh
 set -u -o pipefail
 OUT=${OUT:-/tmp/riskstar-gpu-out}
 PACKS=${PACKS:-base carry}
@@ -74,8 +74,6 @@ for stage in $STAGES; do
         --out "$OUT/torch.md" > "$OUT/torch.txt" 2>&1
       grep -v Warning "$OUT/torch.txt" | tail -8 ;;
     tests)
-      # On the build (after the first) whose compact-256 rows at 4096 queries took least in the
-      # rows stage, or the last without them.
       pick=$(python3 - "$OUT" $PACKS <<'PY'
 import glob, json, sys
 out, packs = sys.argv[1], sys.argv[2:]
