@@ -665,7 +665,7 @@ __global__ void __launch_bounds__(WARPS * 32, PATH == SoftmaxPath::bounded && DP
                                                     running_max);
         }
       };
-      if constexpr (PATH == SoftmaxPath::bounded) {
+      if constexpr (kBounded) {
         float offset[2];
         bounded_offsets<DP>(query, key_norm, scale_log2, offset);
         // Every tile has landed (no stagger on this path).

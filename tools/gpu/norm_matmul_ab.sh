@@ -19,29 +19,27 @@ set -u -o pipefail
 OUT=${OUT:-/tmp/riskstar-gpu-out}
 PACKS=${PACKS:-base carry}
 STAGES=${STAGES:-own rows ncu}
-mkdir -p "$OUT" /tmp/deps
-for f in .deps/*.deb; do dpkg -x "$f" /tmp/deps; done
-export LD_LIBRARY_PATH=/tmp/deps/usr/lib/x86_64-linux-gnu:/usr/local/cuda/lib64:${LD_LIBRARY_PATH:-}
-# Everything under $OUT leaves as one archive (a call returns a limited number of files).
-trap 'tar -C "$OUT" -czf /tmp/norm-matmul-ab.tgz . && rm -rf "${OUT:?}"/* && mv /tmp/norm-matmul-ab.tgz "$OUT/"' EXIT
+mkdir -p "$OUT"
+# The shared set-up: .deps unpacked, the logs folder $L, the card, elapsed (no pack of its own:
+# this script unpacks one folder per build below).
+BIN=build-cuda/gpu-unused
+source tools/gpu/common.sh
+pack_logs_on_exit
 for pack in $PACKS; do
   mkdir -p "build-cuda/gpu-$pack" && tar -C "build-cuda/gpu-$pack" -xJf "build-attn/pack/$pack.tar.xz"
 done
 first=${PACKS%% *}
 last=${PACKS##* }
-export RISKSTAR_BENCH_WEIGHTS=/tmp/bench-weights
-nvidia-smi --query-gpu=name,driver_version,clocks.max.sm --format=csv,noheader | tee "$OUT/card.txt"
-T0=$(date +%s)
 for stage in $STAGES; do
   case $stage in
     own)
       for pack in $PACKS; do
         [ -x "build-cuda/gpu-$pack/riskstar_tests" ] || continue
-        echo "== [$(( $(date +%s) - T0 )) s] $pack: the normed matmul's own tests, ${OWN_REPEAT:-1} rounds"
+        elapsed "== $pack: the normed matmul's own tests, ${OWN_REPEAT:-1} rounds"
         timeout 150 "build-cuda/gpu-$pack/riskstar_tests" --gtest_filter='*NormMatmul*' \
-          --gtest_repeat="${OWN_REPEAT:-1}" > "$OUT/own-tests-$pack.log" 2>&1
+          --gtest_repeat="${OWN_REPEAT:-1}" > "$L/own-tests-$pack.log" 2>&1
         echo "rc $?"
-        grep -E "normed matmul|FAILED|Failure|Expected|Which is|skipped" "$OUT/own-tests-$pack.log" |
+        grep -E "normed matmul|FAILED|Failure|Expected|Which is|skipped" "$L/own-tests-$pack.log" |
           sort | uniq -c | sort -rn | cut -c1-160 | head -24
       done ;;
     rows)
@@ -49,32 +47,32 @@ for stage in $STAGES; do
         for pack in $PACKS; do
           paths='(norm_matmul)/'; [ "$pack" = "$first" ] && paths='(norm_matmul|layernorm_kernels)/'
           [ -n "${DEFAULT_ROWS:-}" ] && paths=''  # each build's default path
-          echo "== [$(( $(date +%s) - T0 )) s] rows, round $round, $pack"
+          elapsed "== rows, round $round, $pack"
           timeout 150 "build-cuda/gpu-$pack/bench_inference_cuda" \
             --benchmark_filter="^device/compact-(128|256)/bf16/$paths(512|4096)/" \
-            --benchmark_out="$OUT/bench-$round-$pack.json" --benchmark_out_format=json 2>&1 |
+            --benchmark_out="$L/bench-$round-$pack.json" --benchmark_out_format=json 2>&1 |
             grep -E "^device" | cut -c1-100
         done
       done ;;
     ncu)
-      echo "== [$(( $(date +%s) - T0 )) s] ncu, $last, compact-256 4096, four normed matmul launches"
+      elapsed "== ncu, $last, compact-256 4096, four normed matmul launches"
       timeout 120 ncu --kernel-name regex:norm_matmul_kernel --launch-skip 16 --launch-count 4 \
         --section SpeedOfLight --section Occupancy --section WarpStateStats \
         "build-cuda/gpu-$last/bench_inference_cuda" \
         --benchmark_filter='^device/compact-256/bf16/norm_matmul/4096/' --benchmark_min_time=0.1 \
-        > "$OUT/ncu.txt" 2> "$OUT/ncu.err"
+        > "$L/ncu.txt" 2> "$L/ncu.err"
       echo "rc $?"
-      grep -E "norm_matmul_kernel|Duration|Memory Throughput|DRAM Throughput|Compute \(SM\) Throughput|Stall|Warp Cycles Per Issued" "$OUT/ncu.txt" |
+      grep -E "norm_matmul_kernel|Duration|Memory Throughput|DRAM Throughput|Compute \(SM\) Throughput|Stall|Warp Cycles Per Issued" "$L/ncu.txt" |
         sed 's/ \{2,\}/ /g' | cut -c1-140 | head -60 ;;
     torch)
-      grep -q H100 "$OUT/card.txt" || { echo "== torch: not an H100, skipped"; continue; }
-      echo "== [$(( $(date +%s) - T0 )) s] eager PyTorch, compact models, same weights"
+      grep -q H100 "$L/card.txt" || { echo "== torch: not an H100, skipped"; continue; }
+      elapsed "== eager PyTorch, compact models, same weights"
       PYTHONUNBUFFERED=1 timeout 200 python3 bench/torch_inference.py --weights /tmp/bench-weights \
         --presets ${TORCH_PRESETS:-compact-256} --batches 512,4096 --precisions bf16 --compile "" \
-        --out "$OUT/torch.md" > "$OUT/torch.txt" 2>&1
-      grep -v Warning "$OUT/torch.txt" | tail -8 ;;
+        --out "$L/torch.md" > "$L/torch.txt" 2>&1
+      grep -v Warning "$L/torch.txt" | tail -8 ;;
     tests)
-      pick=$(python3 - "$OUT" $PACKS <<'PY'
+      pick=$(python3 - "$L" $PACKS <<'PY'
 import glob, json, sys
 out, packs = sys.argv[1], sys.argv[2:]
 best = (float("inf"), packs[-1])
@@ -85,10 +83,10 @@ for pack in packs[1:]:
 print(best[1])
 PY
 )
-      echo "== [$(( $(date +%s) - T0 )) s] $pick: all CUDA tests"
-      timeout 240 "build-cuda/gpu-$pick/riskstar_tests" --gtest_filter='CublasLt.*:Cuda*.*' > "$OUT/tests.log" 2>&1
+      elapsed "== $pick: all CUDA tests"
+      timeout 240 "build-cuda/gpu-$pick/riskstar_tests" --gtest_filter='CublasLt.*:Cuda*.*' > "$L/tests.log" 2>&1
       echo "rc $?"
-      grep -E "^\[  (FAILED|PASSED|SKIPPED) |FAILED  \]|Failure" "$OUT/tests.log" | head -30 ;;
+      grep -E "^\[  (FAILED|PASSED|SKIPPED) |FAILED  \]|Failure" "$L/tests.log" | head -30 ;;
   esac
 done
-echo "== [$(( $(date +%s) - T0 )) s] done"
+elapsed "== done"
