@@ -127,19 +127,24 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // head kernel (CudaTransformer::set_fused_final_pool); norm_matmul and layernorm_kernels, the
 // default path with LN1 + QKV and LN2 + fc1 as normed matmuls (CudaTransformer::set_norm_matmul;
 // the default for compact-128) and as the LayerNorm kernels + cuBLASLt (the default for
-// compact-256).
+// compact-256); norm_ffn, the default path with each FFN sublayer as the normed FFN
+// (CudaTransformer::set_norm_ffn), and norm_ffn_norm_matmul, with LN1 + QKV as normed matmuls
+// too.
 enum class Path {
   per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, norm_matmul,
-  layernorm_kernels
+  layernorm_kernels, norm_ffn, norm_ffn_norm_matmul
 };
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
-  model.set_norm_matmul(path == Path::norm_matmul ||
+  model.set_norm_matmul(path == Path::norm_matmul || path == Path::norm_ffn_norm_matmul ||
                         (path != Path::layernorm_kernels &&
                          CudaTransformer::default_norm_matmul(model.config())));
-  const bool default_stream =
-      path == Path::per_op || path == Path::norm_matmul || path == Path::layernorm_kernels;
+  model.set_norm_ffn(path == Path::norm_ffn || path == Path::norm_ffn_norm_matmul ||
+                     CudaTransformer::default_norm_ffn(model.config()));
+  const bool default_stream = path == Path::per_op || path == Path::norm_matmul ||
+                              path == Path::layernorm_kernels || path == Path::norm_ffn ||
+                              path == Path::norm_ffn_norm_matmul;
   // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
   // the bf16 stream.
   model.set_fused_final_pool(path == Path::fused_pool ||
@@ -168,7 +173,11 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
                    (model.bf16_residual_active() ? ", bf16 stream" : "") +
                    (model.fused_final_pool_active() ? ", fused final pool" : "") +
                    (model.norm_matmul_active() && model.bf16_residual_active() ? ", normed matmuls"
-                                                                               : ""));
+                                                                               : "") +
+                   (model.norm_ffn_active() && model.bf16_residual_active() &&
+                            std::min(batch, model.max_chunk()) >= 64
+                        ? ", normed FFN"
+                        : ""));
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
@@ -299,6 +308,10 @@ bool register_all() {
                    {64, 512, 4096});
         device_row("device/" + tag + "/layernorm_kernels", preset, precision,
                    Path::layernorm_kernels, {64, 512, 4096});
+        device_row("device/" + tag + "/norm_ffn", preset, precision, Path::norm_ffn,
+                   {64, 512, 4096});
+        device_row("device/" + tag + "/norm_ffn_norm_matmul", preset, precision,
+                   Path::norm_ffn_norm_matmul, {64, 512, 4096});
       }
       if (precision == CudaPrecision::bf16) {
         if (std::string(preset) == "paper")

@@ -24,6 +24,7 @@
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
+#include "kernels/cuda/norm_ffn.cuh"
 #include "kernels/cuda/norm_matmul.cuh"
 #include "kernels/cuda/pool_head.cuh"
 #include "kernels/cuda/transformer_cuda.h"
@@ -854,6 +855,101 @@ TEST(CudaOps, NormMatmulRefusesOtherShapes) {
   args.channels = 96;
   args.outputs = 256;
   EXPECT_THROW(cuda::launch_norm_matmul(args, nullptr), std::invalid_argument);
+}
+
+// The normed FFN (LN2, fc1, ReLU, fc2 and the residual add in one kernel, sm_90a, in place on the
+// bf16 stream) against cpu_ops at the per-op path's rounding points: LN2 rounded to bf16, the
+// hidden relu(fc1 + bias) rounded to bf16, x + (fc2 + bias) in float32. Bounds: the new x within
+// 4e-3 (its own bf16 rounding is up to 2^-9 relative), and the sublayer's delta (x_new - x)
+// within 1e-2 of the reference's, so that a wrong FFN cannot hide behind x. Shapes: both widths,
+// hidden counts that leave chunk groups of four, two and one, row counts with partial 128-row
+// tiles and more tiles than multiprocessors; the image poisoned before it is written, each run
+// from a fresh copy of x (the kernel works in place), and repeats bit-identical.
+TEST(CudaOps, NormFfnMatchesReference) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!cuda::norm_ffn_supports(256, 1024, &why)) GTEST_SKIP() << "skipped: " << why;
+  struct Shape {
+    int rows, channels, d_ff;
+  };
+  const float eps = 1e-5f;
+  for (Shape s : {Shape{300, 128, 512}, Shape{1000, 256, 1024}, Shape{77, 256, 1024},
+                  Shape{20001, 256, 1024}, Shape{17000, 128, 512}, Shape{2000, 256, 320},
+                  Shape{300, 256, 192}, Shape{256, 128, 64}, Shape{5000, 256, 2048},
+                  Shape{18000, 128, 448}}) {
+    const int N = s.rows, C = s.channels, F = s.d_ff;
+    const std::string where = std::to_string(N) + " rows, C " + std::to_string(C) + ", d_ff " +
+                              std::to_string(F);
+    std::vector<float> x = uniform(std::size_t(N) * C, -2.0f, 2.0f);
+    const auto offsets = uniform(N, -3.0f, 3.0f);
+    for (int r = 0; r < N; ++r)
+      for (int c = 0; c < C; ++c) x[std::size_t(r) * C + c] += offsets[r];
+    x = rounded_bf16(x);
+    const auto gamma = uniform(C, 0.5f, 1.5f), beta = uniform(C, -0.5f, 0.5f);
+    const float fc1_scale = 2.0f / std::sqrt(float(C)), fc2_scale = 2.0f / std::sqrt(float(F));
+    const auto fc1 = rounded_bf16(uniform(std::size_t(F) * C, -fc1_scale, fc1_scale));
+    const auto fc1_bias = rounded_bf16(uniform(F, -0.3f, 0.3f));
+    const auto fc2 = rounded_bf16(uniform(std::size_t(C) * F, -fc2_scale, fc2_scale));
+    const auto fc2_bias = rounded_bf16(uniform(C, -0.3f, 0.3f));
+    std::vector<float> normed(x.size()), hidden(std::size_t(N) * F), delta(x.size());
+    cpu_ops::layernorm(x.data(), gamma.data(), beta.data(), N, C, eps, normed.data());
+    normed = rounded_bf16(normed);
+    cpu_ops::linear_relu(normed.data(), fc1.data(), fc1_bias.data(), N, C, F, hidden.data());
+    hidden = rounded_bf16(hidden);
+    cpu_ops::linear(hidden.data(), fc2.data(), fc2_bias.data(), N, F, C, delta.data());
+    std::vector<float> ref(x.size());
+    for (std::size_t i = 0; i < x.size(); ++i) ref[i] = x[i] + delta[i];
+
+    auto d_gamma = to_device<float>(gamma), d_beta = to_device<float>(beta);
+    auto d_fc1 = to_device<bf16>(fc1), d_fc2 = to_device<bf16>(fc2);
+    auto d_fc1_bias = to_device<bf16>(fc1_bias), d_fc2_bias = to_device<bf16>(fc2_bias);
+    DeviceBuffer<bf16> image(cuda::norm_ffn_image_elements(C, F));
+    poison(image);
+    cuda::prepare_norm_ffn_weights(d_fc1.get(), d_fc2.get(), C, F, image.get(), nullptr);
+    std::vector<float> first;
+    for (int repeat = 0; repeat < 2; ++repeat) {
+      auto d_x = to_device<bf16>(x);  // in place: each run starts from the same x
+      cuda::NormFfnArgs args;
+      args.x = d_x.get();
+      args.ln_weight = d_gamma.get();
+      args.ln_bias = d_beta.get();
+      args.eps = eps;
+      args.weight_image = image.get();
+      args.fc1_bias = d_fc1_bias.get();
+      args.fc2_bias = d_fc2_bias.get();
+      args.rows = N;
+      args.channels = C;
+      args.d_ff = F;
+      cuda::launch_norm_ffn(args, nullptr);
+      const auto got = to_host(d_x);
+      std::vector<float> got_delta(got.size());
+      for (std::size_t i = 0; i < got.size(); ++i) got_delta[i] = got[i] - x[i];
+      const double error = relative_error(got, ref), delta_error = relative_error(got_delta, delta);
+      if (repeat == 0)
+        std::printf("[ normed FFN ] %s: relative error %.2e, of the delta %.2e\n", where.c_str(),
+                    error, delta_error);
+      EXPECT_LT(error, 4e-3) << where;
+      EXPECT_LT(delta_error, 1e-2) << where;
+      if (repeat == 0) first = got;
+      else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
+    }
+  }
+}
+
+TEST(CudaOps, NormFfnRefusesOtherShapes) {
+  REQUIRE_GPU();
+  std::string why;
+  EXPECT_FALSE(cuda::norm_ffn_supports(864, 3456, &why));  // the paper's width
+  EXPECT_NE(why.find("d_model"), std::string::npos) << why;
+  EXPECT_FALSE(cuda::norm_ffn_supports(256, 1000, &why));
+  EXPECT_NE(why.find("multiple of 64"), std::string::npos) << why;
+  EXPECT_FALSE(cuda::norm_ffn_supports(128, 4096, &why));
+  EXPECT_NE(why.find("2048"), std::string::npos) << why;
+  cuda::NormFfnArgs args;
+  args.rows = 256;
+  args.channels = 96;
+  args.d_ff = 384;
+  EXPECT_THROW(cuda::launch_norm_ffn(args, nullptr), std::invalid_argument);
 }
 
 TEST(CudaFusedFfn, MatchesReference) {

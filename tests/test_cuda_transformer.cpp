@@ -697,6 +697,69 @@ TEST(CudaTransformer, NormMatmulMatchesCpu) {
   EXPECT_FALSE(f32.norm_matmul_active());
 }
 
+// Each FFN sublayer as the normed FFN (set_norm_ffn; bf16 stream, chunks of 64 queries or more,
+// where the device has sm_90a), with the QKV side on the LayerNorm kernels and on normed
+// matmuls, against the CPU model and against the per-op FFN. 150 queries in chunks of 64: two
+// chunks take the kernel, the last (22 queries) the per-op FFN.
+TEST(CudaTransformer, NormFfnMatchesCpu) {
+  REQUIRE_GPU();
+  struct Model {
+    std::string name;
+    TransformerWeights weights;
+  };
+  std::vector<Model> models;
+  models.push_back({"compact-128", random_transformer(transformer_preset("compact-128"), 81)});
+  models.push_back({"compact-256", random_transformer(transformer_preset("compact-256"), 82)});
+  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
+  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"})
+    if (std::filesystem::exists(directory / name))
+      models.push_back({name, load_transformer((directory / name).string())});
+  const int batch = 150;
+  for (const Model& m : models) {
+    CudaTransformer model(m.weights, CudaPrecision::bf16, 64);
+    model.set_bf16_residual(true);
+    model.set_norm_ffn(true);
+    if (!model.norm_ffn_active()) {
+      std::printf("[ NOTE     ] %s: no normed FFN here (compute capability 9.0 and an sm_90a "
+                  "build): not checked\n", m.name.c_str());
+      continue;
+    }
+    const TransformerWeights rounded = rounded_like_bf16_path(m.weights);
+    const CpuTransformer cpu(rounded);
+    const int T = m.weights.config.tokens();
+    const Queries q = random_queries(m.weights.config, batch, 83);
+    std::vector<float> ref(std::size_t(batch) * T), unfused(ref.size(), NAN);
+    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+    model.set_norm_ffn(false);
+    EXPECT_FALSE(model.norm_ffn_active());
+    model.set_norm_matmul(false);
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, unfused.data());
+    const double unfused_error = relative_error(unfused, ref);
+    model.set_norm_ffn(true);
+    for (bool norm_matmul : {false, true}) {
+      model.set_norm_matmul(norm_matmul);
+      std::vector<float> first(ref.size(), NAN), second(ref.size(), NAN);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, first.data());
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
+      const double error = relative_error(first, ref);
+      const std::string where = m.name + (norm_matmul ? ", normed matmuls" : ", LayerNorm kernels");
+      std::printf("[ normed FFN ] %s: relative error %.2e (per-op FFN %.2e)\n", where.c_str(),
+                  error, unfused_error);
+      EXPECT_LT(error, 1e-2) << where;
+      EXPECT_LT(error, 2.0 * unfused_error + 1e-3) << where;
+      EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+          << where << ": repeated runs differ";
+    }
+  }
+  // Where it does not apply: the paper's width, and float32 models.
+  CudaTransformer paper(random_transformer(transformer_preset("paper"), 84), CudaPrecision::bf16, 8);
+  paper.set_norm_ffn(true);
+  EXPECT_FALSE(paper.norm_ffn_active());
+  CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 85), CudaPrecision::f32);
+  f32.set_norm_ffn(true);
+  EXPECT_FALSE(f32.norm_ffn_active());
+}
+
 // Chunks spread over several lanes (set_lanes: a workspace and a stream each, forked from the
 // model's stream and joined back) give the bits of the same cut on one lane, on the host path and
 // on device pointers, with the output poisoned before each run; against the Eigen model within the

@@ -55,19 +55,6 @@ constexpr int kProducerRegisters = 40;
 constexpr int kConsumerRegisters = 232;
 static_assert(kConsumerWarps * 32 * kConsumerRegisters + 128 * kProducerRegisters <= 65536);
 
-// setmaxnreg (sm_90a): the executing warpgroup's registers a thread, lowered or raised.
-template <int Registers>
-__device__ __forceinline__ void lower_registers() {
-#if RISKSTAR_HAS_WGMMA
-  asm volatile("setmaxnreg.dec.sync.aligned.u32 %0;\n" ::"n"(Registers));
-#endif
-}
-template <int Registers>
-__device__ __forceinline__ void raise_registers() {
-#if RISKSTAR_HAS_WGMMA
-  asm volatile("setmaxnreg.inc.sync.aligned.u32 %0;\n" ::"n"(Registers));
-#endif
-}
 // One wgmma n64 accumulator: n128 would need 16 KB slots, too few of which fit beside the rows
 // and the staging at d_model 256.
 constexpr int kTileColumns = 64;

@@ -27,6 +27,7 @@
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
+#include "kernels/cuda/norm_ffn.cuh"
 #include "kernels/cuda/norm_matmul.cuh"
 #include "kernels/cuda/pool_head.cuh"
 #include "kernels/learned_heuristic.h"
@@ -68,6 +69,8 @@ class CudaTransformer::Engine {
   virtual bool fused_final_pool_active() const = 0;
   virtual void set_norm_matmul(bool enabled) = 0;
   virtual bool norm_matmul_active() const = 0;
+  virtual void set_norm_ffn(bool enabled) = 0;
+  virtual bool norm_ffn_active() const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
 };
@@ -122,6 +125,10 @@ DeviceBuffer<Scalar> upload_as(const std::vector<float>& values) {
 // Queries per pass that count as a small batch (1..8: 256..2048 rows, where launches dominate):
 // they keep the float32 stream and the unfused end of the pass (bench/HISTORY.md v5, v14).
 constexpr int kSmallBatchMax = 8;
+
+// The least queries a chunk for the normed FFN (set_norm_ffn): 16,384 rows, 128 of its 128-row
+// tiles, about one a multiprocessor; smaller chunks keep the per-op FFN.
+constexpr int kNormFfnMinBatch = 64;
 
 // Lanes of an engine built without a chunk (RISKSTAR_CUDA_LANES overrides).
 constexpr int kDefaultLanes = 2;
@@ -204,6 +211,7 @@ class EngineImpl final : public CudaTransformer::Engine {
                              cuda::fused_ffn_supports(T, C, F);
       set_bf16_residual(CudaTransformer::default_bf16_residual());
       set_norm_matmul(CudaTransformer::default_norm_matmul(config_));
+      set_norm_ffn(CudaTransformer::default_norm_ffn(config_));
     }
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
   }
@@ -352,6 +360,11 @@ class EngineImpl final : public CudaTransformer::Engine {
 
   void set_norm_matmul(bool enabled) override { norm_matmul_ = enabled && norm_matmul_supported_; }
   bool norm_matmul_active() const override { return norm_matmul_; }
+  void set_norm_ffn(bool enabled) override {
+    if (enabled && !norm_ffn_prepared_) prepare_norm_ffn();
+    norm_ffn_ = enabled && norm_ffn_supported_;
+  }
+  bool norm_ffn_active() const override { return norm_ffn_; }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
     if (timed && timed_ffn_paths_.count(timed_size_class(batch)) == 0) return "untimed";
@@ -613,6 +626,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     DeviceBuffer<Scalar> proj_bias_scalar, fc2_bias_scalar;
     // qkv and fc1 in the normed matmul's order (prepare_norm_matmul; bf16 models it supports).
     DeviceBuffer<Scalar> qkv_image, fc1_image;
+    // fc1 and fc2 in the normed FFN's order (prepare_norm_ffn), once it is first asked for.
+    DeviceBuffer<Scalar> ffn_image;
   };
 
   // The normed matmul's weight images: where the model is bf16, pre-norm and of a shape the
@@ -630,6 +645,42 @@ class EngineImpl final : public CudaTransformer::Engine {
       cuda::prepare_norm_matmul_weight(l.fc1_weight.get(), F, C, l.fc1_image.get(), stream_);
     }
     CUDA_CHECK(cudaStreamSynchronize(stream_));
+  }
+
+  // The normed FFN's weight images, on the first set_norm_ffn(true) (2 C F bf16 a layer, which
+  // models that never take the kernel do not hold); norm_ffn_supported_ stays false where the
+  // kernel does not apply (float32 engines among them).
+  void prepare_norm_ffn() {
+    norm_ffn_prepared_ = true;
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      const int C = config_.d_model, F = config_.d_ff;
+      norm_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
+                            cuda::norm_ffn_supports(C, F);
+      if (!norm_ffn_supported_) return;
+      for (Layer& l : layers_) {
+        l.ffn_image.resize(cuda::norm_ffn_image_elements(C, F));
+        cuda::prepare_norm_ffn_weights(l.fc1_weight.get(), l.fc2_weight.get(), C, F,
+                                       l.ffn_image.get(), stream_);
+      }
+      CUDA_CHECK(cudaStreamSynchronize(stream_));
+    }
+  }
+
+  // x += fc2(relu(fc1(LN2(x)))) + fc2_bias for block i, in one kernel on the lane's stream.
+  // Called from the bf16 stream's pass only.
+  void run_norm_ffn(__nv_bfloat16* x, const Layer& layer, int rows) {
+    cuda::NormFfnArgs args;
+    args.x = x;
+    args.ln_weight = layer.ln2_weight.get();
+    args.ln_bias = layer.ln2_bias.get();
+    args.eps = config_.layer_norm_eps;
+    args.weight_image = layer.ffn_image.get();
+    args.fc1_bias = layer.fc1_bias.get();
+    args.fc2_bias = layer.fc2_bias_scalar.get();
+    args.rows = rows;
+    args.channels = config_.d_model;
+    args.d_ff = config_.d_ff;
+    cuda::launch_norm_ffn(args, lane_->stream);
   }
 
   // out = epilogue(bf16(LN(x)) weight^T + bias) on the lane's stream. Called from the bf16
@@ -953,6 +1004,11 @@ class EngineImpl final : public CudaTransformer::Engine {
     // LN1 + QKV and LN2 + fc1 as normed matmuls: the normed rows never reach device memory.
     bool normed_matmuls = false;
     if constexpr (kBf16Stream) normed_matmuls = norm_matmul_ && pre && !fused_ffn;
+    // LN2 + fc1 + fc2 as the normed FFN (set_norm_ffn): neither the normed rows nor the hidden
+    // reach device memory. Under kNormFfnMinBatch queries its grid leaves multiprocessors idle.
+    bool normed_ffn = false;
+    if constexpr (kBf16Stream)
+      normed_ffn = norm_ffn_ && pre && !fused_ffn && count >= kNormFfnMinBatch;
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
@@ -986,7 +1042,9 @@ class EngineImpl final : public CudaTransformer::Engine {
         run_fused_ffn(i, rows, fused_projection, ffn_kernel);
         continue;
       }
-      if (pre && normed_matmuls) {
+      if (normed_ffn) {
+        if constexpr (kBf16Stream) run_norm_ffn(x, layer, rows);
+      } else if (pre && normed_matmuls) {
         if constexpr (kBf16Stream)
           run_norm_matmul(x, layer.ln2_weight, layer.ln2_bias, layer.fc1_image, layer.fc1_bias,
                           rows, F, true, lane_->hidden.get());
@@ -1001,14 +1059,15 @@ class EngineImpl final : public CudaTransformer::Engine {
                                                 layer.ln1_bias.get(), rows, C, eps,
                                                 lane_->normed.get(), lane_->stream);
       }
-      if (!normed_matmuls)
+      if (!normed_matmuls && !normed_ffn)
         gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.fc1_weight.get(),
                   layer.fc1_bias.get(), lane_->hidden.get(), rows, C, F,
                   cuda::GemmEpilogue::bias_relu, lane_->stream, false, lane_gemm_workspace());
       // x += fc2(hidden) + bias, likewise.
-      gemm_.run(kScalar, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
-                stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
-                cuda::GemmEpilogue::bias, lane_->stream, true, lane_gemm_workspace());
+      if (!normed_ffn)
+        gemm_.run(kScalar, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
+                  stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
+                  cuda::GemmEpilogue::bias, lane_->stream, true, lane_gemm_workspace());
       const bool last = i + 1 == L;
       if (pre && !last && normed_matmuls) {
         // The next block's QKV normalises x itself.
@@ -1124,6 +1183,11 @@ class EngineImpl final : public CudaTransformer::Engine {
   // LN1 + QKV and LN2 + fc1 as normed matmuls on the bf16 stream (set_norm_matmul).
   bool norm_matmul_supported_ = false;
   bool norm_matmul_ = false;
+  // LN2 + fc1 + fc2 as the normed FFN on the bf16 stream (set_norm_ffn), for chunks of
+  // kNormFfnMinBatch queries or more.
+  bool norm_ffn_prepared_ = false;
+  bool norm_ffn_supported_ = false;
+  bool norm_ffn_ = false;
   std::vector<std::unique_ptr<Lane>> lanes_;  // lanes_[0] runs on stream_
   Lane* lane_ = nullptr;  // the lane run_chunk and what it calls enqueue on
   cudaEvent_t fork_ = nullptr;
@@ -1164,6 +1228,8 @@ bool CudaTransformer::fused_final_pool_active() const { return engine_->fused_fi
 bool CudaTransformer::bf16_residual_active() const { return engine_->bf16_residual_active(); }
 void CudaTransformer::set_norm_matmul(bool enabled) { engine_->set_norm_matmul(enabled); }
 bool CudaTransformer::norm_matmul_active() const { return engine_->norm_matmul_active(); }
+void CudaTransformer::set_norm_ffn(bool enabled) { engine_->set_norm_ffn(enabled); }
+bool CudaTransformer::norm_ffn_active() const { return engine_->norm_ffn_active(); }
 CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
                                                                        int start, int goal,
                                                                        int runs) {
@@ -1224,6 +1290,14 @@ bool CudaTransformer::default_norm_matmul(const TransformerConfig& config) {
   if (setting == "1") return true;
   if (setting == "0") return false;
   return config.d_model == 128;
+}
+
+// RISKSTAR_CUDA_NORM_FFN=1 or =0 decides; unset, off until a run on an H100 beside the per-op
+// FFN decides otherwise.
+bool CudaTransformer::default_norm_ffn(const TransformerConfig& config) {
+  (void)config;
+  const char* value = std::getenv("RISKSTAR_CUDA_NORM_FFN");
+  return value != nullptr && std::string(value) == "1";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -154,6 +154,17 @@ class CudaTransformer {
   bool norm_matmul_active() const;
   static bool default_norm_matmul(const TransformerConfig& config);
 
+  // The same models can run each FFN sublayer of the bf16 stream's pass, for chunks of 64 queries
+  // or more, as one kernel (kernels/cuda/norm_ffn.cuh: LN2, fc1, ReLU, fc2 and the residual add
+  // on warpgroup MMAs), so that neither the normed rows nor the hidden activations reach device
+  // memory (at compact-256 and 4096 queries the hidden is 2.1 GB written and read back a block).
+  // Same device and build needs as the normed matmul; the weight images (2 C F bf16 a layer) are
+  // made on the first set_norm_ffn(true). RISKSTAR_CUDA_NORM_FFN=1 turns it on by default
+  // (default_norm_ffn).
+  void set_norm_ffn(bool enabled);
+  bool norm_ffn_active() const;
+  static bool default_norm_ffn(const TransformerConfig& config);
+
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
   // device copies of the query. median_us[p]: phase p's median over the runs of its median over

@@ -1,5 +1,5 @@
 // Hopper's warpgroup matrix multiply (wgmma.mma_async, sm_90a only) for the kernels that use it
-// (fused_ffn.cu). Included from .cu files only. Where RISKSTAR_HAS_WGMMA is 0 (any target but
+// (fused_ffn.cu, norm_matmul.cu, norm_ffn.cu). Included from .cu files only. Where RISKSTAR_HAS_WGMMA is 0 (any target but
 // sm_90a) the MMAs trap and the fences are empty; callers check availability on the host first.
 //
 // Conventions (PTX ISA, "Asynchronous Warpgroup Level Matrix Multiply-Accumulate"):
@@ -79,6 +79,21 @@ __device__ __forceinline__ void wgmma_pin(float (&d)[Tiles][4]) {
   for (int j = 0; j < Tiles; ++j)
 #pragma unroll
     for (int e = 0; e < 4; ++e) asm volatile("" : "+f"(d[j][e])::"memory");
+}
+
+// setmaxnreg: the executing warpgroup's registers a thread, lowered or raised (the kernels with a
+// producer warpgroup give its registers to the consumers).
+template <int Registers>
+__device__ __forceinline__ void lower_registers() {
+#if RISKSTAR_HAS_WGMMA
+  asm volatile("setmaxnreg.dec.sync.aligned.u32 %0;\n" ::"n"(Registers));
+#endif
+}
+template <int Registers>
+__device__ __forceinline__ void raise_registers() {
+#if RISKSTAR_HAS_WGMMA
+  asm volatile("setmaxnreg.inc.sync.aligned.u32 %0;\n" ::"n"(Registers));
+#endif
 }
 
 // d (64 x 64, float32) = (accumulate ? d : 0) + A (64 x 16, shared) B (16 x 64, shared), bf16.
