@@ -254,7 +254,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     // The whole image once per row tile, slot by slot; a slot is refilled once every consumer
     // warp has released it. Each tile's start asks L2 for the block's next tile of rows.
     const int slots_per_tile = chunks * kChunkSlots;
-    long use = 0;
+    uint32_t use = 0;  // slot uses so far (32 bits: cheap modulo)
     if (blockIdx.x < row_tiles)
       prefetch_to_l2(args.x + static_cast<long>(blockIdx.x) * kBlockRows * C,
                      tile_bytes(blockIdx.x));
@@ -265,7 +265,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       for (int i = 0; i < slots_per_tile; ++i, ++use) {
         const int slot = static_cast<int>(use % L::kSlots);
         if (use >= L::kSlots)
-          mbarrier_wait_parity(empty + slot, static_cast<uint32_t>(use / L::kSlots - 1) & 1u);
+          mbarrier_wait_parity(empty + slot, (use / L::kSlots - 1) & 1u);
         bulk_copy_counted(ring + slot * kSlotElements,
                           args.weight_image + static_cast<long>(i) * kSlotElements, kSlotBytes,
                           full + slot);
@@ -290,7 +290,7 @@ __global__ void __launch_bounds__(kThreads, 1)
   const auto group_barrier = [&]() {
     asm volatile("bar.sync %0, %1;\n" ::"r"(1 + group), "n"(128) : "memory");
   };
-  long use = 0;
+  uint32_t use = 0;  // slot uses so far (32 bits: cheap modulo)
   float out[C / 64][8][4];
   float h[8][4];
 #pragma unroll
@@ -308,22 +308,22 @@ __global__ void __launch_bounds__(kThreads, 1)
     group_barrier();  // the whole panel is written
 
     // 2. Chunk c's slots: fc1's at use + c * kChunkSlots + d, fc2's kDepthSlots further on.
-    const auto wait_full = [&](long first) {
+    const auto wait_full = [&](uint32_t first) {
 #pragma unroll
       for (int d = 0; d < kDepthSlots; ++d)
         mbarrier_wait_parity(full + (first + d) % L::kSlots,
-                             static_cast<uint32_t>((first + d) / L::kSlots) & 1u);
+                             ((first + d) / L::kSlots) & 1u);
     };
-    const auto release = [&](long first) {
+    const auto release = [&](uint32_t first) {
       if (lane == 0)
 #pragma unroll
         for (int d = 0; d < kDepthSlots; ++d) mbarrier_arrive_here(empty + (first + d) % L::kSlots);
     };
-    const auto slot_of = [&](long u) {
+    const auto slot_of = [&](uint32_t u) {
       return static_cast<const bf16*>(ring + static_cast<int>(u % L::kSlots) * kSlotElements);
     };
     const auto issue_fc1 = [&](int c) {
-      const long first = use + static_cast<long>(c) * kChunkSlots;
+      const uint32_t first = use + c * kChunkSlots;
       wait_full(first);
       wgmma_fence();
 #pragma unroll
@@ -337,7 +337,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       wgmma_commit();
     };
     const auto issue_fc2 = [&](int c, const uint32_t(&a)[kChunk / 16][4]) {
-      const long first = use + static_cast<long>(c) * kChunkSlots + kDepthSlots;
+      const uint32_t first = use + c * kChunkSlots + kDepthSlots;
       wait_full(first);
       wgmma_fence();
 #pragma unroll
@@ -359,15 +359,15 @@ __global__ void __launch_bounds__(kThreads, 1)
         const int c = first_chunk + i;
         wgmma_wait<0>();  // fc1 of chunk c, and fc2 of chunk c - 1
         wgmma_pin(h);
-        release(use + static_cast<long>(c) * kChunkSlots);
-        if (i > 0) release(use + static_cast<long>(c - 1) * kChunkSlots + kDepthSlots);
+        release(use + c * kChunkSlots);
+        if (i > 0) release(use + (c - 1) * kChunkSlots + kDepthSlots);
         uint32_t a[kChunk / 16][4];
         hidden_fragments(h, fc1_bias + c * kChunk, q, a);
         issue_fc2(c, a);
         if (i + 1 < kCount) issue_fc1(c + 1);
       }
       wgmma_wait<0>();
-      release(use + static_cast<long>(first_chunk + kCount - 1) * kChunkSlots + kDepthSlots);
+      release(use + (first_chunk + kCount - 1) * kChunkSlots + kDepthSlots);
     };
     int c = 0;
     for (; c + 4 <= chunks; c += 4) run_group(std::integral_constant<int, 4>{}, c);
@@ -376,7 +376,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       c += 2;
     }
     if (c < chunks) run_group(std::integral_constant<int, 1>{}, c);
-    use += static_cast<long>(chunks) * kChunkSlots;
+    use += chunks * kChunkSlots;
 
     // 3. Every fc1 product of the warpgroup is done (the waits above; the barrier has all four
     // warps past theirs), so its panel is free.
