@@ -124,12 +124,13 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // the default since v14) with the unfused end (ln_f in place, then the pool and the head): for
 // bf16 pre-norm models the default path but for the end, fused by default since v15;
 // fused_pool, the per-op path on the float32 stream (per-op FFN) ending in one ln_f + pool +
-// head kernel (CudaTransformer::set_fused_final_pool); norm_matmul and layernorm_kernels, the
-// default path with LN1 + QKV and LN2 + fc1 as normed matmuls (CudaTransformer::set_norm_matmul;
-// the default for compact-128) and as the LayerNorm kernels + cuBLASLt (the default for
-// compact-256); norm_ffn, the default path with each FFN sublayer as the normed FFN
-// (CudaTransformer::set_norm_ffn), and norm_ffn_norm_matmul, with LN1 + QKV as normed matmuls
-// too.
+// head kernel (CudaTransformer::set_fused_final_pool); then the default path with its LayerNorms
+// named: layernorm_kernels, LN1 + QKV and LN2 + fc1 as the LayerNorm kernels + cuBLASLt (the
+// default for compact-256 until v28); norm_matmul, both as normed matmuls
+// (CudaTransformer::set_norm_matmul; the default for compact-128 until v28); norm_ffn, each FFN
+// sublayer as the normed FFN (CudaTransformer::set_norm_ffn) and LN1 + QKV as the LayerNorm
+// kernels + cuBLASLt; norm_ffn_norm_matmul, the normed FFN and LN1 + QKV as a normed matmul (the
+// default since v28).
 enum class Path {
   per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, norm_matmul,
   layernorm_kernels, norm_ffn, norm_ffn_norm_matmul
@@ -137,14 +138,14 @@ enum class Path {
 
 void select_path(CudaTransformer& model, Path path) {
   model.set_fused_kernel(path == Path::fused);
+  // The four LayerNorm rows name their kernels; every other row takes the defaults.
+  const bool layernorm_row = path == Path::layernorm_kernels || path == Path::norm_matmul ||
+                             path == Path::norm_ffn || path == Path::norm_ffn_norm_matmul;
   model.set_norm_matmul(path == Path::norm_matmul || path == Path::norm_ffn_norm_matmul ||
-                        (path != Path::layernorm_kernels &&
-                         CudaTransformer::default_norm_matmul(model.config())));
+                        (!layernorm_row && CudaTransformer::default_norm_matmul(model.config())));
   model.set_norm_ffn(path == Path::norm_ffn || path == Path::norm_ffn_norm_matmul ||
-                     CudaTransformer::default_norm_ffn(model.config()));
-  const bool default_stream = path == Path::per_op || path == Path::norm_matmul ||
-                              path == Path::layernorm_kernels || path == Path::norm_ffn ||
-                              path == Path::norm_ffn_norm_matmul;
+                     (!layernorm_row && CudaTransformer::default_norm_ffn(model.config())));
+  const bool default_stream = path == Path::per_op || layernorm_row;
   // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
   // the bf16 stream.
   model.set_fused_final_pool(path == Path::fused_pool ||

@@ -632,19 +632,29 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
   EXPECT_FALSE(f32.bf16_residual_active());
 }
 
-// The normed matmul's default: d_model 128 only (measured faster there, slower at 256:
-// bench/HISTORY.md "v25"). No GPU needed.
-TEST(CudaTransformer, NormMatmulIsTheDefaultForDModel128Only) {
-  if (std::getenv("RISKSTAR_CUDA_NORM_MATMUL") != nullptr)
-    GTEST_SKIP() << "skipped: RISKSTAR_CUDA_NORM_MATMUL is set";
-  EXPECT_TRUE(CudaTransformer::default_norm_matmul(transformer_preset("compact-128")));
-  EXPECT_FALSE(CudaTransformer::default_norm_matmul(transformer_preset("compact-256")));
-  EXPECT_FALSE(CudaTransformer::default_norm_matmul(transformer_preset("paper")));
+// The normed matmul and the normed FFN are on by default wherever they take the model
+// (bench/HISTORY.md "v28"; set_norm_matmul and set_norm_ffn leave out the models they do not
+// take, as NormFfnMatchesCpu checks), and each environment variable's "0" turns its kernel off.
+// No GPU needed.
+TEST(CudaTransformer, NormedKernelsAreTheDefault) {
+  if (std::getenv("RISKSTAR_CUDA_NORM_MATMUL") != nullptr ||
+      std::getenv("RISKSTAR_CUDA_NORM_FFN") != nullptr)
+    GTEST_SKIP() << "skipped: RISKSTAR_CUDA_NORM_MATMUL or RISKSTAR_CUDA_NORM_FFN is set";
+  for (const char* preset : {"compact-128", "compact-256"}) {
+    EXPECT_TRUE(CudaTransformer::default_norm_matmul(transformer_preset(preset))) << preset;
+    EXPECT_TRUE(CudaTransformer::default_norm_ffn(transformer_preset(preset))) << preset;
+  }
+  setenv("RISKSTAR_CUDA_NORM_MATMUL", "0", 1);
+  setenv("RISKSTAR_CUDA_NORM_FFN", "0", 1);
+  EXPECT_FALSE(CudaTransformer::default_norm_matmul(transformer_preset("compact-128")));
+  EXPECT_FALSE(CudaTransformer::default_norm_ffn(transformer_preset("compact-256")));
+  unsetenv("RISKSTAR_CUDA_NORM_MATMUL");
+  unsetenv("RISKSTAR_CUDA_NORM_FFN");
 }
 
 // LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; on the bf16 stream where the device
-// has sm_90a, the default for d_model 128) against the CPU model and against the LayerNorm
-// kernels + cuBLASLt.
+// has sm_90a, on by default) against the CPU model and against the LayerNorm kernels + cuBLASLt,
+// with the normed FFN off so that every chunk's LN2 + fc1 takes the normed matmul too.
 TEST(CudaTransformer, NormMatmulMatchesCpu) {
   REQUIRE_GPU();
   struct Model {
@@ -662,6 +672,7 @@ TEST(CudaTransformer, NormMatmulMatchesCpu) {
   for (const Model& m : models) {
     CudaTransformer model(m.weights, CudaPrecision::bf16, 64);
     model.set_bf16_residual(true);
+    model.set_norm_ffn(false);
     model.set_norm_matmul(true);
     if (!model.norm_matmul_active()) {
       std::printf("[ NOTE     ] %s: no normed matmul here (compute capability 9.0 and an sm_90a "

@@ -1280,24 +1280,26 @@ bool CudaTransformer::default_fused_final_pool() {
   return value == nullptr || std::string(value) != "unfused";
 }
 
-// RISKSTAR_CUDA_NORM_MATMUL=1 or =0 decides; unset, on for d_model 128 only. Measured beside the
-// LayerNorm kernels + cuBLASLt in one run (bench/HISTORY.md "v25e", "v26", "v27"): compact-128
-// faster on an H200 and an H100; compact-256, since v27, 1.6-4.3% faster on an H100 but 1.9-2.9%
-// slower on an H200 (where the LayerNorms' traffic costs less), so off there.
+// RISKSTAR_CUDA_NORM_MATMUL=1 or =0 decides; unset, on (where the kernel takes the model:
+// set_norm_matmul). Since the normed FFN became the default (bench/HISTORY.md "v28") it does LN1 +
+// QKV of chunks of 64 queries or more, and LN2 + fc1 too only under 64. Beside the LayerNorm
+// kernels + cuBLASLt in one run, with the normed FFN on, at compact-256: on an H100 3.1-3.3%
+// faster at 4096 queries and 0.3-0.7% at 512; on an H200 0.3-0.9% faster at 4096 and 0.5-0.7%
+// slower at 512. compact-128: faster on both cards since v25e.
 bool CudaTransformer::default_norm_matmul(const TransformerConfig& config) {
+  (void)config;
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_MATMUL");
-  const std::string setting = value == nullptr ? "" : value;
-  if (setting == "1") return true;
-  if (setting == "0") return false;
-  return config.d_model == 128;
+  return value == nullptr || std::string(value) != "0";
 }
 
-// RISKSTAR_CUDA_NORM_FFN=1 or =0 decides; unset, off until a run on an H100 beside the per-op
-// FFN decides otherwise.
+// RISKSTAR_CUDA_NORM_FFN=1 or =0 decides; unset, on (where the kernel takes the model:
+// set_norm_ffn). Beside the per-op FFN in one run (bench/HISTORY.md "v28"), at 4096 queries
+// against the earlier defaults: on an H100 17% faster at compact-128 and 10.2-10.7% at
+// compact-256 (with the normed matmul for LN1 + QKV); on an H200 10% and 0.1-0.4%.
 bool CudaTransformer::default_norm_ffn(const TransformerConfig& config) {
   (void)config;
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_FFN");
-  return value != nullptr && std::string(value) == "1";
+  return value == nullptr || std::string(value) != "0";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -144,12 +144,11 @@ class CudaTransformer {
   // (kernels/cuda/norm_matmul.cuh: the LayerNorm as the matmul's prologue, on warpgroup MMAs),
   // so that the normed rows never reach device memory: at compact-256 and 4096 queries about
   // 2.1 GB of the 14.2 GB a block moves (bytes counted). It needs a compute capability 9.0
-  // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off. The default
-  // (default_norm_matmul) is on for d_model 128, where it measured faster than the LayerNorm
-  // kernels + cuBLASLt on an H200 and an H100, and off for d_model 256, where since v27 it is
-  // 1.6-4.3% faster on an H100 but 1.9-2.9% slower on an H200 (bench/HISTORY.md "v25e", "v27");
-  // RISKSTAR_CUDA_NORM_MATMUL=1 or =0 overrides it. Chunks of up
-  // to 8 queries keep the float32 stream, and so the LayerNorm kernels and cuBLASLt.
+  // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off. It is on by
+  // default (default_norm_matmul; RISKSTAR_CUDA_NORM_MATMUL=0 turns it off): with the normed FFN
+  // below, also the default, it does LN1 + QKV of chunks of 64 queries or more, and LN2 + fc1
+  // only under 64 (bench/HISTORY.md "v25e", "v27", "v28"). Chunks of up to 8 queries keep the
+  // float32 stream, and so the LayerNorm kernels and cuBLASLt.
   void set_norm_matmul(bool enabled);
   bool norm_matmul_active() const;
   static bool default_norm_matmul(const TransformerConfig& config);
@@ -159,8 +158,9 @@ class CudaTransformer {
   // on warpgroup MMAs), so that neither the normed rows nor the hidden activations reach device
   // memory (at compact-256 and 4096 queries the hidden is 2.1 GB written and read back a block).
   // Same device and build needs as the normed matmul; the weight images (2 C F bf16 a layer) are
-  // made on the first set_norm_ffn(true). RISKSTAR_CUDA_NORM_FFN=1 turns it on by default
-  // (default_norm_ffn).
+  // made on the first set_norm_ffn(true). On by default (default_norm_ffn: on an H100 at 4096
+  // queries 17% faster than the per-op FFN at compact-128 and 10% at compact-256, bench/HISTORY.md
+  // "v28"); RISKSTAR_CUDA_NORM_FFN=0 turns it off.
   void set_norm_ffn(bool enabled);
   bool norm_ffn_active() const;
   static bool default_norm_ffn(const TransformerConfig& config);
