@@ -5,8 +5,11 @@
 #   sass   where cuobjdump and HAZARD (a SASS scanner for registers an in-flight HGMMA reads or
 #          writes) are there, the kernel's SASS scanned;
 #   rows   the large-batch rows of both compact models in ROUNDS alternating rounds, one process
-#          a row set: the LayerNorm kernels, the normed matmuls, the normed FFN, and both;
-#   ncu    the normed FFN's launches at compact-256 and 4096 queries;
+#          a row set: the LayerNorm kernels, the normed matmuls, the normed FFN, and both; the
+#          normed FFN's rows once for each of VARIANTS (environment settings, "-" for none);
+#   ncu    the normed FFN's launches at compact-256 and 4096 queries, for each of VARIANTS, at
+#          the card's own clocks: time, the tensor pipe's use, shared-memory traffic and where
+#          the warps stall;
 #   torch  on an H100 only, eager PyTorch on the bench's weights (TORCH_PRESETS, 512 and 4096);
 #   tests  every CUDA test.
 # Carry .deps and build-attn/pack (carry.tar.xz: the stripped riskstar_tests and
@@ -23,11 +26,15 @@ for stage in $STAGES; do
   case $stage in
     own)
       elapsed "== the normed FFN's own tests, ${OWN_REPEAT:-1} rounds"
-      timeout 200 "$B/riskstar_tests" --gtest_filter='*NormFfn*' \
-        --gtest_repeat="${OWN_REPEAT:-1}" > "$L/own-tests.log" 2>&1
-      echo "rc $?"
-      grep -E "normed FFN|FAILED|Failure|Expected|Which is|skipped|NOTE" "$L/own-tests.log" |
-        sort | uniq -c | sort -rn | cut -c1-170 | head -40 ;;
+      for variant in ${VARIANTS:--}; do
+        elapsed "-- variant $variant"
+        env ${variant#-} timeout 200 "$B/riskstar_tests" --gtest_filter='*NormFfn*' \
+          --gtest_repeat="${OWN_REPEAT:-1}" > "$L/own-tests-${variant//[^A-Za-z0-9]/_}.log" 2>&1
+        echo "rc $?"
+        grep -E "normed FFN|FAILED|Failure|Expected|Which is|skipped|NOTE" \
+          "$L/own-tests-${variant//[^A-Za-z0-9]/_}.log" |
+          sort | uniq -c | sort -rn | cut -c1-170 | head -40
+      done ;;
     sass)
       if command -v cuobjdump > /dev/null && [ -n "${HAZARD:-}" ] && [ -f "$HAZARD" ]; then
         for width in 128 256; do
@@ -43,25 +50,49 @@ $(grep -c 'WARPGROUP.DEPBAR' "$L/sass-$width.txt") waits"
       fi ;;
     rows)
       for round in $(seq 1 "${ROUNDS:-2}"); do
-        for path in layernorm_kernels norm_matmul norm_ffn norm_ffn_norm_matmul; do
+        for path in layernorm_kernels norm_matmul; do
           elapsed "== rows, round $round, $path"
           timeout 150 "$B/bench_inference_cuda" \
             --benchmark_filter="^device/compact-(128|256)/bf16/$path/(512|4096)/" \
             --benchmark_out="$L/bench-$round-$path.json" --benchmark_out_format=json 2>&1 |
-            grep -E "^device" | cut -c1-150
+            grep -E "^device" | cut -c1-110
+        done
+        for variant in ${VARIANTS:--}; do
+          elapsed "== rows, round $round, normed FFN, variant $variant"
+          env ${variant#-} timeout 150 "$B/bench_inference_cuda" \
+            --benchmark_filter="^device/compact-(128|256)/bf16/norm_ffn(_norm_matmul)?/(512|4096)/" \
+            --benchmark_out="$L/bench-$round-norm_ffn-${variant//[^A-Za-z0-9]/_}.json" \
+            --benchmark_out_format=json 2>&1 | grep -E "^device" | cut -c1-110
         done
       done ;;
     ncu)
-      elapsed "== ncu, compact-256 4096, four normed FFN launches"
-      timeout 120 ncu --kernel-name regex:norm_ffn_kernel --launch-skip 8 --launch-count 4 \
-        --section SpeedOfLight --section Occupancy --section WarpStateStats \
-        --section MemoryWorkloadAnalysis \
-        "$B/bench_inference_cuda" \
-        --benchmark_filter='^device/compact-256/bf16/norm_ffn/4096/' --benchmark_min_time=0.1 \
-        > "$L/ncu.txt" 2> "$L/ncu.err"
-      echo "rc $?"
-      grep -E "norm_ffn_kernel|Duration|Memory Throughput|DRAM Throughput|L2 Cache Throughput|Compute \(SM\) Throughput|Stall|Warp Cycles Per Issued|Shared Memory" "$L/ncu.txt" |
-        sed 's/ \{2,\}/ /g' | cut -c1-140 | head -70 ;;
+      for variant in ${VARIANTS:--}; do
+        name=${variant//[^A-Za-z0-9]/_}
+        elapsed "== ncu, compact-256 4096, two normed FFN launches, variant $variant"
+        env ${variant#-} timeout 150 ncu --clock-control none --kernel-name regex:norm_ffn_kernel \
+          --launch-skip 8 --launch-count 2 --section SpeedOfLight \
+          --metrics "gpu__time_duration.sum,sm__pipe_tensor_op_gmma_cycles_active.avg.pct_of_peak_sustained_active,l1tex__data_pipe_lsu_wavefronts_mem_shared.sum,l1tex__data_bank_conflicts_pipe_lsu_mem_shared.sum,regex:smsp__average_warps_issue_stalled_.*_per_issue_active\.ratio" \
+          --csv --page raw "$B/bench_inference_cuda" \
+          --benchmark_filter='^device/compact-256/bf16/norm_ffn/4096/' --benchmark_min_time=0.1 \
+          > "$L/ncu-$name.csv" 2> "$L/ncu-$name.err"
+        echo "rc $?"
+        python3 - "$L/ncu-$name.csv" <<'PY'
+import csv, sys
+rows = [r for r in csv.reader(open(sys.argv[1])) if r]
+start = next(i for i, r in enumerate(rows) if "ID" in r or '"ID"' in r or r[0] == "ID")
+head, units, data = rows[start], rows[start + 1], rows[start + 2:]
+for name, unit, *values in zip(head, units, *data):
+    if any(k in name for k in ("gpu__time_duration", "gmma", "shared", "stalled", "throughput")):
+        try:
+            vals = [float(v.replace(",", "")) for v in values]
+        except ValueError:
+            continue
+        if "stalled" in name and max(vals) < 0.05:
+            continue
+        short = name.replace("smsp__average_warps_issue_stalled_", "stall ").replace("_per_issue_active.ratio", "")
+        print(f"{short[:70]:70s} {unit[:8]:8s}", " ".join(f"{v:.3g}" for v in vals))
+PY
+      done ;;
     torch)
       grep -q H100 "$L/card.txt" || { echo "== torch: not an H100, skipped"; continue; }
       elapsed "== eager PyTorch, compact models, same weights"
