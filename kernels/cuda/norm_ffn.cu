@@ -28,6 +28,7 @@
 #include "kernels/cuda/async_copy.cuh"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_math.cuh"
+#include "kernels/cuda/normed_rows.cuh"
 #include "kernels/cuda/wgmma.cuh"
 
 namespace riskstar::cuda {
@@ -89,55 +90,20 @@ __device__ __forceinline__ uint64_t step_descriptor(const bf16* tile, int step) 
 template <int C>
 __device__ __forceinline__ void normalise_into_panel(const NormFfnArgs& args, long warp_row0,
                                                      int warp_row_in_group, int lane, bf16* panel) {
-  constexpr int kChunks = C / 32;  // a lane's 16-byte chunks of one row
   const int g = lane & 7, h = lane >> 3;
 #pragma unroll
   for (int half = 0; half < 2; ++half) {
     const long row = warp_row0 + g + 8 * half;
-    const bool valid = row < args.rows;
-    uint32_t raw[kChunks][4];
-#pragma unroll
-    for (int t = 0; t < kChunks; ++t) {
-      const uint4 v = valid ? *reinterpret_cast<const uint4*>(args.x + row * C + 8 * (4 * t + h))
-                            : make_uint4(0u, 0u, 0u, 0u);
-      raw[t][0] = v.x, raw[t][1] = v.y, raw[t][2] = v.z, raw[t][3] = v.w;
-    }
-    float sum = 0.0f;
-#pragma unroll
-    for (int t = 0; t < kChunks; ++t)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) sum += low_bf16(raw[t][e]) + high_bf16(raw[t][e]);
-    sum += __shfl_xor_sync(0xffffffffu, sum, 8);
-    sum += __shfl_xor_sync(0xffffffffu, sum, 16);
-    const float mean = sum / C;
-    float squares = 0.0f;
-#pragma unroll
-    for (int t = 0; t < kChunks; ++t)
-#pragma unroll
-      for (int e = 0; e < 4; ++e) {
-        const float c0 = low_bf16(raw[t][e]) - mean, c1 = high_bf16(raw[t][e]) - mean;
-        squares += c0 * c0 + c1 * c1;
-      }
-    squares += __shfl_xor_sync(0xffffffffu, squares, 8);
-    squares += __shfl_xor_sync(0xffffffffu, squares, 16);
-    const float inverse_std = rsqrtf(squares / C + args.eps);
+    uint32_t raw[C / 32][4];
+    load_row_chunks<C>(args.x + row * C, h, row < args.rows, raw);
+    float mean, inverse_std;
+    bf16_row_moments<C, 8>(raw, args.eps, mean, inverse_std);
     const int r = warp_row_in_group + g + 8 * half;
 #pragma unroll
-    for (int t = 0; t < kChunks; ++t) {
+    for (int t = 0; t < C / 32; ++t) {
       const int c0 = 8 * (4 * t + h);
-      const float4 g0 = __ldg(reinterpret_cast<const float4*>(args.ln_weight + c0));
-      const float4 g1 = __ldg(reinterpret_cast<const float4*>(args.ln_weight + c0 + 4));
-      const float4 b0 = __ldg(reinterpret_cast<const float4*>(args.ln_bias + c0));
-      const float4 b1 = __ldg(reinterpret_cast<const float4*>(args.ln_bias + c0 + 4));
-      const float gamma[8] = {g0.x, g0.y, g0.z, g0.w, g1.x, g1.y, g1.z, g1.w};
-      const float beta[8] = {b0.x, b0.y, b0.z, b0.w, b1.x, b1.y, b1.z, b1.w};
       uint32_t packed[4];
-#pragma unroll
-      for (int e = 0; e < 4; ++e)
-        packed[e] =
-            pack_bf16((low_bf16(raw[t][e]) - mean) * inverse_std * gamma[2 * e] + beta[2 * e],
-                      (high_bf16(raw[t][e]) - mean) * inverse_std * gamma[2 * e + 1] +
-                          beta[2 * e + 1]);
+      normalise_chunk(raw[t], c0, args.ln_weight, args.ln_bias, mean, inverse_std, packed);
       *reinterpret_cast<uint4*>(panel + core_matrix_offset(r, c0, kGroupRows)) =
           make_uint4(packed[0], packed[1], packed[2], packed[3]);
     }
