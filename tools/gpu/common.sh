@@ -1,7 +1,7 @@
 # Shared set-up of the GPU scripts that take a carried pack (pending_kernels_check.sh,
-# large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh, norm_matmul_ab.sh); sourced
+# large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh, norm_matmul_ab.sh, norm_ffn_*.sh); sourced
 # after the caller sets OUT. Unpacks .deps and the pack into $BIN, makes $L (logs), records the
-# card, and defines elapsed, left, bench, tests, torch_rows, phases, unpack_base and
+# card, and defines elapsed, left, bench, tests, torch_rows, eager_torch, phases, unpack_base and
 # pack_logs_on_exit.
 T0=$(date +%s)
 END=${END:-540}
@@ -56,6 +56,15 @@ torch_rows() {  # seconds kept in reserve, our rows' JSON, presets, batches, tor
     --weights /tmp/bench-weights --presets "$3" --batches "$4" --precisions bf16 --compile "$5" \
     --cuda-json "$2" --out "$L/torch.md" > "$L/torch.txt" 2>&1
   elapsed torch; grep -v Warning "$L/torch.txt" | tail -14
+}
+
+eager_torch() {  # presets: eager PyTorch on the same weights at 512 and 4096 queries (H100s only)
+  grep -q H100 "$L/card.txt" || { echo "== torch: not an H100, skipped"; return 0; }
+  elapsed "== eager PyTorch, compact models, same weights"
+  PYTHONUNBUFFERED=1 timeout 200 python3 bench/torch_inference.py --weights /tmp/bench-weights \
+    --presets "$1" --batches 512,4096 --precisions bf16 --compile "" \
+    --out "$L/torch.md" > "$L/torch.txt" 2>&1
+  grep -v Warning "$L/torch.txt" | tail -8
 }
 
 pack_logs_on_exit() {  # $L packed as $OUT/logs.tar.gz when the script ends (what comes back)

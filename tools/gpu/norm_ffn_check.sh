@@ -93,13 +93,7 @@ for name, unit, *values in zip(head, units, *data):
         print(f"{short[:70]:70s} {unit[:8]:8s}", " ".join(f"{v:.3g}" for v in vals))
 PY
       done ;;
-    torch)
-      grep -q H100 "$L/card.txt" || { echo "== torch: not an H100, skipped"; continue; }
-      elapsed "== eager PyTorch, compact models, same weights"
-      PYTHONUNBUFFERED=1 timeout 200 python3 bench/torch_inference.py --weights /tmp/bench-weights \
-        --presets ${TORCH_PRESETS:-compact-256} --batches 512,4096 --precisions bf16 --compile "" \
-        --out "$L/torch.md" > "$L/torch.txt" 2>&1
-      grep -v Warning "$L/torch.txt" | tail -8 ;;
+    torch) eager_torch "${TORCH_PRESETS:-compact-256}" ;;
     tests)
       elapsed "== all CUDA tests"
       timeout 300 "$B/riskstar_tests" --gtest_filter='CublasLt.*:Cuda*.*' > "$L/tests.log" 2>&1

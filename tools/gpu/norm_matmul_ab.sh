@@ -64,13 +64,7 @@ for stage in $STAGES; do
       echo "rc $?"
       grep -E "norm_matmul_kernel|Duration|Memory Throughput|DRAM Throughput|Compute \(SM\) Throughput|Stall|Warp Cycles Per Issued" "$L/ncu.txt" |
         sed 's/ \{2,\}/ /g' | cut -c1-140 | head -60 ;;
-    torch)
-      grep -q H100 "$L/card.txt" || { echo "== torch: not an H100, skipped"; continue; }
-      elapsed "== eager PyTorch, compact models, same weights"
-      PYTHONUNBUFFERED=1 timeout 200 python3 bench/torch_inference.py --weights /tmp/bench-weights \
-        --presets ${TORCH_PRESETS:-compact-256} --batches 512,4096 --precisions bf16 --compile "" \
-        --out "$L/torch.md" > "$L/torch.txt" 2>&1
-      grep -v Warning "$L/torch.txt" | tail -8 ;;
+    torch) eager_torch "${TORCH_PRESETS:-compact-256}" ;;
     tests)
       pick=$(python3 - "$L" $PACKS <<'PY'
 import glob, json, sys
