@@ -1,8 +1,8 @@
 # Shared set-up of the GPU scripts that take a carried pack (pending_kernels_check.sh,
-# large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh, norm_matmul_ab.sh, norm_ffn_*.sh); sourced
-# after the caller sets OUT. Unpacks .deps and the pack into $BIN, makes $L (logs), records the
-# card, and defines elapsed, left, bench, tests, torch_rows, eager_torch, phases, unpack_base and
-# pack_logs_on_exit.
+# large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh, norm_matmul_ab.sh,
+# norm_ffn_check.sh, norm_ffn_default_check.sh); sourced after the caller sets OUT. Unpacks .deps
+# and the pack into $BIN, makes $L (logs), records the card, and defines elapsed, left, bench,
+# tests, torch_rows, eager_torch, phases, unpack_base and pack_logs_on_exit.
 T0=$(date +%s)
 END=${END:-540}
 BIN=${BIN:-build-attn/carry}
