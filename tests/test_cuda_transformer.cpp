@@ -107,6 +107,25 @@ TransformerWeights rounded_like_bf16_path(const TransformerWeights& weights) {
   return copy;
 }
 
+struct NamedModel {
+  std::string name;
+  TransformerWeights weights;
+};
+
+// The models the normed kernels take: random compact-128 and compact-256 weights (seeds `seed`
+// and `seed + 1`), then the shipped wind-128 and wind-256 models where weights/ holds them.
+std::vector<NamedModel> compact_models(std::uint64_t seed) {
+  std::vector<NamedModel> models;
+  models.push_back({"compact-128", random_transformer(transformer_preset("compact-128"), seed)});
+  models.push_back(
+      {"compact-256", random_transformer(transformer_preset("compact-256"), seed + 1)});
+  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
+  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"})
+    if (std::filesystem::exists(directory / name))
+      models.push_back({name, load_transformer((directory / name).string())});
+  return models;
+}
+
 struct Case {
   std::string name;
   TransformerConfig config;
@@ -657,19 +676,8 @@ TEST(CudaTransformer, NormedKernelsAreTheDefault) {
 // with the normed FFN off so that every chunk's LN2 + fc1 takes the normed matmul too.
 TEST(CudaTransformer, NormMatmulMatchesCpu) {
   REQUIRE_GPU();
-  struct Model {
-    std::string name;
-    TransformerWeights weights;
-  };
-  std::vector<Model> models;
-  models.push_back({"compact-128", random_transformer(transformer_preset("compact-128"), 71)});
-  models.push_back({"compact-256", random_transformer(transformer_preset("compact-256"), 72)});
-  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
-  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"})
-    if (std::filesystem::exists(directory / name))
-      models.push_back({name, load_transformer((directory / name).string())});
   const int batch = 150;
-  for (const Model& m : models) {
+  for (const NamedModel& m : compact_models(71)) {
     CudaTransformer model(m.weights, CudaPrecision::bf16, 64);
     model.set_bf16_residual(true);
     model.set_norm_ffn(false);
@@ -714,19 +722,8 @@ TEST(CudaTransformer, NormMatmulMatchesCpu) {
 // chunks take the kernel, the last (22 queries) the per-op FFN.
 TEST(CudaTransformer, NormFfnMatchesCpu) {
   REQUIRE_GPU();
-  struct Model {
-    std::string name;
-    TransformerWeights weights;
-  };
-  std::vector<Model> models;
-  models.push_back({"compact-128", random_transformer(transformer_preset("compact-128"), 81)});
-  models.push_back({"compact-256", random_transformer(transformer_preset("compact-256"), 82)});
-  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
-  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"})
-    if (std::filesystem::exists(directory / name))
-      models.push_back({name, load_transformer((directory / name).string())});
   const int batch = 150;
-  for (const Model& m : models) {
+  for (const NamedModel& m : compact_models(81)) {
     CudaTransformer model(m.weights, CudaPrecision::bf16, 64);
     model.set_bf16_residual(true);
     model.set_norm_ffn(true);
