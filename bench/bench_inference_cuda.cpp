@@ -169,16 +169,13 @@ void select_path(CudaTransformer& model, Path path) {
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
   state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
   state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
+  const int chunk = std::min(batch, model.max_chunk());
   if (batch > 8)
-    state.SetLabel(model.ffn_path_name(std::min(batch, model.max_chunk())) +
+    state.SetLabel(model.ffn_path_name(chunk) +
                    (model.bf16_residual_active() ? ", bf16 stream" : "") +
                    (model.fused_final_pool_active() ? ", fused final pool" : "") +
-                   (model.norm_matmul_active() && model.bf16_residual_active() ? ", normed matmuls"
-                                                                               : "") +
-                   (model.norm_ffn_active() && model.bf16_residual_active() &&
-                            std::min(batch, model.max_chunk()) >= 64
-                        ? ", normed FFN"
-                        : ""));
+                   (model.norm_matmul_applies(chunk) ? ", normed matmuls" : "") +
+                   (model.norm_ffn_applies(chunk) ? ", normed FFN" : ""));
 }
 
 // Host risk map in, host table out: what the planner waits for per query.
@@ -308,7 +305,7 @@ bool register_all() {
         device_row("device/" + tag + "/norm_matmul", preset, precision, Path::norm_matmul,
                    {64, 512, 4096});
         device_row("device/" + tag + "/layernorm_kernels", preset, precision,
-                   Path::layernorm_kernels, {64, 512, 4096});
+                   Path::layernorm_kernels, {32, 64, 512, 4096});
         device_row("device/" + tag + "/norm_ffn", preset, precision, Path::norm_ffn,
                    {64, 512, 4096});
         device_row("device/" + tag + "/norm_ffn_norm_matmul", preset, precision,
@@ -323,7 +320,9 @@ bool register_all() {
                      {64, 512, 4096});
       }
       auto* device = device_row("device/" + tag, preset, precision, Path::per_op, {});
-      if (fusable) device->Arg(2)->Arg(4);
+      // 32 queries: past the small batches and under the normed FFN's least chunk, where the
+      // normed matmul does LN2 + fc1 (beside "/layernorm_kernels/32").
+      if (fusable) device->Arg(2)->Arg(4)->Arg(32);
       const bool paper_f32 = std::string(preset) == "paper" && precision == CudaPrecision::f32;
       // float32 at the paper's size runs without tensor cores: 4096 queries take seconds.
       for (int batch : {1, 8, 64, 512, 4096})

@@ -673,7 +673,8 @@ TEST(CudaTransformer, NormedKernelsAreTheDefault) {
 
 // LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; on the bf16 stream where the device
 // has sm_90a, on by default) against the CPU model and against the LayerNorm kernels + cuBLASLt,
-// with the normed FFN off so that every chunk's LN2 + fc1 takes the normed matmul too.
+// with the normed FFN off so that LN2 + fc1 takes the normed matmul too. 150 queries in chunks
+// of 64: at d_model 256 the last chunk (22 queries) keeps the LayerNorm kernels.
 TEST(CudaTransformer, NormMatmulMatchesCpu) {
   REQUIRE_GPU();
   const int batch = 150;
@@ -687,6 +688,9 @@ TEST(CudaTransformer, NormMatmulMatchesCpu) {
                   "build): not checked\n", m.name.c_str());
       continue;
     }
+    EXPECT_FALSE(model.norm_matmul_applies(8)) << m.name << ": 8 queries keep the float32 stream";
+    EXPECT_EQ(m.weights.config.d_model < 256, model.norm_matmul_applies(32)) << m.name;
+    EXPECT_TRUE(model.norm_matmul_applies(64)) << m.name;
     const TransformerWeights rounded = rounded_like_bf16_path(m.weights);
     const CpuTransformer cpu(rounded);
     const int T = m.weights.config.tokens();
@@ -732,6 +736,8 @@ TEST(CudaTransformer, NormFfnMatchesCpu) {
                   "build): not checked\n", m.name.c_str());
       continue;
     }
+    EXPECT_TRUE(model.norm_ffn_applies(64)) << m.name;
+    EXPECT_FALSE(model.norm_ffn_applies(63)) << m.name;
     const TransformerWeights rounded = rounded_like_bf16_path(m.weights);
     const CpuTransformer cpu(rounded);
     const int T = m.weights.config.tokens();

@@ -372,21 +372,6 @@ __global__ void ffn_image_kernel(const bf16* __restrict__ fc1, const bf16* __res
                  : fc2[static_cast<long>(64 * (p - depth_slots) + row) * d_ff + 64 * c + k];
 }
 
-template <int C>
-void launch_for(const NormFfnArgs& args, cudaStream_t stream) {
-  static const bool raised = [] {  // once, before any capture (norm_ffn_supports ran first)
-    CUDA_CHECK(cudaFuncSetAttribute(norm_ffn_kernel<C>, cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                    static_cast<int>(Layout<C>::kSharedBytes)));
-    return true;
-  }();
-  (void)raised;
-  const int row_tiles = (args.rows + kBlockRows - 1) / kBlockRows;
-  const int blocks =
-      std::min(row_tiles, current_device_attribute(cudaDevAttrMultiProcessorCount));
-  norm_ffn_kernel<C><<<blocks, kThreads, Layout<C>::kSharedBytes, stream>>>(args, row_tiles);
-  CUDA_CHECK(cudaGetLastError());
-}
-
 }  // namespace
 
 bool norm_ffn_supports(int channels, int d_ff, std::string* why) {
@@ -429,8 +414,11 @@ void launch_norm_ffn(const NormFfnArgs& args, cudaStream_t stream) {
                                 "both biases are all needed");
   if (args.rows < 0) throw std::invalid_argument("normed FFN: negative rows");
   if (args.rows == 0) return;
-  if (args.channels == 128) return launch_for<128>(args, stream);
-  launch_for<256>(args, stream);
+  if (args.channels == 128)
+    return launch_persistent_rows<norm_ffn_kernel<128>>(args, kBlockRows, kThreads,
+                                                        Layout<128>::kSharedBytes, stream);
+  launch_persistent_rows<norm_ffn_kernel<256>>(args, kBlockRows, kThreads,
+                                               Layout<256>::kSharedBytes, stream);
 }
 
 }  // namespace riskstar::cuda

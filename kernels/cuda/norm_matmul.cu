@@ -341,22 +341,6 @@ __global__ void weight_image_kernel(const bf16* __restrict__ weight, int outputs
       weight[static_cast<long>(n) * channels + stored_channel(k)];
 }
 
-template <int C>
-void launch_for(const NormMatmulArgs& args, cudaStream_t stream) {
-  static const bool raised = [] {  // once, before any capture (norm_matmul_supports ran first)
-    CUDA_CHECK(cudaFuncSetAttribute(norm_matmul_kernel<C>,
-                                    cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                    static_cast<int>(Layout<C>::kSharedBytes)));
-    return true;
-  }();
-  (void)raised;
-  const int row_tiles = (args.rows + kBlockRows - 1) / kBlockRows;
-  const int blocks =
-      std::min(row_tiles, current_device_attribute(cudaDevAttrMultiProcessorCount));
-  norm_matmul_kernel<C><<<blocks, kThreads, Layout<C>::kSharedBytes, stream>>>(args, row_tiles);
-  CUDA_CHECK(cudaGetLastError());
-}
-
 }  // namespace
 
 bool norm_matmul_supports(int channels, int outputs, std::string* why) {
@@ -396,8 +380,11 @@ void launch_norm_matmul(const NormMatmulArgs& args, cudaStream_t stream) {
                                 "and out are all needed");
   if (args.rows < 0) throw std::invalid_argument("normed matmul: negative rows");
   if (args.rows == 0) return;
-  if (args.channels == 128) return launch_for<128>(args, stream);
-  launch_for<256>(args, stream);
+  if (args.channels == 128)
+    return launch_persistent_rows<norm_matmul_kernel<128>>(args, kBlockRows, kThreads,
+                                                           Layout<128>::kSharedBytes, stream);
+  launch_persistent_rows<norm_matmul_kernel<256>>(args, kBlockRows, kThreads,
+                                                  Layout<256>::kSharedBytes, stream);
 }
 
 }  // namespace riskstar::cuda

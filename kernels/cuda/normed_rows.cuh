@@ -2,13 +2,16 @@
 // product: four lanes `kStride` apart share a row of C channels, the lane at place p (0 to 3)
 // holding the row's 16-byte chunks p, p + 4, ... (C / 32 of them) as bf16 pairs. Each kernel
 // then packs the normalised pairs where its products read them (A fragments, a shared panel).
-// Included from .cu files only.
+// Also the host launch both persistent kernels share. Included from .cu files only.
 #pragma once
 
 #include <cuda_bf16.h>
 
+#include <algorithm>
+#include <cstddef>
 #include <cstdint>
 
+#include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_math.cuh"
 
 namespace riskstar::cuda {
@@ -72,6 +75,26 @@ __device__ __forceinline__ void normalise_chunk(const uint32_t (&chunk)[4], int 
         (high_bf16(chunk[e]) - mean) * inverse_std * gamma[2 * e + 1] + beta[2 * e + 1];
     packed[e] = pack_bf16(y0, y1);
   }
+}
+
+// Launches a persistent normed kernel `kKernel(args, row_tiles)`: at most one block a
+// multiprocessor, each walking tiles of `block_rows` rows from its index in steps of the grid.
+// The shared-memory limit is raised once per kernel (the first launch comes from the engine's
+// set-up, before any capture), so later launches can be captured into graphs.
+template <auto kKernel, typename Args>
+void launch_persistent_rows(const Args& args, int block_rows, int threads,
+                            std::size_t shared_bytes, cudaStream_t stream) {
+  static const bool raised = [shared_bytes] {
+    CUDA_CHECK(cudaFuncSetAttribute(kKernel, cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                    static_cast<int>(shared_bytes)));
+    return true;
+  }();
+  (void)raised;
+  const int row_tiles = (args.rows + block_rows - 1) / block_rows;
+  const int blocks =
+      std::min(row_tiles, current_device_attribute(cudaDevAttrMultiProcessorCount));
+  kKernel<<<blocks, threads, shared_bytes, stream>>>(args, row_tiles);
+  CUDA_CHECK(cudaGetLastError());
 }
 
 }  // namespace riskstar::cuda

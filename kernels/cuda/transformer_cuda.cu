@@ -71,6 +71,8 @@ class CudaTransformer::Engine {
   virtual bool norm_matmul_active() const = 0;
   virtual void set_norm_ffn(bool enabled) = 0;
   virtual bool norm_ffn_active() const = 0;
+  virtual bool norm_matmul_applies(int count) const = 0;
+  virtual bool norm_ffn_applies(int count) const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
 };
@@ -129,6 +131,13 @@ constexpr int kSmallBatchMax = 8;
 // The least queries a chunk for the normed FFN (set_norm_ffn): 16,384 rows, 128 of its 128-row
 // tiles, about one a multiprocessor; smaller chunks keep the per-op FFN.
 constexpr int kNormFfnMinBatch = 64;
+
+// The least d_model at which the normed matmul (set_norm_matmul) also needs chunks of
+// kNormFfnMinBatch queries: each of its blocks takes every output column of a 128-row tile, so
+// a chunk of 32 queries fills 64 multiprocessors of an H100's 132. At d_model 256 that chunk
+// ran 15% slower than the LayerNorm kernels + cuBLASLt (370 against 322 us); at d_model 128 it
+// stayed 10% faster (154 against 171 us; bench/HISTORY.md "v28", session 41).
+constexpr int kNormMatmulWideChannels = 256;
 
 // Lanes of an engine built without a chunk (RISKSTAR_CUDA_LANES overrides).
 constexpr int kDefaultLanes = 2;
@@ -365,6 +374,15 @@ class EngineImpl final : public CudaTransformer::Engine {
     norm_ffn_ = enabled && norm_ffn_supported_;
   }
   bool norm_ffn_active() const override { return norm_ffn_; }
+  // What a chunk of `count` queries takes (run_layers_on). Both kernels need the bf16 stream;
+  // the normed FFN's grid, and at d_model 256 the normed matmul's, a chunk of kNormFfnMinBatch.
+  bool norm_matmul_applies(int count) const override {
+    return on_bf16_stream(count) && norm_matmul_ &&
+           (config_.d_model < kNormMatmulWideChannels || count >= kNormFfnMinBatch);
+  }
+  bool norm_ffn_applies(int count) const override {
+    return on_bf16_stream(count) && norm_ffn_ && count >= kNormFfnMinBatch;
+  }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
     if (timed && timed_ffn_paths_.count(timed_size_class(batch)) == 0) return "untimed";
@@ -949,15 +967,17 @@ class EngineImpl final : public CudaTransformer::Engine {
     run_layers(risk, start, goal, count, out, ffn_path(count));
   }
 
+  // Chunks of up to 8 queries keep the float32 stream: at one query the bf16 one measured
+  // 1.6-2.4% slower for the paper's model and no faster for the compact ones
+  // (bench/HISTORY.md v14).
+  bool on_bf16_stream(int count) const { return bf16_residual_ && count > kSmallBatchMax; }
+
   // The per-op pass of one chunk, with the FFN sublayer as `ffn` says, on the float32 residual
-  // stream or (bf16_residual_active) the bf16 one, which takes the per-op FFN.
+  // stream or (on_bf16_stream) the bf16 one, which takes the per-op FFN.
   void run_layers(const float* risk, const int* start, const int* goal, int count, float* out,
                   FfnPath ffn) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      // Chunks of up to 8 queries keep the float32 stream: at one query the bf16 one measured
-      // 1.6-2.4% slower for the paper's model and no faster for the compact ones
-      // (bench/HISTORY.md v14).
-      if (bf16_residual_active() && count > kSmallBatchMax) {
+      if (on_bf16_stream(count)) {
         run_layers_on(lane_->x_bf16.get(), risk, start, goal, count, out, FfnPath::per_op);
         return;
       }
@@ -1002,13 +1022,12 @@ class EngineImpl final : public CudaTransformer::Engine {
     const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
                             count > kSmallBatchMax;
     // LN1 + QKV and LN2 + fc1 as normed matmuls: the normed rows never reach device memory.
-    bool normed_matmuls = false;
-    if constexpr (kBf16Stream) normed_matmuls = norm_matmul_ && pre && !fused_ffn;
-    // LN2 + fc1 + fc2 as the normed FFN (set_norm_ffn): neither the normed rows nor the hidden
-    // reach device memory. Under kNormFfnMinBatch queries its grid leaves multiprocessors idle.
-    bool normed_ffn = false;
-    if constexpr (kBf16Stream)
-      normed_ffn = norm_ffn_ && pre && !fused_ffn && count >= kNormFfnMinBatch;
+    // LN2 + fc1 + fc2 as the normed FFN: neither the normed rows nor the hidden do.
+    bool normed_matmuls = false, normed_ffn = false;
+    if constexpr (kBf16Stream) {
+      normed_matmuls = !fused_ffn && norm_matmul_applies(count);
+      normed_ffn = !fused_ffn && norm_ffn_applies(count);
+    }
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
@@ -1230,6 +1249,10 @@ void CudaTransformer::set_norm_matmul(bool enabled) { engine_->set_norm_matmul(e
 bool CudaTransformer::norm_matmul_active() const { return engine_->norm_matmul_active(); }
 void CudaTransformer::set_norm_ffn(bool enabled) { engine_->set_norm_ffn(enabled); }
 bool CudaTransformer::norm_ffn_active() const { return engine_->norm_ffn_active(); }
+bool CudaTransformer::norm_matmul_applies(int chunk) const {
+  return engine_->norm_matmul_applies(chunk);
+}
+bool CudaTransformer::norm_ffn_applies(int chunk) const { return engine_->norm_ffn_applies(chunk); }
 CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
                                                                        int start, int goal,
                                                                        int runs) {
@@ -1282,10 +1305,11 @@ bool CudaTransformer::default_fused_final_pool() {
 
 // RISKSTAR_CUDA_NORM_MATMUL=1 or =0 decides; unset, on (where the kernel takes the model:
 // set_norm_matmul). Since the normed FFN became the default (bench/HISTORY.md "v28") it does LN1 +
-// QKV of chunks of 64 queries or more, and LN2 + fc1 too only under 64. Beside the LayerNorm
-// kernels + cuBLASLt in one run, with the normed FFN on, at compact-256: on an H100 3.1-3.3%
-// faster at 4096 queries and 0.3-0.7% at 512; on an H200 0.3-0.9% faster at 4096 and 0.5-0.7%
-// slower at 512. compact-128: faster on both cards since v25e.
+// QKV of chunks of 64 queries or more, and LN2 + fc1 too under 64 at d_model 128 only
+// (norm_matmul_applies). Beside the LayerNorm kernels + cuBLASLt in one run, with the normed FFN
+// on, at compact-256: on an H100 3.1-3.3% faster at 4096 queries and 0.3-0.7% at 512; on an
+// H200 0.3-0.9% faster at 4096 and 0.5-0.7% slower at 512. compact-128: faster on both cards
+// since v25e.
 bool CudaTransformer::default_norm_matmul(const TransformerConfig& config) {
   (void)config;
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_MATMUL");

@@ -147,8 +147,9 @@ class CudaTransformer {
   // device and a build with sm_90a; elsewhere set_norm_matmul(true) leaves it off. It is on by
   // default (default_norm_matmul; RISKSTAR_CUDA_NORM_MATMUL=0 turns it off): with the normed FFN
   // below, also the default, it does LN1 + QKV of chunks of 64 queries or more, and LN2 + fc1
-  // only under 64 (bench/HISTORY.md "v25e", "v27", "v28"). Chunks of up to 8 queries keep the
-  // float32 stream, and so the LayerNorm kernels and cuBLASLt.
+  // only under 64, at d_model 128 alone (norm_matmul_applies; bench/HISTORY.md "v25e", "v27",
+  // "v28"). Chunks of up to 8 queries keep the float32 stream, and so the LayerNorm kernels and
+  // cuBLASLt.
   void set_norm_matmul(bool enabled);
   bool norm_matmul_active() const;
   static bool default_norm_matmul(const TransformerConfig& config);
@@ -164,6 +165,14 @@ class CudaTransformer {
   void set_norm_ffn(bool enabled);
   bool norm_ffn_active() const;
   static bool default_norm_ffn(const TransformerConfig& config);
+
+  // Whether a chunk of `chunk` queries (at most max_chunk) takes LN1 + QKV, and where the normed
+  // FFN does not, LN2 + fc1, as normed matmuls; and whether it takes the normed FFN. Both need
+  // the bf16 stream (chunks of more than 8 queries); the normed FFN needs chunks of 64 or more,
+  // and at d_model 256 so does the normed matmul (a chunk of 32 queries ran 15% slower through
+  // it than through the LayerNorm kernels + cuBLASLt on an H100, bench/HISTORY.md "v28").
+  bool norm_matmul_applies(int chunk) const;
+  bool norm_ffn_applies(int chunk) const;
 
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
