@@ -24,6 +24,7 @@
 #include "engine/errors.h"
 #include "kernels/cuda/batch_cut.h"
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/dependent_launch.h"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/transformer_cuda.h"
@@ -669,6 +670,46 @@ TEST(CudaTransformer, NormedKernelsAreTheDefault) {
   EXPECT_FALSE(CudaTransformer::default_norm_ffn(transformer_preset("compact-256")));
   unsetenv("RISKSTAR_CUDA_NORM_MATMUL");
   unsetenv("RISKSTAR_CUDA_NORM_FFN");
+}
+
+// Our kernels as programmatic dependent launches (cuda::set_dependent_launches, the default):
+// the same kernels in the same order, each waiting for the grid ahead of it, so every output
+// equals the plain launches' bit for bit: one query through the single-query graph (captured with each
+// setting), 3 queries, and 40 (the bf16 stream's chunk), per-op, for each width and precision.
+TEST(CudaTransformer, DependentLaunchesMatchPlainLaunches) {
+  REQUIRE_GPU();
+  struct Model {
+    const char* preset;
+    CudaPrecision precision;
+  };
+  const bool setting = cuda::set_dependent_launches(false);
+  const Model models[] = {{"paper", CudaPrecision::bf16},
+                          {"compact-128", CudaPrecision::bf16},
+                          {"compact-256", CudaPrecision::bf16},
+                          {"compact-256", CudaPrecision::f32}};
+  for (const Model& m : models) {
+    const TransformerWeights weights = random_transformer(transformer_preset(m.preset), 91);
+    const int T = weights.config.tokens();
+    for (int batch : {1, 3, 40}) {
+      const Queries q = random_queries(weights.config, batch, 93 + batch);
+      std::vector<float> plain(std::size_t(batch) * T, NAN), dependent(plain.size(), NAN);
+      for (bool on : {false, true}) {
+        cuda::set_dependent_launches(on);
+        CudaTransformer model(weights, m.precision);
+        model.set_fused_kernel(false);
+        model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch,
+                      on ? dependent.data() : plain.data());
+      }
+      const std::string where = std::string(m.preset) + " " +
+                                cuda_precision_name(m.precision) + ", " +
+                                std::to_string(batch) + " queries";
+      EXPECT_TRUE(std::all_of(plain.begin(), plain.end(), [](float v) { return std::isfinite(v); }))
+          << where;
+      EXPECT_EQ(0, std::memcmp(plain.data(), dependent.data(), plain.size() * sizeof(float)))
+          << where << ": dependent launches changed the result";
+    }
+  }
+  cuda::set_dependent_launches(setting);
 }
 
 // LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; on the bf16 stream where the device

@@ -16,6 +16,7 @@
 #include <string>
 
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
 
 namespace riskstar::cuda {
@@ -768,6 +769,7 @@ __global__ void __launch_bounds__(SPLIT * 32)
   const int first_tile = warp * tiles_each + min(warp, extra);
   // Only warps with tiles have slots: warps 0 .. min(SPLIT, tile_count) - 1.
   bf16* slots = reinterpret_cast<bf16*>(shared_bytes) + warp * stages * 2 * kTileElements;
+  wait_for_previous_grid();  // qkv is the previous kernel's
 
   auto load_tile = [&](int slot, int tile) {
     bf16* key_tile = slots + 2 * slot * kTileElements;
@@ -1081,10 +1083,9 @@ void launch_bf16_split(const bf16* qkv, int batch, int tokens, int channels, int
                        bf16* out, cudaStream_t stream, const SplitPlan& plan) {
   const int head_dim = channels / heads;
   const dim3 grid((tokens + 15) / 16, heads, batch);
-  attention_bf16_split_kernel<DP, SPLIT><<<grid, SPLIT * 32, plan.shared, stream>>>(
-      qkv, out, tokens, channels, head_dim, kLog2e / std::sqrt(static_cast<float>(head_dim)),
-      plan.stages);
-  CUDA_CHECK(cudaGetLastError());
+  launch_dependent(attention_bf16_split_kernel<DP, SPLIT>, grid, SPLIT * 32, plan.shared, stream,
+                   qkv, out, tokens, channels, head_dim,
+                   kLog2e / std::sqrt(static_cast<float>(head_dim)), plan.stages);
 }
 
 template <int DP>

@@ -9,6 +9,7 @@
 #include <string>
 
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
 #include "kernels/cuda/vector_rows.cuh"
 
@@ -25,6 +26,8 @@ __global__ void __launch_bounds__(kRowsPerBlock * 32)
                               const float* __restrict__ delta_bias,
                               const float* __restrict__ weight, const float* __restrict__ bias,
                               int rows, int channels, float eps, OutT* __restrict__ normed) {
+  wait_for_previous_grid();
+  allow_next_grid();
   const int lane = threadIdx.x & 31;
   const long row = static_cast<long>(blockIdx.x) * kRowsPerBlock + (threadIdx.x >> 5);
   if (row >= rows) return;
@@ -100,6 +103,8 @@ __global__ void __launch_bounds__(kVectorWarps * 32)
   bool valid[V];
   float gamma[V][8], beta[V][8];
   load_row_affine<G, V>(weight, bias, channels, member, valid, gamma, beta);
+  wait_for_previous_grid();  // the weights above are the model's; x and delta are the pass's
+  allow_next_grid();
   float values[kSteps][V][8];
 #pragma unroll
   for (int s = 0; s < kSteps; ++s) {
@@ -161,9 +166,8 @@ void launch_vector_variant(ResidualMode mode, XT* x, const float* delta, const f
                            float eps, OutT* normed, cudaStream_t stream) {
   constexpr int kRowsPerVectorBlock = kVectorWarps * (32 / G) * vector_steps(V);
   const int blocks = (rows + kRowsPerVectorBlock - 1) / kRowsPerVectorBlock;
-  residual_layernorm_vector_kernel<XT, OutT, G, V><<<blocks, kVectorWarps * 32, 0, stream>>>(
-      mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
-  CUDA_CHECK(cudaGetLastError());
+  launch_dependent(residual_layernorm_vector_kernel<XT, OutT, G, V>, blocks, kVectorWarps * 32, 0,
+                   stream, mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
 }
 
 template <typename XT, typename OutT, int VPL>
@@ -171,9 +175,8 @@ void launch_variant(ResidualMode mode, XT* x, const float* delta, const float* d
                     const float* weight, const float* bias, int rows, int channels, float eps,
                     OutT* normed, cudaStream_t stream) {
   const int blocks = (rows + kRowsPerBlock - 1) / kRowsPerBlock;
-  residual_layernorm_kernel<XT, OutT, VPL><<<blocks, kRowsPerBlock * 32, 0, stream>>>(
-      mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
-  CUDA_CHECK(cudaGetLastError());
+  launch_dependent(residual_layernorm_kernel<XT, OutT, VPL>, blocks, kRowsPerBlock * 32, 0, stream,
+                   mode, x, delta, delta_bias, weight, bias, rows, channels, eps, normed);
 }
 
 }  // namespace

@@ -7,6 +7,7 @@
 #include <string>
 
 #include "kernels/cuda/cuda_check.cuh"
+#include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
 #include "kernels/cuda/vector_rows.cuh"
 
@@ -23,6 +24,8 @@ __global__ void __launch_bounds__(kPoolChannels * kPoolGroups)
     mean_pool_kernel(const XT* __restrict__ x, int tokens, int channels,
                      float* __restrict__ pooled) {
   __shared__ float partial[kPoolGroups][kPoolChannels];
+  wait_for_previous_grid();
+  allow_next_grid();
   const int lane = threadIdx.x & 31;
   const int group = threadIdx.x >> 5;
   const int c = blockIdx.x * kPoolChannels + lane;
@@ -51,6 +54,7 @@ __global__ void __launch_bounds__(kHeadWarps * 32)
     head_kernel(const float* __restrict__ pooled, const Scalar* __restrict__ head_weight,
                 const float* __restrict__ head_bias, int tokens, int channels, float scale,
                 float offset, float* __restrict__ out) {
+  wait_for_previous_grid();
   const int lane = threadIdx.x & 31;
   const int j = blockIdx.x * kHeadWarps + (threadIdx.x >> 5);
   const long b = blockIdx.y;
@@ -317,14 +321,11 @@ void launch_mean_pool_head(const XT* x, const Scalar* head_weight, const float* 
                            int batch, int tokens, int channels, float scale, float offset,
                            float* pooled, float* out, cudaStream_t stream) {
   const dim3 pool_grid((channels + kPoolChannels - 1) / kPoolChannels, batch);
-  mean_pool_kernel<XT><<<pool_grid, kPoolChannels * kPoolGroups, 0, stream>>>(x, tokens, channels,
-                                                                          pooled);
-  CUDA_CHECK(cudaGetLastError());
+  launch_dependent(mean_pool_kernel<XT>, pool_grid, kPoolChannels * kPoolGroups, 0, stream, x,
+                   tokens, channels, pooled);
   const dim3 head_grid((tokens + kHeadWarps - 1) / kHeadWarps, batch);
-  head_kernel<Scalar><<<head_grid, kHeadWarps * 32, 0, stream>>>(pooled, head_weight, head_bias,
-                                                                 tokens, channels, scale, offset,
-                                                                 out);
-  CUDA_CHECK(cudaGetLastError());
+  launch_dependent(head_kernel<Scalar>, head_grid, kHeadWarps * 32, 0, stream, pooled,
+                   head_weight, head_bias, tokens, channels, scale, offset, out);
 }
 
 #define RISKSTAR_POOL_INSTANCE(Scalar, XT)                                               \
