@@ -176,6 +176,8 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
                    (model.fused_final_pool_active() ? ", fused final pool" : "") +
                    (model.norm_matmul_applies(chunk) ? ", normed matmuls" : "") +
                    (model.norm_ffn_applies(chunk) ? ", normed FFN" : ""));
+  else if (model.cluster_matmul_applies(chunk) && !(model.fused_kernel_active() && batch <= 8))
+    state.SetLabel("cluster matmul");
 }
 
 // Host risk map in, host table out: what the planner waits for per query.

@@ -18,6 +18,7 @@
 #include <vector>
 
 #include "kernels/cuda/attention.cuh"
+#include "kernels/cuda/cluster_matmul.cuh"
 #include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_ffn.cuh"
@@ -772,6 +773,118 @@ TEST(CudaOps, Bf16StreamLayerNormMeanPoolHeadMatchesReference) {
 // than multiprocessors (so that blocks take several tiles), column tile counts that leave groups
 // of four, two and one, both widths, with and without bias and ReLU; the output poisoned before
 // each run, repeats bit-identical.
+// The cluster matmul (split along K over a cluster, sm_90a) against cpu_ops::linear on bf16
+// operands, for every output it writes: bf16 with no bias, a bias, a bias and ReLU (qkv, fc1);
+// float32 with a bias, written and added onto a residual (proj, fc2). Shapes: the paper's four
+// projections at one query (256 rows) and at two, partial row tiles, column tiles and K steps
+// (K 72: a step and an eighth), one row, and compact-256's at three queries; the split each
+// shape got is printed. Outputs poisoned before each run; repeats bit-identical.
+TEST(CudaOps, ClusterMatmulMatchesReference) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!cuda::cluster_matmul_supports(864, 2592, &why)) GTEST_SKIP() << "skipped: " << why;
+  struct Shape {
+    int rows, in, out;
+  };
+  for (Shape s : {Shape{256, 864, 2592}, Shape{256, 864, 864}, Shape{256, 864, 3456},
+                  Shape{256, 3456, 864}, Shape{512, 864, 2592}, Shape{100, 72, 200},
+                  Shape{1, 8, 8}, Shape{768, 256, 1024}, Shape{300, 1024, 256}}) {
+    const std::string where = std::to_string(s.rows) + " rows, " + std::to_string(s.in) + " -> " +
+                              std::to_string(s.out) + " (split " +
+                              std::to_string(cuda::cluster_matmul_split(s.rows, s.in, s.out)) + ")";
+    const auto in = rounded_bf16(uniform(std::size_t(s.rows) * s.in, -1.0f, 1.0f));
+    const auto weight = rounded_bf16(uniform(std::size_t(s.out) * s.in, -0.2f, 0.2f));
+    const auto bias = rounded_bf16(uniform(s.out, -0.5f, 0.5f));
+    auto d_in = to_device<bf16>(in), d_weight = to_device<bf16>(weight);
+    auto d_bias_bf16 = to_device<bf16>(bias);
+    auto d_bias_f32 = to_device<float>(bias);
+    cuda::ClusterMatmulArgs args;
+    args.in = d_in.get();
+    args.weight = d_weight.get();
+    args.rows = s.rows;
+    args.in_features = s.in;
+    args.out_features = s.out;
+    std::vector<float> ref(std::size_t(s.rows) * s.out);
+    double worst = 0.0;
+    for (auto epilogue : {cuda::GemmEpilogue::none, cuda::GemmEpilogue::bias,
+                          cuda::GemmEpilogue::bias_relu}) {
+      const float* b = epilogue == cuda::GemmEpilogue::none ? nullptr : bias.data();
+      if (epilogue == cuda::GemmEpilogue::bias_relu)
+        cpu_ops::linear_relu(in.data(), weight.data(), b, s.rows, s.in, s.out, ref.data());
+      else
+        cpu_ops::linear(in.data(), weight.data(), b, s.rows, s.in, s.out, ref.data());
+      args.epilogue = epilogue;
+      args.out_type = cuda::ElementType::bf16;
+      args.bias = b ? d_bias_bf16.get() : nullptr;
+      args.accumulate = false;
+      DeviceBuffer<bf16> out(ref.size());
+      std::vector<float> first;
+      for (int repeat = 0; repeat < 2; ++repeat) {
+        poison(out);
+        args.out = out.get();
+        cuda::launch_cluster_matmul(args, nullptr);
+        const auto got = to_host(out);
+        const double error = relative_error(got, ref);
+        worst = std::max(worst, error);
+        // bf16 rounding of the output alone is up to 2^-9 relative.
+        EXPECT_LT(error, 4e-3) << where << ", bf16 out, epilogue " << int(epilogue);
+        if (repeat == 0) first = got;
+        else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
+      }
+      if (epilogue == cuda::GemmEpilogue::bias_relu) continue;
+      args.out_type = cuda::ElementType::f32;
+      args.bias = b ? d_bias_f32.get() : nullptr;
+      DeviceBuffer<float> out32(ref.size());
+      poison(out32);
+      args.out = out32.get();
+      cuda::launch_cluster_matmul(args, nullptr);
+      // float32 output of bf16 operands: only the order of the float32 sums differs.
+      EXPECT_LT(relative_error(to_host(out32), ref), 1e-5) << where << ", float32 out";
+      const auto residual = uniform(ref.size(), -1.0f, 1.0f);
+      std::vector<float> expected(ref.size()), first32;
+      for (std::size_t i = 0; i < ref.size(); ++i) expected[i] = residual[i] + ref[i];
+      for (int repeat = 0; repeat < 2; ++repeat) {
+        auto accumulated = to_device<float>(residual);
+        args.out = accumulated.get();
+        args.accumulate = true;
+        cuda::launch_cluster_matmul(args, nullptr);
+        const auto got = to_host(accumulated);
+        EXPECT_LT(relative_error(got, expected), 1e-5) << where << ", accumulate";
+        if (repeat == 0) first32 = got;
+        else EXPECT_EQ(0, std::memcmp(first32.data(), got.data(), got.size() * 4)) << where;
+      }
+      args.accumulate = false;
+    }
+    std::printf("[ cluster matmul ] %s: bf16 relative error up to %.2e\n", where.c_str(), worst);
+  }
+}
+
+TEST(CudaOps, ClusterMatmulRefusesWhatItCannotRun) {
+  REQUIRE_GPU();
+  std::string why;
+  EXPECT_FALSE(cuda::cluster_matmul_supports(100, 256, &why));
+  EXPECT_NE(why.find("multiples of 8"), std::string::npos) << why;
+  EXPECT_FALSE(cuda::cluster_matmul_supports(256, 0, &why));
+  if (!cuda::cluster_matmul_supports(256, 256)) return;  // the rest needs a device that runs it
+  DeviceBuffer<bf16> in(256 * 256), weight(256 * 256), out(256 * 256);
+  cuda::ClusterMatmulArgs args;
+  args.in = in.get();
+  args.weight = weight.get();
+  args.out = out.get();
+  args.rows = 256;
+  args.in_features = 256;
+  args.out_features = 256;
+  args.epilogue = cuda::GemmEpilogue::none;
+  args.accumulate = true;  // onto a bf16 output
+  EXPECT_THROW(cuda::launch_cluster_matmul(args, nullptr), std::invalid_argument);
+  args.accumulate = false;
+  args.epilogue = cuda::GemmEpilogue::bias;  // without a bias
+  EXPECT_THROW(cuda::launch_cluster_matmul(args, nullptr), std::invalid_argument);
+  args.epilogue = cuda::GemmEpilogue::none;
+  args.in = static_cast<const bf16*>(in.get()) + 1;  // off the 16-byte grid
+  EXPECT_THROW(cuda::launch_cluster_matmul(args, nullptr), std::invalid_argument);
+}
+
 TEST(CudaOps, NormMatmulMatchesReference) {
   REQUIRE_GPU();
   std::string why;

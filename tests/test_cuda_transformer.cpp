@@ -712,6 +712,58 @@ TEST(CudaTransformer, DependentLaunchesMatchPlainLaunches) {
   cuda::set_dependent_launches(setting);
 }
 
+// The small chunks' projections on the cluster matmul (set_cluster_matmul: opt-in, where the
+// device has sm_90a) against the CPU model and against cuBLASLt: the paper configuration at one
+// query (the single-query graph) and three, compact-256 (per-op path) at one and eight; repeated
+// runs bit-identical. Float32 models and the bf16 stream's chunks never take it.
+TEST(CudaTransformer, ClusterMatmulMatchesCpu) {
+  REQUIRE_GPU();
+  for (const char* preset : {"paper", "compact-256"}) {
+    const TransformerWeights weights = random_transformer(transformer_preset(preset), 95);
+    CudaTransformer model(weights, CudaPrecision::bf16);
+    model.set_fused_kernel(false);
+    model.set_cluster_matmul(true);
+    if (!model.cluster_matmul_active()) {
+      std::printf("[ NOTE     ] %s: no cluster matmul here (compute capability 9.0 and an sm_90a "
+                  "build): not checked\n", preset);
+      return;
+    }
+    EXPECT_TRUE(model.cluster_matmul_applies(1)) << preset;
+    EXPECT_TRUE(model.cluster_matmul_applies(8)) << preset;
+    EXPECT_FALSE(model.cluster_matmul_applies(9)) << preset << ": the bf16 stream's chunk";
+    const TransformerWeights rounded = rounded_like_bf16_path(weights);
+    const CpuTransformer cpu(rounded);
+    const int T = weights.config.tokens();
+    for (int batch : {1, std::string(preset) == "paper" ? 3 : 8}) {
+      const Queries q = random_queries(weights.config, batch, 97 + batch);
+      std::vector<float> ref(std::size_t(batch) * T), first(ref.size(), NAN),
+          second(ref.size(), NAN), lt(ref.size(), NAN);
+      cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+      model.set_cluster_matmul(true);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, first.data());
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
+      model.set_cluster_matmul(false);
+      EXPECT_FALSE(model.cluster_matmul_applies(batch));
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, lt.data());
+      const double error = relative_error(first, ref), lt_error = relative_error(lt, ref);
+      std::printf("[ cluster matmul ] %s, %d queries: relative error %.2e (cuBLASLt %.2e)\n",
+                  preset, batch, error, lt_error);
+      EXPECT_LT(error, 1e-2) << preset << " batch " << batch;
+      EXPECT_LT(error, 2.0 * lt_error + 1e-3) << preset << " batch " << batch;
+      EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+          << preset << " batch " << batch << ": repeated runs differ";
+    }
+  }
+  CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 96), CudaPrecision::f32);
+  f32.set_cluster_matmul(true);
+  EXPECT_FALSE(f32.cluster_matmul_active());
+  // Off unless asked for (it measured slower than cuBLASLt on the single-query graphs).
+  if (std::getenv("RISKSTAR_CUDA_CLUSTER_MATMUL") == nullptr) {
+    CudaTransformer plain(random_transformer(transformer_preset("paper"), 98), CudaPrecision::bf16);
+    EXPECT_FALSE(plain.cluster_matmul_active());
+  }
+}
+
 // LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; on the bf16 stream where the device
 // has sm_90a, on by default) against the CPU model and against the LayerNorm kernels + cuBLASLt,
 // with the normed FFN off so that LN2 + fc1 takes the normed matmul too. 150 queries in chunks

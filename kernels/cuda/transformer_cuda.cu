@@ -19,6 +19,7 @@
 #include "engine/errors.h"
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/batch_cut.h"
+#include "kernels/cuda/cluster_matmul.cuh"
 #include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_buffer.h"
@@ -73,6 +74,9 @@ class CudaTransformer::Engine {
   virtual bool norm_ffn_active() const = 0;
   virtual bool norm_matmul_applies(int count) const = 0;
   virtual bool norm_ffn_applies(int count) const = 0;
+  virtual void set_cluster_matmul(bool enabled) = 0;
+  virtual bool cluster_matmul_active() const = 0;
+  virtual bool cluster_matmul_applies(int count) const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
 };
@@ -221,6 +225,10 @@ class EngineImpl final : public CudaTransformer::Engine {
       set_bf16_residual(CudaTransformer::default_bf16_residual());
       set_norm_matmul(CudaTransformer::default_norm_matmul(config_));
       set_norm_ffn(CudaTransformer::default_norm_ffn(config_));
+      cluster_matmul_supported_ =
+          cuda::cluster_matmul_supports(C, 3 * C) && cuda::cluster_matmul_supports(C, C) &&
+          cuda::cluster_matmul_supports(C, F) && cuda::cluster_matmul_supports(F, C);
+      set_cluster_matmul(CudaTransformer::default_cluster_matmul());
     }
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
   }
@@ -382,6 +390,16 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
   bool norm_ffn_applies(int count) const override {
     return on_bf16_stream(count) && norm_ffn_ && count >= kNormFfnMinBatch;
+  }
+  void set_cluster_matmul(bool enabled) override {
+    enabled = enabled && cluster_matmul_supported_;
+    if (enabled != cluster_matmul_) drop_single_query_graph();
+    cluster_matmul_ = enabled;
+  }
+  bool cluster_matmul_active() const override { return cluster_matmul_; }
+  // The float32 stream's chunks (up to kSmallBatchMax queries) of bf16 models.
+  bool cluster_matmul_applies(int count) const override {
+    return cluster_matmul_ && !on_bf16_stream(count) && count <= kSmallBatchMax;
   }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
@@ -703,6 +721,31 @@ class EngineImpl final : public CudaTransformer::Engine {
 
   // out = epilogue(bf16(LN(x)) weight^T + bias) on the lane's stream. Called from the bf16
   // stream's pass only, so it is instantiated for the bf16 engine alone.
+  // One projection of the per-op pass, out (rows, N) = in (rows, K) weight^T [+ bias] [ReLU]
+  // (accumulate: out += ...): the cluster matmul where `cluster` (cluster_matmul_applies), else
+  // cuBLASLt.
+  void project(bool cluster, cuda::ElementType out_type, const Scalar* in, const Scalar* weight,
+               const void* bias, void* out, int rows, int in_features, int out_features,
+               cuda::GemmEpilogue epilogue, bool accumulate = false) {
+    if (cluster) {
+      cuda::ClusterMatmulArgs args;
+      args.in = in;
+      args.weight = weight;
+      args.bias = bias;
+      args.out = out;
+      args.rows = rows;
+      args.in_features = in_features;
+      args.out_features = out_features;
+      args.out_type = out_type;
+      args.epilogue = epilogue;
+      args.accumulate = accumulate;
+      cuda::launch_cluster_matmul(args, lane_->stream);
+      return;
+    }
+    gemm_.run(element_type<Scalar>(), out_type, in, weight, bias, out, rows, in_features,
+              out_features, epilogue, lane_->stream, accumulate, lane_gemm_workspace());
+  }
+
   void run_norm_matmul(const __nv_bfloat16* x, const DeviceBuffer<float>& ln_weight,
                        const DeviceBuffer<float>& ln_bias,
                        const DeviceBuffer<__nv_bfloat16>& image,
@@ -1028,6 +1071,8 @@ class EngineImpl final : public CudaTransformer::Engine {
       normed_matmuls = !fused_ffn && norm_matmul_applies(count);
       normed_ffn = !fused_ffn && norm_ffn_applies(count);
     }
+    // The projections of small chunks on the cluster matmul (bf16 models, sm_90a).
+    const bool cluster = cluster_matmul_applies(count);
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
@@ -1046,16 +1091,15 @@ class EngineImpl final : public CudaTransformer::Engine {
                           rows, 3 * C, false, lane_->qkv.get());
       }
       if (!normed_matmuls)
-        gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.qkv_weight.get(),
-                  layer.qkv_bias.get(), lane_->qkv.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias,
-                  lane_->stream, false, lane_gemm_workspace());
+        project(cluster, kScalar, lane_->normed.get(), layer.qkv_weight.get(),
+                layer.qkv_bias.get(), lane_->qkv.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias);
       cuda::launch_attention<Scalar>(lane_->qkv.get(), count, T, C, config_.n_heads,
                                      lane_->attention_out.get(), lane_->stream);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
       if (!fused_projection)
-        gemm_.run(kScalar, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
-                  stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
-                  cuda::GemmEpilogue::bias, lane_->stream, true, lane_gemm_workspace());
+        project(cluster, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
+                stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
+                cuda::GemmEpilogue::bias, true);
       if (fused_ffn) {
         // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
         run_fused_ffn(i, rows, fused_projection, ffn_kernel);
@@ -1079,14 +1123,14 @@ class EngineImpl final : public CudaTransformer::Engine {
                                                 lane_->normed.get(), lane_->stream);
       }
       if (!normed_matmuls && !normed_ffn)
-        gemm_.run(kScalar, kScalar, lane_->normed.get(), layer.fc1_weight.get(),
-                  layer.fc1_bias.get(), lane_->hidden.get(), rows, C, F,
-                  cuda::GemmEpilogue::bias_relu, lane_->stream, false, lane_gemm_workspace());
+        project(cluster, kScalar, lane_->normed.get(), layer.fc1_weight.get(),
+                layer.fc1_bias.get(), lane_->hidden.get(), rows, C, F,
+                cuda::GemmEpilogue::bias_relu);
       // x += fc2(hidden) + bias, likewise.
       if (!normed_ffn)
-        gemm_.run(kScalar, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
-                  stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
-                  cuda::GemmEpilogue::bias, lane_->stream, true, lane_gemm_workspace());
+        project(cluster, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
+                stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
+                cuda::GemmEpilogue::bias, true);
       const bool last = i + 1 == L;
       if (pre && !last && normed_matmuls) {
         // The next block's QKV normalises x itself.
@@ -1202,6 +1246,9 @@ class EngineImpl final : public CudaTransformer::Engine {
   // LN1 + QKV and LN2 + fc1 as normed matmuls on the bf16 stream (set_norm_matmul).
   bool norm_matmul_supported_ = false;
   bool norm_matmul_ = false;
+  // The small chunks' projections on the cluster matmul (set_cluster_matmul).
+  bool cluster_matmul_supported_ = false;
+  bool cluster_matmul_ = false;
   // LN2 + fc1 + fc2 as the normed FFN on the bf16 stream (set_norm_ffn), for chunks of
   // kNormFfnMinBatch queries or more.
   bool norm_ffn_prepared_ = false;
@@ -1253,6 +1300,11 @@ bool CudaTransformer::norm_matmul_applies(int chunk) const {
   return engine_->norm_matmul_applies(chunk);
 }
 bool CudaTransformer::norm_ffn_applies(int chunk) const { return engine_->norm_ffn_applies(chunk); }
+void CudaTransformer::set_cluster_matmul(bool enabled) { engine_->set_cluster_matmul(enabled); }
+bool CudaTransformer::cluster_matmul_active() const { return engine_->cluster_matmul_active(); }
+bool CudaTransformer::cluster_matmul_applies(int chunk) const {
+  return engine_->cluster_matmul_applies(chunk);
+}
 CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
                                                                        int start, int goal,
                                                                        int runs) {
@@ -1324,6 +1376,17 @@ bool CudaTransformer::default_norm_ffn(const TransformerConfig& config) {
   (void)config;
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_FFN");
   return value == nullptr || std::string(value) != "0";
+}
+
+// Off unless RISKSTAR_CUDA_CLUSTER_MATMUL=1 (where the kernel takes the model:
+// set_cluster_matmul). Beside cuBLASLt on an H100 (bench/HISTORY.md "v30"), the single-query
+// graphs ran slower with it (paper 364.9 against 328.4 us end to end, compact-256 142.9 against
+// 116.9), and so did the paper configuration's 8 queries (1,516 against 1,175 us); only
+// compact-256's kernel-by-kernel passes of 1 and 2 queries ran faster (145.9 against 206.6 and
+// 162.1 against 202.3 us), where cuBLASLt's host cost a launch shows.
+bool CudaTransformer::default_cluster_matmul() {
+  const char* value = std::getenv("RISKSTAR_CUDA_CLUSTER_MATMUL");
+  return value != nullptr && std::string(value) == "1";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -174,6 +174,21 @@ class CudaTransformer {
   bool norm_matmul_applies(int chunk) const;
   bool norm_ffn_applies(int chunk) const;
 
+  // bf16 models can run the projections (QKV, proj, fc1, fc2) of the float32 stream's chunks (up
+  // to 8 queries, the single-query graph among them) on the cluster matmul
+  // (kernels/cuda/cluster_matmul.cuh: each output tile split along K over a cluster of up to 8
+  // blocks, so that the few hundred rows of a small batch fill the card), in place of cuBLASLt.
+  // It needs a compute capability 9.0 device and a build with sm_90a, and every width a multiple
+  // of 8; elsewhere set_cluster_matmul(true) leaves it off. Off by default (default_cluster_matmul;
+  // RISKSTAR_CUDA_CLUSTER_MATMUL=1 turns it on): on an H100 the single-query graphs ran 11-22%
+  // slower with it than with cuBLASLt (bench/HISTORY.md "v30"). cluster_matmul_applies says
+  // whether a chunk of `chunk` queries takes it now. A change drops the single-query graph (the
+  // next single query captures it again).
+  void set_cluster_matmul(bool enabled);
+  bool cluster_matmul_active() const;
+  bool cluster_matmul_applies(int chunk) const;
+  static bool default_cluster_matmul();
+
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
   // device copies of the query. median_us[p]: phase p's median over the runs of its median over

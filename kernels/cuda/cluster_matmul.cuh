@@ -1,0 +1,50 @@
+// The projections of a small batch (a few hundred token rows) on warpgroup MMAs, split along K
+// over a thread-block cluster (sm_90a):
+//   out = epilogue(in weight^T + bias)  or  out += in weight^T + bias  (float32, the residual add),
+// the same contract as LtGemm::run for bf16 operands. At one query of the paper configuration
+// (256 rows) cuBLASLt's matmuls moved their weights at a sixth of the card's memory rate
+// (bench/HISTORY.md v29, call 5): a few dozen output tiles for 132 multiprocessors. Here each
+// output tile (256 rows x 64 columns) is a cluster of up to 8 blocks, each taking a share of K;
+// the partial sums meet in distributed shared memory, each block adding up its share of the
+// tile's rows over the cluster's blocks in rank order (no atomics: repeated runs are
+// bit-identical). Both operands arrive by tensor-memory-accelerator copies (128-byte swizzle,
+// out-of-range rows and channels read as zeros), the weight's ahead of the previous kernel's end
+// where launches are dependent (dependent_launch.h). So far slower than cuBLASLt where it
+// matters (the single-query graphs, bench/HISTORY.md "v30"), so the engine takes it only when
+// asked (CudaTransformer::set_cluster_matmul).
+// Pairs with cpu_ops::linear and cpu_ops::linear_relu (and x + linear for the residual add).
+#pragma once
+
+#include <cuda_runtime.h>
+
+#include <string>
+
+#include "kernels/cuda/gemm.cuh"
+
+namespace riskstar::cuda {
+
+struct ClusterMatmulArgs {
+  const void* in = nullptr;      // (rows, in_features) bf16, row-major
+  const void* weight = nullptr;  // (out_features, in_features) bf16: nn.Linear's layout
+  const void* bias = nullptr;    // (out_features) of out_type, or nullptr (GemmEpilogue::none)
+  void* out = nullptr;           // (rows, out_features) of out_type
+  int rows = 0, in_features = 0, out_features = 0;
+  ElementType out_type = ElementType::bf16;
+  GemmEpilogue epilogue = GemmEpilogue::bias;
+  bool accumulate = false;  // out += ..., float32 output only
+};
+
+// Whether the kernel runs this shape here: in and out features multiples of 8, a compute
+// capability 9.0 device and a binary built with sm_90a. Otherwise false, with *why saying which
+// rule failed. Answers the device question once: call it before any graph capture.
+bool cluster_matmul_supports(int in_features, int out_features, std::string* why = nullptr);
+
+// The blocks along K each output tile's cluster gets (1 to 8) for this shape on this device.
+int cluster_matmul_split(int rows, int in_features, int out_features);
+
+// Enqueues the matmul on `stream` (capturable once the first launch has set the kernel's
+// attributes). Throws std::invalid_argument for a shape or device cluster_matmul_supports refuses,
+// a missing or misaligned operand, or accumulate / ReLU with the wrong output type.
+void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream);
+
+}  // namespace riskstar::cuda
