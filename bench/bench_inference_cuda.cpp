@@ -142,9 +142,9 @@ void select_path(CudaTransformer& model, Path path) {
   const bool layernorm_row = path == Path::layernorm_kernels || path == Path::norm_matmul ||
                              path == Path::norm_ffn || path == Path::norm_ffn_norm_matmul;
   model.set_norm_matmul(path == Path::norm_matmul || path == Path::norm_ffn_norm_matmul ||
-                        (!layernorm_row && CudaTransformer::default_norm_matmul(model.config())));
+                        (!layernorm_row && CudaTransformer::default_norm_matmul()));
   model.set_norm_ffn(path == Path::norm_ffn || path == Path::norm_ffn_norm_matmul ||
-                     (!layernorm_row && CudaTransformer::default_norm_ffn(model.config())));
+                     (!layernorm_row && CudaTransformer::default_norm_ffn()));
   const bool default_stream = path == Path::per_op || layernorm_row;
   // The bf16_residual row keeps the unfused end: beside the default row, the fused end's gain on
   // the bf16 stream.

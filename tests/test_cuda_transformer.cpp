@@ -660,14 +660,12 @@ TEST(CudaTransformer, NormedKernelsAreTheDefault) {
   if (std::getenv("RISKSTAR_CUDA_NORM_MATMUL") != nullptr ||
       std::getenv("RISKSTAR_CUDA_NORM_FFN") != nullptr)
     GTEST_SKIP() << "skipped: RISKSTAR_CUDA_NORM_MATMUL or RISKSTAR_CUDA_NORM_FFN is set";
-  for (const char* preset : {"compact-128", "compact-256"}) {
-    EXPECT_TRUE(CudaTransformer::default_norm_matmul(transformer_preset(preset))) << preset;
-    EXPECT_TRUE(CudaTransformer::default_norm_ffn(transformer_preset(preset))) << preset;
-  }
+  EXPECT_TRUE(CudaTransformer::default_norm_matmul());
+  EXPECT_TRUE(CudaTransformer::default_norm_ffn());
   setenv("RISKSTAR_CUDA_NORM_MATMUL", "0", 1);
   setenv("RISKSTAR_CUDA_NORM_FFN", "0", 1);
-  EXPECT_FALSE(CudaTransformer::default_norm_matmul(transformer_preset("compact-128")));
-  EXPECT_FALSE(CudaTransformer::default_norm_ffn(transformer_preset("compact-256")));
+  EXPECT_FALSE(CudaTransformer::default_norm_matmul());
+  EXPECT_FALSE(CudaTransformer::default_norm_ffn());
   unsetenv("RISKSTAR_CUDA_NORM_MATMUL");
   unsetenv("RISKSTAR_CUDA_NORM_FFN");
 }
@@ -757,11 +755,19 @@ TEST(CudaTransformer, ClusterMatmulMatchesCpu) {
   CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 96), CudaPrecision::f32);
   f32.set_cluster_matmul(true);
   EXPECT_FALSE(f32.cluster_matmul_active());
-  // Off unless asked for (it measured slower than cuBLASLt on the single-query graphs).
-  if (std::getenv("RISKSTAR_CUDA_CLUSTER_MATMUL") == nullptr) {
-    CudaTransformer plain(random_transformer(transformer_preset("paper"), 98), CudaPrecision::bf16);
-    EXPECT_FALSE(plain.cluster_matmul_active());
-  }
+}
+
+// The cluster matmul is off unless RISKSTAR_CUDA_CLUSTER_MATMUL=1 (it measured slower than
+// cuBLASLt on the single-query graphs, bench/HISTORY.md "v30"). No GPU needed.
+TEST(CudaTransformer, ClusterMatmulIsOptIn) {
+  if (std::getenv("RISKSTAR_CUDA_CLUSTER_MATMUL") != nullptr)
+    GTEST_SKIP() << "skipped: RISKSTAR_CUDA_CLUSTER_MATMUL is set";
+  EXPECT_FALSE(CudaTransformer::default_cluster_matmul());
+  setenv("RISKSTAR_CUDA_CLUSTER_MATMUL", "1", 1);
+  EXPECT_TRUE(CudaTransformer::default_cluster_matmul());
+  setenv("RISKSTAR_CUDA_CLUSTER_MATMUL", "0", 1);
+  EXPECT_FALSE(CudaTransformer::default_cluster_matmul());
+  unsetenv("RISKSTAR_CUDA_CLUSTER_MATMUL");
 }
 
 // LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; on the bf16 stream where the device

@@ -223,8 +223,8 @@ class EngineImpl final : public CudaTransformer::Engine {
       fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
                              cuda::fused_ffn_supports(T, C, F);
       set_bf16_residual(CudaTransformer::default_bf16_residual());
-      set_norm_matmul(CudaTransformer::default_norm_matmul(config_));
-      set_norm_ffn(CudaTransformer::default_norm_ffn(config_));
+      set_norm_matmul(CudaTransformer::default_norm_matmul());
+      set_norm_ffn(CudaTransformer::default_norm_ffn());
       cluster_matmul_supported_ =
           cuda::cluster_matmul_supports(C, 3 * C) && cuda::cluster_matmul_supports(C, C) &&
           cuda::cluster_matmul_supports(C, F) && cuda::cluster_matmul_supports(F, C);
@@ -1362,8 +1362,7 @@ bool CudaTransformer::default_fused_final_pool() {
 // on, at compact-256: on an H100 3.1-3.3% faster at 4096 queries and 0.3-0.7% at 512; on an
 // H200 0.3-0.9% faster at 4096 and 0.5-0.7% slower at 512. compact-128: faster on both cards
 // since v25e.
-bool CudaTransformer::default_norm_matmul(const TransformerConfig& config) {
-  (void)config;
+bool CudaTransformer::default_norm_matmul() {
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_MATMUL");
   return value == nullptr || std::string(value) != "0";
 }
@@ -1372,8 +1371,7 @@ bool CudaTransformer::default_norm_matmul(const TransformerConfig& config) {
 // set_norm_ffn). Beside the per-op FFN in one run (bench/HISTORY.md "v28"), at 4096 queries
 // against the earlier defaults: on an H100 17% faster at compact-128 and 10.2-10.7% at
 // compact-256 (with the normed matmul for LN1 + QKV); on an H200 10% and 0.1-0.4%.
-bool CudaTransformer::default_norm_ffn(const TransformerConfig& config) {
-  (void)config;
+bool CudaTransformer::default_norm_ffn() {
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_FFN");
   return value == nullptr || std::string(value) != "0";
 }

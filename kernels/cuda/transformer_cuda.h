@@ -152,7 +152,7 @@ class CudaTransformer {
   // cuBLASLt.
   void set_norm_matmul(bool enabled);
   bool norm_matmul_active() const;
-  static bool default_norm_matmul(const TransformerConfig& config);
+  static bool default_norm_matmul();
 
   // The same models can run each FFN sublayer of the bf16 stream's pass, for chunks of 64 queries
   // or more, as one kernel (kernels/cuda/norm_ffn.cuh: LN2, fc1, ReLU, fc2 and the residual add
@@ -164,7 +164,7 @@ class CudaTransformer {
   // "v28"); RISKSTAR_CUDA_NORM_FFN=0 turns it off.
   void set_norm_ffn(bool enabled);
   bool norm_ffn_active() const;
-  static bool default_norm_ffn(const TransformerConfig& config);
+  static bool default_norm_ffn();
 
   // Whether a chunk of `chunk` queries (at most max_chunk) takes LN1 + QKV, and where the normed
   // FFN does not, LN2 + fc1, as normed matmuls; and whether it takes the normed FFN. Both need
