@@ -31,6 +31,7 @@
 #include "kernels/cuda/transformer_cuda.h"
 #include "kernels/safetensors.h"
 #include "kernels/transformer_ops_cpu.h"
+#include "test_support.h"
 
 namespace riskstar {
 namespace {
@@ -111,17 +112,7 @@ void poison(DeviceBuffer<T>& buffer) {
   CUDA_CHECK(cudaMemset(buffer.get(), 0xFF, buffer.size() * sizeof(T)));
 }
 
-// ||out - ref|| / ||ref||; infinity if any output is not finite.
-double relative_error(const std::vector<float>& out, const std::vector<float>& ref) {
-  EXPECT_EQ(out.size(), ref.size());
-  double diff = 0.0, norm = 0.0;
-  for (std::size_t i = 0; i < out.size(); ++i) {
-    if (!std::isfinite(out[i])) return INFINITY;
-    diff += (double(out[i]) - ref[i]) * (double(out[i]) - ref[i]);
-    norm += double(ref[i]) * ref[i];
-  }
-  return std::sqrt(diff / std::max(norm, 1e-300));
-}
+using test_support::relative_error;
 
 template <typename T>
 constexpr double tolerance() {

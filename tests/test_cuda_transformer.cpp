@@ -32,6 +32,7 @@
 #include "kernels/safetensors.h"
 #include "kernels/transformer_config.h"
 #include "kernels/transformer_cpu.h"
+#include "test_support.h"
 
 namespace riskstar {
 namespace {
@@ -80,15 +81,7 @@ std::vector<float> forward_on_device(CudaTransformer& model, const Queries& q, i
   return result;
 }
 
-double relative_error(const std::vector<float>& out, const std::vector<float>& ref) {
-  double diff = 0.0, norm = 0.0;
-  for (std::size_t i = 0; i < out.size(); ++i) {
-    if (!std::isfinite(out[i])) return INFINITY;
-    diff += (double(out[i]) - ref[i]) * (double(out[i]) - ref[i]);
-    norm += double(ref[i]) * ref[i];
-  }
-  return std::sqrt(diff / std::max(norm, 1e-300));
-}
+using test_support::relative_error;
 
 // The weights as the bf16 path holds them (matrices and the biases its epilogues add), so the
 // comparison measures the kernels' activation rounding, not the weights' storage.

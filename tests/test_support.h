@@ -4,7 +4,9 @@
 
 #include <sys/wait.h>
 
+#include <algorithm>
 #include <array>
+#include <cmath>
 #include <cstdio>
 #include <string>
 #include <utility>
@@ -54,6 +56,19 @@ inline RiskMap make_map(int rows, int cols, std::vector<double> risk) {
   map.cols = cols;
   map.risk = std::move(risk);
   return map;
+}
+
+// ||out - ref|| / ||ref|| (L2 norms), infinity if any output is not finite: the CUDA tests'
+// measure of a kernel's or a model's error against its CPU reference.
+inline double relative_error(const std::vector<float>& out, const std::vector<float>& ref) {
+  EXPECT_EQ(out.size(), ref.size());
+  double diff = 0.0, norm = 0.0;
+  for (std::size_t i = 0; i < std::min(out.size(), ref.size()); ++i) {
+    if (!std::isfinite(out[i])) return INFINITY;
+    diff += (double(out[i]) - ref[i]) * (double(out[i]) - ref[i]);
+    norm += double(ref[i]) * ref[i];
+  }
+  return std::sqrt(diff / std::max(norm, 1e-300));
 }
 
 }  // namespace riskstar::test_support
