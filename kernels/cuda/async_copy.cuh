@@ -109,15 +109,26 @@ __device__ __forceinline__ void mbarrier_wait_parity(uint64_t* bar, uint32_t par
 #endif
 }
 
+// This thread's arrival on the mbarrier, which also expects `bytes` more of asynchronous copies
+// before its phase can complete.
+__device__ __forceinline__ void arrive_expecting_bytes(uint64_t* bar, uint32_t bytes) {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(
+                   shared_address_of(bar)),
+               "r"(bytes)
+               : "memory");
+#else
+  (void)bar, (void)bytes;
+#endif
+}
+
 // One bulk copy of `bytes` (a multiple of 16) global -> shared, counted by the mbarrier `bar`:
 // the issuing thread arrives on it expecting the bytes, so its phase completes once they land.
 __device__ __forceinline__ void bulk_copy_counted(void* destination, const void* source,
                                                   uint32_t bytes, uint64_t* bar) {
 #if RISKSTAR_HAS_BULK_COPY
   const uint32_t bar_address = shared_address_of(bar);
-  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(bar_address),
-               "r"(bytes)
-               : "memory");
+  arrive_expecting_bytes(bar, bytes);
   asm volatile(
       "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];\n" ::"r"(
           shared_address_of(destination)),

@@ -86,12 +86,6 @@ __device__ __forceinline__ void tensor_copy_2d(uint32_t destination, const CUten
       "l"(reinterpret_cast<uint64_t>(map)), "r"(inner), "r"(outer), "r"(barrier)
       : "memory");
 }
-
-__device__ __forceinline__ void expect_bytes(uint32_t barrier, uint32_t bytes) {
-  asm volatile("mbarrier.arrive.expect_tx.shared::cta.b64 _, [%0], %1;\n" ::"r"(barrier),
-               "r"(bytes)
-               : "memory");
-}
 #endif
 
 template <bool kF32Out>
@@ -134,7 +128,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       const int ahead = min(steps, kStages);
       for (int i = 0; i < ahead; ++i) {
         const uint32_t slot = ring + i * kStageBytes;
-        expect_bytes(shared_address_of(full + i), kStageBytes);
+        arrive_expecting_bytes(full + i, kStageBytes);
         tensor_copy_2d(slot + kInBoxBytes, &weight_map, (first_step + i) * kStepDepth, column0,
                        shared_address_of(full + i));
       }
@@ -146,7 +140,7 @@ __global__ void __launch_bounds__(kThreads, 1)
         const int s = i % kStages;
         mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kStages - 1) & 1u);
         const uint32_t slot = ring + s * kStageBytes;
-        expect_bytes(shared_address_of(full + s), kStageBytes);
+        arrive_expecting_bytes(full + s, kStageBytes);
         tensor_copy_2d(slot + kInBoxBytes, &weight_map, (first_step + i) * kStepDepth, column0,
                        shared_address_of(full + s));
         tensor_copy_2d(slot, &in_map, (first_step + i) * kStepDepth, row0,
@@ -416,27 +410,16 @@ void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream) {
   params.accumulate = args.accumulate;
 
   const int split = cluster_matmul_split(args.rows, args.in_features, args.out_features);
-  cudaLaunchAttribute attributes[2]{};
-  attributes[0].id = cudaLaunchAttributeClusterDimension;
-  attributes[0].val.clusterDim.x = split;
-  attributes[0].val.clusterDim.y = 1;
-  attributes[0].val.clusterDim.z = 1;
-  attributes[1].id = cudaLaunchAttributeProgrammaticStreamSerialization;
-  attributes[1].val.programmaticStreamSerializationAllowed = 1;
-  cudaLaunchConfig_t config{};
-  config.gridDim = dim3(split, (args.out_features + kTileColumns - 1) / kTileColumns,
-                        (args.rows + kTileRows - 1) / kTileRows);
-  config.blockDim = dim3(kThreads, 1, 1);
-  config.dynamicSmemBytes = kSharedBytes;
-  config.stream = stream;
-  config.attrs = attributes;
-  config.numAttrs = dependent_launches_enabled() ? 2 : 1;
+  const dim3 grid(split, (args.out_features + kTileColumns - 1) / kTileColumns,
+                  (args.rows + kTileRows - 1) / kTileRows);
   if (f32_out) {
     set_kernel_attributes<true>();
-    CUDA_CHECK(cudaLaunchKernelEx(&config, cluster_matmul_kernel<true>, in_map, weight_map, params));
+    launch_dependent_in_clusters(cluster_matmul_kernel<true>, split, grid, kThreads, kSharedBytes,
+                                 stream, in_map, weight_map, params);
   } else {
     set_kernel_attributes<false>();
-    CUDA_CHECK(cudaLaunchKernelEx(&config, cluster_matmul_kernel<false>, in_map, weight_map, params));
+    launch_dependent_in_clusters(cluster_matmul_kernel<false>, split, grid, kThreads,
+                                 kSharedBytes, stream, in_map, weight_map, params);
   }
 }
 

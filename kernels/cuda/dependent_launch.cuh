@@ -33,27 +33,48 @@ __device__ __forceinline__ void allow_next_grid() {
 #endif
 }
 
-// kernel<<<grid, block, shared, stream>>>(args...), with programmatic stream serialisation
-// where dependent_launches_enabled().
+// kernel<<<grid, block, shared, stream>>>(args...) in clusters of `cluster_blocks` blocks along x
+// (0: no cluster attribute), with programmatic stream serialisation where
+// dependent_launches_enabled().
 template <typename... Params, typename... Args>
-void launch_dependent(void (*kernel)(Params...), dim3 grid, dim3 block, std::size_t shared,
-                      cudaStream_t stream, Args&&... args) {
-  if (!dependent_launches_enabled()) {
+void launch_dependent_in_clusters(void (*kernel)(Params...), unsigned cluster_blocks, dim3 grid,
+                                  dim3 block, std::size_t shared, cudaStream_t stream,
+                                  Args&&... args) {
+  cudaLaunchAttribute attributes[2]{};
+  unsigned count = 0;
+  if (cluster_blocks > 0) {
+    attributes[count].id = cudaLaunchAttributeClusterDimension;
+    attributes[count].val.clusterDim.x = cluster_blocks;
+    attributes[count].val.clusterDim.y = 1;
+    attributes[count].val.clusterDim.z = 1;
+    ++count;
+  }
+  if (dependent_launches_enabled()) {
+    attributes[count].id = cudaLaunchAttributeProgrammaticStreamSerialization;
+    attributes[count].val.programmaticStreamSerializationAllowed = 1;
+    ++count;
+  }
+  if (count == 0) {
     kernel<<<grid, block, shared, stream>>>(std::forward<Args>(args)...);
     CUDA_CHECK(cudaGetLastError());
     return;
   }
-  cudaLaunchAttribute attribute{};
-  attribute.id = cudaLaunchAttributeProgrammaticStreamSerialization;
-  attribute.val.programmaticStreamSerializationAllowed = 1;
   cudaLaunchConfig_t config{};
   config.gridDim = grid;
   config.blockDim = block;
   config.dynamicSmemBytes = shared;
   config.stream = stream;
-  config.attrs = &attribute;
-  config.numAttrs = 1;
+  config.attrs = attributes;
+  config.numAttrs = count;
   CUDA_CHECK(cudaLaunchKernelEx(&config, kernel, std::forward<Args>(args)...));
+}
+
+// The same without clusters.
+template <typename... Params, typename... Args>
+void launch_dependent(void (*kernel)(Params...), dim3 grid, dim3 block, std::size_t shared,
+                      cudaStream_t stream, Args&&... args) {
+  launch_dependent_in_clusters(kernel, 0, grid, block, shared, stream,
+                               std::forward<Args>(args)...);
 }
 
 }  // namespace riskstar::cuda
