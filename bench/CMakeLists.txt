@@ -27,3 +27,11 @@ if(TARGET riskstar_cuda)
   target_compile_definitions(profile_fused_phases
                              PRIVATE RISKSTAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 endif()
+
+# The cluster matmul against cuBLASLt op by op, with its phase stamps (a GPU tool).
+if(TARGET riskstar_cuda)
+  add_executable(profile_cluster_matmul profile_cluster_matmul.cpp)
+  target_compile_options(profile_cluster_matmul PRIVATE ${RISKSTAR_WARNINGS})
+  target_link_libraries(profile_cluster_matmul PRIVATE riskstar_kernels riskstar_cuda CLI11::CLI11
+                        nlohmann_json::nlohmann_json)
+endif()

@@ -178,6 +178,8 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
                    (model.norm_ffn_applies(chunk) ? ", normed FFN" : ""));
   else if (model.cluster_matmul_applies(chunk) && !(model.fused_kernel_active() && batch <= 8))
     state.SetLabel("cluster matmul");
+  else if (model.row_block_matmul_applies(chunk) && !(model.fused_kernel_active() && batch <= 8))
+    state.SetLabel("row-block matmul where it wins");
 }
 
 // Host risk map in, host table out: what the planner waits for per query.

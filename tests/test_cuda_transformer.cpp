@@ -713,6 +713,7 @@ TEST(CudaTransformer, ClusterMatmulMatchesCpu) {
     const TransformerWeights weights = random_transformer(transformer_preset(preset), 95);
     CudaTransformer model(weights, CudaPrecision::bf16);
     model.set_fused_kernel(false);
+    model.set_row_block_matmul(false);  // the comparison below is with cuBLASLt
     model.set_cluster_matmul(true);
     if (!model.cluster_matmul_active()) {
       std::printf("[ NOTE     ] %s: no cluster matmul here (compute capability 9.0 and an sm_90a "
@@ -748,6 +749,74 @@ TEST(CudaTransformer, ClusterMatmulMatchesCpu) {
   CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 96), CudaPrecision::f32);
   f32.set_cluster_matmul(true);
   EXPECT_FALSE(f32.cluster_matmul_active());
+}
+
+// The small chunks' projections on the row-block matmul where it beats cuBLASLt (the default
+// where the device has sm_90a) against the CPU model and against cuBLASLt alone: the paper
+// configuration at one query (the single-query graph) and three, compact-256 at one and eight;
+// repeated runs bit-identical, and a second model of the same weights gives the same bits (the
+// per-shape choice is the process's). Float32 models and the bf16 stream's chunks never take it.
+TEST(CudaTransformer, RowBlockMatmulMatchesCpu) {
+  REQUIRE_GPU();
+  for (const char* preset : {"paper", "compact-256"}) {
+    const TransformerWeights weights = random_transformer(transformer_preset(preset), 98);
+    CudaTransformer model(weights, CudaPrecision::bf16);
+    model.set_fused_kernel(false);
+    model.set_cluster_matmul(false);
+    model.set_row_block_matmul(true);
+    if (!model.row_block_matmul_active()) {
+      std::printf("[ NOTE     ] %s: no row-block matmul here (compute capability 9.0 and an "
+                  "sm_90a build): not checked\n", preset);
+      return;
+    }
+    EXPECT_TRUE(model.row_block_matmul_applies(1)) << preset;
+    EXPECT_TRUE(model.row_block_matmul_applies(8)) << preset;
+    EXPECT_FALSE(model.row_block_matmul_applies(9)) << preset << ": the bf16 stream's chunk";
+    const TransformerWeights rounded = rounded_like_bf16_path(weights);
+    const CpuTransformer cpu(rounded);
+    const int T = weights.config.tokens();
+    for (int batch : {1, std::string(preset) == "paper" ? 3 : 8}) {
+      const Queries q = random_queries(weights.config, batch, 99 + batch);
+      std::vector<float> ref(std::size_t(batch) * T), first(ref.size(), NAN),
+          second(ref.size(), NAN), other(ref.size(), NAN), lt(ref.size(), NAN);
+      cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+      model.set_row_block_matmul(true);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, first.data());
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
+      {
+        CudaTransformer again(weights, CudaPrecision::bf16);
+        again.set_fused_kernel(false);
+        again.set_cluster_matmul(false);
+        again.set_row_block_matmul(true);
+        again.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, other.data());
+      }
+      model.set_row_block_matmul(false);
+      EXPECT_FALSE(model.row_block_matmul_applies(batch));
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, lt.data());
+      const double error = relative_error(first, ref), lt_error = relative_error(lt, ref);
+      std::printf("[ row-block matmul ] %s, %d queries: relative error %.2e (cuBLASLt %.2e)\n",
+                  preset, batch, error, lt_error);
+      EXPECT_LT(error, 1e-2) << preset << " batch " << batch;
+      EXPECT_LT(error, 2.0 * lt_error + 1e-3) << preset << " batch " << batch;
+      EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+          << preset << " batch " << batch << ": repeated runs differ";
+      EXPECT_EQ(0, std::memcmp(first.data(), other.data(), first.size() * sizeof(float)))
+          << preset << " batch " << batch << ": a second model differs";
+    }
+  }
+  CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 96), CudaPrecision::f32);
+  f32.set_row_block_matmul(true);
+  EXPECT_FALSE(f32.row_block_matmul_active());
+}
+
+// The row-block matmul is on unless RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0. No GPU needed.
+TEST(CudaTransformer, RowBlockMatmulIsTheDefault) {
+  if (std::getenv("RISKSTAR_CUDA_ROW_BLOCK_MATMUL") != nullptr)
+    GTEST_SKIP() << "skipped: RISKSTAR_CUDA_ROW_BLOCK_MATMUL is set";
+  EXPECT_TRUE(CudaTransformer::default_row_block_matmul());
+  setenv("RISKSTAR_CUDA_ROW_BLOCK_MATMUL", "0", 1);
+  EXPECT_FALSE(CudaTransformer::default_row_block_matmul());
+  unsetenv("RISKSTAR_CUDA_ROW_BLOCK_MATMUL");
 }
 
 // The cluster matmul is off unless RISKSTAR_CUDA_CLUSTER_MATMUL=1 (it measured slower than

@@ -24,7 +24,11 @@
 #include <algorithm>
 #include <array>
 #include <cstdint>
+#include <cstdio>
+#include <cstdlib>
+#include <map>
 #include <mutex>
+#include <tuple>
 #include <stdexcept>
 #include <string>
 
@@ -33,6 +37,7 @@
 #include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
 #include "kernels/cuda/wgmma.cuh"
+#include "kernels/cuda/wgmma_ss.cuh"
 
 namespace riskstar::cuda {
 namespace {
@@ -64,6 +69,7 @@ constexpr std::size_t kSharedBytes = 1024 + kBarrierOffset + 2 * kStages * sizeo
 struct Params {
   const void* bias;
   void* out;
+  long long* stamps;  // ClusterMatmulArgs::phase_stamps
   int rows, outputs, steps;  // steps: K steps of the whole product
   bool relu, accumulate;
 };
@@ -76,6 +82,16 @@ struct Params {
 __device__ __forceinline__ uint64_t swizzled_descriptor(uint32_t shared_address) {
   return static_cast<uint64_t>((shared_address >> 4) & 0x3FFFu) | (uint64_t{1} << 16) |
          (uint64_t{1024 >> 4} << 32) | (uint64_t{1} << 62);
+}
+
+__device__ __forceinline__ long long global_timer_ns() {
+  long long t;
+  asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+  return t;
+}
+
+__device__ __forceinline__ void prefetch_tensor_map(const CUtensorMap* map) {
+  asm volatile("prefetch.tensormap [%0];\n" ::"l"(reinterpret_cast<uint64_t>(map)) : "memory");
 }
 
 __device__ __forceinline__ void tensor_copy_2d(uint32_t destination, const CUtensorMap* map,
@@ -111,8 +127,20 @@ __global__ void __launch_bounds__(kThreads, 1)
   const int first_step = rank * p.steps / split;
   const int steps = (rank + 1) * p.steps / split - first_step;  // at least 1: split <= p.steps
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
+  long long* stamps =
+      p.stamps == nullptr
+          ? nullptr
+          : p.stamps + kClusterMatmulStamps *
+                           (blockIdx.x + gridDim.x * (blockIdx.y + gridDim.y * blockIdx.z));
+  const auto stamp = [&](int what) {
+    if (stamps != nullptr) stamps[what] = clock64();
+  };
 
   if (threadIdx.x == 0) {
+    if (stamps != nullptr) {
+      stamps[kStampStartNs] = global_timer_ns();
+      stamps[kStampStartClock] = clock64();
+    }
     for (int s = 0; s < kStages; ++s) {
       mbarrier_init_count<1>(full + s);
       mbarrier_init_count<kConsumerThreads / 32>(empty + s);  // one arrival a consumer warp
@@ -123,8 +151,11 @@ __global__ void __launch_bounds__(kThreads, 1)
 
   if (warp == kConsumerThreads / 32) {
     if (lane == 0) {
-      // The weight is the model's: its first boxes go out before the previous kernel has
-      // finished; the input (that kernel's output) after it.
+      // The descriptors first (they sit in the launch's parameters), then the weight, which is
+      // the model's: its first boxes go out before the previous kernel has finished; the input
+      // (that kernel's output) after it.
+      prefetch_tensor_map(&in_map);
+      prefetch_tensor_map(&weight_map);
       const int ahead = min(steps, kStages);
       for (int i = 0; i < ahead; ++i) {
         const uint32_t slot = ring + i * kStageBytes;
@@ -136,6 +167,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       for (int i = 0; i < ahead; ++i)
         tensor_copy_2d(ring + i * kStageBytes, &in_map, (first_step + i) * kStepDepth, row0,
                        shared_address_of(full + i));
+      stamp(kStampCopiesIssued);
       for (int i = kStages; i < steps; ++i) {
         const int s = i % kStages;
         mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kStages - 1) & 1u);
@@ -161,6 +193,7 @@ __global__ void __launch_bounds__(kThreads, 1)
     for (int i = 0; i < steps; ++i) {
       const int s = i % kStages;
       mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / kStages) & 1u);
+      if (i == 0 && threadIdx.x == 0) stamp(kStampFirstData);
       const uint32_t slot = ring + s * kStageBytes;
       wgmma_fence();
 #pragma unroll
@@ -179,6 +212,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       wgmma_pin(acc[1]);
       if (lane == 0) mbarrier_arrive_here(empty + s);
     }
+    if (threadIdx.x == 0) stamp(kStampProductsDone);
     // Every consumer's products are done before the ring turns into the partial tile.
     asm volatile("bar.sync 1, %0;\n" ::"n"(kConsumerThreads) : "memory");
     auto* partial = reinterpret_cast<float*>(shared);
@@ -195,6 +229,7 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
   }
   cluster.sync();  // every block's partial tile is written
+  if (threadIdx.x == 0) stamp(kStampPartialsMet);
 
   // This block's rows of the tile, four columns a thread: the sum over the cluster in rank order.
   wait_for_previous_grid();  // out may be read (the residual add) and is written
@@ -267,7 +302,168 @@ __global__ void __launch_bounds__(kThreads, 1)
       }
     }
   }
+  if (threadIdx.x == 0) stamp(kStampEpilogueDone);
   cluster.sync();  // the other blocks have read this block's partial tile
+  if (threadIdx.x == 0 && stamps != nullptr) {
+    stamps[kStampEndClock] = clock64();
+    stamps[kStampEndNs] = global_timer_ns();
+  }
+#else
+  (void)in_map, (void)weight_map, (void)p;
+  __trap();
+#endif
+}
+
+
+// ---- The row-block matmul (launch_row_block_matmul): no split along K, so no partial sums ----
+// A block owns 64 rows x kColumns columns of the output and the whole of K: one consumer
+// warpgroup (m64nNk16, both operands from shared memory) and a producer warp filling a ring of
+// kRowStages slots, each slot one K step (the input's 64 x 64 box, 8 KB, and the weight's
+// kColumns x 64 box, kColumns * 128 bytes), the weight's first slots before the grid wait. The
+// epilogue works on the accumulators in registers: bias, ReLU or the residual (loaded before the
+// products), stored straight to global memory.
+constexpr int kBlockRows = 64;
+constexpr int kRowStages = 8;
+constexpr int kRowConsumerThreads = 128;
+constexpr int kRowThreads = kRowConsumerThreads + 32;
+constexpr uint32_t kRowInBoxBytes = kBlockRows * kStepDepth * sizeof(bf16);
+
+template <int kColumns>
+struct RowBlockLayout {
+  static constexpr uint32_t weight_box = kColumns * kStepDepth * sizeof(bf16);
+  static constexpr uint32_t stage = kRowInBoxBytes + weight_box;
+  static constexpr uint32_t barriers = kRowStages * stage;
+  static constexpr std::size_t shared = 1024 + barriers + 2 * kRowStages * sizeof(uint64_t);
+  static_assert(weight_box % 1024 == 0, "128-byte swizzled boxes start on 1024-byte boundaries");
+};
+
+template <int kColumns, bool kF32Out>
+__global__ void __launch_bounds__(kRowThreads, 1)
+    row_block_matmul_kernel(const __grid_constant__ CUtensorMap in_map,
+                            const __grid_constant__ CUtensorMap weight_map,
+                            const __grid_constant__ Params p) {
+#if RISKSTAR_HAS_WGMMA
+  using Layout = RowBlockLayout<kColumns>;
+  constexpr int kTiles = kColumns / 8;
+  extern __shared__ unsigned char shared_raw[];
+  const uint32_t raw_address = shared_address_of(shared_raw);
+  const uint32_t pad = ((raw_address + 1023u) & ~1023u) - raw_address;
+  unsigned char* shared = shared_raw + pad;
+  const uint32_t ring = raw_address + pad;
+  auto* full = reinterpret_cast<uint64_t*>(shared + Layout::barriers);
+  uint64_t* empty = full + kRowStages;
+  const int column0 = blockIdx.x * kColumns;
+  const int row0 = blockIdx.y * kBlockRows;
+  const int steps = p.steps;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
+
+  if (threadIdx.x == 0) {
+    for (int s = 0; s < kRowStages; ++s) {
+      mbarrier_init_count<1>(full + s);
+      mbarrier_init_count<kRowConsumerThreads / 32>(empty + s);
+    }
+    asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+  }
+  __syncthreads();
+
+  if (warp == kRowConsumerThreads / 32) {
+    if (lane == 0) {
+      prefetch_tensor_map(&in_map);
+      prefetch_tensor_map(&weight_map);
+      const int ahead = min(steps, kRowStages);
+      for (int i = 0; i < ahead; ++i) {
+        const uint32_t slot = ring + i * Layout::stage;
+        arrive_expecting_bytes(full + i, Layout::stage);
+        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, column0,
+                       shared_address_of(full + i));
+      }
+      wait_for_previous_grid();
+      for (int i = 0; i < ahead; ++i)
+        tensor_copy_2d(ring + i * Layout::stage, &in_map, i * kStepDepth, row0,
+                       shared_address_of(full + i));
+      for (int i = kRowStages; i < steps; ++i) {
+        const int s = i % kRowStages;
+        mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kRowStages - 1) & 1u);
+        const uint32_t slot = ring + s * Layout::stage;
+        arrive_expecting_bytes(full + s, Layout::stage);
+        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, column0,
+                       shared_address_of(full + s));
+        tensor_copy_2d(slot, &in_map, i * kStepDepth, row0, shared_address_of(full + s));
+      }
+    }
+    return;
+  }
+
+  // Consumer lane 4 g + q of warp w: rows 16 w + g and + 8, columns 8 j + 2 q and + 1.
+  const int g = lane >> 2, q = lane & 3;
+  const int row_a = row0 + 16 * warp + g, row_b = row_a + 8;
+  wait_for_previous_grid();  // out may be read (the residual add) and is written
+  float2 bias[kTiles], residual_a[kTiles], residual_b[kTiles];
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j) {
+    const int column = column0 + 8 * j + 2 * q;
+    bias[j] = residual_a[j] = residual_b[j] = make_float2(0.0f, 0.0f);
+    if (column >= p.outputs) continue;  // outputs are a multiple of 8: both columns or neither
+    if (p.bias != nullptr) {
+      if constexpr (kF32Out) {
+        bias[j] = *reinterpret_cast<const float2*>(static_cast<const float*>(p.bias) + column);
+      } else {
+        const uint32_t raw =
+            *reinterpret_cast<const uint32_t*>(static_cast<const bf16*>(p.bias) + column);
+        bias[j] = make_float2(low_bf16(raw), high_bf16(raw));
+      }
+    }
+    if constexpr (kF32Out) {
+      const auto* out = static_cast<const float*>(p.out);
+      if (p.accumulate && row_a < p.rows)
+        residual_a[j] =
+            *reinterpret_cast<const float2*>(out + static_cast<long>(row_a) * p.outputs + column);
+      if (p.accumulate && row_b < p.rows)
+        residual_b[j] =
+            *reinterpret_cast<const float2*>(out + static_cast<long>(row_b) * p.outputs + column);
+    }
+  }
+
+  float acc[kTiles][4];
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+  for (int i = 0; i < steps; ++i) {
+    const int s = i % kRowStages;
+    mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / kRowStages) & 1u);
+    const uint32_t slot = ring + s * Layout::stage;
+    wgmma_fence();
+#pragma unroll
+    for (int k = 0; k < kStepDepth / 16; ++k)
+      wgmma_m64k16_ss<kColumns>(acc, swizzled_descriptor(slot + 32 * k),
+                                swizzled_descriptor(slot + kRowInBoxBytes + 32 * k), true);
+    wgmma_commit();
+    wgmma_wait<0>();
+    wgmma_pin(acc);
+    if (lane == 0) mbarrier_arrive_here(empty + s);
+  }
+  allow_next_grid();
+
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j) {
+    const int column = column0 + 8 * j + 2 * q;
+    if (column >= p.outputs) continue;
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int row = half == 0 ? row_a : row_b;
+      if (row >= p.rows) continue;
+      float x = acc[j][2 * half] + bias[j].x, y = acc[j][2 * half + 1] + bias[j].y;
+      if (p.relu) x = fmaxf(x, 0.0f), y = fmaxf(y, 0.0f);
+      const long offset = static_cast<long>(row) * p.outputs + column;
+      if constexpr (kF32Out) {
+        const float2 r = half == 0 ? residual_a[j] : residual_b[j];  // zeros unless accumulating
+        *reinterpret_cast<float2*>(static_cast<float*>(p.out) + offset) = make_float2(r.x + x, r.y + y);
+      } else {
+        *reinterpret_cast<uint32_t*>(static_cast<bf16*>(p.out) + offset) = pack_bf16(x, y);
+      }
+    }
+  }
 #else
   (void)in_map, (void)weight_map, (void)p;
   __trap();
@@ -348,6 +544,69 @@ int active_clusters(int split) {
   return known[split];
 }
 
+
+// The row-block matmul's tile widths, and the launch of one.
+constexpr int kRowBlockColumns[] = {16, 32, 48, 64, 80, 96, 112, 128};
+
+template <int kColumns, bool kF32Out>
+void launch_row_blocks(const CUtensorMap& in_map, const CUtensorMap& weight_map,
+                       const Params& params, int rows, cudaStream_t stream) {
+  constexpr std::size_t shared = RowBlockLayout<kColumns>::shared;
+  static const bool set = [] {
+    CUDA_CHECK(cudaFuncSetAttribute(row_block_matmul_kernel<kColumns, kF32Out>,
+                                    cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                    static_cast<int>(shared)));
+    return true;
+  }();
+  (void)set;
+  const dim3 grid((params.outputs + kColumns - 1) / kColumns, (rows + kBlockRows - 1) / kBlockRows);
+  launch_dependent(row_block_matmul_kernel<kColumns, kF32Out>, grid, kRowThreads, shared, stream,
+                   in_map, weight_map, params);
+}
+
+template <bool kF32Out>
+void launch_row_blocks_of_width(int columns, const CUtensorMap& in_map,
+                                const CUtensorMap& weight_map, const Params& params, int rows,
+                                cudaStream_t stream) {
+  switch (columns) {
+    case 16: return launch_row_blocks<16, kF32Out>(in_map, weight_map, params, rows, stream);
+    case 32: return launch_row_blocks<32, kF32Out>(in_map, weight_map, params, rows, stream);
+    case 48: return launch_row_blocks<48, kF32Out>(in_map, weight_map, params, rows, stream);
+    case 64: return launch_row_blocks<64, kF32Out>(in_map, weight_map, params, rows, stream);
+    case 80: return launch_row_blocks<80, kF32Out>(in_map, weight_map, params, rows, stream);
+    case 96: return launch_row_blocks<96, kF32Out>(in_map, weight_map, params, rows, stream);
+    case 112: return launch_row_blocks<112, kF32Out>(in_map, weight_map, params, rows, stream);
+    case 128: return launch_row_blocks<128, kF32Out>(in_map, weight_map, params, rows, stream);
+    default:
+      throw std::invalid_argument("row-block matmul: no tile of " + std::to_string(columns) +
+                                  " columns (16 to 128, multiples of 16)");
+  }
+}
+
+// Checks shared by both matmuls' launches.
+void check_operands(const ClusterMatmulArgs& args, const char* who) {
+  std::string why;
+  if (!cluster_matmul_supports(args.in_features, args.out_features, &why))
+    throw std::invalid_argument(why);
+  const bool f32_out = args.out_type == ElementType::f32;
+  const std::string name = who;
+  if (args.in == nullptr || args.weight == nullptr || args.out == nullptr ||
+      (args.epilogue != GemmEpilogue::none && args.bias == nullptr))
+    throw std::invalid_argument(name + ": in, weight, out and (with a bias epilogue) bias are all "
+                                       "needed");
+  if (args.accumulate && !f32_out)
+    throw std::invalid_argument(name + ": accumulate needs a float32 output");
+  if (args.epilogue == GemmEpilogue::bias_relu && f32_out)
+    throw std::invalid_argument(name + ": ReLU needs a bf16 output");
+  const auto aligned = [](const void* p, std::uintptr_t bytes) {
+    return reinterpret_cast<std::uintptr_t>(p) % bytes == 0;
+  };
+  if (!aligned(args.in, 16) || !aligned(args.weight, 16) || !aligned(args.out, 16) ||
+      (args.bias != nullptr && !aligned(args.bias, 16)))
+    throw std::invalid_argument(name + ": every operand must be 16-byte aligned");
+  if (args.rows < 0) throw std::invalid_argument(name + ": negative rows");
+}
+
 }  // namespace
 
 bool cluster_matmul_supports(int in_features, int out_features, std::string* why) {
@@ -376,25 +635,13 @@ int cluster_matmul_split(int rows, int in_features, int out_features) {
 }
 
 void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream) {
-  std::string why;
-  if (!cluster_matmul_supports(args.in_features, args.out_features, &why))
-    throw std::invalid_argument(why);
+  check_operands(args, "cluster matmul");
   const bool f32_out = args.out_type == ElementType::f32;
-  if (args.in == nullptr || args.weight == nullptr || args.out == nullptr ||
-      (args.epilogue != GemmEpilogue::none && args.bias == nullptr))
-    throw std::invalid_argument("cluster matmul: in, weight, out and (with a bias epilogue) "
-                                "bias are all needed");
-  if (args.accumulate && !f32_out)
-    throw std::invalid_argument("cluster matmul: accumulate needs a float32 output");
-  if (args.epilogue == GemmEpilogue::bias_relu && f32_out)
-    throw std::invalid_argument("cluster matmul: ReLU needs a bf16 output");
-  const auto aligned = [](const void* p, std::uintptr_t bytes) {
-    return reinterpret_cast<std::uintptr_t>(p) % bytes == 0;
-  };
-  if (!aligned(args.in, 16) || !aligned(args.weight, 16) || !aligned(args.out, 16) ||
-      (args.bias != nullptr && !aligned(args.bias, 16)))
-    throw std::invalid_argument("cluster matmul: every operand must be 16-byte aligned");
-  if (args.rows < 0) throw std::invalid_argument("cluster matmul: negative rows");
+  const int steps = (args.in_features + kStepDepth - 1) / kStepDepth;
+  if (args.split < 0 || args.split > std::min(kMaxSplit, steps))
+    throw std::invalid_argument("cluster matmul: split " + std::to_string(args.split) +
+                                " (0 to pick, or 1 to " +
+                                std::to_string(std::min(kMaxSplit, steps)) + " here)");
   if (args.rows == 0) return;
 
   const CUtensorMap in_map = bf16_tensor_map(args.in, args.in_features, args.rows, kTileRows);
@@ -403,13 +650,16 @@ void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream) {
   Params params{};
   params.bias = args.epilogue == GemmEpilogue::none ? nullptr : args.bias;
   params.out = args.out;
+  params.stamps = args.phase_stamps;
   params.rows = args.rows;
   params.outputs = args.out_features;
-  params.steps = (args.in_features + kStepDepth - 1) / kStepDepth;
+  params.steps = steps;
   params.relu = args.epilogue == GemmEpilogue::bias_relu;
   params.accumulate = args.accumulate;
 
-  const int split = cluster_matmul_split(args.rows, args.in_features, args.out_features);
+  const int split = args.split > 0
+                        ? args.split
+                        : cluster_matmul_split(args.rows, args.in_features, args.out_features);
   const dim3 grid(split, (args.out_features + kTileColumns - 1) / kTileColumns,
                   (args.rows + kTileRows - 1) / kTileRows);
   if (f32_out) {
@@ -421,6 +671,138 @@ void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream) {
     launch_dependent_in_clusters(cluster_matmul_kernel<false>, split, grid, kThreads,
                                  kSharedBytes, stream, in_map, weight_map, params);
   }
+}
+
+int row_block_matmul_columns(int rows, int out_features) {
+  const int multiprocessors = current_device_attribute(cudaDevAttrMultiProcessorCount);
+  const int row_blocks = (rows + kBlockRows - 1) / kBlockRows;
+  int best = kRowBlockColumns[0];
+  long best_cost = -1;
+  for (int columns : kRowBlockColumns) {
+    // A block reads (64 + columns) rows of K; the busiest multiprocessor takes ceil(blocks / SMs).
+    const long blocks = static_cast<long>(row_blocks) * ((out_features + columns - 1) / columns);
+    const long cost = ((blocks + multiprocessors - 1) / multiprocessors) * (kBlockRows + columns);
+    if (best_cost < 0 || cost <= best_cost) best = columns, best_cost = cost;
+  }
+  return best;
+}
+
+void launch_row_block_matmul(const ClusterMatmulArgs& args, cudaStream_t stream) {
+  check_operands(args, "row-block matmul");
+  if (args.split != 0 || args.phase_stamps != nullptr)
+    throw std::invalid_argument("row-block matmul: no split along K and no phase stamps");
+  const int columns =
+      args.columns > 0 ? args.columns : row_block_matmul_columns(args.rows, args.out_features);
+  if (args.rows == 0) return;
+  const CUtensorMap in_map = bf16_tensor_map(args.in, args.in_features, args.rows, kBlockRows);
+  const CUtensorMap weight_map =
+      bf16_tensor_map(args.weight, args.in_features, args.out_features, columns);
+  Params params{};
+  params.bias = args.epilogue == GemmEpilogue::none ? nullptr : args.bias;
+  params.out = args.out;
+  params.rows = args.rows;
+  params.outputs = args.out_features;
+  params.steps = (args.in_features + kStepDepth - 1) / kStepDepth;
+  params.relu = args.epilogue == GemmEpilogue::bias_relu;
+  params.accumulate = args.accumulate;
+  if (args.out_type == ElementType::f32)
+    launch_row_blocks_of_width<true>(columns, in_map, weight_map, params, args.rows, stream);
+  else
+    launch_row_blocks_of_width<false>(columns, in_map, weight_map, params, args.rows, stream);
+}
+
+namespace {
+
+// Median-free minimum of three replays of a graph of kChoiceLaunches launches: the device time
+// of one launch as the single-query graph sees it.
+constexpr int kChoiceLaunches = 10;
+
+template <typename Enqueue>
+float graph_launch_us(cudaStream_t timing, Enqueue enqueue) {
+  cudaGraph_t graph = nullptr;
+  cudaGraphExec_t replay = nullptr;
+  CUDA_CHECK(cudaStreamBeginCapture(timing, cudaStreamCaptureModeThreadLocal));
+  for (int i = 0; i < kChoiceLaunches; ++i) enqueue();
+  CUDA_CHECK(cudaStreamEndCapture(timing, &graph));
+  CUDA_CHECK(cudaGraphInstantiate(&replay, graph, 0));
+  CUDA_CHECK(cudaGraphDestroy(graph));
+  cudaEvent_t begin = nullptr, end = nullptr;
+  CUDA_CHECK(cudaEventCreate(&begin));
+  CUDA_CHECK(cudaEventCreate(&end));
+  CUDA_CHECK(cudaGraphLaunch(replay, timing));  // the first replay uploads the graph
+  float best = 0.0f;
+  for (int run = 0; run < 3; ++run) {
+    CUDA_CHECK(cudaEventRecord(begin, timing));
+    CUDA_CHECK(cudaGraphLaunch(replay, timing));
+    CUDA_CHECK(cudaEventRecord(end, timing));
+    CUDA_CHECK(cudaEventSynchronize(end));
+    float ms = 0.0f;
+    CUDA_CHECK(cudaEventElapsedTime(&ms, begin, end));
+    if (run == 0 || ms < best) best = ms;
+  }
+  CUDA_CHECK(cudaEventDestroy(begin));
+  CUDA_CHECK(cudaEventDestroy(end));
+  CUDA_CHECK(cudaGraphExecDestroy(replay));
+  return best * 1e3f / kChoiceLaunches;
+}
+
+using ChoiceKey = std::tuple<int, int, int, int, int, int, int, bool, bool>;
+
+}  // namespace
+
+bool row_block_matmul_wins(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_workspace,
+                           cudaStream_t stream) {
+  static std::mutex mutex;
+  static std::map<ChoiceKey, bool> known;
+  int device = 0;
+  CUDA_CHECK(cudaGetDevice(&device));
+  const ChoiceKey key{device,
+                      args.rows,
+                      args.in_features,
+                      args.out_features,
+                      static_cast<int>(args.out_type),
+                      static_cast<int>(args.epilogue),
+                      args.columns,
+                      args.accumulate,
+                      args.bias != nullptr};
+  std::lock_guard<std::mutex> lock(mutex);
+  const auto found = known.find(key);
+  if (found != known.end()) return found->second;
+  if (args.rows == 0) return false;
+
+  CUDA_CHECK(cudaStreamSynchronize(stream));  // the inputs may still be on their way
+  cudaStream_t timing = nullptr;
+  CUDA_CHECK(cudaStreamCreateWithFlags(&timing, cudaStreamNonBlocking));
+  const std::size_t out_bytes = static_cast<std::size_t>(args.rows) * args.out_features *
+                                (args.out_type == ElementType::f32 ? sizeof(float) : sizeof(bf16));
+  void* scratch = nullptr;
+  CUDA_CHECK(cudaMalloc(&scratch, out_bytes));
+  CUDA_CHECK(cudaMemsetAsync(scratch, 0, out_bytes, timing));
+  ClusterMatmulArgs scratch_args = args;
+  scratch_args.out = scratch;
+  const auto run_lt = [&] {
+    lt.run(ElementType::bf16, args.out_type, args.in, args.weight, args.bias, scratch, args.rows,
+           args.in_features, args.out_features, args.epilogue, timing, args.accumulate,
+           lt_workspace);
+  };
+  run_lt();  // cuBLASLt picks its algorithm for the shape first (not capturable)
+  launch_row_block_matmul(scratch_args, timing);  // and the kernel sets its attributes
+  CUDA_CHECK(cudaStreamSynchronize(timing));
+  const float lt_us = graph_launch_us(timing, run_lt);
+  const float row_block_us =
+      graph_launch_us(timing, [&] { launch_row_block_matmul(scratch_args, timing); });
+  CUDA_CHECK(cudaFree(scratch));
+  CUDA_CHECK(cudaStreamDestroy(timing));
+  const bool wins = row_block_us < lt_us;
+  const char* report = std::getenv("RISKSTAR_LT_REPORT");
+  if (report != nullptr && std::string(report) == "1")
+    std::fprintf(stderr, "row-block matmul %d x %d -> %d (width %d): %.2f us against cuBLASLt "
+                 "%.2f us: %s\n", args.rows, args.in_features, args.out_features,
+                 args.columns > 0 ? args.columns
+                                  : row_block_matmul_columns(args.rows, args.out_features),
+                 row_block_us, lt_us, wins ? "row-block" : "cuBLASLt");
+  known.emplace(key, wins);
+  return wins;
 }
 
 }  // namespace riskstar::cuda

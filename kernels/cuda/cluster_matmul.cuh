@@ -32,6 +32,30 @@ struct ClusterMatmulArgs {
   ElementType out_type = ElementType::bf16;
   GemmEpilogue epilogue = GemmEpilogue::bias;
   bool accumulate = false;  // out += ..., float32 output only
+  // Blocks along K each tile's cluster gets, 1 to 8 and at most the K steps (64 channels each);
+  // 0 takes cluster_matmul_split's pick. Other splits add the same products in other groupings.
+  int split = 0;
+  // The row-block matmul's tile width (16 to 128, multiples of 16); 0 takes
+  // row_block_matmul_columns's pick. The cluster matmul ignores it.
+  int columns = 0;
+  // Profiling (bench/profile_cluster_matmul.cpp): where not null, kClusterMatmulStamps values a
+  // block, in block order (x fastest): see ClusterMatmulStamp.
+  long long* phase_stamps = nullptr;
+};
+
+// What a block records in ClusterMatmulArgs::phase_stamps: the global timer (ns) at its start
+// and end, and the multiprocessor's clock at its start and at each point of its pass.
+enum ClusterMatmulStamp : int {
+  kStampStartNs,        // %globaltimer, thread 0, on entry
+  kStampStartClock,     // clock64, thread 0, on entry
+  kStampCopiesIssued,   // the producer has issued the ring's first fill (after the grid wait)
+  kStampFirstData,      // consumer warp 0 has the first K step's operands
+  kStampProductsDone,   // consumer warp 0's products are done
+  kStampPartialsMet,    // thread 0 is past the first cluster barrier (every partial tile written)
+  kStampEpilogueDone,   // thread 0 has stored its outputs
+  kStampEndClock,       // thread 0 is past the second cluster barrier
+  kStampEndNs,          // %globaltimer there
+  kClusterMatmulStamps
 };
 
 // Whether the kernel runs this shape here: in and out features multiples of 8, a compute
@@ -46,5 +70,25 @@ int cluster_matmul_split(int rows, int in_features, int out_features);
 // attributes). Throws std::invalid_argument for a shape or device cluster_matmul_supports refuses,
 // a missing or misaligned operand, or accumulate / ReLU with the wrong output type.
 void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream);
+
+// The row-block matmul: the same contract (ClusterMatmulArgs, split 0 and no stamps) without a
+// split along K. Each block owns 64 rows and `columns` output columns over all of K, so there
+// are no partial sums to exchange; the epilogue works from the accumulators. Same device rule as
+// cluster_matmul_supports.
+void launch_row_block_matmul(const ClusterMatmulArgs& args, cudaStream_t stream);
+
+// Its tile width for this shape on this device: the one whose busiest multiprocessor reads the
+// fewest operand rows (64 + columns a block), one wave where it can.
+int row_block_matmul_columns(int rows, int out_features);
+
+// Whether the row-block matmul runs this projection (args as for launch_row_block_matmul, out
+// untouched) in less device time than `lt` (cuBLASLt, its tuned pick, on `lt_workspace` as in
+// LtGemm::run) on this device. The first
+// call for a shape times both, each as CUDA graphs of launches on a stream of its own once
+// `stream` has drained, into scratch memory (not capturable); every later call in the process,
+// whichever model makes it, gets the same answer, so a model built twice runs the same kernels
+// (float32 outputs repeat bit for bit). RISKSTAR_LT_REPORT=1 prints each choice on stderr.
+bool row_block_matmul_wins(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_workspace,
+                           cudaStream_t stream);
 
 }  // namespace riskstar::cuda

@@ -5,8 +5,12 @@
 #include <cstdint>
 #include <cstdlib>
 #include <cstdio>
+#include <map>
+#include <mutex>
+#include <optional>
 #include <stdexcept>
 #include <string>
+#include <tuple>
 
 #include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/cuda_check.cuh"
@@ -56,6 +60,36 @@ T config_attribute(const cublasLtMatmulAlgo_t& algorithm,
   std::size_t written = 0;
   cublas_lt().MatmulAlgoConfigGetAttribute(&algorithm, what, &value, sizeof(value), &written);
   return value;
+}
+
+// The tuned choice of each shape, shared by every LtGemm of the process: a model built twice in
+// one process runs the same algorithms both times, so its float32 results repeat bit for bit
+// across instances too (a second timing could pick another candidate of about the same speed,
+// which adds in another order: CudaTransformer.DependentLaunchesMatchPlainLaunches built its two
+// models that way and failed on an H200). Keyed by device, plan and workspace size.
+using TuningKey = std::tuple<int, int, int, int, int, int, int, int, std::size_t>;
+
+class TunedChoices {
+ public:
+  std::optional<cublasLtMatmulAlgo_t> find(const TuningKey& key) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    const auto found = chosen_.find(key);
+    if (found == chosen_.end()) return std::nullopt;
+    return found->second;
+  }
+  void remember(const TuningKey& key, const cublasLtMatmulAlgo_t& algorithm) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    chosen_.emplace(key, algorithm);  // the first choice stays
+  }
+
+ private:
+  std::mutex mutex_;
+  std::map<TuningKey, cublasLtMatmulAlgo_t> chosen_;
+};
+
+TunedChoices& tuned_choices() {
+  static TunedChoices choices;
+  return choices;
 }
 
 }  // namespace
@@ -167,9 +201,16 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
   const float zero = 0.0f;
   if (!chosen.tuned) {
     chosen.tuned = true;
+    int device = 0;
+    CUDA_CHECK(cudaGetDevice(&device));
+    const TuningKey tuning_key{device,         static_cast<int>(in_type), static_cast<int>(out_type),
+                               rows,           in_features,               out_features,
+                               static_cast<int>(epilogue), alignment,     workspace_bytes_};
     const std::size_t out_bytes =
         static_cast<std::size_t>(rows) * out_features * element_bytes(out_type);
-    if (chosen.candidate_count > 1 && out_bytes <= (std::size_t{64} << 20)) {
+    if (const auto known = tuned_choices().find(tuning_key)) {
+      chosen.algorithm = *known;  // this process timed the shape already
+    } else if (chosen.candidate_count > 1 && out_bytes <= (std::size_t{64} << 20)) {
       // The inputs may come from work still queued on `stream`; the timing runs on a stream of
       // its own (the legacy stream cannot be captured) once that work is done.
       CUDA_CHECK(cudaStreamSynchronize(stream));
@@ -244,6 +285,7 @@ void LtGemm::run(ElementType in_type, ElementType out_type, const void* in, cons
       CUDA_CHECK(cudaFree(scratch));
       CUDA_CHECK(cudaStreamDestroy(timing));
     }
+    tuned_choices().remember(tuning_key, chosen.algorithm);
   }
   // C = D = out: with beta 1 the product lands on top of what out holds.
   CUDA_CHECK(cublas_lt().Matmul(handle_, chosen.operation, &one, weight, chosen.weight_layout, in,

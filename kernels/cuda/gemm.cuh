@@ -34,8 +34,9 @@ class LtGemm {
   // at a few microseconds a kernel weighs cuBLASLt's host cost as much as the kernel's; bench/
   // HISTORY.md v24). RISKSTAR_LT_REPORT=1 prints each choice. (Split-K
   // copies of every candidate, timed beside them, never won at batch 1 or 8 on an H100:
-  // bench/HISTORY.md "v17 measured".) The choice is fixed afterwards, so float32 runs repeat bit
-  // for bit.
+  // bench/HISTORY.md "v17 measured".) The choice is fixed afterwards, and every LtGemm of the
+  // process with the same workspace size takes the first choice made for a shape on a device, so
+  // float32 runs repeat bit for bit, also across model instances.
   // accumulate: out += in weight^T [+ bias] instead of out = ... (the residual add, fused).
   // workspace: workspace_bytes() of device memory for this call's algorithm (and its tuning) in
   // place of the object's own, so that calls on concurrent streams never share one; nullptr

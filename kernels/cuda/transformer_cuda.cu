@@ -77,6 +77,9 @@ class CudaTransformer::Engine {
   virtual void set_cluster_matmul(bool enabled) = 0;
   virtual bool cluster_matmul_active() const = 0;
   virtual bool cluster_matmul_applies(int count) const = 0;
+  virtual void set_row_block_matmul(bool enabled) = 0;
+  virtual bool row_block_matmul_active() const = 0;
+  virtual bool row_block_matmul_applies(int count) const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
 };
@@ -229,6 +232,8 @@ class EngineImpl final : public CudaTransformer::Engine {
           cuda::cluster_matmul_supports(C, 3 * C) && cuda::cluster_matmul_supports(C, C) &&
           cuda::cluster_matmul_supports(C, F) && cuda::cluster_matmul_supports(F, C);
       set_cluster_matmul(CudaTransformer::default_cluster_matmul());
+      row_block_matmul_supported_ = cluster_matmul_supported_;  // the same device and width rules
+      set_row_block_matmul(CudaTransformer::default_row_block_matmul());
     }
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
   }
@@ -400,6 +405,17 @@ class EngineImpl final : public CudaTransformer::Engine {
   // The float32 stream's chunks (up to kSmallBatchMax queries) of bf16 models.
   bool cluster_matmul_applies(int count) const override {
     return cluster_matmul_ && !on_bf16_stream(count) && count <= kSmallBatchMax;
+  }
+  void set_row_block_matmul(bool enabled) override {
+    enabled = enabled && row_block_matmul_supported_;
+    if (enabled != row_block_matmul_) drop_single_query_graph();
+    row_block_matmul_ = enabled;
+  }
+  bool row_block_matmul_active() const override { return row_block_matmul_; }
+  // The same chunks, where the cluster matmul does not take them.
+  bool row_block_matmul_applies(int count) const override {
+    return row_block_matmul_ && !cluster_matmul_applies(count) && !on_bf16_stream(count) &&
+           count <= kSmallBatchMax;
   }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
@@ -721,13 +737,21 @@ class EngineImpl final : public CudaTransformer::Engine {
 
   // out = epilogue(bf16(LN(x)) weight^T + bias) on the lane's stream. Called from the bf16
   // stream's pass only, so it is instantiated for the bf16 engine alone.
+  // Which kernel runs a projection of the per-op pass.
+  enum class Projector { cublas_lt, cluster, row_block };
+  Projector projector(int count) const {
+    if (cluster_matmul_applies(count)) return Projector::cluster;
+    if (row_block_matmul_applies(count)) return Projector::row_block;
+    return Projector::cublas_lt;
+  }
+
   // One projection of the per-op pass, out (rows, N) = in (rows, K) weight^T [+ bias] [ReLU]
-  // (accumulate: out += ...): the cluster matmul where `cluster` (cluster_matmul_applies), else
-  // cuBLASLt.
-  void project(bool cluster, cuda::ElementType out_type, const Scalar* in, const Scalar* weight,
+  // (accumulate: out += ...): the cluster matmul, the row-block matmul where it beats cuBLASLt on
+  // the shape (cuda::row_block_matmul_wins, timed once a process), else cuBLASLt.
+  void project(Projector how, cuda::ElementType out_type, const Scalar* in, const Scalar* weight,
                const void* bias, void* out, int rows, int in_features, int out_features,
                cuda::GemmEpilogue epilogue, bool accumulate = false) {
-    if (cluster) {
+    if (how != Projector::cublas_lt) {
       cuda::ClusterMatmulArgs args;
       args.in = in;
       args.weight = weight;
@@ -739,8 +763,14 @@ class EngineImpl final : public CudaTransformer::Engine {
       args.out_type = out_type;
       args.epilogue = epilogue;
       args.accumulate = accumulate;
-      cuda::launch_cluster_matmul(args, lane_->stream);
-      return;
+      if (how == Projector::cluster) {
+        cuda::launch_cluster_matmul(args, lane_->stream);
+        return;
+      }
+      if (cuda::row_block_matmul_wins(args, gemm_, lane_gemm_workspace(), lane_->stream)) {
+        cuda::launch_row_block_matmul(args, lane_->stream);
+        return;
+      }
     }
     gemm_.run(element_type<Scalar>(), out_type, in, weight, bias, out, rows, in_features,
               out_features, epilogue, lane_->stream, accumulate, lane_gemm_workspace());
@@ -1071,8 +1101,8 @@ class EngineImpl final : public CudaTransformer::Engine {
       normed_matmuls = !fused_ffn && norm_matmul_applies(count);
       normed_ffn = !fused_ffn && norm_ffn_applies(count);
     }
-    // The projections of small chunks on the cluster matmul (bf16 models, sm_90a).
-    const bool cluster = cluster_matmul_applies(count);
+    // The projections of small chunks on the cluster or row-block matmul (bf16 models, sm_90a).
+    const Projector how = projector(count);
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
@@ -1091,13 +1121,13 @@ class EngineImpl final : public CudaTransformer::Engine {
                           rows, 3 * C, false, lane_->qkv.get());
       }
       if (!normed_matmuls)
-        project(cluster, kScalar, lane_->normed.get(), layer.qkv_weight.get(),
+        project(how, kScalar, lane_->normed.get(), layer.qkv_weight.get(),
                 layer.qkv_bias.get(), lane_->qkv.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias);
       cuda::launch_attention<Scalar>(lane_->qkv.get(), count, T, C, config_.n_heads,
                                      lane_->attention_out.get(), lane_->stream);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
       if (!fused_projection)
-        project(cluster, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
+        project(how, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
                 stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
                 cuda::GemmEpilogue::bias, true);
       if (fused_ffn) {
@@ -1123,12 +1153,12 @@ class EngineImpl final : public CudaTransformer::Engine {
                                                 lane_->normed.get(), lane_->stream);
       }
       if (!normed_matmuls && !normed_ffn)
-        project(cluster, kScalar, lane_->normed.get(), layer.fc1_weight.get(),
+        project(how, kScalar, lane_->normed.get(), layer.fc1_weight.get(),
                 layer.fc1_bias.get(), lane_->hidden.get(), rows, C, F,
                 cuda::GemmEpilogue::bias_relu);
       // x += fc2(hidden) + bias, likewise.
       if (!normed_ffn)
-        project(cluster, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
+        project(how, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
                 stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
                 cuda::GemmEpilogue::bias, true);
       const bool last = i + 1 == L;
@@ -1246,9 +1276,12 @@ class EngineImpl final : public CudaTransformer::Engine {
   // LN1 + QKV and LN2 + fc1 as normed matmuls on the bf16 stream (set_norm_matmul).
   bool norm_matmul_supported_ = false;
   bool norm_matmul_ = false;
-  // The small chunks' projections on the cluster matmul (set_cluster_matmul).
+  // The small chunks' projections on the cluster matmul (set_cluster_matmul) or the row-block
+  // matmul (set_row_block_matmul).
   bool cluster_matmul_supported_ = false;
   bool cluster_matmul_ = false;
+  bool row_block_matmul_supported_ = false;
+  bool row_block_matmul_ = false;
   // LN2 + fc1 + fc2 as the normed FFN on the bf16 stream (set_norm_ffn), for chunks of
   // kNormFfnMinBatch queries or more.
   bool norm_ffn_prepared_ = false;
@@ -1304,6 +1337,11 @@ void CudaTransformer::set_cluster_matmul(bool enabled) { engine_->set_cluster_ma
 bool CudaTransformer::cluster_matmul_active() const { return engine_->cluster_matmul_active(); }
 bool CudaTransformer::cluster_matmul_applies(int chunk) const {
   return engine_->cluster_matmul_applies(chunk);
+}
+void CudaTransformer::set_row_block_matmul(bool enabled) { engine_->set_row_block_matmul(enabled); }
+bool CudaTransformer::row_block_matmul_active() const { return engine_->row_block_matmul_active(); }
+bool CudaTransformer::row_block_matmul_applies(int chunk) const {
+  return engine_->row_block_matmul_applies(chunk);
 }
 CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
                                                                        int start, int goal,
@@ -1385,6 +1423,13 @@ bool CudaTransformer::default_norm_ffn() {
 bool CudaTransformer::default_cluster_matmul() {
   const char* value = std::getenv("RISKSTAR_CUDA_CLUSTER_MATMUL");
   return value != nullptr && std::string(value) == "1";
+}
+
+// On unless RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0: where it takes a projection, it was timed against
+// cuBLASLt on that shape first (bench/HISTORY.md "v31").
+bool CudaTransformer::default_row_block_matmul() {
+  const char* value = std::getenv("RISKSTAR_CUDA_ROW_BLOCK_MATMUL");
+  return value == nullptr || std::string(value) != "0";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -189,6 +189,19 @@ class CudaTransformer {
   bool cluster_matmul_applies(int chunk) const;
   static bool default_cluster_matmul();
 
+  // The same chunks' projections, where the cluster matmul does not take them, on the row-block
+  // matmul (kernels/cuda/cluster_matmul.cuh: a block takes 64 rows and up to 128 output columns
+  // over all of K, so there are no partial sums) wherever it beats cuBLASLt on the shape: the
+  // first projection of each shape in the process times both (cuda::row_block_matmul_wins) and
+  // every model keeps the answer. Same device and width rules as the cluster matmul. On by
+  // default (default_row_block_matmul; RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0 turns it off);
+  // row_block_matmul_applies says whether a chunk of `chunk` queries may take it. A change drops
+  // the single-query graph.
+  void set_row_block_matmul(bool enabled);
+  bool row_block_matmul_active() const;
+  bool row_block_matmul_applies(int chunk) const;
+  static bool default_row_block_matmul();
+
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
   // device copies of the query. median_us[p]: phase p's median over the runs of its median over
