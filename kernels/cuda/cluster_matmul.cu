@@ -94,6 +94,47 @@ __device__ __forceinline__ void prefetch_tensor_map(const CUtensorMap* map) {
   asm volatile("prefetch.tensormap [%0];\n" ::"l"(reinterpret_cast<uint64_t>(map)) : "memory");
 }
 
+// The shared::cluster address of `local` (this block's shared address) in block `rank`.
+__device__ __forceinline__ uint32_t cluster_address(uint32_t local, int rank) {
+  uint32_t remote;
+  asm volatile("mapa.shared::cluster.u32 %0, %1, %2;\n" : "=r"(remote) : "r"(local), "r"(rank));
+  return remote;
+}
+
+// An arrival on the mbarrier at `bar`'s offset in block `rank` of the cluster.
+__device__ __forceinline__ void arrive_in_block(uint64_t* bar, int rank) {
+  asm volatile("mbarrier.arrive.release.cluster.shared::cluster.b64 _, [%0];\n" ::"r"(
+                   cluster_address(shared_address_of(bar), rank))
+               : "memory");
+}
+
+__device__ __forceinline__ void mbarrier_init_arrivals(uint64_t* bar, uint32_t arrivals) {
+  asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;\n" ::"r"(shared_address_of(bar)),
+               "r"(arrivals)
+               : "memory");
+}
+
+// The cluster barrier in two halves (every thread of every block of the cluster arrives).
+__device__ __forceinline__ void cluster_arrive() {
+  asm volatile("barrier.cluster.arrive.release.aligned;\n" ::: "memory");
+}
+__device__ __forceinline__ void cluster_wait() {
+  asm volatile("barrier.cluster.wait.acquire.aligned;\n" ::: "memory");
+}
+
+// A tensor copy into the same offset of every block in `blocks` (a mask of cluster ranks), each
+// block's mbarrier at `barrier`'s offset counting the bytes that land there.
+__device__ __forceinline__ void tensor_copy_2d_multicast(uint32_t destination,
+                                                         const CUtensorMap* map, int inner,
+                                                         int outer, uint32_t barrier,
+                                                         uint16_t blocks) {
+  asm volatile(
+      "cp.async.bulk.tensor.2d.shared::cluster.global.mbarrier::complete_tx::bytes"
+      ".multicast::cluster [%0], [%1, {%2, %3}], [%4], %5;\n" ::"r"(destination),
+      "l"(reinterpret_cast<uint64_t>(map)), "r"(inner), "r"(outer), "r"(barrier), "h"(blocks)
+      : "memory");
+}
+
 __device__ __forceinline__ void tensor_copy_2d(uint32_t destination, const CUtensorMap* map,
                                                int inner, int outer, uint32_t barrier) {
   asm volatile(
@@ -320,12 +361,21 @@ __global__ void __launch_bounds__(kThreads, 1)
 // warpgroup (m64nNk16, both operands from shared memory) and a producer warp filling a ring of
 // kRowStages slots, each slot one K step (the input's 64 x 64 box, 8 KB, and the weight's
 // kColumns x 64 box, kColumns * 128 bytes), the weight's first slots before the grid wait. The
-// epilogue works on the accumulators in registers: bias, ReLU or the residual (loaded before the
-// products), stored straight to global memory.
+// blocks of one column tile and neighbouring rows form a cluster of up to 4 that share the
+// weight: block r copies rows [r kColumns / c, (r + 1) kColumns / c) of each weight box into
+// every block of the cluster at once (multicast), so L2 serves each weight box once a cluster,
+// not once a block (at one query of the paper configuration the weight re-reads were half of the
+// L2 traffic, bench/HISTORY.md "v31"). A slot is refilled once the consumers of every block of
+// the cluster have freed it (each frees it in all of them). The epilogue works on the
+// accumulators in registers: bias, ReLU or the residual (loaded before the products), stored
+// straight to global memory. A cluster barrier at the start (every block's mbarriers are set up
+// before any copy lands) and one at the end (no block leaves while a copy it issued may still be
+// landing in another).
 constexpr int kBlockRows = 64;
 constexpr int kRowStages = 8;
 constexpr int kRowConsumerThreads = 128;
 constexpr int kRowThreads = kRowConsumerThreads + 32;
+constexpr int kMaxWeightSharers = 4;
 constexpr uint32_t kRowInBoxBytes = kBlockRows * kStepDepth * sizeof(bf16);
 
 template <int kColumns>
@@ -343,6 +393,7 @@ __global__ void __launch_bounds__(kRowThreads, 1)
                             const __grid_constant__ CUtensorMap weight_map,
                             const __grid_constant__ Params p) {
 #if RISKSTAR_HAS_WGMMA
+  namespace cg = cooperative_groups;
   using Layout = RowBlockLayout<kColumns>;
   constexpr int kTiles = kColumns / 8;
   extern __shared__ unsigned char shared_raw[];
@@ -352,30 +403,38 @@ __global__ void __launch_bounds__(kRowThreads, 1)
   const uint32_t ring = raw_address + pad;
   auto* full = reinterpret_cast<uint64_t*>(shared + Layout::barriers);
   uint64_t* empty = full + kRowStages;
-  const int column0 = blockIdx.x * kColumns;
-  const int row0 = blockIdx.y * kBlockRows;
+  cg::cluster_group cluster = cg::this_cluster();
+  const int sharers = static_cast<int>(cluster.num_blocks());
+  const int rank = static_cast<int>(cluster.block_rank());
+  const int row0 = blockIdx.x * kBlockRows;
+  const int column0 = blockIdx.y * kColumns;
   const int steps = p.steps;
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
 
   if (threadIdx.x == 0) {
     for (int s = 0; s < kRowStages; ++s) {
       mbarrier_init_count<1>(full + s);
-      mbarrier_init_count<kRowConsumerThreads / 32>(empty + s);
+      // One arrival a consumer warp of every block that shares the slot's weight box.
+      mbarrier_init_arrivals(empty + s, (kRowConsumerThreads / 32) * sharers);
     }
     asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
   }
-  __syncthreads();
+  cluster_arrive();
+  cluster_wait();
 
   if (warp == kRowConsumerThreads / 32) {
     if (lane == 0) {
       prefetch_tensor_map(&in_map);
       prefetch_tensor_map(&weight_map);
+      const int share_rows = kColumns / sharers;
+      const uint32_t share_offset = kRowInBoxBytes + rank * share_rows * kStepDepth * sizeof(bf16);
+      const auto all = static_cast<uint16_t>((1u << sharers) - 1u);
       const int ahead = min(steps, kRowStages);
       for (int i = 0; i < ahead; ++i) {
         const uint32_t slot = ring + i * Layout::stage;
-        arrive_expecting_bytes(full + i, Layout::stage);
-        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, column0,
-                       shared_address_of(full + i));
+        arrive_expecting_bytes(full + i, Layout::stage);  // its input box and all weight shares
+        tensor_copy_2d_multicast(slot + share_offset, &weight_map, i * kStepDepth,
+                                 column0 + rank * share_rows, shared_address_of(full + i), all);
       }
       wait_for_previous_grid();
       for (int i = 0; i < ahead; ++i)
@@ -386,11 +445,14 @@ __global__ void __launch_bounds__(kRowThreads, 1)
         mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kRowStages - 1) & 1u);
         const uint32_t slot = ring + s * Layout::stage;
         arrive_expecting_bytes(full + s, Layout::stage);
-        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, column0,
-                       shared_address_of(full + s));
+        tensor_copy_2d_multicast(slot + share_offset, &weight_map, i * kStepDepth,
+                                 column0 + rank * share_rows, shared_address_of(full + s), all);
         tensor_copy_2d(slot, &in_map, i * kStepDepth, row0, shared_address_of(full + s));
       }
     }
+    __syncwarp();
+    cluster_arrive();
+    cluster_wait();
     return;
   }
 
@@ -441,9 +503,13 @@ __global__ void __launch_bounds__(kRowThreads, 1)
     wgmma_commit();
     wgmma_wait<0>();
     wgmma_pin(acc);
-    if (lane == 0) mbarrier_arrive_here(empty + s);
+    // Freed in every sharing block, where a refill follows (none does for the last slots: so
+    // no arrival can reach a block after it has left).
+    if (lane == 0 && i + kRowStages < steps)
+      for (int b = 0; b < sharers; ++b) arrive_in_block(empty + s, b);
   }
   allow_next_grid();
+  cluster_arrive();  // this block's slots are all consumed
 
 #pragma unroll
   for (int j = 0; j < kTiles; ++j) {
@@ -464,6 +530,7 @@ __global__ void __launch_bounds__(kRowThreads, 1)
       }
     }
   }
+  cluster_wait();
 #else
   (void)in_map, (void)weight_map, (void)p;
   __trap();
@@ -548,6 +615,15 @@ int active_clusters(int split) {
 // The row-block matmul's tile widths, and the launch of one.
 constexpr int kRowBlockColumns[] = {16, 32, 48, 64, 80, 96, 112, 128};
 
+// The blocks of a cluster sharing each weight box: up to 4 neighbouring row blocks, each share
+// a whole number of 8-row swizzle groups.
+int weight_sharers(int columns, int rows) {
+  const int row_blocks = (rows + kBlockRows - 1) / kBlockRows;
+  for (int sharers = kMaxWeightSharers; sharers > 1; sharers /= 2)
+    if (row_blocks >= sharers && columns % (8 * sharers) == 0) return sharers;
+  return 1;
+}
+
 template <int kColumns, bool kF32Out>
 void launch_row_blocks(const CUtensorMap& in_map, const CUtensorMap& weight_map,
                        const Params& params, int rows, cudaStream_t stream) {
@@ -559,9 +635,12 @@ void launch_row_blocks(const CUtensorMap& in_map, const CUtensorMap& weight_map,
     return true;
   }();
   (void)set;
-  const dim3 grid((params.outputs + kColumns - 1) / kColumns, (rows + kBlockRows - 1) / kBlockRows);
-  launch_dependent(row_block_matmul_kernel<kColumns, kF32Out>, grid, kRowThreads, shared, stream,
-                   in_map, weight_map, params);
+  const int row_blocks = (rows + kBlockRows - 1) / kBlockRows;
+  const int sharers = weight_sharers(kColumns, rows);
+  const dim3 grid((row_blocks + sharers - 1) / sharers * sharers,
+                  (params.outputs + kColumns - 1) / kColumns);
+  launch_dependent_in_clusters(row_block_matmul_kernel<kColumns, kF32Out>, sharers, grid,
+                               kRowThreads, shared, stream, in_map, weight_map, params);
 }
 
 template <bool kF32Out>
@@ -695,8 +774,8 @@ void launch_row_block_matmul(const ClusterMatmulArgs& args, cudaStream_t stream)
       args.columns > 0 ? args.columns : row_block_matmul_columns(args.rows, args.out_features);
   if (args.rows == 0) return;
   const CUtensorMap in_map = bf16_tensor_map(args.in, args.in_features, args.rows, kBlockRows);
-  const CUtensorMap weight_map =
-      bf16_tensor_map(args.weight, args.in_features, args.out_features, columns);
+  const CUtensorMap weight_map = bf16_tensor_map(args.weight, args.in_features, args.out_features,
+                                                 columns / weight_sharers(columns, args.rows));
   Params params{};
   params.bias = args.epilogue == GemmEpilogue::none ? nullptr : args.bias;
   params.out = args.out;
@@ -746,14 +825,14 @@ float graph_launch_us(cudaStream_t timing, Enqueue enqueue) {
   return best * 1e3f / kChoiceLaunches;
 }
 
-using ChoiceKey = std::tuple<int, int, int, int, int, int, int, bool, bool>;
+using ChoiceKey = std::tuple<int, int, int, int, int, int, bool, bool>;
 
 }  // namespace
 
-bool row_block_matmul_wins(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_workspace,
-                           cudaStream_t stream) {
+int row_block_matmul_choice(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_workspace,
+                            cudaStream_t stream) {
   static std::mutex mutex;
-  static std::map<ChoiceKey, bool> known;
+  static std::map<ChoiceKey, int> known;
   int device = 0;
   CUDA_CHECK(cudaGetDevice(&device));
   const ChoiceKey key{device,
@@ -762,13 +841,12 @@ bool row_block_matmul_wins(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_w
                       args.out_features,
                       static_cast<int>(args.out_type),
                       static_cast<int>(args.epilogue),
-                      args.columns,
                       args.accumulate,
                       args.bias != nullptr};
   std::lock_guard<std::mutex> lock(mutex);
   const auto found = known.find(key);
   if (found != known.end()) return found->second;
-  if (args.rows == 0) return false;
+  if (args.rows == 0) return 0;
 
   CUDA_CHECK(cudaStreamSynchronize(stream));  // the inputs may still be on their way
   cudaStream_t timing = nullptr;
@@ -786,23 +864,29 @@ bool row_block_matmul_wins(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_w
            lt_workspace);
   };
   run_lt();  // cuBLASLt picks its algorithm for the shape first (not capturable)
-  launch_row_block_matmul(scratch_args, timing);  // and the kernel sets its attributes
   CUDA_CHECK(cudaStreamSynchronize(timing));
   const float lt_us = graph_launch_us(timing, run_lt);
-  const float row_block_us =
-      graph_launch_us(timing, [&] { launch_row_block_matmul(scratch_args, timing); });
+  int chosen = 0;
+  float best_us = lt_us;
+  std::string report;
+  for (int columns : kRowBlockColumns) {
+    scratch_args.columns = columns;
+    launch_row_block_matmul(scratch_args, timing);  // the kernel sets its attributes first
+    CUDA_CHECK(cudaStreamSynchronize(timing));
+    const float us =
+        graph_launch_us(timing, [&] { launch_row_block_matmul(scratch_args, timing); });
+    report += " " + std::to_string(columns) + ": " + std::to_string(us).substr(0, 5);
+    if (us < best_us) best_us = us, chosen = columns;
+  }
   CUDA_CHECK(cudaFree(scratch));
   CUDA_CHECK(cudaStreamDestroy(timing));
-  const bool wins = row_block_us < lt_us;
-  const char* report = std::getenv("RISKSTAR_LT_REPORT");
-  if (report != nullptr && std::string(report) == "1")
-    std::fprintf(stderr, "row-block matmul %d x %d -> %d (width %d): %.2f us against cuBLASLt "
-                 "%.2f us: %s\n", args.rows, args.in_features, args.out_features,
-                 args.columns > 0 ? args.columns
-                                  : row_block_matmul_columns(args.rows, args.out_features),
-                 row_block_us, lt_us, wins ? "row-block" : "cuBLASLt");
-  known.emplace(key, wins);
-  return wins;
+  const char* setting = std::getenv("RISKSTAR_LT_REPORT");
+  if (setting != nullptr && std::string(setting) == "1")
+    std::fprintf(stderr, "row-block matmul %d x %d -> %d: cuBLASLt %.2f us; widths%s: %s\n",
+                 args.rows, args.in_features, args.out_features, lt_us, report.c_str(),
+                 chosen > 0 ? ("row-block " + std::to_string(chosen)).c_str() : "cuBLASLt");
+  known.emplace(key, chosen);
+  return chosen;
 }
 
 }  // namespace riskstar::cuda

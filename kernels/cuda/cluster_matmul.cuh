@@ -73,22 +73,24 @@ void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream);
 
 // The row-block matmul: the same contract (ClusterMatmulArgs, split 0 and no stamps) without a
 // split along K. Each block owns 64 rows and `columns` output columns over all of K, so there
-// are no partial sums to exchange; the epilogue works from the accumulators. Same device rule as
-// cluster_matmul_supports.
+// are no partial sums to exchange; the epilogue works from the accumulators. Up to 4 blocks of
+// neighbouring rows form a cluster that reads each weight box from L2 once (multicast). Same
+// device rule as cluster_matmul_supports.
 void launch_row_block_matmul(const ClusterMatmulArgs& args, cudaStream_t stream);
 
 // Its tile width for this shape on this device: the one whose busiest multiprocessor reads the
 // fewest operand rows (64 + columns a block), one wave where it can.
 int row_block_matmul_columns(int rows, int out_features);
 
-// Whether the row-block matmul runs this projection (args as for launch_row_block_matmul, out
-// untouched) in less device time than `lt` (cuBLASLt, its tuned pick, on `lt_workspace` as in
-// LtGemm::run) on this device. The first
-// call for a shape times both, each as CUDA graphs of launches on a stream of its own once
-// `stream` has drained, into scratch memory (not capturable); every later call in the process,
-// whichever model makes it, gets the same answer, so a model built twice runs the same kernels
-// (float32 outputs repeat bit for bit). RISKSTAR_LT_REPORT=1 prints each choice on stderr.
-bool row_block_matmul_wins(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_workspace,
-                           cudaStream_t stream);
+// The row-block matmul's tile width that runs this projection (args as for
+// launch_row_block_matmul; columns and out ignored) in the least device time on this device, or
+// 0 where `lt` (cuBLASLt, its tuned pick, on `lt_workspace` as in LtGemm::run) runs it faster
+// than every width. The first call for a shape times cuBLASLt and each width, as CUDA graphs of
+// launches on a stream of its own once `stream` has drained, into scratch memory (not
+// capturable); every later call in the process, whichever model makes it, gets the same answer,
+// so a model built twice runs the same kernels (float32 outputs repeat bit for bit).
+// RISKSTAR_LT_REPORT=1 prints each choice on stderr.
+int row_block_matmul_choice(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_workspace,
+                            cudaStream_t stream);
 
 }  // namespace riskstar::cuda

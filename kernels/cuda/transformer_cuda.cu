@@ -746,8 +746,8 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
 
   // One projection of the per-op pass, out (rows, N) = in (rows, K) weight^T [+ bias] [ReLU]
-  // (accumulate: out += ...): the cluster matmul, the row-block matmul where it beats cuBLASLt on
-  // the shape (cuda::row_block_matmul_wins, timed once a process), else cuBLASLt.
+  // (accumulate: out += ...): the cluster matmul, the row-block matmul at its fastest width where that beats
+  // cuBLASLt on the shape (cuda::row_block_matmul_choice, timed once a process), else cuBLASLt.
   void project(Projector how, cuda::ElementType out_type, const Scalar* in, const Scalar* weight,
                const void* bias, void* out, int rows, int in_features, int out_features,
                cuda::GemmEpilogue epilogue, bool accumulate = false) {
@@ -767,7 +767,9 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_cluster_matmul(args, lane_->stream);
         return;
       }
-      if (cuda::row_block_matmul_wins(args, gemm_, lane_gemm_workspace(), lane_->stream)) {
+      args.columns =
+          cuda::row_block_matmul_choice(args, gemm_, lane_gemm_workspace(), lane_->stream);
+      if (args.columns > 0) {
         cuda::launch_row_block_matmul(args, lane_->stream);
         return;
       }

@@ -192,7 +192,7 @@ class CudaTransformer {
   // The same chunks' projections, where the cluster matmul does not take them, on the row-block
   // matmul (kernels/cuda/cluster_matmul.cuh: a block takes 64 rows and up to 128 output columns
   // over all of K, so there are no partial sums) wherever it beats cuBLASLt on the shape: the
-  // first projection of each shape in the process times both (cuda::row_block_matmul_wins) and
+  // first projection of each shape in the process times both (cuda::row_block_matmul_choice) and
   // every model keeps the answer. Same device and width rules as the cluster matmul. On by
   // default (default_row_block_matmul; RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0 turns it off);
   // row_block_matmul_applies says whether a chunk of `chunk` queries may take it. A change drops
