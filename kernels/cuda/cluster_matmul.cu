@@ -94,47 +94,6 @@ __device__ __forceinline__ void prefetch_tensor_map(const CUtensorMap* map) {
   asm volatile("prefetch.tensormap [%0];\n" ::"l"(reinterpret_cast<uint64_t>(map)) : "memory");
 }
 
-// The shared::cluster address of `local` (this block's shared address) in block `rank`.
-__device__ __forceinline__ uint32_t cluster_address(uint32_t local, int rank) {
-  uint32_t remote;
-  asm volatile("mapa.shared::cluster.u32 %0, %1, %2;\n" : "=r"(remote) : "r"(local), "r"(rank));
-  return remote;
-}
-
-// An arrival on the mbarrier at `bar`'s offset in block `rank` of the cluster.
-__device__ __forceinline__ void arrive_in_block(uint64_t* bar, int rank) {
-  asm volatile("mbarrier.arrive.release.cluster.shared::cluster.b64 _, [%0];\n" ::"r"(
-                   cluster_address(shared_address_of(bar), rank))
-               : "memory");
-}
-
-__device__ __forceinline__ void mbarrier_init_arrivals(uint64_t* bar, uint32_t arrivals) {
-  asm volatile("mbarrier.init.shared::cta.b64 [%0], %1;\n" ::"r"(shared_address_of(bar)),
-               "r"(arrivals)
-               : "memory");
-}
-
-// The cluster barrier in two halves (every thread of every block of the cluster arrives).
-__device__ __forceinline__ void cluster_arrive() {
-  asm volatile("barrier.cluster.arrive.release.aligned;\n" ::: "memory");
-}
-__device__ __forceinline__ void cluster_wait() {
-  asm volatile("barrier.cluster.wait.acquire.aligned;\n" ::: "memory");
-}
-
-// A tensor copy into the same offset of every block in `blocks` (a mask of cluster ranks), each
-// block's mbarrier at `barrier`'s offset counting the bytes that land there.
-__device__ __forceinline__ void tensor_copy_2d_multicast(uint32_t destination,
-                                                         const CUtensorMap* map, int inner,
-                                                         int outer, uint32_t barrier,
-                                                         uint16_t blocks) {
-  asm volatile(
-      "cp.async.bulk.tensor.2d.shared::cluster.global.mbarrier::complete_tx::bytes"
-      ".multicast::cluster [%0], [%1, {%2, %3}], [%4], %5;\n" ::"r"(destination),
-      "l"(reinterpret_cast<uint64_t>(map)), "r"(inner), "r"(outer), "r"(barrier), "h"(blocks)
-      : "memory");
-}
-
 __device__ __forceinline__ void tensor_copy_2d(uint32_t destination, const CUtensorMap* map,
                                                int inner, int outer, uint32_t barrier) {
   asm volatile(
@@ -361,21 +320,12 @@ __global__ void __launch_bounds__(kThreads, 1)
 // warpgroup (m64nNk16, both operands from shared memory) and a producer warp filling a ring of
 // kRowStages slots, each slot one K step (the input's 64 x 64 box, 8 KB, and the weight's
 // kColumns x 64 box, kColumns * 128 bytes), the weight's first slots before the grid wait. The
-// blocks of one column tile and neighbouring rows form a cluster of up to 4 that share the
-// weight: block r copies rows [r kColumns / c, (r + 1) kColumns / c) of each weight box into
-// every block of the cluster at once (multicast), so L2 serves each weight box once a cluster,
-// not once a block (at one query of the paper configuration the weight re-reads were half of the
-// L2 traffic, bench/HISTORY.md "v31"). A slot is refilled once the consumers of every block of
-// the cluster have freed it (each frees it in all of them). The epilogue works on the
-// accumulators in registers: bias, ReLU or the residual (loaded before the products), stored
-// straight to global memory. A cluster barrier at the start (every block's mbarriers are set up
-// before any copy lands) and one at the end (no block leaves while a copy it issued may still be
-// landing in another).
+// epilogue works on the accumulators in registers: bias, ReLU or the residual (loaded before the
+// products), stored straight to global memory.
 constexpr int kBlockRows = 64;
 constexpr int kRowStages = 8;
 constexpr int kRowConsumerThreads = 128;
 constexpr int kRowThreads = kRowConsumerThreads + 32;
-constexpr int kMaxWeightSharers = 4;
 constexpr uint32_t kRowInBoxBytes = kBlockRows * kStepDepth * sizeof(bf16);
 
 template <int kColumns>
@@ -393,7 +343,6 @@ __global__ void __launch_bounds__(kRowThreads, 1)
                             const __grid_constant__ CUtensorMap weight_map,
                             const __grid_constant__ Params p) {
 #if RISKSTAR_HAS_WGMMA
-  namespace cg = cooperative_groups;
   using Layout = RowBlockLayout<kColumns>;
   constexpr int kTiles = kColumns / 8;
   extern __shared__ unsigned char shared_raw[];
@@ -403,38 +352,30 @@ __global__ void __launch_bounds__(kRowThreads, 1)
   const uint32_t ring = raw_address + pad;
   auto* full = reinterpret_cast<uint64_t*>(shared + Layout::barriers);
   uint64_t* empty = full + kRowStages;
-  cg::cluster_group cluster = cg::this_cluster();
-  const int sharers = static_cast<int>(cluster.num_blocks());
-  const int rank = static_cast<int>(cluster.block_rank());
-  const int row0 = blockIdx.x * kBlockRows;
-  const int column0 = blockIdx.y * kColumns;
+  const int column0 = blockIdx.x * kColumns;
+  const int row0 = blockIdx.y * kBlockRows;
   const int steps = p.steps;
   const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
 
   if (threadIdx.x == 0) {
     for (int s = 0; s < kRowStages; ++s) {
       mbarrier_init_count<1>(full + s);
-      // One arrival a consumer warp of every block that shares the slot's weight box.
-      mbarrier_init_arrivals(empty + s, (kRowConsumerThreads / 32) * sharers);
+      mbarrier_init_count<kRowConsumerThreads / 32>(empty + s);
     }
     asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
   }
-  cluster_arrive();
-  cluster_wait();
+  __syncthreads();
 
   if (warp == kRowConsumerThreads / 32) {
     if (lane == 0) {
       prefetch_tensor_map(&in_map);
       prefetch_tensor_map(&weight_map);
-      const int share_rows = kColumns / sharers;
-      const uint32_t share_offset = kRowInBoxBytes + rank * share_rows * kStepDepth * sizeof(bf16);
-      const auto all = static_cast<uint16_t>((1u << sharers) - 1u);
       const int ahead = min(steps, kRowStages);
       for (int i = 0; i < ahead; ++i) {
         const uint32_t slot = ring + i * Layout::stage;
-        arrive_expecting_bytes(full + i, Layout::stage);  // its input box and all weight shares
-        tensor_copy_2d_multicast(slot + share_offset, &weight_map, i * kStepDepth,
-                                 column0 + rank * share_rows, shared_address_of(full + i), all);
+        arrive_expecting_bytes(full + i, Layout::stage);
+        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, column0,
+                       shared_address_of(full + i));
       }
       wait_for_previous_grid();
       for (int i = 0; i < ahead; ++i)
@@ -445,14 +386,11 @@ __global__ void __launch_bounds__(kRowThreads, 1)
         mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kRowStages - 1) & 1u);
         const uint32_t slot = ring + s * Layout::stage;
         arrive_expecting_bytes(full + s, Layout::stage);
-        tensor_copy_2d_multicast(slot + share_offset, &weight_map, i * kStepDepth,
-                                 column0 + rank * share_rows, shared_address_of(full + s), all);
+        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, column0,
+                       shared_address_of(full + s));
         tensor_copy_2d(slot, &in_map, i * kStepDepth, row0, shared_address_of(full + s));
       }
     }
-    __syncwarp();
-    cluster_arrive();
-    cluster_wait();
     return;
   }
 
@@ -503,13 +441,9 @@ __global__ void __launch_bounds__(kRowThreads, 1)
     wgmma_commit();
     wgmma_wait<0>();
     wgmma_pin(acc);
-    // Freed in every sharing block, where a refill follows (none does for the last slots: so
-    // no arrival can reach a block after it has left).
-    if (lane == 0 && i + kRowStages < steps)
-      for (int b = 0; b < sharers; ++b) arrive_in_block(empty + s, b);
+    if (lane == 0) mbarrier_arrive_here(empty + s);
   }
   allow_next_grid();
-  cluster_arrive();  // this block's slots are all consumed
 
 #pragma unroll
   for (int j = 0; j < kTiles; ++j) {
@@ -530,7 +464,6 @@ __global__ void __launch_bounds__(kRowThreads, 1)
       }
     }
   }
-  cluster_wait();
 #else
   (void)in_map, (void)weight_map, (void)p;
   __trap();
@@ -615,15 +548,6 @@ int active_clusters(int split) {
 // The row-block matmul's tile widths, and the launch of one.
 constexpr int kRowBlockColumns[] = {16, 32, 48, 64, 80, 96, 112, 128};
 
-// The blocks of a cluster sharing each weight box: up to 4 neighbouring row blocks, each share
-// a whole number of 8-row swizzle groups.
-int weight_sharers(int columns, int rows) {
-  const int row_blocks = (rows + kBlockRows - 1) / kBlockRows;
-  for (int sharers = kMaxWeightSharers; sharers > 1; sharers /= 2)
-    if (row_blocks >= sharers && columns % (8 * sharers) == 0) return sharers;
-  return 1;
-}
-
 template <int kColumns, bool kF32Out>
 void launch_row_blocks(const CUtensorMap& in_map, const CUtensorMap& weight_map,
                        const Params& params, int rows, cudaStream_t stream) {
@@ -635,12 +559,9 @@ void launch_row_blocks(const CUtensorMap& in_map, const CUtensorMap& weight_map,
     return true;
   }();
   (void)set;
-  const int row_blocks = (rows + kBlockRows - 1) / kBlockRows;
-  const int sharers = weight_sharers(kColumns, rows);
-  const dim3 grid((row_blocks + sharers - 1) / sharers * sharers,
-                  (params.outputs + kColumns - 1) / kColumns);
-  launch_dependent_in_clusters(row_block_matmul_kernel<kColumns, kF32Out>, sharers, grid,
-                               kRowThreads, shared, stream, in_map, weight_map, params);
+  const dim3 grid((params.outputs + kColumns - 1) / kColumns, (rows + kBlockRows - 1) / kBlockRows);
+  launch_dependent(row_block_matmul_kernel<kColumns, kF32Out>, grid, kRowThreads, shared, stream,
+                   in_map, weight_map, params);
 }
 
 template <bool kF32Out>
@@ -774,8 +695,8 @@ void launch_row_block_matmul(const ClusterMatmulArgs& args, cudaStream_t stream)
       args.columns > 0 ? args.columns : row_block_matmul_columns(args.rows, args.out_features);
   if (args.rows == 0) return;
   const CUtensorMap in_map = bf16_tensor_map(args.in, args.in_features, args.rows, kBlockRows);
-  const CUtensorMap weight_map = bf16_tensor_map(args.weight, args.in_features, args.out_features,
-                                                 columns / weight_sharers(columns, args.rows));
+  const CUtensorMap weight_map =
+      bf16_tensor_map(args.weight, args.in_features, args.out_features, columns);
   Params params{};
   params.bias = args.epilogue == GemmEpilogue::none ? nullptr : args.bias;
   params.out = args.out;

@@ -73,9 +73,8 @@ void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream);
 
 // The row-block matmul: the same contract (ClusterMatmulArgs, split 0 and no stamps) without a
 // split along K. Each block owns 64 rows and `columns` output columns over all of K, so there
-// are no partial sums to exchange; the epilogue works from the accumulators. Up to 4 blocks of
-// neighbouring rows form a cluster that reads each weight box from L2 once (multicast). Same
-// device rule as cluster_matmul_supports.
+// are no partial sums to exchange; the epilogue works from the accumulators. Same device rule as
+// cluster_matmul_supports.
 void launch_row_block_matmul(const ClusterMatmulArgs& args, cudaStream_t stream);
 
 // Its tile width for this shape on this device: the one whose busiest multiprocessor reads the
