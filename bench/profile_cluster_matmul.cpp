@@ -99,6 +99,16 @@ std::vector<float> to_floats(const cuda::DeviceBuffer<unsigned char>& out, std::
   return values;
 }
 
+// The largest |got - reference| over the largest |reference|.
+double largest_difference(const std::vector<float>& got, const std::vector<float>& reference) {
+  double difference = 0.0, largest = 1e-30;
+  for (std::size_t i = 0; i < got.size(); ++i) {
+    difference = std::max(difference, double(std::fabs(got[i] - reference[i])));
+    largest = std::max(largest, double(std::fabs(reference[i])));
+  }
+  return difference / largest;
+}
+
 const char* kPhaseNames[] = {"copies issued", "first data",    "products done",
                              "partials met",  "epilogue done", "end"};
 const int kPhaseStamps[] = {cuda::kStampCopiesIssued, cuda::kStampFirstData,
@@ -157,8 +167,6 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
   run_lt(lt_out.get());  // also tunes cuBLASLt for the shape (not capturable)
   CUDA_CHECK(cudaStreamSynchronize(stream));
   const std::vector<float> lt_values = to_floats(lt_out, out_count, shape.out_type);
-  float largest = 0.0f;
-  for (float v : lt_values) largest = std::max(largest, std::fabs(v));
 
   const double lt_us =
       options.timed ? graph_us_per_launch(stream, runs, [&] { run_lt(lt_out.get()); }) : 0.0;
@@ -179,11 +187,8 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
     CUDA_CHECK(cudaMemsetAsync(cluster_out.get(), 0, out_bytes, stream));
     cuda::launch_cluster_matmul(args, stream);
     CUDA_CHECK(cudaStreamSynchronize(stream));
-    const std::vector<float> values = to_floats(cluster_out, out_count, shape.out_type);
-    double error = 0.0;
-    for (std::size_t i = 0; i < out_count; ++i)
-      error = std::max(error, double(std::fabs(values[i] - lt_values[i])));
-    error /= std::max(largest, 1e-30f);
+    const double error =
+        largest_difference(to_floats(cluster_out, out_count, shape.out_type), lt_values);
     const double us =
         options.timed
             ? graph_us_per_launch(stream, runs, [&] { cuda::launch_cluster_matmul(args, stream); })
@@ -243,11 +248,8 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
     CUDA_CHECK(cudaMemsetAsync(cluster_out.get(), 0, out_bytes, stream));
     cuda::launch_row_block_matmul(args, stream);
     CUDA_CHECK(cudaStreamSynchronize(stream));
-    const std::vector<float> values = to_floats(cluster_out, out_count, shape.out_type);
-    double error = 0.0;
-    for (std::size_t i = 0; i < out_count; ++i)
-      error = std::max(error, double(std::fabs(values[i] - lt_values[i])));
-    error /= std::max(largest, 1e-30f);
+    const double error =
+        largest_difference(to_floats(cluster_out, out_count, shape.out_type), lt_values);
     const double us =
         options.timed
             ? graph_us_per_launch(stream, runs,

@@ -850,11 +850,64 @@ TEST(CudaOps, ClusterMatmulMatchesReference) {
   }
 }
 
+// One of our matmuls (`launch` fills in its own fields of the args, then launches) on a shape
+// against cpu_ops::linear(_relu) on bf16 operands: bf16 out with bias and ReLU, float32 with a
+// bias added onto a residual; outputs poisoned, repeats bit-identical.
+template <typename Launch>
+void expect_matmul_matches_reference(int rows, int in_features, int out_features,
+                                     const std::string& where, Launch launch) {
+  const auto in = rounded_bf16(uniform(std::size_t(rows) * in_features, -1.0f, 1.0f));
+  const auto weight = rounded_bf16(uniform(std::size_t(out_features) * in_features, -0.2f, 0.2f));
+  const auto bias = rounded_bf16(uniform(out_features, -0.5f, 0.5f));
+  const auto residual = uniform(std::size_t(rows) * out_features, -1.0f, 1.0f);
+  auto d_in = to_device<bf16>(in), d_weight = to_device<bf16>(weight);
+  auto d_bias_bf16 = to_device<bf16>(bias);
+  auto d_bias_f32 = to_device<float>(bias);
+  std::vector<float> relu_ref(residual.size()), ref(residual.size());
+  cpu_ops::linear_relu(in.data(), weight.data(), bias.data(), rows, in_features, out_features,
+                       relu_ref.data());
+  cpu_ops::linear(in.data(), weight.data(), bias.data(), rows, in_features, out_features,
+                  ref.data());
+  for (std::size_t i = 0; i < ref.size(); ++i) ref[i] += residual[i];
+  cuda::ClusterMatmulArgs args;
+  args.in = d_in.get();
+  args.weight = d_weight.get();
+  args.rows = rows;
+  args.in_features = in_features;
+  args.out_features = out_features;
+  args.epilogue = cuda::GemmEpilogue::bias_relu;
+  args.out_type = cuda::ElementType::bf16;
+  args.bias = d_bias_bf16.get();
+  DeviceBuffer<bf16> out(ref.size());
+  std::vector<float> first;
+  for (int repeat = 0; repeat < 2; ++repeat) {
+    poison(out);
+    args.out = out.get();
+    launch(args);
+    const auto got = to_host(out);
+    EXPECT_LT(relative_error(got, relu_ref), 4e-3) << where << ", bf16 out";
+    if (repeat == 0) first = got;
+    else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
+  }
+  args.epilogue = cuda::GemmEpilogue::bias;
+  args.out_type = cuda::ElementType::f32;
+  args.bias = d_bias_f32.get();
+  args.accumulate = true;
+  for (int repeat = 0; repeat < 2; ++repeat) {
+    auto accumulated = to_device<float>(residual);
+    args.out = accumulated.get();
+    launch(args);
+    const auto got = to_host(accumulated);
+    EXPECT_LT(relative_error(got, ref), 1e-5) << where << ", accumulate";
+    if (repeat == 0) first = got;
+    else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
+  }
+}
+
 // Every split the cluster matmul takes (1 to 8 blocks along K, uneven row shares at 3, 5, 6 and
 // 7), whichever it would pick itself: a tile's partial sums then travel between other blocks and
 // rows. Shapes with a partial column tile, a partial second row tile and K steps that the blocks
-// share unevenly; bf16 out with bias and ReLU, and float32 added onto a residual. Repeats
-// bit-identical at each split.
+// share unevenly.
 TEST(CudaOps, ClusterMatmulEverySplitMatches) {
   REQUIRE_GPU();
   std::string why;
@@ -863,57 +916,16 @@ TEST(CudaOps, ClusterMatmulEverySplitMatches) {
     int rows, in, out;
   };
   for (Shape s : {Shape{256, 576, 200}, Shape{300, 520, 136}}) {
-    const auto in = rounded_bf16(uniform(std::size_t(s.rows) * s.in, -1.0f, 1.0f));
-    const auto weight = rounded_bf16(uniform(std::size_t(s.out) * s.in, -0.2f, 0.2f));
-    const auto bias = rounded_bf16(uniform(s.out, -0.5f, 0.5f));
-    const auto residual = uniform(std::size_t(s.rows) * s.out, -1.0f, 1.0f);
-    auto d_in = to_device<bf16>(in), d_weight = to_device<bf16>(weight);
-    auto d_bias_bf16 = to_device<bf16>(bias);
-    auto d_bias_f32 = to_device<float>(bias);
-    std::vector<float> relu_ref(residual.size()), ref(residual.size());
-    cpu_ops::linear_relu(in.data(), weight.data(), bias.data(), s.rows, s.in, s.out,
-                         relu_ref.data());
-    cpu_ops::linear(in.data(), weight.data(), bias.data(), s.rows, s.in, s.out, ref.data());
-    for (std::size_t i = 0; i < ref.size(); ++i) ref[i] += residual[i];
     const int steps = (s.in + 63) / 64;
     for (int split = 1; split <= std::min(8, steps); ++split) {
       const std::string where = std::to_string(s.rows) + " rows, " + std::to_string(s.in) +
                                 " -> " + std::to_string(s.out) + ", split " +
                                 std::to_string(split);
-      cuda::ClusterMatmulArgs args;
-      args.in = d_in.get();
-      args.weight = d_weight.get();
-      args.rows = s.rows;
-      args.in_features = s.in;
-      args.out_features = s.out;
-      args.split = split;
-      args.epilogue = cuda::GemmEpilogue::bias_relu;
-      args.out_type = cuda::ElementType::bf16;
-      args.bias = d_bias_bf16.get();
-      DeviceBuffer<bf16> out(ref.size());
-      std::vector<float> first;
-      for (int repeat = 0; repeat < 2; ++repeat) {
-        poison(out);
-        args.out = out.get();
-        cuda::launch_cluster_matmul(args, nullptr);
-        const auto got = to_host(out);
-        EXPECT_LT(relative_error(got, relu_ref), 4e-3) << where << ", bf16 out";
-        if (repeat == 0) first = got;
-        else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
-      }
-      args.epilogue = cuda::GemmEpilogue::bias;
-      args.out_type = cuda::ElementType::f32;
-      args.bias = d_bias_f32.get();
-      args.accumulate = true;
-      for (int repeat = 0; repeat < 2; ++repeat) {
-        auto accumulated = to_device<float>(residual);
-        args.out = accumulated.get();
-        cuda::launch_cluster_matmul(args, nullptr);
-        const auto got = to_host(accumulated);
-        EXPECT_LT(relative_error(got, ref), 1e-5) << where << ", accumulate";
-        if (repeat == 0) first = got;
-        else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
-      }
+      expect_matmul_matches_reference(s.rows, s.in, s.out, where,
+                                      [&](cuda::ClusterMatmulArgs& args) {
+                                        args.split = split;
+                                        cuda::launch_cluster_matmul(args, nullptr);
+                                      });
     }
   }
   // A split beyond the K steps or the cluster limit is refused.
@@ -934,8 +946,7 @@ TEST(CudaOps, ClusterMatmulEverySplitMatches) {
 
 // The row-block matmul (64 rows x a tile width over all of K, sm_90a) at every width, for the
 // shapes of the split test plus the paper's four projections at one query and compact-256's at
-// eight (its own width each), against cpu_ops::linear: bf16 out with bias and ReLU, float32 added
-// onto a residual, outputs poisoned, repeats bit-identical.
+// eight (its own width each), and one row.
 TEST(CudaOps, RowBlockMatmulMatchesReference) {
   REQUIRE_GPU();
   std::string why;
@@ -956,52 +967,11 @@ TEST(CudaOps, RowBlockMatmulMatchesReference) {
     const int columns = s.columns > 0 ? s.columns : cuda::row_block_matmul_columns(s.rows, s.out);
     const std::string where = std::to_string(s.rows) + " rows, " + std::to_string(s.in) + " -> " +
                               std::to_string(s.out) + ", width " + std::to_string(columns);
-    const auto in = rounded_bf16(uniform(std::size_t(s.rows) * s.in, -1.0f, 1.0f));
-    const auto weight = rounded_bf16(uniform(std::size_t(s.out) * s.in, -0.2f, 0.2f));
-    const auto bias = rounded_bf16(uniform(s.out, -0.5f, 0.5f));
-    const auto residual = uniform(std::size_t(s.rows) * s.out, -1.0f, 1.0f);
-    auto d_in = to_device<bf16>(in), d_weight = to_device<bf16>(weight);
-    auto d_bias_bf16 = to_device<bf16>(bias);
-    auto d_bias_f32 = to_device<float>(bias);
-    std::vector<float> relu_ref(residual.size()), ref(residual.size());
-    cpu_ops::linear_relu(in.data(), weight.data(), bias.data(), s.rows, s.in, s.out,
-                         relu_ref.data());
-    cpu_ops::linear(in.data(), weight.data(), bias.data(), s.rows, s.in, s.out, ref.data());
-    for (std::size_t i = 0; i < ref.size(); ++i) ref[i] += residual[i];
-    cuda::ClusterMatmulArgs args;
-    args.in = d_in.get();
-    args.weight = d_weight.get();
-    args.rows = s.rows;
-    args.in_features = s.in;
-    args.out_features = s.out;
-    args.columns = s.columns;
-    args.epilogue = cuda::GemmEpilogue::bias_relu;
-    args.out_type = cuda::ElementType::bf16;
-    args.bias = d_bias_bf16.get();
-    DeviceBuffer<bf16> out(ref.size());
-    std::vector<float> first;
-    for (int repeat = 0; repeat < 2; ++repeat) {
-      poison(out);
-      args.out = out.get();
-      cuda::launch_row_block_matmul(args, nullptr);
-      const auto got = to_host(out);
-      EXPECT_LT(relative_error(got, relu_ref), 4e-3) << where << ", bf16 out";
-      if (repeat == 0) first = got;
-      else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
-    }
-    args.epilogue = cuda::GemmEpilogue::bias;
-    args.out_type = cuda::ElementType::f32;
-    args.bias = d_bias_f32.get();
-    args.accumulate = true;
-    for (int repeat = 0; repeat < 2; ++repeat) {
-      auto accumulated = to_device<float>(residual);
-      args.out = accumulated.get();
-      cuda::launch_row_block_matmul(args, nullptr);
-      const auto got = to_host(accumulated);
-      EXPECT_LT(relative_error(got, ref), 1e-5) << where << ", accumulate";
-      if (repeat == 0) first = got;
-      else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << where;
-    }
+    expect_matmul_matches_reference(s.rows, s.in, s.out, where,
+                                    [&](cuda::ClusterMatmulArgs& args) {
+                                      args.columns = s.columns;
+                                      cuda::launch_row_block_matmul(args, nullptr);
+                                    });
   }
   cuda::ClusterMatmulArgs args;  // a width it has no tile for
   DeviceBuffer<bf16> in(64 * 64), weight(64 * 64), out(64 * 64);

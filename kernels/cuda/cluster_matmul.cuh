@@ -11,8 +11,11 @@
 // out-of-range rows and channels read as zeros), the weight's ahead of the previous kernel's end
 // where launches are dependent (dependent_launch.h). So far slower than cuBLASLt where it
 // matters (the single-query graphs, bench/HISTORY.md "v30"), so the engine takes it only when
-// asked (CudaTransformer::set_cluster_matmul).
-// Pairs with cpu_ops::linear and cpu_ops::linear_relu (and x + linear for the residual add).
+// asked (CudaTransformer::set_cluster_matmul). Its phases, measured (bench/HISTORY.md "v31"): half
+// a block's time came after its products, in the partial sums' round trip.
+// The row-block matmul below has the same contract and no split along K (no partial sums); the
+// engine takes it per shape where it beats cuBLASLt (row_block_matmul_choice).
+// Both pair with cpu_ops::linear and cpu_ops::linear_relu (and x + linear for the residual add).
 #pragma once
 
 #include <cuda_runtime.h>
