@@ -27,6 +27,7 @@
 #include <fstream>
 #include <random>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "kernels/cuda/cluster_matmul.cuh"
@@ -178,21 +179,23 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
   std::printf("  %-6s %9s %7s %9s %8s", "split", "us", "vs Lt", "max err", "skew");
   for (const char* name : kPhaseNames) std::printf(" %13s", name);
   std::printf("   (phases: us from a block's start, median over blocks / largest)\n");
+  // One launch from zero, compared with cuBLASLt's output; then its time a launch in the graph.
+  args.out = cluster_out.get();
+  const auto check_and_time = [&](auto launch) {
+    CUDA_CHECK(cudaMemsetAsync(cluster_out.get(), 0, out_bytes, stream));
+    launch();
+    CUDA_CHECK(cudaStreamSynchronize(stream));
+    const double error =
+        largest_difference(to_floats(cluster_out, out_count, shape.out_type), lt_values);
+    const double us = options.timed ? graph_us_per_launch(stream, runs, launch) : 0.0;
+    return std::pair<double, double>{error, us};
+  };
   nlohmann::json splits = nlohmann::json::array();
   for (int split = 1; split <= std::min(8, steps); ++split) {
     if (options.own_split_only && split != own_split) continue;
     args.split = split;
-    args.out = cluster_out.get();
     args.phase_stamps = nullptr;
-    CUDA_CHECK(cudaMemsetAsync(cluster_out.get(), 0, out_bytes, stream));
-    cuda::launch_cluster_matmul(args, stream);
-    CUDA_CHECK(cudaStreamSynchronize(stream));
-    const double error =
-        largest_difference(to_floats(cluster_out, out_count, shape.out_type), lt_values);
-    const double us =
-        options.timed
-            ? graph_us_per_launch(stream, runs, [&] { cuda::launch_cluster_matmul(args, stream); })
-            : 0.0;
+    const auto [error, us] = check_and_time([&] { cuda::launch_cluster_matmul(args, stream); });
 
     // The stamped launch, after a warm-up one.
     const int blocks = split * ((shape.out + 63) / 64) * ((rows + 255) / 256);
@@ -244,17 +247,7 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
   for (int columns : {16, 32, 48, 64, 80, 96, 112, 128}) {
     if (options.own_split_only && columns != own_columns) continue;
     args.columns = columns;
-    args.out = cluster_out.get();
-    CUDA_CHECK(cudaMemsetAsync(cluster_out.get(), 0, out_bytes, stream));
-    cuda::launch_row_block_matmul(args, stream);
-    CUDA_CHECK(cudaStreamSynchronize(stream));
-    const double error =
-        largest_difference(to_floats(cluster_out, out_count, shape.out_type), lt_values);
-    const double us =
-        options.timed
-            ? graph_us_per_launch(stream, runs,
-                                  [&] { cuda::launch_row_block_matmul(args, stream); })
-            : 0.0;
+    const auto [error, us] = check_and_time([&] { cuda::launch_row_block_matmul(args, stream); });
     std::printf("  %-8s %9.2f %6.2fx %9.1e\n",
                 (std::to_string(columns) + (columns == own_columns ? "*" : "")).c_str(), us,
                 lt_us > 0.0 ? us / lt_us : 0.0, error);

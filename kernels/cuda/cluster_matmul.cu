@@ -84,12 +84,6 @@ __device__ __forceinline__ uint64_t swizzled_descriptor(uint32_t shared_address)
          (uint64_t{1024 >> 4} << 32) | (uint64_t{1} << 62);
 }
 
-__device__ __forceinline__ long long global_timer_ns() {
-  long long t;
-  asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
-  return t;
-}
-
 __device__ __forceinline__ void prefetch_tensor_map(const CUtensorMap* map) {
   asm volatile("prefetch.tensormap [%0];\n" ::"l"(reinterpret_cast<uint64_t>(map)) : "memory");
 }

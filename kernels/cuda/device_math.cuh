@@ -1,6 +1,6 @@
 // Device-side helpers shared by the kernels (included from .cu files only): element conversion
 // between float and the storage types, warp and lane-group reductions, 8-element vector loads and
-// stores, and the bf16 tensor-core product.
+// stores, the bf16 tensor-core product, and the global timer.
 #pragma once
 
 #include <cuda_bf16.h>
@@ -9,6 +9,13 @@
 #include <cstdint>
 
 namespace riskstar::cuda {
+
+// Nanoseconds on the global timer: the same clock on every multiprocessor (the phase stamps).
+__device__ __forceinline__ long long global_timer_ns() {
+  long long t;
+  asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
+  return t;
+}
 
 __device__ __forceinline__ float to_float(float value) { return value; }
 __device__ __forceinline__ float to_float(__nv_bfloat16 value) { return __bfloat162float(value); }

@@ -106,11 +106,6 @@ __device__ __forceinline__ void mma_16816(float (&c)[4], uint32_t a0, uint32_t a
       : "r"(a0), "r"(a1), "r"(a2), "r"(a3), "r"(b0), "r"(b1));
 }
 
-__device__ __forceinline__ long long global_timer() {  // nanoseconds, the same clock on every SM
-  long long t;
-  asm volatile("mov.u64 %0, %%globaltimer;\n" : "=l"(t));
-  return t;
-}
 
 
 __device__ __forceinline__ uint4 load_shared16(const bf16* p) {
@@ -544,7 +539,7 @@ __global__ void __launch_bounds__(W * 32, 1)
   };
   if constexpr (kStamped) {
     stamps = model.phase_clock + static_cast<long>(blockIdx.x) * fused_stamp_values(model.layers);
-    if (tid == 0) stamps[fused_stamp_values(model.layers) - 2] = global_timer();
+    if (tid == 0) stamps[fused_stamp_values(model.layers) - 2] = global_timer_ns();
     stamp();
   }
 
@@ -738,7 +733,7 @@ __global__ void __launch_bounds__(W * 32, 1)
   if constexpr (kStamped) {
     __syncthreads();
     stamp();  // the head
-    if (tid == 0) stamps[fused_stamp_values(model.layers) - 1] = global_timer();
+    if (tid == 0) stamps[fused_stamp_values(model.layers) - 1] = global_timer_ns();
   }
 #endif
 }

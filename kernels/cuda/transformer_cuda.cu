@@ -10,6 +10,7 @@
 #include <cstring>
 #include <initializer_list>
 #include <map>
+#include <tuple>
 #include <memory>
 #include <stdexcept>
 #include <string>
@@ -767,8 +768,16 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_cluster_matmul(args, lane_->stream);
         return;
       }
-      args.columns =
-          cuda::row_block_matmul_choice(args, gemm_, lane_gemm_workspace(), lane_->stream);
+      const RowBlockShape shape{rows, in_features, out_features, static_cast<int>(out_type),
+                                static_cast<int>(epilogue), accumulate};
+      auto known = row_block_widths_.find(shape);
+      if (known == row_block_widths_.end())
+        known = row_block_widths_
+                    .emplace(shape, cuda::row_block_matmul_choice(args, gemm_,
+                                                                  lane_gemm_workspace(),
+                                                                  lane_->stream))
+                    .first;
+      args.columns = known->second;
       if (args.columns > 0) {
         cuda::launch_row_block_matmul(args, lane_->stream);
         return;
@@ -1284,6 +1293,10 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool cluster_matmul_ = false;
   bool row_block_matmul_supported_ = false;
   bool row_block_matmul_ = false;
+  // Each shape's answer from cuda::row_block_matmul_choice (a width, or 0 for cuBLASLt), kept
+  // here so that a pass's projections skip that function's process-wide lock.
+  using RowBlockShape = std::tuple<int, int, int, int, int, bool>;
+  std::map<RowBlockShape, int> row_block_widths_;
   // LN2 + fc1 + fc2 as the normed FFN on the bf16 stream (set_norm_ffn), for chunks of
   // kNormFfnMinBatch queries or more.
   bool norm_ffn_prepared_ = false;
