@@ -149,4 +149,89 @@ __device__ __forceinline__ void prefetch_to_l2(const void* source, uint32_t byte
 #endif
 }
 
+// ---- the cluster's shared memory (sm_90): multicast copies, remote arrivals, the barrier ----
+
+// One bulk copy of `bytes` global -> shared into the same offset of every block of the cluster
+// in `blocks` (a mask of ranks), each completing `bytes` on its own mbarrier at `bar`'s offset
+// (those barriers expect them; this thread does not arrive).
+__device__ __forceinline__ void bulk_copy_multicast(void* destination, const void* source,
+                                                    uint32_t bytes, uint64_t* bar,
+                                                    uint16_t blocks) {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile(
+      "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes.multicast::cluster "
+      "[%0], [%1], %2, [%3], %4;\n" ::"r"(shared_address_of(destination)),
+      "l"(source), "r"(bytes), "r"(shared_address_of(bar)), "h"(blocks)
+      : "memory");
+#else
+  (void)destination, (void)source, (void)bytes, (void)bar, (void)blocks;
+#endif
+}
+
+// An arrival, with release at cluster scope, on the mbarrier at `bar`'s offset in block `rank`.
+__device__ __forceinline__ void mbarrier_arrive_remote(uint64_t* bar, uint32_t rank) {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile(
+      "{\n"
+      ".reg .b32 remote;\n"
+      "mapa.shared::cluster.u32 remote, %0, %1;\n"
+      "mbarrier.arrive.release.cluster.shared::cluster.b64 _, [remote];\n"
+      "}\n" ::"r"(shared_address_of(bar)),
+      "r"(rank)
+      : "memory");
+#else
+  (void)bar, (void)rank;
+#endif
+}
+
+// mbarrier_wait_parity with acquire at cluster scope (the arrivals came from other blocks).
+__device__ __forceinline__ void mbarrier_wait_parity_cluster(uint64_t* bar, uint32_t parity) {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile(
+      "{\n"
+      ".reg .pred ready;\n"
+      "WAIT_PARITY_CLUSTER:\n"
+      "mbarrier.try_wait.parity.acquire.cluster.shared::cta.b64 ready, [%0], %1;\n"
+      "@!ready bra WAIT_PARITY_CLUSTER;\n"
+      "}\n" ::"r"(shared_address_of(bar)),
+      "r"(parity)
+      : "memory");
+#else
+  (void)bar, (void)parity;
+#endif
+}
+
+// Whether that phase has completed, without waiting.
+__device__ __forceinline__ bool mbarrier_test_parity_cluster(uint64_t* bar, uint32_t parity) {
+#if RISKSTAR_HAS_BULK_COPY
+  uint32_t ready;
+  asm volatile(
+      "{\n"
+      ".reg .pred p;\n"
+      "mbarrier.test_wait.parity.acquire.cluster.shared::cta.b64 p, [%1], %2;\n"
+      "selp.u32 %0, 1, 0, p;\n"
+      "}\n"
+      : "=r"(ready)
+      : "r"(shared_address_of(bar)), "r"(parity)
+      : "memory");
+  return ready != 0;
+#else
+  (void)bar, (void)parity;
+  return true;
+#endif
+}
+
+// The cluster barrier in halves: arrive (release) now, wait (acquire) later; every thread of
+// every block takes part, each alternating the two.
+__device__ __forceinline__ void cluster_arrive_release() {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile("barrier.cluster.arrive.release.aligned;\n" ::: "memory");
+#endif
+}
+__device__ __forceinline__ void cluster_wait_acquire() {
+#if RISKSTAR_HAS_BULK_COPY
+  asm volatile("barrier.cluster.wait.acquire.aligned;\n" ::: "memory");
+#endif
+}
+
 }  // namespace riskstar::cuda

@@ -26,6 +26,7 @@
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/fused_ffn.cuh"
+#include "kernels/cuda/fused_tiled.cuh"
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
@@ -283,12 +284,16 @@ class EngineImpl final : public CudaTransformer::Engine {
                                         int runs) override {
     FusedPhaseProfile profile;
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      if (!fused_kernel_active() || fused_.rows_per_block != 16 || fused_.warps != 8) return profile;
+      const bool tiled = fused_.rows_per_block == cuda::kFusedTiledRows;
+      if (!fused_kernel_active() || (!tiled && (fused_.rows_per_block != 16 || fused_.warps != 8)))
+        return profile;
       const int T = config_.tokens();
-      const int blocks = T / fused_.rows_per_block;
-      const int values = cuda::fused_stamp_values(config_.n_layers);
+      const int blocks = tiled ? 16 : T / fused_.rows_per_block;
+      const int values = tiled ? cuda::fused_tiled_stamp_values(config_.n_layers)
+                               : cuda::fused_stamp_values(config_.n_layers);
       const int clocks = values - 2;  // then the global timer at start and end
-      const std::vector<std::string> names = cuda::fused_phase_names(config_.n_layers);
+      const std::vector<std::string> names = tiled ? cuda::fused_tiled_phase_names(config_.n_layers)
+                                                   : cuda::fused_phase_names(config_.n_layers);
       if (static_cast<int>(names.size()) != clocks - 1)
         throw std::logic_error("fused_phase_profile: the stamps and the phase names disagree");
       DeviceBuffer<float> risk_device;
@@ -850,11 +855,26 @@ class EngineImpl final : public CudaTransformer::Engine {
       buffer.download(values.data(), values.size());
       return values;
     };
+    // The tiled kernel's stream holds each head's slices (fused_tiled_weight_stream).
+    const bool tiled = rows_per_block == cuda::kFusedTiledRows;
+    std::vector<std::vector<__nv_bfloat16>> tiled_matrices;
+    std::vector<cuda::FusedTiledLayer> tiled_layers;
+    const auto download = [&](const DeviceBuffer<Scalar>& weight) {
+      std::vector<__nv_bfloat16>& values = tiled_matrices.emplace_back(weight.size());
+      weight.download(values.data(), values.size());
+      return values.data();
+    };
+    tiled_matrices.reserve(4 * layers_.size());
     for (const Layer& l : layers_) {
-      append(l.qkv_weight, 3 * C, C);
-      append(l.proj_weight, C, C);
-      append(l.fc1_weight, F, C);
-      append(l.fc2_weight, C, F);
+      if (tiled) {
+        tiled_layers.push_back({download(l.qkv_weight), download(l.proj_weight),
+                                download(l.fc1_weight), download(l.fc2_weight)});
+      } else {
+        append(l.qkv_weight, 3 * C, C);
+        append(l.proj_weight, C, C);
+        append(l.fc1_weight, F, C);
+        append(l.fc2_weight, C, F);
+      }
       const auto ln1_weight = host(l.ln1_weight), ln1_bias = host(l.ln1_bias);
       const auto ln2_weight = host(l.ln2_weight), ln2_bias = host(l.ln2_bias);
       const auto proj_bias = host(l.proj_bias), fc2_bias = host(l.fc2_bias);
@@ -864,6 +884,7 @@ class EngineImpl final : public CudaTransformer::Engine {
                                        qkv_bias.data(), fc1_bias.data()},
                                       C, F, params);
     }
+    if (tiled) stream = cuda::fused_tiled_weight_stream(tiled_layers, C, F);
     fused_weight_stream_.upload(stream.data(), stream.size());
     fused_layer_params_.upload(params.data(), params.size());
     m.weight_stream = fused_weight_stream_.get();
