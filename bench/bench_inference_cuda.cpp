@@ -167,18 +167,21 @@ void select_path(CudaTransformer& model, Path path) {
 }
 
 void set_path_counters(benchmark::State& state, const CudaTransformer& model, int batch) {
-  state.counters["fused"] = model.fused_kernel_active() && batch <= 8 ? 1 : 0;
-  state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
   const int chunk = std::min(batch, model.max_chunk());
-  if (batch > 8)
+  const bool fused = model.fused_kernel_applies(chunk);
+  state.counters["fused"] = fused ? 1 : 0;
+  state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
+  if (fused)
+    state.SetLabel("fused kernel");
+  else if (batch > 8)
     state.SetLabel(model.ffn_path_name(chunk) +
                    (model.bf16_residual_active() ? ", bf16 stream" : "") +
                    (model.fused_final_pool_active() ? ", fused final pool" : "") +
                    (model.norm_matmul_applies(chunk) ? ", normed matmuls" : "") +
                    (model.norm_ffn_applies(chunk) ? ", normed FFN" : ""));
-  else if (model.cluster_matmul_applies(chunk) && !(model.fused_kernel_active() && batch <= 8))
+  else if (model.cluster_matmul_applies(chunk))
     state.SetLabel("cluster matmul");
-  else if (model.row_block_matmul_applies(chunk) && !(model.fused_kernel_active() && batch <= 8))
+  else if (model.row_block_matmul_applies(chunk))
     state.SetLabel("row-block matmul where it wins");
 }
 
@@ -297,7 +300,7 @@ bool register_all() {
       const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
       if (fusable) {
         latency_row("latency_e2e/" + tag + "/fused", preset, precision, Path::fused);
-        device_row("device/" + tag + "/fused", preset, precision, Path::fused, {1, 8});
+        device_row("device/" + tag + "/fused", preset, precision, Path::fused, {1, 8, 12, 16});
         device_row("device/" + tag + "/fused_ffn", preset, precision, Path::fused_ffn,
                    {8, 64, 512, 4096});
         device_row("device/" + tag + "/no_fused_ffn", preset, precision, Path::no_fused_ffn,
@@ -326,7 +329,7 @@ bool register_all() {
       auto* device = device_row("device/" + tag, preset, precision, Path::per_op, {});
       // 32 queries: past the small batches and under the normed FFN's least chunk, where the
       // normed matmul does LN2 + fc1 (beside "/layernorm_kernels/32").
-      if (fusable) device->Arg(2)->Arg(4)->Arg(32);
+      if (fusable) device->Arg(2)->Arg(4)->Arg(12)->Arg(16)->Arg(32);
       const bool paper_f32 = std::string(preset) == "paper" && precision == CudaPrecision::f32;
       // float32 at the paper's size runs without tensor cores: 4096 queries take seconds.
       for (int batch : {1, 8, 64, 512, 4096})

@@ -27,7 +27,6 @@
 #include "kernels/cuda/dependent_launch.h"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
-#include "kernels/cuda/fused_tiled.cuh"
 #include "kernels/cuda/transformer_cuda.h"
 #include "kernels/learned_heuristic.h"
 #include "kernels/safetensors.h"
@@ -281,7 +280,7 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   }
   const TransformerWeights rounded = rounded_like_bf16_path(weights);
   const CpuTransformer cpu(rounded);
-  CudaTransformer model(weights, CudaPrecision::bf16, 8);
+  CudaTransformer model(weights, CudaPrecision::bf16, path == Path::fused ? cuda::kFusedMaxBatch : 8);
   model.set_fused_kernel(path == Path::fused);
   model.set_fused_ffn(path == Path::ffn, 1);
   const auto active = [&] {
@@ -290,7 +289,11 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   };
   ASSERT_TRUE(active()) << label << ": the " << name << " does not take this model";
   const int T = config.tokens();
-  for (int batch : {1, 2, 5, 8}) {
+  // The fused kernel also at 13 and 16 queries, where it may take 32 rows a block
+  // (fused_rows_for_batch).
+  std::vector<int> batches{1, 2, 5, 8};
+  if (path == Path::fused) batches.insert(batches.end(), {13, 16});
+  for (int batch : batches) {
     const Queries q = random_queries(config, batch, seed + batch);
     std::vector<float> ref(std::size_t(batch) * T);
     cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
@@ -340,22 +343,15 @@ bool fused_device(std::string* why) {
   return cuda::fused_rows_per_block(probe, why) > 0;
 }
 
-// Runs check() with each fused kernel in turn: the row kernel's 8-warp blocks, its 16-warp ones
-// (which apply at 16 rows a block: the models prepared in check() report which they got), 8 warps
-// without the multicast weight ring, then the tiled kernel (fused_tiled.cuh, where a config fits
-// it; the others keep the row kernel). Restores the settings the run started with
-// (RISKSTAR_FUSED_WARPS, RISKSTAR_FUSED_MULTICAST, RISKSTAR_FUSED_TILED).
+// Runs check() with the fused kernel's 8-warp blocks, then with its 16-warp ones (which apply at 16
+// rows a block: the models prepared in check() report which they got), and restores the setting
+// the run started with (RISKSTAR_FUSED_WARPS).
 template <typename Check>
-void for_each_fused_kernel(Check check) {
-  const int initial_warps = cuda::set_fused_warps(8);
-  const bool initial_tiled = cuda::set_fused_tiled(false);
-  const bool initial_multicast = cuda::set_fused_multicast(true);
-  const TransformerConfig compact = transformer_preset("compact-128");
-  for (int warps : {8, 16, 0}) {
-    // 0: 8 warps, each block copying its own weights (no multicast)
-    cuda::set_fused_multicast(warps != 0);
-    if (warps == 0) warps = 8;
+void for_each_fused_warp_count(Check check) {
+  const int initial = cuda::set_fused_warps(8);
+  for (int warps : {8, 16}) {
     cuda::set_fused_warps(warps);
+    const TransformerConfig compact = transformer_preset("compact-128");
     const int rows = cuda::fused_rows_per_block(compact, nullptr);
     if (rows == 16) {
       EXPECT_EQ(warps, cuda::fused_warps_per_block(compact, rows))
@@ -363,18 +359,7 @@ void for_each_fused_kernel(Check check) {
     }
     check();
   }
-  cuda::set_fused_warps(8);
-  cuda::set_fused_tiled(true);
-  std::string why;
-  if (cuda::fused_tiled_fits(compact, &why)) {
-    EXPECT_EQ(cuda::fused_rows_per_block(compact, nullptr), cuda::kFusedTiledRows);
-    check();
-  } else {
-    std::printf("[ SKIPPED  ] the tiled fused kernel: %s\n", why.c_str());
-  }
-  cuda::set_fused_tiled(initial_tiled);
-  cuda::set_fused_multicast(initial_multicast);
-  cuda::set_fused_warps(initial_warps);
+  cuda::set_fused_warps(initial);
 }
 
 TEST(CudaTransformer, FusedKernelMatchesCpuOnRandomWeights) {
@@ -399,9 +384,8 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnRandomWeights) {
       {"c128-no-blocks-post", make_config(16, 16, 128, 0, 4, 512, InputKind::cell, NormPlacement::post)},
       {"c128-h4-ff256-pre", make_config(16, 16, 128, 2, 4, 256, InputKind::cell, NormPlacement::pre)},
       {"c128-h4-ff384-post", make_config(16, 16, 128, 2, 4, 384, InputKind::cell, NormPlacement::post)},
-      {"c128-h4-ff128-pre", make_config(16, 16, 128, 1, 4, 128, InputKind::cell, NormPlacement::pre)},
   };
-  for_each_fused_kernel([&] { check_small_batch_path_on_random_weights(cases, Path::fused, 301, 7); });
+  for_each_fused_warp_count([&] { check_small_batch_path_on_random_weights(cases, Path::fused, 301, 7); });
 }
 
 TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
@@ -415,7 +399,7 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
     const std::filesystem::path file = directory / name;
     if (!std::filesystem::exists(file)) continue;
     const TransformerWeights weights = load_transformer(file.string());
-    for_each_fused_kernel([&] { check_small_batch_path(weights, Path::fused, name, 17); });
+    for_each_fused_warp_count([&] { check_small_batch_path(weights, Path::fused, name, 17); });
     ++checked;
   }
   if (checked == 0) GTEST_SKIP() << "skipped: no compact weights under " << directory;
@@ -429,18 +413,13 @@ TEST(CudaTransformer, FusedPhaseProfileMatchesThePlainKernel) {
   std::string why;
   if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
   int seed = 40;
-  const bool initial_tiled = cuda::set_fused_tiled(false);
-  for (const bool tiled : {false, true})
   for (const TransformerConfig& config :
        {transformer_preset("compact-128"), transformer_preset("compact-256"),
         make_config(16, 16, 128, 2, 2, 256, InputKind::cell, NormPlacement::pre),
-        make_config(16, 16, 256, 1, 4, 512, InputKind::cell, NormPlacement::post),
-        make_config(16, 16, 128, 2, 4, 256, InputKind::cell, NormPlacement::post)}) {
-    cuda::set_fused_tiled(tiled);
-    const bool tiled_kernel = cuda::fused_rows_per_block(config, nullptr) == cuda::kFusedTiledRows;
+        make_config(16, 16, 256, 1, 4, 512, InputKind::cell, NormPlacement::post)}) {
     SCOPED_TRACE("d_model " + std::to_string(config.d_model) + ", head width " +
                  std::to_string(config.head_dim()) + ", " + std::to_string(config.n_layers) +
-                 " layers" + (tiled_kernel ? ", tiled kernel" : ""));
+                 " layers");
     const TransformerWeights weights = random_transformer(config, ++seed);
     CudaTransformer model(weights, CudaPrecision::bf16);
     model.set_fused_kernel(true);
@@ -455,8 +434,7 @@ TEST(CudaTransformer, FusedPhaseProfileMatchesThePlainKernel) {
     model.forward(risk.data(), &start, &goal, 1, plain.data());
     const CudaTransformer::FusedPhaseProfile profile =
         model.fused_phase_profile(risk.data(), start, goal, 5);
-    ASSERT_EQ(profile.names, tiled_kernel ? cuda::fused_tiled_phase_names(config.n_layers)
-                                          : cuda::fused_phase_names(config.n_layers));
+    ASSERT_EQ(profile.names, cuda::fused_phase_names(config.n_layers));
     ASSERT_EQ(profile.median_us.size(), profile.names.size());
     ASSERT_EQ(profile.out.size(), plain.size());
     EXPECT_EQ(std::memcmp(profile.out.data(), plain.data(), sizeof(float) * plain.size()), 0);
@@ -470,7 +448,6 @@ TEST(CudaTransformer, FusedPhaseProfileMatchesThePlainKernel) {
     EXPECT_LT(sum, 1.5 * profile.kernel_us + 2.0);
     EXPECT_GE(profile.start_spread_us, 0.0);
   }
-  cuda::set_fused_tiled(initial_tiled);
   // The float32 engine has no fused kernel: an empty profile, not an error.
   CudaTransformer f32(random_transformer(transformer_preset("compact-128"), 3), CudaPrecision::f32);
   std::vector<float> risk(256, 0.1f);
@@ -505,52 +482,18 @@ TEST(FusedWeightStream, PacksEachWarpsFragmentsInLaneOrder) {
   EXPECT_THROW(cuda::append_fused_weight_stream(matrix.data(), 200, K, unused), std::invalid_argument);
 }
 
-// The tiled kernel's stream, checked on the host: for each head and block, the matrices in order
-// of use (QKV's rows of the head, the whole projection, the head's fc1 and fc2 slices), each a
-// tile of 8 x 8 core matrices (k group major, then 8-row group, then row, then k within the group).
-TEST(FusedTiledWeightStream, PacksEachHeadsSlicesAsCoreMatrices) {
-  const int C = 128, F = 256, L = 2, H = 4, D = 32;
-  std::vector<std::vector<__nv_bfloat16>> matrices;
-  std::uint32_t counter = 1;
-  const auto matrix = [&](int rows, int cols) {
-    std::vector<__nv_bfloat16>& m = matrices.emplace_back(std::size_t(rows) * cols);
-    for (__nv_bfloat16& v : m) {
-      const auto bits = static_cast<std::uint16_t>((counter++) * 40503u);
-      std::memcpy(static_cast<void*>(&v), &bits, sizeof bits);
-    }
-    return m.data();
-  };
-  matrices.reserve(4 * L);
-  std::vector<cuda::FusedTiledLayer> layers;
-  for (int l = 0; l < L; ++l)
-    layers.push_back({matrix(3 * C, C), matrix(C, C), matrix(F, C), matrix(C, F)});
-  const std::vector<__nv_bfloat16> stream = cuda::fused_tiled_weight_stream(layers, C, F);
-  const std::size_t qkv = 3 * D * C, proj = C * C, fc1 = (F / H) * C, fc2 = D * F;
-  const std::size_t layer_size = qkv + proj + fc1 + fc2;
-  ASSERT_EQ(stream.size(), H * L * layer_size);
-  const auto core = [](int row, int k, int rows) {
-    return std::size_t(((k / 8) * (rows / 8) + row / 8) * 64 + (row % 8) * 8 + k % 8);
-  };
-  int misplaced = 0;
-  const auto expect_tile = [&](std::size_t at, const __nv_bfloat16* source, int K, int rows,
-                               auto source_row) {
-    for (int i = 0; i < rows; ++i)
-      for (int k = 0; k < K; ++k)
-        if (std::memcmp(&stream[at + core(i, k, rows)], &source[std::size_t(source_row(i)) * K + k],
-                        2) != 0)
-          ++misplaced;
-  };
-  for (int h = 0; h < H; ++h)
-    for (int l = 0; l < L; ++l) {
-      const std::size_t base = (std::size_t(h) * L + l) * layer_size;
-      expect_tile(base, layers[l].qkv, C, 3 * D, [&](int i) { return (i / D) * C + h * D + i % D; });
-      expect_tile(base + qkv, layers[l].proj, C, C, [](int i) { return i; });
-      expect_tile(base + qkv + proj, layers[l].fc1, C, F / H, [&](int i) { return h * (F / H) + i; });
-      expect_tile(base + qkv + proj + fc1, layers[l].fc2, F, D, [&](int i) { return h * D + i; });
-    }
-  EXPECT_EQ(misplaced, 0);
-  EXPECT_THROW(cuda::fused_tiled_weight_stream(layers, C, 640), std::invalid_argument);
-  EXPECT_THROW(cuda::fused_tiled_weight_stream(layers, 256, F), std::invalid_argument);
+// The fused kernel's rows a block by batch (host only): 16 while the batch's clusters of 16 run
+// at once, then 32 where clusters of 8 take enough fewer waves to pay for their 1.41 times
+// longer wave.
+TEST(FusedRowsForBatch, TakesTheWideKernelWhereItSavesAWave) {
+  EXPECT_EQ(cuda::fused_rows_for_batch(1, 7, 14), 16);
+  EXPECT_EQ(cuda::fused_rows_for_batch(7, 7, 14), 16);
+  EXPECT_EQ(cuda::fused_rows_for_batch(8, 7, 14), 32);   // 2 waves of 16 against 1 of 32
+  EXPECT_EQ(cuda::fused_rows_for_batch(15, 7, 14), 32);  // 3 waves against 2 x 1.41
+  EXPECT_EQ(cuda::fused_rows_for_batch(22, 7, 8), 16);   // 4 waves against 3 x 1.41
+  EXPECT_EQ(cuda::fused_rows_for_batch(8, 8, 16), 16);
+  EXPECT_EQ(cuda::fused_rows_for_batch(8, 7, 0), 16);    // no 32-row kernel
+  EXPECT_EQ(cuda::fused_rows_for_batch(8, 0, 14), 32);   // no 16-row kernel
 }
 
 TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {

@@ -43,7 +43,6 @@
 #include "kernels/cuda/async_copy.cuh"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_math.cuh"
-#include "kernels/cuda/fused_tiled.cuh"
 
 namespace riskstar::cuda {
 namespace {
@@ -90,7 +89,7 @@ __host__ __device__ Layout block_layout(int F, int ring_slots) {
   l.params_stride = align128(fused_layer_params_bytes(C, F));
   l.ring = l.params + 2 * l.params_stride;
   l.bars = l.ring + ring_slots * kChunkBytes;
-  l.total = l.bars + (2 * ring_slots + 2) * 8;  // full, the parameters', empty
+  l.total = l.bars + (ring_slots + 2) * 8;
   return l;
 }
 
@@ -116,63 +115,26 @@ __device__ __forceinline__ uint4 load_shared16(const bf16* p) {
 // The weight ring. Chunk i lands in slot i % slots; its mbarrier completes one phase per fill,
 // so the j-th use of a slot waits for phase parity j % 2. Every thread walks the chunks in the
 // same order (all warps take part in every chunk), so `consumed` agrees across the block.
-//
-// Multicast (the default): every block of the cluster reads all the chunks, so block b copies
-// only piece b of each (1 / blocks of it) and the copy lands in every block's slot at once.
-// That cuts the cluster's L2 reads by the cluster size: its 16 multiprocessors share one GPC's
-// path to L2, which the per-block copies had filled (about 24 bytes a clock a multiprocessor,
-// bench/HISTORY.md "v32"). A slot then refills only once every block has released it: each
-// block arrives on slot s's `empty` mbarrier in every block, and block b's thread 0 copies its
-// piece of the next fill once its own `empty` barrier has all the arrivals. Thread 0 issues the
-// pieces in chunk order and, before it waits for chunk c, every piece up to c (waiting for
-// those slots to empty if it must), so the slowest block always gets its chunks.
 struct WeightRing {
   const bf16* stream;
   bf16* slots;
   uint64_t* full;
-  uint64_t* empty;  // multicast only: slot_count mbarriers of `blocks` arrivals
   int slot_count, chunks, consumed;
-  int blocks, rank;  // multicast: the cluster's blocks and this one's rank; 0: per-block copies
-  int issued;        // thread 0: the chunks whose piece this block has issued
 
-  __device__ bool multicast() const { return blocks > 0; }
-
-  // Thread 0, once the mbarriers are initialised (and, multicast, every block's are): the
-  // first chunks.
-  __device__ void start() {
-    issued = 0;
-    while (issued < slot_count && issued < chunks) issue(issued++);
+  // Thread 0, once the mbarriers are initialised: the first chunks.
+  __device__ void start() const {
+    for (int i = 0; i < slot_count && i < chunks; ++i) issue(i);
   }
 
   __device__ void issue(int chunk) const {
     const int slot = chunk % slot_count;
-    bf16* destination = slots + static_cast<long>(slot) * kFusedChunkElements;
-    const bf16* source = stream + static_cast<long>(chunk) * kFusedChunkElements;
-    if (!multicast()) {
-      bulk_copy_counted(destination, source, kChunkBytes, full + slot);
-      return;
-    }
-    const int piece = kFusedChunkElements / blocks;
-    arrive_expecting_bytes(full + slot, kChunkBytes);  // the whole chunk, from every block
-    bulk_copy_multicast(destination + rank * piece, source + rank * piece, 2 * piece, full + slot,
-                        static_cast<uint16_t>((1u << blocks) - 1u));
-  }
-
-  // Multicast, thread 0: the pieces of chunks [issued, last] whose slots every block has
-  // released (waiting for them where `wait`, else only those already free).
-  __device__ void issue_up_to(int last, bool wait) {
-    while (issued <= last && issued < chunks) {
-      const int slot = issued % slot_count;
-      const uint32_t parity = static_cast<uint32_t>(issued / slot_count - 1) & 1u;
-      if (wait) mbarrier_wait_parity_cluster(empty + slot, parity);
-      else if (!mbarrier_test_parity_cluster(empty + slot, parity)) return;
-      issue(issued++);
-    }
+    bulk_copy_counted(slots + static_cast<long>(slot) * kFusedChunkElements,
+                        stream + static_cast<long>(chunk) * kFusedChunkElements, kChunkBytes,
+                        full + slot);
   }
 
   // The next chunk, once it has landed.
-  __device__ const bf16* acquire() {
-    if (multicast() && threadIdx.x == 0) issue_up_to(consumed, true);
+  __device__ const bf16* acquire() const {
     const int slot = consumed % slot_count;
     mbarrier_wait_parity(full + slot, static_cast<uint32_t>(consumed / slot_count) & 1u);
     return slots + static_cast<long>(slot) * kFusedChunkElements;
@@ -181,19 +143,9 @@ struct WeightRing {
   // Every thread is done reading the chunk acquire() gave: its slot loads chunk consumed + slots.
   __device__ void release() {
     __syncthreads();
-    const bool refill = consumed + slot_count < chunks;
-    if (!multicast()) {
-      if (threadIdx.x == 0 && refill) {
-        fence_proxy_async();
-        issue(consumed + slot_count);
-      }
-    } else {
-      const int slot = consumed % slot_count;
-      if (refill && threadIdx.x < blocks) {
-        fence_proxy_async();
-        mbarrier_arrive_remote(empty + slot, threadIdx.x);
-      }
-      if (threadIdx.x == 0) issue_up_to(consumed + slot_count, false);
+    if (threadIdx.x == 0 && consumed + slot_count < chunks) {
+      fence_proxy_async();
+      issue(consumed + slot_count);
     }
     ++consumed;
   }
@@ -592,16 +544,8 @@ __global__ void __launch_bounds__(W * 32, 1)
   }
 
   uint64_t* bars = reinterpret_cast<uint64_t*>(shared + layout.bars);
-  WeightRing ring{model.weight_stream,
-                  reinterpret_cast<bf16*>(shared + layout.ring),
-                  bars,
-                  bars + model.ring_slots + 2,
-                  model.ring_slots,
-                  model.weight_chunks,
-                  0,
-                  model.multicast_ring ? BLOCKS : 0,
-                  rank,
-                  0};
+  WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring), bars,
+                  model.ring_slots, model.weight_chunks, 0};
   const ParamStage params{model.layer_params, shared + layout.params, bars + model.ring_slots,
                           fused_layer_params_bytes(C, F), layout.params_stride, C, model.layers};
   // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings. Thread
@@ -638,24 +582,16 @@ __global__ void __launch_bounds__(W * 32, 1)
   }
   if (tid == 0) {
     for (int i = 0; i < model.ring_slots + 2; ++i) mbarrier_init_count<1>(bars + i);
-    for (int i = 0; i < model.ring_slots; ++i) mbarrier_init_count<BLOCKS>(ring.empty + i);
     // The initialised barriers, visible to the bulk-copy unit before it signals them.
     asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
-    if (!ring.multicast()) ring.start();  // the first chunks load during the first LayerNorm
+    ring.start();  // the first chunks and parameters load during the first LayerNorm
     params.issue(0);
     params.issue(1);
   }
-  // Multicast copies signal every block's barriers: all of them are initialised first (the
-  // cluster barrier's halves around the input stage's stores).
-  if (ring.multicast()) cluster_arrive_release();
   {
     const int c = tid % C, r0 = tid / C;
 #pragma unroll
     for (int k = 0; k < kRowsPerThread; ++k) x[(r0 + k * kRowsPerPass) * XS + c] = x_in[k];
-  }
-  if (ring.multicast()) {
-    cluster_wait_acquire();
-    if (tid == 0) ring.start();
   }
   __syncthreads();
   LayerParams w{};  // the current layer's parameters (shared memory)
@@ -890,7 +826,7 @@ int ring_slots_for(int channels, int head_dim, int rows, int warps, int F) {
   const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
   const int base = shared_bytes(channels, head_dim, rows, warps, F, 0);
   if (base == 0) return 0;  // no such variant
-  const int slots = std::min(kMaxRingSlots, (limit - align128(base)) / (kChunkBytes + 16));
+  const int slots = std::min(kMaxRingSlots, (limit - align128(base)) / (kChunkBytes + 8));
   return slots >= 2 ? slots : 0;
 }
 
@@ -914,14 +850,6 @@ bool variant_fits(const TransformerConfig& config, int rows, int warps) {
   const int slots = ring_slots_for(C, D, rows, warps, F);
   if (kernel == nullptr || slots == 0) return false;
   return cluster_fits_once(kernel, rows, warps, shared_bytes(C, D, rows, warps, F, slots));
-}
-
-bool& fused_multicast_setting() {
-  static bool multicast = [] {
-    const char* value = std::getenv("RISKSTAR_FUSED_MULTICAST");
-    return value == nullptr || std::string(value) != "0";
-  }();
-  return multicast;
 }
 
 int& fused_warps_setting() {
@@ -967,8 +895,31 @@ void append_fused_layer_params(const FusedLayerParams& layer, int C, int F,
     throw std::logic_error("append_fused_layer_params: the layout and its size disagree");
 }
 
+int fused_clusters_per_wave(const TransformerConfig& config, int rows_per_block, int warps) {
+  if (!variant_fits(config, rows_per_block, warps)) return 0;
+  const int C = config.d_model, D = config.head_dim(), F = config.d_ff;
+  const int shared = shared_bytes(C, D, rows_per_block, warps, F,
+                                  ring_slots_for(C, D, rows_per_block, warps, F));
+  cudaLaunchAttribute attribute{};
+  cudaLaunchConfig_t launch = launch_config(rows_per_block, warps, 1, shared, nullptr, &attribute);
+  int clusters = 0;
+  if (cudaOccupancyMaxActiveClusters(&clusters, find_kernel(C, D, rows_per_block, warps), &launch) !=
+      cudaSuccess) {
+    cudaGetLastError();
+    return 0;
+  }
+  return clusters;
+}
+
+int fused_rows_for_batch(int batch, int clusters_of_16, int clusters_of_32) {
+  if (clusters_of_16 <= 0) return 32;
+  if (clusters_of_32 <= 0 || batch <= clusters_of_16) return 16;
+  const long waves_16 = (batch + clusters_of_16 - 1) / clusters_of_16;
+  const long waves_32 = (batch + clusters_of_32 - 1) / clusters_of_32;
+  return waves_32 * 141 < waves_16 * 100 ? 32 : 16;
+}
+
 int fused_ring_slots(const TransformerConfig& config, int rows_per_block, int warps) {
-  if (rows_per_block == kFusedTiledRows) return fused_tiled_ring_slots(config.d_ff);
   return ring_slots_for(config.d_model, config.head_dim(), rows_per_block, warps, config.d_ff);
 }
 
@@ -986,8 +937,6 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why) {
   if (config.d_ff % 128 != 0 || config.d_ff > 2048)
     return fail("the fused kernel needs d_ff a multiple of 128, at most 2048");
   if (current_device_attribute(cudaDevAttrComputeCapabilityMajor) < 9) return fail("the fused kernel needs compute capability 9.0 (clusters)");
-  // The tiled kernel (fused_tiled.cuh) where it runs and is not turned off.
-  if (fused_tiled_enabled() && fused_tiled_fits(config, nullptr)) return kFusedTiledRows;
   // 16 rows per block (a cluster of 16, non-portable) where the device schedules it, else 32.
   // RISKSTAR_FUSED_ROWS=32 asks for 32 (benchmarks compare the two).
   const char* forced = std::getenv("RISKSTAR_FUSED_ROWS");
@@ -1011,12 +960,6 @@ int set_fused_warps(int warps) {
   return previous;
 }
 
-bool set_fused_multicast(bool enabled) {
-  const bool previous = fused_multicast_setting();
-  fused_multicast_setting() = enabled;
-  return previous;
-}
-
 std::vector<std::string> fused_phase_names(int layers) {
   std::vector<std::string> names{"input stage + first LayerNorm"};
   for (int l = 0; l < layers; ++l)
@@ -1034,8 +977,6 @@ std::size_t fused_scratch_elements(int channels, int batch) {
 
 bool launch_fused_forward(const FusedModel& model, const float* risk, const int* start,
                           const int* goal, int batch, float* out, cudaStream_t stream) {
-  if (model.rows_per_block == kFusedTiledRows)
-    return launch_fused_tiled_forward(model, risk, start, goal, batch, out, stream);
   const int D = model.channels / model.heads;
   const bool stamped = model.phase_clock != nullptr;
   Kernel kernel = find_kernel(model.channels, D, model.rows_per_block, model.warps, stamped);
@@ -1045,12 +986,10 @@ bool launch_fused_forward(const FusedModel& model, const float* risk, const int*
   // The stamped variant's attributes (variant_fits has set the plain one's).
   if (stamped && !cluster_fits_once(kernel, model.rows_per_block, model.warps, shared)) return false;
   if (batch <= 0) return true;
-  FusedModel launched = model;
-  launched.multicast_ring = fused_multicast_setting();
   cudaLaunchAttribute attribute{};
   cudaLaunchConfig_t config =
       launch_config(model.rows_per_block, model.warps, batch, shared, stream, &attribute);
-  if (cudaLaunchKernelEx(&config, kernel, launched, risk, start, goal, out) != cudaSuccess) {
+  if (cudaLaunchKernelEx(&config, kernel, model, risk, start, goal, out) != cudaSuccess) {
     cudaGetLastError();  // a launch-configuration error is not sticky: clear it
     return false;
   }

@@ -17,7 +17,9 @@
 
 namespace riskstar::cuda {
 
-constexpr int kFusedMaxBatch = 8;  // queries per launch the engine sends (any count runs)
+// Queries per launch the engine sends (any count runs): up to 16, where the 32-row kernel's
+// clusters of 8 run 16 queries in one wave on an H100 (fused_rows_for_batch).
+constexpr int kFusedMaxBatch = 16;
 
 // One block's small parameters, host pointers, for append_fused_layer_params.
 struct FusedLayerParams {
@@ -43,9 +45,7 @@ struct FusedModel {
   int heads = 0;     // H
   int d_ff = 0;      // F
   int layers = 0;    // L
-  // M: 16 (a cluster of 16 blocks) or 32 (a cluster of 8); kFusedTiledRows (64) is the tiled
-  // kernel of fused_tiled.cuh, whose weight stream and ring are its own; 0: unset.
-  int rows_per_block = 0;
+  int rows_per_block = 0;  // M: 16 (a cluster of 16 blocks) or 32 (a cluster of 8); 0: unset
   int warps = 8;           // per block: 8, or 16 at 16 rows (fused_warps_per_block)
   bool pre_norm = true;
   // The weight ring: every block matrix in the order the kernel uses them (per block QKV, proj,
@@ -72,11 +72,6 @@ struct FusedModel {
   // Set only to profile (16 rows, 8 warps): the kernel's stamped variant writes
   // fused_stamp_values(layers) values for every block of the grid, block-major.
   long long* phase_clock = nullptr;
-  // The tiled kernel's accumulator chains a matmul (1 or 2; RISKSTAR_FUSED_TILED_CHAINS).
-  int tiled_chains = 1;
-  // The row kernel's weight ring by multicast copies, one piece a block (fused_compact.cu);
-  // launch_fused_forward sets it (set_fused_multicast).
-  bool multicast_ring = false;
 };
 
 // The phase profile. The stamped kernel is the plain one with thread 0 of each block writing its
@@ -101,10 +96,9 @@ void append_fused_weight_stream(const __nv_bfloat16* weight, int N, int K,
 void append_fused_layer_params(const FusedLayerParams& layer, int C, int F,
                                std::vector<unsigned char>& stream);
 
-// The rows per block the fused kernel runs this config with on the current device: 64 for the
-// tiled kernel (fused_tiled.cuh) where it fits and is enabled, else 16 or 32 for this file's row
-// kernel, or 0 with *why saying what it lacks (the engine then keeps the per-op path). Sets the
-// kernels' attributes, so call it before any capture.
+// The rows per block (16 or 32) the fused kernel runs this config with on the current device, or
+// 0 with *why saying what it lacks (the engine then keeps the per-op path). Sets the kernel's
+// attributes, so call it before any capture.
 int fused_rows_per_block(const TransformerConfig& config, std::string* why);
 
 // The warps per block the kernel runs this config with at these rows: 16 where asked for
@@ -116,10 +110,18 @@ int fused_rows_per_block(const TransformerConfig& config, std::string* why);
 int fused_warps_per_block(const TransformerConfig& config, int rows_per_block);
 int set_fused_warps(int warps);  // 16, else 8, for models prepared afterwards; returns the old one
 
-// Whether the row kernel's weight ring copies each chunk once for the whole cluster (multicast,
-// one piece a block) rather than once a block: on unless RISKSTAR_FUSED_MULTICAST=0 or
-// set_fused_multicast(false); read at each launch. Returns the previous setting.
-bool set_fused_multicast(bool enabled);
+// How many clusters of the (rows, warps) variant run at once on the current device (one query
+// each), 0 where the variant does not fit. Sets the kernel's attributes, so call it before any
+// capture.
+int fused_clusters_per_wave(const TransformerConfig& config, int rows_per_block, int warps);
+
+// The rows per block for a launch of `batch` queries, given how many clusters of the 16-row and
+// of the 32-row kernel (8 warps) run at once (0: that variant is not available): 32 rows where
+// they take fewer waves of clusters, weighed by the 32-row kernel's cost a wave (1.41 times the
+// 16-row one's at one query on an H100: 72.2 against 51.0 us, bench/HISTORY.md "v32"), else 16.
+// So at 8 queries, which an H100 cannot run as 8 clusters of 16 at once, the launch takes 8
+// clusters of 8 in one wave (72.6 against 95.8 us).
+int fused_rows_for_batch(int batch, int clusters_of_16, int clusters_of_32);
 
 // The ring slots the kernel gets for this config on the current device (2 or more wherever
 // fused_rows_per_block and fused_warps_per_block chose these rows and warps).

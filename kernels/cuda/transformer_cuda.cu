@@ -26,7 +26,6 @@
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
 #include "kernels/cuda/fused_ffn.cuh"
-#include "kernels/cuda/fused_tiled.cuh"
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
@@ -63,6 +62,7 @@ class CudaTransformer::Engine {
   virtual int lanes() const = 0;
   virtual void set_fused_kernel(bool enabled) = 0;
   virtual bool fused_kernel_active() const = 0;
+  virtual bool fused_kernel_applies(int count) const = 0;
   virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
   virtual bool fused_ffn_applies(int batch) const = 0;
   virtual std::string ffn_path_name(int batch) const = 0;
@@ -279,21 +279,24 @@ class EngineImpl final : public CudaTransformer::Engine {
     drop_single_query_graph();
   }
   bool fused_kernel_active() const override { return fused_enabled_ && fused_.rows_per_block > 0; }
+  // Up to 8 queries, or up to 16 where the 32-row kernel takes them in one wave: at 16 queries in
+  // two waves it measured no faster than the per-op path (141.7 against 139.1-142.0 us on an
+  // H100, bench/HISTORY.md "v32").
+  bool fused_kernel_applies(int count) const override {
+    if (!fused_kernel_active() || count > cuda::kFusedMaxBatch) return false;
+    return count <= kSmallBatchMax || (fused_wide_.rows_per_block == 32 && count <= clusters_of_32_);
+  }
 
   FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                         int runs) override {
     FusedPhaseProfile profile;
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      const bool tiled = fused_.rows_per_block == cuda::kFusedTiledRows;
-      if (!fused_kernel_active() || (!tiled && (fused_.rows_per_block != 16 || fused_.warps != 8)))
-        return profile;
+      if (!fused_kernel_active() || fused_.rows_per_block != 16 || fused_.warps != 8) return profile;
       const int T = config_.tokens();
-      const int blocks = tiled ? 16 : T / fused_.rows_per_block;
-      const int values = tiled ? cuda::fused_tiled_stamp_values(config_.n_layers)
-                               : cuda::fused_stamp_values(config_.n_layers);
+      const int blocks = T / fused_.rows_per_block;
+      const int values = cuda::fused_stamp_values(config_.n_layers);
       const int clocks = values - 2;  // then the global timer at start and end
-      const std::vector<std::string> names = tiled ? cuda::fused_tiled_phase_names(config_.n_layers)
-                                                   : cuda::fused_phase_names(config_.n_layers);
+      const std::vector<std::string> names = cuda::fused_phase_names(config_.n_layers);
       if (static_cast<int>(names.size()) != clocks - 1)
         throw std::logic_error("fused_phase_profile: the stamps and the phase names disagree");
       DeviceBuffer<float> risk_device;
@@ -855,26 +858,11 @@ class EngineImpl final : public CudaTransformer::Engine {
       buffer.download(values.data(), values.size());
       return values;
     };
-    // The tiled kernel's stream holds each head's slices (fused_tiled_weight_stream).
-    const bool tiled = rows_per_block == cuda::kFusedTiledRows;
-    std::vector<std::vector<__nv_bfloat16>> tiled_matrices;
-    std::vector<cuda::FusedTiledLayer> tiled_layers;
-    const auto download = [&](const DeviceBuffer<Scalar>& weight) {
-      std::vector<__nv_bfloat16>& values = tiled_matrices.emplace_back(weight.size());
-      weight.download(values.data(), values.size());
-      return values.data();
-    };
-    tiled_matrices.reserve(4 * layers_.size());
     for (const Layer& l : layers_) {
-      if (tiled) {
-        tiled_layers.push_back({download(l.qkv_weight), download(l.proj_weight),
-                                download(l.fc1_weight), download(l.fc2_weight)});
-      } else {
-        append(l.qkv_weight, 3 * C, C);
-        append(l.proj_weight, C, C);
-        append(l.fc1_weight, F, C);
-        append(l.fc2_weight, C, F);
-      }
+      append(l.qkv_weight, 3 * C, C);
+      append(l.proj_weight, C, C);
+      append(l.fc1_weight, F, C);
+      append(l.fc2_weight, C, F);
       const auto ln1_weight = host(l.ln1_weight), ln1_bias = host(l.ln1_bias);
       const auto ln2_weight = host(l.ln2_weight), ln2_bias = host(l.ln2_bias);
       const auto proj_bias = host(l.proj_bias), fc2_bias = host(l.fc2_bias);
@@ -884,13 +872,35 @@ class EngineImpl final : public CudaTransformer::Engine {
                                        qkv_bias.data(), fc1_bias.data()},
                                       C, F, params);
     }
-    if (tiled) stream = cuda::fused_tiled_weight_stream(tiled_layers, C, F);
     fused_weight_stream_.upload(stream.data(), stream.size());
     fused_layer_params_.upload(params.data(), params.size());
     m.weight_stream = fused_weight_stream_.get();
     m.weight_chunks = static_cast<int>(stream.size() / cuda::kFusedChunkElements);
     m.layer_params = fused_layer_params_.get();
     m.rows_per_block = rows_per_block;
+    // The 32-row kernel beside the 16-row one, for launches of more queries than clusters of 16
+    // run at once (cuda::fused_rows_for_batch): the same weights and scratch, its own slots.
+    fused_wide_.rows_per_block = 0;
+    clusters_of_16_ = clusters_of_32_ = 0;
+    const char* wide_setting = std::getenv("RISKSTAR_FUSED_WIDE");  // =0: 16 rows at any batch
+    if (rows_per_block == 16 && (wide_setting == nullptr || std::string(wide_setting) != "0")) {
+      clusters_of_16_ = cuda::fused_clusters_per_wave(config_, 16, m.warps);
+      clusters_of_32_ = cuda::fused_clusters_per_wave(config_, 32, 8);
+      if (clusters_of_32_ > 0) {
+        fused_wide_ = m;
+        fused_wide_.rows_per_block = 32;
+        fused_wide_.warps = 8;
+        fused_wide_.ring_slots = cuda::fused_ring_slots(config_, 32, 8);
+      }
+    }
+  }
+
+  // The fused kernel's variant for a launch of `count` queries.
+  const cuda::FusedModel& fused_for_batch(int count) const {
+    if (fused_wide_.rows_per_block == 32 &&
+        cuda::fused_rows_for_batch(count, clusters_of_16_, clusters_of_32_) == 32)
+      return fused_wide_;
+    return fused_;
   }
 
   // x (n, T, C) from the inputs, for either input kind (the full input's GEMV for up to 8
@@ -1058,12 +1068,19 @@ class EngineImpl final : public CudaTransformer::Engine {
   // One chunk of `count` <= chunk_ queries, all on device: risk (n, T), start, goal -> out (n, T).
   void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      if (fused_kernel_active() && count <= cuda::kFusedMaxBatch) {
-        cuda::FusedModel model = fused_;
+      if (fused_kernel_applies(count)) {
+        const bool wide = &fused_for_batch(count) == &fused_wide_;
+        cuda::FusedModel model = fused_for_batch(count);
         if (lane_->fused_scratch.size() != 0) model.kv_scratch = lane_->fused_scratch.get();
         if (cuda::launch_fused_forward(model, risk, start, goal, count, out, lane_->stream))
           return;
-        fused_.rows_per_block = 0;  // refused at launch: the per-op path from now on
+        // Refused at launch: the 16-row kernel from now on, or the per-op path if that was it.
+        if (wide) {
+          fused_wide_.rows_per_block = 0;
+          run_chunk(risk, start, goal, count, out);
+          return;
+        }
+        fused_.rows_per_block = 0;
       }
     }
     if (ffn_choice_ == FfnChoice::timed && ffn_path_is_open(count) &&
@@ -1281,6 +1298,10 @@ class EngineImpl final : public CudaTransformer::Engine {
   // fused_enabled_by_default: on for d_model 128 (bench/HISTORY.md, "v4 measured", "v5 measured").
   bool fused_enabled_ = fused_enabled_by_default(config_);
   cuda::FusedModel fused_;
+  // The 32-row variant where fused_ has 16 rows and 32 fit (rows_per_block 0 otherwise), and how
+  // many clusters of each run at once (fused_for_batch).
+  cuda::FusedModel fused_wide_;
+  int clusters_of_16_ = 0, clusters_of_32_ = 0;
   // The FFN sublayer's path for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
   // d_model 128 or 256): CudaTransformer::default_ffn_choice to start with.
   FfnChoice ffn_choice_ = CudaTransformer::default_ffn_choice(config_);
@@ -1353,6 +1374,9 @@ void CudaTransformer::synchronize() const { CUDA_CHECK(cudaStreamSynchronize(eng
 std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes(); }
 void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel(enabled); }
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
+bool CudaTransformer::fused_kernel_applies(int chunk_queries) const {
+  return engine_->fused_kernel_applies(chunk_queries);
+}
 void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {
   engine_->set_ffn_choice(choice, min_batch);
 }

@@ -65,14 +65,17 @@ class CudaTransformer {
   void* stream() const;
   void synchronize() const;
 
-  // bf16 compact models (cell input, 256 tokens, d_model 128 or 256) run batches of up to 8
+  // bf16 compact models (cell input, 256 tokens, d_model 128 or 256) run chunks of up to 8
   // queries as one fused whole-model kernel (kernels/cuda/fused_compact.cuh) where the device
-  // supports it. fused_kernel_active() says whether it is in use; set_fused_kernel(false) keeps
-  // the per-op path (benchmarks and tests compare the two). On by default for d_model 128 only:
-  // faster than the per-op path there and slower for compact-256 (bench/HISTORY.md, "v5
-  // measured"); RISKSTAR_CUDA_FUSED=1 asks for it wherever it applies, =0 nowhere.
+  // supports it, and chunks of 9 to 16 where its 32-row variant runs them in one wave of
+  // clusters (fused_kernel_applies). fused_kernel_active() says whether it is in use;
+  // set_fused_kernel(false) keeps the per-op path (benchmarks and tests compare the two). On by
+  // default for d_model 128 only: faster than the per-op path there and slower for compact-256
+  // (bench/HISTORY.md, "v5 measured"); RISKSTAR_CUDA_FUSED=1 asks for it wherever it applies, =0
+  // nowhere.
   void set_fused_kernel(bool enabled);
   bool fused_kernel_active() const;
+  bool fused_kernel_applies(int chunk_queries) const;
 
   // bf16 pre-norm models of d_model 128 or 256 (d_ff a multiple of 64) can run the FFN sublayer
   // of chunks of at least min_batch queries as one kernel (kernels/cuda/fused_ffn.cuh: LN2, fc1,
