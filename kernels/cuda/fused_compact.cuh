@@ -17,8 +17,11 @@
 
 namespace riskstar::cuda {
 
-// Queries per launch the engine sends (any count runs): up to 16, where the 32-row kernel's
-// clusters of 8 run 16 queries in one wave on an H100 (fused_rows_for_batch).
+// Queries per launch the engine sends (any count runs): up to kFusedAnyWavesBatch in any number
+// of waves of clusters, and up to kFusedMaxBatch where the 32-row kernel's clusters of 8 run
+// them in one wave (12 of them on the H100s of bench/HISTORY.md "v32"; CudaTransformer's
+// fused_kernel_applies).
+constexpr int kFusedAnyWavesBatch = 8;
 constexpr int kFusedMaxBatch = 16;
 
 // One block's small parameters, host pointers, for append_fused_layer_params.

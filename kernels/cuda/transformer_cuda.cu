@@ -284,7 +284,8 @@ class EngineImpl final : public CudaTransformer::Engine {
   // H100, bench/HISTORY.md "v32").
   bool fused_kernel_applies(int count) const override {
     if (!fused_kernel_active() || count > cuda::kFusedMaxBatch) return false;
-    return count <= kSmallBatchMax || (fused_wide_.rows_per_block == 32 && count <= clusters_of_32_);
+    return count <= cuda::kFusedAnyWavesBatch ||
+           (fused_wide_.rows_per_block == 32 && count <= clusters_of_32_);
   }
 
   FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
