@@ -1070,8 +1070,9 @@ class EngineImpl final : public CudaTransformer::Engine {
   void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       if (fused_kernel_applies(count)) {
-        const bool wide = &fused_for_batch(count) == &fused_wide_;
-        cuda::FusedModel model = fused_for_batch(count);
+        const cuda::FusedModel& chosen = fused_for_batch(count);
+        const bool wide = &chosen == &fused_wide_;
+        cuda::FusedModel model = chosen;
         if (lane_->fused_scratch.size() != 0) model.kv_scratch = lane_->fused_scratch.get();
         if (cuda::launch_fused_forward(model, risk, start, goal, count, out, lane_->stream))
           return;

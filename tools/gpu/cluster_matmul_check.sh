@@ -14,7 +14,7 @@ source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
 tests ops 'CudaOps.ClusterMatmul*' 120 X=1
-grep -q '^\[  PASSED  \] 3 tests' "$L/tests-ops.txt" || { elapsed "op tests failed: stopped"; exit 1; }
+passed_or_stop ops 3
 ROWS='^(latency_e2e/paper/bf16/min|device/paper/bf16/(1|8)/|latency_e2e/compact-256/bf16/min'
 ROWS+='|device/compact-256/bf16/(1|2|4|8)/)'
 for round in 1 2; do

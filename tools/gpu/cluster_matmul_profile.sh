@@ -13,7 +13,7 @@ source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
 tests ops 'CudaOps.ClusterMatmul*:CudaOps.RowBlockMatmul*' 120
-grep -q '^\[  PASSED  \] 4 tests' "$L/tests-ops.txt" || { elapsed "op tests failed: stopped"; exit 1; }
+passed_or_stop ops 4
 timeout "$(left 60)" "$B/profile_cluster_matmul" --runs 30 --json "$L/profile-pdl.json" \
   | tee "$L/profile-pdl.txt"
 elapsed "profile, dependent launches on"

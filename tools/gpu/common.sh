@@ -2,7 +2,7 @@
 # large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh, norm_matmul_ab.sh,
 # norm_ffn_check.sh, norm_ffn_default_check.sh); sourced after the caller sets OUT. Unpacks .deps
 # and the pack into $BIN, makes $L (logs), records the card, and defines elapsed, left, bench,
-# tests, torch_rows, eager_torch, phases, unpack_base and pack_logs_on_exit.
+# tests, passed_or_stop, torch_rows, eager_torch, phases, unpack_base and pack_logs_on_exit.
 T0=$(date +%s)
 END=${END:-540}
 BIN=${BIN:-build-attn/carry}
@@ -48,6 +48,11 @@ tests() {  # name, gtest filter, time limit, environment... (the summary lines a
   grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax|timed FFN|bf16 residual|fused final pool' \
     "$L/tests-$name.txt" | head -30
   grep -A8 "Failure" "$L/tests-$name.txt" | head -24
+}
+
+passed_or_stop() {  # name, count: stops the script unless tests-<name> passed that many tests
+  grep -q "^\[  PASSED  \] $2 tests" "$L/tests-$1.txt" && return 0
+  elapsed "$1 tests failed: stopped"; exit 1
 }
 
 torch_rows() {  # seconds kept in reserve, our rows' JSON, presets, batches, torch.compile list

@@ -14,7 +14,7 @@ source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
 tests fused 'FusedRows*:FusedWeight*:CudaTransformer.FusedKernel*:CudaTransformer.FusedPhaseProfile*' 150
-grep -q '^\[  PASSED  \] 7 tests' "$L/tests-fused.txt" || { elapsed "fused tests failed: stopped"; exit 1; }
+passed_or_stop fused 7
 ROWS='^(latency_e2e/compact-128/bf16/fused|device/compact-128/bf16/fused/(1|8|12|16)/|device/compact-128/bf16/(8|12|16)/)'
 for round in 1 2; do
   bench choice$round "$ROWS"

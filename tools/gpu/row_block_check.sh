@@ -15,7 +15,7 @@ source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
 tests ops 'CudaOps.ClusterMatmul*:CudaOps.RowBlockMatmul*' 120
-grep -q '^\[  PASSED  \] 4 tests' "$L/tests-ops.txt" || { elapsed "op tests failed: stopped"; exit 1; }
+passed_or_stop ops 4
 if [ -n "${PROFILE:-}" ]; then
   timeout "$(left 200)" "$B/profile_cluster_matmul" --runs 30 --rows 256 --splits own \
     --json "$L/profile.json" > "$L/profile.txt" 2>&1
