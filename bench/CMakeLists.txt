@@ -35,3 +35,11 @@ if(TARGET riskstar_cuda)
   target_link_libraries(profile_cluster_matmul PRIVATE riskstar_kernels riskstar_cuda CLI11::CLI11
                         nlohmann_json::nlohmann_json)
 endif()
+
+# What the GPU moves into a multiprocessor and what its barriers cost (a GPU tool, sm_90 only).
+if(TARGET riskstar_cuda)
+  add_executable(probe_data_movement probe_data_movement.cu)
+  set_target_properties(probe_data_movement PROPERTIES CUDA_ARCHITECTURES 90a)
+  target_link_libraries(probe_data_movement PRIVATE riskstar_cuda CLI11::CLI11
+                        nlohmann_json::nlohmann_json)
+endif()
