@@ -56,7 +56,6 @@ constexpr int kPad = 32;   // bf16 elements per row: row strides are 64 mod 128 
 constexpr int kXPad = 8;   // floats per row of the residual stream (conflict-free float2 stores)
 constexpr int kChunkBytes = kFusedChunkElements * 2;
 constexpr int kMaxRingSlots = 6;
-
 __host__ __device__ constexpr int align16(int bytes) { return (bytes + 15) & ~15; }
 __host__ __device__ constexpr int align128(int bytes) { return (bytes + 127) & ~127; }
 
@@ -108,93 +107,47 @@ __device__ __forceinline__ void mma_16816(float (&c)[4], uint32_t a0, uint32_t a
 }
 
 
+
 __device__ __forceinline__ uint4 load_shared16(const bf16* p) {
   return *reinterpret_cast<const uint4*>(p);
-}
-
-// K/V chunks a layer that ride the weight ring (WeightRing): all of a layer's K and V^T (C / 32
-// chunks of 32 KB) at d_model 128 and 16 rows a block, where the ring has a slot beside them; 0
-// elsewhere (attention then loads them from L2): at d_model 256 they are 256 KB, and at 32 rows
-// or 16 warps the block's own buffers leave fewer slots.
-__device__ constexpr int fused_kv_chunks_in_ring(int C, int MT, int ring_slots) {
-  return C == 128 && MT == 1 && ring_slots > C / 32 ? C / 32 : 0;
 }
 
 // The weight ring. Chunk i lands in slot i % slots; its mbarrier completes one phase per fill,
 // so the j-th use of a slot waits for phase parity j % 2. Every thread walks the chunks in the
 // same order (all warps take part in every chunk), so `consumed` agrees across the block.
-// kKv (fused_kv_chunks_in_ring): the layer's K and V^T ride the ring too, so that attention
-// reads them from shared memory. A layer's chunks are then its QKV weights, K (T, C) and V^T
-// (C, T) from the query's scratch in 32 KB chunks, copied once the layer's cluster barrier has
-// made every block's rows visible (kv_ready), then proj, fc1 and fc2. Bulk copies move about 61
-// bytes a clock into a multiprocessor against about 24 for 16-byte loads from L2
-// (bench/probe_data_movement, H100).
-template <bool kKv>
 struct WeightRing {
-  const bf16* stream;  // the packed weights (append_fused_weight_stream)
+  const bf16* stream;
   bf16* slots;
   uint64_t* full;
-  int slot_count, chunks;  // chunks: every layer's weight (and K/V) chunks
-  int consumed;
-  // kKv only. kv: this query's K/V scratch, two layers' (K, V^T) by layer parity.
-  const bf16* kv;
-  int layer_weight_chunks, qkv_chunks, kv_chunks;
-  // Thread 0's: chunks issued, the layer and the place in it of the next, the layers whose K/V
-  // may be copied.
-  int issued = 0, next_layer = 0, next_in_layer = 0, kv_ready_layers = 0;
-
-  // Thread 0: copies the next chunks into the free slots (kKv: up to a K/V not yet ready).
-  __device__ void pump() {
-    while (issued < chunks && issued < consumed + slot_count) {
-      const bf16* source = stream + static_cast<long>(issued) * kFusedChunkElements;
-      if constexpr (kKv) {
-        const int kv_index = next_in_layer - qkv_chunks;
-        const bool is_kv = kv_index >= 0 && kv_index < kv_chunks;
-        if (is_kv && next_layer >= kv_ready_layers) return;
-        const int weight = next_layer * layer_weight_chunks + (kv_index < 0 ? next_in_layer : next_in_layer - kv_chunks);
-        source = is_kv ? kv + static_cast<long>((next_layer & 1) * kv_chunks + kv_index) * kFusedChunkElements
-                       : stream + static_cast<long>(weight) * kFusedChunkElements;
-        if (++next_in_layer == layer_weight_chunks + kv_chunks) {
-          next_in_layer = 0;
-          ++next_layer;
-        }
-      }
-      const int slot = issued % slot_count;
-      bulk_copy_counted(slots + static_cast<long>(slot) * kFusedChunkElements, source, kChunkBytes,
-                        full + slot);
-      ++issued;
-    }
-  }
+  int slot_count, chunks, consumed;
 
   // Thread 0, once the mbarriers are initialised: the first chunks.
-  __device__ void start() { pump(); }
-
-  // Thread 0, after layer `layer`'s cluster barrier: its K/V chunks (and what follows them).
-  __device__ void kv_ready(int layer) {
-    if constexpr (kKv) {
-      kv_ready_layers = layer + 1;
-      asm volatile("fence.proxy.async.global;\n" ::: "memory");  // the peers' stores, to the copies
-      pump();
-    }
+  __device__ void start() const {
+    for (int i = 0; i < slot_count && i < chunks; ++i) issue(i);
   }
 
-  // Chunk consumed + ahead, once it has landed.
-  __device__ const bf16* peek(int ahead) const {
-    const int chunk = consumed + ahead, slot = chunk % slot_count;
-    mbarrier_wait_parity(full + slot, static_cast<uint32_t>(chunk / slot_count) & 1u);
+  __device__ void issue(int chunk) const {
+    const int slot = chunk % slot_count;
+    bulk_copy_counted(slots + static_cast<long>(slot) * kFusedChunkElements,
+                        stream + static_cast<long>(chunk) * kFusedChunkElements, kChunkBytes,
+                        full + slot);
+  }
+
+  // The next chunk, once it has landed.
+  __device__ const bf16* acquire() const {
+    const int slot = consumed % slot_count;
+    mbarrier_wait_parity(full + slot, static_cast<uint32_t>(consumed / slot_count) & 1u);
     return slots + static_cast<long>(slot) * kFusedChunkElements;
   }
-  // The next chunk, once it has landed.
-  __device__ const bf16* acquire() const { return peek(0); }
 
-  // Every thread is done reading the `count` chunks from consumed on: their slots take the next.
-  __device__ void release(int count = 1) {
+  // Every thread is done reading the chunk acquire() gave: its slot loads chunk consumed + slots.
+  __device__ void release() {
     __syncthreads();
-    consumed += count;
-    if (threadIdx.x == 0) {
+    if (threadIdx.x == 0 && consumed + slot_count < chunks) {
       fence_proxy_async();
-      pump();
+      issue(consumed + slot_count);
     }
+    ++consumed;
   }
 };
 
@@ -234,8 +187,8 @@ struct ParamStage {
 // its k steps 0-1, warp w + 8 steps 2-3), which halves each warp's loads and MMAs, the serial chain
 // that sets the batch-1 time; the upper warp hands its partial sums to the lower one through
 // `reduce` (8 KB per 16 rows), which adds them and runs the epilogue.
-template <int MT, int W, typename Ring, typename Epilogue>
-__device__ __forceinline__ void ring_gemm(const bf16* A, int lda, Ring& ring, float* reduce,
+template <int MT, int W, typename Epilogue>
+__device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ring, float* reduce,
                                           int K, int N, Epilogue epilogue) {
   static_assert(W == kStripWarps || W == 2 * kStripWarps, "8 or 16 warps");
   constexpr int NT = 2;
@@ -364,13 +317,10 @@ __device__ __forceinline__ void layernorm_rows(float* x, int M, const float* __r
 
 // Attention of the block's M query rows: warp w takes head w / WPH and keys
 // [(w % WPH) 256 / WPH, ...); the WPH partial softmaxes of a head merge in shared memory.
-// q_rows: the block's QKV rows (Q at columns [0, C)); K (T, C) and V^T (C, T) in global memory,
-// or, kKvInRing, the ring's next chunks (WeightRing: K's chunks of 16384 / C keys, then V^T's
-// of 64 channels).
-template <int C, int D, int MT, int W, bool kKvInRing, typename Ring>
+// q_rows: the block's QKV rows (Q at columns [0, C)); K (T, C) and V^T (C, T) in global memory.
+template <int C, int D, int MT, int W>
 __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* keys,
-                                               const bf16* values_t, const Ring& ring,
-                                               float* merge, bf16* out) {
+                                               const bf16* values_t, float* merge, bf16* out) {
   constexpr int H = C / D;
   constexpr int WPH = W / H;
   constexpr int KEYS = kTokens / WPH;
@@ -409,32 +359,16 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
   const int key0 = part * KEYS;
   uint4 kf[2][4][D / 32], vf[2][D / 8];
   auto fetch = [&](int slot, int block0) {
-    if constexpr (kKvInRing) {
-      constexpr int kKeysPerChunk = kFusedChunkElements / C, kChannelsPerChunk = kFusedChunkElements / kTokens;
-      const bf16* k_chunk = ring.peek(block0 / kKeysPerChunk) +
-                            (block0 % kKeysPerChunk) * C + head * D + 8 * q;
-      const bf16* v_chunk = ring.peek(kTokens * C / kFusedChunkElements + head * D / kChannelsPerChunk) +
-                            ((head * D) % kChannelsPerChunk + g) * kTokens + 8 * q + block0;
 #pragma unroll
-      for (int j = 0; j < 4; ++j) {
-        const int key = 8 * (g >> 1) + 2 * j + (g & 1);
+    for (int j = 0; j < 4; ++j) {
+      const int key = block0 + 8 * (g >> 1) + 2 * j + (g & 1);
 #pragma unroll
-        for (int c = 0; c < D / 32; ++c) kf[slot][j][c] = load_shared16(k_chunk + key * C + c * 32);
-      }
-#pragma unroll
-      for (int n = 0; n < D / 8; ++n) vf[slot][n] = load_shared16(v_chunk + n * 8 * kTokens);
-    } else {
-#pragma unroll
-      for (int j = 0; j < 4; ++j) {
-        const int key = block0 + 8 * (g >> 1) + 2 * j + (g & 1);
-#pragma unroll
-        for (int c = 0; c < D / 32; ++c)
-          kf[slot][j][c] = __ldcg(reinterpret_cast<const uint4*>(key_base + key * C + c * 32));
-      }
-#pragma unroll
-      for (int n = 0; n < D / 8; ++n)
-        vf[slot][n] = __ldcg(reinterpret_cast<const uint4*>(value_base + n * 8 * kTokens + block0));
+      for (int c = 0; c < D / 32; ++c)
+        kf[slot][j][c] = __ldcg(reinterpret_cast<const uint4*>(key_base + key * C + c * 32));
     }
+#pragma unroll
+    for (int n = 0; n < D / 8; ++n)
+      vf[slot][n] = __ldcg(reinterpret_cast<const uint4*>(value_base + n * 8 * kTokens + block0));
   };
   fetch(0, key0);
 
@@ -610,13 +544,8 @@ __global__ void __launch_bounds__(W * 32, 1)
   }
 
   uint64_t* bars = reinterpret_cast<uint64_t*>(shared + layout.bars);
-  constexpr bool kKvMayRide = fused_kv_chunks_in_ring(C, MT, kMaxRingSlots) > 0;
-  const int layer_weight_chunks = model.layers > 0 ? model.weight_chunks / model.layers : 0;
-  const int kv_chunks = fused_kv_chunks_in_ring(C, MT, model.ring_slots);
-  bf16* const query_kv = model.kv_scratch + static_cast<long>(query) * 2 * 2 * kTokens * C;
-  WeightRing<kKvMayRide> ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring),
-                              bars, model.ring_slots, model.weight_chunks + model.layers * kv_chunks,
-                              0, query_kv, layer_weight_chunks, 3 * (C / 128) * (C / 128), kv_chunks};
+  WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring), bars,
+                  model.ring_slots, model.weight_chunks, 0};
   const ParamStage params{model.layer_params, shared + layout.params, bars + model.ring_slots,
                           fused_layer_params_bytes(C, F), layout.params_stride, C, model.layers};
   // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings. Thread
@@ -691,7 +620,7 @@ __global__ void __launch_bounds__(W * 32, 1)
     __syncthreads();
     stamp();  // QKV
     // This block's K rows and V^T columns to the query's scratch (parity l % 2).
-    bf16* keys = query_kv + static_cast<long>(l & 1) * 2 * kTokens * C;
+    bf16* keys = model.kv_scratch + (static_cast<long>(query) * 2 + (l & 1)) * 2 * kTokens * C;
     bf16* values_t = keys + kTokens * C;
     for (int i = tid; i < M * (C / 8); i += kThreads) {
       const int r = i / (C / 8), v = i % (C / 8);
@@ -712,23 +641,11 @@ __global__ void __launch_bounds__(W * 32, 1)
       *reinterpret_cast<uint4*>(values_t + static_cast<long>(c) * kTokens + row0 + r8) =
           make_uint4(packed[0], packed[1], packed[2], packed[3]);
     }
-    if (kv_chunks > 0) asm volatile("fence.proxy.async.global;\n" ::: "memory");  // for the copies
     stamp();  // K and V^T to L2 (thread 0's share)
     cluster.sync();  // release/acquire at cluster scope: every block's K/V is visible
-    if (tid == 0) ring.kv_ready(l);
     stamp();  // the cluster barrier
-    bool kv_from_ring = false;
-    if constexpr (kKvMayRide) {
-      if (kv_chunks > 0) {
-        attention_rows<C, D, MT, W, true>(qkv, keys, values_t, ring, merge, a);
-        ring.release(kv_chunks);
-        kv_from_ring = true;
-      }
-    }
-    if (!kv_from_ring) {
-      attention_rows<C, D, MT, W, false>(qkv, keys, values_t, ring, merge, a);
-      __syncthreads();
-    }
+    attention_rows<C, D, MT, W>(qkv, keys, values_t, merge, a);
+    __syncthreads();
     stamp();  // attention
     // x += attention W_proj^T + b.
     ring_gemm<MT, W>(a, AS, ring, merge, C, C, [&](int r, int c, float v0, float v1) {
