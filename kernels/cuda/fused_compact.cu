@@ -140,14 +140,21 @@ struct WeightRing {
     return slots + static_cast<long>(slot) * kFusedChunkElements;
   }
 
-  // Every thread is done reading the chunk acquire() gave: its slot loads chunk consumed + slots.
+  // Every thread is done reading the chunk acquire() gave: its slot is free for refill().
   __device__ void release() {
     __syncthreads();
-    if (threadIdx.x == 0 && consumed + slot_count < chunks) {
-      fence_proxy_async();
-      issue(consumed + slot_count);
-    }
     ++consumed;
+  }
+  // Thread 0: the freed slot loads chunk consumed - 1 + slots. Called once thread 0 has issued
+  // the released chunk's MMAs, so that the proxy fence and the copy's issue run under them
+  // instead of holding up warp 0, which every warp waits for at the next release() (H100,
+  // compact-128 at one query: 48.0 against 49.2 us, the matmul phases 21.8 against 23.2;
+  // bench/HISTORY.md v33).
+  __device__ void refill() const {
+    if (threadIdx.x == 0 && consumed - 1 + slot_count < chunks) {
+      fence_proxy_async();
+      issue(consumed - 1 + slot_count);
+    }
   }
 };
 
@@ -205,14 +212,19 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
   // At 16 rows only; at 32 the second row tile's fragments would not fit.
   const bool keep_a = MT == 1 && kblocks == 1;
   uint4 lo[MT][STEPS], hi[MT][STEPS];
+  // Each tile's products go to two accumulators (the two k16 halves of every 32-wide step), so
+  // that the chain of dependent MMAs a tile waits on is half as long (H100, compact-128 at one
+  // query: 49.2 against 50.1 us; bench/HISTORY.md v33); at 32 rows the second set would not fit
+  // the registers.
+  constexpr int CHAINS = MT == 1 ? 2 : 1;
   for (int group = 0; group < groups; ++group) {
-    float acc[MT][NT][4];
+    float acc[MT][NT][4], acc2[MT][NT][4];
 #pragma unroll
     for (int mt = 0; mt < MT; ++mt)
 #pragma unroll
       for (int t = 0; t < NT; ++t)
 #pragma unroll
-        for (int e = 0; e < 4; ++e) acc[mt][t][e] = 0.0f;
+        for (int e = 0; e < 4; ++e) acc[mt][t][e] = acc2[mt][t][e] = 0.0f;
     for (int kb = 0; kb < kblocks; ++kb) {
       const uint4* mine = reinterpret_cast<const uint4*>(ring.acquire()) + strip * 256 + lane;
       uint4 b[STEPS][NT];
@@ -230,7 +242,7 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
             hi[mt][c] = load_shared16(row + 8 * lda);
           }
       }
-      ring.release();  // the fragments are in registers: the slot may refill during the MMAs
+      ring.release();  // the fragments are in registers: the slot is free (refilled below)
 #pragma unroll
       for (int mt = 0; mt < MT; ++mt)
 #pragma unroll
@@ -239,9 +251,18 @@ __device__ __forceinline__ void ring_gemm(const bf16* A, int lda, WeightRing& ri
           for (int t = 0; t < NT; ++t) {
             mma_16816(acc[mt][t], lo[mt][c].x, hi[mt][c].x, lo[mt][c].y, hi[mt][c].y, b[c][t].x,
                       b[c][t].y);
-            mma_16816(acc[mt][t], lo[mt][c].z, hi[mt][c].z, lo[mt][c].w, hi[mt][c].w, b[c][t].z,
-                      b[c][t].w);
+            mma_16816(CHAINS == 2 ? acc2[mt][t] : acc[mt][t], lo[mt][c].z, hi[mt][c].z,
+                      lo[mt][c].w, hi[mt][c].w, b[c][t].z, b[c][t].w);
           }
+      ring.refill();
+    }
+    if constexpr (CHAINS == 2) {
+#pragma unroll
+      for (int mt = 0; mt < MT; ++mt)
+#pragma unroll
+        for (int t = 0; t < NT; ++t)
+#pragma unroll
+          for (int e = 0; e < 4; ++e) acc[mt][t][e] += acc2[mt][t][e];
     }
     if constexpr (SPLIT > 1) {
       // The upper warp's sums to the lower one. `reduce` is free again by the next group's (or

@@ -3,6 +3,9 @@
 # norm_ffn_check.sh, norm_ffn_default_check.sh); sourced after the caller sets OUT. Unpacks .deps
 # and the pack into $BIN, makes $L (logs), records the card, and defines elapsed, left, bench,
 # tests, passed_or_stop, torch_rows, eager_torch, phases, unpack_base and pack_logs_on_exit.
+# Pack with `tar -C build-attn/carry -cf - . | xz -T2 -9e > build-attn/pack/carry.tar.xz`: the
+# large window shares the binaries' common code (riskstar_tests, bench_inference_cuda and
+# profile_fused_phases: 6.6 MB, against 16.6 at xz -6), which keeps a call under the 64 MiB.
 T0=$(date +%s)
 END=${END:-540}
 BIN=${BIN:-build-attn/carry}
