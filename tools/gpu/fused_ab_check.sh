@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # A change to the fused kernel (this tree) against the build before it (BASE) on a GPU machine in
 # one call: the fused tests (a wrong result stops the call), both builds' batch-1 phase profiles,
-# the compact-128 rows at 1, 8 and 12 queries in two alternating rounds, then every CUDA test in
-# the time left. Logs under $OUT/logs. Carry .deps and build-attn/pack (carry.tar.xz: the
-# stripped riskstar_tests, bench_inference_cuda and profile_fused_phases of this tree;
-# base.tar.xz: bench_inference_cuda and profile_fused_phases of the tree before; optionally
-# mid.tar.xz, the same two of a build between them, timed as a third build):
+# the compact-128 rows at 1, 8 and 12 queries in two alternating rounds, then every CUDA test
+# where 210 s are left for them (they take about 200). Logs under $OUT/logs. Carry .deps and
+# build-attn/pack (carry.tar.xz: the stripped riskstar_tests, bench_inference_cuda and
+# profile_fused_phases of this tree; base.tar.xz: bench_inference_cuda and profile_fused_phases
+# of the tree before; optionally mid.tar.xz, the same two of a build between them, timed as a
+# third build):
 #   END=420 tools/gpu/fused_ab_check.sh
 set -u
 OUT=${OUT:-/tmp/riskstar-fused-ab-out}
@@ -25,5 +26,5 @@ ROWS='^(latency_e2e/compact-128/bf16/fused|device/compact-128/bf16/fused/(1|8|12
 for round in 1 2; do
   for build in $builds; do B=$(dir_of $build) bench $build$round "$ROWS"; done
 done
-[ "$(left 20)" -gt 90 ] && tests all 'CublasLt.*:Cuda*.*:FusedWeight*:FusedRows*:LearnedHeuristic*' "$(left 20)"
+[ "$(left 20)" -gt 210 ] && tests all 'CublasLt.*:Cuda*.*:FusedWeight*:FusedRows*:LearnedHeuristic*' "$(left 20)"
 elapsed done
