@@ -19,9 +19,9 @@
 //   - host/graph and host/mailbox: one query's host round trip with no work in it: a CUDA graph of a
 //     1 KB copy in, a kernel of one cluster of 16 blocks and a 1 KB copy out, replayed and waited
 //     for; and a resident kernel that answers a flag written to mapped host memory.
-// Every copied piece carries a tag that its reader checks; a row with mismatches says so.
+// Every copied piece carries a tag that its reader checks; a row with mismatches says so. Its
+// rows on an H100, and what they mean for the batch-1 targets: bench/HISTORY.md "v33".
 // Exits 1 without a GPU or where the device is not compute capability 9.x.
-#include <cooperative_groups.h>
 #include <cuda_runtime.h>
 
 #include <CLI/CLI.hpp>
@@ -34,7 +34,6 @@
 #include <cstdio>
 #include <fstream>
 #include <string>
-#include <thread>
 #include <vector>
 
 #include "kernels/cuda/async_copy.cuh"
