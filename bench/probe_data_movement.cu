@@ -76,13 +76,6 @@ __device__ __forceinline__ void mbarrier_init(uint64_t* bar, unsigned arrivals) 
                "r"(arrivals)
                : "memory");
 }
-__device__ __forceinline__ void cluster_sync_all() {
-  asm volatile(
-      "fence.mbarrier_init.release.cluster;\n"
-      "barrier.cluster.arrive.release.aligned;\n"
-      "barrier.cluster.wait.acquire.aligned;\n" ::
-          : "memory");
-}
 // The address of `local`'s offset in block `rank` of the cluster (shared::cluster window).
 __device__ __forceinline__ uint32_t remote_address(const void* local, unsigned rank) {
   uint32_t remote;
@@ -129,6 +122,11 @@ __device__ __forceinline__ void cluster_barrier() {
       "barrier.cluster.arrive.release.aligned;\n"
       "barrier.cluster.wait.acquire.aligned;\n" ::
           : "memory");
+}
+// The cluster barrier, once every block's mbarriers are initialised (visible to its peers).
+__device__ __forceinline__ void cluster_sync_all() {
+  asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+  cluster_barrier();
 }
 __device__ __forceinline__ void fence_proxy_async_global() {
   asm volatile("fence.proxy.async.global;" ::: "memory");
