@@ -115,7 +115,8 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // Which small-batch path a row measures (where the model takes it; others run per-op anyway):
 // per_op, the default (cuBLASLt + the LayerNorm kernels; for bf16 pre-norm models on the bf16
 // residual stream above 8 queries, where the other per-op rows keep the float32 stream);
-// fused, the whole-model kernel (on by default for compact-128 only); fused_ffn, the per-op path with
+// fused, the whole-model kernel (on by default for compact-128 only); fused_resident, its single
+// query through the resident kernel (CudaTransformer::set_resident_single_query); fused_ffn, the per-op path with
 // the FFN sublayer as one kernel (kernels/cuda/fused_ffn.cuh) at every batch size;
 // no_fused_ffn, the per-op FFN on the float32 stream;
 // timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
@@ -132,12 +133,13 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // kernels + cuBLASLt; norm_ffn_norm_matmul, the normed FFN and LN1 + QKV as a normed matmul (the
 // default since v28).
 enum class Path {
-  per_op, fused, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, norm_matmul,
+  per_op, fused, fused_resident, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, norm_matmul,
   layernorm_kernels, norm_ffn, norm_ffn_norm_matmul
 };
 
 void select_path(CudaTransformer& model, Path path) {
-  model.set_fused_kernel(path == Path::fused);
+  model.set_fused_kernel(path == Path::fused || path == Path::fused_resident);
+  model.set_resident_single_query(path == Path::fused_resident);
   // The four LayerNorm rows name their kernels; every other row takes the defaults.
   const bool layernorm_row = path == Path::layernorm_kernels || path == Path::norm_matmul ||
                              path == Path::norm_ffn || path == Path::norm_ffn_norm_matmul;
@@ -171,7 +173,9 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
   const bool fused = model.fused_kernel_applies(chunk);
   state.counters["fused"] = fused ? 1 : 0;
   state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
-  if (fused)
+  if (fused && batch == 1 && model.resident_single_query_active())
+    state.SetLabel("fused kernel, resident");
+  else if (fused)
     state.SetLabel("fused kernel");
   else if (batch > 8)
     state.SetLabel(model.ffn_path_name(chunk) +
@@ -300,6 +304,8 @@ bool register_all() {
       const bool fusable = std::string(preset) != "paper" && precision == CudaPrecision::bf16;
       if (fusable) {
         latency_row("latency_e2e/" + tag + "/fused", preset, precision, Path::fused);
+        latency_row("latency_e2e/" + tag + "/fused_resident", preset, precision,
+                    Path::fused_resident);
         device_row("device/" + tag + "/fused", preset, precision, Path::fused, {1, 8, 12, 16});
         device_row("device/" + tag + "/fused_ffn", preset, precision, Path::fused_ffn,
                    {8, 64, 512, 4096});

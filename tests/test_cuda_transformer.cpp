@@ -8,6 +8,7 @@
 #include <gtest/gtest.h>
 
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstdio>
 #include <cstdint>
@@ -18,6 +19,7 @@
 #include <random>
 #include <stdexcept>
 #include <string>
+#include <thread>
 #include <utility>
 #include <vector>
 
@@ -494,6 +496,90 @@ TEST(FusedRowsForBatch, TakesTheWideKernelWhereItSavesAWave) {
   EXPECT_EQ(cuda::fused_rows_for_batch(8, 8, 16), 16);
   EXPECT_EQ(cuda::fused_rows_for_batch(8, 7, 0), 16);    // no 32-row kernel
   EXPECT_EQ(cuda::fused_rows_for_batch(8, 0, 14), 32);   // no 16-row kernel
+}
+
+// The resident single query answers with the one-node graph's table, bit for bit (the same
+// kernel body), query after query: 14 in a row run the weight ring and the parameter buffers
+// round the model several times (5 blocks: past the 4 L wrap of its layer count), at every width,
+// head width and norm placement, with 0 and 1 blocks. Then the kernel leaves after its idle wait
+// and the next query launches it again; batches still run beside it; and turning it off stops it.
+TEST(CudaTransformer, ResidentSingleQueryMatchesTheGraph) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!fused_device(&why)) GTEST_SKIP() << "skipped: " << why;
+  if (cuda::fused_rows_per_block(transformer_preset("compact-128"), nullptr) != 16)
+    GTEST_SKIP() << "skipped: the fused kernel runs 32 rows a block here (no cluster of 16)";
+  const int initial_warps = cuda::set_fused_warps(8);
+  TransformerConfig deep = transformer_preset("compact-128");
+  deep.n_layers = 5;
+  TransformerConfig post = transformer_preset("compact-128");
+  post.norm = NormPlacement::post;
+  const std::vector<Case> cases = {
+      {"compact-128", transformer_preset("compact-128")},
+      {"compact-128-5-blocks", deep},
+      {"compact-128-post", post},
+      {"compact-256", transformer_preset("compact-256")},
+      {"c128-h2-ff256-pre", make_config(16, 16, 128, 2, 2, 256, InputKind::cell, NormPlacement::pre)},
+      {"c256-h4-ff512-1-block", make_config(16, 16, 256, 1, 4, 512, InputKind::cell, NormPlacement::post)},
+      {"c128-no-blocks-pre", make_config(16, 16, 128, 0, 4, 512, InputKind::cell, NormPlacement::pre)},
+  };
+  std::uint64_t seed = 500;
+  for (const Case& c : cases) {
+    SCOPED_TRACE(c.name);
+    CudaTransformer model(random_transformer(c.config, ++seed), CudaPrecision::bf16);
+    model.set_fused_kernel(true);
+    ASSERT_TRUE(model.fused_kernel_active());
+    const int T = c.config.tokens();
+    const Queries q = random_queries(c.config, 14, seed);
+    std::vector<float> graph(q.risk.size()), resident(q.risk.size(), std::nanf(""));
+    model.set_resident_single_query(false);
+    for (int i = 0; i < 14; ++i)
+      model.forward(q.risk.data() + i * T, &q.start[i], &q.goal[i], 1, graph.data() + i * T);
+    model.set_resident_single_query(true, 1'000'000);
+    ASSERT_TRUE(model.resident_single_query_active());
+    EXPECT_EQ(model.resident_launches(), 0);
+    for (int i = 0; i < 14; ++i) {
+      model.begin_single_query(q.risk.data() + i * T, q.start[i], q.goal[i]);
+      model.finish_single_query(resident.data() + i * T);
+    }
+    EXPECT_EQ(model.resident_launches(), 1);
+    for (int i = 0; i < 14; ++i)
+      EXPECT_EQ(std::memcmp(graph.data() + i * T, resident.data() + i * T, sizeof(float) * T), 0)
+          << "query " << i;
+
+    // A short idle wait: the kernel leaves between queries, and the next one relaunches it.
+    model.set_resident_single_query(true, 200);
+    std::vector<float> again(static_cast<std::size_t>(T), std::nanf(""));
+    for (int i = 0; i < 3; ++i) {
+      std::this_thread::sleep_for(std::chrono::milliseconds(20));
+      model.forward(q.risk.data() + i * T, &q.start[i], &q.goal[i], 1, again.data());
+      EXPECT_EQ(std::memcmp(graph.data() + i * T, again.data(), sizeof(float) * T), 0)
+          << "query " << i << " after an idle exit";
+    }
+    EXPECT_EQ(model.resident_launches(), 3);
+
+    // A batch beside the resident kernel (it waits between queries; the batch has its own K/V).
+    std::vector<float> batch(q.risk.size(), std::nanf(""));
+    model.set_resident_single_query(true, 1'000'000);
+    model.forward(q.risk.data(), &q.start[0], &q.goal[0], 1, again.data());
+    model.forward(q.risk.data(), q.start.data(), q.goal.data(), 3, batch.data());
+    model.forward(q.risk.data() + 4 * T, &q.start[4], &q.goal[4], 1, again.data());
+    EXPECT_EQ(std::memcmp(graph.data() + 4 * T, again.data(), sizeof(float) * T), 0);
+    model.set_resident_single_query(false);
+    EXPECT_FALSE(model.resident_single_query_active());
+    EXPECT_EQ(model.resident_launches(), 0);
+    model.forward(q.risk.data() + 5 * T, &q.start[5], &q.goal[5], 1, again.data());
+    EXPECT_EQ(std::memcmp(graph.data() + 5 * T, again.data(), sizeof(float) * T), 0);
+  }
+  // Off the fused kernel (float32, or the fused kernel turned off) it does not apply.
+  CudaTransformer f32(random_transformer(transformer_preset("compact-128"), 3), CudaPrecision::f32);
+  f32.set_resident_single_query(true);
+  EXPECT_FALSE(f32.resident_single_query_active());
+  CudaTransformer per_op(random_transformer(transformer_preset("compact-128"), 4), CudaPrecision::bf16);
+  per_op.set_fused_kernel(false);
+  per_op.set_resident_single_query(true);
+  EXPECT_FALSE(per_op.resident_single_query_active());
+  cuda::set_fused_warps(initial_warps);
 }
 
 TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {

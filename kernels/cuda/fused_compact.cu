@@ -32,8 +32,11 @@
 #include <cuda_bf16.h>
 
 #include <algorithm>
+#include <atomic>
+#include <chrono>
 #include <cstdint>
 #include <cstdlib>
+#include <cstring>
 #include <map>
 #include <stdexcept>
 #include <mutex>
@@ -112,48 +115,58 @@ __device__ __forceinline__ uint4 load_shared16(const bf16* p) {
   return *reinterpret_cast<const uint4*>(p);
 }
 
-// The weight ring. Chunk i lands in slot i % slots; its mbarrier completes one phase per fill,
-// so the j-th use of a slot waits for phase parity j % 2. Every thread walks the chunks in the
-// same order (all warps take part in every chunk), so `consumed` agrees across the block.
+// The weight ring. The j-th chunk a block consumes lands in slot j % slots, whose mbarrier
+// completes one phase per fill, so that use waits for phase parity (j / slots) % 2: `slot` and
+// `phase` walk that sequence. Every thread walks the chunks in the same order (all warps take
+// part in every chunk), so they agree across the block. Thread 0 alone issues the copies, of the
+// stream's chunk `next_source`; in the resident kernel (`endless`) the stream starts over after
+// its last chunk, so that the next query's first chunks load while the kernel waits for it.
 struct WeightRing {
   const bf16* stream;
   bf16* slots;
   uint64_t* full;
-  int slot_count, chunks, consumed;
+  int slot_count, chunks;
+  bool endless;
+  int slot = 0;        // the next chunk's slot
+  uint32_t phase = 0;  // and the parity of the fill it waits for
+  int issued = 0;      // thread 0: chunks issued (counted where the stream does not repeat)
+  int next_source = 0; // thread 0: the stream's chunk the next copy takes
 
   // Thread 0, once the mbarriers are initialised: the first chunks.
-  __device__ void start() const {
-    for (int i = 0; i < slot_count && i < chunks; ++i) issue(i);
+  __device__ void start() {
+    for (int i = 0; i < slot_count && (endless || i < chunks); ++i) issue(i);
   }
 
-  __device__ void issue(int chunk) const {
-    const int slot = chunk % slot_count;
-    bulk_copy_counted(slots + static_cast<long>(slot) * kFusedChunkElements,
-                        stream + static_cast<long>(chunk) * kFusedChunkElements, kChunkBytes,
-                        full + slot);
+  __device__ void issue(int into) {
+    bulk_copy_counted(slots + static_cast<long>(into) * kFusedChunkElements,
+                      stream + static_cast<long>(next_source) * kFusedChunkElements, kChunkBytes,
+                      full + into);
+    if (!endless) ++issued;
+    next_source = next_source + 1 == chunks ? 0 : next_source + 1;
   }
 
   // The next chunk, once it has landed.
   __device__ const bf16* acquire() const {
-    const int slot = consumed % slot_count;
-    mbarrier_wait_parity(full + slot, static_cast<uint32_t>(consumed / slot_count) & 1u);
+    mbarrier_wait_parity(full + slot, phase);
     return slots + static_cast<long>(slot) * kFusedChunkElements;
   }
 
   // Every thread is done reading the chunk acquire() gave: its slot is free for refill().
   __device__ void release() {
     __syncthreads();
-    ++consumed;
+    if (++slot == slot_count) {
+      slot = 0;
+      phase ^= 1u;
+    }
   }
-  // Thread 0: the freed slot loads chunk consumed - 1 + slots. Called once thread 0 has issued
-  // the released chunk's MMAs, so that the proxy fence and the copy's issue run under them
-  // instead of holding up warp 0, which every warp waits for at the next release() (H100,
-  // compact-128 at one query: 48.0 against 49.2 us, the matmul phases 21.8 against 23.2;
-  // bench/HISTORY.md v33).
-  __device__ void refill() const {
-    if (threadIdx.x == 0 && consumed - 1 + slot_count < chunks) {
+  // Thread 0: the freed slot loads the next chunk. Called once thread 0 has issued the released
+  // chunk's MMAs, so that the proxy fence and the copy's issue run under them instead of holding
+  // up warp 0, which every warp waits for at the next release() (H100, compact-128 at one query:
+  // 48.0 against 49.2 us, the matmul phases 21.8 against 23.2; bench/HISTORY.md v33).
+  __device__ void refill() {
+    if (threadIdx.x == 0 && (endless || issued < chunks)) {
       fence_proxy_async();
-      issue(consumed - 1 + slot_count);
+      issue(slot == 0 ? slot_count - 1 : slot - 1);
     }
   }
 };
@@ -164,19 +177,23 @@ struct LayerParams {
   const bf16 *qkv_bias, *fc1_bias;
 };
 
-// Layer l's parameters go to buffer l % 2, one bulk copy each: layers 0 and 1 at the start, layer
-// l + 2 once layer l is done with the buffer, a whole layer before its first use (the LayerNorm
-// that ends layer l + 1). The j-th fill of a buffer completes its mbarrier's phase j.
+// Layer g's parameters go to buffer g % 2, one bulk copy each: layers 0 and 1 at the start, layer
+// g + 2 once layer g is done with the buffer, a whole layer before its first use (the LayerNorm
+// that ends layer g + 1). The j-th fill of a buffer completes its mbarrier's phase j. The
+// resident kernel counts layers on across its queries (modulo 4 L, which keeps g % 2 and
+// g / 2 % 2): layer g is block g % L, and its copies never stop (`endless`).
 struct ParamStage {
   const unsigned char* stream;
   unsigned char* buffers;
   uint64_t* bars;
   int bytes, stride, channels, layers;
+  bool endless;
 
   __device__ void issue(int layer) const {
-    if (layer >= layers) return;
-    bulk_copy_counted(buffers + (layer & 1) * stride, stream + static_cast<long>(layer) * bytes,
-                        bytes, bars + (layer & 1));
+    if (layers == 0 || (!endless && layer >= layers)) return;
+    const int block = endless ? layer % layers : layer;
+    bulk_copy_counted(buffers + (layer & 1) * stride, stream + static_cast<long>(block) * bytes,
+                      bytes, bars + (layer & 1));
   }
 
   __device__ LayerParams wait(int layer) const {
@@ -520,24 +537,26 @@ __device__ __forceinline__ void attention_rows(const bf16* q_rows, const bf16* k
   }
 }
 
-#endif  // __CUDA_ARCH__ >= 900
-
-// kStamped: the profile variant (fused_phase_names), the same code with thread 0 of every block
-// writing its clock at each phase's end to model.phase_clock.
-template <int C, int D, int MT, int W, bool kStamped>
-__global__ void __launch_bounds__(W * 32, 1)
-    fused_forward_kernel(const __grid_constant__ FusedModel model, const float* __restrict__ risk,
-                         const int* __restrict__ start, const int* __restrict__ goal,
-                         float* __restrict__ out) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+// One query's pass in one block of its cluster: the input stage, the layers, the pool and the
+// block's head outputs, write(row, value) for its rows [row0, row0 + M). The block's risk
+// values are risk[risk_offset + r], its start and goal start[query] and goal[query].
+// layer_base: the pass's first layer as the resident kernel counts them (the parameter buffers
+// and the K/V scratch alternate by that count's parity), 0 in the plain kernel. kResident: the
+// ring's and the parameters' first copies were issued before the first pass (by the resident
+// kernel, which also owns the mbarriers); kStamped: the profile variant (fused_phase_names),
+// thread 0 of every block writing its clock at each phase's end to model.phase_clock.
+template <int C, int D, int MT, int W, bool kStamped, bool kResident, typename Write>
+__device__ __forceinline__ void forward_pass(const FusedModel& model, unsigned char* shared,
+                                             const Layout& layout, WeightRing& ring,
+                                             const ParamStage& params, int layer_base, int query,
+                                             const float* risk, int risk_offset, const int* start,
+                                             const int* goal, Write write) {
   constexpr int M = 16 * MT;
   constexpr int kThreads = W * 32;
   constexpr int BLOCKS = kTokens / M;  // cluster size
   constexpr int XS = C + kXPad, AS = C + kPad, QS = 3 * C + kPad;
   const int F = model.d_ff;
   const int HS = F + kPad;
-  const Layout layout = block_layout<C, D, MT, W>(F, model.ring_slots);
-  extern __shared__ __align__(128) unsigned char shared[];
   float* x = reinterpret_cast<float*>(shared + layout.x);    // (M, C) residual stream
   bf16* a = reinterpret_cast<bf16*>(shared + layout.a);      // (M, C) operand / attention out
   bf16* qkv = reinterpret_cast<bf16*>(shared + layout.q);    // (M, 3C) / FFN hidden (M, F)
@@ -547,7 +566,6 @@ __global__ void __launch_bounds__(W * 32, 1)
 
   cg::cluster_group cluster = cg::this_cluster();
   const int rank = static_cast<int>(cluster.block_rank());
-  const int query = blockIdx.x / BLOCKS;
   const int row0 = rank * M;
   const int tid = threadIdx.x;
   long long* stamps = nullptr;  // this block's fused_stamp_values(layers) (kStamped only)
@@ -565,10 +583,6 @@ __global__ void __launch_bounds__(W * 32, 1)
   }
 
   uint64_t* bars = reinterpret_cast<uint64_t*>(shared + layout.bars);
-  WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring), bars,
-                  model.ring_slots, model.weight_chunks, 0};
-  const ParamStage params{model.layer_params, shared + layout.params, bars + model.ring_slots,
-                          fused_layer_params_bytes(C, F), layout.params_stride, C, model.layers};
   // Input stage: x[r, c] = W (risk, risk >= 1) + bias + start/goal/position embeddings. Thread
   // t takes channel t % C of rows t / C, t / C + W 32 / C, ...: its weights, bias and start and
   // goal embedding values are the same for all its rows. All its loads are issued before thread
@@ -588,7 +602,7 @@ __global__ void __launch_bounds__(W * 32, 1)
 #pragma unroll
     for (int k = 0; k < kRowsPerThread; ++k) {
       const int r = r0 + k * kRowsPerPass;
-      value[k] = risk[query * kTokens + row0 + r];
+      value[k] = risk[risk_offset + r];
       position[k] = model.position_embedding[(row0 + r) * C + c];
     }
     const float w_value = model.input_weight[2 * c], w_blocked = model.input_weight[2 * c + 1];
@@ -601,13 +615,15 @@ __global__ void __launch_bounds__(W * 32, 1)
                 position[k];
     }
   }
-  if (tid == 0) {
-    for (int i = 0; i < model.ring_slots + 2; ++i) mbarrier_init_count<1>(bars + i);
-    // The initialised barriers, visible to the bulk-copy unit before it signals them.
-    asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
-    ring.start();  // the first chunks and parameters load during the first LayerNorm
-    params.issue(0);
-    params.issue(1);
+  if constexpr (!kResident) {
+    if (tid == 0) {
+      for (int i = 0; i < model.ring_slots + 2; ++i) mbarrier_init_count<1>(bars + i);
+      // The initialised barriers, visible to the bulk-copy unit before it signals them.
+      asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+      ring.start();  // the first chunks and parameters load during the first LayerNorm
+      params.issue(0);
+      params.issue(1);
+    }
   }
   {
     const int c = tid % C, r0 = tid / C;
@@ -616,7 +632,7 @@ __global__ void __launch_bounds__(W * 32, 1)
   }
   __syncthreads();
   LayerParams w{};  // the current layer's parameters (shared memory)
-  if (model.layers > 0) w = params.wait(0);
+  if (model.layers > 0) w = params.wait(layer_base);
   if (model.pre_norm) {
     if (model.layers > 0)
       layernorm_rows<C, W>(x, M, w.ln1_weight, w.ln1_bias, model.eps, false, a);
@@ -633,6 +649,7 @@ __global__ void __launch_bounds__(W * 32, 1)
   stamp();  // input stage and the first LayerNorm
 
   for (int l = 0; l < model.layers; ++l) {
+    const int layer = layer_base + l;
     // QKV (M, 3C) = a W_qkv^T + b.
     ring_gemm<MT, W>(a, AS, ring, merge, C, 3 * C, [&](int r, int c, float v0, float v1) {
       *reinterpret_cast<uint32_t*>(qkv + r * QS + c) =
@@ -640,8 +657,8 @@ __global__ void __launch_bounds__(W * 32, 1)
     });
     __syncthreads();
     stamp();  // QKV
-    // This block's K rows and V^T columns to the query's scratch (parity l % 2).
-    bf16* keys = model.kv_scratch + (static_cast<long>(query) * 2 + (l & 1)) * 2 * kTokens * C;
+    // This block's K rows and V^T columns to the query's scratch (by the layer's parity).
+    bf16* keys = model.kv_scratch + (static_cast<long>(query) * 2 + (layer & 1)) * 2 * kTokens * C;
     bf16* values_t = keys + kTokens * C;
     for (int i = tid; i < M * (C / 8); i += kThreads) {
       const int r = i / (C / 8), v = i % (C / 8);
@@ -704,7 +721,7 @@ __global__ void __launch_bounds__(W * 32, 1)
     const bool last = l + 1 == model.layers;
     __syncthreads();
     stamp();  // fc2
-    const LayerParams next = last ? w : params.wait(l + 1);
+    const LayerParams next = last ? w : params.wait(layer + 1);
     if (model.pre_norm) {
       if (!last)
         layernorm_rows<C, W>(x, M, next.ln1_weight, next.ln1_bias, model.eps, false, a);
@@ -716,10 +733,10 @@ __global__ void __launch_bounds__(W * 32, 1)
     }
     __syncthreads();
     stamp();  // the next LayerNorm
-    // Layer l's buffer is read no more: it takes layer l + 2's parameters.
-    if (tid == 0 && l + 2 < model.layers) {
+    // This layer's buffer is read no more: it takes the parameters of the layer two on.
+    if (tid == 0 && (kResident || l + 2 < model.layers)) {
       fence_proxy_async();
-      params.issue(l + 2);
+      params.issue(layer + 2);
     }
     w = next;
   }
@@ -748,14 +765,159 @@ __global__ void __launch_bounds__(W * 32, 1)
 #pragma unroll
     for (int c = lane; c < C; c += 32) sum = fmaf(__bfloat162float(wrow[c]), pooled[c], sum);
     sum = warp_sum(sum);
-    if (lane == 0)
-      out[query * kTokens + j] = (sum + model.head_bias[j]) * model.output_scale + model.output_offset;
+    if (lane == 0) write(j, (sum + model.head_bias[j]) * model.output_scale + model.output_offset);
   }
   if constexpr (kStamped) {
     __syncthreads();
     stamp();  // the head
     if (tid == 0) stamps[fused_stamp_values(model.layers) - 1] = global_timer_ns();
   }
+}
+
+// A 64-bit word of mapped host memory, read or written as one piece at system scope.
+__device__ __forceinline__ unsigned long long load_system_word(const unsigned long long* p) {
+  unsigned long long v;
+  asm volatile("ld.relaxed.sys.global.b64 %0, [%1];\n" : "=l"(v) : "l"(p) : "memory");
+  return v;
+}
+__device__ __forceinline__ void store_system_word(unsigned long long* p, unsigned long long v) {
+  asm volatile("st.relaxed.sys.global.b64 [%0], %1;\n" ::"l"(p), "l"(v) : "memory");
+}
+__device__ __forceinline__ int load_system_int(const int* p) {
+  int v;
+  asm volatile("ld.relaxed.sys.global.b32 %0, [%1];\n" : "=r"(v) : "l"(p) : "memory");
+  return v;
+}
+__device__ __forceinline__ void store_release_system_int(int* p, int v) {
+  asm volatile("st.release.sys.global.b32 [%0], %1;\n" ::"l"(p), "r"(v) : "memory");
+}
+
+#endif  // __CUDA_ARCH__ >= 900
+
+template <int C, int D, int MT, int W, bool kStamped>
+__global__ void __launch_bounds__(W * 32, 1)
+    fused_forward_kernel(const __grid_constant__ FusedModel model, const float* __restrict__ risk,
+                         const int* __restrict__ start, const int* __restrict__ goal,
+                         float* __restrict__ out) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  constexpr int M = 16 * MT;
+  extern __shared__ __align__(128) unsigned char shared[];
+  const Layout layout = block_layout<C, D, MT, W>(model.d_ff, model.ring_slots);
+  uint64_t* bars = reinterpret_cast<uint64_t*>(shared + layout.bars);
+  WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring), bars,
+                  model.ring_slots, model.weight_chunks, false};
+  const ParamStage params{model.layer_params, shared + layout.params, bars + model.ring_slots,
+                          fused_layer_params_bytes(C, model.d_ff), layout.params_stride, C,
+                          model.layers, false};
+  const int query = blockIdx.x / (kTokens / M);
+  const int row0 = static_cast<int>(cg::this_cluster().block_rank()) * M;
+  forward_pass<C, D, MT, W, kStamped, false>(
+      model, shared, layout, ring, params, 0, query, risk, query * kTokens + row0, start, goal,
+      [&](int j, float value) { out[query * kTokens + j] = value; });
+#endif
+}
+
+// The resident kernel (FusedResident): one cluster of 16 blocks of 8 warps that answers queries
+// from a mailbox in mapped host memory until it is told to stop or has waited idle_ns for one.
+// Each word of the mailbox carries the number of the query it belongs to (in its upper half), so
+// a word read is valid by itself: no flag and no ordering between the host's stores. Block 0
+// polls the whole query (thread t its word t, thread 0 also the start/goal word and the stop
+// word), hands each block its 16 risk values, the start, the goal and the verdict (a query, or
+// leave) through distributed shared memory, and a cluster barrier releases all blocks at once;
+// each block then writes its head outputs as words tagged the same way. Between queries the
+// ring and the parameter buffers already hold the next query's first chunks and layers.
+template <int C, int D>
+__global__ void __launch_bounds__(kStripWarps * 32, 1)
+    fused_resident_kernel(const __grid_constant__ FusedModel model,
+                          const __grid_constant__ FusedMailbox mailbox) {
+#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
+  constexpr int MT = 1, W = kStripWarps, M = 16;
+  static_assert(W * 32 == kTokens, "block 0 polls one mailbox word a thread");
+  extern __shared__ __align__(128) unsigned char shared[];
+  const Layout layout = block_layout<C, D, MT, W>(model.d_ff, model.ring_slots);
+  uint64_t* bars = reinterpret_cast<uint64_t*>(shared + layout.bars);
+  WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring), bars,
+                  model.ring_slots, model.weight_chunks, true};
+  const ParamStage params{model.layer_params, shared + layout.params, bars + model.ring_slots,
+                          fused_layer_params_bytes(C, model.d_ff), layout.params_stride, C,
+                          model.layers, true};
+  cg::cluster_group cluster = cg::this_cluster();
+  const int rank = static_cast<int>(cluster.block_rank());
+  const int tid = threadIdx.x;
+  // The query as block 0 hands it over: M risk values, then start, goal and the verdict (the
+  // query's number, or -1: leave). In the attention merge buffer, which no pass uses before its
+  // first attention and none after its last.
+  float* inbox = reinterpret_cast<float*>(shared + layout.s);
+  int* inbox_ints = reinterpret_cast<int*>(inbox + M);
+  if (tid == 0) {
+    for (int i = 0; i < model.ring_slots + 2; ++i) mbarrier_init_count<1>(bars + i);
+    asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+    ring.start();
+    params.issue(0);
+    params.issue(1);
+  }
+  __syncthreads();
+  unsigned target = static_cast<unsigned>(mailbox.served) + 1u;  // the query to wait for
+  int layer_base = 0;
+  for (;;) {
+    if (rank == 0) {
+      const long long deadline = global_timer_ns() + mailbox.idle_ns;
+      unsigned long long word = 0, cells = 0;
+      bool have = false, have_cells = tid != 0;
+      int verdict;
+      for (;;) {
+        if (!have) {
+          word = load_system_word(mailbox.in + tid);
+          have = static_cast<unsigned>(word >> 32) == target;
+        }
+        if (!have_cells) {
+          cells = load_system_word(mailbox.in + kTokens);
+          have_cells = static_cast<unsigned>(cells >> 32) == target;
+        }
+        const bool leave =
+            tid == 0 && (load_system_int(mailbox.stop) != 0 || global_timer_ns() > deadline);
+        if (__syncthreads_and(have && have_cells)) {
+          verdict = static_cast<int>(target & 0x7fffffffu);
+          break;
+        }
+        if (__syncthreads_or(leave)) {
+          verdict = -1;
+          break;
+        }
+      }
+      if (verdict >= 0)
+        cluster.map_shared_rank(inbox, tid / M)[tid % M] = __uint_as_float(static_cast<unsigned>(word));
+      if (tid == 0) {
+        const int start = static_cast<int>(cells & 0xffffu), goal = static_cast<int>((cells >> 16) & 0xffffu);
+        for (int b = 0; b < kTokens / M; ++b) {
+          int* theirs = cluster.map_shared_rank(inbox_ints, b);
+          theirs[0] = start;
+          theirs[1] = goal;
+          theirs[2] = verdict;
+        }
+      }
+    }
+    cluster.sync();  // the hand-over is visible to every block
+    if (inbox_ints[2] < 0) break;
+    const unsigned long long tag = static_cast<unsigned long long>(target) << 32;
+    forward_pass<C, D, MT, W, false, true>(
+        model, shared, layout, ring, params, layer_base, 0, inbox, 0, inbox_ints, inbox_ints + 1,
+        [&](int j, float value) { store_system_word(mailbox.out + j, tag | __float_as_uint(value)); });
+    ++target;
+    if (model.layers > 0) layer_base = (layer_base + model.layers) % (4 * model.layers);
+  }
+  // Leaving: no bulk copy may still be writing into this block's shared memory. Between queries
+  // every ring slot and both parameter buffers have one fill in flight.
+  for (int i = 0; i < model.ring_slots; ++i) {
+    ring.acquire();
+    ring.release();
+  }
+  if (model.layers > 0) {
+    params.wait(layer_base);
+    params.wait(layer_base + 1);
+  }
+  __syncthreads();
+  if (rank == 0 && tid == 0) store_release_system_int(mailbox.exited, mailbox.launch);
 #endif
 }
 
@@ -787,6 +949,18 @@ Kernel find_kernel(int channels, int head_dim, int rows, int warps, bool stamped
   return nullptr;
 }
 
+using ResidentKernel = void (*)(FusedModel, FusedMailbox);
+
+// The resident kernel's variants: every (C, D) of the 16-row, 8-warp kernel.
+ResidentKernel find_resident_kernel(int channels, int head_dim) {
+#define RISKSTAR_RESIDENT(C, D) \
+  if (channels == C && head_dim == D) return fused_resident_kernel<C, D>;
+  RISKSTAR_RESIDENT(128, 32) RISKSTAR_RESIDENT(128, 64) RISKSTAR_RESIDENT(256, 32)
+  RISKSTAR_RESIDENT(256, 64)
+#undef RISKSTAR_RESIDENT
+  return nullptr;
+}
+
 int shared_bytes(int channels, int head_dim, int rows, int warps, int F, int ring_slots) {
 #define RISKSTAR_FUSED(C, D, MT, W) \
   if (channels == C && head_dim == D && rows == 16 * MT && warps == W) \
@@ -814,7 +988,8 @@ cudaLaunchConfig_t launch_config(int rows, int warps, int batch, int shared, cud
 }
 
 // Sets the kernel's attributes and checks that one cluster of it fits on the device.
-bool cluster_fits(Kernel kernel, int rows, int warps, int shared) {
+template <typename KernelPointer>
+bool cluster_fits(KernelPointer kernel, int rows, int warps, int shared) {
   // The limit is the device's (not this model's size), so models of another d_ff that share the
   // kernel keep working.
   const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
@@ -852,11 +1027,12 @@ int ring_slots_for(int channels, int head_dim, int rows, int warps, int F) {
 }
 
 // cluster_fits, asked once per kernel and shared-memory size (the attributes it sets stay set).
-bool cluster_fits_once(Kernel kernel, int rows, int warps, int shared) {
+template <typename KernelPointer>
+bool cluster_fits_once(KernelPointer kernel, int rows, int warps, int shared) {
   static std::mutex mutex;
-  static std::map<std::pair<Kernel, int>, bool> checked;
+  static std::map<std::pair<const void*, int>, bool> checked;
   std::lock_guard<std::mutex> lock(mutex);
-  const auto key = std::make_pair(kernel, shared);
+  const auto key = std::make_pair(reinterpret_cast<const void*>(kernel), shared);
   auto found = checked.find(key);
   if (found == checked.end())
     found = checked.emplace(key, cluster_fits(kernel, rows, warps, shared)).first;
@@ -1015,6 +1191,171 @@ bool launch_fused_forward(const FusedModel& model, const float* risk, const int*
     return false;
   }
   return true;
+}
+
+// ---- the resident kernel's host side ----
+
+namespace {
+
+// The mailbox in mapped host memory: the query's words, the table's words and the two control
+// words, each on its own cache lines (the device writes `out` and `exited` while the host writes
+// `in` and `stop`).
+constexpr std::size_t kMailboxIn = 0;                                    // T + 1 words
+constexpr std::size_t kMailboxOut = align128((kTokens + 1) * 8);         // T words
+constexpr std::size_t kMailboxStop = kMailboxOut + align128(kTokens * 8);
+constexpr std::size_t kMailboxExited = kMailboxStop + 128;
+constexpr std::size_t kMailboxBytes = kMailboxExited + 128;
+
+// Host-side loads and stores of words the device reads or writes over the bus.
+template <typename T>
+T load_shared_word(const unsigned char* at) {
+  return std::atomic_ref<T>(*reinterpret_cast<T*>(const_cast<unsigned char*>(at)))
+      .load(std::memory_order_acquire);
+}
+template <typename T>
+void store_shared_word(unsigned char* at, T value) {
+  std::atomic_ref<T>(*reinterpret_cast<T*>(at)).store(value, std::memory_order_release);
+}
+
+std::string cuda_failure(const char* what, cudaError_t status) {
+  return std::string("FusedResident: ") + what + ": " + cudaGetErrorString(status);
+}
+void check(cudaError_t status, const char* what) {
+  if (status != cudaSuccess) throw std::runtime_error(cuda_failure(what, status));
+}
+
+}  // namespace
+
+bool fused_resident_supports(const FusedModel& model) {
+  if (model.rows_per_block != 16 || model.warps != kStripWarps || model.heads <= 0) return false;
+  const int D = model.channels / model.heads;
+  ResidentKernel kernel = find_resident_kernel(model.channels, D);
+  if (kernel == nullptr || model.ring_slots < 2) return false;
+  return cluster_fits_once(kernel, 16, kStripWarps,
+                           shared_bytes(model.channels, D, 16, kStripWarps, model.d_ff,
+                                        model.ring_slots));
+}
+
+FusedResident::FusedResident(const FusedModel& model, long long idle_us)
+    : model_(model), idle_ns_(std::max(idle_us, 1LL) * 1000) {
+  if (!fused_resident_supports(model))
+    throw std::runtime_error("FusedResident: the resident kernel does not run this model here "
+                             "(it needs the 16-row, 8-warp fused kernel and one cluster of 16)");
+  const int D = model.channels / model.heads;
+  shared_ = shared_bytes(model.channels, D, 16, kStripWarps, model.d_ff, model.ring_slots);
+  check(cudaStreamCreateWithFlags(&stream_, cudaStreamNonBlocking), "stream");
+  check(cudaHostAlloc(reinterpret_cast<void**>(&host_), kMailboxBytes, cudaHostAllocMapped),
+        "mapped mailbox");
+  std::memset(host_, 0, kMailboxBytes);
+  unsigned char* device = nullptr;
+  check(cudaHostGetDevicePointer(reinterpret_cast<void**>(&device), host_, 0), "mailbox pointer");
+  device_.in = reinterpret_cast<const unsigned long long*>(device + kMailboxIn);
+  device_.out = reinterpret_cast<unsigned long long*>(device + kMailboxOut);
+  device_.stop = reinterpret_cast<const int*>(device + kMailboxStop);
+  device_.exited = reinterpret_cast<int*>(device + kMailboxExited);
+  device_.idle_ns = idle_ns_;
+  // Its own K/V, so that nothing the engine runs on its streams meanwhile shares them.
+  check(cudaMalloc(reinterpret_cast<void**>(&scratch_),
+                   fused_scratch_elements(model.channels, 1) * sizeof(__nv_bfloat16)),
+        "K/V scratch");
+  model_.kv_scratch = scratch_;
+  model_.phase_clock = nullptr;
+}
+
+FusedResident::~FusedResident() {
+  try {
+    stop();
+  } catch (const std::exception&) {
+    // A failed kernel: nothing is left to wait for, and a destructor does not throw.
+  }
+  if (scratch_ != nullptr) cudaFree(scratch_);
+  if (host_ != nullptr) cudaFreeHost(host_);
+  if (stream_ != nullptr) cudaStreamDestroy(stream_);
+}
+
+bool FusedResident::has_exited() const {
+  return load_shared_word<int>(host_ + kMailboxExited) == launches_;
+}
+
+void FusedResident::launch() {
+  device_.launch = ++launches_;
+  device_.served = served_;
+  cudaLaunchAttribute attribute{};
+  cudaLaunchConfig_t config = launch_config(16, kStripWarps, 1, shared_, stream_, &attribute);
+  const int D = model_.channels / model_.heads;
+  check(cudaLaunchKernelEx(&config, find_resident_kernel(model_.channels, D), model_, device_),
+        "launch");
+  running_ = true;
+}
+
+void FusedResident::begin(const float* risk, int start, int goal) {
+  if (in_flight_) throw std::logic_error("FusedResident::begin: the last query was not finished");
+  if (start < 0 || start >= kTokens || goal < 0 || goal >= kTokens)
+    throw std::invalid_argument("FusedResident::begin: start " + std::to_string(start) +
+                                " or goal " + std::to_string(goal) + " is off the 256 cells");
+  if (running_ && has_exited()) {  // it waited idle_us and left: reap it
+    check(cudaStreamSynchronize(stream_), "the kernel's last run");
+    running_ = false;
+  }
+  if (!running_) launch();
+  const unsigned long long tag = static_cast<unsigned long long>(static_cast<unsigned>(served_ + 1)) << 32;
+  for (int i = 0; i < kTokens; ++i) {
+    unsigned bits;
+    std::memcpy(&bits, risk + i, sizeof bits);
+    store_shared_word<unsigned long long>(host_ + kMailboxIn + 8 * i, tag | bits);
+  }
+  const unsigned cells = static_cast<unsigned>(start) | (static_cast<unsigned>(goal) << 16);
+  store_shared_word<unsigned long long>(host_ + kMailboxIn + 8 * kTokens, tag | cells);
+  in_flight_ = true;
+}
+
+void FusedResident::finish(float* out) {
+  if (!in_flight_) throw std::logic_error("FusedResident::finish: no query in flight");
+  const unsigned query = static_cast<unsigned>(served_ + 1);
+  const auto give_up = std::chrono::steady_clock::now() + std::chrono::seconds(10);
+  int ready = 0;  // table words seen with this query's number
+  for (long spin = 0;; ++spin) {
+    while (ready < kTokens &&
+           static_cast<unsigned>(load_shared_word<unsigned long long>(
+               host_ + kMailboxOut + 8 * ready) >> 32) == query)
+      ++ready;
+    if (ready == kTokens) break;
+    // It left at its idle deadline as the query came in: launch it again for the same query.
+    if (has_exited()) {
+      check(cudaStreamSynchronize(stream_), "the kernel's last run");
+      running_ = false;
+      launch();
+      continue;
+    }
+    if (spin % 4096 == 4095) {
+      const cudaError_t status = cudaStreamQuery(stream_);
+      if (status != cudaSuccess && status != cudaErrorNotReady) {
+        in_flight_ = running_ = false;
+        throw std::runtime_error(cuda_failure("the kernel failed", status));
+      }
+      if (std::chrono::steady_clock::now() > give_up) {
+        in_flight_ = false;
+        throw std::runtime_error("FusedResident: no answer in 10 s (is the device busy?)");
+      }
+    }
+  }
+  for (int i = 0; i < kTokens; ++i) {
+    const auto bits = static_cast<unsigned>(
+        load_shared_word<unsigned long long>(host_ + kMailboxOut + 8 * i) & 0xffffffffu);
+    std::memcpy(out + i, &bits, sizeof bits);
+  }
+  served_ = static_cast<int>(query);
+  in_flight_ = false;
+}
+
+void FusedResident::stop() {
+  if (!running_) return;
+  store_shared_word<int>(host_ + kMailboxStop, 1);
+  const cudaError_t status = cudaStreamSynchronize(stream_);
+  store_shared_word<int>(host_ + kMailboxStop, 0);
+  running_ = false;
+  in_flight_ = false;
+  check(status, "the kernel's run");
 }
 
 }  // namespace riskstar::cuda

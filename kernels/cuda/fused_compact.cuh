@@ -139,4 +139,62 @@ std::size_t fused_scratch_elements(int channels, int batch);
 bool launch_fused_forward(const FusedModel& model, const float* risk, const int* start,
                           const int* goal, int batch, float* out, cudaStream_t stream);
 
+// The resident kernel's mailbox: device pointers into mapped host memory (FusedResident). Every
+// word carries the number of the query it belongs to in its upper 32 bits.
+struct FusedMailbox {
+  const unsigned long long* in = nullptr;  // T risk values (bits), then start | goal << 16
+  unsigned long long* out = nullptr;       // T table values (bits)
+  const int* stop = nullptr;               // nonzero: leave at the next wait
+  int* exited = nullptr;                   // set to `launch` as the kernel leaves
+  int launch = 0;
+  int served = 0;            // the last query answered before this launch: it waits for served + 1
+  long long idle_ns = 0;     // leave after waiting this long for a query
+};
+
+// One query at a time through a resident copy of the fused kernel (16 rows and 8 warps a block:
+// one cluster of 16 blocks): launched once, it waits in a loop on a mailbox in mapped host
+// memory, so that a query costs no launch. Measured against the one-node graph of the same
+// kernel in bench/HISTORY.md "v34". It keeps its 16 multiprocessors busy while it waits, and
+// leaves after idle_us without a query (or at stop()); the next query launches it again. Any
+// work that waits for the whole device meanwhile (cudaDeviceSynchronize, cudaFree) waits until
+// it has left, so at most idle_us. Not thread-safe; one query in flight: begin, then finish.
+class FusedResident {
+ public:
+  // model: a 16-row, 8-warp model of fused_rows_per_block's (the kernel gets its own K/V
+  // scratch). Throws std::runtime_error where the resident kernel cannot run it
+  // (fused_resident_supports) or on a CUDA failure.
+  FusedResident(const FusedModel& model, long long idle_us);
+  ~FusedResident();
+  FusedResident(const FusedResident&) = delete;
+  FusedResident& operator=(const FusedResident&) = delete;
+
+  // risk (T values), start and goal (cells in [0, T)) from host memory; launches the kernel if
+  // it is not running. Throws std::invalid_argument for a cell off the grid.
+  void begin(const float* risk, int start, int goal);
+  // Waits for the table (T values) and copies it to out. Throws std::runtime_error on a CUDA
+  // error, or after 10 s without an answer.
+  void finish(float* out);
+  // Tells the kernel to leave and waits until it has (no-op where it is not running).
+  void stop();
+  int launches() const { return launches_; }  // kernel launches so far
+
+ private:
+  void launch();
+  bool has_exited() const;
+
+  FusedModel model_;
+  long long idle_ns_;
+  int shared_ = 0;
+  cudaStream_t stream_ = nullptr;
+  unsigned char* host_ = nullptr;  // the mailbox (mapped pinned memory)
+  FusedMailbox device_{};          // its device view
+  __nv_bfloat16* scratch_ = nullptr;
+  int served_ = 0, launches_ = 0;
+  bool running_ = false, in_flight_ = false;
+};
+
+// Whether FusedResident runs this model (16 rows and 8 warps a block, a resident variant for its
+// width and head width, and the cluster fits on this device).
+bool fused_resident_supports(const FusedModel& model);
+
 }  // namespace riskstar::cuda

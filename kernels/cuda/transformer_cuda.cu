@@ -63,6 +63,9 @@ class CudaTransformer::Engine {
   virtual void set_fused_kernel(bool enabled) = 0;
   virtual bool fused_kernel_active() const = 0;
   virtual bool fused_kernel_applies(int count) const = 0;
+  virtual void set_resident_single_query(bool enabled, long long idle_us) = 0;
+  virtual bool resident_single_query_active() const = 0;
+  virtual int resident_launches() const = 0;
   virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
   virtual bool fused_ffn_applies(int batch) const = 0;
   virtual std::string ffn_path_name(int batch) const = 0;
@@ -241,6 +244,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
 
   ~EngineImpl() override {
+    resident_.reset();  // the resident kernel leaves before the weights it reads are freed
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
     if (timing_begin_ != nullptr) cudaEventDestroy(timing_begin_);
     if (timing_end_ != nullptr) cudaEventDestroy(timing_end_);
@@ -277,7 +281,42 @@ class EngineImpl final : public CudaTransformer::Engine {
     if (enabled == fused_enabled_) return;
     fused_enabled_ = enabled;
     drop_single_query_graph();
+    resident_.reset();
   }
+
+  // RISKSTAR_CUDA_RESIDENT=1 turns the resident single query on at start-up, and
+  // RISKSTAR_CUDA_RESIDENT_IDLE_US sets how long it waits for the next query (5,000 us unset).
+  static bool resident_enabled_by_default() {
+    const char* value = std::getenv("RISKSTAR_CUDA_RESIDENT");
+    return value != nullptr && std::string(value) == "1";
+  }
+  static long long resident_idle_us_by_default() {
+    const char* value = std::getenv("RISKSTAR_CUDA_RESIDENT_IDLE_US");
+    if (value == nullptr) return 5000;
+    char* end = nullptr;
+    const long long us = std::strtoll(value, &end, 10);
+    if (end == value || *end != '\0' || us <= 0)
+      throw InputError(std::string("RISKSTAR_CUDA_RESIDENT_IDLE_US=") + value +
+                       ": give the idle wait in microseconds, a whole number above 0");
+    return us;
+  }
+  void set_resident_single_query(bool enabled, long long idle_us) override {
+    if (idle_us > 0 && idle_us != resident_idle_us_) {
+      resident_idle_us_ = idle_us;
+      resident_.reset();
+    }
+    resident_enabled_ = enabled;
+    if (!enabled) resident_.reset();
+  }
+  // The resident kernel takes the single query where the 16-row, 8-warp fused kernel does.
+  bool resident_single_query_active() const override {
+    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
+      return resident_enabled_ && fused_kernel_active() && cuda::fused_resident_supports(fused_);
+    } else {
+      return false;
+    }
+  }
+  int resident_launches() const override { return resident_ ? resident_->launches() : 0; }
   bool fused_kernel_active() const override { return fused_enabled_ && fused_.rows_per_block > 0; }
   // Up to 8 queries, or up to 16 where the 32-row kernel takes them in one wave: at 16 queries in
   // two waves it measured no faster than the per-op path (141.7 against 139.1-142.0 us on an
@@ -466,6 +505,12 @@ class EngineImpl final : public CudaTransformer::Engine {
   // kernel reads and writes the pinned staging itself: capture_single_query_graph).
   void begin_single_query(const float* risk, int start, int goal) override {
     const int T = config_.tokens();
+    if (resident_single_query_active()) {
+      if (!resident_) resident_ = std::make_unique<cuda::FusedResident>(fused_, resident_idle_us_);
+      resident_->begin(risk, start, goal);
+      resident_in_flight_ = true;
+      return;
+    }
     if (graph_exec_ == nullptr) capture_single_query_graph();
     float* staging = single_staging_in_.get();
     std::memcpy(staging, risk, sizeof(float) * T);
@@ -475,6 +520,11 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
 
   void finish_single_query(float* out) override {
+    if (resident_in_flight_) {
+      resident_in_flight_ = false;
+      resident_->finish(out);
+      return;
+    }
     CUDA_CHECK(cudaStreamSynchronize(stream_));
     std::memcpy(out, single_staging_out_.get(), sizeof(float) * config_.tokens());
   }
@@ -1317,6 +1367,11 @@ class EngineImpl final : public CudaTransformer::Engine {
   DeviceBuffer<__nv_bfloat16> fused_weight_stream_;  // the fused kernel's weight ring source
   DeviceBuffer<unsigned char> fused_layer_params_;     // its blocks' small parameters
   cudaGraphExec_t graph_exec_ = nullptr;
+  // The resident single query (set_resident_single_query): made at its first query.
+  bool resident_enabled_ = resident_enabled_by_default();
+  long long resident_idle_us_ = resident_idle_us_by_default();
+  std::unique_ptr<cuda::FusedResident> resident_;
+  bool resident_in_flight_ = false;
   cuda::LtGemm gemm_;
 
   DeviceBuffer<Scalar> input_weight_scalar_;  // full: (T*C, T)
@@ -1375,6 +1430,13 @@ void* CudaTransformer::stream() const { return engine_->stream(); }
 void CudaTransformer::synchronize() const { CUDA_CHECK(cudaStreamSynchronize(engine_->stream())); }
 std::size_t CudaTransformer::weight_bytes() const { return engine_->weight_bytes(); }
 void CudaTransformer::set_fused_kernel(bool enabled) { engine_->set_fused_kernel(enabled); }
+void CudaTransformer::set_resident_single_query(bool enabled, long long idle_us) {
+  engine_->set_resident_single_query(enabled, idle_us);
+}
+bool CudaTransformer::resident_single_query_active() const {
+  return engine_->resident_single_query_active();
+}
+int CudaTransformer::resident_launches() const { return engine_->resident_launches(); }
 bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel_active(); }
 bool CudaTransformer::fused_kernel_applies(int chunk_queries) const {
   return engine_->fused_kernel_applies(chunk_queries);

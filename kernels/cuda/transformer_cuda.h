@@ -77,6 +77,21 @@ class CudaTransformer {
   bool fused_kernel_active() const;
   bool fused_kernel_applies(int chunk_queries) const;
 
+  // The single query (forward at batch 1, begin/finish_single_query) can go to a resident copy
+  // of the fused kernel instead of the one-node graph: launched at the first query, it waits on
+  // a mailbox in mapped host memory, so that a query costs no launch (kernels/cuda/
+  // fused_compact.cuh, FusedResident; the same table bit for bit). It applies where the fused
+  // kernel runs the single query with 16 rows and 8 warps a block. While it waits it keeps 16
+  // multiprocessors busy; it leaves after idle_us without a query (idle_us > 0 sets it; 0 keeps
+  // the current one, from RISKSTAR_CUDA_RESIDENT_IDLE_US or 5,000), and the next query
+  // launches it again. Anything that waits for the whole device meanwhile (cudaDeviceSynchronize,
+  // cudaFree) waits for it to leave. Off by default; RISKSTAR_CUDA_RESIDENT=1 turns it on.
+  // resident_single_query_active() says whether single queries take it now; resident_launches()
+  // counts its launches (0 before the first query).
+  void set_resident_single_query(bool enabled, long long idle_us = 0);
+  bool resident_single_query_active() const;
+  int resident_launches() const;
+
   // bf16 pre-norm models of d_model 128 or 256 (d_ff a multiple of 64) can run the FFN sublayer
   // of chunks of at least min_batch queries as one kernel (kernels/cuda/fused_ffn.cuh: LN2, fc1,
   // ReLU, fc2, the residual add and the next block's LN1 or ln_f), where the hidden activations

@@ -19,8 +19,8 @@ builds="base new"; [ -x "$MID/bench_inference_cuda" ] && builds="base mid new"
 dir_of() { case $1 in base) echo "$BASE" ;; mid) echo "$MID" ;; *) echo "$B" ;; esac; }
 pack_logs_on_exit
 
-tests fused 'FusedRows*:FusedWeight*:CudaTransformer.FusedKernel*:CudaTransformer.FusedPhaseProfile*' 150
-passed_or_stop fused 7
+tests fused 'FusedRows*:FusedWeight*:CudaTransformer.FusedKernel*:CudaTransformer.FusedPhaseProfile*:CudaTransformer.Resident*' 150
+passed_or_stop fused "${FUSED_TESTS:-8}"
 for build in $builds; do phases $build "$(dir_of $build)" 90 'layer [0-9]'; done
 ROWS='^(latency_e2e/compact-128/bf16/fused|device/compact-128/bf16/fused/(1|8|12)/)'
 for round in 1 2; do
