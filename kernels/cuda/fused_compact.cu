@@ -856,7 +856,9 @@ __global__ void __launch_bounds__(kStripWarps * 32, 1)
     params.issue(0);
     params.issue(1);
   }
-  __syncthreads();
+  // Every block of the cluster has started before block 0 writes into their shared memory
+  // (distributed shared memory of a block that has not started is an illegal address).
+  cluster.sync();
   unsigned target = static_cast<unsigned>(mailbox.served) + 1u;  // the query to wait for
   int layer_base = 0;
   for (;;) {
