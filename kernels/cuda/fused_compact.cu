@@ -836,8 +836,10 @@ __global__ void __launch_bounds__(kStripWarps * 32, 1)
   extern __shared__ __align__(128) unsigned char shared[];
   const Layout layout = block_layout<C, D, MT, W>(model.d_ff, model.ring_slots);
   uint64_t* bars = reinterpret_cast<uint64_t*>(shared + layout.bars);
+  // A model without blocks has no weight stream (and no parameters) to repeat.
+  const bool streams = model.weight_chunks > 0;
   WeightRing ring{model.weight_stream, reinterpret_cast<bf16*>(shared + layout.ring), bars,
-                  model.ring_slots, model.weight_chunks, true};
+                  model.ring_slots, model.weight_chunks, streams};
   const ParamStage params{model.layer_params, shared + layout.params, bars + model.ring_slots,
                           fused_layer_params_bytes(C, model.d_ff), layout.params_stride, C,
                           model.layers, true};
@@ -910,7 +912,7 @@ __global__ void __launch_bounds__(kStripWarps * 32, 1)
   }
   // Leaving: no bulk copy may still be writing into this block's shared memory. Between queries
   // every ring slot and both parameter buffers have one fill in flight.
-  for (int i = 0; i < model.ring_slots; ++i) {
+  for (int i = 0; streams && i < model.ring_slots; ++i) {
     ring.acquire();
     ring.release();
   }
