@@ -116,8 +116,8 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // per_op, the default (cuBLASLt + the LayerNorm kernels; for bf16 pre-norm models on the bf16
 // residual stream above 8 queries, where the other per-op rows keep the float32 stream);
 // fused, the whole-model kernel (on by default for compact-128 only); fused_resident, its single
-// query through the resident kernel (CudaTransformer::set_resident_single_query); fused_ffn, the per-op path with
-// the FFN sublayer as one kernel (kernels/cuda/fused_ffn.cuh) at every batch size;
+// query through the resident kernel (CudaTransformer::set_resident_single_query); fused_ffn, the
+// per-op path with the FFN sublayer as one kernel (kernels/cuda/fused_ffn.cuh) at every batch size;
 // no_fused_ffn, the per-op FFN on the float32 stream;
 // timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
 // the warm-up pass before the timed loop makes it; the row's label names the path chosen);
@@ -133,8 +133,8 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // kernels + cuBLASLt; norm_ffn_norm_matmul, the normed FFN and LN1 + QKV as a normed matmul (the
 // default since v28).
 enum class Path {
-  per_op, fused, fused_resident, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool, norm_matmul,
-  layernorm_kernels, norm_ffn, norm_ffn_norm_matmul
+  per_op, fused, fused_resident, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool,
+  norm_matmul, layernorm_kernels, norm_ffn, norm_ffn_norm_matmul
 };
 
 void select_path(CudaTransformer& model, Path path) {

@@ -117,10 +117,13 @@ __device__ __forceinline__ uint4 load_shared16(const bf16* p) {
 
 // The weight ring. The j-th chunk a block consumes lands in slot j % slots, whose mbarrier
 // completes one phase per fill, so that use waits for phase parity (j / slots) % 2: `slot` and
-// `phase` walk that sequence. Every thread walks the chunks in the same order (all warps take
-// part in every chunk), so they agree across the block. Thread 0 alone issues the copies, of the
-// stream's chunk `next_source`; in the resident kernel (`endless`) the stream starts over after
-// its last chunk, so that the next query's first chunks load while the kernel waits for it.
+// `phase` walk that sequence (stepped, not divided: `consumed % slots` was a run-time division on
+// every warp's chain for every chunk; H100, compact-128 at one query, the matmul phases 18.5
+// against 21.8 us, bench/HISTORY.md v34). Every thread walks the chunks in the same order (all
+// warps take part in every chunk), so they agree across the block. Thread 0 alone issues the
+// copies, of the stream's chunk `next_source`; in the resident kernel (`endless`) the stream starts
+// over after its last chunk, so that the next query's first chunks load while the kernel waits for
+// it.
 struct WeightRing {
   const bf16* stream;
   bf16* slots;
@@ -151,7 +154,9 @@ struct WeightRing {
     return slots + static_cast<long>(slot) * kFusedChunkElements;
   }
 
-  // Every thread is done reading the chunk acquire() gave: its slot is free for refill().
+  // Every thread is done reading the chunk acquire() gave: its slot is free for refill(). (Each
+  // warp arriving on a per-slot mbarrier instead, so that the warps need not keep in step, was
+  // slower: 47.2 against 45.0 us on the device, bench/HISTORY.md v34.)
   __device__ void release() {
     __syncthreads();
     if (++slot == slot_count) {
@@ -890,9 +895,11 @@ __global__ void __launch_bounds__(kStripWarps * 32, 1)
         }
       }
       if (verdict >= 0)
-        cluster.map_shared_rank(inbox, tid / M)[tid % M] = __uint_as_float(static_cast<unsigned>(word));
+        cluster.map_shared_rank(inbox, tid / M)[tid % M] =
+            __uint_as_float(static_cast<unsigned>(word));
       if (tid == 0) {
-        const int start = static_cast<int>(cells & 0xffffu), goal = static_cast<int>((cells >> 16) & 0xffffu);
+        const int start = static_cast<int>(cells & 0xffffu);
+        const int goal = static_cast<int>((cells >> 16) & 0xffffu);
         for (int b = 0; b < kTokens / M; ++b) {
           int* theirs = cluster.map_shared_rank(inbox_ints, b);
           theirs[0] = start;
@@ -906,7 +913,9 @@ __global__ void __launch_bounds__(kStripWarps * 32, 1)
     const unsigned long long tag = static_cast<unsigned long long>(target) << 32;
     forward_pass<C, D, MT, W, false, true>(
         model, shared, layout, ring, params, layer_base, 0, inbox, 0, inbox_ints, inbox_ints + 1,
-        [&](int j, float value) { store_system_word(mailbox.out + j, tag | __float_as_uint(value)); });
+        [&](int j, float value) {
+          store_system_word(mailbox.out + j, tag | __float_as_uint(value));
+        });
     ++target;
     if (model.layers > 0) layer_base = (layer_base + model.layers) % (4 * model.layers);
   }
@@ -1302,7 +1311,8 @@ void FusedResident::begin(const float* risk, int start, int goal) {
     running_ = false;
   }
   if (!running_) launch();
-  const unsigned long long tag = static_cast<unsigned long long>(static_cast<unsigned>(served_ + 1)) << 32;
+  const unsigned long long tag = static_cast<unsigned long long>(static_cast<unsigned>(served_ + 1))
+                                 << 32;
   for (int i = 0; i < kTokens; ++i) {
     unsigned bits;
     std::memcpy(&bits, risk + i, sizeof bits);
