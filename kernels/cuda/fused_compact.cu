@@ -1286,6 +1286,11 @@ FusedResident::~FusedResident() {
   if (stream_ != nullptr) cudaStreamDestroy(stream_);
 }
 
+void FusedResident::reap() {
+  check(cudaStreamSynchronize(stream_), "the kernel's last run");
+  running_ = false;
+}
+
 bool FusedResident::has_exited() const {
   return load_shared_word<int>(host_ + kMailboxExited) == launches_;
 }
@@ -1306,10 +1311,7 @@ void FusedResident::begin(const float* risk, int start, int goal) {
   if (start < 0 || start >= kTokens || goal < 0 || goal >= kTokens)
     throw std::invalid_argument("FusedResident::begin: start " + std::to_string(start) +
                                 " or goal " + std::to_string(goal) + " is off the 256 cells");
-  if (running_ && has_exited()) {  // it waited idle_us and left: reap it
-    check(cudaStreamSynchronize(stream_), "the kernel's last run");
-    running_ = false;
-  }
+  if (running_ && has_exited()) reap();  // it waited idle_us and left
   if (!running_) launch();
   const unsigned long long tag = static_cast<unsigned long long>(static_cast<unsigned>(served_ + 1))
                                  << 32;
@@ -1336,8 +1338,7 @@ void FusedResident::finish(float* out) {
     if (ready == kTokens) break;
     // It left at its idle deadline as the query came in: launch it again for the same query.
     if (has_exited()) {
-      check(cudaStreamSynchronize(stream_), "the kernel's last run");
-      running_ = false;
+      reap();
       launch();
       continue;
     }

@@ -180,7 +180,8 @@ class FusedResident {
 
  private:
   void launch();
-  bool has_exited() const;
+  bool has_exited() const;  // the running kernel has left (idle, or told to stop)
+  void reap();              // waits for the kernel that has left to finish
 
   FusedModel model_;
   long long idle_ns_;

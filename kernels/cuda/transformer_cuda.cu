@@ -310,11 +310,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   }
   // The resident kernel takes the single query where the 16-row, 8-warp fused kernel does.
   bool resident_single_query_active() const override {
-    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      return resident_enabled_ && fused_kernel_active() && cuda::fused_resident_supports(fused_);
-    } else {
-      return false;
-    }
+    return resident_enabled_ && resident_supported_ && fused_kernel_active();
   }
   int resident_launches() const override { return resident_ ? resident_->launches() : 0; }
   bool fused_kernel_active() const override { return fused_enabled_ && fused_.rows_per_block > 0; }
@@ -929,6 +925,7 @@ class EngineImpl final : public CudaTransformer::Engine {
     m.weight_chunks = static_cast<int>(stream.size() / cuda::kFusedChunkElements);
     m.layer_params = fused_layer_params_.get();
     m.rows_per_block = rows_per_block;
+    resident_supported_ = cuda::fused_resident_supports(m);
     // The 32-row kernel beside the 16-row one, for launches of more queries than clusters of 16
     // run at once (cuda::fused_rows_for_batch): the same weights and scratch, its own slots.
     fused_wide_.rows_per_block = 0;
@@ -1369,6 +1366,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   cudaGraphExec_t graph_exec_ = nullptr;
   // The resident single query (set_resident_single_query): made at its first query.
   bool resident_enabled_ = resident_enabled_by_default();
+  bool resident_supported_ = false;  // prepare_fused: cuda::fused_resident_supports(fused_)
   long long resident_idle_us_ = resident_idle_us_by_default();
   std::unique_ptr<cuda::FusedResident> resident_;
   bool resident_in_flight_ = false;
