@@ -747,6 +747,65 @@ TEST(CudaOps, Bf16StreamLayerNormMeanPoolHeadMatchesReference) {
   check_layernorm_mean_pool_head<bf16, bf16>();
 }
 
+// The cluster end (each query's blocks one cluster, the head spread over them; compute
+// capability 9.0): float32 stream, both head types, the shapes of every rows-a-block choice (16
+// to 128 rows, 1 to 8 blocks a query: T 64, 256, 400, 1024), the lane-group widths (8, 16, 32
+// lanes; 1 to 4 vectors a lane at 864 and 1000), one query and up to 8. Against the same
+// reference, outputs poisoned before each run, repeats bit-identical.
+template <typename T>
+void check_cluster_end() {
+  struct Case {
+    GridShape shape;
+    int batch;
+  };
+  for (Case test : {Case{{16, 16, 256}, 1}, Case{{16, 16, 128}, 8}, Case{{8, 8, 64}, 3},
+                    Case{{20, 20, 864}, 2}, Case{{32, 32, 256}, 1}, Case{{5, 7, 40}, 2},
+                    Case{{16, 16, 1000}, 1}, Case{{16, 16, 864}, 1}}) {
+    const GridShape shape = test.shape;
+    const int batch = test.batch, tokens = shape.rows * shape.cols, C = shape.channels;
+    const std::string where = "C " + std::to_string(C) + " T " + std::to_string(tokens) + " B " +
+                              std::to_string(batch);
+    if (!cuda::cluster_end_supports(tokens, C)) {
+      EXPECT_TRUE(C % 8 != 0 || C < 64 || C > 1024 || tokens > 1024) << where;
+      continue;
+    }
+    const float eps = 1e-5f;
+    const auto x = uniform(std::size_t(batch) * tokens * C, -2.0f, 2.0f);
+    const auto norm_weight = uniform(C, 0.5f, 1.5f), norm_bias = uniform(C, -0.5f, 0.5f);
+    const auto weight = operand<T>(uniform(std::size_t(tokens) * C, -0.1f, 0.1f));
+    const auto bias = uniform(tokens, -1.0f, 1.0f);
+    const float scale = 3.5f, offset = 2.0f;
+    std::vector<float> normed(x.size()), ref(std::size_t(batch) * tokens);
+    cpu_ops::layernorm(x.data(), norm_weight.data(), norm_bias.data(), batch * tokens, C, eps,
+                       normed.data());
+    cpu_ops::mean_pool_head(normed.data(), weight.data(), bias.data(), batch, tokens, C, scale,
+                            offset, ref.data());
+    auto d_x = to_device<float>(x), d_bias = to_device<float>(bias);
+    auto d_norm_weight = to_device<float>(norm_weight), d_norm_bias = to_device<float>(norm_bias);
+    auto d_weight = to_device<T>(weight);
+    DeviceBuffer<float> partial(cuda::layernorm_pool_partial_floats(batch, tokens, C)),
+        out(ref.size());
+    std::vector<float> first;
+    for (int repeat = 0; repeat < 3; ++repeat) {
+      poison(partial);
+      poison(out);
+      cuda::launch_layernorm_mean_pool_head_in_clusters<T>(
+          d_x.get(), d_norm_weight.get(), d_norm_bias.get(), eps, d_weight.get(), d_bias.get(),
+          batch, tokens, C, scale, offset, partial.get(), out.get(), nullptr);
+      const auto got = to_host(out);
+      EXPECT_LT(relative_error(got, ref), 1e-5) << where;
+      if (repeat == 0) first = got;
+      else EXPECT_EQ(0, std::memcmp(first.data(), got.data(), got.size() * 4)) << "not repeatable";
+    }
+  }
+}
+
+TYPED_TEST(CudaOpTest, ClusterEndMatchesReference) {
+  REQUIRE_GPU();
+  if (!cuda::cluster_end_supports(256, 256)) GTEST_SKIP() << "skipped: needs compute capability 9.0";
+  check_cluster_end<TypeParam>();
+}
+
 // ---- fused FFN sublayer (bf16, large batches) -------------------------------------------
 
 // Against cpu_ops on the values the kernel's operands really hold: LN2 rounded to bf16, bf16
@@ -984,6 +1043,107 @@ TEST(CudaOps, RowBlockMatmulMatchesReference) {
   args.epilogue = cuda::GemmEpilogue::none;
   args.columns = 40;
   EXPECT_THROW(cuda::launch_row_block_matmul(args, nullptr), std::invalid_argument);
+}
+
+// The normed row-block matmul (LN of the float32 stream as the row-block matmul's prologue,
+// sm_90a) against the pair it replaces, the LayerNorm kernel then the row-block matmul at the
+// same width, bit for bit (the same operand bits, the same products), and against
+// cpu_ops::layernorm rounded to bf16 then cpu_ops::linear(_relu). Every width at d_model 256
+// (compact-256's QKV and fc1 at one query), the lane-group layouts (64: 8 lanes a row, 128: 16,
+// 200: 16 lanes, two vectors and a last K step of 8 channels, 512: 32 lanes, two vectors), row
+// counts with a partial last block (a warp without rows among them), 8 queries, no bias.
+// Outputs poisoned before each run; repeats bit-identical.
+TEST(CudaOps, NormedRowBlockMatchesTheUnfusedPair) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!cuda::normed_row_block_supports(256, 768, 16, &why)) GTEST_SKIP() << "skipped: " << why;
+  struct Shape {
+    int rows, channels, outputs, columns;
+    bool relu, bias;
+  };
+  std::vector<Shape> shapes;
+  for (int columns : {16, 32, 48, 64, 80, 96, 112, 128}) {
+    shapes.push_back({256, 256, 768, columns, false, true});
+    shapes.push_back({256, 256, 1024, columns, true, true});
+  }
+  for (Shape s : {Shape{2048, 256, 768, 16, false, true}, Shape{100, 128, 384, 32, true, true},
+                  Shape{70, 64, 200, 48, false, false}, Shape{300, 200, 136, 64, true, true},
+                  Shape{256, 512, 1536, 16, false, true}, Shape{1, 256, 768, 16, false, true}})
+    shapes.push_back(s);
+  for (const Shape& s : shapes) {
+    const std::string where = std::to_string(s.rows) + " rows, " + std::to_string(s.channels) +
+                              " -> " + std::to_string(s.outputs) + ", width " +
+                              std::to_string(s.columns) + (s.relu ? ", ReLU" : "") +
+                              (s.bias ? "" : ", no bias");
+    if (!cuda::normed_row_block_supports(s.channels, s.outputs, s.columns, &why)) {
+      ADD_FAILURE() << where << ": " << why;
+      continue;
+    }
+    const float eps = 1e-5f;
+    const auto x = uniform(std::size_t(s.rows) * s.channels, -2.0f, 2.0f);
+    const auto ln_weight = uniform(s.channels, 0.5f, 1.5f), ln_bias = uniform(s.channels, -0.5f, 0.5f);
+    const auto weight = rounded_bf16(uniform(std::size_t(s.outputs) * s.channels, -0.2f, 0.2f));
+    const auto bias = rounded_bf16(uniform(s.outputs, -0.5f, 0.5f));
+    std::vector<float> normed(x.size()), ref(std::size_t(s.rows) * s.outputs);
+    cpu_ops::layernorm(x.data(), ln_weight.data(), ln_bias.data(), s.rows, s.channels, eps,
+                       normed.data());
+    normed = rounded_bf16(normed);
+    const std::vector<float> zeros(s.outputs, 0.0f);
+    const float* reference_bias = s.bias ? bias.data() : zeros.data();
+    if (s.relu)
+      cpu_ops::linear_relu(normed.data(), weight.data(), reference_bias, s.rows, s.channels,
+                           s.outputs, ref.data());
+    else
+      cpu_ops::linear(normed.data(), weight.data(), reference_bias, s.rows, s.channels, s.outputs,
+                      ref.data());
+    auto d_x = to_device<float>(x), d_ln_weight = to_device<float>(ln_weight),
+         d_ln_bias = to_device<float>(ln_bias);
+    auto d_weight = to_device<bf16>(weight), d_bias = to_device<bf16>(bias);
+    DeviceBuffer<bf16> d_normed(x.size()), unfused(ref.size()), out(ref.size());
+    cuda::launch_residual_layernorm<bf16>(cuda::ResidualMode::norm_only, d_x.get(), nullptr,
+                                          nullptr, d_ln_weight.get(), d_ln_bias.get(), s.rows,
+                                          s.channels, eps, d_normed.get(), nullptr);
+    cuda::ClusterMatmulArgs plain;
+    plain.in = d_normed.get();
+    plain.weight = d_weight.get();
+    plain.bias = s.bias ? d_bias.get() : nullptr;
+    plain.out = unfused.get();
+    plain.rows = s.rows;
+    plain.in_features = s.channels;
+    plain.out_features = s.outputs;
+    plain.epilogue = !s.bias ? cuda::GemmEpilogue::none
+                     : s.relu ? cuda::GemmEpilogue::bias_relu
+                              : cuda::GemmEpilogue::bias;
+    plain.columns = s.columns;
+    poison(unfused);
+    cuda::launch_row_block_matmul(plain, nullptr);
+    const auto expected = to_host(unfused);
+    cuda::NormedRowBlockArgs args;
+    args.x = d_x.get();
+    args.ln_weight = d_ln_weight.get();
+    args.ln_bias = d_ln_bias.get();
+    args.eps = eps;
+    args.weight = d_weight.get();
+    args.bias = s.bias ? d_bias.get() : nullptr;
+    args.out = out.get();
+    args.rows = s.rows;
+    args.channels = s.channels;
+    args.outputs = s.outputs;
+    args.relu = s.relu;
+    args.columns = s.columns;
+    for (int repeat = 0; repeat < 2; ++repeat) {
+      poison(out);
+      cuda::launch_normed_row_block_matmul(args, nullptr);
+      const auto got = to_host(out);
+      EXPECT_EQ(0, std::memcmp(expected.data(), got.data(), got.size() * 4))
+          << where << ": not the unfused pair's bits (relative difference "
+          << relative_error(got, expected) << ")";
+      EXPECT_LT(relative_error(got, ref), 4e-3) << where;
+    }
+  }
+  EXPECT_FALSE(cuda::normed_row_block_supports(864, 2592, 16, &why));  // the paper's width
+  EXPECT_NE(why.find("512"), std::string::npos) << why;
+  EXPECT_FALSE(cuda::normed_row_block_supports(256, 768, 40, &why));  // no such width
 }
 
 TEST(CudaOps, ClusterMatmulRefusesWhatItCannotRun) {

@@ -23,6 +23,7 @@
 
 #include <algorithm>
 #include <array>
+#include <cmath>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
@@ -36,6 +37,8 @@
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/dependent_launch.cuh"
 #include "kernels/cuda/device_math.cuh"
+#include "kernels/cuda/layernorm.cuh"
+#include "kernels/cuda/vector_rows.cuh"
 #include "kernels/cuda/wgmma.cuh"
 #include "kernels/cuda/wgmma_ss.cuh"
 
@@ -464,6 +467,229 @@ __global__ void __launch_bounds__(kRowThreads, 1)
 #endif
 }
 
+// ---- The normed row-block matmul (launch_normed_row_block_matmul): LN as its prologue ----
+// The row-block matmul with the block's 64 rows of the float32 stream normalised in shared
+// memory instead of read as a bf16 operand: the producer warp bulk-copies each consumer warp's 16
+// rows (counted on that warp's mbarrier) once the previous grid is done, after the weight's first
+// slots; each consumer warp normalises its rows (vector_rows.cuh: G lanes a row, V vectors of 8
+// channels a lane, the LayerNorm kernel's arithmetic, so the operand has the bits the LayerNorm
+// kernel would have written) into the 128-byte-swizzled boxes a tensor copy would have made, one
+// box a K step, all resident; then the products as in the row-block matmul, the ring holding the
+// weight's boxes only.
+struct NormedParams {
+  const float* x;
+  const float* ln_weight;
+  const float* ln_bias;
+  const void* bias;
+  void* out;
+  float eps;
+  int rows, channels, outputs, steps;
+  bool relu;
+};
+
+template <int kColumns>
+struct NormedRowBlockLayout {
+  static constexpr uint32_t weight_box = kColumns * kStepDepth * sizeof(bf16);
+  static_assert(weight_box % 1024 == 0, "128-byte swizzled boxes start on 1024-byte boundaries");
+  // Offsets (bytes, from the 1024-aligned base) for K steps `steps` and `channels` channels.
+  __host__ __device__ static constexpr uint32_t operand(int) { return 0; }
+  __host__ __device__ static constexpr uint32_t staging(int steps) { return steps * kRowInBoxBytes; }
+  __host__ __device__ static constexpr uint32_t ring(int steps, int channels) {
+    return staging(steps) + ((kBlockRows * channels * 4 + 1023u) & ~1023u);
+  }
+  __host__ __device__ static constexpr int stages(int steps) { return steps < kRowStages ? steps : kRowStages; }
+  __host__ __device__ static constexpr uint32_t barriers(int steps, int channels) {
+    return ring(steps, channels) + stages(steps) * weight_box;
+  }
+  // 1024 bytes of slack to align the base; each stage's full and empty, each warp's rows' full.
+  __host__ __device__ static constexpr std::size_t shared(int steps, int channels) {
+    return 1024 + barriers(steps, channels) +
+           (2 * stages(steps) + kRowConsumerThreads / 32) * sizeof(uint64_t);
+  }
+};
+
+template <int kColumns, int G, int V>
+__global__ void __launch_bounds__(kRowThreads, 1)
+    normed_row_block_kernel(const __grid_constant__ CUtensorMap weight_map,
+                            const __grid_constant__ NormedParams p) {
+#if RISKSTAR_HAS_WGMMA
+  using Layout = NormedRowBlockLayout<kColumns>;
+  constexpr int kTiles = kColumns / 8;
+  constexpr int kWarpRows = 16;
+  extern __shared__ unsigned char shared_raw[];
+  const uint32_t raw_address = shared_address_of(shared_raw);
+  const uint32_t pad = ((raw_address + 1023u) & ~1023u) - raw_address;
+  unsigned char* shared = shared_raw + pad;
+  const uint32_t base = raw_address + pad;
+  const int steps = p.steps, C = p.channels;
+  const int stages = Layout::stages(steps);
+  const uint32_t ring = base + Layout::ring(steps, C);
+  auto* full = reinterpret_cast<uint64_t*>(shared + Layout::barriers(steps, C));
+  uint64_t* empty = full + stages;
+  uint64_t* rows_full = empty + stages;
+  float* staging = reinterpret_cast<float*>(shared + Layout::staging(steps));
+  const int column0 = blockIdx.x * kColumns;
+  const int row0 = blockIdx.y * kBlockRows;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
+
+  if (threadIdx.x == 0) {
+    for (int s = 0; s < stages; ++s) {
+      mbarrier_init_count<1>(full + s);
+      mbarrier_init_count<kRowConsumerThreads / 32>(empty + s);
+    }
+    for (int w = 0; w < kRowConsumerThreads / 32; ++w) mbarrier_init_count<1>(rows_full + w);
+    asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+  }
+  __syncthreads();
+
+  if (warp == kRowConsumerThreads / 32) {
+    if (lane == 0) {
+      prefetch_tensor_map(&weight_map);
+      for (int i = 0; i < stages; ++i) {
+        arrive_expecting_bytes(full + i, Layout::weight_box);
+        tensor_copy_2d(ring + i * Layout::weight_box, &weight_map, i * kStepDepth, column0,
+                       shared_address_of(full + i));
+      }
+      wait_for_previous_grid();  // x is the previous kernel's output
+      for (int w = 0; w < kRowConsumerThreads / 32; ++w) {
+        const int first = row0 + kWarpRows * w;
+        const int count = max(0, min(kWarpRows, p.rows - first));
+        if (count == 0) {
+          mbarrier_arrive_here(rows_full + w);
+          continue;
+        }
+        bulk_copy_counted(staging + kWarpRows * w * C, p.x + static_cast<long>(first) * C,
+                          static_cast<uint32_t>(count) * C * sizeof(float), rows_full + w);
+      }
+      for (int i = stages; i < steps; ++i) {
+        const int s = i % stages;
+        mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / stages - 1) & 1u);
+        arrive_expecting_bytes(full + s, Layout::weight_box);
+        tensor_copy_2d(ring + s * Layout::weight_box, &weight_map, i * kStepDepth, column0,
+                       shared_address_of(full + s));
+      }
+    }
+    return;
+  }
+
+  // LN of the warp's 16 rows into the operand boxes: lane l takes row l / G of each pass.
+  constexpr int kPassRows = 32 / G, kPasses = kWarpRows / kPassRows;
+  constexpr int kUnroll = kPasses < 4 ? kPasses : 4;  // rows normalised side by side
+  const int member = lane % G;
+  bool valid[V];
+  float gamma[V][8], beta[V][8];
+  load_row_affine<G, V>(p.ln_weight, p.ln_bias, C, member, valid, gamma, beta);
+  const int g = lane >> 2, q = lane & 3;
+  const int row_a = row0 + 16 * warp + g, row_b = row_a + 8;
+  float2 bias[kTiles];
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j) {
+    const int column = column0 + 8 * j + 2 * q;
+    bias[j] = make_float2(0.0f, 0.0f);
+    if (p.bias != nullptr && column < p.outputs) {
+      const uint32_t raw =
+          *reinterpret_cast<const uint32_t*>(static_cast<const bf16*>(p.bias) + column);
+      bias[j] = make_float2(low_bf16(raw), high_bf16(raw));
+    }
+  }
+  wait_for_previous_grid();  // out may still be read by the previous kernel
+  mbarrier_wait_parity(rows_full + warp, 0);
+  unsigned char* operand = shared + Layout::operand(steps);
+#pragma unroll 1
+  for (int pass = 0; pass < kPasses; pass += kUnroll) {
+    float values[kUnroll][V][8];
+#pragma unroll
+    for (int u = 0; u < kUnroll; ++u) {
+      const int r = kWarpRows * warp + (pass + u) * kPassRows + lane / G;  // row in the block
+#pragma unroll
+      for (int v = 0; v < V; ++v) {
+#pragma unroll
+        for (int e = 0; e < 8; ++e) values[u][v][e] = 0.0f;
+        if (valid[v] && row0 + r < p.rows) {
+          const float* from = staging + r * C + vector_channel<G>(v, member);
+          const float4 low = *reinterpret_cast<const float4*>(from);
+          const float4 high = *reinterpret_cast<const float4*>(from + 4);
+          values[u][v][0] = low.x, values[u][v][1] = low.y, values[u][v][2] = low.z;
+          values[u][v][3] = low.w, values[u][v][4] = high.x, values[u][v][5] = high.y;
+          values[u][v][6] = high.z, values[u][v][7] = high.w;
+        }
+      }
+    }
+#pragma unroll
+    for (int u = 0; u < kUnroll; ++u) {
+      const int r = kWarpRows * warp + (pass + u) * kPassRows + lane / G;
+      float mean, inverse_std;
+      row_moments<G, V>(values[u], valid, C, p.eps, mean, inverse_std);
+      const bool present = row0 + r < p.rows;
+#pragma unroll
+      for (int v = 0; v < V; ++v) {
+        const int chunk = v * G + member;  // 8 channels: one 16-byte chunk of the operand
+        if (chunk >= steps * (kStepDepth / 8)) continue;
+        uint32_t words[4] = {0u, 0u, 0u, 0u};
+        if (valid[v] && present) {
+#pragma unroll
+          for (int e = 0; e < 4; ++e) {
+            const float y0 = (values[u][v][2 * e] - mean) * inverse_std * gamma[v][2 * e] +
+                             beta[v][2 * e];
+            const float y1 = (values[u][v][2 * e + 1] - mean) * inverse_std *
+                                 gamma[v][2 * e + 1] + beta[v][2 * e + 1];
+            const __nv_bfloat162 pair = __floats2bfloat162_rn(y0, y1);
+            words[e] = *reinterpret_cast<const uint32_t*>(&pair);
+          }
+        }
+        // Box chunk / 8, row r, 16-byte chunk chunk % 8 at its 128-byte swizzled place.
+        const uint32_t offset = (chunk / 8) * kRowInBoxBytes + r * 128 +
+                                (((chunk % 8) ^ (r % 8)) << 4);
+        *reinterpret_cast<uint4*>(operand + offset) =
+            make_uint4(words[0], words[1], words[2], words[3]);
+      }
+    }
+  }
+  fence_proxy_async();  // the operand's plain stores, for the tensor cores' reads
+  asm volatile("bar.sync 1, %0;\n" ::"n"(kRowConsumerThreads) : "memory");
+
+  float acc[kTiles][4];
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+  for (int i = 0; i < steps; ++i) {
+    const int s = i % stages;
+    mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / stages) & 1u);
+    const uint32_t box = base + Layout::operand(steps) + i * kRowInBoxBytes;
+    const uint32_t slot = ring + s * Layout::weight_box;
+    wgmma_fence();
+#pragma unroll
+    for (int k = 0; k < kStepDepth / 16; ++k)
+      wgmma_m64k16_ss<kColumns>(acc, swizzled_descriptor(box + 32 * k),
+                                swizzled_descriptor(slot + 32 * k), true);
+    wgmma_commit();
+    wgmma_wait<0>();
+    wgmma_pin(acc);
+    if (lane == 0) mbarrier_arrive_here(empty + s);
+  }
+  allow_next_grid();
+
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j) {
+    const int column = column0 + 8 * j + 2 * q;
+    if (column >= p.outputs) continue;
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int row = half == 0 ? row_a : row_b;
+      if (row >= p.rows) continue;
+      float x = acc[j][2 * half] + bias[j].x, y = acc[j][2 * half + 1] + bias[j].y;
+      if (p.relu) x = fmaxf(x, 0.0f), y = fmaxf(y, 0.0f);
+      const long offset = static_cast<long>(row) * p.outputs + column;
+      *reinterpret_cast<uint32_t*>(static_cast<bf16*>(p.out) + offset) = pack_bf16(x, y);
+    }
+  }
+#else
+  (void)weight_map, (void)p;
+  __trap();
+#endif
+}
+
 PFN_cuTensorMapEncodeTiled_v12000 tensor_map_encoder() {
   static PFN_cuTensorMapEncodeTiled_v12000 encoder = [] {
     void* function = nullptr;
@@ -707,6 +933,117 @@ void launch_row_block_matmul(const ClusterMatmulArgs& args, cudaStream_t stream)
 
 namespace {
 
+template <int kColumns, int G, int V>
+void launch_normed_row_blocks(const CUtensorMap& weight_map, const NormedParams& params,
+                              cudaStream_t stream) {
+  const std::size_t shared = NormedRowBlockLayout<kColumns>::shared(params.steps, params.channels);
+  static int raised = 0;  // the largest dynamic shared memory the kernel has been allowed so far
+  if (static_cast<int>(shared) > raised) {
+    CUDA_CHECK(cudaFuncSetAttribute(normed_row_block_kernel<kColumns, G, V>,
+                                    cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                    static_cast<int>(shared)));
+    raised = static_cast<int>(shared);
+  }
+  const dim3 grid((params.outputs + kColumns - 1) / kColumns,
+                  (params.rows + kBlockRows - 1) / kBlockRows);
+  launch_dependent(normed_row_block_kernel<kColumns, G, V>, grid, kRowThreads, shared, stream,
+                   weight_map, params);
+}
+
+template <int G, int V>
+void launch_normed_row_blocks_of_width(int columns, const CUtensorMap& weight_map,
+                                       const NormedParams& params, cudaStream_t stream) {
+  switch (columns) {
+    case 16: return launch_normed_row_blocks<16, G, V>(weight_map, params, stream);
+    case 32: return launch_normed_row_blocks<32, G, V>(weight_map, params, stream);
+    case 48: return launch_normed_row_blocks<48, G, V>(weight_map, params, stream);
+    case 64: return launch_normed_row_blocks<64, G, V>(weight_map, params, stream);
+    case 80: return launch_normed_row_blocks<80, G, V>(weight_map, params, stream);
+    case 96: return launch_normed_row_blocks<96, G, V>(weight_map, params, stream);
+    case 112: return launch_normed_row_blocks<112, G, V>(weight_map, params, stream);
+    case 128: return launch_normed_row_blocks<128, G, V>(weight_map, params, stream);
+    default:
+      throw std::invalid_argument("normed row-block matmul: no tile of " +
+                                  std::to_string(columns) + " columns (16 to 128, multiples of 16)");
+  }
+}
+
+// The shared memory a normed row-block launch of this width takes (0: no such width).
+std::size_t normed_row_block_shared(int columns, int channels) {
+  const int steps = (channels + kStepDepth - 1) / kStepDepth;
+  switch (columns) {
+#define RISKSTAR_NORMED_SHARED(W) \
+  case W: return NormedRowBlockLayout<W>::shared(steps, channels);
+    RISKSTAR_NORMED_SHARED(16)
+    RISKSTAR_NORMED_SHARED(32)
+    RISKSTAR_NORMED_SHARED(48)
+    RISKSTAR_NORMED_SHARED(64)
+    RISKSTAR_NORMED_SHARED(80)
+    RISKSTAR_NORMED_SHARED(96)
+    RISKSTAR_NORMED_SHARED(112)
+    RISKSTAR_NORMED_SHARED(128)
+#undef RISKSTAR_NORMED_SHARED
+    default: return 0;
+  }
+}
+
+}  // namespace
+
+bool normed_row_block_supports(int channels, int outputs, int columns, std::string* why) {
+  auto fail = [&](const std::string& reason) {
+    if (why != nullptr) *why = "normed row-block matmul: " + reason;
+    return false;
+  };
+  if (!cluster_matmul_supports(channels, outputs, why)) return false;
+  const int lanes = vector_row_lanes(channels), depth = vector_row_depth(channels);
+  if (lanes == 0 || (lanes == 32 && depth > 2))
+    return fail("d_model " + std::to_string(channels) +
+                " (a multiple of 8 from 64 to 512 is needed)");
+  const std::size_t shared = normed_row_block_shared(columns, channels);
+  static const int limit = current_device_attribute(cudaDevAttrMaxSharedMemoryPerBlockOptin);
+  if (shared == 0 || shared > static_cast<std::size_t>(limit))
+    return fail("a tile of " + std::to_string(columns) + " columns at d_model " +
+                std::to_string(channels) + " (its shared memory does not fit, or no such width)");
+  return true;
+}
+
+void launch_normed_row_block_matmul(const NormedRowBlockArgs& args, cudaStream_t stream) {
+  const int columns =
+      args.columns > 0 ? args.columns : row_block_matmul_columns(args.rows, args.outputs);
+  std::string why;
+  if (!normed_row_block_supports(args.channels, args.outputs, columns, &why))
+    throw std::invalid_argument(why);
+  if (args.x == nullptr || args.ln_weight == nullptr || args.ln_bias == nullptr ||
+      args.weight == nullptr || args.out == nullptr)
+    throw std::invalid_argument("normed row-block matmul: x, the LayerNorm's weight and bias, "
+                                "weight and out are all needed");
+  if (!vector_aligned({args.x, args.ln_weight, args.ln_bias, args.weight, args.out, args.bias}))
+    throw std::invalid_argument("normed row-block matmul: every operand must be 16-byte aligned");
+  if (args.rows < 0) throw std::invalid_argument("normed row-block matmul: negative rows");
+  if (args.rows == 0) return;
+  const CUtensorMap weight_map =
+      bf16_tensor_map(args.weight, args.channels, args.outputs, columns);
+  NormedParams params{};
+  params.x = args.x;
+  params.ln_weight = args.ln_weight;
+  params.ln_bias = args.ln_bias;
+  params.bias = args.bias;
+  params.out = args.out;
+  params.eps = args.eps;
+  params.rows = args.rows;
+  params.channels = args.channels;
+  params.outputs = args.outputs;
+  params.steps = (args.channels + kStepDepth - 1) / kStepDepth;
+  params.relu = args.relu;
+  const int lanes = vector_row_lanes(args.channels), depth = vector_row_depth(args.channels);
+  if (lanes == 8) return launch_normed_row_blocks_of_width<8, 1>(columns, weight_map, params, stream);
+  if (lanes == 16) return launch_normed_row_blocks_of_width<16, 1>(columns, weight_map, params, stream);
+  if (depth == 1) return launch_normed_row_blocks_of_width<32, 1>(columns, weight_map, params, stream);
+  launch_normed_row_blocks_of_width<32, 2>(columns, weight_map, params, stream);
+}
+
+namespace {
+
 // Median-free minimum of three replays of a graph of kChoiceLaunches launches: the device time
 // of one launch as the single-query graph sees it.
 constexpr int kChoiceLaunches = 10;
@@ -800,6 +1137,87 @@ int row_block_matmul_choice(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_
     std::fprintf(stderr, "row-block matmul %d x %d -> %d: cuBLASLt %.2f us; widths%s: %s\n",
                  args.rows, args.in_features, args.out_features, lt_us, report.c_str(),
                  chosen > 0 ? ("row-block " + std::to_string(chosen)).c_str() : "cuBLASLt");
+  known.emplace(key, chosen);
+  return chosen;
+}
+
+int normed_row_block_choice(const NormedRowBlockArgs& args, int plain_columns, LtGemm& lt,
+                            void* lt_workspace, cudaStream_t stream, bool always) {
+  static std::mutex mutex;
+  static std::map<ChoiceKey, int> known;
+  int device = 0;
+  CUDA_CHECK(cudaGetDevice(&device));
+  // The plain projection's width stands in the key's type slot: the baseline depends on it.
+  const ChoiceKey key{device, args.rows, args.channels, args.outputs, plain_columns,
+                      static_cast<int>(args.relu), always, args.bias != nullptr};
+  std::lock_guard<std::mutex> lock(mutex);
+  const auto found = known.find(key);
+  if (found != known.end()) return found->second;
+  if (args.rows == 0) return 0;
+
+  CUDA_CHECK(cudaStreamSynchronize(stream));  // the inputs may still be on their way
+  cudaStream_t timing = nullptr;
+  CUDA_CHECK(cudaStreamCreateWithFlags(&timing, cudaStreamNonBlocking));
+  const std::size_t rows = static_cast<std::size_t>(args.rows);
+  bf16* normed = nullptr;
+  bf16* scratch = nullptr;
+  CUDA_CHECK(cudaMalloc(&normed, rows * args.channels * sizeof(bf16)));
+  CUDA_CHECK(cudaMalloc(&scratch, rows * args.outputs * sizeof(bf16)));
+  const GemmEpilogue epilogue = args.bias == nullptr ? GemmEpilogue::none
+                                : args.relu          ? GemmEpilogue::bias_relu
+                                                     : GemmEpilogue::bias;
+  ClusterMatmulArgs plain;
+  plain.in = normed;
+  plain.weight = args.weight;
+  plain.bias = args.bias;
+  plain.out = scratch;
+  plain.rows = args.rows;
+  plain.in_features = args.channels;
+  plain.out_features = args.outputs;
+  plain.out_type = ElementType::bf16;
+  plain.epilogue = epilogue;
+  plain.columns = plain_columns;
+  // The path it replaces: the LayerNorm kernel, then the projection as the engine runs it.
+  const auto run_unfused = [&] {
+    launch_residual_layernorm<bf16>(ResidualMode::norm_only, const_cast<float*>(args.x), nullptr,
+                                    nullptr, args.ln_weight, args.ln_bias, args.rows,
+                                    args.channels, args.eps, normed, timing);
+    if (plain_columns > 0)
+      launch_row_block_matmul(plain, timing);
+    else
+      lt.run(ElementType::bf16, ElementType::bf16, normed, args.weight, args.bias, scratch,
+             args.rows, args.channels, args.outputs, epilogue, timing, false, lt_workspace);
+  };
+  run_unfused();  // attributes set, cuBLASLt's pick made (not capturable)
+  CUDA_CHECK(cudaStreamSynchronize(timing));
+  const float unfused_us = graph_launch_us(timing, run_unfused);
+  int chosen = 0;
+  float best_us = always ? INFINITY : unfused_us;
+  std::string report;
+  NormedRowBlockArgs normed_args = args;
+  normed_args.out = scratch;
+  for (int columns : kRowBlockColumns) {
+    if (!normed_row_block_supports(args.channels, args.outputs, columns)) continue;
+    normed_args.columns = columns;
+    launch_normed_row_block_matmul(normed_args, timing);
+    CUDA_CHECK(cudaStreamSynchronize(timing));
+    const float us =
+        graph_launch_us(timing, [&] { launch_normed_row_block_matmul(normed_args, timing); });
+    report += " " + std::to_string(columns) + ": " + std::to_string(us).substr(0, 5);
+    if (us < best_us) best_us = us, chosen = columns;
+  }
+  CUDA_CHECK(cudaFree(normed));
+  CUDA_CHECK(cudaFree(scratch));
+  CUDA_CHECK(cudaStreamDestroy(timing));
+  const char* setting = std::getenv("RISKSTAR_LT_REPORT");
+  if (setting != nullptr && std::string(setting) == "1")
+    std::fprintf(stderr,
+                 "normed row-block matmul %d x %d -> %d: LayerNorm + %s %.2f us; widths%s: %s\n",
+                 args.rows, args.channels, args.outputs,
+                 plain_columns > 0 ? ("row-block " + std::to_string(plain_columns)).c_str()
+                                   : "cuBLASLt",
+                 unfused_us, report.c_str(),
+                 chosen > 0 ? ("normed " + std::to_string(chosen)).c_str() : "unfused");
   known.emplace(key, chosen);
   return chosen;
 }
