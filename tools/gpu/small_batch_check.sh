@@ -17,12 +17,10 @@ pack_logs_on_exit
 tests new 'CudaOps.NormedRowBlock*:CudaOpTest*ClusterEnd*:CudaOpTest*LayerNormMeanPool*:CudaOps.RowBlock*:CudaTransformer.NormedRowBlock*:CudaTransformer.RowBlock*' 200
 passed_or_stop new "${NEW_TESTS:-9}"
 ROWS=${ROWS:-'^(latency_e2e/(compact-256|paper)/bf16/min|device/(compact-256|paper)/bf16/(1|8)/)'}
-# (END=420 leaves out the CUDA tests; the second round goes where 150 s are left)
 RISKSTAR_LT_REPORT=1 timeout 100 "$B/bench_inference_cuda" --benchmark_filter='^latency_e2e/(compact-256|paper)/bf16/min' \
   --benchmark_min_time=0.05s > "$L/choices.txt" 2>&1
 grep -E "normed row-block|row-block matmul" "$L/choices.txt" | sort -u | head -20
-for round in 1 2; do  # the second round where 150 s are left for it
-  [ "$round" = 1 ] || [ "$(left 150)" -gt 0 ] || break
+for round in 1 2; do
   bench both$round "$ROWS"
   bench no_end$round "$ROWS" RISKSTAR_CUDA_CLUSTER_END=0
   bench no_normed$round "$ROWS" RISKSTAR_CUDA_NORMED_ROW_BLOCK=0
