@@ -334,35 +334,6 @@ struct RowBlockLayout {
   static_assert(weight_box % 1024 == 0, "128-byte swizzled boxes start on 1024-byte boundaries");
 };
 
-#if RISKSTAR_HAS_WGMMA
-// One K step's products into the warpgroup's 64 x kColumns accumulators: the input's box
-// (64 rows x 64 channels) and the weight's (kColumns x 64), both 128-byte swizzled, drained
-// before the caller frees the weight's slot.
-template <int kColumns>
-__device__ __forceinline__ void row_block_step(float (&acc)[kColumns / 8][4], uint32_t in_box,
-                                               uint32_t weight_box) {
-  wgmma_fence();
-#pragma unroll
-  for (int k = 0; k < kStepDepth / 16; ++k)
-    wgmma_m64k16_ss<kColumns>(acc, swizzled_descriptor(in_box + 32 * k),
-                              swizzled_descriptor(weight_box + 32 * k), true);
-  wgmma_commit();
-  wgmma_wait<0>();
-  wgmma_pin(acc);
-}
-
-// The bias (bf16 or float32) of output columns `column` and + 1.
-template <bool kF32Bias>
-__device__ __forceinline__ float2 row_block_bias(const void* bias, int column) {
-  if constexpr (kF32Bias) {
-    return *reinterpret_cast<const float2*>(static_cast<const float*>(bias) + column);
-  } else {
-    const uint32_t raw = *reinterpret_cast<const uint32_t*>(static_cast<const bf16*>(bias) + column);
-    return make_float2(low_bf16(raw), high_bf16(raw));
-  }
-}
-#endif
-
 template <int kColumns, bool kF32Out>
 __global__ void __launch_bounds__(kRowThreads, 1)
     row_block_matmul_kernel(const __grid_constant__ CUtensorMap in_map,
@@ -430,7 +401,15 @@ __global__ void __launch_bounds__(kRowThreads, 1)
     const int column = column0 + 8 * j + 2 * q;
     bias[j] = residual_a[j] = residual_b[j] = make_float2(0.0f, 0.0f);
     if (column >= p.outputs) continue;  // outputs are a multiple of 8: both columns or neither
-    if (p.bias != nullptr) bias[j] = row_block_bias<kF32Out>(p.bias, column);
+    if (p.bias != nullptr) {
+      if constexpr (kF32Out) {
+        bias[j] = *reinterpret_cast<const float2*>(static_cast<const float*>(p.bias) + column);
+      } else {
+        const uint32_t raw =
+            *reinterpret_cast<const uint32_t*>(static_cast<const bf16*>(p.bias) + column);
+        bias[j] = make_float2(low_bf16(raw), high_bf16(raw));
+      }
+    }
     if constexpr (kF32Out) {
       const auto* out = static_cast<const float*>(p.out);
       if (p.accumulate && row_a < p.rows)
@@ -451,7 +430,14 @@ __global__ void __launch_bounds__(kRowThreads, 1)
     const int s = i % kRowStages;
     mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / kRowStages) & 1u);
     const uint32_t slot = ring + s * Layout::stage;
-    row_block_step<kColumns>(acc, slot, slot + kRowInBoxBytes);
+    wgmma_fence();
+#pragma unroll
+    for (int k = 0; k < kStepDepth / 16; ++k)
+      wgmma_m64k16_ss<kColumns>(acc, swizzled_descriptor(slot + 32 * k),
+                                swizzled_descriptor(slot + kRowInBoxBytes + 32 * k), true);
+    wgmma_commit();
+    wgmma_wait<0>();
+    wgmma_pin(acc);
     if (lane == 0) mbarrier_arrive_here(empty + s);
   }
   allow_next_grid();
@@ -600,7 +586,11 @@ __global__ void __launch_bounds__(kRowThreads, 1)
   for (int j = 0; j < kTiles; ++j) {
     const int column = column0 + 8 * j + 2 * q;
     bias[j] = make_float2(0.0f, 0.0f);
-    if (p.bias != nullptr && column < p.outputs) bias[j] = row_block_bias<false>(p.bias, column);
+    if (p.bias != nullptr && column < p.outputs) {
+      const uint32_t raw =
+          *reinterpret_cast<const uint32_t*>(static_cast<const bf16*>(p.bias) + column);
+      bias[j] = make_float2(low_bf16(raw), high_bf16(raw));
+    }
   }
   wait_for_previous_grid();  // out may still be read by the previous kernel
   mbarrier_wait_parity(rows_full + warp, 0);
@@ -666,8 +656,16 @@ __global__ void __launch_bounds__(kRowThreads, 1)
   for (int i = 0; i < steps; ++i) {
     const int s = i % stages;
     mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / stages) & 1u);
-    row_block_step<kColumns>(acc, base + Layout::operand(steps) + i * kRowInBoxBytes,
-                             ring + s * Layout::weight_box);
+    const uint32_t box = base + Layout::operand(steps) + i * kRowInBoxBytes;
+    const uint32_t slot = ring + s * Layout::weight_box;
+    wgmma_fence();
+#pragma unroll
+    for (int k = 0; k < kStepDepth / 16; ++k)
+      wgmma_m64k16_ss<kColumns>(acc, swizzled_descriptor(box + 32 * k),
+                                swizzled_descriptor(slot + 32 * k), true);
+    wgmma_commit();
+    wgmma_wait<0>();
+    wgmma_pin(acc);
     if (lane == 0) mbarrier_arrive_here(empty + s);
   }
   allow_next_grid();
