@@ -25,7 +25,6 @@
 
 #include "engine/errors.h"
 #include "kernels/cuda/batch_cut.h"
-#include "kernels/cuda/cluster_matmul.cuh"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/dependent_launch.h"
 #include "kernels/cuda/device_buffer.h"
@@ -856,58 +855,6 @@ TEST(CudaTransformer, ClusterMatmulMatchesCpu) {
   CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 96), CudaPrecision::f32);
   f32.set_cluster_matmul(true);
   EXPECT_FALSE(f32.cluster_matmul_active());
-}
-
-// LN1 + QKV and LN2 + fc1 of the small chunks' float32 stream as normed row-block matmuls
-// (always taken here, whatever their timing says) against the same model with the LayerNorm
-// kernels (to rounding: the projections may then run at another width or on cuBLASLt; the op
-// test CudaOps.NormedRowBlockMatchesTheUnfusedPair checks the bits at one width), at one query
-// (the single-query graph) and eight, compact-256 and compact-128 off the fused kernel; and
-// against the CPU model. The cluster end (ln_f, pool and head in one launch) is on
-// in both, and off again once: it changes only the pool's order of additions.
-TEST(CudaTransformer, NormedRowBlockMatchesTheLayerNormKernels) {
-  REQUIRE_GPU();
-  for (const TransformerConfig& config :
-       {transformer_preset("compact-256"), transformer_preset("compact-128")}) {
-    const std::string name = "d_model " + std::to_string(config.d_model);
-    const TransformerWeights weights = random_transformer(config, 131);
-    CudaTransformer model(weights, CudaPrecision::bf16);
-    model.set_fused_kernel(false);
-    model.set_cluster_matmul(false);
-    model.set_row_block_matmul(true);
-    if (!model.row_block_matmul_active() ||
-        !cuda::normed_row_block_supports(config.d_model, 3 * config.d_model, 16)) {
-      std::printf("[ NOTE     ] %s: no normed row-block matmul here (compute capability 9.0 and "
-                  "an sm_90a build): not checked\n", name.c_str());
-      return;
-    }
-    const TransformerWeights rounded = rounded_like_bf16_path(weights);
-    const CpuTransformer cpu(rounded);
-    const int T = config.tokens();
-    for (int batch : {1, 8}) {
-      const Queries q = random_queries(config, batch, 133 + batch);
-      std::vector<float> ref(std::size_t(batch) * T), normed(ref.size(), NAN),
-          again(ref.size(), NAN), unfused(ref.size(), NAN), open_end(ref.size(), NAN);
-      cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
-      model.set_normed_row_block(true, true);
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, normed.data());
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, again.data());
-      model.set_normed_row_block(false);
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, unfused.data());
-      const double error = relative_error(normed, ref);
-      std::printf("[ normed row-block ] %s, %d queries: relative error %.2e (cluster end %s)\n",
-                  name.c_str(), batch, error, model.cluster_end_active() ? "on" : "off");
-      EXPECT_LT(error, 1e-2) << name << " batch " << batch;
-      EXPECT_EQ(0, std::memcmp(normed.data(), again.data(), normed.size() * sizeof(float)))
-          << name << " batch " << batch << ": repeated runs differ";
-      EXPECT_LT(relative_error(normed, unfused), 1e-3) << name << " batch " << batch;
-      model.set_cluster_end(false);
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, open_end.data());
-      model.set_cluster_end(true);
-      EXPECT_LT(relative_error(open_end, normed), 1e-5) << name << " batch " << batch;
-      EXPECT_LT(relative_error(open_end, ref), 1e-2) << name << " batch " << batch;
-    }
-  }
 }
 
 // The small chunks' projections on the row-block matmul where it beats cuBLASLt (the default

@@ -95,44 +95,4 @@ int row_block_matmul_columns(int rows, int out_features);
 int row_block_matmul_choice(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_workspace,
                             cudaStream_t stream);
 
-// LN + projection in one kernel for a pre-norm model's float32 stream (sm_90a), in place of the
-// LayerNorm kernel and the matmul that reads its bf16 output back:
-//   out = epilogue(bf16(LN(x) * ln_weight + ln_bias) weight^T + bias)   (bf16 out; bias, ReLU)
-// The row-block matmul with the block's 64 rows of x bulk-copied in and normalised in shared
-// memory with the LayerNorm kernel's arithmetic, so the products read the operand bits the
-// LayerNorm kernel would have written, and the outputs equal the unfused pair's bit for bit.
-// Pairs with cpu_ops::layernorm rounded to bf16, then cpu_ops::linear or cpu_ops::linear_relu.
-struct NormedRowBlockArgs {
-  const float* x = nullptr;          // (rows, channels): the float32 residual stream, read only
-  const float* ln_weight = nullptr;  // (channels)
-  const float* ln_bias = nullptr;    // (channels)
-  float eps = 1e-5f;
-  const void* weight = nullptr;  // (outputs, channels) bf16: nn.Linear's layout
-  const void* bias = nullptr;    // (outputs) bf16, or nullptr for none
-  void* out = nullptr;           // (rows, outputs) bf16
-  int rows = 0, channels = 0, outputs = 0;
-  bool relu = false;  // ReLU after the bias
-  int columns = 0;    // tile width (16 to 128, multiples of 16); 0: row_block_matmul_columns's
-};
-
-// Whether the kernel runs this shape at this tile width here: the row-block matmul's device and
-// width rules, d_model a multiple of 8 from 64 to 512, and the width's shared memory (the block's
-// rows as float32 and as bf16, and the weight's ring) within the device's limit. Otherwise false,
-// with *why saying which rule failed.
-bool normed_row_block_supports(int channels, int outputs, int columns, std::string* why = nullptr);
-
-// Enqueues it on `stream` (capturable once the first launch of the width has set the kernel's
-// attributes). Throws std::invalid_argument for a shape, width or device normed_row_block_supports
-// refuses, a missing operand or one not 16-byte aligned.
-void launch_normed_row_block_matmul(const NormedRowBlockArgs& args, cudaStream_t stream);
-
-// The width at which the normed row-block matmul runs this LN + projection in the least device
-// time, or 0 where the LayerNorm kernel and the projection as the engine runs it (the row-block
-// matmul at plain_columns, or cuBLASLt's pick at 0) take less than every width. Timed once a
-// process and shape as CUDA graphs (not capturable), as row_block_matmul_choice is;
-// RISKSTAR_LT_REPORT=1 prints each choice on stderr. always: the fastest width even where the
-// unfused pair is faster (tests take the kernel whatever the timing says).
-int normed_row_block_choice(const NormedRowBlockArgs& args, int plain_columns, LtGemm& lt,
-                            void* lt_workspace, cudaStream_t stream, bool always = false);
-
 }  // namespace riskstar::cuda

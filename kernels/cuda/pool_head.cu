@@ -1,7 +1,6 @@
 // Mean-pool and output-linear kernels (see pool_head.cuh).
 #include "kernels/cuda/pool_head.cuh"
 
-#include <cooperative_groups.h>
 #include <cuda_bf16.h>
 
 #include <stdexcept>
@@ -191,46 +190,12 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   }
 }
 
-// A query's blocks in one cluster (kCluster): each block writes its share of the pool to
-// partial[b, chunk], and after the cluster barrier (release and acquire at cluster scope: the
-// shares are visible to every block of the cluster) every block adds all the shares in chunk order
-// into pooled, so that each can run its own share of the head's outputs. Every block gets the same
-// bits, whatever the order the blocks finish in.
-__device__ __forceinline__ void pool_in_cluster(const float* block_share_source, int width,
-                                                float* __restrict__ partial, long b, int chunk,
-                                                int chunks, int channels, int tokens,
-                                                float* pooled) {
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
-  float* block_partial = partial + (b * chunks + chunk) * channels;
-  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
-    float total = 0.0f;
-#pragma unroll
-    for (int w = 0; w < kNormPoolWarps; ++w) total += block_share_source[w * width + c];
-    block_partial[c] = total;
-  }
-  cooperative_groups::this_cluster().sync();
-  for (int c = threadIdx.x; c < channels; c += blockDim.x) {
-    float total = 0.0f;
-    for (int k = 0; k < chunks; ++k) total += __ldcg(partial + (b * chunks + k) * channels + c);
-    pooled[c] = total / tokens;
-  }
-  __syncthreads();
-#else
-  (void)block_share_source, (void)width, (void)partial, (void)b, (void)chunk, (void)chunks;
-  (void)channels, (void)tokens, (void)pooled;
-  __trap();  // launched on compute capability 9.0 devices only
-#endif
-}
-
 // The same end with the rows in lane groups (vector_rows.cuh: G lanes a row, V vectors of 8
 // channels a lane): each block's kRows rows (16, or 64 for large grids), a pass of 8 x 32 / G
 // rows at a time with kUnroll passes' loads in flight; each lane's column sums over its rows,
 // then over the warp's groups and the block's warps in a fixed order. The head likewise: a group
-// per output, two outputs a group per step. kCluster: the query's blocks form one cluster
-// (pool_in_cluster) and block `chunk` computes head outputs [chunk kRows, (chunk + 1) kRows), so
-// that a small batch's head is spread over the cluster instead of run by the last block alone;
-// it is launched as a dependent launch and so waits for the previous grid before it reads x.
-template <typename XT, typename Scalar, int G, int V, int kRows, bool kCluster = false>
+// per output, two outputs a group per step.
+template <typename XT, typename Scalar, int G, int V, int kRows>
 __global__ void __launch_bounds__(kNormPoolWarps * 32)
     layernorm_pool_head_vector_kernel(const XT* __restrict__ x,
                                       const float* __restrict__ norm_weight,
@@ -244,11 +209,7 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   constexpr int kGroups = 32 / G;
   constexpr int kPassRows = kNormPoolWarps * kGroups;
   constexpr int kPasses = (kRows + kPassRows - 1) / kPassRows;
-  // The cluster's blocks have few rows each and are alone on their multiprocessors: more rows'
-  // loads in flight (each pass is a round trip to memory on the single query's path).
-  constexpr int kUnroll =
-      kCluster ? (kPasses < (V <= 1 ? 4 : 2) ? kPasses : (V <= 1 ? 4 : 2))
-               : (V <= 2 && kPasses % 2 == 0 ? 2 : 1);
+  constexpr int kUnroll = V <= 2 && kPasses % 2 == 0 ? 2 : 1;
   __shared__ __align__(16) float warp_sums[kNormPoolWarps][kWidth];
   __shared__ __align__(16) float pooled[kWidth];
   const int lane = threadIdx.x & 31;
@@ -260,16 +221,6 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
   bool valid[V];
   float gamma[V][8], beta[V][8];
   load_row_affine<G, V>(norm_weight, norm_bias, channels, member, valid, gamma, beta);
-  if constexpr (kCluster) {
-    // The block's head rows into L2 while the previous kernel finishes (model weights).
-    const int first = chunk * kRows, count = min(kRows, tokens - first);
-    const char* rows = reinterpret_cast<const char*>(head_weight + static_cast<long>(first) * channels);
-    const long bytes = static_cast<long>(count) * channels * sizeof(Scalar);
-    for (long offset = 128L * threadIdx.x; offset < bytes; offset += 128L * blockDim.x)
-      asm volatile("prefetch.global.L2 [%0];\n" ::"l"(rows + offset));
-    wait_for_previous_grid();
-    allow_next_grid();
-  }
 
   float column[V][8];
 #pragma unroll
@@ -319,24 +270,18 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
       for (int e = 0; e < 8; ++e) warp_sums[warp][c + e] = column[v][e];
     }
   }
-  if constexpr (kCluster) {
-    __syncthreads();
-    pool_in_cluster(&warp_sums[0][0], kWidth, partial, b, chunk, chunks, channels, tokens, pooled);
-  } else if (!pool_across_blocks(warp_sums, partial, arrivals, b, chunk, chunks, channels, tokens,
-                                 pooled)) {
+  if (!pool_across_blocks(warp_sums, partial, arrivals, b, chunk, chunks, channels, tokens,
+                          pooled))
     return;
-  }
 
-  // The head: group g of warp w takes outputs first + (w kGroups + g) + k kStride, two at a time.
+  // The head: group g of warp w takes outputs (w kGroups + g) + k kStride, two at a time.
   constexpr int kStride = kNormPoolWarps * kGroups;
-  const int first = kCluster ? chunk * kRows : 0;
-  const int end = kCluster ? min(tokens, first + kRows) : tokens;
-  for (int base = first + warp * kGroups + lane / G; base - lane / G < end; base += 2 * kStride) {
+  for (int base = warp * kGroups + lane / G; base - lane / G < tokens; base += 2 * kStride) {
     float sum[2] = {0.0f, 0.0f};
 #pragma unroll
     for (int u = 0; u < 2; ++u) {
       const int j = base + u * kStride;
-      if (j >= end) continue;
+      if (j >= tokens) continue;
 #pragma unroll
       for (int v = 0; v < V; ++v) {
         if (!valid[v]) continue;
@@ -351,7 +296,7 @@ __global__ void __launch_bounds__(kNormPoolWarps * 32)
     for (int u = 0; u < 2; ++u) {
       const int j = base + u * kStride;
       const float total = group_sum<G>(sum[u]);
-      if (member == 0 && j < end) out[b * tokens + j] = (total + head_bias[j]) * scale + offset;
+      if (member == 0 && j < tokens) out[b * tokens + j] = (total + head_bias[j]) * scale + offset;
     }
   }
 }
@@ -431,84 +376,6 @@ void launch_layernorm_pool_vector_variant(const XT* x, const float* norm_weight,
   CUDA_CHECK(cudaGetLastError());
 }
 
-// The cluster end: kRows rows a block, ceil(tokens / kRows) blocks (at most 8) a query's cluster.
-template <typename XT, typename Scalar, int G, int V, int kRows>
-void launch_cluster_end_rows(const XT* x, const float* norm_weight, const float* norm_bias,
-                             float eps, const Scalar* head_weight, const float* head_bias,
-                             int batch, int tokens, int channels, float scale, float offset,
-                             float* partial, float* out, cudaStream_t stream) {
-  const unsigned chunks = static_cast<unsigned>((tokens + kRows - 1) / kRows);
-  launch_dependent_in_clusters(layernorm_pool_head_vector_kernel<XT, Scalar, G, V, kRows, true>,
-                               chunks, dim3(chunks, batch), kNormPoolWarps * 32, 0, stream, x,
-                               norm_weight, norm_bias, eps, head_weight, head_bias, tokens,
-                               channels, scale, offset, partial, static_cast<unsigned*>(nullptr),
-                               out);
-}
-
-template <typename XT, typename Scalar, int G, int V>
-void launch_cluster_end_variant(const XT* x, const float* norm_weight, const float* norm_bias,
-                                float eps, const Scalar* head_weight, const float* head_bias,
-                                int batch, int tokens, int channels, float scale, float offset,
-                                float* partial, float* out, cudaStream_t stream) {
-  const int rows = cluster_end_rows_per_block(tokens);
-#define RISKSTAR_CLUSTER_END(R)                                                                 \
-  if (rows == R)                                                                                \
-    return launch_cluster_end_rows<XT, Scalar, G, V, R>(x, norm_weight, norm_bias, eps,         \
-                                                         head_weight, head_bias, batch, tokens, \
-                                                         channels, scale, offset, partial, out, \
-                                                         stream)
-  RISKSTAR_CLUSTER_END(16);
-  RISKSTAR_CLUSTER_END(32);
-  RISKSTAR_CLUSTER_END(64);
-  RISKSTAR_CLUSTER_END(128);
-#undef RISKSTAR_CLUSTER_END
-}
-
-int cluster_end_rows_per_block(int tokens) {
-  for (int rows = 16; rows <= 128; rows *= 2)
-    if ((tokens + rows - 1) / rows <= kClusterEndBlocks) return rows;
-  return 0;
-}
-
-bool cluster_end_supports(int tokens, int channels) {
-  static const bool clusters = current_device_attribute(cudaDevAttrComputeCapabilityMajor) >= 9;
-  return clusters && cluster_end_rows_per_block(tokens) > 0 && vector_row_lanes(channels) != 0;
-}
-
-template <typename Scalar, typename XT>
-void launch_layernorm_mean_pool_head_in_clusters(const XT* x, const float* norm_weight,
-                                                 const float* norm_bias, float eps,
-                                                 const Scalar* head_weight,
-                                                 const float* head_bias, int batch, int tokens,
-                                                 int channels, float scale, float offset,
-                                                 float* partial, float* out,
-                                                 cudaStream_t stream) {
-  if (!cluster_end_supports(tokens, channels) || batch < 0 || batch > 65535)
-    throw std::invalid_argument(
-        "cluster end: " + std::to_string(batch) + " queries of " + std::to_string(tokens) +
-        " tokens x " + std::to_string(channels) + " channels on this device (needs compute "
-        "capability 9.0, at most 1,024 tokens and 65,535 queries, channels a multiple of 8 from "
-        "64 to 1,024)");
-  if (!vector_aligned({x, norm_weight, norm_bias, head_weight, partial}))
-    throw std::invalid_argument("cluster end: x, the norm's weight and bias, the head's weight "
-                                "and partial must be 16-byte aligned");
-  if (batch == 0) return;
-  const int lanes = vector_row_lanes(channels), depth = vector_row_depth(channels);
-#define RISKSTAR_CLUSTER_END(G, V)                                                              \
-  if (lanes == G && depth == V)                                                                 \
-    return launch_cluster_end_variant<XT, Scalar, G, V>(x, norm_weight, norm_bias, eps,         \
-                                                        head_weight, head_bias, batch, tokens,  \
-                                                        channels, scale, offset, partial, out,  \
-                                                        stream)
-  RISKSTAR_CLUSTER_END(8, 1);
-  RISKSTAR_CLUSTER_END(16, 1);
-  RISKSTAR_CLUSTER_END(32, 1);
-  RISKSTAR_CLUSTER_END(32, 2);
-  RISKSTAR_CLUSTER_END(32, 3);
-  RISKSTAR_CLUSTER_END(32, 4);
-#undef RISKSTAR_CLUSTER_END
-}
-
 template <typename Scalar, typename XT>
 void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
                                      const float* norm_bias, float eps, const Scalar* head_weight,
@@ -555,13 +422,5 @@ RISKSTAR_NORM_POOL_INSTANCE(float, float)
 RISKSTAR_NORM_POOL_INSTANCE(__nv_bfloat16, float)
 RISKSTAR_NORM_POOL_INSTANCE(__nv_bfloat16, __nv_bfloat16)
 #undef RISKSTAR_NORM_POOL_INSTANCE
-
-#define RISKSTAR_CLUSTER_END_INSTANCE(Scalar, XT)                                                \
-  template void launch_layernorm_mean_pool_head_in_clusters<Scalar, XT>(                        \
-      const XT*, const float*, const float*, float, const Scalar*, const float*, int, int, int,  \
-      float, float, float*, float*, cudaStream_t);
-RISKSTAR_CLUSTER_END_INSTANCE(float, float)
-RISKSTAR_CLUSTER_END_INSTANCE(__nv_bfloat16, float)
-#undef RISKSTAR_CLUSTER_END_INSTANCE
 
 }  // namespace riskstar::cuda

@@ -32,30 +32,4 @@ void launch_layernorm_mean_pool_head(const XT* x, const float* norm_weight,
                                      float scale, float offset, float* partial,
                                      unsigned* arrivals, float* out, cudaStream_t stream);
 
-// Pre-norm's end for a small batch (the single query's among them) in one launch, as
-// launch_layernorm_mean_pool_head computes it, with each query's blocks in one thread-block
-// cluster: the blocks share their pool partials through `partial` behind a cluster barrier, and
-// each block then computes its own share of the head's outputs, where the other kernel leaves the
-// whole head to the query's last block (1.8x slower than ln_f, pool and head as three kernels at
-// one query, bench/HISTORY.md v5). Launched as a dependent launch (dependent_launch.h). Throws
-// std::invalid_argument where cluster_end_supports refuses the shape, for more than 65,535
-// queries, or for an operand not 16-byte aligned. partial holds
-// layernorm_pool_partial_floats(B, T, C) floats.
-template <typename Scalar, typename XT>
-void launch_layernorm_mean_pool_head_in_clusters(const XT* x, const float* norm_weight,
-                                                 const float* norm_bias, float eps,
-                                                 const Scalar* head_weight,
-                                                 const float* head_bias, int batch, int tokens,
-                                                 int channels, float scale, float offset,
-                                                 float* partial, float* out, cudaStream_t stream);
-
-// Whether this device and shape take the cluster end: compute capability 9.0 or newer, at most
-// 1,024 tokens, channels a multiple of 8 from 64 to 1,024.
-bool cluster_end_supports(int tokens, int channels);
-
-// The cluster end's blocks a query (at most kClusterEndBlocks, the portable cluster size) take
-// this many token rows each: the fewest of 16, 32, 64 and 128 that fit, 0 over 1,024 tokens.
-constexpr int kClusterEndBlocks = 8;
-int cluster_end_rows_per_block(int tokens);
-
 }  // namespace riskstar::cuda

@@ -73,8 +73,6 @@ class CudaTransformer::Engine {
   virtual bool bf16_residual_active() const = 0;
   virtual void set_fused_final_pool(bool enabled) = 0;
   virtual bool fused_final_pool_active() const = 0;
-  virtual void set_cluster_end(bool enabled) = 0;
-  virtual bool cluster_end_active() const = 0;
   virtual void set_norm_matmul(bool enabled) = 0;
   virtual bool norm_matmul_active() const = 0;
   virtual void set_norm_ffn(bool enabled) = 0;
@@ -86,8 +84,6 @@ class CudaTransformer::Engine {
   virtual bool cluster_matmul_applies(int count) const = 0;
   virtual void set_row_block_matmul(bool enabled) = 0;
   virtual bool row_block_matmul_active() const = 0;
-  virtual void set_normed_row_block(bool enabled, bool always) = 0;
-  virtual bool normed_row_block_active() const = 0;
   virtual bool row_block_matmul_applies(int count) const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
@@ -244,7 +240,6 @@ class EngineImpl final : public CudaTransformer::Engine {
       row_block_matmul_supported_ = cluster_matmul_supported_;  // the same device and width rules
       set_row_block_matmul(CudaTransformer::default_row_block_matmul());
     }
-    cluster_end_supported_ = cuda::cluster_end_supports(config_.tokens(), config_.d_model);
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
   }
 
@@ -425,22 +420,10 @@ class EngineImpl final : public CudaTransformer::Engine {
     // of up to 8 queries (the single-query graph among them) keep the unfused end.
     enabled = enabled && config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
               chunk_ <= 65535;
-    if (enabled != fused_final_pool_ && cluster_end_active_if(enabled) != cluster_end_active())
-      drop_single_query_graph();  // the single query's end changes
     fused_final_pool_ = enabled;
     if (enabled) allocate_lane_extras();
   }
   bool fused_final_pool_active() const override { return fused_final_pool_; }
-
-  void set_cluster_end(bool enabled) override {
-    if (enabled == cluster_end_) return;
-    cluster_end_ = enabled;
-    drop_single_query_graph();
-  }
-  bool cluster_end_active() const override { return cluster_end_active_if(fused_final_pool_); }
-  bool cluster_end_active_if(bool fused_final_pool) const {
-    return fused_final_pool && cluster_end_ && cluster_end_supported_;
-  }
 
   void set_norm_matmul(bool enabled) override { norm_matmul_ = enabled && norm_matmul_supported_; }
   bool norm_matmul_active() const override { return norm_matmul_; }
@@ -474,15 +457,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     row_block_matmul_ = enabled;
   }
   bool row_block_matmul_active() const override { return row_block_matmul_; }
-  void set_normed_row_block(bool enabled, bool always) override {
-    if (enabled != normed_row_block_ || always != normed_row_block_always_) {
-      drop_single_query_graph();
-      normed_widths_.clear();
-    }
-    normed_row_block_ = enabled;
-    normed_row_block_always_ = always;
-  }
-  bool normed_row_block_active() const override { return normed_row_block_; }
   // The same chunks, where the cluster matmul does not take them.
   bool row_block_matmul_applies(int count) const override {
     return row_block_matmul_ && !cluster_matmul_applies(count) && !on_bf16_stream(count) &&
@@ -849,7 +823,16 @@ class EngineImpl final : public CudaTransformer::Engine {
         cuda::launch_cluster_matmul(args, lane_->stream);
         return;
       }
-      args.columns = row_block_width(args);
+      const RowBlockShape shape{rows, in_features, out_features, static_cast<int>(out_type),
+                                static_cast<int>(epilogue), accumulate};
+      auto known = row_block_widths_.find(shape);
+      if (known == row_block_widths_.end())
+        known = row_block_widths_
+                    .emplace(shape, cuda::row_block_matmul_choice(args, gemm_,
+                                                                  lane_gemm_workspace(),
+                                                                  lane_->stream))
+                    .first;
+      args.columns = known->second;
       if (args.columns > 0) {
         cuda::launch_row_block_matmul(args, lane_->stream);
         return;
@@ -857,67 +840,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     }
     gemm_.run(element_type<Scalar>(), out_type, in, weight, bias, out, rows, in_features,
               out_features, epilogue, lane_->stream, accumulate, lane_gemm_workspace());
-  }
-
-  // The row-block matmul's width for this projection, 0 for cuBLASLt (timed at first use).
-  int row_block_width(const cuda::ClusterMatmulArgs& args) {
-    const RowBlockShape shape{args.rows, args.in_features, args.out_features,
-                              static_cast<int>(args.out_type), static_cast<int>(args.epilogue),
-                              args.accumulate};
-    auto known = row_block_widths_.find(shape);
-    if (known == row_block_widths_.end())
-      known = row_block_widths_
-                  .emplace(shape, cuda::row_block_matmul_choice(args, gemm_,
-                                                                lane_gemm_workspace(),
-                                                                lane_->stream))
-                  .first;
-    return known->second;
-  }
-
-  // LN (ln1 or ln2 of `layer`) + QKV or fc1 of the float32 stream x as one normed row-block
-  // matmul: its arguments, and the width it runs at (0: the LayerNorm kernel and `project`),
-  // timed at first use beside the pair it replaces.
-  cuda::NormedRowBlockArgs normed_projection(const Layer& layer, bool fc1, const float* x,
-                                             int rows, void* out) const {
-    cuda::NormedRowBlockArgs args;
-    args.x = x;
-    args.ln_weight = (fc1 ? layer.ln2_weight : layer.ln1_weight).get();
-    args.ln_bias = (fc1 ? layer.ln2_bias : layer.ln1_bias).get();
-    args.eps = config_.layer_norm_eps;
-    args.weight = (fc1 ? layer.fc1_weight : layer.qkv_weight).get();
-    args.bias = (fc1 ? layer.fc1_bias : layer.qkv_bias).get();
-    args.out = out;
-    args.rows = rows;
-    args.channels = config_.d_model;
-    args.outputs = fc1 ? config_.d_ff : 3 * config_.d_model;
-    args.relu = fc1;
-    return args;
-  }
-  int normed_width(const float* x, int rows, bool fc1) {
-    const auto key = std::make_pair(rows, fc1);
-    auto known = normed_widths_.find(key);
-    if (known != normed_widths_.end()) return known->second;
-    int width = 0;
-    const int C = config_.d_model, N = fc1 ? config_.d_ff : 3 * C;
-    if (cuda::normed_row_block_supports(C, N, 16)) {
-      const Layer& layer = layers_[0];
-      cuda::ClusterMatmulArgs plain;
-      plain.in = lane_->normed.get();
-      plain.weight = (fc1 ? layer.fc1_weight : layer.qkv_weight).get();
-      plain.bias = (fc1 ? layer.fc1_bias : layer.qkv_bias).get();
-      plain.out = fc1 ? static_cast<void*>(lane_->hidden.get()) : lane_->qkv.get();
-      plain.rows = rows;
-      plain.in_features = C;
-      plain.out_features = N;
-      plain.out_type = cuda::ElementType::bf16;
-      plain.epilogue = fc1 ? cuda::GemmEpilogue::bias_relu : cuda::GemmEpilogue::bias;
-      width = cuda::normed_row_block_choice(normed_projection(layer, fc1, x, rows, plain.out),
-                                            row_block_width(plain), gemm_,
-                                            lane_gemm_workspace(), lane_->stream,
-                                            normed_row_block_always_);
-    }
-    normed_widths_.emplace(key, width);
-    return width;
   }
 
   void run_norm_matmul(const __nv_bfloat16* x, const DeviceBuffer<float>& ln_weight,
@@ -1268,12 +1190,8 @@ class EngineImpl final : public CudaTransformer::Engine {
     // chunks of more than 8 queries. At one query the kernel measured 1.8x slower than the
     // three it merges (16.6-19.3 against 9.1 us, compact-256 on an H200, bench/HISTORY.md v5
     // measured): a query's head then runs in one block.
-    // Up to 8 queries on the float32 stream take the cluster end instead (one launch, each
-    // query's head spread over its cluster; set_cluster_end), where the device has clusters.
-    const bool ends_fused = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0;
-    const bool final_pool = ends_fused && count > kSmallBatchMax;
-    const bool cluster_end =
-        ends_fused && !kBf16Stream && count <= kSmallBatchMax && cluster_end_active();
+    const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
+                            count > kSmallBatchMax;
     // LN1 + QKV and LN2 + fc1 as normed matmuls: the normed rows never reach device memory.
     // LN2 + fc1 + fc2 as the normed FFN: neither the normed rows nor the hidden do.
     bool normed_matmuls = false, normed_ffn = false;
@@ -1286,18 +1204,9 @@ class EngineImpl final : public CudaTransformer::Engine {
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
-    // LN1 + QKV and LN2 + fc1 of a small chunk's float32 stream as normed row-block matmuls,
-    // where the timed choice found them faster than the LayerNorm kernel and the projection.
-    int qkv_normed = 0, fc1_normed = 0;
-    if constexpr (std::is_same_v<Scalar, __nv_bfloat16> && !kBf16Stream) {
-      if (pre && L > 0 && how == Projector::row_block && normed_row_block_) {
-        qkv_normed = normed_width(x, rows, false);
-        fc1_normed = normed_width(x, rows, true);
-      }
-    }
     for (int i = 0; i < L; ++i) {
       Layer& layer = layers_[i];
-      if (pre && i == 0 && !normed_matmuls && qkv_normed == 0) {
+      if (pre && i == 0 && !normed_matmuls) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps,
@@ -1309,14 +1218,7 @@ class EngineImpl final : public CudaTransformer::Engine {
           run_norm_matmul(x, layer.ln1_weight, layer.ln1_bias, layer.qkv_image, layer.qkv_bias,
                           rows, 3 * C, false, lane_->qkv.get());
       }
-      if constexpr (!kBf16Stream) {
-        if (qkv_normed > 0) {
-          cuda::NormedRowBlockArgs args = normed_projection(layer, false, x, rows, lane_->qkv.get());
-          args.columns = qkv_normed;
-          cuda::launch_normed_row_block_matmul(args, lane_->stream);
-        }
-      }
-      if (!normed_matmuls && qkv_normed == 0)
+      if (!normed_matmuls)
         project(how, kScalar, lane_->normed.get(), layer.qkv_weight.get(),
                 layer.qkv_bias.get(), lane_->qkv.get(), rows, C, 3 * C, cuda::GemmEpilogue::bias);
       cuda::launch_attention<Scalar>(lane_->qkv.get(), count, T, C, config_.n_heads,
@@ -1337,13 +1239,6 @@ class EngineImpl final : public CudaTransformer::Engine {
         if constexpr (kBf16Stream)
           run_norm_matmul(x, layer.ln2_weight, layer.ln2_bias, layer.fc1_image, layer.fc1_bias,
                           rows, F, true, lane_->hidden.get());
-      } else if (pre && fc1_normed > 0) {
-        if constexpr (!kBf16Stream) {
-          cuda::NormedRowBlockArgs args =
-              normed_projection(layer, true, x, rows, lane_->hidden.get());
-          args.columns = fc1_normed;
-          cuda::launch_normed_row_block_matmul(args, lane_->stream);
-        }
       } else if (pre) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln2_weight.get(),
@@ -1355,7 +1250,7 @@ class EngineImpl final : public CudaTransformer::Engine {
                                                 layer.ln1_bias.get(), rows, C, eps,
                                                 lane_->normed.get(), lane_->stream);
       }
-      if (!normed_matmuls && !normed_ffn && fc1_normed == 0)
+      if (!normed_matmuls && !normed_ffn)
         project(how, kScalar, lane_->normed.get(), layer.fc1_weight.get(),
                 layer.fc1_bias.get(), lane_->hidden.get(), rows, C, F,
                 cuda::GemmEpilogue::bias_relu);
@@ -1365,7 +1260,7 @@ class EngineImpl final : public CudaTransformer::Engine {
                 stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
                 cuda::GemmEpilogue::bias, true);
       const bool last = i + 1 == L;
-      if (pre && !last && (normed_matmuls || qkv_normed > 0)) {
+      if (pre && !last && normed_matmuls) {
         // The next block's QKV normalises x itself.
       } else if (pre && !last) {
         // The next block's LN1.
@@ -1373,7 +1268,7 @@ class EngineImpl final : public CudaTransformer::Engine {
                                                 nullptr, layers_[i + 1].ln1_weight.get(),
                                                 layers_[i + 1].ln1_bias.get(), rows, C, eps,
                                                 lane_->normed.get(), lane_->stream);
-      } else if (pre && (final_pool || cluster_end)) {
+      } else if (pre && final_pool) {
         // ln_f comes with the pool, below.
       } else if (pre) {
         // x = ln_f(x): x is not needed afterwards, so ln_f's output overwrites it.
@@ -1401,13 +1296,7 @@ class EngineImpl final : public CudaTransformer::Engine {
           head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
           lane_->final_pool_partial.get(), lane_->final_pool_arrivals.get(), out, lane_->stream);
     }
-    if (cluster_end) {
-      cuda::launch_layernorm_mean_pool_head_in_clusters<Scalar>(
-          x, final_norm_weight_.get(), final_norm_bias_.get(), eps, head_weight_.get(),
-          head_bias_.get(), count, T, C, config_.output_scale, config_.output_offset,
-          lane_->final_pool_partial.get(), out, lane_->stream);
-    }
-    if (!final_pool && !cluster_end)
+    if (!final_pool)
       cuda::launch_mean_pool_head<Scalar>(x, head_weight_.get(), head_bias_.get(), count, T,
                                           C, config_.output_scale, config_.output_offset,
                                           lane_->pooled.get(), out, lane_->stream);
@@ -1471,10 +1360,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool fused_ffn_supported_ = false;
   // The fused ln_f + pool of the per-op path (set_fused_final_pool), for chunks up to chunk_.
   bool fused_final_pool_ = false;
-  // Its cluster form for chunks of up to 8 queries (set_cluster_end), and whether the device and
-  // the model's shape take it (cuda::cluster_end_supports, asked once).
-  bool cluster_end_ = CudaTransformer::default_cluster_end();
-  bool cluster_end_supported_ = false;
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
   DeviceBuffer<__nv_bfloat16> fused_weight_stream_;  // the fused kernel's weight ring source
   DeviceBuffer<unsigned char> fused_layer_params_;     // its blocks' small parameters
@@ -1509,11 +1394,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   // here so that a pass's projections skip that function's process-wide lock.
   using RowBlockShape = std::tuple<int, int, int, int, int, bool>;
   std::map<RowBlockShape, int> row_block_widths_;
-  // LN + QKV and LN + fc1 of those chunks on the normed row-block matmul (set_normed_row_block)
-  // where it wins, and its width by (rows, fc1) from cuda::normed_row_block_choice (0: unfused).
-  bool normed_row_block_ = CudaTransformer::default_normed_row_block();
-  bool normed_row_block_always_ = false;  // the fastest width even where unfused is faster
-  std::map<std::pair<int, bool>, int> normed_widths_;
   // LN2 + fc1 + fc2 as the normed FFN on the bf16 stream (set_norm_ffn), for chunks of
   // kNormFfnMinBatch queries or more.
   bool norm_ffn_prepared_ = false;
@@ -1566,8 +1446,6 @@ bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused
 void CudaTransformer::set_bf16_residual(bool enabled) { engine_->set_bf16_residual(enabled); }
 void CudaTransformer::set_fused_final_pool(bool enabled) { engine_->set_fused_final_pool(enabled); }
 bool CudaTransformer::fused_final_pool_active() const { return engine_->fused_final_pool_active(); }
-void CudaTransformer::set_cluster_end(bool enabled) { engine_->set_cluster_end(enabled); }
-bool CudaTransformer::cluster_end_active() const { return engine_->cluster_end_active(); }
 bool CudaTransformer::bf16_residual_active() const { return engine_->bf16_residual_active(); }
 void CudaTransformer::set_norm_matmul(bool enabled) { engine_->set_norm_matmul(enabled); }
 bool CudaTransformer::norm_matmul_active() const { return engine_->norm_matmul_active(); }
@@ -1584,10 +1462,6 @@ bool CudaTransformer::cluster_matmul_applies(int chunk) const {
 }
 void CudaTransformer::set_row_block_matmul(bool enabled) { engine_->set_row_block_matmul(enabled); }
 bool CudaTransformer::row_block_matmul_active() const { return engine_->row_block_matmul_active(); }
-void CudaTransformer::set_normed_row_block(bool enabled, bool always) {
-  engine_->set_normed_row_block(enabled, always);
-}
-bool CudaTransformer::normed_row_block_active() const { return engine_->normed_row_block_active(); }
 bool CudaTransformer::row_block_matmul_applies(int chunk) const {
   return engine_->row_block_matmul_applies(chunk);
 }
@@ -1641,12 +1515,6 @@ bool CudaTransformer::default_fused_final_pool() {
   return value == nullptr || std::string(value) != "unfused";
 }
 
-// The cluster end (set_cluster_end) unless RISKSTAR_CUDA_CLUSTER_END=0.
-bool CudaTransformer::default_cluster_end() {
-  const char* value = std::getenv("RISKSTAR_CUDA_CLUSTER_END");
-  return value == nullptr || std::string(value) != "0";
-}
-
 // RISKSTAR_CUDA_NORM_MATMUL=1 or =0 decides; unset, on (where the kernel takes the model:
 // set_norm_matmul). Since the normed FFN became the default (bench/HISTORY.md "v28") it does LN1 +
 // QKV of chunks of 64 queries or more, and LN2 + fc1 too under 64 at d_model 128 only
@@ -1683,13 +1551,6 @@ bool CudaTransformer::default_cluster_matmul() {
 // cuBLASLt on that shape first (bench/HISTORY.md "v31").
 bool CudaTransformer::default_row_block_matmul() {
   const char* value = std::getenv("RISKSTAR_CUDA_ROW_BLOCK_MATMUL");
-  return value == nullptr || std::string(value) != "0";
-}
-
-// On unless RISKSTAR_CUDA_NORMED_ROW_BLOCK=0: where it takes LN + a projection, it was timed
-// against the LayerNorm kernel and that projection first.
-bool CudaTransformer::default_normed_row_block() {
-  const char* value = std::getenv("RISKSTAR_CUDA_NORMED_ROW_BLOCK");
   return value == nullptr || std::string(value) != "0";
 }
 

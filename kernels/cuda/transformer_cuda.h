@@ -156,16 +156,6 @@ class CudaTransformer {
   bool fused_final_pool_active() const;
   // The end a model starts with: fused unless RISKSTAR_CUDA_FINAL_POOL=unfused.
   static bool default_fused_final_pool();
-  // Where the fused end is on, chunks of up to 8 queries on the float32 stream (the single
-  // query's graph among them) take it too, as one thread-block cluster a query (at most 8 blocks):
-  // the blocks share the pool's partial sums behind a cluster barrier and each computes its own
-  // share of the head's outputs (cuda::launch_layernorm_mean_pool_head_in_clusters; compute
-  // capability 9.0). One launch instead of ln_f, the pool and the head. On by default
-  // (default_cluster_end); cluster_end_active says whether this model and device take it.
-  void set_cluster_end(bool enabled);
-  bool cluster_end_active() const;
-  // On unless RISKSTAR_CUDA_CLUSTER_END=0.
-  static bool default_cluster_end();
 
   // bf16 pre-norm models of d_model 128 or 256 (d_ff a multiple of 64) can run LN1 + QKV
   // and LN2 + fc1 of the bf16 stream's per-op pass as normed matmuls
@@ -229,18 +219,6 @@ class CudaTransformer {
   bool row_block_matmul_active() const;
   bool row_block_matmul_applies(int chunk) const;
   static bool default_row_block_matmul();
-
-  // Where those chunks' projections take the row-block matmul, a pre-norm bf16 model's LN1 + QKV
-  // and LN2 + fc1 can each run as one normed row-block matmul (kernels/cuda/cluster_matmul.cuh:
-  // the LayerNorm of the block's rows of the float32 stream as the matmul's prologue, with the
-  // LayerNorm kernel's arithmetic, so the outputs do not change), in place of the LayerNorm
-  // kernel and the projection: one launch less each. Taken per shape where a timing at first use
-  // (cuda::normed_row_block_choice) finds it faster than that pair. On by default
-  // (default_normed_row_block; RISKSTAR_CUDA_NORMED_ROW_BLOCK=0 turns it off); a change drops the
-  // single-query graph. always: at its fastest width even where the pair is faster (tests).
-  void set_normed_row_block(bool enabled, bool always = false);
-  bool normed_row_block_active() const;
-  static bool default_normed_row_block();
 
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
