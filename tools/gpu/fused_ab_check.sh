@@ -3,8 +3,8 @@
 # one call: the 8 fused tests, the resident kernel's among them (a wrong result stops the call;
 # FUSED_TESTS overrides the count for an older tree), both builds' batch-1 phase profiles, the
 # compact-128 rows at 1, 8 and 12 queries (and the resident single query where the build has it)
-# in two alternating rounds, then every CUDA test
-# where 210 s are left for them (they take about 200). Logs under $OUT/logs. Carry .deps and
+# in two alternating rounds, then every CUDA test where 210 s are left for them (they take about
+# 200). Logs under $OUT/logs. Carry .deps and
 # build-attn/pack (carry.tar.xz: the stripped riskstar_tests, bench_inference_cuda and
 # profile_fused_phases of this tree; base.tar.xz: bench_inference_cuda and profile_fused_phases
 # of the tree before; optionally mid.tar.xz, the same two of a build between them, timed as a
