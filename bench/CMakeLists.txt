@@ -28,11 +28,11 @@ if(TARGET riskstar_cuda)
                              PRIVATE RISKSTAR_SOURCE_DIR="${PROJECT_SOURCE_DIR}")
 endif()
 
-# The cluster matmul against cuBLASLt op by op, with its phase stamps (a GPU tool).
+# The row-block matmul against cuBLASLt op by op, at every tile width (a GPU tool).
 if(TARGET riskstar_cuda)
-  add_executable(profile_cluster_matmul profile_cluster_matmul.cpp)
-  target_compile_options(profile_cluster_matmul PRIVATE ${RISKSTAR_WARNINGS})
-  target_link_libraries(profile_cluster_matmul PRIVATE riskstar_kernels riskstar_cuda CLI11::CLI11
+  add_executable(profile_row_block_matmul profile_row_block_matmul.cpp)
+  target_compile_options(profile_row_block_matmul PRIVATE ${RISKSTAR_WARNINGS})
+  target_link_libraries(profile_row_block_matmul PRIVATE riskstar_kernels riskstar_cuda CLI11::CLI11
                         nlohmann_json::nlohmann_json)
 endif()
 

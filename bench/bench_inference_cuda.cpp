@@ -183,8 +183,6 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
                    (model.fused_final_pool_active() ? ", fused final pool" : "") +
                    (model.norm_matmul_applies(chunk) ? ", normed matmuls" : "") +
                    (model.norm_ffn_applies(chunk) ? ", normed FFN" : ""));
-  else if (model.cluster_matmul_applies(chunk))
-    state.SetLabel("cluster matmul");
   else if (model.row_block_matmul_applies(chunk))
     state.SetLabel("row-block matmul where it wins");
 }

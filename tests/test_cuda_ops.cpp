@@ -18,7 +18,6 @@
 #include <vector>
 
 #include "kernels/cuda/attention.cuh"
-#include "kernels/cuda/cluster_matmul.cuh"
 #include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_ffn.cuh"
@@ -28,6 +27,7 @@
 #include "kernels/cuda/norm_ffn.cuh"
 #include "kernels/cuda/norm_matmul.cuh"
 #include "kernels/cuda/pool_head.cuh"
+#include "kernels/cuda/row_block_matmul.cuh"
 #include "kernels/cuda/transformer_cuda.h"
 #include "kernels/safetensors.h"
 #include "kernels/transformer_ops_cpu.h"
@@ -764,16 +764,17 @@ TEST(CudaOps, Bf16StreamLayerNormMeanPoolHeadMatchesReference) {
 // than multiprocessors (so that blocks take several tiles), column tile counts that leave groups
 // of four, two and one, both widths, with and without bias and ReLU; the output poisoned before
 // each run, repeats bit-identical.
-// The cluster matmul (split along K over a cluster, sm_90a) against cpu_ops::linear on bf16
-// operands, for every output it writes: bf16 with no bias, a bias, a bias and ReLU (qkv, fc1);
-// float32 with a bias, written and added onto a residual (proj, fc2). Shapes: the paper's four
-// projections at one query (256 rows) and at two, partial row tiles, column tiles and K steps
-// (K 72: a step and an eighth), one row, and compact-256's at three queries; the split each
-// shape got is printed. Outputs poisoned before each run; repeats bit-identical.
-TEST(CudaOps, ClusterMatmulMatchesReference) {
+// The row-block matmul (64 rows x a tile width over all of K, sm_90a) at its own width against
+// cpu_ops::linear on bf16 operands, for every output it writes: bf16 with no bias, a bias, a bias
+// and ReLU (qkv, fc1); float32 with a bias, written and added onto a residual (proj, fc2).
+// Shapes: the paper's four projections at one query (256 rows) and at two, partial row tiles,
+// column tiles and K steps (K 72: a step and an eighth), one row, and compact-256's at three
+// queries; the width each shape got is printed. Outputs poisoned before each run; repeats
+// bit-identical.
+TEST(CudaOps, RowBlockMatmulMatchesReferenceOnEveryOutput) {
   REQUIRE_GPU();
   std::string why;
-  if (!cuda::cluster_matmul_supports(864, 2592, &why)) GTEST_SKIP() << "skipped: " << why;
+  if (!cuda::row_block_matmul_supports(864, 2592, &why)) GTEST_SKIP() << "skipped: " << why;
   struct Shape {
     int rows, in, out;
   };
@@ -781,15 +782,15 @@ TEST(CudaOps, ClusterMatmulMatchesReference) {
                   Shape{256, 3456, 864}, Shape{512, 864, 2592}, Shape{100, 72, 200},
                   Shape{1, 8, 8}, Shape{768, 256, 1024}, Shape{300, 1024, 256}}) {
     const std::string where = std::to_string(s.rows) + " rows, " + std::to_string(s.in) + " -> " +
-                              std::to_string(s.out) + " (split " +
-                              std::to_string(cuda::cluster_matmul_split(s.rows, s.in, s.out)) + ")";
+                              std::to_string(s.out) + " (width " +
+                              std::to_string(cuda::row_block_matmul_columns(s.rows, s.out)) + ")";
     const auto in = rounded_bf16(uniform(std::size_t(s.rows) * s.in, -1.0f, 1.0f));
     const auto weight = rounded_bf16(uniform(std::size_t(s.out) * s.in, -0.2f, 0.2f));
     const auto bias = rounded_bf16(uniform(s.out, -0.5f, 0.5f));
     auto d_in = to_device<bf16>(in), d_weight = to_device<bf16>(weight);
     auto d_bias_bf16 = to_device<bf16>(bias);
     auto d_bias_f32 = to_device<float>(bias);
-    cuda::ClusterMatmulArgs args;
+    cuda::RowBlockMatmulArgs args;
     args.in = d_in.get();
     args.weight = d_weight.get();
     args.rows = s.rows;
@@ -813,7 +814,7 @@ TEST(CudaOps, ClusterMatmulMatchesReference) {
       for (int repeat = 0; repeat < 2; ++repeat) {
         poison(out);
         args.out = out.get();
-        cuda::launch_cluster_matmul(args, nullptr);
+        cuda::launch_row_block_matmul(args, nullptr);
         const auto got = to_host(out);
         const double error = relative_error(got, ref);
         worst = std::max(worst, error);
@@ -828,7 +829,7 @@ TEST(CudaOps, ClusterMatmulMatchesReference) {
       DeviceBuffer<float> out32(ref.size());
       poison(out32);
       args.out = out32.get();
-      cuda::launch_cluster_matmul(args, nullptr);
+      cuda::launch_row_block_matmul(args, nullptr);
       // float32 output of bf16 operands: only the order of the float32 sums differs.
       EXPECT_LT(relative_error(to_host(out32), ref), 1e-5) << where << ", float32 out";
       const auto residual = uniform(ref.size(), -1.0f, 1.0f);
@@ -838,7 +839,7 @@ TEST(CudaOps, ClusterMatmulMatchesReference) {
         auto accumulated = to_device<float>(residual);
         args.out = accumulated.get();
         args.accumulate = true;
-        cuda::launch_cluster_matmul(args, nullptr);
+        cuda::launch_row_block_matmul(args, nullptr);
         const auto got = to_host(accumulated);
         EXPECT_LT(relative_error(got, expected), 1e-5) << where << ", accumulate";
         if (repeat == 0) first32 = got;
@@ -846,7 +847,7 @@ TEST(CudaOps, ClusterMatmulMatchesReference) {
       }
       args.accumulate = false;
     }
-    std::printf("[ cluster matmul ] %s: bf16 relative error up to %.2e\n", where.c_str(), worst);
+    std::printf("[ row-block matmul ] %s: bf16 relative error up to %.2e\n", where.c_str(), worst);
   }
 }
 
@@ -869,7 +870,7 @@ void expect_matmul_matches_reference(int rows, int in_features, int out_features
   cpu_ops::linear(in.data(), weight.data(), bias.data(), rows, in_features, out_features,
                   ref.data());
   for (std::size_t i = 0; i < ref.size(); ++i) ref[i] += residual[i];
-  cuda::ClusterMatmulArgs args;
+  cuda::RowBlockMatmulArgs args;
   args.in = d_in.get();
   args.weight = d_weight.get();
   args.rows = rows;
@@ -904,53 +905,13 @@ void expect_matmul_matches_reference(int rows, int in_features, int out_features
   }
 }
 
-// Every split the cluster matmul takes (1 to 8 blocks along K, uneven row shares at 3, 5, 6 and
-// 7), whichever it would pick itself: a tile's partial sums then travel between other blocks and
-// rows. Shapes with a partial column tile, a partial second row tile and K steps that the blocks
-// share unevenly.
-TEST(CudaOps, ClusterMatmulEverySplitMatches) {
-  REQUIRE_GPU();
-  std::string why;
-  if (!cuda::cluster_matmul_supports(576, 200, &why)) GTEST_SKIP() << "skipped: " << why;
-  struct Shape {
-    int rows, in, out;
-  };
-  for (Shape s : {Shape{256, 576, 200}, Shape{300, 520, 136}}) {
-    const int steps = (s.in + 63) / 64;
-    for (int split = 1; split <= std::min(8, steps); ++split) {
-      const std::string where = std::to_string(s.rows) + " rows, " + std::to_string(s.in) +
-                                " -> " + std::to_string(s.out) + ", split " +
-                                std::to_string(split);
-      expect_matmul_matches_reference(s.rows, s.in, s.out, where,
-                                      [&](cuda::ClusterMatmulArgs& args) {
-                                        args.split = split;
-                                        cuda::launch_cluster_matmul(args, nullptr);
-                                      });
-    }
-  }
-  // A split beyond the K steps or the cluster limit is refused.
-  DeviceBuffer<bf16> in(256 * 128), weight(128 * 128), out(256 * 128);
-  cuda::ClusterMatmulArgs args;
-  args.in = in.get();
-  args.weight = weight.get();
-  args.out = out.get();
-  args.rows = 256;
-  args.in_features = 128;  // two K steps
-  args.out_features = 128;
-  args.epilogue = cuda::GemmEpilogue::none;
-  args.split = 3;
-  EXPECT_THROW(cuda::launch_cluster_matmul(args, nullptr), std::invalid_argument);
-  args.split = -1;
-  EXPECT_THROW(cuda::launch_cluster_matmul(args, nullptr), std::invalid_argument);
-}
-
-// The row-block matmul (64 rows x a tile width over all of K, sm_90a) at every width, for the
-// shapes of the split test plus the paper's four projections at one query and compact-256's at
-// eight (its own width each), and one row.
+// The row-block matmul at every width, on shapes with a partial column tile, a partial second
+// row block and a partial last K step, plus the paper's four projections at one query and
+// compact-256's at eight (its own width each), and one row.
 TEST(CudaOps, RowBlockMatmulMatchesReference) {
   REQUIRE_GPU();
   std::string why;
-  if (!cuda::cluster_matmul_supports(576, 200, &why)) GTEST_SKIP() << "skipped: " << why;
+  if (!cuda::row_block_matmul_supports(576, 200, &why)) GTEST_SKIP() << "skipped: " << why;
   struct Shape {
     int rows, in, out, columns;  // columns 0: its own pick
   };
@@ -968,12 +929,12 @@ TEST(CudaOps, RowBlockMatmulMatchesReference) {
     const std::string where = std::to_string(s.rows) + " rows, " + std::to_string(s.in) + " -> " +
                               std::to_string(s.out) + ", width " + std::to_string(columns);
     expect_matmul_matches_reference(s.rows, s.in, s.out, where,
-                                    [&](cuda::ClusterMatmulArgs& args) {
+                                    [&](cuda::RowBlockMatmulArgs& args) {
                                       args.columns = s.columns;
                                       cuda::launch_row_block_matmul(args, nullptr);
                                     });
   }
-  cuda::ClusterMatmulArgs args;  // a width it has no tile for
+  cuda::RowBlockMatmulArgs args;  // a width it has no tile for
   DeviceBuffer<bf16> in(64 * 64), weight(64 * 64), out(64 * 64);
   args.in = in.get();
   args.weight = weight.get();
@@ -986,15 +947,15 @@ TEST(CudaOps, RowBlockMatmulMatchesReference) {
   EXPECT_THROW(cuda::launch_row_block_matmul(args, nullptr), std::invalid_argument);
 }
 
-TEST(CudaOps, ClusterMatmulRefusesWhatItCannotRun) {
+TEST(CudaOps, RowBlockMatmulRefusesWhatItCannotRun) {
   REQUIRE_GPU();
   std::string why;
-  EXPECT_FALSE(cuda::cluster_matmul_supports(100, 256, &why));
+  EXPECT_FALSE(cuda::row_block_matmul_supports(100, 256, &why));
   EXPECT_NE(why.find("multiples of 8"), std::string::npos) << why;
-  EXPECT_FALSE(cuda::cluster_matmul_supports(256, 0, &why));
-  if (!cuda::cluster_matmul_supports(256, 256)) return;  // the rest needs a device that runs it
+  EXPECT_FALSE(cuda::row_block_matmul_supports(256, 0, &why));
+  if (!cuda::row_block_matmul_supports(256, 256)) return;  // the rest needs a device that runs it
   DeviceBuffer<bf16> in(256 * 256), weight(256 * 256), out(256 * 256);
-  cuda::ClusterMatmulArgs args;
+  cuda::RowBlockMatmulArgs args;
   args.in = in.get();
   args.weight = weight.get();
   args.out = out.get();
@@ -1003,13 +964,13 @@ TEST(CudaOps, ClusterMatmulRefusesWhatItCannotRun) {
   args.out_features = 256;
   args.epilogue = cuda::GemmEpilogue::none;
   args.accumulate = true;  // onto a bf16 output
-  EXPECT_THROW(cuda::launch_cluster_matmul(args, nullptr), std::invalid_argument);
+  EXPECT_THROW(cuda::launch_row_block_matmul(args, nullptr), std::invalid_argument);
   args.accumulate = false;
   args.epilogue = cuda::GemmEpilogue::bias;  // without a bias
-  EXPECT_THROW(cuda::launch_cluster_matmul(args, nullptr), std::invalid_argument);
+  EXPECT_THROW(cuda::launch_row_block_matmul(args, nullptr), std::invalid_argument);
   args.epilogue = cuda::GemmEpilogue::none;
   args.in = static_cast<const bf16*>(in.get()) + 1;  // off the 16-byte grid
-  EXPECT_THROW(cuda::launch_cluster_matmul(args, nullptr), std::invalid_argument);
+  EXPECT_THROW(cuda::launch_row_block_matmul(args, nullptr), std::invalid_argument);
 }
 
 TEST(CudaOps, NormMatmulMatchesReference) {

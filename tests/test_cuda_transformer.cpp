@@ -809,54 +809,6 @@ TEST(CudaTransformer, DependentLaunchesMatchPlainLaunches) {
   cuda::set_dependent_launches(setting);
 }
 
-// The small chunks' projections on the cluster matmul (set_cluster_matmul: opt-in, where the
-// device has sm_90a) against the CPU model and against cuBLASLt: the paper configuration at one
-// query (the single-query graph) and three, compact-256 (per-op path) at one and eight; repeated
-// runs bit-identical. Float32 models and the bf16 stream's chunks never take it.
-TEST(CudaTransformer, ClusterMatmulMatchesCpu) {
-  REQUIRE_GPU();
-  for (const char* preset : {"paper", "compact-256"}) {
-    const TransformerWeights weights = random_transformer(transformer_preset(preset), 95);
-    CudaTransformer model(weights, CudaPrecision::bf16);
-    model.set_fused_kernel(false);
-    model.set_row_block_matmul(false);  // the comparison below is with cuBLASLt
-    model.set_cluster_matmul(true);
-    if (!model.cluster_matmul_active()) {
-      std::printf("[ NOTE     ] %s: no cluster matmul here (compute capability 9.0 and an sm_90a "
-                  "build): not checked\n", preset);
-      return;
-    }
-    EXPECT_TRUE(model.cluster_matmul_applies(1)) << preset;
-    EXPECT_TRUE(model.cluster_matmul_applies(8)) << preset;
-    EXPECT_FALSE(model.cluster_matmul_applies(9)) << preset << ": the bf16 stream's chunk";
-    const TransformerWeights rounded = rounded_like_bf16_path(weights);
-    const CpuTransformer cpu(rounded);
-    const int T = weights.config.tokens();
-    for (int batch : {1, std::string(preset) == "paper" ? 3 : 8}) {
-      const Queries q = random_queries(weights.config, batch, 97 + batch);
-      std::vector<float> ref(std::size_t(batch) * T), first(ref.size(), NAN),
-          second(ref.size(), NAN), lt(ref.size(), NAN);
-      cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
-      model.set_cluster_matmul(true);
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, first.data());
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
-      model.set_cluster_matmul(false);
-      EXPECT_FALSE(model.cluster_matmul_applies(batch));
-      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, lt.data());
-      const double error = relative_error(first, ref), lt_error = relative_error(lt, ref);
-      std::printf("[ cluster matmul ] %s, %d queries: relative error %.2e (cuBLASLt %.2e)\n",
-                  preset, batch, error, lt_error);
-      EXPECT_LT(error, 1e-2) << preset << " batch " << batch;
-      EXPECT_LT(error, 2.0 * lt_error + 1e-3) << preset << " batch " << batch;
-      EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
-          << preset << " batch " << batch << ": repeated runs differ";
-    }
-  }
-  CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 96), CudaPrecision::f32);
-  f32.set_cluster_matmul(true);
-  EXPECT_FALSE(f32.cluster_matmul_active());
-}
-
 // The small chunks' projections on the row-block matmul where it beats cuBLASLt (the default
 // where the device has sm_90a) against the CPU model and against cuBLASLt alone: the paper
 // configuration at one query (the single-query graph) and three, compact-256 at one and eight;
@@ -868,7 +820,6 @@ TEST(CudaTransformer, RowBlockMatmulMatchesCpu) {
     const TransformerWeights weights = random_transformer(transformer_preset(preset), 98);
     CudaTransformer model(weights, CudaPrecision::bf16);
     model.set_fused_kernel(false);
-    model.set_cluster_matmul(false);
     model.set_row_block_matmul(true);
     if (!model.row_block_matmul_active()) {
       std::printf("[ NOTE     ] %s: no row-block matmul here (compute capability 9.0 and an "
@@ -892,7 +843,6 @@ TEST(CudaTransformer, RowBlockMatmulMatchesCpu) {
       {
         CudaTransformer again(weights, CudaPrecision::bf16);
         again.set_fused_kernel(false);
-        again.set_cluster_matmul(false);
         again.set_row_block_matmul(true);
         again.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, other.data());
       }
@@ -923,19 +873,6 @@ TEST(CudaTransformer, RowBlockMatmulIsTheDefault) {
   setenv("RISKSTAR_CUDA_ROW_BLOCK_MATMUL", "0", 1);
   EXPECT_FALSE(CudaTransformer::default_row_block_matmul());
   unsetenv("RISKSTAR_CUDA_ROW_BLOCK_MATMUL");
-}
-
-// The cluster matmul is off unless RISKSTAR_CUDA_CLUSTER_MATMUL=1 (it measured slower than
-// cuBLASLt on the single-query graphs, bench/HISTORY.md "v30"). No GPU needed.
-TEST(CudaTransformer, ClusterMatmulIsOptIn) {
-  if (std::getenv("RISKSTAR_CUDA_CLUSTER_MATMUL") != nullptr)
-    GTEST_SKIP() << "skipped: RISKSTAR_CUDA_CLUSTER_MATMUL is set";
-  EXPECT_FALSE(CudaTransformer::default_cluster_matmul());
-  setenv("RISKSTAR_CUDA_CLUSTER_MATMUL", "1", 1);
-  EXPECT_TRUE(CudaTransformer::default_cluster_matmul());
-  setenv("RISKSTAR_CUDA_CLUSTER_MATMUL", "0", 1);
-  EXPECT_FALSE(CudaTransformer::default_cluster_matmul());
-  unsetenv("RISKSTAR_CUDA_CLUSTER_MATMUL");
 }
 
 // LN1 + QKV and LN2 + fc1 as normed matmuls (set_norm_matmul; on the bf16 stream where the device

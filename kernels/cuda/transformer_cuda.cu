@@ -20,7 +20,6 @@
 #include "engine/errors.h"
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/batch_cut.h"
-#include "kernels/cuda/cluster_matmul.cuh"
 #include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_buffer.h"
@@ -32,6 +31,7 @@
 #include "kernels/cuda/norm_ffn.cuh"
 #include "kernels/cuda/norm_matmul.cuh"
 #include "kernels/cuda/pool_head.cuh"
+#include "kernels/cuda/row_block_matmul.cuh"
 #include "kernels/learned_heuristic.h"
 #include "kernels/safetensors.h"
 
@@ -79,9 +79,6 @@ class CudaTransformer::Engine {
   virtual bool norm_ffn_active() const = 0;
   virtual bool norm_matmul_applies(int count) const = 0;
   virtual bool norm_ffn_applies(int count) const = 0;
-  virtual void set_cluster_matmul(bool enabled) = 0;
-  virtual bool cluster_matmul_active() const = 0;
-  virtual bool cluster_matmul_applies(int count) const = 0;
   virtual void set_row_block_matmul(bool enabled) = 0;
   virtual bool row_block_matmul_active() const = 0;
   virtual bool row_block_matmul_applies(int count) const = 0;
@@ -233,11 +230,9 @@ class EngineImpl final : public CudaTransformer::Engine {
       set_bf16_residual(CudaTransformer::default_bf16_residual());
       set_norm_matmul(CudaTransformer::default_norm_matmul());
       set_norm_ffn(CudaTransformer::default_norm_ffn());
-      cluster_matmul_supported_ =
-          cuda::cluster_matmul_supports(C, 3 * C) && cuda::cluster_matmul_supports(C, C) &&
-          cuda::cluster_matmul_supports(C, F) && cuda::cluster_matmul_supports(F, C);
-      set_cluster_matmul(CudaTransformer::default_cluster_matmul());
-      row_block_matmul_supported_ = cluster_matmul_supported_;  // the same device and width rules
+      row_block_matmul_supported_ =
+          cuda::row_block_matmul_supports(C, 3 * C) && cuda::row_block_matmul_supports(C, C) &&
+          cuda::row_block_matmul_supports(C, F) && cuda::row_block_matmul_supports(F, C);
       set_row_block_matmul(CudaTransformer::default_row_block_matmul());
     }
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
@@ -441,26 +436,15 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool norm_ffn_applies(int count) const override {
     return on_bf16_stream(count) && norm_ffn_ && count >= kNormFfnMinBatch;
   }
-  void set_cluster_matmul(bool enabled) override {
-    enabled = enabled && cluster_matmul_supported_;
-    if (enabled != cluster_matmul_) drop_single_query_graph();
-    cluster_matmul_ = enabled;
-  }
-  bool cluster_matmul_active() const override { return cluster_matmul_; }
-  // The float32 stream's chunks (up to kSmallBatchMax queries) of bf16 models.
-  bool cluster_matmul_applies(int count) const override {
-    return cluster_matmul_ && !on_bf16_stream(count) && count <= kSmallBatchMax;
-  }
   void set_row_block_matmul(bool enabled) override {
     enabled = enabled && row_block_matmul_supported_;
     if (enabled != row_block_matmul_) drop_single_query_graph();
     row_block_matmul_ = enabled;
   }
   bool row_block_matmul_active() const override { return row_block_matmul_; }
-  // The same chunks, where the cluster matmul does not take them.
+  // The float32 stream's chunks (up to kSmallBatchMax queries) of bf16 models.
   bool row_block_matmul_applies(int count) const override {
-    return row_block_matmul_ && !cluster_matmul_applies(count) && !on_bf16_stream(count) &&
-           count <= kSmallBatchMax;
+    return row_block_matmul_ && !on_bf16_stream(count) && count <= kSmallBatchMax;
   }
   std::string ffn_path_name(int batch) const override {
     const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
@@ -794,21 +778,19 @@ class EngineImpl final : public CudaTransformer::Engine {
   // out = epilogue(bf16(LN(x)) weight^T + bias) on the lane's stream. Called from the bf16
   // stream's pass only, so it is instantiated for the bf16 engine alone.
   // Which kernel runs a projection of the per-op pass.
-  enum class Projector { cublas_lt, cluster, row_block };
+  enum class Projector { cublas_lt, row_block };
   Projector projector(int count) const {
-    if (cluster_matmul_applies(count)) return Projector::cluster;
-    if (row_block_matmul_applies(count)) return Projector::row_block;
-    return Projector::cublas_lt;
+    return row_block_matmul_applies(count) ? Projector::row_block : Projector::cublas_lt;
   }
 
   // One projection of the per-op pass, out (rows, N) = in (rows, K) weight^T [+ bias] [ReLU]
-  // (accumulate: out += ...): the cluster matmul, the row-block matmul at its fastest width where that beats
-  // cuBLASLt on the shape (cuda::row_block_matmul_choice, timed once a process), else cuBLASLt.
+  // (accumulate: out += ...): the row-block matmul at its fastest width where that beats cuBLASLt
+  // on the shape (cuda::row_block_matmul_choice, timed once a process), else cuBLASLt.
   void project(Projector how, cuda::ElementType out_type, const Scalar* in, const Scalar* weight,
                const void* bias, void* out, int rows, int in_features, int out_features,
                cuda::GemmEpilogue epilogue, bool accumulate = false) {
-    if (how != Projector::cublas_lt) {
-      cuda::ClusterMatmulArgs args;
+    if (how == Projector::row_block) {
+      cuda::RowBlockMatmulArgs args;
       args.in = in;
       args.weight = weight;
       args.bias = bias;
@@ -819,10 +801,6 @@ class EngineImpl final : public CudaTransformer::Engine {
       args.out_type = out_type;
       args.epilogue = epilogue;
       args.accumulate = accumulate;
-      if (how == Projector::cluster) {
-        cuda::launch_cluster_matmul(args, lane_->stream);
-        return;
-      }
       const RowBlockShape shape{rows, in_features, out_features, static_cast<int>(out_type),
                                 static_cast<int>(epilogue), accumulate};
       auto known = row_block_widths_.find(shape);
@@ -1199,7 +1177,7 @@ class EngineImpl final : public CudaTransformer::Engine {
       normed_matmuls = !fused_ffn && norm_matmul_applies(count);
       normed_ffn = !fused_ffn && norm_ffn_applies(count);
     }
-    // The projections of small chunks on the cluster or row-block matmul (bf16 models, sm_90a).
+    // The projections of small chunks on the row-block matmul where it wins (bf16 models, sm_90a).
     const Projector how = projector(count);
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
@@ -1384,10 +1362,7 @@ class EngineImpl final : public CudaTransformer::Engine {
   // LN1 + QKV and LN2 + fc1 as normed matmuls on the bf16 stream (set_norm_matmul).
   bool norm_matmul_supported_ = false;
   bool norm_matmul_ = false;
-  // The small chunks' projections on the cluster matmul (set_cluster_matmul) or the row-block
-  // matmul (set_row_block_matmul).
-  bool cluster_matmul_supported_ = false;
-  bool cluster_matmul_ = false;
+  // The small chunks' projections on the row-block matmul (set_row_block_matmul).
   bool row_block_matmul_supported_ = false;
   bool row_block_matmul_ = false;
   // Each shape's answer from cuda::row_block_matmul_choice (a width, or 0 for cuBLASLt), kept
@@ -1455,11 +1430,6 @@ bool CudaTransformer::norm_matmul_applies(int chunk) const {
   return engine_->norm_matmul_applies(chunk);
 }
 bool CudaTransformer::norm_ffn_applies(int chunk) const { return engine_->norm_ffn_applies(chunk); }
-void CudaTransformer::set_cluster_matmul(bool enabled) { engine_->set_cluster_matmul(enabled); }
-bool CudaTransformer::cluster_matmul_active() const { return engine_->cluster_matmul_active(); }
-bool CudaTransformer::cluster_matmul_applies(int chunk) const {
-  return engine_->cluster_matmul_applies(chunk);
-}
 void CudaTransformer::set_row_block_matmul(bool enabled) { engine_->set_row_block_matmul(enabled); }
 bool CudaTransformer::row_block_matmul_active() const { return engine_->row_block_matmul_active(); }
 bool CudaTransformer::row_block_matmul_applies(int chunk) const {
@@ -1534,17 +1504,6 @@ bool CudaTransformer::default_norm_matmul() {
 bool CudaTransformer::default_norm_ffn() {
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_FFN");
   return value == nullptr || std::string(value) != "0";
-}
-
-// Off unless RISKSTAR_CUDA_CLUSTER_MATMUL=1 (where the kernel takes the model:
-// set_cluster_matmul). Beside cuBLASLt on an H100 (bench/HISTORY.md "v30"), the single-query
-// graphs ran slower with it (paper 364.9 against 328.4 us end to end, compact-256 142.9 against
-// 116.9), and so did the paper configuration's 8 queries (1,516 against 1,175 us); only
-// compact-256's kernel-by-kernel passes of 1 and 2 queries ran faster (145.9 against 206.6 and
-// 162.1 against 202.3 us), where cuBLASLt's host cost a launch shows.
-bool CudaTransformer::default_cluster_matmul() {
-  const char* value = std::getenv("RISKSTAR_CUDA_CLUSTER_MATMUL");
-  return value != nullptr && std::string(value) == "1";
 }
 
 // On unless RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0: where it takes a projection, it was timed against

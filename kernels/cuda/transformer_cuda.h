@@ -192,29 +192,16 @@ class CudaTransformer {
   bool norm_matmul_applies(int chunk) const;
   bool norm_ffn_applies(int chunk) const;
 
-  // bf16 models can run the projections (QKV, proj, fc1, fc2) of the float32 stream's chunks (up
-  // to 8 queries, the single-query graph among them) on the cluster matmul
-  // (kernels/cuda/cluster_matmul.cuh: each output tile split along K over a cluster of up to 8
-  // blocks, so that the few hundred rows of a small batch fill the card), in place of cuBLASLt.
-  // It needs a compute capability 9.0 device and a build with sm_90a, and every width a multiple
-  // of 8; elsewhere set_cluster_matmul(true) leaves it off. Off by default (default_cluster_matmul;
-  // RISKSTAR_CUDA_CLUSTER_MATMUL=1 turns it on): on an H100 the single-query graphs ran 11-22%
-  // slower with it than with cuBLASLt (bench/HISTORY.md "v30"). cluster_matmul_applies says
-  // whether a chunk of `chunk` queries takes it now. A change drops the single-query graph (the
-  // next single query captures it again).
-  void set_cluster_matmul(bool enabled);
-  bool cluster_matmul_active() const;
-  bool cluster_matmul_applies(int chunk) const;
-  static bool default_cluster_matmul();
-
-  // The same chunks' projections, where the cluster matmul does not take them, on the row-block
-  // matmul (kernels/cuda/cluster_matmul.cuh: a block takes 64 rows and up to 128 output columns
-  // over all of K, so there are no partial sums) wherever it beats cuBLASLt on the shape: the
-  // first projection of each shape in the process times both (cuda::row_block_matmul_choice) and
-  // every model keeps the answer. Same device and width rules as the cluster matmul. On by
-  // default (default_row_block_matmul; RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0 turns it off);
-  // row_block_matmul_applies says whether a chunk of `chunk` queries may take it. A change drops
-  // the single-query graph.
+  // bf16 models run the projections (QKV, proj, fc1, fc2) of the float32 stream's chunks (up to
+  // 8 queries, the single-query graph among them) on the row-block matmul
+  // (kernels/cuda/row_block_matmul.cuh: a block takes 64 rows and up to 128 output columns over
+  // all of K) wherever it beats cuBLASLt on the shape: the first projection of each shape in the
+  // process times both (cuda::row_block_matmul_choice) and every model keeps the answer. It needs
+  // a compute capability 9.0 device and a build with sm_90a, and every width a multiple of 8;
+  // elsewhere set_row_block_matmul(true) leaves it off. On by default (default_row_block_matmul;
+  // RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0 turns it off); row_block_matmul_applies says whether a chunk
+  // of `chunk` queries may take it. A change drops the single-query graph (the next single query
+  // captures it again).
   void set_row_block_matmul(bool enabled);
   bool row_block_matmul_active() const;
   bool row_block_matmul_applies(int chunk) const;

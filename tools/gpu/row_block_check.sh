@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# The row-block matmul (kernels/cuda/cluster_matmul.cuh; bench/HISTORY.md "v31") on a GPU machine
+# The row-block matmul (kernels/cuda/row_block_matmul.cuh; bench/HISTORY.md "v31") on a GPU machine
 # in one call: the matmul op tests first (a wrong result stops the call there), then the
 # single-query graphs and small chunks with it (the default: where its per-shape timing beats
 # cuBLASLt) and without (RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0) in two alternating rounds, the choices
 # it made (RISKSTAR_LT_REPORT=1), every CUDA test, and, with PROFILE=1, the op-by-op profile
-# (bench/profile_cluster_matmul.cpp) at one query. Logs under $OUT/logs (logs.tar.gz). Carry .deps
+# (bench/profile_row_block_matmul.cpp) at one query. Logs under $OUT/logs (logs.tar.gz). Carry .deps
 # and build-attn/pack (carry.tar.xz: the stripped riskstar_tests, bench_inference_cuda and
-# profile_cluster_matmul of this tree):
+# profile_row_block_matmul of this tree):
 #   END=480 tools/gpu/row_block_check.sh
 set -u
 OUT=${OUT:-/tmp/riskstar-row-block-out}
@@ -14,10 +14,10 @@ BENCH_TIMEOUT=120
 source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
-tests ops 'CudaOps.ClusterMatmul*:CudaOps.RowBlockMatmul*' 120
-passed_or_stop ops 4
+tests ops 'CudaOps.RowBlockMatmul*' 120
+passed_or_stop ops 3
 if [ -n "${PROFILE:-}" ]; then
-  timeout "$(left 200)" "$B/profile_cluster_matmul" --runs 30 --rows 256 --splits own \
+  timeout "$(left 200)" "$B/profile_row_block_matmul" --runs 30 --rows 256 --widths own \
     --json "$L/profile.json" > "$L/profile.txt" 2>&1
   elapsed profile
   grep -E "^paper|^compact|^  [0-9]+\* " "$L/profile.txt"

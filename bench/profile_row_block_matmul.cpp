@@ -1,20 +1,15 @@
-// The cluster and row-block matmuls (kernels/cuda/cluster_matmul.cuh) against cuBLASLt, op by op, at the
-// projections' shapes of the paper and compact-256 configurations, and where each block's time
-// goes. For each shape and row count:
+// The row-block matmul (kernels/cuda/row_block_matmul.cuh) against cuBLASLt, op by op, at the
+// projections' shapes of the paper and compact-256 configurations. For each shape and row count:
 //   - the time a launch, as a CUDA graph of kGraphLaunches dependent launches replayed --runs
-//     times (the single-query graph's view: no host cost), for cuBLASLt (its tuned pick), for
-//     the cluster matmul at its own split and at every other split, and for the row-block matmul
-//     at its own tile width and every other;
-//   - the cluster matmul's phases at each split, from its stamped launch: medians over the blocks
-//     of the time from a block's start to each point of its pass (ClusterMatmulStamp), and how
-//     far apart the blocks start;
-//   - the largest difference between each output and cuBLASLt's, relative to the
-//     largest output (a wrong kernel shows here before its timing is read).
-//   profile_cluster_matmul [--runs 50] [--rows 256,2048] [--splits own|all] [--untimed]
-//                          [--json out.json]
-// --untimed skips the graphs (a profiler's run: each split then launches three times), and
-// --splits own keeps to the split the kernel picks for itself.
-// Exits 1 without a GPU, or where the device does not run the cluster matmul.
+//     times (the single-query graph's view: no host cost), for cuBLASLt (its tuned pick) and for
+//     the row-block matmul at its own tile width and every other;
+//   - the largest difference between each output and cuBLASLt's, relative to the largest output
+//     (a wrong kernel shows here before its timing is read).
+//   profile_row_block_matmul [--runs 50] [--rows 256,2048] [--widths own|all] [--untimed]
+//                            [--json out.json]
+// --untimed skips the graphs (a profiler's run), and --widths own keeps to the width
+// row_block_matmul_columns picks. Exits 1 without a GPU, or where the device does not run the
+// row-block matmul.
 #include <cuda_bf16.h>
 #include <cuda_runtime.h>
 
@@ -30,11 +25,11 @@
 #include <utility>
 #include <vector>
 
-#include "kernels/cuda/cluster_matmul.cuh"
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/dependent_launch.h"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/gemm.cuh"
+#include "kernels/cuda/row_block_matmul.cuh"
 #include "kernels/cuda/transformer_cuda.h"
 
 namespace riskstar {
@@ -110,15 +105,9 @@ double largest_difference(const std::vector<float>& got, const std::vector<float
   return difference / largest;
 }
 
-const char* kPhaseNames[] = {"copies issued", "first data",    "products done",
-                             "partials met",  "epilogue done", "end"};
-const int kPhaseStamps[] = {cuda::kStampCopiesIssued, cuda::kStampFirstData,
-                            cuda::kStampProductsDone, cuda::kStampPartialsMet,
-                            cuda::kStampEpilogueDone, cuda::kStampEndClock};
-
 struct Options {
   int runs = 50;
-  bool own_split_only = false;
+  bool own_width_only = false;
   bool timed = true;
 };
 
@@ -147,14 +136,14 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
   const bool f32 = shape.out_type == cuda::ElementType::f32;
   const void* bias = f32 ? static_cast<const void*>(d_bias_f32.get()) : d_bias_bf16.get();
   const std::size_t out_bytes = out_count * (f32 ? sizeof(float) : sizeof(bf16));
-  cuda::DeviceBuffer<unsigned char> lt_out(out_bytes), cluster_out(out_bytes);
+  cuda::DeviceBuffer<unsigned char> lt_out(out_bytes), row_block_out(out_bytes);
 
   // Outputs written once from zero (accumulating ones too), for the comparison.
   auto run_lt = [&](void* out) {
     lt.run(cuda::ElementType::bf16, shape.out_type, d_in.get(), d_weight.get(), bias, out, rows,
            shape.in, shape.out, shape.epilogue, stream, shape.accumulate);
   };
-  cuda::ClusterMatmulArgs args;
+  cuda::RowBlockMatmulArgs args;
   args.in = d_in.get();
   args.weight = d_weight.get();
   args.bias = bias;
@@ -171,81 +160,26 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
 
   const double lt_us =
       options.timed ? graph_us_per_launch(stream, runs, [&] { run_lt(lt_out.get()); }) : 0.0;
-  const int own_split = cuda::cluster_matmul_split(rows, shape.in, shape.out);
-  const int steps = (shape.in + 63) / 64;
-  const double clock_ghz = cuda::current_device_attribute(cudaDevAttrClockRate) * 1e-6;
   std::printf("%s %s %d -> %d, %d rows: cuBLASLt %.2f us a launch (graph of %d)\n", shape.model,
               shape.name, shape.in, shape.out, rows, lt_us, kGraphLaunches);
-  std::printf("  %-6s %9s %7s %9s %8s", "split", "us", "vs Lt", "max err", "skew");
-  for (const char* name : kPhaseNames) std::printf(" %13s", name);
-  std::printf("   (phases: us from a block's start, median over blocks / largest)\n");
   // One launch from zero, compared with cuBLASLt's output; then its time a launch in the graph.
-  args.out = cluster_out.get();
+  args.out = row_block_out.get();
   const auto check_and_time = [&](auto launch) {
-    CUDA_CHECK(cudaMemsetAsync(cluster_out.get(), 0, out_bytes, stream));
+    CUDA_CHECK(cudaMemsetAsync(row_block_out.get(), 0, out_bytes, stream));
     launch();
     CUDA_CHECK(cudaStreamSynchronize(stream));
     const double error =
-        largest_difference(to_floats(cluster_out, out_count, shape.out_type), lt_values);
+        largest_difference(to_floats(row_block_out, out_count, shape.out_type), lt_values);
     const double us = options.timed ? graph_us_per_launch(stream, runs, launch) : 0.0;
     return std::pair<double, double>{error, us};
   };
-  nlohmann::json splits = nlohmann::json::array();
-  for (int split = 1; split <= std::min(8, steps); ++split) {
-    if (options.own_split_only && split != own_split) continue;
-    args.split = split;
-    args.phase_stamps = nullptr;
-    const auto [error, us] = check_and_time([&] { cuda::launch_cluster_matmul(args, stream); });
-
-    // The stamped launch, after a warm-up one.
-    const int blocks = split * ((shape.out + 63) / 64) * ((rows + 255) / 256);
-    cuda::DeviceBuffer<long long> stamps(std::size_t(blocks) * cuda::kClusterMatmulStamps);
-    args.phase_stamps = stamps.get();
-    for (int i = 0; i < 2; ++i) cuda::launch_cluster_matmul(args, stream);
-    CUDA_CHECK(cudaStreamSynchronize(stream));
-    args.phase_stamps = nullptr;
-    std::vector<long long> host(stamps.size());
-    stamps.download(host.data(), host.size());
-    long long first_start = host[cuda::kStampStartNs], last_start = first_start;
-    std::vector<std::vector<double>> phase(std::size(kPhaseStamps));
-    for (int b = 0; b < blocks; ++b) {
-      const long long* s = host.data() + std::size_t(b) * cuda::kClusterMatmulStamps;
-      first_start = std::min(first_start, s[cuda::kStampStartNs]);
-      last_start = std::max(last_start, s[cuda::kStampStartNs]);
-      for (std::size_t k = 0; k < std::size(kPhaseStamps); ++k)
-        phase[k].push_back(double(s[kPhaseStamps[k]] - s[cuda::kStampStartClock]) /
-                           (clock_ghz * 1e3));
-    }
-    const double skew_us = double(last_start - first_start) * 1e-3;
-    std::printf("  %-6s %9.2f %6.2fx %9.1e %6.2fus",
-                (std::to_string(split) + (split == own_split ? "*" : "")).c_str(), us,
-                lt_us > 0.0 ? us / lt_us : 0.0,
-                error, skew_us);
-    if (lt_us == 0.0) std::printf("%s", "  (untimed)");
-    nlohmann::json phases = nlohmann::json::object();
-    for (std::size_t k = 0; k < phase.size(); ++k) {
-      const double largest_phase = *std::max_element(phase[k].begin(), phase[k].end());
-      const double mid = median(phase[k]);
-      std::printf("  %5.2f / %5.2f", mid, largest_phase);
-      phases[kPhaseNames[k]] = {{"median_us", mid}, {"largest_us", largest_phase}};
-    }
-    std::printf("\n");
-    splits.push_back({{"split", split},
-                      {"own_pick", split == own_split},
-                      {"us_per_launch", us},
-                      {"max_error_relative", error},
-                      {"start_skew_us", skew_us},
-                      {"phases", phases}});
-  }
   // The row-block matmul at its own width and every other.
-  args.split = 0;
-  args.phase_stamps = nullptr;
   const int own_columns = cuda::row_block_matmul_columns(rows, shape.out);
   std::printf("  %-8s %9s %7s %9s   (row-block matmul: 64 rows x width a block, all of K)\n",
               "width", "us", "vs Lt", "max err");
   nlohmann::json widths = nlohmann::json::array();
   for (int columns : {16, 32, 48, 64, 80, 96, 112, 128}) {
-    if (options.own_split_only && columns != own_columns) continue;
+    if (options.own_width_only && columns != own_columns) continue;
     args.columns = columns;
     const auto [error, us] = check_and_time([&] { cuda::launch_row_block_matmul(args, stream); });
     std::printf("  %-8s %9.2f %6.2fx %9.1e\n",
@@ -256,14 +190,12 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
                       {"us_per_launch", us},
                       {"max_error_relative", error}});
   }
-  args.columns = 0;
   report.push_back({{"model", shape.model},
                     {"projection", shape.name},
                     {"in", shape.in},
                     {"out", shape.out},
                     {"rows", rows},
                     {"cublaslt_us_per_launch", lt_us},
-                    {"cluster", splits},
                     {"row_block", widths}});
 }
 
@@ -272,28 +204,28 @@ void profile(const Projection& shape, int rows, const Options& options, cuda::Lt
 
 int main(int argc, char** argv) {
   using namespace riskstar;
-  CLI::App app{"The cluster matmul against cuBLASLt, op by op, with its phase stamps"};
+  CLI::App app{"The row-block matmul against cuBLASLt, op by op, at every tile width"};
   Options options;
   std::vector<int> row_counts{256, 2048};
-  std::string json_path, splits = "all";
+  std::string json_path, widths = "all";
   app.add_option("--runs", options.runs, "graph replays per row")->check(CLI::Range(1, 100000));
-  app.add_option("--splits", splits, "every split, or the kernel's own pick")
+  app.add_option("--widths", widths, "every tile width, or the kernel's own pick")
       ->check(CLI::IsMember({"own", "all"}));
   bool untimed = false;
   app.add_flag("--untimed", untimed, "no graphs: a profiler's run");
   app.add_option("--rows", row_counts, "row counts (256 a query)")->delimiter(',');
   app.add_option("--json", json_path, "write the table here as JSON");
   CLI11_PARSE(app, argc, argv);
-  options.own_split_only = splits == "own";
+  options.own_width_only = widths == "own";
   options.timed = !untimed;
   std::string why;
   if (!CudaTransformer::device_available(&why)) {
-    std::fprintf(stderr, "profile_cluster_matmul: %s; run it on a machine with an NVIDIA GPU\n",
+    std::fprintf(stderr, "profile_row_block_matmul: %s; run it on a machine with an NVIDIA GPU\n",
                  why.c_str());
     return 1;
   }
-  if (!cuda::cluster_matmul_supports(864, 2592, &why)) {
-    std::fprintf(stderr, "profile_cluster_matmul: %s\n", why.c_str());
+  if (!cuda::row_block_matmul_supports(864, 2592, &why)) {
+    std::fprintf(stderr, "profile_row_block_matmul: %s\n", why.c_str());
     return 1;
   }
   using cuda::ElementType;
@@ -319,14 +251,14 @@ int main(int argc, char** argv) {
       for (const Projection& shape : shapes) profile(shape, rows, options, lt, stream, report);
     CUDA_CHECK(cudaStreamDestroy(stream));
   } catch (const std::exception& error) {
-    std::fprintf(stderr, "profile_cluster_matmul: %s\n", error.what());
+    std::fprintf(stderr, "profile_row_block_matmul: %s\n", error.what());
     return 1;
   }
   if (!json_path.empty()) {
     std::ofstream file(json_path);
     file << report.dump(2) << "\n";
     if (!file) {
-      std::fprintf(stderr, "profile_cluster_matmul: could not write %s; check the folder exists\n",
+      std::fprintf(stderr, "profile_row_block_matmul: could not write %s; check the folder exists\n",
                    json_path.c_str());
       return 1;
     }

@@ -1,28 +1,17 @@
-// The cluster matmul (see cluster_matmul.cuh). A block owns a tile of 256 rows x 64 output
-// columns and a contiguous share of its K steps (64 channels each); the S blocks of a cluster
-// share one tile. Per block:
-//   - a producer thread fills a ring of kStages slots with tensor copies, each slot one K step:
-//     the input's 256 x 64 box (32 KB) and the weight's 64 x 64 box (8 KB), 128-byte swizzled;
-//     completion is counted by the slot's "full" mbarrier, and the consumers free a slot on its
-//     "empty" one;
-//   - two consumer warpgroups each multiply their 128 rows (two m64 tiles) by the slot's weight
-//     box with wgmma m64n64k16, both operands from shared memory; each K step is one commit group,
-//     drained before the slot is freed (a group left in flight across the loop's back edge makes
-//     ptxas serialise the products: norm_matmul.cu);
-//   - the float32 partial tile goes to shared memory (over the ring, which is empty by then); after
-//     a cluster barrier, block r adds rows [256 r / S, 256 (r + 1) / S) of the tile over the
-//     cluster's blocks 0 .. S-1 in order through distributed shared memory, adds the bias, applies
-//     ReLU or the residual add and stores; a second cluster barrier keeps every block's partial
-//     tile alive until its readers are done.
-#include "kernels/cuda/cluster_matmul.cuh"
+// The row-block matmul (see row_block_matmul.cuh). A block owns 64 rows x kColumns output
+// columns and the whole of K: one consumer warpgroup (m64nNk16, both operands from shared
+// memory) and a producer warp filling a ring of kRowStages slots with tensor copies, each slot
+// one K step of 64 channels (the input's 64 x 64 box and the weight's kColumns x 64 box,
+// 128-byte swizzled). A slot's "full" mbarrier counts its copies in, its "empty" one the consumer
+// warps' release. Each K step is one commit group, drained before the slot is freed (a group left
+// in flight across the loop's back edge makes ptxas serialise the products: norm_matmul.cu).
+#include "kernels/cuda/row_block_matmul.cuh"
 
-#include <cooperative_groups.h>
 #include <cuda.h>
 #include <cuda_bf16.h>
 #include <cudaTypedefs.h>
 
 #include <algorithm>
-#include <array>
 #include <cstdint>
 #include <cstdio>
 #include <cstdlib>
@@ -44,32 +33,11 @@ namespace {
 
 using bf16 = __nv_bfloat16;
 
-constexpr int kTileRows = 256;
-constexpr int kTileColumns = 64;
 constexpr int kStepDepth = 64;  // channels a K step: one 128-byte swizzle row of bf16
-constexpr int kStages = 4;
-constexpr int kMaxSplit = 8;  // the portable cluster size
-constexpr int kConsumerThreads = 256;
-constexpr int kThreads = kConsumerThreads + 32;  // and the producer warp
-constexpr uint32_t kInBoxBytes = kTileRows * kStepDepth * sizeof(bf16);
-constexpr uint32_t kWeightBoxBytes = kTileColumns * kStepDepth * sizeof(bf16);
-constexpr uint32_t kStageBytes = kInBoxBytes + kWeightBoxBytes;
-// The partial tile, rows padded to 68 floats: the accumulators' float2 stores of 8 rows then fall
-// on distinct bank pairs, two ways deep, and rows stay 16-byte aligned for the float4 reads.
-constexpr int kPartialStride = kTileColumns + 4;
-constexpr uint32_t kPartialBytes = kTileRows * kPartialStride * sizeof(float);
-constexpr uint32_t kRingBytes = kStages * kStageBytes;
-static_assert(kPartialBytes <= kRingBytes, "the partial tile reuses the ring");
-static_assert(kStageBytes % 1024 == 0 && kInBoxBytes % 1024 == 0,
-              "128-byte swizzled boxes start on 1024-byte boundaries");
-constexpr uint32_t kBarrierOffset = kRingBytes;
-// 1024 bytes of slack to align the ring.
-constexpr std::size_t kSharedBytes = 1024 + kBarrierOffset + 2 * kStages * sizeof(uint64_t);
 
 struct Params {
   const void* bias;
   void* out;
-  long long* stamps;  // ClusterMatmulArgs::phase_stamps
   int rows, outputs, steps;  // steps: K steps of the whole product
   bool relu, accumulate;
 };
@@ -98,224 +66,9 @@ __device__ __forceinline__ void tensor_copy_2d(uint32_t destination, const CUten
 }
 #endif
 
-template <bool kF32Out>
-__global__ void __launch_bounds__(kThreads, 1)
-    cluster_matmul_kernel(const __grid_constant__ CUtensorMap in_map,
-                          const __grid_constant__ CUtensorMap weight_map,
-                          const __grid_constant__ Params p) {
-#if RISKSTAR_HAS_WGMMA
-  namespace cg = cooperative_groups;
-  extern __shared__ unsigned char shared_raw[];
-  const uint32_t raw_address = shared_address_of(shared_raw);
-  const uint32_t pad = ((raw_address + 1023u) & ~1023u) - raw_address;
-  unsigned char* shared = shared_raw + pad;
-  const uint32_t ring = raw_address + pad;
-  auto* full = reinterpret_cast<uint64_t*>(shared + kBarrierOffset);
-  uint64_t* empty = full + kStages;
-
-  cg::cluster_group cluster = cg::this_cluster();
-  const int split = static_cast<int>(cluster.num_blocks());
-  const int rank = static_cast<int>(cluster.block_rank());
-  const int column0 = blockIdx.y * kTileColumns;
-  const int row0 = blockIdx.z * kTileRows;
-  const int first_step = rank * p.steps / split;
-  const int steps = (rank + 1) * p.steps / split - first_step;  // at least 1: split <= p.steps
-  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
-  long long* stamps =
-      p.stamps == nullptr
-          ? nullptr
-          : p.stamps + kClusterMatmulStamps *
-                           (blockIdx.x + gridDim.x * (blockIdx.y + gridDim.y * blockIdx.z));
-  const auto stamp = [&](int what) {
-    if (stamps != nullptr) stamps[what] = clock64();
-  };
-
-  if (threadIdx.x == 0) {
-    if (stamps != nullptr) {
-      stamps[kStampStartNs] = global_timer_ns();
-      stamps[kStampStartClock] = clock64();
-    }
-    for (int s = 0; s < kStages; ++s) {
-      mbarrier_init_count<1>(full + s);
-      mbarrier_init_count<kConsumerThreads / 32>(empty + s);  // one arrival a consumer warp
-    }
-    asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
-  }
-  __syncthreads();
-
-  if (warp == kConsumerThreads / 32) {
-    if (lane == 0) {
-      // The descriptors first (they sit in the launch's parameters), then the weight, which is
-      // the model's: its first boxes go out before the previous kernel has finished; the input
-      // (that kernel's output) after it.
-      prefetch_tensor_map(&in_map);
-      prefetch_tensor_map(&weight_map);
-      const int ahead = min(steps, kStages);
-      for (int i = 0; i < ahead; ++i) {
-        const uint32_t slot = ring + i * kStageBytes;
-        arrive_expecting_bytes(full + i, kStageBytes);
-        tensor_copy_2d(slot + kInBoxBytes, &weight_map, (first_step + i) * kStepDepth, column0,
-                       shared_address_of(full + i));
-      }
-      wait_for_previous_grid();
-      for (int i = 0; i < ahead; ++i)
-        tensor_copy_2d(ring + i * kStageBytes, &in_map, (first_step + i) * kStepDepth, row0,
-                       shared_address_of(full + i));
-      stamp(kStampCopiesIssued);
-      for (int i = kStages; i < steps; ++i) {
-        const int s = i % kStages;
-        mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kStages - 1) & 1u);
-        const uint32_t slot = ring + s * kStageBytes;
-        arrive_expecting_bytes(full + s, kStageBytes);
-        tensor_copy_2d(slot + kInBoxBytes, &weight_map, (first_step + i) * kStepDepth, column0,
-                       shared_address_of(full + s));
-        tensor_copy_2d(slot, &in_map, (first_step + i) * kStepDepth, row0,
-                       shared_address_of(full + s));
-      }
-    }
-    __syncwarp();  // the warp meets the cluster barrier together
-  } else {
-    // Warpgroup g: tile rows 128 g .. 128 g + 127 as two m64 tiles.
-    const int group = warp / 4;
-    float acc[2][8][4];
-#pragma unroll
-    for (int m = 0; m < 2; ++m)
-#pragma unroll
-      for (int j = 0; j < 8; ++j)
-#pragma unroll
-        for (int e = 0; e < 4; ++e) acc[m][j][e] = 0.0f;
-    for (int i = 0; i < steps; ++i) {
-      const int s = i % kStages;
-      mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / kStages) & 1u);
-      if (i == 0 && threadIdx.x == 0) stamp(kStampFirstData);
-      const uint32_t slot = ring + s * kStageBytes;
-      wgmma_fence();
-#pragma unroll
-      for (int k = 0; k < kStepDepth / 16; ++k) {
-        // k16 step k: 32 bytes into each swizzled row.
-        const uint64_t b = swizzled_descriptor(slot + kInBoxBytes + 32 * k);
-#pragma unroll
-        for (int m = 0; m < 2; ++m) {
-          const uint64_t a = swizzled_descriptor(slot + (128 * group + 64 * m) * 128 + 32 * k);
-          wgmma_m64n64k16_ss(acc[m], a, b, true);
-        }
-      }
-      wgmma_commit();
-      wgmma_wait<0>();
-      wgmma_pin(acc[0]);
-      wgmma_pin(acc[1]);
-      if (lane == 0) mbarrier_arrive_here(empty + s);
-    }
-    if (threadIdx.x == 0) stamp(kStampProductsDone);
-    // Every consumer's products are done before the ring turns into the partial tile.
-    asm volatile("bar.sync 1, %0;\n" ::"n"(kConsumerThreads) : "memory");
-    auto* partial = reinterpret_cast<float*>(shared);
-    const int g = lane >> 2, q = lane & 3;
-#pragma unroll
-    for (int m = 0; m < 2; ++m)
-#pragma unroll
-      for (int half = 0; half < 2; ++half) {
-        const int r = 128 * group + 64 * m + 16 * (warp % 4) + g + 8 * half;
-#pragma unroll
-        for (int j = 0; j < 8; ++j)
-          *reinterpret_cast<float2*>(partial + r * kPartialStride + 8 * j + 2 * q) =
-              make_float2(acc[m][j][2 * half], acc[m][j][2 * half + 1]);
-      }
-  }
-  cluster.sync();  // every block's partial tile is written
-  if (threadIdx.x == 0) stamp(kStampPartialsMet);
-
-  // This block's rows of the tile, four columns a thread: the sum over the cluster in rank order.
-  wait_for_previous_grid();  // out may be read (the residual add) and is written
-  allow_next_grid();
-  const int first_row = kTileRows * rank / split;
-  const int last_row = kTileRows * (rank + 1) / split;
-  const auto* partial = reinterpret_cast<const float*>(shared);
-  const int items = (last_row - first_row) * (kTileColumns / 4);
-  // Two items a thread at a time, every load of both (the cluster's partial sums through
-  // distributed shared memory, the residual) issued before the first add: one at a time, their
-  // latencies in series were most of a pass at 8 blocks a cluster (bench/HISTORY.md "v30").
-  constexpr int kItemsAtOnce = 2;
-  for (int base = threadIdx.x; base < items; base += kItemsAtOnce * kThreads) {
-    float4 parts[kItemsAtOnce][kMaxSplit];
-    float4 residual[kItemsAtOnce];
-    bool valid[kItemsAtOnce];
-    long offset[kItemsAtOnce];  // of the output element
-    int column[kItemsAtOnce];
-#pragma unroll
-    for (int u = 0; u < kItemsAtOnce; ++u) {
-      const int item = base + u * kThreads;
-      const int r = first_row + item / (kTileColumns / 4);
-      const int c = 4 * (item % (kTileColumns / 4));
-      column[u] = column0 + c;
-      valid[u] = item < items && row0 + r < p.rows && column[u] < p.outputs;
-      offset[u] = (static_cast<long>(row0) + r) * p.outputs + column[u];
-      residual[u] = make_float4(0.0f, 0.0f, 0.0f, 0.0f);
-#pragma unroll
-      for (int b = 0; b < kMaxSplit; ++b)
-        if (valid[u] && b < split)
-          parts[u][b] = *reinterpret_cast<const float4*>(cluster.map_shared_rank(partial, b) +
-                                                         r * kPartialStride + c);
-      if constexpr (kF32Out)
-        if (valid[u] && p.accumulate)
-          residual[u] = *reinterpret_cast<const float4*>(static_cast<const float*>(p.out) + offset[u]);
-    }
-#pragma unroll
-    for (int u = 0; u < kItemsAtOnce; ++u) {
-      if (!valid[u]) continue;
-      float4 sum = make_float4(0.0f, 0.0f, 0.0f, 0.0f);
-#pragma unroll
-      for (int b = 0; b < kMaxSplit; ++b)
-        if (b < split) {
-          const float4 v = parts[u][b];
-          sum.x += v.x, sum.y += v.y, sum.z += v.z, sum.w += v.w;
-        }
-      float value[4] = {sum.x, sum.y, sum.z, sum.w};
-      if (p.bias != nullptr) {
-        if constexpr (kF32Out) {
-          const float4 bias =
-              *reinterpret_cast<const float4*>(static_cast<const float*>(p.bias) + column[u]);
-          value[0] += bias.x, value[1] += bias.y, value[2] += bias.z, value[3] += bias.w;
-        } else {
-          const uint2 raw =
-              *reinterpret_cast<const uint2*>(static_cast<const bf16*>(p.bias) + column[u]);
-          value[0] += low_bf16(raw.x), value[1] += high_bf16(raw.x);
-          value[2] += low_bf16(raw.y), value[3] += high_bf16(raw.y);
-        }
-      }
-      if (p.relu)
-#pragma unroll
-        for (int e = 0; e < 4; ++e) value[e] = fmaxf(value[e], 0.0f);
-      if constexpr (kF32Out) {
-        const float4 x = residual[u];  // zeros unless accumulating
-        *reinterpret_cast<float4*>(static_cast<float*>(p.out) + offset[u]) =
-            make_float4(x.x + value[0], x.y + value[1], x.z + value[2], x.w + value[3]);
-      } else {
-        *reinterpret_cast<uint2*>(static_cast<bf16*>(p.out) + offset[u]) =
-            make_uint2(pack_bf16(value[0], value[1]), pack_bf16(value[2], value[3]));
-      }
-    }
-  }
-  if (threadIdx.x == 0) stamp(kStampEpilogueDone);
-  cluster.sync();  // the other blocks have read this block's partial tile
-  if (threadIdx.x == 0 && stamps != nullptr) {
-    stamps[kStampEndClock] = clock64();
-    stamps[kStampEndNs] = global_timer_ns();
-  }
-#else
-  (void)in_map, (void)weight_map, (void)p;
-  __trap();
-#endif
-}
-
-
-// ---- The row-block matmul (launch_row_block_matmul): no split along K, so no partial sums ----
-// A block owns 64 rows x kColumns columns of the output and the whole of K: one consumer
-// warpgroup (m64nNk16, both operands from shared memory) and a producer warp filling a ring of
-// kRowStages slots, each slot one K step (the input's 64 x 64 box, 8 KB, and the weight's
-// kColumns x 64 box, kColumns * 128 bytes), the weight's first slots before the grid wait. The
-// epilogue works on the accumulators in registers: bias, ReLU or the residual (loaded before the
-// products), stored straight to global memory.
+// The weight's first slots go out before the grid wait. The epilogue works on the accumulators in
+// registers: bias, ReLU or the residual (loaded before the products), stored straight to global
+// memory.
 constexpr int kBlockRows = 64;
 constexpr int kRowStages = 8;
 constexpr int kRowConsumerThreads = 128;
@@ -471,7 +224,7 @@ PFN_cuTensorMapEncodeTiled_v12000 tensor_map_encoder() {
     CUDA_CHECK(cudaGetDriverEntryPointByVersion("cuTensorMapEncodeTiled", &function, 12000,
                                                 cudaEnableDefault, &found));
     if (found != cudaDriverEntryPointSuccess || function == nullptr)
-      throw std::runtime_error("cluster matmul: the driver has no cuTensorMapEncodeTiled "
+      throw std::runtime_error("row-block matmul: the driver has no cuTensorMapEncodeTiled "
                                "(needs a CUDA 12 driver or newer)");
     return reinterpret_cast<PFN_cuTensorMapEncodeTiled_v12000>(function);
   }();
@@ -491,53 +244,11 @@ CUtensorMap bf16_tensor_map(const void* data, int inner, int outer, int box_oute
       element_strides, CU_TENSOR_MAP_INTERLEAVE_NONE, CU_TENSOR_MAP_SWIZZLE_128B,
       CU_TENSOR_MAP_L2_PROMOTION_L2_256B, CU_TENSOR_MAP_FLOAT_OOB_FILL_NONE);
   if (result != CUDA_SUCCESS)
-    throw std::runtime_error("cluster matmul: cuTensorMapEncodeTiled failed with error " +
+    throw std::runtime_error("row-block matmul: cuTensorMapEncodeTiled failed with error " +
                              std::to_string(static_cast<int>(result)) + " for a " +
                              std::to_string(outer) + " x " + std::to_string(inner) + " operand");
   return map;
 }
-
-template <bool kF32Out>
-void set_kernel_attributes() {
-  static const bool set = [] {
-    CUDA_CHECK(cudaFuncSetAttribute(cluster_matmul_kernel<kF32Out>,
-                                    cudaFuncAttributeMaxDynamicSharedMemorySize,
-                                    static_cast<int>(kSharedBytes)));
-    return true;
-  }();
-  (void)set;
-}
-
-// How many clusters of `split` blocks the device holds at once (0: none fits).
-int active_clusters(int split) {
-  static std::array<int, kMaxSplit + 1> known{};
-  static std::once_flag once;
-  std::call_once(once, [] {
-    set_kernel_attributes<false>();
-    for (int s = 1; s <= kMaxSplit; ++s) {
-      cudaLaunchConfig_t config{};
-      config.gridDim = dim3(s, 1, 1);
-      config.blockDim = dim3(kThreads, 1, 1);
-      config.dynamicSmemBytes = kSharedBytes;
-      cudaLaunchAttribute attribute{};
-      attribute.id = cudaLaunchAttributeClusterDimension;
-      attribute.val.clusterDim.x = s;
-      attribute.val.clusterDim.y = 1;
-      attribute.val.clusterDim.z = 1;
-      config.attrs = &attribute;
-      config.numAttrs = 1;
-      int clusters = 0;
-      if (cudaOccupancyMaxActiveClusters(&clusters, cluster_matmul_kernel<false>, &config) !=
-          cudaSuccess) {
-        (void)cudaGetLastError();
-        clusters = 0;
-      }
-      known[s] = clusters;
-    }
-  });
-  return known[split];
-}
-
 
 // The row-block matmul's tile widths, and the launch of one.
 constexpr int kRowBlockColumns[] = {16, 32, 48, 64, 80, 96, 112, 128};
@@ -577,13 +288,12 @@ void launch_row_blocks_of_width(int columns, const CUtensorMap& in_map,
   }
 }
 
-// Checks shared by both matmuls' launches.
-void check_operands(const ClusterMatmulArgs& args, const char* who) {
+void check_operands(const RowBlockMatmulArgs& args) {
   std::string why;
-  if (!cluster_matmul_supports(args.in_features, args.out_features, &why))
+  if (!row_block_matmul_supports(args.in_features, args.out_features, &why))
     throw std::invalid_argument(why);
   const bool f32_out = args.out_type == ElementType::f32;
-  const std::string name = who;
+  const std::string name = "row-block matmul";
   if (args.in == nullptr || args.weight == nullptr || args.out == nullptr ||
       (args.epilogue != GemmEpilogue::none && args.bias == nullptr))
     throw std::invalid_argument(name + ": in, weight, out and (with a bias epilogue) bias are all "
@@ -603,9 +313,9 @@ void check_operands(const ClusterMatmulArgs& args, const char* who) {
 
 }  // namespace
 
-bool cluster_matmul_supports(int in_features, int out_features, std::string* why) {
+bool row_block_matmul_supports(int in_features, int out_features, std::string* why) {
   auto fail = [&](const std::string& reason) {
-    if (why != nullptr) *why = "cluster matmul: " + reason;
+    if (why != nullptr) *why = "row-block matmul: " + reason;
     return false;
   };
   if (in_features <= 0 || in_features % 8 != 0 || out_features <= 0 || out_features % 8 != 0)
@@ -615,56 +325,6 @@ bool cluster_matmul_supports(int in_features, int out_features, std::string* why
     return fail("needs a compute capability 9.0 device and a build for sm_90a "
                 "(CMAKE_CUDA_ARCHITECTURES with 90a)");
   return true;
-}
-
-int cluster_matmul_split(int rows, int in_features, int out_features) {
-  const int tiles = ((out_features + kTileColumns - 1) / kTileColumns) *
-                    ((rows + kTileRows - 1) / kTileRows);
-  const int steps = (in_features + kStepDepth - 1) / kStepDepth;
-  const int multiprocessors = current_device_attribute(cudaDevAttrMultiProcessorCount);
-  int split = std::clamp(multiprocessors / std::max(tiles, 1), 1, std::min(kMaxSplit, steps));
-  // All of the tiles' clusters in one wave, or fewer blocks a cluster.
-  while (split > 1 && active_clusters(split) < tiles) --split;
-  return split;
-}
-
-void launch_cluster_matmul(const ClusterMatmulArgs& args, cudaStream_t stream) {
-  check_operands(args, "cluster matmul");
-  const bool f32_out = args.out_type == ElementType::f32;
-  const int steps = (args.in_features + kStepDepth - 1) / kStepDepth;
-  if (args.split < 0 || args.split > std::min(kMaxSplit, steps))
-    throw std::invalid_argument("cluster matmul: split " + std::to_string(args.split) +
-                                " (0 to pick, or 1 to " +
-                                std::to_string(std::min(kMaxSplit, steps)) + " here)");
-  if (args.rows == 0) return;
-
-  const CUtensorMap in_map = bf16_tensor_map(args.in, args.in_features, args.rows, kTileRows);
-  const CUtensorMap weight_map =
-      bf16_tensor_map(args.weight, args.in_features, args.out_features, kTileColumns);
-  Params params{};
-  params.bias = args.epilogue == GemmEpilogue::none ? nullptr : args.bias;
-  params.out = args.out;
-  params.stamps = args.phase_stamps;
-  params.rows = args.rows;
-  params.outputs = args.out_features;
-  params.steps = steps;
-  params.relu = args.epilogue == GemmEpilogue::bias_relu;
-  params.accumulate = args.accumulate;
-
-  const int split = args.split > 0
-                        ? args.split
-                        : cluster_matmul_split(args.rows, args.in_features, args.out_features);
-  const dim3 grid(split, (args.out_features + kTileColumns - 1) / kTileColumns,
-                  (args.rows + kTileRows - 1) / kTileRows);
-  if (f32_out) {
-    set_kernel_attributes<true>();
-    launch_dependent_in_clusters(cluster_matmul_kernel<true>, split, grid, kThreads, kSharedBytes,
-                                 stream, in_map, weight_map, params);
-  } else {
-    set_kernel_attributes<false>();
-    launch_dependent_in_clusters(cluster_matmul_kernel<false>, split, grid, kThreads,
-                                 kSharedBytes, stream, in_map, weight_map, params);
-  }
 }
 
 int row_block_matmul_columns(int rows, int out_features) {
@@ -681,10 +341,8 @@ int row_block_matmul_columns(int rows, int out_features) {
   return best;
 }
 
-void launch_row_block_matmul(const ClusterMatmulArgs& args, cudaStream_t stream) {
-  check_operands(args, "row-block matmul");
-  if (args.split != 0 || args.phase_stamps != nullptr)
-    throw std::invalid_argument("row-block matmul: no split along K and no phase stamps");
+void launch_row_block_matmul(const RowBlockMatmulArgs& args, cudaStream_t stream) {
+  check_operands(args);
   const int columns =
       args.columns > 0 ? args.columns : row_block_matmul_columns(args.rows, args.out_features);
   if (args.rows == 0) return;
@@ -744,7 +402,7 @@ using ChoiceKey = std::tuple<int, int, int, int, int, int, bool, bool>;
 
 }  // namespace
 
-int row_block_matmul_choice(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_workspace,
+int row_block_matmul_choice(const RowBlockMatmulArgs& args, LtGemm& lt, void* lt_workspace,
                             cudaStream_t stream) {
   static std::mutex mutex;
   static std::map<ChoiceKey, int> known;
@@ -771,7 +429,7 @@ int row_block_matmul_choice(const ClusterMatmulArgs& args, LtGemm& lt, void* lt_
   void* scratch = nullptr;
   CUDA_CHECK(cudaMalloc(&scratch, out_bytes));
   CUDA_CHECK(cudaMemsetAsync(scratch, 0, out_bytes, timing));
-  ClusterMatmulArgs scratch_args = args;
+  RowBlockMatmulArgs scratch_args = args;
   scratch_args.out = scratch;
   const auto run_lt = [&] {
     lt.run(ElementType::bf16, args.out_type, args.in, args.weight, args.bias, scratch, args.rows,
