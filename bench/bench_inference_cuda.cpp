@@ -116,25 +116,21 @@ void set_model_counters(benchmark::State& state, const CudaTransformer& model, i
 // per_op, the default (cuBLASLt + the LayerNorm kernels; for bf16 pre-norm models on the bf16
 // residual stream above 8 queries, where the other per-op rows keep the float32 stream);
 // fused, the whole-model kernel (on by default for compact-128 only); fused_resident, its single
-// query through the resident kernel (CudaTransformer::set_resident_single_query); fused_ffn, the
-// per-op path with the FFN sublayer as one kernel (kernels/cuda/fused_ffn.cuh) at every batch size;
-// no_fused_ffn, the per-op FFN on the float32 stream;
-// timed_ffn, the per-op path with the FFN's timed choice (CudaTransformer::FfnChoice::timed:
-// the warm-up pass before the timed loop makes it; the row's label names the path chosen);
-// bf16_residual, the per-op path on the bf16 residual stream (CudaTransformer::set_bf16_residual;
-// the default since v14) with the unfused end (ln_f in place, then the pool and the head): for
-// bf16 pre-norm models the default path but for the end, fused by default since v15;
-// fused_pool, the per-op path on the float32 stream (per-op FFN) ending in one ln_f + pool +
-// head kernel (CudaTransformer::set_fused_final_pool); then the default path with its LayerNorms
-// named: layernorm_kernels, LN1 + QKV and LN2 + fc1 as the LayerNorm kernels + cuBLASLt (the
-// default for compact-256 until v28); norm_matmul, both as normed matmuls
-// (CudaTransformer::set_norm_matmul; the default for compact-128 until v28); norm_ffn, each FFN
-// sublayer as the normed FFN (CudaTransformer::set_norm_ffn) and LN1 + QKV as the LayerNorm
-// kernels + cuBLASLt; norm_ffn_norm_matmul, the normed FFN and LN1 + QKV as a normed matmul (the
-// default since v28).
+// query through the resident kernel (CudaTransformer::set_resident_single_query);
+// float32_stream, the per-op path on the float32 residual stream; bf16_residual, the per-op path
+// on the bf16 residual stream (CudaTransformer::set_bf16_residual; the default since v14) with
+// the unfused end (ln_f in place, then the pool and the head): for bf16 pre-norm models the
+// default path but for the end, fused by default since v15; fused_pool, the per-op path on the
+// float32 stream ending in one ln_f + pool + head kernel (CudaTransformer::set_fused_final_pool);
+// then the default path with its LayerNorms named: layernorm_kernels, LN1 + QKV and LN2 + fc1 as
+// the LayerNorm kernels + cuBLASLt (the default for compact-256 until v28); norm_matmul, both as
+// normed matmuls (CudaTransformer::set_norm_matmul; the default for compact-128 until v28);
+// norm_ffn, each FFN sublayer as the normed FFN (CudaTransformer::set_norm_ffn) and LN1 + QKV as
+// the LayerNorm kernels + cuBLASLt; norm_ffn_norm_matmul, the normed FFN and LN1 + QKV as a
+// normed matmul (the default since v28).
 enum class Path {
-  per_op, fused, fused_resident, fused_ffn, no_fused_ffn, timed_ffn, bf16_residual, fused_pool,
-  norm_matmul, layernorm_kernels, norm_ffn, norm_ffn_norm_matmul
+  per_op, fused, fused_resident, float32_stream, bf16_residual, fused_pool, norm_matmul,
+  layernorm_kernels, norm_ffn, norm_ffn_norm_matmul
 };
 
 void select_path(CudaTransformer& model, Path path) {
@@ -152,16 +148,8 @@ void select_path(CudaTransformer& model, Path path) {
   // the bf16 stream.
   model.set_fused_final_pool(path == Path::fused_pool ||
                              (default_stream && CudaTransformer::default_fused_final_pool()));
-  // Every row but fused_ffn at the default threshold, 64 queries (bench rows ignore
-  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH). Then the stream: the FFN choice and the bf16 stream
-  // exclude each other, and the later call wins, as in the engine's start-up (per_op: the
-  // defaults, the bf16 stream where the model takes it).
-  using FfnChoice = CudaTransformer::FfnChoice;
-  if (path == Path::fused_ffn) model.set_ffn_choice(FfnChoice::fused, 1);
-  else if (path == Path::timed_ffn) model.set_ffn_choice(FfnChoice::timed, 64);
-  else if (default_stream)
-    model.set_ffn_choice(CudaTransformer::default_ffn_choice(model.config()), 64);
-  else model.set_ffn_choice(FfnChoice::per_op, 64);
+  // The stream (per_op and the LayerNorm rows: the default, the bf16 stream where the model
+  // takes it).
   if (path == Path::bf16_residual) model.set_bf16_residual(true);
   else if (default_stream)
     model.set_bf16_residual(CudaTransformer::default_bf16_residual());
@@ -172,14 +160,12 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
   const int chunk = std::min(batch, model.max_chunk());
   const bool fused = model.fused_kernel_applies(chunk);
   state.counters["fused"] = fused ? 1 : 0;
-  state.counters["fused_ffn"] = model.fused_ffn_applies(batch) ? 1 : 0;
   if (fused && batch == 1 && model.resident_single_query_active())
     state.SetLabel("fused kernel, resident");
   else if (fused)
     state.SetLabel("fused kernel");
   else if (batch > 8)
-    state.SetLabel(model.ffn_path_name(chunk) +
-                   (model.bf16_residual_active() ? ", bf16 stream" : "") +
+    state.SetLabel(std::string(model.bf16_residual_active() ? "bf16 stream" : "float32 stream") +
                    (model.fused_final_pool_active() ? ", fused final pool" : "") +
                    (model.norm_matmul_applies(chunk) ? ", normed matmuls" : "") +
                    (model.norm_ffn_applies(chunk) ? ", normed FFN" : ""));
@@ -305,11 +291,7 @@ bool register_all() {
         latency_row("latency_e2e/" + tag + "/fused_resident", preset, precision,
                     Path::fused_resident);
         device_row("device/" + tag + "/fused", preset, precision, Path::fused, {1, 8, 12, 16});
-        device_row("device/" + tag + "/fused_ffn", preset, precision, Path::fused_ffn,
-                   {8, 64, 512, 4096});
-        device_row("device/" + tag + "/no_fused_ffn", preset, precision, Path::no_fused_ffn,
-                   {64, 512, 4096});
-        device_row("device/" + tag + "/timed_ffn", preset, precision, Path::timed_ffn,
+        device_row("device/" + tag + "/float32_stream", preset, precision, Path::float32_stream,
                    {64, 512, 4096});
         device_row("device/" + tag + "/fused_pool", preset, precision, Path::fused_pool,
                    {64, 512, 4096});

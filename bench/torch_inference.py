@@ -99,7 +99,7 @@ def ours(cuda_results, preset, precision, batch):
 
 def best_ours(cuda_results, preset, precision, batch):
     """(seconds, path) of our fastest device row of this preset, precision and batch over every
-    path the JSON holds (the default row, /no_fused_ffn, /timed_ffn, /bf16_residual, ...)."""
+    path the JSON holds (the default row, /float32_stream, /bf16_residual, ...)."""
     prefix = f"device/{preset}/{precision}/"
     best = None
     for key, entry in cuda_results.items():

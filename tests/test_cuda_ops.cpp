@@ -20,7 +20,6 @@
 #include "kernels/cuda/attention.cuh"
 #include "kernels/cuda/cublas_lt.h"
 #include "kernels/cuda/device_buffer.h"
-#include "kernels/cuda/fused_ffn.cuh"
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
@@ -747,18 +746,6 @@ TEST(CudaOps, Bf16StreamLayerNormMeanPoolHeadMatchesReference) {
   check_layernorm_mean_pool_head<bf16, bf16>();
 }
 
-// ---- fused FFN sublayer (bf16, large batches) -------------------------------------------
-
-// Against cpu_ops on the values the kernel's operands really hold: LN2 rounded to bf16, bf16
-// weights and fc1 bias, the hidden relu(fc1 + bias) rounded to bf16, x + (fc2 + bias) in
-// float32, then each next norm. Bounds: the sublayer's delta (x_new - x) within 1e-3 of the
-// reference's (float32 accumulation order, and the odd hidden value that rounds the other way),
-// the float32 norm within 1e-4, the bf16 norm within 5e-3 (its own rounding is at most 2^-9 an
-// element). Shapes: both widths, one and several hidden chunks, a partial last block (rows not
-// a multiple of 128: warps without rows). Repeated runs bit-identical. Each kernel: mma.sync, and
-// the warpgroup (wgmma) one where the device and the build have it (a line says when not), at
-// d_model 128 also with the attention projection first (the reference's LN2 then reads
-// x1 = x + (attention proj^T + bias)).
 // The normed matmul (LN as the matmul's prologue, sm_90a) against cpu_ops::layernorm rounded to
 // bf16, then cpu_ops::linear(_relu): row counts that leave partial 128-row tiles and more tiles
 // than multiprocessors (so that blocks take several tiles), column tile counts that leave groups
@@ -1151,161 +1138,6 @@ TEST(CudaOps, NormFfnRefusesOtherShapes) {
   args.channels = 96;
   args.d_ff = 384;
   EXPECT_THROW(cuda::launch_norm_ffn(args, nullptr), std::invalid_argument);
-}
-
-TEST(CudaFusedFfn, MatchesReference) {
-  REQUIRE_GPU();
-  struct Shape {
-    int rows, channels, d_ff;
-  };
-  const float eps = 1e-5f;
-  if (!cuda::fused_ffn_wgmma_available())
-    std::printf("[ NOTE     ] the wgmma fused FFN is not available here (sm_90 and an sm_90a build): "
-                "mma.sync only\n");
-  for (Shape s : {Shape{256, 128, 512}, Shape{272, 128, 64}, Shape{1024, 128, 192},
-                  Shape{512, 256, 1024}, Shape{48, 256, 128}, Shape{2064, 256, 256}}) {
-    const int N = s.rows, C = s.channels, F = s.d_ff;
-    const std::string where =
-        std::to_string(N) + " rows, C " + std::to_string(C) + ", F " + std::to_string(F);
-    ASSERT_TRUE(cuda::fused_ffn_supports(N, C, F)) << where;
-    const auto x = uniform(std::size_t(N) * C, -3.0f, 3.0f);
-    const auto gamma = uniform(C, 0.5f, 1.5f), beta = uniform(C, -0.5f, 0.5f);
-    const auto fc1 = rounded_bf16(uniform(std::size_t(F) * C, -0.2f, 0.2f));
-    const auto fc1_bias = rounded_bf16(uniform(F, -0.3f, 0.3f));
-    const auto fc2 = rounded_bf16(uniform(std::size_t(C) * F, -0.1f, 0.1f));
-    const auto fc2_bias = uniform(C, -0.3f, 0.3f);
-    const auto next_gamma = uniform(C, 0.5f, 1.5f), next_beta = uniform(C, -0.5f, 0.5f);
-
-    // The projection's operands (wgmma kernel, d_model 128): x1 = x + (attention proj^T + bias).
-    const auto attention = rounded_bf16(uniform(std::size_t(N) * C, -1.0f, 1.0f));
-    const auto proj = rounded_bf16(uniform(std::size_t(C) * C, -0.1f, 0.1f));
-    const auto proj_bias = uniform(C, -0.3f, 0.3f);
-    std::vector<float> x1(x.size());
-    cpu_ops::linear(attention.data(), proj.data(), nullptr, N, C, C, x1.data());
-    for (std::size_t i = 0; i < x.size(); ++i) x1[i] = x[i] + (x1[i] + proj_bias[i % C]);
-
-    // The sublayer's new x and its next norm, from the x LN2 reads.
-    struct Expected {
-      std::vector<float> x, norm;
-    };
-    const auto reference = [&](const std::vector<float>& input) {
-      std::vector<float> normed(input.size());
-      cpu_ops::layernorm(input.data(), gamma.data(), beta.data(), N, C, eps, normed.data());
-      normed = rounded_bf16(normed);
-      std::vector<float> hidden(std::size_t(N) * F), delta(input.size());
-      cpu_ops::linear_relu(normed.data(), fc1.data(), fc1_bias.data(), N, C, F, hidden.data());
-      hidden = rounded_bf16(hidden);
-      cpu_ops::linear(hidden.data(), fc2.data(), nullptr, N, F, C, delta.data());
-      Expected e{std::vector<float>(input.size()), std::vector<float>(input.size())};
-      for (std::size_t i = 0; i < input.size(); ++i) e.x[i] = input[i] + (delta[i] + fc2_bias[i % C]);
-      cpu_ops::layernorm(e.x.data(), next_gamma.data(), next_beta.data(), N, C, eps, e.norm.data());
-      return e;
-    };
-    const Expected plain = reference(x), projected = reference(x1);
-    const auto minus_x = [&](std::vector<float> v) {
-      for (std::size_t i = 0; i < v.size(); ++i) v[i] -= x[i];
-      return v;
-    };
-
-    auto d_gamma = to_device<float>(gamma), d_beta = to_device<float>(beta);
-    auto d_fc1 = to_device<bf16>(fc1), d_fc1_bias = to_device<bf16>(fc1_bias);
-    auto d_fc2 = to_device<bf16>(fc2);
-    auto d_fc2_bias = to_device<float>(fc2_bias);
-    auto d_next_gamma = to_device<float>(next_gamma), d_next_beta = to_device<float>(next_beta);
-    auto d_attention = to_device<bf16>(attention), d_proj = to_device<bf16>(proj);
-    auto d_proj_bias = to_device<float>(proj_bias);
-    DeviceBuffer<bf16> d_normed(x.size());
-    struct Variant {
-      cuda::FusedFfnKernel kernel;
-      bool projection;
-      const char* name;
-    };
-    std::vector<Variant> variants = {{cuda::FusedFfnKernel::mma_sync, false, "mma.sync"}};
-    if (cuda::fused_ffn_wgmma_available()) {
-      variants.push_back({cuda::FusedFfnKernel::wgmma, false, "wgmma"});
-      if (C == 128) variants.push_back({cuda::FusedFfnKernel::wgmma, true, "wgmma + projection"});
-    }
-    for (const Variant& variant : variants) {
-      const Expected& expected = variant.projection ? projected : plain;
-      const std::vector<float> expected_delta = minus_x(expected.x);
-      for (auto next : {cuda::FfnNextNorm::none, cuda::FfnNextNorm::bf16_normed,
-                        cuda::FfnNextNorm::float32_in_place}) {
-        const std::string label =
-            where + ", next norm " + std::to_string(int(next)) + ", " + variant.name;
-        std::vector<float> first_x, first_normed;
-        for (int repeat = 0; repeat < 2; ++repeat) {
-          auto d_x = to_device<float>(x);
-          poison(d_normed);
-          cuda::FusedFfnArgs args;
-          args.x = d_x.get();
-          args.ln_weight = d_gamma.get();
-          args.ln_bias = d_beta.get();
-          args.eps = eps;
-          args.fc1_weight = d_fc1.get();
-          args.fc1_bias = d_fc1_bias.get();
-          args.fc2_weight = d_fc2.get();
-          args.fc2_bias = d_fc2_bias.get();
-          args.next = next;
-          args.next_weight = d_next_gamma.get();
-          args.next_bias = d_next_beta.get();
-          args.next_normed = d_normed.get();
-          args.rows = N;
-          args.channels = C;
-          args.d_ff = F;
-          args.kernel = variant.kernel;
-          if (variant.projection) {
-            args.attention = d_attention.get();
-            args.proj_weight = d_proj.get();
-            args.proj_bias = d_proj_bias.get();
-          }
-          cuda::launch_fused_ffn(args, nullptr);
-          const auto got_x = to_host(d_x);
-          if (next == cuda::FfnNextNorm::float32_in_place) {
-            EXPECT_LT(relative_error(got_x, expected.norm), 1e-4) << label;
-          } else {
-            EXPECT_LT(relative_error(minus_x(got_x), expected_delta), 1e-3) << label;
-          }
-          std::vector<float> got_normed;
-          if (next == cuda::FfnNextNorm::bf16_normed) {
-            got_normed = to_host(d_normed);
-            EXPECT_LT(relative_error(got_normed, expected.norm), 5e-3) << label;
-          }
-          if (repeat == 0) {
-            first_x = got_x;
-            first_normed = got_normed;
-          } else {
-            EXPECT_EQ(0, std::memcmp(first_x.data(), got_x.data(), got_x.size() * 4)) << label;
-            EXPECT_EQ(first_normed, got_normed) << label;
-          }
-        }
-      }
-    }
-  }
-}
-
-TEST(CudaFusedFfn, RefusesOtherShapes) {
-  REQUIRE_GPU();
-  EXPECT_TRUE(cuda::fused_ffn_supports(256, 128, 512));
-  std::string why;
-  EXPECT_FALSE(cuda::fused_ffn_supports(256, 864, 3456, &why));  // the paper's width
-  EXPECT_NE(why.find("d_model"), std::string::npos) << why;
-  EXPECT_FALSE(cuda::fused_ffn_supports(256, 64, 256));     // d_model 64
-  EXPECT_FALSE(cuda::fused_ffn_supports(256, 128, 96));     // d_ff not a multiple of 64
-  EXPECT_FALSE(cuda::fused_ffn_supports(35, 128, 512));     // rows not a multiple of 16
-  cuda::FusedFfnArgs args;
-  args.rows = 256;
-  args.channels = 96;
-  args.d_ff = 256;
-  EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
-  args.channels = 128;
-  args.next = cuda::FfnNextNorm::bf16_normed;  // without its buffers
-  EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
-  args.next = cuda::FfnNextNorm::none;
-  DeviceBuffer<bf16> attention(256 * 256);
-  args.attention = attention.get();  // a projection without its weight
-  EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
-  args.kernel = cuda::FusedFfnKernel::mma_sync;  // a projection on the mma.sync kernel
-  EXPECT_THROW(cuda::launch_fused_ffn(args, nullptr), std::invalid_argument);
 }
 
 }  // namespace

@@ -257,45 +257,32 @@ TEST(CudaTransformer, BackendAgreesWithCpuBackend) {
   EXPECT_LT(relative_error(a, b), 2e-5);
 }
 
-// One of the bf16 paths beside cuBLASLt's per-op one (Path::fused, the whole-model kernel;
-// Path::ffn, the fused FFN sublayer, here with its threshold at one query) on device-resident inputs:
-// the output poisoned with NaN bytes before every run, the 1e-2 bf16 bound against the Eigen model
+// The fused whole-model kernel beside cuBLASLt's per-op path on device-resident inputs: the
+// output poisoned with NaN bytes before every run, the 1e-2 bf16 bound against the Eigen model
 // on bf16-rounded weights, repeated runs bit-identical (no atomics, fixed reduction orders), the
-// host path (batch 1: the graph) identical to forward_device, the path still taken at the end (a
+// host path (batch 1: the graph) identical to forward_device, the kernel still taken at the end (a
 // launch the device refused would fall back to the per-op path), and the cuBLASLt per-op path on
 // the same model within the bound.
-enum class Path { fused, ffn };
-
-void check_small_batch_path(const TransformerWeights& weights, Path path, const std::string& label,
-                            std::uint64_t seed) {
+void check_fused_kernel(const TransformerWeights& weights, const std::string& label,
+                        std::uint64_t seed) {
   const TransformerConfig& config = weights.config;
-  std::string name = path == Path::fused ? "fused" : "fused FFN";
   std::string why;
-  if (path == Path::fused) {
-    const int rows = cuda::fused_rows_per_block(config, &why);
-    if (rows == 0) {
-      ADD_FAILURE() << label << ": fused kernel unavailable: " << why;
-      return;
-    }
-    name += " (" + std::to_string(rows) + " rows, " +
-            std::to_string(cuda::fused_warps_per_block(config, rows)) + " warps)";
+  const int rows = cuda::fused_rows_per_block(config, &why);
+  if (rows == 0) {
+    ADD_FAILURE() << label << ": fused kernel unavailable: " << why;
+    return;
   }
+  const std::string name = "fused (" + std::to_string(rows) + " rows, " +
+                           std::to_string(cuda::fused_warps_per_block(config, rows)) + " warps)";
   const TransformerWeights rounded = rounded_like_bf16_path(weights);
   const CpuTransformer cpu(rounded);
-  CudaTransformer model(weights, CudaPrecision::bf16, path == Path::fused ? cuda::kFusedMaxBatch : 8);
-  model.set_fused_kernel(path == Path::fused);
-  model.set_fused_ffn(path == Path::ffn, 1);
-  const auto active = [&] {
-    if (path == Path::ffn) return model.fused_ffn_applies(1);
-    return model.fused_kernel_active();
-  };
+  CudaTransformer model(weights, CudaPrecision::bf16, cuda::kFusedMaxBatch);
+  model.set_fused_kernel(true);
+  const auto active = [&] { return model.fused_kernel_active(); };
   ASSERT_TRUE(active()) << label << ": the " << name << " does not take this model";
   const int T = config.tokens();
-  // The fused kernel also at 13 and 16 queries, where it may take 32 rows a block
-  // (fused_rows_for_batch).
-  std::vector<int> batches{1, 2, 5, 8};
-  if (path == Path::fused) batches.insert(batches.end(), {13, 16});
-  for (int batch : batches) {
+  // Also at 13 and 16 queries, where it may take 32 rows a block (fused_rows_for_batch).
+  for (int batch : {1, 2, 5, 8, 13, 16}) {
     const Queries q = random_queries(config, batch, seed + batch);
     std::vector<float> ref(std::size_t(batch) * T);
     cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
@@ -318,7 +305,6 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   }
   EXPECT_TRUE(active()) << label << ": the " << name << " was refused at launch";
   model.set_fused_kernel(false);
-  model.set_fused_ffn(false);
   EXPECT_FALSE(active());
   const Queries q = random_queries(config, 3, seed);
   std::vector<float> per_op(std::size_t(3) * T, NAN), ref(per_op.size());
@@ -327,15 +313,14 @@ void check_small_batch_path(const TransformerWeights& weights, Path path, const 
   EXPECT_LT(relative_error(per_op, ref), 1e-2) << label << " cuBLASLt per-op";
 }
 
-// check_small_batch_path on each case's random weights: case i draws its weights with seed
+// check_fused_kernel on each case's random weights: case i draws its weights with seed
 // first_seed + i and its queries with that seed times query_seed_factor.
-void check_small_batch_path_on_random_weights(const std::vector<Case>& cases, Path path,
-                                              std::uint64_t first_seed,
-                                              std::uint64_t query_seed_factor) {
+void check_fused_kernel_on_random_weights(const std::vector<Case>& cases,
+                                          std::uint64_t first_seed,
+                                          std::uint64_t query_seed_factor) {
   std::uint64_t seed = first_seed;
   for (const Case& c : cases) {
-    check_small_batch_path(random_transformer(c.config, seed), path, c.name,
-                           seed * query_seed_factor);
+    check_fused_kernel(random_transformer(c.config, seed), c.name, seed * query_seed_factor);
     ++seed;
   }
 }
@@ -387,7 +372,7 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnRandomWeights) {
       {"c128-h4-ff256-pre", make_config(16, 16, 128, 2, 4, 256, InputKind::cell, NormPlacement::pre)},
       {"c128-h4-ff384-post", make_config(16, 16, 128, 2, 4, 384, InputKind::cell, NormPlacement::post)},
   };
-  for_each_fused_warp_count([&] { check_small_batch_path_on_random_weights(cases, Path::fused, 301, 7); });
+  for_each_fused_warp_count([&] { check_fused_kernel_on_random_weights(cases, 301, 7); });
 }
 
 TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
@@ -401,7 +386,7 @@ TEST(CudaTransformer, FusedKernelMatchesCpuOnShippedWeights) {
     const std::filesystem::path file = directory / name;
     if (!std::filesystem::exists(file)) continue;
     const TransformerWeights weights = load_transformer(file.string());
-    for_each_fused_warp_count([&] { check_small_batch_path(weights, Path::fused, name, 17); });
+    for_each_fused_warp_count([&] { check_fused_kernel(weights, name, 17); });
     ++checked;
   }
   if (checked == 0) GTEST_SKIP() << "skipped: no compact weights under " << directory;
@@ -601,92 +586,6 @@ TEST(CudaTransformer, FusedKernelOnlyWhereSupported) {
   EXPECT_FALSE(fused_when_asked(small, CudaPrecision::bf16));
 }
 
-TEST(CudaTransformer, FusedFfnMatchesCpuOnRandomWeights) {
-  REQUIRE_GPU();
-  TransformerConfig deep = transformer_preset("compact-128");
-  deep.n_layers = 5;
-  const std::vector<Case> cases = {
-      {"compact-128", transformer_preset("compact-128")},
-      {"compact-256", transformer_preset("compact-256")},
-      {"compact-128-5-blocks", deep},
-      {"c128-h4-ff64-pre", make_config(16, 16, 128, 2, 4, 64, InputKind::cell, NormPlacement::pre)},
-      {"c256-h4-ff192-pre", make_config(16, 16, 256, 1, 4, 192, InputKind::cell, NormPlacement::pre)},
-      {"full-8x8-c128-pre", make_config(8, 8, 128, 2, 4, 256, InputKind::full, NormPlacement::pre)},
-  };
-  check_small_batch_path_on_random_weights(cases, Path::ffn, 701, 11);
-}
-
-// The shipped compact models through the fused FFN at its default threshold (64 queries) and
-// above it in several chunks, against the Eigen model and against the per-op path.
-TEST(CudaTransformer, FusedFfnMatchesCpuOnShippedWeightsAtLargeBatch) {
-  REQUIRE_GPU();
-  const std::filesystem::path directory = std::filesystem::path(RISKSTAR_SOURCE_DIR) / "weights";
-  int checked = 0;
-  for (const char* name : {"wind-128.safetensors", "wind-256.safetensors"}) {
-    const std::filesystem::path file = directory / name;
-    if (!std::filesystem::exists(file)) continue;
-    const TransformerWeights weights = load_transformer(file.string());
-    const TransformerWeights rounded = rounded_like_bf16_path(weights);
-    const CpuTransformer cpu(rounded);
-    const int T = weights.config.tokens(), batch = 150;
-    CudaTransformer model(weights, CudaPrecision::bf16, 64);
-    model.set_fused_ffn(true, 64);
-    ASSERT_TRUE(model.fused_ffn_applies(64)) << name;
-    EXPECT_FALSE(model.fused_ffn_applies(63)) << name;
-    const Queries q = random_queries(weights.config, batch, 31);
-    std::vector<float> ref(std::size_t(batch) * T), fused(ref.size(), NAN), per_op(ref.size(), NAN);
-    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
-    // Chunks of 64, 64 and 22 queries: the last one below the threshold takes the per-op path.
-    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, fused.data());
-    model.set_fused_ffn(false);
-    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, per_op.data());
-    EXPECT_LT(relative_error(fused, ref), 1e-2) << name;
-    EXPECT_LT(relative_error(fused, per_op), 1e-2) << name;
-    ++checked;
-  }
-  if (checked == 0) GTEST_SKIP() << "skipped: no shipped compact weights under " << directory;
-}
-
-// The FFN's timed choice (CudaTransformer::FfnChoice::timed): each chunk size at or above the
-// threshold is timed once on its first chunk, then keeps its path; below it runs per-op. The
-// output of the timing call, and of a second call on the chosen path, match the Eigen model and
-// each other bit for bit.
-TEST(CudaTransformer, TimedFfnChoiceMatchesCpuAndRepeats) {
-  REQUIRE_GPU();
-  const std::vector<std::string> paths = {"per-op", "fused mma.sync", "fused wgmma",
-                                          "fused wgmma + projection"};
-  for (const char* preset : {"compact-128", "compact-256"}) {
-    const TransformerWeights weights = random_transformer(transformer_preset(preset), 57);
-    const TransformerWeights rounded = rounded_like_bf16_path(weights);
-    const CpuTransformer cpu(rounded);  // keeps a reference to the weights
-    CudaTransformer model(weights, CudaPrecision::bf16, 64);
-    model.set_ffn_choice(CudaTransformer::FfnChoice::timed, 64);
-    EXPECT_EQ("untimed", model.ffn_path_name(64)) << preset;
-    EXPECT_FALSE(model.fused_ffn_applies(64)) << preset;
-    EXPECT_EQ("per-op", model.ffn_path_name(63)) << preset;
-    const int T = weights.config.tokens(), batch = 150;  // chunks of 64, 64 and 22 queries
-    const Queries q = random_queries(weights.config, batch, 58);
-    std::vector<float> ref(std::size_t(batch) * T), first(ref.size(), NAN), second(ref.size(), NAN);
-    cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
-    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, first.data());
-    const std::string chosen = model.ffn_path_name(64);
-    EXPECT_NE(std::find(paths.begin(), paths.end(), chosen), paths.end())
-        << preset << ": chose \"" << chosen << "\"";
-    EXPECT_EQ(chosen != "per-op", model.fused_ffn_applies(64)) << preset;
-    EXPECT_EQ("per-op", model.ffn_path_name(22)) << preset;
-    // The choice holds for the size class 64-127; 128 queries are another class, not yet timed.
-    EXPECT_EQ(chosen, model.ffn_path_name(65)) << preset;
-    EXPECT_EQ(chosen, model.ffn_path_name(127)) << preset;
-    EXPECT_EQ("untimed", model.ffn_path_name(128)) << preset;
-    model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, second.data());
-    EXPECT_EQ(chosen, model.ffn_path_name(64)) << preset << ": the choice moved";
-    EXPECT_LT(relative_error(first, ref), 1e-2) << preset << " (" << chosen << ")";
-    EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
-        << preset << ": the timing call and the next one differ (" << chosen << ")";
-    std::printf("[ timed FFN ] %s, 64 queries: %s\n", preset, chosen.c_str());
-  }
-}
-
 // The bf16 residual stream (set_bf16_residual) against the Eigen model (float32 stream) and the
 // float32-stream path of the same model: random compact and paper weights, the shipped compact
 // ones, in chunks (150 queries: 64, 64, 22; the paper's model 12); repeats bit for bit; 3
@@ -716,13 +615,11 @@ TEST(CudaTransformer, Bf16ResidualMatchesCpu) {
     std::vector<float> ref(std::size_t(m.batch) * T), stream32(ref.size(), NAN),
         first(ref.size(), NAN), second(ref.size(), NAN);
     cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, ref.data(), 0);
-    model.set_fused_ffn(false);
     model.set_bf16_residual(false);  // the float32 stream (the bf16 one is the default)
     EXPECT_FALSE(model.bf16_residual_active()) << m.name;
     model.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, stream32.data());
     model.set_bf16_residual(true);
     ASSERT_TRUE(model.bf16_residual_active()) << m.name;
-    EXPECT_FALSE(model.fused_ffn_applies(64)) << m.name << ": the fused FFN takes a float32 stream";
     model.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, first.data());
     model.forward(q.risk.data(), q.start.data(), q.goal.data(), m.batch, second.data());
     const double error = relative_error(first, ref), error32 = relative_error(stream32, ref);
@@ -1184,7 +1081,6 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
     EXPECT_EQ(CudaTransformer::default_fused_final_pool(), model.fused_final_pool_active())
         << c.name << ": a new model starts with the default end";
     model.set_fused_kernel(false);  // the per-op path at every batch size
-    model.set_fused_ffn(false);
     model.set_bf16_residual(c.bf16_stream);
     model.set_fused_final_pool(false);
     const int T = c.config.tokens();
@@ -1220,57 +1116,41 @@ TEST(CudaTransformer, FusedFinalPoolMatchesCpu) {
   EXPECT_FALSE(post_model.fused_final_pool_active());
 }
 
-TEST(CudaTransformer, FusedFfnOnlyWhereSupported) {
+// Unless RISKSTAR_CUDA_RESIDUAL=float32, a bf16 pre-norm model starts on the bf16 stream
+// (chunks of more than 8 queries); float32 and post-norm models keep the float32 one.
+TEST(CudaTransformer, Bf16StreamIsTheDefaultWhereSupported) {
   REQUIRE_GPU();
-  const auto applies_when_asked = [](const TransformerConfig& config, CudaPrecision precision) {
-    CudaTransformer model(random_transformer(config, 9), precision);
-    model.set_fused_ffn(true, 1);
-    return model.fused_ffn_applies(1);
-  };
+  if (std::getenv("RISKSTAR_CUDA_RESIDUAL") != nullptr)
+    GTEST_SKIP() << "skipped: RISKSTAR_CUDA_RESIDUAL is set";
   const TransformerConfig compact = transformer_preset("compact-128");
-  EXPECT_TRUE(applies_when_asked(compact, CudaPrecision::bf16));
-  EXPECT_FALSE(applies_when_asked(compact, CudaPrecision::f32));
+  CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
+  EXPECT_TRUE(model.bf16_residual_active());
+  model.set_bf16_residual(false);
+  EXPECT_FALSE(model.bf16_residual_active());
+  CudaTransformer f32(random_transformer(compact, 10), CudaPrecision::f32);
+  EXPECT_FALSE(f32.bf16_residual_active());
+  f32.set_bf16_residual(true);
+  EXPECT_FALSE(f32.bf16_residual_active());
   TransformerConfig post = compact;
   post.norm = NormPlacement::post;
-  EXPECT_FALSE(applies_when_asked(post, CudaPrecision::bf16));
-  // 35 tokens (rows not a multiple of 16), d_model 64 and 512, d_ff 96.
-  EXPECT_FALSE(applies_when_asked(
-      make_config(5, 7, 128, 1, 4, 256, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
-  EXPECT_FALSE(applies_when_asked(
-      make_config(16, 16, 64, 1, 2, 256, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
-  EXPECT_FALSE(applies_when_asked(
-      make_config(16, 16, 512, 1, 8, 1024, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
-  EXPECT_FALSE(applies_when_asked(
-      make_config(16, 16, 128, 1, 4, 96, InputKind::cell, NormPlacement::pre), CudaPrecision::bf16));
-  // The defaults, unless RISKSTAR_CUDA_FUSED_FFN or RISKSTAR_CUDA_RESIDUAL say otherwise: a bf16
-  // pre-norm model runs the bf16 stream with the per-op FFN. On the float32 stream the default
-  // FFN choice takes the fused FFN for compact-128 from 64 queries on, never for compact-256
-  // (slower there). Between the bf16 stream and the fused FFN the last call wins.
-  if (std::getenv("RISKSTAR_CUDA_FUSED_FFN") == nullptr &&
-      std::getenv("RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH") == nullptr &&
-      std::getenv("RISKSTAR_CUDA_RESIDUAL") == nullptr) {
-    CudaTransformer model(random_transformer(compact, 10), CudaPrecision::bf16);
-    EXPECT_TRUE(model.bf16_residual_active());
-    EXPECT_FALSE(model.fused_ffn_applies(4096));
-    model.set_bf16_residual(false);
-    model.set_ffn_choice(CudaTransformer::default_ffn_choice(compact));
-    EXPECT_TRUE(model.fused_ffn_applies(64));
-    EXPECT_FALSE(model.fused_ffn_applies(63));
-    model.set_bf16_residual(true);
-    EXPECT_TRUE(model.bf16_residual_active());
-    EXPECT_FALSE(model.fused_ffn_applies(64));
-    model.set_fused_ffn(true);
-    EXPECT_FALSE(model.bf16_residual_active());
-    EXPECT_TRUE(model.fused_ffn_applies(64));
-    CudaTransformer wide(random_transformer(transformer_preset("compact-256"), 10), CudaPrecision::bf16);
-    EXPECT_TRUE(wide.bf16_residual_active());
-    wide.set_bf16_residual(false);
-    wide.set_ffn_choice(CudaTransformer::default_ffn_choice(wide.config()));
-    EXPECT_FALSE(wide.fused_ffn_applies(4096));
-    CudaTransformer f32(random_transformer(compact, 10), CudaPrecision::f32);
-    EXPECT_FALSE(f32.bf16_residual_active());
-    EXPECT_FALSE(f32.fused_ffn_applies(4096));
-  }
+  CudaTransformer post_model(random_transformer(post, 10), CudaPrecision::bf16);
+  EXPECT_FALSE(post_model.bf16_residual_active());
+  post_model.set_bf16_residual(true);
+  EXPECT_FALSE(post_model.bf16_residual_active());
+}
+
+// The stream's setting: float32 for RISKSTAR_CUDA_RESIDUAL=float32, bf16 otherwise. No GPU needed.
+TEST(CudaTransformer, Bf16StreamSettingIsRead) {
+  const char* before = std::getenv("RISKSTAR_CUDA_RESIDUAL");
+  const std::string saved = before == nullptr ? "" : before;
+  unsetenv("RISKSTAR_CUDA_RESIDUAL");
+  EXPECT_TRUE(CudaTransformer::default_bf16_residual());
+  setenv("RISKSTAR_CUDA_RESIDUAL", "float32", 1);
+  EXPECT_FALSE(CudaTransformer::default_bf16_residual());
+  setenv("RISKSTAR_CUDA_RESIDUAL", "bf16", 1);
+  EXPECT_TRUE(CudaTransformer::default_bf16_residual());
+  if (before == nullptr) unsetenv("RISKSTAR_CUDA_RESIDUAL");
+  else setenv("RISKSTAR_CUDA_RESIDUAL", saved.c_str(), 1);
 }
 
 // Unless RISKSTAR_CUDA_FUSED says otherwise, the fused kernel is the default for d_model 128 only

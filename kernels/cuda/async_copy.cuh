@@ -1,4 +1,4 @@
-// Shared-memory staging helpers of the fused FFN and normed-matmul kernels: 16-byte
+// Shared-memory staging helpers of the fused, normed-matmul and normed-FFN kernels: 16-byte
 // cp.async copies with their group bookkeeping, the proxy fence before wgmma reads what they
 // wrote, and the ldmatrix.x4 loads of mma.m16n8k16's A and B fragments. Included from .cu files
 // only. (attention.cu keeps its own variants: a predicated copy, and a commit whose machine

@@ -24,7 +24,6 @@
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_buffer.h"
 #include "kernels/cuda/fused_compact.cuh"
-#include "kernels/cuda/fused_ffn.cuh"
 #include "kernels/cuda/gemm.cuh"
 #include "kernels/cuda/input_stage.cuh"
 #include "kernels/cuda/layernorm.cuh"
@@ -66,9 +65,6 @@ class CudaTransformer::Engine {
   virtual void set_resident_single_query(bool enabled, long long idle_us) = 0;
   virtual bool resident_single_query_active() const = 0;
   virtual int resident_launches() const = 0;
-  virtual void set_ffn_choice(FfnChoice choice, int min_batch) = 0;
-  virtual bool fused_ffn_applies(int batch) const = 0;
-  virtual std::string ffn_path_name(int batch) const = 0;
   virtual void set_bf16_residual(bool enabled) = 0;
   virtual bool bf16_residual_active() const = 0;
   virtual void set_fused_final_pool(bool enabled) = 0;
@@ -88,7 +84,6 @@ class CudaTransformer::Engine {
 
 namespace {
 
-using FfnChoice = CudaTransformer::FfnChoice;
 using FusedPhaseProfile = CudaTransformer::FusedPhaseProfile;
 
 std::string size_text(const TransformerConfig& c) {
@@ -225,8 +220,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       prepare_fused();
       prepare_norm_matmul();
-      fused_ffn_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
-                             cuda::fused_ffn_supports(T, C, F);
       set_bf16_residual(CudaTransformer::default_bf16_residual());
       set_norm_matmul(CudaTransformer::default_norm_matmul());
       set_norm_ffn(CudaTransformer::default_norm_ffn());
@@ -241,8 +234,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   ~EngineImpl() override {
     resident_.reset();  // the resident kernel leaves before the weights it reads are freed
     if (graph_exec_ != nullptr) cudaGraphExecDestroy(graph_exec_);
-    if (timing_begin_ != nullptr) cudaEventDestroy(timing_begin_);
-    if (timing_end_ != nullptr) cudaEventDestroy(timing_end_);
     lanes_.clear();  // their streams and events before the engine's stream
     if (fork_ != nullptr) cudaEventDestroy(fork_);
     if (stream_ != nullptr) cudaStreamDestroy(stream_);
@@ -383,26 +374,10 @@ class EngineImpl final : public CudaTransformer::Engine {
     return profile;
   }
 
-  // RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH=<queries> moves the fused FFN's threshold (A/B runs without a
-  // rebuild; 64 otherwise).
-  static int fused_ffn_min_batch_from_environment() {
-    const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH");
-    return value != nullptr && std::atoi(value) > 0 ? std::atoi(value) : 64;
-  }
-  void set_ffn_choice(FfnChoice choice, int min_batch) override {
-    ffn_choice_ = choice;
-    if (min_batch > 0) fused_ffn_min_batch_ = min_batch;
-    // The fused FFN reads a float32 stream: asking for it (or for the timed choice, which may
-    // take it) takes the float32 stream.
-    if (choice != FfnChoice::per_op) set_bf16_residual(false);
-  }
-  bool fused_ffn_applies(int batch) const override { return ffn_path(batch) != FfnPath::per_op; }
-
   void set_bf16_residual(bool enabled) override {
     const bool supported = std::is_same_v<Scalar, __nv_bfloat16> &&
                            config_.norm == NormPlacement::pre;
     enabled = enabled && supported;
-    if (enabled) ffn_choice_ = FfnChoice::per_op;  // the bf16 stream takes the per-op FFN
     if (enabled == bf16_residual_) return;
     bf16_residual_ = enabled;
     if (enabled) allocate_lane_extras();
@@ -446,18 +421,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   bool row_block_matmul_applies(int count) const override {
     return row_block_matmul_ && !on_bf16_stream(count) && count <= kSmallBatchMax;
   }
-  std::string ffn_path_name(int batch) const override {
-    const bool timed = ffn_choice_ == FfnChoice::timed && ffn_path_is_open(batch);
-    if (timed && timed_ffn_paths_.count(timed_size_class(batch)) == 0) return "untimed";
-    switch (ffn_path(batch)) {
-      case FfnPath::per_op: return "per-op";
-      case FfnPath::fused_mma_sync: return "fused mma.sync";
-      case FfnPath::fused_wgmma:
-        return takes_projection(FfnPath::fused_wgmma) ? "fused wgmma + projection" : "fused wgmma";
-    }
-    return "per-op";
-  }
-
   // How a batch is cut (batch_cut.h): returns the chunks' size; *chunks gets their count.
   int chunk_size(int batch, int* chunks) const {
     const cuda::BatchCut cut = cuda::cut_batch(batch, chunk_, static_cast<int>(lanes_.size()),
@@ -963,134 +926,6 @@ class EngineImpl final : public CudaTransformer::Engine {
     }
   }
 
-  // The pre-norm FFN sublayer of block i as one kernel (bf16 only): x += fc2(relu(fc1(LN2(x)))),
-  // then the next block's LN1 into the lane's normed or, after the last block, ln_f over x in
-  // place. With `projection`, the attention sublayer's x += proj(attention out) comes first, in the
-  // same kernel.
-  void run_fused_ffn(int i, int rows, bool projection, cuda::FusedFfnKernel kernel) {
-    if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
-      const Layer& layer = layers_[i];
-      cuda::FusedFfnArgs args;
-      args.x = lane_->x.get();
-      args.ln_weight = layer.ln2_weight.get();
-      args.ln_bias = layer.ln2_bias.get();
-      args.eps = config_.layer_norm_eps;
-      args.fc1_weight = layer.fc1_weight.get();
-      args.fc1_bias = layer.fc1_bias.get();
-      args.fc2_weight = layer.fc2_weight.get();
-      args.fc2_bias = layer.fc2_bias.get();
-      if (projection) {
-        args.attention = lane_->attention_out.get();
-        args.proj_weight = layer.proj_weight.get();
-        args.proj_bias = layer.proj_bias.get();
-      }
-      if (i + 1 < config_.n_layers) {
-        args.next = cuda::FfnNextNorm::bf16_normed;
-        args.next_weight = layers_[i + 1].ln1_weight.get();
-        args.next_bias = layers_[i + 1].ln1_bias.get();
-        args.next_normed = lane_->normed.get();
-      } else {
-        args.next = cuda::FfnNextNorm::float32_in_place;
-        args.next_weight = final_norm_weight_.get();
-        args.next_bias = final_norm_bias_.get();
-      }
-      args.rows = rows;
-      args.channels = config_.d_model;
-      args.d_ff = config_.d_ff;
-      args.kernel = kernel;
-      cuda::launch_fused_ffn(args, lane_->stream);
-    } else {
-      (void)i;
-      (void)rows;
-      (void)projection;
-      (void)kernel;
-    }
-  }
-
-  // How a chunk runs the FFN sublayer (bf16 pre-norm only): cuBLASLt per op, or one fused
-  // kernel on mma.sync or on warpgroup MMAs (at d_model 128 with the attention projection in it,
-  // unless RISKSTAR_FUSED_FFN_PROJECTION=0).
-  enum class FfnPath { per_op, fused_mma_sync, fused_wgmma };
-
-  // Whether a chunk of `count` queries may take a fused FFN at all.
-  bool ffn_path_is_open(int count) const {
-    return std::is_same_v<Scalar, __nv_bfloat16> && fused_ffn_supported_ && !bf16_residual_ &&
-           count >= fused_ffn_min_batch_;
-  }
-  FfnPath ffn_path(int count) const {
-    if (!ffn_path_is_open(count)) return FfnPath::per_op;
-    switch (ffn_choice_) {
-      case FfnChoice::per_op: return FfnPath::per_op;
-      case FfnChoice::fused:
-        return cuda::fused_ffn_wgmma_chosen() ? FfnPath::fused_wgmma : FfnPath::fused_mma_sync;
-      case FfnChoice::timed: {
-        const auto found = timed_ffn_paths_.find(timed_size_class(count));
-        return found == timed_ffn_paths_.end() ? FfnPath::per_op : found->second;
-      }
-    }
-    return FfnPath::per_op;
-  }
-  bool takes_projection(FfnPath path) const {
-    return path == FfnPath::fused_wgmma && config_.d_model == 128 &&
-           cuda::fused_ffn_projection_allowed();
-  }
-
-  // The timed choice for chunks of `count` queries, on this chunk's own inputs (`out` is written
-  // by every trial; the caller's run of the chosen path then overwrites it). Each path runs once
-  // first (cuBLASLt times its own candidates on a shape's first use), then three rounds in turn;
-  // the lowest median wins.
-  void time_ffn_paths(const float* risk, const int* start, const int* goal, int count, float* out) {
-    std::vector<FfnPath> candidates = {FfnPath::per_op, FfnPath::fused_mma_sync};
-    if (cuda::fused_ffn_wgmma_available()) candidates.push_back(FfnPath::fused_wgmma);
-    if (timing_begin_ == nullptr) {
-      CUDA_CHECK(cudaEventCreate(&timing_begin_));
-      CUDA_CHECK(cudaEventCreate(&timing_end_));
-    }
-    for (FfnPath path : candidates) run_layers(risk, start, goal, count, out, path);
-    constexpr int kRounds = 3;
-    std::vector<std::vector<float>> ms(candidates.size());
-    for (int round = 0; round < kRounds; ++round)
-      for (std::size_t c = 0; c < candidates.size(); ++c) {
-        CUDA_CHECK(cudaEventRecord(timing_begin_, lane_->stream));
-        run_layers(risk, start, goal, count, out, candidates[c]);
-        CUDA_CHECK(cudaEventRecord(timing_end_, lane_->stream));
-        CUDA_CHECK(cudaEventSynchronize(timing_end_));
-        float elapsed = 0.0f;
-        CUDA_CHECK(cudaEventElapsedTime(&elapsed, timing_begin_, timing_end_));
-        ms[c].push_back(elapsed);
-      }
-    std::size_t best = 0;
-    float best_median = 0.0f;
-    for (std::size_t c = 0; c < candidates.size(); ++c) {
-      std::sort(ms[c].begin(), ms[c].end());
-      const float median = ms[c][kRounds / 2];
-      if (c == 0 || median < best_median) {
-        best = c;
-        best_median = median;
-      }
-    }
-    timed_ffn_paths_[timed_size_class(count)] = candidates[best];
-  }
-
-  // The timed choice is kept per power-of-two class of chunk sizes (64-127, 128-255, ...): a
-  // caller whose batches vary pays the trials once a class, not once a size, and a class spans
-  // at most a factor of 2, across which the paths' order held wherever it was measured (the same
-  // winner at 64, 512 and 4096 queries in bench/HISTORY.md v7 and v9).
-  static int timed_size_class(int count) {
-    int size_class = 0;
-    while (count > 1) {
-      count >>= 1;
-      ++size_class;
-    }
-    return size_class;
-  }
-
-  bool stream_is_capturing() const {
-    cudaStreamCaptureStatus status = cudaStreamCaptureStatusNone;
-    CUDA_CHECK(cudaStreamIsCapturing(stream_, &status));
-    return status != cudaStreamCaptureStatusNone;
-  }
-
   // One chunk of `count` <= chunk_ queries, all on device: risk (n, T), start, goal -> out (n, T).
   void run_chunk(const float* risk, const int* start, const int* goal, int count, float* out) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
@@ -1110,10 +945,7 @@ class EngineImpl final : public CudaTransformer::Engine {
         fused_.rows_per_block = 0;
       }
     }
-    if (ffn_choice_ == FfnChoice::timed && ffn_path_is_open(count) &&
-        timed_ffn_paths_.count(timed_size_class(count)) == 0 && !stream_is_capturing())
-      time_ffn_paths(risk, start, goal, count, out);
-    run_layers(risk, start, goal, count, out, ffn_path(count));
+    run_layers(risk, start, goal, count, out);
   }
 
   // Chunks of up to 8 queries keep the float32 stream: at one query the bf16 one measured
@@ -1121,23 +953,22 @@ class EngineImpl final : public CudaTransformer::Engine {
   // (bench/HISTORY.md v14).
   bool on_bf16_stream(int count) const { return bf16_residual_ && count > kSmallBatchMax; }
 
-  // The per-op pass of one chunk, with the FFN sublayer as `ffn` says, on the float32 residual
-  // stream or (on_bf16_stream) the bf16 one, which takes the per-op FFN.
-  void run_layers(const float* risk, const int* start, const int* goal, int count, float* out,
-                  FfnPath ffn) {
+  // The per-op pass of one chunk, on the float32 residual stream or (on_bf16_stream) the bf16
+  // one.
+  void run_layers(const float* risk, const int* start, const int* goal, int count, float* out) {
     if constexpr (std::is_same_v<Scalar, __nv_bfloat16>) {
       if (on_bf16_stream(count)) {
-        run_layers_on(lane_->x_bf16.get(), risk, start, goal, count, out, FfnPath::per_op);
+        run_layers_on(lane_->x_bf16.get(), risk, start, goal, count, out);
         return;
       }
     }
-    run_layers_on(lane_->x.get(), risk, start, goal, count, out, ffn);
+    run_layers_on(lane_->x.get(), risk, start, goal, count, out);
   }
 
   // XT: the residual stream's type, float or (pre-norm bf16 models only) __nv_bfloat16.
   template <typename XT>
   void run_layers_on(XT* x, const float* risk, const int* start, const int* goal, int count,
-                     float* out, FfnPath ffn) {
+                     float* out) {
     constexpr bool kBf16Stream = std::is_same_v<XT, __nv_bfloat16>;
     // The stream's type in the matmuls that add onto it, and their biases in that type.
     constexpr cuda::ElementType kStream =
@@ -1158,24 +989,18 @@ class EngineImpl final : public CudaTransformer::Engine {
     // cell input writes the copy alone).
     Scalar* x_copy = pre ? nullptr : lane_->normed.get();
     if constexpr (kBf16Stream) x_copy = x;
-    const bool fused_ffn = ffn != FfnPath::per_op;
-    // The fused FFN also takes the attention projection (x crosses device memory once a block).
-    const bool fused_projection = takes_projection(ffn);
-    const cuda::FusedFfnKernel ffn_kernel =
-        ffn == FfnPath::fused_wgmma ? cuda::FusedFfnKernel::wgmma : cuda::FusedFfnKernel::mma_sync;
-    // ln_f, the pool and the head in one kernel (set_fused_final_pool): with the per-op FFN,
-    // whose last block leaves x un-normalised (the fused FFN applies ln_f), on either stream, for
+    // ln_f, the pool and the head in one kernel (set_fused_final_pool), on either stream, for
     // chunks of more than 8 queries. At one query the kernel measured 1.8x slower than the
     // three it merges (16.6-19.3 against 9.1 us, compact-256 on an H200, bench/HISTORY.md v5
     // measured): a query's head then runs in one block.
-    const bool final_pool = fused_final_pool_ && pre && !fused_ffn && config_.n_layers > 0 &&
+    const bool final_pool = fused_final_pool_ && pre && config_.n_layers > 0 &&
                             count > kSmallBatchMax;
     // LN1 + QKV and LN2 + fc1 as normed matmuls: the normed rows never reach device memory.
     // LN2 + fc1 + fc2 as the normed FFN: neither the normed rows nor the hidden do.
     bool normed_matmuls = false, normed_ffn = false;
     if constexpr (kBf16Stream) {
-      normed_matmuls = !fused_ffn && norm_matmul_applies(count);
-      normed_ffn = !fused_ffn && norm_ffn_applies(count);
+      normed_matmuls = norm_matmul_applies(count);
+      normed_ffn = norm_ffn_applies(count);
     }
     // The projections of small chunks on the row-block matmul where it wins (bf16 models, sm_90a).
     const Projector how = projector(count);
@@ -1202,15 +1027,9 @@ class EngineImpl final : public CudaTransformer::Engine {
       cuda::launch_attention<Scalar>(lane_->qkv.get(), count, T, C, config_.n_heads,
                                      lane_->attention_out.get(), lane_->stream);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
-      if (!fused_projection)
-        project(how, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
-                stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
-                cuda::GemmEpilogue::bias, true);
-      if (fused_ffn) {
-        // (proj,) LN2, the FFN, x += and the next norm: the rest of the block.
-        run_fused_ffn(i, rows, fused_projection, ffn_kernel);
-        continue;
-      }
+      project(how, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
+              stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
+              cuda::GemmEpilogue::bias, true);
       if (normed_ffn) {
         if constexpr (kBf16Stream) run_norm_ffn(x, layer, rows);
       } else if (pre && normed_matmuls) {
@@ -1329,13 +1148,6 @@ class EngineImpl final : public CudaTransformer::Engine {
   // many clusters of each run at once (fused_for_batch).
   cuda::FusedModel fused_wide_;
   int clusters_of_16_ = 0, clusters_of_32_ = 0;
-  // The FFN sublayer's path for chunks of fused_ffn_min_batch_ or more queries (bf16 pre-norm,
-  // d_model 128 or 256): CudaTransformer::default_ffn_choice to start with.
-  FfnChoice ffn_choice_ = CudaTransformer::default_ffn_choice(config_);
-  std::map<int, FfnPath> timed_ffn_paths_;  // the timed choice, by timed_size_class
-  cudaEvent_t timing_begin_ = nullptr, timing_end_ = nullptr;
-  int fused_ffn_min_batch_ = fused_ffn_min_batch_from_environment();
-  bool fused_ffn_supported_ = false;
   // The fused ln_f + pool of the per-op path (set_fused_final_pool), for chunks up to chunk_.
   bool fused_final_pool_ = false;
   DeviceBuffer<__nv_bfloat16> fused_scratch_;  // K/V of the fused kernel
@@ -1414,10 +1226,6 @@ bool CudaTransformer::fused_kernel_active() const { return engine_->fused_kernel
 bool CudaTransformer::fused_kernel_applies(int chunk_queries) const {
   return engine_->fused_kernel_applies(chunk_queries);
 }
-void CudaTransformer::set_ffn_choice(FfnChoice choice, int min_batch) {
-  engine_->set_ffn_choice(choice, min_batch);
-}
-bool CudaTransformer::fused_ffn_applies(int batch) const { return engine_->fused_ffn_applies(batch); }
 void CudaTransformer::set_bf16_residual(bool enabled) { engine_->set_bf16_residual(enabled); }
 void CudaTransformer::set_fused_final_pool(bool enabled) { engine_->set_fused_final_pool(enabled); }
 bool CudaTransformer::fused_final_pool_active() const { return engine_->fused_final_pool_active(); }
@@ -1440,40 +1248,17 @@ CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const fl
                                                                        int runs) {
   return engine_->fused_phase_profile(risk, start, goal, runs);
 }
-std::string CudaTransformer::ffn_path_name(int batch) const {
-  return engine_->ffn_path_name(batch);
-}
-
-// Measured on an H100 (bench/HISTORY.md "v7 measured"): 4.5% faster than the per-op FFN for
-// compact-128 at 4096 queries, 3-5% at 64 and 512; 18% slower for compact-256 (its mma.sync work
-// per row is twice compact-128's, where cuBLASLt's wgmma kernels run faster). On an H200 (session
-// 16) it was 7.9% slower at compact-128 too: the card's extra bandwidth helps the per-op path. The
-// default follows the H100, the card of the targets; the timed choice (=timed) is measured
-// against it before it replaces it.
-CudaTransformer::FfnChoice CudaTransformer::default_ffn_choice(const TransformerConfig& config) {
-  const char* value = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
-  const std::string setting = value == nullptr ? "" : value;
-  if (setting == "1") return FfnChoice::fused;
-  if (setting == "0") return FfnChoice::per_op;
-  if (setting == "timed") return FfnChoice::timed;
-  return config.d_model == 128 ? FfnChoice::fused : FfnChoice::per_op;
-}
 
 // Measured on an H100 (bench/HISTORY.md v14): the bf16 stream was the fastest path in every row
 // timed, 10-15% faster than the default float32-stream path at 512 and 4096 queries for both
 // compact models (compact-128 at 4096: 10,285 against 11,542 us; compact-256: 26,365 against
-// 31,121), and 3.5% faster than the fastest float32-stream path (the timed FFN's choice, 10,660).
+// 31,121), and 3.5% faster than the fastest float32-stream path (then the fused FFN, 10,660).
 // On the shipped weights its error against the Eigen model equals the float32 stream's (1.3e-3
 // and 6.3e-4); on random weights it is about twice it (1.2e-3 against 6.9e-4).
 bool CudaTransformer::default_bf16_residual() {
   const char* value = std::getenv("RISKSTAR_CUDA_RESIDUAL");
   const std::string setting = value == nullptr ? "" : value;
-  if (setting == "bf16") return true;
-  if (setting == "float32") return false;
-  // Unset: the bf16 stream, unless the fused FFN (which takes a float32 stream) was asked for.
-  const char* ffn = std::getenv("RISKSTAR_CUDA_FUSED_FFN");
-  const std::string ffn_setting = ffn == nullptr ? "" : ffn;
-  return ffn_setting != "1" && ffn_setting != "timed";
+  return setting != "float32";  // unset or bf16: the bf16 stream
 }
 
 // ln_f, the pool and the head fused (set_fused_final_pool) unless

@@ -92,56 +92,19 @@ class CudaTransformer {
   bool resident_single_query_active() const;
   int resident_launches() const;
 
-  // bf16 pre-norm models of d_model 128 or 256 (d_ff a multiple of 64) can run the FFN sublayer
-  // of chunks of at least min_batch queries as one kernel (kernels/cuda/fused_ffn.cuh: LN2, fc1,
-  // ReLU, fc2, the residual add and the next block's LN1 or ln_f), where the hidden activations
-  // never reach device memory. Three choices for such chunks:
-  // - per_op: cuBLASLt's fc1 and fc2 and the LayerNorm kernels;
-  // - fused: the fused kernel, on mma.sync, or on warpgroup MMAs where RISKSTAR_FUSED_FFN_WGMMA=1
-  //   and the device and build have them (then, at d_model 128, with the attention projection
-  //   folded in unless RISKSTAR_FUSED_FFN_PROJECTION=0);
-  // - timed: the first chunk of each size class (64-127 queries, 128-255, ...: powers of two)
-  //   times the per-op path, the mma.sync kernel and (where available) the warpgroup kernel on
-  //   its own inputs, then keeps the fastest for that class. The cards disagree (bench/HISTORY.md:
-  //   the fused kernel won on an H100 and lost on an H200), and a timed choice is right on any
-  //   card. It costs about 12 extra passes once a class (a 4096-query chunk of compact-256: well
-  //   under a second). A chunk being captured into a graph is never timed; untimed classes run
-  //   per-op.
-  // The default is default_ffn_choice's. The threshold starts at 64 queries, where the fused
-  // kernel's 128-row blocks fill about a wave (or at RISKSTAR_CUDA_FUSED_FFN_MIN_BATCH);
-  // min_batch > 0 replaces it, 0 keeps it. fused_ffn_applies(batch) says whether a pass of
-  // `batch` queries takes a fused kernel now (in the timed choice: once its size is timed), and
-  // ffn_path_name(batch) which path it takes ("per-op", "fused mma.sync", "fused wgmma",
-  // "fused wgmma + projection", or "untimed").
-  enum class FfnChoice { per_op, fused, timed };
-  void set_ffn_choice(FfnChoice choice, int min_batch = 0);
-  void set_fused_ffn(bool enabled, int min_batch = 0) {
-    set_ffn_choice(enabled ? FfnChoice::fused : FfnChoice::per_op, min_batch);
-  }
-  bool fused_ffn_applies(int batch) const;
-  std::string ffn_path_name(int batch) const;
-  // The choice a bf16 model of this config starts with: RISKSTAR_CUDA_FUSED_FFN=1 (fused), =0
-  // (per_op) or =timed decides, else fused for d_model 128 (measured faster there on an H100,
-  // on the float32 stream) and per_op otherwise. A bf16 pre-norm model then starts on the bf16
-  // stream (default_bf16_residual), which sets per_op.
-  static FfnChoice default_ffn_choice(const TransformerConfig& config);
-
   // bf16 pre-norm models can keep the residual stream in bf16 on the per-op path, as PyTorch's
   // bf16 model does, instead of float32: the matmuls that add onto it (proj, fc2) write bf16
   // with the bias in bf16, the LayerNorms read it in bf16 (float32 statistics), and the pool sums
   // it in float32. It halves the stream's device-memory traffic (at compact-128 and 4096 queries,
   // about 3 of the roughly 9 GB a block moves: an estimate by bytes counted), at the cost of
-  // rounding the stream to bf16 after every residual add. The per-op FFN runs (the fused FFN
-  // reads a float32 stream). Chunks of up to 8 queries keep the float32 stream, on every path
-  // (at one query the bf16 stream was no faster, bench/HISTORY.md v14). Turning it on sets the
-  // FFN choice to per_op; asking for the fused or the timed FFN (set_ffn_choice) turns it off:
-  // the last call wins. On by default (default_bf16_residual: measured fastest on an H100,
-  // bench/HISTORY.md v14); post-norm and float32 models ignore it. bf16_residual_active() says
-  // whether it is on.
+  // rounding the stream to bf16 after every residual add. Chunks of up to 8 queries keep the
+  // float32 stream, on every path (at one query the bf16 stream was no faster, bench/HISTORY.md
+  // v14). On by default (default_bf16_residual: measured fastest on an H100, bench/HISTORY.md
+  // v14); post-norm and float32 models ignore it. bf16_residual_active() says whether it is on.
   void set_bf16_residual(bool enabled);
   bool bf16_residual_active() const;
-  // The stream a bf16 pre-norm model starts with: RISKSTAR_CUDA_RESIDUAL=bf16 or =float32
-  // decides; unset, bf16 unless RISKSTAR_CUDA_FUSED_FFN asks for the fused (1) or timed FFN.
+  // The stream a bf16 pre-norm model starts with: float32 where RISKSTAR_CUDA_RESIDUAL=float32,
+  // else bf16.
   static bool default_bf16_residual();
 
   // Pre-norm models can end the per-op pass with one kernel: ln_f per row, the mean pool and the
@@ -149,9 +112,9 @@ class CudaTransformer {
   // the pool reading it back. That saves a write and a read of the stream once
   // a pass (at compact-128 and 4096 queries, about 0.5 GB on the bf16 stream and 1 GB on the
   // float32 one: estimates by bytes counted) and two launches. It applies to chunks of more than
-  // 8 queries whose last FFN ran per op (the fused FFN applies ln_f itself), on either stream; at
-  // one query that kernel measured slower than the three it merges (bench/HISTORY.md v5). On by
-  // default (default_fused_final_pool); post-norm models ignore it.
+  // 8 queries, on either stream; at one query that kernel measured slower than the three it
+  // merges (bench/HISTORY.md v5). On by default (default_fused_final_pool); post-norm models
+  // ignore it.
   void set_fused_final_pool(bool enabled);
   bool fused_final_pool_active() const;
   // The end a model starts with: fused unless RISKSTAR_CUDA_FINAL_POOL=unfused.

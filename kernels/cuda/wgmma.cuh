@@ -1,5 +1,5 @@
 // Hopper's warpgroup matrix multiply (wgmma.mma_async, sm_90a only) for the kernels that use it
-// (fused_ffn.cu, norm_matmul.cu, norm_ffn.cu). Included from .cu files only. Where
+// (norm_matmul.cu, norm_ffn.cu, row_block_matmul.cu). Included from .cu files only. Where
 // RISKSTAR_HAS_WGMMA is 0 (any target but sm_90a) the MMAs trap and the fences are empty; callers
 // check availability on the host first.
 //
@@ -29,8 +29,8 @@
 namespace riskstar::cuda {
 
 // Whether the current device is compute capability 9.0 and this binary holds the sm_90a code of
-// the warpgroup kernels (fused_ffn.cu, norm_matmul.cu, norm_ffn.cu). Answered once (a one-thread
-// launch the first time), so call it before any graph capture.
+// the warpgroup kernels (norm_matmul.cu, norm_ffn.cu, row_block_matmul.cu). Answered once (a
+// one-thread launch the first time), so call it before any graph capture.
 bool wgmma_compiled_for_current_device();
 
 // Element offset of (row, k) in a K-major tile of `rows` rows stored as core matrices: the 8 x 8

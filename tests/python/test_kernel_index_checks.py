@@ -11,9 +11,8 @@ CHECKS = sorted((pathlib.Path(__file__).resolve().parents[2] / "kernels" / "cuda
 
 
 def test_there_are_checks():
-    # fused_fragments (the fused whole-model kernel), fused_ffn_fragments and fused_ffn_wgmma
-    # (the fused FFN's two kernels); the glob must not come back short.
-    assert len(CHECKS) >= 3, CHECKS
+    # fused_fragments (the fused whole-model kernel); the glob must not come back short.
+    assert any(path.stem == "fused_fragments_check" for path in CHECKS), CHECKS
 
 
 @pytest.mark.parametrize("script", CHECKS, ids=lambda path: path.stem)

@@ -1,8 +1,12 @@
-# Shared set-up of the GPU scripts that take a carried pack (pending_kernels_check.sh,
-# large_batch_sweep.sh, softmax_check.sh, profile_large_batch.sh, norm_matmul_ab.sh,
-# norm_ffn_check.sh, norm_ffn_default_check.sh); sourced after the caller sets OUT. Unpacks .deps
-# and the pack into $BIN, makes $L (logs), records the card, and defines elapsed, left, bench,
-# tests, passed_or_stop, torch_rows, eager_torch, phases, unpack_base and pack_logs_on_exit.
+# Shared set-up of the GPU scripts that take a carried pack (softmax_check.sh,
+# profile_large_batch.sh, norm_matmul_ab.sh, norm_ffn_check.sh, norm_ffn_default_check.sh and
+# others); sourced after the caller sets OUT. Unpacks .deps and the pack into $BIN, makes $L
+# (logs), records the card, and defines elapsed, left, bench, tests, passed_or_stop, torch_rows,
+# eager_torch, phases, unpack_base and pack_logs_on_exit.
+# BIN: a folder with the stripped binaries a script names (riskstar_tests, bench_inference_cuda,
+# ...) of a CUDA build of this tree (-DRISKSTAR_CUDA=ON -DRISKSTAR_NATIVE=OFF: the GPU host may
+# lack this VM's AVX-512; architectures 80;90a), packed as $BIN/../pack/carry.tar.xz or unpacked
+# in $BIN; carry .deps and the pack.
 # Pack with `tar -C build-attn/carry -cf - . | xz -T2 -9e > build-attn/pack/carry.tar.xz`: the
 # large window shares the binaries' common code (riskstar_tests, bench_inference_cuda and
 # profile_fused_phases: 6.6 MB, against 16.6 at xz -6), which keeps a call under the 64 MiB.
@@ -48,7 +52,7 @@ tests() {  # name, gtest filter, time limit, environment... (the summary lines a
   env "$@" timeout "$limit" "$B/riskstar_tests" --gtest_filter="$filter" > "$L/tests-$name.txt" 2>&1
   echo "rc=$?" >> "$L/tests-$name.txt"
   elapsed "tests $name"
-  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax|timed FFN|bf16 residual|fused final pool' \
+  grep -E '^\[  (PASSED|FAILED) |^\[  FAILED|rc=|resident softmax|bf16 residual|fused final pool' \
     "$L/tests-$name.txt" | head -30
   grep -A8 "Failure" "$L/tests-$name.txt" | head -24
 }

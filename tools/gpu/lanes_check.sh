@@ -2,7 +2,7 @@
 # Session 27's measurement of the lanes (CudaTransformer::set_lanes): large batches in chunks of
 # CHUNK queries spread over LANES streams, so that each pass's activations stay in L2 between
 # kernels. Stages (arguments, in order; default: tests sweep):
-#   tests  the CUDA tests (CudaTransformer.*, the op tests, the fused FFN's; or TEST_FILTER);
+#   tests  the CUDA tests (CudaTransformer.*, the op tests; or TEST_FILTER);
 #   sweep  bench rows ROWS (default the compact models at 4096 queries, bf16) under each
 #          CHUNKxLANES of COMBOS (CHUNK 0: the most queries the budget gives each lane; 0x2 is
 #          the default layout since v20, 0x1 one lane, the table's base), ROUNDS rounds
@@ -65,7 +65,7 @@ for stage in ${*:-tests sweep}; do
   case $stage in
     tests)
       timeout "${TEST_TIMEOUT:-240}" "$B/riskstar_tests" \
-        --gtest_filter="${TEST_FILTER:-CudaTransformer.*:*CudaOpTest*:CudaFusedFfn*}" \
+        --gtest_filter="${TEST_FILTER:-CudaTransformer.*:*CudaOpTest*}" \
         > "$L/tests.txt" 2>&1
       echo "rc=$?" >> "$L/tests.txt"
       elapsed tests

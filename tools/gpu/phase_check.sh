@@ -15,9 +15,9 @@ pack_logs_on_exit
 phases base "$BASE" 40 '^$'
 [ "$(left 10)" -gt 30 ] && phases new "$BIN" 40 '^  layer '
 [ "$(left 10)" -gt 60 ] && tests v13 \
-  'CudaTransformer.TimedFfn*:CudaTransformer.Bf16*:CudaTransformer.Fused*:CudaOp*:CudaOps*' \
+  'CudaTransformer.Bf16*:CudaTransformer.Fused*:CudaOp*:CudaOps*' \
   "$(left 40)" X=1
-LARGE='^device/compact-(128|256)/bf16/(no_fused_ffn/|timed_ffn/|bf16_residual/|fused_pool/)?4096/'
+LARGE='^device/compact-(128|256)/bf16/(float32_stream/|bf16_residual/|fused_pool/)?4096/'
 for path in classic lean; do
   [ "$(left 10)" -gt 40 ] && bench "$path" "$LARGE" RISKSTAR_ATTENTION_SOFTMAX=$path
 done

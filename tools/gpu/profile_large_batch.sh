@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # Where the time of a large compact batch goes, on a GPU machine in one call: ncu's per-kernel
 # device time of compact-128 and compact-256 at 4096 queries (bf16, the default path, and
-# compact-128 also with the fused FFN off), then ncu's detailed sections (speed of light, pipes,
+# compact-128 also on the float32 stream), then ncu's detailed sections (speed of light, pipes,
 # warp stalls, instruction mix) of one launch of each kernel family of the compact-128 pass. Logs
-# under $OUT/logs, packed as $OUT/logs.tar.gz. BIN and the pack as in pending_kernels_check.sh.
+# under $OUT/logs, packed as $OUT/logs.tar.gz. BIN and the pack as in common.sh.
 # From the repository root, carrying .deps and the pack:
 #   BIN=build-attn/carry END=300 tools/gpu/profile_large_batch.sh
 set -u
@@ -23,11 +23,11 @@ times() {  # name, benchmark filter: one steady-state forward's kernels (after c
   elapsed "times $name"; tail -12 "$L/times-$name.txt"
 }
 times c128-default '^device/compact-128/bf16/4096/'
-times c128-no-fused-ffn '^device/compact-128/bf16/no_fused_ffn/4096/'
+times c128-float32-stream '^device/compact-128/bf16/float32_stream/4096/'
 times c256-default '^device/compact-256/bf16/4096/'
 
 # One launch of each family, in detail (the kernels are named by regular expression).
-for family in attention residual_layernorm fused_ffn input_cell layernorm_pool "nvjet|gemm|sm90"; do
+for family in attention residual_layernorm input_cell layernorm_pool "nvjet|gemm|sm90"; do
   [ "$(left 30)" -gt 40 ] || break
   log="$L/detail-${family%%|*}.txt"
   timeout 90 ncu --clock-control none --kernel-name "regex:$family" --launch-skip 20 --launch-count 1 \
