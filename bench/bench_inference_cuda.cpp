@@ -169,8 +169,11 @@ void set_path_counters(benchmark::State& state, const CudaTransformer& model, in
                    (model.fused_final_pool_active() ? ", fused final pool" : "") +
                    (model.norm_matmul_applies(chunk) ? ", normed matmuls" : "") +
                    (model.norm_ffn_applies(chunk) ? ", normed FFN" : ""));
-  else if (model.row_block_matmul_applies(chunk))
-    state.SetLabel("row-block matmul where it wins");
+  else if (model.row_block_matmul_applies(chunk) || model.norm_epilogue_applies(chunk))
+    state.SetLabel(std::string(model.row_block_matmul_applies(chunk)
+                                   ? "row-block matmul where it wins"
+                                   : "cuBLASLt") +
+                   (model.norm_epilogue_applies(chunk) ? ", LayerNorm epilogues" : ""));
 }
 
 // Host risk map in, host table out: what the planner waits for per query.

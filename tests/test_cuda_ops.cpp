@@ -960,6 +960,80 @@ TEST(CudaOps, RowBlockMatmulRefusesWhatItCannotRun) {
   EXPECT_THROW(cuda::launch_row_block_matmul(args, nullptr), std::invalid_argument);
 }
 
+// The row-block matmul with the LayerNorm in its epilogue (sm_90a) against x + cpu_ops::linear on
+// bf16 operands, then cpu_ops::layernorm: x within 1e-5 (float32 sums in another order), the
+// normed rows within 5e-3 (their bf16 rounding is up to 2^-9), and LN in place of x (ln_f)
+// within 1e-4. Both widths, K of one step and of 16, a partial last row block and one row;
+// outputs poisoned (x starts as the residual), repeats bit-identical.
+TEST(CudaOps, RowBlockNormMatchesReference) {
+  REQUIRE_GPU();
+  std::string why;
+  if (!cuda::row_block_norm_supports(256, 256, &why)) GTEST_SKIP() << "skipped: " << why;
+  struct Shape {
+    int rows, in, channels;
+  };
+  for (Shape s : {Shape{256, 256, 256}, Shape{256, 1024, 256}, Shape{100, 64, 256},
+                  Shape{300, 512, 128}, Shape{1, 128, 128}}) {
+    const std::string where = std::to_string(s.rows) + " rows, " + std::to_string(s.in) + " -> " +
+                              std::to_string(s.channels);
+    const auto in = rounded_bf16(uniform(std::size_t(s.rows) * s.in, -1.0f, 1.0f));
+    const auto weight = rounded_bf16(uniform(std::size_t(s.channels) * s.in, -0.2f, 0.2f));
+    const auto bias = uniform(s.channels, -0.5f, 0.5f);
+    const auto gamma = uniform(s.channels, 0.5f, 1.5f);
+    const auto beta = uniform(s.channels, -0.5f, 0.5f);
+    const auto residual = uniform(std::size_t(s.rows) * s.channels, -2.0f, 2.0f);
+    std::vector<float> added(residual.size()), normed_ref(residual.size());
+    cpu_ops::linear(in.data(), weight.data(), bias.data(), s.rows, s.in, s.channels, added.data());
+    for (std::size_t i = 0; i < added.size(); ++i) added[i] += residual[i];
+    cpu_ops::layernorm(added.data(), gamma.data(), beta.data(), s.rows, s.channels, 1e-5f,
+                       normed_ref.data());
+    auto d_in = to_device<bf16>(in), d_weight = to_device<bf16>(weight);
+    auto d_bias = to_device<float>(bias), d_gamma = to_device<float>(gamma),
+         d_beta = to_device<float>(beta);
+    DeviceBuffer<bf16> normed(residual.size());
+    cuda::RowBlockNormArgs args;
+    args.in = d_in.get();
+    args.weight = d_weight.get();
+    args.bias = d_bias.get();
+    args.gamma = d_gamma.get();
+    args.beta = d_beta.get();
+    args.rows = s.rows;
+    args.in_features = s.in;
+    args.channels = s.channels;
+    std::vector<float> first_x, first_normed;
+    for (int repeat = 0; repeat < 2; ++repeat) {
+      auto x = to_device<float>(residual);
+      poison(normed);
+      args.x = x.get();
+      args.normed = normed.get();
+      cuda::launch_row_block_norm(args, nullptr);
+      const auto got_x = to_host(x), got_normed = to_host(normed);
+      EXPECT_LT(relative_error(got_x, added), 1e-5) << where << ": x";
+      EXPECT_LT(relative_error(got_normed, normed_ref), 5e-3) << where << ": normed";
+      if (repeat == 0) {
+        first_x = got_x;
+        first_normed = got_normed;
+      } else {
+        EXPECT_EQ(0, std::memcmp(first_x.data(), got_x.data(), got_x.size() * 4)) << where;
+        EXPECT_EQ(0, std::memcmp(first_normed.data(), got_normed.data(), got_normed.size() * 4))
+            << where;
+      }
+    }
+    auto x = to_device<float>(residual);
+    args.x = x.get();
+    args.normed = nullptr;  // ln_f: LN(x) replaces x
+    cuda::launch_row_block_norm(args, nullptr);
+    EXPECT_LT(relative_error(to_host(x), normed_ref), 1e-4) << where << ": in place";
+  }
+  EXPECT_FALSE(cuda::row_block_norm_supports(256, 192, &why));
+  EXPECT_NE(why.find("128 or 256"), std::string::npos) << why;
+  cuda::RowBlockNormArgs missing;  // no operands
+  missing.rows = 64;
+  missing.in_features = 256;
+  missing.channels = 256;
+  EXPECT_THROW(cuda::launch_row_block_norm(missing, nullptr), std::invalid_argument);
+}
+
 TEST(CudaOps, NormMatmulMatchesReference) {
   REQUIRE_GPU();
   std::string why;

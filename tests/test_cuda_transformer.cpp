@@ -717,6 +717,7 @@ TEST(CudaTransformer, RowBlockMatmulMatchesCpu) {
     const TransformerWeights weights = random_transformer(transformer_preset(preset), 98);
     CudaTransformer model(weights, CudaPrecision::bf16);
     model.set_fused_kernel(false);
+    model.set_norm_epilogue(false);  // all four projections on the matmul compared
     model.set_row_block_matmul(true);
     if (!model.row_block_matmul_active()) {
       std::printf("[ NOTE     ] %s: no row-block matmul here (compute capability 9.0 and an "
@@ -740,6 +741,7 @@ TEST(CudaTransformer, RowBlockMatmulMatchesCpu) {
       {
         CudaTransformer again(weights, CudaPrecision::bf16);
         again.set_fused_kernel(false);
+        again.set_norm_epilogue(false);
         again.set_row_block_matmul(true);
         again.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, other.data());
       }
@@ -760,6 +762,82 @@ TEST(CudaTransformer, RowBlockMatmulMatchesCpu) {
   CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 96), CudaPrecision::f32);
   f32.set_row_block_matmul(true);
   EXPECT_FALSE(f32.row_block_matmul_active());
+}
+
+// proj + LN2 and fc2 + the next LN1 (ln_f after the last block) as row-block kernels with the
+// LayerNorm in their epilogue (set_norm_epilogue; the default where the device has sm_90a) against
+// the CPU model and against the same model with it off: compact-256 and compact-128 (the fused
+// kernel off) at one query (the single-query graph) and eight, and a 5-block compact-128; repeated
+// runs bit-identical, the host path identical to forward_device. The bf16 stream's chunks, the
+// paper's width, post-norm and float32 models never take it.
+TEST(CudaTransformer, NormEpilogueMatchesCpu) {
+  REQUIRE_GPU();
+  TransformerConfig deep = transformer_preset("compact-128");
+  deep.n_layers = 5;
+  const std::vector<Case> cases = {{"compact-256", transformer_preset("compact-256")},
+                                   {"compact-128", transformer_preset("compact-128")},
+                                   {"compact-128-5-blocks", deep}};
+  std::uint64_t seed = 120;
+  for (const Case& c : cases) {
+    const TransformerWeights weights = random_transformer(c.config, ++seed);
+    CudaTransformer model(weights, CudaPrecision::bf16);
+    model.set_fused_kernel(false);
+    model.set_norm_epilogue(true);
+    if (!model.norm_epilogue_active()) {
+      std::printf("[ NOTE     ] %s: no row-block LayerNorm epilogue here (compute capability 9.0 "
+                  "and an sm_90a build): not checked\n", c.name.c_str());
+      return;
+    }
+    EXPECT_TRUE(model.norm_epilogue_applies(1)) << c.name;
+    EXPECT_TRUE(model.norm_epilogue_applies(8)) << c.name;
+    EXPECT_FALSE(model.norm_epilogue_applies(9)) << c.name << ": the bf16 stream's chunk";
+    const TransformerWeights rounded = rounded_like_bf16_path(weights);
+    const CpuTransformer cpu(rounded);
+    const int T = weights.config.tokens();
+    for (int batch : {1, 8}) {
+      const Queries q = random_queries(weights.config, batch, seed * 10 + batch);
+      std::vector<float> ref(std::size_t(batch) * T), first(ref.size(), NAN),
+          second(ref.size(), NAN), host(ref.size(), NAN), off(ref.size(), NAN);
+      cpu.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, ref.data(), 0);
+      model.set_norm_epilogue(true);
+      first = forward_on_device(model, q, batch);
+      second = forward_on_device(model, q, batch);
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, host.data());
+      model.set_norm_epilogue(false);
+      EXPECT_FALSE(model.norm_epilogue_applies(batch));
+      model.forward(q.risk.data(), q.start.data(), q.goal.data(), batch, off.data());
+      const double error = relative_error(first, ref), off_error = relative_error(off, ref);
+      std::printf("[ norm epilogue ] %s, %d queries: relative error %.2e (LayerNorm kernels %.2e)\n",
+                  c.name.c_str(), batch, error, off_error);
+      EXPECT_LT(error, 1e-2) << c.name << " batch " << batch;
+      EXPECT_LT(error, 2.0 * off_error + 1e-3) << c.name << " batch " << batch;
+      EXPECT_EQ(0, std::memcmp(first.data(), second.data(), first.size() * sizeof(float)))
+          << c.name << " batch " << batch << ": repeated runs differ";
+      EXPECT_EQ(0, std::memcmp(first.data(), host.data(), first.size() * sizeof(float)))
+          << c.name << " batch " << batch << ": the host path (graph at batch 1) differs";
+    }
+  }
+  CudaTransformer paper(random_transformer(transformer_preset("paper"), 130), CudaPrecision::bf16, 8);
+  paper.set_norm_epilogue(true);
+  EXPECT_FALSE(paper.norm_epilogue_active());
+  TransformerConfig post = transformer_preset("compact-256");
+  post.norm = NormPlacement::post;
+  CudaTransformer post_model(random_transformer(post, 131), CudaPrecision::bf16);
+  post_model.set_norm_epilogue(true);
+  EXPECT_FALSE(post_model.norm_epilogue_active());
+  CudaTransformer f32(random_transformer(transformer_preset("compact-256"), 132), CudaPrecision::f32);
+  f32.set_norm_epilogue(true);
+  EXPECT_FALSE(f32.norm_epilogue_active());
+}
+
+// The LayerNorm epilogue is on unless RISKSTAR_CUDA_NORM_EPILOGUE=0. No GPU needed.
+TEST(CudaTransformer, NormEpilogueIsTheDefault) {
+  if (std::getenv("RISKSTAR_CUDA_NORM_EPILOGUE") != nullptr)
+    GTEST_SKIP() << "skipped: RISKSTAR_CUDA_NORM_EPILOGUE is set";
+  EXPECT_TRUE(CudaTransformer::default_norm_epilogue());
+  setenv("RISKSTAR_CUDA_NORM_EPILOGUE", "0", 1);
+  EXPECT_FALSE(CudaTransformer::default_norm_epilogue());
+  unsetenv("RISKSTAR_CUDA_NORM_EPILOGUE");
 }
 
 // The row-block matmul is on unless RISKSTAR_CUDA_ROW_BLOCK_MATMUL=0. No GPU needed.

@@ -217,6 +217,208 @@ __global__ void __launch_bounds__(kRowThreads, 1)
 #endif
 }
 
+// ---- The row-block matmul with the next LayerNorm in its epilogue (launch_row_block_norm) ----
+// A block owns 64 rows and all C output columns (C = 128 or 256: the model's width), so every
+// row is whole in its accumulators: x += in weight^T + bias, then LN(x) with the LayerNorm
+// kernel's arithmetic (the mean, then the centred squares, in float32) as bf16 into `normed`
+// (the next matmul's operand) or, for ln_f before the pool, into x itself. The residual rows
+// come in by bulk copies after the grid wait, beside the input's first boxes, into rows padded by
+// 8 floats (the accumulators' float2 reads of a warp's 8 rows then fall on distinct banks); the
+// bias, gamma and beta, which are the model's, before it. No LayerNorm launch follows: its loads
+// and stores were a kernel's whole critical path in the single-query graph (bench/HISTORY.md
+// "v35"), and here the rows are already in registers.
+constexpr int kNormStages = 3;
+
+template <int C>
+struct RowNormLayout {
+  static constexpr uint32_t weight_box = C * kStepDepth * sizeof(bf16);
+  static constexpr uint32_t stage = kRowInBoxBytes + weight_box;
+  static constexpr int residual_stride = C + 8;  // floats
+  static constexpr uint32_t residual = kNormStages * stage;
+  static constexpr uint32_t vectors = residual + kBlockRows * residual_stride * sizeof(float);
+  static constexpr uint32_t barriers = vectors + 3 * C * sizeof(float);  // bias, gamma, beta
+  static constexpr std::size_t shared = 1024 + barriers + (2 * kNormStages + 2) * sizeof(uint64_t);
+  static_assert(weight_box % 1024 == 0 && residual % 16 == 0 && vectors % 16 == 0,
+                "boxes on 1024-byte boundaries, bulk copies on 16-byte ones");
+};
+
+struct NormParams {
+  const float* bias;   // (C)
+  const float* gamma;  // (C)
+  const float* beta;   // (C)
+  float* x;            // (rows, C): the residual stream, read and written
+  bf16* normed;        // (rows, C), or nullptr: LN(x) replaces x
+  float eps;
+  int rows, steps;
+};
+
+#if RISKSTAR_HAS_WGMMA
+// A bulk copy global -> shared counted by `bar`, whose expected bytes the caller has set.
+__device__ __forceinline__ void bulk_copy(void* destination, const void* source, uint32_t bytes,
+                                          uint64_t* bar) {
+  asm volatile(
+      "cp.async.bulk.shared::cluster.global.mbarrier::complete_tx::bytes [%0], [%1], %2, [%3];\n"
+      ::"r"(shared_address_of(destination)), "l"(source), "r"(bytes), "r"(shared_address_of(bar))
+      : "memory");
+}
+#endif
+
+template <int C>
+__global__ void __launch_bounds__(kRowThreads, 1)
+    row_block_norm_kernel(const __grid_constant__ CUtensorMap in_map,
+                          const __grid_constant__ CUtensorMap weight_map,
+                          const __grid_constant__ NormParams p) {
+#if RISKSTAR_HAS_WGMMA
+  using Layout = RowNormLayout<C>;
+  constexpr int kTiles = C / 8;
+  constexpr int RS = Layout::residual_stride;
+  extern __shared__ unsigned char shared_raw[];
+  const uint32_t raw_address = shared_address_of(shared_raw);
+  const uint32_t pad = ((raw_address + 1023u) & ~1023u) - raw_address;
+  unsigned char* shared = shared_raw + pad;
+  const uint32_t ring = raw_address + pad;
+  float* residual = reinterpret_cast<float*>(shared + Layout::residual);
+  float* vectors = reinterpret_cast<float*>(shared + Layout::vectors);
+  auto* full = reinterpret_cast<uint64_t*>(shared + Layout::barriers);
+  uint64_t* empty = full + kNormStages;
+  uint64_t* rows_in = empty + kNormStages;  // the residual rows
+  uint64_t* vectors_in = rows_in + 1;       // bias, gamma and beta
+  const int row0 = blockIdx.x * kBlockRows;
+  const int rows_here = min(kBlockRows, p.rows - row0);
+  const int steps = p.steps;
+  const int warp = threadIdx.x >> 5, lane = threadIdx.x & 31;
+
+  if (threadIdx.x == 0) {
+    for (int s = 0; s < kNormStages; ++s) {
+      mbarrier_init_count<1>(full + s);
+      mbarrier_init_count<kRowConsumerThreads / 32>(empty + s);
+    }
+    mbarrier_init_count<1>(rows_in);
+    mbarrier_init_count<1>(vectors_in);
+    asm volatile("fence.mbarrier_init.release.cluster;\n" ::: "memory");
+  }
+  __syncthreads();
+
+  if (warp == kRowConsumerThreads / 32) {
+    if (lane == 0) {
+      prefetch_tensor_map(&in_map);
+      prefetch_tensor_map(&weight_map);
+      arrive_expecting_bytes(vectors_in, 3 * C * sizeof(float));
+      bulk_copy(vectors, p.bias, C * sizeof(float), vectors_in);
+      bulk_copy(vectors + C, p.gamma, C * sizeof(float), vectors_in);
+      bulk_copy(vectors + 2 * C, p.beta, C * sizeof(float), vectors_in);
+      const int ahead = min(steps, kNormStages);
+      for (int i = 0; i < ahead; ++i) {
+        arrive_expecting_bytes(full + i, Layout::stage);
+        tensor_copy_2d(ring + i * Layout::stage + kRowInBoxBytes, &weight_map, i * kStepDepth, 0,
+                       shared_address_of(full + i));
+      }
+      wait_for_previous_grid();
+      arrive_expecting_bytes(rows_in, rows_here * C * sizeof(float));
+      for (int r = 0; r < rows_here; ++r)
+        bulk_copy(residual + r * RS, p.x + static_cast<long>(row0 + r) * C, C * sizeof(float),
+                  rows_in);
+      for (int i = 0; i < ahead; ++i)
+        tensor_copy_2d(ring + i * Layout::stage, &in_map, i * kStepDepth, row0,
+                       shared_address_of(full + i));
+      for (int i = kNormStages; i < steps; ++i) {
+        const int s = i % kNormStages;
+        mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kNormStages - 1) & 1u);
+        const uint32_t slot = ring + s * Layout::stage;
+        arrive_expecting_bytes(full + s, Layout::stage);
+        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, 0,
+                       shared_address_of(full + s));
+        tensor_copy_2d(slot, &in_map, i * kStepDepth, row0, shared_address_of(full + s));
+      }
+    }
+    return;
+  }
+
+  // Consumer lane 4 g + q of warp w: block rows 16 w + g and + 8, columns 8 j + 2 q and + 1; a
+  // row's C values sit in the four lanes of a quad.
+  const int g = lane >> 2, q = lane & 3;
+  const int local_a = 16 * warp + g;  // and local_a + 8
+  float acc[kTiles][4];
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+  for (int i = 0; i < steps; ++i) {
+    const int s = i % kNormStages;
+    mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / kNormStages) & 1u);
+    const uint32_t slot = ring + s * Layout::stage;
+    wgmma_fence();
+#pragma unroll
+    for (int k = 0; k < kStepDepth / 16; ++k)
+      wgmma_m64k16_ss<C>(acc, swizzled_descriptor(slot + 32 * k),
+                         swizzled_descriptor(slot + kRowInBoxBytes + 32 * k), true);
+    wgmma_commit();
+    wgmma_wait<0>();
+    wgmma_pin(acc);
+    if (lane == 0) mbarrier_arrive_here(empty + s);
+  }
+  allow_next_grid();
+
+  mbarrier_wait_parity(vectors_in, 0);
+  mbarrier_wait_parity(rows_in, 0);
+  const float* bias = vectors;
+  const float* gamma = vectors + C;
+  const float* beta = vectors + 2 * C;
+  // x + (acc + bias), the order of the residual add in the matmuls' epilogues; then its row sums.
+  float sum[2] = {0.0f, 0.0f};
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j) {
+    const int column = 8 * j + 2 * q;
+    const float2 b = *reinterpret_cast<const float2*>(bias + column);
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int row = local_a + 8 * half;
+      const float2 r = *reinterpret_cast<const float2*>(residual + row * RS + column);
+      acc[j][2 * half] = r.x + (acc[j][2 * half] + b.x);
+      acc[j][2 * half + 1] = r.y + (acc[j][2 * half + 1] + b.y);
+      sum[half] += acc[j][2 * half] + acc[j][2 * half + 1];
+    }
+  }
+  float mean[2], inverse_std[2];
+#pragma unroll
+  for (int half = 0; half < 2; ++half) {
+    mean[half] = group_sum<4>(sum[half]) / C;
+    float squares = 0.0f;
+#pragma unroll
+    for (int j = 0; j < kTiles; ++j) {
+      const float d0 = acc[j][2 * half] - mean[half], d1 = acc[j][2 * half + 1] - mean[half];
+      squares += d0 * d0 + d1 * d1;
+    }
+    inverse_std[half] = rsqrtf(group_sum<4>(squares) / C + p.eps);
+  }
+  wait_for_previous_grid();  // x is written (the producer's wait already ordered this thread)
+#pragma unroll
+  for (int j = 0; j < kTiles; ++j) {
+    const int column = 8 * j + 2 * q;
+    const float2 w = *reinterpret_cast<const float2*>(gamma + column);
+    const float2 b = *reinterpret_cast<const float2*>(beta + column);
+#pragma unroll
+    for (int half = 0; half < 2; ++half) {
+      const int row = local_a + 8 * half;
+      if (row >= rows_here) continue;
+      const long offset = static_cast<long>(row0 + row) * C + column;
+      const float v0 = acc[j][2 * half], v1 = acc[j][2 * half + 1];
+      const float y0 = (v0 - mean[half]) * inverse_std[half] * w.x + b.x;
+      const float y1 = (v1 - mean[half]) * inverse_std[half] * w.y + b.y;
+      if (p.normed != nullptr) {
+        *reinterpret_cast<float2*>(p.x + offset) = make_float2(v0, v1);
+        *reinterpret_cast<uint32_t*>(p.normed + offset) = pack_bf16(y0, y1);
+      } else {
+        *reinterpret_cast<float2*>(p.x + offset) = make_float2(y0, y1);
+      }
+    }
+  }
+#else
+  (void)in_map, (void)weight_map, (void)p;
+  __trap();
+#endif
+}
+
 PFN_cuTensorMapEncodeTiled_v12000 tensor_map_encoder() {
   static PFN_cuTensorMapEncodeTiled_v12000 encoder = [] {
     void* function = nullptr;
@@ -361,6 +563,71 @@ void launch_row_block_matmul(const RowBlockMatmulArgs& args, cudaStream_t stream
     launch_row_blocks_of_width<true>(columns, in_map, weight_map, params, args.rows, stream);
   else
     launch_row_blocks_of_width<false>(columns, in_map, weight_map, params, args.rows, stream);
+}
+
+namespace {
+
+template <int C>
+void launch_row_block_norm_of_width(const CUtensorMap& in_map, const CUtensorMap& weight_map,
+                                    const NormParams& params, cudaStream_t stream) {
+  constexpr std::size_t shared = RowNormLayout<C>::shared;
+  static const bool set = [] {
+    CUDA_CHECK(cudaFuncSetAttribute(row_block_norm_kernel<C>,
+                                    cudaFuncAttributeMaxDynamicSharedMemorySize,
+                                    static_cast<int>(shared)));
+    return true;
+  }();
+  (void)set;
+  const dim3 grid((params.rows + kBlockRows - 1) / kBlockRows);
+  launch_dependent(row_block_norm_kernel<C>, grid, kRowThreads, shared, stream, in_map,
+                   weight_map, params);
+}
+
+}  // namespace
+
+bool row_block_norm_supports(int in_features, int channels, std::string* why) {
+  if (!row_block_matmul_supports(in_features, channels, why)) return false;
+  if (channels != 128 && channels != 256) {
+    if (why != nullptr)
+      *why = "row-block matmul with LayerNorm: d_model " + std::to_string(channels) +
+             " (it takes 128 or 256: a row block's whole rows)";
+    return false;
+  }
+  return true;
+}
+
+void launch_row_block_norm(const RowBlockNormArgs& args, cudaStream_t stream) {
+  std::string why;
+  if (!row_block_norm_supports(args.in_features, args.channels, &why))
+    throw std::invalid_argument(why);
+  const auto aligned = [](const void* p) { return reinterpret_cast<std::uintptr_t>(p) % 16 == 0; };
+  if (args.in == nullptr || args.weight == nullptr || args.bias == nullptr || args.x == nullptr ||
+      args.gamma == nullptr || args.beta == nullptr)
+    throw std::invalid_argument("row-block matmul with LayerNorm: in, weight, bias, x, gamma and "
+                                "beta are all needed");
+  if (!aligned(args.in) || !aligned(args.weight) || !aligned(args.bias) || !aligned(args.x) ||
+      !aligned(args.gamma) || !aligned(args.beta) ||
+      (args.normed != nullptr && !aligned(args.normed)))
+    throw std::invalid_argument("row-block matmul with LayerNorm: every operand must be 16-byte "
+                                "aligned");
+  if (args.rows < 0) throw std::invalid_argument("row-block matmul with LayerNorm: negative rows");
+  if (args.rows == 0) return;
+  const CUtensorMap in_map = bf16_tensor_map(args.in, args.in_features, args.rows, kBlockRows);
+  const CUtensorMap weight_map =
+      bf16_tensor_map(args.weight, args.in_features, args.channels, args.channels);
+  NormParams params{};
+  params.bias = args.bias;
+  params.gamma = args.gamma;
+  params.beta = args.beta;
+  params.x = args.x;
+  params.normed = static_cast<bf16*>(args.normed);
+  params.eps = args.eps;
+  params.rows = args.rows;
+  params.steps = (args.in_features + kStepDepth - 1) / kStepDepth;
+  if (args.channels == 128)
+    launch_row_block_norm_of_width<128>(in_map, weight_map, params, stream);
+  else
+    launch_row_block_norm_of_width<256>(in_map, weight_map, params, stream);
 }
 
 namespace {

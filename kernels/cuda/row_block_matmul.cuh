@@ -58,4 +58,29 @@ int row_block_matmul_columns(int rows, int out_features);
 int row_block_matmul_choice(const RowBlockMatmulArgs& args, LtGemm& lt, void* lt_workspace,
                             cudaStream_t stream);
 
+// x += in weight^T + bias, then LN(x) (gamma, beta, eps) into `normed` as bf16 (the next
+// matmul's operand: LN2 after the attention projection, the next block's LN1 after fc2) or, where
+// normed is null, into x itself (ln_f before the pool). One block a 64-row block over all
+// `channels` outputs (d_model 128 or 256), so that the LayerNorm runs on the accumulators and no
+// LayerNorm kernel follows. Pairs with x + cpu_ops::linear, then cpu_ops::layernorm.
+struct RowBlockNormArgs {
+  const void* in = nullptr;      // (rows, in_features) bf16, row-major
+  const void* weight = nullptr;  // (channels, in_features) bf16: nn.Linear's layout
+  const float* bias = nullptr;   // (channels)
+  float* x = nullptr;            // (rows, channels) float32, read and written
+  const float* gamma = nullptr;  // (channels): the LayerNorm's weight
+  const float* beta = nullptr;   // (channels): its bias
+  float eps = 1e-5f;
+  void* normed = nullptr;        // (rows, channels) bf16, or nullptr: LN(x) replaces x
+  int rows = 0, in_features = 0, channels = 0;
+};
+
+// Whether it runs this shape here: row_block_matmul_supports's rules, and channels 128 or 256.
+bool row_block_norm_supports(int in_features, int channels, std::string* why = nullptr);
+
+// Enqueues it on `stream` (capturable once the first launch of a width has set its kernel's
+// attributes). Throws std::invalid_argument for a shape row_block_norm_supports refuses or a
+// missing or misaligned operand.
+void launch_row_block_norm(const RowBlockNormArgs& args, cudaStream_t stream);
+
 }  // namespace riskstar::cuda

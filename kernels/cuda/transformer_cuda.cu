@@ -78,6 +78,9 @@ class CudaTransformer::Engine {
   virtual void set_row_block_matmul(bool enabled) = 0;
   virtual bool row_block_matmul_active() const = 0;
   virtual bool row_block_matmul_applies(int count) const = 0;
+  virtual void set_norm_epilogue(bool enabled) = 0;
+  virtual bool norm_epilogue_active() const = 0;
+  virtual bool norm_epilogue_applies(int count) const = 0;
   virtual FusedPhaseProfile fused_phase_profile(const float* risk, int start, int goal,
                                                 int runs) = 0;
 };
@@ -227,6 +230,10 @@ class EngineImpl final : public CudaTransformer::Engine {
           cuda::row_block_matmul_supports(C, 3 * C) && cuda::row_block_matmul_supports(C, C) &&
           cuda::row_block_matmul_supports(C, F) && cuda::row_block_matmul_supports(F, C);
       set_row_block_matmul(CudaTransformer::default_row_block_matmul());
+      norm_epilogue_supported_ = config_.norm == NormPlacement::pre && config_.n_layers > 0 &&
+                                 cuda::row_block_norm_supports(C, C) &&
+                                 cuda::row_block_norm_supports(F, C);
+      set_norm_epilogue(CudaTransformer::default_norm_epilogue());
     }
     set_fused_final_pool(CudaTransformer::default_fused_final_pool());
   }
@@ -417,6 +424,16 @@ class EngineImpl final : public CudaTransformer::Engine {
     row_block_matmul_ = enabled;
   }
   bool row_block_matmul_active() const override { return row_block_matmul_; }
+  void set_norm_epilogue(bool enabled) override {
+    enabled = enabled && norm_epilogue_supported_;
+    if (enabled != norm_epilogue_) drop_single_query_graph();
+    norm_epilogue_ = enabled;
+  }
+  bool norm_epilogue_active() const override { return norm_epilogue_; }
+  // The float32 stream's chunks (up to kSmallBatchMax queries), as the row-block matmul.
+  bool norm_epilogue_applies(int count) const override {
+    return norm_epilogue_ && !on_bf16_stream(count) && count <= kSmallBatchMax;
+  }
   // The float32 stream's chunks (up to kSmallBatchMax queries) of bf16 models.
   bool row_block_matmul_applies(int count) const override {
     return row_block_matmul_ && !on_bf16_stream(count) && count <= kSmallBatchMax;
@@ -783,6 +800,27 @@ class EngineImpl final : public CudaTransformer::Engine {
               out_features, epilogue, lane_->stream, accumulate, lane_gemm_workspace());
   }
 
+  // x += in weight^T + bias, then LN(x) (gamma, beta) into normed, or into x itself where normed
+  // is null: one row-block kernel for a projection and the LayerNorm after it (set_norm_epilogue).
+  void run_row_block_norm(const Scalar* in, const DeviceBuffer<Scalar>& weight,
+                          const DeviceBuffer<float>& bias, float* x, const DeviceBuffer<float>& gamma,
+                          const DeviceBuffer<float>& beta, int rows, int in_features,
+                          Scalar* normed) {
+    cuda::RowBlockNormArgs args;
+    args.in = in;
+    args.weight = weight.get();
+    args.bias = bias.get();
+    args.x = x;
+    args.gamma = gamma.get();
+    args.beta = beta.get();
+    args.eps = config_.layer_norm_eps;
+    args.normed = normed;
+    args.rows = rows;
+    args.in_features = in_features;
+    args.channels = config_.d_model;
+    cuda::launch_row_block_norm(args, lane_->stream);
+  }
+
   void run_norm_matmul(const __nv_bfloat16* x, const DeviceBuffer<float>& ln_weight,
                        const DeviceBuffer<float>& ln_bias,
                        const DeviceBuffer<__nv_bfloat16>& image,
@@ -1004,6 +1042,10 @@ class EngineImpl final : public CudaTransformer::Engine {
     }
     // The projections of small chunks on the row-block matmul where it wins (bf16 models, sm_90a).
     const Projector how = projector(count);
+    // proj + LN2 and fc2 + the next LN1 (or ln_f) as one row-block kernel each (the float32
+    // stream's small chunks of pre-norm bf16 models).
+    bool norm_epilogues = false;
+    if constexpr (!kBf16Stream) norm_epilogues = pre && norm_epilogue_applies(count);
     run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
 
     const int L = config_.n_layers;
@@ -1027,11 +1069,19 @@ class EngineImpl final : public CudaTransformer::Engine {
       cuda::launch_attention<Scalar>(lane_->qkv.get(), count, T, C, config_.n_heads,
                                      lane_->attention_out.get(), lane_->stream);
       // x += proj(attention) + bias in the matmul's epilogue (beta 1 on the stream).
-      project(how, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
-              stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
-              cuda::GemmEpilogue::bias, true);
+      if constexpr (!kBf16Stream) {
+        if (norm_epilogues)
+          run_row_block_norm(lane_->attention_out.get(), layer.proj_weight, layer.proj_bias, x,
+                             layer.ln2_weight, layer.ln2_bias, rows, C, lane_->normed.get());
+      }
+      if (!norm_epilogues)
+        project(how, kStream, lane_->attention_out.get(), layer.proj_weight.get(),
+                stream_bias(layer.proj_bias, layer.proj_bias_scalar), x, rows, C, C,
+                cuda::GemmEpilogue::bias, true);
       if (normed_ffn) {
         if constexpr (kBf16Stream) run_norm_ffn(x, layer, rows);
+      } else if (pre && norm_epilogues) {
+        // proj's kernel wrote LN2(x).
       } else if (pre && normed_matmuls) {
         if constexpr (kBf16Stream)
           run_norm_matmul(x, layer.ln2_weight, layer.ln2_bias, layer.fc1_image, layer.fc1_bias,
@@ -1051,13 +1101,23 @@ class EngineImpl final : public CudaTransformer::Engine {
         project(how, kScalar, lane_->normed.get(), layer.fc1_weight.get(),
                 layer.fc1_bias.get(), lane_->hidden.get(), rows, C, F,
                 cuda::GemmEpilogue::bias_relu);
-      // x += fc2(hidden) + bias, likewise.
-      if (!normed_ffn)
+      const bool last = i + 1 == L;
+      // x += fc2(hidden) + bias, likewise; with norm_epilogues, then the next LN1 or ln_f.
+      if constexpr (!kBf16Stream) {
+        if (norm_epilogues) {
+          const DeviceBuffer<float>& gamma = last ? final_norm_weight_ : layers_[i + 1].ln1_weight;
+          const DeviceBuffer<float>& beta = last ? final_norm_bias_ : layers_[i + 1].ln1_bias;
+          run_row_block_norm(lane_->hidden.get(), layer.fc2_weight, layer.fc2_bias, x, gamma,
+                             beta, rows, F, last ? nullptr : lane_->normed.get());
+        }
+      }
+      if (!normed_ffn && !norm_epilogues)
         project(how, kStream, lane_->hidden.get(), layer.fc2_weight.get(),
                 stream_bias(layer.fc2_bias, layer.fc2_bias_scalar), x, rows, F, C,
                 cuda::GemmEpilogue::bias, true);
-      const bool last = i + 1 == L;
-      if (pre && !last && normed_matmuls) {
+      if (pre && norm_epilogues) {
+        // fc2's kernel wrote the next block's LN1(x), or ln_f(x) over x.
+      } else if (pre && !last && normed_matmuls) {
         // The next block's QKV normalises x itself.
       } else if (pre && !last) {
         // The next block's LN1.
@@ -1174,8 +1234,11 @@ class EngineImpl final : public CudaTransformer::Engine {
   // LN1 + QKV and LN2 + fc1 as normed matmuls on the bf16 stream (set_norm_matmul).
   bool norm_matmul_supported_ = false;
   bool norm_matmul_ = false;
-  // The small chunks' projections on the row-block matmul (set_row_block_matmul).
+  // The small chunks' projections on the row-block matmul (set_row_block_matmul), and proj and
+  // fc2 with the LayerNorm after them (set_norm_epilogue).
   bool row_block_matmul_supported_ = false;
+  bool norm_epilogue_supported_ = false;
+  bool norm_epilogue_ = false;
   bool row_block_matmul_ = false;
   // Each shape's answer from cuda::row_block_matmul_choice (a width, or 0 for cuBLASLt), kept
   // here so that a pass's projections skip that function's process-wide lock.
@@ -1243,6 +1306,11 @@ bool CudaTransformer::row_block_matmul_active() const { return engine_->row_bloc
 bool CudaTransformer::row_block_matmul_applies(int chunk) const {
   return engine_->row_block_matmul_applies(chunk);
 }
+void CudaTransformer::set_norm_epilogue(bool enabled) { engine_->set_norm_epilogue(enabled); }
+bool CudaTransformer::norm_epilogue_active() const { return engine_->norm_epilogue_active(); }
+bool CudaTransformer::norm_epilogue_applies(int chunk) const {
+  return engine_->norm_epilogue_applies(chunk);
+}
 CudaTransformer::FusedPhaseProfile CudaTransformer::fused_phase_profile(const float* risk,
                                                                        int start, int goal,
                                                                        int runs) {
@@ -1295,6 +1363,12 @@ bool CudaTransformer::default_norm_ffn() {
 // cuBLASLt on that shape first (bench/HISTORY.md "v31").
 bool CudaTransformer::default_row_block_matmul() {
   const char* value = std::getenv("RISKSTAR_CUDA_ROW_BLOCK_MATMUL");
+  return value == nullptr || std::string(value) != "0";
+}
+
+// On unless RISKSTAR_CUDA_NORM_EPILOGUE=0 (bench/HISTORY.md "v36").
+bool CudaTransformer::default_norm_epilogue() {
+  const char* value = std::getenv("RISKSTAR_CUDA_NORM_EPILOGUE");
   return value == nullptr || std::string(value) != "0";
 }
 

@@ -170,6 +170,20 @@ class CudaTransformer {
   bool row_block_matmul_applies(int chunk) const;
   static bool default_row_block_matmul();
 
+  // Pre-norm bf16 models of d_model 128 or 256 can also run each block's proj with LN2, and its
+  // fc2 with the next block's LN1 (after the last block, ln_f), as one kernel each on the same
+  // chunks: a row-block matmul whose 64-row blocks take all d_model outputs, so that each row is
+  // whole in its accumulators and the LayerNorm runs there (kernels/cuda/row_block_matmul.cuh,
+  // launch_row_block_norm). In the single-query graph that takes the LayerNorm kernels out of the
+  // chain of dependent launches: 8 of compact-256's 9, all but the first LN1. Same device rules as
+  // the row-block matmul. On by default (default_norm_epilogue; RISKSTAR_CUDA_NORM_EPILOGUE=0 turns it off;
+  // bench/HISTORY.md "v36"); norm_epilogue_applies says whether a chunk of `chunk` queries takes
+  // it. A change drops the single-query graph.
+  void set_norm_epilogue(bool enabled);
+  bool norm_epilogue_active() const;
+  bool norm_epilogue_applies(int chunk) const;
+  static bool default_norm_epilogue();
+
   // Where the fused whole-model kernel's time goes for one query: `runs` launches (after three
   // to warm up) of its stamped variant (kernels/cuda/fused_compact.cuh, fused_phase_names) on
   // device copies of the query. median_us[p]: phase p's median over the runs of its median over
