@@ -765,7 +765,7 @@ TEST(CudaTransformer, RowBlockMatmulMatchesCpu) {
 }
 
 // proj + LN2 and fc2 + the next LN1 (ln_f after the last block) as row-block kernels with the
-// LayerNorm in their epilogue (set_norm_epilogue; the default where the device has sm_90a) against
+// LayerNorm in their epilogue (set_norm_epilogue; opt-in, where the device has sm_90a) against
 // the CPU model and against the same model with it off: compact-256 and compact-128 (the fused
 // kernel off) at one query (the single-query graph) and eight, and a 5-block compact-128; repeated
 // runs bit-identical, the host path identical to forward_device. The bf16 stream's chunks, the
@@ -830,10 +830,13 @@ TEST(CudaTransformer, NormEpilogueMatchesCpu) {
   EXPECT_FALSE(f32.norm_epilogue_active());
 }
 
-// The LayerNorm epilogue is on unless RISKSTAR_CUDA_NORM_EPILOGUE=0. No GPU needed.
-TEST(CudaTransformer, NormEpilogueIsTheDefault) {
+// The LayerNorm epilogue is off unless RISKSTAR_CUDA_NORM_EPILOGUE=1 (until a GPU run has
+// measured it). No GPU needed.
+TEST(CudaTransformer, NormEpilogueIsOptIn) {
   if (std::getenv("RISKSTAR_CUDA_NORM_EPILOGUE") != nullptr)
     GTEST_SKIP() << "skipped: RISKSTAR_CUDA_NORM_EPILOGUE is set";
+  EXPECT_FALSE(CudaTransformer::default_norm_epilogue());
+  setenv("RISKSTAR_CUDA_NORM_EPILOGUE", "1", 1);
   EXPECT_TRUE(CudaTransformer::default_norm_epilogue());
   setenv("RISKSTAR_CUDA_NORM_EPILOGUE", "0", 1);
   EXPECT_FALSE(CudaTransformer::default_norm_epilogue());

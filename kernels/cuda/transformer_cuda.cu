@@ -1366,10 +1366,11 @@ bool CudaTransformer::default_row_block_matmul() {
   return value == nullptr || std::string(value) != "0";
 }
 
-// On unless RISKSTAR_CUDA_NORM_EPILOGUE=0 (bench/HISTORY.md "v36").
+// RISKSTAR_CUDA_NORM_EPILOGUE=1 or =0 decides; unset, off until a GPU run has measured it
+// (bench/HISTORY.md "v36").
 bool CudaTransformer::default_norm_epilogue() {
   const char* value = std::getenv("RISKSTAR_CUDA_NORM_EPILOGUE");
-  return value == nullptr || std::string(value) != "0";
+  return value != nullptr && std::string(value) == "1";
 }
 
 void CudaTransformer::forward(const float* risk, const int* start, const int* goal, int batch,

@@ -176,9 +176,9 @@ class CudaTransformer {
   // whole in its accumulators and the LayerNorm runs there (kernels/cuda/row_block_matmul.cuh,
   // launch_row_block_norm). In the single-query graph that takes the LayerNorm kernels out of the
   // chain of dependent launches: 8 of compact-256's 9, all but the first LN1. Same device rules as
-  // the row-block matmul. On by default (default_norm_epilogue; RISKSTAR_CUDA_NORM_EPILOGUE=0 turns it off;
-  // bench/HISTORY.md "v36"); norm_epilogue_applies says whether a chunk of `chunk` queries takes
-  // it. A change drops the single-query graph.
+  // the row-block matmul. Off by default until a GPU run has measured it (default_norm_epilogue:
+  // RISKSTAR_CUDA_NORM_EPILOGUE=1 or =0 decides; bench/HISTORY.md "v36"); norm_epilogue_applies
+  // says whether a chunk of `chunk` queries takes it. A change drops the single-query graph.
   void set_norm_epilogue(bool enabled);
   bool norm_epilogue_active() const;
   bool norm_epilogue_applies(int chunk) const;

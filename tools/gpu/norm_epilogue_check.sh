@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # The LayerNorm in the row-block matmul's epilogue (bench/HISTORY.md "v36") on a GPU machine in one
 # call: its op and engine tests first (a wrong result stops the call there), then the small
-# chunks' rows with it (the default) and without (RISKSTAR_CUDA_NORM_EPILOGUE=0) in two
-# alternating rounds, plan's single query with wind-256 both ways, and every CUDA test while time
-# is left. Logs under $OUT/logs (logs.tar.gz). Carry .deps and build-attn/pack (carry.tar.xz: the
+# chunks' rows with it (RISKSTAR_CUDA_NORM_EPILOGUE=1) and without (=0) in two alternating rounds,
+# plan's single query with wind-256 both ways, and every CUDA test (with it on) while time is
+# left. Logs under $OUT/logs (logs.tar.gz). Carry .deps and build-attn/pack (carry.tar.xz: the
 # stripped riskstar_tests, bench_inference_cuda and riskstar of this tree, as common.sh says):
 #   END=540 tools/gpu/norm_epilogue_check.sh
 set -u
@@ -16,18 +16,17 @@ tests new 'CudaOps.RowBlockNorm*:CudaTransformer.NormEpilogue*' 150
 passed_or_stop new 3
 ROWS='^(latency_e2e/(compact-256|compact-128)/bf16/min|device/(compact-256|compact-128)/bf16/(1|8)/)'
 for round in 1 2; do
-  bench on$round "$ROWS"
+  bench on$round "$ROWS" RISKSTAR_CUDA_NORM_EPILOGUE=1
   bench off$round "$ROWS" RISKSTAR_CUDA_NORM_EPILOGUE=0
 done
 if [ -x "$B/riskstar" ]; then
-  for setting in on RISKSTAR_CUDA_NORM_EPILOGUE=0; do
-    env_setting=$setting; [ "$setting" = on ] && env_setting=
-    line="wind-256 plan, us (${setting}):"
+  for setting in 1 0; do
+    line="wind-256 plan, us (RISKSTAR_CUDA_NORM_EPILOGUE=$setting):"
     for query in 3:1,2:14,13 10:0,5:15,9 20:2,14:13,1 30:15,0:1,15 40:4,4:12,12 50:0,0:15,15; do
       IFS=: read -r index start goal <<< "$query"
       json="$L/plan-$setting-$index.json"
-      env $env_setting timeout 30 "$B/riskstar" plan --map tests/data/seed-maps/wind.npy \
-        --index "$index" --start "$start" --goal "$goal" --min-safety 0.8 --heuristic learned \
+      env RISKSTAR_CUDA_NORM_EPILOGUE=$setting timeout 30 "$B/riskstar" plan \
+        --map tests/data/seed-maps/wind.npy --index "$index" --start "$start" --goal "$goal" --min-safety 0.8 --heuristic learned \
         --weights weights/wind-256.safetensors --prune --device cuda --precision bf16 \
         --repeat 300 --json > "$json" 2> "$json.err"
       line+=" $(python3 -c "import json, sys; r = json.load(open(sys.argv[1])); print('%.1f%s' % (r['latency_us'], '' if r['optimal'] else ' (not optimal)'))" "$json" 2>/dev/null || echo failed)"
@@ -36,5 +35,6 @@ if [ -x "$B/riskstar" ]; then
   done
   elapsed plan
 fi
-[ "$(left 10)" -gt 120 ] && tests all 'CublasLt.*:Cuda*.*:FusedWeight*:FusedRows*' "$(left 10)"
+[ "$(left 10)" -gt 120 ] &&
+  tests all 'CublasLt.*:Cuda*.*:FusedWeight*:FusedRows*' "$(left 10)" RISKSTAR_CUDA_NORM_EPILOGUE=1
 elapsed done
