@@ -26,8 +26,9 @@ if [ -x "$B/riskstar" ]; then
       IFS=: read -r index start goal <<< "$query"
       json="$L/plan-$setting-$index.json"
       env RISKSTAR_CUDA_NORM_EPILOGUE=$setting timeout 30 "$B/riskstar" plan \
-        --map tests/data/seed-maps/wind.npy --index "$index" --start "$start" --goal "$goal" --min-safety 0.8 --heuristic learned \
-        --weights weights/wind-256.safetensors --prune --device cuda --precision bf16 \
+        --map tests/data/seed-maps/wind.npy --index "$index" --start "$start" --goal "$goal" \
+        --min-safety 0.8 --heuristic learned --weights weights/wind-256.safetensors --prune \
+        --device cuda --precision bf16 \
         --repeat 300 --json > "$json" 2> "$json.err"
       line+=" $(python3 -c "import json, sys; r = json.load(open(sys.argv[1])); print('%.1f%s' % (r['latency_us'], '' if r['optimal'] else ' (not optimal)'))" "$json" 2>/dev/null || echo failed)"
     done
