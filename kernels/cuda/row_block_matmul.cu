@@ -222,7 +222,7 @@ __global__ void __launch_bounds__(kRowThreads, 1)
 // row is whole in its accumulators: x += in weight^T + bias, then LN(x) with the LayerNorm
 // kernel's arithmetic (the mean, then the centred squares, in float32) as bf16 into `normed`
 // (the next matmul's operand) or, for ln_f before the pool, into x itself. The residual rows
-// come in by bulk copies after the grid wait, beside the input's first boxes, into rows padded by
+// come in by bulk copies after the grid wait, behind the input's first boxes, into rows padded by
 // 8 floats (the accumulators' float2 reads of a warp's 8 rows then fall on distinct banks); the
 // bias, gamma and beta, which are the model's, before it. No LayerNorm launch follows: its loads
 // and stores were a kernel's whole critical path in the single-query graph (bench/HISTORY.md
@@ -314,13 +314,14 @@ __global__ void __launch_bounds__(kRowThreads, 1)
                        shared_address_of(full + i));
       }
       wait_for_previous_grid();
+      // The input's first boxes gate the products; the residual rows are needed after them.
+      for (int i = 0; i < ahead; ++i)
+        tensor_copy_2d(ring + i * Layout::stage, &in_map, i * kStepDepth, row0,
+                       shared_address_of(full + i));
       arrive_expecting_bytes(rows_in, rows_here * C * sizeof(float));
       for (int r = 0; r < rows_here; ++r)
         bulk_copy(residual + r * RS, p.x + static_cast<long>(row0 + r) * C, C * sizeof(float),
                   rows_in);
-      for (int i = 0; i < ahead; ++i)
-        tensor_copy_2d(ring + i * Layout::stage, &in_map, i * kStepDepth, row0,
-                       shared_address_of(full + i));
       for (int i = kNormStages; i < steps; ++i) {
         const int s = i % kNormStages;
         mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kNormStages - 1) & 1u);
