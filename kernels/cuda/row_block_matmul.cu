@@ -75,6 +75,53 @@ constexpr int kRowConsumerThreads = 128;
 constexpr int kRowThreads = kRowConsumerThreads + 32;
 constexpr uint32_t kRowInBoxBytes = kBlockRows * kStepDepth * sizeof(bf16);
 
+#if RISKSTAR_HAS_WGMMA
+// The producer's refills after the ring's first fill: K step i's weight box (the block's output
+// columns from column0) and input box (its rows from row0) into slot i % kStages once every
+// consumer warp has freed it.
+template <int kStages, uint32_t kStageBytes>
+__device__ __forceinline__ void refill_ring(uint32_t ring, uint64_t* full, uint64_t* empty,
+                                            const CUtensorMap* in_map,
+                                            const CUtensorMap* weight_map, int steps, int column0,
+                                            int row0) {
+  for (int i = kStages; i < steps; ++i) {
+    const int s = i % kStages;
+    mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kStages - 1) & 1u);
+    const uint32_t slot = ring + s * kStageBytes;
+    arrive_expecting_bytes(full + s, kStageBytes);
+    tensor_copy_2d(slot + kRowInBoxBytes, weight_map, i * kStepDepth, column0,
+                   shared_address_of(full + s));
+    tensor_copy_2d(slot, in_map, i * kStepDepth, row0, shared_address_of(full + s));
+  }
+}
+
+// The consumer warpgroup's products over every K step, acc (64 x N) from zero: each slot as it
+// fills, its commit group drained before the slot is freed.
+template <int N, int kStages, uint32_t kStageBytes>
+__device__ __forceinline__ void ring_products(float (&acc)[N / 8][4], uint32_t ring,
+                                              uint64_t* full, uint64_t* empty, int steps,
+                                              int lane) {
+#pragma unroll
+  for (int j = 0; j < N / 8; ++j)
+#pragma unroll
+    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
+  for (int i = 0; i < steps; ++i) {
+    const int s = i % kStages;
+    mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / kStages) & 1u);
+    const uint32_t slot = ring + s * kStageBytes;
+    wgmma_fence();
+#pragma unroll
+    for (int k = 0; k < kStepDepth / 16; ++k)
+      wgmma_m64k16_ss<N>(acc, swizzled_descriptor(slot + 32 * k),
+                         swizzled_descriptor(slot + kRowInBoxBytes + 32 * k), true);
+    wgmma_commit();
+    wgmma_wait<0>();
+    wgmma_pin(acc);
+    if (lane == 0) mbarrier_arrive_here(empty + s);
+  }
+}
+#endif
+
 template <int kColumns>
 struct RowBlockLayout {
   static constexpr uint32_t weight_box = kColumns * kStepDepth * sizeof(bf16);
@@ -128,15 +175,8 @@ __global__ void __launch_bounds__(kRowThreads, 1)
       for (int i = 0; i < ahead; ++i)
         tensor_copy_2d(ring + i * Layout::stage, &in_map, i * kStepDepth, row0,
                        shared_address_of(full + i));
-      for (int i = kRowStages; i < steps; ++i) {
-        const int s = i % kRowStages;
-        mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kRowStages - 1) & 1u);
-        const uint32_t slot = ring + s * Layout::stage;
-        arrive_expecting_bytes(full + s, Layout::stage);
-        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, column0,
-                       shared_address_of(full + s));
-        tensor_copy_2d(slot, &in_map, i * kStepDepth, row0, shared_address_of(full + s));
-      }
+      refill_ring<kRowStages, Layout::stage>(ring, full, empty, &in_map, &weight_map, steps,
+                                             column0, row0);
     }
     return;
   }
@@ -172,24 +212,7 @@ __global__ void __launch_bounds__(kRowThreads, 1)
   }
 
   float acc[kTiles][4];
-#pragma unroll
-  for (int j = 0; j < kTiles; ++j)
-#pragma unroll
-    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
-  for (int i = 0; i < steps; ++i) {
-    const int s = i % kRowStages;
-    mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / kRowStages) & 1u);
-    const uint32_t slot = ring + s * Layout::stage;
-    wgmma_fence();
-#pragma unroll
-    for (int k = 0; k < kStepDepth / 16; ++k)
-      wgmma_m64k16_ss<kColumns>(acc, swizzled_descriptor(slot + 32 * k),
-                                swizzled_descriptor(slot + kRowInBoxBytes + 32 * k), true);
-    wgmma_commit();
-    wgmma_wait<0>();
-    wgmma_pin(acc);
-    if (lane == 0) mbarrier_arrive_here(empty + s);
-  }
+  ring_products<kColumns, kRowStages, Layout::stage>(acc, ring, full, empty, steps, lane);
   allow_next_grid();
 
 #pragma unroll
@@ -322,15 +345,8 @@ __global__ void __launch_bounds__(kRowThreads, 1)
       for (int r = 0; r < rows_here; ++r)
         bulk_copy(residual + r * RS, p.x + static_cast<long>(row0 + r) * C, C * sizeof(float),
                   rows_in);
-      for (int i = kNormStages; i < steps; ++i) {
-        const int s = i % kNormStages;
-        mbarrier_wait_parity(empty + s, static_cast<uint32_t>(i / kNormStages - 1) & 1u);
-        const uint32_t slot = ring + s * Layout::stage;
-        arrive_expecting_bytes(full + s, Layout::stage);
-        tensor_copy_2d(slot + kRowInBoxBytes, &weight_map, i * kStepDepth, 0,
-                       shared_address_of(full + s));
-        tensor_copy_2d(slot, &in_map, i * kStepDepth, row0, shared_address_of(full + s));
-      }
+      refill_ring<kNormStages, Layout::stage>(ring, full, empty, &in_map, &weight_map, steps, 0,
+                                              row0);
     }
     return;
   }
@@ -340,24 +356,7 @@ __global__ void __launch_bounds__(kRowThreads, 1)
   const int g = lane >> 2, q = lane & 3;
   const int local_a = 16 * warp + g;  // and local_a + 8
   float acc[kTiles][4];
-#pragma unroll
-  for (int j = 0; j < kTiles; ++j)
-#pragma unroll
-    for (int e = 0; e < 4; ++e) acc[j][e] = 0.0f;
-  for (int i = 0; i < steps; ++i) {
-    const int s = i % kNormStages;
-    mbarrier_wait_parity(full + s, static_cast<uint32_t>(i / kNormStages) & 1u);
-    const uint32_t slot = ring + s * Layout::stage;
-    wgmma_fence();
-#pragma unroll
-    for (int k = 0; k < kStepDepth / 16; ++k)
-      wgmma_m64k16_ss<C>(acc, swizzled_descriptor(slot + 32 * k),
-                         swizzled_descriptor(slot + kRowInBoxBytes + 32 * k), true);
-    wgmma_commit();
-    wgmma_wait<0>();
-    wgmma_pin(acc);
-    if (lane == 0) mbarrier_arrive_here(empty + s);
-  }
+  ring_products<C, kNormStages, Layout::stage>(acc, ring, full, empty, steps, lane);
   allow_next_grid();
 
   mbarrier_wait_parity(vectors_in, 0);
