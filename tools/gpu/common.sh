@@ -7,9 +7,10 @@
 # ...) of a CUDA build of this tree (-DRISKSTAR_CUDA=ON -DRISKSTAR_NATIVE=OFF: the GPU host may
 # lack this VM's AVX-512; architectures 80;90a), packed as $BIN/../pack/carry.tar.xz or unpacked
 # in $BIN; carry .deps and the pack.
-# Pack with `tar -C build-attn/carry -cf - . | xz -T2 -9e > build-attn/pack/carry.tar.xz`: the
-# large window shares the binaries' common code (riskstar_tests, bench_inference_cuda and
-# profile_fused_phases: 6.6 MB, against 16.6 at xz -6), which keeps a call under the 64 MiB.
+# `tools/gpu/pack.sh [targets]` makes .deps and the pack here (BASE=<commit> adds base.tar.xz for
+# unpack_base). It packs with `xz -9e`: the large window shares the binaries' common code
+# (riskstar_tests, bench_inference_cuda and profile_fused_phases: 6.6 MB, against 16.6 at xz -6),
+# which keeps a call under the 64 MiB.
 T0=$(date +%s)
 END=${END:-540}
 BIN=${BIN:-build-attn/carry}

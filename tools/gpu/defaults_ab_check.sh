@@ -5,9 +5,9 @@
 # docs/end-to-end.md with wind-128 (its one-node graph, then its resident kernel) and wind-256;
 # then the default single-query rows (compact-128's one-node graph, compact-256's and the paper's
 # per-op graphs) of this build and of the build before it (BASE) in two alternating rounds, while
-# time is left. Logs under $OUT/logs (logs.tar.gz). Carry .deps and build-attn/pack
-# (carry.tar.xz: the stripped riskstar_tests, bench_inference_cuda and optionally riskstar of this
-# tree; base.tar.xz: bench_inference_cuda of the tree before, as common.sh says):
+# time is left. Logs under $OUT/logs (logs.tar.gz). Make .deps and build-attn/pack here with
+# `BASE=<the commit before> tools/gpu/pack.sh` (carry.tar.xz: riskstar_tests, bench_inference_cuda
+# and riskstar of this tree; base.tar.xz: the same of BASE), carry both, and run:
 #   END=560 tools/gpu/defaults_ab_check.sh
 set -u
 OUT=${OUT:-/tmp/riskstar-defaults-ab-out}

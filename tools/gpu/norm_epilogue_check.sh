@@ -3,8 +3,8 @@
 # call: its op and engine tests first (a wrong result stops the call there), then the small
 # chunks' rows with it (RISKSTAR_CUDA_NORM_EPILOGUE=1) and without (=0) in two alternating rounds,
 # plan's single query with wind-256 both ways, and every CUDA test (with it on) while time is
-# left. Logs under $OUT/logs (logs.tar.gz). Carry .deps and build-attn/pack (carry.tar.xz: the
-# stripped riskstar_tests, bench_inference_cuda and riskstar of this tree, as common.sh says):
+# left. Logs under $OUT/logs (logs.tar.gz). Make .deps and build-attn/pack here with
+# `tools/gpu/pack.sh` (riskstar_tests, bench_inference_cuda and riskstar), carry both, and run:
 #   END=540 tools/gpu/norm_epilogue_check.sh
 set -u
 OUT=${OUT:-/tmp/riskstar-norm-epilogue-out}
