@@ -259,6 +259,94 @@ TYPED_TEST(CudaOpTest, InputStageCellMatchesReference) {
   }
 }
 
+// The cell input with the first LayerNorm in the same kernel (d_model 64, 128 and 256: a row is
+// one group of 8, 16 or 32 lanes; 35 tokens leave a warp's rows with unequal passes, which the
+// kernel evens out), and the two kernels it stands for elsewhere (40: the vector cell kernel with
+// 5 lanes a row; 512: two warps a row).
+TYPED_TEST(CudaOpTest, InputCellLayerNormMatchesReference) {
+  REQUIRE_GPU();
+  using T = TypeParam;
+  const float eps = 1e-5f;
+  for (int batch : {1, 5, 70}) {
+    for (GridShape shape : {GridShape{16, 16, 64}, GridShape{16, 16, 128}, GridShape{16, 16, 256},
+                            GridShape{5, 7, 128}, GridShape{5, 7, 64}, GridShape{5, 7, 40},
+                            GridShape{16, 16, 512}}) {
+      TransformerConfig config;
+      config.rows = shape.rows;
+      config.cols = shape.cols;
+      config.d_model = shape.channels;
+      config.input_kind = InputKind::cell;
+      const int tokens = config.tokens(), C = config.d_model;
+      const auto weight = uniform(std::size_t(C) * 2, -1.0f, 1.0f);
+      const auto bias = uniform(C, -0.1f, 0.1f);
+      const auto se = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      const auto ge = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      const auto pe = uniform(std::size_t(tokens) * C, -0.05f, 0.05f);
+      const auto ln_weight = uniform(C, 0.5f, 1.5f);
+      const auto ln_bias = uniform(C, -0.2f, 0.2f);
+      auto risk = uniform(std::size_t(batch) * tokens, 0.0f, 1.0f);
+      for (std::size_t i = 0; i < risk.size(); i += 3) risk[i] = 1.0f;  // buildings
+      std::vector<int> start(batch), goal(batch);
+      for (int b = 0; b < batch; ++b) {
+        start[b] = int(rng()() % tokens);
+        goal[b] = int(rng()() % tokens);
+      }
+      const int rows = batch * tokens;
+      std::vector<float> ref_x(std::size_t(rows) * C), ref_normed(ref_x.size());
+      cpu_ops::input_stage(config, weight.data(), bias.data(), se.data(), ge.data(), pe.data(),
+                           risk.data(), start.data(), goal.data(), batch, ref_x.data());
+      cpu_ops::layernorm(ref_x.data(), ln_weight.data(), ln_bias.data(), rows, C, eps,
+                         ref_normed.data());
+      auto d_weight = to_device<float>(weight), d_bias = to_device<float>(bias);
+      auto d_se = to_device<float>(se), d_ge = to_device<float>(ge), d_pe = to_device<float>(pe);
+      auto d_ln_weight = to_device<float>(ln_weight), d_ln_bias = to_device<float>(ln_bias);
+      auto d_risk = to_device<float>(risk);
+      const auto d_start = to_device(start), d_goal = to_device(goal);
+      const std::string where = "C " + std::to_string(C) + ", " + std::to_string(tokens) +
+                                " tokens, batch " + std::to_string(batch);
+
+      // The unfused pair, as the engine runs it without the LayerNorm epilogues.
+      DeviceBuffer<float> pair_x(ref_x.size());
+      DeviceBuffer<T> pair_normed(ref_x.size());
+      poison(pair_x);
+      poison(pair_normed);
+      cuda::launch_input_cell<T>(d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(), d_pe.get(),
+                                 d_risk.get(), d_start.get(), d_goal.get(), batch, tokens, C,
+                                 pair_x.get(), static_cast<T*>(nullptr), nullptr);
+      cuda::launch_residual_layernorm<T>(cuda::ResidualMode::norm_only, pair_x.get(), nullptr,
+                                         nullptr, d_ln_weight.get(), d_ln_bias.get(), rows, C,
+                                         eps, pair_normed.get(), nullptr);
+      const auto pair_x_host = to_host(pair_x), pair_normed_host = to_host(pair_normed);
+
+      std::vector<float> first_normed;
+      for (int run = 0; run < 2; ++run) {
+        DeviceBuffer<float> x(ref_x.size());
+        DeviceBuffer<T> normed(ref_x.size());
+        poison(x);
+        poison(normed);
+        cuda::launch_input_cell_layernorm<T>(
+            d_weight.get(), d_bias.get(), d_se.get(), d_ge.get(), d_pe.get(), d_risk.get(),
+            d_start.get(), d_goal.get(), batch, tokens, C, d_ln_weight.get(), d_ln_bias.get(), eps,
+            x.get(), normed.get(), nullptr);
+        const auto got_x = to_host(x), got_normed = to_host(normed);
+        EXPECT_LT(relative_error(got_x, ref_x), 1e-6) << where;
+        EXPECT_LT(relative_error(got_normed, ref_normed), tolerance<T>()) << where;
+        // x is the cell kernel's, bit for bit; LN(x) the LayerNorm kernel's arithmetic (within
+        // one bf16 rounding where the two kernels contract differently).
+        EXPECT_EQ(0, std::memcmp(got_x.data(), pair_x_host.data(), got_x.size() * sizeof(float)))
+            << where;
+        const double pair_bound = std::is_same_v<T, float> ? 1e-6 : 4e-3;
+        EXPECT_LT(relative_error(got_normed, pair_normed_host), pair_bound) << where;
+        if (run == 0) first_normed = got_normed;
+        else
+          EXPECT_EQ(0, std::memcmp(first_normed.data(), got_normed.data(),
+                                   got_normed.size() * sizeof(float)))
+              << where << ": a second run differs";
+      }
+    }
+  }
+}
+
 // ---- projections -------------------------------------------------------------------------
 
 TYPED_TEST(CudaOpTest, LinearMatchesReference) {

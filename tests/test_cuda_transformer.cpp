@@ -774,9 +774,14 @@ TEST(CudaTransformer, NormEpilogueMatchesCpu) {
   REQUIRE_GPU();
   TransformerConfig deep = transformer_preset("compact-128");
   deep.n_layers = 5;
+  // The cell input writes the first LN1 too; the full input's GEMV leaves it to the LayerNorm
+  // kernel.
+  TransformerConfig full_input = transformer_preset("compact-128");
+  full_input.input_kind = InputKind::full;
   const std::vector<Case> cases = {{"compact-256", transformer_preset("compact-256")},
                                    {"compact-128", transformer_preset("compact-128")},
-                                   {"compact-128-5-blocks", deep}};
+                                   {"compact-128-5-blocks", deep},
+                                   {"compact-128-full-input", full_input}};
   std::uint64_t seed = 120;
   for (const Case& c : cases) {
     const TransformerWeights weights = random_transformer(c.config, ++seed);

@@ -8,6 +8,7 @@
 
 #include "kernels/cuda/cuda_check.cuh"
 #include "kernels/cuda/device_math.cuh"
+#include "kernels/cuda/layernorm.cuh"
 #include "kernels/cuda/vector_rows.cuh"
 
 namespace riskstar::cuda {
@@ -204,7 +205,12 @@ constexpr int kCellThreads = 256;
 constexpr int kCellTokens = 32;
 constexpr int kCellWideBatch = 64;  // queries from which a block takes all of a query's tokens
 
-template <typename Scalar>
+// With kNormLanes (the row's C / 8 lanes: 8, 16 or 32, a row one aligned lane group as in
+// vector_rows.cuh) it also writes LN(x) (ln_weight, ln_bias, eps) into `normed`: the LayerNorm
+// kernel's arithmetic (row_moments) on the values in registers, so no LayerNorm kernel follows.
+// Every lane of a warp then takes the same number of passes (the group sums need them all), and
+// rows past the end compute zeros and store nothing.
+template <typename Scalar, int kNormLanes>
 __global__ void __launch_bounds__(kCellThreads)
     input_cell_vector_kernel(const float* __restrict__ weight, const float* __restrict__ bias,
                              const float* __restrict__ start_embedding,
@@ -213,7 +219,9 @@ __global__ void __launch_bounds__(kCellThreads)
                              const float* __restrict__ risk, const int* __restrict__ start,
                              const int* __restrict__ goal, int batch, int tokens, int channels,
                              int tokens_per_block, float* __restrict__ x,
-                             Scalar* __restrict__ x_copy) {
+                             Scalar* __restrict__ x_copy, const float* __restrict__ ln_weight,
+                             const float* __restrict__ ln_bias, float eps,
+                             Scalar* __restrict__ normed) {
   const int vectors = channels / 8;
   const int rows_per_pass = kCellThreads / vectors;
   const int row_in_pass = threadIdx.x / vectors;
@@ -224,6 +232,13 @@ __global__ void __launch_bounds__(kCellThreads)
   load8(weight + 2 * c, w[0]);
   load8(weight + 2 * c + 8, w[1]);
   load8(bias + c, b0);
+  float gamma[8], beta[8];
+  if constexpr (kNormLanes > 0) {
+    load8(ln_weight + c, gamma);
+    load8(ln_bias + c, beta);
+  }
+  // The warp's first row of a pass: its lanes step together (kNormLanes) or each row alone.
+  const int lead_row = kNormLanes > 0 ? (threadIdx.x & ~31) / vectors : row_in_pass;
   for (int b = blockIdx.y; b < batch; b += gridDim.y) {
     float se[8], ge[8];
     load8(start_embedding + start[b] * channels + c, se);
@@ -232,18 +247,37 @@ __global__ void __launch_bounds__(kCellThreads)
     const int first = blockIdx.x * tokens_per_block;
     const int end = min(first + tokens_per_block, tokens);
 #pragma unroll 4
-    for (int t = first + row_in_pass; t < end; t += rows_per_pass) {
-      const float value = risk[static_cast<long>(b) * tokens + t];
+    for (int lead = first + lead_row; lead < end; lead += rows_per_pass) {
+      const int t = lead + row_in_pass - lead_row;
+      const bool inside = t < end;
+      const float value = inside ? risk[static_cast<long>(b) * tokens + t] : 0.0f;
       const float blocked = value >= 1.0f ? 1.0f : 0.0f;
       const int within = t * channels + c;
       float position[8], y[8];
-      load8(position_embedding + within, position);
+      if (inside) {
+        load8(position_embedding + within, position);
+      } else {
+#pragma unroll
+        for (int e = 0; e < 8; ++e) position[e] = 0.0f;
+      }
 #pragma unroll
       for (int e = 0; e < 8; ++e)
         y[e] = w[e / 4][2 * (e % 4)] * value + w[e / 4][2 * (e % 4) + 1] * blocked + b0[e] +
                se[e] + ge[e] + position[e];
-      if (x != nullptr) store8(x + base + within, y);
-      if (x_copy != nullptr) store8(x_copy + base + within, y);
+      if (inside && x != nullptr) store8(x + base + within, y);
+      if (inside && x_copy != nullptr) store8(x_copy + base + within, y);
+      if constexpr (kNormLanes > 0) {
+        float row[1][8];
+        const bool valid[1] = {true};
+#pragma unroll
+        for (int e = 0; e < 8; ++e) row[0][e] = y[e];
+        float mean, inverse_std;
+        row_moments<kNormLanes, 1>(row, valid, channels, eps, mean, inverse_std);
+        float out[8];
+#pragma unroll
+        for (int e = 0; e < 8; ++e) out[e] = (y[e] - mean) * inverse_std * gamma[e] + beta[e];
+        if (inside) store8(normed + base + within, out);
+      }
     }
   }
 }
@@ -342,9 +376,9 @@ void launch_input_cell(const float* weight, const float* bias, const float* star
     const int tokens_per_block = batch >= kCellWideBatch ? tokens : kCellTokens;
     const dim3 grid(static_cast<unsigned>((tokens + tokens_per_block - 1) / tokens_per_block),
                     static_cast<unsigned>(std::min(batch, 65535)));
-    input_cell_vector_kernel<Scalar><<<grid, kCellThreads, 0, stream>>>(
+    input_cell_vector_kernel<Scalar, 0><<<grid, kCellThreads, 0, stream>>>(
         weight, bias, start_embedding, goal_embedding, position_embedding, risk, start, goal,
-        batch, tokens, channels, tokens_per_block, x, x_copy);
+        batch, tokens, channels, tokens_per_block, x, x_copy, nullptr, nullptr, 0.0f, nullptr);
     CUDA_CHECK(cudaGetLastError());
     return;
   }
@@ -353,6 +387,40 @@ void launch_input_cell(const float* weight, const float* bias, const float* star
                                         position_embedding, risk, start, goal, batch, tokens,
                                         channels, x, x_copy);
   CUDA_CHECK(cudaGetLastError());
+}
+
+template <typename Scalar>
+void launch_input_cell_layernorm(const float* weight, const float* bias,
+                                 const float* start_embedding, const float* goal_embedding,
+                                 const float* position_embedding, const float* risk,
+                                 const int* start, const int* goal, int batch, int tokens,
+                                 int channels, const float* ln_weight, const float* ln_bias,
+                                 float eps, float* x, Scalar* normed, cudaStream_t stream) {
+  const int lanes = vector_row_lanes(channels);
+  const bool one_group = lanes != 0 && lanes == channels / 8;  // d_model 64, 128 or 256
+  if (one_group && vector_aligned({weight, bias, start_embedding, goal_embedding,
+                                   position_embedding, x, ln_weight, ln_bias, normed})) {
+    const int tokens_per_block = batch >= kCellWideBatch ? tokens : kCellTokens;
+    const dim3 grid(static_cast<unsigned>((tokens + tokens_per_block - 1) / tokens_per_block),
+                    static_cast<unsigned>(std::min(batch, 65535)));
+#define RISKSTAR_CELL_LN(G)                                                                     \
+  if (lanes == G)                                                                               \
+    input_cell_vector_kernel<Scalar, G><<<grid, kCellThreads, 0, stream>>>(                     \
+        weight, bias, start_embedding, goal_embedding, position_embedding, risk, start, goal,   \
+        batch, tokens, channels, tokens_per_block, x, static_cast<Scalar*>(nullptr), ln_weight, \
+        ln_bias, eps, normed);
+    RISKSTAR_CELL_LN(8)
+    RISKSTAR_CELL_LN(16)
+    RISKSTAR_CELL_LN(32)
+#undef RISKSTAR_CELL_LN
+    CUDA_CHECK(cudaGetLastError());
+    return;
+  }
+  launch_input_cell<Scalar>(weight, bias, start_embedding, goal_embedding, position_embedding,
+                            risk, start, goal, batch, tokens, channels, x,
+                            static_cast<Scalar*>(nullptr), stream);
+  launch_residual_layernorm<Scalar>(ResidualMode::norm_only, x, nullptr, nullptr, ln_weight,
+                                    ln_bias, batch * tokens, channels, eps, normed, stream);
 }
 
 template <typename Scalar>
@@ -373,6 +441,10 @@ void launch_convert(const float* in, Scalar* out, long count, cudaStream_t strea
                                           const float*, const float*, const float*, const int*, \
                                           const int*, int, int, int, float*, Scalar*,          \
                                           cudaStream_t);                                       \
+  template void launch_input_cell_layernorm<Scalar>(                                           \
+      const float*, const float*, const float*, const float*, const float*, const float*,      \
+      const int*, const int*, int, int, int, const float*, const float*, float, float*, Scalar*, \
+      cudaStream_t);                                                                           \
   template void launch_convert<Scalar>(const float*, Scalar*, long, cudaStream_t);
 RISKSTAR_INSTANTIATE(float)
 RISKSTAR_INSTANTIATE(__nv_bfloat16)

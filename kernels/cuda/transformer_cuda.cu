@@ -934,8 +934,10 @@ class EngineImpl final : public CudaTransformer::Engine {
   // queries, its matmul above that): the lane's x (float32) and, where x_copy is given, its
   // Scalar copy; with float_stream false the cell input writes the copy alone (the bf16 residual
   // stream, which is that copy).
+  // With first_norm (a pre-norm cell-input model's first LN1, set_norm_epilogue) it also writes
+  // LN1(x) into normed, in the same kernel where d_model allows (launch_input_cell_layernorm).
   void run_input_stage(const float* risk, const int* start, const int* goal, int count,
-                       Scalar* x_copy, bool float_stream = true) {
+                       Scalar* x_copy, bool float_stream = true, const Layer* first_norm = nullptr) {
     const int T = config_.tokens();
     const int C = config_.d_model;
     constexpr cuda::ElementType kScalar = element_type<Scalar>();
@@ -955,6 +957,12 @@ class EngineImpl final : public CudaTransformer::Engine {
                                             position_embedding_.get(), start, goal, count, T, C,
                                             lane_->x.get(), x_copy, lane_->stream);
       }
+    } else if (first_norm != nullptr) {
+      cuda::launch_input_cell_layernorm<Scalar>(
+          input_weight_float_.get(), input_bias_.get(), start_embedding_.get(),
+          goal_embedding_.get(), position_embedding_.get(), risk, start, goal, count, T, C,
+          first_norm->ln1_weight.get(), first_norm->ln1_bias.get(), config_.layer_norm_eps,
+          lane_->x.get(), lane_->normed.get(), lane_->stream);
     } else {
       cuda::launch_input_cell<Scalar>(input_weight_float_.get(), input_bias_.get(),
                                       start_embedding_.get(), goal_embedding_.get(),
@@ -1044,14 +1052,17 @@ class EngineImpl final : public CudaTransformer::Engine {
     const Projector how = projector(count);
     // proj + LN2 and fc2 + the next LN1 (or ln_f) as one row-block kernel each (the float32
     // stream's small chunks of pre-norm bf16 models).
+    // With them, the cell input writes the first LN1 as well.
     bool norm_epilogues = false;
     if constexpr (!kBf16Stream) norm_epilogues = pre && norm_epilogue_applies(count);
-    run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream);
+    const bool input_norm = norm_epilogues && config_.input_kind == InputKind::cell;
+    run_input_stage(risk, start, goal, count, x_copy, !kBf16Stream,
+                    input_norm ? &layers_[0] : nullptr);
 
     const int L = config_.n_layers;
     for (int i = 0; i < L; ++i) {
       Layer& layer = layers_[i];
-      if (pre && i == 0 && !normed_matmuls) {
+      if (pre && i == 0 && !normed_matmuls && !input_norm) {
         cuda::launch_residual_layernorm<Scalar>(cuda::ResidualMode::norm_only, x, nullptr,
                                                 nullptr, layer.ln1_weight.get(),
                                                 layer.ln1_bias.get(), rows, C, eps,

@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# The LayerNorm in the row-block matmul's epilogue (bench/HISTORY.md "v36") on a GPU machine in one
-# call: its op and engine tests first (a wrong result stops the call there), then the small
+# The LayerNorm epilogues (bench/HISTORY.md "v36" and "v37": LN2 and the next LN1 in the row-block
+# matmul's epilogue, the first LN1 in the cell input) on a GPU machine in one call: their op and
+# engine tests first (a wrong result stops the call there), then the small
 # chunks' rows with it (RISKSTAR_CUDA_NORM_EPILOGUE=1) and without (=0) in two alternating rounds,
 # plan's single query with wind-256 both ways, and every CUDA test (with it on) while time is
 # left. Logs under $OUT/logs (logs.tar.gz). Make .deps and build-attn/pack here with
@@ -12,8 +13,8 @@ BENCH_TIMEOUT=${BENCH_TIMEOUT:-100}
 source "$(dirname "$0")/common.sh"
 pack_logs_on_exit
 
-tests new 'CudaOps.RowBlockNorm*:CudaTransformer.NormEpilogue*' 150
-passed_or_stop new 3
+tests new 'CudaOps.RowBlockNorm*:CudaOpTest/*.InputCellLayerNorm*:CudaTransformer.NormEpilogue*' 150
+passed_or_stop new 5
 ROWS='^(latency_e2e/(compact-256|compact-128)/bf16/min|device/(compact-256|compact-128)/bf16/(1|8)/)'
 for round in 1 2; do
   bench on$round "$ROWS" RISKSTAR_CUDA_NORM_EPILOGUE=1
