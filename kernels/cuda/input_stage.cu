@@ -321,6 +321,17 @@ void launch_gemv_variant(const Scalar* weight, const float* bias, const float* s
   CUDA_CHECK(cudaGetLastError());
 }
 
+// The vector cell kernel's split: a block takes kCellTokens of a query's tokens, or all of them
+// from kCellWideBatch queries on; grid.y strides over the queries.
+int cell_tokens_per_block(int batch, int tokens) {
+  return batch >= kCellWideBatch ? tokens : kCellTokens;
+}
+dim3 cell_vector_grid(int batch, int tokens) {
+  const int tokens_per_block = cell_tokens_per_block(batch, tokens);
+  return dim3(static_cast<unsigned>((tokens + tokens_per_block - 1) / tokens_per_block),
+              static_cast<unsigned>(std::min(batch, 65535)));
+}
+
 }  // namespace
 
 template <typename Scalar>
@@ -373,9 +384,8 @@ void launch_input_cell(const float* weight, const float* bias, const float* star
   const bool aligned = vector_aligned(
       {weight, bias, start_embedding, goal_embedding, position_embedding, x, x_copy});
   if (channels % 8 == 0 && channels / 8 <= kCellThreads && aligned) {
-    const int tokens_per_block = batch >= kCellWideBatch ? tokens : kCellTokens;
-    const dim3 grid(static_cast<unsigned>((tokens + tokens_per_block - 1) / tokens_per_block),
-                    static_cast<unsigned>(std::min(batch, 65535)));
+    const int tokens_per_block = cell_tokens_per_block(batch, tokens);
+    const dim3 grid = cell_vector_grid(batch, tokens);
     input_cell_vector_kernel<Scalar, 0><<<grid, kCellThreads, 0, stream>>>(
         weight, bias, start_embedding, goal_embedding, position_embedding, risk, start, goal,
         batch, tokens, channels, tokens_per_block, x, x_copy, nullptr, nullptr, 0.0f, nullptr);
@@ -400,9 +410,8 @@ void launch_input_cell_layernorm(const float* weight, const float* bias,
   const bool one_group = lanes != 0 && lanes == channels / 8;  // d_model 64, 128 or 256
   if (one_group && vector_aligned({weight, bias, start_embedding, goal_embedding,
                                    position_embedding, x, ln_weight, ln_bias, normed})) {
-    const int tokens_per_block = batch >= kCellWideBatch ? tokens : kCellTokens;
-    const dim3 grid(static_cast<unsigned>((tokens + tokens_per_block - 1) / tokens_per_block),
-                    static_cast<unsigned>(std::min(batch, 65535)));
+    const int tokens_per_block = cell_tokens_per_block(batch, tokens);
+    const dim3 grid = cell_vector_grid(batch, tokens);
 #define RISKSTAR_CELL_LN(G)                                                                     \
   if (lanes == G)                                                                               \
     input_cell_vector_kernel<Scalar, G><<<grid, kCellThreads, 0, stream>>>(                     \
